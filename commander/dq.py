@@ -1,0 +1,307 @@
+"""Dual-quaternion algebra, written once for numpy arrays and CasADi symbols.
+
+A dual quaternion is stored as its vec8 (paper eq. 3): ``[r0 r1 r2 r3 d0 d1 d2 d3]`` for
+``x = r + eps d``. Numeric inputs are arrays whose *last* axis has length 8 (any leading
+batch shape, e.g. one row per vehicle); symbolic inputs are CasADi column vectors (8x1
+SX/MX). Every formula below is expressed on the components, so the same code path serves
+the numeric simulator, the stub and the symbolic MPC model (no second copy to drift).
+
+Conventions (DESIGN section 3): pose ``x = r + eps (1/2) p r``; twist in the inertial frame
+``xi = w + eps (v + p x w)``; ``x_dot = (1/2) xi x``; discrete step
+``x_{k+1} = exp(Ts xi / 2) x_k``. ``exp``/``log`` are DQ Robotics' decoupled chart;
+``exp_exact`` is the algebra's true exponential (used for prediction).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+Array = Any  # numpy.ndarray (..., 8) or casadi SX/MX/DM column
+
+C8 = np.diag([1.0, -1.0, -1.0, -1.0, 1.0, -1.0, -1.0, -1.0])
+IDENTITY = np.array([1.0, 0, 0, 0, 0, 0, 0, 0])
+
+# Below this squared angle the trigonometric ratios use their Taylor series: exact to
+# double precision there, and free of the 0/0 that would poison automatic differentiation.
+_SMALL2 = 1e-6
+
+
+# --------------------------------------------------------------------------- backend
+def _is_sym(x: Array) -> bool:
+    return isinstance(x, (ca.SX, ca.MX, ca.DM))
+
+
+def _parts(x: Array, n: int) -> list:
+    if _is_sym(x):
+        return [x[i] for i in range(n)]
+    x = np.asarray(x, dtype=float)
+    return [x[..., i] for i in range(n)]
+
+
+def _join(parts: list, like: Array) -> Array:
+    if _is_sym(like):
+        return ca.vertcat(*parts)
+    return np.stack(np.broadcast_arrays(*parts), axis=-1)
+
+
+def _fn(x: Array):
+    """The math namespace of x's backend (numpy or casadi)."""
+    return ca if _is_sym(x) else np
+
+
+def _where(cond, a, b, like: Array):
+    return ca.if_else(cond, a, b) if _is_sym(like) else np.where(cond, a, b)
+
+
+def _matrix(rows: list[list], like: Array) -> Array:
+    if _is_sym(like):
+        return ca.vertcat(*[ca.horzcat(*r) for r in rows])
+    cols = [np.stack(np.broadcast_arrays(*r), axis=-1) for r in rows]
+    return np.stack(cols, axis=-2)
+
+
+# ------------------------------------------------------------------------ quaternions
+def _qmul(a: list, b: list) -> list:
+    a0, a1, a2, a3 = a
+    b0, b1, b2, b3 = b
+    return [
+        a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+        a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+        a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+        a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0,
+    ]
+
+
+def _qconj(a: list) -> list:
+    return [a[0], -a[1], -a[2], -a[3]]
+
+
+def _h4plus(q: list) -> list[list]:
+    q1, q2, q3, q4 = q
+    return [[q1, -q2, -q3, -q4], [q2, q1, -q4, q3], [q3, q4, q1, -q2], [q4, -q3, q2, q1]]
+
+
+def _h4minus(q: list) -> list[list]:
+    q1, q2, q3, q4 = q
+    return [[q1, -q2, -q3, -q4], [q2, q1, q4, -q3], [q3, -q4, q1, q2], [q4, q3, -q2, q1]]
+
+
+def _h8(h4, x: Array) -> Array:
+    c = _parts(x, 8)
+    p, d = h4(c[:4]), h4(c[4:])
+    zero = 0.0 * c[0]
+    rows = [p[i] + [zero] * 4 for i in range(4)] + [d[i] + p[i] for i in range(4)]
+    return _matrix(rows, x)
+
+
+def hplus8(x: Array) -> Array:
+    """H+8(x) (eq. 4): vec8(x y) = H+8(x) vec8(y)."""
+    return _h8(_h4plus, x)
+
+
+def hminus8(x: Array) -> Array:
+    """H-8(x) (eq. 4): vec8(y x) = H-8(x) vec8(y)."""
+    return _h8(_h4minus, x)
+
+
+# -------------------------------------------------------------------- dual quaternions
+def mul(a: Array, b: Array) -> Array:
+    """Product a b."""
+    pa, pb = _parts(a, 8), _parts(b, 8)
+    r = _qmul(pa[:4], pb[:4])
+    d = [u + v for u, v in zip(_qmul(pa[:4], pb[4:]), _qmul(pa[4:], pb[:4]))]
+    return _join(r + d, a if _is_sym(a) else b)
+
+
+def conj(x: Array) -> Array:
+    """Conjugate x* (eq. 7: vec8(x*) = C8 vec8(x))."""
+    c = _parts(x, 8)
+    return _join(_qconj(c[:4]) + _qconj(c[4:]), x)
+
+
+def norm(x: Array) -> Array:
+    """Dual-number norm |x| = sqrt(x* x) as a DQ: [|r|, 0,0,0, (r.d)/|r|, 0,0,0]."""
+    c = _parts(x, 8)
+    f = _fn(x)
+    nr = f.sqrt(sum(v * v for v in c[:4]))
+    nd = sum(u * v for u, v in zip(c[:4], c[4:])) / nr
+    z = 0.0 * nr
+    return _join([nr, z, z, z, nd, z, z, z], x)
+
+
+def translation(x: Array) -> Array:
+    """Position p (3 components) of a pose: p = 2 D(x) P(x)*."""
+    c = _parts(x, 8)
+    t = _qmul(c[4:], _qconj(c[:4]))
+    return _join([2.0 * t[1], 2.0 * t[2], 2.0 * t[3]], x)
+
+
+def rotation(x: Array) -> Array:
+    """Unit quaternion r (w, x, y, z) of a pose."""
+    return _join(_parts(x, 4), x)
+
+
+def normalize(x: Array) -> Array:
+    """Nearest unit DQ: unit rotation, translation kept, non-unit dual component dropped."""
+    c = _parts(x, 8)
+    f = _fn(x)
+    n2 = sum(v * v for v in c[:4])
+    inv = 1.0 / f.sqrt(n2)
+    r = [v * inv for v in c[:4]]
+    t = _qmul(c[4:], _qconj(c[:4]))  # (1/2) p |r|^2 in the vector part
+    half_p = [0.0 * n2, t[1] / n2, t[2] / n2, t[3] / n2]
+    return _join(r + _qmul(half_p, r), x)
+
+
+def from_pose(p: Array, q: Array) -> Array:
+    """Unit DQ from position p (3) and unit quaternion q (w, x, y, z) (eq. 8)."""
+    sym = _is_sym(p) or _is_sym(q)
+    pp = _parts(p, 3)
+    qq = _parts(q, 4)
+    half_p = [0.0 * pp[0], 0.5 * pp[0], 0.5 * pp[1], 0.5 * pp[2]]
+    like = p if _is_sym(p) else q if sym else np.asarray(p, dtype=float)
+    return _join(qq + _qmul(half_p, qq), like)
+
+
+def yaw_quaternion(yaw: Array) -> Array:
+    """Unit quaternion of a rotation by yaw about +z."""
+    f = _fn(yaw)
+    h = 0.5 * yaw
+    z = 0.0 * yaw
+    return _join([f.cos(h), z, z, f.sin(h)], yaw if _is_sym(yaw) else np.asarray(yaw, float)[..., None])
+
+
+def from_position_yaw(p: Array, yaw: Array) -> Array:
+    """Unit DQ of a level pose: position p (3) and heading yaw about +z."""
+    return from_pose(p, yaw_quaternion(yaw))
+
+
+def yaw(x: Array) -> Array:
+    """Heading (rotation about +z, ZYX convention) of a pose."""
+    w, a, b, c = _parts(x, 4)
+    f = _fn(x)
+    return f.arctan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
+
+
+def canonicalize(x: Array, x_ref: Array) -> Array:
+    """Pick the sign of x (x and -x are one pose) so that Re(x* x_ref) >= 0 (double cover)."""
+    cx, cr = _parts(x, 4), _parts(x_ref, 4)
+    s = sum(u * v for u, v in zip(cx, cr))  # real part of r_x* r_ref
+    sign = _where(s < 0, -1.0, 1.0, x)
+    if _is_sym(x):
+        return sign * x
+    return np.asarray(x, dtype=float) * np.asarray(sign)[..., None]
+
+
+def error(x: Array, x_d: Array) -> Array:
+    """Invariant tracking error e = 1 - x* x_d (eq. 24); linear in x for a fixed x_d."""
+    xe = mul(conj(x), x_d)
+    return _join([1.0 - _parts(xe, 8)[0]] + [-v for v in _parts(xe, 8)[1:]], xe)
+
+
+# ------------------------------------------------------------------------ exp and log
+def _sinc_terms(phi2, like: Array):
+    """cos(phi), sin(phi)/phi and (cos(phi) - sin(phi)/phi)/phi^2 as functions of phi^2."""
+    f = _fn(like)
+    small = phi2 < _SMALL2
+    safe2 = _where(small, 1.0, phi2, like)
+    phi = f.sqrt(safe2)
+    cos_b = f.cos(phi)
+    s_b = f.sin(phi) / phi
+    cos_s = 1 - phi2 / 2 + phi2 * phi2 / 24
+    s_s = 1 - phi2 / 6 + phi2 * phi2 / 120
+    c3_s = -1.0 / 3 + phi2 / 30 - phi2 * phi2 / 840
+    return (
+        _where(small, cos_s, cos_b, like),
+        _where(small, s_s, s_b, like),
+        _where(small, c3_s, (cos_b - s_b) / safe2, like),
+    )
+
+
+def exp(h: Array) -> Array:
+    """DQ Robotics' exp of a pure DQ h = a + eps b: exp(a) + eps b exp(a) (a decoupled chart)."""
+    c = _parts(h, 8)
+    a = c[1:4]
+    cos_p, s, _ = _sinc_terms(sum(v * v for v in a), h)
+    r = [cos_p, s * a[0], s * a[1], s * a[2]]
+    return _join(r + _qmul([0.0 * cos_p] + c[5:8], r), h)
+
+
+def exp_exact(h: Array) -> Array:
+    """The algebra's exponential of a pure DQ h = a + eps b (closed form, DESIGN section 3)."""
+    c = _parts(h, 8)
+    a, b = c[1:4], c[5:8]
+    cos_p, s, c3 = _sinc_terms(sum(v * v for v in a), h)
+    ab = sum(u * v for u, v in zip(a, b))
+    r = [cos_p, s * a[0], s * a[1], s * a[2]]
+    d = [-ab * s] + [s * b[i] + ab * c3 * a[i] for i in range(3)]
+    return _join(r + d, h)
+
+
+def log(x: Array) -> Array:
+    """DQ Robotics' log of a unit DQ: (1/2)(phi n + eps p), with r = cos(phi/2) + n sin(phi/2)."""
+    c = _parts(x, 8)
+    f = _fn(x)
+    w, v = c[0], c[1:4]
+    n2 = sum(u * u for u in v)
+    small = n2 < _SMALL2
+    nv = f.sqrt(_where(small, 1.0, n2, x))
+    ratio_b = f.arctan2(nv, w) / nv
+    # atan2(|v|, w)/|v| for a unit quaternion near identity: (1/w)(1 - n2/(3 w^2)), w ~ 1
+    ratio_s = (1 - n2 / (3 * w * w)) / w
+    ratio = _where(small, ratio_s, ratio_b, x)
+    p = translation(x)
+    pp = _parts(p, 3)
+    z = 0.0 * w
+    return _join([z] + [ratio * u for u in v] + [z] + [0.5 * u for u in pp], x)
+
+
+# ------------------------------------------------------------------------- kinematics
+def twist(w: Array, v: Array, p: Array) -> Array:
+    """Inertial-frame twist xi = w + eps (v + p x w) (eq. 10) from world angular/linear velocity."""
+    ww, vv, pp = _parts(w, 3), _parts(v, 3), _parts(p, 3)
+    cross = [
+        pp[1] * ww[2] - pp[2] * ww[1],
+        pp[2] * ww[0] - pp[0] * ww[2],
+        pp[0] * ww[1] - pp[1] * ww[0],
+    ]
+    z = 0.0 * ww[0]
+    like = next((t for t in (w, v, p) if _is_sym(t)), None)
+    if like is None:
+        like = np.asarray(w, dtype=float)
+    return _join([z, *ww, z, *(vv[i] + cross[i] for i in range(3))], like)
+
+
+def _split_u(u: Array) -> tuple[Array, Array]:
+    if _is_sym(u):
+        return u[0:3], u[3:6]
+    u = np.asarray(u, dtype=float)
+    return u[..., 0:3], u[..., 3:6]
+
+
+def step(x: Array, u: Array, ts: float, exact: bool = True) -> Array:
+    """One discrete step x+ = exp(Ts xi / 2) x (eq. 11) for input u = (w, v), world ENU.
+
+    ``exact=True`` uses the true exponential (exact for a twist held constant over Ts);
+    ``exact=False`` is the paper's DQ Robotics chart (first-order in translation under rotation).
+    """
+    w, v = _split_u(u)
+    xi = twist(w, v, translation(x))
+    e = (exp_exact if exact else exp)(0.5 * ts * xi)
+    return mul(e, x)
+
+
+def velocity_from_twist(xi: Array, p: Array) -> tuple[Array, Array]:
+    """Inverse of twist(): (w, v) from xi and the position p."""
+    c = _parts(xi, 8)
+    ww = c[1:4]
+    pp = _parts(p, 3)
+    cross = [
+        pp[1] * ww[2] - pp[2] * ww[1],
+        pp[2] * ww[0] - pp[0] * ww[2],
+        pp[0] * ww[1] - pp[1] * ww[0],
+    ]
+    return _join(ww, xi), _join([c[5 + i] - cross[i] for i in range(3)], xi)

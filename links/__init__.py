@@ -1,0 +1,1 @@
+"""MAVLink links to vehicles: transport, vehicle state, commands, setpoint streaming."""
