@@ -1,0 +1,98 @@
+"""`swarm check MISSION`: validate a mission and dry-run it without flying.
+
+Validation is the mission loader's (schema, graph, limits). The dry run samples the reference
+over the mission's duration and checks that the *desired* motion is feasible at all: slot
+speeds within v_max, slots apart by d_min, graph edges within d_max, slots above z_min and
+inside the geofence; then it flies the mission's closed loop on the exact DQ kinematics
+with the Net-MPC and reports the metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+import numpy as np
+
+from commander import dq
+from commander.mission import Mission, MissionError, load_mission
+
+
+def mission_duration(m: Mission) -> float:
+    phases = m.flight.phases or ()
+    total = sum((p.duration if p.duration is not None else (p.timeout or 0.0)) for p in phases)
+    return total or m.simulation.duration
+
+
+def feasibility(m: Mission, dt: float | None = None) -> list[str]:
+    """Problems of the desired motion itself (empty list = feasible)."""
+    dt = dt or m.ts
+    t = np.arange(0.0, mission_duration(m) + dt, dt)
+    x_d = m.desired_poses(t)  # (T, n, 8)
+    p = dq.translation(x_d)
+    lim = m.limits
+    problems = []
+    if len(t) > 1:
+        v = np.abs(np.diff(p, axis=0)) / dt
+        vmax = v.max(axis=(0, 1))
+        for axis, name in enumerate("xyz"):
+            if vmax[axis] > lim.v_max[axis] + 1e-9:
+                problems.append(f"reference speed along {name} reaches {vmax[axis]:.2f} m/s > "
+                                f"v_max {lim.v_max[axis]:g}")
+    dist = np.linalg.norm(p[:, :, None] - p[:, None, :], axis=-1)
+    n = m.n
+    if lim.d_min is not None and n > 1:
+        iu = np.triu_indices(n, 1)
+        dmin = dist[:, iu[0], iu[1]].min()
+        if dmin < lim.d_min:
+            problems.append(f"desired slots come {dmin:.2f} m close < d_min {lim.d_min:g}")
+    if lim.d_max is not None:
+        for a, b in m.graph.edges:
+            i, j = m.ids.index(a), m.ids.index(b)
+            dm = dist[:, i, j].max()
+            if dm > lim.d_max:
+                problems.append(f"edge {a}-{b} needs {dm:.1f} m > d_max {lim.d_max:g}")
+    if lim.z_min is not None and p[..., 2].min() < lim.z_min:
+        problems.append(f"desired altitude {p[..., 2].min():.2f} m below z_min {lim.z_min:g}")
+    if lim.geofence is not None and not np.all(lim.inside(p)):
+        problems.append("desired slots leave the geofence")
+    return problems
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        m = load_mission(args.mission)
+    except MissionError as exc:
+        print(f"swarm check: {exc}", file=sys.stderr)
+        return 2
+    print(f"{m.source}: valid mission '{m.name}', {m.n} vehicles {list(m.ids)}, "
+          f"graph {len(m.graph.edges)} edges (algebraic connectivity {m.graph.algebraic_connectivity:.3g})")
+    problems = feasibility(m)
+    for p in problems:
+        print(f"  infeasible: {p}")
+    if args.no_sim:
+        return 1 if problems else 0
+    from commander.replicate import simulate
+
+    ticks = int(round(min(mission_duration(m), args.max_seconds) / m.ts))
+    r = simulate(m, ticks=ticks, progress=sys.stderr.isatty())
+    met = r.metrics()
+    print(f"  dry run ({ticks} ticks, exact DQ kinematics): final error {met['final_error']:.3g} m, "
+          f"RMS after settling {_f(met['rms_after_settling'])} m, input violation "
+          f"{_f(met.get('input_violation'))}, range violation {_f(met.get('range_violation'))}, "
+          f"min separation {_f(met.get('min_separation'))} m, median solve "
+          f"{1e3 * met['median_solve_time']:.2f} ms, solver failures {met['solver_failures']}")
+    return 1 if problems or met["solver_failures"] else 0
+
+
+def _f(v: Any) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("check", help="validate a mission and dry-run it without flying")
+    p.add_argument("mission")
+    p.add_argument("--no-sim", action="store_true", help="only validate and check the reference")
+    p.add_argument("--max-seconds", type=float, default=60.0, help="dry-run length cap (s)")
+    p.set_defaults(func=run)

@@ -1,0 +1,131 @@
+"""One Net-MPC control tick from telemetry snapshots, with staleness rules and a deadline.
+
+This is the numeric core of the control loop, kept free of sockets: the runner hands it what
+the links last heard, it returns the setpoints. The solve runs on a worker thread so the event
+loop (telemetry, setpoint streaming, heartbeats) never stalls; a solve that misses its deadline
+yields a hold and is counted (DESIGN section 7).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from commander import dq
+from commander.netmpc import NetMpc, TickResult
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the commander last heard from one vehicle (world ENU)."""
+
+    pose: np.ndarray | None  # vec8 unit DQ
+    velocity: np.ndarray | None  # (3,) m/s
+    yaw_rate: float = 0.0
+    age: float = float("inf")  # s since the pose was measured
+
+
+@dataclass(frozen=True)
+class StalePolicy:
+    predict: float = 0.5  # s: past this age a vehicle is predicted from its last state
+    drop: float = 1.5  # s: past this age it leaves the problem (the others re-solve)
+
+
+@dataclass
+class TickOutcome:
+    setpoints: dict[int, tuple[np.ndarray, float]]  # sysid -> (v_enu (3,), yaw_rate)
+    result: TickResult | None
+    poses: np.ndarray  # (n,8) poses fed to the solver (NaN rows = dropped)
+    deadline_miss: bool
+    dropped: list[int] = field(default_factory=list)
+    predicted: list[int] = field(default_factory=list)
+    wall_time: float = 0.0
+
+
+def estimate_now(s: Snapshot, policy: StalePolicy) -> tuple[np.ndarray | None, str]:
+    """Bring a snapshot to the present: latency-compensate fresh data, predict stale, drop dead.
+
+    Telemetry is up to one stream period old when the tick runs; moving it forward by the
+    measured velocity removes that lag (the error it causes grows with speed, not with Ts).
+    """
+    if s.pose is None or not np.all(np.isfinite(s.pose)):
+        return None, "missing"
+    if s.age > policy.drop:
+        return None, "dropped"
+    state = "predicted" if s.age > policy.predict else "fresh"
+    if s.velocity is None or not np.all(np.isfinite(s.velocity)) or s.age <= 0:
+        return np.asarray(s.pose, float), state
+    u = np.r_[0.0, 0.0, s.yaw_rate, s.velocity]
+    return dq.step(np.asarray(s.pose, float), u, min(s.age, policy.drop)), state
+
+
+class ControlTick:
+    """Owns the Net-MPC and the worker thread that solves it, one tick at a time."""
+
+    def __init__(self, mpc: NetMpc, ids: list[int], deadline: float, policy: StalePolicy | None = None):
+        self.mpc = mpc
+        self.ids = list(ids)
+        self.deadline = deadline
+        self.policy = policy or StalePolicy()
+        self.deadline_misses = 0
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="netmpc")
+        self._busy: concurrent.futures.Future | None = None
+
+    def gather(self, snapshots: dict[int, Snapshot]) -> tuple[np.ndarray, list[int], list[int]]:
+        poses = np.full((len(self.ids), 8), np.nan)
+        dropped, predicted = [], []
+        for i, sysid in enumerate(self.ids):
+            pose, state = estimate_now(snapshots.get(sysid, Snapshot(None, None)), self.policy)
+            if pose is None:
+                dropped.append(sysid)
+                continue
+            if state == "predicted":
+                predicted.append(sysid)
+            poses[i] = pose
+        return poses, dropped, predicted
+
+    async def run(
+        self, snapshots: dict[int, Snapshot], x_ref: np.ndarray, u_ref: np.ndarray, t: float
+    ) -> TickOutcome:
+        start = time.perf_counter()
+        poses, dropped, predicted = self.gather(snapshots)
+        hold = {sysid: (np.zeros(3), 0.0) for sysid in self.ids if sysid not in dropped}
+        if self._busy is not None and not self._busy.done():
+            # the previous solve is still running past its deadline: do not queue another
+            self.deadline_misses += 1
+            return TickOutcome(hold, None, poses, True, dropped, predicted, time.perf_counter() - start)
+        if len(dropped) == len(self.ids):
+            return TickOutcome({}, None, poses, False, dropped, predicted, time.perf_counter() - start)
+        self._busy = self._pool.submit(self.mpc.tick, poses, x_ref, u_ref, t)
+        try:
+            result = await asyncio.wait_for(asyncio.wrap_future(self._busy), self.deadline)
+        except asyncio.TimeoutError:
+            self.deadline_misses += 1
+            log.warning("Net-MPC missed its %.0f ms deadline: holding", self.deadline * 1e3)
+            return TickOutcome(hold, None, poses, True, dropped, predicted, time.perf_counter() - start)
+        except Exception as exc:  # tick() promises not to raise; a bug must still not stop the loop
+            log.error("Net-MPC raised %r: holding", exc)
+            return TickOutcome(hold, None, poses, False, dropped, predicted, time.perf_counter() - start)
+        if not result.ok:
+            return TickOutcome(hold, result, poses, False, dropped, predicted, time.perf_counter() - start)
+        setpoints = {
+            sysid: (np.asarray(result.u[i, 3:6], float), float(result.u[i, 2]))
+            for i, sysid in enumerate(self.ids)
+            if result.active[i]
+        }
+        return TickOutcome(setpoints, result, poses, False, dropped, predicted, time.perf_counter() - start)
+
+    async def warm_up(self, snapshots: dict[int, Snapshot], x_ref: np.ndarray, u_ref: np.ndarray) -> None:
+        """First solve without a deadline: builds (and caches) the problem before flight needs it."""
+        poses, _, _ = self.gather(snapshots)
+        await asyncio.wrap_future(self._pool.submit(self.mpc.tick, poses, x_ref, u_ref, 0.0))
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,268 @@
+"""`swarm fly` and `swarm demo`: connect (or start the stub), fly a mission, write the logs.
+
+Both jobs share one path: load and check the mission, connect the swarm through `links`,
+run the MissionRunner with Ctrl-C / SIGTERM mapped to "hold then land", then write the
+report from the controller log. Every expected failure prints one line and exits non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from commander.mission import MISSIONS_DIR, Mission, MissionError, load_mission
+from commander.runner import MissionRunner, Summary
+
+log = logging.getLogger(__name__)
+
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
+DEFAULT_DEMO = MISSIONS_DIR / "hexagon.yaml"
+
+
+class FlightError(Exception):
+    """An expected failure before or around a flight; printed as one line."""
+
+
+def mission_urls(mission: Mission, connect: list[str] | None, base_port: int = 14540) -> list[str]:
+    """Connection strings: --connect, else the mission's per-vehicle ones, else PX4 SITL ports."""
+    if connect:
+        return connect
+    urls = [v.connection for v in mission.vehicles]
+    if all(urls):
+        return urls  # type: ignore[return-value]
+    return [f"udpin://0.0.0.0:{base_port + i}" for i in range(mission.n)]
+
+
+async def _progress(runner: MissionRunner, stop: asyncio.Event, every: float = 1.0) -> None:
+    """One status line per second on stderr: phase, formation error, per-vehicle state."""
+    tty = sys.stderr.isatty()
+    while not stop.is_set():
+        st = runner.status()
+        tick = st["tick"]
+        err = tick.get("tracking_error")
+        form = tick.get("formation_error")
+        cells = " ".join(f"{v['id']}:{v['mode'][:8]}/{v['state']}" for v in st["vehicles"])
+        line = (f"[{st['elapsed']:6.1f}s] {st['phase']:<14} err {_fmt(err)} m  form {_fmt(form)} m  "
+                f"solve {_fmt(tick.get('solve_time'), 1e3)} ms  misses {tick['deadline_misses']}  {cells}")
+        print(("\r" if tty else "") + line[:200], end="" if tty else "\n", file=sys.stderr, flush=True)
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stop.wait(), every)
+    if tty:
+        print(file=sys.stderr)
+
+
+def _fmt(v: Any, scale: float = 1.0) -> str:
+    return "  -   " if v is None else f"{v * scale:.3g}"
+
+
+async def fly(
+    mission: Mission,
+    urls: list[str],
+    *,
+    link: str = "pymavlink",
+    log_dir: Path,
+    origin: tuple[float, float, float] | None = None,
+    truth: Any = None,
+    dashboard: str | None = None,
+    wait_for_start: bool = False,
+    connect_timeout: float | None = None,
+    progress: bool = True,
+    mpc_overrides: dict[str, Any] | None = None,
+    signing_key: bytes | None = None,
+) -> Summary:
+    """Connect the swarm and fly; the caller owns the event loop (and the stub, if any)."""
+    import links
+
+    log_dir.mkdir(parents=True, exist_ok=True)
+    tlog = log_dir / "flight.tlog"
+    timeout = connect_timeout if connect_timeout is not None else mission.failsafe.connect_timeout
+    try:
+        swarm = await links.connect_swarm(
+            urls,
+            sysids=list(mission.ids) if len(urls) == 1 else None,
+            backend=link,
+            origin=origin or mission.origin,
+            timeout=timeout,
+            signing_key=signing_key,
+            **({"tlog": str(tlog)} if link == "pymavlink" and _supports_tlog() else {}),
+        )
+    except links.VehicleTimeout as exc:
+        raise FlightError(f"connect: {exc}") from None
+    except (links.LinkError, OSError) as exc:
+        raise FlightError(f"connect: {exc}") from None
+    missing = [s for s in mission.ids if s not in swarm.ids]
+    if missing:
+        await swarm.close()
+        raise FlightError(f"connect: mission vehicles {missing} not found (connected: {swarm.ids})")
+    runner = MissionRunner(mission, swarm, log_dir, truth=truth, wait_for_start=wait_for_start,
+                           tlog_path=str(tlog) if tlog.exists() else None, mpc_overrides=mpc_overrides)
+    loop = asyncio.get_running_loop()
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, runner.interrupt)
+            installed.append(sig)
+    board = None
+    stop = asyncio.Event()
+    bar = asyncio.create_task(_progress(runner, stop)) if progress else None
+    try:
+        if dashboard:
+            board = await _start_dashboard(runner, dashboard)
+        summary = await runner.run()
+    finally:
+        stop.set()
+        if bar is not None:
+            await bar
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+        runner.close()
+        await swarm.close()
+    try:
+        from commander.report import write_report
+
+        runner.report_dir = str(write_report(runner.flight_log_path, log_dir / "report"))
+    except Exception as exc:  # the flight is over and logged: a plotting problem must not hide that
+        log.error("report failed: %s", exc)
+    if board is not None:
+        if wait_for_start and sys.stdin.isatty():
+            print(f"dashboard still at {board.url} - Ctrl-C to quit", file=sys.stderr)
+            with contextlib.suppress(asyncio.CancelledError):
+                await asyncio.Event().wait()
+        await board.stop()
+    return summary
+
+
+def _supports_tlog() -> bool:
+    import inspect
+
+    import links
+
+    return "tlog" in inspect.signature(links.connect_swarm).parameters
+
+
+async def _start_dashboard(runner: MissionRunner, where: str) -> Any:
+    from commander.dashboard import start_dashboard
+
+    host, _, port = where.rpartition(":")
+    board = await start_dashboard(runner, host=host or "127.0.0.1", port=int(port))
+    print(f"dashboard: {board.url}", file=sys.stderr)
+    if board.token:
+        print(f"dashboard token: {board.token}", file=sys.stderr)
+    return board
+
+
+async def demo(
+    mission: Mission,
+    *,
+    link: str = "pymavlink",
+    log_dir: Path,
+    base_port: int = 14540,
+    speed: float = 1.0,
+    profile: str | None = None,
+    faults: Any = None,
+    dashboard: str | None = None,
+    progress: bool = True,
+    seed: int | None = None,
+    mpc_overrides: dict[str, Any] | None = None,
+    stub_overrides: dict[str, Any] | None = None,
+) -> Summary:
+    """Start the stub in this process, spawned at the mission's initial positions, and fly."""
+    from sim_stub import Stub, StubConfig
+
+    if list(mission.ids) != list(range(1, mission.n + 1)):
+        raise FlightError(f"demo: stub vehicles are numbered 1..{mission.n}; mission has {list(mission.ids)}")
+    home = mission.origin or DEFAULT_HOME
+    spawn = [tuple(float(c) for c in p) for p in mission.initial_positions(seed)]
+    spawn = [(x, y, 0.0) for x, y, _ in spawn]  # vehicles boot on the ground
+    cfg = StubConfig(
+        vehicles=mission.n,
+        base_port=base_port,
+        speed=speed,
+        profile=profile or mission.simulation.profile,
+        home=home,
+        spawn=spawn,
+        faults=faults,
+        **(stub_overrides or {}),
+    )
+    urls = [f"udpin://127.0.0.1:{base_port + i}" for i in range(mission.n)]
+    async with Stub(cfg) as stub:
+        return await fly(mission, urls, link=link, log_dir=log_dir, origin=home, truth=stub.truth_poses,
+                         dashboard=dashboard, progress=progress, mpc_overrides=mpc_overrides)
+
+
+# ---------------------------------------------------------------------------- CLI
+def _load(path: str) -> Mission:
+    return load_mission(path)
+
+
+def _print_summary(s: Summary) -> None:
+    print(f"mission {s.mission}: {s.state} ({s.reason})")
+    print(f"  ticks {s.ticks}, deadline misses {s.deadline_misses}, solver failures {s.solver_failures}")
+    if s.final_error is not None:
+        print(f"  final tracking error {s.final_error:.3g} m")
+    print(f"  controller log {s.flight_log}" + (f", MAVLink log {s.tlog}" if s.tlog else ""))
+
+
+def _run(coro: Any) -> int:
+    try:
+        summary = asyncio.run(coro)
+    except (MissionError, FlightError) as exc:
+        print(f"swarm: {exc}", file=sys.stderr)
+        return 2
+    _print_summary(summary)
+    return 0 if summary.state == "done" else 1
+
+
+def run_fly(args: argparse.Namespace) -> int:
+    try:
+        mission = _load(args.mission)
+        urls = mission_urls(mission, args.connect)
+    except MissionError as exc:
+        print(f"swarm: {exc}", file=sys.stderr)
+        return 2
+    log_dir = Path(args.log_dir) / time.strftime("%Y%m%d-%H%M%S")
+    return _run(fly(mission, urls, link=args.link, log_dir=log_dir, dashboard=args.dashboard,
+                    wait_for_start=args.dashboard is not None and args.wait))
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    try:
+        mission = _load(args.mission or str(DEFAULT_DEMO))
+    except MissionError as exc:
+        print(f"swarm: {exc}", file=sys.stderr)
+        return 2
+    dashboard = None if args.no_dashboard else args.dashboard
+    return _run(demo(mission, link=args.link, log_dir=Path(args.log_dir), base_port=args.base_port,
+                     speed=args.speed, profile=args.profile, faults=args.faults, dashboard=dashboard))
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("fly", help="fly a mission with real or SITL vehicles")
+    p.add_argument("mission", help="mission YAML file")
+    p.add_argument("--connect", action="append", metavar="URL",
+                   help="connection string per vehicle (repeat), or one shared one; "
+                        "default: the mission's, else udpin://0.0.0.0:14540+i")
+    p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    p.add_argument("--dashboard", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT")
+    p.add_argument("--wait", action="store_true", help="with --dashboard: wait for 'start' on the page")
+    p.add_argument("--log-dir", default="logs")
+    p.set_defaults(func=run_fly)
+
+    d = sub.add_parser("demo", help="start the built-in stub and fly a mission against it")
+    d.add_argument("mission", nargs="?", help="mission YAML (default: the paper's hexagon)")
+    d.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    d.add_argument("--profile", choices=("ideal", "realistic"), default=None)
+    d.add_argument("--speed", type=float, default=1.0)
+    d.add_argument("--faults", default=None, help="stub fault YAML")
+    d.add_argument("--base-port", type=int, default=14540)
+    d.add_argument("--dashboard", default="127.0.0.1:8080", metavar="HOST:PORT")
+    d.add_argument("--no-dashboard", action="store_true")
+    d.add_argument("--log-dir", default="out/demo")
+    d.set_defaults(func=run_demo)

@@ -1,0 +1,782 @@
+"""Mission files: YAML schema, loading and validation (schema reference: docs/missions.md).
+
+Every problem in a mission file is reported as one MissionError whose message names the file,
+the field (dotted path, e.g. ``limits.d_min``) and the problem, so the CLI can print one line
+and exit; no YAML, Key or Type error escapes ``load_mission``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from commander import dq
+from commander.graph import TOPOLOGIES, Graph, GraphError, from_edges, topology_edges
+from commander.reference import (
+    CircleFormation,
+    Climb,
+    Formation,
+    Hover,
+    Polygon,
+    Reference,
+    StaticFormation,
+    Trajectory,
+)
+
+MISSIONS_DIR = Path(__file__).resolve().parents[1] / "missions"
+ACTIONS = ("hold", "land", "rtl")
+VEHICLE_ACTIONS = ("drop", "hold", "land", "rtl")  # drop: continue the mission without it
+FAILSAFE_EVENTS = {
+    "stale_telemetry": ("drop", VEHICLE_ACTIONS),
+    "vehicle_lost": ("drop", VEHICLE_ACTIONS),
+    "offboard_lost": ("drop", VEHICLE_ACTIONS),
+    "geofence": ("land", ACTIONS),
+    "low_battery": ("rtl", ACTIONS),
+    "solver_failure": ("hold", ACTIONS),
+    "deadline_miss": ("hold", ACTIONS),
+    "interrupt": ("land", ACTIONS),
+}
+# Controller fields that come from the `limits` section instead (one place for each value).
+_LIMIT_FIELDS = ("v_max", "yaw_rate_max", "tilt_rate_max", "d_max", "d_min", "z_min", "geofence")
+
+
+class MissionError(Exception):
+    """A mission file problem: ``<file>: <field>: <problem>``."""
+
+
+# ------------------------------------------------------------------ validation kit
+_MISSING = object()
+
+
+class _Ctx:
+    """Reads typed fields from nested mappings, raising MissionError with file + field path."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, path: str, problem: str) -> MissionError:
+        return MissionError(f"{self.source}: {path or '<top>'}: {problem}")
+
+    def section(self, data: Any, path: str, keys: Sequence[str], required: Sequence[str] = ()) -> dict:
+        if data is None:
+            data = {}
+        if not isinstance(data, Mapping):
+            raise self.fail(path, f"must be a mapping, got {_tname(data)}")
+        for k in data:
+            if not isinstance(k, str) or k not in keys:
+                known = ", ".join(keys)
+                raise self.fail(_join(path, str(k)), f"unknown key (known keys: {known})")
+        for k in required:
+            if k not in data:
+                raise self.fail(_join(path, k), "missing required field")
+        return dict(data)
+
+    def number(self, d: Mapping, key: str, path: str, default: Any = _MISSING, *, gt: float | None = None,
+               ge: float | None = None, allow_none: bool = False) -> Any:
+        p = _join(path, key)
+        if key not in d:
+            if default is _MISSING:
+                raise self.fail(p, "missing required field")
+            return default
+        v = d[key]
+        if v is None and allow_none:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise self.fail(p, f"must be a number, got {_tname(v)} {v!r}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise self.fail(p, f"must be finite, got {v}")
+        if gt is not None and not v > gt:
+            raise self.fail(p, f"must be > {gt:g}, got {v:g}")
+        if ge is not None and not v >= ge:
+            raise self.fail(p, f"must be >= {ge:g}, got {v:g}")
+        return v
+
+    def integer(self, d: Mapping, key: str, path: str, default: Any = _MISSING, *,
+                ge: int | None = None) -> Any:
+        p = _join(path, key)
+        if key not in d:
+            if default is _MISSING:
+                raise self.fail(p, "missing required field")
+            return default
+        v = d[key]
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(p, f"must be an integer, got {_tname(v)} {v!r}")
+        if ge is not None and v < ge:
+            raise self.fail(p, f"must be >= {ge}, got {v}")
+        return v
+
+    def string(self, d: Mapping, key: str, path: str, default: Any = _MISSING,
+               choices: Sequence[str] | None = None) -> Any:
+        p = _join(path, key)
+        if key not in d:
+            if default is _MISSING:
+                raise self.fail(p, "missing required field")
+            return default
+        v = d[key]
+        if v is None and default is None:
+            return None
+        if not isinstance(v, str):
+            raise self.fail(p, f"must be a string, got {_tname(v)} {v!r}")
+        if choices is not None and v not in choices:
+            raise self.fail(p, f"must be one of {', '.join(choices)}, got {v!r}")
+        return v
+
+    def boolean(self, d: Mapping, key: str, path: str, default: bool) -> bool:
+        v = d.get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(_join(path, key), f"must be true or false, got {_tname(v)} {v!r}")
+        return v
+
+    def vector(self, v: Any, path: str, size: int | None = 3) -> tuple[float, ...]:
+        if isinstance(v, (str, bytes, Mapping)) or not isinstance(v, Sequence):
+            raise self.fail(path, f"must be a list of {size or 'some'} numbers, got {_tname(v)}")
+        if size is not None and len(v) != size:
+            raise self.fail(path, f"must have {size} numbers, got {len(v)}")
+        out = []
+        for k, a in enumerate(v):
+            if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a):
+                raise self.fail(f"{path}[{k}]", f"must be a finite number, got {_tname(a)} {a!r}")
+            out.append(float(a))
+        return tuple(out)
+
+    def listof(self, v: Any, path: str) -> list:
+        if isinstance(v, (str, bytes, Mapping)) or not isinstance(v, Sequence):
+            raise self.fail(path, f"must be a list, got {_tname(v)}")
+        return list(v)
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _tname(v: Any) -> str:
+    return {dict: "mapping", list: "list", str: "string", type(None): "null", bool: "boolean",
+            int: "integer", float: "number"}.get(type(v), type(v).__name__)
+
+
+# ----------------------------------------------------------------------- the model
+@dataclass(frozen=True)
+class VehicleSpec:
+    id: int
+    connection: str | None = None
+    initial: tuple[float, float, float] | None = None  # simulation start position, world ENU
+    initial_yaw: float | None = None
+
+
+@dataclass(frozen=True)
+class Limits:
+    v_max: tuple[float, float, float] = (5.0, 5.0, 3.0)
+    yaw_rate_max: float = 1.0
+    tilt_rate_max: float = 0.0
+    d_max: float | None = 50.0
+    d_min: float | None = None
+    z_min: float | None = None
+    geofence: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+
+    def inside(self, p: np.ndarray) -> np.ndarray:
+        """Mask of positions (..., 3) inside the geofence (all True without one)."""
+        p = np.asarray(p, float)
+        if self.geofence is None:
+            return np.ones(p.shape[:-1], dtype=bool)
+        lo, hi = (np.asarray(b) for b in self.geofence)
+        return np.all((p >= lo) & (p <= hi), axis=-1)
+
+
+@dataclass(frozen=True)
+class Phase:
+    name: str
+    duration: float | None = None  # s; None with until_converged: until converged (or timeout)
+    until_converged: bool = False
+    tolerance: float = 1e-3  # m, max vehicle position error for "converged"
+    hold: float = 1.0  # s the error must stay below tolerance
+    timeout: float | None = None  # s, give up waiting for convergence (then: end action)
+
+
+@dataclass(frozen=True)
+class Flight:
+    takeoff_altitude: float = 2.5  # m above home
+    phases: tuple[Phase, ...] = ()
+    end: str = "land"  # land | rtl | hold
+
+
+@dataclass(frozen=True)
+class Failsafe:
+    actions: Mapping[str, str] = field(default_factory=lambda: {k: v[0] for k, v in FAILSAFE_EVENTS.items()})
+    telemetry_timeout: float = 0.5  # s without telemetry -> stale
+    predict_time: float = 1.0  # s a stale vehicle is predicted before it is dropped
+    lost_timeout: float = 3.0  # s without heartbeat -> vehicle lost (MAVSDK: 3 s)
+    connect_timeout: float = 30.0  # s to connect all vehicles
+    low_battery_percent: float = 20.0  # % remaining that triggers low_battery
+    deadline: float = 0.8  # fraction of Ts a solve may take
+    max_solver_failures: int = 3  # consecutive failed solves before the solver_failure action
+    max_deadline_misses: int = 5  # consecutive misses before the deadline_miss action
+
+
+@dataclass(frozen=True)
+class Simulation:
+    duration: float = 20.0  # s of closed loop in `swarm replicate`
+    seed: int = 0
+    initial: str = "explicit"  # explicit | ground_random | slots
+    area: tuple[tuple[float, float], tuple[float, float]] = ((-5.0, -5.0), (5.0, 5.0))
+    ground_z: float = 0.0
+    min_separation: float = 1.5
+    perturbation: float = 0.0  # m, uniform random offset per axis (initial: slots)
+    yaw_range: float = 0.0  # rad, uniform random initial heading in +-yaw_range
+    profile: str = "ideal"  # sim_stub profile
+
+
+@dataclass(frozen=True)
+class MetricsSpec:
+    converge_tolerance: float = 1e-3  # m
+    settle_tolerance: float = 0.1  # m
+    steady_window: int = 10  # ticks
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A validated mission: vehicles, graph, reference, controller, limits, flight, failsafes."""
+
+    name: str
+    description: str
+    source: str
+    vehicles: tuple[VehicleSpec, ...]
+    graph: Graph
+    controller: Mapping[str, Any]
+    limits: Limits
+    reference_model: Reference
+    flight: Flight
+    failsafe: Failsafe
+    simulation: Simulation
+    metrics: MetricsSpec
+    origin: tuple[float, float, float] | None = None  # lat, lon, alt (AMSL) of the ENU origin
+    link: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(v.id for v in self.vehicles)
+
+    @property
+    def n(self) -> int:
+        return len(self.vehicles)
+
+    @property
+    def mpc(self) -> Any:
+        """commander.netmpc.MpcConfig from the controller and limits sections."""
+        return self.mpc_config()
+
+    def mpc_config(self, **overrides: Any) -> Any:
+        from commander.netmpc import MpcConfig
+
+        kw = dict(self.controller)
+        kw.update({k: getattr(self.limits, k) for k in _LIMIT_FIELDS})
+        kw.update(overrides)
+        return MpcConfig(**kw)
+
+    @property
+    def ts(self) -> float:
+        return float(self.controller.get("ts", 0.2))
+
+    @property
+    def horizon(self) -> int:
+        return int(self.controller.get("horizon", 15))
+
+    def desired_poses(self, t: Any) -> np.ndarray:
+        """Desired unit DQs (..., n, 8) at times t (...)."""
+        return self.reference_model.poses(t)
+
+    def reference(self, t: float, horizon: int | None = None, ts: float | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """x_ref (n, H+1, 8) and u_ref (n, H, 6) (w, v world ENU) from time t."""
+        h = self.horizon if horizon is None else horizon
+        return self.reference_model.horizon(t, h, self.ts if ts is None else ts)
+
+    def initial_positions(self, seed: int | None = None) -> np.ndarray:
+        """Simulation start positions (n, 3), deterministic for a seed."""
+        sim = self.simulation
+        rng = np.random.default_rng(sim.seed if seed is None else seed)
+        n = self.n
+        if sim.initial == "explicit":
+            return np.array([v.initial for v in self.vehicles], float)
+        if sim.initial == "slots":
+            p = self.reference_model.positions(np.array(0.0))
+            return p + rng.uniform(-sim.perturbation, sim.perturbation, size=p.shape)
+        (x0, y0), (x1, y1) = sim.area
+        pts: list[np.ndarray] = []
+        for _ in range(10000 * n):
+            c = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), sim.ground_z])
+            if all(np.linalg.norm(c - q) >= sim.min_separation for q in pts):
+                pts.append(c)
+                if len(pts) == n:
+                    return np.array(pts)
+        raise MissionError(f"{self.source}: simulation.area: cannot place {n} vehicles "
+                           f"{sim.min_separation} m apart in {sim.area}")
+
+    def initial_poses(self, seed: int | None = None) -> np.ndarray:
+        """Simulation start poses (n, 8): positions as above, headings from the vehicles or random."""
+        p = self.initial_positions(seed)
+        rng = np.random.default_rng((self.simulation.seed if seed is None else seed) + 1)
+        yr = self.simulation.yaw_range
+        yaws = rng.uniform(-yr, yr, size=self.n) if yr > 0 else np.zeros(self.n)
+        for k, v in enumerate(self.vehicles):
+            if v.initial_yaw is not None:
+                yaws[k] = v.initial_yaw
+        return dq.from_position_yaw(p, yaws)
+
+
+# ------------------------------------------------------------------------ parsing
+class _DuplicateKey(yaml.YAMLError):
+    def __init__(self, key: Any, mark: Any) -> None:
+        super().__init__(f"duplicate key {key!r}")
+        self.problem = f"duplicate key {key!r}"
+        self.problem_mark = mark
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicate mapping keys (PyYAML silently keeps the last one)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: set = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                dup = key in seen
+            except TypeError:
+                dup = False
+            if dup:
+                raise _DuplicateKey(key, key_node.start_mark)
+            try:
+                seen.add(key)
+            except TypeError:
+                pass
+        return super().construct_mapping(node, deep=deep)
+
+
+_TOP = ("name", "description", "origin", "vehicles", "graph", "formation", "trajectory", "controller",
+        "limits", "flight", "failsafe", "simulation", "metrics", "link")
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Load and validate a mission file (a path, or a scenario name found in missions/)."""
+    p = Path(path)
+    if not p.exists() and p.suffix == "" and (MISSIONS_DIR / f"{p.name}.yaml").exists():
+        p = MISSIONS_DIR / f"{p.name}.yaml"
+    source = str(p)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MissionError(f"{source}: file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise MissionError(f"{source}: cannot read: {e}") from None
+    try:
+        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 (a SafeLoader subclass)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise MissionError(f"{source}: <yaml>: {where}invalid YAML ({problem})") from None
+    return parse_mission(data, source)
+
+
+def parse_mission(data: Any, source: str = "<mission>") -> Mission:
+    """Validate a mission already parsed from YAML (a mapping)."""
+    ctx = _Ctx(source)
+    try:
+        return _parse(ctx, data)
+    except MissionError:
+        raise
+    except Exception as e:  # a bug in a validator must still not show a traceback to the user
+        raise MissionError(f"{source}: <mission>: invalid mission ({type(e).__name__}: {e})") from e
+
+
+def _parse(ctx: _Ctx, data: Any) -> Mission:
+    if data is None:
+        raise ctx.fail("", "the file is empty")
+    top = ctx.section(data, "", _TOP, required=("name", "vehicles", "formation", "trajectory"))
+    name = ctx.string(top, "name", "")
+    description = ctx.string(top, "description", "", default="")
+    vehicles = _vehicles(ctx, top["vehicles"])
+    ids = tuple(v.id for v in vehicles)
+    graph = _graph(ctx, top.get("graph"), ids)
+    limits = _limits(ctx, top.get("limits"))
+    controller = _controller(ctx, top.get("controller"))
+    formation = _formation(ctx, top["formation"], ids)
+    trajectory = _trajectory(ctx, top["trajectory"])
+    flight = _flight(ctx, top.get("flight"))
+    failsafe = _failsafe(ctx, top.get("failsafe"))
+    simulation = _simulation(ctx, top.get("simulation"), vehicles)
+    metrics = _metrics(ctx, top.get("metrics"))
+    origin = None
+    if top.get("origin") is not None:
+        o = ctx.section(top["origin"], "origin", ("lat", "lon", "alt"), required=("lat", "lon", "alt"))
+        origin = (ctx.number(o, "lat", "origin", ge=-90), ctx.number(o, "lon", "origin", ge=-180),
+                  ctx.number(o, "alt", "origin"))
+        if origin[0] > 90 or origin[1] > 180:
+            raise ctx.fail("origin", f"lat/lon out of range: {origin[:2]}")
+    link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl"))
+    link_out = {
+        "backend": ctx.string(link, "backend", "link", default="pymavlink", choices=("pymavlink", "mavsdk")),
+        "setpoint_rate": ctx.number(link, "setpoint_rate", "link", default=20.0, gt=0),
+        "setpoint_ttl": ctx.number(link, "setpoint_ttl", "link", default=0.5, gt=0),
+    }
+    mission = Mission(name=name, description=description, source=ctx.source, vehicles=vehicles, graph=graph,
+                      controller=controller, limits=limits, reference_model=Reference(formation, trajectory),
+                      flight=flight, failsafe=failsafe, simulation=simulation, metrics=metrics, origin=origin,
+                      link=link_out)
+    _cross_checks(ctx, mission)
+    return mission
+
+
+def _vehicles(ctx: _Ctx, v: Any) -> tuple[VehicleSpec, ...]:
+    items = ctx.listof(v, "vehicles")
+    if not items:
+        raise ctx.fail("vehicles", "needs at least one vehicle")
+    out: list[VehicleSpec] = []
+    for k, item in enumerate(items):
+        path = f"vehicles[{k}]"
+        if isinstance(item, int) and not isinstance(item, bool):
+            item = {"id": item}
+        d = ctx.section(item, path, ("id", "connection", "initial", "initial_yaw"), required=("id",))
+        vid = ctx.integer(d, "id", path, ge=1)
+        if vid > 255:
+            raise ctx.fail(f"{path}.id", f"MAVLink system ids are 1..255, got {vid}")
+        if any(o.id == vid for o in out):
+            raise ctx.fail(f"{path}.id", f"duplicate vehicle id {vid}")
+        conn = ctx.string(d, "connection", path, default=None)
+        init = ctx.vector(d["initial"], f"{path}.initial") if d.get("initial") is not None else None
+        yaw0 = ctx.number(d, "initial_yaw", path, default=None, allow_none=True)
+        out.append(VehicleSpec(vid, conn, init, yaw0))  # type: ignore[arg-type]
+    return tuple(out)
+
+
+def _graph(ctx: _Ctx, g: Any, ids: tuple[int, ...]) -> Graph:
+    d = ctx.section(g, "graph", ("topology", "edges", "leader", "center"))
+    if "topology" in d and "edges" in d:
+        raise ctx.fail("graph", "give either topology or edges, not both")
+    leader = d.get("leader", "all")
+    if isinstance(leader, Mapping):
+        leader = {k: w for k, w in leader.items()}
+    try:
+        if "edges" in d:
+            edges = ctx.listof(d["edges"], "graph.edges")
+            for k, e in enumerate(edges):
+                bad = isinstance(e, (str, bytes, Mapping)) or not isinstance(e, Sequence)
+                if bad or len(e) not in (2, 3):
+                    raise ctx.fail(f"graph.edges[{k}]", f"must be [i, j] or [i, j, weight], got {e!r}")
+            field_ = "graph.edges"
+            graph = from_edges(ids, [tuple(e) for e in edges], leader, validate=False)
+        else:
+            topo = ctx.string(d, "topology", "graph", default="complete", choices=TOPOLOGIES)
+            field_ = "graph.topology"
+            center = ctx.integer(d, "center", "graph", default=None) if d.get("center") is not None else None
+            graph = from_edges(ids, topology_edges(topo, ids, center), leader, validate=False, name=topo)
+        field_ = "graph"
+        graph.validate()
+    except GraphError as e:
+        msg = str(e)
+        if "pinned" in msg or "leader" in msg:
+            field_ = "graph.leader"
+        raise ctx.fail(field_, msg) from None
+    return graph
+
+
+def _limits(ctx: _Ctx, s: Any) -> Limits:
+    d = ctx.section(s, "limits", [f.name for f in dataclasses.fields(Limits)])
+    base = Limits()
+    vm = d.get("v_max", base.v_max)
+    if isinstance(vm, (int, float)) and not isinstance(vm, bool):
+        vm = (vm, vm, vm)
+    v_max = ctx.vector(vm, "limits.v_max")
+    if min(v_max) <= 0:
+        raise ctx.fail("limits.v_max", f"every component must be > 0, got {list(v_max)}")
+    yaw_rate = ctx.number(d, "yaw_rate_max", "limits", base.yaw_rate_max, gt=0)
+    tilt = ctx.number(d, "tilt_rate_max", "limits", base.tilt_rate_max, ge=0)
+    d_max = ctx.number(d, "d_max", "limits", base.d_max, gt=0, allow_none=True)
+    d_min = ctx.number(d, "d_min", "limits", base.d_min, gt=0, allow_none=True)
+    if d_max is not None and d_min is not None and d_min >= d_max:
+        raise ctx.fail("limits.d_min", f"must be < limits.d_max (got d_min {d_min:g} >= d_max {d_max:g})")
+    z_min = ctx.number(d, "z_min", "limits", base.z_min, allow_none=True)
+    fence = None
+    if d.get("geofence") is not None:
+        gf = ctx.section(d["geofence"], "limits.geofence", ("min", "max"), required=("min", "max"))
+        lo = ctx.vector(gf["min"], "limits.geofence.min")
+        hi = ctx.vector(gf["max"], "limits.geofence.max")
+        for k, axis in enumerate("xyz"):
+            if lo[k] >= hi[k]:
+                raise ctx.fail("limits.geofence",
+                               f"min must be < max on every axis ({axis}: {lo[k]:g} >= {hi[k]:g})")
+        if z_min is not None and z_min >= hi[2]:
+            raise ctx.fail("limits.z_min", f"must be below the geofence top {hi[2]:g}, got {z_min:g}")
+        fence = (lo, hi)
+    return Limits(v_max, yaw_rate, tilt, d_max, d_min, z_min, fence)  # type: ignore[arg-type]
+
+
+def _mpc_fields() -> dict[str, Any]:
+    """Controller keys and defaults: MpcConfig's fields minus those set in `limits`."""
+    from commander.netmpc import MpcConfig
+
+    return {f.name: f.default for f in dataclasses.fields(MpcConfig) if f.name not in _LIMIT_FIELDS}
+
+
+def _controller(ctx: _Ctx, s: Any) -> dict[str, Any]:
+    fields_ = _mpc_fields()
+    d = ctx.section(s, "controller", list(fields_))
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        default = fields_[k]
+        p = f"controller.{k}"
+        if isinstance(default, bool):
+            out[k] = ctx.boolean(d, k, "controller", default)
+        elif isinstance(default, int):
+            out[k] = ctx.integer(d, k, "controller", ge=1)
+        elif isinstance(default, float):
+            out[k] = ctx.number(d, k, "controller", ge=0)
+        elif isinstance(default, str):
+            out[k] = ctx.string(d, k, "controller")
+        else:
+            out[k] = v
+        if k == "ts" and out[k] <= 0:
+            raise ctx.fail(p, f"must be > 0, got {out[k]:g}")
+    try:
+        from commander.netmpc import MpcConfig
+
+        MpcConfig(**out)
+    except (ValueError, TypeError) as e:
+        raise ctx.fail("controller", str(e)) from None
+    return out
+
+
+def _per_vehicle(ctx: _Ctx, v: Any, path: str, n: int) -> np.ndarray:
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return np.full(n, float(v))
+    vals = ctx.vector(v, path, size=None)
+    if len(vals) != n:
+        raise ctx.fail(path, f"has {len(vals)} values but the mission has {n} vehicles")
+    return np.array(vals)
+
+
+def _formation(ctx: _Ctx, s: Any, ids: tuple[int, ...]) -> Formation:
+    n = len(ids)
+    d = ctx.section(s, "formation", ("type", "slots", "yaw", "diameter", "rate", "phase", "z_offset"),
+                    required=("type",))
+    kind = ctx.string(d, "type", "formation", choices=("static", "circle"))
+    yaw = _per_vehicle(ctx, d.get("yaw", 0.0), "formation.yaw", n)
+    if kind == "static":
+        for k in ("diameter", "rate", "phase", "z_offset"):
+            if k in d:
+                raise ctx.fail(f"formation.{k}", "only for type: circle")
+        if "slots" not in d:
+            raise ctx.fail("formation.slots", "missing required field")
+        slots = ctx.listof(d["slots"], "formation.slots")
+        if len(slots) != n:
+            raise ctx.fail("formation.slots", f"has {len(slots)} slots but the mission has {n} vehicles "
+                                              f"(ids {list(ids)})")
+        off = np.array([ctx.vector(sl, f"formation.slots[{k}]") for k, sl in enumerate(slots)])
+        return StaticFormation(off, yaw)
+    if "slots" in d:
+        raise ctx.fail("formation.slots", "only for type: static")
+    dia = d.get("diameter")
+    if isinstance(dia, (int, float)) and not isinstance(dia, bool):
+        dia = {"mean": dia}
+    dd = ctx.section(dia, "formation.diameter", ("mean", "amplitude", "period"), required=("mean",))
+    mean = ctx.number(dd, "mean", "formation.diameter", gt=0)
+    amp = ctx.number(dd, "amplitude", "formation.diameter", 0.0, ge=0)
+    per = ctx.number(dd, "period", "formation.diameter", 60.0, gt=0)
+    if amp >= mean:
+        raise ctx.fail("formation.diameter.amplitude", f"must be < mean ({mean:g}) so the diameter stays > 0")
+    rate = ctx.number(d, "rate", "formation", 0.25)
+    if "phase" in d:
+        phase = _per_vehicle(ctx, d["phase"], "formation.phase", n)
+    else:
+        phase = 2 * np.pi * np.arange(n) / n
+    z_off = ctx.number(d, "z_offset", "formation", 0.0)
+    return CircleFormation(n, mean, amp, per, rate, phase, z_off, yaw)
+
+
+def _trajectory(ctx: _Ctx, s: Any) -> Trajectory:
+    d = ctx.section(s, "trajectory", ("type", "point", "start", "velocity", "z_max", "vertices", "square",
+                                      "period", "laps", "blend", "start_time"), required=("type",))
+    kind = ctx.string(d, "type", "trajectory", choices=("hover", "climb", "polygon"))
+    allowed = {"hover": ("type", "point"), "climb": ("type", "start", "velocity", "z_max"),
+               "polygon": ("type", "vertices", "square", "period", "laps", "blend", "start_time")}[kind]
+    for k in d:
+        if k not in allowed:
+            raise ctx.fail(f"trajectory.{k}", f"not a field of type: {kind} (fields: {', '.join(allowed)})")
+    if kind == "hover":
+        return Hover(ctx.vector(d.get("point", (0.0, 0.0, 10.0)), "trajectory.point"))  # type: ignore[arg-type]
+    if kind == "climb":
+        start = ctx.vector(d.get("start", (0.0, 0.0, 0.0)), "trajectory.start")
+        vel = ctx.vector(d.get("velocity", (0.0, 0.0, 1.0)), "trajectory.velocity")
+        z_max = ctx.number(d, "z_max", "trajectory", None, allow_none=True)
+        return Climb(start, vel, z_max)  # type: ignore[arg-type]
+    if ("vertices" in d) == ("square" in d):
+        raise ctx.fail("trajectory", "polygon needs exactly one of vertices or square")
+    if "square" in d:
+        sq = ctx.section(d["square"], "trajectory.square", ("corner", "side", "z"), required=("side",))
+        side = ctx.number(sq, "side", "trajectory.square", gt=0)
+        cx, cy = ctx.vector(sq.get("corner", (0.0, 0.0)), "trajectory.square.corner", size=2)
+        z = ctx.number(sq, "z", "trajectory.square", 10.0)
+        verts = ((cx, cy, z), (cx + side, cy, z), (cx + side, cy + side, z), (cx, cy + side, z))
+    else:
+        raw = ctx.listof(d["vertices"], "trajectory.vertices")
+        if len(raw) < 2:
+            raise ctx.fail("trajectory.vertices", f"needs at least 2 vertices, got {len(raw)}")
+        verts = tuple(ctx.vector(v, f"trajectory.vertices[{k}]") for k, v in enumerate(raw))
+        loop = np.vstack([verts, verts[:1]])
+        seg = np.linalg.norm(np.diff(loop, axis=0), axis=1)
+        if np.any(seg < 1e-9):
+            k = int(np.argmax(seg < 1e-9))
+            raise ctx.fail(f"trajectory.vertices[{k}]", "repeats the previous vertex (zero-length side)")
+    period = ctx.number(d, "period", "trajectory", gt=0)
+    laps = ctx.number(d, "laps", "trajectory", 1.0, gt=0)
+    blend = ctx.number(d, "blend", "trajectory", 4.0, ge=0)
+    start = ctx.number(d, "start_time", "trajectory", 0.0, ge=0)
+    return Polygon(verts, period, laps, blend, start)  # type: ignore[arg-type]
+
+
+def _flight(ctx: _Ctx, s: Any) -> Flight:
+    d = ctx.section(s, "flight", ("takeoff_altitude", "phases", "end"))
+    alt = ctx.number(d, "takeoff_altitude", "flight", 2.5, gt=0)
+    end = ctx.string(d, "end", "flight", "land", choices=("land", "rtl", "hold"))
+    phases = []
+    for k, ph in enumerate(ctx.listof(d.get("phases", []), "flight.phases")):
+        p = f"flight.phases[{k}]"
+        pd = ctx.section(ph, p, ("name", "duration", "until_converged", "tolerance", "hold", "timeout"),
+                         required=("name",))
+        name = ctx.string(pd, "name", p)
+        dur = ctx.number(pd, "duration", p, None, gt=0, allow_none=True)
+        uc = ctx.boolean(pd, "until_converged", p, False)
+        if dur is None and not uc:
+            raise ctx.fail(p, "needs a duration or until_converged: true")
+        if dur is not None and uc:
+            raise ctx.fail(p, "give either duration or until_converged, not both (use timeout)")
+        if not uc:
+            for key in ("tolerance", "hold", "timeout"):
+                if key in pd:
+                    raise ctx.fail(f"{p}.{key}", "only with until_converged: true")
+        phases.append(Phase(name, dur, uc, ctx.number(pd, "tolerance", p, 1e-3, gt=0),
+                            ctx.number(pd, "hold", p, 1.0, ge=0), ctx.number(pd, "timeout", p, None, gt=0,
+                                                                           allow_none=True)))
+    names = [ph.name for ph in phases]
+    dup = sorted({x for x in names if names.count(x) > 1})
+    if dup:
+        raise ctx.fail("flight.phases", f"duplicate phase names {dup}")
+    return Flight(alt, tuple(phases), end)
+
+
+def _failsafe(ctx: _Ctx, s: Any) -> Failsafe:
+    base = Failsafe()
+    numeric = [f.name for f in dataclasses.fields(Failsafe) if f.name != "actions"]
+    d = ctx.section(s, "failsafe", [*FAILSAFE_EVENTS, *numeric])
+    actions = dict(base.actions)
+    for ev, (_, choices) in FAILSAFE_EVENTS.items():
+        if ev in d:
+            actions[ev] = ctx.string(d, ev, "failsafe", choices=choices)
+    kw: dict[str, Any] = {}
+    for f in dataclasses.fields(Failsafe):
+        if f.name == "actions" or f.name not in d:
+            continue
+        if isinstance(f.default, int) and not isinstance(f.default, bool):
+            kw[f.name] = ctx.integer(d, f.name, "failsafe", ge=1)
+        else:
+            kw[f.name] = ctx.number(d, f.name, "failsafe", gt=0)
+    fs = Failsafe(actions=actions, **kw)
+    if fs.deadline > 1:
+        raise ctx.fail("failsafe.deadline", f"is a fraction of Ts and must be <= 1, got {fs.deadline:g}")
+    if fs.low_battery_percent >= 100:
+        raise ctx.fail("failsafe.low_battery_percent", f"must be < 100, got {fs.low_battery_percent:g}")
+    if fs.telemetry_timeout >= fs.lost_timeout:
+        raise ctx.fail("failsafe.telemetry_timeout",
+                       f"must be < failsafe.lost_timeout ({fs.telemetry_timeout:g} >= {fs.lost_timeout:g})")
+    return fs
+
+
+def _simulation(ctx: _Ctx, s: Any, vehicles: tuple[VehicleSpec, ...]) -> Simulation:
+    names = [f.name for f in dataclasses.fields(Simulation)]
+    d = ctx.section(s, "simulation", names)
+    b = Simulation()
+    has_explicit = all(v.initial is not None for v in vehicles)
+    initial = ctx.string(d, "initial", "simulation", "explicit" if has_explicit else "slots",
+                         choices=("explicit", "ground_random", "slots"))
+    if initial == "explicit" and not has_explicit:
+        k = next(i for i, v in enumerate(vehicles) if v.initial is None)
+        raise ctx.fail(f"vehicles[{k}].initial", "missing (simulation.initial is explicit)")
+    area = b.area
+    if "area" in d:
+        a = ctx.listof(d["area"], "simulation.area")
+        if len(a) != 2:
+            raise ctx.fail("simulation.area", "must be [[xmin, ymin], [xmax, ymax]]")
+        lo, hi = ctx.vector(a[0], "simulation.area[0]", 2), ctx.vector(a[1], "simulation.area[1]", 2)
+        if lo[0] >= hi[0] or lo[1] >= hi[1]:
+            raise ctx.fail("simulation.area", f"min must be < max, got {list(lo)} and {list(hi)}")
+        area = (lo, hi)
+    return Simulation(
+        duration=ctx.number(d, "duration", "simulation", b.duration, gt=0),
+        seed=ctx.integer(d, "seed", "simulation", b.seed, ge=0),
+        initial=initial,
+        area=area,  # type: ignore[arg-type]
+        ground_z=ctx.number(d, "ground_z", "simulation", b.ground_z),
+        min_separation=ctx.number(d, "min_separation", "simulation", b.min_separation, ge=0),
+        perturbation=ctx.number(d, "perturbation", "simulation", b.perturbation, ge=0),
+        yaw_range=ctx.number(d, "yaw_range", "simulation", b.yaw_range, ge=0),
+        profile=ctx.string(d, "profile", "simulation", b.profile, choices=("ideal", "realistic")),
+    )
+
+
+def _metrics(ctx: _Ctx, s: Any) -> MetricsSpec:
+    d = ctx.section(s, "metrics", [f.name for f in dataclasses.fields(MetricsSpec)])
+    b = MetricsSpec()
+    m = MetricsSpec(ctx.number(d, "converge_tolerance", "metrics", b.converge_tolerance, gt=0),
+                    ctx.number(d, "settle_tolerance", "metrics", b.settle_tolerance, gt=0),
+                    ctx.integer(d, "steady_window", "metrics", b.steady_window, ge=1))
+    if m.converge_tolerance > m.settle_tolerance:
+        raise ctx.fail("metrics.converge_tolerance", "must be <= metrics.settle_tolerance")
+    return m
+
+
+def _cross_checks(ctx: _Ctx, m: Mission) -> None:
+    """Checks that need several sections: positions inside the geofence, separation, range."""
+    lim = m.limits
+    check: list[tuple[str, Callable[[], np.ndarray]]] = [
+        ("formation", lambda: m.reference_model.positions(np.linspace(0, m.simulation.duration, 201)))
+    ]
+    if m.simulation.initial == "explicit":
+        check.append(("vehicles", lambda: m.initial_positions()[None]))
+    for what, fn in check:
+        p = fn()
+        if lim.geofence is not None:
+            inside = lim.inside(p)
+            if not inside.all():
+                tick, k = np.argwhere(~inside)[0]
+                vid = m.ids[k]
+                pos = [round(float(c), 3) for c in p[tick, k]]
+                field_ = f"vehicles[{k}].initial" if what == "vehicles" else "formation"
+                kind = "initial" if what == "vehicles" else "desired"
+                raise ctx.fail(field_, f"{kind} position {pos} of vehicle {vid} is outside limits.geofence "
+                                       f"{[list(b) for b in lim.geofence]}")
+        if lim.z_min is not None and what == "formation" and np.any(p[..., 2] < lim.z_min):
+            raise ctx.fail("formation", f"desired altitude {float(p[..., 2].min()):g} is below limits.z_min "
+                                        f"{lim.z_min:g}")
+        if what == "formation":
+            diff = p[:, :, None, :] - p[:, None, :, :]
+            dist = np.linalg.norm(diff, axis=-1)
+            if lim.d_min is not None and m.n > 1:
+                iu = np.triu_indices(m.n, 1)
+                dmin = float(dist[:, iu[0], iu[1]].min())
+                if dmin < lim.d_min:
+                    raise ctx.fail("formation", f"two slots come {dmin:.3g} m apart, closer than "
+                                                f"limits.d_min {lim.d_min:g}")
+            if lim.d_max is not None:
+                for i, j in m.graph.edges:
+                    a, b = m.ids.index(i), m.ids.index(j)
+                    dm = float(dist[:, a, b].max())
+                    if dm > lim.d_max:
+                        raise ctx.fail("formation", f"linked vehicles {i} and {j} are {dm:.3g} m apart, "
+                                                    f"beyond limits.d_max {lim.d_max:g}")

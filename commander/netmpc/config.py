@@ -1,0 +1,70 @@
+"""Net-MPC configuration (contract: /work/contracts.md, DESIGN section 4)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+_BACKENDS = ("qp", "ipopt")
+_INPUT_COSTS = ("deviation", "paper")
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """Weights, limits and solver choice of one Net-MPC.
+
+    The paper's defaults (Q = 2 I, R = 0.1 I, H = 15, Ts = 0.2 s); state constraints are soft
+    with an exact L1 penalty so the problem is always feasible.
+    """
+
+    horizon: int = 15
+    ts: float = 0.2
+    q: float = 2.0  # tracking weight on pinned vehicles (Q = q I8)
+    r: float = 0.1  # input weight (R = r I6)
+    formation_weight: float = 1.0  # gamma on (L kron I8)
+    terminal_weight: float = 1.0  # multiplier of the stage state weight at k = H
+    input_cost: str = "deviation"  # "deviation": (u - u_ref)^T R (u - u_ref); "paper": u^T R u
+    v_max: tuple[float, float, float] = (5.0, 5.0, 3.0)  # |v| per world axis, m/s
+    yaw_rate_max: float = 1.0  # rad/s
+    tilt_rate_max: float = 0.0  # roll/pitch rate bound (multirotor: ~0)
+    d_max: float | None = 50.0  # communication range on graph edges, m
+    d_min: float | None = None  # minimum separation between any two vehicles, m
+    z_min: float | None = None  # altitude floor, m (ENU z)
+    geofence: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    slack_weight: float = 1e3  # exact L1 penalty on state-constraint slack
+    backend: str = "qp"  # "qp" (default, real-time iteration) | "ipopt"
+    qp_solver: str = "osqp"  # CasADi conic plugin used by the qp backend
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if not self.ts > 0:
+            raise ValueError(f"ts must be > 0, got {self.ts}")
+        if self.q < 0 or self.r <= 0 or self.formation_weight < 0 or self.terminal_weight < 0:
+            raise ValueError("weights: need q >= 0, r > 0, formation_weight >= 0, terminal_weight >= 0")
+        if self.input_cost not in _INPUT_COSTS:
+            raise ValueError(f"input_cost must be one of {_INPUT_COSTS}, got {self.input_cost!r}")
+        if self.backend not in _BACKENDS:
+            raise ValueError(f"backend must be one of {_BACKENDS}, got {self.backend!r}")
+        if len(self.v_max) != 3 or min(self.v_max) < 0:
+            raise ValueError(f"v_max must be three non-negative numbers, got {self.v_max}")
+        if self.yaw_rate_max < 0 or self.tilt_rate_max < 0:
+            raise ValueError("yaw_rate_max and tilt_rate_max must be >= 0")
+        if self.d_max is not None and self.d_max <= 0:
+            raise ValueError(f"d_max must be > 0, got {self.d_max}")
+        if self.d_min is not None and self.d_min <= 0:
+            raise ValueError(f"d_min must be > 0, got {self.d_min}")
+        if self.d_max is not None and self.d_min is not None and self.d_min >= self.d_max:
+            raise ValueError(f"d_min ({self.d_min}) must be < d_max ({self.d_max})")
+        if self.geofence is not None:
+            lo, hi = self.geofence
+            if len(lo) != 3 or len(hi) != 3 or any(a >= b for a, b in zip(lo, hi)):
+                raise ValueError(f"geofence must be ((xmin,ymin,zmin),(xmax,ymax,zmax)) with min < max, "
+                                 f"got {self.geofence}")
+        if self.slack_weight <= 0:
+            raise ValueError(f"slack_weight must be > 0, got {self.slack_weight}")
+
+    @property
+    def u_max(self) -> tuple[float, ...]:
+        """Per-component input bound, in the order (w_x, w_y, w_z, v_x, v_y, v_z)."""
+        t = self.tilt_rate_max
+        return (t, t, self.yaw_rate_max, *self.v_max)

@@ -1,0 +1,187 @@
+"""NetMpc: the per-tick API (contract in /work/contracts.md) over the two backends."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from commander import dq
+
+from .config import MpcConfig
+from .model import VehicleModel
+from .nlp import NlpBackend
+from .problem import layout_for
+from .qp import QpBackend
+
+log = logging.getLogger(__name__)
+
+# Above this many active vehicles, d_min pairs are only those that can meet within the horizon
+# (all pairs would grow like n^2); a change of that set rebuilds (and caches) the problem.
+_ALL_PAIRS_MAX = 12
+
+
+@dataclass
+class TickResult:
+    """Outcome of one tick; ``u`` is always safe to send (zeros = hold when not ok)."""
+
+    u: np.ndarray  # (n,6) first input (w_xyz, v_xyz) per vehicle; zeros for missing
+    active: np.ndarray  # (n,) bool, vehicles in this tick's problem
+    ok: bool
+    status: str  # "ok" or the solver's reason
+    solve_time: float  # s, wall time of the tick
+    iterations: int
+    cost: float
+    slack: float  # max state-constraint slack used (0 = all constraints met)
+    predicted: np.ndarray  # (n, H+1, 8) predicted poses
+    notes: tuple[str, ...] = field(default=())  # e.g. followers re-pinned after a dropout
+
+
+def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
+    """Vehicles with a path (in adj) to a vehicle with pin > 0."""
+    seen = pin > 0
+    frontier = seen.copy()
+    while frontier.any():
+        nxt = (adj[frontier] != 0).any(axis=0) & ~seen
+        seen |= nxt
+        frontier = nxt
+    return seen
+
+
+def canonical_references(x_ref: np.ndarray) -> np.ndarray:
+    """Make each vehicle's reference sequence sign-continuous along the horizon (double cover)."""
+    r = x_ref[..., :4]
+    s = np.where(np.sum(r[:, 1:] * r[:, :-1], axis=-1) < 0, -1.0, 1.0)
+    sign = np.concatenate([np.ones((x_ref.shape[0], 1)), np.cumprod(s, axis=1)], axis=1)
+    return x_ref * sign[..., None]
+
+
+class NetMpc:
+    """Networked MPC of a swarm in DQ space (DESIGN section 4); one ``tick`` per control period."""
+
+    def __init__(self, config: MpcConfig, adjacency: np.ndarray, pinned: np.ndarray,
+                 ids: Sequence[int] | None = None) -> None:
+        adjacency = np.asarray(adjacency, dtype=float)
+        pinned = np.asarray(pinned, dtype=float).ravel()
+        n = adjacency.shape[0]
+        if adjacency.shape != (n, n) or not np.allclose(adjacency, adjacency.T):
+            raise ValueError(f"adjacency must be a symmetric (n, n) matrix, got shape {adjacency.shape}")
+        if np.any(np.diag(adjacency) != 0) or np.any(adjacency < 0):
+            raise ValueError("adjacency must have a zero diagonal and non-negative weights")
+        if pinned.shape != (n,) or np.any(pinned < 0):
+            raise ValueError(f"pinned must be (n,) = ({n},) non-negative weights, got {pinned.shape}")
+        self.cfg = config
+        self.n = n
+        self.adjacency, self.pinned = adjacency, pinned
+        self.ids = tuple(ids) if ids is not None else tuple(range(1, n + 1))
+        if len(self.ids) != n:
+            raise ValueError(f"{len(self.ids)} ids for {n} vehicles")
+        self.model = VehicleModel(config.ts)
+        self._problems: dict[tuple, QpBackend | NlpBackend] = {}
+        H = config.horizon
+        self._px = np.tile(dq.IDENTITY, (n, H + 1, 1))
+        self._pu = np.zeros((n, H, 6))
+        self._pvalid = np.zeros(n, bool)
+        self._umax = np.array(config.u_max)
+
+    # ------------------------------------------------------------------ problem cache
+    def _sep_pairs(self, act: np.ndarray, pos: np.ndarray) -> tuple[tuple[int, int], ...]:
+        if self.cfg.d_min is None:
+            return ()
+        m = len(act)
+        if m <= _ALL_PAIRS_MAX:
+            return tuple((a, b) for a in range(m) for b in range(a + 1, m))
+        reach = self.cfg.d_min + 2.0 * float(np.linalg.norm(self.cfg.v_max)) * self.cfg.ts * self.cfg.horizon
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        return tuple((a, b) for a in range(m) for b in range(a + 1, m) if d[a, b] < reach)
+
+    def problem(self, act: np.ndarray, pin: np.ndarray, sep: tuple = ()) -> QpBackend | NlpBackend:
+        """The prebuilt problem for an active subset (built on first use, then cached)."""
+        key = (tuple(act.tolist()), tuple(pin.tolist()), sep)
+        if key not in self._problems:
+            lay = layout_for(self.adjacency[np.ix_(act, act)], pin, sep)
+            if self.cfg.backend == "qp":
+                self._problems[key] = QpBackend(self.cfg, lay, self.model)
+            else:
+                self._problems[key] = NlpBackend(self.cfg, lay, self.model)
+            log.info("built %s problem for vehicles %s in %.3f s", self.cfg.backend,
+                     [self.ids[i] for i in act], self._problems[key].build_time)
+        return self._problems[key]
+
+    # ------------------------------------------------------------------------- tick
+    def tick(self, poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float = 0.0) -> TickResult:
+        """One control period; never raises on bad data or a solver failure (see TickResult)."""
+        t0 = time.perf_counter()
+        n, H = self.n, self.cfg.horizon
+        active = np.zeros(n, bool)
+        try:
+            poses = np.asarray(poses, dtype=float)
+            x_ref = np.asarray(x_ref, dtype=float)
+            u_ref = np.asarray(u_ref, dtype=float)
+            if poses.shape != (n, 8) or x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6):
+                return self._fail(t0, active, f"bad shapes: poses {poses.shape}, x_ref {x_ref.shape}, "
+                                              f"u_ref {u_ref.shape}; want ({n},8), ({n},{H + 1},8), ({n},{H},6)")
+            active = np.all(np.isfinite(poses), axis=1)
+            act = np.flatnonzero(active)
+            if act.size == 0:
+                return self._fail(t0, active, "no vehicle with a valid pose")
+            if not (np.all(np.isfinite(x_ref[act])) and np.all(np.isfinite(u_ref[act]))):
+                return self._fail(t0, active, "non-finite reference for an active vehicle")
+            xr = canonical_references(x_ref[act])
+            ur = u_ref[act]
+            x0 = dq.canonicalize(poses[act], xr[:, 0])
+            # pin weights of the subgraph; followers cut off from every pinned vehicle track
+            # their own reference instead of drifting (reported in notes)
+            sub = self.adjacency[np.ix_(act, act)]
+            pin = self.pinned[act].copy()
+            notes: list[str] = []
+            orphan = ~_reachable(sub, pin)
+            if orphan.any():
+                pin[orphan] = 1.0
+                notes.append("no path to a pinned vehicle, pinned to own reference: "
+                             + ", ".join(str(self.ids[i]) for i in act[orphan]))
+            sep = self._sep_pairs(act, dq.translation(x0))
+            prob = self.problem(act, pin, sep)
+            xbar, ubar = self._linearisation_point(act, x0, xr, ur)
+            sol = prob.solve(x0, xr, ur, xbar, ubar)
+        except Exception as exc:  # a control loop must never die on one tick
+            log.exception("net-mpc tick failed")
+            return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
+        if not sol["ok"]:
+            self._pvalid[act] = False
+            return self._fail(t0, active, sol["status"], sol["iterations"], tuple(notes))
+        X, U = sol["x"], sol["u"]
+        self._px[act], self._pu[act] = X, U
+        self._pvalid[:] = False
+        self._pvalid[act] = True
+        u = np.zeros((n, 6))
+        u[act] = np.clip(U[:, 0], -self._umax, self._umax)
+        pred = np.full((n, H + 1, 8), np.nan)
+        pred[act] = X
+        return TickResult(u=u, active=active, ok=True, status="ok", solve_time=time.perf_counter() - t0,
+                          iterations=sol["iterations"], cost=sol["cost"], slack=max(sol["slack"], 0.0),
+                          predicted=pred, notes=tuple(notes))
+
+    def _linearisation_point(self, act: np.ndarray, x0: np.ndarray, xr: np.ndarray,
+                             ur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Previous plan shifted by one step (first tick / new vehicle: hold at x0, u = u_ref)."""
+        valid = self._pvalid[act]
+        px, pu = self._px[act], self._pu[act]
+        xbar = np.concatenate([px[:, 1:], px[:, -1:]], axis=1)
+        ubar = np.concatenate([pu[:, 1:], pu[:, -1:]], axis=1)
+        xbar[~valid] = x0[~valid, None]
+        ubar[~valid] = np.clip(ur[~valid], -self._umax, self._umax)
+        xbar[:, 0] = x0
+        xbar = dq.canonicalize(dq.normalize(xbar), xr)
+        return xbar, ubar
+
+    def _fail(self, t0: float, active: np.ndarray, status: str, iterations: int = 0,
+              notes: tuple[str, ...] = ()) -> TickResult:
+        log.warning("net-mpc tick not ok: %s", status)
+        H = self.cfg.horizon
+        return TickResult(u=np.zeros((self.n, 6)), active=active, ok=False, status=status,
+                          solve_time=time.perf_counter() - t0, iterations=iterations, cost=float("nan"),
+                          slack=float("nan"), predicted=np.full((self.n, H + 1, 8), np.nan), notes=notes)

@@ -1,0 +1,245 @@
+"""One builder for the Net-MPC problem, shared by both backends and by future local solvers.
+
+``build_problem`` writes the cost and constraints of DESIGN section 4 symbolically (SX) for a
+set of *own* vehicles, with optional *neighbour* vehicles whose predicted trajectories enter as
+parameters (DESIGN section 8: the centralised problem is the case without neighbours; one
+vehicle's local problem in a Jacobi / ADMM scheme is the case with one own vehicle).
+
+mode "exact": dynamics dq.step and positions dq.translation as they are (the ipopt NLP).
+mode "linear": both linearised around a given trajectory (xbar, ubar) using the Jacobians of the
+model Functions (the real-time-iteration QP); the result is then a QP in z.
+
+Decision vector, stage-major (hpipm order): [x_0 u_0 | x_1 u_1 s_1 | ... | x_H s_H], with x_k,
+u_k stacked over own vehicles and s_k the state-constraint slacks of stage k. Constraint rows in
+the same stage order: [gap_0 | gap_1 con_1 | ... | con_H].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from commander import dq
+
+from .config import MpcConfig
+from .model import VehicleModel
+
+INF = np.inf
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Which vehicles a problem owns and how they are coupled.
+
+    Vehicle references inside a layout are *slots*: 0..n_own-1 are own vehicles,
+    n_own..n_own+n_nbr-1 neighbours (fixed, predicted trajectories as parameters).
+    """
+
+    n_own: int
+    n_nbr: int = 0
+    pin: tuple[float, ...] = ()  # tracking-weight multiplier per own vehicle
+    edges: tuple[tuple[int, int, float], ...] = ()  # (a, b, weight) formation edges, a own
+    range_pairs: tuple[tuple[int, int], ...] = ()  # |p_a - p_b| <= d_max, a own
+    sep_pairs: tuple[tuple[int, int], ...] = ()  # |p_a - p_b| >= d_min, a own
+
+
+@dataclass
+class Problem:
+    """Symbolic problem plus the index maps the backends need to read a solution."""
+
+    z: ca.SX
+    params: dict[str, ca.SX]
+    cost: ca.SX
+    g: ca.SX
+    lbg: np.ndarray
+    ubg: np.ndarray
+    lbz: np.ndarray
+    ubz: np.ndarray
+    ix: np.ndarray  # (n_own, H+1, 8) indices of the states in z
+    iu: np.ndarray  # (n_own, H, 6) indices of the inputs in z
+    islack: np.ndarray  # indices of all slacks in z
+    shift: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # z index of the next stage
+
+
+def _col(i: int, k: int, width: int) -> int:
+    return i * width + k
+
+
+def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -> Problem:
+    """Cost and constraints for ``lay`` (see module docstring). Parameters, by name:
+
+    x0 (8, n_own), xref (8, n_own (H+1)), uref (6, n_own H), nbr_x and nbr_xref (8, n_nbr (H+1));
+    in "linear" mode also xbar (8, n_own (H+1)), ubar (6, n_own H), f (8, n_own H),
+    A (8, 8 n_own H), B (8, 6 n_own H). Columns are vehicle-major: column i (H+1) + k.
+    """
+    H, n, m = cfg.horizon, lay.n_own, lay.n_nbr
+    W = H + 1
+    linear = mode == "linear"
+    P = {
+        "x0": ca.SX.sym("x0", 8, n),
+        "xref": ca.SX.sym("xref", 8, n * W),
+        "uref": ca.SX.sym("uref", 6, n * H),
+        "nbr_x": ca.SX.sym("nbr_x", 8, m * W),
+        "nbr_xref": ca.SX.sym("nbr_xref", 8, m * W),
+    }
+    if linear:
+        P.update(
+            xbar=ca.SX.sym("xbar", 8, n * W),
+            ubar=ca.SX.sym("ubar", 6, n * H),
+            f=ca.SX.sym("f", 8, n * H),
+            A=ca.SX.sym("A", 8, 8 * n * H),
+            B=ca.SX.sym("B", 8, 6 * n * H),
+        )
+    box = cfg.z_min is not None or cfg.geofence is not None
+    pairs = sorted(set(lay.range_pairs if cfg.d_max is not None else ()) |
+                   set(lay.sep_pairs if cfg.d_min is not None else ()))
+    rng, sep = set(lay.range_pairs), set(lay.sep_pairs)
+
+    # ---- decision variables, stage-major
+    X = [[ca.SX.sym(f"x{i}_{k}", 8) for k in range(W)] for i in range(n)]
+    U = [[ca.SX.sym(f"u{i}_{k}", 6) for k in range(H)] for i in range(n)]
+    Sb = [[ca.SX.sym(f"sb{i}_{k}") for k in range(W)] for i in range(n)] if box else None
+    Sp = [[ca.SX.sym(f"sp{j}_{k}") for k in range(W)] for j in range(len(pairs))]
+    zl, lbz, ubz = [], [], []
+    ix = np.zeros((n, W, 8), int)
+    iu = np.zeros((n, H, 6), int)
+    isl: list[int] = []
+    umax = np.array(cfg.u_max, float)
+    count = 0
+
+    def add(sym, lo, hi):
+        nonlocal count
+        zl.append(sym)
+        lbz.extend(np.broadcast_to(lo, sym.shape[0]))
+        ubz.extend(np.broadcast_to(hi, sym.shape[0]))
+        idx = np.arange(count, count + sym.shape[0])
+        count += sym.shape[0]
+        return idx
+
+    for k in range(W):
+        for i in range(n):
+            ix[i, k] = add(X[i][k], -INF, INF)  # x_0 is fixed per tick through its bounds
+        if k < H:
+            for i in range(n):
+                iu[i, k] = add(U[i][k], -umax, umax)
+        if k >= 1:
+            if box:
+                for i in range(n):
+                    isl.extend(add(Sb[i][k], 0.0, INF))
+            for j in range(len(pairs)):
+                isl.extend(add(Sp[j][k], 0.0, INF))
+    z = ca.vertcat(*zl)
+
+    # ---- helpers on own / neighbour slots
+    def xref_of(a, k):
+        return P["xref"][:, _col(a, k, W)] if a < n else P["nbr_xref"][:, _col(a - n, k, W)]
+
+    def err(a, k):
+        if a < n:
+            return dq.error(X[a][k], xref_of(a, k))
+        return dq.error(P["nbr_x"][:, _col(a - n, k, W)], xref_of(a, k))
+
+    def pos(a, k):
+        if a >= n:
+            return dq.translation(P["nbr_x"][:, _col(a - n, k, W)])
+        if not linear:
+            return dq.translation(X[a][k])
+        xb = P["xbar"][:, _col(a, k, W)]
+        pb, J = model.pos(xb)
+        return pb + ca.mtimes(J, X[a][k] - xb)
+
+    def pos_bar(a, k):
+        if a >= n:
+            return dq.translation(P["nbr_x"][:, _col(a - n, k, W)])
+        return model.pos(P["xbar"][:, _col(a, k, W)])[0]
+
+    # ---- cost
+    J = 0
+    for k in range(1, W):
+        wk = cfg.terminal_weight if k == H else 1.0
+        E = [err(a, k) for a in range(n + m)]
+        for i in range(n):
+            w = cfg.q * lay.pin[i] if lay.pin else cfg.q
+            if w:
+                J += wk * w * ca.sumsqr(E[i])
+        for a, b, w in lay.edges:
+            J += wk * cfg.formation_weight * w * ca.sumsqr(E[a] - E[b])
+    for i in range(n):
+        for k in range(H):
+            du = U[i][k] - P["uref"][:, _col(i, k, H)] if cfg.input_cost == "deviation" else U[i][k]
+            J += cfg.r * ca.sumsqr(du)
+    slacks = [Sb[i][k] for i in range(n) for k in range(1, W)] if box else []
+    slacks += [Sp[j][k] for j in range(len(pairs)) for k in range(1, W)]
+    if slacks:
+        s = ca.vertcat(*slacks)
+        J += cfg.slack_weight * ca.sum1(s) + 1e-6 * ca.sumsqr(s)  # tiny quadratic keeps H PD
+
+    # ---- constraints, stage order [gap_k con_k]
+    gl, lbg, ubg = [], [], []
+
+    def con(expr, lo, hi):
+        gl.append(expr)
+        lbg.extend(np.broadcast_to(lo, expr.shape[0]))
+        ubg.extend(np.broadcast_to(hi, expr.shape[0]))
+
+    lo_box = np.full(3, -INF)
+    hi_box = np.full(3, INF)
+    if cfg.geofence is not None:
+        lo_box, hi_box = np.array(cfg.geofence[0], float), np.array(cfg.geofence[1], float)
+    if cfg.z_min is not None:
+        lo_box[2] = max(lo_box[2], cfg.z_min)
+    for k in range(W):
+        if k < H:
+            for i in range(n):
+                if linear:
+                    c = _col(i, k, H)
+                    A = P["A"][:, 8 * c:8 * c + 8]
+                    B = P["B"][:, 6 * c:6 * c + 6]
+                    nxt = (P["f"][:, c] + ca.mtimes(A, X[i][k] - P["xbar"][:, _col(i, k, W)])
+                           + ca.mtimes(B, U[i][k] - P["ubar"][:, c]))
+                else:
+                    nxt = model.step(X[i][k], U[i][k])
+                con(X[i][k + 1] - nxt, 0.0, 0.0)
+        if k < 1:
+            continue
+        if box:
+            for i in range(n):
+                p = pos(i, k)
+                for ax in range(3):
+                    if np.isfinite(lo_box[ax]):
+                        con(p[ax] + Sb[i][k], lo_box[ax], INF)
+                    if np.isfinite(hi_box[ax]):
+                        con(p[ax] - Sb[i][k], -INF, hi_box[ax])
+        for j, (a, b) in enumerate(pairs):
+            d = pos(a, k) - pos(b, k)
+            if linear:  # half-space around the linearisation trajectory
+                db = pos_bar(a, k) - pos_bar(b, k)
+                dist = ca.dot(db, d) / ca.sqrt(ca.sumsqr(db) + 1e-12)
+            else:
+                dist = ca.sqrt(ca.sumsqr(d) + 1e-12)
+            if (a, b) in rng and cfg.d_max is not None:
+                con(dist - Sp[j][k], -INF, cfg.d_max)
+            if (a, b) in sep and cfg.d_min is not None:
+                con(dist + Sp[j][k], cfg.d_min, INF)
+    g = ca.vertcat(*gl) if gl else ca.SX(0, 1)
+
+    # ---- shift map: variable of stage k <- same variable of stage k+1 (last stage repeated)
+    shift = np.arange(count)
+    for i in range(n):
+        shift[ix[i, :-1].ravel()] = ix[i, 1:].ravel()
+        shift[ix[i, -1]] = ix[i, -1]
+        shift[iu[i, :-1].ravel()] = iu[i, 1:].ravel()
+        shift[iu[i, -1]] = iu[i, -1]
+    return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(lbz, float),
+                   np.array(ubz, float), ix, iu, np.array(isl, int), shift)
+
+
+def layout_for(adjacency: np.ndarray, pin: np.ndarray, sep_pairs: tuple[tuple[int, int], ...] = ()) -> Layout:
+    """Centralised layout (no neighbours) from a (sub)graph's adjacency and pin weights."""
+    n = adjacency.shape[0]
+    edges = tuple((a, b, float(adjacency[a, b])) for a in range(n) for b in range(a + 1, n)
+                  if adjacency[a, b] != 0)
+    return Layout(n_own=n, pin=tuple(float(p) for p in pin), edges=edges,
+                  range_pairs=tuple((a, b) for a, b, _ in edges), sep_pairs=tuple(sep_pairs))

@@ -1,0 +1,167 @@
+"""Frame conversions at the link boundary (DESIGN section 3): pure functions, no I/O.
+
+The swarm has ONE world frame: ENU (x east, y north, z up) at a geodetic origin. Every PX4
+vehicle has its own local NED frame at its own EKF origin, so each vehicle gets a
+:class:`VehicleAnchor`: the constant offset (and the tiny tangent-plane rotation, ~d/R_earth) from
+its local frame into the world frame, computed once from the 1e-7 deg integers of its origin
+through pymap3d. Motion then comes from the float LOCAL_POSITION_NED; setpoints go back through
+the inverse map into that vehicle's own frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pymap3d
+from scipy.spatial.transform import Rotation
+
+# Vector maps: ENU <- NED swaps x/y and negates z (its own inverse); FLU <- FRD negates y/z.
+R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+R_FRD_FLU = np.diag([1.0, -1.0, -1.0])
+
+
+def ned_to_enu(v: np.ndarray | list | tuple) -> np.ndarray:
+    """(n, e, d) -> (e, n, u) for positions and velocities; works on (..., 3)."""
+    a = np.asarray(v, dtype=float)
+    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+
+
+def enu_to_ned(v: np.ndarray | list | tuple) -> np.ndarray:
+    """(e, n, u) -> (n, e, d); the same swap (the map is an involution)."""
+    return ned_to_enu(v)
+
+
+def yaw_ned_to_enu(yaw_ned: float) -> float:
+    """Heading from north clockwise -> heading from east counter-clockwise, wrapped to (-pi, pi]."""
+    return wrap_pi(math.pi / 2 - yaw_ned)
+
+
+def yaw_enu_to_ned(yaw_enu: float) -> float:
+    return wrap_pi(math.pi / 2 - yaw_enu)
+
+
+def wrap_pi(a: float) -> float:
+    """Angle wrapped into (-pi, pi]."""
+    a = math.fmod(a + math.pi, 2 * math.pi)
+    if a <= 0:
+        a += 2 * math.pi
+    return a - math.pi
+
+
+def _quat_to_matrix(q_wxyz: np.ndarray | list | tuple) -> np.ndarray:
+    w, x, y, z = (float(c) for c in q_wxyz)
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
+
+
+def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    x, y, z, w = Rotation.from_matrix(m).as_quat()
+    q = np.array([w, x, y, z])
+    return q if q[0] >= 0 else -q
+
+
+def q_ned_frd_to_enu_flu(q_wxyz: np.ndarray | list | tuple, r_world: np.ndarray | None = None) -> np.ndarray:
+    """PX4 attitude (body FRD -> world NED, w x y z) -> body FLU -> world ENU quaternion.
+
+    ``r_world`` optionally rotates the vehicle's local ENU into the swarm ENU (anchor rotation).
+    """
+    m = R_ENU_NED @ _quat_to_matrix(q_wxyz) @ R_FRD_FLU
+    if r_world is not None:
+        m = r_world @ m
+    return _matrix_to_quat(m)
+
+
+def q_enu_flu_to_ned_frd(q_wxyz: np.ndarray | list | tuple, r_world: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of :func:`q_ned_frd_to_enu_flu` (what SET_ATTITUDE_TARGET wants)."""
+    m = _quat_to_matrix(q_wxyz)
+    if r_world is not None:
+        m = r_world.T @ m
+    return _matrix_to_quat(R_ENU_NED @ m @ R_FRD_FLU)
+
+
+def euler_ned_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """ATTITUDE's ZYX Euler angles (FRD in NED) -> quaternion (w, x, y, z), FRD -> NED."""
+    x, y, z, w = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()
+    return np.array([w, x, y, z])
+
+
+# ------------------------------------------------------------------------------ geodesy
+@dataclass(frozen=True)
+class GeoPoint:
+    """A geodetic point: degrees and metres (altitude AMSL as PX4 reports it)."""
+
+    lat: float
+    lon: float
+    alt: float
+
+    @classmethod
+    def from_int(cls, lat_e7: int, lon_e7: int, alt_mm: int) -> GeoPoint:
+        """From MAVLink's 1e-7 deg / mm integers (the ~1.1 cm grid of the wire format)."""
+        return cls(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
+
+    def offset_ned(self, ned: np.ndarray | list | tuple) -> GeoPoint:
+        """The point at local NED (n, e, d) metres from this one."""
+        n, e, d = (float(c) for c in ned)
+        lat, lon, alt = pymap3d.ned2geodetic(n, e, d, self.lat, self.lon, self.alt)
+        return GeoPoint(float(lat), float(lon), float(alt))
+
+
+@dataclass(frozen=True)
+class SwarmFrame:
+    """The swarm's world ENU frame, anchored at a geodetic origin."""
+
+    origin: GeoPoint
+
+    def enu(self, p: GeoPoint) -> np.ndarray:
+        """World ENU position (m) of a geodetic point."""
+        e, n, u = pymap3d.geodetic2enu(p.lat, p.lon, p.alt, self.origin.lat, self.origin.lon, self.origin.alt)
+        return np.array([float(e), float(n), float(u)])
+
+    def geodetic(self, p_enu: np.ndarray | list | tuple) -> GeoPoint:
+        e, n, u = (float(c) for c in p_enu)
+        lat, lon, alt = pymap3d.enu2geodetic(e, n, u, self.origin.lat, self.origin.lon, self.origin.alt)
+        return GeoPoint(float(lat), float(lon), float(alt))
+
+    def anchor(self, vehicle_origin: GeoPoint, source: str = "given") -> VehicleAnchor:
+        """The constant map from a vehicle's local NED frame (origin given) into this frame."""
+        offset = self.enu(vehicle_origin)
+        cols = []
+        for basis in np.eye(3):
+            u, v, w = pymap3d.enu2uvw(*basis, vehicle_origin.lat, vehicle_origin.lon)
+            cols.append(pymap3d.uvw2enu(u, v, w, self.origin.lat, self.origin.lon))
+        rot = np.array(cols, dtype=float).T  # world ENU <- vehicle local ENU
+        return VehicleAnchor(origin=vehicle_origin, offset=offset, rot=rot, source=source)
+
+
+@dataclass(frozen=True)
+class VehicleAnchor:
+    """Vehicle local NED <-> swarm world ENU: p_world = offset + rot @ ned_to_enu(p_local)."""
+
+    origin: GeoPoint
+    offset: np.ndarray  # world ENU of the vehicle's local origin, m
+    rot: np.ndarray  # 3x3, world ENU <- vehicle ENU (identity to ~1e-5 over a swarm's extent)
+    source: str = "given"  # which message the origin came from
+
+    def position_to_world(self, p_ned: np.ndarray | list | tuple) -> np.ndarray:
+        return self.offset + ned_to_enu(p_ned) @ self.rot.T
+
+    def velocity_to_world(self, v_ned: np.ndarray | list | tuple) -> np.ndarray:
+        return ned_to_enu(v_ned) @ self.rot.T
+
+    def position_to_local(self, p_enu: np.ndarray | list | tuple) -> np.ndarray:
+        return enu_to_ned((np.asarray(p_enu, dtype=float) - self.offset) @ self.rot)
+
+    def velocity_to_local(self, v_enu: np.ndarray | list | tuple) -> np.ndarray:
+        return enu_to_ned(np.asarray(v_enu, dtype=float) @ self.rot)
+
+    def attitude_to_world(self, q_ned_frd: np.ndarray | list | tuple) -> np.ndarray:
+        return q_ned_frd_to_enu_flu(q_ned_frd, self.rot)
+
+    def attitude_to_local(self, q_enu_flu: np.ndarray | list | tuple) -> np.ndarray:
+        return q_enu_flu_to_ned_frd(q_enu_flu, self.rot)
+
+    def yaw_to_local(self, yaw_enu: float) -> float:
+        """World ENU heading -> the vehicle's NED yaw (the anchor rotation's tiny yaw included)."""
+        dyaw = math.atan2(self.rot[1, 0], self.rot[0, 0])
+        return yaw_enu_to_ned(yaw_enu - dyaw)

@@ -1,0 +1,433 @@
+"""Per-vehicle state with the age of every field, decoded from MAVLink (or fed by MAVSDK).
+
+The state keeps the vehicle's raw local NED estimate and maps it into the swarm's one world
+ENU frame through a :class:`~links.frames.VehicleAnchor` computed once per vehicle from its
+geodetic origin (GPS_GLOBAL_ORIGIN, else HOME_POSITION minus home's local position, else
+GLOBAL_POSITION_INT minus the local position at the same instant). Until a vehicle is anchored
+its pose is ``None``: the commander must never assume a shared local frame (PX4 multi-vehicle
+SITL instances all read ~(0,0,0) locally although spawned apart).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from commander import dq
+from links.frames import GeoPoint, SwarmFrame, VehicleAnchor, euler_ned_to_quat
+
+log = logging.getLogger(__name__)
+
+# PX4 custom_mode = (main << 16) | (sub << 24)
+PX4_MAIN = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+    8: "RATTITUDE",
+    9: "TERMINATION",
+}
+PX4_AUTO_SUB = {
+    1: "READY",
+    2: "TAKEOFF",
+    3: "LOITER",
+    4: "MISSION",
+    5: "RTL",
+    6: "LAND",
+    7: "RTGS",
+    8: "FOLLOW_TARGET",
+    9: "PRECLAND",
+    10: "VTOL_TAKEOFF",
+}
+PX4_MODES: dict[str, tuple[int, int]] = {
+    "MANUAL": (1, 0),
+    "ALTCTL": (2, 0),
+    "POSCTL": (3, 0),
+    "ACRO": (5, 0),
+    "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0),
+}
+PX4_MODES.update({f"AUTO.{name}": (4, sub) for sub, name in PX4_AUTO_SUB.items()})
+PX4_MODES["HOLD"] = PX4_MODES["AUTO.LOITER"]
+PX4_MODES["RTL"] = PX4_MODES["AUTO.RTL"]
+PX4_MODES["LAND"] = PX4_MODES["AUTO.LAND"]
+PX4_MODES["TAKEOFF"] = PX4_MODES["AUTO.TAKEOFF"]
+
+LANDED_STATES = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+
+# MAV_SYS_STATUS_SENSOR bits
+SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_BARO, SENSOR_GPS = 1, 2, 4, 8, 32
+SENSOR_PREARM_CHECK = 0x10000000
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_TYPE_GCS = 6
+
+ORIGIN_PRIORITY = {"gps_global_origin": 3, "home_position": 2, "global_minus_local": 1, "given": 4}
+
+
+def decode_px4_mode(custom_mode: int) -> str:
+    """PX4 custom_mode -> 'POSCTL', 'OFFBOARD', 'AUTO.LOITER', ... ('UNKNOWN(n)' otherwise)."""
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    name = PX4_MAIN.get(main)
+    if name is None:
+        return f"UNKNOWN({custom_mode})"
+    if main == 4:
+        return f"AUTO.{PX4_AUTO_SUB.get(sub, str(sub))}"
+    return name
+
+
+def encode_px4_mode(name: str) -> tuple[int, int]:
+    """Mode name -> (main, sub) for DO_SET_MODE; raises ValueError naming the known modes."""
+    key = name.upper()
+    if key not in PX4_MODES:
+        raise ValueError(f"unknown PX4 mode {name!r}; known: {', '.join(sorted(PX4_MODES))}")
+    return PX4_MODES[key]
+
+
+class SwarmOrigin:
+    """The shared, set-once geodetic origin of the world frame (given, or a vehicle's home)."""
+
+    def __init__(self, origin: GeoPoint | None = None, first_sysid: int | None = None) -> None:
+        self.frame: SwarmFrame | None = SwarmFrame(origin) if origin is not None else None
+        self.first_sysid = first_sysid  # whose home anchors an unset origin (None: anyone's)
+        self.set_by: str = "given" if origin is not None else ""
+
+    def offer_home(self, sysid: int, home: GeoPoint) -> None:
+        if self.frame is None and (self.first_sysid is None or self.first_sysid == sysid):
+            self.frame = SwarmFrame(home)
+            self.set_by = f"home of vehicle {sysid}"
+            log.info("world ENU origin = %s (%s)", home, self.set_by)
+
+
+@dataclass
+class Health:
+    present: int = 0
+    enabled: int = 0
+    health: int = 0
+
+    def ok(self, bit: int) -> bool:
+        """Present, enabled and healthy (what MAVSDK's calibration / health flags mean)."""
+        return bool(self.present & bit and self.enabled & bit and self.health & bit)
+
+    @property
+    def armable(self) -> bool:
+        """PX4's pre-arm check bit; absent means 'not reported' (assume armable)."""
+        if not self.present & SENSOR_PREARM_CHECK:
+            return True
+        return bool(self.health & SENSOR_PREARM_CHECK)
+
+    @property
+    def sensors_ok(self) -> bool:
+        return all(self.ok(b) for b in (SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG))
+
+
+class VehicleState:
+    """Latest telemetry of one vehicle; ``age(field)`` is monotonic seconds since its update."""
+
+    FIELDS = (
+        "heartbeat",
+        "local_position",
+        "attitude",
+        "global_position",
+        "home",
+        "origin",
+        "sys_status",
+        "battery",
+        "extended_state",
+        "gps",
+        "status_text",
+    )
+
+    def __init__(
+        self,
+        sysid: int,
+        swarm: SwarmOrigin | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        fallback_origin_after: float = 2.0,
+    ) -> None:
+        self.sysid = sysid
+        self.swarm = swarm if swarm is not None else SwarmOrigin()
+        self.clock = clock
+        self._stamp: dict[str, float] = {}
+        self.created = clock()
+        self.fallback_origin_after = fallback_origin_after
+        # raw
+        self.autopilot = 0
+        self.vehicle_type = 0
+        self.base_mode = 0
+        self.custom_mode = 0
+        self.system_status = 0
+        self.p_ned: np.ndarray | None = None
+        self.v_ned: np.ndarray | None = None
+        self.local_time_ms = 0
+        self.q_ned: np.ndarray | None = None  # FRD -> NED
+        self.rates_frd: np.ndarray | None = None
+        self.global_position: GeoPoint | None = None
+        self.relative_alt = math.nan
+        self.home: GeoPoint | None = None
+        self.home_local_ned: np.ndarray | None = None
+        self.origin: GeoPoint | None = None
+        self.origin_source = ""
+        self.anchor: VehicleAnchor | None = None
+        self.health = Health()
+        self.battery_voltage = math.nan
+        self.battery_remaining = math.nan  # 0..1
+        self.landed_state = 0
+        self.gps_fix = 0
+        self.satellites = 0
+        self.last_text = ""
+        self.messages = 0
+        self._quat_seen = False
+        self._fallback_origin: GeoPoint | None = None
+
+    # ------------------------------------------------------------------ ages
+    def touch(self, name: str) -> None:
+        self._stamp[name] = self.clock()
+
+    def age(self, name: str) -> float:
+        """Seconds since the field was last updated (inf if never)."""
+        t = self._stamp.get(name)
+        return math.inf if t is None else self.clock() - t
+
+    def ages(self) -> dict[str, float]:
+        return {f: self.age(f) for f in self.FIELDS}
+
+    def stale(self, timeout: float = 1.0) -> bool:
+        """True when heartbeat, position or attitude is older than timeout (DESIGN section 7)."""
+        return max(self.age("heartbeat"), self.age("local_position"), self.age("attitude")) > timeout
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode(self) -> str:
+        if not self._stamp.get("heartbeat"):
+            return "UNKNOWN"
+        return decode_px4_mode(self.custom_mode)
+
+    @property
+    def landed(self) -> str:
+        return LANDED_STATES.get(self.landed_state, str(self.landed_state))
+
+    @property
+    def in_air(self) -> bool:
+        return self.landed_state in (2, 3, 4)
+
+    @property
+    def position_enu(self) -> np.ndarray | None:
+        if self.anchor is None or self.p_ned is None:
+            return None
+        return self.anchor.position_to_world(self.p_ned)
+
+    @property
+    def velocity_enu(self) -> np.ndarray | None:
+        if self.anchor is None or self.v_ned is None:
+            return None
+        return self.anchor.velocity_to_world(self.v_ned)
+
+    @property
+    def attitude_enu(self) -> np.ndarray | None:
+        """Body FLU -> world ENU unit quaternion (w, x, y, z)."""
+        if self.q_ned is None:
+            return None
+        if self.anchor is not None:
+            return self.anchor.attitude_to_world(self.q_ned)
+        from links.frames import q_ned_frd_to_enu_flu
+
+        return q_ned_frd_to_enu_flu(self.q_ned)
+
+    @property
+    def yaw_enu(self) -> float:
+        q = self.attitude_enu
+        return math.nan if q is None else float(dq.yaw(np.concatenate([q, np.zeros(4)])))
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        """Unit DQ (vec8) of the pose in world ENU, or None until anchored with telemetry."""
+        p, q = self.position_enu, self.attitude_enu
+        if p is None or q is None:
+            return None
+        return dq.from_pose(p, q)
+
+    # ------------------------------------------------------------------ updates (backend-agnostic)
+    def update_heartbeat(
+        self,
+        base_mode: int,
+        custom_mode: int,
+        autopilot: int = 12,
+        vehicle_type: int = 2,
+        system_status: int = 0,
+    ) -> None:
+        self.base_mode, self.custom_mode = int(base_mode), int(custom_mode)
+        self.autopilot, self.vehicle_type, self.system_status = autopilot, vehicle_type, system_status
+        self.touch("heartbeat")
+        self._try_anchor()
+
+    def update_local_position(self, p_ned: Any, v_ned: Any, time_ms: int = 0) -> None:
+        self.p_ned = np.asarray(p_ned, dtype=float)
+        self.v_ned = np.asarray(v_ned, dtype=float)
+        self.local_time_ms = int(time_ms)
+        self.touch("local_position")
+
+    def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0)) -> None:
+        self.q_ned = np.asarray(q_ned_frd, dtype=float)
+        self.rates_frd = np.asarray(rates_frd, dtype=float)
+        self.touch("attitude")
+
+    def update_global_position(self, geo: GeoPoint, relative_alt: float = math.nan, time_ms: int = 0) -> None:
+        self.global_position = geo
+        self.relative_alt = relative_alt
+        self.touch("global_position")
+        if self.p_ned is not None and self.origin_source == "" and self.anchor is None:
+            # candidate origin = global fix minus the local estimate at the same instant
+            p = self.p_ned
+            if time_ms and self.local_time_ms and self.v_ned is not None:
+                p = p + self.v_ned * (time_ms - self.local_time_ms) * 1e-3
+            self._fallback_origin = geo.offset_ned(-p)
+        self._try_anchor()
+
+    def update_home(self, geo: GeoPoint, local_ned: Any | None = None) -> None:
+        self.home = geo
+        self.home_local_ned = None if local_ned is None else np.asarray(local_ned, dtype=float)
+        self.touch("home")
+        self.swarm.offer_home(self.sysid, geo)
+        origin = geo if local_ned is None else geo.offset_ned(-np.asarray(local_ned, dtype=float))
+        self.set_origin(origin, "home_position")
+
+    def set_origin(self, origin: GeoPoint, source: str) -> None:
+        """Offer a local-frame origin; a better source may replace a worse one while disarmed."""
+        if self.origin is not None:
+            better = ORIGIN_PRIORITY.get(source, 0) > ORIGIN_PRIORITY.get(self.origin_source, 0)
+            if not better or (self.anchor is not None and self.armed):
+                return
+        self.origin, self.origin_source = origin, source
+        self.touch("origin")
+        if self.anchor is not None:
+            log.info("vehicle %d: origin re-anchored from %s", self.sysid, source)
+            self.anchor = None
+        self._try_anchor()
+
+    def update_sys_status(
+        self, present: int, enabled: int, health: int, voltage: float = math.nan, remaining: float = math.nan
+    ) -> None:
+        self.health = Health(int(present), int(enabled), int(health))
+        if not math.isnan(voltage):
+            self.battery_voltage = voltage
+        if not math.isnan(remaining):
+            self.battery_remaining = remaining
+        self.touch("sys_status")
+
+    def update_battery(self, voltage: float, remaining: float) -> None:
+        self.battery_voltage, self.battery_remaining = voltage, remaining
+        self.touch("battery")
+
+    def update_extended_state(self, landed_state: int) -> None:
+        self.landed_state = int(landed_state)
+        self.touch("extended_state")
+
+    def update_gps(self, fix_type: int, satellites: int) -> None:
+        self.gps_fix, self.satellites = int(fix_type), int(satellites)
+        self.touch("gps")
+
+    def _try_anchor(self) -> None:
+        if self.anchor is not None:
+            return
+        if self.origin is None:
+            fb = self._fallback_origin
+            if fb is None or self.clock() - self.created < self.fallback_origin_after:
+                return
+            self.origin, self.origin_source = fb, "global_minus_local"
+            self.touch("origin")
+        if self.swarm.frame is None:
+            return
+        self.anchor = self.swarm.frame.anchor(self.origin, self.origin_source)
+        log.info(
+            "vehicle %d: local NED origin %s (%s) at world ENU %s",
+            self.sysid,
+            self.origin,
+            self.origin_source,
+            np.round(self.anchor.offset, 3),
+        )
+
+    # ------------------------------------------------------------------ MAVLink decoding
+    def apply_mavlink(self, msg: Any) -> None:
+        """Update from one pymavlink message of this system (unknown types are ignored)."""
+        self.messages += 1
+        t = msg.get_type()
+        if t == "HEARTBEAT":
+            if msg.type == MAV_TYPE_GCS:
+                return  # another ground station on the same link, not the autopilot
+            self.update_heartbeat(msg.base_mode, msg.custom_mode, msg.autopilot, msg.type, msg.system_status)
+        elif t == "LOCAL_POSITION_NED":
+            self.update_local_position((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.time_boot_ms)
+        elif t == "ATTITUDE_QUATERNION":
+            self.update_attitude(
+                (msg.q1, msg.q2, msg.q3, msg.q4), (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            )
+            self._quat_seen = True
+        elif t == "ATTITUDE":
+            if not self._quat_seen:
+                self.update_attitude(
+                    euler_ned_to_quat(msg.roll, msg.pitch, msg.yaw),
+                    (msg.rollspeed, msg.pitchspeed, msg.yawspeed),
+                )
+        elif t == "GLOBAL_POSITION_INT":
+            self.update_global_position(
+                GeoPoint.from_int(msg.lat, msg.lon, msg.alt), msg.relative_alt * 1e-3, msg.time_boot_ms
+            )
+        elif t == "HOME_POSITION":
+            self.update_home(
+                GeoPoint.from_int(msg.latitude, msg.longitude, msg.altitude), (msg.x, msg.y, msg.z)
+            )
+        elif t == "GPS_GLOBAL_ORIGIN":
+            self.set_origin(GeoPoint.from_int(msg.latitude, msg.longitude, msg.altitude), "gps_global_origin")
+        elif t == "SYS_STATUS":
+            v = msg.voltage_battery * 1e-3 if msg.voltage_battery != 65535 else math.nan
+            r = msg.battery_remaining / 100.0 if msg.battery_remaining >= 0 else math.nan
+            self.update_sys_status(
+                msg.onboard_control_sensors_present,
+                msg.onboard_control_sensors_enabled,
+                msg.onboard_control_sensors_health,
+                v,
+                r,
+            )
+        elif t == "BATTERY_STATUS":
+            v = msg.voltages[0] * 1e-3 if msg.voltages and msg.voltages[0] != 65535 else math.nan
+            r = msg.battery_remaining / 100.0 if msg.battery_remaining >= 0 else math.nan
+            self.update_battery(v, r)
+        elif t == "EXTENDED_SYS_STATE":
+            self.update_extended_state(msg.landed_state)
+        elif t == "GPS_RAW_INT":
+            self.update_gps(msg.fix_type, msg.satellites_visible)
+        elif t == "STATUSTEXT":
+            self.last_text = msg.text
+            self.touch("status_text")
+
+    def summary(self) -> dict[str, Any]:
+        """A JSON-friendly snapshot (dashboard, logs)."""
+        p = self.position_enu
+        v = self.velocity_enu
+        return {
+            "sysid": self.sysid,
+            "mode": self.mode,
+            "armed": self.armed,
+            "landed": self.landed,
+            "position_enu": None if p is None else [round(float(c), 3) for c in p],
+            "velocity_enu": None if v is None else [round(float(c), 3) for c in v],
+            "yaw_enu": self.yaw_enu,
+            "battery": self.battery_remaining,
+            "armable": self.health.armable,
+            "origin_source": self.origin_source,
+            "ages": {k: round(a, 3) for k, a in self.ages().items()},
+        }

@@ -1,0 +1,185 @@
+"""Periodic senders: the 1 Hz GCS heartbeat and the per-vehicle offboard setpoint stream.
+
+PX4 only enters OFFBOARD behind a steady setpoint stream (> 2 Hz) and falls back to its failsafe
+when it stops, so the stream runs on its own task at a fixed rate regardless of how often the
+controller produces a new setpoint. Every setpoint carries a time-to-live: once it expires the
+stream keeps going but sends a hold (zero velocity, zero yaw rate) — a stale command is never
+repeated, e.g. when the controller stalls or a solve misses its deadline.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from links.frames import VehicleAnchor, enu_to_ned
+
+log = logging.getLogger(__name__)
+
+MASK_VELOCITY_YAWRATE = 0x5C7  # ignore position, acceleration and yaw: vx vy vz + yaw_rate
+FRAME_LOCAL_NED = 1
+
+
+def heartbeat_message() -> Any:
+    """HEARTBEAT of a ground station (PX4 counts a GCS link alive only on MAV_TYPE_GCS)."""
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
+    )
+
+
+class Periodic:
+    """Run ``fn()`` every ``period`` seconds on the loop, drift-free, until stopped."""
+
+    def __init__(self, period: float, fn: Callable[[], None], name: str) -> None:
+        self.period, self.fn, self.name = period, fn, name
+        self._task: asyncio.Task | None = None
+
+    @property
+    def running(self) -> bool:
+        return self._task is not None and not self._task.done()
+
+    def start(self) -> None:
+        if not self.running:
+            self._task = asyncio.get_running_loop().create_task(self._run(), name=self.name)
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+            self._task = None
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        t_next = loop.time()
+        while True:
+            try:
+                self.fn()
+            except Exception:
+                log.exception("%s: tick failed", self.name)
+            t_next += self.period
+            now = loop.time()
+            if t_next < now - max(5 * self.period, 0.25):  # loop stalled: resync rather than burst
+                t_next = now
+            await asyncio.sleep(max(0.0, t_next - now))
+
+
+class GcsHeartbeat(Periodic):
+    """Sends the GCS HEARTBEAT at 1 Hz through ``send(msg)`` (per endpoint or per vehicle)."""
+
+    def __init__(self, send: Callable[[Any], Any], rate_hz: float = 1.0) -> None:
+        self.sent = 0
+
+        def tick() -> None:
+            send(heartbeat_message())
+            self.sent += 1
+
+        super().__init__(1.0 / rate_hz, tick, "gcs-heartbeat")
+
+
+@dataclass
+class Setpoint:
+    v_enu: np.ndarray
+    yaw_rate: float  # rad/s about world +z (ENU, counter-clockwise)
+    expires: float  # monotonic time
+
+
+class SetpointStreamer(Periodic):
+    """Streams SET_POSITION_TARGET_LOCAL_NED velocity setpoints to one vehicle at rate_hz.
+
+    ``set_velocity_enu`` replaces the setpoint; past its ttl the stream sends a hold.
+    ``anchor()`` returns the vehicle's frame anchor (velocities rotate into its own NED frame).
+    """
+
+    def __init__(
+        self,
+        send: Callable[[Any], Any],
+        target_system: int,
+        anchor: Callable[[], VehicleAnchor | None],
+        rate_hz: float = 20.0,
+        target_component: int = 1,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not 1.0 <= rate_hz <= 100.0:
+            raise ValueError(
+                f"setpoint rate {rate_hz} Hz outside 1..100 Hz (PX4 wants > 2 Hz, 10-50 typical)"
+            )
+        self._send_fn = send
+        self.target_system, self.target_component = target_system, target_component
+        self._anchor = anchor
+        self.rate_hz = rate_hz
+        self.clock = clock
+        self.setpoint: Setpoint | None = None
+        self.sent = 0
+        self.holds = 0  # hold messages sent (no setpoint yet, or expired)
+        self.expired = 0  # setpoints that reached their ttl
+        self.last_v_ned = np.zeros(3)
+        self.last_yaw_rate_ned = 0.0
+        self._t0 = clock()
+        super().__init__(1.0 / rate_hz, self._tick, f"setpoints-{target_system}")
+
+    def set_velocity_enu(self, v_enu: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
+        """New world-ENU velocity (m/s) and yaw rate (rad/s) valid for ttl seconds."""
+        v = np.asarray(v_enu, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(v)) and math.isfinite(yaw_rate) and ttl > 0):
+            raise ValueError(
+                f"vehicle {self.target_system}: bad setpoint v={v_enu} yaw_rate={yaw_rate} ttl={ttl}"
+            )
+        self.setpoint = Setpoint(v, float(yaw_rate), self.clock() + ttl)
+
+    def hold(self) -> None:
+        """Drop the current setpoint: the stream sends zero velocity from now on."""
+        self.setpoint = None
+
+    @property
+    def holding(self) -> bool:
+        return self.setpoint is None or self.clock() >= self.setpoint.expires
+
+    def _tick(self) -> None:
+        sp = self.setpoint
+        if sp is not None and self.clock() >= sp.expires:
+            self.expired += 1
+            log.info("vehicle %d: setpoint expired (ttl) -> hold", self.target_system)
+            self.setpoint = sp = None
+        if sp is None:
+            v_ned, yr = np.zeros(3), 0.0
+            self.holds += 1
+        else:
+            anchor = self._anchor()
+            v_ned = anchor.velocity_to_local(sp.v_enu) if anchor is not None else enu_to_ned(sp.v_enu)
+            yr = -sp.yaw_rate
+        self.send_velocity_ned(v_ned, yr)
+
+    def send_velocity_ned(self, v_ned: np.ndarray, yaw_rate_ned: float) -> None:
+        t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
+        msg = mavlink.MAVLink_set_position_target_local_ned_message(
+            t_ms,
+            self.target_system,
+            self.target_component,
+            FRAME_LOCAL_NED,
+            MASK_VELOCITY_YAWRATE,
+            0.0,
+            0.0,
+            0.0,
+            float(v_ned[0]),
+            float(v_ned[1]),
+            float(v_ned[2]),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            float(yaw_rate_ned),
+        )
+        self._send_fn(msg)
+        self.sent += 1
+        self.last_v_ned, self.last_yaw_rate_ned = np.asarray(v_ned, dtype=float), yaw_rate_ned

@@ -1,0 +1,287 @@
+"""Asyncio UDP MAVLink 2 endpoints on pymavlink's generated codec.
+
+One :class:`MavEndpoint` owns one UDP socket and one pymavlink ``MAVLink`` codec object. It is
+either a per-vehicle link (PX4 SITL API port, ``udpin://0.0.0.0:14540``) or a shared one that
+many vehicles talk to (the 14550 GCS convention); either way incoming messages are
+demultiplexed by source system id to the subscribers of that id, and each system's last source
+address is remembered so that replies go back to whichever address that system talks from.
+
+Every datagram is parsed on its own (UDP preserves message boundaries): garbage, truncated,
+bad-CRC, badly signed and unknown-id packets are counted in :class:`LinkStats` and dropped, never
+raised, so a hostile or noisy link cannot take the commander down.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SRC_SYSTEM = 255
+DEFAULT_SRC_COMPONENT = 190  # MAV_COMP_ID_MISSIONPLANNER, what ground stations use
+
+MessageHandler = Callable[[Any, tuple[str, int]], None]
+
+
+class LinkError(Exception):
+    """A connection string that cannot be used, or a send with no known destination."""
+
+
+@dataclass(frozen=True)
+class Address:
+    """A parsed connection string: ``udpin://HOST:PORT`` listens, ``udpout://HOST:PORT`` sends."""
+
+    mode: str  # "udpin" | "udpout"
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.mode}://{self.host}:{self.port}"
+
+
+def parse_address(url: str) -> Address:
+    """Parse a MAVSDK-style connection string (``udp://:14540`` is accepted as ``udpin``)."""
+    if not isinstance(url, str) or "://" not in url:
+        raise LinkError(f"connection string {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
+    scheme, rest = url.split("://", 1)
+    scheme = scheme.lower()
+    if scheme == "udp":
+        scheme = "udpin"
+    if scheme not in ("udpin", "udpout"):
+        raise LinkError(f"connection string {url!r}: unsupported scheme {scheme!r} (udpin/udpout)")
+    host, sep, port_s = rest.rpartition(":")
+    if not sep:
+        raise LinkError(f"connection string {url!r}: missing port")
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise LinkError(f"connection string {url!r}: bad port {port_s!r}") from None
+    if not 0 <= port <= 65535:
+        raise LinkError(f"connection string {url!r}: port {port} out of range")
+    if not host:
+        host = "0.0.0.0" if scheme == "udpin" else "127.0.0.1"
+    if scheme == "udpout" and port == 0:
+        raise LinkError(f"connection string {url!r}: udpout needs a destination port")
+    return Address(scheme, host, port)
+
+
+@dataclass
+class LinkStats:
+    """Counters of one endpoint; everything dropped is counted by reason."""
+
+    rx_datagrams: int = 0
+    rx_bytes: int = 0
+    rx_messages: int = 0
+    rx_bad: int = 0  # garbage, bad CRC, bad length, bad prefix
+    rx_truncated: int = 0  # bytes left over at the end of a datagram
+    rx_unknown: int = 0  # message ids the common dialect does not know (PX4 development dialect)
+    rx_bad_signature: int = 0  # unsigned or badly signed while signing is required
+    rx_foreign: int = 0  # parsed fine but nobody subscribed to that system id
+    tx_messages: int = 0
+    tx_bytes: int = 0
+    tx_dropped: int = 0  # no destination known yet
+    unknown_ids: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def rx_dropped(self) -> int:
+        return self.rx_bad + self.rx_truncated + self.rx_unknown + self.rx_bad_signature
+
+
+def new_codec(src_system: int = DEFAULT_SRC_SYSTEM, src_component: int = DEFAULT_SRC_COMPONENT) -> Any:
+    """A pymavlink MAVLink 2 codec that reports bad input as BAD_DATA instead of raising."""
+    mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+    mav.robust_parsing = True
+    return mav
+
+
+def _reset_parser(mav: Any) -> None:
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, endpoint: MavEndpoint) -> None:
+        self.endpoint = endpoint
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.endpoint._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable etc.
+        log.debug("%s: socket error %s", self.endpoint.address, exc)
+
+
+class MavEndpoint:
+    """One UDP socket + one MAVLink codec, demultiplexed by source system id.
+
+    Create with :meth:`open`. ``subscribe(sysid, handler)`` registers ``handler(msg, addr)`` for a
+    system (``None`` = every system); ``send(msg, sysid)`` packs through the codec (sequence
+    numbers, signing) and sends to that system's last known address.
+    """
+
+    def __init__(self, address: Address, src_system: int, src_component: int) -> None:
+        self.address = address
+        self.mav = new_codec(src_system, src_component)
+        self.stats = LinkStats()
+        self.peers: dict[int, tuple[str, int]] = {}
+        self._handlers: dict[int | None, list[MessageHandler]] = {}
+        self._transport: asyncio.DatagramTransport | None = None
+        self._remote: tuple[str, int] | None = None
+        self.require_signing = False
+
+    # ------------------------------------------------------------------ lifecycle
+    @classmethod
+    async def open(
+        cls,
+        url: str | Address,
+        src_system: int = DEFAULT_SRC_SYSTEM,
+        src_component: int = DEFAULT_SRC_COMPONENT,
+    ) -> MavEndpoint:
+        """Bind (udpin) or connect (udpout) the socket; raises LinkError with the cause."""
+        addr = parse_address(url) if isinstance(url, str) else url
+        ep = cls(addr, src_system, src_component)
+        loop = asyncio.get_running_loop()
+        try:
+            if addr.mode == "udpin":
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Protocol(ep), local_addr=(addr.host, addr.port)
+                )
+            else:
+                ep._remote = (addr.host, addr.port)
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Protocol(ep), local_addr=("0.0.0.0", 0)
+                )
+        except OSError as e:
+            raise LinkError(f"{addr}: cannot open UDP socket: {e.strerror or e}") from e
+        ep._transport = transport  # type: ignore[assignment]
+        log.info("%s: open (local %s)", addr, ep.local_address)
+        return ep
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        if self._transport is None:
+            return None
+        return self._transport.get_extra_info("sockname")[:2]
+
+    @property
+    def closed(self) -> bool:
+        return self._transport is None
+
+    def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    # ------------------------------------------------------------------ subscriptions
+    def subscribe(self, sysid: int | None, handler: MessageHandler) -> Callable[[], None]:
+        """Register handler(msg, addr) for one source system (None = all); returns an unsubscribe."""
+        self._handlers.setdefault(sysid, []).append(handler)
+
+        def unsubscribe() -> None:
+            lst = self._handlers.get(sysid, [])
+            if handler in lst:
+                lst.remove(handler)
+
+        return unsubscribe
+
+    # ------------------------------------------------------------------ receive
+    def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        st = self.stats
+        st.rx_datagrams += 1
+        st.rx_bytes += len(data)
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception as e:  # robust_parsing should prevent this; never let it escape
+            st.rx_bad += 1
+            log.debug("%s: parser raised %s", self.address, e)
+            msgs = []
+        if self.mav.buf_len() > 0:
+            st.rx_truncated += 1
+        _reset_parser(self.mav)
+        for msg in msgs:
+            self._dispatch(msg, addr)
+
+    def _dispatch(self, msg: Any, addr: tuple[str, int]) -> None:
+        st = self.stats
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            if "signature" in str(getattr(msg, "reason", "")):
+                st.rx_bad_signature += 1
+            else:
+                st.rx_bad += 1
+            return
+        if isinstance(msg, mavlink.MAVLink_unknown):
+            st.rx_unknown += 1
+            buf = msg.data
+            mid = int.from_bytes(bytes(buf[7:10]), "little") if buf[0] == 0xFD else int(buf[5])
+            st.unknown_ids[mid] = st.unknown_ids.get(mid, 0) + 1
+            return
+        if self.require_signing and not getattr(msg, "_signed", False):
+            # pymavlink accepts unknown ids and (with a callback) some unsigned ones: be strict
+            st.rx_bad_signature += 1
+            return
+        st.rx_messages += 1
+        sysid = msg.get_srcSystem()
+        handlers = self._handlers.get(sysid, []) + self._handlers.get(None, [])
+        if not handlers:
+            st.rx_foreign += 1
+            return
+        self.peers[sysid] = addr
+        for h in list(handlers):
+            try:
+                h(msg, addr)
+            except Exception:  # a handler bug must not kill the receive path
+                log.exception("%s: handler failed on %s from %d", self.address, mtype, sysid)
+
+    # ------------------------------------------------------------------ send
+    def destination(self, sysid: int | None) -> tuple[str, int] | None:
+        """Where a message for sysid goes: its last source address, else the udpout remote."""
+        if sysid is not None and sysid in self.peers:
+            return self.peers[sysid]
+        if self._remote is not None:
+            return self._remote
+        if sysid is None and len(self.peers) == 1:
+            return next(iter(self.peers.values()))
+        return None
+
+    def send(self, msg: Any, sysid: int | None = None) -> bool:
+        """Pack and send msg to sysid's address; False (counted) when no destination is known."""
+        dest = self.destination(sysid)
+        if dest is None or self._transport is None:
+            self.stats.tx_dropped += 1
+            return False
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.mav.total_packets_sent += 1
+        self._transport.sendto(bytes(buf), dest)
+        self.stats.tx_messages += 1
+        self.stats.tx_bytes += len(buf)
+        return True
+
+    def broadcast(self, msg: Any) -> int:
+        """Send msg to every known peer (or the udpout remote); returns the number of sends."""
+        dests = set(self.peers.values())
+        if self._remote is not None:
+            dests.add(self._remote)
+        n = 0
+        for d in dests:
+            if self._transport is None:
+                break
+            buf = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256
+            self._transport.sendto(bytes(buf), d)
+            self.stats.tx_messages += 1
+            self.stats.tx_bytes += len(buf)
+            n += 1
+        return n
+
+    def send_raw(self, data: bytes, dest: tuple[str, int]) -> None:
+        """Send raw bytes (tests and fault injection)."""
+        if self._transport is not None:
+            self._transport.sendto(data, dest)

@@ -1,0 +1,394 @@
+"""The vehicle interface the commander flies, split like MAVSDK's plugins.
+
+``vehicle.telemetry`` (state, pose in world ENU, ages), ``vehicle.action`` (arm, disarm, takeoff,
+land, rtl, hold, set_mode) and ``vehicle.offboard`` (start, stop, set_velocity_enu, hold). This
+module is the pymavlink backend: a :class:`MavlinkLink` owns one UDP endpoint and its GCS
+heartbeat, and hands out one :class:`MavlinkVehicle` per system id on it. ``links.mavsdk_link``
+implements the same three plugin objects on MAVSDK.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from links.commands import CommandRejected, CommandSender
+from links.frames import GeoPoint
+from links.state import MAV_TYPE_GCS, Health, SwarmOrigin, VehicleState, decode_px4_mode, encode_px4_mode
+from links.streamer import GcsHeartbeat, SetpointStreamer
+from links.transport import DEFAULT_SRC_COMPONENT, DEFAULT_SRC_SYSTEM, LinkError, MavEndpoint
+
+log = logging.getLogger(__name__)
+
+LOST_AFTER = 3.0  # s without HEARTBEAT (MAVSDK's connection timeout)
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_ARM_DISARM = 400
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_RTL = 20
+FORCE_MAGIC = 21196
+
+
+class VehicleTimeout(Exception):
+    """Waiting for a vehicle condition (connection, anchoring, a mode) took too long."""
+
+
+# ---------------------------------------------------------------------------------- plugins
+class Telemetry:
+    """Read-only view of one vehicle's state; everything in the swarm's world ENU frame."""
+
+    def __init__(self, state: VehicleState) -> None:
+        self.state = state
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        """Unit DQ (8,) in world ENU, or None until the vehicle is anchored and has telemetry."""
+        return self.state.pose
+
+    @property
+    def position_enu(self) -> np.ndarray | None:
+        return self.state.position_enu
+
+    @property
+    def velocity_enu(self) -> np.ndarray | None:
+        return self.state.velocity_enu
+
+    @property
+    def attitude_enu(self) -> np.ndarray | None:
+        return self.state.attitude_enu
+
+    @property
+    def yaw(self) -> float:
+        return self.state.yaw_enu
+
+    @property
+    def armed(self) -> bool:
+        return self.state.armed
+
+    @property
+    def mode(self) -> str:
+        return self.state.mode
+
+    @property
+    def landed_state(self) -> str:
+        return self.state.landed
+
+    @property
+    def in_air(self) -> bool:
+        return self.state.in_air
+
+    @property
+    def battery(self) -> float:
+        """Remaining charge 0..1 (nan if not reported)."""
+        return self.state.battery_remaining
+
+    @property
+    def health(self) -> Health:
+        return self.state.health
+
+    @property
+    def armable(self) -> bool:
+        return self.state.health.armable
+
+    @property
+    def home(self) -> GeoPoint | None:
+        return self.state.home
+
+    @property
+    def anchored(self) -> bool:
+        return self.state.anchor is not None
+
+    @property
+    def connected(self) -> bool:
+        return self.state.age("heartbeat") < LOST_AFTER
+
+    def age(self, field: str) -> float:
+        return self.state.age(field)
+
+    def stale(self, timeout: float = 1.0) -> bool:
+        return self.state.stale(timeout)
+
+    async def wait_for(self, predicate: Callable[[VehicleState], bool], timeout: float, what: str) -> None:
+        """Poll predicate(state) until true; VehicleTimeout naming the vehicle and ``what``."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while not predicate(self.state):
+            if loop.time() >= deadline:
+                raise VehicleTimeout(
+                    f"vehicle {self.state.sysid}: {what} not reached within {timeout:g} s "
+                    f"(mode {self.state.mode}, armed {self.state.armed}, "
+                    f"landed {self.state.landed})"
+                )
+            await asyncio.sleep(0.02)
+
+
+class Action:
+    """Arm/disarm, take-off, land, RTL, hold and mode changes through COMMAND_LONG."""
+
+    def __init__(self, commands: CommandSender, state: VehicleState) -> None:
+        self.commands = commands
+        self.state = state
+
+    async def arm(self, force: bool = False) -> None:
+        await self.commands.command_long(MAV_CMD_ARM_DISARM, (1, FORCE_MAGIC if force else 0))
+
+    async def disarm(self, force: bool = False) -> None:
+        await self.commands.command_long(MAV_CMD_ARM_DISARM, (0, FORCE_MAGIC if force else 0))
+
+    async def takeoff(self, altitude: float | None = None) -> None:
+        """Take off to ``altitude`` m above home (None: PX4's MIS_TAKEOFF_ALT).
+
+        NAV_TAKEOFF's param7 is AMSL, so the relative altitude is added to home's altitude;
+        PX4 climbs to MIS_TAKEOFF_ALT for anything lower (DESIGN section 6).
+        """
+        nan = math.nan
+        alt = nan
+        if altitude is not None:
+            home = self.state.home
+            if home is None:
+                raise VehicleTimeout(
+                    f"vehicle {self.state.sysid}: takeoff({altitude}) needs HOME_POSITION (AMSL "
+                    "param7) and none has been received"
+                )
+            alt = home.alt + float(altitude)
+        await self.commands.command_long(MAV_CMD_NAV_TAKEOFF, (nan, 0, 0, nan, nan, nan, alt))
+
+    async def land(self) -> None:
+        nan = math.nan
+        await self.commands.command_long(MAV_CMD_NAV_LAND, (0, 0, 0, nan, nan, nan, nan))
+
+    async def rtl(self) -> None:
+        await self.commands.command_long(MAV_CMD_NAV_RTL, ())
+
+    async def hold(self) -> None:
+        await self.set_mode("AUTO.LOITER")
+
+    async def set_mode(self, mode: str, confirm: float = 2.5) -> None:
+        """PX4 mode by name ('OFFBOARD', 'POSCTL', 'AUTO.LOITER', 'AUTO.LAND', ...).
+
+        After the ACK, waits up to ``confirm`` s for a HEARTBEAT showing the mode (PX4 may ACK and
+        still fall back, e.g. OFFBOARD without setpoints); 0 skips the check.
+        """
+        main, sub = encode_px4_mode(mode)
+        base = 1 | (128 if self.state.armed else 0)  # CUSTOM_MODE_ENABLED (+ SAFETY_ARMED as MAVSDK)
+        await self.commands.command_long(MAV_CMD_DO_SET_MODE, (base, main, sub))
+        if confirm > 0:
+            want = decode_px4_mode((main << 16) | (sub << 24))
+            await Telemetry(self.state).wait_for(lambda s: s.mode == want, confirm, f"mode {want} after ACK")
+
+    async def request_message(self, msg_id: int, timeout: float | None = None) -> None:
+        await self.commands.command_long(MAV_CMD_REQUEST_MESSAGE, (msg_id,), timeout=timeout)
+
+
+class Offboard:
+    """Offboard velocity control: a setpoint stream with TTL + the OFFBOARD mode switch."""
+
+    def __init__(self, streamer: SetpointStreamer, action: Action, state: VehicleState) -> None:
+        self.streamer = streamer
+        self.action = action
+        self.state = state
+
+    @property
+    def active(self) -> bool:
+        return self.state.mode == "OFFBOARD"
+
+    def set_velocity_enu(self, v_xyz: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
+        """World ENU velocity (m/s) and yaw rate (rad/s, CCW about +z), valid for ttl seconds."""
+        self.streamer.set_velocity_enu(v_xyz, yaw_rate, ttl)
+
+    def hold(self) -> None:
+        """Zero velocity from now on (the stream keeps running, so PX4 stays in OFFBOARD)."""
+        self.streamer.hold()
+
+    async def start(self, prestream: float = 1.0, attempts: int = 3) -> None:
+        """Stream setpoints (hold if none set) for ``prestream`` s, then switch to OFFBOARD.
+
+        PX4 answers TEMPORARILY_REJECTED until it has seen the stream for a while, so that answer
+        is retried (``attempts`` times, ``prestream`` apart) while the stream keeps running.
+        """
+        if not self.streamer.running:
+            self.streamer.start()
+            await asyncio.sleep(prestream)
+        for k in range(attempts):
+            try:
+                await self.action.set_mode("OFFBOARD")
+                return
+            except CommandRejected:
+                if k == attempts - 1:
+                    raise
+                log.info("vehicle %d: OFFBOARD temporarily rejected, retrying", self.state.sysid)
+                await asyncio.sleep(max(prestream, 0.2))
+
+    async def stop(self, mode: str | None = "AUTO.LOITER") -> None:
+        """Leave OFFBOARD into ``mode`` (hold by default), then stop streaming."""
+        try:
+            if mode is not None and self.state.mode == "OFFBOARD":
+                await self.action.set_mode(mode)
+        finally:
+            self.streamer.hold()
+            await self.streamer.stop()
+
+
+# ---------------------------------------------------------------------------------- backend
+class MavlinkVehicle:
+    """One PX4 vehicle on a :class:`MavlinkLink`: telemetry, action and offboard plugins."""
+
+    backend = "pymavlink"
+
+    def __init__(
+        self, link: MavlinkLink, sysid: int, swarm: SwarmOrigin, compid: int = 1, setpoint_rate: float = 20.0
+    ) -> None:
+        self.link = link
+        self.sysid = sysid
+        self.compid = compid
+        self.state = VehicleState(sysid, swarm)
+        ep = link.endpoint
+        self.commands = CommandSender(
+            self.send, sysid, compid, source_system=ep.mav.srcSystem, source_component=ep.mav.srcComponent
+        )
+        self.telemetry = Telemetry(self.state)
+        self.action = Action(self.commands, self.state)
+        self.streamer = SetpointStreamer(self.send, sysid, lambda: self.state.anchor, setpoint_rate, compid)
+        self.offboard = Offboard(self.streamer, self.action, self.state)
+        self._unsub = ep.subscribe(sysid, self._on_message)
+        self._tasks: list[asyncio.Task] = []
+        self.owns_link = False  # set by links.connect(): closing the vehicle closes its endpoint
+
+    @property
+    def name(self) -> str:
+        return f"vehicle {self.sysid}"
+
+    def send(self, msg: Any) -> bool:
+        return self.link.endpoint.send(msg, self.sysid)
+
+    def _on_message(self, msg: Any, addr: tuple[str, int]) -> None:
+        if msg.get_type() == "COMMAND_ACK":
+            self.commands.on_ack(msg)
+            return
+        if msg.get_srcComponent() != self.compid:
+            return  # camera, gimbal, companion computer: not the autopilot
+        self.state.apply_mavlink(msg)
+
+    async def _request_origins(self) -> None:
+        """Ask for HOME_POSITION and GPS_GLOBAL_ORIGIN (PX4 sends them rarely or only on request)."""
+        for mid in (242, 49):
+            try:
+                await self.action.request_message(mid)
+            except Exception as e:  # older firmware, or the vehicle is slow: the fallbacks remain
+                log.debug("%s: REQUEST_MESSAGE %d: %s", self.name, mid, e)
+
+    async def wait_ready(self, timeout: float = 10.0, anchored: bool = True) -> None:
+        """Wait for a HEARTBEAT and (by default) an anchored pose in the world frame."""
+        await self.telemetry.wait_for(lambda s: s.age("heartbeat") < LOST_AFTER, timeout, "HEARTBEAT")
+        if not self._tasks:
+            self._tasks.append(asyncio.get_running_loop().create_task(self._request_origins()))
+        if anchored:
+            await self.telemetry.wait_for(
+                lambda s: s.pose is not None, timeout, "anchored pose (origin + local position + attitude)"
+            )
+
+    @property
+    def stats(self) -> Any:
+        """The endpoint's LinkStats (dropped packets by reason)."""
+        return self.link.endpoint.stats
+
+    async def _shutdown(self) -> None:
+        await self.streamer.stop()
+        for t in self._tasks:
+            t.cancel()
+        self._unsub()
+
+    async def close(self) -> None:
+        if self.owns_link:
+            await self.link.close()
+        else:
+            await self._shutdown()
+            self.link.vehicles.pop(self.sysid, None)
+
+
+class MavlinkLink:
+    """One endpoint + its 1 Hz GCS heartbeat; vehicles on it are demultiplexed by system id."""
+
+    def __init__(self, endpoint: MavEndpoint, swarm: SwarmOrigin, setpoint_rate: float = 20.0) -> None:
+        self.endpoint = endpoint
+        self.swarm = swarm
+        self.setpoint_rate = setpoint_rate
+        self.vehicles: dict[int, MavlinkVehicle] = {}
+        self.heartbeat = GcsHeartbeat(endpoint.broadcast)
+        self._seen: dict[int, asyncio.Event] = {}
+        self._unsub = endpoint.subscribe(None, self._on_any)
+
+    @classmethod
+    async def open(
+        cls,
+        url: str,
+        swarm: SwarmOrigin | None = None,
+        *,
+        src_system: int = DEFAULT_SRC_SYSTEM,
+        src_component: int = DEFAULT_SRC_COMPONENT,
+        signing_key: bytes | None = None,
+        setpoint_rate: float = 20.0,
+    ) -> MavlinkLink:
+        ep = await MavEndpoint.open(url, src_system, src_component)
+        if signing_key is not None:
+            from links.signing import enable_signing
+
+            enable_signing(ep, signing_key)
+        link = cls(ep, swarm if swarm is not None else SwarmOrigin(), setpoint_rate)
+        link.heartbeat.start()
+        return link
+
+    def _on_any(self, msg: Any, addr: tuple[str, int]) -> None:
+        if msg.get_type() == "HEARTBEAT" and msg.type != MAV_TYPE_GCS:
+            sid = msg.get_srcSystem()
+            ev = self._seen.setdefault(sid, asyncio.Event())
+            ev.set()
+
+    @property
+    def discovered(self) -> list[int]:
+        return sorted(s for s, e in self._seen.items() if e.is_set())
+
+    async def discover(self, count: int = 1, timeout: float = 10.0) -> list[int]:
+        """System ids of the first ``count`` autopilots heard on this endpoint."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while len(self.discovered) < count:
+            if loop.time() >= deadline:
+                raise VehicleTimeout(
+                    f"{self.endpoint.address}: heard {len(self.discovered)} of {count} vehicles "
+                    f"within {timeout:g} s (ids {self.discovered})"
+                )
+            await asyncio.sleep(0.02)
+        return self.discovered[:count]
+
+    def vehicle(self, sysid: int, compid: int = 1) -> MavlinkVehicle:
+        if sysid not in self.vehicles:
+            self.vehicles[sysid] = MavlinkVehicle(self, sysid, self.swarm, compid, self.setpoint_rate)
+        return self.vehicles[sysid]
+
+    async def close(self) -> None:
+        for v in list(self.vehicles.values()):
+            await v._shutdown()
+        self.vehicles.clear()
+        await self.heartbeat.stop()
+        self._unsub()
+        self.endpoint.close()
+
+
+__all__ = [
+    "Action",
+    "LinkError",
+    "MavlinkLink",
+    "MavlinkVehicle",
+    "Offboard",
+    "Telemetry",
+    "VehicleTimeout",
+    "mavlink",
+]

@@ -1,0 +1,196 @@
+"""Vectorised motion of every vehicle in the stub: one numpy step per physics tick.
+
+The pose of vehicle i is a unit DQ x_i in world ENU (body FLU), integrated with the core
+library's discrete kinematics ``x_{k+1} = dq.step(x_k, u_k, dt)`` (DESIGN section 3) for all
+vehicles at once, u = (w, v) world ENU. The DQ state carries position and heading; roll and
+pitch of a multirotor are a consequence of its acceleration (``realistic``) or of an attitude
+setpoint, and are kept beside it as a tilt quaternion so attitude telemetry looks right.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from commander import dq
+from sim_stub.config import Profile
+
+G = 9.80665
+_Z8 = np.zeros(4)
+
+
+def _q8(q: np.ndarray) -> np.ndarray:
+    """Quaternion(s) (...,4) as rotation-only DQs (...,8), to reuse dq.mul for products."""
+    return np.concatenate([q, np.zeros(q.shape[:-1] + (4,))], axis=-1)
+
+
+def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Quaternion product through the DQ algebra (real part of a rotation-only DQ product)."""
+    return dq.mul(_q8(a), _q8(b))[..., :4]
+
+
+def tilt_quaternion(thrust_dir: np.ndarray) -> np.ndarray:
+    """Shortest rotation taking world +z to the unit vectors thrust_dir (n,3)."""
+    t = thrust_dir / np.linalg.norm(thrust_dir, axis=-1, keepdims=True)
+    # half-way quaternion: q = normalize([1 + tz, -ty, tx, 0])
+    q = np.stack([1.0 + t[:, 2], -t[:, 1], t[:, 0], np.zeros(len(t))], axis=-1)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    bad = n[:, 0] < 1e-9
+    q[bad] = (0.0, 1.0, 0.0, 0.0)
+    n[bad] = 1.0
+    return q / n
+
+
+def tilt_from_rp(roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    """Tilt quaternion (in the heading frame) of FLU roll about x then pitch about y."""
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    z = np.zeros_like(roll)
+    qy = np.stack([cp, z, sp, z], axis=-1)
+    qx = np.stack([cr, sr, z, z], axis=-1)
+    return qmul(qy, qx)
+
+
+class Physics:
+    """State and one vectorised integration step for n vehicles.
+
+    Inputs the vehicle state machines write every tick (world ENU):
+      ``v_cmd`` (n,3) velocity command, ``wz_cmd`` (n,) yaw-rate command,
+      ``att_mode`` (n,) bool: follow ``att_rp`` (n,2) roll/pitch (FLU, heading frame) and
+      ``thrust`` (n,) [0..1] instead of the velocity command, ``frozen`` (n,) bool: no motion
+      (on the ground disarmed, or dead), ``v_lim`` (n,3) per-axis speed limits.
+    """
+
+    def __init__(self, spawn: np.ndarray, yaw0: np.ndarray, profile: Profile, seed: int | None = 0) -> None:
+        n = len(spawn)
+        self.n = n
+        self.profile = profile
+        self.rng = np.random.default_rng(seed)
+        self.ground = spawn[:, 2].copy()
+        self.x = dq.from_position_yaw(spawn, yaw0)
+        self.v = np.zeros((n, 3))
+        self.wz = np.zeros(n)
+        self.acc = np.zeros((n, 3))
+        self.tilt = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        self.v_cmd = np.zeros((n, 3))
+        self.wz_cmd = np.zeros(n)
+        self.att_mode = np.zeros(n, dtype=bool)
+        self.att_rp = np.zeros((n, 2))
+        self.thrust = np.full(n, 0.5)
+        self.hover_thrust = np.full(n, 0.5)
+        self.frozen = np.ones(n, dtype=bool)
+        self.v_lim = np.tile([12.0, 12.0, 3.0], (n, 1))
+        self.gust = np.zeros((n, 3))
+        self.noise_p = np.zeros((n, 3))
+        self.noise_v = np.zeros((n, 3))
+        self.noise_a = np.zeros((n, 3))
+        self._pos = dq.translation(self.x)
+        self._yaw = dq.yaw(self.x)
+
+    # ----------------------------------------------------------------- read-outs
+    @property
+    def pos(self) -> np.ndarray:
+        """(n,3) world ENU positions after the last step."""
+        return self._pos
+
+    @property
+    def yaw(self) -> np.ndarray:
+        return self._yaw
+
+    def attitude(self) -> np.ndarray:
+        """(n,4) full attitude quaternion ENU<-FLU (tilt applied to the heading)."""
+        return qmul(self.tilt, self.x[:, :4])
+
+    def truth(self, i: int | slice = slice(None)) -> np.ndarray:
+        """Unit DQ pose(s) with the full attitude, world ENU."""
+        return dq.from_pose(self._pos[i], self.attitude()[i])
+
+    def agl(self) -> np.ndarray:
+        return self._pos[:, 2] - self.ground
+
+    # ---------------------------------------------------------------------- step
+    def step(self, dt: float) -> None:
+        """Advance every vehicle by dt (simulated seconds), one vectorised update."""
+        p = self.profile
+        move = ~self.frozen
+        v_old = self.v.copy()
+        # --- velocity-command vehicles
+        v_cmd = np.clip(np.nan_to_num(self.v_cmd), -self.v_lim, self.v_lim)
+        if p.tau > 0.0:
+            dv = (v_cmd - self.v) * min(1.0, dt / p.tau)
+        else:
+            dv = v_cmd - self.v
+        if np.isfinite(p.a_max):
+            mag = np.linalg.norm(dv, axis=1, keepdims=True)
+            lim = p.a_max * dt
+            dv = np.where(mag > lim, dv * (lim / np.maximum(mag, 1e-12)), dv)
+        v_new = self.v + dv
+        if p.wind_gust > 0.0 or any(p.wind):
+            # gusts are a disturbance the velocity loop rejects with its time constant
+            self.gust += self.rng.normal(0.0, p.wind_gust * np.sqrt(dt), self.gust.shape) - self.gust * dt
+            v_new = v_new + (np.asarray(p.wind) * 0.05 + self.gust * 0.2) * dt / max(p.tau, dt)
+        # --- attitude-command vehicles: thrust along body up, gravity, linear drag
+        if self.att_mode.any():
+            q_att = qmul(tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1]), self.x[:, :4])
+            up = self._rotate(q_att, np.array([0.0, 0.0, 1.0]))
+            a = up * (G * self.thrust / self.hover_thrust)[:, None] - np.array([0.0, 0.0, G])
+            a = a - 0.3 * self.v
+            v_att = self.v + a * dt
+            v_new = np.where(self.att_mode[:, None], v_att, v_new)
+        v_new = np.clip(v_new, -3.0 * self.v_lim - 5.0, 3.0 * self.v_lim + 5.0)
+        v_new = np.where(move[:, None], v_new, 0.0)
+        # --- yaw rate
+        wz_cmd = np.nan_to_num(self.wz_cmd)
+        if p.yaw_tau > 0.0:
+            wz = self.wz + (wz_cmd - self.wz) * min(1.0, dt / p.yaw_tau)
+        else:
+            wz = wz_cmd
+        wz = np.where(move, np.clip(wz, -6.0, 6.0), 0.0)
+        # --- the DQ kinematics of the core library, all vehicles in one call
+        u = np.zeros((self.n, 6))
+        u[:, 2] = wz
+        u[:, 3:] = v_new
+        x = dq.step(self.x, u, dt)
+        pos = dq.translation(x)
+        below = pos[:, 2] < self.ground
+        if below.any():
+            pos[below, 2] = self.ground[below]
+            v_new[below, 2] = np.maximum(v_new[below, 2], 0.0)
+            x[below] = dq.from_pose(pos[below], x[below, :4])
+        self.x = dq.normalize(x)
+        self.acc = (v_new - v_old) / dt
+        self.v = v_new
+        self.wz = wz
+        self._pos = pos
+        self._yaw = dq.yaw(self.x)
+        # --- tilt for attitude telemetry
+        if self.att_mode.any() or p.tilt:
+            thrust_dir = self.acc + np.array([0.0, 0.0, G])
+            tq = tilt_quaternion(thrust_dir) if p.tilt else np.tile([1.0, 0, 0, 0], (self.n, 1))
+            if self.att_mode.any():
+                # express the heading-frame roll/pitch setpoint as a world-frame tilt
+                qa = qmul(
+                    qmul(self.x[:, :4], tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1])),
+                    self.x[:, :4] * np.array([1.0, -1, -1, -1]),
+                )
+                tq = np.where(self.att_mode[:, None], qa, tq)
+            tq = np.where(move[:, None], tq, np.array([1.0, 0, 0, 0]))
+            self.tilt = tq
+        # --- sensor noise (redrawn every tick, cheap and vectorised)
+        if p.pos_noise > 0.0:
+            self.noise_p = self.rng.normal(0.0, p.pos_noise, (self.n, 3))
+            self.noise_v = self.rng.normal(0.0, p.vel_noise, (self.n, 3))
+            self.noise_a = self.rng.normal(0.0, p.att_noise, (self.n, 3))
+
+    @staticmethod
+    def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Rotate vector v by quaternions q (n,4) using the DQ algebra's products."""
+        vq = np.broadcast_to(np.concatenate([[0.0], v]), q.shape)
+        qc = q * np.array([1.0, -1, -1, -1])
+        return qmul(qmul(q, vq), qc)[:, 1:]
+
+    def place(self, i: int, pos: np.ndarray, yaw: float) -> None:
+        """Teleport vehicle i (tests, resets)."""
+        self.x[i] = dq.from_position_yaw(np.asarray(pos, float), np.asarray(yaw, float))
+        self.v[i] = 0.0
+        self._pos = dq.translation(self.x)
+        self._yaw = dq.yaw(self.x)

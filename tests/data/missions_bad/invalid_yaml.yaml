@@ -1,0 +1,2 @@
+name: bad
+vehicles: [1, 2

@@ -1,0 +1,7 @@
+name: bad
+vehicles: "three"
+graph: {topology: ring, leader: all}
+formation:
+  type: static
+  slots: [[0, 0, 0], [2, 0, 0], [4, 0, 0]]
+trajectory: {type: hover, point: [0, 0, 10]}

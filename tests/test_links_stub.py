@@ -1,0 +1,220 @@
+"""links/ flying the real sim_stub over UDP on 127.0.0.1 (pymavlink backend).
+
+Three vehicles spawned apart, each with its own local NED origin at its spawn point (as PX4
+multi-vehicle SITL): the test checks that telemetry lands in ONE world ENU frame that agrees
+with the stub's ground truth, then flies arm / take-off / offboard velocity / land with ACKs,
+a denied command, a silent port, the TTL hold, and garbage on the link.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+
+import numpy as np
+import pytest
+
+import links
+from commander import dq
+from links import CommandDenied, CommandTimeout
+from sim_stub import Stub, StubConfig
+
+SPEED = 4.0
+# The flight test runs slower: the stub (like PX4) drops out of a setpoint stream after a 0.5 s
+# (sim) gap, i.e. 125 ms wall at 4x, which a loaded 2-core CI box does hit now and then.
+FLIGHT_SPEED = 2.0
+SPAWN = [(0.0, 0.0, 0.0), (25.0, 10.0, 0.0), (-12.0, 30.0, 0.0)]
+
+
+def free_port_block(n: int) -> int:
+    """A base port with n consecutive free UDP ports (the stub sends to base+i)."""
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + n > 65535:
+            continue
+        socks = []
+        try:
+            for i in range(n):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError("no free port block")
+
+
+# Lighter telemetry than PX4's (sim Hz) so that the stub at SPEED x and the links stay cheap on a
+# loaded 2-core machine; ids: HEARTBEAT 0, SYS_STATUS 1, GPS_RAW_INT 24, ATTITUDE 30,
+# ATTITUDE_QUATERNION 31, LOCAL_POSITION_NED 32, GLOBAL_POSITION_INT 33, GPS_GLOBAL_ORIGIN 49,
+# BATTERY_STATUS 147, HOME_POSITION 242, EXTENDED_SYS_STATE 245.
+STREAMS = {0: 1.0, 1: 2.0, 24: 1.0, 30: 5.0, 31: 15.0, 32: 15.0, 33: 5.0, 49: 0.5, 147: 0.5, 242: 0.5, 245: 5.0}
+
+
+def stub_config(n: int, **kw) -> StubConfig:
+    base = free_port_block(n)
+    return StubConfig(vehicles=n, base_port=base, speed=kw.pop("speed", SPEED), local_ports=[0] * n,
+                      spawn=kw.pop("spawn", SPAWN[:n]), streams=dict(STREAMS), **kw)
+
+
+def urls(cfg: StubConfig) -> list[str]:
+    return [f"udpin://127.0.0.1:{cfg.base_port + i}" for i in range(cfg.vehicles)]
+
+
+def truth_positions(stub: Stub) -> np.ndarray:
+    return np.array([dq.translation(x) for x in stub.truth_poses()])
+
+
+async def test_three_vehicles_in_one_world_frame_match_truth():
+    cfg = stub_config(3)
+    async with Stub(cfg) as stub:
+        swarm = await links.connect_swarm(urls(cfg), timeout=5)
+        try:
+            assert swarm.ids == [1, 2, 3]
+            # every vehicle reads ~(0,0,0) in its own local frame ...
+            for v in swarm.vehicles:
+                assert np.linalg.norm(v.state.p_ned[:2]) < 0.05
+                assert v.state.origin_source in ("gps_global_origin", "home_position")
+            # ... but the world frame puts them where the stub spawned them (origin = vehicle 1's home)
+            p = np.array([v.telemetry.position_enu for v in swarm.vehicles])
+            truth = truth_positions(stub)
+            np.testing.assert_allclose(p, truth, atol=0.03)
+            np.testing.assert_allclose(p[:, :2], np.array(SPAWN)[:, :2], atol=0.03)
+            for v, x_true in zip(swarm.vehicles, stub.truth_poses()):
+                x = v.telemetry.pose
+                assert abs(float(dq.norm(x)[0]) - 1) < 1e-9
+                e = dq.error(dq.canonicalize(x, x_true), x_true)
+                assert np.linalg.norm(e) < 0.03
+                assert not v.telemetry.stale(0.5)
+                assert v.telemetry.age("local_position") < 0.2 and v.telemetry.armable
+                assert v.telemetry.mode == "AUTO.LOITER" and not v.telemetry.armed
+            # a mistaken "one shared frame" reading (raw local NED) would be metres off for 2 and 3
+            raw = np.array([links.frames.ned_to_enu(v.state.p_ned) for v in swarm.vehicles])
+            assert np.linalg.norm(raw[1:] - truth[1:], axis=1).min() > 20
+        finally:
+            await swarm.close()
+
+
+async def test_arm_takeoff_offboard_velocity_ttl_hold_land():
+    cfg = stub_config(2, speed=FLIGHT_SPEED)
+    async with Stub(cfg) as stub:
+        swarm = await links.connect_swarm(urls(cfg), timeout=5, setpoint_rate=25.0)
+        try:
+            v1, v2 = swarm.vehicles
+            await stub.sleep(cfg.boot_time)
+            await asyncio.gather(v1.action.arm(), v2.action.arm())
+            await asyncio.gather(v1.action.takeoff(3.0), v2.action.takeoff(3.0))
+            await asyncio.gather(*(v.telemetry.wait_for(lambda s: s.position_enu is not None and
+                                                        s.position_enu[2] > 2.8 and s.mode == "AUTO.LOITER",
+                                                        15 / FLIGHT_SPEED + 3, "takeoff to 3 m") for v in (v1, v2)))
+            assert v1.telemetry.armed and v1.telemetry.in_air
+            z_truth = truth_positions(stub)[:, 2]
+            assert np.all(np.abs(z_truth - 3.0) < 0.3), z_truth
+
+            # offboard: east 1 m/s for vehicle 1, north 1 m/s for vehicle 2, ttl 1 s (wall)
+            await asyncio.gather(v1.offboard.start(prestream=0.5), v2.offboard.start(prestream=0.5))
+            assert v1.telemetry.mode == "OFFBOARD" and v2.offboard.active
+            sv1 = stub.vehicles[0]
+            p0 = truth_positions(stub)
+            n_rx0, t0 = sv1.counters["setpoints"], time.monotonic()
+            v1.offboard.set_velocity_enu([1.0, 0.0, 0.0], yaw_rate=0.0, ttl=1.0)
+            v2.offboard.set_velocity_enu([0.0, 1.0, 0.0], yaw_rate=0.0, ttl=1.0)
+            await asyncio.sleep(1.0)
+            p1 = truth_positions(stub)
+            d = p1 - p0
+            rate_rx = (sv1.counters["setpoints"] - n_rx0) / (time.monotonic() - t0)
+            # 1 s wall at speed 2 = 2 s sim at 1 m/s (minus the TTL's share); the other axes stay put
+            assert 1.5 < d[0, 0] < 2.3 and abs(d[0, 1]) < 0.1 and abs(d[0, 2]) < 0.1, d
+            assert 1.5 < d[1, 1] < 2.3 and abs(d[1, 0]) < 0.1, d
+            assert 20 <= rate_rx <= 27, rate_rx  # configured 25 Hz, counted by the stub
+            # setpoints expired: the stream keeps going with zero velocity, the vehicles stop
+            await asyncio.sleep(0.3)
+            assert v1.streamer.expired == 1 and v1.streamer.holding
+            p2 = truth_positions(stub)
+            await asyncio.sleep(0.5)
+            p3 = truth_positions(stub)
+            assert np.linalg.norm(p3 - p2, axis=1).max() < 0.05
+            assert v1.telemetry.mode == "OFFBOARD"  # still streaming (hold), never fell out
+            # the measured world-frame telemetry follows the truth while moving
+            np.testing.assert_allclose(v1.telemetry.position_enu, p3[0], atol=0.1)
+
+            await asyncio.gather(v1.offboard.stop(), v2.offboard.stop())
+            assert v1.telemetry.mode == "AUTO.LOITER"
+            await asyncio.gather(v1.action.land(), v2.action.land())
+            await asyncio.gather(*(v.telemetry.wait_for(lambda s: not s.armed, 30 / FLIGHT_SPEED + 3, "landed+disarmed")
+                                   for v in (v1, v2)))
+            assert truth_positions(stub)[:, 2].max() < 0.1
+        finally:
+            await swarm.close()
+
+
+async def test_denied_command_and_silent_port_timeout_and_garbage():
+    cfg = stub_config(1)
+    async with Stub(cfg) as stub:
+        v = await links.connect(urls(cfg)[0], timeout=5)
+        try:
+            # takeoff while disarmed: temporarily rejected; a mode PX4 does not offer: denied
+            with pytest.raises(links.CommandRejected, match=r"vehicle 1: MAV_CMD_NAV_TAKEOFF \(22\) temporarily"):
+                await v.action.takeoff(5.0)
+            with pytest.raises(CommandDenied) as ei:
+                await v.action.set_mode("AUTO.FOLLOW_TARGET")
+            assert str(ei.value) == "vehicle 1: MAV_CMD_DO_SET_MODE (176) denied (MAV_RESULT_DENIED)"
+            assert ei.value.vehicle == 1 and ei.value.command == 176 and ei.value.result == 2
+
+            # garbage straight at our endpoint, from the vehicle's own address and from elsewhere
+            ep = v.link.endpoint
+            before = ep.stats.rx_bad + ep.stats.rx_truncated
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            rng = np.random.default_rng(0)
+            for _ in range(50):
+                s.sendto(bytes(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8)),
+                         ep.local_address)
+            s.sendto(b"\xfd\x09\x00\x00", ep.local_address)  # truncated v2 header
+            await asyncio.sleep(0.3)
+            assert ep.stats.rx_bad + ep.stats.rx_truncated > before + 40
+            assert not v.telemetry.stale(0.3)
+            await v.action.arm()  # still commanding fine
+            assert (await _wait(lambda: v.telemetry.armed))
+            await v.action.disarm()
+            assert stub.vehicles[0].armed is False or not stub.vehicles[0].armed
+        finally:
+            await v.close()
+        s.close()
+
+    # a port nobody answers on: udpout to a silent socket, the command times out after the retries
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(("127.0.0.1", 0))
+    link = await links.MavlinkLink.open(f"udpout://127.0.0.1:{silent.getsockname()[1]}")
+    try:
+        v = link.vehicle(7)
+        t0 = time.monotonic()
+        with pytest.raises(CommandTimeout, match=r"vehicle 7: MAV_CMD_COMPONENT_ARM_DISARM \(400\) timed out"):
+            await v.action.arm()
+        assert 1.9 < time.monotonic() - t0 < 2.6
+        silent.settimeout(0.5)
+        got = 0
+        try:
+            while True:
+                silent.recv(600)
+                got += 1
+        except TimeoutError:
+            pass
+        assert got >= 4  # 4 COMMAND_LONG tries (+ GCS heartbeats)
+    finally:
+        await link.close()
+        silent.close()
+
+
+async def _wait(pred, timeout: float = 2.0) -> bool:
+    t = time.monotonic() + timeout
+    while time.monotonic() < t:
+        if pred():
+            return True
+        await asyncio.sleep(0.02)
+    return False

@@ -1,0 +1,317 @@
+"""links/: frame math, codec robustness, commands, streamer and signing against a pymavlink peer.
+
+The peer here is a deliberately small PX4 imitation on real UDP (127.0.0.1, ephemeral ports) that
+we control completely: it is how signing is tested on both sides (the stub may not sign) and how
+ACK results are forced. The end-to-end flights against the real stub are in test_links_stub.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+import links
+from commander import dq
+from links import frames
+from links.commands import CommandDenied, CommandRejected, CommandTimeout
+from links.signing import decode_key, enable_signing, load_key
+from links.state import decode_px4_mode, encode_px4_mode
+from links.transport import LinkError, MavEndpoint, parse_address
+
+HOME = (47.397742, 8.545594, 488.0)
+
+
+# ------------------------------------------------------------------------------ peer
+class FakePx4(asyncio.DatagramProtocol):
+    """A tiny PX4-like vehicle: telemetry at fixed rates, scripted COMMAND_ACK results."""
+
+    def __init__(self, sysid: int, gcs_port: int, local_ned=(0.0, 0.0, 0.0), origin=HOME, key: bytes | None = None,
+                 sign: bool = True) -> None:
+        self.sysid = sysid
+        self.gcs = ("127.0.0.1", gcs_port)
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.mav.robust_parsing = True
+        if key is not None:
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = sign
+            self.mav.signing.link_id = 1
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+        self.p = np.array(local_ned, dtype=float)
+        self.origin = origin
+        self.results: dict[int, list[int]] = {}  # command -> results to answer, in order (last repeats)
+        self.silent = False
+        self.commands: list = []
+        self.setpoints: list[tuple[float, object]] = []
+        self.heartbeats_from_gcs = 0
+        self.rejected_signature = 0
+        self.transport = None
+        self._task = None
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def send(self, msg) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.transport.sendto(bytes(buf), self.gcs)
+
+    def datagram_received(self, data, addr) -> None:
+        for m in self.mav.parse_buffer(data) or []:
+            t = m.get_type()
+            if t == "BAD_DATA":
+                self.rejected_signature += "signature" in str(m.reason)
+                continue
+            if self.silent:
+                continue
+            if t == "HEARTBEAT":
+                self.heartbeats_from_gcs += 1
+            elif t == "COMMAND_LONG" and m.target_system == self.sysid:
+                self.commands.append(m)
+                seq = self.results.get(m.command, [0])
+                res = seq.pop(0) if len(seq) > 1 else seq[0]
+                if res >= 0:
+                    self.send(mavlink.MAVLink_command_ack_message(m.command, res, 0, 0, 255, 190))
+            elif t == "SET_POSITION_TARGET_LOCAL_NED":
+                self.setpoints.append((time.monotonic(), m))
+
+    async def start(self) -> FakePx4:
+        loop = asyncio.get_running_loop()
+        await loop.create_datagram_endpoint(lambda: self, local_addr=("127.0.0.1", 0))
+        self._task = loop.create_task(self._stream())
+        return self
+
+    async def _stream(self) -> None:
+        lat, lon, alt = self.origin
+        k = 0
+        while True:
+            if not self.silent:
+                self.send(mavlink.MAVLink_heartbeat_message(2, 12, 1, 3 << 16, 3, 3))
+                self.send(mavlink.MAVLink_local_position_ned_message(k, *self.p, 0.0, 0.0, 0.0))
+                self.send(mavlink.MAVLink_attitude_quaternion_message(k, 1.0, 0.0, 0.0, 0.0, 0, 0, 0))
+                if k % 5 == 0:
+                    self.send(mavlink.MAVLink_home_position_message(
+                        int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+                    self.send(mavlink.MAVLink_sys_status_message(0x1000002F, 0x1000002F, 0x1000002F, 0, 12000, 0,
+                                                                 80, 0, 0, 0, 0, 0, 0))
+            k += 1
+            await asyncio.sleep(0.02)
+
+    def close(self) -> None:
+        if self._task:
+            self._task.cancel()
+        if self.transport:
+            self.transport.close()
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def fake_vehicle(**kw):
+    port = free_udp_port()
+    peer = await FakePx4(kw.pop("sysid", 1), port, **kw).start()
+    return port, peer
+
+
+# ------------------------------------------------------------------------------ pure functions
+def test_parse_address_and_errors():
+    assert parse_address("udpin://0.0.0.0:14540") == links.transport.Address("udpin", "0.0.0.0", 14540)
+    assert parse_address("udp://:14541").mode == "udpin"
+    assert parse_address("udpout://127.0.0.1:14550").host == "127.0.0.1"
+    for bad in ("tcp://x:1", "udpin://host", "udpin://h:99999", "14540", "udpout://h:0"):
+        with pytest.raises(LinkError, match="connection string"):
+            parse_address(bad)
+
+
+def test_ned_enu_and_attitude_conventions():
+    np.testing.assert_allclose(frames.ned_to_enu([1.0, 2.0, 3.0]), [2.0, 1.0, -3.0])
+    np.testing.assert_allclose(frames.enu_to_ned(frames.ned_to_enu([1.0, 2.0, 3.0])), [1.0, 2.0, 3.0])
+    # PX4 yaw 0 (nose north) is ENU yaw pi/2; yaw 90 deg NED (east) is ENU 0
+    for yaw_ned in (0.0, 0.3, math.pi / 2, -2.0, 3.0):
+        q_ned = frames.euler_ned_to_quat(0.0, 0.0, yaw_ned)
+        q_enu = frames.q_ned_frd_to_enu_flu(q_ned)
+        got = float(dq.yaw(np.concatenate([q_enu, np.zeros(4)])))
+        assert abs(frames.wrap_pi(got - frames.yaw_ned_to_enu(yaw_ned))) < 1e-12
+        back = frames.q_enu_flu_to_ned_frd(q_enu)
+        assert abs(abs(np.dot(back, q_ned)) - 1.0) < 1e-12
+    # positive PX4 roll = right wing down, so the FLU left axis (+y) points up
+    q = frames.q_ned_frd_to_enu_flu(frames.euler_ned_to_quat(0.2, 0.0, 0.0))
+    from scipy.spatial.transform import Rotation
+
+    left = Rotation.from_quat([q[1], q[2], q[3], q[0]]).apply([0, 1, 0])
+    assert left[2] > 0.1
+
+
+def test_anchor_maps_vehicle_frames_into_one_world_frame():
+    world = frames.SwarmFrame(frames.GeoPoint(*HOME))
+    # a vehicle whose local origin is 30 m east, 40 m north, 1 m up of the world origin
+    vo = world.geodetic([30.0, 40.0, 1.0])
+    a = world.anchor(frames.GeoPoint.from_int(round(vo.lat * 1e7), round(vo.lon * 1e7), round(vo.alt * 1000)))
+    np.testing.assert_allclose(a.offset, [30.0, 40.0, 1.0], atol=0.02)  # 1e-7 deg grid ~1.1 cm
+    p = a.position_to_world([2.0, 1.0, -10.0])  # local NED: 2 north, 1 east, 10 up
+    np.testing.assert_allclose(p, [31.0, 42.0, 11.0], atol=0.02)
+    np.testing.assert_allclose(a.position_to_local(p), [2.0, 1.0, -10.0], atol=1e-9)
+    np.testing.assert_allclose(a.velocity_to_local(a.velocity_to_world([1.0, -2.0, 0.5])), [1.0, -2.0, 0.5])
+    assert np.allclose(a.rot, np.eye(3), atol=1e-4) and not np.array_equal(a.rot, np.eye(3))
+
+
+def test_px4_mode_codec():
+    assert decode_px4_mode(393216) == "OFFBOARD"
+    assert decode_px4_mode(196608) == "POSCTL"
+    assert decode_px4_mode((4 << 16) | (3 << 24)) == "AUTO.LOITER"
+    assert encode_px4_mode("auto.land") == (4, 6)
+    assert encode_px4_mode("HOLD") == (4, 3)
+    with pytest.raises(ValueError, match="unknown PX4 mode"):
+        encode_px4_mode("SPORT")
+
+
+def test_signing_key_forms(tmp_path, monkeypatch):
+    raw = bytes(range(32))
+    (tmp_path / "k.bin").write_bytes(raw)
+    (tmp_path / "k.hex").write_text(raw.hex() + "\n")
+    assert load_key(tmp_path / "k.bin") == raw
+    assert load_key(tmp_path / "k.hex") == raw
+    monkeypatch.setenv("MAVLINK_SIGNING_KEY", "correct horse")
+    assert load_key() == decode_key("correct horse") and len(load_key()) == 32
+    monkeypatch.delenv("MAVLINK_SIGNING_KEY")
+    assert load_key() is None
+    with pytest.raises(links.signing.SigningError, match="nope"):
+        load_key(tmp_path / "nope")
+
+
+# ------------------------------------------------------------------------------ endpoint robustness
+async def test_garbage_truncated_badcrc_unknown_are_counted_and_survived():
+    ep = await MavEndpoint.open("udpin://127.0.0.1:0")
+    got = []
+    ep.subscribe(None, lambda m, a: got.append(m.get_type()))
+    port = ep.local_address[1]
+    tx = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    good = bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(tx))
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0xFF
+    # a development-dialect id (410) that common does not know: valid framing, unknown id
+    unknown = bytearray(good)
+    unknown[7:10] = (410).to_bytes(3, "little")
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for d in (b"\x00\x01garbage\xff" * 5, good[:7], bytes(bad_crc), bytes(unknown), good, b"\xfd", good):
+        s.sendto(d, ("127.0.0.1", port))
+    s.sendto(bytes(np.random.default_rng(1).integers(0, 256, 2000, dtype=np.uint8)), ("127.0.0.1", port))
+    s.sendto(good, ("127.0.0.1", port))
+    await asyncio.sleep(0.2)
+    st = ep.stats
+    assert got.count("HEARTBEAT") == 3
+    assert st.rx_bad >= 2 and st.rx_truncated >= 2 and st.rx_unknown == 1 and st.unknown_ids == {410: 1}
+    assert st.rx_messages == 3
+    ep.close()
+    s.close()
+
+
+# ------------------------------------------------------------------------------ vehicle against the peer
+async def test_commands_ack_denied_rejected_and_timeout():
+    port, peer = await fake_vehicle(sysid=3)
+    v = await links.connect(f"udpin://127.0.0.1:{port}", timeout=5)
+    try:
+        assert v.sysid == 3 and v.telemetry.anchored
+        await v.action.arm()
+        peer.results[400] = [2]
+        with pytest.raises(CommandDenied, match=r"vehicle 3: MAV_CMD_COMPONENT_ARM_DISARM \(400\) denied"):
+            await v.action.arm()
+        peer.results[176] = [1]
+        with pytest.raises(CommandRejected, match="vehicle 3: MAV_CMD_DO_SET_MODE.*temporarily rejected"):
+            await v.action.set_mode("OFFBOARD")
+        peer.results[21] = [-1, -1, 0]  # drop two, then ACK: retries recover
+        await v.action.land()
+        assert [c.confirmation for c in peer.commands if c.command == 21] == [0, 1, 2]
+        peer.results[20] = [-1]  # never answers
+        t0 = time.monotonic()
+        with pytest.raises(CommandTimeout, match=r"vehicle 3: MAV_CMD_NAV_RETURN_TO_LAUNCH \(20\) timed out.* 4 tries"):
+            await v.action.rtl()
+        assert 1.9 < time.monotonic() - t0 < 2.6
+        assert len([c for c in peer.commands if c.command == 20]) == 4
+        assert peer.heartbeats_from_gcs >= 1
+    finally:
+        await v.close()
+        peer.close()
+
+
+async def test_setpoint_ttl_expires_into_hold():
+    port, peer = await fake_vehicle(sysid=1, local_ned=(5.0, -3.0, 0.0))
+    v = await links.connect(f"udpin://127.0.0.1:{port}", timeout=5, setpoint_rate=25.0)
+    try:
+        # world frame = this vehicle's home; ENU east 1 m/s -> NED (0, 1, 0), yaw rate flips sign
+        v.offboard.set_velocity_enu([1.0, 0.0, 0.5], yaw_rate=0.2, ttl=0.4)
+        v.streamer.start()
+        t_set = time.monotonic()
+        await asyncio.sleep(1.0)
+        await v.streamer.stop()
+        sp = [(t - t_set, m) for t, m in peer.setpoints]
+        moving = [m for t, m in sp if t < 0.35]
+        held = [m for t, m in sp if t > 0.5]
+        assert moving and held
+        for m in moving:
+            assert m.type_mask == 0x5C7 and m.coordinate_frame == 1
+            np.testing.assert_allclose([m.vx, m.vy, m.vz, m.yaw_rate], [0.0, 1.0, -0.5, -0.2], atol=1e-4)
+        assert all(m.vx == m.vy == m.vz == m.yaw_rate == 0.0 for m in held)
+        rate = len(sp) / 1.0
+        assert 20 <= rate <= 28, rate
+        assert v.streamer.expired == 1
+    finally:
+        await v.close()
+        peer.close()
+
+
+async def test_signing_both_sides_and_unsigned_dropped():
+    key = decode_key("swarm-test-key")
+    port, peer = await fake_vehicle(sysid=2, key=key)
+    link = await links.MavlinkLink.open(f"udpin://127.0.0.1:{port}", signing_key=key)
+    try:
+        (sid,) = await link.discover(1, 5)
+        v = link.vehicle(sid)
+        await v.wait_ready(5)
+        await v.action.arm()  # our signed COMMAND_LONG accepted by the signing peer, its signed ACK by us
+        assert peer.mav.signing.goodsig_count > 0 and peer.rejected_signature == 0
+        assert link.endpoint.stats.rx_bad_signature == 0
+        # an unsigned intruder claiming the same sysid is dropped and counted
+        intruder = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for _ in range(5):
+            s.sendto(bytes(mavlink.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(intruder)),
+                     ("127.0.0.1", port))
+        # and a packet signed with the wrong key
+        wrong = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
+        wrong.signing.secret_key, wrong.signing.sign_outgoing = decode_key("other"), True
+        wrong.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+        s.sendto(bytes(mavlink.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(wrong)), ("127.0.0.1", port))
+        await asyncio.sleep(0.2)
+        s.close()
+        assert link.endpoint.stats.rx_bad_signature == 6
+        assert not v.telemetry.armed and v.telemetry.mode == "POSCTL"  # the forged armed/OFFBOARD never landed
+    finally:
+        await link.close()
+        peer.close()
+
+
+async def test_unsigned_vehicle_is_ignored_by_signed_link():
+    port, peer = await fake_vehicle(sysid=4)
+    link = await links.MavlinkLink.open(f"udpin://127.0.0.1:{port}", signing_key=decode_key("k"))
+    try:
+        with pytest.raises(links.VehicleTimeout, match="heard 0 of 1"):
+            await link.discover(1, 0.5)
+        assert link.endpoint.stats.rx_bad_signature > 10
+    finally:
+        await link.close()
+        peer.close()
+
+
+def test_enable_signing_rejects_short_key():
+    ep = MavEndpoint(parse_address("udpin://127.0.0.1:0"), 255, 190)
+    with pytest.raises(links.signing.SigningError, match="32 bytes"):
+        enable_signing(ep, b"short")
