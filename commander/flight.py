@@ -151,11 +151,14 @@ async def _start_dashboard(runner: MissionRunner, where: str) -> Any:
     from commander.dashboard import start_dashboard
 
     host, _, port = where.rpartition(":")
-    board = await start_dashboard(runner, host=host or "127.0.0.1", port=int(port))
-    print(f"dashboard: {board.url}", file=sys.stderr)
-    if board.token:
-        print(f"dashboard token: {board.token}", file=sys.stderr)
-    return board
+    try:
+        port_no = int(port)
+    except ValueError:
+        raise FlightError(f"--dashboard: {where!r} is not HOST:PORT") from None
+    try:
+        return await start_dashboard(runner, host=host or "127.0.0.1", port=port_no)  # prints URL + token
+    except OSError as exc:
+        raise FlightError(f"dashboard: cannot listen on {where}: {exc.strerror or exc}") from None
 
 
 async def demo(

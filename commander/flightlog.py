@@ -49,7 +49,7 @@ class FlightLogWriter:
     def _write(self, record: dict[str, Any]) -> None:
         if self._file is None:
             return
-        self._file.write(json.dumps(record, allow_nan=False, default=_json_default) + "\n")
+        self._file.write(json.dumps(_clean(record), allow_nan=False, default=_json_default) + "\n")
         self._file.flush()
 
     def tick(self, **fields: Any) -> None:
@@ -68,6 +68,17 @@ class FlightLogWriter:
         if self._file is not None:
             self._file.close()
             self._file = None
+
+
+def _clean(obj: Any) -> Any:
+    """JSON has no NaN: a non-finite number (a solver's NaN cost, say) is written as null."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
 
 
 def _json_default(obj: Any) -> Any:

@@ -13,6 +13,7 @@ swarm's one world ENU frame (origin given, or the first vehicle's home).
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 from collections.abc import Sequence
 from typing import Any
@@ -80,7 +81,9 @@ class Swarm:
     async def close(self) -> None:
         for c in self._closers:
             try:
-                await c.close()
+                r = c.close()
+                if inspect.isawaitable(r):
+                    await r
             except Exception:
                 log.exception("closing %s", c)
 
@@ -102,10 +105,13 @@ async def connect_swarm(
     signing_key: bytes | None = None,
     setpoint_rate: float = 20.0,
     src_system: int = 255,
+    tlog: str | None = None,
 ) -> Swarm:
     """Connect a swarm: one URL per vehicle, or one shared URL with ``sysids`` (or ``count``).
 
     The world origin is ``origin`` (lat, lon, alt AMSL) or else the first vehicle's home.
+    ``tlog``: path of a .tlog recording every accepted incoming and every sent message
+    (pymavlink backend; MAVSDK owns its sockets).
     Raises LinkError (bad URL / socket), VehicleTimeout naming the vehicle that did not show up.
     """
     if backend not in BACKENDS:
@@ -139,17 +145,25 @@ async def connect_swarm(
         return Swarm(vehicles, swarm_origin, vehicles)
 
     links: list[MavlinkLink] = []
+    writer = None
+    if tlog is not None:
+        from links.tlog import TlogWriter
+
+        writer = TlogWriter(tlog)
+
+    async def open_link(url: str) -> MavlinkLink:
+        lk = await MavlinkLink.open(
+            url, swarm_origin, src_system=src_system, signing_key=signing_key, setpoint_rate=setpoint_rate
+        )
+        if writer is not None:
+            lk.endpoint.taps.append(lambda data, incoming: writer.write(data))
+        links.append(lk)
+        return lk
+
     try:
         vehicles = []
         if len(url_list) == 1 and (sysids is not None and len(sysids) > 1 or (count or 1) > 1):
-            link = await MavlinkLink.open(
-                url_list[0],
-                swarm_origin,
-                src_system=src_system,
-                signing_key=signing_key,
-                setpoint_rate=setpoint_rate,
-            )
-            links.append(link)
+            link = await open_link(url_list[0])
             ids = list(sysids) if sysids is not None else await link.discover(count or 1, timeout)
             if sysids is not None:
                 await link.discover(1, timeout)
@@ -157,15 +171,7 @@ async def connect_swarm(
             vehicles = [link.vehicle(s) for s in ids]
         else:
             for u in url_list:
-                links.append(
-                    await MavlinkLink.open(
-                        u,
-                        swarm_origin,
-                        src_system=src_system,
-                        signing_key=signing_key,
-                        setpoint_rate=setpoint_rate,
-                    )
-                )
+                await open_link(u)
             found = await asyncio.gather(*(lk.discover(1, timeout) for lk in links))
             ids = [f[0] for f in found] if sysids is None else list(sysids)
             swarm_origin.first_sysid = ids[0]
@@ -174,8 +180,10 @@ async def connect_swarm(
     except BaseException:
         for lk in links:
             await lk.close()
+        if writer is not None:
+            writer.close()
         raise
-    return Swarm(vehicles, swarm_origin, links)
+    return Swarm(vehicles, swarm_origin, [*links, *([writer] if writer is not None else [])])
 
 
 async def connect(

@@ -50,20 +50,42 @@ from links.vehicle import (
 log = logging.getLogger(__name__)
 
 # MAVSDK FlightMode enum value -> PX4 mode name used by the pymavlink backend
-_FLIGHT_MODES = {1: "AUTO.READY", 2: "AUTO.TAKEOFF", 3: "AUTO.LOITER", 4: "AUTO.MISSION", 5: "AUTO.RTL",
-                 6: "AUTO.LAND", 7: "OFFBOARD", 8: "AUTO.FOLLOW_TARGET", 9: "MANUAL", 10: "ALTCTL",
-                 11: "POSCTL", 12: "ACRO", 13: "STABILIZED", 14: "RATTITUDE"}
+_FLIGHT_MODES = {
+    1: "AUTO.READY",
+    2: "AUTO.TAKEOFF",
+    3: "AUTO.LOITER",
+    4: "AUTO.MISSION",
+    5: "AUTO.RTL",
+    6: "AUTO.LAND",
+    7: "OFFBOARD",
+    8: "AUTO.FOLLOW_TARGET",
+    9: "MANUAL",
+    10: "ALTCTL",
+    11: "POSCTL",
+    12: "ACRO",
+    13: "STABILIZED",
+    14: "RATTITUDE",
+}
 _LANDED = {0: 0, 1: 1, 2: 2, 3: 3, 4: 4}
+
+
+_mavsdk_cache: dict[str, Any] = {}
 
 
 def _mavsdk():
     try:
         from mavsdk import asyncio as masync
         from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
-        from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw
+        from mavsdk.asyncio.plugins.offboard import (
+            OffboardAsync,
+            OffboardError,
+            PositionNedYaw,
+            VelocityNedYaw,
+        )
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
     except ImportError as e:  # pragma: no cover - mavsdk is a declared dependency
         raise LinkError(f"the mavsdk backend needs the 'mavsdk' package (>= 4): {e}") from e
+    _mavsdk_cache["PositionNedYaw"] = PositionNedYaw
     return masync, ActionAsync, ActionError, OffboardAsync, OffboardError, VelocityNedYaw, TelemetryAsync
 
 
@@ -127,8 +149,12 @@ class MavsdkAction:
             return await self.rtl()
         if main == 6:
             return await self.v.offboard.start(prestream=0.0)
-        raise CommandDenied(self.v.sysid, MAV_CMD_DO_SET_MODE, None,
-                            f"mode {mode} is not available through the mavsdk backend")
+        raise CommandDenied(
+            self.v.sysid,
+            MAV_CMD_DO_SET_MODE,
+            None,
+            f"mode {mode} is not available through the mavsdk backend",
+        )
 
 
 class MavsdkOffboard:
@@ -153,6 +179,15 @@ class MavsdkOffboard:
             raise ValueError(f"vehicle {self.v.sysid}: bad setpoint v={v_xyz} yaw_rate={yaw_rate} ttl={ttl}")
         self.setpoint = Setpoint(v, float(yaw_rate), time.monotonic() + ttl)
 
+    def set_position_enu(self, p_xyz: Any, yaw: float = 0.0, ttl: float = 0.5) -> None:
+        """World ENU position and heading, mapped into the vehicle's local frame (PositionNedYaw)."""
+        p = np.asarray(p_xyz, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(p)) and math.isfinite(yaw) and ttl > 0) or self.v.state.anchor is None:
+            raise ValueError(
+                f"vehicle {self.v.sysid}: bad or unanchored position setpoint p={p_xyz} yaw={yaw}"
+            )
+        self.setpoint = Setpoint(np.zeros(3), 0.0, time.monotonic() + ttl, p, float(yaw))
+
     def hold(self) -> None:
         self.setpoint = None
 
@@ -175,6 +210,16 @@ class MavsdkOffboard:
         if sp is None:
             v_ned, yr = np.zeros(3), 0.0
             self.holds += 1
+        elif sp.p_enu is not None:
+            anchor = self.v.state.anchor
+            p_ned = anchor.position_to_local(sp.p_enu)
+            self._yaw_ned = anchor.yaw_to_local(sp.yaw)
+            pos_cls = _mavsdk_cache["PositionNedYaw"]
+            self.v._offboard._plugin.set_position_ned(
+                pos_cls(float(p_ned[0]), float(p_ned[1]), float(p_ned[2]), math.degrees(self._yaw_ned))
+            )
+            self.sent += 1
+            return
         else:
             anchor = self.v.state.anchor
             v_ned = anchor.velocity_to_local(sp.v_enu) if anchor is not None else enu_to_ned(sp.v_enu)
@@ -182,7 +227,8 @@ class MavsdkOffboard:
         self._yaw_ned += yr * dt
         _, _, _, _, _, vel_cls, _ = _mavsdk()
         self.v._offboard._plugin.set_velocity_ned(
-            vel_cls(float(v_ned[0]), float(v_ned[1]), float(v_ned[2]), math.degrees(self._yaw_ned)))
+            vel_cls(float(v_ned[0]), float(v_ned[1]), float(v_ned[2]), math.degrees(self._yaw_ned))
+        )
         self.sent += 1
 
     async def start(self, prestream: float = 1.0) -> None:
@@ -237,8 +283,16 @@ class MavsdkVehicle:
         return f"vehicle {self.sysid}"
 
     @classmethod
-    async def connect(cls, url: str, swarm: SwarmOrigin, *, sysid: int | None = None, timeout: float = 10.0,
-                      first: bool = True, setpoint_rate: float = 20.0) -> MavsdkVehicle:
+    async def connect(
+        cls,
+        url: str,
+        swarm: SwarmOrigin,
+        *,
+        sysid: int | None = None,
+        timeout: float = 10.0,
+        first: bool = True,
+        setpoint_rate: float = 20.0,
+    ) -> MavsdkVehicle:
         """Open MAVSDK on ``url`` and wait for the first autopilot (VehicleTimeout if none)."""
         from links.vehicle import VehicleTimeout
 
@@ -320,15 +374,18 @@ class MavsdkVehicle:
             s.update_attitude((q.w, q.x, q.y, q.z))
 
         def on_position(p: Any) -> None:
-            s.update_global_position(GeoPoint(p.latitude_deg, p.longitude_deg, p.absolute_altitude_m),
-                                     p.relative_altitude_m)
+            s.update_global_position(
+                GeoPoint(p.latitude_deg, p.longitude_deg, p.absolute_altitude_m), p.relative_altitude_m
+            )
 
         def on_home(h: Any) -> None:
             if math.isnan(h.latitude_deg):
                 return
             local = (h.local_north_m, h.local_east_m, h.local_down_m)
-            s.update_home(GeoPoint(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m),
-                          None if any(math.isnan(c) for c in local) else local)
+            s.update_home(
+                GeoPoint(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m),
+                None if any(math.isnan(c) for c in local) else local,
+            )
 
         def on_landed(ls: Any) -> None:
             s.update_extended_state(_LANDED.get(int(ls), 0))
@@ -337,10 +394,12 @@ class MavsdkVehicle:
             s.update_battery(b.voltage_v, b.remaining_percent / 100.0)
 
         def on_health(h: Any) -> None:
-            bits = ((SENSOR_GYRO if h.is_gyrometer_calibration_ok else 0)
-                    | (SENSOR_ACCEL if h.is_accelerometer_calibration_ok else 0)
-                    | (SENSOR_MAG if h.is_magnetometer_calibration_ok else 0)
-                    | (SENSOR_PREARM_CHECK if h.is_armable else 0))
+            bits = (
+                (SENSOR_GYRO if h.is_gyrometer_calibration_ok else 0)
+                | (SENSOR_ACCEL if h.is_accelerometer_calibration_ok else 0)
+                | (SENSOR_MAG if h.is_magnetometer_calibration_ok else 0)
+                | (SENSOR_PREARM_CHECK if h.is_armable else 0)
+            )
             present = SENSOR_GYRO | SENSOR_ACCEL | SENSOR_MAG | SENSOR_PREARM_CHECK
             s.update_sys_status(present, present, bits)
 
@@ -362,8 +421,9 @@ class MavsdkVehicle:
                 o = await asyncio.wait_for(self._telemetry.get_gps_global_origin(), 3.0)
                 if not math.isnan(o.latitude_deg):
                     assert self.state is not None
-                    self.state.set_origin(GeoPoint(o.latitude_deg, o.longitude_deg, o.altitude_m),
-                                          "gps_global_origin")
+                    self.state.set_origin(
+                        GeoPoint(o.latitude_deg, o.longitude_deg, o.altitude_m), "gps_global_origin"
+                    )
                     return
             except asyncio.CancelledError:
                 raise

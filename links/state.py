@@ -202,8 +202,11 @@ class VehicleState:
         return {f: self.age(f) for f in self.FIELDS}
 
     def stale(self, timeout: float = 1.0) -> bool:
-        """True when heartbeat, position or attitude is older than timeout (DESIGN section 7)."""
-        return max(self.age("heartbeat"), self.age("local_position"), self.age("attitude")) > timeout
+        """True when position or attitude is older than timeout, or HEARTBEAT older than
+        max(timeout, 3 s) (it only comes at 1 Hz) — DESIGN section 7: never fly on stale data."""
+        if max(self.age("local_position"), self.age("attitude")) > timeout:
+            return True
+        return self.age("heartbeat") > max(timeout, 3.0)
 
     # ------------------------------------------------------------------ derived
     @property

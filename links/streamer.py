@@ -25,6 +25,7 @@ from links.frames import VehicleAnchor, enu_to_ned
 log = logging.getLogger(__name__)
 
 MASK_VELOCITY_YAWRATE = 0x5C7  # ignore position, acceleration and yaw: vx vy vz + yaw_rate
+MASK_POSITION_YAW = 0x9F8  # ignore velocity, acceleration and yaw rate: x y z + yaw
 FRAME_LOCAL_NED = 1
 
 
@@ -92,6 +93,8 @@ class Setpoint:
     v_enu: np.ndarray
     yaw_rate: float  # rad/s about world +z (ENU, counter-clockwise)
     expires: float  # monotonic time
+    p_enu: np.ndarray | None = None  # a position setpoint (world ENU) instead of a velocity
+    yaw: float = 0.0  # ENU heading of a position setpoint
 
 
 class SetpointStreamer(Periodic):
@@ -137,6 +140,17 @@ class SetpointStreamer(Periodic):
             )
         self.setpoint = Setpoint(v, float(yaw_rate), self.clock() + ttl)
 
+    def set_position_enu(self, p_enu: Any, yaw: float = 0.0, ttl: float = 0.5) -> None:
+        """World-ENU position (m) and ENU heading (rad) valid for ttl; sent in the vehicle's frame."""
+        p = np.asarray(p_enu, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(p)) and math.isfinite(yaw) and ttl > 0):
+            raise ValueError(f"vehicle {self.target_system}: bad setpoint p={p_enu} yaw={yaw} ttl={ttl}")
+        if self._anchor() is None:
+            raise ValueError(
+                f"vehicle {self.target_system}: position setpoint before the vehicle is anchored"
+            )
+        self.setpoint = Setpoint(np.zeros(3), 0.0, self.clock() + ttl, p, float(yaw))
+
     def hold(self) -> None:
         """Drop the current setpoint: the stream sends zero velocity from now on."""
         self.setpoint = None
@@ -154,11 +168,39 @@ class SetpointStreamer(Periodic):
         if sp is None:
             v_ned, yr = np.zeros(3), 0.0
             self.holds += 1
+        elif sp.p_enu is not None:
+            anchor = self._anchor()
+            assert anchor is not None
+            self.send_position_ned(anchor.position_to_local(sp.p_enu), anchor.yaw_to_local(sp.yaw))
+            return
         else:
             anchor = self._anchor()
             v_ned = anchor.velocity_to_local(sp.v_enu) if anchor is not None else enu_to_ned(sp.v_enu)
             yr = -sp.yaw_rate
         self.send_velocity_ned(v_ned, yr)
+
+    def send_position_ned(self, p_ned: np.ndarray, yaw_ned: float) -> None:
+        t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
+        msg = mavlink.MAVLink_set_position_target_local_ned_message(
+            t_ms,
+            self.target_system,
+            self.target_component,
+            FRAME_LOCAL_NED,
+            MASK_POSITION_YAW,
+            float(p_ned[0]),
+            float(p_ned[1]),
+            float(p_ned[2]),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            float(yaw_ned),
+            0.0,
+        )
+        self._send_fn(msg)
+        self.sent += 1
 
     def send_velocity_ned(self, v_ned: np.ndarray, yaw_rate_ned: float) -> None:
         t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF

@@ -134,6 +134,8 @@ class MavEndpoint:
         self._transport: asyncio.DatagramTransport | None = None
         self._remote: tuple[str, int] | None = None
         self.require_signing = False
+        # taps(raw_message_bytes, incoming) see every accepted message and every send (tlog)
+        self.taps: list[Callable[[bytes, bool], None]] = []
 
     # ------------------------------------------------------------------ lifecycle
     @classmethod
@@ -227,6 +229,8 @@ class MavEndpoint:
             st.rx_bad_signature += 1
             return
         st.rx_messages += 1
+        for tap in self.taps:
+            tap(bytes(msg.get_msgbuf()), True)
         sysid = msg.get_srcSystem()
         handlers = self._handlers.get(sysid, []) + self._handlers.get(None, [])
         if not handlers:
@@ -256,10 +260,12 @@ class MavEndpoint:
         if dest is None or self._transport is None:
             self.stats.tx_dropped += 1
             return False
-        buf = msg.pack(self.mav)
+        buf = bytes(msg.pack(self.mav))
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
-        self._transport.sendto(bytes(buf), dest)
+        self._transport.sendto(buf, dest)
+        for tap in self.taps:
+            tap(buf, False)
         self.stats.tx_messages += 1
         self.stats.tx_bytes += len(buf)
         return True
@@ -273,9 +279,11 @@ class MavEndpoint:
         for d in dests:
             if self._transport is None:
                 break
-            buf = msg.pack(self.mav)
+            buf = bytes(msg.pack(self.mav))
             self.mav.seq = (self.mav.seq + 1) % 256
-            self._transport.sendto(bytes(buf), d)
+            self._transport.sendto(buf, d)
+            for tap in self.taps:
+                tap(buf, False)
             self.stats.tx_messages += 1
             self.stats.tx_bytes += len(buf)
             n += 1

@@ -203,6 +203,10 @@ class Offboard:
         """World ENU velocity (m/s) and yaw rate (rad/s, CCW about +z), valid for ttl seconds."""
         self.streamer.set_velocity_enu(v_xyz, yaw_rate, ttl)
 
+    def set_position_enu(self, p_xyz: Any, yaw: float = 0.0, ttl: float = 0.5) -> None:
+        """World ENU position (m) and heading (rad), mapped into the vehicle's own local frame."""
+        self.streamer.set_position_enu(p_xyz, yaw, ttl)
+
     def hold(self) -> None:
         """Zero velocity from now on (the stream keeps running, so PX4 stays in OFFBOARD)."""
         self.streamer.hold()

@@ -133,7 +133,8 @@ def test_symbolic_matches_numeric():
 
 
 def test_against_dqrobotics():
-    dqr = pytest.importorskip("dqrobotics")
+    import dqrobotics as dqr
+
     x, y = random_poses(), random_poses()
     xi = dq.twist(RNG.uniform(-1, 1, (N, 3)), RNG.uniform(-1, 1, (N, 3)), dq.translation(x))
     for a, b, h in zip(x, y, xi):

@@ -54,13 +54,32 @@ def free_port_block(n: int) -> int:
 # loaded 2-core machine; ids: HEARTBEAT 0, SYS_STATUS 1, GPS_RAW_INT 24, ATTITUDE 30,
 # ATTITUDE_QUATERNION 31, LOCAL_POSITION_NED 32, GLOBAL_POSITION_INT 33, GPS_GLOBAL_ORIGIN 49,
 # BATTERY_STATUS 147, HOME_POSITION 242, EXTENDED_SYS_STATE 245.
-STREAMS = {0: 1.0, 1: 2.0, 24: 1.0, 30: 5.0, 31: 15.0, 32: 15.0, 33: 5.0, 49: 0.5, 147: 0.5, 242: 0.5, 245: 5.0}
+STREAMS = {
+    0: 1.0,
+    1: 2.0,
+    24: 1.0,
+    30: 5.0,
+    31: 15.0,
+    32: 15.0,
+    33: 5.0,
+    49: 0.5,
+    147: 0.5,
+    242: 0.5,
+    245: 5.0,
+}
 
 
 def stub_config(n: int, **kw) -> StubConfig:
     base = free_port_block(n)
-    return StubConfig(vehicles=n, base_port=base, speed=kw.pop("speed", SPEED), local_ports=[0] * n,
-                      spawn=kw.pop("spawn", SPAWN[:n]), streams=dict(STREAMS), **kw)
+    return StubConfig(
+        vehicles=n,
+        base_port=base,
+        speed=kw.pop("speed", SPEED),
+        local_ports=[0] * n,
+        spawn=kw.pop("spawn", SPAWN[:n]),
+        streams=dict(STREAMS),
+        **kw,
+    )
 
 
 def urls(cfg: StubConfig) -> list[str]:
@@ -92,7 +111,11 @@ async def test_three_vehicles_in_one_world_frame_match_truth():
                 e = dq.error(dq.canonicalize(x, x_true), x_true)
                 assert np.linalg.norm(e) < 0.03
                 assert not v.telemetry.stale(0.5)
-                assert v.telemetry.age("local_position") < 0.2 and v.telemetry.armable
+                assert (
+                    v.telemetry.age("local_position") < 0.2
+                    and v.telemetry.armable
+                    and v.telemetry.health.sensors_ok
+                )
                 assert v.telemetry.mode == "AUTO.LOITER" and not v.telemetry.armed
             # a mistaken "one shared frame" reading (raw local NED) would be metres off for 2 and 3
             raw = np.array([links.frames.ned_to_enu(v.state.p_ned) for v in swarm.vehicles])
@@ -110,9 +133,18 @@ async def test_arm_takeoff_offboard_velocity_ttl_hold_land():
             await stub.sleep(cfg.boot_time)
             await asyncio.gather(v1.action.arm(), v2.action.arm())
             await asyncio.gather(v1.action.takeoff(3.0), v2.action.takeoff(3.0))
-            await asyncio.gather(*(v.telemetry.wait_for(lambda s: s.position_enu is not None and
-                                                        s.position_enu[2] > 2.8 and s.mode == "AUTO.LOITER",
-                                                        15 / FLIGHT_SPEED + 3, "takeoff to 3 m") for v in (v1, v2)))
+            await asyncio.gather(
+                *(
+                    v.telemetry.wait_for(
+                        lambda s: (
+                            s.position_enu is not None and s.position_enu[2] > 2.8 and s.mode == "AUTO.LOITER"
+                        ),
+                        15 / FLIGHT_SPEED + 3,
+                        "takeoff to 3 m",
+                    )
+                    for v in (v1, v2)
+                )
+            )
             assert v1.telemetry.armed and v1.telemetry.in_air
             z_truth = truth_positions(stub)[:, 2]
             assert np.all(np.abs(z_truth - 3.0) < 0.3), z_truth
@@ -144,11 +176,23 @@ async def test_arm_takeoff_offboard_velocity_ttl_hold_land():
             # the measured world-frame telemetry follows the truth while moving
             np.testing.assert_allclose(v1.telemetry.position_enu, p3[0], atol=0.1)
 
+            # a world-ENU position setpoint lands where asked although vehicle 2's frame is elsewhere
+            target = p3[1] + np.array([-1.5, 0.0, 0.5])
+            v2.offboard.set_position_enu(target, yaw=0.0, ttl=3.0)
+            await v2.telemetry.wait_for(
+                lambda s: np.linalg.norm(s.position_enu - target) < 0.1, 4, "position"
+            )
+            np.testing.assert_allclose(truth_positions(stub)[1], target, atol=0.12)
+
             await asyncio.gather(v1.offboard.stop(), v2.offboard.stop())
             assert v1.telemetry.mode == "AUTO.LOITER"
             await asyncio.gather(v1.action.land(), v2.action.land())
-            await asyncio.gather(*(v.telemetry.wait_for(lambda s: not s.armed, 30 / FLIGHT_SPEED + 3, "landed+disarmed")
-                                   for v in (v1, v2)))
+            await asyncio.gather(
+                *(
+                    v.telemetry.wait_for(lambda s: not s.armed, 30 / FLIGHT_SPEED + 3, "landed+disarmed")
+                    for v in (v1, v2)
+                )
+            )
             assert truth_positions(stub)[:, 2].max() < 0.1
         finally:
             await swarm.close()
@@ -160,7 +204,9 @@ async def test_denied_command_and_silent_port_timeout_and_garbage():
         v = await links.connect(urls(cfg)[0], timeout=5)
         try:
             # takeoff while disarmed: temporarily rejected; a mode PX4 does not offer: denied
-            with pytest.raises(links.CommandRejected, match=r"vehicle 1: MAV_CMD_NAV_TAKEOFF \(22\) temporarily"):
+            with pytest.raises(
+                links.CommandRejected, match=r"vehicle 1: MAV_CMD_NAV_TAKEOFF \(22\) temporarily"
+            ):
                 await v.action.takeoff(5.0)
             with pytest.raises(CommandDenied) as ei:
                 await v.action.set_mode("AUTO.FOLLOW_TARGET")
@@ -173,16 +219,18 @@ async def test_denied_command_and_silent_port_timeout_and_garbage():
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             rng = np.random.default_rng(0)
             for _ in range(50):
-                s.sendto(bytes(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8)),
-                         ep.local_address)
+                s.sendto(
+                    bytes(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8)), ep.local_address
+                )
             s.sendto(b"\xfd\x09\x00\x00", ep.local_address)  # truncated v2 header
             await asyncio.sleep(0.3)
             assert ep.stats.rx_bad + ep.stats.rx_truncated > before + 40
             assert not v.telemetry.stale(0.3)
+            await stub.sleep(cfg.boot_time)
             await v.action.arm()  # still commanding fine
-            assert (await _wait(lambda: v.telemetry.armed))
+            assert await _wait(lambda: v.telemetry.armed and stub.vehicles[0].armed)
             await v.action.disarm()
-            assert stub.vehicles[0].armed is False or not stub.vehicles[0].armed
+            assert await _wait(lambda: not v.telemetry.armed and not stub.vehicles[0].armed)
         finally:
             await v.close()
         s.close()
@@ -194,7 +242,9 @@ async def test_denied_command_and_silent_port_timeout_and_garbage():
     try:
         v = link.vehicle(7)
         t0 = time.monotonic()
-        with pytest.raises(CommandTimeout, match=r"vehicle 7: MAV_CMD_COMPONENT_ARM_DISARM \(400\) timed out"):
+        with pytest.raises(
+            CommandTimeout, match=r"vehicle 7: MAV_CMD_COMPONENT_ARM_DISARM \(400\) timed out"
+        ):
             await v.action.arm()
         assert 1.9 < time.monotonic() - t0 < 2.6
         silent.settimeout(0.5)
@@ -218,3 +268,27 @@ async def _wait(pred, timeout: float = 2.0) -> bool:
             return True
         await asyncio.sleep(0.02)
     return False
+
+
+async def test_shared_gcs_endpoint_demultiplexed_by_sysid():
+    """All vehicles also stream to one GCS port (the 14550 convention): one endpoint, 3 vehicles."""
+    gcs = free_port_block(1)
+    cfg = stub_config(3, gcs_port=gcs)
+    async with Stub(cfg) as stub:
+        swarm = await links.connect_swarm(f"udpin://127.0.0.1:{gcs}", count=3, timeout=5)
+        try:
+            assert sorted(swarm.ids) == [1, 2, 3]
+            link = swarm.vehicles[0].link
+            assert all(v.link is link for v in swarm.vehicles) and len(link.endpoint.peers) == 3
+            truth = truth_positions(stub)
+            for v in swarm.vehicles:
+                np.testing.assert_allclose(v.telemetry.position_enu, truth[v.sysid - 1], atol=0.03)
+            # commands go to the right vehicle through the shared socket
+            await stub.sleep(cfg.boot_time)
+            v3 = swarm.by_id(3)
+            await v3.action.arm()
+            assert await _wait(lambda: stub.vehicles[2].armed and v3.telemetry.armed)
+            assert not stub.vehicles[0].armed and not stub.vehicles[1].armed
+            await v3.action.disarm()
+        finally:
+            await swarm.close()

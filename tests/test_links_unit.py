@@ -31,8 +31,15 @@ HOME = (47.397742, 8.545594, 488.0)
 class FakePx4(asyncio.DatagramProtocol):
     """A tiny PX4-like vehicle: telemetry at fixed rates, scripted COMMAND_ACK results."""
 
-    def __init__(self, sysid: int, gcs_port: int, local_ned=(0.0, 0.0, 0.0), origin=HOME, key: bytes | None = None,
-                 sign: bool = True) -> None:
+    def __init__(
+        self,
+        sysid: int,
+        gcs_port: int,
+        local_ned=(0.0, 0.0, 0.0),
+        origin=HOME,
+        key: bytes | None = None,
+        sign: bool = True,
+    ) -> None:
         self.sysid = sysid
         self.gcs = ("127.0.0.1", gcs_port)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
@@ -95,10 +102,16 @@ class FakePx4(asyncio.DatagramProtocol):
                 self.send(mavlink.MAVLink_local_position_ned_message(k, *self.p, 0.0, 0.0, 0.0))
                 self.send(mavlink.MAVLink_attitude_quaternion_message(k, 1.0, 0.0, 0.0, 0.0, 0, 0, 0))
                 if k % 5 == 0:
-                    self.send(mavlink.MAVLink_home_position_message(
-                        int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
-                    self.send(mavlink.MAVLink_sys_status_message(0x1000002F, 0x1000002F, 0x1000002F, 0, 12000, 0,
-                                                                 80, 0, 0, 0, 0, 0, 0))
+                    self.send(
+                        mavlink.MAVLink_home_position_message(
+                            int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0
+                        )
+                    )
+                    self.send(
+                        mavlink.MAVLink_sys_status_message(
+                            0x1000002F, 0x1000002F, 0x1000002F, 0, 12000, 0, 80, 0, 0, 0, 0, 0, 0
+                        )
+                    )
             k += 1
             await asyncio.sleep(0.02)
 
@@ -197,18 +210,27 @@ async def test_garbage_truncated_badcrc_unknown_are_counted_and_survived():
     good = bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(tx))
     bad_crc = bytearray(good)
     bad_crc[-1] ^= 0xFF
-    # a development-dialect id (410) that common does not know: valid framing, unknown id
-    unknown = bytearray(good)
-    unknown[7:10] = (410).to_bytes(3, "little")
+    # PX4 v1.16's development-dialect ids that common does not know: valid framing, unknown id
+    dev_ids = (8, 380, 410, 411, 436)
+    unknown = []
+    for mid in dev_ids:
+        u = bytearray(good)
+        u[7:10] = mid.to_bytes(3, "little")
+        unknown.append(bytes(u))
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    for d in (b"\x00\x01garbage\xff" * 5, good[:7], bytes(bad_crc), bytes(unknown), good, b"\xfd", good):
+    for d in (b"\x00\x01garbage\xff" * 5, good[:7], bytes(bad_crc), *unknown, good, b"\xfd", good):
         s.sendto(d, ("127.0.0.1", port))
     s.sendto(bytes(np.random.default_rng(1).integers(0, 256, 2000, dtype=np.uint8)), ("127.0.0.1", port))
     s.sendto(good, ("127.0.0.1", port))
     await asyncio.sleep(0.2)
     st = ep.stats
     assert got.count("HEARTBEAT") == 3
-    assert st.rx_bad >= 2 and st.rx_truncated >= 2 and st.rx_unknown == 1 and st.unknown_ids == {410: 1}
+    assert (
+        st.rx_bad >= 2
+        and st.rx_truncated >= 2
+        and st.rx_unknown == 5
+        and st.unknown_ids == dict.fromkeys(dev_ids, 1)
+    )
     assert st.rx_messages == 3
     ep.close()
     s.close()
@@ -232,7 +254,9 @@ async def test_commands_ack_denied_rejected_and_timeout():
         assert [c.confirmation for c in peer.commands if c.command == 21] == [0, 1, 2]
         peer.results[20] = [-1]  # never answers
         t0 = time.monotonic()
-        with pytest.raises(CommandTimeout, match=r"vehicle 3: MAV_CMD_NAV_RETURN_TO_LAUNCH \(20\) timed out.* 4 tries"):
+        with pytest.raises(
+            CommandTimeout, match=r"vehicle 3: MAV_CMD_NAV_RETURN_TO_LAUNCH \(20\) timed out.* 4 tries"
+        ):
             await v.action.rtl()
         assert 1.9 < time.monotonic() - t0 < 2.6
         assert len([c for c in peer.commands if c.command == 20]) == 4
@@ -283,17 +307,24 @@ async def test_signing_both_sides_and_unsigned_dropped():
         intruder = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         for _ in range(5):
-            s.sendto(bytes(mavlink.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(intruder)),
-                     ("127.0.0.1", port))
+            s.sendto(
+                bytes(mavlink.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(intruder)),
+                ("127.0.0.1", port),
+            )
         # and a packet signed with the wrong key
         wrong = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
         wrong.signing.secret_key, wrong.signing.sign_outgoing = decode_key("other"), True
         wrong.signing.timestamp = int((time.time() - 1420070400) * 1e5)
-        s.sendto(bytes(mavlink.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(wrong)), ("127.0.0.1", port))
+        s.sendto(
+            bytes(mavlink.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(wrong)),
+            ("127.0.0.1", port),
+        )
         await asyncio.sleep(0.2)
         s.close()
         assert link.endpoint.stats.rx_bad_signature == 6
-        assert not v.telemetry.armed and v.telemetry.mode == "POSCTL"  # the forged armed/OFFBOARD never landed
+        assert (
+            not v.telemetry.armed and v.telemetry.mode == "POSCTL"
+        )  # the forged armed/OFFBOARD never landed
     finally:
         await link.close()
         peer.close()
@@ -315,3 +346,47 @@ def test_enable_signing_rejects_short_key():
     ep = MavEndpoint(parse_address("udpin://127.0.0.1:0"), 255, 190)
     with pytest.raises(links.signing.SigningError, match="32 bytes"):
         enable_signing(ep, b"short")
+
+
+def test_origin_fallbacks_and_priority():
+    """No GPS_GLOBAL_ORIGIN / HOME: global fix minus local position, after a grace period."""
+    now = [0.0]
+    world = links.SwarmOrigin(frames.GeoPoint(*HOME))
+    st = links.VehicleState(5, world, clock=lambda: now[0], fallback_origin_after=2.0)
+    origin = world.frame.geodetic([10.0, -4.0, 0.0])
+    st.update_attitude((1.0, 0.0, 0.0, 0.0))
+    st.update_local_position((3.0, 2.0, -5.0), (0.0, 0.0, 0.0))
+    here = origin.offset_ned((3.0, 2.0, -5.0))
+    geo = frames.GeoPoint.from_int(round(here.lat * 1e7), round(here.lon * 1e7), round(here.alt * 1e3))
+    st.update_global_position(geo)
+    assert st.pose is None  # waiting for a better origin first
+    now[0] = 2.5
+    st.update_global_position(geo)
+    assert st.origin_source == "global_minus_local"
+    np.testing.assert_allclose(st.position_enu, [12.0, -1.0, 5.0], atol=0.03)
+    # a GPS_GLOBAL_ORIGIN arriving while disarmed replaces the fallback
+    st.set_origin(origin, "gps_global_origin")
+    assert st.origin_source == "gps_global_origin" and st.anchor is not None
+    np.testing.assert_allclose(st.position_enu, [12.0, -1.0, 5.0], atol=1e-5)
+    assert st.age("origin") == 0.0 and st.age("battery") == math.inf
+    now[0] = 4.0
+    assert st.stale(1.0) and links.VehicleState(6, world).stale(1e9)  # never heard = stale
+
+
+async def test_tlog_records_both_directions(tmp_path):
+    from pymavlink import mavutil
+
+    port, peer = await fake_vehicle(sysid=2)
+    path = tmp_path / "flight.tlog"
+    swarm = await links.connect_swarm([f"udpin://127.0.0.1:{port}"], timeout=5, tlog=str(path))
+    try:
+        await swarm.vehicles[0].action.arm()
+        await asyncio.sleep(0.2)
+    finally:
+        await swarm.close()
+        peer.close()
+    mlog = mavutil.mavlink_connection(str(path))
+    types = set()
+    while (m := mlog.recv_match()) is not None:
+        types.add((m.get_srcSystem(), m.get_type()))
+    assert {(255, "COMMAND_LONG"), (255, "HEARTBEAT"), (2, "COMMAND_ACK"), (2, "LOCAL_POSITION_NED")} <= types

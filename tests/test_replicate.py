@@ -71,7 +71,7 @@ def test_metrics_definitions_on_synthetic_data():
     pd = np.zeros((T, n, 3))
     pd[:, 1, 0] = 3.0
     err = np.zeros(T)
-    err[:10] = np.linspace(1.0, 0.05, 10)  # settles (<= 0.1) at tick 8
+    err[:10] = np.linspace(1.0, 0.05, 10)  # settles (<= 0.1) at tick 9 (0.156 at tick 8)
     err[20] = 0.002  # a later excursion above 1e-3: converged only after it
     p = pd.copy()
     p[:, 0, 1] = err
@@ -80,8 +80,8 @@ def test_metrics_definitions_on_synthetic_data():
     u[5, 0, 3] = 5.5
     m = compute_metrics(t, x, xd, u, u_max=(0, 0, 1, 5, 5, 3), edges=[(0, 1)], d_max=3.05, d_min=3.5,
                         solve_times=np.full(T, 0.01), steady_window=10)
-    assert m["ticks_to_converge"] == 21 and m["settled_tick"] == 8
-    assert m["rms_after_settling"] == pytest.approx(np.sqrt(np.sum(err[8:] ** 2) / (2 * (T - 8))))
+    assert m["ticks_to_converge"] == 21 and m["settled_tick"] == 9
+    assert m["rms_after_settling"] == pytest.approx(np.sqrt(np.sum(err[9:] ** 2) / (2 * (T - 9))))
     assert m["steady_state_error"] == 0.0
     assert m["input_violation"] == pytest.approx(0.5)
     assert m["range_violation"] == pytest.approx(np.hypot(3, 1.0) - 3.05)

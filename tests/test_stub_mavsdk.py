@@ -6,16 +6,14 @@ import asyncio
 
 import numpy as np
 import pytest
-from test_stub_support import free_ports
-
-from commander import dq
-from sim_stub import Stub, StubConfig
-
-mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
+from test_stub_support import free_ports
+
+from commander import dq
+from sim_stub import Stub, StubConfig
 
 SPEED = 2.0  # faster than real time, still well inside MAVSDK's real-time timeouts
 

@@ -36,7 +36,7 @@ class DemoControl:
         self.v: dict[int, dict[str, Any]] = {}
         for k, vid in enumerate(self.ids):
             self.v[vid] = {"id": vid, "pos": [2.0 * k - n + 1.0, -6.0, 0.0], "yaw": math.pi / 2,
-                           "mode": "HOLD", "armed": False, "landed": "on_ground", "battery": 1.0 - 0.02 * k,
+                           "mode": "HOLD", "armed": False, "landed": "ON_GROUND", "battery": 1.0 - 0.02 * k,
                            "slot": None, "target": None, "state": "ok", "last_msg": time.monotonic()}
         self._task: asyncio.Task | None = None
         self.solve_time = 0.012
@@ -79,17 +79,17 @@ class DemoControl:
         await asyncio.sleep(0.01)  # a real runner awaits MAVSDK here
         if name in self.refuse:
             return False, self.refuse[name]
-        airborne = [v for v in self.v.values() if v["landed"] != "on_ground"]
+        airborne = [v for v in self.v.values() if v["landed"] != "ON_GROUND"]
         if name == "start":
             if self.started:
                 return False, "mission already started"
             self.started, self.phase, self.t_start = True, "takeoff", self.t
             for v in self.v.values():
-                v.update(mode="OFFBOARD", armed=True, landed="in_air")
+                v.update(mode="OFFBOARD", armed=True, landed="IN_AIR")
             return True, f"mission started with {len(self.ids)} vehicles"
         if name == "land":
             v = self.v[vehicle]  # type: ignore[index]
-            if v["landed"] == "on_ground":
+            if v["landed"] == "ON_GROUND":
                 return False, f"vehicle {vehicle} is on the ground"
             v.update(mode="LAND", slot=None, target=None)
             return True, f"vehicle {vehicle} landing"
@@ -140,11 +140,11 @@ class DemoControl:
                 if math.hypot(d[0], d[1]) > 0.2:
                     v["yaw"] = math.atan2(d[1], d[0])
             if v["mode"] == "LAND" and v["pos"][2] <= 0.02:
-                v.update(pos=[v["pos"][0], v["pos"][1], 0.0], landed="on_ground", armed=False, mode="HOLD")
+                v.update(pos=[v["pos"][0], v["pos"][1], 0.0], landed="ON_GROUND", armed=False, mode="HOLD")
         if self.phase == "takeoff" and all(
                 self.v[i]["slot"] and math.dist(self.v[i]["pos"], self.v[i]["slot"]) < 1.0 for i in self.ids):
             self.phase = "formation"
-        if self.started and all(v["landed"] == "on_ground" for v in self.v.values()):
+        if self.started and all(v["landed"] == "ON_GROUND" for v in self.v.values()):
             self.phase, self.done = "done", True
 
     async def _run(self) -> None:

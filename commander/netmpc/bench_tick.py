@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs="+", default=[6])
     ap.add_argument("--ticks", type=int, default=40)
-    ap.add_argument("--solvers", nargs="+", default=["osqp"])
+    ap.add_argument("--solvers", nargs="+", default=["piqp", "osqp"])
     ap.add_argument("--ipopt-max-n", type=int, default=12, help="skip ipopt above this n")
     args = ap.parse_args(argv)
     print(f"{'n':>4} {'backend':>14} {'median ms':>10} {'p90 ms':>8} {'max ms':>8} {'final err m':>12} "
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         med = {}
         runs = [("qp", s) for s in args.solvers] + ([("ipopt", "")] if n <= args.ipopt_max_n else [])
         for backend, solver in runs:
-            cfg = MpcConfig(backend=backend, qp_solver=solver or "osqp")
+            cfg = MpcConfig(backend=backend, qp_solver=solver or "piqp")
             t, err, fails = run(cfg, n, args.ticks + 1)
             t = t[1:]  # the first tick builds the problem
             name = f"{backend}:{solver}" if solver else backend

@@ -123,7 +123,7 @@ class NetMpc:
             u_ref = np.asarray(u_ref, dtype=float)
             if poses.shape != (n, 8) or x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6):
                 return self._fail(t0, active, f"bad shapes: poses {poses.shape}, x_ref {x_ref.shape}, "
-                                              f"u_ref {u_ref.shape}; want ({n},8), ({n},{H + 1},8), ({n},{H},6)")
+                                  f"u_ref {u_ref.shape}; want ({n},8), ({n},{H + 1},8), ({n},{H},6)")
             active = np.all(np.isfinite(poses), axis=1)
             act = np.flatnonzero(active)
             if act.size == 0:

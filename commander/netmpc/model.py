@@ -33,3 +33,43 @@ class VehicleModel:
         if key not in self._maps:
             self._maps[key] = getattr(self, name).map(count, "serial")
         return self._maps[key]
+
+    def mapped_fn(self, fn: ca.Function, count: int) -> ca.Function:
+        """Any per-vehicle Function mapped over ``count`` columns (cached by name)."""
+        key = (fn.name(), count)
+        if key not in self._maps:
+            self._maps[key] = fn.map(count, "serial")
+        return self._maps[key]
+
+
+def error_map(xd: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """(M, M^-1) with dq.error(x, xd) = 1 - M x, M = H-8(xd) C8 (vec8(x* xd) = H-8(xd) C8 x).
+
+    M^-1 = C8 H-8(xd*) for a unit xd (H-8(xd*) H-8(xd) = H-8(xd xd*) = I).
+    """
+    c8 = ca.DM(dq.C8)
+    return ca.mtimes(dq.hminus8(xd), c8), ca.mtimes(c8, dq.hminus8(dq.conj(xd)))
+
+
+def error_state_linearisation(model: VehicleModel) -> ca.Function:
+    """The exact step linearised at (xb, ub), written in error coordinates e = 1 - M x.
+
+    Inputs: xb, ub (linearisation point of step k), xb1 (linearisation point of the position at
+    k+1), xd, xd1 (references at k and k+1). Outputs: e_{k+1} = Ae e_k + Be u_k + ce and the
+    position p_{k+1} = Pa e_k + Pb u_k + pc (so state constraints at k+1 sit in stage k, the
+    structure hpipm wants), and pb1 = p(xb1) for the half-space normals. Derivatives: CasADi AD.
+    """
+    xb, xb1, xd, xd1 = (ca.SX.sym(s, 8) for s in ("xb", "xb1", "xd", "xd1"))
+    ub = ca.SX.sym("ub", 6)
+    f, A, B = model.lin(xb, ub)
+    _, Minv0 = error_map(xd)
+    M1, _ = error_map(xd1)
+    one = ca.DM(dq.IDENTITY)
+    # x_{k+1} = xc + Ax e_k + B u_k
+    Ax = -ca.mtimes(A, Minv0)
+    xc = f - ca.mtimes(A, xb) - ca.mtimes(B, ub) + ca.mtimes(A, ca.mtimes(Minv0, one))
+    pb1, J1 = model.pos(xb1)
+    outs = [-ca.mtimes(M1, Ax), -ca.mtimes(M1, B), one - ca.mtimes(M1, xc),
+            ca.mtimes(J1, Ax), ca.mtimes(J1, B), pb1 + ca.mtimes(J1, xc - xb1), pb1]
+    return ca.Function("dq_lin_e", [xb, ub, xb1, xd, xd1], outs, ["xb", "ub", "xb1", "xd", "xd1"],
+                       ["Ae", "Be", "ce", "Pa", "Pb", "pc", "pb1"])

@@ -243,3 +243,139 @@ def layout_for(adjacency: np.ndarray, pin: np.ndarray, sep_pairs: tuple[tuple[in
                   if adjacency[a, b] != 0)
     return Layout(n_own=n, pin=tuple(float(p) for p in pin), edges=edges,
                   range_pairs=tuple((a, b) for a, b, _ in edges), sep_pairs=tuple(sep_pairs))
+
+
+def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
+    """The RTI QP in error coordinates e = 1 - x* x_d (see model.error_state_linearisation).
+
+    In e the stage cost is e^T (Q_pin + gamma L (x) I8) e: a *constant*, block-sparse Hessian
+    (I8 blocks), instead of dense G_i^T G_j blocks in x. Variables, stage-major (hpipm order):
+    [e_0 u_0 s_0 | ... | e_{H-1} u_{H-1} s_{H-1} | e_H] with s_k the slacks of the state
+    constraints at k+1, which are written through stage k (p_{k+1} = Pa e_k + Pb u_k + pc). Rows:
+    [gap_0 con_0 | ... | gap_{H-1} con_{H-1}], gap_k: Ae e_k + Be u_k + ce - e_{k+1} = 0.
+    Parameters (columns i H + k): Ae, Be, ce, Pa, Pb, pc, pb1, uref; neighbours: nbr_e (8, m (H+1))
+    their predicted errors, nbr_p (3, m (H+1)) their predicted positions.
+    """
+    H, n, m = cfg.horizon, lay.n_own, lay.n_nbr
+    W = H + 1
+    P = {
+        "Ae": ca.SX.sym("Ae", 8, 8 * n * H), "Be": ca.SX.sym("Be", 8, 6 * n * H),
+        "ce": ca.SX.sym("ce", 8, n * H), "Pa": ca.SX.sym("Pa", 3, 8 * n * H),
+        "Pb": ca.SX.sym("Pb", 3, 6 * n * H), "pc": ca.SX.sym("pc", 3, n * H),
+        "pb1": ca.SX.sym("pb1", 3, n * H), "uref": ca.SX.sym("uref", 6, n * H),
+        "nbr_e": ca.SX.sym("nbr_e", 8, m * W), "nbr_p": ca.SX.sym("nbr_p", 3, m * W),
+        "e0": ca.SX.sym("e0", 8, n),
+    }
+    box = cfg.z_min is not None or cfg.geofence is not None
+    pairs = sorted(set(lay.range_pairs if cfg.d_max is not None else ()) |
+                   set(lay.sep_pairs if cfg.d_min is not None else ()))
+    rng, sep = set(lay.range_pairs), set(lay.sep_pairs)
+    # e_0 is the measured error: a parameter, not a variable (a variable fixed by lb = ub bounds
+    # is degenerate for interior-point QP solvers and costs them many iterations)
+    E = [[P["e0"][:, i]] + [ca.SX.sym(f"e{i}_{k}", 8) for k in range(1, W)] for i in range(n)]
+    U = [[ca.SX.sym(f"u{i}_{k}", 6) for k in range(H)] for i in range(n)]
+    Sb = [[ca.SX.sym(f"sb{i}_{k}") for k in range(H)] for i in range(n)] if box else None
+    Sp = [[ca.SX.sym(f"sp{j}_{k}") for k in range(H)] for j in range(len(pairs))]
+    zl, lbz, ubz = [], [], []
+    ix = np.full((n, W, 8), -1, int)  # -1: e_0 (not in z)
+    iu = np.zeros((n, H, 6), int)
+    isl: list[int] = []
+    umax = np.array(cfg.u_max, float)
+    count = 0
+
+    def add(sym, lo, hi):
+        nonlocal count
+        zl.append(sym)
+        lbz.extend(np.broadcast_to(lo, sym.shape[0]))
+        ubz.extend(np.broadcast_to(hi, sym.shape[0]))
+        idx = np.arange(count, count + sym.shape[0])
+        count += sym.shape[0]
+        return idx
+
+    for k in range(W):
+        for i in range(n):
+            if k >= 1:
+                ix[i, k] = add(E[i][k], -INF, INF)
+        if k < H:
+            for i in range(n):
+                iu[i, k] = add(U[i][k], -umax, umax)
+            if box:
+                for i in range(n):
+                    isl.extend(add(Sb[i][k], 0.0, INF))
+            for j in range(len(pairs)):
+                isl.extend(add(Sp[j][k], 0.0, INF))
+    z = ca.vertcat(*zl)
+
+    def err(a, k):
+        return E[a][k] if a < n else P["nbr_e"][:, _col(a - n, k, W)]
+
+    # ---- cost (constant Hessian)
+    J = 0
+    for k in range(1, W):
+        wk = cfg.terminal_weight if k == H else 1.0
+        for i in range(n):
+            w = cfg.q * lay.pin[i] if lay.pin else cfg.q
+            if w:
+                J += wk * w * ca.sumsqr(E[i][k])
+        for a, b, w in lay.edges:
+            J += wk * cfg.formation_weight * w * ca.sumsqr(err(a, k) - err(b, k))
+    for i in range(n):
+        for k in range(H):
+            du = U[i][k] - P["uref"][:, _col(i, k, H)] if cfg.input_cost == "deviation" else U[i][k]
+            J += cfg.r * ca.sumsqr(du)
+    slacks = [Sb[i][k] for i in range(n) for k in range(H)] if box else []
+    slacks += [Sp[j][k] for j in range(len(pairs)) for k in range(H)]
+    if slacks:
+        s = ca.vertcat(*slacks)
+        J += cfg.slack_weight * ca.sum1(s) + 1e-6 * ca.sumsqr(s)  # tiny quadratic keeps H PD
+
+    # ---- rows [gap_k con_k]
+    gl, lbg, ubg = [], [], []
+
+    def con(expr, lo, hi):
+        gl.append(expr)
+        lbg.extend(np.broadcast_to(lo, expr.shape[0]))
+        ubg.extend(np.broadcast_to(hi, expr.shape[0]))
+
+    lo_box, hi_box = np.full(3, -INF), np.full(3, INF)
+    if cfg.geofence is not None:
+        lo_box, hi_box = np.array(cfg.geofence[0], float), np.array(cfg.geofence[1], float)
+    if cfg.z_min is not None:
+        lo_box[2] = max(lo_box[2], cfg.z_min)
+
+    def blk(name, c, w):
+        return P[name][:, w * c:w * c + w]
+
+    for k in range(H):
+        pos1, pbar1 = [], []
+        for i in range(n):
+            c = _col(i, k, H)
+            con(ca.mtimes(blk("Ae", c, 8), E[i][k]) + ca.mtimes(blk("Be", c, 6), U[i][k]) + P["ce"][:, c]
+                - E[i][k + 1], 0.0, 0.0)
+            pos1.append(ca.mtimes(blk("Pa", c, 8), E[i][k]) + ca.mtimes(blk("Pb", c, 6), U[i][k])
+                        + P["pc"][:, c])
+            pbar1.append(P["pb1"][:, c])
+        for j in range(m):
+            pos1.append(P["nbr_p"][:, _col(j, k + 1, W)])
+            pbar1.append(P["nbr_p"][:, _col(j, k + 1, W)])
+        if box:
+            for i in range(n):
+                for ax in range(3):
+                    if np.isfinite(lo_box[ax]):
+                        con(pos1[i][ax] + Sb[i][k], lo_box[ax], INF)
+                    if np.isfinite(hi_box[ax]):
+                        con(pos1[i][ax] - Sb[i][k], -INF, hi_box[ax])
+        for j, (a, b) in enumerate(pairs):
+            db = pbar1[a] - pbar1[b]
+            dist = ca.dot(db, pos1[a] - pos1[b]) / ca.sqrt(ca.sumsqr(db) + 1e-12)
+            if (a, b) in rng and cfg.d_max is not None:
+                con(dist - Sp[j][k], -INF, cfg.d_max)
+            if (a, b) in sep and cfg.d_min is not None:
+                con(dist + Sp[j][k], cfg.d_min, INF)
+    g = ca.vertcat(*gl)
+    shift = np.arange(count)
+    for i in range(n):
+        shift[ix[i, 1:-1].ravel()] = ix[i, 2:].ravel()
+        shift[iu[i, :-1].ravel()] = iu[i, 1:].ravel()
+    return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(lbz, float),
+                   np.array(ubz, float), ix, iu, np.array(isl, int), shift)

@@ -15,9 +15,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from commander import dq
+
 from .config import MpcConfig
-from .model import VehicleModel
-from .problem import Layout, Problem, build_problem
+from .model import VehicleModel, error_state_linearisation
+from .problem import Layout, Problem, build_linear_problem
 
 log = logging.getLogger(__name__)
 
@@ -30,8 +32,7 @@ SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
     "proxqp": {"proxqp": {"eps_abs": 1e-9, "max_iter": 1000}, "warm_start_primal": True,
                "warm_start_dual": True},
     "piqp": {"piqp": {"eps_abs": 1e-9, "eps_rel": 1e-10, "verbose": False}},
-    "hpipm": {"hpipm": {"tol_stat": 1e-9, "tol_eq": 1e-10, "tol_ineq": 1e-10, "tol_comp": 1e-10,
-                        "iter_max": 100, "warm_start": 0}},
+    "hpipm": {},
     "daqp": {},
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False, "max_iter": 2000},
     "highs": {"highs": {"output_flag": False}},
@@ -40,42 +41,47 @@ SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
 
 
 class QpBackend:
-    """One prebuilt RTI QP for a fixed layout (vehicle subset, pairs)."""
+    """One prebuilt RTI QP for a fixed layout (vehicle subset, pairs), in error coordinates."""
 
     def __init__(self, cfg: MpcConfig, lay: Layout, model: VehicleModel, solver: str | None = None) -> None:
         t0 = time.perf_counter()
         self.cfg, self.lay, self.model = cfg, lay, model
         self.solver_name = solver or cfg.qp_solver
-        prob: Problem = build_problem(cfg, lay, model, "linear")
+        prob: Problem = build_linear_problem(cfg, lay)
         self.prob = prob
-        H, n, W = cfg.horizon, lay.n_own, cfg.horizon + 1
+        H, n, m, W = cfg.horizon, lay.n_own, lay.n_nbr, cfg.horizon + 1
         z, P = prob.z, prob.params
         zero = ca.DM.zeros(z.shape)
         hess, grad = ca.hessian(prob.cost, z)
         Acon = ca.jacobian(prob.g, z)
         g0 = ca.substitute(prob.g, z, zero)
-        names = ["x0", "xref", "uref", "nbr_x", "nbr_xref", "xbar", "ubar", "f", "A", "B"]
+        names = ["Ae", "Be", "ce", "Pa", "Pb", "pc", "pb1", "uref", "nbr_e", "nbr_p", "e0"]
         outs = [hess, ca.substitute(grad, z, zero), Acon, prob.lbg - g0, prob.ubg - g0,
                 ca.substitute(prob.cost, z, zero)]
         assemble = ca.Function("qp_assemble", [P[k] for k in names], outs, names,
                                ["h", "g", "a", "lba", "uba", "c0"], {"cse": True})
-        # MX wrapper: linearise (mapped model Jacobians) then assemble, one call per tick.
-        mx = {k: ca.MX.sym(k, *P[k].shape) for k in names[:7]}
-        dyn_cols = [i * W + k for i in range(n) for k in range(H)]
-        f, A, B = model.mapped("lin", n * H)(mx["xbar"][:, dyn_cols], mx["ubar"])
-        res = assemble(mx["x0"], mx["xref"], mx["uref"], mx["nbr_x"], mx["nbr_xref"], mx["xbar"],
-                       mx["ubar"], f, A, B)
-        self.data = ca.Function("qp_data", [mx[k] for k in names[:7]], list(res), names[:7],
+        # MX wrapper: linearise (model Jacobians mapped over vehicles x horizon), then assemble.
+        xbar, ubar = ca.MX.sym("xbar", 8, n * W), ca.MX.sym("ubar", 6, n * H)
+        xref, uref = ca.MX.sym("xref", 8, n * W), ca.MX.sym("uref", 6, n * H)
+        nbr_e, nbr_p = ca.MX.sym("nbr_e", 8, m * W), ca.MX.sym("nbr_p", 3, m * W)
+        e0 = ca.MX.sym("e0", 8, n)
+        now = [i * W + k for i in range(n) for k in range(H)]
+        nxt = [i * W + k + 1 for i in range(n) for k in range(H)]
+        lin = model.mapped_fn(error_state_linearisation(model), n * H)
+        res = lin(xbar[:, now], ubar, xbar[:, nxt], xref[:, now], xref[:, nxt])
+        out = assemble(*res, uref, nbr_e, nbr_p, e0)
+        self.data = ca.Function("qp_data", [xbar, ubar, xref, uref, nbr_e, nbr_p, e0], list(out),
+                                ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0"],
                                 ["h", "g", "a", "lba", "uba", "c0"])
         opts = dict(SOLVER_OPTIONS.get(self.solver_name, {}))
         opts["error_on_fail"] = False
         self.conic = ca.conic("netmpc_qp", self.solver_name, {"h": hess.sparsity(), "a": Acon.sparsity()},
                               opts)
         self.nz, self.ng = z.shape[0], prob.g.shape[0]
-        self.ix0 = prob.ix[:, 0].ravel()
-        self.z = None  # warm start (previous solution), lam_x, lam_a
+        self.z: np.ndarray | None = None  # warm start (previous solution), lam_x, lam_a
         self.lam_x = np.zeros(self.nz)
         self.lam_a = np.zeros(self.ng)
+        self._empty8, self._empty3 = np.zeros((8, 0)), np.zeros((3, 0))
         self.build_time = time.perf_counter() - t0
         log.debug("qp backend %s: %d vars, %d rows, built in %.3f s", self.solver_name, self.nz, self.ng,
                   self.build_time)
@@ -86,23 +92,21 @@ class QpBackend:
         self.lam_a[:] = 0
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
-              ubar: np.ndarray, nbr_x: np.ndarray | None = None,
-              nbr_xref: np.ndarray | None = None) -> dict[str, Any]:
-        """One RTI step. Arrays are (n, H+1, 8) / (n, H, 6) / (n, 8); returns plan and stats."""
-        m = self.lay.n_nbr
-        nb = np.zeros((8, 0)) if not m else nbr_x.reshape(-1, 8).T
-        nbr = np.zeros((8, 0)) if not m else nbr_xref.reshape(-1, 8).T
-        h, g, a, lba, uba, c0 = self.data(x0.T, xref.reshape(-1, 8).T, uref.reshape(-1, 6).T, nb, nbr,
-                                          xbar.reshape(-1, 8).T, ubar.reshape(-1, 6).T)
-        lbx = self.prob.lbz.copy()
-        ubx = self.prob.ubz.copy()
-        lbx[self.ix0] = ubx[self.ix0] = x0.ravel()
-        zw = self.z[self.prob.shift] if self.z is not None else np.zeros(self.nz)
-        if self.z is None:
-            zw[self.prob.ix] = xbar
+              ubar: np.ndarray, nbr_e: np.ndarray | None = None,
+              nbr_p: np.ndarray | None = None) -> dict[str, Any]:
+        """One RTI step. Arrays (n, H+1, 8) / (n, H, 6) / (n, 8); neighbours' predicted errors
+        (m, H+1, 8) and positions (m, H+1, 3). Returns the plan (poses) and stats."""
+        ne = self._empty8 if not self.lay.n_nbr else nbr_e.reshape(-1, 8).T
+        npos = self._empty3 if not self.lay.n_nbr else nbr_p.reshape(-1, 3).T
+        e0 = dq.error(x0, xref[:, 0])
+        h, g, a, lba, uba, c0 = self.data(xbar.reshape(-1, 8).T, ubar.reshape(-1, 6).T,
+                                          xref.reshape(-1, 8).T, uref.reshape(-1, 6).T, ne, npos, e0.T)
+        if self.z is not None:
+            zw = self.z[self.prob.shift]
+        else:
+            zw = np.zeros(self.nz)
             zw[self.prob.iu] = ubar
-        zw[self.ix0] = x0.ravel()
-        sol = self.conic(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx, x0=zw,
+        sol = self.conic(h=h, g=g, a=a, lba=lba, uba=uba, lbx=self.prob.lbz, ubx=self.prob.ubz, x0=zw,
                          lam_x0=self.lam_x, lam_a0=self.lam_a)
         st = self.conic.stats()
         zs = np.asarray(sol["x"]).ravel()
@@ -114,10 +118,12 @@ class QpBackend:
             self.lam_a = np.asarray(sol["lam_a"]).ravel()
         else:
             self.reset()
-        it = st.get("iter_count", st.get("iterations", st.get("n_iter", -1)))
+        it = st.get("iter_count", st.get("iter", st.get("n_iter", -1)))
+        e = zs[self.prob.ix]
+        e[:, 0] = e0
+        x = dq.mul(xref, dq.conj(dq.IDENTITY - e))  # e = 1 - x* xd  <=>  x = xd (1 - e)*
         return {
-            "ok": ok, "status": "ok" if ok else status,
-            "x": zs[self.prob.ix], "u": zs[self.prob.iu],
+            "ok": ok, "status": "ok" if ok else status, "x": x, "u": zs[self.prob.iu],
             "slack": float(zs[self.prob.islack].max()) if self.prob.islack.size else 0.0,
             "cost": float(sol["cost"]) + float(c0), "iterations": int(it) if it is not None else -1,
         }

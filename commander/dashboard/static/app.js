@@ -299,7 +299,13 @@ function drawPlot(canvas, series, opts = {}) {
   const shown = Math.min(dash.window, Math.max(30, Math.ceil(have / 30) * 30));
   const tmin = tmax - shown;
   let ymin = Infinity, ymax = -Infinity;
-  for (const s of series) for (const [, y] of s.points) { if (y < ymin) ymin = y; if (y > ymax) ymax = y; }
+  for (const s of series) {
+    for (const [, y] of s.points) {
+      if (y === null) continue;  // a gap, not a zero
+      if (y < ymin) ymin = y;
+      if (y > ymax) ymax = y;
+    }
+  }
   if (!Number.isFinite(ymin)) { ymin = 0; ymax = 1; }
   if (opts.zero) ymin = Math.min(0, ymin);
   if (ymax - ymin < 1e-9) ymax = ymin + 1;

@@ -1,0 +1,323 @@
+"""The dashboard page in real headless Chromium (Debian's /usr/bin/chromium driven by Playwright).
+
+Most tests drive a `DemoControl` whose state the test changes; the last one flies the real
+MissionRunner against the stub over UDP MAVLink and lands it from the page.
+Set DASHBOARD_SCREENSHOT=path to save a mid-flight screenshot from that flight (docs/dashboard.png).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import os
+import random
+import socket
+import time
+from pathlib import Path
+
+import playwright.async_api as playwright_api  # noqa: E402
+import pytest
+import pytest_asyncio
+
+from commander.dashboard import start_dashboard
+from commander.dashboard.demo import DemoControl
+
+CHROMIUM = "/usr/bin/chromium"
+# `make test` installs Debian's chromium; without it these tests must fail, not vanish.
+assert os.path.exists(CHROMIUM), "Debian chromium missing (make test installs it: apt-get install chromium)"
+
+ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+ROOT = Path(__file__).resolve().parents[1]
+QUICK = ROOT / "tests" / "data" / "missions" / "quick_square4.yaml"
+PNG_1PX = base64.b64decode(
+    "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAAfFcSJAAAADUlEQVR42mP8z8BQDwAEhQGAhKmMIQAAAABJRU5ErkJggg==")
+
+pytestmark = pytest.mark.asyncio(loop_scope="module")
+
+
+@pytest_asyncio.fixture(loop_scope="module", scope="module")
+async def browser():
+    async with playwright_api.async_playwright() as p:
+        b = await p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        await b.close()
+
+
+@pytest_asyncio.fixture(loop_scope="module")
+async def page(browser):
+    ctx = await browser.new_context(viewport={"width": 1400, "height": 1000})
+    pg = await ctx.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    yield pg
+    await ctx.close()
+    assert not errors, errors  # no JavaScript exception in any test
+
+
+@pytest_asyncio.fixture(loop_scope="module")
+async def demo():
+    control = DemoControl(n=4)
+    d = await start_dashboard(control, port=0, stream_hz=10.0, history_seconds=30.0, announce=False)
+    yield d, control
+    await control.stop_sim()
+    await d.stop()
+
+
+async def wait_for(pred, timeout: float = 5.0, what: str = "condition"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        value = await pred()
+        if value:
+            return value
+        await asyncio.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+async def row_attr(pg, vid: int, attr: str) -> str | None:
+    return await pg.get_attribute(f'#vehicles tr[data-id="{vid}"]', attr)
+
+
+async def test_page_shows_vehicles_states_and_live_updates(page, demo):
+    d, control = demo
+    await page.goto(d.url)
+    await page.wait_for_selector('#vehicles tr[data-id="4"]')
+    assert await page.inner_text("#conn") == "live"
+    assert await page.inner_text("#phase") == "idle"
+    assert await page.inner_text("#mission") == "demo-hexagon-4"
+    row = await page.inner_text('#vehicles tr[data-id="1"]')
+    assert "HOLD" in row and "disarmed" in row and "ON_GROUND" in row and "100 %" in row
+    for vid, st in ((1, "not_offboard"), (2, "stale"), (3, "lost"), (4, "failsafe")):
+        control.v[vid]["state"] = st
+    await wait_for(lambda: row_attr(page, 3, "data-state"), what="state change")
+    await wait_for(lambda: _eq(row_attr(page, 4, "data-state"), "failsafe"), what="failsafe row")
+    colours = {}
+    for vid in (1, 2, 3, 4):
+        assert await row_attr(page, vid, "class") == f"st-{control.v[vid]['state']}"
+        colours[vid] = await page.eval_on_selector(
+            f'#vehicles tr[data-id="{vid}"] td', "td => getComputedStyle(td).backgroundColor")
+    assert len(set(colours.values())) == 4 and "rgba(0, 0, 0, 0)" not in colours.values()
+    assert "lost" in await page.inner_text('#vehicles tr[data-id="3"]')
+    # Live: >= 5 frames a second reach the page, and a state change shows within a frame or two.
+    f0 = await page.evaluate("window.__dash.frames")
+    await asyncio.sleep(1.0)
+    assert await page.evaluate("window.__dash.frames") - f0 >= 5
+    control.phase = "formation"
+    control.v[2]["pos"] = [1.24, -3.5, 7.76]
+    await wait_for(lambda: _eq(page.inner_text("#phase"), "formation"), timeout=1.0, what="phase")
+    await wait_for(lambda: _contains(page.inner_text('#vehicles tr[data-id="2"]'), "1.2, -3.5, 7.8"),
+                   timeout=1.0, what="position")
+
+
+async def _eq(coro, value):
+    return (await coro) == value
+
+
+async def _contains(coro, value):
+    return value in (await coro)
+
+
+async def canvas_ink(pg, sel: str) -> int:
+    """Number of non-transparent pixels drawn on a canvas."""
+    return await pg.eval_on_selector(sel, """c => {
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; }""")
+
+
+async def test_late_page_draws_history_and_top_view(page, demo):
+    d, control = demo
+    await control.command("start")
+    control.start_sim()
+    await asyncio.sleep(1.5)  # flight under way before the page opens
+    await page.goto(d.url)
+    await page.wait_for_function("window.__dash.frames > 0")
+    n = await page.evaluate("window.__dash.samples.length")
+    assert n >= 12  # ~1.5 s of 10 Hz history arrived with the first message
+    alts = await page.evaluate("window.__dash.samples.map(s => s.alt['1'])")
+    assert alts[0] < alts[-1]  # climbing, drawn from the server-side ring
+    for sel in ("#topview", "#plot-alt", "#plot-err", "#plot-solve"):
+        assert await canvas_ink(page, sel) > 2000, sel
+    # Top view is drawn from vehicles, slots and edges of the current state.
+    st = await page.evaluate("window.__dash.state")
+    assert all(v["slot"] is not None for v in st["vehicles"]) and len(st["edges"]) == 4
+
+
+async def test_controls_confirm_dialog_and_results(page, demo):
+    d, control = demo
+    await page.goto(d.url)
+    await page.wait_for_selector('#vehicles tr[data-id="2"]')
+    assert await page.is_hidden("#confirm")
+    # Destructive: asks first; cancel sends nothing.
+    await page.click("#btn-land")
+    await page.wait_for_selector("#confirm", state="visible")
+    assert "Land ALL" in await page.inner_text("#confirm-text")
+    await page.click("#confirm-cancel")
+    assert await page.is_hidden("#confirm")
+    assert "cancelled" in await page.inner_text("#result")
+    assert control.commands == []
+    # Confirmed, but refused by the runner: the page says so and why.
+    await page.click("#btn-land")
+    await page.click("#confirm-ok")
+    await page.wait_for_selector('#result[data-status="refused"]')
+    assert "no vehicle in the air" in await page.inner_text("#result")
+    # Start (confirmed) is accepted; hold all needs no confirmation.
+    await page.click("#btn-start")
+    await page.click("#confirm-ok")
+    await page.wait_for_selector('#result[data-status="accepted"]')
+    assert "mission started" in await page.inner_text("#result")
+    await page.click("#btn-hold")
+    await wait_for(lambda: _contains(page.inner_text("#result"), "hold_all: accepted"), what="hold result")
+    assert await page.is_hidden("#confirm")
+    # Per-vehicle land, with its own confirmation naming the vehicle.
+    await page.click('#vehicles tr[data-id="2"] button[data-command="land"]')
+    assert await page.inner_text("#confirm-text") == "Land vehicle 2?"
+    await page.click("#confirm-ok")
+    await wait_for(lambda: _contains(page.inner_text("#result"), "land vehicle 2: accepted"), what="land 2")
+    control.refuse["rtl_all"] = "RTL refused: no home position"
+    await page.click("#btn-rtl")
+    await page.click("#confirm-ok")
+    await wait_for(lambda: _contains(page.inner_text("#result"), "refused — RTL refused: no home position"),
+                   what="rtl refusal")
+    assert control.commands == [("land_all", None), ("start", None), ("hold_all", None), ("land", 2),
+                                ("rtl_all", None)]
+    await wait_for(lambda: _eq(row_attr(page, 2, "data-landed"), "IN_AIR"), what="row landed attr")
+
+
+async def test_report_figures_viewable(page, demo, tmp_path):
+    d, control = demo
+    await page.goto(d.url)
+    await page.wait_for_selector('#vehicles tr[data-id="1"]')
+    assert await page.is_hidden("#report")
+    (tmp_path / "figures").mkdir()
+    (tmp_path / "figures" / "errors.png").write_bytes(PNG_1PX)
+    metrics = {"rmse_m": 0.0123, "vehicles": {"1": {"settle_s": 4.5}}}
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    control.report = str(tmp_path)
+    control.done = True
+    await page.wait_for_selector("#report", state="visible")
+    await page.wait_for_function("document.querySelector('#report-figures img')?.naturalWidth > 0")
+    metrics = await page.inner_text("#report-metrics")
+    assert "rmse_m" in metrics and "0.0123" in metrics and "vehicles.1.settle_s" in metrics
+    assert await page.inner_text("#report-figures figcaption") == "figures/errors.png"
+
+
+async def test_token_required_on_non_loopback_bind(page):
+    control = DemoControl(n=2)
+    d = await start_dashboard(control, host="127.0.0.2", port=0, announce=False)
+    try:
+        await page.goto(d.base_url)  # no token: the page loads but the API refuses it
+        await page.wait_for_selector("#auth-banner", state="visible")
+        assert "Not authorised" in await page.inner_text("#auth-banner")
+        status = await page.evaluate("""async () => (await fetch('/api/command', {method: 'POST',
+            headers: {'Content-Type': 'application/json'}, body: '{"command":"start"}'})).status""")
+        assert status == 401 and control.commands == []
+        await page.goto(d.url)  # the printed URL carries ?token=
+        await page.wait_for_selector('#vehicles tr[data-id="2"]')
+        await page.click("#btn-start")
+        await page.click("#confirm-ok")
+        await page.wait_for_selector('#result[data-status="accepted"]')
+        assert control.commands == [("start", None)]
+    finally:
+        await d.stop()
+
+
+# ------------------------------------------------------------------ the real runner + stub
+def free_base(n: int) -> int:
+    for _ in range(200):
+        base = random.randint(20000, 60000)
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free UDP port block")
+
+
+async def test_e2e_demo_flight_land_all_from_page(page, tmp_path):
+    import yaml
+
+    import links
+    from commander.flight import DEFAULT_HOME
+    from commander.mission import parse_mission
+    from commander.runner import MissionRunner
+    from sim_stub import Stub, StubConfig
+
+    data = yaml.safe_load(QUICK.read_text())
+    data["flight"]["phases"] = [{"name": "form", "duration": 120.0}]  # only the operator ends this flight
+    # Chromium shares the 2 CI cores with the solver here; a late solve is the runner's business (its own
+    # tests), not what this test is about, so do not let a few of them end the flight early.
+    data["failsafe"].update(deadline=1.0, max_deadline_misses=1000)
+    mission = parse_mission(data, str(QUICK))
+    base = free_base(mission.n)
+    home = mission.origin or DEFAULT_HOME
+    spawn = [(float(x), float(y), 0.0) for x, y, _ in mission.initial_positions(None)]
+    cfg = StubConfig(vehicles=mission.n, base_port=base, speed=1.0, profile=mission.simulation.profile,
+                     home=home, spawn=spawn)
+    urls = [f"udpin://127.0.0.1:{base + i}" for i in range(mission.n)]
+    async with Stub(cfg) as stub:
+        swarm = await links.connect_swarm(urls, backend="pymavlink", origin=home, timeout=10.0)
+        runner = MissionRunner(mission, swarm, tmp_path, truth=stub.truth_poses, wait_for_start=True)
+        board = await start_dashboard(runner, port=0, announce=False)
+        run = asyncio.create_task(runner.run())
+        try:
+            await page.goto(board.url)
+            await page.wait_for_selector(f'#vehicles tr[data-id="{mission.n}"]')
+            await page.click("#btn-start")
+            await page.click("#confirm-ok")
+            await page.wait_for_selector('#result[data-status="accepted"]')
+
+            async def errors():
+                st = await page.evaluate("window.__dash.state")
+                errs = [v["error"] for v in st["vehicles"]]
+                return errs if all(e is not None for e in errs) and st["phase"] == "form" else None
+
+            first = await wait_for(errors, timeout=40.0, what="formation phase with slots")
+            shot = os.environ.get("DASHBOARD_SCREENSHOT")
+            if shot:  # mid-flight: vehicles on their way, dashed lines to their slots
+                await asyncio.sleep(1.2)
+                await page.screenshot(path=shot, full_page=True)
+            await wait_for(lambda: _all_below(errors, [max(0.35, 0.5 * e) for e in first]), timeout=20.0,
+                           what="every vehicle halfway to its slot")
+            st = await page.evaluate("window.__dash.state")
+            assert all(v["mode"] == "OFFBOARD" and v["state"] == "ok" for v in st["vehicles"])
+            shown = [await page.inner_text(f'#vehicles tr[data-id="{v}"] td.err') for v in mission.ids]
+            assert all(s.endswith(" m") for s in shown)
+            assert await canvas_ink(page, "#topview") > 2000
+            last = await page.evaluate("window.__dash.samples[window.__dash.samples.length - 1]")
+            assert last["solve_time"] is not None and 0 < last["solve_time"] < 1.0, last
+            assert last["deadline"] is not None and last["formation_error"] is not None, last
+            await page.click("#btn-land")
+            await page.wait_for_selector("#confirm", state="visible")
+            await page.click("#confirm-ok")
+            await page.wait_for_selector('#result[data-status="accepted"]')
+            assert "land" in await page.inner_text("#result")
+
+            async def all_landed():
+                # MAV_LANDED_STATE_ON_GROUND = 1, from the stub's own truth
+                stub_down = all(not v.armed and v.landed_state == 1 for v in stub.vehicles)
+                rows = [await row_attr(page, v, "data-landed") for v in mission.ids]
+                return stub_down and all(r == "ON_GROUND" for r in rows)
+
+            await wait_for(all_landed, timeout=40.0, what="every stub vehicle landed and shown landed")
+            summary = await asyncio.wait_for(run, 30.0)
+            assert summary.state == "done" and "land" in summary.reason
+        finally:
+            if not run.done():
+                run.cancel()
+                await asyncio.gather(run, return_exceptions=True)
+            await board.stop()
+            runner.close()
+            await swarm.close()
+
+
+async def _all_below(getter, limits):
+    errs = await getter()
+    return errs is not None and all(e < lim for e, lim in zip(errs, limits))

@@ -1,0 +1,159 @@
+"""Net-MPC: real CasADi solves in closed loop on the exact DQ kinematics (DESIGN sections 4-5)."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from commander import dq
+from commander.netmpc import MpcConfig, NetMpc, VehicleModel
+from commander.netmpc.bench_tick import HEXAGON, ground_start, paper_graph, static_reference
+
+TS, H = 0.2, 15
+
+
+def closed_loop(mpc: NetMpc, x: np.ndarray, ref, ticks: int, t0: float = 0.0):
+    """Run ``ticks`` ticks; ref(t) -> (x_ref, u_ref). Returns poses and results per tick."""
+    xs, res = [x], []
+    for k in range(ticks):
+        xr, ur = ref(t0 + k * TS)
+        r = mpc.tick(x, xr, ur, t0 + k * TS)
+        assert r.ok, r.status
+        x = dq.step(x, r.u, TS)
+        xs.append(x)
+        res.append(r)
+    return np.array(xs), res
+
+
+def pos_err(x: np.ndarray, targets: np.ndarray) -> float:
+    return float(np.max(np.linalg.norm(dq.translation(x) - targets, axis=-1)))
+
+
+@pytest.mark.parametrize("backend", ["qp", "ipopt"])
+def test_hexagon_converges_like_the_paper(backend):
+    cfg = MpcConfig(backend=backend)
+    mpc = NetMpc(cfg, paper_graph(), np.ones(6))
+    xr, ur = static_reference(HEXAGON, H)
+    xs, res = closed_loop(mpc, ground_start(HEXAGON, seed=3), lambda t: (xr, ur), 60)
+    errs = [pos_err(x, HEXAGON) for x in xs]
+    assert errs[0] > 9.0
+    assert errs[40] < 1e-3  # converged within 40 ticks (8 s)
+    assert errs[-1] <= 8.95e-5  # the paper's steady-state error
+    e = dq.error(xs[-1], xr[:, 0])
+    assert np.linalg.norm(e) < 1e-4
+    U = np.array([r.u for r in res])
+    assert np.all(np.abs(U) <= np.array(cfg.u_max) + 1e-9)
+    assert np.abs(U[:5, :, 5]).max() > 2.9  # the climb saturates v_z = 3 m/s
+    assert all(r.slack <= 1e-6 for r in res)
+
+
+def test_qp_and_ipopt_agree_on_first_input():
+    xr, ur = static_reference(HEXAGON, H)
+    rng = np.random.default_rng(1)
+    x = dq.from_position_yaw(HEXAGON + rng.normal(scale=0.3, size=(6, 3)), rng.normal(scale=0.1, size=6))
+    u = {}
+    for b in ("qp", "ipopt"):
+        r = NetMpc(MpcConfig(backend=b), paper_graph(), np.ones(6)).tick(x, xr, ur)
+        assert r.ok
+        u[b] = r.u
+    # one RTI step from a hold linearisation vs the converged NLP: close, not identical
+    assert np.max(np.abs(u["qp"] - u["ipopt"])) < 0.05 * np.max(np.abs(u["ipopt"])) + 1e-3
+
+
+def test_model_jacobian_matches_finite_differences():
+    m = VehicleModel(TS)
+    rng = np.random.default_rng(2)
+    x = dq.from_position_yaw(rng.normal(size=3), 0.7)
+    u = rng.normal(size=6)
+    f, A, B = (np.asarray(v) for v in m.lin(x, u))
+    assert np.allclose(f.ravel(), dq.step(x, u, TS), atol=1e-12)
+    h = 1e-6
+    Afd = np.stack([(dq.step(x + h * np.eye(8)[j], u, TS) - dq.step(x - h * np.eye(8)[j], u, TS)) / (2 * h)
+                    for j in range(8)], axis=1)
+    Bfd = np.stack([(dq.step(x, u + h * np.eye(6)[j], TS) - dq.step(x, u - h * np.eye(6)[j], TS)) / (2 * h)
+                    for j in range(6)], axis=1)
+    assert np.allclose(A, Afd, atol=1e-7) and np.allclose(B, Bfd, atol=1e-7)
+    assert isinstance(m.mapped("lin", 4), ca.Function)
+
+
+def test_moving_reference_tracked_with_feed_forward():
+    v = np.array([1.0, 0.5, 0.2])
+    x0 = dq.from_position_yaw(HEXAGON, np.zeros(6))
+
+    def ref(t):
+        k = np.arange(H + 1) * TS + t
+        p = HEXAGON[:, None] + v[None, None] * k[None, :, None]
+        xr = dq.from_position_yaw(p, np.zeros(p.shape[:2]))
+        return xr, np.broadcast_to(np.r_[0, 0, 0, v], (6, H, 6)).copy()
+
+    mpc = NetMpc(MpcConfig(), paper_graph(), np.ones(6))
+    xs, _ = closed_loop(mpc, dq.step(x0, np.tile(np.r_[0, 0, 0, 0.5, 0, 0], (6, 1)), TS), ref, 30)
+    target = HEXAGON + v * 30 * TS
+    assert pos_err(xs[-1], target) < 1e-3
+
+
+def test_range_constraint_binds_and_is_honoured():
+    # two linked vehicles asked to fly 12 m apart with d_max = 8: the range wins, softly but exactly
+    cfg = MpcConfig(d_max=8.0)
+    adj = np.array([[0, 1], [1, 0]], float)
+    targets = np.array([[-6.0, 0, 10], [6.0, 0, 10]])
+    xr, ur = static_reference(targets, H)
+    mpc = NetMpc(cfg, adj, np.ones(2))
+    x = dq.from_position_yaw(np.array([[-2.0, 0, 10], [2.0, 0, 10]]), np.zeros(2))
+    xs, res = closed_loop(mpc, x, lambda t: (xr, ur), 40)
+    d = np.linalg.norm(dq.translation(xs[:, 0]) - dq.translation(xs[:, 1]), axis=-1)
+    assert d[-1] > 7.9  # it binds
+    assert d.max() <= 8.0 + 2e-3
+    assert res[-1].slack < 1e-6  # feasible: no slack used
+
+
+def test_min_separation_pushes_vehicles_apart():
+    cfg = MpcConfig(d_min=3.0)
+    adj = np.array([[0, 1], [1, 0]], float)
+    targets = np.array([[-0.5, 0, 10], [0.5, 0, 10]])  # references only 1 m apart
+    xr, ur = static_reference(targets, H)
+    x = dq.from_position_yaw(np.array([[-2.0, 0.1, 10], [2.0, 0, 10]]), np.zeros(2))
+    xs, _ = closed_loop(NetMpc(cfg, adj, np.ones(2)), x, lambda t: (xr, ur), 30)
+    d = np.linalg.norm(dq.translation(xs[:, 0]) - dq.translation(xs[:, 1]), axis=-1)
+    assert d.min() >= 3.0 - 1e-2
+    assert d[-1] < 3.1  # as close as allowed
+
+
+def test_altitude_floor_honoured():
+    cfg = MpcConfig(z_min=5.0)
+    targets = np.array([[0.0, 0, 2.0]])  # asks to go below the floor
+    xr, ur = static_reference(targets, H)
+    x = dq.from_position_yaw(np.array([[0.0, 0, 9.0]]), np.zeros(1))
+    xs, res = closed_loop(NetMpc(cfg, np.zeros((1, 1)), np.ones(1)), x, lambda t: (xr, ur), 25)
+    z = dq.translation(xs)[..., 2]
+    assert z.min() >= 5.0 - 1e-3 and z[-1] < 5.01
+
+
+def test_missing_vehicle_is_dropped_and_others_solved():
+    xr, ur = static_reference(HEXAGON, H)
+    mpc = NetMpc(MpcConfig(), paper_graph(), np.array([1.0, 0, 0, 0, 0, 0]))  # only vehicle 1 pinned
+    x = ground_start(HEXAGON, seed=4)
+    r = mpc.tick(x, xr, ur)
+    assert r.ok and r.active.all() and not r.notes
+    x[0] = np.nan  # the only pinned vehicle disappears: followers track their own references
+    r = mpc.tick(x, xr, ur)
+    assert r.ok, r.status
+    assert not r.active[0] and r.active[1:].all()
+    assert np.all(r.u[0] == 0) and np.abs(r.u[1:, 5]).min() > 1.0  # the others still climb
+    assert np.all(np.isnan(r.predicted[0])) and np.all(np.isfinite(r.predicted[1:]))
+    assert r.notes and "pinned to own reference" in r.notes[0]
+
+
+@pytest.mark.parametrize("backend", ["qp", "ipopt"])
+def test_failure_returns_not_ok_without_raising(backend):
+    xr, ur = static_reference(HEXAGON, H)
+    mpc = NetMpc(MpcConfig(backend=backend), paper_graph(), np.ones(6))
+    xr_bad = xr.copy()
+    xr_bad[2, 3] = np.nan
+    r = mpc.tick(ground_start(HEXAGON), xr_bad, ur)
+    assert not r.ok and "reference" in r.status and np.all(r.u == 0)
+    r = mpc.tick(np.full((6, 8), np.nan), xr, ur)
+    assert not r.ok and np.all(r.u == 0)
+    r = mpc.tick(ground_start(HEXAGON)[:3], xr, ur)  # wrong shape
+    assert not r.ok and "shape" in r.status
+    r = mpc.tick(ground_start(HEXAGON), xr, ur)  # and it recovers
+    assert r.ok

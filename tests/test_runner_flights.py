@@ -1,0 +1,149 @@
+"""The mission runner flying the stub over real UDP MAVLink: nominal flight and the faults of issue 4."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from commander import dq
+from commander.flight import demo
+from commander.flightlog import read_flight_log
+from commander.mission import load_mission, parse_mission
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICK = ROOT / "tests" / "data" / "missions" / "quick_square4.yaml"
+
+
+def free_base(n: int) -> int:
+    """A base port with n consecutive free UDP ports (the stub sends to base+i)."""
+    for _ in range(200):
+        base = random.randint(20000, 60000)
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free UDP port block")
+
+
+def quick(**changes):
+    data = yaml.safe_load(QUICK.read_text())
+    for section, values in changes.items():
+        data.setdefault(section, {}).update(values)
+    return parse_mission(data, str(QUICK))
+
+
+def final_errors(flight) -> np.ndarray:
+    last = flight.truth[-1]
+    return np.linalg.norm(dq.translation(last) - dq.translation(flight.desired[-1]), axis=-1)
+
+
+async def test_nominal_flight_survives_garbage_and_logs(tmp_path):
+    mission = load_mission(QUICK)
+    base = free_base(mission.n)
+
+    async def garbage():
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for k in range(200):
+            s.sendto(os.urandom(random.randint(1, 300)) if k % 3 else b"\xfd\x09\x00", ("127.0.0.1", base))
+            await asyncio.sleep(0.05)
+        s.close()
+
+    junk = asyncio.create_task(garbage())
+    summary = await demo(mission, log_dir=tmp_path, base_port=base, progress=False)
+    await junk
+    assert summary.state == "done", summary.reason
+    assert summary.deadline_misses == 0
+    flight = read_flight_log(summary.flight_log)
+    assert len(flight.t) >= 30
+    # the formation is reached: against the commander's estimate and the stub's ground truth
+    assert np.all(final_errors(flight) < 0.05)
+    events = [e["detail"] for e in flight.events]
+    assert any("landed and disarmed" in e for e in events)
+    assert (tmp_path / "report" / "metrics.json").exists()
+
+
+async def test_vehicle_death_others_complete(tmp_path):
+    mission = quick(flight={"phases": [{"name": "form", "duration": 10.0}]})
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_base(4), progress=False,
+                         faults={"vehicles": {4: {"death": 11.0}}})
+    assert summary.state == "done", summary.reason
+    flight = read_flight_log(summary.flight_log)
+    dropped = [e for e in flight.events if e["event"] == "vehicle_dropped" and e["vehicle"] == 4]
+    assert dropped, "vehicle 4 was never dropped"
+    assert not flight.ticks[-1]["active"][3] and all(flight.ticks[-1]["active"][:3])
+    assert np.all(final_errors(flight)[:3] < 0.05)
+
+
+async def test_link_drop_and_rejoin(tmp_path):
+    mission = quick(flight={"phases": [{"name": "form", "duration": 14.0}]})
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_base(4), progress=False,
+                         faults={"vehicles": {2: {"link_drop": [[10.0, 13.0]]}}})
+    assert summary.state == "done", summary.reason
+    flight = read_flight_log(summary.flight_log)
+    v2 = [e for e in flight.events if e["vehicle"] == 2]
+    assert any(e["event"] == "vehicle_dropped" for e in v2)
+    assert any(e["event"] == "rejoin" for e in v2)
+    assert flight.ticks[-1]["active"][1], "vehicle 2 did not rejoin the problem"
+    assert final_errors(flight)[1] < 0.05
+
+
+async def test_refusal_to_arm_aborts_cleanly(tmp_path):
+    mission = load_mission(QUICK)
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_base(4), progress=False,
+                         faults={"vehicles": {3: {"refuse_arm": True}}})
+    assert summary.state == "aborted"
+    assert "vehicle 3" in summary.reason
+    assert summary.ticks == 0
+
+
+async def test_solver_past_deadline_holds_and_counts(tmp_path):
+    mission = quick(failsafe={"deadline": 0.0005, "max_deadline_misses": 5})
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_base(4), progress=False)
+    assert summary.state == "done"
+    assert summary.deadline_misses >= 5
+    assert "deadline" in summary.reason
+    flight = read_flight_log(summary.flight_log)
+    misses = [t for t in flight.ticks if t["deadline_miss"]]
+    assert len(misses) == summary.deadline_misses
+    # every missed tick commanded a hold (zero velocity), never a stale input
+    assert all(np.allclose(np.nan_to_num(np.array(t["u"], float)), 0.0) for t in misses)
+
+
+def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
+    base = free_base(4)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "commander.cli", "demo", str(QUICK), "--no-dashboard",
+         "--base-port", str(base), "--log-dir", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )
+    try:
+        for line in proc.stderr:
+            if " form " in line:
+                break
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=90)
+    finally:
+        proc.kill()
+    assert "Traceback" not in err
+    assert "interrupted" in out
+    flight = read_flight_log(tmp_path / "flight.jsonl")
+    details = [e["detail"] for e in flight.events]
+    assert any("interrupted" in d for d in details)
+    assert any("landed and disarmed" in d for d in details)
