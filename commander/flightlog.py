@@ -8,6 +8,8 @@ Format (version 1), one JSON object per line, each with a ``type``:
 - ``tick``: ``t`` (s since mission start), ``tick``, ``phase``, ``active`` (bool per vehicle),
   ``measured`` / ``desired`` (vec8 per vehicle, world ENU; null when missing), ``u`` (w_xyz,
   v_xyz per vehicle), ``status``, ``ok``, ``solve_time`` (s), ``deadline_miss`` (bool),
+  ``latency`` / ``latency_max`` (s, median / max over vehicles from receiving the pose used to
+  sending its setpoint),
   ``slack``, ``cost``, and in simulation ``truth`` (the stub's ground-truth vec8 per vehicle).
 - ``event``: ``t``, ``event`` (e.g. ``phase``, ``failsafe``, ``vehicle_dropped``), ``vehicle``
   (sysid or null), ``detail``.

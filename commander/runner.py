@@ -522,9 +522,14 @@ class MissionRunner:
         assert self._mission_t0 is not None
         t = time.monotonic() - self._mission_t0
         x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
-        out = await self.control.run(self._snapshots(), x_ref, u_ref, t)
+        tick_start = time.perf_counter()
+        snapshots = self._snapshots()
+        out = await self.control.run(snapshots, x_ref, u_ref, t)
         for sysid, (v_enu, yaw_rate) in out.setpoints.items():
             self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=2.5 * self.ts)
+        # telemetry-to-setpoint latency: age of the pose used + time until its setpoint left
+        spent = time.perf_counter() - tick_start
+        lat = [snapshots[s].age + spent for s in out.setpoints if s in snapshots]
         self.ticks += 1
         res = out.result
         if out.deadline_miss:
@@ -565,6 +570,7 @@ class MissionRunner:
             "tracking_error": tracking,
             "formation_error": formation,
             "status": "deadline_miss" if out.deadline_miss else (res.status if res is not None else "hold"),
+            "latency": float(np.median(lat)) if lat else None,
         }
         self.flog.tick(
             t=t,
@@ -578,6 +584,8 @@ class MissionRunner:
             ok=bool(res.ok) if res is not None else False,
             solve_time=out.wall_time,
             deadline_miss=out.deadline_miss,
+            latency=self.last_tick["latency"],
+            latency_max=max(lat) if lat else None,
             slack=float(res.slack) if res is not None else None,
             cost=_finite(res.cost) if res is not None else None,
             truth=self.truth() if self.truth is not None else None,

@@ -139,6 +139,8 @@ class SetpointStreamer(Periodic):
                 f"vehicle {self.target_system}: bad setpoint v={v_enu} yaw_rate={yaw_rate} ttl={ttl}"
             )
         self.setpoint = Setpoint(v, float(yaw_rate), self.clock() + ttl)
+        if self.running:
+            self._tick()  # a new command goes out now, not at the next stream slot (latency)
 
     def set_position_enu(self, p_enu: Any, yaw: float = 0.0, ttl: float = 0.5) -> None:
         """World-ENU position (m) and ENU heading (rad) valid for ttl; sent in the vehicle's frame."""

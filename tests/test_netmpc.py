@@ -157,3 +157,19 @@ def test_failure_returns_not_ok_without_raising(backend):
     assert not r.ok and "shape" in r.status
     r = mpc.tick(ground_start(HEXAGON), xr, ur)  # and it recovers
     assert r.ok
+
+
+def test_qp_structure_for_hpipm_and_bench_hook():
+    # roll/pitch rates bounded to 0 are not QP variables; stage dimensions describe the OCP
+    from commander.bench import bench_tick, fit_exponent
+    from commander.netmpc.problem import build_linear_problem, layout_for
+
+    cfg = MpcConfig(d_min=1.0, z_min=0.0)
+    prob = build_linear_problem(cfg, layout_for(paper_graph(), np.ones(6), ((0, 1), (2, 3))))
+    assert np.all(prob.iu[..., :2] == -1) and np.all(prob.iu[..., 2:] >= 0)
+    o = prob.ocp
+    assert o["N"] == [H] and o["nx"] == [0] + [48] * H and o["nu"] == [6 * 4 + 2] * H + [0]
+    assert sum(o["nx"]) + sum(o["nu"]) == prob.z.shape[0] and sum(o["ng"]) + 48 * H == prob.g.shape[0]
+    r = bench_tick(2, "qp", ticks=6, warmup=1)
+    assert r["ticks"] == 6 and r["fails"] == 0 and 0 < r["median"] <= r["p90"] <= r["max"]
+    assert abs(fit_exponent([{"n": 2, "median": 1.0}, {"n": 4, "median": 4.0}]) - 2.0) < 1e-9

@@ -135,7 +135,7 @@ def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
     )
     try:
         for line in proc.stderr:
-            if " form " in line:
+            if "s] form " in line:  # the progress line shows the mission phase
                 break
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=90)

@@ -32,7 +32,7 @@ class MpcConfig:
     geofence: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     slack_weight: float = 1e3  # exact L1 penalty on state-constraint slack
     backend: str = "qp"  # "qp" (default, real-time iteration) | "ipopt"
-    qp_solver: str = "osqp"  # CasADi conic plugin of the qp backend (eps 1e-8, warm start; bench_tick)
+    qp_solver: str = "hpipm"  # CasADi conic plugin of the qp backend (hpipm: bounded IPM iterations)
 
     def __post_init__(self) -> None:
         if self.horizon < 1:

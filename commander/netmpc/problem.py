@@ -61,6 +61,7 @@ class Problem:
     iu: np.ndarray  # (n_own, H, 6) indices of the inputs in z
     islack: np.ndarray  # indices of all slacks in z
     shift: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # z index of the next stage
+    ocp: dict[str, list[int]] | None = None  # stage dimensions N, nx, nu, ng (hpipm structure)
 
 
 def _col(i: int, k: int, width: int) -> int:
@@ -273,14 +274,24 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
     # e_0 is the measured error: a parameter, not a variable (a variable fixed by lb = ub bounds
     # is degenerate for interior-point QP solvers and costs them many iterations)
     E = [[P["e0"][:, i]] + [ca.SX.sym(f"e{i}_{k}", 8) for k in range(1, W)] for i in range(n)]
-    U = [[ca.SX.sym(f"u{i}_{k}", 6) for k in range(H)] for i in range(n)]
-    Sb = [[ca.SX.sym(f"sb{i}_{k}") for k in range(H)] for i in range(n)] if box else None
-    Sp = [[ca.SX.sym(f"sp{j}_{k}") for k in range(H)] for j in range(len(pairs))]
+    umax = np.array(cfg.u_max, float)
+    # inputs bounded to 0 (roll/pitch rates of a multirotor) are not variables at all: fewer
+    # variables, and no lb = ub rows that interior-point solvers handle badly
+    free = np.flatnonzero(umax > 0)
+    Uf = [[ca.SX.sym(f"u{i}_{k}", free.size) for k in range(H)] for i in range(n)]
+    U = [[ca.vertcat(*[Uf[i][k][list(free).index(c)] if c in free else ca.SX(0) for c in range(6)])
+          for k in range(H)] for i in range(n)]
+    # one slack per stage and constraint kind, shared by all its rows: the L1 penalty stays exact
+    # (zero slack whenever the linearised constraints can be met) and the stage keeps 4 n + 2
+    # variables instead of 5 n + n_pairs, which is what the Riccati cost of hpipm grows with
+    sbk = [ca.SX.sym(f"sb_{k}") for k in range(H)]
+    spk = [ca.SX.sym(f"sp_{k}") for k in range(H)]
+    Sb = [sbk for _ in range(n)] if box else None
+    Sp = [spk for _ in range(len(pairs))]
     zl, lbz, ubz = [], [], []
     ix = np.full((n, W, 8), -1, int)  # -1: e_0 (not in z)
-    iu = np.zeros((n, H, 6), int)
+    iu = np.full((n, H, 6), -1, int)  # -1: input fixed to 0 (not in z)
     isl: list[int] = []
-    umax = np.array(cfg.u_max, float)
     count = 0
 
     def add(sym, lo, hi):
@@ -298,12 +309,11 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
                 ix[i, k] = add(E[i][k], -INF, INF)
         if k < H:
             for i in range(n):
-                iu[i, k] = add(U[i][k], -umax, umax)
+                iu[i, k, free] = add(Uf[i][k], -umax[free], umax[free])
             if box:
-                for i in range(n):
-                    isl.extend(add(Sb[i][k], 0.0, INF))
-            for j in range(len(pairs)):
-                isl.extend(add(Sp[j][k], 0.0, INF))
+                isl.extend(add(sbk[k], 0.0, INF))
+            if pairs:
+                isl.extend(add(spk[k], 0.0, INF))
     z = ca.vertcat(*zl)
 
     def err(a, k):
@@ -323,8 +333,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
         for k in range(H):
             du = U[i][k] - P["uref"][:, _col(i, k, H)] if cfg.input_cost == "deviation" else U[i][k]
             J += cfg.r * ca.sumsqr(du)
-    slacks = [Sb[i][k] for i in range(n) for k in range(H)] if box else []
-    slacks += [Sp[j][k] for j in range(len(pairs)) for k in range(H)]
+    slacks = (sbk if box else []) + (spk if pairs else [])
     if slacks:
         s = ca.vertcat(*slacks)
         J += cfg.slack_weight * ca.sum1(s) + 1e-6 * ca.sumsqr(s)  # tiny quadratic keeps H PD
@@ -346,7 +355,9 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
     def blk(name, c, w):
         return P[name][:, w * c:w * c + w]
 
+    rows_at: list[int] = []
     for k in range(H):
+        rows_at.append(len(lbg))
         pos1, pbar1 = [], []
         for i in range(n):
             c = _col(i, k, H)
@@ -376,6 +387,10 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
     shift = np.arange(count)
     for i in range(n):
         shift[ix[i, 1:-1].ravel()] = ix[i, 2:].ravel()
-        shift[iu[i, :-1].ravel()] = iu[i, 1:].ravel()
+        shift[iu[i, :-1][:, free].ravel()] = iu[i, 1:][:, free].ravel()
+    rows_at.append(len(lbg))
+    nsl = int(box) + int(bool(pairs))
+    ocp = {"N": [H], "nx": [0] + [8 * n] * H, "nu": [n * free.size + nsl] * H + [0],
+           "ng": [rows_at[k + 1] - rows_at[k] - 8 * n for k in range(H)] + [0]}
     return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(lbz, float),
-                   np.array(ubz, float), ix, iu, np.array(isl, int), shift)
+                   np.array(ubz, float), ix, iu, np.array(isl, int), shift, ocp)

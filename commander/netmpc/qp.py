@@ -4,6 +4,11 @@ Per tick: one call of a CasADi Function that linearises the exact DQ step around
 previous plan (the model Jacobians mapped over vehicles x horizon) and assembles the QP numbers
 (H, g, A, bounds), then one call of the prebuilt conic solver, warm-started. No symbolic work
 and no Python loop over vehicles in the hot path.
+
+Default solver hpipm (Riccati-based interior point on the stage structure [u_0 s_0 | e_1 u_1 s_1
+| ... | e_H], dimensions from ``Problem.ocp``): its iteration count stays ~7-14 whether or not
+input bounds are active, where osqp (ADMM) needed thousands of iterations in transients at the
+1e-8 tolerance the paper's steady state needs (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -32,12 +37,17 @@ SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
     "proxqp": {"proxqp": {"eps_abs": 1e-9, "max_iter": 1000}, "warm_start_primal": True,
                "warm_start_dual": True},
     "piqp": {"piqp": {"eps_abs": 1e-9, "eps_rel": 1e-10, "verbose": False}},
-    "hpipm": {},
+    # inf -> 1e4 (default 1e8): with 1e8 pseudo-bounds hpipm never meets its exit test (status 1,
+    # max iterations, at an already exact solution); 1e4 m / 1e4 slack is never binding
+    "hpipm": {"inf": 1e4, "hpipm": {"mode": "balance", "iter_max": 25, "res_g_max": 1e-7, "res_b_max": 1e-8,
+                                    "res_d_max": 1e-8, "res_m_max": 1e-8}},
     "daqp": {},
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False, "max_iter": 2000},
     "highs": {"highs": {"output_flag": False}},
     "qpoases": {"printLevel": "none", "sparse": True},
 }
+
+_COLD = ("hpipm", "piqp")
 
 
 class QpBackend:
@@ -74,6 +84,8 @@ class QpBackend:
                                 ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0"],
                                 ["h", "g", "a", "lba", "uba", "c0"])
         opts = dict(SOLVER_OPTIONS.get(self.solver_name, {}))
+        if self.solver_name == "hpipm":
+            opts.update({k: (v[0] if k == "N" else v) for k, v in prob.ocp.items()})
         opts["error_on_fail"] = False
         self.conic = ca.conic("netmpc_qp", self.solver_name, {"h": hess.sparsity(), "a": Acon.sparsity()},
                               opts)
@@ -105,12 +117,21 @@ class QpBackend:
             zw = self.z[self.prob.shift]
         else:
             zw = np.zeros(self.nz)
-            zw[self.prob.iu] = ubar
-        sol = self.conic(h=h, g=g, a=a, lba=lba, uba=uba, lbx=self.prob.lbz, ubx=self.prob.ubz, x0=zw,
-                         lam_x0=self.lam_x, lam_a0=self.lam_a)
+            free = self.prob.iu >= 0
+            zw[self.prob.iu[free]] = ubar[free]
+        if self.solver_name in _COLD:  # interior point: a primal-dual warm start only hurts
+            sol = self.conic(h=h, g=g, a=a, lba=lba, uba=uba, lbx=self.prob.lbz, ubx=self.prob.ubz)
+        else:
+            sol = self.conic(h=h, g=g, a=a, lba=lba, uba=uba, lbx=self.prob.lbz, ubx=self.prob.ubz, x0=zw,
+                             lam_x0=self.lam_x, lam_a0=self.lam_a)
         st = self.conic.stats()
         zs = np.asarray(sol["x"]).ravel()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(zs)))
+        capped = self.solver_name == "hpipm" and st.get("return_status") == 1
+        if not ok and capped and np.all(np.isfinite(zs)):
+            # hpipm status 1 = iteration cap: a bounded-time interior-point iterate, as real-time
+            # iteration wants (the next tick refines it); min-step / NaN stay failures
+            ok = True
         status = str(st.get("return_status", "unknown"))
         if ok:
             self.z = zs
@@ -119,11 +140,14 @@ class QpBackend:
         else:
             self.reset()
         it = st.get("iter_count", st.get("iter", st.get("n_iter", -1)))
+        u = np.zeros(self.prob.iu.shape)
+        free = self.prob.iu >= 0
+        u[free] = zs[self.prob.iu[free]]
         e = zs[self.prob.ix]
         e[:, 0] = e0
         x = dq.mul(xref, dq.conj(dq.IDENTITY - e))  # e = 1 - x* xd  <=>  x = xd (1 - e)*
         return {
-            "ok": ok, "status": "ok" if ok else status, "x": x, "u": zs[self.prob.iu],
+            "ok": ok, "status": "ok" if ok else status, "x": x, "u": u,
             "slack": float(zs[self.prob.islack].max()) if self.prob.islack.size else 0.0,
             "cost": float(sol["cost"]) + float(c0), "iterations": int(it) if it is not None else -1,
         }
