@@ -232,7 +232,8 @@ def run_fly(args: argparse.Namespace) -> int:
         return 2
     log_dir = Path(args.log_dir) / time.strftime("%Y%m%d-%H%M%S")
     return _run(fly(mission, urls, link=args.link, log_dir=log_dir, dashboard=args.dashboard,
-                    wait_for_start=args.dashboard is not None and args.wait))
+                    wait_for_start=args.dashboard is not None and args.wait,
+                    connect_timeout=args.connect_timeout))
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -255,6 +256,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
     p.add_argument("--dashboard", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT")
     p.add_argument("--wait", action="store_true", help="with --dashboard: wait for 'start' on the page")
+    p.add_argument("--connect-timeout", type=float, default=None, metavar="S",
+                   help="seconds to wait for every vehicle (default: the mission's failsafe.connect_timeout)")
     p.add_argument("--log-dir", default="logs")
     p.set_defaults(func=run_fly)
 

@@ -115,8 +115,11 @@ class FlightLogError(ValueError):
 
 
 def _records(path: Path) -> Iterator[dict[str, Any]]:
-    with open(path, encoding="utf-8") as f:
-        lines = f.readlines()
+    try:
+        with open(path, encoding="utf-8") as f:
+            lines = f.readlines()
+    except UnicodeDecodeError:
+        raise FlightLogError(f"{path}: not a controller log (not UTF-8 text)") from None
     for i, line in enumerate(lines):
         try:
             yield json.loads(line)

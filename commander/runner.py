@@ -319,6 +319,10 @@ class MissionRunner:
                 raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: outside the geofence at {p}")
             self._ground_z[sysid] = float(p[2])
         self.event("preflight", "pre-flight checks passed for all vehicles")
+        # Build the Net-MPC now, on the ground: the build holds the interpreter for a while and
+        # must not starve the setpoint streams that OFFBOARD depends on later.
+        x_ref, u_ref = self.mission.reference(0.0, self.mission.horizon, self.ts)
+        await self.control.warm_up(self._snapshots(), x_ref, u_ref)
 
     async def _arm(self) -> None:
         self.transition(State.ARM)
@@ -379,12 +383,12 @@ class MissionRunner:
             except Exception as exc:
                 raise MissionAbort(f"vehicle {sysid} refused OFFBOARD: {exc}") from exc
 
-        x_ref, u_ref = self.mission.reference(0.0, self.mission.horizon, self.ts)
-        results = await asyncio.gather(self.control.warm_up(self._snapshots(), x_ref, u_ref),
-                                       *(start(s) for s in self.ids), return_exceptions=True)
-        failed = [r for r in results[1:] if isinstance(r, BaseException)]
+        results = await asyncio.gather(*(start(s) for s in self.ids), return_exceptions=True)
+        failed = [r for r in results if isinstance(r, BaseException)]
         if failed:
             raise failed[0]
+        # an ACK is not the mode: wait until every vehicle's HEARTBEAT says OFFBOARD
+        await self._wait_all(lambda s: self.vehicles[s].telemetry.mode == "OFFBOARD", 5.0, "OFFBOARD mode")
 
     async def _fly_phases(self) -> None:
         self.transition(State.MISSION)

@@ -240,12 +240,16 @@ class MavsdkOffboard:
             self._loop.start()
             if prestream > 0:
                 await asyncio.sleep(prestream)
-        try:
-            await self.v._offboard.start()
-        except Exception as e:
-            if type(e).__name__ == "OffboardError":
-                raise _to_command_error(self.v.sysid, MAV_CMD_DO_SET_MODE, e) from e
-            raise
+        for attempt in range(4):  # like the pymavlink backend: PX4 may still be judging the stream
+            try:
+                await self.v._offboard.start()
+                return
+            except Exception as e:
+                if type(e).__name__ != "OffboardError":
+                    raise
+                if attempt == 3:
+                    raise _to_command_error(self.v.sysid, MAV_CMD_DO_SET_MODE, e) from e
+                await asyncio.sleep(0.5)
 
     async def stop(self, mode: str | None = "AUTO.LOITER") -> None:
         """MAVSDK's offboard.stop() switches to hold; then our loop stops."""

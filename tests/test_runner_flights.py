@@ -147,3 +147,12 @@ def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
     details = [e["detail"] for e in flight.events]
     assert any("interrupted" in d for d in details)
     assert any("landed and disarmed" in d for d in details)
+
+
+async def test_same_mission_over_the_mavsdk_link(tmp_path):
+    mission = load_mission(QUICK)
+    summary = await demo(mission, link="mavsdk", log_dir=tmp_path, base_port=free_base(4), progress=False)
+    assert summary.state == "done", summary.reason
+    flight = read_flight_log(summary.flight_log)
+    assert len(flight.t) >= 30 and all(flight.ticks[-1]["active"])
+    assert np.all(final_errors(flight) < 0.05)

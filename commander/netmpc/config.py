@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 _BACKENDS = ("qp", "ipopt")
 _INPUT_COSTS = ("deviation", "paper")
+_MODES = ("central", "distributed")
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,11 @@ class MpcConfig:
     slack_weight: float = 1e3  # exact L1 penalty on state-constraint slack
     backend: str = "qp"  # "qp" (default, real-time iteration) | "ipopt"
     qp_solver: str = "hpipm"  # CasADi conic plugin of the qp backend (hpipm: bounded IPM iterations)
+    # "central": one RTI QP for the whole swarm; "distributed": one local RTI QP per vehicle,
+    # neighbours' shifted plans as parameters, Jacobi sweeps (DESIGN section 8, distributed.py)
+    mode: str = "central"
+    sweeps: int = 1  # distributed: Jacobi sweeps per tick (1 = one exchange per tick)
+    jacobi_damping: float = 1.0  # distributed: convex combination of new and old neighbour plans
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -45,6 +51,14 @@ class MpcConfig:
             raise ValueError(f"input_cost must be one of {_INPUT_COSTS}, got {self.input_cost!r}")
         if self.backend not in _BACKENDS:
             raise ValueError(f"backend must be one of {_BACKENDS}, got {self.backend!r}")
+        if self.mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
+        if self.mode == "distributed" and self.backend != "qp":
+            raise ValueError("mode 'distributed' needs backend 'qp' (local RTI QPs)")
+        if self.sweeps < 1:
+            raise ValueError(f"sweeps must be >= 1, got {self.sweeps}")
+        if not 0 < self.jacobi_damping <= 1:
+            raise ValueError(f"jacobi_damping must be in (0, 1], got {self.jacobi_damping}")
         if len(self.v_max) != 3 or min(self.v_max) < 0:
             raise ValueError(f"v_max must be three non-negative numbers, got {self.v_max}")
         if self.yaw_rate_max < 0 or self.tilt_rate_max < 0:

@@ -1,4 +1,4 @@
-"""NetMpc: the per-tick API (contract in /work/contracts.md) over the two backends."""
+"""NetMpc: the per-tick API (contract in /work/contracts.md) over the backends and modes."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 from commander import dq
 
 from .config import MpcConfig
+from .distributed import DistributedBackend, LocalKey, LocalSolver
 from .model import VehicleModel
 from .nlp import NlpBackend
 from .problem import layout_for
@@ -80,7 +81,8 @@ class NetMpc:
         if len(self.ids) != n:
             raise ValueError(f"{len(self.ids)} ids for {n} vehicles")
         self.model = VehicleModel(config.ts)
-        self._problems: dict[tuple, QpBackend | NlpBackend] = {}
+        self._problems: dict[tuple, QpBackend | NlpBackend | DistributedBackend] = {}
+        self._local: dict[LocalKey, LocalSolver] = {}  # distributed: local problems by structure
         H = config.horizon
         self._px = np.tile(dq.IDENTITY, (n, H + 1, 1))
         self._pu = np.zeros((n, H, 6))
@@ -98,12 +100,16 @@ class NetMpc:
         d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
         return tuple((a, b) for a in range(m) for b in range(a + 1, m) if d[a, b] < reach)
 
-    def problem(self, act: np.ndarray, pin: np.ndarray, sep: tuple = ()) -> QpBackend | NlpBackend:
+    def problem(self, act: np.ndarray, pin: np.ndarray,
+                sep: tuple = ()) -> QpBackend | NlpBackend | DistributedBackend:
         """The prebuilt problem for an active subset (built on first use, then cached)."""
         key = (tuple(act.tolist()), tuple(pin.tolist()), sep)
         if key not in self._problems:
             lay = layout_for(self.adjacency[np.ix_(act, act)], pin, sep)
-            if self.cfg.backend == "qp":
+            if self.cfg.mode == "distributed":
+                self._problems[key] = DistributedBackend(self.cfg, self.adjacency[np.ix_(act, act)], pin,
+                                                         self.model, self._local)
+            elif self.cfg.backend == "qp":
                 self._problems[key] = QpBackend(self.cfg, lay, self.model)
             else:
                 self._problems[key] = NlpBackend(self.cfg, lay, self.model)
@@ -143,10 +149,14 @@ class NetMpc:
                 pin[orphan] = 1.0
                 notes.append("no path to a pinned vehicle, pinned to own reference: "
                              + ", ".join(str(self.ids[i]) for i in act[orphan]))
-            sep = self._sep_pairs(act, dq.translation(x0))
+            distributed = self.cfg.mode == "distributed"
+            sep = () if distributed else self._sep_pairs(act, dq.translation(x0))
             prob = self.problem(act, pin, sep)
             xbar, ubar = self._linearisation_point(act, x0, xr, ur)
-            sol = prob.solve(x0, xr, ur, xbar, ubar)
+            if distributed:  # neighbour separation slots are chosen per tick inside
+                sol = prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
+            else:
+                sol = prob.solve(x0, xr, ur, xbar, ubar)
         except Exception as exc:  # a control loop must never die on one tick
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")

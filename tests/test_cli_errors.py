@@ -1,0 +1,72 @@
+"""Bad input at the command line: one clear line naming the problem, a non-zero exit, no traceback."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICK = str(ROOT / "tests" / "data" / "missions" / "quick_square4.yaml")
+BAD = ROOT / "tests" / "data" / "missions_bad"
+
+
+def swarm(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "commander.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr + r.stdout
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("job", ["fly", "check", "demo"])
+def test_missing_mission_file(job):
+    one_line_error(swarm(job, "no/such/mission.yaml"), "no/such/mission.yaml")
+
+
+@pytest.mark.parametrize("bad, field", [("unknown_key.yaml", "unknown"), ("shape_size.yaml", "formation"),
+                                        ("invalid_yaml.yaml", "yaml"), ("dmin_ge_dmax.yaml", "d_min")])
+def test_malformed_mission_names_file_and_field(bad, field):
+    line = one_line_error(swarm("fly", str(BAD / bad)), bad)
+    assert field in line.lower()
+
+
+@pytest.mark.parametrize("url, needle", [("udpin://999.1.1.1:14540", "999.1.1.1"),
+                                         ("bogus://x", "bogus"), ("udpin://127.0.0.1:notaport", "notaport")])
+def test_unreachable_or_malformed_connection_string(url, needle):
+    one_line_error(swarm("fly", QUICK, "--connect", url, "--connect-timeout", "1"), needle)
+
+
+def test_vehicle_that_never_answers():
+    port = free_udp_port()
+    line = one_line_error(swarm("fly", QUICK, "--connect", f"udpin://127.0.0.1:{port}",
+                                "--connect-timeout", "1.5"))
+    assert "vehicle" in line and ("1.5" in line or "timed out" in line or "within" in line)
+
+
+def test_report_of_missing_or_garbage_log(tmp_path):
+    one_line_error(swarm("report", str(tmp_path / "none.jsonl")), "none.jsonl")
+    junk = tmp_path / "junk.jsonl"
+    junk.write_bytes(b"\x00\xffnot json\n{}\n")
+    one_line_error(swarm("report", str(junk)), "junk.jsonl")
+
+
+def test_bad_dashboard_address():
+    one_line_error(swarm("demo", QUICK, "--dashboard", "nowhere", "--base-port", str(free_udp_port())),
+                   "nowhere")
