@@ -68,7 +68,7 @@ def bench_tick(n: int, backend: str = "qp", ticks: int = 50, warmup: int = 2, se
     t = np.array(times)
     err = float(np.max(np.linalg.norm(dq.translation(x) - targets, axis=1)))
     return {"n": n, "backend": backend, "solver": cfg.qp_solver if backend == "qp" else "ipopt",
-            "mode": "centralised", "ticks": int(t.size), "median": float(np.median(t)),
+            "mode": cfg.mode, "ticks": int(t.size), "median": float(np.median(t)),
             "p90": float(np.percentile(t, 90)), "max": float(t.max()), "fails": fails, "final_err_m": err}
 
 
@@ -82,26 +82,33 @@ def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
 
 
 def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, budget_s: float | None,
-        progress: bool = True, solver: str | None = None) -> dict[str, Any]:
-    """All configurations in one process: QP sizes, then ipopt, then ratios and the fit."""
+        progress: bool = True, solver: str | None = None, modes: tuple[str, ...] = ("central",),
+        central_max_n: int | None = None) -> dict[str, Any]:
+    """All configurations in one process: QP sizes per mode (interleaved per n, so both modes
+    see the same machine load), then ipopt, then ratios and the fits."""
     over = {"qp_solver": solver} if solver else {}
-    total = (len(qp_sizes) + len(ipopt_sizes)) * (ticks + 2)
+    plan = [(n, m) for n in qp_sizes for m in modes
+            if not (m == "central" and central_max_n is not None and n > central_max_n)]
+    total = (len(plan) + len(ipopt_sizes)) * (ticks + 2)
     rows: list[dict[str, Any]] = []
     with tqdm(total=total, desc="swarm bench", unit="tick", file=sys.stderr, disable=not progress) as bar:
-        for n in qp_sizes:
-            bar.set_postfix_str(f"qp n={n}")
-            rows.append(bench_tick(n, "qp", ticks, budget_s=budget_s, progress=bar, **over))
+        for n, m in plan:
+            bar.set_postfix_str(f"qp {m} n={n}")
+            rows.append(bench_tick(n, "qp", ticks, budget_s=budget_s, progress=bar, mode=m, **over))
         for n in ipopt_sizes:
             bar.set_postfix_str(f"ipopt n={n}")
             rows.append(bench_tick(n, "ipopt", ticks, budget_s=budget_s, progress=bar))
-    qp = [r for r in rows if r["backend"] == "qp"]
-    ratios = {}
-    for r in rows:
-        if r["backend"] == "ipopt":
-            q = next((x for x in qp if x["n"] == r["n"]), None)
-            if q:
-                ratios[str(r["n"])] = r["median"] / q["median"]
-    return {"rows": rows, "ipopt_over_qp": ratios, "qp_exponent": fit_exponent(qp)}
+    ratios, exps = {}, {}
+    for m in modes:
+        qp = [r for r in rows if r["backend"] == "qp" and r["mode"] == m]
+        exps[m] = fit_exponent(qp)
+        for r in rows:
+            if r["backend"] == "ipopt":
+                q = next((x for x in qp if x["n"] == r["n"]), None)
+                if q:
+                    ratios[f"{r['n']} {m}"] = r["median"] / q["median"]
+    first = exps.get(modes[0]) if modes else None
+    return {"rows": rows, "ipopt_over_qp": ratios, "qp_exponent": first, "qp_exponent_by_mode": exps}
 
 
 def _table(out: dict[str, Any]) -> str:
@@ -111,16 +118,17 @@ def _table(out: dict[str, Any]) -> str:
         lines.append(f"{r['n']:>4} {r['backend'] + ':' + r['solver']:>12} {r['mode']:>12} {r['ticks']:>5} "
                      f"{1e3 * r['median']:>10.2f} {1e3 * r['p90']:>8.2f} {1e3 * r['max']:>8.2f} "
                      f"{r['fails']:>5} {r['final_err_m']:>11.2e}")
-    for n, v in out["ipopt_over_qp"].items():
-        lines.append(f"n = {n}: ipopt / qp median tick = {v:.1f}x (same run)")
-    e = out["qp_exponent"]
-    lines.append("qp cost ~ n^" + (f"{e:.2f}" if e is not None and math.isfinite(e) else "?"))
+    for key, v in out["ipopt_over_qp"].items():
+        n, _, m = key.partition(" ")
+        lines.append(f"n = {n}: ipopt / qp {m or 'central'} median tick = {v:.1f}x (same run)")
+    for m, e in out.get("qp_exponent_by_mode", {"central": out["qp_exponent"]}).items():
+        lines.append(f"qp {m} cost ~ n^" + (f"{e:.2f}" if e is not None and math.isfinite(e) else "?"))
     return "\n".join(lines)
 
 
 def main(args: argparse.Namespace) -> int:
     out = run(tuple(args.n), tuple(args.ipopt_n), args.ticks, args.budget, progress=not args.no_progress,
-              solver=args.solver)
+              solver=args.solver, modes=tuple(args.mode), central_max_n=args.central_max_n)
     print(json.dumps(out, indent=2) if args.json else _table(out))
     return 0
 
@@ -132,6 +140,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--n", type=int, nargs="+", default=list(QP_SIZES), help="QP swarm sizes")
     p.add_argument("--ipopt-n", type=int, nargs="*", default=list(IPOPT_SIZES), help="ipopt swarm sizes")
     p.add_argument("--solver", default=None, help="conic plugin of the QP backend (default: MpcConfig's)")
+    p.add_argument("--mode", nargs="+", choices=("central", "distributed"), default=["central"],
+                   help="Net-MPC mode(s) of the QP rows, side by side per n (default central)")
+    p.add_argument("--central-max-n", type=int, default=None,
+                   help="skip central QP rows above this n (they take seconds per tick)")
     p.add_argument("--budget", type=float, default=None,
                    help="seconds per configuration; stops early (the ticks column says how many ran)")
     p.add_argument("--json", action="store_true", help="machine-readable output")

@@ -66,7 +66,7 @@ async def fly(
     mission: Mission,
     urls: list[str],
     *,
-    link: str = "pymavlink",
+    link: str | None = None,
     log_dir: Path,
     origin: tuple[float, float, float] | None = None,
     truth: Any = None,
@@ -76,10 +76,15 @@ async def fly(
     progress: bool = True,
     mpc_overrides: dict[str, Any] | None = None,
     signing_key: bytes | None = None,
+    on_runner: Any = None,
 ) -> Summary:
-    """Connect the swarm and fly; the caller owns the event loop (and the stub, if any)."""
+    """Connect the swarm and fly; the caller owns the event loop (and the stub, if any).
+
+    ``on_runner(runner)`` is called once the runner exists (benchmarks and tests watch it).
+    """
     import links
 
+    link = link or mission.link.get("backend", "pymavlink")
     log_dir.mkdir(parents=True, exist_ok=True)
     tlog = log_dir / "flight.tlog"
     timeout = connect_timeout if connect_timeout is not None else mission.failsafe.connect_timeout
@@ -91,7 +96,8 @@ async def fly(
             origin=origin or mission.origin,
             timeout=timeout,
             signing_key=signing_key,
-            **({"tlog": str(tlog)} if link == "pymavlink" and _supports_tlog() else {}),
+            setpoint_rate=mission.link.get("setpoint_rate", 20.0),
+            **({"tlog": str(tlog)} if link == "pymavlink" else {}),  # MAVSDK hides its raw frames
         )
     except links.VehicleTimeout as exc:
         raise FlightError(f"connect: {exc}") from None
@@ -103,6 +109,8 @@ async def fly(
         raise FlightError(f"connect: mission vehicles {missing} not found (connected: {swarm.ids})")
     runner = MissionRunner(mission, swarm, log_dir, truth=truth, wait_for_start=wait_for_start,
                            tlog_path=str(tlog) if tlog.exists() else None, mpc_overrides=mpc_overrides)
+    if on_runner is not None:
+        on_runner(runner)
     loop = asyncio.get_running_loop()
     installed = []
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -139,14 +147,6 @@ async def fly(
     return summary
 
 
-def _supports_tlog() -> bool:
-    import inspect
-
-    import links
-
-    return "tlog" in inspect.signature(links.connect_swarm).parameters
-
-
 async def _start_dashboard(runner: MissionRunner, where: str) -> Any:
     from commander.dashboard import start_dashboard
 
@@ -164,7 +164,7 @@ async def _start_dashboard(runner: MissionRunner, where: str) -> Any:
 async def demo(
     mission: Mission,
     *,
-    link: str = "pymavlink",
+    link: str | None = None,
     log_dir: Path,
     base_port: int = 14540,
     speed: float = 1.0,
@@ -201,10 +201,6 @@ async def demo(
 
 
 # ---------------------------------------------------------------------------- CLI
-def _load(path: str) -> Mission:
-    return load_mission(path)
-
-
 def _print_summary(s: Summary) -> None:
     print(f"mission {s.mission}: {s.state} ({s.reason})")
     print(f"  ticks {s.ticks}, deadline misses {s.deadline_misses}, solver failures {s.solver_failures}")
@@ -225,7 +221,7 @@ def _run(coro: Any) -> int:
 
 def run_fly(args: argparse.Namespace) -> int:
     try:
-        mission = _load(args.mission)
+        mission = load_mission(args.mission)
         urls = mission_urls(mission, args.connect)
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
@@ -238,7 +234,7 @@ def run_fly(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     try:
-        mission = _load(args.mission or str(DEFAULT_DEMO))
+        mission = load_mission(args.mission or DEFAULT_DEMO)
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
@@ -253,7 +249,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--connect", action="append", metavar="URL",
                    help="connection string per vehicle (repeat), or one shared one; "
                         "default: the mission's, else udpin://0.0.0.0:14540+i")
-    p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    p.add_argument("--link", choices=("pymavlink", "mavsdk"), default=None,
+                   help="vehicle link backend (default: the mission's link.backend, else pymavlink)")
     p.add_argument("--dashboard", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT")
     p.add_argument("--wait", action="store_true", help="with --dashboard: wait for 'start' on the page")
     p.add_argument("--connect-timeout", type=float, default=None, metavar="S",
@@ -263,7 +260,7 @@ def add_parser(sub: Any) -> None:
 
     d = sub.add_parser("demo", help="start the built-in stub and fly a mission against it")
     d.add_argument("mission", nargs="?", help="mission YAML (default: the paper's hexagon)")
-    d.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    d.add_argument("--link", choices=("pymavlink", "mavsdk"), default=None)
     d.add_argument("--profile", choices=("ideal", "realistic"), default=None)
     d.add_argument("--speed", type=float, default=1.0)
     d.add_argument("--faults", default=None, help="stub fault YAML")

@@ -1,4 +1,4 @@
-"""Mission files: YAML schema, loading and validation (schema reference: docs/missions.md).
+"""Mission files: YAML schema, loading and validation (schema reference: the README, "Missions").
 
 Every problem in a mission file is reported as one MissionError whose message names the file,
 the field (dotted path, e.g. ``limits.d_min``) and the problem, so the CLI can print one line

@@ -97,6 +97,8 @@ class MissionRunner:
         self.fs = mission.failsafe
         self.ts = mission.ts
         self.hold_timeout = hold_timeout
+        # a setpoint outlives one missed tick, never two (then the streamer holds)
+        self.setpoint_ttl = float(mission.link.get("setpoint_ttl", 2.5 * self.ts))
         self.tlog_path = tlog_path
         self.state = State.CONNECTED
         self.reason = ""
@@ -300,59 +302,70 @@ class MissionRunner:
     def _active(self) -> list[int]:
         return [s for s in self.ids if not self.tracks[s].excluded]
 
-    async def _preflight(self) -> None:
-        self.transition(State.PREFLIGHT)
+    def _preflight_problem(self, sysid: int) -> str | None:
+        tel = self.vehicles[sysid].telemetry
         lim = self.mission.limits
-        for sysid, v in self.vehicles.items():
-            tel = v.telemetry
-            if not tel.health.sensors_ok:
-                raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: sensors not healthy")
-            if not tel.armable:
-                raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: not armable (pre-arm check)")
-            bat = tel.battery
-            if math.isfinite(bat) and bat * 100 < self.fs.low_battery_percent:
-                raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: battery {bat:.0%}")
-            p = tel.position_enu
-            if p is None:
-                raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: no position")
-            if lim.geofence is not None and not bool(lim.inside(np.asarray(p))):
-                raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: outside the geofence at {p}")
-            self._ground_z[sysid] = float(p[2])
+        if not tel.health.sensors_ok:
+            return "sensors not healthy"
+        if not tel.armable:
+            return "not armable (pre-arm check)"
+        bat = tel.battery
+        if math.isfinite(bat) and bat * 100 < self.fs.low_battery_percent:
+            return f"battery {bat:.0%}"
+        p = tel.position_enu
+        if p is None:
+            return "no position"
+        if lim.geofence is not None and not bool(lim.inside(np.asarray(p))):
+            return f"outside the geofence at {np.round(p, 2).tolist()}"
+        return None
+
+    async def _preflight(self) -> None:
+        """Wait (like a pilot, up to connect_timeout) until every vehicle passes its checks:
+        PX4 reports pre-arm failures for several seconds after boot."""
+        self.transition(State.PREFLIGHT)
+        deadline = time.monotonic() + self.fs.connect_timeout
+        while True:
+            problems = {s: self._preflight_problem(s) for s in self.ids}
+            bad = {s: why for s, why in problems.items() if why}
+            if not bad:
+                break
+            if self._request is not None:
+                raise _EndFlight
+            if time.monotonic() > deadline:
+                sysid, why = next(iter(bad.items()))
+                raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: {why}")
+            await asyncio.sleep(0.2)
+        for sysid in self.ids:
+            self._ground_z[sysid] = float(self.vehicles[sysid].telemetry.position_enu[2])
         self.event("preflight", "pre-flight checks passed for all vehicles")
         # Build the Net-MPC now, on the ground: the build holds the interpreter for a while and
         # must not starve the setpoint streams that OFFBOARD depends on later.
         x_ref, u_ref = self.mission.reference(0.0, self.mission.horizon, self.ts)
         await self.control.warm_up(self._snapshots(), x_ref, u_ref)
 
-    async def _arm(self) -> None:
-        self.transition(State.ARM)
+    async def _on_all(self, step: Callable[[Any], Any], refused: str) -> None:
+        """Run ``step(vehicle)`` on every vehicle at once; the first refusal aborts, naming it."""
 
-        async def arm(sysid: int) -> None:
+        async def one(sysid: int) -> None:
             try:
-                await self.vehicles[sysid].action.arm()
+                await step(self.vehicles[sysid])
             except Exception as exc:
-                raise MissionAbort(f"vehicle {sysid} refused to arm: {exc}") from exc
+                raise MissionAbort(f"vehicle {sysid} refused {refused}: {exc}") from exc
 
-        results = await asyncio.gather(*(arm(s) for s in self.ids), return_exceptions=True)
+        results = await asyncio.gather(*(one(s) for s in self.ids), return_exceptions=True)
         failed = [r for r in results if isinstance(r, BaseException)]
         if failed:
             raise failed[0]
+
+    async def _arm(self) -> None:
+        self.transition(State.ARM)
+        await self._on_all(lambda v: v.action.arm(), "to arm")
 
     async def _takeoff(self) -> None:
         self.transition(State.TAKEOFF)
         alt = self.mission.flight.takeoff_altitude
+        await self._on_all(lambda v: v.action.takeoff(alt), "to take off")
 
-        async def takeoff(sysid: int) -> None:
-            v = self.vehicles[sysid]
-            try:
-                await v.action.takeoff(alt)
-            except Exception as exc:
-                raise MissionAbort(f"vehicle {sysid} refused to take off: {exc}") from exc
-
-        results = await asyncio.gather(*(takeoff(s) for s in self.ids), return_exceptions=True)
-        failed = [r for r in results if isinstance(r, BaseException)]
-        if failed:
-            raise failed[0]
         def up(sysid: int) -> bool:
             tel = self.vehicles[sysid].telemetry
             p = tel.position_enu
@@ -375,18 +388,11 @@ class MissionRunner:
     async def _enter_offboard(self) -> None:
         self.transition(State.OFFBOARD)
 
-        async def start(sysid: int) -> None:
-            v = self.vehicles[sysid]
+        async def start(v: Any) -> None:
             v.offboard.hold()
-            try:
-                await v.offboard.start(prestream=1.0)
-            except Exception as exc:
-                raise MissionAbort(f"vehicle {sysid} refused OFFBOARD: {exc}") from exc
+            await v.offboard.start(prestream=1.0)
 
-        results = await asyncio.gather(*(start(s) for s in self.ids), return_exceptions=True)
-        failed = [r for r in results if isinstance(r, BaseException)]
-        if failed:
-            raise failed[0]
+        await self._on_all(start, "OFFBOARD")
         # an ACK is not the mode: wait until every vehicle's HEARTBEAT says OFFBOARD
         await self._wait_all(lambda s: self.vehicles[s].telemetry.mode == "OFFBOARD", 5.0, "OFFBOARD mode")
 
@@ -530,7 +536,7 @@ class MissionRunner:
         snapshots = self._snapshots()
         out = await self.control.run(snapshots, x_ref, u_ref, t)
         for sysid, (v_enu, yaw_rate) in out.setpoints.items():
-            self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=2.5 * self.ts)
+            self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=self.setpoint_ttl)
         # telemetry-to-setpoint latency: age of the pose used + time until its setpoint left
         spent = time.perf_counter() - tick_start
         lat = [snapshots[s].age + spent for s in out.setpoints if s in snapshots]
@@ -623,7 +629,12 @@ class MissionRunner:
                      and (self.vehicles[s].telemetry.armed or self.vehicles[s].telemetry.in_air)]
         await asyncio.gather(*(one(s) for s in reachable))
 
-    async def _wait_landed(self, timeout: float = 60.0) -> None:
+    async def _wait_landed(self) -> None:
+        """Until every reachable vehicle is down and disarmed; the patience grows with height
+        (PX4 descends at MPC_LAND_SPEED, 0.7 m/s by default)."""
+        heights = [self.vehicles[s].telemetry.position_enu[2] - self._ground_z.get(s, 0.0)
+                   for s in self.ids if self.vehicles[s].telemetry.position_enu is not None]
+        timeout = 30.0 + max([0.0, *heights]) / 0.5
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             flying = [s for s in self.ids if self.vehicles[s].telemetry.connected
@@ -632,7 +643,8 @@ class MissionRunner:
                 self.event("landed", "all reachable vehicles landed and disarmed")
                 return
             await asyncio.sleep(0.1)
-        self.event("landed", f"vehicles {flying} still armed after {timeout:g} s", level=logging.ERROR)
+        self.reason += f"; vehicles {flying} still armed after {timeout:.0f} s"
+        self.event("landed", f"vehicles {flying} still armed after {timeout:.0f} s", level=logging.ERROR)
 
     async def _safe_stop(self) -> None:
         """After an abort: land whoever flies, disarm whoever sits armed on the ground."""

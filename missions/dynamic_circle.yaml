@@ -2,7 +2,7 @@
 # the six followers fly a circle around it of time-varying diameter A(t), angular rate
 # 0.25 rad/s, phase 2 pi (i-1)/n, level attitude. The virtual leader is not a vehicle: it pins
 # every follower (each tracks its own slot on the circle) - paper fig. 8.
-# Values marked "chosen" are explained in docs/missions.md.
+# Values marked "chosen" are explained in the README ("Missions").
 name: dynamic_circle
 description: Paper scenario 3 - virtual leader climbing at 1 m/s, circle of time-varying diameter
 vehicles: [1, 2, 3, 4, 5, 6]

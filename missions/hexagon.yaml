@@ -1,6 +1,6 @@
 # Scenario 1 of the paper (Sec. IV): six vehicles climb from random ground positions to a static
 # hexagon at z = 10 m (eq. 30), graph of eq. 29, every vehicle pinned to its own slot.
-# Values marked "chosen" are not in the paper; docs/missions.md explains each choice.
+# Values marked "chosen" are not in the paper; the README ("Missions") explains each choice.
 name: hexagon
 description: Paper scenario 1 - static hexagon (eq. 30) at 10 m from random ground positions
 vehicles: [1, 2, 3, 4, 5, 6]     # MAVLink system ids (PX4 SITL instance i has sysid i + 1)

@@ -1,7 +1,7 @@
 # Scenario 2 of the paper (Sec. IV): leader-follower tracking of a square trajectory with a
 # static chain formation; vehicle 1 leads (the only pinned vehicle), the square takes 100 s.
 # The paper gives neither the square's size nor the chain spacing nor the corner handling:
-# every value marked "chosen" is explained in docs/missions.md.
+# every value marked "chosen" is explained in the README ("Missions").
 name: square_chain
 description: Paper scenario 2 - leader-follower square (100 s) with a chain formation
 vehicles: [1, 2, 3, 4, 5, 6]

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from netutil import free_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = str(ROOT / "tests" / "data" / "missions" / "quick_square4.yaml")
@@ -29,12 +29,6 @@ def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
     return lines[0]
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.parametrize("job", ["fly", "check", "demo"])
 def test_missing_mission_file(job):
     one_line_error(swarm(job, "no/such/mission.yaml"), "no/such/mission.yaml")
@@ -54,7 +48,7 @@ def test_unreachable_or_malformed_connection_string(url, needle):
 
 
 def test_vehicle_that_never_answers():
-    port = free_udp_port()
+    port = free_ports(1)[0]
     line = one_line_error(swarm("fly", QUICK, "--connect", f"udpin://127.0.0.1:{port}",
                                 "--connect-timeout", "1.5"))
     assert "vehicle" in line and ("1.5" in line or "timed out" in line or "within" in line)
@@ -68,5 +62,5 @@ def test_report_of_missing_or_garbage_log(tmp_path):
 
 
 def test_bad_dashboard_address():
-    one_line_error(swarm("demo", QUICK, "--dashboard", "nowhere", "--base-port", str(free_udp_port())),
+    one_line_error(swarm("demo", QUICK, "--dashboard", "nowhere", "--base-port", str(free_ports(1)[0])),
                    "nowhere")

@@ -11,14 +11,13 @@ import asyncio
 import base64
 import json
 import os
-import random
-import socket
 import time
 from pathlib import Path
 
 import playwright.async_api as playwright_api  # noqa: E402
 import pytest
 import pytest_asyncio
+from netutil import free_port_block
 
 from commander.dashboard import start_dashboard
 from commander.dashboard.demo import DemoControl
@@ -223,24 +222,6 @@ async def test_token_required_on_non_loopback_bind(page):
 
 
 # ------------------------------------------------------------------ the real runner + stub
-def free_base(n: int) -> int:
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port block")
-
-
 async def test_e2e_demo_flight_land_all_from_page(page, tmp_path):
     import yaml
 
@@ -256,7 +237,7 @@ async def test_e2e_demo_flight_land_all_from_page(page, tmp_path):
     # tests), not what this test is about, so do not let a few of them end the flight early.
     data["failsafe"].update(deadline=1.0, max_deadline_misses=1000)
     mission = parse_mission(data, str(QUICK))
-    base = free_base(mission.n)
+    base = free_port_block(mission.n)
     home = mission.origin or DEFAULT_HOME
     spawn = [(float(x), float(y), 0.0) for x, y, _ in mission.initial_positions(None)]
     cfg = StubConfig(vehicles=mission.n, base_port=base, speed=1.0, profile=mission.simulation.profile,

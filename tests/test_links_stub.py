@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from netutil import free_port_block
 
 import links
 from commander import dq
@@ -27,27 +28,6 @@ FLIGHT_SPEED = 2.0
 SPAWN = [(0.0, 0.0, 0.0), (25.0, 10.0, 0.0), (-12.0, 30.0, 0.0)]
 
 
-def free_port_block(n: int) -> int:
-    """A base port with n consecutive free UDP ports (the stub sends to base+i)."""
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for i in range(n):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free port block")
 
 
 # Lighter telemetry than PX4's (sim Hz) so that the stub at SPEED x and the links stay cheap on a

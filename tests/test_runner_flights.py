@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from netutil import free_port_block
 
 from commander import dq
 from commander.flight import demo
@@ -21,25 +22,6 @@ from commander.mission import load_mission, parse_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = ROOT / "tests" / "data" / "missions" / "quick_square4.yaml"
-
-
-def free_base(n: int) -> int:
-    """A base port with n consecutive free UDP ports (the stub sends to base+i)."""
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port block")
 
 
 def quick(**changes):
@@ -56,7 +38,7 @@ def final_errors(flight) -> np.ndarray:
 
 async def test_nominal_flight_survives_garbage_and_logs(tmp_path):
     mission = load_mission(QUICK)
-    base = free_base(mission.n)
+    base = free_port_block(mission.n)
 
     async def garbage():
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -77,11 +59,19 @@ async def test_nominal_flight_survives_garbage_and_logs(tmp_path):
     events = [e["detail"] for e in flight.events]
     assert any("landed and disarmed" in e for e in events)
     assert (tmp_path / "report" / "metrics.json").exists()
+    # the .tlog holds both directions and reads with pymavlink's own log reader
+    from pymavlink import mavutil
+
+    tlog = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
+    seen = set()
+    while (msg := tlog.recv_match()) is not None:
+        seen.add(msg.get_type())
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_ACK"} <= seen
 
 
 async def test_vehicle_death_others_complete(tmp_path):
     mission = quick(flight={"phases": [{"name": "form", "duration": 10.0}]})
-    summary = await demo(mission, log_dir=tmp_path, base_port=free_base(4), progress=False,
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
                          faults={"vehicles": {4: {"death": 11.0}}})
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
@@ -93,7 +83,7 @@ async def test_vehicle_death_others_complete(tmp_path):
 
 async def test_link_drop_and_rejoin(tmp_path):
     mission = quick(flight={"phases": [{"name": "form", "duration": 14.0}]})
-    summary = await demo(mission, log_dir=tmp_path, base_port=free_base(4), progress=False,
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
                          faults={"vehicles": {2: {"link_drop": [[10.0, 13.0]]}}})
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
@@ -106,7 +96,7 @@ async def test_link_drop_and_rejoin(tmp_path):
 
 async def test_refusal_to_arm_aborts_cleanly(tmp_path):
     mission = load_mission(QUICK)
-    summary = await demo(mission, log_dir=tmp_path, base_port=free_base(4), progress=False,
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
                          faults={"vehicles": {3: {"refuse_arm": True}}})
     assert summary.state == "aborted"
     assert "vehicle 3" in summary.reason
@@ -115,7 +105,7 @@ async def test_refusal_to_arm_aborts_cleanly(tmp_path):
 
 async def test_solver_past_deadline_holds_and_counts(tmp_path):
     mission = quick(failsafe={"deadline": 0.0005, "max_deadline_misses": 5})
-    summary = await demo(mission, log_dir=tmp_path, base_port=free_base(4), progress=False)
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False)
     assert summary.state == "done"
     assert summary.deadline_misses >= 5
     assert "deadline" in summary.reason
@@ -127,7 +117,7 @@ async def test_solver_past_deadline_holds_and_counts(tmp_path):
 
 
 def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
-    base = free_base(4)
+    base = free_port_block(4)
     proc = subprocess.Popen(
         [sys.executable, "-m", "commander.cli", "demo", str(QUICK), "--no-dashboard",
          "--base-port", str(base), "--log-dir", str(tmp_path)],
@@ -151,7 +141,8 @@ def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
 
 async def test_same_mission_over_the_mavsdk_link(tmp_path):
     mission = load_mission(QUICK)
-    summary = await demo(mission, link="mavsdk", log_dir=tmp_path, base_port=free_base(4), progress=False)
+    summary = await demo(mission, link="mavsdk", log_dir=tmp_path, base_port=free_port_block(4),
+                         progress=False)
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
     assert len(flight.t) >= 30 and all(flight.ticks[-1]["active"])

@@ -291,7 +291,7 @@ async def test_faults_death_link_drop_refuse_arm_low_battery(tmp_path):
         "vehicles:\n  1: {refuse_arm: true}\n  2: {link_drop: [[1.0, 2.0]]}\n"
         "  3: {death: 1.0}\n  4: {battery: 0.1}\n"
     )
-    stub, gcs = await _stub(4, speed=4.0, faults=str(f))
+    stub, gcs = await _stub(4, speed=2.0, faults=str(f))
     try:
         await stub.sleep(2.4)
         assert (await gcs[0].command(1, 400, 1)).result == 1  # refused: pre-arm fails
@@ -304,8 +304,9 @@ async def test_faults_death_link_drop_refuse_arm_low_battery(tmp_path):
         # vehicle 2 was silent during [1, 2) s sim and is back
         stamps = [stub.config.speed * (ts - t) for ts, m in gcs[1].msgs if m.get_type() == "ATTITUDE"]
         assert stamps and gcs[1].of_type("ATTITUDE", t)
-        gaps = np.diff(sorted(ts for ts, m in gcs[1].msgs if m.get_type() == "ATTITUDE"))
-        assert gaps.max() * stub.config.speed == pytest.approx(1.0, abs=0.15)
+        # the gap in the vehicle's own (simulated) clock: wall-clock arrival jitters under load
+        boot = np.array(sorted(m.time_boot_ms for _, m in gcs[1].msgs if m.get_type() == "ATTITUDE"))
+        assert np.diff(boot).max() / 1e3 == pytest.approx(1.0, abs=0.15)
         stub.inject(2, loss_tx=1.0)
         await asyncio.sleep(0.05)
         t = time.monotonic()

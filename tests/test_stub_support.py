@@ -3,24 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
-
-
-def free_ports(n: int) -> list[int]:
-    """n distinct free UDP ports (bind to 0 and read back)."""
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
 
 
 class Gcs(asyncio.DatagramProtocol):

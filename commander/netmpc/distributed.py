@@ -38,7 +38,6 @@ log = logging.getLogger(__name__)
 
 SEP_SLOTS = 4  # separation slots per vehicle beyond its graph neighbours (nearest vehicles first)
 _DUMMY_OFFSET = np.array([1e3, 0.0, 0.0])  # an unused separation slot: a vehicle 1 km away
-_FEAS_TOL = 1e-4  # max constraint residual of a local solution accepted as a real-time step
 _COLD = ("hpipm", "piqp")
 
 
@@ -52,33 +51,28 @@ class LocalKey:
 
 
 class LocalSolver:
-    """One vehicle's RTI QP (n_own = 1, neighbour slots as parameters) and its mapped solve."""
+    """One vehicle's RTI QP (n_own = 1, neighbour slots as parameters): its symbolic problem and
+    the data Function (linearisation + assembly) mapped over a group, outputs as nonzero vectors."""
 
-    def __init__(self, cfg: MpcConfig, key: LocalKey, model: VehicleModel, solver: str) -> None:
+    def __init__(self, cfg: MpcConfig, key: LocalKey, model: VehicleModel) -> None:
         t0 = time.perf_counter()
         deg, S = len(key.weights), len(key.weights) + key.extra
         lay = Layout(n_own=1, n_nbr=S, pin=(key.pin,),
                      edges=tuple((0, 1 + j, w) for j, w in enumerate(key.weights)),
                      range_pairs=tuple((0, 1 + j) for j in range(deg)),
                      sep_pairs=tuple((0, 1 + j) for j in range(S)))
-        qp = QpBackend(cfg, lay, model, solver)
-        self.prob, self.slots, self.solver_name = qp.prob, S, solver
+        qp = QpBackend(cfg, lay, model, "qrqp")  # only its data Function is used (qrqp: cheap to build)
+        self.prob, self.slots = qp.prob, S
+        self.h_sp, self.a_sp = qp.conic.sparsity_in("h"), qp.conic.sparsity_in("a")
+        self.nz, self.ng = qp.nz, qp.ng
         H, W = cfg.horizon, cfg.horizon + 1
         names = ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0"]
         shapes = [(8, W), (6, H), (8, W), (6, H), (8, S * W), (3, S * W), (8, 1)]
         args = [ca.MX.sym(nm, *sh) for nm, sh in zip(names, shapes)]
-        z0 = ca.MX.sym("z0", qp.nz)
         h, g, a, lba, uba, c0 = qp.data(*args)
-        kw: dict[str, Any] = dict(h=h, g=g, a=a, lba=lba, uba=uba, lbx=ca.DM(self.prob.lbz),
-                                  ubx=ca.DM(self.prob.ubz))
-        if solver not in _COLD:
-            kw["x0"] = z0
-        sol = qp.conic.call(kw)
-        z = sol["x"]
-        az = ca.mtimes(a, z)
-        viol = ca.mmax(ca.vertcat(ca.fmax(lba - az, az - uba), ca.DM(self.prob.lbz) - z, z - ca.DM(self.prob.ubz)))
-        self.fn = ca.Function("local_rti", args + [z0], [z, sol["cost"] + c0, viol], names + ["z0"],
-                              ["z", "cost", "viol"])
+        # expanded to SX: one flat instruction list per vehicle, no MX virtual-machine overhead
+        self.fn = ca.Function("local_data", args, [h.nz[:], g, a.nz[:], lba, uba, c0], names,
+                              ["h", "g", "a", "lba", "uba", "c0"]).expand()
         self._maps: dict[int, ca.Function] = {}
         self.build_time = time.perf_counter() - t0
 
@@ -88,8 +82,26 @@ class LocalSolver:
         return self._maps[count]
 
 
+def _chained_ocp(locs: list[LocalSolver]) -> dict[str, list[int]]:
+    """hpipm stage dimensions of the stacked local problems: vehicle i's last stage (e_H, nu = 0)
+    merges with vehicle i+1's first stage (nx = 0), so the block-diagonal QP is one OCP of n H
+    stages of 8 states / ~6 inputs each - a Riccati recursion linear in n."""
+    nx, nu, ng = [0], [], []
+    for loc in locs:
+        o = loc.prob.ocp
+        H = o["N"][0]
+        nx += o["nx"][2:] + [o["nx"][-1]]  # stages 1..H of this vehicle; stage 0 merges
+        nu += o["nu"][:H]
+        ng += o["ng"][:H]
+    nu.append(0)
+    ng.append(0)
+    nx = nx[:len(nu)]
+    return {"N": len(nu) - 1, "nx": nx, "nu": nu, "ng": ng}
+
+
 class DistributedBackend:
-    """Jacobi sweeps over the local problems of an active vehicle set (one layout per set)."""
+    """Jacobi sweeps over the local problems of an active vehicle set: all local QPs stacked
+    into one block-diagonal QP (fixed sparsity, built once) and solved by ONE conic call."""
 
     def __init__(self, cfg: MpcConfig, adjacency: np.ndarray, pin: np.ndarray, model: VehicleModel,
                  cache: dict[LocalKey, LocalSolver], solver: str | None = None) -> None:
@@ -106,19 +118,57 @@ class DistributedBackend:
         groups: dict[LocalKey, list[int]] = {}
         for i, k in enumerate(keys):
             groups.setdefault(k, []).append(i)
-        self.groups = []
+        self.groups = []  # (members, local solver, z offset of the group, offsets into h/a/g nz)
+        locs: list[LocalSolver] = []
+        off = np.zeros(3, int)
         for k, members in groups.items():
             if k not in cache:
-                cache[k] = LocalSolver(cfg, k, model, self.solver_name)
-            self.groups.append((k, np.array(members), cache[k]))
+                cache[k] = LocalSolver(cfg, k, model)
+            loc = cache[k]
+            c = len(members)
+            self.groups.append((np.array(members), loc, int(off[0]), int(off[1])))
+            off += c * np.array([loc.nz, loc.ng, 0])
+            locs += [loc] * c
+        self.nz, self.ng = int(off[0]), int(off[1])
         self.extra = np.array(extra)
+        h_sp = ca.diagcat(*[loc.h_sp for loc in locs])
+        a_sp = ca.diagcat(*[loc.a_sp for loc in locs])
+        self.h_sp, self.a_sp = h_sp, a_sp
+        self.lbz = np.concatenate([loc.prob.lbz for loc in locs])
+        self.ubz = np.concatenate([loc.prob.ubz for loc in locs])
+        opts = dict(SOLVER_OPTIONS.get(self.solver_name, {}))
+        if self.solver_name == "hpipm":
+            # speed_abs: 1.8x faster than balance on the chained OCP (n = 25: 16.6 vs 29.2 ms), same
+            # iteration count, absolute residuals 1e-8 as in qp.py
+            opts["hpipm"] = dict(opts["hpipm"], mode="speed_abs")
+            opts.update(_chained_ocp(locs))
+        opts["error_on_fail"] = False
+        self.conic = ca.conic("netmpc_dmpc", self.solver_name, {"h": h_sp, "a": a_sp}, opts)
+        # one data Function for all groups: one call per sweep
+        ins, outs = [], [[] for _ in range(6)]
+        for mem, loc, _, _ in self.groups:
+            f = loc.mapped(mem.size)
+            a_in = [ca.MX.sym(f"{nm}_{len(ins)}", f.size1_in(j), f.size2_in(j))
+                    for j, nm in enumerate(f.name_in())]
+            ins += a_in
+            res = f(*a_in)
+            for j in range(6):
+                outs[j].append(ca.vec(res[j]))
+        self.data = ca.Function("dmpc_data", ins, [ca.vertcat(*o) for o in outs])
         self.z: np.ndarray | None = None
-        self._zs: dict[LocalKey, np.ndarray] = {}
+        self.lam_x = np.zeros(self.nz)
+        self.lam_a = np.zeros(self.ng)
+        self.shift = np.concatenate([off_z + np.arange(mem.size)[:, None] * loc.nz + loc.prob.shift[None]
+                                     for mem, loc, off_z, _ in self.groups], axis=None).ravel()
         self.reach = (cfg.d_min or 0.0) + 2.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts * cfg.horizon
         self.build_time = time.perf_counter() - t0
+        log.debug("distributed backend: %d vehicles in %d groups, %d vars, built in %.3f s", n,
+                  len(self.groups), self.nz, self.build_time)
 
     def reset(self) -> None:
-        self._zs.clear()
+        self.z = None
+        self.lam_x[:] = 0
+        self.lam_a[:] = 0
 
     def _extra_slots(self, pos: np.ndarray) -> list[np.ndarray]:
         """Per vehicle the nearest non-neighbours within reach (-1 = dummy), ``extra[i]`` each."""
@@ -152,59 +202,64 @@ class DistributedBackend:
         e_hat[:, 0] = e0
         extra = self._extra_slots(dq.translation(x0))
         slots = [np.concatenate([self.nbrs[i], extra[i]]).astype(int) for i in range(n)]
+        fixed = []
+        for mem, loc, _, _ in self.groups:
+            sl = np.array([slots[i] for i in mem]).reshape(mem.size, loc.slots)
+            fixed.append((sl, sl < 0, [xbar[mem].reshape(-1, 8).T, ubar[mem].reshape(-1, 6).T,
+                                       xref[mem].reshape(-1, 8).T, uref[mem].reshape(-1, 6).T]))
         E = np.empty((n, W, 8))
         U = np.zeros((n, H, 6))
-        cost, slack, worst = 0.0, 0.0, 0.0
-        bad: list[int] = []
+        cost, slack, it, ok, status = 0.0, 0.0, 0, True, "ok"
         for s in range(sweeps):
-            cost, slack, worst, bad = 0.0, 0.0, 0.0, []
-            for key, mem, loc in self.groups:
-                c = mem.size
-                sl = np.array([slots[i] for i in mem]).reshape(c, loc.slots)
-                dummy = sl < 0
+            args = []
+            for (mem, _, _, _), (sl, dummy, base) in zip(self.groups, fixed):
                 ne = e_hat[np.where(dummy, 0, sl)]  # (c, S, W, 8)
                 npos = p_hat[np.where(dummy, 0, sl)]  # (c, S, W, 3)
                 if dummy.any():
                     ne[dummy] = 0.0
                     npos[dummy] = (p_hat[mem][:, None] + _DUMMY_OFFSET)[dummy]
-                zprev = self._zs.get(key)
-                z0 = (zprev[loc.prob.shift] if zprev is not None and zprev.shape[0] == c
-                      else np.zeros((c, loc.prob.z.shape[0])))
-                f = loc.mapped(c)
-                zs, cs, vs = f(xbar[mem].reshape(-1, 8).T, ubar[mem].reshape(-1, 6).T,
-                               xref[mem].reshape(-1, 8).T, uref[mem].reshape(-1, 6).T,
-                               ne.reshape(-1, 8).T, npos.reshape(-1, 3).T, e0[mem].T, z0.T)
-                zs = np.asarray(zs).T  # (c, nz)
-                vs = np.asarray(vs).ravel()
-                fin = np.all(np.isfinite(zs), axis=1) & np.isfinite(vs)
-                okv = fin & (vs <= _FEAS_TOL)
-                bad.extend(int(i) for i in mem[~okv])
-                worst = max(worst, float(np.max(np.where(fin, vs, np.inf))))
-                zs = np.where(fin[:, None], zs, 0.0)
-                self._zs[key] = zs
+                args += base + [ne.reshape(-1, 8).T, npos.reshape(-1, 3).T, e0[mem].T]
+            h, g, a, lba, uba, c0 = self.data(*args)
+            kw: dict[str, Any] = dict(h=ca.DM(self.h_sp, h), g=g, a=ca.DM(self.a_sp, a), lba=lba, uba=uba,
+                                      lbx=self.lbz, ubx=self.ubz)
+            if self.solver_name not in _COLD:
+                kw.update(x0=self.z[self.shift] if self.z is not None else np.zeros(self.nz),
+                          lam_x0=self.lam_x, lam_a0=self.lam_a)
+            sol = self.conic(**kw)
+            st = self.conic.stats()
+            zs = np.asarray(sol["x"]).ravel()
+            fin = bool(np.all(np.isfinite(zs)))
+            ok = bool(st.get("success", False)) and fin
+            if not ok and fin and self.solver_name == "hpipm" and st.get("return_status") == 1:
+                ok = True  # iteration cap: a bounded-time interior-point iterate (as in qp.py)
+            it += int(st.get("iter_count", st.get("iter", st.get("n_iter", 0))) or 0)
+            if not ok:
+                status = str(st.get("return_status", "unknown"))
+                break
+            self.z = zs
+            self.lam_x = np.asarray(sol["lam_x"]).ravel()
+            self.lam_a = np.asarray(sol["lam_a"]).ravel()
+            cost = float(sol["cost"]) + float(np.sum(np.asarray(c0)))
+            for mem, loc, off_z, _ in self.groups:
+                zg = zs[off_z:off_z + mem.size * loc.nz].reshape(mem.size, loc.nz)
                 prob = loc.prob
-                e = zs[:, prob.ix[0]]
+                e = zg[:, prob.ix[0]]
                 e[:, 0] = e0[mem]
                 E[mem] = e
                 free = prob.iu[0] >= 0
-                u = np.zeros((c, H, 6))
-                u[:, free] = zs[:, prob.iu[0][free]]
+                u = np.zeros((mem.size, H, 6))
+                u[:, free] = zg[:, prob.iu[0][free]]
                 U[mem] = u
-                cost += float(np.sum(cs))
                 if prob.islack.size:
-                    slack = max(slack, float(zs[:, prob.islack].max()))
+                    slack = max(slack, float(zg[:, prob.islack].max()))
             if s + 1 < sweeps:  # the next sweep sees this sweep's plans (same time, unshifted)
                 xs = dq.mul(xref, dq.conj(dq.IDENTITY - E))
                 e_hat = damping * E + (1.0 - damping) * e_hat
                 p_hat = damping * dq.translation(xs) + (1.0 - damping) * p_hat
-        if bad:
+        if not ok:
             self.reset()
         x = dq.mul(xref, dq.conj(dq.IDENTITY - E))
-        ok = not bad
-        status = "ok" if ok else (f"local solve failed for {len(bad)} vehicle(s) (slots {bad[:8]}), "
-                                  f"max residual {worst:.2e}")
-        return {"ok": ok, "status": status, "x": x, "u": U, "slack": slack, "cost": cost,
-                "iterations": sweeps}
+        return {"ok": ok, "status": status, "x": x, "u": U, "slack": slack, "cost": cost, "iterations": it}
 
 
-__all__ = ["DistributedBackend", "LocalSolver", "LocalKey", "SEP_SLOTS", "SOLVER_OPTIONS"]
+__all__ = ["DistributedBackend", "LocalSolver", "LocalKey", "SEP_SLOTS"]
