@@ -36,6 +36,15 @@ PNG_1PX = base64.b64decode(
 pytestmark = pytest.mark.asyncio(loop_scope="module")
 
 
+async def wait_js(page, expr: str, timeout: float = 10.0) -> None:
+    """Poll a page expression through CDP: Playwright's wait_for_function compiles its
+    predicate inside the page, which the dashboard's strict CSP (no eval) rightly forbids."""
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not await page.evaluate(expr):
+        assert asyncio.get_running_loop().time() < deadline, f"timed out waiting for {expr}"
+        await asyncio.sleep(0.05)
+
+
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
 async def browser():
     async with playwright_api.async_playwright() as p:
@@ -130,7 +139,7 @@ async def test_late_page_draws_history_and_top_view(page, demo):
     control.start_sim()
     await asyncio.sleep(1.5)  # flight under way before the page opens
     await page.goto(d.url)
-    await page.wait_for_function("window.__dash.frames > 0")
+    await wait_js(page, "window.__dash.frames > 0")
     n = await page.evaluate("window.__dash.samples.length")
     assert n >= 12  # ~1.5 s of 10 Hz history arrived with the first message
     alts = await page.evaluate("window.__dash.samples.map(s => s.alt['1'])")
@@ -195,7 +204,7 @@ async def test_report_figures_viewable(page, demo, tmp_path):
     control.report = str(tmp_path)
     control.done = True
     await page.wait_for_selector("#report", state="visible")
-    await page.wait_for_function("document.querySelector('#report-figures img')?.naturalWidth > 0")
+    await wait_js(page, "document.querySelector('#report-figures img')?.naturalWidth > 0")
     metrics = await page.inner_text("#report-metrics")
     assert "rmse_m" in metrics and "0.0123" in metrics and "vehicles.1.settle_s" in metrics
     assert await page.inner_text("#report-figures figcaption") == "figures/errors.png"
