@@ -139,10 +139,15 @@ async def fly(
     except Exception as exc:  # the flight is over and logged: a plotting problem must not hide that
         log.error("report failed: %s", exc)
     if board is not None:
-        if wait_for_start and sys.stdin.isatty():
-            print(f"dashboard still at {board.url} - Ctrl-C to quit", file=sys.stderr)
-            with contextlib.suppress(asyncio.CancelledError):
-                await asyncio.Event().wait()
+        if sys.stdin.isatty():  # an operator is watching: keep the page (and its report) up
+            print(f"flight over; report on the dashboard at {board.url} - Ctrl-C to quit", file=sys.stderr)
+            quit_ = asyncio.Event()
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(signal.SIGINT, quit_.set)
+                loop.add_signal_handler(signal.SIGTERM, quit_.set)
+            await quit_.wait()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
         await board.stop()
     return summary
 
@@ -226,10 +231,17 @@ def run_fly(args: argparse.Namespace) -> int:
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
+    from links.signing import SigningError, load_key
+
+    try:
+        key = load_key(args.signing_key)  # else $MAVLINK_SIGNING_KEY, else unsigned
+    except SigningError as exc:
+        print(f"swarm: {exc}", file=sys.stderr)
+        return 2
     log_dir = Path(args.log_dir) / time.strftime("%Y%m%d-%H%M%S")
     return _run(fly(mission, urls, link=args.link, log_dir=log_dir, dashboard=args.dashboard,
                     wait_for_start=args.dashboard is not None and args.wait,
-                    connect_timeout=args.connect_timeout))
+                    connect_timeout=args.connect_timeout, signing_key=key))
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -255,6 +267,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--wait", action="store_true", help="with --dashboard: wait for 'start' on the page")
     p.add_argument("--connect-timeout", type=float, default=None, metavar="S",
                    help="seconds to wait for every vehicle (default: the mission's failsafe.connect_timeout)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key (32 bytes, 64 hex digits or a passphrase); "
+                        "default: $MAVLINK_SIGNING_KEY, else unsigned")
     p.add_argument("--log-dir", default="logs")
     p.set_defaults(func=run_fly)
 

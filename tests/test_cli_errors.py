@@ -64,3 +64,12 @@ def test_report_of_missing_or_garbage_log(tmp_path):
 def test_bad_dashboard_address():
     one_line_error(swarm("demo", QUICK, "--dashboard", "nowhere", "--base-port", str(free_ports(1)[0])),
                    "nowhere")
+
+
+def test_signing_key_problems(tmp_path):
+    one_line_error(swarm("fly", QUICK, "--signing-key", str(tmp_path / "nokey")), "nokey")
+    key = tmp_path / "key"
+    key.write_text("correct horse battery staple")
+    # MAVSDK cannot sign: refused up front rather than flying unsigned
+    one_line_error(swarm("fly", QUICK, "--link", "mavsdk", "--signing-key", str(key),
+                         "--connect", f"udpin://127.0.0.1:{free_ports(1)[0]}"), "signing")

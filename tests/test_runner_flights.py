@@ -31,6 +31,11 @@ def quick(**changes):
     return parse_mission(data, str(QUICK))
 
 
+def failsafe_events(flight, vehicle: int, word: str) -> list:
+    return [e for e in flight.events if e["event"] == "failsafe" and e["vehicle"] == vehicle
+            and word in e["detail"]]
+
+
 def final_errors(flight) -> np.ndarray:
     last = flight.truth[-1]
     return np.linalg.norm(dq.translation(last) - dq.translation(flight.desired[-1]), axis=-1)
@@ -147,3 +152,73 @@ async def test_same_mission_over_the_mavsdk_link(tmp_path):
     flight = read_flight_log(summary.flight_log)
     assert len(flight.t) >= 30 and all(flight.ticks[-1]["active"])
     assert np.all(final_errors(flight) < 0.05)
+
+
+async def test_low_battery_failsafe_lands_the_swarm(tmp_path):
+    mission = quick(failsafe={"low_battery": "land", "low_battery_percent": 20.0},
+                    flight={"phases": [{"name": "form", "duration": 30.0}]})
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
+                         faults={"vehicles": {2: {"battery": 0.3, "battery_drain": 25.0}}})
+    assert summary.state == "done"
+    assert "battery" in summary.reason and "vehicle 2" in summary.reason
+    flight = read_flight_log(summary.flight_log)
+    assert failsafe_events(flight, 2, "battery")
+    assert flight.t[-1] < 25.0, "the mission should have been cut short"
+    assert any("landed and disarmed" in e["detail"] for e in flight.events)
+
+
+async def test_geofence_breach_lands_the_swarm(tmp_path):
+    # vehicle 3's GPS runs away faster than it can fly: its estimate leaves the 20 m box
+    mission = quick(flight={"phases": [{"name": "form", "duration": 30.0}]})
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
+                         faults={"vehicles": {3: {"gps_drift": {"start": 9.0, "rate": [8.0, 0.0, 0.0]}}}})
+    assert summary.state == "done"
+    assert "geofence" in summary.reason and "vehicle 3" in summary.reason
+    flight = read_flight_log(summary.flight_log)
+    assert failsafe_events(flight, 3, "geofence")
+    assert any("landed and disarmed" in e["detail"] for e in flight.events)
+
+
+async def test_pilot_taking_a_vehicle_out_of_offboard(tmp_path):
+    """A second ground station on PX4's GCS port (like QGroundControl on 14550) switches vehicle 2
+    to HOLD mid-mission: the commander respects it and flies the rest without it."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    gcs_port = free_port_block(1)
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=190)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", gcs_port))
+    sock.setblocking(False)
+    loop = asyncio.get_running_loop()
+
+    async def pilot() -> bool:
+        offboard_since = None
+        while True:
+            data, addr = await loop.sock_recvfrom(sock, 4096)
+            for m in mav.parse_buffer(data) or []:
+                if m.get_type() != "HEARTBEAT" or m.get_srcSystem() != 2:
+                    continue
+                if (m.custom_mode >> 16) & 0xFF == 6:  # OFFBOARD
+                    offboard_since = offboard_since or loop.time()
+                    if loop.time() - offboard_since > 3.0:
+                        hold = mavlink.MAVLink_command_long_message(2, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)
+                        sock.sendto(hold.pack(mav), addr)
+                        return True
+
+    task = asyncio.create_task(pilot())
+    mission = quick(flight={"phases": [{"name": "form", "duration": 14.0}]})
+    try:
+        summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
+                             stub_overrides={"gcs_port": gcs_port})
+    finally:
+        sent = task.done() and task.result()
+        task.cancel()
+        sock.close()
+    assert sent, "the pilot never saw vehicle 2 in OFFBOARD"
+    assert summary.state == "done", summary.reason
+    flight = read_flight_log(summary.flight_log)
+    assert any(e["vehicle"] == 2 and "left OFFBOARD" in e["detail"] for e in flight.events)
+    last = flight.ticks[-1]["active"]
+    assert not last[1] and last[0] and last[2] and last[3]
+    assert np.all(final_errors(flight)[[0, 2, 3]] < 0.05)
+    assert any("landed and disarmed" in e["detail"] for e in flight.events)
