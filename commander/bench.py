@@ -127,6 +127,12 @@ def _table(out: dict[str, Any]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.flight:
+        from commander.bench_flight import bench_flight, table
+
+        rows = [bench_flight(n, args.flight_seconds, mode=args.mode[0]) for n in args.flight]
+        print(json.dumps(rows, indent=2) if args.json else table(rows))
+        return 0
     out = run(tuple(args.n), tuple(args.ipopt_n), args.ticks, args.budget, progress=not args.no_progress,
               solver=args.solver, modes=tuple(args.mode), central_max_n=args.central_max_n)
     print(json.dumps(out, indent=2) if args.json else _table(out))
@@ -146,6 +152,9 @@ def add_parser(sub: Any) -> None:
                    help="skip central QP rows above this n (they take seconds per tick)")
     p.add_argument("--budget", type=float, default=None,
                    help="seconds per configuration; stops early (the ticks column says how many ran)")
+    p.add_argument("--flight", type=int, nargs="+", metavar="N", default=None,
+                   help="instead: closed loop with N stub vehicles over UDP (latency, misses, CPU)")
+    p.add_argument("--flight-seconds", type=float, default=60.0, help="mission phase length of --flight")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)

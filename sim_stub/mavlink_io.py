@@ -370,7 +370,7 @@ class MavlinkIO:
             "pitch": pitch,
             "yaw": yaw,
             "geo": geo,
-            "rel_alt": pos[:, 2] - st.home_enu_z(),
+            "rel_alt": pos[:, 2] + drift[:, 2] - st.home_enu_z(),  # drifts with alt (same estimate)
             "yawspeed": -ph.wz,
         }
 

@@ -103,6 +103,7 @@ class Vehicle:
         self.landed_since: float | None = None
         self.takeoff_alt = 0.0
         self.rtl_phase = 0
+        self.rtl_alt: float | None = None  # m above home the RTL return leg flies at
         self.failsafe_reason = ""
         # setpoints (world ENU)
         self.sp_kind: str | None = None  # "vel", "pos", "att", "rates"
@@ -193,6 +194,7 @@ class Vehicle:
             self.hold_yaw = float(self.ph.yaw[self.idx])
         elif ms == RTL:
             self.rtl_phase = 0
+            self.rtl_alt = None  # fixed on the first RTL tick: max(RTL_RETURN_ALT, current)
         elif ms == TAKEOFF:
             self.hold_pos = self.ph.pos[self.idx].copy()
             self.hold_yaw = float(self.ph.yaw[self.idx])
@@ -379,12 +381,15 @@ class Vehicle:
         mask = int(m.type_mask)
         att_ok = not (mask & 0x80)
         rates_ok = (mask & 0x07) != 0x07
-        thrust = _finite(m.thrust, 0.5, 1.0)
-        self.sp_thrust = min(1.0, max(0.0, thrust))
+        thrust = self.sp_thrust if mask & 0x40 else float(m.thrust)  # 0x40: thrust ignored
+        if not math.isfinite(thrust):
+            return self._refuse()  # and a refused setpoint changes nothing
         if att_ok:
-            q = [_finite(v, 0.0, 2.0) for v in m.q]
-            nq = math.sqrt(sum(v * v for v in q))
-            if nq < 1e-6:
+            # PX4 builds the setpoint from the quaternion as sent: a NaN/inf component, a zero or
+            # overflowing norm is no attitude at all -> refuse (never sanitise it into a flip)
+            q = [float(v) for v in m.q]
+            nq = math.sqrt(sum(v * v for v in q)) if all(math.isfinite(v) for v in q) else math.nan
+            if not (math.isfinite(nq) and nq > 1e-6):
                 return self._refuse()
             q = [v / nq for v in q]
             roll, pitch, yaw_ned = _euler_ned(q)
@@ -393,6 +398,9 @@ class Vehicle:
             self.sp_yaw = wrap(math.pi / 2 - yaw_ned)
             self.sp_kind = "att"
         elif rates_ok:
+            rates = (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate)
+            if not all(math.isfinite(float(x)) for x in rates):
+                return self._refuse()
             r = [
                 _finite(m.body_roll_rate, 0.0, 10.0),
                 _finite(m.body_pitch_rate, 0.0, 10.0),
@@ -404,6 +412,7 @@ class Vehicle:
             self.sp_kind = "rates"
         else:
             return self._refuse()
+        self.sp_thrust = min(1.0, max(0.0, thrust))
         self._got_setpoint(t)
         return True
 
@@ -515,11 +524,14 @@ class Vehicle:
     def _rtl(self, pos: np.ndarray, agl: float, yaw: float) -> tuple[np.ndarray, float]:
         P = self.params
         home = self.home_enu
-        ret_alt = max(P["RTL_RETURN_ALT"], 0.0)
         v = np.zeros(3)
         d = home[:2] - pos[:2]
         dist = float(np.hypot(*d))
         rel_alt = pos[2] - home[2]
+        if self.rtl_alt is None:
+            # PX4: climb to RTL_RETURN_ALT, or return at the current altitude if already higher
+            self.rtl_alt = max(P["RTL_RETURN_ALT"], rel_alt, 0.0)
+        ret_alt = self.rtl_alt
         if self.rtl_phase == 0:  # climb
             v[2] = P["MPC_Z_VEL_MAX_UP"]
             if rel_alt >= ret_alt - 0.2 or dist < 1.0:
@@ -528,7 +540,7 @@ class Vehicle:
             speed = min(P["MPC_XY_CRUISE"], HOLD_GAIN * dist)
             if dist > 1e-6:
                 v[:2] = d / dist * speed
-            v[2] = HOLD_GAIN * (max(ret_alt, 0.0) + home[2] - pos[2]) if dist > 1.0 else 0.0
+            v[2] = HOLD_GAIN * (ret_alt + home[2] - pos[2]) if dist > 1.0 else 0.0
             if dist < 0.3:
                 self.rtl_phase = 2
                 self.hold_pos = np.array([home[0], home[1], pos[2]])
