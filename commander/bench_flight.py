@@ -87,8 +87,16 @@ async def _fly(n: int, seconds: float, base_port: int, log_dir: Path, **controll
 
 def bench_flight(n: int, seconds: float = 60.0, base_port: int = 24540, **controller: Any) -> dict[str, Any]:
     """One closed-loop run; returns the figures (see the module docstring)."""
+    from commander.flight import FlightError
+
     with tempfile.TemporaryDirectory() as tmp:
-        return asyncio.run(_fly(n, seconds, base_port, Path(tmp), **controller))
+        try:
+            return asyncio.run(_fly(n, seconds, base_port, Path(tmp), **controller))
+        except FlightError as exc:
+            nan = float("nan")
+            return {"n": n, "state": f"error: {exc}", "ticks": 0, "deadline_misses": 0,
+                    "latency_median_ms": nan, "latency_p90_ms": nan, "tick_median_ms": nan,
+                    "tick_max_ms": nan, "cpu_percent": nan, "cpu_percent_per_vehicle": nan}
 
 
 def table(rows: list[dict[str, Any]]) -> str:

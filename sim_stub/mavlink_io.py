@@ -146,7 +146,8 @@ class MavlinkIO:
             if cfg.local_ports is not None:
                 lport = cfg.local_ports[i]
             else:
-                lport = cfg.base_port + cfg.local_port_offset + i
+                # PX4's 14580+i; past 40 vehicles that would land on another vehicle's API port
+                lport = cfg.base_port + max(cfg.local_port_offset, cfg.vehicles) + i
             dest = (cfg.host, cfg.api_ports[i] if cfg.api_ports is not None else cfg.base_port + i)
             _, link = await self.loop.create_datagram_endpoint(
                 lambda v=v, dest=dest: Link(self, v, "api", dest, cfg.streams), local_addr=(cfg.host, lport)

@@ -27,8 +27,9 @@ def test_too_fast_reference_is_reported():
 
 
 def test_check_dry_run_prints_metrics():
-    r = subprocess.run([sys.executable, "-m", "commander.cli", "check", str(ROOT / "missions" / "hexagon.yaml"),
-                        "--max-seconds", "8"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    hexagon = str(ROOT / "missions" / "hexagon.yaml")
+    r = subprocess.run([sys.executable, "-m", "commander.cli", "check", hexagon, "--max-seconds", "8"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert "valid mission 'hexagon'" in r.stdout and "dry run (40 ticks" in r.stdout
     assert "solver failures 0" in r.stdout
