@@ -10,29 +10,17 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from test_stub_support import Gcs
+from test_stub_support import Gcs, close_stub, open_stub
 
 from commander import dq
-from sim_stub import Stub, StubConfig
+from sim_stub import Stub
 from sim_stub.config import DEFAULT_STREAMS
 
 OFFBOARD_MODE = 6 << 16
 HOLD_MODE = (4 << 16) | (3 << 24)
 
 
-async def _stub(n: int = 1, **kw) -> tuple[Stub, list[Gcs]]:
-    gcs = [await Gcs.open() for _ in range(n)]
-    cfg = StubConfig(vehicles=n, api_ports=[g.port for g in gcs], local_ports=[0] * n, **kw)
-    stub = await Stub(cfg).start()
-    for g in gcs:
-        await g.wait_for("HEARTBEAT", timeout=3, since=0.0)
-    return stub, gcs
-
-
-async def _close(stub: Stub, gcs: list[Gcs]) -> None:
-    await stub.stop()
-    for g in gcs:
-        g.close()
+_stub, _close = open_stub, close_stub
 
 
 async def test_every_stream_at_its_rate_and_message_interval():

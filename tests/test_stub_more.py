@@ -18,10 +18,9 @@ import numpy as np
 import pytest
 from netutil import free_port_block
 from pymavlink.dialects.v20 import common as mavlink
-from test_stub_support import Gcs
+from test_stub_support import Gcs, close_stub, open_stub
 
 from commander import dq
-from sim_stub import Stub, StubConfig
 
 log = logging.getLogger(__name__)
 SPEED = 2.0
@@ -51,20 +50,7 @@ class MultiGcs(Gcs):
         return [m for m in self.of_type(name, since) if m.get_srcSystem() == sysid]
 
 
-async def _stub(n: int = 1, **kw: Any) -> tuple[Stub, list[Gcs]]:
-    gcs = [await Gcs.open() for _ in range(n)]
-    cfg = StubConfig(vehicles=n, api_ports=[g.port for g in gcs], local_ports=[0] * n, **kw)
-    stub = await Stub(cfg).start()
-    for g in gcs:
-        await g.wait_for("HEARTBEAT", timeout=3, since=0.0)
-    return stub, gcs
-
-
-async def _close(stub: Stub, gcs: list[Gcs]) -> None:
-    await stub.stop()
-    for g in gcs:
-        g.close()
-    assert stub.tick_errors == 0
+_stub, _close = open_stub, close_stub
 
 
 def _sim_rate(msgs: list[Any]) -> float:

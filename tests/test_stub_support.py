@@ -73,3 +73,22 @@ class Gcs(asyncio.DatagramProtocol):
 
     def heartbeat(self) -> None:
         self.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+
+
+async def open_stub(n: int = 1, gcs_cls: type = Gcs, **kw: Any) -> tuple[Any, list[Any]]:
+    """A stub of n vehicles, each streaming its API link to its own fresh ground station."""
+    from sim_stub import Stub, StubConfig
+
+    gcs = [await gcs_cls.open() for _ in range(n)]
+    cfg = StubConfig(vehicles=n, api_ports=[g.port for g in gcs], local_ports=[0] * n, **kw)
+    stub = await Stub(cfg).start()
+    for g in gcs:
+        await g.wait_for("HEARTBEAT", timeout=3, since=0.0)
+    return stub, gcs
+
+
+async def close_stub(stub: Any, gcs: list[Any]) -> None:
+    await stub.stop()
+    for g in gcs:
+        g.close()
+    assert stub.tick_errors == 0

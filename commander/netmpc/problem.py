@@ -17,6 +17,7 @@ the same stage order: [gap_0 | gap_1 con_1 | ... | con_H].
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -68,6 +69,25 @@ def _col(i: int, k: int, width: int) -> int:
     return i * width + k
 
 
+class _Variables:
+    """Decision variables in the order they are added, with their bounds and indices in z."""
+
+    def __init__(self) -> None:
+        self.syms: list = []
+        self.lb: list[float] = []
+        self.ub: list[float] = []
+        self.count = 0
+
+    def add(self, sym: Any, lo: Any, hi: Any) -> np.ndarray:
+        size = sym.shape[0]
+        self.syms.append(sym)
+        self.lb.extend(np.broadcast_to(lo, size))
+        self.ub.extend(np.broadcast_to(hi, size))
+        idx = np.arange(self.count, self.count + size)
+        self.count += size
+        return idx
+
+
 def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -> Problem:
     """Cost and constraints for ``lay`` (see module docstring). Parameters, by name:
 
@@ -103,21 +123,12 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
     U = [[ca.SX.sym(f"u{i}_{k}", 6) for k in range(H)] for i in range(n)]
     Sb = [[ca.SX.sym(f"sb{i}_{k}") for k in range(W)] for i in range(n)] if box else None
     Sp = [[ca.SX.sym(f"sp{j}_{k}") for k in range(W)] for j in range(len(pairs))]
-    zl, lbz, ubz = [], [], []
+    zv = _Variables()
+    add = zv.add
     ix = np.zeros((n, W, 8), int)
     iu = np.zeros((n, H, 6), int)
     isl: list[int] = []
     umax = np.array(cfg.u_max, float)
-    count = 0
-
-    def add(sym, lo, hi):
-        nonlocal count
-        zl.append(sym)
-        lbz.extend(np.broadcast_to(lo, sym.shape[0]))
-        ubz.extend(np.broadcast_to(hi, sym.shape[0]))
-        idx = np.arange(count, count + sym.shape[0])
-        count += sym.shape[0]
-        return idx
 
     for k in range(W):
         for i in range(n):
@@ -131,7 +142,7 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
                     isl.extend(add(Sb[i][k], 0.0, INF))
             for j in range(len(pairs)):
                 isl.extend(add(Sp[j][k], 0.0, INF))
-    z = ca.vertcat(*zl)
+    z = ca.vertcat(*zv.syms)
 
     # ---- helpers on own / neighbour slots
     def xref_of(a, k):
@@ -227,14 +238,14 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
     g = ca.vertcat(*gl) if gl else ca.SX(0, 1)
 
     # ---- shift map: variable of stage k <- same variable of stage k+1 (last stage repeated)
-    shift = np.arange(count)
+    shift = np.arange(zv.count)
     for i in range(n):
         shift[ix[i, :-1].ravel()] = ix[i, 1:].ravel()
         shift[ix[i, -1]] = ix[i, -1]
         shift[iu[i, :-1].ravel()] = iu[i, 1:].ravel()
         shift[iu[i, -1]] = iu[i, -1]
-    return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(lbz, float),
-                   np.array(ubz, float), ix, iu, np.array(isl, int), shift)
+    return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(zv.lb, float),
+                   np.array(zv.ub, float), ix, iu, np.array(isl, int), shift)
 
 
 def layout_for(adjacency: np.ndarray, pin: np.ndarray, sep_pairs: tuple[tuple[int, int], ...] = ()) -> Layout:
@@ -288,20 +299,11 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
     spk = [ca.SX.sym(f"sp_{k}") for k in range(H)]
     Sb = [sbk for _ in range(n)] if box else None
     Sp = [spk for _ in range(len(pairs))]
-    zl, lbz, ubz = [], [], []
+    zv = _Variables()
+    add = zv.add
     ix = np.full((n, W, 8), -1, int)  # -1: e_0 (not in z)
     iu = np.full((n, H, 6), -1, int)  # -1: input fixed to 0 (not in z)
     isl: list[int] = []
-    count = 0
-
-    def add(sym, lo, hi):
-        nonlocal count
-        zl.append(sym)
-        lbz.extend(np.broadcast_to(lo, sym.shape[0]))
-        ubz.extend(np.broadcast_to(hi, sym.shape[0]))
-        idx = np.arange(count, count + sym.shape[0])
-        count += sym.shape[0]
-        return idx
 
     for k in range(W):
         for i in range(n):
@@ -314,7 +316,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
                 isl.extend(add(sbk[k], 0.0, INF))
             if pairs:
                 isl.extend(add(spk[k], 0.0, INF))
-    z = ca.vertcat(*zl)
+    z = ca.vertcat(*zv.syms)
 
     def err(a, k):
         return E[a][k] if a < n else P["nbr_e"][:, _col(a - n, k, W)]
@@ -384,7 +386,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
             if (a, b) in sep and cfg.d_min is not None:
                 con(dist + Sp[j][k], cfg.d_min, INF)
     g = ca.vertcat(*gl)
-    shift = np.arange(count)
+    shift = np.arange(zv.count)
     for i in range(n):
         shift[ix[i, 1:-1].ravel()] = ix[i, 2:].ravel()
         shift[iu[i, :-1][:, free].ravel()] = iu[i, 1:][:, free].ravel()
@@ -392,5 +394,5 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
     nsl = int(box) + int(bool(pairs))
     ocp = {"N": [H], "nx": [0] + [8 * n] * H, "nu": [n * free.size + nsl] * H + [0],
            "ng": [rows_at[k + 1] - rows_at[k] - 8 * n for k in range(H)] + [0]}
-    return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(lbz, float),
-                   np.array(ubz, float), ix, iu, np.array(isl, int), shift, ocp)
+    return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(zv.lb, float),
+                   np.array(zv.ub, float), ix, iu, np.array(isl, int), shift, ocp)
