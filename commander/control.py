@@ -9,6 +9,7 @@ yields a hold and is counted (DESIGN section 7).
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures
 import logging
 import time
@@ -49,21 +50,24 @@ class TickOutcome:
     wall_time: float = 0.0
 
 
-def estimate_now(s: Snapshot, policy: StalePolicy) -> tuple[np.ndarray | None, str]:
-    """Bring a snapshot to the present: latency-compensate fresh data, predict stale, drop dead.
+def estimate_now(s: Snapshot, policy: StalePolicy, lookahead: float = 0.0) -> tuple[np.ndarray | None, str]:
+    """Bring a snapshot to the moment its setpoint will act: compensate the telemetry's age
+    and the solve still to come, predict stale data, drop dead.
 
-    Telemetry is up to one stream period old when the tick runs; moving it forward by the
-    measured velocity removes that lag (the error it causes grows with speed, not with Ts).
+    Telemetry is up to one stream period old when the tick runs, and the new setpoint leaves
+    only after the solve; until then the vehicle keeps flying at its measured velocity. Moving
+    the pose forward by both removes that lag (its error grows with speed, not with Ts).
     """
     if s.pose is None or not np.all(np.isfinite(s.pose)):
         return None, "missing"
     if s.age > policy.drop:
         return None, "dropped"
     state = "predicted" if s.age > policy.predict else "fresh"
-    if s.velocity is None or not np.all(np.isfinite(s.velocity)) or s.age <= 0:
+    dt = min(s.age, policy.drop) + lookahead
+    if s.velocity is None or not np.all(np.isfinite(s.velocity)) or dt <= 0:
         return np.asarray(s.pose, float), state
     u = np.r_[0.0, 0.0, s.yaw_rate, s.velocity]
-    return dq.step(np.asarray(s.pose, float), u, min(s.age, policy.drop)), state
+    return dq.step(np.asarray(s.pose, float), u, dt), state
 
 
 class ControlTick:
@@ -77,12 +81,19 @@ class ControlTick:
         self.deadline_misses = 0
         self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="netmpc")
         self._busy: concurrent.futures.Future | None = None
+        self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
+
+    @property
+    def lookahead(self) -> float:
+        """Expected time from tick start to setpoint out: the median of recent solves."""
+        return float(np.median(self._recent)) if self._recent else 0.0
 
     def gather(self, snapshots: dict[int, Snapshot]) -> tuple[np.ndarray, list[int], list[int]]:
         poses = np.full((len(self.ids), 8), np.nan)
         dropped, predicted = [], []
         for i, sysid in enumerate(self.ids):
-            pose, state = estimate_now(snapshots.get(sysid, Snapshot(None, None)), self.policy)
+            pose, state = estimate_now(snapshots.get(sysid, Snapshot(None, None)), self.policy,
+                                       self.lookahead)
             if pose is None:
                 dropped.append(sysid)
                 continue
@@ -106,6 +117,7 @@ class ControlTick:
         self._busy = self._pool.submit(self.mpc.tick, poses, x_ref, u_ref, t)
         try:
             result = await asyncio.wait_for(asyncio.wrap_future(self._busy), self.deadline)
+            self._recent.append(time.perf_counter() - start)
         except asyncio.TimeoutError:
             self.deadline_misses += 1
             log.warning("Net-MPC missed its %.0f ms deadline: holding", self.deadline * 1e3)

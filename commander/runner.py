@@ -530,7 +530,8 @@ class MissionRunner:
     async def _tick(self) -> None:
         self._supervise()
         assert self._mission_t0 is not None
-        t = time.monotonic() - self._mission_t0
+        # the setpoint acts after the solve: plan from the pose and the reference of that moment
+        t = time.monotonic() - self._mission_t0 + self.control.lookahead
         x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
         tick_start = time.perf_counter()
         snapshots = self._snapshots()
