@@ -181,49 +181,20 @@ class SetpointStreamer(Periodic):
             yr = -sp.yaw_rate
         self.send_velocity_ned(v_ned, yr)
 
-    def send_position_ned(self, p_ned: np.ndarray, yaw_ned: float) -> None:
+    def _send_target(self, mask: int, p: Any = (0.0, 0.0, 0.0), v: Any = (0.0, 0.0, 0.0),
+                     yaw: float = 0.0, yaw_rate: float = 0.0) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED; ``mask`` says which fields PX4 reads."""
         t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
         msg = mavlink.MAVLink_set_position_target_local_ned_message(
-            t_ms,
-            self.target_system,
-            self.target_component,
-            FRAME_LOCAL_NED,
-            MASK_POSITION_YAW,
-            float(p_ned[0]),
-            float(p_ned[1]),
-            float(p_ned[2]),
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            float(yaw_ned),
-            0.0,
+            t_ms, self.target_system, self.target_component, FRAME_LOCAL_NED, mask,
+            *(float(c) for c in p), *(float(c) for c in v), 0.0, 0.0, 0.0, float(yaw), float(yaw_rate),
         )
         self._send_fn(msg)
         self.sent += 1
 
+    def send_position_ned(self, p_ned: np.ndarray, yaw_ned: float) -> None:
+        self._send_target(MASK_POSITION_YAW, p=p_ned, yaw=yaw_ned)
+
     def send_velocity_ned(self, v_ned: np.ndarray, yaw_rate_ned: float) -> None:
-        t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
-        msg = mavlink.MAVLink_set_position_target_local_ned_message(
-            t_ms,
-            self.target_system,
-            self.target_component,
-            FRAME_LOCAL_NED,
-            MASK_VELOCITY_YAWRATE,
-            0.0,
-            0.0,
-            0.0,
-            float(v_ned[0]),
-            float(v_ned[1]),
-            float(v_ned[2]),
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            float(yaw_rate_ned),
-        )
-        self._send_fn(msg)
-        self.sent += 1
+        self._send_target(MASK_VELOCITY_YAWRATE, v=v_ned, yaw_rate=yaw_rate_ned)
         self.last_v_ned, self.last_yaw_rate_ned = np.asarray(v_ned, dtype=float), yaw_rate_ned

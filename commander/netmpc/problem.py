@@ -70,7 +70,8 @@ def _col(i: int, k: int, width: int) -> int:
 
 
 class _Variables:
-    """Decision variables in the order they are added, with their bounds and indices in z."""
+    """Symbols stacked in the order added (decision variables or constraint rows), with their
+    bounds and their indices in the stacked vector."""
 
     def __init__(self) -> None:
         self.syms: list = []
@@ -189,12 +190,8 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
         J += cfg.slack_weight * ca.sum1(s) + 1e-6 * ca.sumsqr(s)  # tiny quadratic keeps H PD
 
     # ---- constraints, stage order [gap_k con_k]
-    gl, lbg, ubg = [], [], []
-
-    def con(expr, lo, hi):
-        gl.append(expr)
-        lbg.extend(np.broadcast_to(lo, expr.shape[0]))
-        ubg.extend(np.broadcast_to(hi, expr.shape[0]))
+    gv = _Variables()  # constraint rows stack exactly like variables: expression + bounds
+    con = gv.add
 
     lo_box = np.full(3, -INF)
     hi_box = np.full(3, INF)
@@ -235,7 +232,7 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
                 con(dist - Sp[j][k], -INF, cfg.d_max)
             if (a, b) in sep and cfg.d_min is not None:
                 con(dist + Sp[j][k], cfg.d_min, INF)
-    g = ca.vertcat(*gl) if gl else ca.SX(0, 1)
+    g = ca.vertcat(*gv.syms) if gv.syms else ca.SX(0, 1)
 
     # ---- shift map: variable of stage k <- same variable of stage k+1 (last stage repeated)
     shift = np.arange(zv.count)
@@ -244,7 +241,7 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
         shift[ix[i, -1]] = ix[i, -1]
         shift[iu[i, :-1].ravel()] = iu[i, 1:].ravel()
         shift[iu[i, -1]] = iu[i, -1]
-    return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(zv.lb, float),
+    return Problem(z, P, J, g, np.array(gv.lb, float), np.array(gv.ub, float), np.array(zv.lb, float),
                    np.array(zv.ub, float), ix, iu, np.array(isl, int), shift)
 
 
@@ -341,12 +338,8 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
         J += cfg.slack_weight * ca.sum1(s) + 1e-6 * ca.sumsqr(s)  # tiny quadratic keeps H PD
 
     # ---- rows [gap_k con_k]
-    gl, lbg, ubg = [], [], []
-
-    def con(expr, lo, hi):
-        gl.append(expr)
-        lbg.extend(np.broadcast_to(lo, expr.shape[0]))
-        ubg.extend(np.broadcast_to(hi, expr.shape[0]))
+    gv = _Variables()  # constraint rows stack exactly like variables: expression + bounds
+    con = gv.add
 
     lo_box, hi_box = np.full(3, -INF), np.full(3, INF)
     if cfg.geofence is not None:
@@ -359,7 +352,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
 
     rows_at: list[int] = []
     for k in range(H):
-        rows_at.append(len(lbg))
+        rows_at.append(gv.count)
         pos1, pbar1 = [], []
         for i in range(n):
             c = _col(i, k, H)
@@ -385,14 +378,14 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
                 con(dist - Sp[j][k], -INF, cfg.d_max)
             if (a, b) in sep and cfg.d_min is not None:
                 con(dist + Sp[j][k], cfg.d_min, INF)
-    g = ca.vertcat(*gl)
+    g = ca.vertcat(*gv.syms)
     shift = np.arange(zv.count)
     for i in range(n):
         shift[ix[i, 1:-1].ravel()] = ix[i, 2:].ravel()
         shift[iu[i, :-1][:, free].ravel()] = iu[i, 1:][:, free].ravel()
-    rows_at.append(len(lbg))
+    rows_at.append(gv.count)
     nsl = int(box) + int(bool(pairs))
     ocp = {"N": [H], "nx": [0] + [8 * n] * H, "nu": [n * free.size + nsl] * H + [0],
            "ng": [rows_at[k + 1] - rows_at[k] - 8 * n for k in range(H)] + [0]}
-    return Problem(z, P, J, g, np.array(lbg, float), np.array(ubg, float), np.array(zv.lb, float),
+    return Problem(z, P, J, g, np.array(gv.lb, float), np.array(gv.ub, float), np.array(zv.lb, float),
                    np.array(zv.ub, float), ix, iu, np.array(isl, int), shift, ocp)
