@@ -33,7 +33,9 @@ class MpcConfig:
     geofence: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     slack_weight: float = 1e3  # exact L1 penalty on state-constraint slack
     backend: str = "qp"  # "qp" (default, real-time iteration) | "ipopt"
-    qp_solver: str = "hpipm"  # CasADi conic plugin of the qp backend (hpipm: bounded IPM iterations)
+    # "pdas": the condensed QP and its primal-dual active-set solver (condensed.py, pdas.py);
+    # any other name: that CasADi conic plugin on the sparse QP (qp.py), e.g. "hpipm", "osqp"
+    qp_solver: str = "pdas"
     # "central": one RTI QP for the whole swarm; "distributed": one local RTI QP per vehicle,
     # neighbours' shifted plans as parameters, Jacobi sweeps (DESIGN section 8, distributed.py)
     mode: str = "central"
@@ -76,6 +78,12 @@ class MpcConfig:
                                  f"got {self.geofence}")
         if self.slack_weight <= 0:
             raise ValueError(f"slack_weight must be > 0, got {self.slack_weight}")
+
+    @property
+    def conic_solver(self) -> str:
+        """The CasADi conic plugin for the sparse QPs (qp.py, distributed.py): qp_solver, or
+        hpipm when qp_solver is "pdas" (which solves only the centralised condensed QP)."""
+        return "hpipm" if self.qp_solver == "pdas" else self.qp_solver
 
     @property
     def u_max(self) -> tuple[float, ...]:

@@ -11,6 +11,7 @@ import numpy as np
 
 from commander import dq
 
+from .condensed import CondensedBackend
 from .config import MpcConfig
 from .distributed import DistributedBackend, LocalKey, LocalSolver
 from .model import VehicleModel
@@ -81,7 +82,7 @@ class NetMpc:
         if len(self.ids) != n:
             raise ValueError(f"{len(self.ids)} ids for {n} vehicles")
         self.model = VehicleModel(config.ts)
-        self._problems: dict[tuple, QpBackend | NlpBackend | DistributedBackend] = {}
+        self._problems: dict[tuple, CondensedBackend | QpBackend | NlpBackend | DistributedBackend] = {}
         self._local: dict[LocalKey, LocalSolver] = {}  # distributed: local problems by structure
         H = config.horizon
         self._px = np.tile(dq.IDENTITY, (n, H + 1, 1))
@@ -101,7 +102,7 @@ class NetMpc:
         return tuple((a, b) for a in range(m) for b in range(a + 1, m) if d[a, b] < reach)
 
     def problem(self, act: np.ndarray, pin: np.ndarray,
-                sep: tuple = ()) -> QpBackend | NlpBackend | DistributedBackend:
+                sep: tuple = ()) -> CondensedBackend | QpBackend | NlpBackend | DistributedBackend:
         """The prebuilt problem for an active subset (built on first use, then cached)."""
         key = (tuple(act.tolist()), tuple(pin.tolist()), sep)
         if key not in self._problems:
@@ -109,6 +110,8 @@ class NetMpc:
             if self.cfg.mode == "distributed":
                 self._problems[key] = DistributedBackend(self.cfg, self.adjacency[np.ix_(act, act)], pin,
                                                          self.model, self._local)
+            elif self.cfg.backend == "qp" and self.cfg.qp_solver == "pdas":
+                self._problems[key] = CondensedBackend(self.cfg, lay, self.model)
             elif self.cfg.backend == "qp":
                 self._problems[key] = QpBackend(self.cfg, lay, self.model)
             else:
@@ -151,10 +154,13 @@ class NetMpc:
                              + ", ".join(str(self.ids[i]) for i in act[orphan]))
             distributed = self.cfg.mode == "distributed"
             sep = () if distributed else self._sep_pairs(act, dq.translation(x0))
-            prob = self.problem(act, pin, sep)
+            condensed = self.cfg.backend == "qp" and self.cfg.qp_solver == "pdas" and not distributed
+            prob = self.problem(act, pin, () if condensed else sep)
             xbar, ubar = self._linearisation_point(act, x0, xr, ur)
             if distributed:  # neighbour separation slots are chosen per tick inside
                 sol = prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
+            elif condensed:  # separation rows are built per tick: no rebuild when pairs change
+                sol = prob.solve(x0, xr, ur, xbar, ubar, sep)
             else:
                 sol = prob.solve(x0, xr, ur, xbar, ubar)
         except Exception as exc:  # a control loop must never die on one tick

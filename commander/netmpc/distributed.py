@@ -107,7 +107,7 @@ class DistributedBackend:
                  cache: dict[LocalKey, LocalSolver], solver: str | None = None) -> None:
         t0 = time.perf_counter()
         self.cfg, self.model = cfg, model
-        self.solver_name = solver or cfg.qp_solver
+        self.solver_name = solver or cfg.conic_solver
         n = adjacency.shape[0]
         self.n = n
         self.nbrs = [np.flatnonzero(adjacency[i]) for i in range(n)]

@@ -6,6 +6,8 @@ all vehicles x horizon with ``Function.map`` so a tick costs one call, not n H P
 
 from __future__ import annotations
 
+import logging
+
 import casadi as ca
 
 from commander import dq
@@ -73,3 +75,26 @@ def error_state_linearisation(model: VehicleModel) -> ca.Function:
             ca.mtimes(J1, Ax), ca.mtimes(J1, B), pb1 + ca.mtimes(J1, xc - xb1), pb1]
     return ca.Function("dq_lin_e", [xb, ub, xb1, xd, xd1], outs, ["xb", "ub", "xb1", "xd", "xd1"],
                        ["Ae", "Be", "ce", "Pa", "Pb", "pc", "pb1"])
+
+
+_COMPILED: dict[float, ca.Function] = {}
+
+
+def compiled_error_linearisation(model: VehicleModel, count: int) -> ca.Function:
+    """``error_state_linearisation`` mapped over ``count`` columns, compiled to C once per Ts.
+
+    CasADi's JIT (the system C compiler) runs the ~3600 instructions per point ~4x faster than
+    its virtual machine (docs/performance.md); without a compiler the virtual machine is used.
+    """
+    if model.ts not in _COMPILED:
+        fn = error_state_linearisation(model)
+        ins = [ca.SX.sym(nm, *fn.size_in(i)) for i, nm in enumerate(fn.name_in())]
+        try:
+            _COMPILED[model.ts] = ca.Function(
+                "dq_lin_e_c", ins, fn.call(ins), fn.name_in(), fn.name_out(),
+                {"cse": True, "jit": True, "compiler": "shell",
+                 "jit_options": {"flags": ["-O2"], "verbose": False}})
+        except RuntimeError as exc:  # no C compiler: same function, interpreted
+            logging.getLogger(__name__).warning("no JIT for the DQ linearisation (%s); interpreted", exc)
+            _COMPILED[model.ts] = fn
+    return model.mapped_fn(_COMPILED[model.ts], count)

@@ -56,7 +56,7 @@ class QpBackend:
     def __init__(self, cfg: MpcConfig, lay: Layout, model: VehicleModel, solver: str | None = None) -> None:
         t0 = time.perf_counter()
         self.cfg, self.lay, self.model = cfg, lay, model
-        self.solver_name = solver or cfg.qp_solver
+        self.solver_name = solver or cfg.conic_solver
         prob: Problem = build_linear_problem(cfg, lay)
         self.prob = prob
         H, n, m, W = cfg.horizon, lay.n_own, lay.n_nbr, cfg.horizon + 1

@@ -1,0 +1,251 @@
+"""The default QP backend: the RTI QP of qp.py, condensed onto the inputs and solved in numpy.
+
+Same linearisation (the exact DQ step in error coordinates e = 1 - x* x_d, model.py), same cost
+and constraints; what differs is how the QP is solved. The state sequence is eliminated per
+vehicle (e_k = S_k U + s_k, a recursion over the horizon batched over vehicles), leaving
+n H m_free inputs whose Hessian is 2 S^T (W kron I8) S + 2 r I with W = Q_pin + gamma L. Input
+boxes are hard, state constraints soft rows with an exact L1 penalty, solved by the
+primal-dual active-set method of pdas.py, warm-started from the previous tick.
+
+Why: an interior-point solver pays ~10 factorisations per tick whether or not anything is
+active, and a sparse solver interface pays its own overhead per call; here a steady-state tick
+is one preconditioned CG solve of a few iterations (cost linear in n per iteration), with the
+linearisation compiled to C once per process when a compiler exists.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from commander import dq
+
+from .config import MpcConfig
+from .model import VehicleModel, compiled_error_linearisation
+from .pdas import KroneckerSystem, Rows, solve
+from .problem import Layout
+from .qp import QpBackend
+
+log = logging.getLogger(__name__)
+
+_SCREEN_MARGIN = 0.5  # m: rows within this of active at the warm start are working from the start
+# Up to this many vehicles a tick whose active-set iteration does not settle (a scramble with
+# many separation rows at their bound, where the method can cycle) is re-solved by the sparse
+# interior-point QP (qp.py, prebuilt): exact, at hpipm's cost, on those rare ticks only.
+FALLBACK_MAX = 12
+
+
+class CondensedBackend:
+    """One condensed RTI QP for a fixed layout; ``solve`` has the signature of QpBackend's."""
+
+    def __init__(self, cfg: MpcConfig, lay: Layout, model: VehicleModel) -> None:
+        t0 = time.perf_counter()
+        if lay.n_nbr:
+            raise ValueError("the condensed backend solves centralised layouts only")
+        self.cfg, self.lay = cfg, lay
+        H, n = cfg.horizon, lay.n_own
+        self.n, self.H = n, H
+        umax = np.array(cfg.u_max, float)
+        self.free = np.flatnonzero(umax > 0)
+        mf = self.free.size
+        self.mf, self.nb = mf, H * mf
+        lin = compiled_error_linearisation(model, n * H)
+        self._buf, self._eval = lin.buffer()
+        self._out = [np.zeros((lin.size2_out(j), lin.size1_out(j))) for j in range(lin.n_out())]
+        for j, o in enumerate(self._out):
+            self._buf.set_res(j, memoryview(o))
+        pin = np.array(lay.pin if lay.pin else (1.0,) * n, float)
+        w = np.diag(cfg.q * pin)
+        for a, b, wt in lay.edges:
+            g = cfg.formation_weight * wt
+            w[a, a] += g
+            w[b, b] += g
+            w[a, b] -= g
+            w[b, a] -= g
+        self.w = w
+        self.wk = np.ones(H)
+        self.wk[-1] = cfg.terminal_weight
+        self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis
+        self.hi = np.tile(umax[self.free], H)[None].repeat(n, 0)
+        self.lo = -self.hi
+        box_lo, box_hi = np.full(3, -np.inf), np.full(3, np.inf)
+        if cfg.geofence is not None:
+            box_lo, box_hi = np.array(cfg.geofence[0], float), np.array(cfg.geofence[1], float)
+        if cfg.z_min is not None:
+            box_lo[2] = max(box_lo[2], cfg.z_min)
+        self.box_lo, self.box_hi = box_lo, box_hi
+        # pair rows (a, b, sign, bound): sign * dist <= bound; separation pairs come per tick
+        rng = sorted(lay.range_pairs) if cfg.d_max is not None else []
+        self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
+        self.pairs = self._range
+        self.fallback: QpBackend | None = None
+        if n <= FALLBACK_MAX:
+            every = tuple((a, b) for a in range(n) for b in range(a + 1, n)) if cfg.d_min is not None else ()
+            self.fallback = QpBackend(cfg, Layout(n, 0, lay.pin, lay.edges, lay.range_pairs, every), model,
+                                      cfg.conic_solver)
+        self.fallbacks = 0
+        self._lam: np.ndarray | None = None
+        self._u: np.ndarray | None = None
+        self.cg_iterations = 0
+        self.build_time = time.perf_counter() - t0
+
+    def reset(self) -> None:
+        self._lam = self._u = None
+
+    # ----------------------------------------------------------------- linearise + condense
+    def _linearise(self, xref, xbar, ubar) -> tuple:
+        """The compiled linearisation over all vehicles x stages, through CasADi's buffer API
+        (numpy memory in and out: converting its DM outputs cost more than evaluating them)."""
+        n, H = self.n, self.H
+        cols = n * H
+        args = [xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:]]
+        # a CasADi (r, cols) matrix is column-major: the C-ordered numpy (cols, r) is its memory
+        args = [np.ascontiguousarray(a.reshape(cols, -1)) for a in args]
+        for i, a in enumerate(args):
+            self._buf.set_arg(i, memoryview(a))
+        self._eval()
+        ae, be, ce, pa, pb, pc, pb1 = self._out
+
+        def blocks(m, rows, width):  # memory (cols, width, rows) -> (n, H, rows, width)
+            return m.reshape(n, H, width, rows).transpose(0, 1, 3, 2)
+
+        return (blocks(ae, 8, 8), blocks(be, 8, 6)[..., self.free], ce.reshape(n, H, 8),
+                blocks(pa, 3, 8), blocks(pb, 3, 6)[..., self.free], pc.reshape(n, H, 3), pb1.reshape(n, H, 3))
+
+    def _condense(self, x0, xref, xbar, ubar) -> tuple:
+        n, H, mf, nb = self.n, self.H, self.mf, self.nb
+        ae, be, ce, pa, pb, pc, pb1 = self._linearise(xref, xbar, ubar)
+        e0 = dq.error(x0, xref[:, 0])
+        S = np.zeros((n, H, 8, nb))  # e_{k+1} = S[k] U + s[k]
+        s = np.zeros((n, H, 8))
+        T = np.zeros((n, H, 3, nb))  # p_{k+1} = T[k] U + t[k]
+        t = np.zeros((n, H, 3))
+        Sk, sk = np.zeros((n, 8, nb)), e0
+        for k in range(H):
+            cols = slice(k * mf, (k + 1) * mf)
+            T[:, k] = pa[:, k] @ Sk
+            T[:, k, :, cols] += pb[:, k]
+            t[:, k] = np.einsum("nij,nj->ni", pa[:, k], sk) + pc[:, k]
+            Sk = ae[:, k] @ Sk
+            Sk[:, :, cols] += be[:, k]
+            sk = np.einsum("nij,nj->ni", ae[:, k], sk) + ce[:, k]
+            S[:, k], s[:, k] = Sk, sk
+        return e0, S, s, T, t, pb1
+
+    # ------------------------------------------------------------------------- rows
+    def _rows(self, T, t, pb1, u: np.ndarray) -> tuple[list[np.ndarray], list[tuple]]:
+        """Every candidate state-constraint row's value a U - b at ``u``, per group ((n, H) for a
+        box face, (pairs, H) for the pairs), and what it takes to materialise the group's rows."""
+        p = t + np.einsum("nkaj,nj->nka", T, u)
+        vals, specs = [], []
+        for ax in range(3):
+            for bound, sign in ((self.box_lo[ax], -1.0), (self.box_hi[ax], 1.0)):
+                if np.isfinite(bound):
+                    vals.append(sign * (p[..., ax] - bound))  # (n, H)
+                    specs.append(("box", ax, sign, bound))
+        if self.pairs.size:
+            a, b = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
+            db = pb1[a] - pb1[b]  # (P, H, 3)
+            nh = db / np.sqrt((db ** 2).sum(-1, keepdims=True) + 1e-12)
+            dist = (nh * (p[a] - p[b])).sum(-1)
+            vals.append(self.pairs[:, 2:3] * dist - self.pairs[:, 3:4])
+            specs.append(("pair", a, b, nh))
+        return vals, specs
+
+    def _materialise(self, spec, sel: np.ndarray, T, t) -> Rows:
+        """Rows for the (i, k) entries ``sel`` (arrays) of one candidate group."""
+        i, k = sel
+        nb = self.nb
+        if spec[0] == "box":
+            _, ax, sign, bound = spec
+            ca = sign * T[i, k, ax]
+            return Rows(i, ca, np.full(i.size, -1), np.zeros((i.size, nb)), sign * (bound - t[i, k, ax]))
+        _, a, b, nh = spec
+        sg, bd = self.pairs[i, 2], self.pairs[i, 3]
+        ai, bi, nk = a[i], b[i], nh[i, k]
+        ca = sg[:, None] * np.einsum("ra,raj->rj", nk, T[ai, k])
+        cb = -sg[:, None] * np.einsum("ra,raj->rj", nk, T[bi, k])
+        off = sg * np.einsum("ra,ra->r", nk, t[ai, k] - t[bi, k])
+        return Rows(ai, ca, bi, cb, bd - off)
+
+    def _shift(self, a: np.ndarray) -> np.ndarray:
+        """A plan (n, H mf) moved one stage on, the last stage repeated: the next warm start."""
+        a = a.reshape(self.n, self.H, self.mf)
+        return np.concatenate([a[:, 1:], a[:, -1:]], axis=1).reshape(self.n, self.nb)
+
+    # -------------------------------------------------------------------------- solve
+    def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
+              ubar: np.ndarray, sep_pairs: tuple[tuple[int, int], ...] = ()) -> dict[str, Any]:
+        """One RTI step (arrays as QpBackend.solve); ``sep_pairs``: the pairs kept >= d_min apart
+        this tick (rows are built per tick, so a changing set costs no rebuild)."""
+        cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
+        if cfg.d_min is not None and sep_pairs:
+            sep = np.array([(a, b, -1.0, -cfg.d_min) for a, b in sep_pairs], float)
+            self.pairs = np.concatenate([self._range, sep])
+        else:
+            self.pairs = self._range
+        e0, S, s, T, t, pb1 = self._condense(x0, xref, xbar, ubar)
+        sq = np.sqrt(self.wk)[None, :, None]
+        Sw = (S * sq[..., None]).reshape(n, 8 * H, nb)
+        sw = (s * sq).reshape(n, 8 * H)
+        ws = self.w @ sw
+        ur = uref[..., self.free].reshape(n, nb)
+        dev = cfg.input_cost == "deviation"
+        g = 2.0 * np.einsum("nij,ni->nj", Sw, ws) - (2.0 * cfg.r * ur if dev else 0.0)
+        c0 = float((sw * ws).sum()) + (cfg.r * float((uref ** 2).sum()) if dev else 0.0)
+        system = KroneckerSystem(Sw, self.w, cfg.r, self._w_eig)
+
+        u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
+        vals, specs = self._rows(T, t, pb1, u0)
+        seen = [np.zeros(v.shape, bool) for v in vals]  # working flags per candidate row
+        working = Rows.empty(nb)
+        for gi, v in enumerate(vals):
+            sel = v > -_SCREEN_MARGIN
+            seen[gi] |= sel
+            if sel.any():
+                working = working.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
+
+        def screen(u):
+            vals_u, _ = self._rows(T, t, pb1, u)
+            extra = Rows.empty(nb)
+            for gi, v in enumerate(vals_u):
+                sel = (v > 1e-9) & ~seen[gi]
+                if sel.any():
+                    seen[gi] |= sel
+                    extra = extra.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
+            return extra
+
+        res = solve(system, g, self.lo, self.hi, working, cfg.slack_weight, lam0=self._lam, u0=u0,
+                    screen=screen)
+        if not res.converged and self.fallback is not None:
+            sol = self.fallback.solve(x0, xref, uref, xbar, ubar)
+            self.fallbacks += 1
+            log.debug("active set did not settle in %d iterations: sparse QP fallback (%s)", res.iterations,
+                      sol["status"])
+            if sol["ok"]:
+                u_fb = sol["u"][..., self.free].reshape(n, nb)
+                self._u, self._lam = self._shift(u_fb), None
+                return dict(sol, iterations=res.iterations + sol["iterations"])
+        U = res.u
+        ok = bool(np.all(np.isfinite(U)))
+        self.cg_iterations = system.iterations
+        viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)
+        if ok:
+            self._u, self._lam = self._shift(U), self._shift(res.lam)
+        else:
+            self.reset()
+        u = np.zeros((n, H, 6))
+        u[..., self.free] = U.reshape(n, H, mf)
+        e = np.concatenate([e0[:, None], (S.reshape(n, H * 8, nb) @ U[..., None]).reshape(n, H, 8) + s],
+                           axis=1)
+        x = dq.mul(xref, dq.conj(dq.IDENTITY - e))  # e = 1 - x* xd  <=>  x = xd (1 - e)*
+        cost = 0.5 * float((U * system.matvec(U)).sum()) + float((g * U).sum()) + c0 \
+            + cfg.slack_weight * float(viol.sum())
+        status = "ok" if ok else "non-finite solution"
+        if ok and not res.converged:
+            log.debug("active-set iteration cap (%d): bounded-time RTI step", res.iterations)
+        return {"ok": ok, "status": status, "x": x, "u": u, "slack": float(viol.max()) if viol.size else 0.0,
+                "cost": cost, "iterations": res.iterations}

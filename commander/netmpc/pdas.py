@@ -1,0 +1,236 @@
+"""A primal-dual active-set QP solver for the condensed Net-MPC (pure numpy, no symbolic work).
+
+    min_U  1/2 U^T K U + g^T U + rho sum_r max(0, a_r U - b_r)   s.t.  lo <= U <= hi
+
+Input boxes are hard, the state-constraint rows a_r U <= b_r soft with an exact L1 penalty
+(zero violation whenever the rows can be met; the multiplier mu_r lives in [0, rho]). This is
+the semismooth Newton method of Hintermueller, Ito and Kunisch (2002) on the KKT conditions
+
+    K U + g + lam + A^T mu = 0,   lam in N_box(U),   mu = clip(mu + kappa (A U - b), 0, rho):
+
+each iteration guesses which bounds hold and which rows are inactive / tight / saturated, solves
+one linear system for that guess, and stops when the guess reproduces itself (an exact KKT
+point, up to the linear solver's accuracy). Warm-started from the previous tick's sets, a
+steady-state tick is one linear solve; a transient with saturated inputs typically 2-4.
+
+The linear algebra is behind ``System`` (``solve`` on the free variables, ``matvec``), here
+``KroneckerSystem``: preconditioned conjugate gradients, cost linear in the number of vehicles
+per iteration (it beat a dense Cholesky already at n = 6, docs/performance.md). Tight rows
+enter through their Schur complement, so the system never sees them.
+
+Bounded time: at most ``max_tight`` rows are held tight per iteration (the most violated; a
+swarm converging from a scramble can have hundreds of separation rows at their bound, each
+one more right-hand side) and at most ``max_iter`` iterations; an iterate cut off there is a
+real-time-iteration step (input boxes met, rows soft), refined by the next tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+
+
+class System(Protocol):
+    """K for vectors shaped (n, nb[, k]): n vehicle blocks of nb inputs each."""
+
+    diag: np.ndarray  # (n, nb), the diagonal of K
+
+    def matvec(self, v: np.ndarray) -> np.ndarray: ...
+
+    def solve(self, free: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """x with K_FF x_F = rhs_F and x = 0 off F (free: (n, nb) bool; rhs: (n, nb, k))."""
+        ...
+
+
+class KroneckerSystem:
+    """K = 2 S^T (W kron I8) S + 2 r I with S block-diagonal over vehicles, never formed.
+
+    Solved by conjugate gradients on the free variables, all right-hand sides at once. The
+    preconditioner is K exactly when every vehicle has the same sensitivity S_i = S_bar:
+    (W kron 2 S_bar^T S_bar + 2 r I)^-1, applied through the eigenvectors of W (fixed per graph)
+    and of S_bar^T S_bar, O(n^2 nb + n nb^2). In error coordinates the inputs act through each
+    vehicle's own body frame, so the S_i differ only by the vehicles' headings and the
+    linearisation: CG needs a handful of iterations, whatever the graph's conditioning.
+    """
+
+    def __init__(self, s: np.ndarray, w: np.ndarray, r: float, w_eig: tuple[np.ndarray, np.ndarray],
+                 tol: float = 1e-10, max_iter: int = 300) -> None:
+        self.s = s  # (n, 8H, nb), weights already folded in
+        self.st = np.ascontiguousarray(s.transpose(0, 2, 1))  # numpy's batched matmul wants C order
+        self.n, _, self.nb = s.shape
+        self.w = sp.csr_matrix(w)
+        self.r, self.tol, self.max_iter = r, tol, max_iter
+        self.diag = 2.0 * np.diag(w)[:, None] * np.einsum("nij,nij->nj", s, s) + 2.0 * r
+        lam_w, self.vw = w_eig
+        sbar = s.mean(axis=0)
+        lam_s, self.vs = np.linalg.eigh(sbar.T @ sbar)
+        self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
+        self.iterations = 0
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        squeeze = v.ndim == 2
+        v3 = v[..., None] if squeeze else v
+        y = self.s @ v3  # (n, 8H, k)
+        z = (self.w @ y.reshape(self.n, -1)).reshape(y.shape)
+        out = 2.0 * (self.st @ z) + 2.0 * self.r * v3
+        return out[..., 0] if squeeze else out
+
+    def _precondition(self, v: np.ndarray) -> np.ndarray:
+        n, nb, k = v.shape
+        y = (self.vw.T @ v.reshape(n, nb * k)).reshape(n, nb, k)
+        y = (self.vs.T @ y) * self.scale[..., None]
+        y = self.vs @ y
+        return (self.vw @ y.reshape(n, nb * k)).reshape(n, nb, k)
+
+    def solve(self, free: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        m = free[..., None].astype(float)
+        b = rhs * m
+
+        def op(v):
+            return self.matvec(v * m) * m
+
+        def prec(v):
+            return self._precondition(v) * m
+
+        def dot(a, c):
+            return np.einsum("ijk,ijk->k", a, c)
+
+        x = np.zeros_like(b)
+        res = b.copy()
+        z = prec(res)
+        p = z.copy()
+        rz = dot(res, z)
+        stop = self.tol ** 2 * np.maximum(dot(b, b), 1e-300)
+        it = 0
+        while it < self.max_iter:
+            it += 1
+            ap = op(p)
+            pap = dot(p, ap)
+            alpha = np.where(pap > 0, rz / np.where(pap > 0, pap, 1.0), 0.0)
+            x += alpha * p
+            res -= alpha * ap
+            if np.all(dot(res, res) <= stop):
+                break
+            z = prec(res)
+            rz_new = dot(res, z)
+            beta = np.where(rz > 0, rz_new / np.where(rz > 0, rz, 1.0), 0.0)
+            p = z + beta * p
+            rz = rz_new
+        self.iterations += it
+        return x
+
+
+@dataclass
+class Rows:
+    """Soft rows a_r U <= b_r, each touching one or two vehicle blocks (ib = -1: one)."""
+
+    ia: np.ndarray  # (R,) int
+    ca: np.ndarray  # (R, nb)
+    ib: np.ndarray  # (R,) int
+    cb: np.ndarray  # (R, nb), zeros where ib = -1
+    b: np.ndarray  # (R,)
+
+    @staticmethod
+    def empty(nb: int) -> Rows:
+        z = np.zeros(0, int)
+        return Rows(z, np.zeros((0, nb)), z.copy(), np.zeros((0, nb)), np.zeros(0))
+
+    def __len__(self) -> int:
+        return self.b.size
+
+    def extend(self, other: Rows) -> Rows:
+        return Rows(*(np.concatenate([a, b]) for a, b in zip(
+            (self.ia, self.ca, self.ib, self.cb, self.b), (other.ia, other.ca, other.ib, other.cb, other.b))))
+
+    def value(self, u: np.ndarray) -> np.ndarray:
+        """A U - b."""
+        ib = np.maximum(self.ib, 0)
+        return np.einsum("rj,rj->r", self.ca, u[self.ia]) + np.einsum("rj,rj->r", self.cb, u[ib]) - self.b
+
+    def adjoint(self, mu: np.ndarray, n: int) -> np.ndarray:
+        """A^T mu as (n, nb)."""
+        out = np.zeros((n, self.ca.shape[1]))
+        np.add.at(out, self.ia, self.ca * mu[:, None])
+        two = self.ib >= 0
+        np.add.at(out, self.ib[two], self.cb[two] * mu[two, None])
+        return out
+
+    def columns(self, sel: np.ndarray, n: int) -> np.ndarray:
+        """A_sel^T as (n, nb, |sel|)."""
+        sel = np.flatnonzero(sel)
+        out = np.zeros((n, self.ca.shape[1], sel.size))
+        cols = np.arange(sel.size)
+        out[self.ia[sel], :, cols] = self.ca[sel]
+        two = self.ib[sel] >= 0
+        out[self.ib[sel][two], :, cols[two]] += self.cb[sel][two]
+        return out
+
+
+@dataclass
+class Result:
+    u: np.ndarray  # (n, nb)
+    lam: np.ndarray  # (n, nb) bound multipliers (> 0 at hi, < 0 at lo)
+    mu: np.ndarray  # (R,) row multipliers in [0, rho], for the final working rows
+    rows: Rows  # the final working rows (the screened ones plus those found violated)
+    iterations: int
+    converged: bool
+
+
+def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: Rows, rho: float,
+          lam0: np.ndarray | None = None, u0: np.ndarray | None = None, screen=None,
+          max_iter: int = 12, max_tight: int = 48) -> Result:
+    """The QP of the module docstring. ``rows``: the working rows to start from; ``screen(u)``
+    returns rows violated at u that are not yet working (or None), so rows far from active
+    never cost anything and no violated row is missed. ``u0``, ``lam0``: warm start."""
+    n, nb = g.shape
+    d = np.maximum(system.diag, 1e-12)
+    u = np.clip(u0 if u0 is not None else np.zeros_like(g), lo, hi)
+    lam = lam0.copy() if lam0 is not None else np.zeros_like(g)
+    mu = np.zeros(len(rows))
+    sets = None
+    converged = False
+    it = 0
+    while it < max_iter:
+        it += 1
+        up = lam + d * (u - hi) > 0
+        dn = lam + d * (u - lo) < 0
+        kappa = 1.0 / np.maximum((rows.ca ** 2 / d[rows.ia]).sum(1) +
+                                 (rows.cb ** 2 / d[np.maximum(rows.ib, 0)]).sum(1), 1e-300)
+        val = rows.value(u)
+        v = mu + kappa * val
+        sat, tight = v >= rho, (v > 0) & (v < rho)
+        if tight.sum() > max_tight:
+            keep = np.flatnonzero(tight)[np.argsort(-val[tight])[:max_tight]]
+            tight[:] = False
+            tight[keep] = True
+        new = (up.tobytes(), dn.tobytes(), sat.tobytes(), tight.tobytes())
+        if new == sets:
+            extra = screen(u) if screen is not None else None
+            if extra is None or not len(extra):
+                converged = True
+                break
+            rows = rows.extend(extra)  # violated rows enter as inactive; the next guess moves them
+            mu = np.concatenate([mu, np.zeros(len(extra))])
+            sets = None
+            continue
+        sets = new
+        free = ~(up | dn)
+        ufix = np.where(up, hi, np.where(dn, lo, 0.0))
+        base = g + system.matvec(ufix) + rows.adjoint(np.where(sat, rho, 0.0), n)
+        cols = rows.columns(tight, n)
+        x = system.solve(free, np.concatenate([-base[..., None], cols], axis=2))
+        y0, ycol = x[..., 0], x[..., 1:]
+        mu = np.where(sat, rho, 0.0)
+        if tight.any():
+            ti = np.flatnonzero(tight)
+            sub = Rows(rows.ia[ti], rows.ca[ti], rows.ib[ti], rows.cb[ti], rows.b[ti])
+            schur = np.einsum("ijr,ijs->rs", cols * free[..., None], ycol)
+            resid = sub.value(y0 + ufix)
+            mu[ti] = np.linalg.lstsq(schur, resid, rcond=1e-12)[0]
+            y0 = y0 - ycol @ mu[ti]
+        u = np.where(free, y0, ufix)
+        lam = np.where(free, 0.0, -(system.matvec(u) + g + rows.adjoint(mu, n)))
+    return Result(u=np.clip(u, lo, hi), lam=lam, mu=mu, rows=rows, iterations=it, converged=converged)

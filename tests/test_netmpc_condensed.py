@@ -1,0 +1,109 @@
+"""The condensed backend (default): same RTI QP as the sparse hpipm one, solved by pdas.py."""
+
+import functools
+
+import numpy as np
+import pytest
+
+from commander import dq
+from commander.netmpc import MpcConfig, VehicleModel, condensed, pdas
+from commander.netmpc.bench_tick import HEXAGON, ground_start, paper_graph, ring_graph, static_reference
+from commander.netmpc.condensed import CondensedBackend
+from commander.netmpc.problem import layout_for
+from commander.netmpc.qp import QpBackend
+
+TS, H = 0.2, 15
+
+
+def both(cfg: MpcConfig, adj: np.ndarray, pin: np.ndarray, x0: np.ndarray, targets: np.ndarray, sep=()):
+    """One tick of each backend from the same hold linearisation point."""
+    model = VehicleModel(TS)
+    n = len(x0)
+    xr, ur = static_reference(targets, H)
+    xr = dq.canonicalize(xr, xr)
+    xbar = np.repeat(x0[:, None], H + 1, axis=1)
+    ubar = np.zeros((n, H, 6))
+    sparse = QpBackend(cfg, layout_for(adj, pin, sep), model, "hpipm").solve(x0, xr, ur, xbar, ubar)
+    cond = CondensedBackend(cfg, layout_for(adj, pin), model)
+    return cond, cond.solve(x0, xr, ur, xbar, ubar, sep), sparse
+
+
+@pytest.mark.parametrize("start", ["near", "ground"])
+def test_same_solution_as_the_sparse_qp(start):
+    cfg = MpcConfig(z_min=0.0)
+    rng = np.random.default_rng(2)
+    if start == "near":  # no bound active
+        x0 = dq.from_position_yaw(HEXAGON + rng.normal(scale=0.3, size=(6, 3)), rng.normal(scale=0.1, size=6))
+    else:  # v_z saturated over much of the horizon
+        x0 = ground_start(HEXAGON, seed=3)
+    pin = np.array([1.0, 0.5, 1.0, 0.0, 1.0, 0.0])
+    _, c, s = both(cfg, paper_graph(), pin, x0, HEXAGON)
+    assert c["ok"] and s["ok"]
+    scale = np.abs(s["u"]).max()
+    if start == "ground":
+        assert np.isclose(np.abs(c["u"][:, :, 5]).max(), cfg.v_max[2])  # the bound is active
+    assert np.abs(c["u"] - s["u"]).max() < 1e-5 * scale
+    assert np.abs(c["x"] - s["x"]).max() < 1e-5
+    assert c["cost"] == pytest.approx(s["cost"], rel=1e-6)
+
+
+def test_same_solution_with_separation_rows_tight():
+    # two vehicles whose references are 1 m apart, d_min = 3 m: separation rows hold at the bound
+    cfg = MpcConfig(d_min=3.0)
+    adj = np.array([[0, 1], [1, 0]], float)
+    targets = np.array([[-0.5, 0, 10], [0.5, 0, 10]])
+    x0 = dq.from_position_yaw(np.array([[-1.6, 0.1, 10], [1.6, 0, 10]]), np.zeros(2))
+    cond, c, s = both(cfg, adj, np.ones(2), x0, targets, sep=((0, 1),))
+    assert c["ok"] and s["ok"] and cond.fallbacks == 0
+    assert c["slack"] < 1e-6
+    p = dq.translation(c["x"])
+    d = np.linalg.norm(p[0] - p[1], axis=-1)
+    assert d.min() < 3.0 + 1e-3  # it binds
+    assert np.abs(c["u"] - s["u"]).max() < 1e-5 * np.abs(s["u"]).max()
+
+
+def test_active_set_kkt_on_a_random_problem():
+    # a random instance of the solver's problem class: the result must satisfy the KKT conditions
+    rng = np.random.default_rng(7)
+    n, nb = 5, 12
+    s = rng.normal(size=(n, 24, nb))
+    w = 2.0 * np.eye(n) + np.diag(ring_graph(n).sum(1)) - ring_graph(n)
+    system = pdas.KroneckerSystem(s, w, 0.1, np.linalg.eigh(w))
+    g = rng.normal(scale=300.0, size=(n, nb))
+    hi = np.full((n, nb), 1.0)
+    rows = pdas.Rows(ia=rng.integers(0, n, 20), ca=rng.normal(size=(20, nb)), ib=np.full(20, -1),
+                     cb=np.zeros((20, nb)), b=rng.normal(scale=0.5, size=20))
+    two = np.arange(10)
+    rows.ib[two] = (rows.ia[two] + 1) % n
+    rows.cb[two] = rng.normal(size=(10, nb))
+    rho = 100.0
+    r = pdas.solve(system, g, -hi, hi, rows, rho, max_iter=50, max_tight=100)
+    assert r.converged
+    grad = system.matvec(r.u) + g + r.rows.adjoint(r.mu, n)
+    at_hi, at_lo = r.u >= hi - 1e-9, r.u <= -hi + 1e-9
+    free = ~(at_hi | at_lo)
+    assert at_hi.any() and at_lo.any() and free.any()  # a real mix of active bounds
+    assert np.abs(grad[free]).max() < 1e-6
+    assert grad[at_hi].max() <= 1e-6 and grad[at_lo].min() >= -1e-6  # bound multipliers' signs
+    val = r.rows.value(r.u)
+    assert np.all((r.mu >= -1e-9) & (r.mu <= rho + 1e-9))
+    assert np.all(r.mu[val < -1e-7] < 1e-7) and np.all(r.mu[val > 1e-7] > rho - 1e-7)  # exact L1
+    assert ((val > -1e-7) & (val < 1e-7)).any()  # some rows held exactly at their bound
+
+
+def test_unsettled_active_set_falls_back_to_the_sparse_qp(monkeypatch):
+    monkeypatch.setattr(condensed, "solve", functools.partial(pdas.solve, max_iter=1))
+    cond, c, s = both(MpcConfig(), paper_graph(), np.ones(6), ground_start(HEXAGON, seed=3), HEXAGON)
+    assert cond.fallbacks == 1 and c["ok"]
+    assert np.abs(c["u"] - s["u"]).max() < 1e-9
+
+
+def test_large_ring_solved_without_fallback():
+    # n = 25 > FALLBACK_MAX: the active-set method alone, from a scrambled ground start
+    n = 25
+    ang = 2 * np.pi * np.arange(n) / n
+    targets = np.stack([8 * np.cos(ang), 8 * np.sin(ang), np.full(n, 10.0)], axis=1)
+    cfg = MpcConfig(z_min=0.0)
+    cond, c, s = both(cfg, ring_graph(n), np.ones(n), ground_start(targets, seed=1), targets)
+    assert cond.fallback is None and c["ok"]
+    assert np.abs(c["u"] - s["u"]).max() < 1e-5 * np.abs(s["u"]).max()
