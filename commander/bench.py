@@ -67,9 +67,11 @@ def bench_tick(n: int, backend: str = "qp", ticks: int = 50, warmup: int = 2, se
             break
     t = np.array(times)
     err = float(np.max(np.linalg.norm(dq.translation(x) - targets, axis=1)))
+    fallbacks = sum(getattr(p, "fallbacks", 0) for p in mpc._problems.values())
     return {"n": n, "backend": backend, "solver": cfg.qp_solver if backend == "qp" else "ipopt",
             "mode": cfg.mode, "ticks": int(t.size), "median": float(np.median(t)),
-            "p90": float(np.percentile(t, 90)), "max": float(t.max()), "fails": fails, "final_err_m": err}
+            "p90": float(np.percentile(t, 90)), "max": float(t.max()), "fails": fails, "final_err_m": err,
+            "fallbacks": fallbacks}
 
 
 def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
@@ -82,47 +84,50 @@ def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
 
 
 def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, budget_s: float | None,
-        progress: bool = True, solver: str | None = None, modes: tuple[str, ...] = ("central",),
-        central_max_n: int | None = None) -> dict[str, Any]:
-    """All configurations in one process: QP sizes per mode (interleaved per n, so both modes
-    see the same machine load), then ipopt, then ratios and the fits."""
-    over = {"qp_solver": solver} if solver else {}
-    plan = [(n, m) for n in qp_sizes for m in modes
-            if not (m == "central" and central_max_n is not None and n > central_max_n)]
+        progress: bool = True, solvers: tuple[str, ...] = (), modes: tuple[str, ...] = ("central",),
+        central_max_n: int | None = None, baseline_max_n: int = 12) -> dict[str, Any]:
+    """All configurations in one process: QP sizes per solver and mode (interleaved per n, so
+    all see the same machine load), then ipopt, then ratios and the fits. Solvers other than
+    the default "pdas" (CasADi plugins on the sparse QP) run up to ``baseline_max_n`` only."""
+    solvers = solvers or (MpcConfig().qp_solver,)
+    plan = [(n, m, s) for n in qp_sizes for s in solvers for m in modes
+            if not (m == "central" and central_max_n is not None and n > central_max_n)
+            and not (s != "pdas" and n > baseline_max_n)]
     total = (len(plan) + len(ipopt_sizes)) * (ticks + 2)
     rows: list[dict[str, Any]] = []
     with tqdm(total=total, desc="swarm bench", unit="tick", file=sys.stderr, disable=not progress) as bar:
-        for n, m in plan:
-            bar.set_postfix_str(f"qp {m} n={n}")
-            rows.append(bench_tick(n, "qp", ticks, budget_s=budget_s, progress=bar, mode=m, **over))
+        for n, m, s in plan:
+            bar.set_postfix_str(f"qp:{s} {m} n={n}")
+            rows.append(bench_tick(n, "qp", ticks, budget_s=budget_s, progress=bar, mode=m, qp_solver=s))
         for n in ipopt_sizes:
             bar.set_postfix_str(f"ipopt n={n}")
             rows.append(bench_tick(n, "ipopt", ticks, budget_s=budget_s, progress=bar))
     ratios, exps = {}, {}
-    for m in modes:
-        qp = [r for r in rows if r["backend"] == "qp" and r["mode"] == m]
-        exps[m] = fit_exponent(qp)
-        for r in rows:
-            if r["backend"] == "ipopt":
-                q = next((x for x in qp if x["n"] == r["n"]), None)
-                if q:
-                    ratios[f"{r['n']} {m}"] = r["median"] / q["median"]
-    first = exps.get(modes[0]) if modes else None
+    for s in solvers:
+        for m in modes:
+            qp = [r for r in rows if r["backend"] == "qp" and r["mode"] == m and r["solver"] == s]
+            exps[f"{s} {m}"] = fit_exponent(qp)
+            for r in rows:
+                if r["backend"] == "ipopt":
+                    q = next((x for x in qp if x["n"] == r["n"]), None)
+                    if q:
+                        ratios[f"{r['n']} {s} {m}"] = r["median"] / q["median"]
+    first = next(iter(exps.values()), None)
     return {"rows": rows, "ipopt_over_qp": ratios, "qp_exponent": first, "qp_exponent_by_mode": exps}
 
 
 def _table(out: dict[str, Any]) -> str:
     lines = [f"{'n':>4} {'backend':>12} {'mode':>12} {'ticks':>5} {'median ms':>10} {'p90 ms':>8} "
-             f"{'max ms':>8} {'fails':>5} {'final err m':>11}"]
+             f"{'max ms':>8} {'fails':>5} {'fallbacks':>9} {'final err m':>11}"]
     for r in out["rows"]:
         lines.append(f"{r['n']:>4} {r['backend'] + ':' + r['solver']:>12} {r['mode']:>12} {r['ticks']:>5} "
                      f"{1e3 * r['median']:>10.2f} {1e3 * r['p90']:>8.2f} {1e3 * r['max']:>8.2f} "
-                     f"{r['fails']:>5} {r['final_err_m']:>11.2e}")
+                     f"{r['fails']:>5} {r.get('fallbacks', 0):>9} {r['final_err_m']:>11.2e}")
     for key, v in out["ipopt_over_qp"].items():
-        n, _, m = key.partition(" ")
-        lines.append(f"n = {n}: ipopt / qp {m or 'central'} median tick = {v:.1f}x (same run)")
-    for m, e in out.get("qp_exponent_by_mode", {"central": out["qp_exponent"]}).items():
-        lines.append(f"qp {m} cost ~ n^" + (f"{e:.2f}" if e is not None and math.isfinite(e) else "?"))
+        n, _, rest = key.partition(" ")
+        lines.append(f"n = {n}: ipopt / qp:{rest} median tick = {v:.1f}x (same run)")
+    for key, e in out.get("qp_exponent_by_mode", {}).items():
+        lines.append(f"qp:{key} cost ~ n^" + (f"{e:.2f}" if e is not None and math.isfinite(e) else "?"))
     return "\n".join(lines)
 
 
@@ -134,7 +139,8 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(rows, indent=2) if args.json else table(rows))
         return 0
     out = run(tuple(args.n), tuple(args.ipopt_n), args.ticks, args.budget, progress=not args.no_progress,
-              solver=args.solver, modes=tuple(args.mode), central_max_n=args.central_max_n)
+              solvers=tuple(args.solver or ()), modes=tuple(args.mode), central_max_n=args.central_max_n,
+              baseline_max_n=args.baseline_max_n)
     print(json.dumps(out, indent=2) if args.json else _table(out))
     return 0
 
@@ -145,7 +151,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--ticks", type=int, default=50, help="measured ticks per configuration (after 2 warm-up)")
     p.add_argument("--n", type=int, nargs="+", default=list(QP_SIZES), help="QP swarm sizes")
     p.add_argument("--ipopt-n", type=int, nargs="*", default=list(IPOPT_SIZES), help="ipopt swarm sizes")
-    p.add_argument("--solver", default=None, help="conic plugin of the QP backend (default: MpcConfig's)")
+    p.add_argument("--solver", nargs="+", default=None,
+                   help="QP solvers, side by side: pdas (default) and/or CasADi conic plugins (hpipm, ...)")
+    p.add_argument("--baseline-max-n", type=int, default=12,
+                   help="run solvers other than pdas only up to this n (default 12)")
     p.add_argument("--mode", nargs="+", choices=("central", "distributed"), default=["central"],
                    help="Net-MPC mode(s) of the QP rows, side by side per n (default central)")
     p.add_argument("--central-max-n", type=int, default=None,

@@ -108,18 +108,31 @@ def hminus8(x: Array) -> Array:
 
 
 # -------------------------------------------------------------------- dual quaternions
+def _mul_parts(pa: list, pb: list) -> list:
+    r = _qmul(pa[:4], pb[:4])
+    return r + [u + v for u, v in zip(_qmul(pa[:4], pb[4:]), _qmul(pa[4:], pb[:4]))]
+
+
+# vec8(a b) = a @ _PRODUCT @ b per batch element, read off the component formula on basis pairs
+# (one source of truth): numeric products become two batched matmuls instead of ~60 small ops
+_PRODUCT = np.array([[_mul_parts(list(ej), list(ek)) for ek in np.eye(8)] for ej in np.eye(8)]).reshape(8, 64)
+
+
 def mul(a: Array, b: Array) -> Array:
     """Product a b."""
-    pa, pb = _parts(a, 8), _parts(b, 8)
-    r = _qmul(pa[:4], pb[:4])
-    d = [u + v for u, v in zip(_qmul(pa[:4], pb[4:]), _qmul(pa[4:], pb[:4]))]
-    return _join(r + d, a if _is_sym(a) else b)
+    if _is_sym(a) or _is_sym(b):
+        return _join(_mul_parts(_parts(a, 8), _parts(b, 8)), a if _is_sym(a) else b)
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    m = (a @ _PRODUCT).reshape(*a.shape[:-1], 8, 8)  # m[..., k, i] = sum_j a_j P[j, k, i]
+    return (b[..., None, :] @ m)[..., 0, :]
 
 
 def conj(x: Array) -> Array:
     """Conjugate x* (eq. 7: vec8(x*) = C8 vec8(x))."""
-    c = _parts(x, 8)
-    return _join(_qconj(c[:4]) + _qconj(c[4:]), x)
+    if _is_sym(x):
+        c = _parts(x, 8)
+        return _join(_qconj(c[:4]) + _qconj(c[4:]), x)
+    return np.asarray(x, dtype=float) * np.diag(C8)
 
 
 def norm(x: Array) -> Array:

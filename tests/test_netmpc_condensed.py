@@ -4,6 +4,7 @@ import functools
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from commander import dq
 from commander.netmpc import MpcConfig, VehicleModel, condensed, pdas
@@ -68,7 +69,8 @@ def test_active_set_kkt_on_a_random_problem():
     n, nb = 5, 12
     s = rng.normal(size=(n, 24, nb))
     w = 2.0 * np.eye(n) + np.diag(ring_graph(n).sum(1)) - ring_graph(n)
-    system = pdas.KroneckerSystem(s, w, 0.1, np.linalg.eigh(w))
+    sbar = s.mean(axis=0)
+    system = pdas.KroneckerSystem(s, sp.csr_matrix(w), 0.1, np.linalg.eigh(w), np.linalg.eigh(sbar.T @ sbar))
     g = rng.normal(scale=300.0, size=(n, nb))
     hi = np.full((n, nb), 1.0)
     rows = pdas.Rows(ia=rng.integers(0, n, 20), ca=rng.normal(size=(20, nb)), ib=np.full(20, -1),

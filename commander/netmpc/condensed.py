@@ -20,6 +20,7 @@ import time
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from commander import dq
 
@@ -69,6 +70,9 @@ class CondensedBackend:
         self.wk = np.ones(H)
         self.wk[-1] = cfg.terminal_weight
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis
+        self._w_csr = sp.csr_matrix(w)
+        self._s_eig: tuple[np.ndarray, np.ndarray] | None = None  # and its input basis, refreshed
+        self._s_gram = np.zeros((self.nb, self.nb))
         self.hi = np.tile(umax[self.free], H)[None].repeat(n, 0)
         self.lo = -self.hi
         box_lo, box_hi = np.full(3, -np.inf), np.full(3, np.inf)
@@ -119,20 +123,29 @@ class CondensedBackend:
         n, H, mf, nb = self.n, self.H, self.mf, self.nb
         ae, be, ce, pa, pb, pc, pb1 = self._linearise(xref, xbar, ubar)
         e0 = dq.error(x0, xref[:, 0])
-        S = np.zeros((n, H, 8, nb))  # e_{k+1} = S[k] U + s[k]
-        s = np.zeros((n, H, 8))
-        T = np.zeros((n, H, 3, nb))  # p_{k+1} = T[k] U + t[k]
-        t = np.zeros((n, H, 3))
-        Sk, sk = np.zeros((n, 8, nb)), e0
+        # [S_k | s_k] as one (8, nb + 1) matrix per vehicle: e_{k+1} = Ae_k e_k + (Be_k u_k + ce_k)
+        # is then one batched product and one add per stage (stage-major, so each stage's slab is
+        # contiguous for numpy's batched matmul), the injection built for all stages at once
+        kk = np.arange(H)
+        aet = np.ascontiguousarray(ae.transpose(1, 0, 2, 3))
+        inject = np.zeros((H, n, 8, H, mf))
+        inject[kk, :, :, kk] = be.transpose(1, 0, 2, 3)  # Be_k in the columns of u_k
+        inject = np.concatenate([inject.reshape(H, n, 8, nb), ce.transpose(1, 0, 2)[..., None]], axis=-1)
+        aug = np.empty((H + 1, n, 8, nb + 1))
+        aug[0] = 0.0
+        aug[0, :, :, -1] = e0
         for k in range(H):
-            cols = slice(k * mf, (k + 1) * mf)
-            T[:, k] = pa[:, k] @ Sk
-            T[:, k, :, cols] += pb[:, k]
-            t[:, k] = np.einsum("nij,nj->ni", pa[:, k], sk) + pc[:, k]
-            Sk = ae[:, k] @ Sk
-            Sk[:, :, cols] += be[:, k]
-            sk = np.einsum("nij,nj->ni", ae[:, k], sk) + ce[:, k]
-            S[:, k], s[:, k] = Sk, sk
+            np.matmul(aet[k], aug[k], out=aug[k + 1])
+            aug[k + 1] += inject[k]
+        aug = aug.transpose(1, 0, 2, 3)
+        # positions p_{k+1} = Pa_k e_k + Pb_k u_k + pc_k, all stages in one product
+        pos = pa @ aug[:, :H]
+        direct = np.zeros((n, H, 3, H, mf))
+        direct[:, kk, :, kk] = pb.transpose(1, 0, 2, 3)
+        pos[..., :-1] += direct.reshape(n, H, 3, nb)
+        pos[..., -1] += pc
+        S, s = aug[:, 1:, :, :-1], aug[:, 1:, :, -1]
+        T, t = pos[..., :-1], pos[..., -1]
         return e0, S, s, T, t, pb1
 
     # ------------------------------------------------------------------------- rows
@@ -171,6 +184,15 @@ class CondensedBackend:
         off = sg * np.einsum("ra,ra->r", nk, t[ai, k] - t[bi, k])
         return Rows(ai, ca, bi, cb, bd - off)
 
+    def _input_spectrum(self, sw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Eigen-decomposition of S_bar^T S_bar for the preconditioner, recomputed only when it
+        moved by more than 5 % (an eigh is ~0.3 ms, a third of a 6-vehicle tick)."""
+        sbar = sw.mean(axis=0)
+        gram = sbar.T @ sbar
+        if self._s_eig is None or np.linalg.norm(gram - self._s_gram) > 0.05 * np.linalg.norm(self._s_gram):
+            self._s_eig, self._s_gram = np.linalg.eigh(gram), gram
+        return self._s_eig
+
     def _shift(self, a: np.ndarray) -> np.ndarray:
         """A plan (n, H mf) moved one stage on, the last stage repeated: the next warm start."""
         a = a.reshape(self.n, self.H, self.mf)
@@ -196,7 +218,7 @@ class CondensedBackend:
         dev = cfg.input_cost == "deviation"
         g = 2.0 * np.einsum("nij,ni->nj", Sw, ws) - (2.0 * cfg.r * ur if dev else 0.0)
         c0 = float((sw * ws).sum()) + (cfg.r * float((uref ** 2).sum()) if dev else 0.0)
-        system = KroneckerSystem(Sw, self.w, cfg.r, self._w_eig)
+        system = KroneckerSystem(Sw, self._w_csr, cfg.r, self._w_eig, self._input_spectrum(Sw))
 
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
         vals, specs = self._rows(T, t, pb1, u0)

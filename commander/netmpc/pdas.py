@@ -54,19 +54,19 @@ class KroneckerSystem:
     and of S_bar^T S_bar, O(n^2 nb + n nb^2). In error coordinates the inputs act through each
     vehicle's own body frame, so the S_i differ only by the vehicles' headings and the
     linearisation: CG needs a handful of iterations, whatever the graph's conditioning.
+    ``s_eig`` may be an older tick's spectrum (it only has to be close: CG corrects the rest).
     """
 
-    def __init__(self, s: np.ndarray, w: np.ndarray, r: float, w_eig: tuple[np.ndarray, np.ndarray],
-                 tol: float = 1e-10, max_iter: int = 300) -> None:
+    def __init__(self, s: np.ndarray, w: sp.csr_matrix, r: float, w_eig: tuple[np.ndarray, np.ndarray],
+                 s_eig: tuple[np.ndarray, np.ndarray], tol: float = 1e-10, max_iter: int = 300) -> None:
         self.s = s  # (n, 8H, nb), weights already folded in
         self.st = np.ascontiguousarray(s.transpose(0, 2, 1))  # numpy's batched matmul wants C order
         self.n, _, self.nb = s.shape
-        self.w = sp.csr_matrix(w)
+        self.w = w
         self.r, self.tol, self.max_iter = r, tol, max_iter
-        self.diag = 2.0 * np.diag(w)[:, None] * np.einsum("nij,nij->nj", s, s) + 2.0 * r
+        self.diag = 2.0 * w.diagonal()[:, None] * np.einsum("nij,nij->nj", s, s) + 2.0 * r
         lam_w, self.vw = w_eig
-        sbar = s.mean(axis=0)
-        lam_s, self.vs = np.linalg.eigh(sbar.T @ sbar)
+        lam_s, self.vs = s_eig
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
         self.iterations = 0
 
