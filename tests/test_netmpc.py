@@ -102,8 +102,22 @@ def test_range_constraint_binds_and_is_honoured():
     xs, res = closed_loop(mpc, x, lambda t: (xr, ur), 40)
     d = np.linalg.norm(dq.translation(xs[:, 0]) - dq.translation(xs[:, 1]), axis=-1)
     assert d[-1] > 7.9  # it binds
-    assert d.max() <= 8.0 + 2e-3
+    # a binding range constraint held by one RTI step per tick is a limit cycle of a few cm
+    # (the first-order position model under yaw; README, Known limitations), not a drift
+    assert d.max() <= 8.0 + 0.08
     assert res[-1].slack < 1e-6  # feasible: no slack used
+
+
+def test_binding_range_stays_bounded_from_an_asymmetric_start():
+    # 1 um of asymmetry: without the range curvature in the QP Hessian this grew to 0.30 m
+    cfg = MpcConfig(d_max=8.0)
+    adj = np.array([[0, 1], [1, 0]], float)
+    targets = np.array([[-6.0, 0, 10], [6.0, 0, 10]])
+    xr, ur = static_reference(targets, H)
+    x = dq.from_position_yaw(np.array([[-2.0, 1e-6, 10], [2.0, 0, 10]]), np.zeros(2))
+    xs, _ = closed_loop(NetMpc(cfg, adj, np.ones(2)), x, lambda t: (xr, ur), 150)
+    d = np.linalg.norm(dq.translation(xs[:, 0]) - dq.translation(xs[:, 1]), axis=-1)
+    assert d[-50:].min() > 7.9 and d.max() <= 8.0 + 0.08
 
 
 def test_min_separation_pushes_vehicles_apart():

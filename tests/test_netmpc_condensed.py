@@ -74,7 +74,7 @@ def test_active_set_kkt_on_a_random_problem():
     g = rng.normal(scale=300.0, size=(n, nb))
     hi = np.full((n, nb), 1.0)
     rows = pdas.Rows(ia=rng.integers(0, n, 20), ca=rng.normal(size=(20, nb)), ib=np.full(20, -1),
-                     cb=np.zeros((20, nb)), b=rng.normal(scale=0.5, size=20))
+                     cb=np.zeros((20, nb)), b=rng.normal(scale=0.5, size=20), tag=np.arange(20))
     two = np.arange(10)
     rows.ib[two] = (rows.ia[two] + 1) % n
     rows.cb[two] = rng.normal(size=(10, nb))

@@ -85,6 +85,7 @@ class CondensedBackend:
         rng = sorted(lay.range_pairs) if cfg.d_max is not None else []
         self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
         self.pairs = self._range
+        self._range_mu = np.zeros((len(self._range), H))  # last tick's range multipliers, shifted
         self.fallback: QpBackend | None = None
         if n <= FALLBACK_MAX:
             every = tuple((a, b) for a in range(n) for b in range(a + 1, n)) if cfg.d_min is not None else ()
@@ -175,14 +176,44 @@ class CondensedBackend:
         if spec[0] == "box":
             _, ax, sign, bound = spec
             ca = sign * T[i, k, ax]
-            return Rows(i, ca, np.full(i.size, -1), np.zeros((i.size, nb)), sign * (bound - t[i, k, ax]))
+            return Rows(i, ca, np.full(i.size, -1), np.zeros((i.size, nb)), sign * (bound - t[i, k, ax]),
+                        np.full(i.size, -1))
         _, a, b, nh = spec
         sg, bd = self.pairs[i, 2], self.pairs[i, 3]
         ai, bi, nk = a[i], b[i], nh[i, k]
         ca = sg[:, None] * np.einsum("ra,raj->rj", nk, T[ai, k])
         cb = -sg[:, None] * np.einsum("ra,raj->rj", nk, T[bi, k])
         off = sg * np.einsum("ra,ra->r", nk, t[ai, k] - t[bi, k])
-        return Rows(ai, ca, bi, cb, bd - off)
+        return Rows(ai, ca, bi, cb, bd - off, i * self.H + k)  # tag: pair index x stage
+
+    def _range_curvature(self, T, t, pb1) -> tuple[Rows, np.ndarray] | None:
+        """The range constraints' curvature in the QP Hessian (SQP with the previous multipliers).
+
+        |p_a - p_b| <= d_max is linearised as a half-space n.(p_a - p_b) <= d_max, an outer
+        tangent plane of the ball: without the Lagrangian term mu (I - n n^T) / |d| a real-time
+        iteration slides along the plane out of the ball, the next plane tilts the other way,
+        and a binding range constraint oscillates with growing amplitude (1 um of asymmetry
+        became 0.29 m in 80 ticks). As rows: two tangents per tight pair and stage, weight mu/|d|.
+        """
+        j, k = np.nonzero(self._range_mu > 0)
+        if j.size == 0:
+            return None
+        a, b = self._range[j, 0].astype(int), self._range[j, 1].astype(int)
+        db = pb1[a, k] - pb1[b, k]
+        dist = np.linalg.norm(db, axis=1)
+        nh = db / np.maximum(dist, 1e-9)[:, None]
+        helper = np.where(np.abs(nh[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+        t1 = np.cross(nh, helper)
+        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+        t2 = np.cross(nh, t1)
+        rows = Rows.empty(self.nb)
+        for tv in (t1, t2):
+            ca = np.einsum("ra,raj->rj", tv, T[a, k])
+            cb = -np.einsum("ra,raj->rj", tv, T[b, k])
+            off = np.einsum("ra,ra->r", tv, t[a, k] - t[b, k] - db)  # row value c U + off
+            rows = rows.extend(Rows(a, ca, b, cb, -off, np.full(a.size, -1)))
+        wt = np.tile(self._range_mu[j, k] / np.maximum(dist, 1e-9), 2)
+        return rows, wt
 
     def _input_spectrum(self, sw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Eigen-decomposition of S_bar^T S_bar for the preconditioner, recomputed only when it
@@ -218,7 +249,12 @@ class CondensedBackend:
         dev = cfg.input_cost == "deviation"
         g = 2.0 * np.einsum("nij,ni->nj", Sw, ws) - (2.0 * cfg.r * ur if dev else 0.0)
         c0 = float((sw * ws).sum()) + (cfg.r * float((uref ** 2).sum()) if dev else 0.0)
-        system = KroneckerSystem(Sw, self._w_csr, cfg.r, self._w_eig, self._input_spectrum(Sw))
+        curvature = self._range_curvature(T, t, pb1)
+        if curvature is not None:
+            rows_c, wt = curvature
+            g = g + rows_c.adjoint(-wt * rows_c.b, n)
+            c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
+        system = KroneckerSystem(Sw, self._w_csr, cfg.r, self._w_eig, self._input_spectrum(Sw), curvature)
 
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
         vals, specs = self._rows(T, t, pb1, u0)
@@ -257,6 +293,11 @@ class CondensedBackend:
         viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)
         if ok:
             self._u, self._lam = self._shift(U), self._shift(res.lam)
+            mu = np.zeros(self._range_mu.size)
+            rng = (res.rows.tag >= 0) & (res.rows.tag < mu.size)
+            mu[res.rows.tag[rng]] = res.mu[rng]
+            mu = mu.reshape(self._range_mu.shape)
+            self._range_mu = np.concatenate([mu[:, 1:], mu[:, -1:]], axis=1)
         else:
             self.reset()
         u = np.zeros((n, H, 6))

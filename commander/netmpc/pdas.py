@@ -55,10 +55,14 @@ class KroneckerSystem:
     vehicle's own body frame, so the S_i differ only by the vehicles' headings and the
     linearisation: CG needs a handful of iterations, whatever the graph's conditioning.
     ``s_eig`` may be an older tick's spectrum (it only has to be close: CG corrects the rest).
+    ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
+    curvature of an SQP Hessian), left to CG.
     """
 
     def __init__(self, s: np.ndarray, w: sp.csr_matrix, r: float, w_eig: tuple[np.ndarray, np.ndarray],
-                 s_eig: tuple[np.ndarray, np.ndarray], tol: float = 1e-10, max_iter: int = 300) -> None:
+                 s_eig: tuple[np.ndarray, np.ndarray], extra: tuple[Rows, np.ndarray] | None = None,
+                 tol: float = 1e-10, max_iter: int = 300) -> None:
+        self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.st = np.ascontiguousarray(s.transpose(0, 2, 1))  # numpy's batched matmul wants C order
         self.n, _, self.nb = s.shape
@@ -76,6 +80,9 @@ class KroneckerSystem:
         y = self.s @ v3  # (n, 8H, k)
         z = (self.w @ y.reshape(self.n, -1)).reshape(y.shape)
         out = 2.0 * (self.st @ z) + 2.0 * self.r * v3
+        if self.extra is not None:
+            c, wt = self.extra
+            out += c.transpose_times(wt[:, None] * c.times(v3), self.n)
         return out[..., 0] if squeeze else out
 
     def _precondition(self, v: np.ndarray) -> np.ndarray:
@@ -125,25 +132,44 @@ class KroneckerSystem:
 
 @dataclass
 class Rows:
-    """Soft rows a_r U <= b_r, each touching one or two vehicle blocks (ib = -1: one)."""
+    """Rows a_r U (<= b_r), each touching one or two vehicle blocks (ib = -1: one); ``tag``
+    is the caller's name for a row (e.g. which constraint and stage), carried along."""
 
     ia: np.ndarray  # (R,) int
     ca: np.ndarray  # (R, nb)
     ib: np.ndarray  # (R,) int
     cb: np.ndarray  # (R, nb), zeros where ib = -1
     b: np.ndarray  # (R,)
+    tag: np.ndarray  # (R,) int
+
+    _FIELDS = ("ia", "ca", "ib", "cb", "b", "tag")
 
     @staticmethod
     def empty(nb: int) -> Rows:
         z = np.zeros(0, int)
-        return Rows(z, np.zeros((0, nb)), z.copy(), np.zeros((0, nb)), np.zeros(0))
+        return Rows(z, np.zeros((0, nb)), z.copy(), np.zeros((0, nb)), np.zeros(0), z.copy())
 
     def __len__(self) -> int:
         return self.b.size
 
     def extend(self, other: Rows) -> Rows:
-        return Rows(*(np.concatenate([a, b]) for a, b in zip(
-            (self.ia, self.ca, self.ib, self.cb, self.b), (other.ia, other.ca, other.ib, other.cb, other.b))))
+        return Rows(*(np.concatenate([getattr(self, f), getattr(other, f)]) for f in self._FIELDS))
+
+    def subset(self, sel: np.ndarray) -> Rows:
+        return Rows(*(getattr(self, f)[sel] for f in self._FIELDS))
+
+    def times(self, v: np.ndarray) -> np.ndarray:
+        """A v for v (n, nb, k): (R, k)."""
+        return (np.einsum("rj,rjk->rk", self.ca, v[self.ia]) +
+                np.einsum("rj,rjk->rk", self.cb, v[np.maximum(self.ib, 0)]))
+
+    def transpose_times(self, m: np.ndarray, n: int) -> np.ndarray:
+        """A^T m for m (R, k): (n, nb, k)."""
+        out = np.zeros((n, self.ca.shape[1], m.shape[1]))
+        np.add.at(out, self.ia, self.ca[:, :, None] * m[:, None, :])
+        two = self.ib >= 0
+        np.add.at(out, self.ib[two], self.cb[two][:, :, None] * m[two][:, None, :])
+        return out
 
     def value(self, u: np.ndarray) -> np.ndarray:
         """A U - b."""
@@ -226,7 +252,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         mu = np.where(sat, rho, 0.0)
         if tight.any():
             ti = np.flatnonzero(tight)
-            sub = Rows(rows.ia[ti], rows.ca[ti], rows.ib[ti], rows.cb[ti], rows.b[ti])
+            sub = rows.subset(ti)
             schur = np.einsum("ijr,ijs->rs", cols * free[..., None], ycol)
             resid = sub.value(y0 + ufix)
             mu[ti] = np.linalg.lstsq(schur, resid, rcond=1e-12)[0]
