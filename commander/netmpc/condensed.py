@@ -37,6 +37,9 @@ _SCREEN_MARGIN = 0.5  # m: rows within this of active at the warm start are work
 # many separation rows at their bound, where the method can cycle) is re-solved by the sparse
 # interior-point QP (qp.py, prebuilt): exact, at hpipm's cost, on those rare ticks only.
 FALLBACK_MAX = 12
+# Above it, rows held tight per active-set iteration: each is one more CG right-hand side (at
+# n = 50, 49 of them made one iteration ~170 ms); the others wait for the next iteration / tick
+_TIGHT_LARGE = 8
 
 
 class CondensedBackend:
@@ -235,6 +238,7 @@ class CondensedBackend:
         """One RTI step (arrays as QpBackend.solve); ``sep_pairs``: the pairs kept >= d_min apart
         this tick (rows are built per tick, so a changing set costs no rebuild)."""
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
+        deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
         if cfg.d_min is not None and sep_pairs:
             sep = np.array([(a, b, -1.0, -cfg.d_min) for a, b in sep_pairs], float)
             self.pairs = np.concatenate([self._range, sep])
@@ -276,8 +280,9 @@ class CondensedBackend:
                     extra = extra.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
             return extra
 
+        tight = 48 if self.fallback is not None else _TIGHT_LARGE
         res = solve(system, g, self.lo, self.hi, working, cfg.slack_weight, lam0=self._lam, u0=u0,
-                    screen=screen)
+                    screen=screen, deadline=deadline, max_tight=tight)
         if not res.converged and self.fallback is not None:
             sol = self.fallback.solve(x0, xref, uref, xbar, ubar)
             self.fallbacks += 1

@@ -39,6 +39,9 @@ class MpcConfig:
     # "central": one RTI QP for the whole swarm; "distributed": one local RTI QP per vehicle,
     # neighbours' shifted plans as parameters, Jacobi sweeps (DESIGN section 8, distributed.py)
     mode: str = "central"
+    # condensed ("pdas"): share of Ts its active-set iterations may take; past it the best
+    # iterate so far is the tick's real-time-iteration step (a scramble of many vehicles)
+    solve_budget: float = 0.4
     sweeps: int = 1  # distributed: Jacobi sweeps per tick (1 = one exchange per tick)
     jacobi_damping: float = 1.0  # distributed: convex combination of new and old neighbour plans
 
@@ -57,6 +60,8 @@ class MpcConfig:
             raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
         if self.mode == "distributed" and self.backend != "qp":
             raise ValueError("mode 'distributed' needs backend 'qp' (local RTI QPs)")
+        if not 0 < self.solve_budget <= 1:
+            raise ValueError(f"solve_budget must be in (0, 1] (a share of ts), got {self.solve_budget}")
         if self.sweeps < 1:
             raise ValueError(f"sweeps must be >= 1, got {self.sweeps}")
         if not 0 < self.jacobi_damping <= 1:

@@ -26,6 +26,7 @@ real-time-iteration step (input boxes met, rows soft), refined by the next tick.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -56,7 +57,8 @@ class KroneckerSystem:
     linearisation: CG needs a handful of iterations, whatever the graph's conditioning.
     ``s_eig`` may be an older tick's spectrum (it only has to be close: CG corrects the rest).
     ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
-    curvature of an SQP Hessian), left to CG.
+    curvature of an SQP Hessian), left to CG. With bounds active (free set not everything) or
+    unlike S_i the preconditioner is each vehicle's masked diagonal block instead (block Jacobi).
     """
 
     def __init__(self, s: np.ndarray, w: sp.csr_matrix, r: float, w_eig: tuple[np.ndarray, np.ndarray],
@@ -71,6 +73,11 @@ class KroneckerSystem:
         self.diag = 2.0 * w.diagonal()[:, None] * np.einsum("nij,nij->nj", s, s) + 2.0 * r
         lam_w, self.vw = w_eig
         lam_s, self.vs = s_eig
+        # the Kronecker preconditioner assumes S_i ~ S_bar; far from the references (a formation
+        # change of tens of metres) the yaw columns differ with each vehicle's offset
+        sbar = s.mean(axis=0)
+        spread = np.sqrt(((s - sbar) ** 2).sum(axis=(1, 2))).max()
+        self.uniform = bool(spread <= 0.05 * np.sqrt((sbar ** 2).sum()))
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
         self.iterations = 0
 
@@ -92,6 +99,16 @@ class KroneckerSystem:
         y = self.vs @ y
         return (self.vw @ y.reshape(n, nb * k)).reshape(n, nb, k)
 
+    def _block_inverse(self, free: np.ndarray) -> np.ndarray:
+        """Inverses of each vehicle's own diagonal block of K_FF (fixed rows/columns -> identity)."""
+        f = free.astype(float)
+        blk = 2.0 * self.w.diagonal()[:, None, None] * (self.st @ self.s)
+        blk[:, np.arange(self.nb), np.arange(self.nb)] += 2.0 * self.r
+        blk *= f[:, :, None] * f[:, None, :]
+        i, j = np.nonzero(~free)
+        blk[i, j, j] = 1.0
+        return np.linalg.inv(blk)
+
     def solve(self, free: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         m = free[..., None].astype(float)
         b = rhs * m
@@ -99,8 +116,17 @@ class KroneckerSystem:
         def op(v):
             return self.matvec(v * m) * m
 
-        def prec(v):
-            return self._precondition(v) * m
+        if free.all() and self.uniform:
+            def prec(v):
+                return self._precondition(v) * m
+        else:
+            # bounds (each vehicle its own mask) or unlike vehicles break the Kronecker structure:
+            # invert each vehicle's masked block exactly and leave only the graph coupling to CG
+            # (CG iterations per solve in a 50-vehicle scramble: 300+ -> ~13-20)
+            inv = self._block_inverse(free)
+
+            def prec(v):
+                return inv @ v
 
         def dot(a, c):
             return np.einsum("ijk,ijk->k", a, c)
@@ -158,41 +184,42 @@ class Rows:
     def subset(self, sel: np.ndarray) -> Rows:
         return Rows(*(getattr(self, f)[sel] for f in self._FIELDS))
 
-    def times(self, v: np.ndarray) -> np.ndarray:
-        """A v for v (n, nb, k): (R, k)."""
-        return (np.einsum("rj,rjk->rk", self.ca, v[self.ia]) +
-                np.einsum("rj,rjk->rk", self.cb, v[np.maximum(self.ib, 0)]))
-
-    def transpose_times(self, m: np.ndarray, n: int) -> np.ndarray:
-        """A^T m for m (R, k): (n, nb, k)."""
-        out = np.zeros((n, self.ca.shape[1], m.shape[1]))
-        np.add.at(out, self.ia, self.ca[:, :, None] * m[:, None, :])
-        two = self.ib >= 0
-        np.add.at(out, self.ib[two], self.cb[two][:, :, None] * m[two][:, None, :])
-        return out
+    def matrix(self, n: int) -> sp.csr_matrix:
+        """A as a sparse (R, n nb) matrix, built once per row set: the products below are then
+        single sparse calls (np.add.at over thousands of rows cost tens of ms a tick)."""
+        if getattr(self, "_a", None) is None or self._a.shape[1] != n * self.ca.shape[1]:
+            nb = self.ca.shape[1]
+            two = np.flatnonzero(self.ib >= 0)
+            j = np.arange(nb)
+            rows = np.concatenate([np.repeat(np.arange(len(self)), nb), np.repeat(two, nb)])
+            cols = np.concatenate([(self.ia[:, None] * nb + j).ravel(),
+                                   (self.ib[two][:, None] * nb + j).ravel()])
+            data = np.concatenate([self.ca.ravel(), self.cb[two].ravel()])
+            keep = data != 0
+            self._a = sp.csr_matrix((data[keep], (rows[keep], cols[keep])), shape=(len(self), n * nb))
+        return self._a
 
     def value(self, u: np.ndarray) -> np.ndarray:
         """A U - b."""
-        ib = np.maximum(self.ib, 0)
-        return np.einsum("rj,rj->r", self.ca, u[self.ia]) + np.einsum("rj,rj->r", self.cb, u[ib]) - self.b
+        return self.matrix(u.shape[0]) @ u.ravel() - self.b
 
     def adjoint(self, mu: np.ndarray, n: int) -> np.ndarray:
         """A^T mu as (n, nb)."""
-        out = np.zeros((n, self.ca.shape[1]))
-        np.add.at(out, self.ia, self.ca * mu[:, None])
-        two = self.ib >= 0
-        np.add.at(out, self.ib[two], self.cb[two] * mu[two, None])
-        return out
+        return (self.matrix(n).T @ mu).reshape(n, -1)
 
     def columns(self, sel: np.ndarray, n: int) -> np.ndarray:
         """A_sel^T as (n, nb, |sel|)."""
-        sel = np.flatnonzero(sel)
-        out = np.zeros((n, self.ca.shape[1], sel.size))
-        cols = np.arange(sel.size)
-        out[self.ia[sel], :, cols] = self.ca[sel]
-        two = self.ib[sel] >= 0
-        out[self.ib[sel][two], :, cols[two]] += self.cb[sel][two]
-        return out
+        sub = self.matrix(n)[np.flatnonzero(sel)]
+        return sub.T.toarray().reshape(n, self.ca.shape[1], -1)
+
+    def times(self, v: np.ndarray) -> np.ndarray:
+        """A v for v (n, nb, k): (R, k)."""
+        n, nb, k = v.shape
+        return self.matrix(n) @ v.reshape(n * nb, k)
+
+    def transpose_times(self, m: np.ndarray, n: int) -> np.ndarray:
+        """A^T m for m (R, k): (n, nb, k)."""
+        return (self.matrix(n).T @ m).reshape(n, self.ca.shape[1], -1)
 
 
 @dataclass
@@ -207,10 +234,11 @@ class Result:
 
 def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: Rows, rho: float,
           lam0: np.ndarray | None = None, u0: np.ndarray | None = None, screen=None,
-          max_iter: int = 12, max_tight: int = 48) -> Result:
+          max_iter: int = 12, max_tight: int = 48, deadline: float | None = None) -> Result:
     """The QP of the module docstring. ``rows``: the working rows to start from; ``screen(u)``
     returns rows violated at u that are not yet working (or None), so rows far from active
-    never cost anything and no violated row is missed. ``u0``, ``lam0``: warm start."""
+    never cost anything and no violated row is missed. ``u0``, ``lam0``: warm start.
+    ``deadline`` (a time.perf_counter() value): no new iteration starts after it."""
     n, nb = g.shape
     d = np.maximum(system.diag, 1e-12)
     u = np.clip(u0 if u0 is not None else np.zeros_like(g), lo, hi)
@@ -219,7 +247,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     sets = None
     converged = False
     it = 0
-    while it < max_iter:
+    while it < max_iter and (deadline is None or time.perf_counter() < deadline):
         it += 1
         up = lam + d * (u - hi) > 0
         dn = lam + d * (u - lo) < 0
