@@ -2,9 +2,10 @@
 
 The stub runs in its own process (`swarm sim`), so the CPU time measured here is the
 commander's alone: links (telemetry parsing, setpoint streams), the control tick and the
-Net-MPC. Reported per run: telemetry-to-setpoint latency per tick (age of the pose used plus
-the time until its setpoint left, median and p90 over ticks of the per-tick median over
-vehicles), tick wall time, deadline misses, and CPU per vehicle in the mission phase.
+Net-MPC (its solver process included). Reported per run: telemetry-to-setpoint latency per
+tick (age of the pose used plus the time until its setpoint left, median and p90 over ticks
+of the per-tick median over vehicles), tick wall time, deadline misses, and CPU per vehicle
+in the mission phase.
 """
 
 from __future__ import annotations
@@ -57,10 +58,10 @@ async def _fly(n: int, seconds: float, base_port: int, log_dir: Path, **controll
     async def watch(runner: Any) -> None:
         while runner.state.value not in ("mission", "done", "aborted"):
             await asyncio.sleep(0.05)
-        cpu["t0"], cpu["c0"] = time.monotonic(), time.process_time()
+        cpu["t0"], cpu["c0"] = time.monotonic(), time.process_time() + runner.control.worker_cpu_time()
         while runner.state.value == "mission":
             await asyncio.sleep(0.05)
-        cpu["t1"], cpu["c1"] = time.monotonic(), time.process_time()
+        cpu["t1"], cpu["c1"] = time.monotonic(), time.process_time() + runner.control.worker_cpu_time()
 
     watchers: list[asyncio.Task] = []
     try:

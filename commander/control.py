@@ -1,9 +1,11 @@
 """One Net-MPC control tick from telemetry snapshots, with staleness rules and a deadline.
 
 This is the numeric core of the control loop, kept free of sockets: the runner hands it what
-the links last heard, it returns the setpoints. The solve runs on a worker thread so the event
-loop (telemetry, setpoint streaming, heartbeats) never stalls; a solve that misses its deadline
-yields a hold and is counted (DESIGN section 7).
+the links last heard, it returns the setpoints. The solve runs in a worker *process* so the
+event loop (telemetry, setpoint streaming, heartbeats) never stalls and the two do not share
+one interpreter lock: with 50 vehicles the MAVLink parsing held it about half the time and a
+14 ms solve took 40-170 ms on a worker thread. A solve that misses its deadline yields a hold
+and is counted (DESIGN section 7).
 """
 
 from __future__ import annotations
@@ -12,6 +14,9 @@ import asyncio
 import collections
 import concurrent.futures
 import logging
+import multiprocessing
+import os
+import signal
 import time
 from dataclasses import dataclass, field
 
@@ -70,18 +75,55 @@ def estimate_now(s: Snapshot, policy: StalePolicy, lookahead: float = 0.0) -> tu
     return dq.step(np.asarray(s.pose, float), u, dt), state
 
 
-class ControlTick:
-    """Owns the Net-MPC and the worker thread that solves it, one tick at a time."""
+_WORKER: NetMpc | None = None  # the solver process's own Net-MPC (its warm start lives there)
 
-    def __init__(self, mpc: NetMpc, ids: list[int], deadline: float, policy: StalePolicy | None = None):
+
+def _start_worker(mpc: NetMpc) -> None:
+    global _WORKER
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the commander's to handle (hold, land)
+    _WORKER = mpc
+
+
+def _worker_tick(poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float) -> TickResult:
+    assert _WORKER is not None
+    return _WORKER.tick(poses, x_ref, u_ref, t)
+
+
+class ControlTick:
+    """Owns the Net-MPC and the worker that solves it, one tick at a time.
+
+    ``isolate`` (default): the worker is a process holding a copy of ``mpc`` made before the
+    first solve (spawned, so no thread state is forked); else a thread sharing ``mpc``.
+    """
+
+    def __init__(self, mpc: NetMpc, ids: list[int], deadline: float, policy: StalePolicy | None = None,
+                 isolate: bool = True):
         self.mpc = mpc
         self.ids = list(ids)
         self.deadline = deadline
         self.policy = policy or StalePolicy()
         self.deadline_misses = 0
-        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="netmpc")
+        self._isolate = isolate
+        self._pool: concurrent.futures.Executor = self._start_pool()
+        self._solve = _worker_tick if isolate else mpc.tick
         self._busy: concurrent.futures.Future | None = None
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
+
+    def _start_pool(self) -> concurrent.futures.Executor:
+        if not self._isolate:
+            return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="netmpc")
+        # spawned: a fresh interpreter, no forked thread state (scripts need the usual
+        # ``if __name__ == "__main__":`` guard, as with any multiprocessing)
+        spawn = multiprocessing.get_context("spawn")
+        return concurrent.futures.ProcessPoolExecutor(1, mp_context=spawn, initializer=_start_worker,
+                                                      initargs=(self.mpc,))
+
+    def _restart(self, why: BaseException) -> None:
+        """A dead solver process is replaced by a fresh one (cold: its first solve rebuilds)."""
+        log.error("Net-MPC solver process lost (%s): starting a new one, holding meanwhile", why)
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool = self._start_pool()
+        self._busy = None
 
     @property
     def lookahead(self) -> float:
@@ -114,10 +156,13 @@ class ControlTick:
             return TickOutcome(hold, None, poses, True, dropped, predicted, time.perf_counter() - start)
         if len(dropped) == len(self.ids):
             return TickOutcome({}, None, poses, False, dropped, predicted, time.perf_counter() - start)
-        self._busy = self._pool.submit(self.mpc.tick, poses, x_ref, u_ref, t)
         try:
+            self._busy = self._pool.submit(self._solve, poses, x_ref, u_ref, t)
             result = await asyncio.wait_for(asyncio.wrap_future(self._busy), self.deadline)
             self._recent.append(time.perf_counter() - start)
+        except concurrent.futures.BrokenExecutor as exc:
+            self._restart(exc)
+            return TickOutcome(hold, None, poses, False, dropped, predicted, time.perf_counter() - start)
         except asyncio.TimeoutError:
             self.deadline_misses += 1
             log.warning("Net-MPC missed its %.0f ms deadline: holding", self.deadline * 1e3)
@@ -137,7 +182,18 @@ class ControlTick:
     async def warm_up(self, snapshots: dict[int, Snapshot], x_ref: np.ndarray, u_ref: np.ndarray) -> None:
         """First solve without a deadline: builds (and caches) the problem before flight needs it."""
         poses, _, _ = self.gather(snapshots)
-        await asyncio.wrap_future(self._pool.submit(self.mpc.tick, poses, x_ref, u_ref, 0.0))
+        await asyncio.wrap_future(self._pool.submit(self._solve, poses, x_ref, u_ref, 0.0))
+
+    def worker_cpu_time(self) -> float:
+        """CPU seconds used so far by the solver process (0 for a thread; Linux /proc only)."""
+        total = 0.0
+        for pid in getattr(self._pool, "_processes", None) or {}:
+            try:
+                fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+                total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            except (OSError, ValueError, IndexError):
+                pass
+        return total
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
