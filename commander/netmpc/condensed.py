@@ -76,6 +76,7 @@ class CondensedBackend:
         self._w_csr = sp.csr_matrix(w)
         self._s_eig: tuple[np.ndarray, np.ndarray] | None = None  # and its input basis, refreshed
         self._s_gram = np.zeros((self.nb, self.nb))
+        self._refresh = False
         self.hi = np.tile(umax[self.free], H)[None].repeat(n, 0)
         self.lo = -self.hi
         box_lo, box_hi = np.full(3, -np.inf), np.full(3, np.inf)
@@ -220,10 +221,13 @@ class CondensedBackend:
 
     def _input_spectrum(self, sw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Eigen-decomposition of S_bar^T S_bar for the preconditioner, recomputed only when it
-        moved by more than 5 % (an eigh is ~0.3 ms, a third of a 6-vehicle tick)."""
+        moved by more than 5 % or the last tick's CG needed more than 3 iterations per solve (an
+        eigh is ~0.3 ms: a third of a 6-vehicle tick, nothing at 100 vehicles where CG
+        iterations cost ~1 ms each)."""
         sbar = sw.mean(axis=0)
         gram = sbar.T @ sbar
-        if self._s_eig is None or np.linalg.norm(gram - self._s_gram) > 0.05 * np.linalg.norm(self._s_gram):
+        stale = np.linalg.norm(gram - self._s_gram) > 0.05 * np.linalg.norm(self._s_gram)
+        if self._s_eig is None or stale or self._refresh:
             self._s_eig, self._s_gram = np.linalg.eigh(gram), gram
         return self._s_eig
 
@@ -245,9 +249,12 @@ class CondensedBackend:
         else:
             self.pairs = self._range
         e0, S, s, T, t, pb1 = self._condense(x0, xref, xbar, ubar)
-        sq = np.sqrt(self.wk)[None, :, None]
-        Sw = (S * sq[..., None]).reshape(n, 8 * H, nb)
-        sw = (s * sq).reshape(n, 8 * H)
+        if cfg.terminal_weight == 1.0:  # (the default) no weighting pass over S
+            Sw, sw = np.ascontiguousarray(S).reshape(n, 8 * H, nb), np.ascontiguousarray(s).reshape(n, 8 * H)
+        else:
+            sq = np.sqrt(self.wk)[None, :, None]
+            Sw = (S * sq[..., None]).reshape(n, 8 * H, nb)
+            sw = (s * sq).reshape(n, 8 * H)
         ws = self.w @ sw
         ur = uref[..., self.free].reshape(n, nb)
         dev = cfg.input_cost == "deviation"
@@ -295,6 +302,7 @@ class CondensedBackend:
         U = res.u
         ok = bool(np.all(np.isfinite(U)))
         self.cg_iterations = system.iterations
+        self._refresh = system.iterations > 3 * max(res.iterations - 1, 1)
         viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)
         if ok:
             self._u, self._lam = self._shift(U), self._shift(res.lam)

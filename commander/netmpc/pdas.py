@@ -57,8 +57,8 @@ class KroneckerSystem:
     linearisation: CG needs a handful of iterations, whatever the graph's conditioning.
     ``s_eig`` may be an older tick's spectrum (it only has to be close: CG corrects the rest).
     ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
-    curvature of an SQP Hessian), left to CG. With bounds active (free set not everything) or
-    unlike S_i the preconditioner is each vehicle's masked diagonal block instead (block Jacobi).
+    curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is each
+    vehicle's masked diagonal block instead (block Jacobi).
     """
 
     def __init__(self, s: np.ndarray, w: sp.csr_matrix, r: float, w_eig: tuple[np.ndarray, np.ndarray],
@@ -66,7 +66,6 @@ class KroneckerSystem:
                  tol: float = 1e-10, max_iter: int = 300) -> None:
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
-        self.st = np.ascontiguousarray(s.transpose(0, 2, 1))  # numpy's batched matmul wants C order
         self.n, _, self.nb = s.shape
         self.w = w
         self.r, self.tol, self.max_iter = r, tol, max_iter
@@ -76,8 +75,9 @@ class KroneckerSystem:
         # the Kronecker preconditioner assumes S_i ~ S_bar; far from the references (a formation
         # change of tens of metres) the yaw columns differ with each vehicle's offset
         sbar = s.mean(axis=0)
-        spread = np.sqrt(((s - sbar) ** 2).sum(axis=(1, 2))).max()
-        self.uniform = bool(spread <= 0.05 * np.sqrt((sbar ** 2).sum()))
+        nbar = float((sbar ** 2).sum())  # |S_i - S_bar|^2 without a copy of S:
+        spread = np.einsum("nij,nij->n", s, s) - 2 * np.einsum("nij,ij->n", s, sbar) + nbar
+        self.uniform = bool(spread.max() <= 0.05 ** 2 * nbar)
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
         self.iterations = 0
 
@@ -86,7 +86,8 @@ class KroneckerSystem:
         v3 = v[..., None] if squeeze else v
         y = self.s @ v3  # (n, 8H, k)
         z = (self.w @ y.reshape(self.n, -1)).reshape(y.shape)
-        out = 2.0 * (self.st @ z) + 2.0 * self.r * v3
+        # S^T z as (z^T S)^T: numpy's batched matmul wants C-ordered operands, S already is
+        out = 2.0 * (z.transpose(0, 2, 1) @ self.s).transpose(0, 2, 1) + 2.0 * self.r * v3
         if self.extra is not None:
             c, wt = self.extra
             out += c.transpose_times(wt[:, None] * c.times(v3), self.n)
@@ -102,7 +103,7 @@ class KroneckerSystem:
     def _block_inverse(self, free: np.ndarray) -> np.ndarray:
         """Inverses of each vehicle's own diagonal block of K_FF (fixed rows/columns -> identity)."""
         f = free.astype(float)
-        blk = 2.0 * self.w.diagonal()[:, None, None] * (self.st @ self.s)
+        blk = 2.0 * self.w.diagonal()[:, None, None] * (self.s.transpose(0, 2, 1) @ self.s)
         blk[:, np.arange(self.nb), np.arange(self.nb)] += 2.0 * self.r
         blk *= f[:, :, None] * f[:, None, :]
         i, j = np.nonzero(~free)
@@ -116,13 +117,14 @@ class KroneckerSystem:
         def op(v):
             return self.matvec(v * m) * m
 
-        if free.all() and self.uniform:
+        if self.uniform:  # masked Kronecker: still close while the vehicles are alike
             def prec(v):
                 return self._precondition(v) * m
         else:
-            # bounds (each vehicle its own mask) or unlike vehicles break the Kronecker structure:
-            # invert each vehicle's masked block exactly and leave only the graph coupling to CG
-            # (CG iterations per solve in a 50-vehicle scramble: 300+ -> ~13-20)
+            # unlike vehicles (far from their references, each with its own active bounds) break
+            # the Kronecker structure: invert each vehicle's masked block exactly and leave only
+            # the graph coupling to CG (CG iterations per solve in a 50-vehicle scramble: 300+
+            # (unconverged) -> ~13-20)
             inv = self._block_inverse(free)
 
             def prec(v):
