@@ -1,7 +1,5 @@
 """The condensed backend (default): same RTI QP as the sparse hpipm one, solved by pdas.py."""
 
-import functools
-
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -94,7 +92,7 @@ def test_active_set_kkt_on_a_random_problem():
 
 
 def test_unsettled_active_set_falls_back_to_the_sparse_qp(monkeypatch):
-    monkeypatch.setattr(condensed, "solve", functools.partial(pdas.solve, max_iter=1))
+    monkeypatch.setattr(condensed, "solve", lambda *a, **k: pdas.solve(*a, **{**k, "max_iter": 1}))
     cond, c, s = both(MpcConfig(), paper_graph(), np.ones(6), ground_start(HEXAGON, seed=3), HEXAGON)
     assert cond.fallbacks == 1 and c["ok"]
     assert np.abs(c["u"] - s["u"]).max() < 1e-9

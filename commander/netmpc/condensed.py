@@ -287,9 +287,11 @@ class CondensedBackend:
                     extra = extra.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
             return extra
 
-        tight = 48 if self.fallback is not None else _TIGHT_LARGE
+        # with an exact fallback at hand, give up early (6 iterations: a settling tick takes 2-4)
+        fb = self.fallback is not None
         res = solve(system, g, self.lo, self.hi, working, cfg.slack_weight, lam0=self._lam, u0=u0,
-                    screen=screen, deadline=deadline, max_tight=tight)
+                    screen=screen, deadline=deadline, max_tight=48 if fb else _TIGHT_LARGE,
+                    max_iter=6 if fb else 12)
         if not res.converged and self.fallback is not None:
             sol = self.fallback.solve(x0, xref, uref, xbar, ubar)
             self.fallbacks += 1
