@@ -107,3 +107,16 @@ def test_large_ring_solved_without_fallback():
     cond, c, s = both(cfg, ring_graph(n), np.ones(n), ground_start(targets, seed=1), targets)
     assert cond.fallback is None and c["ok"]
     assert np.abs(c["u"] - s["u"]).max() < 1e-5 * np.abs(s["u"]).max()
+
+
+def test_compiled_linearisation_leaves_no_files_behind(tmp_path):
+    # CasADi's JIT writes C sources; they go to a private temp dir, never the operator's cwd
+    import subprocess
+    import sys
+
+    code = ("from commander.netmpc.model import VehicleModel, compiled_error_linearisation as c; "
+            "print(c(VehicleModel(0.2), 2).name())")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and "dq_lin_e_c" in out.stdout, out.stderr
+    assert list(tmp_path.iterdir()) == [] and "WARNING" not in out.stderr

@@ -7,6 +7,7 @@ all vehicles x horizon with ``Function.map`` so a tick costs one call, not n H P
 from __future__ import annotations
 
 import logging
+import tempfile
 
 import casadi as ca
 
@@ -78,6 +79,7 @@ def error_state_linearisation(model: VehicleModel) -> ca.Function:
 
 
 _COMPILED: dict[float, ca.Function] = {}
+_JIT_DIR: list[tempfile.TemporaryDirectory] = []  # made on first use, removed when the process exits
 
 
 def compiled_error_linearisation(model: VehicleModel, count: int) -> ca.Function:
@@ -87,13 +89,17 @@ def compiled_error_linearisation(model: VehicleModel, count: int) -> ca.Function
     its virtual machine (docs/performance.md); without a compiler the virtual machine is used.
     """
     if model.ts not in _COMPILED:
+        if not _JIT_DIR:
+            _JIT_DIR.append(tempfile.TemporaryDirectory(prefix="netmpc-jit-"))
         fn = error_state_linearisation(model)
         ins = [ca.SX.sym(nm, *fn.size_in(i)) for i, nm in enumerate(fn.name_in())]
         try:
             _COMPILED[model.ts] = ca.Function(
                 "dq_lin_e_c", ins, fn.call(ins), fn.name_in(), fn.name_out(),
-                {"cse": True, "jit": True, "compiler": "shell",
-                 "jit_options": {"flags": ["-O2"], "verbose": False}})
+                {"cse": True, "jit": True, "jit_cleanup": False, "compiler": "shell",
+                 # sources and library in a private temp dir removed at exit (not the user's cwd)
+                 "jit_options": {"flags": ["-O2"], "verbose": False, "directory": _JIT_DIR[0].name,
+                                 "cleanup": False}})
         except RuntimeError as exc:  # no C compiler: same function, interpreted
             logging.getLogger(__name__).warning("no JIT for the DQ linearisation (%s); interpreted", exc)
             _COMPILED[model.ts] = fn
