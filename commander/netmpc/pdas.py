@@ -201,27 +201,50 @@ class Rows:
             self._a = sp.csr_matrix((data[keep], (rows[keep], cols[keep])), shape=(len(self), n * nb))
         return self._a
 
+    # Few rows (the usual case): dense einsums beat building a sparse matrix. Many rows (a
+    # scramble): one sparse product beats numpy's scatter-add by far.
+    _SPARSE_FROM = 64
+
     def value(self, u: np.ndarray) -> np.ndarray:
         """A U - b."""
-        return self.matrix(u.shape[0]) @ u.ravel() - self.b
+        if len(self) >= self._SPARSE_FROM:
+            return self.matrix(u.shape[0]) @ u.ravel() - self.b
+        ib = np.maximum(self.ib, 0)
+        return np.einsum("rj,rj->r", self.ca, u[self.ia]) + np.einsum("rj,rj->r", self.cb, u[ib]) - self.b
 
     def adjoint(self, mu: np.ndarray, n: int) -> np.ndarray:
         """A^T mu as (n, nb)."""
-        return (self.matrix(n).T @ mu).reshape(n, -1)
+        return self.transpose_times(mu[:, None], n)[..., 0]
 
     def columns(self, sel: np.ndarray, n: int) -> np.ndarray:
         """A_sel^T as (n, nb, |sel|)."""
-        sub = self.matrix(n)[np.flatnonzero(sel)]
-        return sub.T.toarray().reshape(n, self.ca.shape[1], -1)
+        idx = np.flatnonzero(sel)
+        if len(self) >= self._SPARSE_FROM:
+            return self.matrix(n)[idx].T.toarray().reshape(n, self.ca.shape[1], -1)
+        out = np.zeros((n, self.ca.shape[1], idx.size))
+        cols = np.arange(idx.size)
+        out[self.ia[idx], :, cols] = self.ca[idx]
+        two = self.ib[idx] >= 0
+        out[self.ib[idx][two], :, cols[two]] += self.cb[idx][two]
+        return out
 
     def times(self, v: np.ndarray) -> np.ndarray:
         """A v for v (n, nb, k): (R, k)."""
         n, nb, k = v.shape
-        return self.matrix(n) @ v.reshape(n * nb, k)
+        if len(self) >= self._SPARSE_FROM:
+            return self.matrix(n) @ v.reshape(n * nb, k)
+        return (np.einsum("rj,rjk->rk", self.ca, v[self.ia]) +
+                np.einsum("rj,rjk->rk", self.cb, v[np.maximum(self.ib, 0)]))
 
     def transpose_times(self, m: np.ndarray, n: int) -> np.ndarray:
         """A^T m for m (R, k): (n, nb, k)."""
-        return (self.matrix(n).T @ m).reshape(n, self.ca.shape[1], -1)
+        if len(self) >= self._SPARSE_FROM:
+            return (self.matrix(n).T @ m).reshape(n, self.ca.shape[1], -1)
+        out = np.zeros((n, self.ca.shape[1], m.shape[1]))
+        np.add.at(out, self.ia, self.ca[:, :, None] * m[:, None, :])
+        two = self.ib >= 0
+        np.add.at(out, self.ib[two], self.cb[two][:, :, None] * m[two][:, None, :])
+        return out
 
 
 @dataclass
