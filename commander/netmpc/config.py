@@ -85,6 +85,11 @@ class MpcConfig:
             raise ValueError(f"slack_weight must be > 0, got {self.slack_weight}")
 
     @property
+    def condensed(self) -> bool:
+        """Whether ticks go to the condensed active-set backend (condensed.py)."""
+        return self.backend == "qp" and self.qp_solver == "pdas" and self.mode == "central"
+
+    @property
     def conic_solver(self) -> str:
         """The CasADi conic plugin for the sparse QPs (qp.py, distributed.py): qp_solver, or
         hpipm when qp_solver is "pdas" (which solves only the centralised condensed QP)."""

@@ -110,7 +110,7 @@ class NetMpc:
             if self.cfg.mode == "distributed":
                 self._problems[key] = DistributedBackend(self.cfg, self.adjacency[np.ix_(act, act)], pin,
                                                          self.model, self._local)
-            elif self.cfg.backend == "qp" and self.cfg.qp_solver == "pdas":
+            elif self.cfg.condensed:
                 self._problems[key] = CondensedBackend(self.cfg, lay, self.model)
             elif self.cfg.backend == "qp":
                 self._problems[key] = QpBackend(self.cfg, lay, self.model)
@@ -154,7 +154,7 @@ class NetMpc:
                              + ", ".join(str(self.ids[i]) for i in act[orphan]))
             distributed = self.cfg.mode == "distributed"
             sep = () if distributed else self._sep_pairs(act, dq.translation(x0))
-            condensed = self.cfg.backend == "qp" and self.cfg.qp_solver == "pdas" and not distributed
+            condensed = self.cfg.condensed
             prob = self.problem(act, pin, () if condensed else sep)
             xbar, ubar = self._linearisation_point(act, x0, xr, ur)
             if distributed:  # neighbour separation slots are chosen per tick inside
