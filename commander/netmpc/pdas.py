@@ -53,8 +53,9 @@ class KroneckerSystem:
     preconditioner is K exactly when every vehicle has the same sensitivity S_i = S_bar:
     (W kron 2 S_bar^T S_bar + 2 r I)^-1, applied through the eigenvectors of W (fixed per graph)
     and of S_bar^T S_bar, O(n^2 nb + n nb^2). In error coordinates the inputs act through each
-    vehicle's own body frame, so the S_i differ only by the vehicles' headings and the
-    linearisation: CG needs a handful of iterations, whatever the graph's conditioning.
+    vehicle's own body frame, so near the references the S_i differ only by the headings: CG
+    needs a handful of iterations, whatever the graph's conditioning (far from them, the yaw
+    columns grow with each vehicle's offset: see ``uniform``).
     ``s_eig`` may be an older tick's spectrum (it only has to be close: CG corrects the rest).
     ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
     curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is each
