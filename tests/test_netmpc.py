@@ -157,10 +157,11 @@ def test_missing_vehicle_is_dropped_and_others_solved():
     assert r.notes and "pinned to own reference" in r.notes[0]
 
 
-@pytest.mark.parametrize("backend", ["qp", "ipopt"])
-def test_failure_returns_not_ok_without_raising(backend):
+@pytest.mark.parametrize("config", [dict(backend="qp"), dict(backend="qp", qp_solver="hpipm"),
+                                    dict(backend="ipopt"), dict(mode="distributed", d_min=1.0, z_min=0.0)])
+def test_failure_returns_not_ok_without_raising(config):
     xr, ur = static_reference(HEXAGON, H)
-    mpc = NetMpc(MpcConfig(backend=backend), paper_graph(), np.ones(6))
+    mpc = NetMpc(MpcConfig(**config), paper_graph(), np.ones(6))
     xr_bad = xr.copy()
     xr_bad[2, 3] = np.nan
     r = mpc.tick(ground_start(HEXAGON), xr_bad, ur)

@@ -103,21 +103,6 @@ def test_missing_vehicle_is_dropped_and_others_solved():
     assert r.notes and "pinned to own reference" in r.notes[0]
 
 
-def test_failure_returns_not_ok_without_raising():
-    xr, ur = static_reference(HEXAGON, H)
-    mpc = NetMpc(MpcConfig(**DIST), paper_graph(), np.ones(6))
-    bad = xr.copy()
-    bad[2, 3] = np.nan
-    r = mpc.tick(ground_start(HEXAGON), bad, ur)
-    assert not r.ok and "reference" in r.status and np.all(r.u == 0)
-    r = mpc.tick(np.full((6, 8), np.nan), xr, ur)
-    assert not r.ok and np.all(r.u == 0)
-    r = mpc.tick(ground_start(HEXAGON)[:3], xr, ur)
-    assert not r.ok and "shape" in r.status
-    r = mpc.tick(ground_start(HEXAGON), xr, ur)
-    assert r.ok
-
-
 def test_config_validates_mode():
     with pytest.raises(ValueError, match="mode"):
         MpcConfig(mode="jacobi")
