@@ -212,7 +212,7 @@ def canonicalize(x: Array, x_ref: Array) -> Array:
 def error(x: Array, x_d: Array) -> Array:
     """Invariant tracking error e = 1 - x* x_d (eq. 24); linear in x for a fixed x_d."""
     xe = mul(conj(x), x_d)
-    return _join([1.0 - _parts(xe, 8)[0]] + [-v for v in _parts(xe, 8)[1:]], xe)
+    return (ca.DM(IDENTITY) if _is_sym(xe) else IDENTITY) - xe
 
 
 # ------------------------------------------------------------------------ exp and log

@@ -56,6 +56,7 @@ class CondensedBackend:
         self.free = np.flatnonzero(umax > 0)
         mf = self.free.size
         self.mf, self.nb = mf, H * mf
+        self._aug = np.zeros((n, H + 1, 8, 1 + self.nb))  # the condensing's workspace, see _condense
         lin = compiled_error_linearisation(model, n * H)
         self._buf, self._eval = lin.buffer()
         self._out = [np.zeros((lin.size2_out(j), lin.size1_out(j))) for j in range(lin.n_out())]
@@ -125,39 +126,32 @@ class CondensedBackend:
                 blocks(pa, 3, 8), blocks(pb, 3, 6)[..., self.free], pc.reshape(n, H, 3), pb1.reshape(n, H, 3))
 
     def _condense(self, x0, xref, xbar, ubar) -> tuple:
-        n, H, mf, nb = self.n, self.H, self.mf, self.nb
+        n, H, mf = self.n, self.H, self.mf
         ae, be, ce, pa, pb, pc, pb1 = self._linearise(xref, xbar, ubar)
         e0 = dq.error(x0, xref[:, 0])
-        # [S_k | s_k] as one (8, nb + 1) matrix per vehicle: e_{k+1} = Ae_k e_k + (Be_k u_k + ce_k)
-        # is then one batched product and one add per stage (stage-major, so each stage's slab is
-        # contiguous for numpy's batched matmul), the injection built for all stages at once
-        kk = np.arange(H)
-        aet = np.ascontiguousarray(ae.transpose(1, 0, 2, 3))
-        inject = np.zeros((H, n, 8, H, mf))
-        inject[kk, :, :, kk] = be.transpose(1, 0, 2, 3)  # Be_k in the columns of u_k
-        inject = np.concatenate([inject.reshape(H, n, 8, nb), ce.transpose(1, 0, 2)[..., None]], axis=-1)
-        aug = np.empty((H + 1, n, 8, nb + 1))
-        aug[0] = 0.0
-        aug[0, :, :, -1] = e0
+        # [s_k | S_k] as one (8, 1 + nb) matrix per vehicle and stage, offset first: e_{k+1} =
+        # Ae_k e_k + Be_k u_k + ce_k is then one batched product over the columns that can be
+        # nonzero (u_0 .. u_{k-1}: S is block lower triangular) and two writes. The buffer is
+        # reused, so what lies above the block diagonal stays zero from its allocation.
+        aug = self._aug
+        aug[:, 0, :, 0] = e0
         for k in range(H):
-            np.matmul(aet[k], aug[k], out=aug[k + 1])
-            aug[k + 1] += inject[k]
-        aug = aug.transpose(1, 0, 2, 3)
+            c = 1 + k * mf
+            np.matmul(ae[:, k], aug[:, k, :, :c], out=aug[:, k + 1, :, :c])
+            aug[:, k + 1, :, 0] += ce[:, k]
+            aug[:, k + 1, :, c:c + mf] = be[:, k]
         # positions p_{k+1} = Pa_k e_k + Pb_k u_k + pc_k, all stages in one product
         pos = pa @ aug[:, :H]
-        direct = np.zeros((n, H, 3, H, mf))
-        direct[:, kk, :, kk] = pb.transpose(1, 0, 2, 3)
-        pos[..., :-1] += direct.reshape(n, H, 3, nb)
-        pos[..., -1] += pc
-        S, s = aug[:, 1:, :, :-1], aug[:, 1:, :, -1]
-        T, t = pos[..., :-1], pos[..., -1]
-        return e0, S, s, T, t, pb1
+        kk = np.arange(H)
+        pos[..., 1:].reshape(n, H, 3, H, mf)[:, kk, :, kk] += pb.transpose(1, 0, 2, 3)
+        return e0, aug[:, 1:, :, 1:], aug[:, 1:, :, 0], pos[..., 1:], pos[..., 0] + pc, pb1
 
     # ------------------------------------------------------------------------- rows
-    def _rows(self, T, t, pb1, u: np.ndarray) -> tuple[list[np.ndarray], list[tuple]]:
+    def _rows(self, T, t, normals, u: np.ndarray) -> tuple[list[np.ndarray], list[tuple]]:
         """Every candidate state-constraint row's value a U - b at ``u``, per group ((n, H) for a
         box face, (pairs, H) for the pairs), and what it takes to materialise the group's rows."""
-        p = t + np.einsum("nkaj,nj->nka", T, u)
+        n, H = self.n, self.H
+        p = t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
         vals, specs = [], []
         for ax in range(3):
             for bound, sign in ((self.box_lo[ax], -1.0), (self.box_hi[ax], 1.0)):
@@ -165,13 +159,17 @@ class CondensedBackend:
                     vals.append(sign * (p[..., ax] - bound))  # (n, H)
                     specs.append(("box", ax, sign, bound))
         if self.pairs.size:
-            a, b = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
-            db = pb1[a] - pb1[b]  # (P, H, 3)
-            nh = db / np.sqrt((db ** 2).sum(-1, keepdims=True) + 1e-12)
-            dist = (nh * (p[a] - p[b])).sum(-1)
+            a, b, nh = normals
+            dist = np.einsum("pka,pka->pk", nh, p[a] - p[b])
             vals.append(self.pairs[:, 2:3] * dist - self.pairs[:, 3:4])
             specs.append(("pair", a, b, nh))
         return vals, specs
+
+    def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
+        a, b = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
+        db = pb1[a] - pb1[b]  # (P, H, 3)
+        return a, b, db / np.sqrt(np.einsum("pka,pka->pk", db, db) + 1e-12)[..., None]
 
     def _materialise(self, spec, sel: np.ndarray, T, t) -> Rows:
         """Rows for the (i, k) entries ``sel`` (arrays) of one candidate group."""
@@ -238,19 +236,20 @@ class CondensedBackend:
 
     # -------------------------------------------------------------------------- solve
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
-              ubar: np.ndarray, sep_pairs: tuple[tuple[int, int], ...] = ()) -> dict[str, Any]:
-        """One RTI step (arrays as QpBackend.solve); ``sep_pairs``: the pairs kept >= d_min apart
+              ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> dict[str, Any]:
+        """One RTI step (arrays as QpBackend.solve); ``sep_pairs``: (P, 2) pairs kept >= d_min apart
         this tick (rows are built per tick, so a changing set costs no rebuild)."""
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
         deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
-        if cfg.d_min is not None and sep_pairs:
-            sep = np.array([(a, b, -1.0, -cfg.d_min) for a, b in sep_pairs], float)
+        if cfg.d_min is not None and sep_pairs is not None and len(sep_pairs):
+            sep = np.empty((len(sep_pairs), 4))
+            sep[:, :2], sep[:, 2], sep[:, 3] = sep_pairs, -1.0, -cfg.d_min
             self.pairs = np.concatenate([self._range, sep])
         else:
             self.pairs = self._range
         e0, S, s, T, t, pb1 = self._condense(x0, xref, xbar, ubar)
         if cfg.terminal_weight == 1.0:  # (the default) no weighting pass over S
-            Sw, sw = np.ascontiguousarray(S).reshape(n, 8 * H, nb), np.ascontiguousarray(s).reshape(n, 8 * H)
+            Sw, sw = S.reshape(n, 8 * H, nb), s.reshape(n, 8 * H)  # views of the workspace
         else:
             sq = np.sqrt(self.wk)[None, :, None]
             Sw = (S * sq[..., None]).reshape(n, 8 * H, nb)
@@ -268,7 +267,8 @@ class CondensedBackend:
         system = KroneckerSystem(Sw, self._w_csr, cfg.r, self._w_eig, self._input_spectrum(Sw), curvature)
 
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
-        vals, specs = self._rows(T, t, pb1, u0)
+        normals = self._pair_normals(pb1)
+        vals, specs = self._rows(T, t, normals, u0)
         seen = [np.zeros(v.shape, bool) for v in vals]  # working flags per candidate row
         working = Rows.empty(nb)
         for gi, v in enumerate(vals):
@@ -278,7 +278,7 @@ class CondensedBackend:
                 working = working.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
 
         def screen(u):
-            vals_u, _ = self._rows(T, t, pb1, u)
+            vals_u, _ = self._rows(T, t, normals, u)
             extra = Rows.empty(nb)
             for gi, v in enumerate(vals_u):
                 sel = (v > 1e-9) & ~seen[gi]

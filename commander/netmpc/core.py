@@ -91,15 +91,17 @@ class NetMpc:
         self._umax = np.array(config.u_max)
 
     # ------------------------------------------------------------------ problem cache
-    def _sep_pairs(self, act: np.ndarray, pos: np.ndarray) -> tuple[tuple[int, int], ...]:
-        if self.cfg.d_min is None:
-            return ()
-        m = len(act)
-        if m <= _ALL_PAIRS_MAX:
-            return tuple((a, b) for a in range(m) for b in range(a + 1, m))
-        reach = self.cfg.d_min + 2.0 * float(np.linalg.norm(self.cfg.v_max)) * self.cfg.ts * self.cfg.horizon
-        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-        return tuple((a, b) for a in range(m) for b in range(a + 1, m) if d[a, b] < reach)
+    def _sep_pairs(self, act: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """(P, 2) index pairs (a < b, into ``act``) kept >= d_min apart this tick."""
+        cfg, m = self.cfg, len(act)
+        if cfg.d_min is None:
+            return np.zeros((0, 2), int)
+        a, b = np.triu_indices(m, 1)
+        if m > _ALL_PAIRS_MAX:
+            reach = cfg.d_min + 2.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts * cfg.horizon
+            near = np.einsum("pa,pa->p", pos[a] - pos[b], pos[a] - pos[b]) < reach ** 2
+            a, b = a[near], b[near]
+        return np.stack([a, b], axis=1)
 
     def problem(self, act: np.ndarray, pin: np.ndarray,
                 sep: tuple = ()) -> CondensedBackend | QpBackend | NlpBackend | DistributedBackend:
@@ -153,9 +155,10 @@ class NetMpc:
                 notes.append("no path to a pinned vehicle, pinned to own reference: "
                              + ", ".join(str(self.ids[i]) for i in act[orphan]))
             distributed = self.cfg.mode == "distributed"
-            sep = () if distributed else self._sep_pairs(act, dq.translation(x0))
+            sep = self._sep_pairs(act, dq.translation(x0))
             condensed = self.cfg.condensed
-            prob = self.problem(act, pin, () if condensed else sep)
+            # the condensed backend takes the pairs per tick; the others are built for a pair set
+            prob = self.problem(act, pin, () if condensed or distributed else tuple(map(tuple, sep.tolist())))
             xbar, ubar = self._linearisation_point(act, x0, xr, ur)
             if distributed:  # neighbour separation slots are chosen per tick inside
                 sol = prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
