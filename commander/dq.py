@@ -163,10 +163,9 @@ def normalize(x: Array) -> Array:
     f = _fn(x)
     n2 = sum(v * v for v in c[:4])
     inv = 1.0 / f.sqrt(n2)
-    r = [v * inv for v in c[:4]]
-    t = _qmul(c[4:], _qconj(c[:4]))  # (1/2) p |r|^2 in the vector part
-    half_p = [0.0 * n2, t[1] / n2, t[2] / n2, t[3] / n2]
-    return _join(r + _qmul(half_p, r), x)
+    # d = (1/2) p r + a r with a scalar (the non-unit part): d - (r.d / |r|^2) r drops a r
+    a = sum(u * v for u, v in zip(c[:4], c[4:])) / n2
+    return _join([v * inv for v in c[:4]] + [(dv - a * rv) * inv for rv, dv in zip(c[:4], c[4:])], x)
 
 
 def from_pose(p: Array, q: Array) -> Array:

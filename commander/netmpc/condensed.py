@@ -74,7 +74,7 @@ class CondensedBackend:
         self.wk = np.ones(H)
         self.wk[-1] = cfg.terminal_weight
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis
-        self._w_csr = sp.csr_matrix(w)
+        self._w_op = w if n <= 256 else sp.csr_matrix(w)
         self._s_eig: tuple[np.ndarray, np.ndarray] | None = None  # and its input basis, refreshed
         self._s_gram = np.zeros((self.nb, self.nb))
         self._refresh = False
@@ -217,12 +217,11 @@ class CondensedBackend:
         wt = np.tile(self._range_mu[j, k] / np.maximum(dist, 1e-9), 2)
         return rows, wt
 
-    def _input_spectrum(self, sw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _input_spectrum(self, sbar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Eigen-decomposition of S_bar^T S_bar for the preconditioner, recomputed only when it
         moved by more than 5 % or the last tick's CG needed more than 3 iterations per solve (an
         eigh is ~0.3 ms: a third of a 6-vehicle tick, nothing at 100 vehicles where CG
         iterations cost ~1 ms each)."""
-        sbar = sw.mean(axis=0)
         gram = sbar.T @ sbar
         stale = np.linalg.norm(gram - self._s_gram) > 0.05 * np.linalg.norm(self._s_gram)
         if self._s_eig is None or stale or self._refresh:
@@ -264,7 +263,9 @@ class CondensedBackend:
             rows_c, wt = curvature
             g = g + rows_c.adjoint(-wt * rows_c.b, n)
             c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
-        system = KroneckerSystem(Sw, self._w_csr, cfg.r, self._w_eig, self._input_spectrum(Sw), curvature)
+        sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
+        system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(sbar), curvature,
+                                 sbar=sbar)
 
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
         normals = self._pair_normals(pb1)
@@ -320,7 +321,7 @@ class CondensedBackend:
         e = np.concatenate([e0[:, None], (S.reshape(n, H * 8, nb) @ U[..., None]).reshape(n, H, 8) + s],
                            axis=1)
         x = dq.mul(xref, dq.conj(dq.IDENTITY - e))  # e = 1 - x* xd  <=>  x = xd (1 - e)*
-        cost = 0.5 * float((U * system.matvec(U)).sum()) + float((g * U).sum()) + c0 \
+        cost = 0.5 * float((U * res.ku).sum()) + float((g * U).sum()) + c0 \
             + cfg.slack_weight * float(viol.sum())
         status = "ok" if ok else "non-finite solution"
         if ok and not res.converged:

@@ -89,19 +89,23 @@ class NetMpc:
         self._pu = np.zeros((n, H, 6))
         self._pvalid = np.zeros(n, bool)
         self._umax = np.array(config.u_max)
+        self._all_pairs: dict[int, np.ndarray] = {}  # m -> every (a, b) with a < b < m
 
     # ------------------------------------------------------------------ problem cache
-    def _sep_pairs(self, act: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    def _sep_pairs(self, act: np.ndarray, x0: np.ndarray) -> np.ndarray:
         """(P, 2) index pairs (a < b, into ``act``) kept >= d_min apart this tick."""
         cfg, m = self.cfg, len(act)
         if cfg.d_min is None:
             return np.zeros((0, 2), int)
-        a, b = np.triu_indices(m, 1)
-        if m > _ALL_PAIRS_MAX:
-            reach = cfg.d_min + 2.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts * cfg.horizon
-            near = np.einsum("pa,pa->p", pos[a] - pos[b], pos[a] - pos[b]) < reach ** 2
-            a, b = a[near], b[near]
-        return np.stack([a, b], axis=1)
+        if m not in self._all_pairs:
+            self._all_pairs[m] = np.stack(np.triu_indices(m, 1), axis=1)
+        pairs = self._all_pairs[m]
+        if m <= _ALL_PAIRS_MAX:
+            return pairs
+        reach = cfg.d_min + 2.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts * cfg.horizon
+        pos = dq.translation(x0)
+        d = pos[pairs[:, 0]] - pos[pairs[:, 1]]
+        return pairs[np.einsum("pa,pa->p", d, d) < reach ** 2]
 
     def problem(self, act: np.ndarray, pin: np.ndarray,
                 sep: tuple = ()) -> CondensedBackend | QpBackend | NlpBackend | DistributedBackend:
@@ -155,7 +159,7 @@ class NetMpc:
                 notes.append("no path to a pinned vehicle, pinned to own reference: "
                              + ", ".join(str(self.ids[i]) for i in act[orphan]))
             distributed = self.cfg.mode == "distributed"
-            sep = self._sep_pairs(act, dq.translation(x0))
+            sep = self._sep_pairs(act, x0)
             condensed = self.cfg.condensed
             # the condensed backend takes the pairs per tick; the others are built for a pair set
             prob = self.problem(act, pin, () if condensed or distributed else tuple(map(tuple, sep.tolist())))

@@ -62,22 +62,24 @@ class KroneckerSystem:
     vehicle's masked diagonal block instead (block Jacobi).
     """
 
-    def __init__(self, s: np.ndarray, w: sp.csr_matrix, r: float, w_eig: tuple[np.ndarray, np.ndarray],
-                 s_eig: tuple[np.ndarray, np.ndarray], extra: tuple[Rows, np.ndarray] | None = None,
-                 tol: float = 1e-10, max_iter: int = 300) -> None:
+    def __init__(self, s: np.ndarray, w: np.ndarray | sp.csr_matrix, r: float,
+                 w_eig: tuple[np.ndarray, np.ndarray], s_eig: tuple[np.ndarray, np.ndarray],
+                 extra: tuple[Rows, np.ndarray] | None = None, tol: float = 1e-10, max_iter: int = 300,
+                 sbar: np.ndarray | None = None) -> None:
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
-        self.w = w
+        self.w = w  # dense for small swarms: a sparse product's call overhead is ~10 us
         self.r, self.tol, self.max_iter = r, tol, max_iter
-        self.diag = 2.0 * w.diagonal()[:, None] * np.einsum("nij,nij->nj", s, s) + 2.0 * r
+        ss = np.einsum("nij,nij->nj", s, s)
+        self.diag = 2.0 * w.diagonal()[:, None] * ss + 2.0 * r
         lam_w, self.vw = w_eig
         lam_s, self.vs = s_eig
         # the Kronecker preconditioner assumes S_i ~ S_bar; far from the references (a formation
         # change of tens of metres) the yaw columns differ with each vehicle's offset
-        sbar = s.mean(axis=0)
+        sbar = s.mean(axis=0) if sbar is None else sbar
         nbar = float((sbar ** 2).sum())  # |S_i - S_bar|^2 without a copy of S:
-        spread = np.einsum("nij,nij->n", s, s) - 2 * np.einsum("nij,ij->n", s, sbar) + nbar
+        spread = ss.sum(axis=1) - 2 * np.einsum("nij,ij->n", s, sbar) + nbar
         self.uniform = bool(spread.max() <= 0.05 ** 2 * nbar)
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
         self.iterations = 0
@@ -256,6 +258,7 @@ class Result:
     rows: Rows  # the final working rows (the screened ones plus those found violated)
     iterations: int
     converged: bool
+    ku: np.ndarray  # (n, nb) K u, for the caller's cost
 
 
 def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: Rows, rho: float,
@@ -297,13 +300,19 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
             sets = None
             continue
         sets = new
-        free = ~(up | dn)
+        fixed = up | dn
+        free = ~fixed
         ufix = np.where(up, hi, np.where(dn, lo, 0.0))
-        base = g + system.matvec(ufix) + rows.adjoint(np.where(sat, rho, 0.0), n)
-        cols = rows.columns(tight, n)
-        x = system.solve(free, np.concatenate([-base[..., None], cols], axis=2))
-        y0, ycol = x[..., 0], x[..., 1:]
+        base = g + system.matvec(ufix) if fixed.any() else g
         mu = np.where(sat, rho, 0.0)
+        if sat.any():
+            base = base + rows.adjoint(mu, n)
+        if tight.any():
+            cols = rows.columns(tight, n)
+            x = system.solve(free, np.concatenate([-base[..., None], cols], axis=2))
+            y0, ycol = x[..., 0], x[..., 1:]
+        else:
+            y0 = system.solve(free, -base[..., None])[..., 0]
         if tight.any():
             ti = np.flatnonzero(tight)
             sub = rows.subset(ti)
@@ -312,5 +321,9 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
             mu[ti] = np.linalg.lstsq(schur, resid, rcond=1e-12)[0]
             y0 = y0 - ycol @ mu[ti]
         u = np.where(free, y0, ufix)
-        lam = np.where(free, 0.0, -(system.matvec(u) + g + rows.adjoint(mu, n)))
-    return Result(u=np.clip(u, lo, hi), lam=lam, mu=mu, rows=rows, iterations=it, converged=converged)
+        ku = system.matvec(u)
+        lam = np.where(free, 0.0, -(ku + g + rows.adjoint(mu, n) if len(rows) else ku + g))
+    if not converged:  # a capped iterate: its free part may sit outside the boxes
+        u = np.clip(u, lo, hi)
+        ku = system.matvec(u)
+    return Result(u=u, lam=lam, mu=mu, rows=rows, iterations=it, converged=converged, ku=ku)
