@@ -4,7 +4,8 @@ Each configuration flies a hexagon-like formation (the paper's graph for n = 6, 
 from perturbed starts on the ground, on the exact ``dq.step`` kinematics, so the climb with
 saturated inputs (the transient) is part of the sample. Times are the wall time of
 ``NetMpc.tick``; the first ``warmup`` ticks (problem build) are excluded. All configurations
-run in one process, so the QP/ipopt ratio is measured side by side on the same machine load.
+run in one process, those of one n alternating over repeated runs (``side_by_side``), so the
+QP/ipopt ratio is measured side by side under the same machine load.
 """
 
 from __future__ import annotations
@@ -40,38 +41,83 @@ def bench_config(n: int, backend: str = "qp", **overrides: Any) -> MpcConfig:
     return MpcConfig(**kw)
 
 
-def bench_tick(n: int, backend: str = "qp", ticks: int = 50, warmup: int = 2, seed: int = 0,
-               budget_s: float | None = None, progress: Any = None, **overrides: Any) -> dict[str, Any]:
-    """Closed-loop timing of one configuration; the hook other benchmarks extend.
+class ClosedLoop:
+    """One configuration flying the benchmark scenario on the exact kinematics, a tick per ``step``."""
 
-    Returns median / p90 / max tick time (s), the ticks measured (fewer than ``ticks`` when
-    ``budget_s`` ran out), failed ticks, the final max position error and the config used.
-    """
-    cfg = bench_config(n, backend, **overrides)
-    adj, targets = scenario(n)
-    mpc = NetMpc(cfg, adj, np.ones(n))
-    xr, ur = static_reference(targets, cfg.horizon)
-    x = ground_start(targets, seed)
-    times: list[float] = []
-    fails = 0
-    t_start = time.perf_counter()
-    for k in range(warmup + ticks):
-        res = mpc.tick(x, xr, ur, k * cfg.ts)
-        if k >= warmup:
-            times.append(res.solve_time)
-            fails += not res.ok
-        x = dq.step(x, res.u, cfg.ts)
-        if progress is not None:
-            progress.update(1)
-        if budget_s is not None and k >= warmup + 5 and time.perf_counter() - t_start > budget_s:
-            break
-    t = np.array(times)
-    err = float(np.max(np.linalg.norm(dq.translation(x) - targets, axis=1)))
-    fallbacks = sum(getattr(p, "fallbacks", 0) for p in mpc._problems.values())
-    return {"n": n, "backend": backend, "solver": cfg.qp_solver if backend == "qp" else "ipopt",
-            "mode": cfg.mode, "ticks": int(t.size), "median": float(np.median(t)),
-            "p90": float(np.percentile(t, 90)), "max": float(t.max()), "fails": fails, "final_err_m": err,
-            "fallbacks": fallbacks}
+    def __init__(self, n: int, backend: str = "qp", warmup: int = 2, seed: int = 0, **overrides: Any) -> None:
+        self.n, self.backend, self.warmup = n, backend, warmup
+        self.cfg = bench_config(n, backend, **overrides)
+        adj, self.targets = scenario(n)
+        self.mpc = NetMpc(self.cfg, adj, np.ones(n))
+        self.xr, self.ur = static_reference(self.targets, self.cfg.horizon)
+        self.x = ground_start(self.targets, seed)
+        self.k = 0
+        self.times: list[float] = []
+        self.fails = 0
+
+    def step(self) -> None:
+        res = self.mpc.tick(self.x, self.xr, self.ur, self.k * self.cfg.ts)
+        if self.k >= self.warmup:
+            self.times.append(res.solve_time)
+            self.fails += not res.ok
+        self.x = dq.step(self.x, res.u, self.cfg.ts)
+        self.k += 1
+
+    def fly(self, ticks: int, budget_s: float | None = None, progress: Any = None) -> ClosedLoop:
+        """``warmup + ticks`` ticks, or fewer when ``budget_s`` runs out (at least 5 measured)."""
+        t_start = time.perf_counter()
+        for k in range(self.warmup + ticks):
+            self.step()
+            if progress is not None:
+                progress.update(1)
+            if budget_s is not None and k >= self.warmup + 5 and time.perf_counter() - t_start > budget_s:
+                break
+        return self
+
+    @property
+    def final_error(self) -> float:
+        return float(np.max(np.linalg.norm(dq.translation(self.x) - self.targets, axis=1)))
+
+    @property
+    def fallbacks(self) -> int:
+        return sum(getattr(p, "fallbacks", 0) for p in self.mpc._problems.values())
+
+
+def side_by_side(configs: list[tuple[int, str, dict[str, Any]]], ticks: int, repeats: int = 1,
+                 budget_s: float | None = None, progress: Any = None) -> list[dict[str, Any]]:
+    """Each configuration (n, backend, overrides) flown ``repeats`` times from the same start,
+    the configurations alternating (A B B A A B ...): this VM's speed drifts by ~30 % over
+    minutes, which one run after another would read as a ratio; alternating spreads the drift
+    over all of them, and each still runs as it would in its own solver process. (Lockstep,
+    one tick of each in turn, was tried: ipopt's cache footprint then costs the 1-2 ms QP tick
+    ~0.4 ms, an effect of the benchmark, not of the solver.)
+
+    Per configuration: median / p90 / max tick time (s) over all measured ticks, the median of
+    each repeat, ticks measured, failed ticks, the worst final position error, fallbacks."""
+    flown: list[list[ClosedLoop]] = [[] for _ in configs]
+    for r in range(repeats):
+        order = list(range(len(configs)))
+        for i in order if r % 2 == 0 else order[::-1]:
+            n, backend, overrides = configs[i]
+            flown[i].append(ClosedLoop(n, backend, **overrides).fly(ticks, budget_s, progress))
+    rows = []
+    for (n, backend, _), loops in zip(configs, flown):
+        t = np.concatenate([lp.times for lp in loops])
+        cfg = loops[0].cfg
+        rows.append({"n": n, "backend": backend, "solver": cfg.qp_solver if backend == "qp" else "ipopt",
+                     "mode": cfg.mode, "ticks": int(t.size), "median": float(np.median(t)),
+                     "p90": float(np.percentile(t, 90)), "max": float(t.max()),
+                     "repeat_medians": [float(np.median(lp.times)) for lp in loops],
+                     "fails": sum(lp.fails for lp in loops),
+                     "final_err_m": max(lp.final_error for lp in loops),
+                     "fallbacks": sum(lp.fallbacks for lp in loops)})
+    return rows
+
+
+def bench_tick(n: int, backend: str = "qp", ticks: int = 50, budget_s: float | None = None,
+               progress: Any = None, **overrides: Any) -> dict[str, Any]:
+    """Closed-loop timing of one configuration alone, one run (see ``side_by_side``)."""
+    return side_by_side([(n, backend, overrides)], ticks, 1, budget_s, progress)[0]
 
 
 def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
@@ -85,23 +131,27 @@ def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
 
 def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, budget_s: float | None,
         progress: bool = True, solvers: tuple[str, ...] = (), modes: tuple[str, ...] = ("central",),
-        central_max_n: int | None = None, baseline_max_n: int = 12) -> dict[str, Any]:
-    """All configurations in one process: QP sizes per solver and mode (interleaved per n, so
-    all see the same machine load), then ipopt, then ratios and the fits. Solvers other than
-    the default "pdas" (CasADi plugins on the sparse QP) run up to ``baseline_max_n`` only."""
+        central_max_n: int | None = None, baseline_max_n: int = 12, repeats: int = 3) -> dict[str, Any]:
+    """All configurations in one process, those of one n side by side (``side_by_side``): the
+    QP per solver and mode, and ipopt where asked; then the ratios (per repeat) and the fits.
+    Solvers other than the default "pdas" (CasADi plugins on the sparse QP) run up to
+    ``baseline_max_n`` only."""
     solvers = solvers or (MpcConfig().qp_solver,)
-    plan = [(n, m, s) for n in qp_sizes for s in solvers for m in modes
-            if not (m == "central" and central_max_n is not None and n > central_max_n)
-            and not (s != "pdas" and n > baseline_max_n)]
-    total = (len(plan) + len(ipopt_sizes)) * (ticks + 2)
+    groups: dict[int, list[tuple[int, str, dict[str, Any]]]] = {}
+    for n in sorted(set(qp_sizes) | set(ipopt_sizes)):
+        big = central_max_n is not None and n > central_max_n
+        groups[n] = [(n, "qp", {"mode": m, "qp_solver": s}) for s in solvers for m in modes
+                     if n in qp_sizes and not (m == "central" and big)
+                     and not (s != "pdas" and n > baseline_max_n)]
+        if n in ipopt_sizes:
+            groups[n].append((n, "ipopt", {}))
+    total = sum(len(g) for g in groups.values()) * (ticks + 2) * repeats
     rows: list[dict[str, Any]] = []
     with tqdm(total=total, desc="swarm bench", unit="tick", file=sys.stderr, disable=not progress) as bar:
-        for n, m, s in plan:
-            bar.set_postfix_str(f"qp:{s} {m} n={n}")
-            rows.append(bench_tick(n, "qp", ticks, budget_s=budget_s, progress=bar, mode=m, qp_solver=s))
-        for n in ipopt_sizes:
-            bar.set_postfix_str(f"ipopt n={n}")
-            rows.append(bench_tick(n, "ipopt", ticks, budget_s=budget_s, progress=bar))
+        for n, group in groups.items():
+            names = [b if b == "ipopt" else f"qp:{o['qp_solver']} {o['mode']}" for _, b, o in group]
+            bar.set_postfix_str(f"n={n}: " + ", ".join(names))
+            rows += side_by_side(group, ticks, repeats, budget_s, bar)
     ratios, exps = {}, {}
     for s in solvers:
         for m in modes:
@@ -111,9 +161,11 @@ def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, bud
                 if r["backend"] == "ipopt":
                     q = next((x for x in qp if x["n"] == r["n"]), None)
                     if q:
-                        ratios[f"{r['n']} {s} {m}"] = r["median"] / q["median"]
+                        per = [a / b for a, b in zip(r["repeat_medians"], q["repeat_medians"])]
+                        ratios[f"{r['n']} {s} {m}"] = {"pooled": r["median"] / q["median"], "per_repeat": per}
     first = next(iter(exps.values()), None)
-    return {"rows": rows, "ipopt_over_qp": ratios, "qp_exponent": first, "qp_exponent_by_mode": exps}
+    return {"rows": rows, "ipopt_over_qp": ratios, "qp_exponent": first, "qp_exponent_by_mode": exps,
+            "repeats": repeats}
 
 
 def _table(out: dict[str, Any]) -> str:
@@ -125,7 +177,9 @@ def _table(out: dict[str, Any]) -> str:
                      f"{r['fails']:>5} {r.get('fallbacks', 0):>9} {r['final_err_m']:>11.2e}")
     for key, v in out["ipopt_over_qp"].items():
         n, _, rest = key.partition(" ")
-        lines.append(f"n = {n}: ipopt / qp:{rest} median tick = {v:.1f}x (same run)")
+        per = v["per_repeat"]
+        lines.append(f"n = {n}: ipopt / qp:{rest} median tick = {v['pooled']:.1f}x (same run; "
+                     f"per repeat {min(per):.1f}-{max(per):.1f}x over {len(per)})")
     for key, e in out.get("qp_exponent_by_mode", {}).items():
         lines.append(f"qp:{key} cost ~ n^" + (f"{e:.2f}" if e is not None and math.isfinite(e) else "?"))
     return "\n".join(lines)
@@ -140,7 +194,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     out = run(tuple(args.n), tuple(args.ipopt_n), args.ticks, args.budget, progress=not args.no_progress,
               solvers=tuple(args.solver or ()), modes=tuple(args.mode), central_max_n=args.central_max_n,
-              baseline_max_n=args.baseline_max_n)
+              baseline_max_n=args.baseline_max_n, repeats=args.repeats)
     print(json.dumps(out, indent=2) if args.json else _table(out))
     return 0
 
@@ -148,7 +202,9 @@ def main(args: argparse.Namespace) -> int:
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("bench", help="per-tick Net-MPC timing, QP vs ipopt (closed loop, transients)",
                        description=__doc__)
-    p.add_argument("--ticks", type=int, default=50, help="measured ticks per configuration (after 2 warm-up)")
+    p.add_argument("--ticks", type=int, default=50, help="measured ticks per run (after 2 warm-up)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="runs per configuration, alternating with the others of the same n (default 3)")
     p.add_argument("--n", type=int, nargs="+", default=list(QP_SIZES), help="QP swarm sizes")
     p.add_argument("--ipopt-n", type=int, nargs="*", default=list(IPOPT_SIZES), help="ipopt swarm sizes")
     p.add_argument("--solver", nargs="+", default=None,
