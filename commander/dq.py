@@ -23,6 +23,7 @@ Array = Any  # numpy.ndarray (..., 8) or casadi SX/MX/DM column
 
 C8 = np.diag([1.0, -1.0, -1.0, -1.0, 1.0, -1.0, -1.0, -1.0])
 IDENTITY = np.array([1.0, 0, 0, 0, 0, 0, 0, 0])
+_C8_DIAG = np.diag(C8).copy()
 
 # Below this squared angle the trigonometric ratios use their Taylor series: exact to
 # double precision there, and free of the 0/0 that would poison automatic differentiation.
@@ -45,6 +46,25 @@ def _join(parts: list, like: Array) -> Array:
     if _is_sym(like):
         return ca.vertcat(*parts)
     return np.stack(np.broadcast_arrays(*parts), axis=-1)
+
+
+def _halves(x: Array) -> tuple[Array, Array]:
+    """(primary, dual) quaternions as whole blocks: 4-rows of a column, or the last axis split."""
+    if _is_sym(x):
+        return x[:4], x[4:]
+    x = np.asarray(x, dtype=float)
+    return x[..., :4], x[..., 4:]
+
+
+def _dot4(a: Array, b: Array) -> Array:
+    """Euclidean inner product of quaternion blocks (kept as a trailing axis of 1 for numpy)."""
+    return ca.dot(a, b) if _is_sym(a) or _is_sym(b) else np.einsum("...i,...i->...", a, b)[..., None]
+
+
+def _cat(r: Array, d: Array) -> Array:
+    if _is_sym(r) or _is_sym(d):
+        return ca.vertcat(r, d)
+    return np.concatenate(np.broadcast_arrays(r, d), axis=-1)
 
 
 def _fn(x: Array):
@@ -132,7 +152,7 @@ def conj(x: Array) -> Array:
     if _is_sym(x):
         c = _parts(x, 8)
         return _join(_qconj(c[:4]) + _qconj(c[4:]), x)
-    return np.asarray(x, dtype=float) * np.diag(C8)
+    return np.asarray(x, dtype=float) * _C8_DIAG
 
 
 def norm(x: Array) -> Array:
@@ -159,13 +179,11 @@ def rotation(x: Array) -> Array:
 
 def normalize(x: Array) -> Array:
     """Nearest unit DQ: unit rotation, translation kept, non-unit dual component dropped."""
-    c = _parts(x, 8)
-    f = _fn(x)
-    n2 = sum(v * v for v in c[:4])
-    inv = 1.0 / f.sqrt(n2)
+    r, d = _halves(x)
+    n2 = _dot4(r, r)
+    inv = 1.0 / _fn(x).sqrt(n2)
     # d = (1/2) p r + a r with a scalar (the non-unit part): d - (r.d / |r|^2) r drops a r
-    a = sum(u * v for u, v in zip(c[:4], c[4:])) / n2
-    return _join([v * inv for v in c[:4]] + [(dv - a * rv) * inv for rv, dv in zip(c[:4], c[4:])], x)
+    return _cat(r * inv, (d - (_dot4(r, d) / n2) * r) * inv)
 
 
 def from_pose(p: Array, q: Array) -> Array:
@@ -200,12 +218,8 @@ def yaw(x: Array) -> Array:
 
 def canonicalize(x: Array, x_ref: Array) -> Array:
     """Pick the sign of x (x and -x are one pose) so that Re(x* x_ref) >= 0 (double cover)."""
-    cx, cr = _parts(x, 4), _parts(x_ref, 4)
-    s = sum(u * v for u, v in zip(cx, cr))  # real part of r_x* r_ref
-    sign = _where(s < 0, -1.0, 1.0, x)
-    if _is_sym(x):
-        return sign * x
-    return np.asarray(x, dtype=float) * np.asarray(sign)[..., None]
+    s = _dot4(_halves(x)[0], _halves(x_ref)[0])  # real part of r_x* r_ref
+    return _where(s < 0, -1.0, 1.0, x) * (x if _is_sym(x) else np.asarray(x, dtype=float))
 
 
 def error(x: Array, x_d: Array) -> Array:

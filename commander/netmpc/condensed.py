@@ -76,7 +76,7 @@ class CondensedBackend:
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis
         self._w_op = w if n <= 256 else sp.csr_matrix(w)
         self._s_eig: tuple[np.ndarray, np.ndarray] | None = None  # and its input basis, refreshed
-        self._s_gram = np.zeros((self.nb, self.nb))
+        self._s_bar = np.zeros((8 * H, self.nb))
         self._refresh = False
         self.hi = np.tile(umax[self.free], H)[None].repeat(n, 0)
         self.lo = -self.hi
@@ -131,18 +131,18 @@ class CondensedBackend:
         e0 = dq.error(x0, xref[:, 0])
         # [s_k | S_k] as one (8, 1 + nb) matrix per vehicle and stage, offset first: e_{k+1} =
         # Ae_k e_k + Be_k u_k + ce_k is then one batched product over the columns that can be
-        # nonzero (u_0 .. u_{k-1}: S is block lower triangular) and two writes. The buffer is
-        # reused, so what lies above the block diagonal stays zero from its allocation.
+        # nonzero before stage k (u_0 .. u_{k-1}: S is block lower triangular), with the B_k
+        # placed beforehand. The buffer is reused: above the block diagonal it stays zero.
         aug = self._aug
         aug[:, 0, :, 0] = e0
+        kk = np.arange(H)
+        aug[:, 1:, :, 1:].reshape(n, H, 8, H, mf)[:, kk, :, kk] = be.transpose(1, 0, 2, 3)  # all B_k
         for k in range(H):
             c = 1 + k * mf
             np.matmul(ae[:, k], aug[:, k, :, :c], out=aug[:, k + 1, :, :c])
             aug[:, k + 1, :, 0] += ce[:, k]
-            aug[:, k + 1, :, c:c + mf] = be[:, k]
         # positions p_{k+1} = Pa_k e_k + Pb_k u_k + pc_k, all stages in one product
         pos = pa @ aug[:, :H]
-        kk = np.arange(H)
         pos[..., 1:].reshape(n, H, 3, H, mf)[:, kk, :, kk] += pb.transpose(1, 0, 2, 3)
         return e0, aug[:, 1:, :, 1:], aug[:, 1:, :, 0], pos[..., 1:], pos[..., 0] + pc, pb1
 
@@ -218,14 +218,13 @@ class CondensedBackend:
         return rows, wt
 
     def _input_spectrum(self, sbar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Eigen-decomposition of S_bar^T S_bar for the preconditioner, recomputed only when it
-        moved by more than 5 % or the last tick's CG needed more than 3 iterations per solve (an
-        eigh is ~0.3 ms: a third of a 6-vehicle tick, nothing at 100 vehicles where CG
-        iterations cost ~1 ms each)."""
-        gram = sbar.T @ sbar
-        stale = np.linalg.norm(gram - self._s_gram) > 0.05 * np.linalg.norm(self._s_gram)
-        if self._s_eig is None or stale or self._refresh:
-            self._s_eig, self._s_gram = np.linalg.eigh(gram), gram
+        """Eigen-decomposition of S_bar^T S_bar for the preconditioner, recomputed only when S_bar
+        moved by more than 2.5 % (~5 % of the Gram matrix) or the last tick's CG needed more
+        than 3 iterations per solve (an eigh is ~0.3 ms: a third of a 6-vehicle tick, nothing at
+        100 vehicles where CG iterations cost ~1 ms each)."""
+        moved = np.linalg.norm(sbar - self._s_bar) > 0.025 * np.linalg.norm(self._s_bar)
+        if self._s_eig is None or moved or self._refresh:
+            self._s_eig, self._s_bar = np.linalg.eigh(sbar.T @ sbar), sbar
         return self._s_eig
 
     def _shift(self, a: np.ndarray) -> np.ndarray:

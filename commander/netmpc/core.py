@@ -90,6 +90,7 @@ class NetMpc:
         self._pvalid = np.zeros(n, bool)
         self._umax = np.array(config.u_max)
         self._all_pairs: dict[int, np.ndarray] = {}  # m -> every (a, b) with a < b < m
+        self._subgraphs: dict[bytes, tuple[np.ndarray, list[str]]] = {}
 
     # ------------------------------------------------------------------ problem cache
     def _sep_pairs(self, act: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -126,6 +127,22 @@ class NetMpc:
                      [self.ids[i] for i in act], self._problems[key].build_time)
         return self._problems[key]
 
+    def _subgraph(self, act: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        """Pin weights of the active subgraph (cached per active set): followers cut off from
+        every pinned vehicle track their own reference instead of drifting (reported in notes)."""
+        key = act.tobytes()
+        if key not in self._subgraphs:
+            pin = self.pinned[act].copy()
+            orphan = ~_reachable(self.adjacency[np.ix_(act, act)], pin)
+            notes = []
+            if orphan.any():
+                pin[orphan] = 1.0
+                notes.append("no path to a pinned vehicle, pinned to own reference: "
+                             + ", ".join(str(self.ids[i]) for i in act[orphan]))
+            self._subgraphs[key] = pin, notes
+        pin, notes = self._subgraphs[key]
+        return pin, list(notes)
+
     # ------------------------------------------------------------------------- tick
     def tick(self, poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float = 0.0) -> TickResult:
         """One control period; never raises on bad data or a solver failure (see TickResult)."""
@@ -148,16 +165,7 @@ class NetMpc:
             xr = canonical_references(x_ref[act])
             ur = u_ref[act]
             x0 = dq.canonicalize(poses[act], xr[:, 0])
-            # pin weights of the subgraph; followers cut off from every pinned vehicle track
-            # their own reference instead of drifting (reported in notes)
-            sub = self.adjacency[np.ix_(act, act)]
-            pin = self.pinned[act].copy()
-            notes: list[str] = []
-            orphan = ~_reachable(sub, pin)
-            if orphan.any():
-                pin[orphan] = 1.0
-                notes.append("no path to a pinned vehicle, pinned to own reference: "
-                             + ", ".join(str(self.ids[i]) for i in act[orphan]))
+            pin, notes = self._subgraph(act)
             distributed = self.cfg.mode == "distributed"
             sep = self._sep_pairs(act, x0)
             condensed = self.cfg.condensed

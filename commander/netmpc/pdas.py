@@ -273,6 +273,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     u = np.clip(u0 if u0 is not None else np.zeros_like(g), lo, hi)
     lam = lam0.copy() if lam0 is not None else np.zeros_like(g)
     mu = np.zeros(len(rows))
+    kappa: np.ndarray | None = None
     sets = None
     converged = False
     it = 0
@@ -280,8 +281,9 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         it += 1
         up = lam + d * (u - hi) > 0
         dn = lam + d * (u - lo) < 0
-        kappa = 1.0 / np.maximum((rows.ca ** 2 / d[rows.ia]).sum(1) +
-                                 (rows.cb ** 2 / d[np.maximum(rows.ib, 0)]).sum(1), 1e-300)
+        if kappa is None or kappa.size != len(rows):  # (re)computed when rows were added
+            kappa = 1.0 / np.maximum((rows.ca ** 2 / d[rows.ia]).sum(1) +
+                                     (rows.cb ** 2 / d[np.maximum(rows.ib, 0)]).sum(1), 1e-300)
         val = rows.value(u)
         v = mu + kappa * val
         sat, tight = v >= rho, (v > 0) & (v < rho)
