@@ -85,7 +85,12 @@ class CondensedBackend:
             box_lo, box_hi = np.array(cfg.geofence[0], float), np.array(cfg.geofence[1], float)
         if cfg.z_min is not None:
             box_lo[2] = max(box_lo[2], cfg.z_min)
-        self.box_lo, self.box_hi = box_lo, box_hi
+        # the finite box faces as rows sign * p[axis] <= sign * bound, one column each
+        faces = [(ax, sign, bnd) for ax in range(3) for bnd, sign in ((box_lo[ax], -1.0), (box_hi[ax], 1.0))
+                 if np.isfinite(bnd)]
+        self.face_ax = np.array([f[0] for f in faces], int)
+        self.face_sign = np.array([f[1] for f in faces], float)
+        self.face_bound = np.array([f[2] for f in faces], float)
         # pair rows (a, b, sign, bound): sign * dist <= bound; separation pairs come per tick
         rng = sorted(lay.range_pairs) if cfg.d_max is not None else []
         self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
@@ -148,16 +153,14 @@ class CondensedBackend:
 
     # ------------------------------------------------------------------------- rows
     def _rows(self, T, t, normals, u: np.ndarray) -> tuple[list[np.ndarray], list[tuple]]:
-        """Every candidate state-constraint row's value a U - b at ``u``, per group ((n, H) for a
-        box face, (pairs, H) for the pairs), and what it takes to materialise the group's rows."""
+        """Every candidate state-constraint row's value a U - b at ``u``, per group ((n, H, faces)
+        for the box, (pairs, H) for the pairs), and what it takes to materialise its rows."""
         n, H = self.n, self.H
         p = t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
         vals, specs = [], []
-        for ax in range(3):
-            for bound, sign in ((self.box_lo[ax], -1.0), (self.box_hi[ax], 1.0)):
-                if np.isfinite(bound):
-                    vals.append(sign * (p[..., ax] - bound))  # (n, H)
-                    specs.append(("box", ax, sign, bound))
+        if self.face_ax.size:
+            vals.append(self.face_sign * (p[..., self.face_ax] - self.face_bound))
+            specs.append(("box",))
         if self.pairs.size:
             a, b, nh = normals
             dist = np.einsum("pka,pka->pk", nh, p[a] - p[b])
@@ -171,15 +174,15 @@ class CondensedBackend:
         db = pb1[a] - pb1[b]  # (P, H, 3)
         return a, b, db / np.sqrt(np.einsum("pka,pka->pk", db, db) + 1e-12)[..., None]
 
-    def _materialise(self, spec, sel: np.ndarray, T, t) -> Rows:
-        """Rows for the (i, k) entries ``sel`` (arrays) of one candidate group."""
-        i, k = sel
-        nb = self.nb
+    def _materialise(self, spec, sel: tuple[np.ndarray, ...], T, t) -> Rows:
+        """Rows for the entries ``sel`` (index arrays) of one candidate group."""
         if spec[0] == "box":
-            _, ax, sign, bound = spec
-            ca = sign * T[i, k, ax]
-            return Rows(i, ca, np.full(i.size, -1), np.zeros((i.size, nb)), sign * (bound - t[i, k, ax]),
-                        np.full(i.size, -1))
+            i, k, f = sel
+            ax, sign = self.face_ax[f], self.face_sign[f]
+            ca = sign[:, None] * T[i, k, ax]
+            none = np.full(i.size, -1)
+            return Rows(i, ca, none, np.zeros_like(ca), sign * (self.face_bound[f] - t[i, k, ax]), none)
+        i, k = sel
         _, a, b, nh = spec
         sg, bd = self.pairs[i, 2], self.pairs[i, 3]
         ai, bi, nk = a[i], b[i], nh[i, k]

@@ -115,14 +115,15 @@ class KroneckerSystem:
 
     def solve(self, free: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         m = free[..., None].astype(float)
-        b = rhs * m
+        masked = not free.all()
+        b = rhs * m if masked else rhs
 
         def op(v):
-            return self.matvec(v * m) * m
+            return self.matvec(v * m) * m if masked else self.matvec(v)
 
         if self.uniform:  # masked Kronecker: still close while the vehicles are alike
             def prec(v):
-                return self._precondition(v) * m
+                return self._precondition(v) * m if masked else self._precondition(v)
         else:
             # unlike vehicles (far from their references, each with its own active bounds) break
             # the Kronecker structure: invert each vehicle's masked block exactly and leave only
@@ -146,16 +147,15 @@ class KroneckerSystem:
         while it < self.max_iter:
             it += 1
             ap = op(p)
-            pap = dot(p, ap)
-            alpha = np.where(pap > 0, rz / np.where(pap > 0, pap, 1.0), 0.0)
+            # K is positive definite: p^T K p and r^T z vanish only with r (then so does the step)
+            alpha = rz / np.maximum(dot(p, ap), 1e-300)
             x += alpha * p
             res -= alpha * ap
             if np.all(dot(res, res) <= stop):
                 break
             z = prec(res)
             rz_new = dot(res, z)
-            beta = np.where(rz > 0, rz_new / np.where(rz > 0, rz, 1.0), 0.0)
-            p = z + beta * p
+            p = z + (rz_new / np.maximum(rz, 1e-300)) * p
             rz = rz_new
         self.iterations += it
         return x
