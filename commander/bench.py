@@ -83,6 +83,29 @@ class ClosedLoop:
         return sum(getattr(p, "fallbacks", 0) for p in self.mpc._problems.values())
 
 
+class MissionLoop:
+    """A mission file's closed loop (as ``swarm replicate`` flies it) behind ClosedLoop's interface."""
+
+    def __init__(self, mission: Any, backend: str = "qp", warmup: int = 2) -> None:
+        self.mission, self.backend, self.warmup = mission, backend, warmup
+        self.cfg = mission.mpc_config(backend=backend)
+        self.times: list[float] = []
+        self.fails, self.final_error, self.fallbacks = 0, float("nan"), 0
+
+    def fly(self, ticks: int, budget_s: float | None = None, progress: Any = None) -> MissionLoop:
+        from commander.replicate import simulate
+
+        run = simulate(self.mission, self.backend, ticks=self.warmup + ticks, progress=False)
+        self.times = list(run.solve_times[self.warmup:])
+        self.fails = int(np.sum(~run.ok[self.warmup:]))
+        p, pd = dq.translation(run.measured[-1]), dq.translation(run.desired[-1])
+        self.final_error = float(np.max(np.linalg.norm(p - pd, axis=1)))
+        self.fallbacks = run.fallbacks
+        if progress is not None:
+            progress.update(self.warmup + ticks)
+        return self
+
+
 def side_by_side(configs: list[tuple[int, str, dict[str, Any]]], ticks: int, repeats: int = 1,
                  budget_s: float | None = None, progress: Any = None) -> list[dict[str, Any]]:
     """Each configuration (n, backend, overrides) flown ``repeats`` times from the same start,
@@ -99,13 +122,16 @@ def side_by_side(configs: list[tuple[int, str, dict[str, Any]]], ticks: int, rep
         order = list(range(len(configs)))
         for i in order if r % 2 == 0 else order[::-1]:
             n, backend, overrides = configs[i]
-            flown[i].append(ClosedLoop(n, backend, **overrides).fly(ticks, budget_s, progress))
+            loop = (MissionLoop(overrides["mission"], backend) if "mission" in overrides
+                    else ClosedLoop(n, backend, **overrides))
+            flown[i].append(loop.fly(ticks, budget_s, progress))
     rows = []
-    for (n, backend, _), loops in zip(configs, flown):
+    for (n, backend, overrides), loops in zip(configs, flown):
         t = np.concatenate([lp.times for lp in loops])
         cfg = loops[0].cfg
+        mode = f"mission:{overrides['mission'].name}" if "mission" in overrides else cfg.mode
         rows.append({"n": n, "backend": backend, "solver": cfg.qp_solver if backend == "qp" else "ipopt",
-                     "mode": cfg.mode, "ticks": int(t.size), "median": float(np.median(t)),
+                     "mode": mode, "ticks": int(t.size), "median": float(np.median(t)),
                      "p90": float(np.percentile(t, 90)), "max": float(t.max()),
                      "repeat_medians": [float(np.median(lp.times)) for lp in loops],
                      "fails": sum(lp.fails for lp in loops),
@@ -131,13 +157,17 @@ def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
 
 def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, budget_s: float | None,
         progress: bool = True, solvers: tuple[str, ...] = (), modes: tuple[str, ...] = ("central",),
-        central_max_n: int | None = None, baseline_max_n: int = 12, repeats: int = 3) -> dict[str, Any]:
+        central_max_n: int | None = None, baseline_max_n: int = 12, repeats: int = 3,
+        missions: tuple[str, ...] = ()) -> dict[str, Any]:
     """All configurations in one process, those of one n side by side (``side_by_side``): the
     QP per solver and mode, and ipopt where asked; then the ratios (per repeat) and the fits.
     Solvers other than the default "pdas" (CasADi plugins on the sparse QP) run up to
-    ``baseline_max_n`` only."""
+    ``baseline_max_n`` only. ``missions``: mission files (or scenario names) flown as in
+    ``swarm replicate``, the default QP against ipopt side by side."""
+    from commander.mission import load_mission
+
     solvers = solvers or (MpcConfig().qp_solver,)
-    groups: dict[int, list[tuple[int, str, dict[str, Any]]]] = {}
+    groups: dict[int | str, list[tuple[int, str, dict[str, Any]]]] = {}
     for n in sorted(set(qp_sizes) | set(ipopt_sizes)):
         big = central_max_n is not None and n > central_max_n
         groups[n] = [(n, "qp", {"mode": m, "qp_solver": s}) for s in solvers for m in modes
@@ -145,20 +175,25 @@ def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, bud
                      and not (s != "pdas" and n > baseline_max_n)]
         if n in ipopt_sizes:
             groups[n].append((n, "ipopt", {}))
+    for name in missions:
+        m = load_mission(name)
+        groups[f"mission:{m.name}"] = [(m.n, b, {"mission": m}) for b in ("qp", "ipopt")]
     total = sum(len(g) for g in groups.values()) * (ticks + 2) * repeats
     rows: list[dict[str, Any]] = []
     with tqdm(total=total, desc="swarm bench", unit="tick", file=sys.stderr, disable=not progress) as bar:
         for n, group in groups.items():
-            names = [b if b == "ipopt" else f"qp:{o['qp_solver']} {o['mode']}" for _, b, o in group]
+            names = [b if b == "ipopt" or "mission" in o else f"qp:{o['qp_solver']} {o['mode']}"
+                     for _, b, o in group]
             bar.set_postfix_str(f"n={n}: " + ", ".join(names))
             rows += side_by_side(group, ticks, repeats, budget_s, bar)
     ratios, exps = {}, {}
     for s in solvers:
-        for m in modes:
+        for m in modes + tuple(str(k) for k in groups if isinstance(k, str)):
             qp = [r for r in rows if r["backend"] == "qp" and r["mode"] == m and r["solver"] == s]
-            exps[f"{s} {m}"] = fit_exponent(qp)
-            for r in rows:
-                if r["backend"] == "ipopt":
+            if not m.startswith("mission:"):
+                exps[f"{s} {m}"] = fit_exponent(qp)
+            for r in rows:  # ipopt beside the QP rows of the same n (and the same mission, if one)
+                if r["backend"] == "ipopt" and _mission_of(r["mode"]) == _mission_of(m):
                     q = next((x for x in qp if x["n"] == r["n"]), None)
                     if q:
                         per = [a / b for a, b in zip(r["repeat_medians"], q["repeat_medians"])]
@@ -168,11 +203,15 @@ def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, bud
             "repeats": repeats}
 
 
+def _mission_of(mode: str) -> str:
+    return mode if mode.startswith("mission:") else ""
+
+
 def _table(out: dict[str, Any]) -> str:
-    lines = [f"{'n':>4} {'backend':>12} {'mode':>12} {'ticks':>5} {'median ms':>10} {'p90 ms':>8} "
+    lines = [f"{'n':>4} {'backend':>12} {'mode':>16} {'ticks':>5} {'median ms':>10} {'p90 ms':>8} "
              f"{'max ms':>8} {'fails':>5} {'fallbacks':>9} {'final err m':>11}"]
     for r in out["rows"]:
-        lines.append(f"{r['n']:>4} {r['backend'] + ':' + r['solver']:>12} {r['mode']:>12} {r['ticks']:>5} "
+        lines.append(f"{r['n']:>4} {r['backend'] + ':' + r['solver']:>12} {r['mode']:>16} {r['ticks']:>5} "
                      f"{1e3 * r['median']:>10.2f} {1e3 * r['p90']:>8.2f} {1e3 * r['max']:>8.2f} "
                      f"{r['fails']:>5} {r.get('fallbacks', 0):>9} {r['final_err_m']:>11.2e}")
     for key, v in out["ipopt_over_qp"].items():
@@ -194,7 +233,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     out = run(tuple(args.n), tuple(args.ipopt_n), args.ticks, args.budget, progress=not args.no_progress,
               solvers=tuple(args.solver or ()), modes=tuple(args.mode), central_max_n=args.central_max_n,
-              baseline_max_n=args.baseline_max_n, repeats=args.repeats)
+              baseline_max_n=args.baseline_max_n, repeats=args.repeats, missions=tuple(args.mission))
     print(json.dumps(out, indent=2) if args.json else _table(out))
     return 0
 
@@ -209,6 +248,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--ipopt-n", type=int, nargs="*", default=list(IPOPT_SIZES), help="ipopt swarm sizes")
     p.add_argument("--solver", nargs="+", default=None,
                    help="QP solvers, side by side: pdas (default) and/or CasADi conic plugins (hpipm, ...)")
+    p.add_argument("--mission", nargs="*", default=["hexagon"], metavar="NAME",
+                   help="mission files / scenario names flown as in `swarm replicate`, QP against ipopt "
+                        "(default: hexagon, the paper's scenario 1; none: --mission)")
     p.add_argument("--baseline-max-n", type=int, default=12,
                    help="run solvers other than pdas only up to this n (default 12)")
     p.add_argument("--mode", nargs="+", choices=("central", "distributed"), default=["central"],

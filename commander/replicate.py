@@ -45,6 +45,7 @@ class Run:
     ok: np.ndarray  # (T,) bool
     slack: np.ndarray  # (T,)
     backend: str
+    fallbacks: int = 0  # condensed QP ticks re-solved by the sparse QP (see netmpc/condensed.py)
 
     def metrics(self) -> dict[str, Any]:
         m = self.mission
@@ -95,7 +96,8 @@ def simulate(mission: Mission, backend: str = "qp", ticks: int | None = None, se
             err = np.linalg.norm(dq.translation(meas[k]) - dq.translation(des[k]), axis=-1).max()
             bar.set_postfix(err=f"{err:.2e}", solve=f"{1e3 * res.solve_time:.1f}ms")
     bar.close()
-    return Run(mission, times, meas, des, inputs, st, ok, slack, backend)
+    fallbacks = sum(getattr(p, "fallbacks", 0) for p in mpc._problems.values())
+    return Run(mission, times, meas, des, inputs, st, ok, slack, backend, fallbacks)
 
 
 # ------------------------------------------------------------------------ output
