@@ -55,24 +55,36 @@ class TickOutcome:
     wall_time: float = 0.0
 
 
-def estimate_now(s: Snapshot, policy: StalePolicy, lookahead: float = 0.0) -> tuple[np.ndarray | None, str]:
-    """Bring a snapshot to the moment its setpoint will act: compensate the telemetry's age
-    and the solve still to come, predict stale data, drop dead.
+def estimate_now(snapshots: list[Snapshot], policy: StalePolicy,
+                 lookahead: float = 0.0) -> tuple[np.ndarray, list[str]]:
+    """Bring snapshots to the moment their setpoints will act: compensate the telemetry's age
+    and the solve still to come, predict stale data, drop dead. Returns (len, 8) poses (NaN
+    rows: none) and each one's state: "fresh", "predicted", "dropped" or "missing".
 
     Telemetry is up to one stream period old when the tick runs, and the new setpoint leaves
     only after the solve; until then the vehicle keeps flying at its measured velocity. Moving
-    the pose forward by both removes that lag (its error grows with speed, not with Ts).
+    the pose forward by both removes that lag (its error grows with speed, not with Ts). One
+    batched DQ step for all vehicles: this runs between telemetry and setpoint.
     """
-    if s.pose is None or not np.all(np.isfinite(s.pose)):
-        return None, "missing"
-    if s.age > policy.drop:
-        return None, "dropped"
-    state = "predicted" if s.age > policy.predict else "fresh"
-    dt = min(s.age, policy.drop) + lookahead
-    if s.velocity is None or not np.all(np.isfinite(s.velocity)) or dt <= 0:
-        return np.asarray(s.pose, float), state
-    u = np.r_[0.0, 0.0, s.yaw_rate, s.velocity]
-    return dq.step(np.asarray(s.pose, float), u, dt), state
+    m = len(snapshots)
+    poses, u, dt = np.full((m, 8), np.nan), np.zeros((m, 6)), np.zeros(m)
+    states = []
+    for i, s in enumerate(snapshots):
+        if s.pose is None or not np.all(np.isfinite(s.pose)):
+            states.append("missing")
+        elif s.age > policy.drop:
+            states.append("dropped")
+        else:
+            states.append("predicted" if s.age > policy.predict else "fresh")
+            poses[i] = s.pose
+            dt[i] = min(s.age, policy.drop) + lookahead
+            if s.velocity is not None and np.all(np.isfinite(s.velocity)):
+                u[i, 2], u[i, 3:] = s.yaw_rate, s.velocity
+    move = np.isfinite(poses[:, 0]) & (dt > 0) & np.any(u != 0, axis=1)
+    if move.any():
+        # exp(dt xi / 2): the step over dt of the twist u is the step over 1 s of dt u
+        poses[move] = dq.step(poses[move], u[move] * dt[move, None], 1.0)
+    return poses, states
 
 
 _WORKER: NetMpc | None = None  # the solver process's own Net-MPC (its warm start lives there)
@@ -87,6 +99,11 @@ def _start_worker(mpc: NetMpc) -> None:
 def _worker_tick(poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float) -> TickResult:
     assert _WORKER is not None
     return _WORKER.tick(poses, x_ref, u_ref, t)
+
+
+def _worker_prepare(x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
+    assert _WORKER is not None
+    return _WORKER.prepare(x_ref, u_ref)
 
 
 class ControlTick:
@@ -106,6 +123,7 @@ class ControlTick:
         self._isolate = isolate
         self._pool: concurrent.futures.Executor = self._start_pool()
         self._solve = _worker_tick if isolate else mpc.tick
+        self._prepare = _worker_prepare if isolate else mpc.prepare
         self._busy: concurrent.futures.Future | None = None
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
 
@@ -131,17 +149,10 @@ class ControlTick:
         return float(np.median(self._recent)) if self._recent else 0.0
 
     def gather(self, snapshots: dict[int, Snapshot]) -> tuple[np.ndarray, list[int], list[int]]:
-        poses = np.full((len(self.ids), 8), np.nan)
-        dropped, predicted = [], []
-        for i, sysid in enumerate(self.ids):
-            pose, state = estimate_now(snapshots.get(sysid, Snapshot(None, None)), self.policy,
-                                       self.lookahead)
-            if pose is None:
-                dropped.append(sysid)
-                continue
-            if state == "predicted":
-                predicted.append(sysid)
-            poses[i] = pose
+        poses, states = estimate_now([snapshots.get(sysid, Snapshot(None, None)) for sysid in self.ids],
+                                     self.policy, self.lookahead)
+        dropped = [sysid for sysid, st in zip(self.ids, states) if st in ("missing", "dropped")]
+        predicted = [sysid for sysid, st in zip(self.ids, states) if st == "predicted"]
         return poses, dropped, predicted
 
     async def run(
@@ -178,6 +189,18 @@ class ControlTick:
             if result.active[i]
         }
         return TickOutcome(setpoints, result, poses, False, dropped, predicted, time.perf_counter() - start)
+
+    def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
+        """Queue the next tick's preparation phase (NetMpc.prepare) on the solver: it runs in the
+        idle rest of the period, so the next ``run`` with these references only pays for the
+        feedback phase between telemetry and setpoint. Not awaited; a failure only means the
+        next tick solves in full."""
+        if self._busy is not None and not self._busy.done():
+            return  # a solve past its deadline still holds the solver
+        try:
+            self._pool.submit(self._prepare, x_ref, u_ref)
+        except (concurrent.futures.BrokenExecutor, RuntimeError) as exc:  # the next run restarts it
+            log.warning("could not queue the Net-MPC preparation: %s", exc)
 
     async def warm_up(self, snapshots: dict[int, Snapshot], x_ref: np.ndarray, u_ref: np.ndarray) -> None:
         """First solve without a deadline: builds (and caches) the problem before flight needs it."""

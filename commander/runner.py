@@ -139,6 +139,7 @@ class MissionRunner:
         self._consecutive_misses = 0
         self._t0: float | None = None
         self._mission_t0: float | None = None
+        self._planned: tuple[float, np.ndarray, np.ndarray] | None = None  # next tick (t, x_ref, u_ref)
         self._start = asyncio.Event()
         if not wait_for_start:
             self._start.set()
@@ -531,8 +532,13 @@ class MissionRunner:
         self._supervise()
         assert self._mission_t0 is not None
         # the setpoint acts after the solve: plan from the pose and the reference of that moment
+        # (the one prepared last tick while it is on time: then only the QP's feedback phase runs)
         t = time.monotonic() - self._mission_t0 + self.control.lookahead
-        x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
+        planned, self._planned = self._planned, None
+        if planned is not None and abs(planned[0] - t) <= 0.1 * self.ts:
+            t, x_ref, u_ref = planned
+        else:
+            x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
         tick_start = time.perf_counter()
         snapshots = self._snapshots()
         out = await self.control.run(snapshots, x_ref, u_ref, t)
@@ -541,6 +547,10 @@ class MissionRunner:
         # telemetry-to-setpoint latency: age of the pose used + time until its setpoint left
         spent = time.perf_counter() - tick_start
         lat = [snapshots[s].age + spent for s in out.setpoints if s in snapshots]
+        if out.result is not None and out.result.ok:  # the next tick's preparation phase, now
+            t_next = t + self.ts
+            self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))
+            self.control.prepare(self._planned[1], self._planned[2])
         self.ticks += 1
         res = out.result
         if out.deadline_miss:
@@ -599,6 +609,7 @@ class MissionRunner:
             latency_max=max(lat) if lat else None,
             slack=float(res.slack) if res is not None else None,
             cost=_finite(res.cost) if res is not None else None,
+            prepared=bool(res.prepared) if res is not None else False,
             truth=self.truth() if self.truth is not None else None,
         )
 

@@ -7,7 +7,7 @@ import signal
 import numpy as np
 
 from commander import dq
-from commander.control import ControlTick, Snapshot
+from commander.control import ControlTick, Snapshot, StalePolicy, estimate_now
 from commander.netmpc import MpcConfig, NetMpc
 from commander.netmpc.bench_tick import static_reference
 
@@ -33,3 +33,39 @@ async def test_solver_process_solves_and_a_dead_one_is_replaced():
         assert out.result is not None and out.result.ok and out.setpoints[1][0][0] > 0.5
     finally:
         ct.close()
+
+
+async def test_the_solver_process_prepares_the_next_tick():
+    # RTI split across processes: prepare() queues the preparation; the next run with the same
+    # references only runs the feedback phase there
+    mpc = NetMpc(MpcConfig(), np.zeros((1, 1)), np.ones(1))
+    ct = ControlTick(mpc, [1], deadline=5.0)
+    try:
+        snaps = {1: Snapshot(pose=dq.from_position_yaw(np.array([0.0, 0, 5]), 0.0), velocity=np.zeros(3),
+                             age=0.01)}
+        xr, ur = static_reference(np.array([[3.0, 0, 5]]), 15)
+        await ct.warm_up(snaps, xr, ur)
+        out = await ct.run(snaps, xr, ur, 0.0)
+        assert out.result.ok and not out.result.prepared
+        ct.prepare(xr, ur)
+        out = await ct.run(snaps, xr, ur, 0.2)
+        assert out.result.ok and out.result.prepared and out.setpoints[1][0][0] > 0.5
+        out = await ct.run(snaps, xr, ur, 0.4)  # nothing prepared this time: a whole solve
+        assert out.result.ok and not out.result.prepared
+    finally:
+        ct.close()
+
+
+def test_snapshots_are_moved_to_when_their_setpoints_act():
+    pol = StalePolicy(predict=0.5, drop=1.5)
+    pose = dq.from_position_yaw(np.array([1.0, 2.0, 5.0]), 0.3)
+    snaps = [Snapshot(pose, np.array([1.0, 0, 0]), 0.2, age=0.1), Snapshot(pose, None, age=0.1),
+             Snapshot(pose, np.array([0, 2.0, 0]), age=1.0), Snapshot(pose, np.zeros(3), age=2.0),
+             Snapshot(None, None)]
+    poses, states = estimate_now(snaps, pol, lookahead=0.05)
+    assert states == ["fresh", "fresh", "predicted", "dropped", "missing"]
+    assert np.allclose(poses[0], dq.step(pose, np.r_[0, 0, 0.2, 1.0, 0, 0], 0.15), atol=1e-12)
+    assert np.allclose(dq.translation(poses[0]), [1.15, 2.0, 5.0], atol=5e-3)  # 0.15 s at 1 m/s east, turning
+    assert np.array_equal(poses[1], pose)  # no velocity: as heard
+    assert np.allclose(dq.translation(poses[2]), [1.0, 4.1, 5.0])  # 1.05 s at 2 m/s north
+    assert np.all(np.isnan(poses[3:]))

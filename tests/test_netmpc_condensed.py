@@ -120,3 +120,57 @@ def test_compiled_linearisation_leaves_no_files_behind(tmp_path):
                          timeout=120)
     assert out.returncode == 0 and "dq_lin_e_c" in out.stdout, out.stderr
     assert list(tmp_path.iterdir()) == [] and "WARNING" not in out.stderr
+
+
+def test_feedback_phase_solves_the_prepared_qp_from_the_measured_pose():
+    # RTI split: linearised around a predicted pose, solved from another (measured) one; the
+    # sparse QP given the same linearisation point and the measured pose is the reference
+    cfg = MpcConfig(z_min=0.0, d_min=1.0)
+    model = VehicleModel(TS)
+    adj, pin = paper_graph(), np.ones(6)
+    rng = np.random.default_rng(4)
+    p, yaw = HEXAGON + rng.normal(scale=0.5, size=(6, 3)), rng.normal(scale=0.2, size=6)
+    predicted = dq.from_position_yaw(p, yaw)
+    measured = dq.step(predicted, np.tile([0, 0, 0.05, 0.3, -0.2, 0.4], (6, 1)), 0.1)
+    xr, ur = static_reference(HEXAGON, H)
+    xbar = np.repeat(predicted[:, None], H + 1, axis=1)
+    ubar = np.zeros((6, H, 6))
+    every = tuple((a, b) for a in range(6) for b in range(a + 1, 6))
+    sparse = QpBackend(cfg, layout_for(adj, pin, every), model, "hpipm").solve(measured, xr, ur, xbar, ubar)
+    cond = CondensedBackend(cfg, layout_for(adj, pin), model)
+    assert cond.feedback(measured) is None  # nothing prepared yet
+    cond.prepare(predicted, xr, ur, xbar, ubar, np.array(every))
+    fed = cond.feedback(measured)
+    assert fed["ok"] and sparse["ok"] and cond.fallbacks == 0
+    # hpipm stops at its own tolerance: pdas' cost is as low, the plans agree to ~1e-5
+    assert fed["cost"] <= sparse["cost"] * (1 + 1e-8)
+    assert np.abs(fed["u"] - sparse["u"]).max() < 1e-4 * np.abs(sparse["u"]).max()
+    assert np.allclose(fed["x"][:, 0], measured, atol=1e-12)  # the plan starts where they are
+    assert cond.feedback(measured) is None  # a preparation serves one tick
+    # the measured pose enters linearly: the split is exactly the whole solve from it
+    whole = CondensedBackend(cfg, layout_for(adj, pin), model).solve(measured, xr, ur, xbar, ubar, every)
+    assert np.abs(fed["u"] - whole["u"]).max() < 1e-12 and fed["iterations"] == whole["iterations"]
+
+
+def test_netmpc_prepared_ticks_fly_the_hexagon_climb():
+    from commander.netmpc import NetMpc
+
+    cfg = MpcConfig(z_min=0.0, d_min=1.0)
+    mpc = NetMpc(cfg, paper_graph(), np.ones(6))
+    xr, ur = static_reference(HEXAGON, H)
+    x = ground_start(HEXAGON, seed=1)
+    prepared = []
+    for k in range(60):
+        res = mpc.tick(x, xr, ur, k * TS)
+        assert res.ok
+        prepared.append(res.prepared)
+        x = dq.step(x, res.u, TS)  # the true motion, not the plan's linear prediction
+        assert mpc.prepare(xr, ur)
+    assert not prepared[0] and all(prepared[1:])
+    assert np.linalg.norm(dq.translation(x) - HEXAGON, axis=1).max() < 1e-4
+    # other references than the prepared ones: a full solve, and still right
+    mpc.prepare(xr, ur)
+    moved, _ = static_reference(HEXAGON + [0.0, 0.0, 1.0], H)
+    res = mpc.tick(x, moved, ur)
+    assert res.ok and not res.prepared and res.u[:, 5].min() > 0  # climbs to the new slots
+    assert not mpc.prepare(np.zeros((6, H + 1, 8)) * np.nan, ur)  # bad references: nothing prepared

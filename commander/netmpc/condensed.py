@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -40,6 +41,24 @@ FALLBACK_MAX = 12
 # Above it, rows held tight per active-set iteration: each is one more CG right-hand side (at
 # n = 50, 49 of them made one iteration ~170 ms); the others wait for the next iteration / tick
 _TIGHT_LARGE = 8
+_C0 = 9  # workspace columns before the inputs': the offset s_k and its sensitivity to e_0
+
+
+@dataclass
+class _Prepared:
+    """What the preparation phase leaves for the feedback: views of the backend's workspace."""
+
+    xref: np.ndarray
+    uref: np.ndarray
+    xbar: np.ndarray
+    ubar: np.ndarray
+    e0: np.ndarray  # (n, 8) the predicted initial error
+    aug: np.ndarray  # (n, H, 8, 9 + nb) [s_k | Phi_k | S_k] for k = 1..H
+    pos: np.ndarray  # (n, H, 3, 9 + nb) the same for the positions
+    pb1: np.ndarray
+    sw: np.ndarray  # (n, 8H, nb) S with the stage weights
+    system: KroneckerSystem
+    normals: tuple
 
 
 class CondensedBackend:
@@ -56,7 +75,10 @@ class CondensedBackend:
         self.free = np.flatnonzero(umax > 0)
         mf = self.free.size
         self.mf, self.nb = mf, H * mf
-        self._aug = np.zeros((n, H + 1, 8, 1 + self.nb))  # the condensing's workspace, see _condense
+        # the condensing's workspace, columns [offset | d/d e_0 (8) | inputs], see _condense
+        self._aug = np.zeros((n, H + 1, 8, _C0 + self.nb))
+        self._aug[:, 0, :, 1:_C0] = np.eye(8)
+        self._prep: _Prepared | None = None
         lin = compiled_error_linearisation(model, n * H)
         self._buf, self._eval = lin.buffer()
         self._out = [np.zeros((lin.size2_out(j), lin.size1_out(j))) for j in range(lin.n_out())]
@@ -134,22 +156,24 @@ class CondensedBackend:
         n, H, mf = self.n, self.H, self.mf
         ae, be, ce, pa, pb, pc, pb1 = self._linearise(xref, xbar, ubar)
         e0 = dq.error(x0, xref[:, 0])
-        # [s_k | S_k] as one (8, 1 + nb) matrix per vehicle and stage, offset first: e_{k+1} =
-        # Ae_k e_k + Be_k u_k + ce_k is then one batched product over the columns that can be
-        # nonzero before stage k (u_0 .. u_{k-1}: S is block lower triangular), with the B_k
-        # placed beforehand. The buffer is reused: above the block diagonal it stays zero.
+        # [s_k | Phi_k | S_k] as one (8, 9 + nb) matrix per vehicle and stage: the offset, its
+        # sensitivity to e_0 (for the feedback phase) and the inputs'. e_{k+1} = Ae_k e_k + Be_k
+        # u_k + ce_k is then one batched product over the columns that can be nonzero before
+        # stage k (S is block lower triangular), with the B_k placed beforehand. The buffer is
+        # reused: above the block diagonal it stays zero, Phi_0 = I from its allocation.
         aug = self._aug
         aug[:, 0, :, 0] = e0
         kk = np.arange(H)
-        aug[:, 1:, :, 1:].reshape(n, H, 8, H, mf)[:, kk, :, kk] = be.transpose(1, 0, 2, 3)  # all B_k
+        aug[:, 1:, :, _C0:].reshape(n, H, 8, H, mf)[:, kk, :, kk] = be.transpose(1, 0, 2, 3)  # all B_k
         for k in range(H):
-            c = 1 + k * mf
+            c = _C0 + k * mf
             np.matmul(ae[:, k], aug[:, k, :, :c], out=aug[:, k + 1, :, :c])
             aug[:, k + 1, :, 0] += ce[:, k]
         # positions p_{k+1} = Pa_k e_k + Pb_k u_k + pc_k, all stages in one product
         pos = pa @ aug[:, :H]
-        pos[..., 1:].reshape(n, H, 3, H, mf)[:, kk, :, kk] += pb.transpose(1, 0, 2, 3)
-        return e0, aug[:, 1:, :, 1:], aug[:, 1:, :, 0], pos[..., 1:], pos[..., 0] + pc, pb1
+        pos[..., _C0:].reshape(n, H, 3, H, mf)[:, kk, :, kk] += pb.transpose(1, 0, 2, 3)
+        pos[..., 0] += pc
+        return e0, aug[:, 1:], pos, pb1
 
     # ------------------------------------------------------------------------- rows
     def _rows(self, T, t, normals, u: np.ndarray) -> tuple[list[np.ndarray], list[tuple]]:
@@ -240,38 +264,68 @@ class CondensedBackend:
               ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> dict[str, Any]:
         """One RTI step (arrays as QpBackend.solve); ``sep_pairs``: (P, 2) pairs kept >= d_min apart
         this tick (rows are built per tick, so a changing set costs no rebuild)."""
-        cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
-        deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
+        return self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs), x0)
+
+    def prepare(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
+                ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> None:
+        """The preparation phase of a real-time iteration, before the pose is measured: all of
+        ``solve`` around a predicted pose ``x0`` (the plan's next state) except the QP solve."""
+        self._prep = self._prepare(x0, xref, uref, xbar, ubar, sep_pairs)
+
+    def feedback(self, x0: np.ndarray) -> dict[str, Any] | None:
+        """The feedback phase: the prepared QP solved from the measured ``x0`` (canonicalised
+        like the prediction), which enters it linearly; None when nothing is prepared."""
+        prep, self._prep = self._prep, None
+        return None if prep is None else self._feedback(prep, x0)
+
+    def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs) -> _Prepared:
+        cfg, n, H, nb = self.cfg, self.n, self.H, self.nb
+        self._prep = None  # the workspace is about to change under any earlier preparation
         if cfg.d_min is not None and sep_pairs is not None and len(sep_pairs):
             sep = np.empty((len(sep_pairs), 4))
             sep[:, :2], sep[:, 2], sep[:, 3] = sep_pairs, -1.0, -cfg.d_min
             self.pairs = np.concatenate([self._range, sep])
         else:
             self.pairs = self._range
-        e0, S, s, T, t, pb1 = self._condense(x0, xref, xbar, ubar)
+        e0, aug, pos, pb1 = self._condense(x0, xref, xbar, ubar)
+        S = aug[..., _C0:]
         if cfg.terminal_weight == 1.0:  # (the default) no weighting pass over S
-            Sw, sw = S.reshape(n, 8 * H, nb), s.reshape(n, 8 * H)  # views of the workspace
+            Sw = S.reshape(n, 8 * H, nb)  # a view of the workspace
         else:
-            sq = np.sqrt(self.wk)[None, :, None]
-            Sw = (S * sq[..., None]).reshape(n, 8 * H, nb)
-            sw = (s * sq).reshape(n, 8 * H)
+            Sw = (S * np.sqrt(self.wk)[None, :, None, None]).reshape(n, 8 * H, nb)
+        T = pos[..., _C0:]
+        curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
+        sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
+        system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(sbar), curvature,
+                                 sbar=sbar)
+        return _Prepared(xref, uref, xbar, ubar, e0, aug, pos, pb1, Sw, system, self._pair_normals(pb1))
+
+    def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
+        cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
+        deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
+        xref, uref, Sw, system = prep.xref, prep.uref, prep.sw, prep.system
+        S, T = prep.aug[..., _C0:], prep.pos[..., _C0:]
+        # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
+        e0 = dq.error(x0, xref[:, 0])
+        s, t = prep.aug[..., 0], prep.pos[..., 0]
+        delta = e0 - prep.e0
+        if np.any(delta):
+            s = s + np.einsum("nkij,nj->nki", prep.aug[..., 1:_C0], delta)
+            t = t + np.einsum("nkij,nj->nki", prep.pos[..., 1:_C0], delta)
+        sw = (s if cfg.terminal_weight == 1.0 else s * np.sqrt(self.wk)[None, :, None]).reshape(n, 8 * H)
         ws = self.w @ sw
         ur = uref[..., self.free].reshape(n, nb)
         dev = cfg.input_cost == "deviation"
         g = 2.0 * np.einsum("nij,ni->nj", Sw, ws) - (2.0 * cfg.r * ur if dev else 0.0)
         c0 = float((sw * ws).sum()) + (cfg.r * float((uref ** 2).sum()) if dev else 0.0)
-        curvature = self._range_curvature(T, t, pb1)
+        curvature = self._range_curvature(T, t, prep.pb1)
         if curvature is not None:
             rows_c, wt = curvature
             g = g + rows_c.adjoint(-wt * rows_c.b, n)
             c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
-        sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
-        system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(sbar), curvature,
-                                 sbar=sbar)
 
-        u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
-        normals = self._pair_normals(pb1)
-        vals, specs = self._rows(T, t, normals, u0)
+        u0 = self._u if self._u is not None else prep.ubar[..., self.free].reshape(n, nb)
+        vals, specs = self._rows(T, t, prep.normals, u0)
         seen = [np.zeros(v.shape, bool) for v in vals]  # working flags per candidate row
         working = Rows.empty(nb)
         for gi, v in enumerate(vals):
@@ -281,7 +335,7 @@ class CondensedBackend:
                 working = working.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
 
         def screen(u):
-            vals_u, _ = self._rows(T, t, normals, u)
+            vals_u, _ = self._rows(T, t, prep.normals, u)
             extra = Rows.empty(nb)
             for gi, v in enumerate(vals_u):
                 sel = (v > 1e-9) & ~seen[gi]
@@ -296,7 +350,7 @@ class CondensedBackend:
                     screen=screen, deadline=deadline, max_tight=48 if fb else _TIGHT_LARGE,
                     max_iter=6 if fb else 12)
         if not res.converged and self.fallback is not None:
-            sol = self.fallback.solve(x0, xref, uref, xbar, ubar)
+            sol = self.fallback.solve(x0, xref, uref, prep.xbar, prep.ubar)
             self.fallbacks += 1
             log.debug("active set did not settle in %d iterations: sparse QP fallback (%s)", res.iterations,
                       sol["status"])

@@ -6,6 +6,7 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +41,22 @@ class TickResult:
     slack: float  # max state-constraint slack used (0 = all constraints met)
     predicted: np.ndarray  # (n, H+1, 8) predicted poses
     notes: tuple[str, ...] = field(default=())  # e.g. followers re-pinned after a dropout
+    prepared: bool = False  # only the feedback phase ran, on a preparation (NetMpc.prepare)
+
+
+@dataclass
+class _Preparation:
+    """A prepared next tick: valid for these vehicles and exactly these references."""
+
+    act: np.ndarray
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    xr: np.ndarray  # x_ref of the active vehicles, sign-continuous
+    problem: CondensedBackend
+
+    def matches(self, act: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
+        return (np.array_equal(act, self.act) and np.array_equal(x_ref, self.x_ref)
+                and np.array_equal(u_ref, self.u_ref))
 
 
 def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
@@ -91,6 +108,8 @@ class NetMpc:
         self._umax = np.array(config.u_max)
         self._all_pairs: dict[int, np.ndarray] = {}  # m -> every (a, b) with a < b < m
         self._subgraphs: dict[bytes, tuple[np.ndarray, list[str]]] = {}
+        self._prepared: _Preparation | None = None
+        self.prepare_time = 0.0  # s, wall time of the last preparation
 
     # ------------------------------------------------------------------ problem cache
     def _sep_pairs(self, act: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -162,25 +181,71 @@ class NetMpc:
                 return self._fail(t0, active, "no vehicle with a valid pose")
             if not (np.all(np.isfinite(x_ref[act])) and np.all(np.isfinite(u_ref[act]))):
                 return self._fail(t0, active, "non-finite reference for an active vehicle")
-            xr = canonical_references(x_ref[act])
-            ur = u_ref[act]
-            x0 = dq.canonicalize(poses[act], xr[:, 0])
             pin, notes = self._subgraph(act)
-            distributed = self.cfg.mode == "distributed"
-            sep = self._sep_pairs(act, x0)
-            condensed = self.cfg.condensed
-            # the condensed backend takes the pairs per tick; the others are built for a pair set
-            prob = self.problem(act, pin, () if condensed or distributed else tuple(map(tuple, sep.tolist())))
-            xbar, ubar = self._linearisation_point(act, x0, xr, ur)
-            if distributed:  # neighbour separation slots are chosen per tick inside
-                sol = prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
-            elif condensed:  # separation rows are built per tick: no rebuild when pairs change
-                sol = prob.solve(x0, xr, ur, xbar, ubar, sep)
-            else:
-                sol = prob.solve(x0, xr, ur, xbar, ubar)
+            prep, self._prepared = self._prepared, None
+            fed = None
+            if prep is not None and prep.matches(act, x_ref, u_ref):  # RTI feedback phase only
+                fed = prep.problem.feedback(dq.canonicalize(poses[act], prep.xr[:, 0]))
+            sol = fed if fed is not None else self._solve(act, pin, poses, x_ref, u_ref)
         except Exception as exc:  # a control loop must never die on one tick
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
+        return self._result(t0, act, active, sol, notes, prepared=fed is not None)
+
+    def _solve(self, act: np.ndarray, pin: np.ndarray, poses: np.ndarray, x_ref: np.ndarray,
+               u_ref: np.ndarray) -> dict[str, Any]:
+        """A whole real-time iteration from the measured poses (no preparation to use)."""
+        xr = canonical_references(x_ref[act])
+        ur = u_ref[act]
+        x0 = dq.canonicalize(poses[act], xr[:, 0])
+        distributed = self.cfg.mode == "distributed"
+        sep = self._sep_pairs(act, x0)
+        condensed = self.cfg.condensed
+        # the condensed backend takes the pairs per tick; the others are built for a pair set
+        prob = self.problem(act, pin, () if condensed or distributed else tuple(map(tuple, sep.tolist())))
+        xbar, ubar = self._linearisation_point(act, x0, xr, ur)
+        if distributed:  # neighbour separation slots are chosen per tick inside
+            return prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
+        if condensed:  # separation rows are built per tick: no rebuild when pairs change
+            return prob.solve(x0, xr, ur, xbar, ubar, sep)
+        return prob.solve(x0, xr, ur, xbar, ubar)
+
+    def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
+        """The preparation phase of the next tick's real-time iteration (condensed backend).
+
+        Linearises and condenses around the plan's next state, so that the next ``tick`` with
+        these same references (and the same vehicles) only solves the QP from the measured
+        poses, which enter it linearly: the solve between telemetry and setpoint shrinks to
+        that (Diehl's RTI split). Any other next tick solves in full. Returns whether a
+        preparation was made; never raises.
+        """
+        self._prepared = None
+        if not self.cfg.condensed or self.cfg.mode == "distributed" or not self._pvalid.any():
+            return False
+        t0 = time.perf_counter()
+        try:
+            x_ref = np.array(x_ref, dtype=float)
+            u_ref = np.array(u_ref, dtype=float)
+            n, H = self.n, self.cfg.horizon
+            act = np.flatnonzero(self._pvalid)
+            if x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6) or not (
+                    np.all(np.isfinite(x_ref[act])) and np.all(np.isfinite(u_ref[act]))):
+                return False
+            xr, ur = canonical_references(x_ref[act]), u_ref[act]
+            x0 = dq.canonicalize(self._px[act, 1], xr[:, 0])  # where the plan puts them next tick
+            prob = self.problem(act, self._subgraph(act)[0])
+            xbar, ubar = self._linearisation_point(act, x0, xr, ur)
+            prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0))
+            self._prepared = _Preparation(act, x_ref, u_ref, xr, prob)
+        except Exception:
+            log.exception("net-mpc preparation failed (the next tick solves in full)")
+            return False
+        self.prepare_time = time.perf_counter() - t0
+        return True
+
+    def _result(self, t0: float, act: np.ndarray, active: np.ndarray, sol: dict[str, Any], notes: list[str],
+                prepared: bool) -> TickResult:
+        n, H = self.n, self.cfg.horizon
         if not sol["ok"]:
             self._pvalid[act] = False
             return self._fail(t0, active, sol["status"], sol["iterations"], tuple(notes))
@@ -194,7 +259,7 @@ class NetMpc:
         pred[act] = X
         return TickResult(u=u, active=active, ok=True, status="ok", solve_time=time.perf_counter() - t0,
                           iterations=sol["iterations"], cost=sol["cost"], slack=max(sol["slack"], 0.0),
-                          predicted=pred, notes=tuple(notes))
+                          predicted=pred, notes=tuple(notes), prepared=prepared)
 
     def _linearisation_point(self, act: np.ndarray, x0: np.ndarray, xr: np.ndarray,
                              ur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
