@@ -78,11 +78,13 @@ async def _fly(n: int, seconds: float, base_port: int, log_dir: Path, **controll
     wall = np.array([t.get("solve_time") or np.nan for t in flight.ticks], float)
     busy = (cpu["c1"] - cpu["c0"]) / max(cpu["t1"] - cpu["t0"], 1e-9)
     prepared = [bool(t.get("prepared")) for t in flight.ticks]
+    mpc = np.array([t.get("mpc_time") or np.nan for t in flight.ticks], float)
     return {
         "n": n, "state": summary.state, "ticks": summary.ticks, "deadline_misses": summary.deadline_misses,
         "latency_median_ms": 1e3 * float(np.nanmedian(lat)),
         "latency_p90_ms": 1e3 * float(np.nanpercentile(lat, 90)),
         "tick_median_ms": 1e3 * float(np.nanmedian(wall)), "tick_max_ms": 1e3 * float(np.nanmax(wall)),
+        "mpc_median_ms": 1e3 * float(np.nanmedian(mpc)),
         "cpu_percent": 100 * busy, "cpu_percent_per_vehicle": 100 * busy / n,
         "prepared_percent": 100 * float(np.mean(prepared)) if prepared else float("nan"),
     }
@@ -99,15 +101,15 @@ def bench_flight(n: int, seconds: float = 60.0, base_port: int = 24540, **contro
             nan = float("nan")
             return {"n": n, "state": f"error: {exc}", "ticks": 0, "deadline_misses": 0,
                     "latency_median_ms": nan, "latency_p90_ms": nan, "tick_median_ms": nan,
-                    "tick_max_ms": nan, "cpu_percent": nan, "cpu_percent_per_vehicle": nan,
-                    "prepared_percent": nan}
+                    "mpc_median_ms": nan, "tick_max_ms": nan, "cpu_percent": nan,
+                    "cpu_percent_per_vehicle": nan, "prepared_percent": nan}
 
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = ("n", "state", "ticks", "misses", "latency med ms", "latency p90 ms", "tick med ms", "tick max ms",
-            "CPU %", "CPU %/vehicle", "prepared %")
+            "MPC med ms", "CPU %", "CPU %/vehicle", "prepared %")
     keys = ("n", "state", "ticks", "deadline_misses", "latency_median_ms", "latency_p90_ms", "tick_median_ms",
-            "tick_max_ms", "cpu_percent", "cpu_percent_per_vehicle", "prepared_percent")
+            "tick_max_ms", "mpc_median_ms", "cpu_percent", "cpu_percent_per_vehicle", "prepared_percent")
     cells = [[f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys] for r in rows]
     w = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(head)]
     out = ["  ".join(h.ljust(x) for h, x in zip(head, w)), "  ".join("-" * x for x in w)]

@@ -10,7 +10,8 @@ Format (version 1), one JSON object per line, each with a ``type``:
   v_xyz per vehicle), ``status``, ``ok``, ``solve_time`` (s), ``deadline_miss`` (bool),
   ``latency`` / ``latency_max`` (s, median / max over vehicles from receiving the pose used to
   sending its setpoint),
-  ``slack``, ``cost``, ``prepared`` (only the QP's feedback phase ran, on the preparation
+  ``slack``, ``cost``, ``mpc_time`` (s, the Net-MPC's own share of ``solve_time``, in the
+  solver process), ``prepared`` (only the QP's feedback phase ran, on the preparation
   made the tick before: NetMpc.prepare), and in simulation ``truth`` (the stub's ground-truth
   vec8 per vehicle).
 - ``event``: ``t``, ``event`` (e.g. ``phase``, ``failsafe``, ``vehicle_dropped``), ``vehicle``

@@ -610,6 +610,7 @@ class MissionRunner:
             slack=float(res.slack) if res is not None else None,
             cost=_finite(res.cost) if res is not None else None,
             prepared=bool(res.prepared) if res is not None else False,
+            mpc_time=res.solve_time if res is not None else None,
             truth=self.truth() if self.truth is not None else None,
         )
 
