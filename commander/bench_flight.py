@@ -5,7 +5,8 @@ commander's alone: links (telemetry parsing, setpoint streams), the control tick
 Net-MPC (its solver process included). Reported per run: telemetry-to-setpoint latency per
 tick (age of the pose used plus the time until its setpoint left, median and p90 over ticks
 of the per-tick median over vehicles), tick wall time, deadline misses, CPU per vehicle in
-the mission phase, and the share of ticks that ran only the QP's feedback phase (prepared).
+the mission phase, the share of ticks that ran only the QP's feedback phase (prepared), and
+the closest any two vehicles came (as measured over MAVLink; d_min is 1 m).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from commander import dq
 from commander.flightlog import read_flight_log
 from commander.mission import parse_mission
 
@@ -79,6 +81,13 @@ async def _fly(n: int, seconds: float, base_port: int, log_dir: Path, **controll
     busy = (cpu["c1"] - cpu["c0"]) / max(cpu["t1"] - cpu["t0"], 1e-9)
     prepared = [bool(t.get("prepared")) for t in flight.ticks]
     mpc = np.array([t.get("mpc_time") or np.nan for t in flight.ticks], float)
+    closest = float("nan")  # closest pair over the mission, as the commander measured it
+    for t in flight.ticks:
+        truth = [v for v in t.get("truth") or t.get("measured") or () if v is not None]
+        if len(truth) > 1:
+            p = dq.translation(np.array(truth, float))
+            d = np.linalg.norm(p[:, None] - p[None], axis=-1) + 1e9 * np.eye(len(p))
+            closest = float(np.nanmin([closest, d.min()]))
     return {
         "n": n, "state": summary.state, "ticks": summary.ticks, "deadline_misses": summary.deadline_misses,
         "latency_median_ms": 1e3 * float(np.nanmedian(lat)),
@@ -87,6 +96,7 @@ async def _fly(n: int, seconds: float, base_port: int, log_dir: Path, **controll
         "mpc_median_ms": 1e3 * float(np.nanmedian(mpc)),
         "cpu_percent": 100 * busy, "cpu_percent_per_vehicle": 100 * busy / n,
         "prepared_percent": 100 * float(np.mean(prepared)) if prepared else float("nan"),
+        "closest_pair_m": closest,
     }
 
 
@@ -102,14 +112,15 @@ def bench_flight(n: int, seconds: float = 60.0, base_port: int = 24540, **contro
             return {"n": n, "state": f"error: {exc}", "ticks": 0, "deadline_misses": 0,
                     "latency_median_ms": nan, "latency_p90_ms": nan, "tick_median_ms": nan,
                     "mpc_median_ms": nan, "tick_max_ms": nan, "cpu_percent": nan,
-                    "cpu_percent_per_vehicle": nan, "prepared_percent": nan}
+                    "cpu_percent_per_vehicle": nan, "prepared_percent": nan, "closest_pair_m": nan}
 
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = ("n", "state", "ticks", "misses", "latency med ms", "latency p90 ms", "tick med ms", "tick max ms",
-            "MPC med ms", "CPU %", "CPU %/vehicle", "prepared %")
+            "MPC med ms", "CPU %", "CPU %/vehicle", "prepared %", "closest pair m")
     keys = ("n", "state", "ticks", "deadline_misses", "latency_median_ms", "latency_p90_ms", "tick_median_ms",
-            "tick_max_ms", "mpc_median_ms", "cpu_percent", "cpu_percent_per_vehicle", "prepared_percent")
+            "tick_max_ms", "mpc_median_ms", "cpu_percent", "cpu_percent_per_vehicle", "prepared_percent",
+            "closest_pair_m")
     cells = [[f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys] for r in rows]
     w = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(head)]
     out = ["  ".join(h.ljust(x) for h, x in zip(head, w)), "  ".join("-" * x for x in w)]

@@ -174,3 +174,39 @@ def test_netmpc_prepared_ticks_fly_the_hexagon_climb():
     res = mpc.tick(x, moved, ur)
     assert res.ok and not res.prepared and res.u[:, 5].min() > 0  # climbs to the new slots
     assert not mpc.prepare(np.zeros((6, H + 1, 8)) * np.nan, ur)  # bad references: nothing prepared
+
+
+def test_separation_filter_keeps_a_scramble_apart():
+    # 16 vehicles on a 3 m grid swap places through the middle (d_min = 1 m): the filter keeps
+    # every pair out of d_min on the exact kinematics, and the swarm still gets there
+    from commander.netmpc import NetMpc
+    from commander.netmpc.safety import SeparationFilter
+
+    n = 16
+    grid = np.array([((i % 4) * 3.0, (i // 4) * 3.0, 5.0) for i in range(n)])
+    targets = grid[::-1].copy()
+    ring = ring_graph(n)
+    sep = []
+    for rate in (2.5, 0.0):
+        mpc = NetMpc(MpcConfig(d_min=1.0, barrier_rate=rate), ring, np.ones(n))
+        xr, ur = static_reference(targets, H)
+        x = dq.from_position_yaw(grid, np.zeros(n))
+        closest = np.inf
+        for k in range(80):
+            res = mpc.tick(x, xr, ur, k * TS)
+            assert res.ok
+            x = dq.step(x, res.u, TS)
+            p = dq.translation(x)
+            closest = min(closest, (np.linalg.norm(p[:, None] - p[None], axis=-1) + 1e9 * np.eye(n)).min())
+        sep.append(closest)
+        if rate:
+            assert np.linalg.norm(p - targets, axis=1).max() < 0.05
+            assert sum(f.solves for f in mpc._filters.values()) > 0
+    assert sep[0] >= 1.0 > sep[1]  # without the filter the capped QP iterates let pairs in
+
+    # the filter alone: a head-on pair slows to hold d_min, sideways motion is left alone
+    f = SeparationFilter(2, 1.0, np.array([3.0, 3.0, 2.0]), 2.5, 5.0)
+    p = np.array([[0.0, 0, 5], [1.5, 0, 5]])
+    v = f(p, np.array([[2.0, 1.0, 0], [-2.0, 0, 0]]))
+    assert -(v[0, 0] - v[1, 0]) >= -2.5 * 0.5 - 1e-6 and np.isclose(v[0, 1], 1.0, atol=1e-4)
+    assert np.array_equal(f(p, np.array([[-1.0, 0, 0], [1.0, 0, 0]])), [[-1.0, 0, 0], [1.0, 0, 0]])

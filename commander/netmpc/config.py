@@ -42,6 +42,9 @@ class MpcConfig:
     # condensed ("pdas"): share of Ts its active-set iterations may take; past it the best
     # iterate so far is the tick's real-time-iteration step (a scramble of many vehicles)
     solve_budget: float = 0.4
+    # separation safety filter on the first input (safety.py): pairs close in no faster than
+    # barrier_rate (|p_a - p_b| - d_min) (1/s, < 1/ts); 0 turns it off
+    barrier_rate: float = 2.5
     sweeps: int = 1  # distributed: Jacobi sweeps per tick (1 = one exchange per tick)
     jacobi_damping: float = 1.0  # distributed: convex combination of new and old neighbour plans
 

@@ -19,6 +19,7 @@ from .model import VehicleModel
 from .nlp import NlpBackend
 from .problem import layout_for
 from .qp import QpBackend
+from .safety import SeparationFilter
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,7 @@ class NetMpc:
         self._all_pairs: dict[int, np.ndarray] = {}  # m -> every (a, b) with a < b < m
         self._subgraphs: dict[bytes, tuple[np.ndarray, list[str]]] = {}
         self._prepared: _Preparation | None = None
+        self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
         self.prepare_time = 0.0  # s, wall time of the last preparation
 
     # ------------------------------------------------------------------ problem cache
@@ -255,6 +257,19 @@ class NetMpc:
         self._pvalid[act] = True
         u = np.zeros((n, 6))
         u[act] = np.clip(U[:, 0], -self._umax, self._umax)
+        cfg = self.cfg
+        if cfg.d_min is not None and cfg.barrier_rate > 0 and act.size > 1:  # the last word on separation
+            m = act.size
+            if m not in self._filters:
+                reach = cfg.d_min + 4.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts  # two ticks closing
+                self._filters[m] = SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
+                                                    reach, ts=cfg.ts)
+            try:
+                u[act, 3:] = self._filters[m](dq.translation(X[:, 0]), u[act, 3:], u[act, 2])
+            except Exception:  # never unfiltered: hover, the state every barrier row allows
+                log.exception("separation filter failed: the vehicles hover this tick")
+                u[act, 3:] = 0.0
+                notes.append("separation filter failed: hover")
         pred = np.full((n, H + 1, 8), np.nan)
         pred[act] = X
         return TickResult(u=u, active=active, ok=True, status="ok", solve_time=time.perf_counter() - t0,
