@@ -85,6 +85,8 @@ async def fly(
     import links
 
     link = link or mission.link.get("backend", "pymavlink")
+    if dashboard:  # a typo must not cost the last flight's logs: checked before they are opened
+        _address(dashboard)
     log_dir.mkdir(parents=True, exist_ok=True)
     tlog = log_dir / "flight.tlog"
     timeout = connect_timeout if connect_timeout is not None else mission.failsafe.connect_timeout
@@ -152,16 +154,20 @@ async def fly(
     return summary
 
 
+def _address(where: str) -> tuple[str, int]:
+    host, _, port = where.rpartition(":")
+    try:
+        return host or "127.0.0.1", int(port)
+    except ValueError:
+        raise FlightError(f"--dashboard: {where!r} is not HOST:PORT") from None
+
+
 async def _start_dashboard(runner: MissionRunner, where: str) -> Any:
     from commander.dashboard import start_dashboard
 
-    host, _, port = where.rpartition(":")
+    host, port_no = _address(where)
     try:
-        port_no = int(port)
-    except ValueError:
-        raise FlightError(f"--dashboard: {where!r} is not HOST:PORT") from None
-    try:
-        return await start_dashboard(runner, host=host or "127.0.0.1", port=port_no)  # prints URL + token
+        return await start_dashboard(runner, host=host, port=port_no)  # prints URL + token
     except OSError as exc:
         raise FlightError(f"dashboard: cannot listen on {where}: {exc.strerror or exc}") from None
 

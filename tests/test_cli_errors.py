@@ -61,9 +61,10 @@ def test_report_of_missing_or_garbage_log(tmp_path):
     one_line_error(swarm("report", str(junk)), "junk.jsonl")
 
 
-def test_bad_dashboard_address():
-    one_line_error(swarm("demo", QUICK, "--dashboard", "nowhere", "--base-port", str(free_ports(1)[0])),
-                   "nowhere")
+def test_bad_dashboard_address(tmp_path):
+    one_line_error(swarm("demo", QUICK, "--dashboard", "nowhere", "--base-port", str(free_ports(1)[0]),
+                         "--log-dir", str(tmp_path)), "nowhere")
+    assert not list(tmp_path.iterdir())  # refused before any log was opened (the last flight's stay)
 
 
 def test_signing_key_problems(tmp_path):
