@@ -12,14 +12,23 @@ from commander.netmpc import MpcConfig, NetMpc
 from commander.netmpc.bench_tick import static_reference
 
 
-async def test_solver_process_solves_and_a_dead_one_is_replaced():
-    mpc = NetMpc(MpcConfig(), np.zeros((1, 1)), np.ones(1))
-    ct = ControlTick(mpc, [1], deadline=5.0)
+async def one_vehicle_3m_west_of_its_slot() -> tuple:
+    """A ControlTick with its solver process warmed up, a snapshot, and the references."""
+    ct = ControlTick(NetMpc(MpcConfig(), np.zeros((1, 1)), np.ones(1)), [1], deadline=5.0)
+    pose = dq.from_position_yaw(np.array([0.0, 0, 5]), 0.0)
+    snaps = {1: Snapshot(pose=pose, velocity=np.zeros(3), age=0.01)}
+    xr, ur = static_reference(np.array([[3.0, 0, 5]]), 15)
     try:
-        snaps = {1: Snapshot(pose=dq.from_position_yaw(np.array([0.0, 0, 5]), 0.0), velocity=np.zeros(3),
-                             age=0.01)}
-        xr, ur = static_reference(np.array([[3.0, 0, 5]]), 15)
         await ct.warm_up(snaps, xr, ur)
+    except BaseException:
+        ct.close()
+        raise
+    return ct, snaps, xr, ur
+
+
+async def test_solver_process_solves_and_a_dead_one_is_replaced():
+    ct, snaps, xr, ur = await one_vehicle_3m_west_of_its_slot()
+    try:
         out = await ct.run(snaps, xr, ur, 0.0)
         assert out.result is not None and out.result.ok and not out.deadline_miss
         assert out.setpoints[1][0][0] > 0.5  # flies towards the reference, 3 m east
@@ -38,13 +47,8 @@ async def test_solver_process_solves_and_a_dead_one_is_replaced():
 async def test_the_solver_process_prepares_the_next_tick():
     # RTI split across processes: prepare() queues the preparation; the next run with the same
     # references only runs the feedback phase there
-    mpc = NetMpc(MpcConfig(), np.zeros((1, 1)), np.ones(1))
-    ct = ControlTick(mpc, [1], deadline=5.0)
+    ct, snaps, xr, ur = await one_vehicle_3m_west_of_its_slot()
     try:
-        snaps = {1: Snapshot(pose=dq.from_position_yaw(np.array([0.0, 0, 5]), 0.0), velocity=np.zeros(3),
-                             age=0.01)}
-        xr, ur = static_reference(np.array([[3.0, 0, 5]]), 15)
-        await ct.warm_up(snaps, xr, ur)
         out = await ct.run(snaps, xr, ur, 0.0)
         assert out.result.ok and not out.result.prepared
         ct.prepare(xr, ur)

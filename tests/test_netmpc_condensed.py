@@ -177,18 +177,20 @@ def test_netmpc_prepared_ticks_fly_the_hexagon_climb():
 
 
 def test_separation_filter_keeps_a_scramble_apart():
-    # 16 vehicles on a 3 m grid swap places through the middle (d_min = 1 m): the filter keeps
-    # every pair out of d_min on the exact kinematics, and the swarm still gets there
+    # 9 vehicles on a 3 m grid swap places through the middle (d_min = 1 m): the filter keeps
+    # every pair out of d_min on the exact kinematics, and the swarm still gets there. Up to 12
+    # vehicles a tick that does not settle goes to the sparse QP, and a whole Ts of budget
+    # leaves the iteration caps, not the clock, to stop the active set: the same on any machine
     from commander.netmpc import NetMpc
     from commander.netmpc.safety import SeparationFilter
 
-    n = 16
-    grid = np.array([((i % 4) * 3.0, (i // 4) * 3.0, 5.0) for i in range(n)])
+    n = 9
+    grid = np.array([((i % 3) * 3.0, (i // 3) * 3.0, 5.0) for i in range(n)])
     targets = grid[::-1].copy()
     ring = ring_graph(n)
     sep = []
     for rate in (2.5, 0.0):
-        mpc = NetMpc(MpcConfig(d_min=1.0, barrier_rate=rate), ring, np.ones(n))
+        mpc = NetMpc(MpcConfig(d_min=1.0, barrier_rate=rate, solve_budget=1.0), ring, np.ones(n))
         xr, ur = static_reference(targets, H)
         x = dq.from_position_yaw(grid, np.zeros(n))
         closest = np.inf
@@ -202,7 +204,7 @@ def test_separation_filter_keeps_a_scramble_apart():
         if rate:
             assert np.linalg.norm(p - targets, axis=1).max() < 0.05
             assert sum(f.solves for f in mpc._filters.values()) > 0
-    assert sep[0] >= 1.0 > sep[1]  # without the filter the capped QP iterates let pairs in
+    assert sep[0] >= 1.0 > sep[1]  # without the filter the linearised rows let a pair in (0.96 m)
 
     # the filter alone: a head-on pair slows to hold d_min, sideways motion is left alone
     f = SeparationFilter(2, 1.0, np.array([3.0, 3.0, 2.0]), 2.5, 5.0)

@@ -56,7 +56,7 @@ class _Prepared:
     aug: np.ndarray  # (n, H, 8, 9 + nb) [s_k | Phi_k | S_k] for k = 1..H
     pos: np.ndarray  # (n, H, 3, 9 + nb) the same for the positions
     pb1: np.ndarray
-    sw: np.ndarray  # (n, 8H, nb) S with the stage weights
+    s_weighted: np.ndarray  # (n, 8H, nb) S with the stage weights
     system: KroneckerSystem
     normals: tuple
 
@@ -93,8 +93,10 @@ class CondensedBackend:
             w[a, b] -= g
             w[b, a] -= g
         self.w = w
-        self.wk = np.ones(H)
-        self.wk[-1] = cfg.terminal_weight
+        wk = np.ones(H)
+        wk[-1] = cfg.terminal_weight
+        # square roots of the stage weights, folded into S and s; None for the default all-ones
+        self._wk_root = None if cfg.terminal_weight == 1.0 else np.sqrt(wk)
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis
         self._w_op = w if n <= 256 else sp.csr_matrix(w)
         self._s_eig: tuple[np.ndarray, np.ndarray] | None = None  # and its input basis, refreshed
@@ -289,10 +291,8 @@ class CondensedBackend:
             self.pairs = self._range
         e0, aug, pos, pb1 = self._condense(x0, xref, xbar, ubar)
         S = aug[..., _C0:]
-        if cfg.terminal_weight == 1.0:  # (the default) no weighting pass over S
-            Sw = S.reshape(n, 8 * H, nb)  # a view of the workspace
-        else:
-            Sw = (S * np.sqrt(self.wk)[None, :, None, None]).reshape(n, 8 * H, nb)
+        # the default needs no weighting pass over S: a view of the workspace
+        Sw = (S if self._wk_root is None else S * self._wk_root[None, :, None, None]).reshape(n, 8 * H, nb)
         T = pos[..., _C0:]
         curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
         sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
@@ -303,7 +303,7 @@ class CondensedBackend:
     def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
         deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
-        xref, uref, Sw, system = prep.xref, prep.uref, prep.sw, prep.system
+        xref, uref, Sw, system = prep.xref, prep.uref, prep.s_weighted, prep.system
         S, T = prep.aug[..., _C0:], prep.pos[..., _C0:]
         # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
         e0 = dq.error(x0, xref[:, 0])
@@ -312,7 +312,7 @@ class CondensedBackend:
         if np.any(delta):
             s = s + np.einsum("nkij,nj->nki", prep.aug[..., 1:_C0], delta)
             t = t + np.einsum("nkij,nj->nki", prep.pos[..., 1:_C0], delta)
-        sw = (s if cfg.terminal_weight == 1.0 else s * np.sqrt(self.wk)[None, :, None]).reshape(n, 8 * H)
+        sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
         ws = self.w @ sw
         ur = uref[..., self.free].reshape(n, nb)
         dev = cfg.input_cost == "deviation"
@@ -327,22 +327,21 @@ class CondensedBackend:
         u0 = self._u if self._u is not None else prep.ubar[..., self.free].reshape(n, nb)
         vals, specs = self._rows(T, t, prep.normals, u0)
         seen = [np.zeros(v.shape, bool) for v in vals]  # working flags per candidate row
-        working = Rows.empty(nb)
-        for gi, v in enumerate(vals):
-            sel = v > -_SCREEN_MARGIN
-            seen[gi] |= sel
-            if sel.any():
-                working = working.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
 
-        def screen(u):
-            vals_u, _ = self._rows(T, t, prep.normals, u)
-            extra = Rows.empty(nb)
-            for gi, v in enumerate(vals_u):
-                sel = (v > 1e-9) & ~seen[gi]
+        def admit(values: list[np.ndarray], above: float) -> Rows:
+            """Rows not yet working whose value exceeds ``above``, materialised and marked."""
+            rows = Rows.empty(nb)
+            for gi, v in enumerate(values):
+                sel = (v > above) & ~seen[gi]
                 if sel.any():
                     seen[gi] |= sel
-                    extra = extra.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
-            return extra
+                    rows = rows.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
+            return rows
+
+        working = admit(vals, -_SCREEN_MARGIN)  # near their bound at the warm start
+
+        def screen(u):  # violated at u
+            return admit(self._rows(T, t, prep.normals, u)[0], 1e-9)
 
         # with an exact fallback at hand, give up early (6 iterations: a settling tick takes 2-4)
         fb = self.fallback is not None

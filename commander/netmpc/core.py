@@ -200,17 +200,14 @@ class NetMpc:
         xr = canonical_references(x_ref[act])
         ur = u_ref[act]
         x0 = dq.canonicalize(poses[act], xr[:, 0])
-        distributed = self.cfg.mode == "distributed"
-        sep = self._sep_pairs(act, x0)
-        condensed = self.cfg.condensed
-        # the condensed backend takes the pairs per tick; the others are built for a pair set
-        prob = self.problem(act, pin, () if condensed or distributed else tuple(map(tuple, sep.tolist())))
         xbar, ubar = self._linearisation_point(act, x0, xr, ur)
-        if distributed:  # neighbour separation slots are chosen per tick inside
+        if self.cfg.mode == "distributed":  # neighbour separation slots are chosen per tick inside
+            prob = self.problem(act, pin)
             return prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
-        if condensed:  # separation rows are built per tick: no rebuild when pairs change
-            return prob.solve(x0, xr, ur, xbar, ubar, sep)
-        return prob.solve(x0, xr, ur, xbar, ubar)
+        sep = self._sep_pairs(act, x0)
+        if self.cfg.condensed:  # separation rows are built per tick: no rebuild when pairs change
+            return self.problem(act, pin).solve(x0, xr, ur, xbar, ubar, sep)
+        return self.problem(act, pin, tuple(map(tuple, sep.tolist()))).solve(x0, xr, ur, xbar, ubar)
 
     def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
         """The preparation phase of the next tick's real-time iteration (condensed backend).
