@@ -12,10 +12,9 @@ h = |p_a - p_b| - d_min,
 so a pair approaches d_min at most exponentially, and a pair already inside gets no closer
 (a control barrier function, as in the safety barrier certificates of Wang, Ames and
 Egerstedt, IEEE T-RO 2017). With rate Ts < 1 a pair held to it cannot cross d_min within
-one tick of constant velocity. The MPC's plan
-is left as it is; the next tick re-plans from where the vehicles are. One small QP over the
-3 n velocities, built once; when the MPC's velocities already satisfy every row (the steady
-state) it is not solved.
+one tick of constant velocity. The MPC's plan is left as it is; the next tick re-plans from
+where the vehicles are. One small QP over the 3 n velocities, built once; when the MPC's
+velocities already satisfy every row (the steady state) it is not solved.
 """
 
 from __future__ import annotations
