@@ -25,8 +25,18 @@ from commander.control import ControlTick, Snapshot, StalePolicy
 from commander.flightlog import FlightLogWriter
 from commander.mission import Mission
 from commander.netmpc import NetMpc
+from links.state import world_states
 
 log = logging.getLogger(__name__)
+
+# A tick starts on fresh telemetry: it waits (at most a quarter of Ts) until half of the
+# vehicles in the problem have a LOCAL_POSITION_NED received since this long before its
+# nominal time, and the schedule then moves by the wait, so the next tick is nominally due
+# when that telemetry comes again (a phase lock). PX4 streams it at 30 Hz and the tick runs
+# at 5 Hz: without the lock the pose's age at the tick was fixed for a whole flight anywhere
+# in 0-33 ms, by the phase the two clocks happened to start with.
+_FRESH_WINDOW = 0.003  # s
+_FRESH_LEAD = 0.001  # s
 
 
 class State(enum.Enum):
@@ -408,7 +418,7 @@ class MissionRunner:
                 phase_t0 = time.monotonic()
                 below_since: float | None = None
                 while True:
-                    next_tick += self.ts
+                    next_tick += self.ts + await self._fresh_telemetry(next_tick)  # this tick's due time
                     await self._tick()
                     if self._request is not None:
                         return
@@ -440,15 +450,31 @@ class MissionRunner:
         finally:
             self.phase_name = ""
 
+    async def _fresh_telemetry(self, due: float) -> float:
+        """Wait until half the vehicles in the problem have a pose received since ``due`` minus
+        _FRESH_WINDOW (at most Ts / 4). Returns the shift for the schedule: when that half was
+        complete, relative to ``due``, less _FRESH_LEAD, so the next tick is due just before
+        the same telemetry comes again (0 on a timeout: telemetry missing is the failsafes'
+        business, not the schedule's)."""
+        tels = [self.vehicles[s].telemetry for s in self._active() if self.tracks[s].in_problem]
+        half = (len(tels) + 1) // 2
+        while tels:
+            now = time.monotonic()
+            ages = (t.age("local_position") for t in tels)
+            arrived = sorted(now - a for a in ages if a <= now - due + _FRESH_WINDOW)
+            if len(arrived) >= half:
+                return arrived[half - 1] - due - _FRESH_LEAD
+            if now >= due + 0.25 * self.ts:
+                return 0.0
+            await asyncio.sleep(0.001)
+        return 0.0
+
     def _snapshots(self) -> dict[int, Snapshot]:
-        out = {}
-        for sysid in self.ids:
-            tr = self.tracks[sysid]
-            if tr.excluded or not tr.in_problem:
-                continue
-            tel = self.vehicles[sysid].telemetry
-            out[sysid] = Snapshot(tel.pose, tel.velocity_enu, 0.0, tel.age("local_position"))
-        return out
+        ids = [s for s in self.ids if self.tracks[s].in_problem and not self.tracks[s].excluded]
+        poses, vel, ages = world_states([self.vehicles[s].telemetry.state for s in ids])
+        heard = np.isfinite(ages)
+        return {s: Snapshot(poses[i] if heard[i] else None, vel[i] if heard[i] else None, 0.0, float(ages[i]))
+                for i, s in enumerate(ids)}
 
     def _supervise(self) -> None:
         """Per-vehicle failsafes before a tick: lost links, OFFBOARD left, geofence, battery."""
@@ -542,11 +568,11 @@ class MissionRunner:
         tick_start = time.perf_counter()
         snapshots = self._snapshots()
         out = await self.control.run(snapshots, x_ref, u_ref, t)
+        lat = []  # telemetry-to-setpoint latency: age of the pose used + time until its setpoint left
         for sysid, (v_enu, yaw_rate) in out.setpoints.items():
             self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=self.setpoint_ttl)
-        # telemetry-to-setpoint latency: age of the pose used + time until its setpoint left
-        spent = time.perf_counter() - tick_start
-        lat = [snapshots[s].age + spent for s in out.setpoints if s in snapshots]
+            if sysid in snapshots:
+                lat.append(snapshots[sysid].age + time.perf_counter() - tick_start)
         if out.result is not None and out.result.ok:  # the next tick's preparation phase, now
             t_next = t + self.ts
             self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))

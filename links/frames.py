@@ -80,6 +80,21 @@ def q_enu_flu_to_ned_frd(q_wxyz: np.ndarray | list | tuple, r_world: np.ndarray 
     return _matrix_to_quat(R_ENU_NED @ m @ R_FRD_FLU)
 
 
+def world_poses(offset: np.ndarray, rot: np.ndarray, p_ned: np.ndarray, v_ned: np.ndarray,
+                q_ned_frd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Many vehicles' local NED telemetry at once -> world ENU positions (m, 3), velocities (m, 3)
+    and body FLU -> world ENU quaternions (m, 4), as the anchors' per-vehicle maps give them;
+    ``offset`` (m, 3), ``rot`` (m, 3, 3) their anchors. One batched conversion: per vehicle it
+    costs ~0.1 ms of small numpy and scipy calls (5 ms a tick for 50 vehicles)."""
+    q = np.asarray(q_ned_frd, dtype=float)
+    m = rot @ R_ENU_NED @ Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix() @ R_FRD_FLU
+    x, y, z, w = Rotation.from_matrix(m).as_quat().T
+    quat = np.stack([w, x, y, z], axis=1)
+    quat *= np.where(w < 0, -1.0, 1.0)[:, None]
+    pos = offset + np.einsum("nij,nj->ni", rot, ned_to_enu(p_ned))
+    return pos, np.einsum("nij,nj->ni", rot, ned_to_enu(v_ned)), quat
+
+
 def euler_ned_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """ATTITUDE's ZYX Euler angles (FRD in NED) -> quaternion (w, x, y, z), FRD -> NED."""
     x, y, z, w = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()

@@ -13,14 +13,14 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from commander import dq
-from links.frames import GeoPoint, SwarmFrame, VehicleAnchor, euler_ned_to_quat
+from links.frames import GeoPoint, SwarmFrame, VehicleAnchor, euler_ned_to_quat, world_poses
 
 log = logging.getLogger(__name__)
 
@@ -434,3 +434,23 @@ class VehicleState:
             "origin_source": self.origin_source,
             "ages": {k: round(a, 3) for k, a in self.ages().items()},
         }
+
+
+def world_states(states: Sequence[VehicleState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses (m, 8, unit DQ), velocities (m, 3), world ENU, and pose ages (m,) of many vehicles,
+    all read at one instant in one batched conversion (``VehicleState.pose`` one at a time
+    took 5 ms a control tick for 50 vehicles). NaN rows (age inf) where a vehicle is not
+    anchored yet or has sent no position or attitude."""
+    m = len(states)
+    poses, vel, ages = np.full((m, 8), np.nan), np.full((m, 3), np.nan), np.full(m, math.inf)
+    ok = [i for i, s in enumerate(states) if s.anchor is not None and s.p_ned is not None
+          and s.q_ned is not None]
+    if ok:
+        sel = [states[i] for i in ok]
+        anchors = [s.anchor for s in sel]
+        p, v, q = world_poses(np.array([a.offset for a in anchors]), np.array([a.rot for a in anchors]),
+                              np.array([s.p_ned for s in sel]), np.array([s.v_ned for s in sel]),
+                              np.array([s.q_ned for s in sel]))
+        poses[ok], vel[ok] = dq.from_pose(p, q), v
+        ages[ok] = [s.age("local_position") for s in sel]
+    return poses, vel, ages

@@ -98,8 +98,10 @@ def test_unsettled_active_set_falls_back_to_the_sparse_qp(monkeypatch):
     assert np.abs(c["u"] - s["u"]).max() < 1e-9
 
 
-def test_large_ring_solved_without_fallback():
-    # n = 25 > FALLBACK_MAX: the active-set method alone, from a scrambled ground start
+def test_large_ring_solved_without_fallback(monkeypatch):
+    # n = 25 > FALLBACK_MAX: the active-set method alone, from a scrambled ground start, solves
+    # the QP exactly when given the iterations (a tick gets _ITER_LARGE: test_scramble_...)
+    monkeypatch.setattr(condensed, "_ITER_LARGE", 12)
     n = 25
     ang = 2 * np.pi * np.arange(n) / n
     targets = np.stack([8 * np.cos(ang), 8 * np.sin(ang), np.full(n, 10.0)], axis=1)
@@ -207,8 +209,64 @@ def test_separation_filter_keeps_a_scramble_apart():
     assert sep[0] >= 1.0 > sep[1]  # without the filter the linearised rows let a pair in (0.96 m)
 
     # the filter alone: a head-on pair slows to hold d_min, sideways motion is left alone
-    f = SeparationFilter(2, 1.0, np.array([3.0, 3.0, 2.0]), 2.5, 5.0)
+    f = SeparationFilter(2, 1.0, np.array([3.0, 3.0, 2.0]), 2.5, 5.0, TS)
     p = np.array([[0.0, 0, 5], [1.5, 0, 5]])
     v = f(p, np.array([[2.0, 1.0, 0], [-2.0, 0, 0]]))
     assert -(v[0, 0] - v[1, 0]) >= -2.5 * 0.5 - 1e-6 and np.isclose(v[0, 1], 1.0, atol=1e-4)
     assert np.array_equal(f(p, np.array([[-1.0, 0, 0], [1.0, 0, 0]])), [[-1.0, 0, 0], [1.0, 0, 0]])
+
+
+def test_filter_holds_the_exact_step_of_turning_vehicles():
+    # the screw of a held DQ twist (dq.step) and the straight line PX4 flies: both kept
+    from commander.netmpc.safety import SeparationFilter, held_twist_displacement
+
+    rng = np.random.default_rng(4)
+    w = rng.normal(size=(6, 3))
+    w[0] = 0.0
+    w[1] = [0.0, 0.0, 1e-7]  # the series branch
+    v = rng.normal(scale=3.0, size=(6, 3))
+    x = dq.from_position_yaw(rng.normal(scale=10.0, size=(6, 3)), rng.uniform(-3, 3, 6))
+    moved = dq.translation(dq.step(x, np.concatenate([w, v], axis=1), TS)) - dq.translation(x)
+    assert np.abs(moved - np.einsum("nij,nj->ni", held_twist_displacement(w, TS), v)).max() < 1e-12
+
+    # two vehicles side by side 1.1 m apart, flying the same way while yawing hard in opposite
+    # senses: the straight lines stay parallel, the screws bend into each other
+    f = SeparationFilter(2, 1.0, np.array([3.0, 3.0, 2.0]), 2.5, 5.0, TS)
+    p = np.array([[0.0, 0.0, 5.0], [0.0, 1.1, 5.0]])
+    wz = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    v0 = np.array([[3.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    step = lambda vel: dq.translation(dq.step(dq.from_position_yaw(p, np.zeros(2)),  # noqa: E731
+                                              np.concatenate([wz, vel], axis=1), TS))
+    unfiltered = np.linalg.norm(np.subtract(*step(v0)))
+    assert unfiltered < 1.0  # 0.98 m: the screws alone break d_min
+    # h = 0.1 m may shrink by the factor 1 - rate Ts = 0.5 per tick, no more
+    assert np.linalg.norm(np.subtract(*step(f(p, v0, wz)))) >= 1.0 + 0.5 * 0.1 - 1e-7
+    assert np.allclose(f(p, v0), v0)  # not turning: parallel lines need nothing
+
+
+def test_scramble_of_50_forms_up_with_two_iterations_per_tick():
+    # 50 vehicles from a 3 m grid to a ring's circle slots (bench_flight's mission): well above
+    # FALLBACK_MAX, so each tick is at most two active-set iterations carried over from the
+    # last; the swarm forms up without a pair inside d_min. A whole Ts of budget: the cap, not
+    # the clock, decides, so this is the same on any machine
+    from commander.bench_flight import circle_mission
+    from commander.netmpc import NetMpc
+
+    n = 50
+    mission = circle_mission(n, 30.0, solve_budget=1.0)
+    cfg = mission.mpc_config()
+    mpc = NetMpc(cfg, mission.graph.adjacency, mission.graph.pinned, ids=mission.ids)
+    x = dq.from_position_yaw(np.array([((i % 8) * 3.0, (i // 8) * 3.0, 2.5) for i in range(n)]), np.zeros(n))
+    closest, formed = np.inf, None
+    for k in range(130):
+        xr, ur = mission.reference(k * cfg.ts, cfg.horizon, cfg.ts)
+        res = mpc.tick(x, xr, ur, k * cfg.ts)
+        assert res.ok and res.iterations <= condensed._ITER_LARGE
+        x = dq.step(x, res.u, cfg.ts)
+        p = dq.translation(x)
+        closest = min(closest, (np.linalg.norm(p[:, None] - p[None], axis=-1) + 1e9 * np.eye(n)).min())
+        err = np.linalg.norm(p - dq.translation(xr[:, 0]), axis=1).max()
+        formed = k if err < 0.1 and formed is None else (None if err >= 0.1 else formed)
+        mpc.prepare(*mission.reference((k + 1) * cfg.ts, cfg.horizon, cfg.ts))
+    assert closest >= 1.0 - 1e-6
+    assert formed is not None and formed < 100  # 45 m to go at 3 m/s: 75 ticks at the least

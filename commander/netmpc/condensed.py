@@ -41,6 +41,16 @@ FALLBACK_MAX = 12
 # Above it, rows held tight per active-set iteration: each is one more CG right-hand side (at
 # n = 50, 49 of them made one iteration ~170 ms); the others wait for the next iteration / tick
 _TIGHT_LARGE = 8
+# Above it, active-set iterations per tick: the set is carried from tick to tick and changes
+# by at most two iterations per tick (an online active-set strategy). More is worse, not
+# better: in a 50-vehicle grid-to-circle scramble the capped iterate after 3, 4 or 12
+# iterations (cycling among coupled separation rows) left the swarm stuck 2-4 m from its
+# slots, while 1 or 2 iterations per tick formed up in ~80 ticks (docs/performance.md). The
+# cap, not the clock, decides, so a tick's result does not depend on the machine's load
+# unless the solve budget runs out first.
+_ITER_LARGE = 2
+# ... and the CG tolerance of the linear solves in them: a bounded-time step needs no 1e-10
+_CG_TOL_LARGE = 1e-6
 _C0 = 9  # workspace columns before the inputs': the offset s_k and its sensitivity to e_0
 
 
@@ -297,7 +307,7 @@ class CondensedBackend:
         curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
         sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
         system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(sbar), curvature,
-                                 sbar=sbar)
+                                 sbar=sbar, tol=1e-10 if self.fallback is not None else _CG_TOL_LARGE)
         return _Prepared(xref, uref, xbar, ubar, e0, aug, pos, pb1, Sw, system, self._pair_normals(pb1))
 
     def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
@@ -347,7 +357,7 @@ class CondensedBackend:
         fb = self.fallback is not None
         res = solve(system, g, self.lo, self.hi, working, cfg.slack_weight, lam0=self._lam, u0=u0,
                     screen=screen, deadline=deadline, max_tight=48 if fb else _TIGHT_LARGE,
-                    max_iter=6 if fb else 12)
+                    max_iter=6 if fb else _ITER_LARGE)
         if not res.converged and self.fallback is not None:
             sol = self.fallback.solve(x0, xref, uref, prep.xbar, prep.ubar)
             self.fallbacks += 1

@@ -260,9 +260,9 @@ class NetMpc:
             if m not in self._filters:
                 reach = cfg.d_min + 4.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts  # two ticks closing
                 self._filters[m] = SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
-                                                    reach, ts=cfg.ts)
+                                                    reach, cfg.ts)
             try:
-                u[act, 3:] = self._filters[m](dq.translation(X[:, 0]), u[act, 3:], u[act, 2])
+                u[act, 3:] = self._filters[m](dq.translation(X[:, 0]), u[act, 3:], u[act, :3])
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
                 u[act, 3:] = 0.0

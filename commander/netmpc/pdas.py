@@ -83,6 +83,8 @@ class KroneckerSystem:
         self.uniform = bool(spread.max() <= 0.05 ** 2 * nbar)
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
         self.iterations = 0
+        self._blocks: np.ndarray | None = None  # block Jacobi: each vehicle's 2 w_ii S^T S + 2 r I
+        self._inv = self._inv_free = np.zeros(0)
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
         squeeze = v.ndim == 2
@@ -104,14 +106,22 @@ class KroneckerSystem:
         return (self.vw @ y.reshape(n, nb * k)).reshape(n, nb, k)
 
     def _block_inverse(self, free: np.ndarray) -> np.ndarray:
-        """Inverses of each vehicle's own diagonal block of K_FF (fixed rows/columns -> identity)."""
-        f = free.astype(float)
-        blk = 2.0 * self.w.diagonal()[:, None, None] * (self.s.transpose(0, 2, 1) @ self.s)
-        blk[:, np.arange(self.nb), np.arange(self.nb)] += 2.0 * self.r
-        blk *= f[:, :, None] * f[:, None, :]
-        i, j = np.nonzero(~free)
-        blk[i, j, j] = 1.0
-        return np.linalg.inv(blk)
+        """Inverses of each vehicle's own diagonal block of K_FF (fixed rows/columns -> identity);
+        only the vehicles whose free set changed since the last call are inverted again."""
+        if self._blocks is None:
+            self._blocks = 2.0 * self.w.diagonal()[:, None, None] * (self.s.transpose(0, 2, 1) @ self.s)
+            self._blocks[:, np.arange(self.nb), np.arange(self.nb)] += 2.0 * self.r
+            self._inv, redo = np.empty_like(self._blocks), np.arange(self.n)
+        else:
+            redo = np.flatnonzero((free != self._inv_free).any(axis=1))
+        if redo.size:
+            f = free[redo].astype(float)
+            blk = self._blocks[redo] * (f[:, :, None] * f[:, None, :])
+            i, j = np.nonzero(~free[redo])
+            blk[i, j, j] = 1.0
+            self._inv[redo] = np.linalg.inv(blk)
+            self._inv_free = free.copy()
+        return self._inv
 
     def solve(self, free: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         m = free[..., None].astype(float)

@@ -4,87 +4,133 @@ The Net-MPC holds d_min through soft rows of a QP solved in bounded time. In a s
 many vehicles its active-set iteration can be cut off before every row holds (50 vehicles
 crossing from a grid to a circle came within 5 cm of each other, docs/performance.md). This
 filter is the last step before the setpoints: the velocities closest to the MPC's first
-input that keep the velocity boxes and, for every pair within reach, the barrier condition on
-h = |p_a - p_b| - d_min,
+input that keep the velocity boxes and, for every pair within reach, the discrete barrier
+condition on h = |p_a - p_b| - d_min over one tick,
 
-    dh/dt = u^T (v_a - v_b) >= -rate h,   u = (p_a - p_b) / |p_a - p_b|,
+    u^T (D_a - D_b) >= -rate Ts max(h, 0),   u = (p_a - p_b) / |p_a - p_b|,
 
-so a pair approaches d_min at most exponentially, and a pair already inside gets no closer
-(a control barrier function, as in the safety barrier certificates of Wang, Ames and
-Egerstedt, IEEE T-RO 2017). With rate Ts < 1 a pair held to it cannot cross d_min within
-one tick of constant velocity. The MPC's plan is left as it is; the next tick re-plans from
-where the vehicles are. One small QP over the 3 n velocities, built once; when the MPC's
-velocities already satisfy every row (the steady state) it is not solved.
+with D the displacement the velocity makes in one tick. Since |p + D| >= |p| + u^T D (the
+norm is convex), that gives h after the tick >= (1 - rate Ts) h exactly, not to first order:
+a pair approaches d_min at most geometrically and a pair already inside gets no closer (a
+control barrier function, as in the safety barrier certificates of Wang, Ames and Egerstedt,
+IEEE T-RO 2017). D is linear in the velocity for two motions, and both are held:
+
+- straight, D = Ts v: how PX4 (and the stub, integrating at 100 Hz) flies a world-frame
+  velocity setpoint; the bound then holds all along the tick, not only at its end;
+- the DQ twist held over Ts (the model's step, dq.step), a screw: D = M(w) v with
+  M(w) = integral over the tick of exp(t [w]x), which bends off the straight line when the
+  vehicle turns (8.5 cm per tick at 1 rad/s and 4 m/s); rows only for turning vehicles.
+
+Zero velocities meet every row, so the QP is always feasible in exact arithmetic. The MPC's
+plan is left as it is; the next tick re-plans from where the vehicles are. One small sparse
+QP over the 3 n velocities; when the MPC's velocities already satisfy every row (the
+steady state) it is not solved.
 """
 
 from __future__ import annotations
 
 import logging
 
-import casadi as ca
+import clarabel
 import numpy as np
+import scipy.sparse as sp
 
 log = logging.getLogger(__name__)
 
+_ROW_TOL = 1e-7  # m/s: interior-point solutions are strictly inside, this is only rounding
+_WORKING_MARGIN = 0.5  # m/s: rows this close to their bound at the MPC's velocities start working
+_ROUNDS = 5  # solves with rows added before giving up (hover)
+
+
+def held_twist_displacement(w: np.ndarray, ts: float) -> np.ndarray:
+    """M (..., 3, 3) with p(ts) - p(0) = M v for a DQ twist (w, v) held over ts (dq.step).
+
+    The inertial twist turns the velocity at rate w: p_dot(t) = exp(t [w]x) v, so M =
+    ts I + (1 - cos th) / |w|^2 [w]x + (th - sin th) / |w|^3 [w]x^2, th = |w| ts."""
+    w = np.asarray(w, float)
+    a = np.linalg.norm(w, axis=-1)[..., None, None]
+    th = a * ts
+    small = th < 1e-4  # Taylor: ts^2 / 2, ts^3 / 6
+    a = np.where(small, 1.0, a)
+    c1 = np.where(small, ts ** 2 / 2, (1 - np.cos(th)) / a ** 2)
+    c2 = np.where(small, ts ** 3 / 6, (th - np.sin(th)) / a ** 3)
+    z = np.zeros(w.shape[:-1])
+    k = np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1), np.stack([w[..., 2], z, -w[..., 0]], -1),
+                  np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+    return ts * np.eye(3) + c1 * k + c2 * (k @ k)
+
 
 class SeparationFilter:
-    """The filter for ``n`` vehicles: a dense QP over their 3 n velocities with room for
-    ``max_rows`` pairs (the closest, when more are within reach), built once. ``ts``: the
-    tick over which a twist is held (see ``__call__``'s ``yaw_rate``)."""
+    """The filter for ``n`` vehicles and the tick ``ts``.
 
-    def __init__(self, n: int, d_min: float, v_max: np.ndarray, rate: float, reach: float,
-                 max_rows: int | None = None, ts: float = 0.0) -> None:
+    The QP is solved by Clarabel (an interior-point method: a fixed ~15 iterations, strictly
+    feasible iterates; OSQP's ADMM took up to 0.6 s on the degenerate crowds of a 100-vehicle
+    scramble) on sparse matrices (each row touches two vehicles), over a working set: the rows
+    the MPC's velocities violate or nearly meet; rows the solution violates are added and it
+    is solved again. A solution meeting every row of a subset is the whole problem's solution."""
+
+    def __init__(self, n: int, d_min: float, v_max: np.ndarray, rate: float, reach: float, ts: float) -> None:
         self.n, self.d_min, self.rate, self.reach, self.ts = n, d_min, rate, reach, ts
         self.vmax = np.broadcast_to(np.asarray(v_max, float), (n, 3))
-        self.rows = max_rows or 8 * n
         self._a, self._b = np.triu_indices(n, 1)
-        # OSQP (bundled with CasADi), ~20 ms for 50 vehicles in a scramble; the pdas solver
-        # cycles on these many coupled rows, and qpOASES prints a banner on stdout
-        self._qp = ca.conic("separation_filter", "osqp",
-                            {"h": ca.Sparsity.diag(3 * n), "a": ca.Sparsity.dense(self.rows, 3 * n)},
-                            {"osqp": {"verbose": False, "polish": False, "eps_abs": 1e-6, "eps_rel": 1e-6},
-                             "error_on_fail": False})
-        self._h = ca.DM.eye(3 * n) * 2.0
-        self._box = self.vmax.ravel()
+        self._hessian = sp.eye(3 * n, format="csc") * 2.0
+        self._box = sp.vstack([sp.eye(3 * n), -sp.eye(3 * n)], format="csc")
+        self._settings = clarabel.DefaultSettings()
+        self._settings.verbose = False
+        # the objective is |v - v_mpc|^2: a duality gap of g leaves v off by ~sqrt(g)
+        self._settings.tol_gap_abs = self._settings.tol_gap_rel = 1e-12
         self.solves = 0  # ticks on which the MPC's velocities had to be changed
 
-    def __call__(self, p: np.ndarray, v: np.ndarray, yaw_rate: np.ndarray | None = None) -> np.ndarray:
-        """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min; ``p`` (n, 3).
-
-        ``yaw_rate`` (n,): a DQ twist held over a tick with a yaw rate w moves its vehicle on a
-        screw, up to |w| |v| ts^2 / 2 off the straight line the rows assume; that much is added
-        to d_min per vehicle of a pair (PX4 itself flies a world-frame velocity straight)."""
+    def __call__(self, p: np.ndarray, v: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+        """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min; ``p`` (n, 3) positions,
+        ``w`` (n, 3) the angular velocities sent with them (None: no vehicle turns)."""
+        n, ts = self.n, self.ts
         v0 = np.clip(v, -self.vmax, self.vmax)
-        off = np.zeros(self.n) if yaw_rate is None else \
-            0.5 * np.abs(yaw_rate) * np.linalg.norm(v0, axis=1) * self.ts ** 2
         d = p[self._a] - p[self._b]
         dist2 = np.einsum("ij,ij->i", d, d)
         near = np.flatnonzero(dist2 < self.reach ** 2)
-        if near.size > self.rows:
-            near = near[np.argsort(dist2[near])[:self.rows]]
-        # closing speed -u^T (v_a - v_b) <= rate (|p_a - p_b| - d_min - screw), u the unit normal,
-        # at least -rate screw: a pair inside d_min gets no closer on the straight line and
-        # opens by what its screw could take back. Without yaw rates all-zero velocities meet
-        # every row; if the rows cannot be met, the vehicles of the rows hover (no screw then)
         a, b = self._a[near], self._b[near]
         dist = np.sqrt(dist2[near])
         unit = d[near] / np.maximum(dist, 1e-9)[:, None]
-        screw = off[a] + off[b]
-        bound = self.rate * np.maximum(dist - self.d_min - screw, -screw)
-        if np.all(np.einsum("ij,ij->i", -unit, v0[a] - v0[b]) <= bound):
+        bound = self.rate * np.maximum(dist - self.d_min, 0.0)  # closing speed allowed, per row
+        # straight rows: coefficients on (v_a, v_b) of the closing speed -u^T (D_a - D_b) / ts
+        ca, cb, ra, rb, lim = -unit, unit, a, b, bound
+        if w is not None and np.any(w):
+            turn = np.flatnonzero(np.any(w[a] != 0, axis=1) | np.any(w[b] != 0, axis=1))
+            m = held_twist_displacement(w, ts) / ts  # (n, 3, 3)
+            ua = np.einsum("rij,ri->rj", m[a[turn]], unit[turn])  # M_a^T u
+            ub = np.einsum("rij,ri->rj", m[b[turn]], unit[turn])
+            ca, cb = np.concatenate([ca, -ua]), np.concatenate([cb, ub])
+            ra, rb, lim = np.concatenate([ra, a[turn]]), np.concatenate([rb, b[turn]]), \
+                np.concatenate([lim, bound[turn]])
+
+        def excess(x: np.ndarray) -> np.ndarray:
+            return np.einsum("ij,ij->i", ca, x[ra]) + np.einsum("ij,ij->i", cb, x[rb]) - lim
+
+        start = excess(v0)
+        if not np.any(start > 0):
             return v0
+        working = start > -_WORKING_MARGIN
         self.solves += 1
-        n, r = self.n, np.arange(near.size)
-        A = np.zeros((self.rows, n, 3))
-        A[r, a], A[r, b] = -unit, unit
-        ub = np.ones(self.rows)  # unused rows: 0 <= 1
-        ub[r] = bound
-        sol = self._qp(h=self._h, g=-2.0 * v0.ravel(), a=A.reshape(self.rows, -1), lba=-np.inf, uba=ub,
-                       lbx=-self._box, ubx=self._box)
-        if not self._qp.stats().get("success", False):
-            log.warning("separation filter QP failed (%s): the vehicles of its rows hover",
-                        self._qp.stats().get("return_status"))
-            out = v0.copy()
-            out[np.unique(np.concatenate([a, b]))] = 0.0
-            return out
-        return np.clip(np.array(sol["x"]).reshape(n, 3), -self.vmax, self.vmax)  # (OSQP's 1e-6 tolerance)
+        box = np.concatenate([self.vmax.ravel(), self.vmax.ravel()])
+        for _ in range(_ROUNDS):
+            k = np.flatnonzero(working)
+            cols = np.concatenate([3 * ra[k, None] + np.arange(3), 3 * rb[k, None] + np.arange(3)], axis=1)
+            pairs = sp.csc_matrix((np.concatenate([ca[k], cb[k]], axis=1).ravel(),
+                                   (np.repeat(np.arange(k.size), 6), cols.ravel())), shape=(k.size, 3 * n))
+            rows = sp.vstack([pairs, self._box], format="csc")
+            cone = [clarabel.NonnegativeConeT(rows.shape[0])]
+            sol = clarabel.DefaultSolver(self._hessian, -2.0 * v0.ravel(), rows,
+                                         np.concatenate([lim[k], box]), cone, self._settings).solve()
+            if sol.status != clarabel.SolverStatus.Solved:
+                break
+            out = np.clip(np.asarray(sol.x).reshape(n, 3), -self.vmax, self.vmax)
+            over = excess(out) > _ROW_TOL
+            if not over.any():
+                return out
+            working |= over
+        # zero velocities meet every row: the vehicles of the rows hover
+        log.warning("separation filter QP failed (%s): the vehicles of its rows hover", sol.status)
+        out = v0.copy()
+        out[np.unique(np.concatenate([a, b]))] = 0.0
+        return out
