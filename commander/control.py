@@ -14,16 +14,15 @@ import asyncio
 import collections
 import concurrent.futures
 import logging
-import multiprocessing
-import os
-import signal
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from commander import dq
 from commander.netmpc import NetMpc, TickResult
+from commander.solver_process import SolverLost, SolverProcess
 
 log = logging.getLogger(__name__)
 
@@ -67,43 +66,25 @@ def estimate_now(snapshots: list[Snapshot], policy: StalePolicy,
     batched DQ step for all vehicles: this runs between telemetry and setpoint.
     """
     m = len(snapshots)
-    poses, u, dt = np.full((m, 8), np.nan), np.zeros((m, 6)), np.zeros(m)
-    states = []
-    for i, s in enumerate(snapshots):
-        if s.pose is None or not np.all(np.isfinite(s.pose)):
-            states.append("missing")
-        elif s.age > policy.drop:
-            states.append("dropped")
-        else:
-            states.append("predicted" if s.age > policy.predict else "fresh")
-            poses[i] = s.pose
-            dt[i] = min(s.age, policy.drop) + lookahead
-            if s.velocity is not None and np.all(np.isfinite(s.velocity)):
-                u[i, 2], u[i, 3:] = s.yaw_rate, s.velocity
+    nan8, nan3 = np.full(8, np.nan), np.full(3, np.nan)
+    pose = np.array([nan8 if s.pose is None else s.pose for s in snapshots], float).reshape(m, 8)
+    vel = np.array([nan3 if s.velocity is None else s.velocity for s in snapshots], float).reshape(m, 3)
+    age = np.array([s.age for s in snapshots], float)
+    heard = np.all(np.isfinite(pose), axis=1)
+    keep = heard & (age <= policy.drop)
+    fresh = np.where(age > policy.predict, "predicted", "fresh")
+    states = np.where(~heard, "missing", np.where(~keep, "dropped", fresh)).tolist()
+    poses = np.where(keep[:, None], pose, np.nan)
+    dt = np.where(keep, np.minimum(age, policy.drop) + lookahead, 0.0)
+    u = np.zeros((m, 6))
+    moving = keep & np.all(np.isfinite(vel), axis=1)
+    u[moving, 2] = [s.yaw_rate for s, mv in zip(snapshots, moving) if mv]
+    u[moving, 3:] = vel[moving]
     move = np.isfinite(poses[:, 0]) & (dt > 0) & np.any(u != 0, axis=1)
     if move.any():
         # exp(dt xi / 2): the step over dt of the twist u is the step over 1 s of dt u
         poses[move] = dq.step(poses[move], u[move] * dt[move, None], 1.0)
     return poses, states
-
-
-_WORKER: NetMpc | None = None  # the solver process's own Net-MPC (its warm start lives there)
-
-
-def _start_worker(mpc: NetMpc) -> None:
-    global _WORKER
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the commander's to handle (hold, land)
-    _WORKER = mpc
-
-
-def _worker_tick(poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float) -> TickResult:
-    assert _WORKER is not None
-    return _WORKER.tick(poses, x_ref, u_ref, t)
-
-
-def _worker_prepare(x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
-    assert _WORKER is not None
-    return _WORKER.prepare(x_ref, u_ref)
 
 
 class ControlTick:
@@ -120,28 +101,40 @@ class ControlTick:
         self.deadline = deadline
         self.policy = policy or StalePolicy()
         self.deadline_misses = 0
-        self._isolate = isolate
-        self._pool: concurrent.futures.Executor = self._start_pool()
-        self._solve = _worker_tick if isolate else mpc.tick
-        self._prepare = _worker_prepare if isolate else mpc.prepare
-        self._busy: concurrent.futures.Future | None = None
+        self._proc: SolverProcess | None = SolverProcess(mpc) if isolate else None
+        self._threads = None if isolate else \
+            concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="netmpc")
+        self._thread_busy: asyncio.Future | None = None
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
 
-    def _start_pool(self) -> concurrent.futures.Executor:
-        if not self._isolate:
-            return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="netmpc")
-        # spawned: a fresh interpreter, no forked thread state (scripts need the usual
-        # ``if __name__ == "__main__":`` guard, as with any multiprocessing)
-        spawn = multiprocessing.get_context("spawn")
-        return concurrent.futures.ProcessPoolExecutor(1, mp_context=spawn, initializer=_start_worker,
-                                                      initargs=(self.mpc,))
+    def _call(self, name: str, *args: Any) -> asyncio.Future:
+        """NetMpc.<name>(*args) on the solver (process, or thread when not isolated)."""
+        if self._proc is not None:
+            if self._proc.lost:  # replaced lazily: the tick that found it dead held instead
+                self._restart()
+            fut = self._proc.call(name, *args)
+        else:
+            assert self._threads is not None
+            fut = asyncio.wrap_future(self._threads.submit(getattr(self.mpc, name), *args))
+            if name == "tick":
+                self._thread_busy = fut
+        # a late answer (deadline passed) or a lost process is logged where it matters: the
+        # future is looked at here so that asyncio does not report it as never retrieved
+        fut.add_done_callback(lambda f: f.cancelled() or f.exception())
+        return fut
 
-    def _restart(self, why: BaseException) -> None:
+    @property
+    def _busy(self) -> bool:
+        if self._proc is not None:
+            return self._proc.busy
+        return self._thread_busy is not None and not self._thread_busy.done()
+
+    def _restart(self) -> None:
         """A dead solver process is replaced by a fresh one (cold: its first solve rebuilds)."""
-        log.error("Net-MPC solver process lost (%s): starting a new one, holding meanwhile", why)
-        self._pool.shutdown(wait=False, cancel_futures=True)
-        self._pool = self._start_pool()
-        self._busy = None
+        log.error("Net-MPC solver process lost: starting a new one, holding meanwhile")
+        assert self._proc is not None
+        self._proc.close()
+        self._proc = SolverProcess(self.mpc)
 
     @property
     def lookahead(self) -> float:
@@ -161,18 +154,19 @@ class ControlTick:
         start = time.perf_counter()
         poses, dropped, predicted = self.gather(snapshots)
         hold = {sysid: (np.zeros(3), 0.0) for sysid in self.ids if sysid not in dropped}
-        if self._busy is not None and not self._busy.done():
+        if self._busy:
             # the previous solve is still running past its deadline: do not queue another
             self.deadline_misses += 1
             return TickOutcome(hold, None, poses, True, dropped, predicted, time.perf_counter() - start)
         if len(dropped) == len(self.ids):
             return TickOutcome({}, None, poses, False, dropped, predicted, time.perf_counter() - start)
         try:
-            self._busy = self._pool.submit(self._solve, poses, x_ref, u_ref, t)
-            result = await asyncio.wait_for(asyncio.wrap_future(self._busy), self.deadline)
+            # shielded: on a deadline the solve goes on in the solver, and _busy still sees it
+            result = await asyncio.wait_for(asyncio.shield(self._call("tick", poses, x_ref, u_ref, t)),
+                                            self.deadline)
             self._recent.append(time.perf_counter() - start)
-        except concurrent.futures.BrokenExecutor as exc:
-            self._restart(exc)
+        except SolverLost as exc:
+            log.error("Net-MPC solver process lost (%s): holding", exc)
             return TickOutcome(hold, None, poses, False, dropped, predicted, time.perf_counter() - start)
         except asyncio.TimeoutError:
             self.deadline_misses += 1
@@ -195,28 +189,26 @@ class ControlTick:
         idle rest of the period, so the next ``run`` with these references only pays for the
         feedback phase between telemetry and setpoint. Not awaited; a failure only means the
         next tick solves in full."""
-        if self._busy is not None and not self._busy.done():
+        if self._busy:
             return  # a solve past its deadline still holds the solver
-        try:
-            self._pool.submit(self._prepare, x_ref, u_ref)
-        except (concurrent.futures.BrokenExecutor, RuntimeError) as exc:  # the next run restarts it
-            log.warning("could not queue the Net-MPC preparation: %s", exc)
+        self._call("prepare", x_ref, u_ref)
 
     async def warm_up(self, snapshots: dict[int, Snapshot], x_ref: np.ndarray, u_ref: np.ndarray) -> None:
         """First solve without a deadline: builds (and caches) the problem before flight needs it."""
         poses, _, _ = self.gather(snapshots)
-        await asyncio.wrap_future(self._pool.submit(self._solve, poses, x_ref, u_ref, 0.0))
+        await self._call("tick", poses, x_ref, u_ref, 0.0)
+
+    @property
+    def worker_pid(self) -> int | None:
+        """The solver process's pid (None when solving on a thread)."""
+        return self._proc.pid if self._proc is not None else None
 
     def worker_cpu_time(self) -> float:
         """CPU seconds used so far by the solver process (0 for a thread; Linux /proc only)."""
-        total = 0.0
-        for pid in getattr(self._pool, "_processes", None) or {}:
-            try:
-                fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-                total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-            except (OSError, ValueError, IndexError):
-                pass
-        return total
+        return self._proc.cpu_time() if self._proc is not None else 0.0
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        if self._proc is not None:
+            self._proc.close()
+        if self._threads is not None:
+            self._threads.shutdown(wait=False, cancel_futures=True)

@@ -418,6 +418,7 @@ class MissionRunner:
                 phase_t0 = time.monotonic()
                 below_since: float | None = None
                 while True:
+                    self._supervise()  # while the telemetry is on its way: not in the pose's age
                     next_tick += self.ts + await self._fresh_telemetry(next_tick)  # this tick's due time
                     await self._tick()
                     if self._request is not None:
@@ -555,7 +556,6 @@ class MissionRunner:
         asyncio.get_running_loop().create_task(run())
 
     async def _tick(self) -> None:
-        self._supervise()
         assert self._mission_t0 is not None
         # the setpoint acts after the solve: plan from the pose and the reference of that moment
         # (the one prepared last tick while it is on time: then only the QP's feedback phase runs)

@@ -32,10 +32,9 @@ async def test_solver_process_solves_and_a_dead_one_is_replaced():
         out = await ct.run(snaps, xr, ur, 0.0)
         assert out.result is not None and out.result.ok and not out.deadline_miss
         assert out.setpoints[1][0][0] > 0.5  # flies towards the reference, 3 m east
-        assert os.getpid() not in list(ct._pool._processes)  # solved elsewhere
+        assert ct.worker_pid not in (None, os.getpid())  # solved elsewhere
         assert ct.worker_cpu_time() > 0
-        for pid in list(ct._pool._processes):
-            os.kill(pid, signal.SIGKILL)
+        os.kill(ct.worker_pid, signal.SIGKILL)
         out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.2), 10)
         assert out.result is None and np.all(out.setpoints[1][0] == 0)  # a hold, not a hang
         out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.4), 10)  # a new solver process

@@ -1,0 +1,136 @@
+"""The Net-MPC in a spawned process behind one duplex pipe, which the event loop reads itself.
+
+Why not concurrent.futures.ProcessPoolExecutor: its results come back through a management
+thread that has to take the interpreter lock from the event loop, which with 50 vehicles is
+busy parsing the very telemetry burst the tick starts on. Measured on this machine, a round
+trip with the arrays of a 50-vehicle tick: 0.70 ms through the pool, 0.20 ms through a pipe
+whose reader is the loop (``loop.add_reader``), with no thread in between.
+
+Requests are answered in order; each call returns an asyncio future. A dead process fails
+every pending future with :class:`SolverLost`; the owner starts a new one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import multiprocessing
+import os
+import signal
+from typing import Any
+
+from commander.netmpc import NetMpc
+
+
+class SolverLost(RuntimeError):
+    """The solver process died (or was never reachable)."""
+
+
+def _serve(conn: Any, mpc: NetMpc) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the commander's to handle (hold, land)
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):
+            return
+        if request is None:
+            return
+        name, args = request
+        try:
+            reply: tuple[bool, Any] = (True, getattr(mpc, name)(*args))
+        except Exception as exc:  # noqa: BLE001 - the caller decides; the process lives on
+            reply = (False, exc)
+        conn.send(reply)
+
+
+class SolverProcess:
+    """``call("tick", ...)`` / ``call("prepare", ...)`` on a copy of ``mpc`` made at start
+    (spawned: a fresh interpreter, no forked thread state; scripts need the usual
+    ``if __name__ == "__main__":`` guard, as with any multiprocessing)."""
+
+    def __init__(self, mpc: NetMpc) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, mpc), name="netmpc-solver", daemon=True)
+        self._proc.start()
+        child.close()
+        self._pending: collections.deque[tuple[str, asyncio.Future]] = collections.deque()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.lost = False
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    @property
+    def busy(self) -> bool:
+        """A tick was sent and its answer has not come back yet."""
+        return any(name == "tick" for name, _ in self._pending)
+
+    def call(self, name: str, *args: Any) -> asyncio.Future:
+        loop = asyncio.get_running_loop()
+        if self._loop is not loop:
+            if self._loop is not None:
+                self._loop.remove_reader(self._conn.fileno())
+            loop.add_reader(self._conn.fileno(), self._on_reply)
+            self._loop = loop
+        fut = loop.create_future()
+        if self.lost:
+            fut.set_exception(SolverLost("the solver process is gone"))
+            return fut
+        try:
+            self._conn.send((name, args))
+        except (OSError, ValueError) as exc:
+            self._lose(exc)
+            fut.set_exception(SolverLost(f"the solver process is gone ({exc})"))
+            return fut
+        self._pending.append((name, fut))
+        return fut
+
+    def _on_reply(self) -> None:
+        try:
+            ok, value = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            self._lose(exc)
+            return
+        if not self._pending:
+            return
+        _, fut = self._pending.popleft()
+        if fut.done():  # given up on (a deadline): the answer is late and dropped
+            return
+        if ok:
+            fut.set_result(value)
+        else:
+            fut.set_exception(value)
+
+    def _lose(self, why: BaseException) -> None:
+        self.lost = True
+        if self._loop is not None:
+            self._loop.remove_reader(self._conn.fileno())
+            self._loop = None
+        while self._pending:
+            _, fut = self._pending.popleft()
+            if not fut.done():
+                fut.set_exception(SolverLost(f"the solver process died ({why!r})"))
+
+    def cpu_time(self) -> float:
+        """CPU seconds the process has used (Linux /proc; 0 where unreadable)."""
+        try:
+            fields = open(f"/proc/{self._proc.pid}/stat").read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            return 0.0
+
+    def close(self) -> None:
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.remove_reader(self._conn.fileno())
+        self._loop = None
+        try:
+            self._conn.send(None)
+        except (OSError, ValueError):
+            pass
+        self._proc.join(1.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(1.0)
+        self._conn.close()
