@@ -93,6 +93,11 @@ class SeparationFilter:
         dist = np.sqrt(dist2[near])
         unit = d[near] / np.maximum(dist, 1e-9)[:, None]
         bound = self.rate * np.maximum(dist - self.d_min, 0.0)  # closing speed allowed, per row
+        closing = np.einsum("ij,ij->i", unit, v0[b] - v0[a])  # -u^T (v_a - v_b), straight
+        # |M(w) / ts - I| <= |w| ts / 2: a screw closes at most that much |v| faster than the line
+        bend = np.zeros(n) if w is None else 0.5 * ts * np.linalg.norm(w, axis=1) * np.linalg.norm(v0, axis=1)
+        if np.all(closing + bend[a] + bend[b] <= bound):  # both motions safe as they are (steady state)
+            return v0
         # straight rows: coefficients on (v_a, v_b) of the closing speed -u^T (D_a - D_b) / ts
         ca, cb, ra, rb, lim = -unit, unit, a, b, bound
         if w is not None and np.any(w):
