@@ -44,8 +44,9 @@ def bench_config(n: int, backend: str = "qp", **overrides: Any) -> MpcConfig:
 class ClosedLoop:
     """One configuration flying the benchmark scenario on the exact kinematics, a tick per ``step``."""
 
-    def __init__(self, n: int, backend: str = "qp", warmup: int = 2, seed: int = 0, **overrides: Any) -> None:
-        self.n, self.backend, self.warmup = n, backend, warmup
+    def __init__(self, n: int, backend: str = "qp", warmup: int = 2, seed: int = 0, rti: bool = False,
+                 **overrides: Any) -> None:
+        self.n, self.backend, self.warmup, self.rti = n, backend, warmup, rti
         self.cfg = bench_config(n, backend, **overrides)
         adj, self.targets = scenario(n)
         self.mpc = NetMpc(self.cfg, adj, np.ones(n))
@@ -53,6 +54,7 @@ class ClosedLoop:
         self.x = ground_start(self.targets, seed)
         self.k = 0
         self.times: list[float] = []
+        self.prep_times: list[float] = []  # rti: the preparation after each tick
         self.fails = 0
 
     def step(self) -> None:
@@ -61,6 +63,9 @@ class ClosedLoop:
             self.times.append(res.solve_time)
             self.fails += not res.ok
         self.x = dq.step(self.x, res.u, self.cfg.ts)
+        if self.rti and self.mpc.prepare(self.xr, self.ur) and self.k >= self.warmup:
+            # as a flight runs it (runner): the next tick is only the QP's feedback phase
+            self.prep_times.append(self.mpc.prepare_time)
         self.k += 1
 
     def fly(self, ticks: int, budget_s: float | None = None, progress: Any = None) -> ClosedLoop:
@@ -130,7 +135,10 @@ def side_by_side(configs: list[tuple[int, str, dict[str, Any]]], ticks: int, rep
         t = np.concatenate([lp.times for lp in loops])
         cfg = loops[0].cfg
         mode = f"mission:{overrides['mission'].name}" if "mission" in overrides else cfg.mode
+        mode += " rti" if overrides.get("rti") else ""
+        prep = [x for lp in loops for x in getattr(lp, "prep_times", ())]
         rows.append({"n": n, "backend": backend, "solver": cfg.qp_solver if backend == "qp" else "ipopt",
+                     "prep_median": float(np.median(prep)) if prep else None,
                      "mode": mode, "ticks": int(t.size), "median": float(np.median(t)),
                      "p90": float(np.percentile(t, 90)), "max": float(t.max()),
                      "repeat_medians": [float(np.median(lp.times)) for lp in loops],
@@ -158,12 +166,14 @@ def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
 def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, budget_s: float | None,
         progress: bool = True, solvers: tuple[str, ...] = (), modes: tuple[str, ...] = ("central",),
         central_max_n: int | None = None, baseline_max_n: int = 12, repeats: int = 3,
-        missions: tuple[str, ...] = ()) -> dict[str, Any]:
+        missions: tuple[str, ...] = (), rti: bool = True) -> dict[str, Any]:
     """All configurations in one process, those of one n side by side (``side_by_side``): the
     QP per solver and mode, and ipopt where asked; then the ratios (per repeat) and the fits.
     Solvers other than the default "pdas" (CasADi plugins on the sparse QP) run up to
     ``baseline_max_n`` only. ``missions``: mission files (or scenario names) flown as in
-    ``swarm replicate``, the default QP against ipopt side by side."""
+    ``swarm replicate``, the default QP against ipopt side by side. ``rti``: also the default QP
+    as flights run it, ``prepare`` after each tick (mode "central rti": the tick column is then
+    the feedback phase between telemetry and setpoint, "prep ms" the preparation after it)."""
     from commander.mission import load_mission
 
     solvers = solvers or (MpcConfig().qp_solver,)
@@ -173,6 +183,8 @@ def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, bud
         groups[n] = [(n, "qp", {"mode": m, "qp_solver": s}) for s in solvers for m in modes
                      if n in qp_sizes and not (m == "central" and big)
                      and not (s != "pdas" and n > baseline_max_n)]
+        if rti and n in qp_sizes and "central" in modes and not big and "pdas" in solvers:
+            groups[n].append((n, "qp", {"mode": "central", "qp_solver": "pdas", "rti": True}))
         if n in ipopt_sizes:
             groups[n].append((n, "ipopt", {}))
     for name in missions:
@@ -188,7 +200,8 @@ def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, bud
             rows += side_by_side(group, ticks, repeats, budget_s, bar)
     ratios, exps = {}, {}
     for s in solvers:
-        for m in modes + tuple(str(k) for k in groups if isinstance(k, str)):
+        split = ("central rti",) if rti and s == "pdas" else ()
+        for m in modes + split + tuple(str(k) for k in groups if isinstance(k, str)):
             qp = [r for r in rows if r["backend"] == "qp" and r["mode"] == m and r["solver"] == s]
             if not m.startswith("mission:"):
                 exps[f"{s} {m}"] = fit_exponent(qp)
@@ -209,10 +222,11 @@ def _mission_of(mode: str) -> str:
 
 def _table(out: dict[str, Any]) -> str:
     lines = [f"{'n':>4} {'backend':>12} {'mode':>16} {'ticks':>5} {'median ms':>10} {'p90 ms':>8} "
-             f"{'max ms':>8} {'fails':>5} {'fallbacks':>9} {'final err m':>11}"]
+             f"{'max ms':>8} {'prep ms':>8} {'fails':>5} {'fallbacks':>9} {'final err m':>11}"]
     for r in out["rows"]:
+        prep = f"{1e3 * r['prep_median']:.2f}" if r.get("prep_median") is not None else "-"
         lines.append(f"{r['n']:>4} {r['backend'] + ':' + r['solver']:>12} {r['mode']:>16} {r['ticks']:>5} "
-                     f"{1e3 * r['median']:>10.2f} {1e3 * r['p90']:>8.2f} {1e3 * r['max']:>8.2f} "
+                     f"{1e3 * r['median']:>10.2f} {1e3 * r['p90']:>8.2f} {1e3 * r['max']:>8.2f} {prep:>8} "
                      f"{r['fails']:>5} {r.get('fallbacks', 0):>9} {r['final_err_m']:>11.2e}")
     for key, v in out["ipopt_over_qp"].items():
         n, _, rest = key.partition(" ")
@@ -233,7 +247,8 @@ def main(args: argparse.Namespace) -> int:
         return 0
     out = run(tuple(args.n), tuple(args.ipopt_n), args.ticks, args.budget, progress=not args.no_progress,
               solvers=tuple(args.solver or ()), modes=tuple(args.mode), central_max_n=args.central_max_n,
-              baseline_max_n=args.baseline_max_n, repeats=args.repeats, missions=tuple(args.mission))
+              baseline_max_n=args.baseline_max_n, repeats=args.repeats, missions=tuple(args.mission),
+              rti=not args.no_rti)
     print(json.dumps(out, indent=2) if args.json else _table(out))
     return 0
 
@@ -262,6 +277,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--flight", type=int, nargs="+", metavar="N", default=None,
                    help="instead: closed loop with N stub vehicles over UDP (latency, misses, CPU)")
     p.add_argument("--flight-seconds", type=float, default=60.0, help="mission phase length of --flight")
+    p.add_argument("--no-rti", action="store_true",
+                   help="no 'central rti' rows (the default QP with prepare after each tick, as flown)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)

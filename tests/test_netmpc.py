@@ -194,4 +194,9 @@ def test_qp_structure_for_hpipm_and_bench_hook():
     assert qp["ticks"] == ip["ticks"] == 6 and len(qp["repeat_medians"]) == 2
     ratio = out["ipopt_over_qp"]["6 pdas mission:hexagon"]
     assert ratio["pooled"] == ip["median"] / qp["median"] and len(ratio["per_repeat"]) == 2
+    # the RTI split as flown: after each tick the next one's preparation; then only feedback phases
+    out = run((6,), (), ticks=4, budget_s=None, progress=False, repeats=1)
+    whole, split = out["rows"]
+    assert (whole["mode"], split["mode"]) == ("central", "central rti")
+    assert whole["prep_median"] is None and split["prep_median"] > 0 and split["fails"] == 0
     assert abs(fit_exponent([{"n": 2, "median": 1.0}, {"n": 4, "median": 4.0}]) - 2.0) < 1e-9
