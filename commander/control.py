@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import concurrent.futures
 import logging
 import time
 from dataclasses import dataclass, field
@@ -88,36 +87,23 @@ def estimate_now(snapshots: list[Snapshot], policy: StalePolicy,
 
 
 class ControlTick:
-    """Owns the Net-MPC and the worker that solves it, one tick at a time.
+    """Owns the Net-MPC and the solver process that solves it (commander.solver_process: a
+    copy of ``mpc`` made before the first solve), one tick at a time."""
 
-    ``isolate`` (default): the worker is a process holding a copy of ``mpc`` made before the
-    first solve (spawned, so no thread state is forked); else a thread sharing ``mpc``.
-    """
-
-    def __init__(self, mpc: NetMpc, ids: list[int], deadline: float, policy: StalePolicy | None = None,
-                 isolate: bool = True):
+    def __init__(self, mpc: NetMpc, ids: list[int], deadline: float, policy: StalePolicy | None = None):
         self.mpc = mpc
         self.ids = list(ids)
         self.deadline = deadline
         self.policy = policy or StalePolicy()
         self.deadline_misses = 0
-        self._proc: SolverProcess | None = SolverProcess(mpc) if isolate else None
-        self._threads = None if isolate else \
-            concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="netmpc")
-        self._thread_busy: asyncio.Future | None = None
+        self._proc = SolverProcess(mpc)
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
 
     def _call(self, name: str, *args: Any) -> asyncio.Future:
-        """NetMpc.<name>(*args) on the solver (process, or thread when not isolated)."""
-        if self._proc is not None:
-            if self._proc.lost:  # replaced lazily: the tick that found it dead held instead
-                self._restart()
-            fut = self._proc.call(name, *args)
-        else:
-            assert self._threads is not None
-            fut = asyncio.wrap_future(self._threads.submit(getattr(self.mpc, name), *args))
-            if name == "tick":
-                self._thread_busy = fut
+        """NetMpc.<name>(*args) in the solver process."""
+        if self._proc.lost:  # replaced lazily: the tick that found it dead held instead
+            self._restart()
+        fut = self._proc.call(name, *args)
         # a late answer (deadline passed) or a lost process is logged where it matters: the
         # future is looked at here so that asyncio does not report it as never retrieved
         fut.add_done_callback(lambda f: f.cancelled() or f.exception())
@@ -125,14 +111,11 @@ class ControlTick:
 
     @property
     def _busy(self) -> bool:
-        if self._proc is not None:
-            return self._proc.busy
-        return self._thread_busy is not None and not self._thread_busy.done()
+        return self._proc.busy
 
     def _restart(self) -> None:
         """A dead solver process is replaced by a fresh one (cold: its first solve rebuilds)."""
         log.error("Net-MPC solver process lost: starting a new one, holding meanwhile")
-        assert self._proc is not None
         self._proc.close()
         self._proc = SolverProcess(self.mpc)
 
@@ -200,15 +183,11 @@ class ControlTick:
 
     @property
     def worker_pid(self) -> int | None:
-        """The solver process's pid (None when solving on a thread)."""
-        return self._proc.pid if self._proc is not None else None
+        return self._proc.pid
 
     def worker_cpu_time(self) -> float:
-        """CPU seconds used so far by the solver process (0 for a thread; Linux /proc only)."""
-        return self._proc.cpu_time() if self._proc is not None else 0.0
+        """CPU seconds used so far by the solver process (Linux /proc only)."""
+        return self._proc.cpu_time()
 
     def close(self) -> None:
-        if self._proc is not None:
-            self._proc.close()
-        if self._threads is not None:
-            self._threads.shutdown(wait=False, cancel_futures=True)
+        self._proc.close()

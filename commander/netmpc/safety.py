@@ -135,7 +135,8 @@ class SeparationFilter:
                 return out
             working |= over
         # zero velocities meet every row: the vehicles of the rows hover
-        log.warning("separation filter QP failed (%s): the vehicles of its rows hover", sol.status)
+        log.warning("separation filter found no velocities meeting every row (Clarabel: %s, %d rows "
+                    "working): the vehicles of its rows hover", sol.status, int(working.sum()))
         out = v0.copy()
         out[np.unique(np.concatenate([a, b]))] = 0.0
         return out
