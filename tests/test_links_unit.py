@@ -176,6 +176,29 @@ def test_anchor_maps_vehicle_frames_into_one_world_frame():
     assert np.allclose(a.rot, np.eye(3), atol=1e-4) and not np.array_equal(a.rot, np.eye(3))
 
 
+def test_batched_world_states_match_the_per_vehicle_maps():
+    # the control tick converts every vehicle's telemetry in one batch (links.state.world_states)
+    from links.state import VehicleState, world_states
+
+    world = frames.SwarmFrame(frames.GeoPoint(*HOME))
+    rng = np.random.default_rng(5)
+    states = []
+    for i in range(5):
+        st = VehicleState(i + 1)
+        st.anchor = world.anchor(world.geodetic(rng.uniform(-500, 500, 3)))  # rot differs per vehicle
+        q = rng.normal(size=4)
+        st.update_local_position(rng.normal(scale=20, size=3), rng.normal(size=3))
+        st.update_attitude(q / np.linalg.norm(q))
+        states.append(st)
+    states.append(VehicleState(9))  # heard nothing yet
+    poses, vel, ages = world_states(states)
+    for st, pose, v in zip(states[:5], poses, vel):
+        assert np.allclose(dq.canonicalize(pose, st.pose), st.pose, atol=1e-12)
+        assert np.allclose(v, st.velocity_enu, atol=1e-12)
+    assert np.all(np.isnan(poses[5])) and np.all(np.isnan(vel[5])) and ages[5] == math.inf
+    assert np.all((ages[:5] >= 0) & (ages[:5] < 1.0))
+
+
 def test_px4_mode_codec():
     assert decode_px4_mode(393216) == "OFFBOARD"
     assert decode_px4_mode(196608) == "POSCTL"
