@@ -30,11 +30,11 @@ from links.state import world_states
 log = logging.getLogger(__name__)
 
 # A tick starts on fresh telemetry: it waits (at most a quarter of Ts) until half of the
-# vehicles in the problem have a LOCAL_POSITION_NED received since this long before its
-# nominal time, and the schedule then moves by the wait, so the next tick is nominally due
-# when that telemetry comes again (a phase lock). PX4 streams it at 30 Hz and the tick runs
-# at 5 Hz: without the lock the pose's age at the tick was fixed for a whole flight anywhere
-# in 0-33 ms, by the phase the two clocks happened to start with.
+# vehicles in the problem have a LOCAL_POSITION_NED received since _FRESH_WINDOW before its
+# due time, and the next tick is due _FRESH_LEAD before the moment that half was complete,
+# one Ts later: a phase lock to the telemetry. PX4 streams it at 30 Hz and the tick runs at
+# 5 Hz: without the lock the pose's age at the tick was fixed for a whole flight anywhere in
+# 0-33 ms, by the phase the two clocks happened to start with.
 _FRESH_WINDOW = 0.003  # s
 _FRESH_LEAD = 0.001  # s
 
