@@ -420,7 +420,7 @@ class MissionRunner:
                 while True:
                     self._supervise()  # while the telemetry is on its way: not in the pose's age
                     next_tick += self.ts + await self._fresh_telemetry(next_tick)  # this tick's due time
-                    await self._tick()
+                    await self._tick(next_tick)
                     if self._request is not None:
                         return
                     if not self._active():
@@ -555,13 +555,14 @@ class MissionRunner:
 
         asyncio.get_running_loop().create_task(run())
 
-    async def _tick(self) -> None:
+    async def _tick(self, next_due: float) -> None:
+        """One control period; ``next_due``: when the next one is due (its reference is planned now)."""
         assert self._mission_t0 is not None
         # the setpoint acts after the solve: plan from the pose and the reference of that moment
         # (the one prepared last tick while it is on time: then only the QP's feedback phase runs)
         t = time.monotonic() - self._mission_t0 + self.control.lookahead
         planned, self._planned = self._planned, None
-        if planned is not None and abs(planned[0] - t) <= 0.1 * self.ts:
+        if planned is not None and abs(planned[0] - t) <= 0.05 * self.ts:
             t, x_ref, u_ref = planned
         else:
             x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
@@ -574,7 +575,7 @@ class MissionRunner:
             if sysid in snapshots:
                 lat.append(snapshots[sysid].age + time.perf_counter() - tick_start)
         if out.result is not None and out.result.ok:  # the next tick's preparation phase, now
-            t_next = t + self.ts
+            t_next = next_due - self._mission_t0 + self.control.lookahead  # not t + Ts: the lock moves ticks
             self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))
             self.control.prepare(self._planned[1], self._planned[2])
         self.ticks += 1
