@@ -95,6 +95,7 @@ class MissionLoop:
         self.mission, self.backend, self.warmup = mission, backend, warmup
         self.cfg = mission.mpc_config(backend=backend)
         self.times: list[float] = []
+        self.prep_times: list[float] = []  # replicate's loop prepares nothing
         self.fails, self.final_error, self.fallbacks = 0, float("nan"), 0
 
     def fly(self, ticks: int, budget_s: float | None = None, progress: Any = None) -> MissionLoop:
@@ -136,7 +137,7 @@ def side_by_side(configs: list[tuple[int, str, dict[str, Any]]], ticks: int, rep
         cfg = loops[0].cfg
         mode = f"mission:{overrides['mission'].name}" if "mission" in overrides else cfg.mode
         mode += " rti" if overrides.get("rti") else ""
-        prep = [x for lp in loops for x in getattr(lp, "prep_times", ())]
+        prep = [x for lp in loops for x in lp.prep_times]
         rows.append({"n": n, "backend": backend, "solver": cfg.qp_solver if backend == "qp" else "ipopt",
                      "prep_median": float(np.median(prep)) if prep else None,
                      "mode": mode, "ticks": int(t.size), "median": float(np.median(t)),

@@ -69,6 +69,7 @@ def estimate_now(snapshots: list[Snapshot], policy: StalePolicy,
     pose = np.array([nan8 if s.pose is None else s.pose for s in snapshots], float).reshape(m, 8)
     vel = np.array([nan3 if s.velocity is None else s.velocity for s in snapshots], float).reshape(m, 3)
     age = np.array([s.age for s in snapshots], float)
+    yaw_rate = np.array([s.yaw_rate for s in snapshots], float)
     heard = np.all(np.isfinite(pose), axis=1)
     keep = heard & (age <= policy.drop)
     fresh = np.where(age > policy.predict, "predicted", "fresh")
@@ -77,7 +78,7 @@ def estimate_now(snapshots: list[Snapshot], policy: StalePolicy,
     dt = np.where(keep, np.minimum(age, policy.drop) + lookahead, 0.0)
     u = np.zeros((m, 6))
     moving = keep & np.all(np.isfinite(vel), axis=1)
-    u[moving, 2] = [s.yaw_rate for s, mv in zip(snapshots, moving) if mv]
+    u[moving, 2] = yaw_rate[moving]
     u[moving, 3:] = vel[moving]
     move = np.isfinite(poses[:, 0]) & (dt > 0) & np.any(u != 0, axis=1)
     if move.any():
@@ -109,10 +110,6 @@ class ControlTick:
         fut.add_done_callback(lambda f: f.cancelled() or f.exception())
         return fut
 
-    @property
-    def _busy(self) -> bool:
-        return self._proc.busy
-
     def _restart(self) -> None:
         """A dead solver process is replaced by a fresh one (cold: its first solve rebuilds)."""
         log.error("Net-MPC solver process lost: starting a new one, holding meanwhile")
@@ -137,14 +134,14 @@ class ControlTick:
         start = time.perf_counter()
         poses, dropped, predicted = self.gather(snapshots)
         hold = {sysid: (np.zeros(3), 0.0) for sysid in self.ids if sysid not in dropped}
-        if self._busy:
+        if self._proc.busy:
             # the previous solve is still running past its deadline: do not queue another
             self.deadline_misses += 1
             return TickOutcome(hold, None, poses, True, dropped, predicted, time.perf_counter() - start)
         if len(dropped) == len(self.ids):
             return TickOutcome({}, None, poses, False, dropped, predicted, time.perf_counter() - start)
         try:
-            # shielded: on a deadline the solve goes on in the solver, and _busy still sees it
+            # shielded: on a deadline the solve goes on in the solver, and busy still says so
             result = await asyncio.wait_for(asyncio.shield(self._call("tick", poses, x_ref, u_ref, t)),
                                             self.deadline)
             self._recent.append(time.perf_counter() - start)
@@ -172,7 +169,7 @@ class ControlTick:
         idle rest of the period, so the next ``run`` with these references only pays for the
         feedback phase between telemetry and setpoint. Not awaited; a failure only means the
         next tick solves in full."""
-        if self._busy:
+        if self._proc.busy:
             return  # a solve past its deadline still holds the solver
         self._call("prepare", x_ref, u_ref)
 

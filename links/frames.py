@@ -51,20 +51,29 @@ def wrap_pi(a: float) -> float:
 
 
 def _quat_to_matrix(q_wxyz: np.ndarray | list | tuple) -> np.ndarray:
-    w, x, y, z = (float(c) for c in q_wxyz)
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
+    """(..., 4) quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices."""
+    q = np.asarray(q_wxyz, dtype=float)
+    return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
 
 
 def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
-    x, y, z, w = Rotation.from_matrix(m).as_quat()
-    q = np.array([w, x, y, z])
-    return q if q[0] >= 0 else -q
+    """(..., 3, 3) -> (..., 4) quaternions (w, x, y, z) with w >= 0."""
+    q = Rotation.from_matrix(m).as_quat()[..., [3, 0, 1, 2]]
+    return np.negative(q, out=q, where=q[..., :1] < 0)
+
+
+def local_to_world(offset: np.ndarray | float, rot: np.ndarray, x_ned: np.ndarray | list | tuple
+                   ) -> np.ndarray:
+    """offset + rot @ ned_to_enu(x): a vehicle's local NED vector in the world ENU frame (offset 0
+    for velocities). Broadcasts over leading axes, so one call serves a whole swarm."""
+    return offset + (rot @ ned_to_enu(x_ned)[..., None])[..., 0]
 
 
 def q_ned_frd_to_enu_flu(q_wxyz: np.ndarray | list | tuple, r_world: np.ndarray | None = None) -> np.ndarray:
     """PX4 attitude (body FRD -> world NED, w x y z) -> body FLU -> world ENU quaternion.
 
     ``r_world`` optionally rotates the vehicle's local ENU into the swarm ENU (anchor rotation).
+    Broadcasts over leading axes ((m, 4) quaternions, (m, 3, 3) rotations).
     """
     m = R_ENU_NED @ _quat_to_matrix(q_wxyz) @ R_FRD_FLU
     if r_world is not None:
@@ -83,16 +92,11 @@ def q_enu_flu_to_ned_frd(q_wxyz: np.ndarray | list | tuple, r_world: np.ndarray 
 def world_poses(offset: np.ndarray, rot: np.ndarray, p_ned: np.ndarray, v_ned: np.ndarray,
                 q_ned_frd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Many vehicles' local NED telemetry at once -> world ENU positions (m, 3), velocities (m, 3)
-    and body FLU -> world ENU quaternions (m, 4), as the anchors' per-vehicle maps give them;
-    ``offset`` (m, 3), ``rot`` (m, 3, 3) their anchors. One batched conversion: per vehicle it
-    costs ~0.1 ms of small numpy and scipy calls (5 ms a tick for 50 vehicles)."""
-    q = np.asarray(q_ned_frd, dtype=float)
-    m = rot @ R_ENU_NED @ Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix() @ R_FRD_FLU
-    x, y, z, w = Rotation.from_matrix(m).as_quat().T
-    quat = np.stack([w, x, y, z], axis=1)
-    quat *= np.where(w < 0, -1.0, 1.0)[:, None]
-    pos = offset + np.einsum("nij,nj->ni", rot, ned_to_enu(p_ned))
-    return pos, np.einsum("nij,nj->ni", rot, ned_to_enu(v_ned)), quat
+    and body FLU -> world ENU quaternions (m, 4), by the anchors' own maps; ``offset`` (m, 3),
+    ``rot`` (m, 3, 3) their anchors. One batched conversion: per vehicle it costs ~0.1 ms of
+    small numpy and scipy calls (5 ms a tick for 50 vehicles)."""
+    return (local_to_world(offset, rot, p_ned), local_to_world(0.0, rot, v_ned),
+            q_ned_frd_to_enu_flu(q_ned_frd, rot))
 
 
 def euler_ned_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -159,10 +163,10 @@ class VehicleAnchor:
     source: str = "given"  # which message the origin came from
 
     def position_to_world(self, p_ned: np.ndarray | list | tuple) -> np.ndarray:
-        return self.offset + ned_to_enu(p_ned) @ self.rot.T
+        return local_to_world(self.offset, self.rot, p_ned)
 
     def velocity_to_world(self, v_ned: np.ndarray | list | tuple) -> np.ndarray:
-        return ned_to_enu(v_ned) @ self.rot.T
+        return local_to_world(0.0, self.rot, v_ned)
 
     def position_to_local(self, p_enu: np.ndarray | list | tuple) -> np.ndarray:
         return enu_to_ned((np.asarray(p_enu, dtype=float) - self.offset) @ self.rot)

@@ -223,7 +223,7 @@ def test_filter_holds_the_exact_step_of_turning_vehicles():
     rng = np.random.default_rng(4)
     w = rng.normal(size=(6, 3))
     w[0] = 0.0
-    w[1] = [0.0, 0.0, 1e-7]  # the series branch
+    w[1] = [0.0, 0.0, 1e-7]  # barely turning
     v = rng.normal(scale=3.0, size=(6, 3))
     x = dq.from_position_yaw(rng.normal(scale=10.0, size=(6, 3)), rng.uniform(-3, 3, 6))
     moved = dq.translation(dq.step(x, np.concatenate([w, v], axis=1), TS)) - dq.translation(x)

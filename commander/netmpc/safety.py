@@ -35,6 +35,8 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from commander import dq
+
 log = logging.getLogger(__name__)
 
 _ROW_TOL = 1e-7  # m/s: interior-point solutions are strictly inside, this is only rounding
@@ -43,21 +45,16 @@ _ROUNDS = 5  # solves with rows added before giving up (hover)
 
 
 def held_twist_displacement(w: np.ndarray, ts: float) -> np.ndarray:
-    """M (..., 3, 3) with p(ts) - p(0) = M v for a DQ twist (w, v) held over ts (dq.step).
+    """M (n, 3, 3) with p(ts) - p(0) = M v for the twists (w, v) held over ts.
 
-    The inertial twist turns the velocity at rate w: p_dot(t) = exp(t [w]x) v, so M =
-    ts I + (1 - cos th) / |w|^2 [w]x + (th - sin th) / |w|^3 [w]x^2, th = |w| ts."""
-    w = np.asarray(w, float)
-    a = np.linalg.norm(w, axis=-1)[..., None, None]
-    th = a * ts
-    small = th < 1e-4  # Taylor: ts^2 / 2, ts^3 / 6
-    a = np.where(small, 1.0, a)
-    c1 = np.where(small, ts ** 2 / 2, (1 - np.cos(th)) / a ** 2)
-    c2 = np.where(small, ts ** 3 / 6, (th - np.sin(th)) / a ** 3)
-    z = np.zeros(w.shape[:-1])
-    k = np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1), np.stack([w[..., 2], z, -w[..., 0]], -1),
-                  np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-    return ts * np.eye(3) + c1 * k + c2 * (k @ k)
+    The model's own step (dq.step), taken for the three unit velocities: the inertial twist
+    turns the velocity at rate w (p_dot(t) = exp(t [w]x) v), so the displacement is linear in
+    v and the same wherever the vehicle is and however it is turned."""
+    n = len(w)
+    u = np.zeros((n, 3, 6))
+    u[..., :3] = np.asarray(w, float)[:, None]
+    u[:, [0, 1, 2], [3, 4, 5]] = 1.0
+    return dq.translation(dq.step(np.broadcast_to(dq.IDENTITY, (n, 3, 8)), u, ts)).transpose(0, 2, 1)
 
 
 class SeparationFilter:
@@ -95,13 +92,15 @@ class SeparationFilter:
         bound = self.rate * np.maximum(dist - self.d_min, 0.0)  # closing speed allowed, per row
         closing = np.einsum("ij,ij->i", unit, v0[b] - v0[a])  # -u^T (v_a - v_b), straight
         # |M(w) / ts - I| <= |w| ts / 2: a screw closes at most that much |v| faster than the line
-        bend = np.zeros(n) if w is None else 0.5 * ts * np.linalg.norm(w, axis=1) * np.linalg.norm(v0, axis=1)
+        spin = np.zeros(n) if w is None else np.linalg.norm(w, axis=1)  # |w| per vehicle
+        bend = 0.5 * ts * spin * np.linalg.norm(v0, axis=1)
         if np.all(closing + bend[a] + bend[b] <= bound):  # both motions safe as they are (steady state)
             return v0
         # straight rows: coefficients on (v_a, v_b) of the closing speed -u^T (D_a - D_b) / ts
         ca, cb, ra, rb, lim = -unit, unit, a, b, bound
-        if w is not None and np.any(w):
-            turn = np.flatnonzero(np.any(w[a] != 0, axis=1) | np.any(w[b] != 0, axis=1))
+        turn = np.flatnonzero((spin[a] > 0) | (spin[b] > 0))
+        if turn.size:
+            assert w is not None
             m = held_twist_displacement(w, ts) / ts  # (n, 3, 3)
             ua = np.einsum("rij,ri->rj", m[a[turn]], unit[turn])  # M_a^T u
             ub = np.einsum("rij,ri->rj", m[b[turn]], unit[turn])
