@@ -14,6 +14,7 @@ import asyncio
 import collections
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,13 +28,32 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class Snapshot:
-    """What the commander last heard from one vehicle (world ENU)."""
+class Snapshots:
+    """What the commander last heard from its vehicles, read at one instant (world ENU): one
+    row per id, NaN where nothing was heard (age inf). Arrays, not one object per vehicle:
+    this is read between telemetry and setpoint."""
 
-    pose: np.ndarray | None  # vec8 unit DQ
-    velocity: np.ndarray | None  # (3,) m/s
-    yaw_rate: float = 0.0
-    age: float = float("inf")  # s since the pose was measured
+    ids: tuple[int, ...]
+    pose: np.ndarray  # (m, 8) unit DQs
+    velocity: np.ndarray  # (m, 3) m/s
+    age: np.ndarray  # (m,) s since each pose was measured
+    yaw_rate: np.ndarray | None = None  # (m,) rad/s; None: not measured (0)
+
+    def select(self, ids: Sequence[int]) -> Snapshots:
+        """The rows of ``ids`` in that order (ids not here: nothing heard)."""
+        row = {sysid: i for i, sysid in enumerate(self.ids)}
+        idx = np.array([row.get(sysid, -1) for sysid in ids], int)
+        have = idx >= 0
+        take = np.where(have, idx, 0)
+
+        def pick(a: np.ndarray, missing: float) -> np.ndarray:
+            out = a[take] if len(a) else np.zeros((len(ids), *a.shape[1:]))
+            out[~have] = missing
+            return out
+
+        yaw_rate = None if self.yaw_rate is None else pick(self.yaw_rate, 0.0)
+        return Snapshots(tuple(ids), pick(self.pose, np.nan), pick(self.velocity, np.nan),
+                         pick(self.age, np.inf), yaw_rate)
 
 
 @dataclass(frozen=True)
@@ -53,7 +73,20 @@ class TickOutcome:
     wall_time: float = 0.0
 
 
-def estimate_now(snapshots: list[Snapshot], policy: StalePolicy,
+@dataclass
+class Submitted:
+    """A tick handed to the solver (ControlTick.submit), or decided without it (``outcome``)."""
+
+    start: float  # perf_counter at submit
+    poses: np.ndarray
+    dropped: list[int]
+    predicted: list[int]
+    hold: dict[int, tuple[np.ndarray, float]]
+    solve: asyncio.Future | None = None
+    outcome: TickOutcome | None = None
+
+
+def estimate_now(snapshots: Snapshots, policy: StalePolicy,
                  lookahead: float = 0.0) -> tuple[np.ndarray, list[str]]:
     """Bring snapshots to the moment their setpoints will act: compensate the telemetry's age
     and the solve still to come, predict stale data, drop dead. Returns (len, 8) poses (NaN
@@ -64,12 +97,9 @@ def estimate_now(snapshots: list[Snapshot], policy: StalePolicy,
     the pose forward by both removes that lag (its error grows with speed, not with Ts). One
     batched DQ step for all vehicles: this runs between telemetry and setpoint.
     """
-    m = len(snapshots)
-    nan8, nan3 = np.full(8, np.nan), np.full(3, np.nan)
-    pose = np.array([nan8 if s.pose is None else s.pose for s in snapshots], float).reshape(m, 8)
-    vel = np.array([nan3 if s.velocity is None else s.velocity for s in snapshots], float).reshape(m, 3)
-    age = np.array([s.age for s in snapshots], float)
-    yaw_rate = np.array([s.yaw_rate for s in snapshots], float)
+    pose, vel, age = snapshots.pose, snapshots.velocity, snapshots.age
+    m = len(age)
+    yaw_rate = np.zeros(m) if snapshots.yaw_rate is None else snapshots.yaw_rate
     heard = np.all(np.isfinite(pose), axis=1)
     keep = heard & (age <= policy.drop)
     fresh = np.where(age > policy.predict, "predicted", "fresh")
@@ -121,48 +151,68 @@ class ControlTick:
         """Expected time from tick start to setpoint out: the median of recent solves."""
         return float(np.median(self._recent)) if self._recent else 0.0
 
-    def gather(self, snapshots: dict[int, Snapshot]) -> tuple[np.ndarray, list[int], list[int]]:
-        poses, states = estimate_now([snapshots.get(sysid, Snapshot(None, None)) for sysid in self.ids],
-                                     self.policy, self.lookahead)
+    def gather(self, snapshots: Snapshots) -> tuple[np.ndarray, list[int], list[int]]:
+        if snapshots.ids != tuple(self.ids):
+            snapshots = snapshots.select(self.ids)
+        poses, states = estimate_now(snapshots, self.policy, self.lookahead)
         dropped = [sysid for sysid, st in zip(self.ids, states) if st in ("missing", "dropped")]
         predicted = [sysid for sysid, st in zip(self.ids, states) if st == "predicted"]
         return poses, dropped, predicted
 
-    async def run(
-        self, snapshots: dict[int, Snapshot], x_ref: np.ndarray, u_ref: np.ndarray, t: float
-    ) -> TickOutcome:
+    def submit(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float) -> Submitted:
+        """The tick's first half, synchronous: poses estimated and the solve handed to the
+        solver process, so that it can start from inside the telemetry callback that made
+        the snapshot fresh (the event loop parses the rest of the burst meanwhile)."""
         start = time.perf_counter()
         poses, dropped, predicted = self.gather(snapshots)
         hold = {sysid: (np.zeros(3), 0.0) for sysid in self.ids if sysid not in dropped}
+        sub = Submitted(start, poses, dropped, predicted, hold)
         if self._proc.busy:
             # the previous solve is still running past its deadline: do not queue another
             self.deadline_misses += 1
-            return TickOutcome(hold, None, poses, True, dropped, predicted, time.perf_counter() - start)
-        if len(dropped) == len(self.ids):
-            return TickOutcome({}, None, poses, False, dropped, predicted, time.perf_counter() - start)
+            sub.outcome = TickOutcome(hold, None, poses, True, dropped, predicted)
+        elif len(dropped) == len(self.ids):
+            sub.outcome = TickOutcome({}, None, poses, False, dropped, predicted)
+        else:
+            sub.solve = self._call("tick", poses, x_ref, u_ref, t)
+        return sub
+
+    async def collect(self, sub: Submitted) -> TickOutcome:
+        """The tick's second half: the solver's answer within the deadline (from ``submit``)."""
+        out = sub.outcome if sub.outcome is not None else await self._answer(sub)
+        out.wall_time = time.perf_counter() - sub.start
+        return out
+
+    async def _answer(self, sub: Submitted) -> TickOutcome:
+        assert sub.solve is not None
+        hold, poses, dropped, predicted = sub.hold, sub.poses, sub.dropped, sub.predicted
         try:
             # shielded: on a deadline the solve goes on in the solver, and busy still says so
-            result = await asyncio.wait_for(asyncio.shield(self._call("tick", poses, x_ref, u_ref, t)),
-                                            self.deadline)
-            self._recent.append(time.perf_counter() - start)
+            left = self.deadline - (time.perf_counter() - sub.start)
+            result = await asyncio.wait_for(asyncio.shield(sub.solve), max(left, 0.0))
+            self._recent.append(time.perf_counter() - sub.start)
         except SolverLost as exc:
             log.error("Net-MPC solver process lost (%s): holding", exc)
-            return TickOutcome(hold, None, poses, False, dropped, predicted, time.perf_counter() - start)
+            return TickOutcome(hold, None, poses, False, dropped, predicted)
         except asyncio.TimeoutError:
             self.deadline_misses += 1
             log.warning("Net-MPC missed its %.0f ms deadline: holding", self.deadline * 1e3)
-            return TickOutcome(hold, None, poses, True, dropped, predicted, time.perf_counter() - start)
+            return TickOutcome(hold, None, poses, True, dropped, predicted)
         except Exception as exc:  # tick() promises not to raise; a bug must still not stop the loop
             log.error("Net-MPC raised %r: holding", exc)
-            return TickOutcome(hold, None, poses, False, dropped, predicted, time.perf_counter() - start)
+            return TickOutcome(hold, None, poses, False, dropped, predicted)
         if not result.ok:
-            return TickOutcome(hold, result, poses, False, dropped, predicted, time.perf_counter() - start)
+            return TickOutcome(hold, result, poses, False, dropped, predicted)
         setpoints = {
             sysid: (np.asarray(result.u[i, 3:6], float), float(result.u[i, 2]))
             for i, sysid in enumerate(self.ids)
             if result.active[i]
         }
-        return TickOutcome(setpoints, result, poses, False, dropped, predicted, time.perf_counter() - start)
+        return TickOutcome(setpoints, result, poses, False, dropped, predicted)
+
+    async def run(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float) -> TickOutcome:
+        """One whole tick: ``submit``, then ``collect``."""
+        return await self.collect(self.submit(snapshots, x_ref, u_ref, t))
 
     def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
         """Queue the next tick's preparation phase (NetMpc.prepare) on the solver: it runs in the
@@ -173,7 +223,7 @@ class ControlTick:
             return  # a solve past its deadline still holds the solver
         self._call("prepare", x_ref, u_ref)
 
-    async def warm_up(self, snapshots: dict[int, Snapshot], x_ref: np.ndarray, u_ref: np.ndarray) -> None:
+    async def warm_up(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
         """First solve without a deadline: builds (and caches) the problem before flight needs it."""
         poses, _, _ = self.gather(snapshots)
         await self._call("tick", poses, x_ref, u_ref, 0.0)

@@ -16,18 +16,19 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from commander import dq
-from commander.control import ControlTick, Snapshot, StalePolicy
+from commander.control import ControlTick, Snapshots, StalePolicy, Submitted
 from commander.flightlog import FlightLogWriter
 from commander.mission import Mission
 from commander.netmpc import NetMpc
 from links.state import world_states
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 # A tick starts on fresh telemetry: it waits (at most a quarter of Ts) until half of the
 # vehicles in the problem have a LOCAL_POSITION_NED received since _FRESH_WINDOW before its
@@ -37,6 +38,25 @@ log = logging.getLogger(__name__)
 # 0-33 ms, by the phase the two clocks happened to start with.
 _FRESH_WINDOW = 0.003  # s
 _FRESH_LEAD = 0.001  # s
+# ... and it starts when every vehicle's pose is fresh, or _FRESH_GRACE after the half was:
+# starting at the half left the other half a whole stream period old (median age 2.4 -> 12 ms)
+_FRESH_GRACE = 0.002  # s
+# The sleep before a tick ends this much before its due time: epoll rounds its timeout up to
+# the next millisecond, and the failsafe checks run before the wait (at 50 vehicles the wait
+# began 1.6 ms late, while the burst it waits for was already arriving).
+_WAKE_EARLY = 0.002  # s
+
+
+@dataclass
+class Launch:
+    """A started tick: its reference, snapshot and the solve handed to the solver."""
+
+    t: float  # mission time the reference is for
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    start: float  # perf_counter when the snapshot was taken
+    snapshots: Snapshots
+    solve: Submitted
 
 
 class State(enum.Enum):
@@ -419,8 +439,9 @@ class MissionRunner:
                 below_since: float | None = None
                 while True:
                     self._supervise()  # while the telemetry is on its way: not in the pose's age
-                    next_tick += self.ts + await self._fresh_telemetry(next_tick)  # this tick's due time
-                    await self._tick(next_tick)
+                    shift, launch = await self._fresh_telemetry(next_tick, self._launch)
+                    next_tick += self.ts + shift  # the next tick's due time
+                    await self._tick(launch, next_tick)
                     if self._request is not None:
                         return
                     if not self._active():
@@ -443,7 +464,7 @@ class MissionRunner:
                             break
                     elif phase.duration is not None and in_phase >= phase.duration:
                         break
-                    delay = next_tick - time.monotonic()
+                    delay = next_tick - _WAKE_EARLY - time.monotonic()
                     if delay > 0:
                         await asyncio.sleep(delay)
                     else:
@@ -451,31 +472,60 @@ class MissionRunner:
         finally:
             self.phase_name = ""
 
-    async def _fresh_telemetry(self, due: float) -> float:
-        """Wait until half the vehicles in the problem have a pose received since ``due`` minus
-        _FRESH_WINDOW (at most Ts / 4). Returns the shift for the schedule: when that half was
-        complete, relative to ``due``, less _FRESH_LEAD, so the next tick is due just before
-        the same telemetry comes again (0 on a timeout: telemetry missing is the failsafes'
-        business, not the schedule's)."""
-        tels = [self.vehicles[s].telemetry for s in self._active() if self.tracks[s].in_problem]
-        half = (len(tels) + 1) // 2
-        while tels:
-            now = time.monotonic()
-            ages = (t.age("local_position") for t in tels)
-            arrived = sorted(now - a for a in ages if a <= now - due + _FRESH_WINDOW)
-            if len(arrived) >= half:
-                return arrived[half - 1] - due - _FRESH_LEAD
-            if now >= due + 0.25 * self.ts:
-                return 0.0
-            await asyncio.sleep(0.001)
-        return 0.0
+    async def _fresh_telemetry(self, due: float, start: Callable[[], T]) -> tuple[float, T]:
+        """Wait until every vehicle in the problem has a pose received since ``due`` minus
+        _FRESH_WINDOW, or half of them have had one for _FRESH_GRACE (at most Ts / 4 in all),
+        then call ``start`` at once: from the callback of the arrival that completed the set,
+        so the solve is under way while the event loop parses the rest of the burst (waking
+        this coroutine first cost 1.2 ms at 50 vehicles).
 
-    def _snapshots(self) -> dict[int, Snapshot]:
-        ids = [s for s in self.ids if self.tracks[s].in_problem and not self.tracks[s].excluded]
-        poses, vel, ages = world_states([self.vehicles[s].telemetry.state for s in ids])
-        heard = np.isfinite(ages)
-        return {s: Snapshot(poses[i] if heard[i] else None, vel[i] if heard[i] else None, 0.0, float(ages[i]))
-                for i, s in enumerate(ids)}
+        Returns (shift, what ``start`` returned). The shift is for the schedule: when half the
+        poses had come, relative to ``due``, less _FRESH_LEAD, so the next tick is due just
+        before the same telemetry comes again (0 on a timeout: telemetry missing is the
+        failsafes' business, not the schedule's)."""
+        states = [self.vehicles[s].telemetry.state for s in self._active() if self.tracks[s].in_problem]
+        half = (len(states) + 1) // 2
+        loop = asyncio.get_running_loop()
+        now = time.monotonic()
+        arrived = {id(s): now - a for s in states
+                   if (a := s.age("local_position")) <= now - due + _FRESH_WINDOW}
+        started: asyncio.Future = loop.create_future()
+
+        def go() -> None:
+            if not started.done():
+                try:
+                    started.set_result(start())
+                except Exception as exc:  # not into the telemetry parser: to the mission loop
+                    started.set_exception(exc)
+
+        def land(state: Any) -> None:
+            arrived[id(state)] = time.monotonic()
+            if len(arrived) == len(states):
+                go()
+            elif len(arrived) == half:
+                loop.call_later(_FRESH_GRACE, go)
+
+        if len(arrived) == len(states):
+            go()
+        else:
+            if len(arrived) >= half:
+                loop.call_later(max(sorted(arrived.values())[half - 1] + _FRESH_GRACE - now, 0.0), go)
+            for s in states:
+                s.on_local_position = land
+        try:
+            launched = await asyncio.wait_for(asyncio.shield(started), max(due + 0.25 * self.ts - now, 0.0))
+        except asyncio.TimeoutError:
+            return 0.0, start()
+        finally:
+            started.cancel()  # a grace timer still pending must not start the tick twice
+            for s in states:
+                s.on_local_position = None
+        shift = sorted(arrived.values())[half - 1] - due - _FRESH_LEAD if states else 0.0
+        return shift, launched
+
+    def _snapshots(self) -> Snapshots:
+        ids = tuple(s for s in self.ids if self.tracks[s].in_problem and not self.tracks[s].excluded)
+        return Snapshots(ids, *world_states([self.vehicles[s].telemetry.state for s in ids]))
 
     def _supervise(self) -> None:
         """Per-vehicle failsafes before a tick: lost links, OFFBOARD left, geofence, battery."""
@@ -555,8 +605,9 @@ class MissionRunner:
 
         asyncio.get_running_loop().create_task(run())
 
-    async def _tick(self, next_due: float) -> None:
-        """One control period; ``next_due``: when the next one is due (its reference is planned now)."""
+    def _launch(self) -> Launch:
+        """A tick's start, synchronous (it may run inside a telemetry callback): the reference,
+        the snapshot and the solve request."""
         assert self._mission_t0 is not None
         # the setpoint acts after the solve: plan from the pose and the reference of that moment
         # (the one prepared last tick while it is on time: then only the QP's feedback phase runs)
@@ -568,12 +619,20 @@ class MissionRunner:
             x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
         tick_start = time.perf_counter()
         snapshots = self._snapshots()
-        out = await self.control.run(snapshots, x_ref, u_ref, t)
+        return Launch(t, x_ref, u_ref, tick_start, snapshots, self.control.submit(snapshots, x_ref, u_ref, t))
+
+    async def _tick(self, launch: Launch, next_due: float) -> None:
+        """The rest of one control period (``_launch`` started it); ``next_due``: when the next
+        one is due (its reference is planned now)."""
+        assert self._mission_t0 is not None
+        t, x_ref, tick_start, snapshots = launch.t, launch.x_ref, launch.start, launch.snapshots
+        out = await self.control.collect(launch.solve)
         lat = []  # telemetry-to-setpoint latency: age of the pose used + time until its setpoint left
+        age = dict(zip(snapshots.ids, snapshots.age.tolist()))
         for sysid, (v_enu, yaw_rate) in out.setpoints.items():
             self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=self.setpoint_ttl)
-            if sysid in snapshots:
-                lat.append(snapshots[sysid].age + time.perf_counter() - tick_start)
+            if sysid in age:
+                lat.append(age[sysid] + time.perf_counter() - tick_start)
         if out.result is not None and out.result.ok:  # the next tick's preparation phase, now
             t_next = next_due - self._mission_t0 + self.control.lookahead  # not t + Ts: the lock moves ticks
             self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))

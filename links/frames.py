@@ -22,10 +22,12 @@ R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 R_FRD_FLU = np.diag([1.0, -1.0, -1.0])
 
 
+_SWAP, _FLIP = np.array([1, 0, 2]), np.array([1.0, 1.0, -1.0])
+
+
 def ned_to_enu(v: np.ndarray | list | tuple) -> np.ndarray:
     """(n, e, d) -> (e, n, u) for positions and velocities; works on (..., 3)."""
-    a = np.asarray(v, dtype=float)
-    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+    return np.asarray(v, dtype=float)[..., _SWAP] * _FLIP
 
 
 def enu_to_ned(v: np.ndarray | list | tuple) -> np.ndarray:

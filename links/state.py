@@ -188,6 +188,8 @@ class VehicleState:
         self.messages = 0
         self._quat_seen = False
         self._fallback_origin: GeoPoint | None = None
+        # called with this state as each LOCAL_POSITION_NED lands (the commander's tick waits on it)
+        self.on_local_position: Callable[[VehicleState], None] | None = None
 
     # ------------------------------------------------------------------ ages
     def touch(self, name: str) -> None:
@@ -282,6 +284,8 @@ class VehicleState:
         self.v_ned = np.asarray(v_ned, dtype=float)
         self.local_time_ms = int(time_ms)
         self.touch("local_position")
+        if self.on_local_position is not None:
+            self.on_local_position(self)
 
     def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0)) -> None:
         self.q_ned = np.asarray(q_ned_frd, dtype=float)

@@ -134,7 +134,7 @@ class SetpointStreamer(Periodic):
     def set_velocity_enu(self, v_enu: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
         """New world-ENU velocity (m/s) and yaw rate (rad/s) valid for ttl seconds."""
         v = np.asarray(v_enu, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(v)) and math.isfinite(yaw_rate) and ttl > 0):
+        if not (np.isfinite(v).all() and math.isfinite(yaw_rate) and ttl > 0):
             raise ValueError(
                 f"vehicle {self.target_system}: bad setpoint v={v_enu} yaw_rate={yaw_rate} ttl={ttl}"
             )
@@ -187,7 +187,7 @@ class SetpointStreamer(Periodic):
         t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
         msg = mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, self.target_system, self.target_component, FRAME_LOCAL_NED, mask,
-            *(float(c) for c in p), *(float(c) for c in v), 0.0, 0.0, 0.0, float(yaw), float(yaw_rate),
+            *map(float, p), *map(float, v), 0.0, 0.0, 0.0, float(yaw), float(yaw_rate),
         )
         self._send_fn(msg)
         self.sent += 1

@@ -7,7 +7,7 @@ import signal
 import numpy as np
 
 from commander import dq
-from commander.control import ControlTick, Snapshot, StalePolicy, estimate_now
+from commander.control import ControlTick, Snapshots, StalePolicy, estimate_now
 from commander.netmpc import MpcConfig, NetMpc
 from commander.netmpc.bench_tick import static_reference
 
@@ -16,7 +16,7 @@ async def one_vehicle_3m_west_of_its_slot() -> tuple:
     """A ControlTick with its solver process warmed up, a snapshot, and the references."""
     ct = ControlTick(NetMpc(MpcConfig(), np.zeros((1, 1)), np.ones(1)), [1], deadline=5.0)
     pose = dq.from_position_yaw(np.array([0.0, 0, 5]), 0.0)
-    snaps = {1: Snapshot(pose=pose, velocity=np.zeros(3), age=0.01)}
+    snaps = Snapshots((1,), pose[None], np.zeros((1, 3)), np.array([0.01]))
     xr, ur = static_reference(np.array([[3.0, 0, 5]]), 15)
     try:
         await ct.warm_up(snaps, xr, ur)
@@ -62,9 +62,12 @@ async def test_the_solver_process_prepares_the_next_tick():
 def test_snapshots_are_moved_to_when_their_setpoints_act():
     pol = StalePolicy(predict=0.5, drop=1.5)
     pose = dq.from_position_yaw(np.array([1.0, 2.0, 5.0]), 0.3)
-    snaps = [Snapshot(pose, np.array([1.0, 0, 0]), 0.2, age=0.1), Snapshot(pose, None, age=0.1),
-             Snapshot(pose, np.array([0, 2.0, 0]), age=1.0), Snapshot(pose, np.zeros(3), age=2.0),
-             Snapshot(None, None)]
+    nan3 = np.full(3, np.nan)
+    heard = Snapshots((1, 2, 3, 4), np.array([pose] * 4),
+                      np.array([[1.0, 0, 0], nan3, [0, 2.0, 0], np.zeros(3)]),  # 2: no velocity heard
+                      np.array([0.1, 0.1, 1.0, 2.0]), yaw_rate=np.array([0.2, 0, 0, 0]))
+    snaps = heard.select([1, 2, 3, 4, 5])  # 5: never heard
+    assert snaps.ids == (1, 2, 3, 4, 5) and np.isnan(snaps.pose[4]).all() and snaps.age[4] == np.inf
     poses, states = estimate_now(snaps, pol, lookahead=0.05)
     assert states == ["fresh", "fresh", "predicted", "dropped", "missing"]
     assert np.allclose(poses[0], dq.step(pose, np.r_[0, 0, 0.2, 1.0, 0, 0], 0.15), atol=1e-12)

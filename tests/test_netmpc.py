@@ -153,7 +153,9 @@ def test_missing_vehicle_is_dropped_and_others_solved():
     assert r.ok, r.status
     assert not r.active[0] and r.active[1:].all()
     assert np.all(r.u[0] == 0) and np.abs(r.u[1:, 5]).min() > 1.0  # the others still climb
-    assert np.all(np.isnan(r.predicted[0])) and np.all(np.isfinite(r.predicted[1:]))
+    plan = mpc.plan()  # the predicted poses: none for the dropped vehicle, the others' from now on
+    assert np.all(np.isnan(plan[0])) and np.all(np.isfinite(plan[1:]))
+    assert np.abs(dq.translation(plan[1:, 0]) - dq.translation(x[1:])).max() < 1e-9
     assert r.notes and "pinned to own reference" in r.notes[0]
 
 

@@ -147,7 +147,7 @@ def test_feedback_phase_solves_the_prepared_qp_from_the_measured_pose():
     # hpipm stops at its own tolerance: pdas' cost is as low, the plans agree to ~1e-5
     assert fed["cost"] <= sparse["cost"] * (1 + 1e-8)
     assert np.abs(fed["u"] - sparse["u"]).max() < 1e-4 * np.abs(sparse["u"]).max()
-    assert np.allclose(fed["x"][:, 0], measured, atol=1e-12)  # the plan starts where they are
+    assert np.allclose(fed["x"]()[:, 0], measured, atol=1e-12)  # the plan (formed on demand) starts there
     assert cond.feedback(measured) is None  # a preparation serves one tick
     # the measured pose enters linearly: the split is exactly the whole solve from it
     whole = CondensedBackend(cfg, layout_for(adj, pin), model).solve(measured, xr, ur, xbar, ubar, every)

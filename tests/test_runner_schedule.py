@@ -4,14 +4,16 @@ import asyncio
 import time
 from types import SimpleNamespace
 
-from commander.runner import _FRESH_LEAD, _FRESH_WINDOW, MissionRunner
+from commander.runner import _FRESH_GRACE, _FRESH_LEAD, _FRESH_WINDOW, MissionRunner
 
 
 class Telemetry:
-    """A vehicle's LOCAL_POSITION_NED receive time, as VehicleState.age reads it."""
+    """A vehicle's LOCAL_POSITION_NED receive time and arrival hook, as VehicleState has them."""
 
     def __init__(self, stamp: float) -> None:
         self.stamp = stamp
+        self.state = self
+        self.on_local_position = None
 
     def age(self, name: str) -> float:
         assert name == "local_position"
@@ -19,6 +21,8 @@ class Telemetry:
 
     def arrive(self) -> None:
         self.stamp = time.monotonic()
+        if self.on_local_position is not None:
+            self.on_local_position(self)
 
 
 def runner(tels: list[Telemetry], ts: float = 0.2) -> SimpleNamespace:
@@ -28,32 +32,70 @@ def runner(tels: list[Telemetry], ts: float = 0.2) -> SimpleNamespace:
                            tracks={i: SimpleNamespace(in_problem=True) for i in ids})
 
 
-async def test_tick_waits_for_half_the_swarm_and_the_schedule_follows():
+async def test_tick_starts_on_fresh_telemetry_and_the_schedule_follows():
     # the arrival times are read back from ages (a clock read apart: microseconds)
     wait = MissionRunner._fresh_telemetry
+    loop = asyncio.get_running_loop()
     due = time.monotonic()
-    # two of four poses came just before the due time (within the window): go at once, and
-    # move the next due time to just before that half arrived
+    # two of four poses came just before the due time (within the window): the other two get
+    # _FRESH_GRACE from that half, and the next due time moves to just before the half came
     tels = [Telemetry(due - 0.5 * _FRESH_WINDOW), Telemetry(due - 0.2 * _FRESH_WINDOW),
             Telemetry(due - 0.1), Telemetry(due - 0.1)]
-    t0 = time.monotonic()
-    shift = await wait(runner(tels), due)
-    assert time.monotonic() - t0 < 0.01
+    shift, started = await wait(runner(tels), due, time.monotonic)
+    assert _FRESH_GRACE <= started - tels[1].stamp < _FRESH_GRACE + 0.003
     assert abs(shift - (tels[1].stamp - due - _FRESH_LEAD)) < 5e-4
 
-    # all stale: wait for the second arrival (the first is not half of four)
+    # all stale, then all four come within 1.5 ms: the last arrival starts the tick itself
     due = time.monotonic()
     tels = [Telemetry(due - 0.1) for _ in range(4)]
-    loop = asyncio.get_running_loop()
+    for k, i in enumerate((2, 0, 3, 1)):
+        loop.call_later(0.010 + 0.0005 * k, tels[i].arrive)
+    shift, started = await wait(runner(tels), due, time.monotonic)
+    assert 0 <= started - tels[1].stamp < 2e-4  # from inside that arrival, not a later poll or wake-up
+    assert abs(shift - (tels[0].stamp - due - _FRESH_LEAD)) < 5e-4 and shift > 0.005  # the half: 2nd
+    assert all(t.on_local_position is None for t in tels)  # the hooks are gone again
+
+    # the second of four comes at 20 ms, the third only at 30: start at the grace after the half
+    due = time.monotonic()
+    tels = [Telemetry(due - 0.1) for _ in range(4)]
     loop.call_later(0.010, tels[0].arrive)
     loop.call_later(0.020, tels[3].arrive)
     loop.call_later(0.030, tels[1].arrive)
-    shift = await wait(runner(tels), due)
+    calls = []
+    shift, started = await wait(runner(tels), due, lambda: calls.append(time.monotonic()) or calls[-1])
     assert abs(shift - (tels[3].stamp - due - _FRESH_LEAD)) < 5e-4 and shift > 0.015
+    assert _FRESH_GRACE <= started - tels[3].stamp < _FRESH_GRACE + 0.003
+    await asyncio.sleep(0.02)
+    assert len(calls) == 1  # started once
 
     # nothing comes: give up after Ts / 4 without moving the schedule
     due = time.monotonic()
     tels = [Telemetry(due - 0.1) for _ in range(4)]
     t0 = time.monotonic()
-    assert await wait(runner(tels, ts=0.04), due) == 0.0
-    assert 0.009 < time.monotonic() - t0 < 0.5
+    shift, started = await wait(runner(tels, ts=0.04), due, time.monotonic)
+    assert shift == 0.0 and 0.009 < started - t0 < 0.5
+
+
+async def test_a_failing_start_reaches_the_mission_loop_not_the_telemetry_parser():
+    due = time.monotonic()
+    tels = [Telemetry(due - 0.1) for _ in range(2)]
+
+    def start():
+        raise RuntimeError("tick start failed")
+
+    leaked = []
+
+    def arrive() -> None:  # the link's datagram handler, as far as the hook goes
+        try:
+            tels[0].arrive()
+        except Exception as exc:
+            leaked.append(exc)
+
+    asyncio.get_running_loop().call_later(0.005, arrive)
+    try:
+        await MissionRunner._fresh_telemetry(runner(tels), due, start)
+    except RuntimeError as exc:
+        assert "tick start failed" in str(exc)
+    else:
+        raise AssertionError("the start's error was swallowed")
+    assert not leaked

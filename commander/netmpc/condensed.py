@@ -71,6 +71,25 @@ class _Prepared:
     normals: tuple
 
 
+class _States:
+    """The plan's states x_k = x_d,k (1 - e_k)*, e_k = S_k U + s_k, formed on the first call:
+    the setpoints need only U, so this waits for the next preparation (the backend forms it
+    before the workspace that S is a view of changes)."""
+
+    def __init__(self, xref: np.ndarray, e0: np.ndarray, S: np.ndarray, s: np.ndarray, U: np.ndarray) -> None:
+        self._args: tuple | None = (xref, e0, S, s, U)
+        self._x: np.ndarray | None = None
+
+    def __call__(self) -> np.ndarray:
+        if self._args is not None:
+            xref, e0, S, s, U = self._args
+            n, H = s.shape[:2]
+            e = np.concatenate([e0[:, None], (S.reshape(n, 8 * H, -1) @ U[..., None]).reshape(n, H, 8) + s],
+                               axis=1)
+            self._x, self._args = dq.mul(xref, dq.conj(dq.IDENTITY - e)), None
+        return self._x
+
+
 class CondensedBackend:
     """One condensed RTI QP for a fixed layout; ``solve`` has the signature of QpBackend's."""
 
@@ -89,6 +108,7 @@ class CondensedBackend:
         self._aug = np.zeros((n, H + 1, 8, _C0 + self.nb))
         self._aug[:, 0, :, 1:_C0] = np.eye(8)
         self._prep: _Prepared | None = None
+        self._states: _States | None = None  # the last solution's, until formed
         lin = compiled_error_linearisation(model, n * H)
         self._buf, self._eval = lin.buffer()
         self._out = [np.zeros((lin.size2_out(j), lin.size1_out(j))) for j in range(lin.n_out())]
@@ -276,7 +296,8 @@ class CondensedBackend:
               ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> dict[str, Any]:
         """One RTI step (arrays as QpBackend.solve); ``sep_pairs``: (P, 2) pairs kept >= d_min apart
         this tick (rows are built per tick, so a changing set costs no rebuild)."""
-        return self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs), x0)
+        sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs), x0)
+        return dict(sol, x=sol["x"]())
 
     def prepare(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
                 ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> None:
@@ -286,13 +307,17 @@ class CondensedBackend:
 
     def feedback(self, x0: np.ndarray) -> dict[str, Any] | None:
         """The feedback phase: the prepared QP solved from the measured ``x0`` (canonicalised
-        like the prediction), which enters it linearly; None when nothing is prepared."""
+        like the prediction), which enters it linearly; None when nothing is prepared. Its
+        "x" is a function forming the plan's states (not needed for the setpoints)."""
         prep, self._prep = self._prep, None
         return None if prep is None else self._feedback(prep, x0)
 
     def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs) -> _Prepared:
         cfg, n, H, nb = self.cfg, self.n, self.H, self.nb
         self._prep = None  # the workspace is about to change under any earlier preparation
+        if self._states is not None:  # ... and under the last solution's states
+            self._states()
+            self._states = None
         if cfg.d_min is not None and sep_pairs is not None and len(sep_pairs):
             sep = np.empty((len(sep_pairs), 4))
             sep[:, :2], sep[:, 2], sep[:, 3] = sep_pairs, -1.0, -cfg.d_min
@@ -318,15 +343,14 @@ class CondensedBackend:
         # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
         e0 = dq.error(x0, xref[:, 0])
         s, t = prep.aug[..., 0], prep.pos[..., 0]
-        delta = e0 - prep.e0
-        if np.any(delta):
-            s = s + np.einsum("nkij,nj->nki", prep.aug[..., 1:_C0], delta)
-            t = t + np.einsum("nkij,nj->nki", prep.pos[..., 1:_C0], delta)
+        delta = (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
+        s = s + (prep.aug[..., 1:_C0].reshape(n, 8 * H, 8) @ delta).reshape(n, H, 8)
+        t = t + (prep.pos[..., 1:_C0].reshape(n, 3 * H, 8) @ delta).reshape(n, H, 3)
         sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
         ws = self.w @ sw
         ur = uref[..., self.free].reshape(n, nb)
         dev = cfg.input_cost == "deviation"
-        g = 2.0 * np.einsum("nij,ni->nj", Sw, ws) - (2.0 * cfg.r * ur if dev else 0.0)
+        g = 2.0 * (ws[:, None] @ Sw)[:, 0] - (2.0 * cfg.r * ur if dev else 0.0)
         c0 = float((sw * ws).sum()) + (cfg.r * float((uref ** 2).sum()) if dev else 0.0)
         curvature = self._range_curvature(T, t, prep.pb1)
         if curvature is not None:
@@ -366,7 +390,8 @@ class CondensedBackend:
             if sol["ok"]:
                 u_fb = sol["u"][..., self.free].reshape(n, nb)
                 self._u, self._lam = self._shift(u_fb), None
-                return dict(sol, iterations=res.iterations + sol["iterations"])
+                x_fb = sol["x"]
+                return dict(sol, x=lambda: x_fb, iterations=res.iterations + sol["iterations"])
         U = res.u
         ok = bool(np.all(np.isfinite(U)))
         self.cg_iterations = system.iterations
@@ -383,13 +408,12 @@ class CondensedBackend:
             self.reset()
         u = np.zeros((n, H, 6))
         u[..., self.free] = U.reshape(n, H, mf)
-        e = np.concatenate([e0[:, None], (S.reshape(n, H * 8, nb) @ U[..., None]).reshape(n, H, 8) + s],
-                           axis=1)
-        x = dq.mul(xref, dq.conj(dq.IDENTITY - e))  # e = 1 - x* xd  <=>  x = xd (1 - e)*
+        self._states = _States(xref, e0, S, s, U)
         cost = 0.5 * float((U * res.ku).sum()) + float((g * U).sum()) + c0 \
             + cfg.slack_weight * float(viol.sum())
         status = "ok" if ok else "non-finite solution"
         if ok and not res.converged:
             log.debug("active-set iteration cap (%d): bounded-time RTI step", res.iterations)
-        return {"ok": ok, "status": status, "x": x, "u": u, "slack": float(viol.max()) if viol.size else 0.0,
+        slack = float(viol.max()) if viol.size else 0.0
+        return {"ok": ok, "status": status, "x": self._states, "u": u, "slack": slack,
                 "cost": cost, "iterations": res.iterations}

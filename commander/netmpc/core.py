@@ -40,7 +40,6 @@ class TickResult:
     iterations: int
     cost: float
     slack: float  # max state-constraint slack used (0 = all constraints met)
-    predicted: np.ndarray  # (n, H+1, 8) predicted poses
     notes: tuple[str, ...] = field(default=())  # e.g. followers re-pinned after a dropout
     prepared: bool = False  # only the feedback phase ran, on a preparation (NetMpc.prepare)
 
@@ -103,7 +102,8 @@ class NetMpc:
         self._problems: dict[tuple, CondensedBackend | QpBackend | NlpBackend | DistributedBackend] = {}
         self._local: dict[LocalKey, LocalSolver] = {}  # distributed: local problems by structure
         H = config.horizon
-        self._px = np.tile(dq.IDENTITY, (n, H + 1, 1))
+        self._px = np.tile(dq.IDENTITY, (n, H + 1, 1))  # the last plan's states: see plan()
+        self._px_new: tuple[np.ndarray, Any] | None = None  # (act, states or a function forming them)
         self._pu = np.zeros((n, H, 6))
         self._pvalid = np.zeros(n, bool)
         self._umax = np.array(config.u_max)
@@ -192,7 +192,7 @@ class NetMpc:
         except Exception as exc:  # a control loop must never die on one tick
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
-        return self._result(t0, act, active, sol, notes, prepared=fed is not None)
+        return self._result(t0, act, active, poses[act], sol, notes, prepared=fed is not None)
 
     def _solve(self, act: np.ndarray, pin: np.ndarray, poses: np.ndarray, x_ref: np.ndarray,
                u_ref: np.ndarray) -> dict[str, Any]:
@@ -231,7 +231,7 @@ class NetMpc:
                     np.all(np.isfinite(x_ref[act])) and np.all(np.isfinite(u_ref[act]))):
                 return False
             xr, ur = canonical_references(x_ref[act]), u_ref[act]
-            x0 = dq.canonicalize(self._px[act, 1], xr[:, 0])  # where the plan puts them next tick
+            x0 = dq.canonicalize(self.plan()[act, 1], xr[:, 0])  # where the plan puts them next tick
             prob = self.problem(act, self._subgraph(act)[0])
             xbar, ubar = self._linearisation_point(act, x0, xr, ur)
             prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0))
@@ -242,18 +242,26 @@ class NetMpc:
         self.prepare_time = time.perf_counter() - t0
         return True
 
-    def _result(self, t0: float, act: np.ndarray, active: np.ndarray, sol: dict[str, Any], notes: list[str],
-                prepared: bool) -> TickResult:
-        n, H = self.n, self.cfg.horizon
+    def plan(self) -> np.ndarray:
+        """(n, H+1, 8) the last tick's predicted poses (NaN rows: vehicles not in it), formed
+        from its solution on first use: the next preparation needs them, the setpoints do not."""
+        if self._px_new is not None:
+            act, x = self._px_new
+            self._px[act], self._px_new = x() if callable(x) else x, None
+        return np.where(self._pvalid[:, None, None], self._px, np.nan)
+
+    def _result(self, t0: float, act: np.ndarray, active: np.ndarray, poses: np.ndarray, sol: dict[str, Any],
+                notes: list[str], prepared: bool) -> TickResult:
+        n = self.n
         if not sol["ok"]:
             self._pvalid[act] = False
             return self._fail(t0, active, sol["status"], sol["iterations"], tuple(notes))
-        X, U = sol["x"], sol["u"]
-        self._px[act], self._pu[act] = X, U
+        U = sol["u"]
+        self._px_new, self._pu[act] = (act, sol["x"]), U
         self._pvalid[:] = False
         self._pvalid[act] = True
         u = np.zeros((n, 6))
-        u[act] = np.clip(U[:, 0], -self._umax, self._umax)
+        u[act] = np.minimum(np.maximum(U[:, 0], -self._umax), self._umax)
         cfg = self.cfg
         if cfg.d_min is not None and cfg.barrier_rate > 0 and act.size > 1:  # the last word on separation
             m = act.size
@@ -262,22 +270,20 @@ class NetMpc:
                 self._filters[m] = SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
                                                     reach, cfg.ts)
             try:
-                u[act, 3:] = self._filters[m](dq.translation(X[:, 0]), u[act, 3:], u[act, :3])
+                u[act, 3:] = self._filters[m](dq.translation(poses), u[act, 3:], u[act, :3])
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
                 u[act, 3:] = 0.0
                 notes.append("separation filter failed: hover")
-        pred = np.full((n, H + 1, 8), np.nan)
-        pred[act] = X
         return TickResult(u=u, active=active, ok=True, status="ok", solve_time=time.perf_counter() - t0,
                           iterations=sol["iterations"], cost=sol["cost"], slack=max(sol["slack"], 0.0),
-                          predicted=pred, notes=tuple(notes), prepared=prepared)
+                          notes=tuple(notes), prepared=prepared)
 
     def _linearisation_point(self, act: np.ndarray, x0: np.ndarray, xr: np.ndarray,
                              ur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Previous plan shifted by one step (first tick / new vehicle: hold at x0, u = u_ref)."""
         valid = self._pvalid[act]
-        px, pu = self._px[act], self._pu[act]
+        px, pu = self.plan()[act], self._pu[act]
         xbar = np.concatenate([px[:, 1:], px[:, -1:]], axis=1)
         ubar = np.concatenate([pu[:, 1:], pu[:, -1:]], axis=1)
         xbar[~valid] = x0[~valid, None]
@@ -289,7 +295,6 @@ class NetMpc:
     def _fail(self, t0: float, active: np.ndarray, status: str, iterations: int = 0,
               notes: tuple[str, ...] = ()) -> TickResult:
         log.warning("net-mpc tick not ok: %s", status)
-        H = self.cfg.horizon
         return TickResult(u=np.zeros((self.n, 6)), active=active, ok=False, status=status,
                           solve_time=time.perf_counter() - t0, iterations=iterations, cost=float("nan"),
-                          slack=float("nan"), predicted=np.full((self.n, H + 1, 8), np.nan), notes=notes)
+                          slack=float("nan"), notes=notes)

@@ -41,8 +41,9 @@ class System(Protocol):
 
     def matvec(self, v: np.ndarray) -> np.ndarray: ...
 
-    def solve(self, free: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        """x with K_FF x_F = rhs_F and x = 0 off F (free: (n, nb) bool; rhs: (n, nb, k))."""
+    def solve(self, free: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x, K x) with K_FF x_F = rhs_F and x = 0 off F (free: (n, nb) bool; rhs: (n, nb, k)).
+        K x on every variable, not only the free ones: the fixed ones' multipliers need it."""
         ...
 
 
@@ -123,14 +124,10 @@ class KroneckerSystem:
             self._inv_free = free.copy()
         return self._inv
 
-    def solve(self, free: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    def solve(self, free: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m = free[..., None].astype(float)
         masked = not free.all()
         b = rhs * m if masked else rhs
-
-        def op(v):
-            return self.matvec(v * m) * m if masked else self.matvec(v)
-
         if self.uniform:  # masked Kronecker: still close while the vehicles are alike
             def prec(v):
                 return self._precondition(v) * m if masked else self._precondition(v)
@@ -141,13 +138,20 @@ class KroneckerSystem:
             # (unconverged) -> ~13-20)
             inv = self._block_inverse(free)
 
-            def prec(v):
-                return inv @ v
+            def prec(v):  # (masked: LU may leave rounding where the fixed blocks are exact zeros)
+                return inv @ v * m if masked else inv @ v
 
-        def dot(a, c):
-            return np.einsum("ijk,ijk->k", a, c)
+        if b.shape[2] == 1:  # one right-hand side (a steady-state tick): plain dot products
+            def dot(a, c):
+                return a.ravel() @ c.ravel()
+        else:
+            def dot(a, c):
+                return np.einsum("ijk,ijk->k", a, c)
 
+        # the search directions stay zero off F (both preconditioners keep the mask), so K p is
+        # the whole product K_.F p_F: accumulated, it gives K x with no product of its own
         x = np.zeros_like(b)
+        kx = np.zeros_like(b)
         res = b.copy()
         z = prec(res)
         p = z.copy()
@@ -156,10 +160,12 @@ class KroneckerSystem:
         it = 0
         while it < self.max_iter:
             it += 1
-            ap = op(p)
+            kp = self.matvec(p)
+            ap = kp * m if masked else kp
             # K is positive definite: p^T K p and r^T z vanish only with r (then so does the step)
             alpha = rz / np.maximum(dot(p, ap), 1e-300)
             x += alpha * p
+            kx += alpha * kp
             res -= alpha * ap
             if np.all(dot(res, res) <= stop):
                 break
@@ -168,7 +174,7 @@ class KroneckerSystem:
             p = z + (rz_new / np.maximum(rz, 1e-300)) * p
             rz = rz_new
         self.iterations += it
-        return x
+        return x, kx
 
 
 @dataclass
@@ -280,7 +286,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     ``deadline`` (a time.perf_counter() value): no new iteration starts after it."""
     n, nb = g.shape
     d = np.maximum(system.diag, 1e-12)
-    u = np.clip(u0 if u0 is not None else np.zeros_like(g), lo, hi)
+    u = np.minimum(np.maximum(u0 if u0 is not None else np.zeros_like(g), lo), hi)
     lam = lam0.copy() if lam0 is not None else np.zeros_like(g)
     mu = np.zeros(len(rows))
     kappa: np.ndarray | None = None
@@ -315,27 +321,26 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         fixed = up | dn
         free = ~fixed
         ufix = np.where(up, hi, np.where(dn, lo, 0.0))
-        base = g + system.matvec(ufix) if fixed.any() else g
+        kfix = system.matvec(ufix) if fixed.any() else np.zeros_like(g)
+        base = g + kfix
         mu = np.where(sat, rho, 0.0)
         if sat.any():
             base = base + rows.adjoint(mu, n)
         if tight.any():
             cols = rows.columns(tight, n)
-            x = system.solve(free, np.concatenate([-base[..., None], cols], axis=2))
-            y0, ycol = x[..., 0], x[..., 1:]
-        else:
-            y0 = system.solve(free, -base[..., None])[..., 0]
-        if tight.any():
+            x, kx = system.solve(free, np.concatenate([-base[..., None], cols], axis=2))
             ti = np.flatnonzero(tight)
-            sub = rows.subset(ti)
-            schur = np.einsum("ijr,ijs->rs", cols * free[..., None], ycol)
-            resid = sub.value(y0 + ufix)
+            schur = np.einsum("ijr,ijs->rs", cols * free[..., None], x[..., 1:])
+            resid = rows.subset(ti).value(x[..., 0] + ufix)
             mu[ti] = np.linalg.lstsq(schur, resid, rcond=1e-12)[0]
-            y0 = y0 - ycol @ mu[ti]
-        u = np.where(free, y0, ufix)
-        ku = system.matvec(u)
+            y0, ky0 = x[..., 0] - x[..., 1:] @ mu[ti], kx[..., 0] - kx[..., 1:] @ mu[ti]
+        else:
+            x, kx = system.solve(free, -base[..., None])
+            y0, ky0 = x[..., 0], kx[..., 0]
+        u = y0 + ufix  # y0 is zero off F, ufix on it
+        ku = ky0 + kfix
         lam = np.where(free, 0.0, -(ku + g + rows.adjoint(mu, n) if len(rows) else ku + g))
     if not converged:  # a capped iterate: its free part may sit outside the boxes
-        u = np.clip(u, lo, hi)
+        u = np.minimum(np.maximum(u, lo), hi)
         ku = system.matvec(u)
     return Result(u=u, lam=lam, mu=mu, rows=rows, iterations=it, converged=converged, ku=ku)
