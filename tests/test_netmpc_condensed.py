@@ -89,6 +89,11 @@ def test_active_set_kkt_on_a_random_problem():
     assert np.all((r.mu >= -1e-9) & (r.mu <= rho + 1e-9))
     assert np.all(r.mu[val < -1e-7] < 1e-7) and np.all(r.mu[val > 1e-7] > rho - 1e-7)  # exact L1
     assert ((val > -1e-7) & (val < 1e-7)).any()  # some rows held exactly at their bound
+    # the linear solve's K x comes from its own products (no product of its own): K x exactly,
+    # on every variable, for a masked system with several right-hand sides
+    x, kx = system.solve(free, rng.normal(size=(n, nb, 3)))
+    assert np.all(x[~free] == 0)
+    assert np.abs(kx - system.matvec(x)).max() < 1e-9 * np.abs(kx).max()
 
 
 def test_unsettled_active_set_falls_back_to_the_sparse_qp(monkeypatch):

@@ -181,12 +181,13 @@ class NetMpc:
             act = np.flatnonzero(active)
             if act.size == 0:
                 return self._fail(t0, active, "no vehicle with a valid pose")
-            if not (np.all(np.isfinite(x_ref[act])) and np.all(np.isfinite(u_ref[act]))):
+            prep, self._prepared = self._prepared, None
+            prepared = prep is not None and prep.matches(act, x_ref, u_ref)  # (refs checked by prepare)
+            if not prepared and not (np.isfinite(x_ref[act]).all() and np.isfinite(u_ref[act]).all()):
                 return self._fail(t0, active, "non-finite reference for an active vehicle")
             pin, notes = self._subgraph(act)
-            prep, self._prepared = self._prepared, None
             fed = None
-            if prep is not None and prep.matches(act, x_ref, u_ref):  # RTI feedback phase only
+            if prepared:  # RTI feedback phase only
                 fed = prep.problem.feedback(dq.canonicalize(poses[act], prep.xr[:, 0]))
             sol = fed if fed is not None else self._solve(act, pin, poses, x_ref, u_ref)
         except Exception as exc:  # a control loop must never die on one tick

@@ -82,18 +82,23 @@ class SeparationFilter:
         """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min; ``p`` (n, 3) positions,
         ``w`` (n, 3) the angular velocities sent with them (None: no vehicle turns)."""
         n, ts = self.n, self.ts
-        v0 = np.clip(v, -self.vmax, self.vmax)
+        v0 = np.minimum(np.maximum(v, -self.vmax), self.vmax)
         d = p[self._a] - p[self._b]
         dist2 = np.einsum("ij,ij->i", d, d)
+        # |M(w) / ts - I| <= |w| ts / 2: a screw closes at most that much |v| faster than the line
+        spin = np.zeros(n) if w is None else np.sqrt(np.einsum("ij,ij->i", w, w))  # |w| per vehicle
+        speed = np.sqrt(np.einsum("ij,ij->i", v0, v0))
+        bend = 0.5 * ts * spin * speed
+        # the whole swarm at once: no pair closes faster than its two fastest vehicles could
+        fastest = 2.0 * float(speed.max() + bend.max())
+        if self.rate * (np.sqrt(dist2.min()) - self.d_min) >= fastest:
+            return v0
         near = np.flatnonzero(dist2 < self.reach ** 2)
         a, b = self._a[near], self._b[near]
         dist = np.sqrt(dist2[near])
         unit = d[near] / np.maximum(dist, 1e-9)[:, None]
         bound = self.rate * np.maximum(dist - self.d_min, 0.0)  # closing speed allowed, per row
         closing = np.einsum("ij,ij->i", unit, v0[b] - v0[a])  # -u^T (v_a - v_b), straight
-        # |M(w) / ts - I| <= |w| ts / 2: a screw closes at most that much |v| faster than the line
-        spin = np.zeros(n) if w is None else np.linalg.norm(w, axis=1)  # |w| per vehicle
-        bend = 0.5 * ts * spin * np.linalg.norm(v0, axis=1)
         if np.all(closing + bend[a] + bend[b] <= bound):  # both motions safe as they are (steady state)
             return v0
         # straight rows: coefficients on (v_a, v_b) of the closing speed -u^T (D_a - D_b) / ts
