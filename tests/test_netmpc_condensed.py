@@ -275,3 +275,36 @@ def test_scramble_of_50_forms_up_with_two_iterations_per_tick():
         mpc.prepare(*mission.reference((k + 1) * cfg.ts, cfg.horizon, cfg.ts))
     assert closest >= 1.0 - 1e-6
     assert formed is not None and formed < 100  # 45 m to go at 3 m/s: 75 ticks at the least
+
+
+def test_screen_by_movement_finds_every_violated_row():
+    # the screen at the solution skips pairs that cannot have moved past their bound since the
+    # warm start (triangle inequality); every row it skips must be one the full evaluation clears
+    n = 25
+    ang = 2 * np.pi * np.arange(n) / n
+    targets = np.stack([3 * np.cos(ang), 3 * np.sin(ang), np.full(n, 10.0)], axis=1)  # 0.75 m apart
+    cfg = MpcConfig(z_min=0.0, d_min=1.0)
+    cond = CondensedBackend(cfg, layout_for(ring_graph(n), np.ones(n)), VehicleModel(TS))
+    x0 = ground_start(targets, seed=2)
+    xr, ur = static_reference(targets, H)
+    xbar, ubar = np.repeat(x0[:, None], H + 1, axis=1), np.zeros((n, H, 6))
+    every = np.stack(np.triu_indices(n, 1), axis=1)
+    cond.prepare(x0, xr, ur, xbar, ubar, every)
+    prep = cond._prep
+    T, t = prep.pos[..., 9:], prep.pos[..., 0]
+    rng = np.random.default_rng(3)
+    u0 = rng.uniform(-1, 1, size=(n, cond.nb))
+    vals0, _, p0 = cond._rows(T, t, prep.normals, u0)
+    since = (p0, vals0[-1].max(axis=1))
+    checked = 0
+    for step in (1e-3, 0.05, 0.5, 2.0):
+        u = u0 + rng.uniform(-step, step, size=u0.shape)
+        full = cond._rows(T, t, prep.normals, u)[0][-1]
+        quick = cond._rows(T, t, prep.normals, u, since)[0][-1]
+        skipped = np.isinf(quick)
+        assert np.all(full[skipped] <= 1e-9)  # nothing violated is skipped
+        assert np.array_equal(quick[~skipped], full[~skipped])
+        checked += int((full > 1e-9).sum())
+        if step == 1e-3:
+            assert skipped.mean() > 0.5  # small moves: most pairs need no evaluation
+    assert checked > 0  # violated rows were there to be found

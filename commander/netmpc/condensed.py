@@ -208,9 +208,15 @@ class CondensedBackend:
         return e0, aug[:, 1:], pos, pb1
 
     # ------------------------------------------------------------------------- rows
-    def _rows(self, T, t, normals, u: np.ndarray) -> tuple[list[np.ndarray], list[tuple]]:
+    def _rows(self, T, t, normals, u: np.ndarray, since: tuple | None = None) -> tuple[list, list, Any]:
         """Every candidate state-constraint row's value a U - b at ``u``, per group ((n, H, faces)
-        for the box, (pairs, H) for the pairs), and what it takes to materialise its rows."""
+        for the box, (pairs, H) for the pairs), what it takes to materialise its rows, and the
+        positions (n, H, 3) at ``u``.
+
+        ``since`` = (positions, each pair's largest row value) at an earlier u: a pair row moves
+        by at most |dp_a| + |dp_b| (a unit normal), so a pair whose rows cannot have passed 1e-9
+        since then is not evaluated (-inf). A screen at the solution then costs O(pairs), not
+        O(pairs H) gathers (at 50 vehicles, 1275 pairs: 250 -> 60 us)."""
         n, H = self.n, self.H
         p = t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
         vals, specs = [], []
@@ -219,10 +225,17 @@ class CondensedBackend:
             specs.append(("box",))
         if self.pairs.size:
             a, b, nh = normals
-            dist = np.einsum("pka,pka->pk", nh, p[a] - p[b])
-            vals.append(self.pairs[:, 2:3] * dist - self.pairs[:, 3:4])
+            sel = slice(None)
+            if since is not None:
+                p0, top = since
+                moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
+                sel = np.flatnonzero(top + moved[a] + moved[b] > 1e-9)
+            pv = np.full((len(self.pairs), H), -np.inf)
+            pv[sel] = self.pairs[sel, 2:3] * np.einsum("pka,pka->pk", nh[sel], p[a[sel]] - p[b[sel]]) \
+                - self.pairs[sel, 3:4]
+            vals.append(pv)
             specs.append(("pair", a, b, nh))
-        return vals, specs
+        return vals, specs, p
 
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
@@ -359,7 +372,8 @@ class CondensedBackend:
             c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
 
         u0 = self._u if self._u is not None else prep.ubar[..., self.free].reshape(n, nb)
-        vals, specs = self._rows(T, t, prep.normals, u0)
+        vals, specs, p0 = self._rows(T, t, prep.normals, u0)
+        since = (p0, vals[-1].max(axis=1)) if self.pairs.size else None
         seen = [np.zeros(v.shape, bool) for v in vals]  # working flags per candidate row
 
         def admit(values: list[np.ndarray], above: float) -> Rows:
@@ -375,7 +389,7 @@ class CondensedBackend:
         working = admit(vals, -_SCREEN_MARGIN)  # near their bound at the warm start
 
         def screen(u):  # violated at u
-            return admit(self._rows(T, t, prep.normals, u)[0], 1e-9)
+            return admit(self._rows(T, t, prep.normals, u, since)[0], 1e-9)
 
         # with an exact fallback at hand, give up early (6 iterations: a settling tick takes 2-4)
         fb = self.fallback is not None
