@@ -30,16 +30,16 @@ from links.state import world_states
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-# A tick starts on fresh telemetry: it waits (at most a quarter of Ts) until half of the
-# vehicles in the problem have a LOCAL_POSITION_NED received since _FRESH_WINDOW before its
-# due time, and the next tick is due _FRESH_LEAD before the moment that half was complete,
-# one Ts later: a phase lock to the telemetry. PX4 streams it at 30 Hz and the tick runs at
-# 5 Hz: without the lock the pose's age at the tick was fixed for a whole flight anywhere in
-# 0-33 ms, by the phase the two clocks happened to start with.
+# A tick starts on fresh telemetry, phase-locked to it: it waits (at most a quarter of Ts) for
+# a LOCAL_POSITION_NED received since _FRESH_WINDOW before its due time from every vehicle in
+# the problem, or from those that have one _FRESH_GRACE after half of them had; the next tick
+# is due _FRESH_LEAD before the moment that half was complete, one Ts later. PX4 streams it at
+# 30 Hz and the tick runs at 5 Hz: without the lock the pose's age at the tick was fixed for a
+# whole flight anywhere in 0-33 ms, by the phase the two clocks happened to start with.
 _FRESH_WINDOW = 0.003  # s
 _FRESH_LEAD = 0.001  # s
-# ... and it starts when every vehicle's pose is fresh, or _FRESH_GRACE after the half was:
-# starting at the half left the other half a whole stream period old (median age 2.4 -> 12 ms)
+# (starting as soon as half had one left the other half a whole stream period old: the
+# 50-vehicle steady-state latency went from 11 to 24 ms)
 _FRESH_GRACE = 0.002  # s
 # The sleep before a tick ends this much before its due time: epoll rounds its timeout up to
 # the next millisecond, and the failsafe checks run before the wait (at 50 vehicles the wait
