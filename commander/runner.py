@@ -513,15 +513,17 @@ class MissionRunner:
             for s in states:
                 s.on_local_position = land
         try:
-            launched = await asyncio.wait_for(asyncio.shield(started), max(due + 0.25 * self.ts - now, 0.0))
+            await asyncio.wait_for(asyncio.shield(started), max(due + 0.25 * self.ts - now, 0.0))
         except asyncio.TimeoutError:
-            return 0.0, start()
+            go()  # start anyway; a no-op if an arrival did just before the timeout woke this
         finally:
-            started.cancel()  # a grace timer still pending must not start the tick twice
             for s in states:
                 s.on_local_position = None
-        shift = sorted(arrived.values())[half - 1] - due - _FRESH_LEAD if states else 0.0
-        return shift, launched
+        # started once: grace timers still pending find it started, so does a timeout that woke
+        # this coroutine in the same loop pass as the arrival that started it
+        complete = bool(states) and len(arrived) >= half
+        shift = sorted(arrived.values())[half - 1] - due - _FRESH_LEAD if complete else 0.0
+        return shift, started.result()
 
     def _snapshots(self) -> Snapshots:
         ids = tuple(s for s in self.ids if self.tracks[s].in_problem and not self.tracks[s].excluded)

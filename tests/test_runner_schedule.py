@@ -99,3 +99,23 @@ async def test_a_failing_start_reaches_the_mission_loop_not_the_telemetry_parser
     else:
         raise AssertionError("the start's error was swallowed")
     assert not leaked
+
+
+async def test_an_arrival_racing_the_timeout_starts_the_tick_once():
+    # the timeout and an arrival in the same pass of the event loop (the arrival just after):
+    # one start, whichever came first (a second one found the solver busy: a false deadline miss)
+    loop = asyncio.get_running_loop()
+    for _ in range(10):
+        due = time.monotonic()
+        tels = [Telemetry(due - 0.1) for _ in range(2)]
+        for tel in tels:  # the second completes the set: it starts the tick from its callback
+            loop.call_at(due + 0.25 * 0.04 + 1e-4, tel.arrive)
+        calls: list[float] = []
+
+        def start(calls: list[float] = calls) -> int:
+            calls.append(time.monotonic())
+            return len(calls)
+
+        shift, started = await MissionRunner._fresh_telemetry(runner(tels, ts=0.04), due, start)
+        await asyncio.sleep(0.005)
+        assert len(calls) == 1 and started == 1

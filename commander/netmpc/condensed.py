@@ -216,7 +216,7 @@ class CondensedBackend:
         ``since`` = (positions, each pair's largest row value) at an earlier u: a pair row moves
         by at most |dp_a| + |dp_b| (a unit normal), so a pair whose rows cannot have passed 1e-9
         since then is not evaluated (-inf). A screen at the solution then costs O(pairs), not
-        O(pairs H) gathers (at 50 vehicles, 1275 pairs: 250 -> 60 us)."""
+        O(pairs H) gathers (at 50 vehicles, 1275 pairs: 330 -> 90 us)."""
         n, H = self.n, self.H
         p = t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
         vals, specs = [], []
