@@ -491,6 +491,9 @@ class MissionRunner:
                    if (a := s.age("local_position")) <= now - due + _FRESH_WINDOW}
         started: asyncio.Future = loop.create_future()
 
+        def half_came() -> float:  # when the half-th pose arrived
+            return sorted(arrived.values())[half - 1]
+
         def go() -> None:
             if not started.done():
                 try:
@@ -509,7 +512,7 @@ class MissionRunner:
             go()
         else:
             if len(arrived) >= half:
-                loop.call_later(max(sorted(arrived.values())[half - 1] + _FRESH_GRACE - now, 0.0), go)
+                loop.call_later(max(half_came() + _FRESH_GRACE - now, 0.0), go)
             for s in states:
                 s.on_local_position = land
         try:
@@ -522,7 +525,7 @@ class MissionRunner:
         # started once: grace timers still pending find it started, so does a timeout that woke
         # this coroutine in the same loop pass as the arrival that started it
         complete = bool(states) and len(arrived) >= half
-        shift = sorted(arrived.values())[half - 1] - due - _FRESH_LEAD if complete else 0.0
+        shift = half_came() - due - _FRESH_LEAD if complete else 0.0
         return shift, started.result()
 
     def _snapshots(self) -> Snapshots:

@@ -90,6 +90,11 @@ class _States:
         return self._x
 
 
+def formed(x: np.ndarray | _States) -> np.ndarray:
+    """A solution's states ("x"), formed if they were left to be formed on demand."""
+    return x() if callable(x) else x
+
+
 class CondensedBackend:
     """One condensed RTI QP for a fixed layout; ``solve`` has the signature of QpBackend's."""
 
@@ -310,7 +315,7 @@ class CondensedBackend:
         """One RTI step (arrays as QpBackend.solve); ``sep_pairs``: (P, 2) pairs kept >= d_min apart
         this tick (rows are built per tick, so a changing set costs no rebuild)."""
         sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs), x0)
-        return dict(sol, x=sol["x"]())
+        return dict(sol, x=formed(sol["x"]))
 
     def prepare(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
                 ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> None:
@@ -321,7 +326,7 @@ class CondensedBackend:
     def feedback(self, x0: np.ndarray) -> dict[str, Any] | None:
         """The feedback phase: the prepared QP solved from the measured ``x0`` (canonicalised
         like the prediction), which enters it linearly; None when nothing is prepared. Its
-        "x" is a function forming the plan's states (not needed for the setpoints)."""
+        "x" may be a function forming the plan's states (not needed for the setpoints)."""
         prep, self._prep = self._prep, None
         return None if prep is None else self._feedback(prep, x0)
 
@@ -404,8 +409,7 @@ class CondensedBackend:
             if sol["ok"]:
                 u_fb = sol["u"][..., self.free].reshape(n, nb)
                 self._u, self._lam = self._shift(u_fb), None
-                x_fb = sol["x"]
-                return dict(sol, x=lambda: x_fb, iterations=res.iterations + sol["iterations"])
+                return dict(sol, iterations=res.iterations + sol["iterations"])
         U = res.u
         ok = bool(np.all(np.isfinite(U)))
         self.cg_iterations = system.iterations

@@ -12,7 +12,7 @@ import numpy as np
 
 from commander import dq
 
-from .condensed import CondensedBackend
+from .condensed import CondensedBackend, formed
 from .config import MpcConfig
 from .distributed import DistributedBackend, LocalKey, LocalSolver
 from .model import VehicleModel
@@ -248,7 +248,7 @@ class NetMpc:
         from its solution on first use: the next preparation needs them, the setpoints do not."""
         if self._px_new is not None:
             act, x = self._px_new
-            self._px[act], self._px_new = x() if callable(x) else x, None
+            self._px[act], self._px_new = formed(x), None
         return np.where(self._pvalid[:, None, None], self._px, np.nan)
 
     def _result(self, t0: float, act: np.ndarray, active: np.ndarray, poses: np.ndarray, sol: dict[str, Any],
