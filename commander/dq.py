@@ -58,13 +58,7 @@ def _halves(x: Array) -> tuple[Array, Array]:
 
 def _dot4(a: Array, b: Array) -> Array:
     """Euclidean inner product of quaternion blocks (kept as a trailing axis of 1 for numpy)."""
-    return ca.dot(a, b) if _is_sym(a) or _is_sym(b) else np.einsum("...i,...i->...", a, b)[..., None]
-
-
-def _cat(r: Array, d: Array) -> Array:
-    if _is_sym(r) or _is_sym(d):
-        return ca.vertcat(r, d)
-    return np.concatenate(np.broadcast_arrays(r, d), axis=-1)
+    return ca.dot(a, b) if _is_sym(a) or _is_sym(b) else (a[..., None, :] @ b[..., :, None])[..., 0]
 
 
 def _fn(x: Array):
@@ -165,11 +159,24 @@ def norm(x: Array) -> Array:
     return _join([nr, z, z, z, nd, z, z, z], x)
 
 
+def _translation_parts(c: list) -> list:
+    t = _qmul(c[4:], _qconj(c[:4]))
+    return [2.0 * t[1], 2.0 * t[2], 2.0 * t[3]]
+
+
+# p = d @ _TRANSLATION @ r per batch element (bilinear in the dual and primary parts), read off
+# the component formula like _PRODUCT: a pose batch's positions in two matmuls, not ~30 small ops
+_TRANSLATION = np.array([[_translation_parts([*er, *ed]) for er in np.eye(4)]
+                         for ed in np.eye(4)]).reshape(4, 12)
+
+
 def translation(x: Array) -> Array:
     """Position p (3 components) of a pose: p = 2 D(x) P(x)*."""
-    c = _parts(x, 8)
-    t = _qmul(c[4:], _qconj(c[:4]))
-    return _join([2.0 * t[1], 2.0 * t[2], 2.0 * t[3]], x)
+    if _is_sym(x):
+        return _join(_translation_parts(_parts(x, 8)), x)
+    x = np.asarray(x, dtype=float)
+    m = (x[..., 4:] @ _TRANSLATION).reshape(*x.shape[:-1], 4, 3)  # m[..., k, i] = sum_j d_j T[j, k, i]
+    return (x[..., None, :4] @ m)[..., 0, :]
 
 
 def rotation(x: Array) -> Array:
@@ -179,11 +186,18 @@ def rotation(x: Array) -> Array:
 
 def normalize(x: Array) -> Array:
     """Nearest unit DQ: unit rotation, translation kept, non-unit dual component dropped."""
+    if not _is_sym(x):
+        x = np.asarray(x, dtype=float)
     r, d = _halves(x)
     n2 = _dot4(r, r)
     inv = 1.0 / _fn(x).sqrt(n2)
     # d = (1/2) p r + a r with a scalar (the non-unit part): d - (r.d / |r|^2) r drops a r
-    return _cat(r * inv, (d - (_dot4(r, d) / n2) * r) * inv)
+    d = (d - (_dot4(r, d) / n2) * r) * inv
+    if _is_sym(x):
+        return ca.vertcat(r * inv, d)
+    out = np.empty(x.shape)
+    out[..., :4], out[..., 4:] = r * inv, d
+    return out
 
 
 def from_pose(p: Array, q: Array) -> Array:
@@ -218,8 +232,11 @@ def yaw(x: Array) -> Array:
 
 def canonicalize(x: Array, x_ref: Array) -> Array:
     """Pick the sign of x (x and -x are one pose) so that Re(x* x_ref) >= 0 (double cover)."""
-    s = _dot4(_halves(x)[0], _halves(x_ref)[0])  # real part of r_x* r_ref
-    return _where(s < 0, -1.0, 1.0, x) * (x if _is_sym(x) else np.asarray(x, dtype=float))
+    if _is_sym(x):
+        return ca.if_else(ca.dot(x[:4], x_ref[:4]) < 0, -1.0, 1.0) * x
+    x = np.asarray(x, dtype=float)
+    s = _dot4(x[..., :4], np.asarray(x_ref, dtype=float)[..., :4])  # Re(r_x* r_ref)
+    return np.where(s < 0, -x, x)
 
 
 def error(x: Array, x_d: Array) -> Array:

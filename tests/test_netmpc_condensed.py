@@ -295,16 +295,18 @@ def test_screen_by_movement_finds_every_violated_row():
     rng = np.random.default_rng(3)
     u0 = rng.uniform(-1, 1, size=(n, cond.nb))
     vals0, _, p0 = cond._rows(T, t, prep.normals, u0)
-    since = (p0, vals0[-1].max(axis=1))
+    since = (p0, cond._tops(vals0))
     checked = 0
     for step in (1e-3, 0.05, 0.5, 2.0):
         u = u0 + rng.uniform(-step, step, size=u0.shape)
-        full = cond._rows(T, t, prep.normals, u)[0][-1]
-        quick = cond._rows(T, t, prep.normals, u, since)[0][-1]
-        skipped = np.isinf(quick)
-        assert np.all(full[skipped] <= 1e-9)  # nothing violated is skipped
-        assert np.array_equal(quick[~skipped], full[~skipped])
-        checked += int((full > 1e-9).sum())
-        if step == 1e-3:
-            assert skipped.mean() > 0.5  # small moves: most pairs need no evaluation
+        for group in (0, 1):  # the box faces (z_min, ground starts: some tight), the pairs
+            full = cond._rows(T, t, prep.normals, u)[0][group]
+            quick = cond._rows(T, t, prep.normals, u, since)[0][group]
+            quick = np.full_like(full, -np.inf) if quick is None else quick
+            skipped = np.isinf(quick)
+            assert np.all(full[skipped] <= 1e-9)  # nothing violated is skipped
+            assert np.array_equal(quick[~skipped], full[~skipped])
+            checked += int((full > 1e-9).sum())
+            if step == 1e-3 and group == 1:
+                assert skipped.mean() > 0.5  # small moves: most pairs need no evaluation
     assert checked > 0  # violated rows were there to be found

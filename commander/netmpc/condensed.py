@@ -218,29 +218,49 @@ class CondensedBackend:
         for the box, (pairs, H) for the pairs), what it takes to materialise its rows, and the
         positions (n, H, 3) at ``u``.
 
-        ``since`` = (positions, each pair's largest row value) at an earlier u: a pair row moves
-        by at most |dp_a| + |dp_b| (a unit normal), so a pair whose rows cannot have passed 1e-9
-        since then is not evaluated (-inf). A screen at the solution then costs O(pairs), not
-        O(pairs H) gathers (at 50 vehicles, 1275 pairs: 330 -> 90 us)."""
+        ``since`` = (positions, ``_tops`` of the values) at an earlier u: a row's normal is a unit
+        vector, so a box row moves by at most |dp| and a pair row by |dp_a| + |dp_b|; entries
+        whose rows cannot have passed 1e-9 since then are not evaluated (-inf), a group none of
+        whose can is None. A screen at the solution then costs O(n + pairs), not O(pairs H)
+        gathers (at 50 vehicles, 1275 pairs: 330 -> 90 us; at 6, steady state: no gather)."""
         n, H = self.n, self.H
         p = t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
+        moved = None
+        if since is not None:
+            p0, tops = since
+            moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
         vals, specs = [], []
+        gi = 0
         if self.face_ax.size:
-            vals.append(self.face_sign * (p[..., self.face_ax] - self.face_bound))
+            sel = slice(None) if moved is None else np.flatnonzero(tops[gi] + moved > 1e-9)
+            if moved is None:
+                vals.append(self.face_sign * (p[..., self.face_ax] - self.face_bound))
+            elif sel.size:
+                bv = np.full((n, H, self.face_ax.size), -np.inf)
+                bv[sel] = self.face_sign * (p[sel][..., self.face_ax] - self.face_bound)
+                vals.append(bv)
+            else:
+                vals.append(None)
             specs.append(("box",))
+            gi += 1
         if self.pairs.size:
             a, b, nh = normals
-            sel = slice(None)
-            if since is not None:
-                p0, top = since
-                moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
-                sel = np.flatnonzero(top + moved[a] + moved[b] > 1e-9)
-            pv = np.full((len(self.pairs), H), -np.inf)
-            pv[sel] = self.pairs[sel, 2:3] * np.einsum("pka,pka->pk", nh[sel], p[a[sel]] - p[b[sel]]) \
-                - self.pairs[sel, 3:4]
-            vals.append(pv)
+            sel = slice(None) if moved is None else np.flatnonzero(tops[gi] + moved[a] + moved[b] > 1e-9)
+            if moved is not None and not sel.size:
+                vals.append(None)
+            else:
+                pv = np.full((len(self.pairs), H), -np.inf if moved is not None else np.nan)
+                pv[sel] = self.pairs[sel, 2:3] * np.einsum("pka,pka->pk", nh[sel], p[a[sel]] - p[b[sel]]) \
+                    - self.pairs[sel, 3:4]
+                vals.append(pv)
             specs.append(("pair", a, b, nh))
         return vals, specs, p
+
+    @staticmethod
+    def _tops(vals: list[np.ndarray]) -> list[np.ndarray]:
+        """Each group's largest row value per moving unit (vehicle for the box, pair for the
+        pairs): what ``_rows`` needs of an earlier evaluation to skip rows later."""
+        return [v.reshape(v.shape[0], -1).max(axis=1) for v in vals]
 
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
@@ -378,13 +398,15 @@ class CondensedBackend:
 
         u0 = self._u if self._u is not None else prep.ubar[..., self.free].reshape(n, nb)
         vals, specs, p0 = self._rows(T, t, prep.normals, u0)
-        since = (p0, vals[-1].max(axis=1)) if self.pairs.size else None
+        since = (p0, self._tops(vals))
         seen = [np.zeros(v.shape, bool) for v in vals]  # working flags per candidate row
 
-        def admit(values: list[np.ndarray], above: float) -> Rows:
+        def admit(values: list[np.ndarray | None], above: float) -> Rows:
             """Rows not yet working whose value exceeds ``above``, materialised and marked."""
             rows = Rows.empty(nb)
             for gi, v in enumerate(values):
+                if v is None:
+                    continue
                 sel = (v > above) & ~seen[gi]
                 if sel.any():
                     seen[gi] |= sel

@@ -72,10 +72,13 @@ def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
 
 def canonical_references(x_ref: np.ndarray) -> np.ndarray:
     """Make each vehicle's reference sequence sign-continuous along the horizon (double cover)."""
-    r = x_ref[..., :4]
-    s = np.where(np.sum(r[:, 1:] * r[:, :-1], axis=-1) < 0, -1.0, 1.0)
-    sign = np.concatenate([np.ones((x_ref.shape[0], 1)), np.cumprod(s, axis=1)], axis=1)
-    return x_ref * sign[..., None]
+    r = x_ref[..., None, :4]
+    flip = (r[:, 1:] @ r[:, :-1].swapaxes(-1, -2))[..., 0] < 0  # (m, H, 1): sign change per step
+    if not flip.any():  # (the usual case)
+        return x_ref
+    sign = np.concatenate([np.ones((x_ref.shape[0], 1, 1)), np.cumprod(np.where(flip, -1.0, 1.0), axis=1)],
+                          axis=1)
+    return x_ref * sign
 
 
 class NetMpc:
@@ -287,8 +290,9 @@ class NetMpc:
         px, pu = self.plan()[act], self._pu[act]
         xbar = np.concatenate([px[:, 1:], px[:, -1:]], axis=1)
         ubar = np.concatenate([pu[:, 1:], pu[:, -1:]], axis=1)
-        xbar[~valid] = x0[~valid, None]
-        ubar[~valid] = np.clip(ur[~valid], -self._umax, self._umax)
+        if not valid.all():
+            xbar[~valid] = x0[~valid, None]
+            ubar[~valid] = np.clip(ur[~valid], -self._umax, self._umax)
         xbar[:, 0] = x0
         xbar = dq.canonicalize(dq.normalize(xbar), xr)
         return xbar, ubar

@@ -71,6 +71,7 @@ class KroneckerSystem:
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
         self.w = w  # dense for small swarms: a sparse product's call overhead is ~10 us
+        self._w2 = 2.0 * w
         self.r, self.tol, self.max_iter = r, tol, max_iter
         ss = np.einsum("nij,nij->nj", s, s)
         self.diag = 2.0 * w.diagonal()[:, None] * ss + 2.0 * r
@@ -91,9 +92,9 @@ class KroneckerSystem:
         squeeze = v.ndim == 2
         v3 = v[..., None] if squeeze else v
         y = self.s @ v3  # (n, 8H, k)
-        z = (self.w @ y.reshape(self.n, -1)).reshape(y.shape)
-        # S^T z as (z^T S)^T: numpy's batched matmul wants C-ordered operands, S already is
-        out = 2.0 * (z.transpose(0, 2, 1) @ self.s).transpose(0, 2, 1) + 2.0 * self.r * v3
+        z = (self._w2 @ y.reshape(self.n, -1)).reshape(y.shape)
+        out = (z.transpose(0, 2, 1) @ self.s).transpose(0, 2, 1)  # S^T z as (z^T S)^T
+        out += (2.0 * self.r) * v3
         if self.extra is not None:
             c, wt = self.extra
             out += c.transpose_times(wt[:, None] * c.times(v3), self.n)
@@ -141,12 +142,19 @@ class KroneckerSystem:
             def prec(v):  # (masked: LU may leave rounding where the fixed blocks are exact zeros)
                 return inv @ v * m if masked else inv @ v
 
-        if b.shape[2] == 1:  # one right-hand side (a steady-state tick): plain dot products
+        if b.shape[2] == 1:  # one right-hand side (a steady-state tick): plain floats
             def dot(a, c):
-                return a.ravel() @ c.ravel()
+                return float(a.ravel() @ c.ravel())
+
+            floor, done = max, float.__le__
         else:
             def dot(a, c):
                 return np.einsum("ijk,ijk->k", a, c)
+
+            def done(rr, stop):
+                return bool(np.all(rr <= stop))
+
+            floor = np.maximum
 
         # the search directions stay zero off F (both preconditioners keep the mask), so K p is
         # the whole product K_.F p_F: accumulated, it gives K x with no product of its own
@@ -156,22 +164,22 @@ class KroneckerSystem:
         z = prec(res)
         p = z.copy()
         rz = dot(res, z)
-        stop = self.tol ** 2 * np.maximum(dot(b, b), 1e-300)
+        stop = self.tol ** 2 * floor(dot(b, b), 1e-300)
         it = 0
         while it < self.max_iter:
             it += 1
             kp = self.matvec(p)
             ap = kp * m if masked else kp
             # K is positive definite: p^T K p and r^T z vanish only with r (then so does the step)
-            alpha = rz / np.maximum(dot(p, ap), 1e-300)
+            alpha = rz / floor(dot(p, ap), 1e-300)
             x += alpha * p
             kx += alpha * kp
             res -= alpha * ap
-            if np.all(dot(res, res) <= stop):
+            if done(dot(res, res), stop):
                 break
             z = prec(res)
             rz_new = dot(res, z)
-            p = z + (rz_new / np.maximum(rz, 1e-300)) * p
+            p = z + (rz_new / floor(rz, 1e-300)) * p
             rz = rz_new
         self.iterations += it
         return x, kx
@@ -226,6 +234,8 @@ class Rows:
 
     def value(self, u: np.ndarray) -> np.ndarray:
         """A U - b."""
+        if not len(self):
+            return self.b
         if len(self) >= self._SPARSE_FROM:
             return self.matrix(u.shape[0]) @ u.ravel() - self.b
         ib = np.maximum(self.ib, 0)
@@ -299,11 +309,12 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         dn = lam + d * (u - lo) < 0
         if kappa is None or kappa.size != len(rows):  # (re)computed when rows were added
             kappa = 1.0 / np.maximum((rows.ca ** 2 / d[rows.ia]).sum(1) +
-                                     (rows.cb ** 2 / d[np.maximum(rows.ib, 0)]).sum(1), 1e-300)
+                                     (rows.cb ** 2 / d[np.maximum(rows.ib, 0)]).sum(1), 1e-300) \
+                if len(rows) else rows.b
         val = rows.value(u)
         v = mu + kappa * val
         sat, tight = v >= rho, (v > 0) & (v < rho)
-        if tight.sum() > max_tight:
+        if len(rows) > max_tight and tight.sum() > max_tight:
             keep = np.flatnonzero(tight)[np.argsort(-val[tight])[:max_tight]]
             tight[:] = False
             tight[keep] = True
