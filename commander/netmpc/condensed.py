@@ -16,6 +16,7 @@ linearisation compiled to C once per process when a compiler exists.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -49,8 +50,11 @@ _TIGHT_LARGE = 8
 # cap, not the clock, decides, so a tick's result does not depend on the machine's load
 # unless the solve budget runs out first.
 _ITER_LARGE = 2
-# ... and the CG tolerance of the linear solves in them: a bounded-time step needs no 1e-10
-_CG_TOL_LARGE = 1e-6
+# The CG tolerance (relative residual) of every linear solve: a real-time iteration is one
+# Newton-type step of a problem that moves each tick, and the next tick starts from this one.
+# At 6 vehicles 1e-6 instead of 1e-10 took a steady tick from 2 CG iterations to 1 and the climb
+# from ~4 to ~2.5 per solve, with the same fallbacks and final error (docs/performance.md).
+_CG_TOL = 1e-6
 _C0 = 9  # workspace columns before the inputs': the offset s_k and its sensitivity to e_0
 
 
@@ -119,6 +123,11 @@ class CondensedBackend:
         self._out = [np.zeros((lin.size2_out(j), lin.size1_out(j))) for j in range(lin.n_out())]
         for j, o in enumerate(self._out):
             self._buf.set_res(j, memoryview(o))
+        # the inputs' memory, registered once: a CasADi (r, cols) matrix is column-major, so the
+        # C-ordered numpy (n, H, r) is its memory (a tick copies into these, no set_arg)
+        self._in = [np.zeros((n, H, lin.size1_in(i))) for i in range(lin.n_in())]
+        for i, a in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(a))
         pin = np.array(lay.pin if lay.pin else (1.0,) * n, float)
         w = np.diag(cfg.q * pin)
         for a, b, wt in lay.edges:
@@ -163,6 +172,7 @@ class CondensedBackend:
         self.fallbacks = 0
         self._lam: np.ndarray | None = None
         self._u: np.ndarray | None = None
+        self._no_rows = Rows.empty(self.nb)
         self.cg_iterations = 0
         self.build_time = time.perf_counter() - t0
 
@@ -174,12 +184,8 @@ class CondensedBackend:
         """The compiled linearisation over all vehicles x stages, through CasADi's buffer API
         (numpy memory in and out: converting its DM outputs cost more than evaluating them)."""
         n, H = self.n, self.H
-        cols = n * H
-        args = [xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:]]
-        # a CasADi (r, cols) matrix is column-major: the C-ordered numpy (cols, r) is its memory
-        args = [np.ascontiguousarray(a.reshape(cols, -1)) for a in args]
-        for i, a in enumerate(args):
-            self._buf.set_arg(i, memoryview(a))
+        xb, ub, xb1, xd, xd1 = self._in
+        xb[:], ub[:], xb1[:], xd[:], xd1[:] = xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:]
         self._eval()
         ae, be, ce, pa, pb, pc, pb1 = self._out
 
@@ -294,6 +300,8 @@ class CondensedBackend:
         and a binding range constraint oscillates with growing amplitude (1 um of asymmetry
         became 0.29 m in 80 ticks). As rows: two tangents per tight pair and stage, weight mu/|d|.
         """
+        if not self._range_mu.size:
+            return None
         j, k = np.nonzero(self._range_mu > 0)
         if j.size == 0:
             return None
@@ -370,7 +378,7 @@ class CondensedBackend:
         curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
         sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
         system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(sbar), curvature,
-                                 sbar=sbar, tol=1e-10 if self.fallback is not None else _CG_TOL_LARGE)
+                                 sbar=sbar, tol=_CG_TOL)
         return _Prepared(xref, uref, xbar, ubar, e0, aug, pos, pb1, Sw, system, self._pair_normals(pb1))
 
     def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
@@ -386,10 +394,11 @@ class CondensedBackend:
         t = t + (prep.pos[..., 1:_C0].reshape(n, 3 * H, 8) @ delta).reshape(n, H, 3)
         sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
         ws = self.w @ sw
-        ur = uref[..., self.free].reshape(n, nb)
-        dev = cfg.input_cost == "deviation"
-        g = 2.0 * (ws[:, None] @ Sw)[:, 0] - (2.0 * cfg.r * ur if dev else 0.0)
-        c0 = float((sw * ws).sum()) + (cfg.r * float((uref ** 2).sum()) if dev else 0.0)
+        g = 2.0 * (ws[:, None] @ Sw)[:, 0]
+        c0 = float(sw.ravel() @ ws.ravel())
+        if cfg.input_cost == "deviation":
+            g -= 2.0 * cfg.r * uref[..., self.free].reshape(n, nb)
+            c0 += cfg.r * float((uref ** 2).sum())
         curvature = self._range_curvature(T, t, prep.pb1)
         if curvature is not None:
             rows_c, wt = curvature
@@ -399,17 +408,19 @@ class CondensedBackend:
         u0 = self._u if self._u is not None else prep.ubar[..., self.free].reshape(n, nb)
         vals, specs, p0 = self._rows(T, t, prep.normals, u0)
         since = (p0, self._tops(vals))
-        seen = [np.zeros(v.shape, bool) for v in vals]  # working flags per candidate row
+        seen: list[np.ndarray | None] = [None] * len(vals)  # working flags per candidate row
 
         def admit(values: list[np.ndarray | None], above: float) -> Rows:
             """Rows not yet working whose value exceeds ``above``, materialised and marked."""
-            rows = Rows.empty(nb)
+            rows = self._no_rows
             for gi, v in enumerate(values):
                 if v is None:
                     continue
-                sel = (v > above) & ~seen[gi]
+                sel = v > above
+                if seen[gi] is not None:
+                    sel &= ~seen[gi]
                 if sel.any():
-                    seen[gi] |= sel
+                    seen[gi] = sel if seen[gi] is None else seen[gi] | sel
                     rows = rows.extend(self._materialise(specs[gi], np.nonzero(sel), T, t))
             return rows
 
@@ -433,18 +444,19 @@ class CondensedBackend:
                 self._u, self._lam = self._shift(u_fb), None
                 return dict(sol, iterations=res.iterations + sol["iterations"])
         U = res.u
-        ok = bool(np.all(np.isfinite(U)))
+        ok = math.isfinite(float(U.sum()))  # (one reduction: a sum is finite iff every entry is)
         self.cg_iterations = system.iterations
         self._refresh = system.iterations > 3 * max(res.iterations - 1, 1)
         viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)
         if ok:
             self._u, self._lam = self._shift(U), self._shift(res.lam)
+        if ok and self._range_mu.size:
             mu = np.zeros(self._range_mu.size)
             rng = (res.rows.tag >= 0) & (res.rows.tag < mu.size)
             mu[res.rows.tag[rng]] = res.mu[rng]
             mu = mu.reshape(self._range_mu.shape)
             self._range_mu = np.concatenate([mu[:, 1:], mu[:, -1:]], axis=1)
-        else:
+        if not ok:
             self.reset()
         u = np.zeros((n, H, 6))
         u[..., self.free] = U.reshape(n, H, mf)

@@ -126,8 +126,8 @@ class KroneckerSystem:
         return self._inv
 
     def solve(self, free: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        m = free[..., None].astype(float)
         masked = not free.all()
+        m = free[..., None].astype(float) if masked else None
         b = rhs * m if masked else rhs
         if self.uniform:  # masked Kronecker: still close while the vehicles are alike
             def prec(v):
@@ -158,11 +158,9 @@ class KroneckerSystem:
 
         # the search directions stay zero off F (both preconditioners keep the mask), so K p is
         # the whole product K_.F p_F: accumulated, it gives K x with no product of its own
-        x = np.zeros_like(b)
-        kx = np.zeros_like(b)
         res = b.copy()
         z = prec(res)
-        p = z.copy()
+        p = z
         rz = dot(res, z)
         stop = self.tol ** 2 * floor(dot(b, b), 1e-300)
         it = 0
@@ -172,8 +170,11 @@ class KroneckerSystem:
             ap = kp * m if masked else kp
             # K is positive definite: p^T K p and r^T z vanish only with r (then so does the step)
             alpha = rz / floor(dot(p, ap), 1e-300)
-            x += alpha * p
-            kx += alpha * kp
+            if it == 1:
+                x, kx = alpha * p, alpha * kp
+            else:
+                x += alpha * p
+                kx += alpha * kp
             res -= alpha * ap
             if done(dot(res, res), stop):
                 break
@@ -331,9 +332,13 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         sets = new
         fixed = up | dn
         free = ~fixed
-        ufix = np.where(up, hi, np.where(dn, lo, 0.0))
-        kfix = system.matvec(ufix) if fixed.any() else np.zeros_like(g)
-        base = g + kfix
+        if fixed.any():
+            ufix = np.where(up, hi, np.where(dn, lo, 0.0))
+            kfix = system.matvec(ufix)
+            base = g + kfix
+        else:  # (the steady state: no input at a bound)
+            ufix = kfix = np.zeros_like(g)
+            base = g
         mu = np.where(sat, rho, 0.0)
         if sat.any():
             base = base + rows.adjoint(mu, n)
@@ -350,7 +355,8 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
             y0, ky0 = x[..., 0], kx[..., 0]
         u = y0 + ufix  # y0 is zero off F, ufix on it
         ku = ky0 + kfix
-        lam = np.where(free, 0.0, -(ku + g + rows.adjoint(mu, n) if len(rows) else ku + g))
+        lam = np.where(free, 0.0, -(ku + g + rows.adjoint(mu, n) if len(rows) else ku + g)) \
+            if fixed.any() else np.zeros_like(g)
     if not converged:  # a capped iterate: its free part may sit outside the boxes
         u = np.minimum(np.maximum(u, lo), hi)
         ku = system.matvec(u)
