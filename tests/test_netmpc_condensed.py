@@ -278,8 +278,9 @@ def test_scramble_of_50_forms_up_with_two_iterations_per_tick():
 
 
 def test_screen_by_movement_finds_every_violated_row():
-    # the screen at the solution skips pairs that cannot have moved past their bound since the
-    # warm start (triangle inequality); every row it skips must be one the full evaluation clears
+    # the feedback and its screens skip rows that cannot have moved past their bound since an
+    # earlier evaluation (triangle inequality), also from bounds that evaluation handed on
+    # without evaluating; every row skipped must be one the full evaluation clears
     n = 25
     ang = 2 * np.pi * np.arange(n) / n
     targets = np.stack([3 * np.cos(ang), 3 * np.sin(ang), np.full(n, 10.0)], axis=1)  # 0.75 m apart
@@ -294,19 +295,23 @@ def test_screen_by_movement_finds_every_violated_row():
     T, t = prep.pos[..., 9:], prep.pos[..., 0]
     rng = np.random.default_rng(3)
     u0 = rng.uniform(-1, 1, size=(n, cond.nb))
-    vals0, _, p0 = cond._rows(T, t, prep.normals, u0)
-    since = (p0, cond._tops(vals0))
+    p0 = cond._positions(T, t, u0)
+    since = (p0, cond._rows(p0, prep.normals)[2])
+    chained = since  # bounds handed on from a skipping evaluation (prepare -> feedback -> screen)
     checked = 0
     for step in (1e-3, 0.05, 0.5, 2.0):
         u = u0 + rng.uniform(-step, step, size=u0.shape)
-        for group in (0, 1):  # the box faces (z_min, ground starts: some tight), the pairs
-            full = cond._rows(T, t, prep.normals, u)[0][group]
-            quick = cond._rows(T, t, prep.normals, u, since)[0][group]
-            quick = np.full_like(full, -np.inf) if quick is None else quick
-            skipped = np.isinf(quick)
-            assert np.all(full[skipped] <= 1e-9)  # nothing violated is skipped
-            assert np.array_equal(quick[~skipped], full[~skipped])
-            checked += int((full > 1e-9).sum())
-            if step == 1e-3 and group == 1:
-                assert skipped.mean() > 0.5  # small moves: most pairs need no evaluation
+        p = cond._positions(T, t, u)
+        full = cond._rows(p, prep.normals)[0]
+        for earlier in (since, chained):
+            quick = cond._rows(p, prep.normals, earlier)[0]
+            for group in (0, 1):  # the box faces (z_min, ground starts: some tight), the pairs
+                q = np.full_like(full[group], -np.inf) if quick[group] is None else quick[group]
+                skipped = np.isinf(q)
+                assert np.all(full[group][skipped] <= 1e-9)  # nothing violated is skipped
+                assert np.array_equal(q[~skipped], full[group][~skipped])
+                checked += int((full[group] > 1e-9).sum())
+                if step == 1e-3 and group == 1 and earlier is since:
+                    assert skipped.mean() > 0.5  # small moves: most pairs need no evaluation
+        chained = (p, cond._rows(p, prep.normals, chained, above=-0.5)[2])
     assert checked > 0  # violated rows were there to be found

@@ -73,6 +73,9 @@ class _Prepared:
     s_weighted: np.ndarray  # (n, 8H, nb) S with the stage weights
     system: KroneckerSystem
     normals: tuple
+    u0: np.ndarray  # (n, nb) the warm start
+    p0: np.ndarray  # (n, H, 3) the positions there (predicted pose) ...
+    tops: list  # ... and the state-constraint rows' largest values (CondensedBackend._rows)
 
 
 class _States:
@@ -219,39 +222,49 @@ class CondensedBackend:
         return e0, aug[:, 1:], pos, pb1
 
     # ------------------------------------------------------------------------- rows
-    def _rows(self, T, t, normals, u: np.ndarray, since: tuple | None = None) -> tuple[list, list, Any]:
-        """Every candidate state-constraint row's value a U - b at ``u``, per group ((n, H, faces)
-        for the box, (pairs, H) for the pairs), what it takes to materialise its rows, and the
-        positions (n, H, 3) at ``u``.
-
-        ``since`` = (positions, ``_tops`` of the values) at an earlier u: a row's normal is a unit
-        vector, so a box row moves by at most |dp| and a pair row by |dp_a| + |dp_b|; entries
-        whose rows cannot have passed 1e-9 since then are not evaluated (-inf), a group none of
-        whose can is None. A screen at the solution then costs O(n + pairs), not O(pairs H)
-        gathers (at 50 vehicles, 1275 pairs: 330 -> 90 us; at 6, steady state: no gather)."""
+    def _positions(self, T, t, u: np.ndarray) -> np.ndarray:
+        """The positions (n, H, 3) at the inputs ``u``."""
         n, H = self.n, self.H
-        p = t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
+        return t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
+
+    def _rows(self, p: np.ndarray, normals, since: tuple | None = None,
+              above: float = 1e-9) -> tuple[list, list, list]:
+        """Every candidate state-constraint row's value a U - b at the positions ``p``, per group
+        ((n, H, faces) for the box, (pairs, H) for the pairs), what it takes to materialise its
+        rows, and per group an upper bound on the largest value of each moving unit (vehicle for
+        the box, pair for the pairs; exact without ``since``).
+
+        ``since`` = (positions, bounds) of an earlier evaluation: a row's normal is a unit vector,
+        so a box row moves by at most |dp| and a pair row by |dp_a| + |dp_b|. Units whose rows
+        cannot have passed ``above`` are not evaluated (-inf), a group none of whose can is None.
+        A screen at the solution then costs O(n + pairs), not O(pairs H) gathers (at 50
+        vehicles, 1275 pairs: 330 -> 90 us; at 6, steady state: no gather)."""
+        n, H = self.n, self.H
         moved = None
         if since is not None:
             p0, tops = since
             moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
-        vals, specs = [], []
-        gi = 0
+        vals: list[np.ndarray | None] = []
+        specs, bounds = [], []
         if self.face_ax.size:
-            sel = slice(None) if moved is None else np.flatnonzero(tops[gi] + moved > 1e-9)
             if moved is None:
                 vals.append(self.face_sign * (p[..., self.face_ax] - self.face_bound))
-            elif sel.size:
-                bv = np.full((n, H, self.face_ax.size), -np.inf)
-                bv[sel] = self.face_sign * (p[sel][..., self.face_ax] - self.face_bound)
-                vals.append(bv)
+                bounds.append(vals[-1].reshape(n, -1).max(axis=1))
             else:
-                vals.append(None)
+                bounds.append(tops[len(specs)] + moved)
+                sel = np.flatnonzero(bounds[-1] > above)
+                bv = None
+                if sel.size:
+                    bv = np.full((n, H, self.face_ax.size), -np.inf)
+                    bv[sel] = self.face_sign * (p[sel][..., self.face_ax] - self.face_bound)
+                vals.append(bv)
             specs.append(("box",))
-            gi += 1
         if self.pairs.size:
             a, b, nh = normals
-            sel = slice(None) if moved is None else np.flatnonzero(tops[gi] + moved[a] + moved[b] > 1e-9)
+            sel = slice(None)
+            if moved is not None:
+                bounds.append(tops[len(specs)] + moved[a] + moved[b])
+                sel = np.flatnonzero(bounds[-1] > above)
             if moved is not None and not sel.size:
                 vals.append(None)
             else:
@@ -259,14 +272,10 @@ class CondensedBackend:
                 pv[sel] = self.pairs[sel, 2:3] * np.einsum("pka,pka->pk", nh[sel], p[a[sel]] - p[b[sel]]) \
                     - self.pairs[sel, 3:4]
                 vals.append(pv)
+                if moved is None:
+                    bounds.append(pv.max(axis=1))
             specs.append(("pair", a, b, nh))
-        return vals, specs, p
-
-    @staticmethod
-    def _tops(vals: list[np.ndarray]) -> list[np.ndarray]:
-        """Each group's largest row value per moving unit (vehicle for the box, pair for the
-        pairs): what ``_rows`` needs of an earlier evaluation to skip rows later."""
-        return [v.reshape(v.shape[0], -1).max(axis=1) for v in vals]
+        return vals, specs, bounds
 
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
@@ -379,7 +388,13 @@ class CondensedBackend:
         sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
         system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(sbar), curvature,
                                  sbar=sbar, tol=_CG_TOL)
-        return _Prepared(xref, uref, xbar, ubar, e0, aug, pos, pb1, Sw, system, self._pair_normals(pb1))
+        # every row at the warm start, now: the feedback re-evaluates only those the measured
+        # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
+        u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
+        normals = self._pair_normals(pb1)
+        p0 = self._positions(T, pos[..., 0], u0)
+        return _Prepared(xref, uref, xbar, ubar, e0, aug, pos, pb1, Sw, system, normals, u0, p0,
+                         self._rows(p0, normals)[2])
 
     def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
@@ -391,7 +406,8 @@ class CondensedBackend:
         s, t = prep.aug[..., 0], prep.pos[..., 0]
         delta = (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
         s = s + (prep.aug[..., 1:_C0].reshape(n, 8 * H, 8) @ delta).reshape(n, H, 8)
-        t = t + (prep.pos[..., 1:_C0].reshape(n, 3 * H, 8) @ delta).reshape(n, H, 3)
+        dt = (prep.pos[..., 1:_C0].reshape(n, 3 * H, 8) @ delta).reshape(n, H, 3)
+        t = t + dt
         sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
         ws = self.w @ sw
         g = 2.0 * (ws[:, None] @ Sw)[:, 0]
@@ -405,9 +421,10 @@ class CondensedBackend:
             g = g + rows_c.adjoint(-wt * rows_c.b, n)
             c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
 
-        u0 = self._u if self._u is not None else prep.ubar[..., self.free].reshape(n, nb)
-        vals, specs, p0 = self._rows(T, t, prep.normals, u0)
-        since = (p0, self._tops(vals))
+        # the rows at the warm start: the prepared positions moved by the measured pose
+        u0, p0 = prep.u0, prep.p0 + dt
+        vals, specs, bounds = self._rows(p0, prep.normals, (prep.p0, prep.tops), -_SCREEN_MARGIN)
+        since = (p0, bounds)
         seen: list[np.ndarray | None] = [None] * len(vals)  # working flags per candidate row
 
         def admit(values: list[np.ndarray | None], above: float) -> Rows:
@@ -427,7 +444,7 @@ class CondensedBackend:
         working = admit(vals, -_SCREEN_MARGIN)  # near their bound at the warm start
 
         def screen(u):  # violated at u
-            return admit(self._rows(T, t, prep.normals, u, since)[0], 1e-9)
+            return admit(self._rows(self._positions(T, t, u), prep.normals, since)[0], 1e-9)
 
         # with an exact fallback at hand, give up early (6 iterations: a settling tick takes 2-4)
         fb = self.fallback is not None
