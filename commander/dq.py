@@ -24,6 +24,7 @@ Array = Any  # numpy.ndarray (..., 8) or casadi SX/MX/DM column
 C8 = np.diag([1.0, -1.0, -1.0, -1.0, 1.0, -1.0, -1.0, -1.0])
 IDENTITY = np.array([1.0, 0, 0, 0, 0, 0, 0, 0])
 _C8_DIAG = np.diag(C8).copy()
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])  # (p x a)_i = p_{i+1} a_{i+2} - p_{i+2} a_{i+1}
 
 # Below this squared angle the trigonometric ratios use their Taylor series: exact to
 # double precision there, and free of the 0/0 that would poison automatic differentiation.
@@ -202,12 +203,18 @@ def normalize(x: Array) -> Array:
 
 def from_pose(p: Array, q: Array) -> Array:
     """Unit DQ from position p (3) and unit quaternion q (w, x, y, z) (eq. 8)."""
-    sym = _is_sym(p) or _is_sym(q)
-    pp = _parts(p, 3)
-    qq = _parts(q, 4)
-    half_p = [0.0 * pp[0], 0.5 * pp[0], 0.5 * pp[1], 0.5 * pp[2]]
-    like = p if _is_sym(p) else q if sym else np.asarray(p, dtype=float)
-    return _join(qq + _qmul(half_p, qq), like)
+    if _is_sym(p) or _is_sym(q):
+        pp, qq = _parts(p, 3), _parts(q, 4)
+        half_p = [0.0 * pp[0], 0.5 * pp[0], 0.5 * pp[1], 0.5 * pp[2]]
+        return _join(qq + _qmul(half_p, qq), p if _is_sym(p) else q)
+    # numeric: (1/2) (0, p) q = (1/2) (-p.q_v, q_0 p + p x q_v) on whole blocks
+    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+    out = np.empty(np.broadcast_shapes(p.shape[:-1], q.shape[:-1]) + (8,))
+    qv = q[..., 1:]
+    out[..., :4] = q
+    out[..., 4] = -0.5 * _dot4(p, qv)[..., 0]
+    out[..., 5:] = 0.5 * (q[..., :1] * p + p[..., _NEXT] * qv[..., _PREV] - p[..., _PREV] * qv[..., _NEXT])
+    return out
 
 
 def yaw_quaternion(yaw: Array) -> Array:
@@ -250,18 +257,22 @@ def _sinc_terms(phi2, like: Array):
     """cos(phi), sin(phi)/phi and (cos(phi) - sin(phi)/phi)/phi^2 as functions of phi^2."""
     f = _fn(like)
     small = phi2 < _SMALL2
-    safe2 = _where(small, 1.0, phi2, like)
+    # numeric, one branch for the whole batch when it can: a hovering swarm is all small
+    count = None if _is_sym(like) else np.count_nonzero(small)
+    if count != 0:
+        cos_s = 1 - phi2 / 2 + phi2 * phi2 / 24
+        s_s = 1 - phi2 / 6 + phi2 * phi2 / 120
+        c3_s = -1.0 / 3 + phi2 / 30 - phi2 * phi2 / 840
+        if count is not None and count == np.size(small):
+            return cos_s, s_s, c3_s
+    safe2 = phi2 if count == 0 else _where(small, 1.0, phi2, like)
     phi = f.sqrt(safe2)
     cos_b = f.cos(phi)
     s_b = f.sin(phi) / phi
-    cos_s = 1 - phi2 / 2 + phi2 * phi2 / 24
-    s_s = 1 - phi2 / 6 + phi2 * phi2 / 120
-    c3_s = -1.0 / 3 + phi2 / 30 - phi2 * phi2 / 840
-    return (
-        _where(small, cos_s, cos_b, like),
-        _where(small, s_s, s_b, like),
-        _where(small, c3_s, (cos_b - s_b) / safe2, like),
-    )
+    c3_b = (cos_b - s_b) / safe2
+    if count == 0:
+        return cos_b, s_b, c3_b
+    return _where(small, cos_s, cos_b, like), _where(small, s_s, s_b, like), _where(small, c3_s, c3_b, like)
 
 
 def exp(h: Array) -> Array:
@@ -331,9 +342,22 @@ def step(x: Array, u: Array, ts: float, exact: bool = True) -> Array:
     ``exact=True`` uses the true exponential (exact for a twist held constant over Ts);
     ``exact=False`` is the paper's DQ Robotics chart (first-order in translation under rotation).
     """
-    w, v = _split_u(u)
-    xi = twist(w, v, translation(x))
-    e = (exp_exact if exact else exp)(0.5 * ts * xi)
+    if _is_sym(x) or _is_sym(u) or not exact:
+        w, v = _split_u(u)
+        xi = twist(w, v, translation(x))
+        e = (exp_exact if exact else exp)(0.5 * ts * xi)
+        return mul(e, x)
+    # numeric: exp_exact of h = (ts/2) xi on whole (..., 3) blocks (the formulas of twist and
+    # exp_exact above, 4x fewer numpy calls): the stub steps every vehicle at 100 Hz with this
+    x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+    a = (0.5 * ts) * u[..., :3]
+    p = translation(x)
+    b = (0.5 * ts) * u[..., 3:] + p[..., _NEXT] * a[..., _PREV] - p[..., _PREV] * a[..., _NEXT]  # + p x a
+    cos_p, sinc, c3 = _sinc_terms(_dot4(a, a)[..., 0], x)
+    ab = _dot4(a, b)
+    e = np.empty(np.broadcast_shapes(x.shape[:-1], u.shape[:-1]) + (8,))
+    e[..., 0], e[..., 1:4] = cos_p, sinc[..., None] * a
+    e[..., 4], e[..., 5:] = -ab[..., 0] * sinc, sinc[..., None] * b + (ab * c3[..., None]) * a
     return mul(e, x)
 
 

@@ -132,6 +132,28 @@ def test_symbolic_matches_numeric():
     assert np.all(np.isfinite(np.array(jac(dq.IDENTITY, np.zeros(6)))))
 
 
+def test_numeric_fast_paths_match_the_component_formulas():
+    # step, translation, canonicalize, normalize and from_pose have whole-array numeric paths beside the
+    # component formulas (which the symbolic model uses); both must agree on every branch of
+    # the small-angle series: all rotations small, none, and a batch mixing both
+    xs, us = ca.SX.sym("x", 8), ca.SX.sym("u", 6)
+    sym = ca.Function("f", [xs, us], [dq.step(xs, us, 0.2), dq.translation(xs), dq.normalize(2.0 * xs),
+                                      dq.canonicalize(-xs, ca.DM(dq.IDENTITY)), dq.from_pose(us[3:], xs[:4])])
+    x = random_poses(30)
+    u = RNG.uniform(-1, 1, (30, 6))
+    for w_scale in (1.0, 1e-5, 0.0):
+        uu = u.copy()
+        uu[: 15 if w_scale else 30, :3] *= w_scale  # first half scaled (all of it for 0)
+        ref = [np.array(r).T for r in sym.map(30)(x.T, uu.T)]
+        got = [dq.step(x, uu, 0.2), dq.translation(x), dq.normalize(2.0 * x),
+               dq.canonicalize(-x, dq.IDENTITY), dq.from_pose(uu[:, 3:], x[:, :4])]
+        for r, g in zip(ref, got):
+            np.testing.assert_allclose(g, r, atol=1e-12)
+    # batched shapes broadcast like the component path (the safety filter steps (n, 3) twists)
+    stepped = dq.step(np.broadcast_to(dq.IDENTITY, (4, 3, 8)), RNG.normal(size=(4, 3, 6)), 0.2)
+    assert stepped.shape == (4, 3, 8)
+
+
 def test_against_dqrobotics():
     import dqrobotics as dqr
 
