@@ -311,7 +311,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         if kappa is None or kappa.size != len(rows):  # (re)computed when rows were added
             kappa = 1.0 / np.maximum((rows.ca ** 2 / d[rows.ia]).sum(1) +
                                      (rows.cb ** 2 / d[np.maximum(rows.ib, 0)]).sum(1), 1e-300) \
-                if len(rows) else rows.b
+                if len(rows) else np.zeros(0)
         val = rows.value(u)
         v = mu + kappa * val
         sat, tight = v >= rho, (v > 0) & (v < rho)
