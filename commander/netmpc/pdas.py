@@ -47,6 +47,15 @@ class System(Protocol):
         ...
 
 
+# Largest relative spread |S_i - S_bar| / |S_bar| for which the Kronecker preconditioner is
+# used; above it, block Jacobi. Where they cross, CG iterations to 1e-6 (one right-hand side):
+# 100-vehicle climb, spread 0.13-0.16: Kronecker 7 (12-15 with the tick's bounds masked), block
+# Jacobi 11; 50-vehicle scramble, spread 0.37 / 1.39 / 3.0: Kronecker 13 / 32 / 130, block
+# Jacobi 11. Below the crossover the Kronecker one also saves the blocks' inverses (at 100
+# vehicles ~20 ms a tick).
+_ALIKE = 0.25
+
+
 class KroneckerSystem:
     """K = 2 S^T (W kron I8) S + 2 r I with S block-diagonal over vehicles, never formed.
 
@@ -82,7 +91,7 @@ class KroneckerSystem:
         sbar = s.mean(axis=0) if sbar is None else sbar
         nbar = float((sbar ** 2).sum())  # |S_i - S_bar|^2 without a copy of S:
         spread = ss.sum(axis=1) - 2 * np.einsum("nij,ij->n", s, sbar) + nbar
-        self.uniform = bool(spread.max() <= 0.05 ** 2 * nbar)
+        self.uniform = bool(spread.max() <= _ALIKE ** 2 * nbar)
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
         self.iterations = 0
         self._blocks: np.ndarray | None = None  # block Jacobi: each vehicle's 2 w_ii S^T S + 2 r I
