@@ -57,9 +57,28 @@ def _halves(x: Array) -> tuple[Array, Array]:
     return x[..., :4], x[..., 4:]
 
 
-def _dot4(a: Array, b: Array) -> Array:
-    """Euclidean inner product of quaternion blocks (kept as a trailing axis of 1 for numpy)."""
+def _dot(a: Array, b: Array) -> Array:
+    """Euclidean inner product of blocks (kept as a trailing axis of 1 for numpy)."""
     return ca.dot(a, b) if _is_sym(a) or _is_sym(b) else (a[..., None, :] @ b[..., :, None])[..., 0]
+
+
+def _cat(*blocks: Array) -> Array:
+    """Blocks joined along the component axis (numpy: leading axes broadcast)."""
+    if any(_is_sym(b) for b in blocks):
+        return ca.vertcat(*blocks)
+    try:
+        return np.concatenate(blocks, axis=-1)
+    except ValueError:  # leading axes that differ: broadcast them first
+        blocks = tuple(np.asarray(b, dtype=float) for b in blocks)
+        lead = np.broadcast_shapes(*(b.shape[:-1] for b in blocks))
+        return np.concatenate([np.broadcast_to(b, lead + b.shape[-1:]) for b in blocks], axis=-1)
+
+
+def _cross(p: Array, a: Array) -> Array:
+    """p x a of 3-blocks."""
+    if _is_sym(p) or _is_sym(a):
+        return ca.cross(p, a)
+    return p[..., _NEXT] * a[..., _PREV] - p[..., _PREV] * a[..., _NEXT]
 
 
 def _fn(x: Array):
@@ -190,31 +209,19 @@ def normalize(x: Array) -> Array:
     if not _is_sym(x):
         x = np.asarray(x, dtype=float)
     r, d = _halves(x)
-    n2 = _dot4(r, r)
+    n2 = _dot(r, r)
     inv = 1.0 / _fn(x).sqrt(n2)
     # d = (1/2) p r + a r with a scalar (the non-unit part): d - (r.d / |r|^2) r drops a r
-    d = (d - (_dot4(r, d) / n2) * r) * inv
-    if _is_sym(x):
-        return ca.vertcat(r * inv, d)
-    out = np.empty(x.shape)
-    out[..., :4], out[..., 4:] = r * inv, d
-    return out
+    return _cat(r * inv, (d - (_dot(r, d) / n2) * r) * inv)
 
 
 def from_pose(p: Array, q: Array) -> Array:
-    """Unit DQ from position p (3) and unit quaternion q (w, x, y, z) (eq. 8)."""
-    if _is_sym(p) or _is_sym(q):
-        pp, qq = _parts(p, 3), _parts(q, 4)
-        half_p = [0.0 * pp[0], 0.5 * pp[0], 0.5 * pp[1], 0.5 * pp[2]]
-        return _join(qq + _qmul(half_p, qq), p if _is_sym(p) else q)
-    # numeric: (1/2) (0, p) q = (1/2) (-p.q_v, q_0 p + p x q_v) on whole blocks
-    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
-    out = np.empty(np.broadcast_shapes(p.shape[:-1], q.shape[:-1]) + (8,))
-    qv = q[..., 1:]
-    out[..., :4] = q
-    out[..., 4] = -0.5 * _dot4(p, qv)[..., 0]
-    out[..., 5:] = 0.5 * (q[..., :1] * p + p[..., _NEXT] * qv[..., _PREV] - p[..., _PREV] * qv[..., _NEXT])
-    return out
+    """Unit DQ from position p (3) and unit quaternion q (w, x, y, z) (eq. 8):
+    r = q, d = (1/2) (0, p) q = (1/2) (-p.q_v, q_0 p + p x q_v)."""
+    if not (_is_sym(p) or _is_sym(q)):
+        p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+    q0, qv = (q[0], q[1:4]) if _is_sym(q) else (q[..., :1], q[..., 1:])
+    return _cat(q, -0.5 * _dot(p, qv), 0.5 * (q0 * p + _cross(p, qv)))
 
 
 def yaw_quaternion(yaw: Array) -> Array:
@@ -239,11 +246,10 @@ def yaw(x: Array) -> Array:
 
 def canonicalize(x: Array, x_ref: Array) -> Array:
     """Pick the sign of x (x and -x are one pose) so that Re(x* x_ref) >= 0 (double cover)."""
-    if _is_sym(x):
-        return ca.if_else(ca.dot(x[:4], x_ref[:4]) < 0, -1.0, 1.0) * x
-    x = np.asarray(x, dtype=float)
-    s = _dot4(x[..., :4], np.asarray(x_ref, dtype=float)[..., :4])  # Re(r_x* r_ref)
-    return np.where(s < 0, -x, x)
+    if not _is_sym(x):
+        x = np.asarray(x, dtype=float)
+    s = _dot(_halves(x)[0], _halves(x_ref)[0])  # Re(r_x* r_ref)
+    return _where(s < 0, -x, x, x)
 
 
 def error(x: Array, x_d: Array) -> Array:
@@ -285,14 +291,14 @@ def exp(h: Array) -> Array:
 
 
 def exp_exact(h: Array) -> Array:
-    """The algebra's exponential of a pure DQ h = a + eps b (closed form, DESIGN section 3)."""
-    c = _parts(h, 8)
-    a, b = c[1:4], c[5:8]
-    cos_p, s, c3 = _sinc_terms(sum(v * v for v in a), h)
-    ab = sum(u * v for u, v in zip(a, b))
-    r = [cos_p, s * a[0], s * a[1], s * a[2]]
-    d = [-ab * s] + [s * b[i] + ab * c3 * a[i] for i in range(3)]
-    return _join(r + d, h)
+    """The algebra's exponential of a pure DQ h = a + eps b (closed form, DESIGN section 3),
+    on 3-blocks (numpy: the whole batch in a few calls; the stub steps every vehicle at 100 Hz)."""
+    if not _is_sym(h):
+        h = np.asarray(h, dtype=float)
+    a, b = (h[1:4], h[5:8]) if _is_sym(h) else (h[..., 1:4], h[..., 5:8])
+    cos_p, s, c3 = _sinc_terms(_dot(a, a), h)
+    ab = _dot(a, b)
+    return _cat(cos_p, s * a, -ab * s, s * b + (ab * c3) * a)
 
 
 def log(x: Array) -> Array:
@@ -316,17 +322,10 @@ def log(x: Array) -> Array:
 # ------------------------------------------------------------------------- kinematics
 def twist(w: Array, v: Array, p: Array) -> Array:
     """Inertial-frame twist xi = w + eps (v + p x w) (eq. 10) from world angular/linear velocity."""
-    ww, vv, pp = _parts(w, 3), _parts(v, 3), _parts(p, 3)
-    cross = [
-        pp[1] * ww[2] - pp[2] * ww[1],
-        pp[2] * ww[0] - pp[0] * ww[2],
-        pp[0] * ww[1] - pp[1] * ww[0],
-    ]
-    z = 0.0 * ww[0]
-    like = next((t for t in (w, v, p) if _is_sym(t)), None)
-    if like is None:
-        like = np.asarray(w, dtype=float)
-    return _join([z, *ww, z, *(vv[i] + cross[i] for i in range(3))], like)
+    if not any(_is_sym(t) for t in (w, v, p)):
+        w, v, p = (np.asarray(t, dtype=float) for t in (w, v, p))
+    z = 0.0 * (w[0] if _is_sym(w) else w[..., :1])
+    return _cat(z, w, z, v + _cross(p, w))
 
 
 def _split_u(u: Array) -> tuple[Array, Array]:
@@ -342,22 +341,9 @@ def step(x: Array, u: Array, ts: float, exact: bool = True) -> Array:
     ``exact=True`` uses the true exponential (exact for a twist held constant over Ts);
     ``exact=False`` is the paper's DQ Robotics chart (first-order in translation under rotation).
     """
-    if _is_sym(x) or _is_sym(u) or not exact:
-        w, v = _split_u(u)
-        xi = twist(w, v, translation(x))
-        e = (exp_exact if exact else exp)(0.5 * ts * xi)
-        return mul(e, x)
-    # numeric: exp_exact of h = (ts/2) xi on whole (..., 3) blocks (the formulas of twist and
-    # exp_exact above, 4x fewer numpy calls): the stub steps every vehicle at 100 Hz with this
-    x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-    a = (0.5 * ts) * u[..., :3]
-    p = translation(x)
-    b = (0.5 * ts) * u[..., 3:] + p[..., _NEXT] * a[..., _PREV] - p[..., _PREV] * a[..., _NEXT]  # + p x a
-    cos_p, sinc, c3 = _sinc_terms(_dot4(a, a)[..., 0], x)
-    ab = _dot4(a, b)
-    e = np.empty(np.broadcast_shapes(x.shape[:-1], u.shape[:-1]) + (8,))
-    e[..., 0], e[..., 1:4] = cos_p, sinc[..., None] * a
-    e[..., 4], e[..., 5:] = -ab[..., 0] * sinc, sinc[..., None] * b + (ab * c3[..., None]) * a
+    w, v = _split_u(u)
+    xi = twist(w, v, translation(x))
+    e = (exp_exact if exact else exp)(0.5 * ts * xi)
     return mul(e, x)
 
 

@@ -261,19 +261,22 @@ class CondensedBackend:
             specs.append(("box",))
         if self.pairs.size:
             a, b, nh = normals
-            sel = slice(None)
-            if moved is not None:
+
+            def pair_values(sel):
+                return self.pairs[sel, 2:3] * np.einsum("pka,pka->pk", nh[sel], p[a[sel]] - p[b[sel]]) \
+                    - self.pairs[sel, 3:4]
+
+            if moved is None:
+                vals.append(pair_values(slice(None)))
+                bounds.append(vals[-1].max(axis=1))
+            else:
                 bounds.append(tops[len(specs)] + moved[a] + moved[b])
                 sel = np.flatnonzero(bounds[-1] > above)
-            if moved is not None and not sel.size:
-                vals.append(None)
-            else:
-                pv = np.full((len(self.pairs), H), -np.inf if moved is not None else np.nan)
-                pv[sel] = self.pairs[sel, 2:3] * np.einsum("pka,pka->pk", nh[sel], p[a[sel]] - p[b[sel]]) \
-                    - self.pairs[sel, 3:4]
+                pv = None
+                if sel.size:
+                    pv = np.full((len(self.pairs), H), -np.inf)
+                    pv[sel] = pair_values(sel)
                 vals.append(pv)
-                if moved is None:
-                    bounds.append(pv.max(axis=1))
             specs.append(("pair", a, b, nh))
         return vals, specs, bounds
 
