@@ -117,6 +117,28 @@ def estimate_now(snapshots: Snapshots, policy: StalePolicy,
     return poses, states
 
 
+async def _within(fut: asyncio.Future, timeout: float) -> Any:
+    """``fut``'s result, or TimeoutError after ``timeout`` s. On a deadline the future is
+    cancelled, not the solve: the solver process goes on and drops the late answer (``busy``
+    says so meanwhile). The answer reaches the caller one event-loop pass after it is read,
+    where ``wait_for(shield(...))`` took three, each of which parsed telemetry first."""
+    expired = False
+
+    def expire() -> None:
+        nonlocal expired
+        expired = fut.cancel()
+
+    timer = asyncio.get_running_loop().call_later(timeout, expire)
+    try:
+        return await fut
+    except asyncio.CancelledError:
+        if expired:
+            raise asyncio.TimeoutError from None
+        raise
+    finally:
+        timer.cancel()
+
+
 class ControlTick:
     """Owns the Net-MPC and the solver process that solves it (commander.solver_process: a
     copy of ``mpc`` made before the first solve), one tick at a time."""
@@ -129,6 +151,7 @@ class ControlTick:
         self.deadline_misses = 0
         self._proc = SolverProcess(mpc)
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
+        self._prepared: tuple[np.ndarray, np.ndarray] | None = None  # the solver holds these refs
 
     def _call(self, name: str, *args: Any) -> asyncio.Future:
         """NetMpc.<name>(*args) in the solver process."""
@@ -145,6 +168,7 @@ class ControlTick:
         log.error("Net-MPC solver process lost: starting a new one, holding meanwhile")
         self._proc.close()
         self._proc = SolverProcess(self.mpc)
+        self._prepared = None
 
     @property
     def lookahead(self) -> float:
@@ -158,6 +182,11 @@ class ControlTick:
         dropped = [sysid for sysid, st in zip(self.ids, states) if st in ("missing", "dropped")]
         predicted = [sysid for sysid, st in zip(self.ids, states) if st == "predicted"]
         return poses, dropped, predicted
+
+    def _holds(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
+        """Whether the solver process was sent these very references to prepare."""
+        p = self._prepared
+        return p is not None and p[0] is x_ref and p[1] is u_ref and not self._proc.lost
 
     def submit(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float) -> Submitted:
         """The tick's first half, synchronous: poses estimated and the solve handed to the
@@ -173,8 +202,11 @@ class ControlTick:
             sub.outcome = TickOutcome(hold, None, poses, True, dropped, predicted)
         elif len(dropped) == len(self.ids):
             sub.outcome = TickOutcome({}, None, poses, False, dropped, predicted)
+        elif self._holds(x_ref, u_ref):
+            sub.solve = self._call("tick_prepared", poses, t)
         else:
             sub.solve = self._call("tick", poses, x_ref, u_ref, t)
+        self._prepared = None
         return sub
 
     async def collect(self, sub: Submitted) -> TickOutcome:
@@ -187,9 +219,8 @@ class ControlTick:
         assert sub.solve is not None
         hold, poses, dropped, predicted = sub.hold, sub.poses, sub.dropped, sub.predicted
         try:
-            # shielded: on a deadline the solve goes on in the solver, and busy still says so
             left = self.deadline - (time.perf_counter() - sub.start)
-            result = await asyncio.wait_for(asyncio.shield(sub.solve), max(left, 0.0))
+            result = await _within(sub.solve, max(left, 0.0))
             self._recent.append(time.perf_counter() - sub.start)
         except SolverLost as exc:
             log.error("Net-MPC solver process lost (%s): holding", exc)
@@ -222,6 +253,7 @@ class ControlTick:
         if self._proc.busy:
             return  # a solve past its deadline still holds the solver
         self._call("prepare", x_ref, u_ref)
+        self._prepared = x_ref, u_ref
 
     async def warm_up(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
         """First solve without a deadline: builds (and caches) the problem before flight needs it."""

@@ -191,6 +191,11 @@ class VehicleState:
         # called with this state as each LOCAL_POSITION_NED lands (the commander's tick waits on it)
         self.on_local_position: Callable[[VehicleState], None] | None = None
 
+    @property
+    def quaternion_attitude(self) -> bool:
+        """Whether ATTITUDE_QUATERNION carries the attitude (ATTITUDE is then ignored)."""
+        return self._quat_seen
+
     # ------------------------------------------------------------------ ages
     def touch(self, name: str) -> None:
         self._stamp[name] = self.clock()

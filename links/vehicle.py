@@ -28,6 +28,10 @@ log = logging.getLogger(__name__)
 
 LOST_AFTER = 3.0  # s without HEARTBEAT (MAVSDK's connection timeout)
 MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT = 30, 33
+# GLOBAL_POSITION_INT only anchors a vehicle that sends no origin; PX4 streams it at ~50 Hz
+TRIMMED_GLOBAL_POSITION_HZ = 5.0
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_ARM_DISARM = 400
 MAV_CMD_NAV_TAKEOFF = 22
@@ -186,6 +190,11 @@ class Action:
     async def request_message(self, msg_id: int, timeout: float | None = None) -> None:
         await self.commands.command_long(MAV_CMD_REQUEST_MESSAGE, (msg_id,), timeout=timeout)
 
+    async def set_message_rate(self, msg_id: int, hz: float | None) -> None:
+        """Stream ``msg_id`` at ``hz`` on this link, or not at all (None)."""
+        interval = -1.0 if hz is None else 1e6 / hz
+        await self.commands.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval))
+
 
 class Offboard:
     """Offboard velocity control: a setpoint stream with TTL + the OFFBOARD mode switch."""
@@ -288,11 +297,25 @@ class MavlinkVehicle:
             except Exception as e:  # older firmware, or the vehicle is slow: the fallbacks remain
                 log.debug("%s: REQUEST_MESSAGE %d: %s", self.name, mid, e)
 
+    async def _trim_streams(self) -> None:
+        """Ask for less of what the commander does not read. PX4's API link streams ~300
+        messages a second; ATTITUDE (~100 Hz) repeats ATTITUDE_QUATERNION, and
+        GLOBAL_POSITION_INT (~50 Hz) only anchors a vehicle that sends no origin. With 50 stub
+        vehicles they were half of all messages parsed, and their parsing stretched the burst the
+        tick waits for."""
+        try:
+            await self.action.set_message_rate(MSG_GLOBAL_POSITION_INT, TRIMMED_GLOBAL_POSITION_HZ)
+            await self.telemetry.wait_for(lambda s: s.quaternion_attitude, 30.0, "ATTITUDE_QUATERNION")
+            await self.action.set_message_rate(MSG_ATTITUDE, None)
+        except Exception as e:  # the vehicle streams as it likes: more to parse, nothing wrong
+            log.info("%s: telemetry streams left as they are (%s)", self.name, e)
+
     async def wait_ready(self, timeout: float = 10.0, anchored: bool = True) -> None:
         """Wait for a HEARTBEAT and (by default) an anchored pose in the world frame."""
         await self.telemetry.wait_for(lambda s: s.age("heartbeat") < LOST_AFTER, timeout, "HEARTBEAT")
         if not self._tasks:
-            self._tasks.append(asyncio.get_running_loop().create_task(self._request_origins()))
+            loop = asyncio.get_running_loop()
+            self._tasks += [loop.create_task(self._request_origins()), loop.create_task(self._trim_streams())]
         if anchored:
             await self.telemetry.wait_for(
                 lambda s: s.pose is not None, timeout, "anchored pose (origin + local position + attitude)"

@@ -59,6 +59,63 @@ async def test_the_solver_process_prepares_the_next_tick():
         ct.close()
 
 
+async def test_a_prepared_tick_sends_the_poses_alone():
+    # the solver process holds the references it prepared: the tick request names them, it does
+    # not carry them again (at n = 50 they are ~90 KB, more than a pipe buffer)
+    ct, snaps, xr, ur = await one_vehicle_3m_west_of_its_slot()
+    sent = []
+    call = ct._proc.call
+    ct._proc.call = lambda name, *args: (sent.append((name, len(args))), call(name, *args))[1]
+    try:
+        await ct.run(snaps, xr, ur, 0.0)
+        ct.prepare(xr, ur)
+        out = await ct.run(snaps, xr, ur, 0.2)
+        assert out.result.ok and out.result.prepared and out.setpoints[1][0][0] > 0.5
+        ct.prepare(xr, ur)
+        out = await ct.run(snaps, xr.copy(), ur, 0.4)  # equal, but not what was prepared: sent whole
+        assert out.result.ok and out.result.prepared  # (the solver still finds its preparation)
+        assert sent == [("tick", 4), ("prepare", 2), ("tick_prepared", 2), ("prepare", 2), ("tick", 4)]
+    finally:
+        ct.close()
+
+
+def test_tick_prepared_uses_the_prepared_references_once():
+    mpc = NetMpc(MpcConfig(), np.zeros((1, 1)), np.ones(1))
+    pose = dq.from_position_yaw(np.array([0.0, 0, 5]), 0.0)[None]
+    xr, ur = static_reference(np.array([[3.0, 0, 5]]), 15)
+    twin = NetMpc(MpcConfig(), np.zeros((1, 1)), np.ones(1))
+    assert not mpc.tick_prepared(pose).ok  # nothing prepared yet: a hold, not a raise
+    for m in (mpc, twin):
+        assert m.tick(pose, xr, ur).ok
+        assert m.prepare(xr, ur)
+    a, b = mpc.tick_prepared(pose, 0.2), twin.tick(pose, xr, ur, 0.2)
+    assert a.ok and a.prepared and np.array_equal(a.u, b.u)
+    again = mpc.tick_prepared(pose, 0.4)
+    assert not again.ok and "no references prepared" in again.status and not again.u.any()
+
+
+async def test_a_solve_past_its_deadline_holds_and_its_late_answer_is_dropped():
+    ct, snaps, xr, ur = await one_vehicle_3m_west_of_its_slot()
+    try:
+        ct.deadline = 1e-4  # no solve is that fast
+        out = await ct.run(snaps, xr, ur, 0.0)
+        assert out.deadline_miss and out.result is None and np.all(out.setpoints[1][0] == 0)
+        assert ct.deadline_misses == 1 and ct._proc.busy  # the solve goes on in the solver
+        late = await ct.run(snaps, xr, ur, 0.2)  # still busy: no second request is queued
+        assert late.deadline_miss and ct.deadline_misses == 2
+        for _ in range(200):
+            if not ct._proc.busy:
+                break
+            await asyncio.sleep(0.01)
+        assert not ct._proc.busy  # the late answer came and was dropped
+        ct.deadline = 5.0
+        out = await ct.run(snaps, xr, ur, 0.4)
+        assert out.result is not None and out.result.ok and not out.deadline_miss
+        assert out.setpoints[1][0][0] > 0.5
+    finally:
+        ct.close()
+
+
 def test_snapshots_are_moved_to_when_their_setpoints_act():
     pol = StalePolicy(predict=0.5, drop=1.5)
     pose = dq.from_position_yaw(np.array([1.0, 2.0, 5.0]), 0.3)

@@ -57,7 +57,7 @@ def stub_config(n: int, **kw) -> StubConfig:
         speed=kw.pop("speed", SPEED),
         local_ports=[0] * n,
         spawn=kw.pop("spawn", SPAWN[:n]),
-        streams=dict(STREAMS),
+        streams=kw.pop("streams", dict(STREAMS)),
         **kw,
     )
 
@@ -100,6 +100,34 @@ async def test_three_vehicles_in_one_world_frame_match_truth():
             # a mistaken "one shared frame" reading (raw local NED) would be metres off for 2 and 3
             raw = np.array([links.frames.ned_to_enu(v.state.p_ned) for v in swarm.vehicles])
             assert np.linalg.norm(raw[1:] - truth[1:], axis=1).min() > 20
+        finally:
+            await swarm.close()
+
+
+async def test_the_commander_trims_the_streams_it_does_not_read():
+    # ATTITUDE repeats ATTITUDE_QUATERNION and GLOBAL_POSITION_INT only anchors: once connected,
+    # the link asks for none of the first and 5 Hz of the second (SET_MESSAGE_INTERVAL)
+    cfg = stub_config(1, streams={**STREAMS, 30: 25.0, 33: 25.0})
+    async with Stub(cfg):
+        swarm = await links.connect_swarm(urls(cfg), timeout=5)
+        try:
+            v = swarm.vehicles[0]
+            counts: dict[str, int] = {}
+
+            def count(msg, addr):
+                counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
+
+            unsubscribe = v.link.endpoint.subscribe(1, count)
+            await asyncio.sleep(2.0)  # the two commands and their ACKs
+            counts.clear()
+            yaw = v.telemetry.yaw
+            await asyncio.sleep(1.0)  # 4 s of sim time
+            unsubscribe()
+            assert counts.get("ATTITUDE", 0) == 0
+            assert 14 <= counts.get("GLOBAL_POSITION_INT", 0) <= 26  # 5 Hz sim (25 before)
+            # the attitude still comes, from ATTITUDE_QUATERNION (15 Hz sim, like the position)
+            assert counts.get("ATTITUDE_QUATERNION", 0) >= 40 and counts.get("LOCAL_POSITION_NED", 0) >= 40
+            assert v.telemetry.yaw == pytest.approx(yaw, abs=1e-6) and v.telemetry.age("attitude") < 0.2
         finally:
             await swarm.close()
 

@@ -55,8 +55,8 @@ class _Preparation:
     problem: CondensedBackend
 
     def matches(self, act: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
-        return (np.array_equal(act, self.act) and np.array_equal(x_ref, self.x_ref)
-                and np.array_equal(u_ref, self.u_ref))
+        return (np.array_equal(act, self.act) and (x_ref is self.x_ref or np.array_equal(x_ref, self.x_ref))
+                and (u_ref is self.u_ref or np.array_equal(u_ref, self.u_ref)))
 
 
 def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
@@ -113,6 +113,7 @@ class NetMpc:
         self._all_pairs: dict[int, np.ndarray] = {}  # m -> every (a, b) with a < b < m
         self._subgraphs: dict[bytes, tuple[np.ndarray, list[str]]] = {}
         self._prepared: _Preparation | None = None
+        self._next_refs: tuple[Any, Any] | None = None  # the last prepare's references (tick_prepared)
         self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
         self.prepare_time = 0.0  # s, wall time of the last preparation
 
@@ -222,13 +223,14 @@ class NetMpc:
         that (Diehl's RTI split). Any other next tick solves in full. Returns whether a
         preparation was made; never raises.
         """
-        self._prepared = None
+        self._prepared, self._next_refs = None, (x_ref, u_ref)
         if not self.cfg.condensed or self.cfg.mode == "distributed" or not self._pvalid.any():
             return False
         t0 = time.perf_counter()
         try:
             x_ref = np.array(x_ref, dtype=float)
             u_ref = np.array(u_ref, dtype=float)
+            self._next_refs = x_ref, u_ref
             n, H = self.n, self.cfg.horizon
             act = np.flatnonzero(self._pvalid)
             if x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6) or not (
@@ -245,6 +247,15 @@ class NetMpc:
             return False
         self.prepare_time = time.perf_counter() - t0
         return True
+
+    def tick_prepared(self, poses: np.ndarray, t: float = 0.0) -> TickResult:
+        """``tick`` on the references given to the last ``prepare`` (whether or not it could
+        prepare; once): a solver in another process is then sent the poses alone, not the references
+        (~90 KB at n = 50, more than a pipe buffer holds)."""
+        if self._next_refs is None:
+            return self._fail(time.perf_counter(), np.zeros(self.n, bool), "no references prepared")
+        (x_ref, u_ref), self._next_refs = self._next_refs, None
+        return self.tick(poses, x_ref, u_ref, t)
 
     def plan(self) -> np.ndarray:
         """(n, H+1, 8) the last tick's predicted poses (NaN rows: vehicles not in it), formed
