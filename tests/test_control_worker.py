@@ -61,7 +61,7 @@ async def test_the_solver_process_prepares_the_next_tick():
 
 async def test_a_prepared_tick_sends_the_poses_alone():
     # the solver process holds the references it prepared: the tick request names them, it does
-    # not carry them again (at n = 50 they are ~90 KB, more than a pipe buffer)
+    # not carry them again (at n = 50: 3.4 KB instead of 90.6 KB)
     ct, snaps, xr, ur = await one_vehicle_3m_west_of_its_slot()
     sent = []
     call = ct._proc.call

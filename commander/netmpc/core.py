@@ -251,7 +251,7 @@ class NetMpc:
     def tick_prepared(self, poses: np.ndarray, t: float = 0.0) -> TickResult:
         """``tick`` on the references given to the last ``prepare`` (whether or not it could
         prepare; once): a solver in another process is then sent the poses alone, not the references
-        (~90 KB at n = 50, more than a pipe buffer holds)."""
+        again (a request of 3.4 KB instead of 90.6 KB at n = 50)."""
         if self._next_refs is None:
             return self._fail(time.perf_counter(), np.zeros(self.n, bool), "no references prepared")
         (x_ref, u_ref), self._next_refs = self._next_refs, None
