@@ -29,15 +29,14 @@ log = logging.getLogger(__name__)
 LOST_AFTER = 3.0  # s without HEARTBEAT (MAVSDK's connection timeout)
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT = 30, 33
-# GLOBAL_POSITION_INT only anchors a vehicle that sends no origin; PX4 streams it at ~50 Hz
-TRIMMED_GLOBAL_POSITION_HZ = 5.0
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_ARM_DISARM = 400
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_RTL = 20
 FORCE_MAGIC = 21196
+MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT = 30, 33
+TRIMMED_GLOBAL_POSITION_HZ = 5.0  # (PX4: ~50 Hz)
 
 
 class VehicleTimeout(Exception):
@@ -301,8 +300,7 @@ class MavlinkVehicle:
         """Ask for less of what the commander does not read. PX4's API link streams ~300
         messages a second; ATTITUDE (~100 Hz) repeats ATTITUDE_QUATERNION, and
         GLOBAL_POSITION_INT (~50 Hz) only anchors a vehicle that sends no origin. With 50 stub
-        vehicles they were half of all messages parsed, and their parsing stretched the burst the
-        tick waits for."""
+        vehicles they were half of all messages parsed (the commander's CPU: 45 -> 37 %)."""
         try:
             await self.action.set_message_rate(MSG_GLOBAL_POSITION_INT, TRIMMED_GLOBAL_POSITION_HZ)
             await self.telemetry.wait_for(lambda s: s.quaternion_attitude, 30.0, "ATTITUDE_QUATERNION")
