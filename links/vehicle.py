@@ -28,14 +28,12 @@ log = logging.getLogger(__name__)
 
 LOST_AFTER = 3.0  # s without HEARTBEAT (MAVSDK's connection timeout)
 MAV_CMD_REQUEST_MESSAGE = 512
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_ARM_DISARM = 400
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_RTL = 20
 FORCE_MAGIC = 21196
-MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT = 30, 33
 TRIMMED_GLOBAL_POSITION_HZ = 5.0  # (PX4: ~50 Hz)
 
 
@@ -192,7 +190,7 @@ class Action:
     async def set_message_rate(self, msg_id: int, hz: float | None) -> None:
         """Stream ``msg_id`` at ``hz`` on this link, or not at all (None)."""
         interval = -1.0 if hz is None else 1e6 / hz
-        await self.commands.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval))
+        await self.commands.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval))
 
 
 class Offboard:
@@ -302,9 +300,10 @@ class MavlinkVehicle:
         GLOBAL_POSITION_INT (~50 Hz) only anchors a vehicle that sends no origin. With 50 stub
         vehicles they were half of all messages parsed (the commander's CPU: 45 -> 37 %)."""
         try:
-            await self.action.set_message_rate(MSG_GLOBAL_POSITION_INT, TRIMMED_GLOBAL_POSITION_HZ)
+            gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+            await self.action.set_message_rate(gpi, TRIMMED_GLOBAL_POSITION_HZ)
             await self.telemetry.wait_for(lambda s: s.quaternion_attitude, 30.0, "ATTITUDE_QUATERNION")
-            await self.action.set_message_rate(MSG_ATTITUDE, None)
+            await self.action.set_message_rate(mavlink.MAVLINK_MSG_ID_ATTITUDE, None)
         except Exception as e:  # the vehicle streams as it likes: more to parse, nothing wrong
             log.info("%s: telemetry streams left as they are (%s)", self.name, e)
 
