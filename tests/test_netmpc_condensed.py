@@ -96,6 +96,33 @@ def test_active_set_kkt_on_a_random_problem():
     assert np.abs(kx - system.matvec(x)).max() < 1e-9 * np.abs(kx).max()
 
 
+def test_cg_stops_at_the_input_tolerance():
+    # K >= 2 r I: a residual below 2 r u_tol puts the plan within u_tol of the exact solution,
+    # so a small right-hand side (a settled hold) is not solved to 1e-6 of itself
+    rng = np.random.default_rng(3)
+    n, nb, u_tol = 5, 12, 1e-6
+    s = rng.normal(size=(n, 24, nb)) * (1.0 + 0.05 * rng.normal(size=(n, 1, 1)))
+    w = 2.0 * np.eye(n) + np.diag(ring_graph(n).sum(1)) - ring_graph(n)
+    sbar = s.mean(axis=0)
+
+    def system(tol):
+        return pdas.KroneckerSystem(s, w, 0.1, np.linalg.eigh(w), np.linalg.eigh(sbar.T @ sbar),
+                                    tol=1e-6, u_tol=tol)
+
+    k = np.stack([system(0.0).matvec(e.reshape(n, nb)).ravel() for e in np.eye(n * nb)], axis=1)
+    free = np.ones((n, nb), bool)
+    for scale, fewer in ((1e2, False), (1e-5, True), (1e-9, True)):
+        b = scale * rng.normal(size=(n, nb, 1))
+        exact = np.linalg.solve(k, b.ravel())
+        loose, strict = system(u_tol), system(0.0)
+        x, kx = loose.solve(free, b)
+        strict.solve(free, b)
+        assert np.linalg.norm(x.ravel() - exact) <= max(u_tol, 1e-5 * np.linalg.norm(exact))
+        assert np.abs(kx - loose.matvec(x)).max() <= 1e-9 * max(np.abs(kx).max(), 1e-300)
+        assert (loose.iterations < strict.iterations) == fewer
+    assert loose.iterations == 0 and not x.any()  # below the floor: x = 0 is the answer
+
+
 def test_unsettled_active_set_falls_back_to_the_sparse_qp(monkeypatch):
     monkeypatch.setattr(condensed, "solve", lambda *a, **k: pdas.solve(*a, **{**k, "max_iter": 1}))
     cond, c, s = both(MpcConfig(), paper_graph(), np.ones(6), ground_start(HEXAGON, seed=3), HEXAGON)

@@ -55,6 +55,10 @@ _ITER_LARGE = 2
 # At 6 vehicles 1e-6 instead of 1e-10 took a steady tick from 2 CG iterations to 1 and the climb
 # from ~4 to ~2.5 per solve, with the same fallbacks and final error (docs/performance.md).
 _CG_TOL = 1e-6
+# ... and an absolute one: CG stops once the input plan is within this (m/s, rad/s, 2-norm over
+# the plan) of the exact solution. A relative residual alone asks a settled hold, whose
+# right-hand side is telemetry rounding, for 1e-20: 3 CG iterations a tick in flight for nothing.
+_CG_U_TOL = 1e-6
 _C0 = 9  # workspace columns before the inputs': the offset s_k and its sensitivity to e_0
 
 
@@ -390,7 +394,7 @@ class CondensedBackend:
         curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
         sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
         system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(sbar), curvature,
-                                 sbar=sbar, tol=_CG_TOL)
+                                 sbar=sbar, tol=_CG_TOL, u_tol=_CG_U_TOL)
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)

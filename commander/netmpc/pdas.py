@@ -75,13 +75,16 @@ class KroneckerSystem:
     def __init__(self, s: np.ndarray, w: np.ndarray | sp.csr_matrix, r: float,
                  w_eig: tuple[np.ndarray, np.ndarray], s_eig: tuple[np.ndarray, np.ndarray],
                  extra: tuple[Rows, np.ndarray] | None = None, tol: float = 1e-10, max_iter: int = 300,
-                 sbar: np.ndarray | None = None) -> None:
+                 sbar: np.ndarray | None = None, u_tol: float = 0.0) -> None:
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
         self.w = w  # dense for small swarms: a sparse product's call overhead is ~10 us
         self._w2 = 2.0 * w
         self.r, self.tol, self.max_iter = r, tol, max_iter
+        # K >= 2 r I, so a residual below 2 r u_tol puts the first right-hand side's solution
+        # within u_tol (2-norm over the whole plan) of the exact one, however small that is
+        self._floor = (2.0 * r * u_tol) ** 2
         ss = np.einsum("nij,nij->nj", s, s)
         self.diag = 2.0 * w.diagonal()[:, None] * ss + 2.0 * r
         lam_w, self.vw = w_eig
@@ -167,11 +170,18 @@ class KroneckerSystem:
 
         # the search directions stay zero off F (both preconditioners keep the mask), so K p is
         # the whole product K_.F p_F: accumulated, it gives K x with no product of its own
+        bb = dot(b, b)
+        stop = self.tol ** 2 * floor(bb, 1e-300)
+        if b.shape[2] == 1:
+            stop = max(stop, self._floor)
+        else:  # (the other columns are constraint rows, scaled by their multipliers later)
+            stop[0] = max(stop[0], self._floor)
+        if done(bb, stop):  # x = 0 is already within the tolerance (a settled hold)
+            return np.zeros_like(b), np.zeros_like(b)
         res = b.copy()
         z = prec(res)
         p = z
         rz = dot(res, z)
-        stop = self.tol ** 2 * floor(dot(b, b), 1e-300)
         it = 0
         while it < self.max_iter:
             it += 1
