@@ -340,5 +340,15 @@ def test_screen_by_movement_finds_every_violated_row():
                 checked += int((full[group] > 1e-9).sum())
                 if step == 1e-3 and group == 1 and earlier is since:
                     assert skipped.mean() > 0.5  # small moves: most pairs need no evaluation
+            # before any position is formed, the inputs' move bounds the positions' (reach)
+            du = u - u0
+            moved = prep.reach * np.sqrt(np.einsum("ij,ij->i", du, du))
+            assert np.all(np.linalg.norm(p - p0, axis=-1).max(axis=1) <= moved + 1e-12)
+            violated = any(bool((f > 1e-9).any()) for f in full)
+            assert cond._may_pass(earlier[1], moved, prep.normals, 1e-9) or not violated
         chained = (p, cond._rows(p, prep.normals, chained, above=-0.5)[2])
     assert checked > 0  # violated rows were there to be found
+    # ... and a small move from rows 1 mm clear of their bounds cannot reach them (the screen skips)
+    clear = [np.minimum(b, -1e-3) for b in since[1]]
+    assert not cond._may_pass(clear, np.full(n, 4e-4), prep.normals, 1e-9)
+    assert cond._may_pass(clear, np.full(n, 6e-4), prep.normals, 1e-9)  # two vehicles of a pair

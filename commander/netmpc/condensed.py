@@ -80,6 +80,8 @@ class _Prepared:
     u0: np.ndarray  # (n, nb) the warm start
     p0: np.ndarray  # (n, H, 3) the positions there (predicted pose) ...
     tops: list  # ... and the state-constraint rows' largest values (CondensedBackend._rows)
+    reach: np.ndarray  # (n,) max_k |T_k|_F: vehicle i's positions move by at most reach_i |du_i|
+    ref_cost: tuple[np.ndarray, float] | None  # the input reference's gradient and constant
 
 
 class _States:
@@ -284,6 +286,19 @@ class CondensedBackend:
             specs.append(("pair", a, b, nh))
         return vals, specs, bounds
 
+    def _may_pass(self, bounds: list, moved: np.ndarray, normals: tuple, above: float) -> bool:
+        """Whether a row can exceed ``above`` once each vehicle's positions moved by at most
+        ``moved`` (n,) from where ``bounds`` (``_rows``) were taken."""
+        g = 0
+        if self.face_ax.size:
+            if (bounds[0] + moved > above).any():
+                return True
+            g = 1
+        if self.pairs.size:
+            a, b, _ = normals
+            return bool((bounds[g] + moved[a] + moved[b] > above).any())
+        return False
+
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
         a, b = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
@@ -400,8 +415,11 @@ class CondensedBackend:
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
         normals = self._pair_normals(pb1)
         p0 = self._positions(T, pos[..., 0], u0)
+        reach = np.sqrt(np.einsum("nkab,nkab->nk", T, T).max(axis=1))
+        ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float((uref ** 2).sum())) \
+            if cfg.input_cost == "deviation" else None
         return _Prepared(xref, uref, xbar, ubar, e0, aug, pos, pb1, Sw, system, normals, u0, p0,
-                         self._rows(p0, normals)[2])
+                         self._rows(p0, normals)[2], reach, ref_cost)
 
     def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
@@ -419,9 +437,9 @@ class CondensedBackend:
         ws = self.w @ sw
         g = 2.0 * (ws[:, None] @ Sw)[:, 0]
         c0 = float(sw.ravel() @ ws.ravel())
-        if cfg.input_cost == "deviation":
-            g -= 2.0 * cfg.r * uref[..., self.free].reshape(n, nb)
-            c0 += cfg.r * float((uref ** 2).sum())
+        if prep.ref_cost is not None:
+            g += prep.ref_cost[0]
+            c0 += prep.ref_cost[1]
         curvature = self._range_curvature(T, t, prep.pb1)
         if curvature is not None:
             rows_c, wt = curvature
@@ -450,7 +468,11 @@ class CondensedBackend:
 
         working = admit(vals, -_SCREEN_MARGIN)  # near their bound at the warm start
 
-        def screen(u):  # violated at u
+        def screen(u):  # violated at u (the positions only when a row can have come near)
+            du = u - u0
+            if not self._may_pass(bounds, prep.reach * np.sqrt(np.einsum("ij,ij->i", du, du)), prep.normals,
+                                  1e-9):
+                return None
             return admit(self._rows(self._positions(T, t, u), prep.normals, since)[0], 1e-9)
 
         # with an exact fallback at hand, give up early (6 iterations: a settling tick takes 2-4)
