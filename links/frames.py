@@ -58,6 +58,11 @@ def _quat_to_matrix(q_wxyz: np.ndarray | list | tuple) -> np.ndarray:
     return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
 
 
+def frd_to_ned(q_wxyz: np.ndarray | list | tuple, v_frd: np.ndarray | list | tuple) -> np.ndarray:
+    """A body-FRD vector in NED, by the attitude q (w, x, y, z; FRD -> NED)."""
+    return _quat_to_matrix(q_wxyz) @ np.asarray(v_frd, dtype=float)
+
+
 def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (..., 4) quaternions (w, x, y, z) with w >= 0."""
     q = Rotation.from_matrix(m).as_quat()[..., [3, 0, 1, 2]]

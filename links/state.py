@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from commander import dq
-from links.frames import GeoPoint, SwarmFrame, VehicleAnchor, euler_ned_to_quat, world_poses
+from links.frames import GeoPoint, SwarmFrame, VehicleAnchor, euler_ned_to_quat, frd_to_ned, world_poses
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,9 @@ SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_BARO, SENSOR_GPS = 1, 2, 4, 8, 32
 SENSOR_PREARM_CHECK = 0x10000000
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_TYPE_GCS = 6
+MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, MAV_FRAME_ESTIM_NED = 1, 12, 18  # (18: dropped from common)
+_ODOMETRY_POSE_FRAMES = (MAV_FRAME_LOCAL_NED, MAV_FRAME_ESTIM_NED)
+_ODOMETRY_VELOCITY_FRAMES = (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD)
 
 ORIGIN_PRIORITY = {"gps_global_origin": 3, "home_position": 2, "global_minus_local": 1, "given": 4}
 
@@ -187,14 +190,21 @@ class VehicleState:
         self.last_text = ""
         self.messages = 0
         self._quat_seen = False
+        self._odometry_seen = False
         self._fallback_origin: GeoPoint | None = None
         # called with this state as each LOCAL_POSITION_NED lands (the commander's tick waits on it)
         self.on_local_position: Callable[[VehicleState], None] | None = None
 
     @property
     def quaternion_attitude(self) -> bool:
-        """Whether ATTITUDE_QUATERNION carries the attitude (ATTITUDE is then ignored)."""
+        """Whether ATTITUDE_QUATERNION or ODOMETRY carries the attitude (ATTITUDE is then ignored)."""
         return self._quat_seen
+
+    @property
+    def odometry(self) -> bool:
+        """Whether ODOMETRY in the EKF's local NED frame carries the pose (one estimator sample for
+        position, velocity and attitude, where LOCAL_POSITION_NED and ATTITUDE_QUATERNION are two)."""
+        return self._odometry_seen
 
     # ------------------------------------------------------------------ ages
     def touch(self, name: str) -> None:
@@ -373,6 +383,22 @@ class VehicleState:
         )
 
     # ------------------------------------------------------------------ MAVLink decoding
+    def _apply_odometry(self, msg: Any) -> None:
+        """ODOMETRY of the autopilot's estimator: pose frame LOCAL_NED (ESTIM_NED up to PX4
+        v1.13), velocity in LOCAL_NED (PX4 v1.14+) or BODY_FRD (before). Other frames (external
+        vision loopback, FRD frames of arbitrary heading) are not the local NED frame: ignored."""
+        if msg.frame_id not in _ODOMETRY_POSE_FRAMES or msg.child_frame_id not in _ODOMETRY_VELOCITY_FRAMES:
+            return
+        p, q = (msg.x, msg.y, msg.z), msg.q
+        v = (msg.vx, msg.vy, msg.vz)
+        if not all(map(math.isfinite, (*p, *q, *v))):
+            return
+        if msg.child_frame_id == MAV_FRAME_BODY_FRD:
+            v = frd_to_ned(q, v)
+        self._quat_seen = self._odometry_seen = True
+        self.update_attitude(q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+        self.update_local_position(p, v, msg.time_usec // 1000)  # last: the tick may start on it
+
     def apply_mavlink(self, msg: Any) -> None:
         """Update from one pymavlink message of this system (unknown types are ignored)."""
         self.messages += 1
@@ -388,6 +414,8 @@ class VehicleState:
                 (msg.q1, msg.q2, msg.q3, msg.q4), (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
             )
             self._quat_seen = True
+        elif t == "ODOMETRY":
+            self._apply_odometry(msg)
         elif t == "ATTITUDE":
             if not self._quat_seen:
                 self.update_attitude(

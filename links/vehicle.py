@@ -35,6 +35,7 @@ MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_RTL = 20
 FORCE_MAGIC = 21196
 TRIMMED_GLOBAL_POSITION_HZ = 5.0  # (PX4: ~50 Hz)
+ODOMETRY_WAIT = 2.0  # s after the first HEARTBEAT for ODOMETRY before the pose comes from two streams
 
 
 class VehicleTimeout(Exception):
@@ -296,14 +297,22 @@ class MavlinkVehicle:
 
     async def _trim_streams(self) -> None:
         """Ask for less of what the commander does not read. PX4's API link streams ~300
-        messages a second; ATTITUDE (~100 Hz) repeats ATTITUDE_QUATERNION, and
-        GLOBAL_POSITION_INT (~50 Hz) only anchors a vehicle that sends no origin. With 50 stub
-        vehicles they were half of all messages parsed (the commander's CPU: 45 -> 37 %)."""
+        messages a second. ODOMETRY (30 Hz, PX4 v1.14+) carries the pose and velocity of one
+        estimator sample: with it, LOCAL_POSITION_NED, ATTITUDE_QUATERNION and ATTITUDE only
+        repeat it, so the burst a tick waits on is one datagram per vehicle instead of two
+        (without it, ATTITUDE still repeats ATTITUDE_QUATERNION). GLOBAL_POSITION_INT (~50 Hz)
+        only anchors a vehicle that sends no origin."""
         try:
             gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
             await self.action.set_message_rate(gpi, TRIMMED_GLOBAL_POSITION_HZ)
-            await self.telemetry.wait_for(lambda s: s.quaternion_attitude, 30.0, "ATTITUDE_QUATERNION")
-            await self.action.set_message_rate(mavlink.MAVLINK_MSG_ID_ATTITUDE, None)
+            try:
+                await self.telemetry.wait_for(lambda s: s.odometry, ODOMETRY_WAIT, "ODOMETRY in local NED")
+                repeats = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE")
+            except VehicleTimeout:
+                await self.telemetry.wait_for(lambda s: s.quaternion_attitude, 30.0, "ATTITUDE_QUATERNION")
+                repeats = ("ATTITUDE",)
+            for name in repeats:
+                await self.action.set_message_rate(getattr(mavlink, f"MAVLINK_MSG_ID_{name}"), None)
         except Exception as e:  # the vehicle streams as it likes: more to parse, nothing wrong
             log.info("%s: telemetry streams left as they are (%s)", self.name, e)
 

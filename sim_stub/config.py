@@ -2,7 +2,8 @@
 
 Defaults follow PX4 SITL's API link (DESIGN section 6) but the fast streams are halved
 (ATTITUDE 50 Hz instead of ~100, ATTITUDE_QUATERNION / GLOBAL_POSITION_INT 25 instead of 50)
-so that 50 vehicles in one process stay well under one core. SET_MESSAGE_INTERVAL changes
+so that 50 vehicles in one process stay well under one core; LOCAL_POSITION_NED and ODOMETRY
+(PX4 v1.14+: pose in LOCAL_NED, velocity in LOCAL_NED) at PX4's 30 Hz. SET_MESSAGE_INTERVAL changes
 any of them per vehicle at run time.
 """
 
@@ -15,6 +16,7 @@ from typing import Any
 HEARTBEAT, SYS_STATUS, GPS_RAW_INT, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 24, 30, 31
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN = 32, 33, 49
 BATTERY_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, AUTOPILOT_VERSION = 147, 245, 242, 148
+ODOMETRY = 331
 
 DEFAULT_STREAMS: dict[int, float] = {
     HEARTBEAT: 1.0,
@@ -23,6 +25,7 @@ DEFAULT_STREAMS: dict[int, float] = {
     ATTITUDE: 50.0,
     ATTITUDE_QUATERNION: 25.0,
     LOCAL_POSITION_NED: 30.0,
+    ODOMETRY: 30.0,
     GLOBAL_POSITION_INT: 25.0,
     GPS_RAW_INT: 5.0,
     HOME_POSITION: 0.5,
@@ -32,6 +35,7 @@ DEFAULT_STREAMS: dict[int, float] = {
 
 # The GCS link (to 14550) carries a lighter set, like PX4's "normal" mavlink mode.
 GCS_STREAM_CAP_HZ = 10.0
+GCS_STREAMS_LEFT_OUT = (ODOMETRY,)  # an onboard (API link) stream
 
 
 @dataclass(frozen=True)

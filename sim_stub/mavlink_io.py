@@ -156,7 +156,8 @@ class MavlinkIO:
             if cfg.gcs_port is not None:
                 base = cfg.gcs_local_port_base if cfg.gcs_local_port_base is not None else cfg.gcs_port + 4020
                 gport = 0 if base == 0 else base + i
-                rates = {m: min(r, C.GCS_STREAM_CAP_HZ) for m, r in cfg.streams.items()}
+                rates = {m: min(r, C.GCS_STREAM_CAP_HZ) for m, r in cfg.streams.items()
+                         if m not in C.GCS_STREAMS_LEFT_OUT}
                 _, glink = await self.loop.create_datagram_endpoint(
                     lambda v=v, rates=rates: Link(self, v, "gcs", (cfg.host, cfg.gcs_port), rates),
                     local_addr=(cfg.host, gport),
@@ -485,6 +486,18 @@ def _local(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
     )
 
 
+def _odometry(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    """As PX4 v1.14+ sends its EKF: the local position and velocity, both in LOCAL_NED."""
+    p, vv, q = s["local"][i], s["vel_ned"][i], s["q"][i]
+    unknown = [math.nan] + [0.0] * 20  # covariances: a NaN first element means unknown
+    return mavlink.MAVLink_odometry_message(
+        int(float(s["t"]) * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+        float(p[0]), float(p[1]), float(p[2]), [float(c) for c in q],
+        float(vv[0]), float(vv[1]), float(vv[2]), 0.0, 0.0, float(s["yawspeed"][i]),
+        unknown, unknown, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+    )
+
+
 def _global(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
     g, vv = s["geo"][i], s["vel_ned"][i]
     hdg = int((math.degrees(float(s["yaw"][i])) % 360) * 100)
@@ -585,6 +598,7 @@ BUILDERS = {
     C.ATTITUDE: _attitude,
     C.ATTITUDE_QUATERNION: _attitude_q,
     C.LOCAL_POSITION_NED: _local,
+    C.ODOMETRY: _odometry,
     C.GLOBAL_POSITION_INT: _global,
     C.GPS_RAW_INT: _gps_raw,
     C.HOME_POSITION: _home,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import socket
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -104,11 +105,10 @@ async def test_three_vehicles_in_one_world_frame_match_truth():
             await swarm.close()
 
 
-async def test_the_commander_trims_the_streams_it_does_not_read():
-    # ATTITUDE repeats ATTITUDE_QUATERNION and GLOBAL_POSITION_INT only anchors: once connected,
-    # the link asks for none of the first and 5 Hz of the second (SET_MESSAGE_INTERVAL)
-    cfg = stub_config(1, streams={**STREAMS, 30: 25.0, 33: 25.0})
-    async with Stub(cfg):
+async def _stream_counts(cfg: StubConfig, settle: float) -> tuple[dict[str, int], Any, Any]:
+    """Messages of vehicle 1 over 1 s (4 s of sim time), ``settle`` s after connecting; the
+    vehicle's telemetry and the stub's truth at the end."""
+    async with Stub(cfg) as stub:
         swarm = await links.connect_swarm(urls(cfg), timeout=5)
         try:
             v = swarm.vehicles[0]
@@ -117,19 +117,38 @@ async def test_the_commander_trims_the_streams_it_does_not_read():
             def count(msg, addr):
                 counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
 
+            await asyncio.sleep(settle)  # the commands and their ACKs
             unsubscribe = v.link.endpoint.subscribe(1, count)
-            await asyncio.sleep(2.0)  # the two commands and their ACKs
-            counts.clear()
-            yaw = v.telemetry.yaw
-            await asyncio.sleep(1.0)  # 4 s of sim time
+            await asyncio.sleep(1.0)
             unsubscribe()
-            assert counts.get("ATTITUDE", 0) == 0
-            assert 14 <= counts.get("GLOBAL_POSITION_INT", 0) <= 26  # 5 Hz sim (25 before)
-            # the attitude still comes, from ATTITUDE_QUATERNION (15 Hz sim, like the position)
-            assert counts.get("ATTITUDE_QUATERNION", 0) >= 40 and counts.get("LOCAL_POSITION_NED", 0) >= 40
-            assert v.telemetry.yaw == pytest.approx(yaw, abs=1e-6) and v.telemetry.age("attitude") < 0.2
+            return counts, v.telemetry, truth_positions(stub)[0]
         finally:
             await swarm.close()
+
+
+async def test_the_commander_reads_the_pose_from_odometry_and_trims_what_repeats_it():
+    # ODOMETRY (PX4 v1.14+) carries position, velocity and attitude of one estimator sample: the
+    # link turns off LOCAL_POSITION_NED, ATTITUDE_QUATERNION and ATTITUDE, and GLOBAL_POSITION_INT
+    # (it only anchors) goes to 5 Hz (SET_MESSAGE_INTERVAL)
+    cfg = stub_config(1, streams={**STREAMS, 30: 25.0, 33: 25.0, 331: 15.0})
+    counts, tel, truth = await _stream_counts(cfg, 1.5)
+    assert counts.get("ATTITUDE", 0) == counts.get("ATTITUDE_QUATERNION", 0) == 0
+    assert counts.get("LOCAL_POSITION_NED", 0) == 0 and counts.get("ODOMETRY", 0) >= 40  # 15 Hz sim
+    assert 14 <= counts.get("GLOBAL_POSITION_INT", 0) <= 26  # 5 Hz sim (25 before)
+    assert tel.state.odometry and tel.age("local_position") < 0.2 and tel.age("attitude") < 0.2
+    np.testing.assert_allclose(tel.position_enu, truth, atol=1e-3)
+
+
+async def test_without_odometry_the_pose_comes_from_two_streams():
+    # no ODOMETRY within ODOMETRY_WAIT: LOCAL_POSITION_NED and ATTITUDE_QUATERNION stay, and only
+    # ATTITUDE (which repeats ATTITUDE_QUATERNION) is turned off
+    cfg = stub_config(1, streams={**STREAMS, 30: 25.0, 33: 25.0})
+    counts, tel, truth = await _stream_counts(cfg, links.vehicle.ODOMETRY_WAIT + 1.0)
+    assert counts.get("ATTITUDE", 0) == counts.get("ODOMETRY", 0) == 0
+    assert 14 <= counts.get("GLOBAL_POSITION_INT", 0) <= 26
+    assert counts.get("ATTITUDE_QUATERNION", 0) >= 40 and counts.get("LOCAL_POSITION_NED", 0) >= 40
+    assert not tel.state.odometry and tel.state.quaternion_attitude and tel.age("attitude") < 0.2
+    np.testing.assert_allclose(tel.position_enu, truth, atol=1e-3)
 
 
 async def test_arm_takeoff_offboard_velocity_ttl_hold_land():

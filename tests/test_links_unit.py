@@ -396,6 +396,37 @@ def test_origin_fallbacks_and_priority():
     assert st.stale(1.0) and links.VehicleState(6, world).stale(1e9)  # never heard = stale
 
 
+def test_odometry_carries_the_pose_in_local_ned_only():
+    # PX4 v1.14+ sends ODOMETRY with the velocity in LOCAL_NED, earlier versions in BODY_FRD; pose
+    # frames other than the EKF's local NED (vision loopback, FRD of arbitrary heading) are not used
+    st = links.VehicleState(3, links.SwarmOrigin(frames.GeoPoint(*HOME)))
+    seen = []
+    st.on_local_position = lambda s: seen.append((s.p_ned.copy(), s.q_ned.copy()))
+    yaw = 0.5  # heading: body x points 0.5 rad east of north
+    q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    unknown = [math.nan] + [0.0] * 20
+
+    def odometry(frame, child, pos=(1.0, -2.0, -3.0), vel=(1.0, 0.0, 0.5)):
+        return mavlink.MAVLink_odometry_message(7_000_000, frame, child, *pos, q, *vel, 0.0, 0.0, 0.1,
+                                                unknown, unknown, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT)
+
+    for frame, child in ((mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_LOCAL_NED),
+                         (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FLU)):
+        st.apply_mavlink(odometry(frame, child))
+    st.apply_mavlink(odometry(mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, pos=(math.nan, 0, 0)))
+    assert st.p_ned is None and not st.odometry and not seen
+    st.apply_mavlink(odometry(mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED))
+    assert st.odometry and st.quaternion_attitude and st.local_time_ms == 7000
+    np.testing.assert_allclose(st.v_ned, [1.0, 0.0, 0.5])
+    np.testing.assert_allclose(st.rates_frd, [0.0, 0.0, 0.1], atol=1e-7)
+    # the tick may start in the position's callback: the attitude of the same sample is already in
+    assert len(seen) == 1 and np.allclose(seen[0][0], [1.0, -2.0, -3.0]) and np.allclose(seen[0][1], q)
+    st.apply_mavlink(odometry(18, mavlink.MAV_FRAME_BODY_FRD))  # ESTIM_NED, body-FRD velocity (v1.13)
+    np.testing.assert_allclose(st.v_ned, [math.cos(yaw), math.sin(yaw), 0.5], atol=1e-6)
+    st.apply_mavlink(mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0))
+    np.testing.assert_allclose(st.q_ned, q, atol=1e-7)  # ATTITUDE does not override it
+
+
 async def test_tlog_records_both_directions(tmp_path):
     from pymavlink import mavutil
 

@@ -37,6 +37,7 @@ async def test_every_stream_at_its_rate_and_message_interval():
             30: "ATTITUDE",
             31: "ATTITUDE_QUATERNION",
             32: "LOCAL_POSITION_NED",
+            331: "ODOMETRY",
             33: "GLOBAL_POSITION_INT",
             147: "BATTERY_STATUS",
             245: "EXTENDED_SYS_STATE",
@@ -48,6 +49,12 @@ async def test_every_stream_at_its_rate_and_message_interval():
             if rate * (t1 - t0) >= 3:
                 measured = len(stamps) / (t1 - t0)
                 assert measured == pytest.approx(rate, rel=0.2), names[mid]
+        # ODOMETRY as PX4 v1.14+ sends it: the same pose and velocity, both in LOCAL_NED
+        od, lp, aq = (g.of_type(k)[-1] for k in ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"))
+        assert (od.frame_id, od.child_frame_id) == (1, 1) and math.isnan(od.pose_covariance[0])
+        state = [lp.x, lp.y, lp.z, lp.vx, lp.vy, lp.vz]
+        assert [od.x, od.y, od.z, od.vx, od.vy, od.vz] == pytest.approx(state, abs=1e-4)
+        assert od.q == pytest.approx([aq.q1, aq.q2, aq.q3, aq.q4], abs=1e-6)
         # slow streams: present, and SET_MESSAGE_INTERVAL makes them fast / slows others
         assert g.of_type("HOME_POSITION") and g.of_type("GPS_GLOBAL_ORIGIN")
         ack = await g.command(1, 511, 242, 1e6 / 10)  # HOME_POSITION at 10 Hz
