@@ -192,7 +192,8 @@ class VehicleState:
         self._quat_seen = False
         self._odometry_seen = False
         self._fallback_origin: GeoPoint | None = None
-        # called with this state as each LOCAL_POSITION_NED lands (the commander's tick waits on it)
+        # called with this state as each local position lands (LOCAL_POSITION_NED or ODOMETRY; the
+        # commander's tick waits on it)
         self.on_local_position: Callable[[VehicleState], None] | None = None
 
     @property

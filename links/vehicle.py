@@ -299,9 +299,9 @@ class MavlinkVehicle:
         """Ask for less of what the commander does not read. PX4's API link streams ~300
         messages a second. ODOMETRY (30 Hz, PX4 v1.14+) carries the pose and velocity of one
         estimator sample: with it, LOCAL_POSITION_NED, ATTITUDE_QUATERNION and ATTITUDE only
-        repeat it, so the burst a tick waits on is one datagram per vehicle instead of two
-        (without it, ATTITUDE still repeats ATTITUDE_QUATERNION). GLOBAL_POSITION_INT (~50 Hz)
-        only anchors a vehicle that sends no origin."""
+        repeat it (without it, ATTITUDE still repeats ATTITUDE_QUATERNION). GLOBAL_POSITION_INT
+        (~50 Hz) only anchors a vehicle that sends no origin. With the stub: 53 messages a second
+        per vehicle (~78 with the pose from two streams, ~178 untrimmed)."""
         try:
             gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
             await self.action.set_message_rate(gpi, TRIMMED_GLOBAL_POSITION_HZ)
