@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import enum
-import gc
 import logging
 import math
 import time
@@ -315,7 +314,6 @@ class MissionRunner:
             raise
         finally:
             self.control.close()
-            gc.unfreeze()  # (frozen in _preflight: a process that flies again collects this one)
         return self.summary()
 
     def summary(self) -> Summary:
@@ -375,10 +373,6 @@ class MissionRunner:
         # must not starve the setpoint streams that OFFBOARD depends on later.
         x_ref, u_ref = self.mission.reference(0.0, self.mission.horizon, self.ts)
         await self.control.warm_up(self._snapshots(), x_ref, u_ref)
-        # What exists now (modules, links, mission) lives for the whole flight: out of the cyclic
-        # collector's sight, a full collection traverses only what is new (with 50 vehicles:
-        # 0.36 ms instead of 24-35 ms on the event loop that parses the telemetry)
-        gc.freeze()
 
     async def _on_all(self, step: Callable[[Any], Any], refused: str) -> None:
         """Run ``step(vehicle)`` on every vehicle at once; the first refusal aborts, naming it."""

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import gc
 import multiprocessing
 import os
 import signal
@@ -29,7 +28,6 @@ class SolverLost(RuntimeError):
 
 def _serve(conn: Any, mpc: NetMpc) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the commander's to handle (hold, land)
-    built = False
     while True:
         try:
             request = conn.recv()
@@ -43,9 +41,6 @@ def _serve(conn: Any, mpc: NetMpc) -> None:
         except Exception as exc:  # noqa: BLE001 - the caller decides; the process lives on
             reply = (False, exc)
         conn.send(reply)
-        if not built:  # the problem is built: no collection walks it again (50 vehicles: 8-11 ms each)
-            gc.freeze()
-            built = True
 
 
 class SolverProcess:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import gc
 import os
 import random
 import signal
@@ -53,19 +52,10 @@ async def test_nominal_flight_survives_garbage_and_logs(tmp_path):
             await asyncio.sleep(0.05)
         s.close()
 
-    frozen = []
-
-    async def watch_collector():  # in flight, what was built before it is out of the collector's walks
-        while True:
-            frozen.append(gc.get_freeze_count())
-            await asyncio.sleep(0.1)
-
-    junk, watch = asyncio.create_task(garbage()), asyncio.create_task(watch_collector())
+    junk = asyncio.create_task(garbage())
     summary = await demo(mission, log_dir=tmp_path, base_port=base, progress=False)
     await junk
-    watch.cancel()
     assert summary.state == "done", summary.reason
-    assert max(frozen) > 10_000 and gc.get_freeze_count() == 0  # ... and back in them afterwards
     assert summary.deadline_misses == 0
     flight = read_flight_log(summary.flight_log)
     assert len(flight.t) >= 30
