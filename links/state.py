@@ -404,7 +404,9 @@ class VehicleState:
         """Update from one pymavlink message of this system (unknown types are ignored)."""
         self.messages += 1
         t = msg.get_type()
-        if t == "HEARTBEAT":
+        if t == "ODOMETRY":  # (first: with it, the most frequent)
+            self._apply_odometry(msg)
+        elif t == "HEARTBEAT":
             if msg.type == MAV_TYPE_GCS:
                 return  # another ground station on the same link, not the autopilot
             self.update_heartbeat(msg.base_mode, msg.custom_mode, msg.autopilot, msg.type, msg.system_status)
@@ -415,8 +417,6 @@ class VehicleState:
                 (msg.q1, msg.q2, msg.q3, msg.q4), (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
             )
             self._quat_seen = True
-        elif t == "ODOMETRY":
-            self._apply_odometry(msg)
         elif t == "ATTITUDE":
             if not self._quat_seen:
                 self.update_attitude(

@@ -240,9 +240,9 @@ class CondensedBackend:
         rows, and per group an upper bound on the largest value of each moving unit (vehicle for
         the box, pair for the pairs; exact without ``since``).
 
-        ``since`` = (positions, bounds) of an earlier evaluation: a row's normal is a unit vector,
-        so a box row moves by at most |dp| and a pair row by |dp_a| + |dp_b|. Units whose rows
-        cannot have passed ``above`` are not evaluated (-inf), a group none of whose can is None.
+        ``since`` = (positions, bounds) of an earlier evaluation, moved by how far the positions
+        moved (``_moved``). Units whose rows cannot have passed ``above`` are not evaluated
+        (-inf), a group none of whose can is None.
         A screen at the solution then costs O(n + pairs), not O(pairs H) gathers (at 50
         vehicles, 1275 pairs: 330 -> 90 us; at 6, steady state: no gather)."""
         n, H = self.n, self.H
@@ -250,6 +250,7 @@ class CondensedBackend:
         if since is not None:
             p0, tops = since
             moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
+            moved_tops = self._moved(tops, moved, normals)
         vals: list[np.ndarray | None] = []
         specs, bounds = [], []
         if self.face_ax.size:
@@ -257,7 +258,7 @@ class CondensedBackend:
                 vals.append(self.face_sign * (p[..., self.face_ax] - self.face_bound))
                 bounds.append(vals[-1].reshape(n, -1).max(axis=1))
             else:
-                bounds.append(tops[len(specs)] + moved)
+                bounds.append(moved_tops[len(specs)])
                 sel = np.flatnonzero(bounds[-1] > above)
                 bv = None
                 if sel.size:
@@ -276,7 +277,7 @@ class CondensedBackend:
                 vals.append(pair_values(slice(None)))
                 bounds.append(vals[-1].max(axis=1))
             else:
-                bounds.append(tops[len(specs)] + moved[a] + moved[b])
+                bounds.append(moved_tops[len(specs)])
                 sel = np.flatnonzero(bounds[-1] > above)
                 pv = None
                 if sel.size:
@@ -286,18 +287,20 @@ class CondensedBackend:
             specs.append(("pair", a, b, nh))
         return vals, specs, bounds
 
+    def _moved(self, tops: list, moved: np.ndarray, normals: tuple) -> list[np.ndarray]:
+        """Per group (``_rows``), each unit's largest row value once each vehicle's positions
+        moved by at most ``moved`` (n,) from where ``tops`` were: a row's normal is a unit
+        vector, so a box row moves by at most |dp| and a pair row by |dp_a| + |dp_b|."""
+        out = [tops[0] + moved] if self.face_ax.size else []
+        if self.pairs.size:
+            a, b, _ = normals
+            out.append(tops[len(out)] + moved[a] + moved[b])
+        return out
+
     def _may_pass(self, bounds: list, moved: np.ndarray, normals: tuple, above: float) -> bool:
         """Whether a row can exceed ``above`` once each vehicle's positions moved by at most
         ``moved`` (n,) from where ``bounds`` (``_rows``) were taken."""
-        g = 0
-        if self.face_ax.size:
-            if (bounds[0] + moved > above).any():
-                return True
-            g = 1
-        if self.pairs.size:
-            a, b, _ = normals
-            return bool((bounds[g] + moved[a] + moved[b] > above).any())
-        return False
+        return any(bool((u > above).any()) for u in self._moved(bounds, moved, normals))
 
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
