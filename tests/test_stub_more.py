@@ -94,10 +94,11 @@ async def test_gcs_link_sees_every_vehicle_capped_and_commands_over_it():
             # slower streams keep their own rate (per simulated second of the window)
             n_sys = len(gcs.from_sys(sysid, "SYS_STATUS", t0)) / ((t1 - t0) * SPEED)
             assert n_sys == pytest.approx(5.0, rel=0.3)
-        # the API link is not capped
-        assert _sim_rate([m for t, m in api[0].msgs if t >= t0 and m.get_type() == "ATTITUDE"]) == (
-            pytest.approx(50.0, rel=0.15)
-        )
+        # the API link is not capped: far above the 10 Hz cap, never above its own 50 Hz. A stall of
+        # the shared event loop longer than the stub's catch-up (4 periods, 40 ms wall here) drops
+        # messages as PX4 does, so a loaded machine may see fewer (42 Hz on one CI run).
+        api_rate = _sim_rate([m for t, m in api[0].msgs if t >= t0 and m.get_type() == "ATTITUDE"])
+        assert 30.0 <= api_rate <= 50.0 * 1.15, api_rate
         # command vehicle 2 over the GCS link: the ACK comes back there, not on its API link
         await stub.sleep(max(0.0, 2.3 - stub.sim_time()))  # boot: pre-arm checks pass
         since = time.monotonic()
