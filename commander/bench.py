@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from commander import dq
+from commander.mission import Mission, MissionError, load_mission
 from commander.netmpc import MpcConfig, NetMpc
 from commander.netmpc.bench_tick import ground_start, scenario, static_reference
 
@@ -167,15 +168,14 @@ def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
 def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, budget_s: float | None,
         progress: bool = True, solvers: tuple[str, ...] = (), modes: tuple[str, ...] = ("central",),
         central_max_n: int | None = None, baseline_max_n: int = 12, repeats: int = 3,
-        missions: tuple[str, ...] = (), rti: bool = True) -> dict[str, Any]:
+        missions: tuple[Mission, ...] = (), rti: bool = True) -> dict[str, Any]:
     """All configurations in one process, those of one n side by side (``side_by_side``): the
     QP per solver and mode, and ipopt where asked; then the ratios (per repeat) and the fits.
     Solvers other than the default "pdas" (CasADi plugins on the sparse QP) run up to
-    ``baseline_max_n`` only. ``missions``: mission files (or scenario names) flown as in
+    ``baseline_max_n`` only. ``missions``: loaded missions (``load_mission``) flown as in
     ``swarm replicate``, the default QP against ipopt side by side. ``rti``: also the default QP
     as flights run it, ``prepare`` after each tick (mode "central rti": the tick column is then
     the feedback phase between telemetry and setpoint, "prep ms" the preparation after it)."""
-    from commander.mission import load_mission
 
     solvers = solvers or (MpcConfig().qp_solver,)
     groups: dict[int | str, list[tuple[int, str, dict[str, Any]]]] = {}
@@ -188,8 +188,7 @@ def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, bud
             groups[n].append((n, "qp", {"mode": "central", "qp_solver": "pdas", "rti": True}))
         if n in ipopt_sizes:
             groups[n].append((n, "ipopt", {}))
-    for name in missions:
-        m = load_mission(name)
+    for m in missions:
         groups[f"mission:{m.name}"] = [(m.n, b, {"mission": m}) for b in ("qp", "ipopt")]
     total = sum(len(g) for g in groups.values()) * (ticks + 2) * repeats
     rows: list[dict[str, Any]] = []
@@ -246,9 +245,14 @@ def main(args: argparse.Namespace) -> int:
         rows = [bench_flight(n, args.flight_seconds, mode=args.mode[0]) for n in args.flight]
         print(json.dumps(rows, indent=2) if args.json else table(rows))
         return 0
+    try:
+        missions = tuple(load_mission(name) for name in args.mission)
+    except MissionError as exc:
+        print(f"swarm bench: {exc}", file=sys.stderr)
+        return 2
     out = run(tuple(args.n), tuple(args.ipopt_n), args.ticks, args.budget, progress=not args.no_progress,
               solvers=tuple(args.solver or ()), modes=tuple(args.mode), central_max_n=args.central_max_n,
-              baseline_max_n=args.baseline_max_n, repeats=args.repeats, missions=tuple(args.mission),
+              baseline_max_n=args.baseline_max_n, repeats=args.repeats, missions=missions,
               rti=not args.no_rti)
     print(json.dumps(out, indent=2) if args.json else _table(out))
     return 0

@@ -372,7 +372,8 @@ def load_mission(path: str | Path) -> Mission:
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise MissionError(f"{source}: file not found") from None
+        names = ", ".join(sorted(f.stem for f in MISSIONS_DIR.glob("*.yaml")))
+        raise MissionError(f"{source}: file not found (a path, or one of: {names})") from None
     except (OSError, UnicodeDecodeError) as e:
         raise MissionError(f"{source}: cannot read: {e}") from None
     try:

@@ -29,9 +29,11 @@ def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize("job", ["fly", "check", "demo"])
+@pytest.mark.parametrize("job", [["fly"], ["check"], ["demo"], ["replicate", "--scenario"],
+                                 ["bench", "--n", "6", "--mission"]])
 def test_missing_mission_file(job):
-    one_line_error(swarm(job, "no/such/mission.yaml"), "no/such/mission.yaml")
+    line = one_line_error(swarm(*job, "no/such/mission.yaml"), "no/such/mission.yaml")
+    assert "hexagon" in line  # the names it would have taken instead
 
 
 @pytest.mark.parametrize("bad, field", [("unknown_key.yaml", "unknown"), ("shape_size.yaml", "formation"),

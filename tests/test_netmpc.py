@@ -179,6 +179,7 @@ def test_failure_returns_not_ok_without_raising(config):
 def test_qp_structure_for_hpipm_and_bench_hook():
     # roll/pitch rates bounded to 0 are not QP variables; stage dimensions describe the OCP
     from commander.bench import bench_tick, fit_exponent, run
+    from commander.mission import load_mission
     from commander.netmpc.problem import build_linear_problem, layout_for
 
     cfg = MpcConfig(d_min=1.0, z_min=0.0)
@@ -190,7 +191,7 @@ def test_qp_structure_for_hpipm_and_bench_hook():
     r = bench_tick(2, "qp", ticks=6, warmup=1)
     assert r["ticks"] == 6 and r["fails"] == 0 and 0 < r["median"] <= r["p90"] <= r["max"]
     # scenario 1 from its mission file, QP beside ipopt, alternating runs: one ratio per repeat
-    out = run((), (), ticks=3, budget_s=None, progress=False, repeats=2, missions=("hexagon",))
+    out = run((), (), ticks=3, budget_s=None, progress=False, repeats=2, missions=(load_mission("hexagon"),))
     qp, ip = out["rows"]
     assert (qp["backend"], ip["backend"], qp["mode"]) == ("qp", "ipopt", "mission:hexagon")
     assert qp["ticks"] == ip["ticks"] == 6 and len(qp["repeat_medians"]) == 2
