@@ -12,6 +12,7 @@ import asyncio
 import logging
 import math
 import time
+from operator import itemgetter
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -50,6 +51,8 @@ CAPABILITIES = (
     | S.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
 MAX_CATCHUP = 4  # messages of one stream sent per wake-up when the clock runs fast
+# what a controller closes its loop on, sent first in a burst (then the other streams in their order)
+_SEND_RANK = {C.ODOMETRY: 0, C.LOCAL_POSITION_NED: 1, C.ATTITUDE_QUATERNION: 2, C.ATTITUDE: 3}
 _Q_T = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])  # ENU -> NED frame rotation
 _Q_F = np.array([0.0, 1.0, 0.0, 0.0])  # FLU -> FRD body rotation
 
@@ -377,26 +380,34 @@ class MavlinkIO:
         }
 
     def pump(self) -> None:
-        """Send every stream that is due, for every vehicle and link."""
+        """Send every stream that is due, for every vehicle and link: the pose streams of every
+        vehicle first, then the rest. Each vehicle of a real swarm sends its own estimate the
+        moment it has it; one process serialising 50 of them should not hold the last one's
+        pose behind everyone's slow streams (5 Hz bursts made the pose spread 5x longer)."""
         t = self.stub.sim_time()
-        built = False
+        due: list[tuple[int, Link, int, int]] = []
         for v, links in zip(self.stub.vehicles, self.links):
             if v.faults.link_down(t):
                 continue
             for ln in links:
                 for mid, iv in ln.intervals.items():
-                    due = ln.next_due.get(mid, 0.0)
-                    if due > t:
+                    d = ln.next_due.get(mid, 0.0)
+                    if d > t:
                         continue
-                    if not built:
-                        self.snapshot()
-                        built = True
                     k = 0
-                    while due <= t and k < MAX_CATCHUP:
-                        ln.send(self.build(mid, v))
-                        due += iv
+                    while d <= t and k < MAX_CATCHUP:
+                        d += iv
                         k += 1
-                    ln.next_due[mid] = due if due > t - MAX_CATCHUP * iv else t + iv
+                    ln.next_due[mid] = d if d > t - MAX_CATCHUP * iv else t + iv
+                    due.append((_SEND_RANK.get(mid, len(_SEND_RANK)), ln, mid, k))
+        if not due:
+            return
+        self.snapshot()
+        due.sort(key=itemgetter(0))  # stable: vehicle order within a stream
+        for _, ln, mid, k in due:
+            msg = self.build(mid, ln.veh)
+            for _ in range(k):
+                ln.send(msg)
 
     def build(self, mid: int, v: Vehicle) -> Any:
         return BUILDERS[mid](self, v, v.idx, self.snap)
