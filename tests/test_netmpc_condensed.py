@@ -96,6 +96,42 @@ def test_active_set_kkt_on_a_random_problem():
     assert np.abs(kx - system.matvec(x)).max() < 1e-9 * np.abs(kx).max()
 
 
+@pytest.mark.parametrize("alike", [True, False])
+def test_tight_rows_are_equalities_of_one_projected_cg_solve(alike):
+    # the KKT system [K_FF C^T; C 0] [x; mu] = [rhs; d] solved densely is the reference, for both
+    # preconditioners (vehicles alike: Kronecker; unlike: block Jacobi), with some inputs fixed,
+    # a row repeated (dependent) and a row whose every variable is fixed (it drops out)
+    rng = np.random.default_rng(11)
+    n, nb, t = 4, 10, 6
+    s = rng.normal(size=(n, 24, nb)) if not alike else rng.normal(size=(24, nb)) + 0.01 * rng.normal(
+        size=(n, 24, nb))
+    w = 2.0 * np.eye(n) + np.diag(ring_graph(n).sum(1)) - ring_graph(n)
+    sbar = s.mean(axis=0)
+    system = pdas.KroneckerSystem(s, w, 0.1, np.linalg.eigh(w), np.linalg.eigh(sbar.T @ sbar), tol=1e-10)
+    assert system.uniform == alike
+    free = rng.random((n, nb)) > 0.25
+    cols = rng.normal(size=(n, nb, t))
+    cols[..., 3] = cols[..., 2]  # dependent
+    cols[..., 5] = 0.0
+    cols[0, ~free[0], 5] = 1.0  # only fixed variables: C_F has a zero row
+    d = rng.normal(size=t)
+    d[3] = d[2]
+    rhs = rng.normal(scale=10.0, size=(n, nb, 1))
+    x, kx, mu = system.solve_tight(free, rhs, cols, d)
+    k = np.stack([system.matvec(e.reshape(n, nb)).ravel() for e in np.eye(n * nb)], axis=1)
+    f = free.ravel()
+    c = cols.reshape(n * nb, t)[f][:, :5].T
+    kkt = np.block([[k[np.ix_(f, f)], c.T], [c, np.zeros((5, 5))]])
+    ref = np.linalg.lstsq(kkt, np.concatenate([rhs.ravel()[f], d[:5]]), rcond=None)[0]
+    assert np.all(x[~free] == 0)
+    assert np.abs(x.ravel()[f] - ref[: f.sum()]).max() < 1e-7 * np.abs(ref).max()
+    assert np.abs(c @ x.ravel()[f] - d[:5]).max() < 1e-9
+    assert np.abs(kx - system.matvec(x)).max() < 1e-9 * np.abs(kx).max()  # K x on every variable
+    grad = kx.ravel()[f] - rhs.ravel()[f] + c.T @ mu[:5]
+    assert np.abs(grad).max() < 1e-7 * np.abs(rhs).max()  # K x - rhs + C^T mu = 0 on F
+    assert mu[2] == pytest.approx(mu[3]) and mu[5] == 0.0  # the least-squares split, like lstsq's
+
+
 def test_cg_stops_at_the_input_tolerance():
     # K >= 2 r I: a residual below 2 r u_tol puts the plan within u_tol of the exact solution,
     # so a small right-hand side (a settled hold) is not solved to 1e-6 of itself

@@ -39,8 +39,10 @@ _SCREEN_MARGIN = 0.5  # m: rows within this of active at the warm start are work
 # many separation rows at their bound, where the method can cycle) is re-solved by the sparse
 # interior-point QP (qp.py, prebuilt): exact, at hpipm's cost, on those rare ticks only.
 FALLBACK_MAX = 12
-# Above it, rows held tight per active-set iteration: each is one more CG right-hand side (at
-# n = 50, 49 of them made one iteration ~170 ms); the others wait for the next iteration / tick
+# Above it, rows held tight per active-set iteration; the others wait for the next iteration /
+# tick. (When each was one more CG right-hand side, 49 made one iteration ~170 ms at n = 50;
+# with the projected CG 48 cost little more, but the 50-vehicle bench's slowest tick went from
+# 27 to 49 ms: more rows held tight per iteration did not settle the set sooner.)
 _TIGHT_LARGE = 8
 # Above it, active-set iterations per tick: the set is carried from tick to tick and changes
 # by at most two iterations per tick (an online active-set strategy). More is worse, not

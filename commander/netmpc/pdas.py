@@ -16,12 +16,13 @@ steady-state tick is one linear solve; a transient with saturated inputs typical
 The linear algebra is behind ``System`` (``solve`` on the free variables, ``matvec``), here
 ``KroneckerSystem``: preconditioned conjugate gradients, cost linear in the number of vehicles
 per iteration (it beat a dense Cholesky already at n = 6, docs/performance.md). Tight rows
-enter through their Schur complement, so the system never sees them.
+are equality constraints of that solve (``solve_tight``: projected CG, one right-hand side
+whatever their number).
 
 Bounded time: at most ``max_tight`` rows are held tight per iteration (the most violated; a
-swarm converging from a scramble can have hundreds of separation rows at their bound, each
-one more right-hand side) and at most ``max_iter`` iterations; an iterate cut off there is a
-real-time-iteration step (input boxes met, rows soft), refined by the next tick.
+swarm converging from a scramble can have hundreds of separation rows at their bound) and at
+most ``max_iter`` iterations; an iterate cut off there is a real-time-iteration step (input
+boxes met, rows soft), refined by the next tick.
 """
 
 from __future__ import annotations
@@ -44,6 +45,11 @@ class System(Protocol):
     def solve(self, free: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x, K x) with K_FF x_F = rhs_F and x = 0 off F (free: (n, nb) bool; rhs: (n, nb, k)).
         K x on every variable, not only the free ones: the fixed ones' multipliers need it."""
+        ...
+
+    def solve_tight(self, free: np.ndarray, rhs: np.ndarray, cols: np.ndarray, d: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x, K x, mu): K_FF x_F = rhs_F - (cols mu)_F with cols_F^T x = d (rhs: (n, nb, 1))."""
         ...
 
 
@@ -137,13 +143,12 @@ class KroneckerSystem:
             self._inv_free = free.copy()
         return self._inv
 
-    def solve(self, free: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        masked = not free.all()
-        m = free[..., None].astype(float) if masked else None
-        b = rhs * m if masked else rhs
+    def _preconditioner(self, free: np.ndarray):
+        """M^-1 on vectors (n, nb, k), zero off F; and the mask (None: every variable free)."""
+        m = None if free.all() else free[..., None].astype(float)
         if self.uniform:  # masked Kronecker: still close while the vehicles are alike
             def prec(v):
-                return self._precondition(v) * m if masked else self._precondition(v)
+                return self._precondition(v) if m is None else self._precondition(v) * m
         else:
             # unlike vehicles (far from their references, each with its own active bounds) break
             # the Kronecker structure: invert each vehicle's masked block exactly and leave only
@@ -152,8 +157,12 @@ class KroneckerSystem:
             inv = self._block_inverse(free)
 
             def prec(v):  # (masked: LU may leave rounding where the fixed blocks are exact zeros)
-                return inv @ v * m if masked else inv @ v
+                return inv @ v if m is None else inv @ v * m
+        return prec, m
 
+    def solve(self, free: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        prec, m = self._preconditioner(free)
+        b = rhs if m is None else rhs * m
         if b.shape[2] == 1:  # one right-hand side (a steady-state tick): plain floats
             def dot(a, c):
                 return float(a.ravel() @ c.ravel())
@@ -186,7 +195,7 @@ class KroneckerSystem:
         while it < self.max_iter:
             it += 1
             kp = self.matvec(p)
-            ap = kp * m if masked else kp
+            ap = kp if m is None else kp * m
             # K is positive definite: p^T K p and r^T z vanish only with r (then so does the step)
             alpha = rz / floor(dot(p, ap), 1e-300)
             if it == 1:
@@ -203,6 +212,67 @@ class KroneckerSystem:
             rz = rz_new
         self.iterations += it
         return x, kx
+
+    def solve_tight(self, free: np.ndarray, rhs: np.ndarray, cols: np.ndarray, d: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """min 1/2 x^T K x - rhs^T x on F subject to C x = d, C = cols^T (the tight rows, cols
+        (n, nb, t)): (x, K x, mu) with K x - rhs + C^T mu = 0 on F.
+
+        Projected CG (Gould, Hribar & Nocedal 2001) with the residual update that keeps it
+        stable: one right-hand side, where the Schur complement of the rows needs one per
+        row (t + 1 columns: at 50 vehicles with 8 tight rows ~4x the time per iteration). The
+        projection is taken in the preconditioner's metric, from G = C M^-1 C^T (t x t, set up
+        once); the multipliers are what the projections took out of the residual. Dependent
+        rows (or rows with every variable fixed) are handled by G's pseudo-inverse: their
+        least-squares value, as the Schur complement's lstsq gives."""
+        prec, m = self._preconditioner(free)
+        c = cols if m is None else cols * m
+        b = rhs if m is None else rhs * m
+        t = c.shape[2]
+        z_c = prec(c)  # M^-1 C^T, (n, nb, t)
+        g = np.einsum("ijr,ijs->rs", c, z_c)
+        ev, vec = np.linalg.eigh(0.5 * (g + g.T))
+        keep = ev > 1e-12 * max(float(ev[-1]), 1e-300)
+        g_pinv = (vec[:, keep] / ev[keep]) @ vec[:, keep].T
+
+        def project(res):  # the rows' part of res in the M^-1 metric: res -= C^T lam, M^-1 res
+            z = prec(res)
+            lam = g_pinv @ np.einsum("ijr,ij->r", c, z[..., 0])
+            res -= c @ lam[:, None]
+            z -= z_c @ lam[:, None]
+            return z, lam
+
+        def dot(a, v):
+            return float(a.ravel() @ v.ravel())
+
+        mu = g_pinv @ d
+        x = z_c @ mu[:, None]  # C x = d (on the rows' range): a feasible start
+        kx = self.matvec(x)
+        res = b - (kx if m is None else kx * m)
+        mu = np.zeros(t)
+        z, lam = project(res)
+        mu += lam
+        # relative to the residual left after the rows took their part: the reduced problem's
+        # right-hand side (b itself is mostly C^T mu when the rows carry the load)
+        stop = max(self.tol ** 2 * max(dot(res, res), 1e-300), self._floor)
+        p = z
+        rz = dot(res, z)
+        it = 0
+        while it < self.max_iter and dot(res, res) > stop:
+            it += 1
+            kp = self.matvec(p)
+            ap = kp if m is None else kp * m
+            alpha = rz / max(dot(p, ap), 1e-300)
+            x += alpha * p
+            kx += alpha * kp
+            res -= alpha * ap
+            z, lam = project(res)
+            mu += lam
+            rz_new = dot(res, z)
+            p = z + (rz_new / max(rz, 1e-300)) * p
+            rz = rz_new
+        self.iterations += it + 1
+        return x, kx, mu
 
 
 @dataclass
@@ -361,14 +431,11 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         mu = np.where(sat, rho, 0.0)
         if sat.any():
             base = base + rows.adjoint(mu, n)
-        if tight.any():
-            cols = rows.columns(tight, n)
-            x, kx = system.solve(free, np.concatenate([-base[..., None], cols], axis=2))
+        if tight.any():  # held at their bound: a (y + ufix) = b on each tight row
             ti = np.flatnonzero(tight)
-            schur = np.einsum("ijr,ijs->rs", cols * free[..., None], x[..., 1:])
-            resid = rows.subset(ti).value(x[..., 0] + ufix)
-            mu[ti] = np.linalg.lstsq(schur, resid, rcond=1e-12)[0]
-            y0, ky0 = x[..., 0] - x[..., 1:] @ mu[ti], kx[..., 0] - kx[..., 1:] @ mu[ti]
+            x, kx, mu[ti] = system.solve_tight(free, -base[..., None], rows.columns(tight, n),
+                                               -rows.subset(ti).value(ufix))
+            y0, ky0 = x[..., 0], kx[..., 0]
         else:
             x, kx = system.solve(free, -base[..., None])
             y0, ky0 = x[..., 0], kx[..., 0]
