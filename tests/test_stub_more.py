@@ -94,6 +94,19 @@ async def test_gcs_link_sees_every_vehicle_capped_and_commands_over_it():
             # slower streams keep their own rate (per simulated second of the window)
             n_sys = len(gcs.from_sys(sysid, "SYS_STATUS", t0)) / ((t1 - t0) * SPEED)
             assert n_sys == pytest.approx(5.0, rel=0.3)
+        # within a burst (one snapshot: one time_boot_ms) every vehicle's pose goes out before
+        # anyone's slower streams, as from vehicles that each send their own estimate at once
+        pose = {"ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"}
+        seq = [m for t, m in gcs.msgs if t >= t0]
+        late, burst, slow_seen = 0, None, False
+        for m in seq:
+            if m.get_type() in pose:
+                if m.time_boot_ms != burst:
+                    burst, slow_seen = m.time_boot_ms, False
+                late += slow_seen
+            elif m.get_type() != "HEARTBEAT":
+                slow_seen = True
+        assert late == 0 and len(seq) > 100
         # the API link is not capped: far above the 10 Hz cap, never above its own 50 Hz. A stall of
         # the shared event loop longer than the stub's catch-up (4 periods, 40 ms wall here) drops
         # messages as PX4 does, so a loaded machine may see fewer (42 Hz on one CI run).
