@@ -1,5 +1,7 @@
 """Net-MPC: real CasADi solves in closed loop on the exact DQ kinematics (DESIGN sections 4-5)."""
 
+import os
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -203,3 +205,19 @@ def test_qp_structure_for_hpipm_and_bench_hook():
     assert (whole["mode"], split["mode"]) == ("central", "central rti")
     assert whole["prep_median"] is None and split["prep_median"] > 0 and split["fails"] == 0
     assert abs(fit_exponent([{"n": 2, "median": 1.0}, {"n": 4, "median": 4.0}]) - 2.0) < 1e-9
+
+
+def test_blas_runs_one_thread_whatever_was_imported_first():
+    # numpy loaded before the commander already has its OpenBLAS thread pool: the environment
+    # variable alone would not reach it (two threads stalled 50-vehicle ticks for ~100 ms)
+    import subprocess
+    import sys
+
+    code = ("import numpy, commander; from threadpoolctl import threadpool_info; "
+            "print(sorted({i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}))")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert out.stdout.strip() == "[1]", out.stderr
+    explicit = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                              env={**env, "OPENBLAS_NUM_THREADS": "2"})
+    assert explicit.stdout.strip() == "[2]", explicit.stderr  # an explicit setting wins
