@@ -90,8 +90,8 @@ def test_active_set_kkt_on_a_random_problem():
     assert np.all(r.mu[val < -1e-7] < 1e-7) and np.all(r.mu[val > 1e-7] > rho - 1e-7)  # exact L1
     assert ((val > -1e-7) & (val < 1e-7)).any()  # some rows held exactly at their bound
     # the linear solve's K x comes from its own products (no product of its own): K x exactly,
-    # on every variable, for a masked system with several right-hand sides
-    x, kx = system.solve(free, rng.normal(size=(n, nb, 3)))
+    # on every variable, for a masked system
+    x, kx, _ = system.solve(free, rng.normal(size=(n, nb, 1)))
     assert np.all(x[~free] == 0)
     assert np.abs(kx - system.matvec(x)).max() < 1e-9 * np.abs(kx).max()
 
@@ -117,7 +117,7 @@ def test_tight_rows_are_equalities_of_one_projected_cg_solve(alike):
     d = rng.normal(size=t)
     d[3] = d[2]
     rhs = rng.normal(scale=10.0, size=(n, nb, 1))
-    x, kx, mu = system.solve_tight(free, rhs, cols, d)
+    x, kx, mu = system.solve(free, rhs, cols, d)
     k = np.stack([system.matvec(e.reshape(n, nb)).ravel() for e in np.eye(n * nb)], axis=1)
     f = free.ravel()
     c = cols.reshape(n * nb, t)[f][:, :5].T
@@ -151,7 +151,7 @@ def test_cg_stops_at_the_input_tolerance():
         b = scale * rng.normal(size=(n, nb, 1))
         exact = np.linalg.solve(k, b.ravel())
         loose, strict = system(u_tol), system(0.0)
-        x, kx = loose.solve(free, b)
+        x, kx, _ = loose.solve(free, b)
         strict.solve(free, b)
         assert np.linalg.norm(x.ravel() - exact) <= max(u_tol, 1e-5 * np.linalg.norm(exact))
         assert np.abs(kx - loose.matvec(x)).max() <= 1e-9 * max(np.abs(kx).max(), 1e-300)

@@ -16,8 +16,8 @@ steady-state tick is one linear solve; a transient with saturated inputs typical
 The linear algebra is behind ``System`` (``solve`` on the free variables, ``matvec``), here
 ``KroneckerSystem``: preconditioned conjugate gradients, cost linear in the number of vehicles
 per iteration (it beat a dense Cholesky already at n = 6, docs/performance.md). Tight rows
-are equality constraints of that solve (``solve_tight``: projected CG, one right-hand side
-whatever their number).
+are equality constraints of that solve (projected CG: one right-hand side whatever their
+number).
 
 Bounded time: at most ``max_tight`` rows are held tight per iteration (the most violated; a
 swarm converging from a scramble can have hundreds of separation rows at their bound) and at
@@ -42,14 +42,11 @@ class System(Protocol):
 
     def matvec(self, v: np.ndarray) -> np.ndarray: ...
 
-    def solve(self, free: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(x, K x) with K_FF x_F = rhs_F and x = 0 off F (free: (n, nb) bool; rhs: (n, nb, k)).
+    def solve(self, free: np.ndarray, rhs: np.ndarray, cols: np.ndarray | None = None,
+              d: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x, K x, mu) with K_FF x_F = rhs_F - (cols mu)_F, x = 0 off F, and cols_F^T x = d
+        (free: (n, nb) bool; rhs: (n, nb, 1); cols: (n, nb, t) or None, then mu is empty).
         K x on every variable, not only the free ones: the fixed ones' multipliers need it."""
-        ...
-
-    def solve_tight(self, free: np.ndarray, rhs: np.ndarray, cols: np.ndarray, d: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(x, K x, mu): K_FF x_F = rhs_F - (cols mu)_F with cols_F^T x = d (rhs: (n, nb, 1))."""
         ...
 
 
@@ -88,8 +85,8 @@ class KroneckerSystem:
         self.w = w  # dense for small swarms: a sparse product's call overhead is ~10 us
         self._w2 = 2.0 * w
         self.r, self.tol, self.max_iter = r, tol, max_iter
-        # K >= 2 r I, so a residual below 2 r u_tol puts the first right-hand side's solution
-        # within u_tol (2-norm over the whole plan) of the exact one, however small that is
+        # K >= 2 r I (also on the tight rows' null space), so a residual below 2 r u_tol puts the
+        # solution within u_tol (2-norm over the whole plan) of the exact one, however small
         self._floor = (2.0 * r * u_tol) ** 2
         ss = np.einsum("nij,nij->nj", s, s)
         self.diag = 2.0 * w.diagonal()[:, None] * ss + 2.0 * r
@@ -160,118 +157,71 @@ class KroneckerSystem:
                 return inv @ v if m is None else inv @ v * m
         return prec, m
 
-    def solve(self, free: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def solve(self, free: np.ndarray, rhs: np.ndarray, cols: np.ndarray | None = None,
+              d: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """min 1/2 x^T K x - rhs^T x on F, subject to C x = d when rows are given (C = cols^T,
+        cols (n, nb, t): the tight rows): (x, K x, mu) with K x - rhs + C^T mu = 0 on F.
+
+        Preconditioned CG on one right-hand side; with rows, projected CG (Gould, Hribar &
+        Nocedal 2001) with the residual update that keeps it stable, where their Schur
+        complement would need one right-hand side per row (at 50 vehicles with 8 tight rows
+        ~4x the time per iteration). The projection is taken in the preconditioner's metric,
+        from G = C M^-1 C^T (t x t, set up once); the multipliers are what the projections
+        took out of the residual. Dependent rows (or rows with every variable fixed) get G's
+        pseudo-inverse: the least-squares split. The search directions stay zero off F, so
+        K p is the whole product K_.F p_F: accumulated, it gives K x with no product of its
+        own."""
         prec, m = self._preconditioner(free)
         b = rhs if m is None else rhs * m
-        if b.shape[2] == 1:  # one right-hand side (a steady-state tick): plain floats
-            def dot(a, c):
-                return float(a.ravel() @ c.ravel())
-
-            floor, done = max, float.__le__
-        else:
-            def dot(a, c):
-                return np.einsum("ijk,ijk->k", a, c)
-
-            def done(rr, stop):
-                return bool(np.all(rr <= stop))
-
-            floor = np.maximum
-
-        # the search directions stay zero off F (both preconditioners keep the mask), so K p is
-        # the whole product K_.F p_F: accumulated, it gives K x with no product of its own
-        bb = dot(b, b)
-        stop = self.tol ** 2 * floor(bb, 1e-300)
-        if b.shape[2] == 1:
-            stop = max(stop, self._floor)
-        else:  # (the other columns are constraint rows, scaled by their multipliers later)
-            stop[0] = max(stop[0], self._floor)
-        if done(bb, stop):  # x = 0 is already within the tolerance (a settled hold)
-            return np.zeros_like(b), np.zeros_like(b)
-        res = b.copy()
-        z = prec(res)
-        p = z
-        rz = dot(res, z)
-        it = 0
-        while it < self.max_iter:
-            it += 1
-            kp = self.matvec(p)
-            ap = kp if m is None else kp * m
-            # K is positive definite: p^T K p and r^T z vanish only with r (then so does the step)
-            alpha = rz / floor(dot(p, ap), 1e-300)
-            if it == 1:
-                x, kx = alpha * p, alpha * kp
-            else:
-                x += alpha * p
-                kx += alpha * kp
-            res -= alpha * ap
-            if done(dot(res, res), stop):
-                break
-            z = prec(res)
-            rz_new = dot(res, z)
-            p = z + (rz_new / floor(rz, 1e-300)) * p
-            rz = rz_new
-        self.iterations += it
-        return x, kx
-
-    def solve_tight(self, free: np.ndarray, rhs: np.ndarray, cols: np.ndarray, d: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """min 1/2 x^T K x - rhs^T x on F subject to C x = d, C = cols^T (the tight rows, cols
-        (n, nb, t)): (x, K x, mu) with K x - rhs + C^T mu = 0 on F.
-
-        Projected CG (Gould, Hribar & Nocedal 2001) with the residual update that keeps it
-        stable: one right-hand side, where the Schur complement of the rows needs one per
-        row (t + 1 columns: at 50 vehicles with 8 tight rows ~4x the time per iteration). The
-        projection is taken in the preconditioner's metric, from G = C M^-1 C^T (t x t, set up
-        once); the multipliers are what the projections took out of the residual. Dependent
-        rows (or rows with every variable fixed) are handled by G's pseudo-inverse: their
-        least-squares value, as the Schur complement's lstsq gives."""
-        prec, m = self._preconditioner(free)
-        c = cols if m is None else cols * m
-        b = rhs if m is None else rhs * m
-        t = c.shape[2]
-        z_c = prec(c)  # M^-1 C^T, (n, nb, t)
-        g = np.einsum("ijr,ijs->rs", c, z_c)
-        ev, vec = np.linalg.eigh(0.5 * (g + g.T))
-        keep = ev > 1e-12 * max(float(ev[-1]), 1e-300)
-        g_pinv = (vec[:, keep] / ev[keep]) @ vec[:, keep].T
-
-        def project(res):  # the rows' part of res in the M^-1 metric: res -= C^T lam, M^-1 res
-            z = prec(res)
-            lam = g_pinv @ np.einsum("ijr,ij->r", c, z[..., 0])
-            res -= c @ lam[:, None]
-            z -= z_c @ lam[:, None]
-            return z, lam
+        t = 0 if cols is None else cols.shape[2]
 
         def dot(a, v):
             return float(a.ravel() @ v.ravel())
 
-        mu = g_pinv @ d
-        x = z_c @ mu[:, None]  # C x = d (on the rows' range): a feasible start
-        kx = self.matvec(x)
-        res = b - (kx if m is None else kx * m)
+        if t:
+            c = cols if m is None else cols * m
+            z_c = prec(c)  # M^-1 C^T, (n, nb, t)
+            g = np.einsum("ijr,ijs->rs", c, z_c)
+            ev, vec = np.linalg.eigh(0.5 * (g + g.T))
+            keep = ev > 1e-12 * max(float(ev[-1]), 1e-300)
+            g_pinv = (vec[:, keep] / ev[keep]) @ vec[:, keep].T
+            x = z_c @ (g_pinv @ d)[:, None]  # C x = d (on the rows' range): a feasible start
+            kx = self.matvec(x)
+            res = b - (kx if m is None else kx * m)
+        else:
+            x, kx, res = np.zeros_like(b), np.zeros_like(b), b.copy()
         mu = np.zeros(t)
-        z, lam = project(res)
-        mu += lam
-        # relative to the residual left after the rows took their part: the reduced problem's
-        # right-hand side (b itself is mostly C^T mu when the rows carry the load)
+
+        def project(res):  # the rows' part of res in the M^-1 metric, taken out: M^-1 res then
+            z = prec(res)
+            lam = g_pinv @ np.einsum("ijr,ij->r", c, z[..., 0])
+            res -= c @ lam[:, None]
+            z -= z_c @ lam[:, None]
+            mu[:] += lam
+            return z
+
+        # with rows the residual means something only once their part is out (which takes the
+        # preconditioner); without, the next direction's preconditioning waits for the test
+        z = project(res) if t else None
+        # relative to what the rows leave of the residual: the reduced problem's right-hand side
+        # (b itself is mostly C^T mu when the rows carry the load); and the absolute floor
         stop = max(self.tol ** 2 * max(dot(res, res), 1e-300), self._floor)
-        p = z
-        rz = dot(res, z)
-        it = 0
-        while it < self.max_iter and dot(res, res) > stop:
+        it, p, rz = 0, None, 1.0
+        while it < self.max_iter and dot(res, res) > stop:  # (none: x = 0 is within it, a settled hold)
             it += 1
+            z = prec(res) if z is None else z
+            rz_new = dot(res, z)
+            p = z if p is None else z + (rz_new / max(rz, 1e-300)) * p
+            rz = rz_new
             kp = self.matvec(p)
             ap = kp if m is None else kp * m
+            # K is positive definite: p^T K p and r^T z vanish only with r (then so does the step)
             alpha = rz / max(dot(p, ap), 1e-300)
             x += alpha * p
             kx += alpha * kp
             res -= alpha * ap
-            z, lam = project(res)
-            mu += lam
-            rz_new = dot(res, z)
-            p = z + (rz_new / max(rz, 1e-300)) * p
-            rz = rz_new
-        self.iterations += it + 1
+            z = project(res) if t else None
+        self.iterations += it + (t > 0)
         return x, kx, mu
 
 
@@ -433,12 +383,11 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
             base = base + rows.adjoint(mu, n)
         if tight.any():  # held at their bound: a (y + ufix) = b on each tight row
             ti = np.flatnonzero(tight)
-            x, kx, mu[ti] = system.solve_tight(free, -base[..., None], rows.columns(tight, n),
-                                               -rows.subset(ti).value(ufix))
-            y0, ky0 = x[..., 0], kx[..., 0]
+            x, kx, mu[ti] = system.solve(free, -base[..., None], rows.columns(tight, n),
+                                         -rows.subset(ti).value(ufix))
         else:
-            x, kx = system.solve(free, -base[..., None])
-            y0, ky0 = x[..., 0], kx[..., 0]
+            x, kx, _ = system.solve(free, -base[..., None])
+        y0, ky0 = x[..., 0], kx[..., 0]
         u = y0 + ufix  # y0 is zero off F, ufix on it
         ku = ky0 + kfix
         lam = np.where(free, 0.0, -(ku + g + rows.adjoint(mu, n) if len(rows) else ku + g)) \
