@@ -383,7 +383,7 @@ class MavlinkIO:
         """Send every stream that is due, for every vehicle and link: the pose streams of every
         vehicle first, then the rest. Each vehicle of a real swarm sends its own estimate the
         moment it has it; one process serialising 50 of them should not hold the last one's
-        pose behind everyone's slow streams (5 Hz bursts made the pose spread 5x longer)."""
+        pose behind everyone's slow streams (at 50 vehicles that tripled the p90 pose spread)."""
         t = self.stub.sim_time()
         due: list[tuple[int, Link, int, int]] = []
         for v, links in zip(self.stub.vehicles, self.links):
