@@ -14,6 +14,7 @@ class Telemetry:
         self.stamp = stamp
         self.state = self
         self.on_local_position = None
+        self.arriving = False  # inside its own arrival hook
 
     def age(self, name: str) -> float:
         assert name == "local_position"
@@ -21,8 +22,10 @@ class Telemetry:
 
     def arrive(self) -> None:
         self.stamp = time.monotonic()
+        self.arriving = True
         if self.on_local_position is not None:
             self.on_local_position(self)
+        self.arriving = False
 
 
 def runner(tels: list[Telemetry], ts: float = 0.2) -> SimpleNamespace:
@@ -50,8 +53,8 @@ async def test_tick_starts_on_fresh_telemetry_and_the_schedule_follows():
     tels = [Telemetry(due - 0.1) for _ in range(4)]
     for k, i in enumerate((2, 0, 3, 1)):
         loop.call_later(0.010 + 0.0005 * k, tels[i].arrive)
-    shift, started = await wait(runner(tels), due, time.monotonic)
-    assert 0 <= started - tels[1].stamp < 2e-4  # from inside that arrival, not a later poll or wake-up
+    shift, (started, inside) = await wait(runner(tels), due, lambda: (time.monotonic(), tels[1].arriving))
+    assert inside and started >= tels[1].stamp  # from inside that arrival, not a later poll or wake-up
     assert abs(shift - (tels[0].stamp - due - _FRESH_LEAD)) < 5e-4 and shift > 0.005  # the half: 2nd
     assert all(t.on_local_position is None for t in tels)  # the hooks are gone again
 
