@@ -28,6 +28,7 @@ boxes met, rows soft), refined by the next tick.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -140,7 +141,8 @@ class KroneckerSystem:
             self._inv_free = free.copy()
         return self._inv
 
-    def _preconditioner(self, free: np.ndarray):
+    def _preconditioner(self, free: np.ndarray
+                        ) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray | None]:
         """M^-1 on vectors (n, nb, k), zero off F; and the mask (None: every variable free)."""
         m = None if free.all() else free[..., None].astype(float)
         if self.uniform:  # masked Kronecker: still close while the vehicles are alike
@@ -221,7 +223,7 @@ class KroneckerSystem:
             kx += alpha * kp
             res -= alpha * ap
             z = project(res) if t else None
-        self.iterations += it + (t > 0)
+        self.iterations += it + (1 if t else 0)  # (with rows, the feasible start's product)
         return x, kx, mu
 
 
