@@ -51,12 +51,14 @@ STREAMS = {
 
 
 def stub_config(n: int, **kw) -> StubConfig:
-    base = free_port_block(n)
+    # the vehicles' own ports from the same free block, not ephemeral: an ephemeral bind may be
+    # handed one of the API ports the links are about to open (CI: "Address already in use")
+    base = free_port_block(2 * n)
     return StubConfig(
         vehicles=n,
         base_port=base,
         speed=kw.pop("speed", SPEED),
-        local_ports=[0] * n,
+        local_ports=list(range(base + n, base + 2 * n)),
         spawn=kw.pop("spawn", SPAWN[:n]),
         streams=kw.pop("streams", dict(STREAMS)),
         **kw,

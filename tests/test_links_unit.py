@@ -34,7 +34,7 @@ class FakePx4(asyncio.DatagramProtocol):
     def __init__(
         self,
         sysid: int,
-        gcs_port: int,
+        gcs_port: int,  # 0: a free one, chosen once this vehicle's socket is bound
         local_ned=(0.0, 0.0, 0.0),
         origin=HOME,
         key: bytes | None = None,
@@ -90,6 +90,8 @@ class FakePx4(asyncio.DatagramProtocol):
     async def start(self) -> FakePx4:
         loop = asyncio.get_running_loop()
         await loop.create_datagram_endpoint(lambda: self, local_addr=("127.0.0.1", 0))
+        if self.gcs[1] == 0:  # chosen now, while this socket holds its own port: never the same
+            self.gcs = ("127.0.0.1", free_udp_port())
         self._task = loop.create_task(self._stream())
         return self
 
@@ -129,9 +131,8 @@ def free_udp_port() -> int:
 
 
 async def fake_vehicle(**kw):
-    port = free_udp_port()
-    peer = await FakePx4(kw.pop("sysid", 1), port, **kw).start()
-    return port, peer
+    peer = await FakePx4(kw.pop("sysid", 1), 0, **kw).start()
+    return peer.gcs[1], peer
 
 
 # ------------------------------------------------------------------------------ pure functions
