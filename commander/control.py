@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
+import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -173,7 +174,7 @@ class ControlTick:
     @property
     def lookahead(self) -> float:
         """Expected time from tick start to setpoint out: the median of recent solves."""
-        return float(np.median(self._recent)) if self._recent else 0.0
+        return statistics.median(self._recent) if self._recent else 0.0  # (np.median: ~20 us for ten)
 
     def gather(self, snapshots: Snapshots) -> tuple[np.ndarray, list[int], list[int]]:
         if snapshots.ids != tuple(self.ids):

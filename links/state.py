@@ -487,6 +487,7 @@ def world_states(states: Sequence[VehicleState]) -> tuple[np.ndarray, np.ndarray
         sel = [states[i] for i in ok]
         anchors = [s.anchor for s in sel]
         p, v, q = world_poses(np.array([a.offset for a in anchors]), np.array([a.rot for a in anchors]),
+                              np.array([a.quat for a in anchors]),
                               np.array([s.p_ned for s in sel]), np.array([s.v_ned for s in sel]),
                               np.array([s.q_ned for s in sel]))
         poses[ok], vel[ok] = dq.from_pose(p, q), v

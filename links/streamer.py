@@ -134,7 +134,7 @@ class SetpointStreamer(Periodic):
     def set_velocity_enu(self, v_enu: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
         """New world-ENU velocity (m/s) and yaw rate (rad/s) valid for ttl seconds."""
         v = np.asarray(v_enu, dtype=float).reshape(3)
-        if not (np.isfinite(v).all() and math.isfinite(yaw_rate) and ttl > 0):
+        if not (all(map(math.isfinite, v.tolist())) and math.isfinite(yaw_rate) and ttl > 0):
             raise ValueError(
                 f"vehicle {self.target_system}: bad setpoint v={v_enu} yaw_rate={yaw_rate} ttl={ttl}"
             )

@@ -164,6 +164,32 @@ def test_ned_enu_and_attitude_conventions():
     assert left[2] > 0.1
 
 
+def test_attitude_maps_are_the_rotation_matrices_composed():
+    # the quaternion products (the telemetry path) against R_world R_ENU_NED R(q) R_FRD_FLU, for
+    # whole swarms at once, with and without an anchor rotation, and their inverse
+    from scipy.spatial.transform import Rotation
+
+    def matrix(q):
+        return Rotation.from_quat(np.asarray(q)[..., [1, 2, 3, 0]]).as_matrix()
+
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(40, 4)) * np.array([1.0, 1.0, 1.0, 1.0 + 1e-7])  # PX4's are float32-unit
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    rot = Rotation.random(40, random_state=5).as_matrix()
+    quat = np.array([frames.VehicleAnchor(frames.GeoPoint(*HOME), np.zeros(3), r).quat for r in rot])
+    for r, qw in ((np.eye(3), None), (rot, quat)):
+        out = frames.q_ned_frd_to_enu_flu(q, qw)
+        assert np.all(out[:, 0] >= 0) and np.allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-12)
+        want = r @ frames.R_ENU_NED @ matrix(q) @ frames.R_FRD_FLU
+        assert np.abs(matrix(out) - want).max() < 1e-12
+        back = frames.q_enu_flu_to_ned_frd(out, qw)
+        assert np.abs(np.abs(np.einsum("ij,ij->i", back, q)) - 1.0).max() < 1e-12
+    a = frames.VehicleAnchor(frames.GeoPoint(*HOME), np.array([3.0, -4.0, 1.0]), rot[0])
+    v = rng.normal(size=(5, 3))
+    np.testing.assert_allclose(a.velocity_to_local(v), frames.enu_to_ned(v @ rot[0]), atol=1e-12)
+    np.testing.assert_allclose(a.position_to_local(a.position_to_world(v)), v, atol=1e-12)
+
+
 def test_anchor_maps_vehicle_frames_into_one_world_frame():
     world = frames.SwarmFrame(frames.GeoPoint(*HOME))
     # a vehicle whose local origin is 30 m east, 40 m north, 1 m up of the world origin
