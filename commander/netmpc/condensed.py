@@ -336,7 +336,7 @@ class CondensedBackend:
         and a binding range constraint oscillates with growing amplitude (1 um of asymmetry
         became 0.29 m in 80 ticks). As rows: two tangents per tight pair and stage, weight mu/|d|.
         """
-        if not self._range_mu.size:
+        if not self._range_mu.size or not self._range_mu.any():  # (multipliers are >= 0)
             return None
         j, k = np.nonzero(self._range_mu > 0)
         if j.size == 0:
@@ -501,7 +501,7 @@ class CondensedBackend:
         viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)
         if ok:
             self._u, self._lam = self._shift(U), self._shift(res.lam)
-        if ok and self._range_mu.size:
+        if ok and self._range_mu.size and (len(res.rows) or self._range_mu.any()):
             mu = np.zeros(self._range_mu.size)
             rng = (res.rows.tag >= 0) & (res.rows.tag < mu.size)
             mu[res.rows.tag[rng]] = res.mu[rng]

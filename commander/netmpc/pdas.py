@@ -373,13 +373,10 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         sets = new
         fixed = up | dn
         free = ~fixed
-        if fixed.any():
-            ufix = np.where(up, hi, np.where(dn, lo, 0.0))
-            kfix = system.matvec(ufix)
-            base = g + kfix
-        else:  # (the steady state: no input at a bound)
-            ufix = kfix = np.zeros_like(g)
-            base = g
+        bounded = bool(fixed.any())  # (not in the steady state: no input at a bound)
+        ufix = np.where(up, hi, np.where(dn, lo, 0.0)) if bounded else np.zeros_like(g)
+        kfix = system.matvec(ufix) if bounded else None
+        base = g + kfix if bounded else g
         mu = np.where(sat, rho, 0.0)
         if sat.any():
             base = base + rows.adjoint(mu, n)
@@ -389,11 +386,12 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
                                          -rows.subset(ti).value(ufix))
         else:
             x, kx, _ = system.solve(free, -base[..., None])
-        y0, ky0 = x[..., 0], kx[..., 0]
-        u = y0 + ufix  # y0 is zero off F, ufix on it
-        ku = ky0 + kfix
-        lam = np.where(free, 0.0, -(ku + g + rows.adjoint(mu, n) if len(rows) else ku + g)) \
-            if fixed.any() else np.zeros_like(g)
+        u, ku = x[..., 0], kx[..., 0]  # u is zero off F: ufix goes there
+        if bounded:
+            u, ku = u + ufix, ku + kfix
+            lam = np.where(free, 0.0, -(ku + g + rows.adjoint(mu, n) if len(rows) else ku + g))
+        else:
+            lam = np.zeros_like(g)
     if not converged:  # a capped iterate: its free part may sit outside the boxes
         u = np.minimum(np.maximum(u, lo), hi)
         ku = system.matvec(u)
