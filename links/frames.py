@@ -107,8 +107,8 @@ def q_ned_frd_to_enu_flu(q_wxyz: np.ndarray | list | tuple, q_world: np.ndarray 
 
     ``q_world`` optionally rotates the vehicle's local ENU into the swarm ENU (the anchor's
     ``quat``). Broadcasts over leading axes ((m, 4) quaternions, (m, 4) anchors). Quaternion
-    products, not rotation matrices: a matrix -> quaternion conversion cost ~60 us for 50
-    vehicles between telemetry and setpoint (the whole map now ~10 us).
+    products, not rotation matrices: through matrices (scipy's Rotation) the map took ~90 us
+    for 50 vehicles between telemetry and setpoint, ~60 of them matrix -> quaternion.
     """
     q = np.asarray(q_wxyz, dtype=float) @ _FRAMES.T
     if q_world is not None:
