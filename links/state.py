@@ -304,6 +304,9 @@ class VehicleState:
             self.on_local_position(self)
 
     def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0)) -> None:
+        """A quaternion that is not unit (garbage, or all zeros for "unknown") is a lost sample."""
+        if not _unit(q_ned_frd):
+            return
         self.q_ned = np.asarray(q_ned_frd, dtype=float)
         self.rates_frd = np.asarray(rates_frd, dtype=float)
         self.touch("attitude")
@@ -392,7 +395,7 @@ class VehicleState:
             return
         p, q = (msg.x, msg.y, msg.z), msg.q
         v = (msg.vx, msg.vy, msg.vz)
-        if not all(map(math.isfinite, (*p, *q, *v))):
+        if not all(map(math.isfinite, (*p, *v))) or not _unit(q):
             return
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:
             v = frd_to_ned(q, v)
@@ -413,10 +416,10 @@ class VehicleState:
         elif t == "LOCAL_POSITION_NED":
             self.update_local_position((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.time_boot_ms)
         elif t == "ATTITUDE_QUATERNION":
-            self.update_attitude(
-                (msg.q1, msg.q2, msg.q3, msg.q4), (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            )
-            self._quat_seen = True
+            q = (msg.q1, msg.q2, msg.q3, msg.q4)
+            if _unit(q):
+                self.update_attitude(q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+                self._quat_seen = True
         elif t == "ATTITUDE":
             if not self._quat_seen:
                 self.update_attitude(
@@ -472,6 +475,12 @@ class VehicleState:
             "origin_source": self.origin_source,
             "ages": {k: round(a, 3) for k, a in self.ages().items()},
         }
+
+
+def _unit(q: Any) -> bool:
+    """Finite and of unit norm to 1 % (PX4's float32 quaternions are unit to ~1e-7)."""
+    n2 = sum(float(c) * float(c) for c in q)
+    return math.isfinite(n2) and abs(n2 - 1.0) < 0.02
 
 
 def world_states(states: Sequence[VehicleState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -441,7 +441,11 @@ def test_odometry_carries_the_pose_in_local_ned_only():
                          (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FLU)):
         st.apply_mavlink(odometry(frame, child))
     st.apply_mavlink(odometry(mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, pos=(math.nan, 0, 0)))
-    assert st.p_ned is None and not st.odometry and not seen
+    for bad in ([0.0] * 4, [1.0, 1.0, 0.0, 0.0], [math.nan, 0.0, 0.0, 0.0]):  # not a unit quaternion
+        st.apply_mavlink(mavlink.MAVLink_odometry_message(7_000_000, 1, 1, 1.0, 2.0, 3.0, bad, 0.0, 0.0, 0.0,
+                                                          0.0, 0.0, 0.0, unknown, unknown, 0, 0))
+        st.apply_mavlink(mavlink.MAVLink_attitude_quaternion_message(0, *bad, 0.0, 0.0, 0.0))
+    assert st.p_ned is None and st.q_ned is None and not (st.odometry or st.quaternion_attitude or seen)
     st.apply_mavlink(odometry(mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED))
     assert st.odometry and st.quaternion_attitude and st.local_time_ms == 7000
     np.testing.assert_allclose(st.v_ned, [1.0, 0.0, 0.5])
