@@ -299,9 +299,11 @@ async def test_faults_death_link_drop_refuse_arm_low_battery(tmp_path):
         # vehicle 2 was silent during [1, 2) s sim and is back
         stamps = [stub.config.speed * (ts - t) for ts, m in gcs[1].msgs if m.get_type() == "ATTITUDE"]
         assert stamps and gcs[1].of_type("ATTITUDE", t)
-        # the gap in the vehicle's own (simulated) clock: wall-clock arrival jitters under load
-        boot = np.array(sorted(m.time_boot_ms for _, m in gcs[1].msgs if m.get_type() == "ATTITUDE"))
-        assert np.diff(boot).max() / 1e3 == pytest.approx(1.0, abs=0.15)
+        # the gap in the vehicle's own (simulated) clock: wall-clock arrival jitters under load,
+        # and a stalled event loop sends the first stream after the gap late (CI: 1.17 s)
+        boot = np.array(sorted(m.time_boot_ms for _, m in gcs[1].msgs if m.get_type() == "ATTITUDE")) / 1e3
+        assert not ((boot >= 1.0) & (boot < 2.0)).any()  # silent all through [1, 2) s
+        assert 0.8 < boot[boot < 1.0].max() and boot[boot >= 2.0].min() < 2.5  # and streaming either side
         stub.inject(2, loss_tx=1.0)
         await asyncio.sleep(0.05)
         t = time.monotonic()
