@@ -141,6 +141,16 @@ def hminus8(x: Array) -> Array:
     return _h8(_h4minus, x)
 
 
+def hplus4(q: Array) -> Array:
+    """H+4(q): vec4(q p) = H+4(q) vec4(p) for quaternions (w x y z), batched over leading axes."""
+    return _matrix(_h4plus(_parts(q, 4)), q)
+
+
+def hminus4(q: Array) -> Array:
+    """H-4(q): vec4(p q) = H-4(q) vec4(p)."""
+    return _matrix(_h4minus(_parts(q, 4)), q)
+
+
 # -------------------------------------------------------------------- dual quaternions
 def _mul_parts(pa: list, pb: list) -> list:
     r = _qmul(pa[:4], pb[:4])

@@ -17,6 +17,8 @@ import numpy as np
 import pymap3d
 from scipy.spatial.transform import Rotation
 
+from commander import dq
+
 # Vector maps: ENU <- NED swaps x/y and negates z (its own inverse); FLU <- FRD negates y/z.
 R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 R_FRD_FLU = np.diag([1.0, -1.0, -1.0])
@@ -76,25 +78,11 @@ def local_to_world(offset: np.ndarray | float, rot: np.ndarray, x_ned: np.ndarra
     return offset + (rot @ ned_to_enu(x_ned)[..., None])[..., 0]
 
 
-def _left(q: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) L(q) with q * p = L(q) p (Hamilton product, w x y z)."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
-    return np.stack([np.stack([w, -x, -y, -z], -1), np.stack([x, w, -z, y], -1),
-                     np.stack([y, z, w, -x], -1), np.stack([z, -y, x, w], -1)], -2)
-
-
-def _right(q: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) R(q) with p * q = R(q) p."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
-    return np.stack([np.stack([w, -x, -y, -z], -1), np.stack([x, w, z, -y], -1),
-                     np.stack([y, -z, w, x], -1), np.stack([z, y, -x, w], -1)], -2)
-
-
 # R_ENU_NED and R_FRD_FLU are half turns about (1, 1, 0)/sqrt(2) and x: q_enu_flu = q_world *
 # Q_ENU_NED * q_ned_frd * Q_FRD_FLU, with the two constants folded into one 4 x 4 map
 _Q_ENU_NED = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])
 _Q_FRD_FLU = np.array([0.0, 1.0, 0.0, 0.0])
-_FRAMES = _left(_Q_ENU_NED) @ _right(_Q_FRD_FLU)  # its own inverse up to sign (both half turns)
+_FRAMES = dq.hplus4(_Q_ENU_NED) @ dq.hminus4(_Q_FRD_FLU)  # its own inverse up to sign (both half turns)
 
 
 def _unit_w_positive(q: np.ndarray) -> np.ndarray:
@@ -112,7 +100,7 @@ def q_ned_frd_to_enu_flu(q_wxyz: np.ndarray | list | tuple, q_world: np.ndarray 
     """
     q = np.asarray(q_wxyz, dtype=float) @ _FRAMES.T
     if q_world is not None:
-        q = (_left(q_world) @ q[..., None])[..., 0]
+        q = (dq.hplus4(q_world) @ q[..., None])[..., 0]
     return _unit_w_positive(q)
 
 
@@ -120,7 +108,7 @@ def q_enu_flu_to_ned_frd(q_wxyz: np.ndarray | list | tuple, q_world: np.ndarray 
     """Inverse of :func:`q_ned_frd_to_enu_flu` (what SET_ATTITUDE_TARGET wants)."""
     q = np.asarray(q_wxyz, dtype=float)
     if q_world is not None:
-        q = (_left(np.asarray(q_world, dtype=float) * [1.0, -1.0, -1.0, -1.0]) @ q[..., None])[..., 0]
+        q = (dq.hplus4(np.asarray(q_world, dtype=float) * [1.0, -1.0, -1.0, -1.0]) @ q[..., None])[..., 0]
     return _unit_w_positive(q @ _FRAMES.T)
 
 

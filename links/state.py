@@ -303,13 +303,15 @@ class VehicleState:
         if self.on_local_position is not None:
             self.on_local_position(self)
 
-    def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0)) -> None:
-        """A quaternion that is not unit (garbage, or all zeros for "unknown") is a lost sample."""
+    def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0)) -> bool:
+        """Whether it was taken: a quaternion that is not unit (garbage, or all zeros for
+        "unknown") is a lost sample."""
         if not _unit(q_ned_frd):
-            return
+            return False
         self.q_ned = np.asarray(q_ned_frd, dtype=float)
         self.rates_frd = np.asarray(rates_frd, dtype=float)
         self.touch("attitude")
+        return True
 
     def update_global_position(self, geo: GeoPoint, relative_alt: float = math.nan, time_ms: int = 0) -> None:
         self.global_position = geo
@@ -395,12 +397,12 @@ class VehicleState:
             return
         p, q = (msg.x, msg.y, msg.z), msg.q
         v = (msg.vx, msg.vy, msg.vz)
-        if not all(map(math.isfinite, (*p, *v))) or not _unit(q):
+        if not all(map(math.isfinite, (*p, *v))) or not self.update_attitude(
+                q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
             return
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:
             v = frd_to_ned(q, v)
         self._quat_seen = self._odometry_seen = True
-        self.update_attitude(q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
         self.update_local_position(p, v, msg.time_usec // 1000)  # last: the tick may start on it
 
     def apply_mavlink(self, msg: Any) -> None:
@@ -416,9 +418,8 @@ class VehicleState:
         elif t == "LOCAL_POSITION_NED":
             self.update_local_position((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.time_boot_ms)
         elif t == "ATTITUDE_QUATERNION":
-            q = (msg.q1, msg.q2, msg.q3, msg.q4)
-            if _unit(q):
-                self.update_attitude(q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+            rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            if self.update_attitude((msg.q1, msg.q2, msg.q3, msg.q4), rates):
                 self._quat_seen = True
         elif t == "ATTITUDE":
             if not self._quat_seen:

@@ -28,6 +28,11 @@ def test_hamilton_operators_commute_products():
     ab = dq.mul(a, b)
     assert np.allclose(np.einsum("nij,nj->ni", dq.hplus8(a), b), ab, atol=1e-12)
     assert np.allclose(np.einsum("nij,nj->ni", dq.hminus8(b), a), ab, atol=1e-12)
+    # and their 4 x 4 blocks for quaternions: the primary part of a rotation-only product
+    p, q = a[:, :4], b[:, :4]
+    pq = dq.mul(np.concatenate([p, 0 * p], 1), np.concatenate([q, 0 * q], 1))[:, :4]
+    assert np.allclose(np.einsum("nij,nj->ni", dq.hplus4(p), q), pq, atol=1e-12)
+    assert np.allclose(np.einsum("nij,nj->ni", dq.hminus4(q), p), pq, atol=1e-12)
 
 
 def test_conjugate_operator():

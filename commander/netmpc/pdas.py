@@ -374,7 +374,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         fixed = up | dn
         free = ~fixed
         bounded = bool(fixed.any())  # (not in the steady state: no input at a bound)
-        ufix = np.where(up, hi, np.where(dn, lo, 0.0)) if bounded else np.zeros_like(g)
+        ufix = np.where(up, hi, np.where(dn, lo, 0.0)) if bounded else None
         kfix = system.matvec(ufix) if bounded else None
         base = g + kfix if bounded else g
         mu = np.where(sat, rho, 0.0)
@@ -383,7 +383,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         if tight.any():  # held at their bound: a (y + ufix) = b on each tight row
             ti = np.flatnonzero(tight)
             x, kx, mu[ti] = system.solve(free, -base[..., None], rows.columns(tight, n),
-                                         -rows.subset(ti).value(ufix))
+                                         -rows.subset(ti).value(ufix) if bounded else rows.b[ti])
         else:
             x, kx, _ = system.solve(free, -base[..., None])
         u, ku = x[..., 0], kx[..., 0]  # u is zero off F: ufix goes there
