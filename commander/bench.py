@@ -59,7 +59,13 @@ class ClosedLoop:
         self.fails = 0
 
     def step(self) -> None:
-        res = self.mpc.tick(self.x, self.xr, self.ur, self.k * self.cfg.ts)
+        t = self.k * self.cfg.ts
+        # rti: as the runner's solver process is asked (control.py), the poses alone on the
+        # references of the last preparation
+        if self.rti and self.k:
+            res = self.mpc.tick_prepared(self.x, t)
+        else:
+            res = self.mpc.tick(self.x, self.xr, self.ur, t)
         if self.k >= self.warmup:
             self.times.append(res.solve_time)
             self.fails += not res.ok

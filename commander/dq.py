@@ -133,12 +133,18 @@ def _h8(h4, x: Array) -> Array:
 
 def hplus8(x: Array) -> Array:
     """H+8(x) (eq. 4): vec8(x y) = H+8(x) vec8(y)."""
-    return _h8(_h4plus, x)
+    if _is_sym(x):
+        return _h8(_h4plus, x)
+    x = np.asarray(x, dtype=float)  # read off the product table: one matmul, not 64 stacked entries
+    return np.swapaxes((x @ _PRODUCT).reshape(*x.shape[:-1], 8, 8), -1, -2)
 
 
 def hminus8(x: Array) -> Array:
     """H-8(x) (eq. 4): vec8(y x) = H-8(x) vec8(y)."""
-    return _h8(_h4minus, x)
+    if _is_sym(x):
+        return _h8(_h4minus, x)
+    x = np.asarray(x, dtype=float)
+    return np.swapaxes((x @ _PRODUCT_RIGHT).reshape(*x.shape[:-1], 8, 8), -1, -2)
 
 
 def hplus4(q: Array) -> Array:
@@ -160,6 +166,7 @@ def _mul_parts(pa: list, pb: list) -> list:
 # vec8(a b) = a @ _PRODUCT @ b per batch element, read off the component formula on basis pairs
 # (one source of truth): numeric products become two batched matmuls instead of ~60 small ops
 _PRODUCT = np.array([[_mul_parts(list(ej), list(ek)) for ek in np.eye(8)] for ej in np.eye(8)]).reshape(8, 64)
+_PRODUCT_RIGHT = _PRODUCT.reshape(8, 8, 8).transpose(1, 0, 2).reshape(8, 64)  # the same, by the right factor
 
 
 def mul(a: Array, b: Array) -> Array:

@@ -73,8 +73,10 @@ class _Prepared:
     xbar: np.ndarray
     ubar: np.ndarray
     e0: np.ndarray  # (n, 8) the predicted initial error
+    emap: np.ndarray  # (n, 8, 8) M with e_0 = 1 - M x_0 (dq.error for this tick's x_d,0)
     aug: np.ndarray  # (n, H, 8, 9 + nb) [s_k | Phi_k | S_k] for k = 1..H
     pos: np.ndarray  # (n, H, 3, 9 + nb) the same for the positions
+    phi: np.ndarray  # (n, 11 H, 8) [Phi_k; the positions' Phi_k], contiguous: one product per feedback
     pb1: np.ndarray
     s_weighted: np.ndarray  # (n, 8H, nb) S with the stage weights
     system: KroneckerSystem
@@ -121,8 +123,12 @@ class CondensedBackend:
         H, n = cfg.horizon, lay.n_own
         self.n, self.H = n, H
         umax = np.array(cfg.u_max, float)
-        self.free = np.flatnonzero(umax > 0)
-        mf = self.free.size
+        free = np.flatnonzero(umax > 0)
+        mf = free.size
+        # the inputs with a nonzero bound; a slice when contiguous (the multirotor's w_z, v: 2-5):
+        # views and slice assignments, not gathers and scatters
+        contiguous = mf > 0 and free[-1] - free[0] == mf - 1
+        self.free = slice(int(free[0]), int(free[-1]) + 1) if contiguous else free
         self.mf, self.nb = mf, H * mf
         # the condensing's workspace, columns [offset | d/d e_0 (8) | inputs], see _condense
         self._aug = np.zeros((n, H + 1, 8, _C0 + self.nb))
@@ -423,7 +429,10 @@ class CondensedBackend:
         reach = np.sqrt(np.einsum("nkab,nkab->nk", T, T).max(axis=1))
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float((uref ** 2).sum())) \
             if cfg.input_cost == "deviation" else None
-        return _Prepared(xref, uref, xbar, ubar, e0, aug, pos, pb1, Sw, system, normals, u0, p0,
+        emap = dq.hminus8(xref[:, 0]) @ dq.C8  # vec8(x* x_d) = H-8(x_d) C8 x
+        phi = np.concatenate([aug[..., 1:_C0].reshape(n, 8 * H, 8), pos[..., 1:_C0].reshape(n, 3 * H, 8)],
+                             axis=1)
+        return _Prepared(xref, uref, xbar, ubar, e0, emap, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
                          self._rows(p0, normals)[2], reach, ref_cost)
 
     def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
@@ -432,12 +441,11 @@ class CondensedBackend:
         xref, uref, Sw, system = prep.xref, prep.uref, prep.s_weighted, prep.system
         S, T = prep.aug[..., _C0:], prep.pos[..., _C0:]
         # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
-        e0 = dq.error(x0, xref[:, 0])
-        s, t = prep.aug[..., 0], prep.pos[..., 0]
-        delta = (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
-        s = s + (prep.aug[..., 1:_C0].reshape(n, 8 * H, 8) @ delta).reshape(n, H, 8)
-        dt = (prep.pos[..., 1:_C0].reshape(n, 3 * H, 8) @ delta).reshape(n, H, 3)
-        t = t + dt
+        e0 = dq.IDENTITY - (prep.emap @ x0[..., None])[..., 0]
+        change = prep.phi @ (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
+        s = prep.aug[..., 0] + change[:, :8 * H].reshape(n, H, 8)
+        dt = change[:, 8 * H:].reshape(n, H, 3)
+        t = prep.pos[..., 0] + dt
         sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
         ws = self.w @ sw
         g = 2.0 * (ws[:, None] @ Sw)[:, 0]
@@ -499,8 +507,8 @@ class CondensedBackend:
         self.cg_iterations = system.iterations
         self._refresh = system.iterations > 3 * max(res.iterations - 1, 1)
         viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)
-        if ok:
-            self._u, self._lam = self._shift(U), self._shift(res.lam)
+        if ok:  # (no multiplier: no input at a bound, the steady state; then None is the same warm start)
+            self._u, self._lam = self._shift(U), self._shift(res.lam) if res.lam.any() else None
         if ok and self._range_mu.size and (len(res.rows) or self._range_mu.any()):
             mu = np.zeros(self._range_mu.size)
             rng = (res.rows.tag >= 0) & (res.rows.tag < mu.size)
@@ -512,8 +520,7 @@ class CondensedBackend:
         u = np.zeros((n, H, 6))
         u[..., self.free] = U.reshape(n, H, mf)
         self._states = _States(xref, e0, S, s, U)
-        cost = 0.5 * float((U * res.ku).sum()) + float((g * U).sum()) + c0 \
-            + cfg.slack_weight * float(viol.sum())
+        cost = float(U.ravel() @ (0.5 * res.ku + g).ravel()) + c0 + cfg.slack_weight * float(viol.sum())
         status = "ok" if ok else "non-finite solution"
         if ok and not res.converged:
             log.debug("active-set iteration cap (%d): bounded-time RTI step", res.iterations)

@@ -191,7 +191,7 @@ class KroneckerSystem:
             kx = self.matvec(x)
             res = b - (kx if m is None else kx * m)
         else:
-            x, kx, res = np.zeros_like(b), np.zeros_like(b), b.copy()
+            x, kx, res = np.zeros(b.shape), np.zeros(b.shape), b.copy()
         mu = np.zeros(t)
 
         def project(res):  # the rows' part of res in the M^-1 metric, taken out: M^-1 res then
@@ -207,9 +207,10 @@ class KroneckerSystem:
         z = project(res) if t else None
         # relative to what the rows leave of the residual: the reduced problem's right-hand side
         # (b itself is mostly C^T mu when the rows carry the load); and the absolute floor
-        stop = max(self.tol ** 2 * max(dot(res, res), 1e-300), self._floor)
+        rr = dot(res, res)
+        stop = max(self.tol ** 2 * max(rr, 1e-300), self._floor)
         it, p, rz = 0, None, 1.0
-        while it < self.max_iter and dot(res, res) > stop:  # (none: x = 0 is within it, a settled hold)
+        while it < self.max_iter and rr > stop:  # (none: x = 0 is within it, a settled hold)
             it += 1
             z = prec(res) if z is None else z
             rz_new = dot(res, z)
@@ -223,6 +224,7 @@ class KroneckerSystem:
             kx += alpha * kp
             res -= alpha * ap
             z = project(res) if t else None
+            rr = dot(res, res)
         self.iterations += it + (1 if t else 0)  # (with rows, the feasible start's product)
         return x, kx, mu
 
@@ -338,24 +340,29 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     ``deadline`` (a time.perf_counter() value): no new iteration starts after it."""
     n, nb = g.shape
     d = np.maximum(system.diag, 1e-12)
-    u = np.minimum(np.maximum(u0 if u0 is not None else np.zeros_like(g), lo), hi)
-    lam = lam0.copy() if lam0 is not None else np.zeros_like(g)
+    d_hi, d_lo = d * hi, d * lo  # lam + d (u - hi) > 0 as lam + d u > d hi: two products fewer a guess
+    zero = np.zeros_like(g)  # (never written to: the multipliers of a guess with no input at a bound)
+    u = np.minimum(np.maximum(u0 if u0 is not None else zero, lo), hi)
+    lam = lam0 if lam0 is not None else zero  # (not written to either)
     mu = np.zeros(len(rows))
     kappa: np.ndarray | None = None
     sets = None
     converged = False
     it = 0
+    none = np.zeros(0, bool)
     while it < max_iter and (deadline is None or time.perf_counter() < deadline):
         it += 1
-        up = lam + d * (u - hi) > 0
-        dn = lam + d * (u - lo) < 0
-        if kappa is None or kappa.size != len(rows):  # (re)computed when rows were added
-            kappa = 1.0 / np.maximum((rows.ca ** 2 / d[rows.ia]).sum(1) +
-                                     (rows.cb ** 2 / d[np.maximum(rows.ib, 0)]).sum(1), 1e-300) \
-                if len(rows) else np.zeros(0)
-        val = rows.value(u)
-        v = mu + kappa * val
-        sat, tight = v >= rho, (v > 0) & (v < rho)
+        shifted = lam + d * u
+        up, dn = shifted > d_hi, shifted < d_lo
+        if not len(rows):  # (the usual steady state: no state constraint near its bound)
+            sat = tight = none
+        else:
+            if kappa is None or kappa.size != len(rows):  # (re)computed when rows were added
+                kappa = 1.0 / np.maximum((rows.ca ** 2 / d[rows.ia]).sum(1) +
+                                         (rows.cb ** 2 / d[np.maximum(rows.ib, 0)]).sum(1), 1e-300)
+            val = rows.value(u)
+            v = mu + kappa * val
+            sat, tight = v >= rho, (v > 0) & (v < rho)
         if len(rows) > max_tight and tight.sum() > max_tight:
             keep = np.flatnonzero(tight)[np.argsort(-val[tight])[:max_tight]]
             tight[:] = False
@@ -391,7 +398,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
             u, ku = u + ufix, ku + kfix
             lam = np.where(free, 0.0, -(ku + g + rows.adjoint(mu, n) if len(rows) else ku + g))
         else:
-            lam = np.zeros_like(g)
+            lam = zero
     if not converged:  # a capped iterate: its free part may sit outside the boxes
         u = np.minimum(np.maximum(u, lo), hi)
         ku = system.matvec(u)

@@ -30,6 +30,7 @@ steady state) it is not solved.
 from __future__ import annotations
 
 import logging
+import math
 
 import clarabel
 import numpy as np
@@ -86,13 +87,16 @@ class SeparationFilter:
         d = p[self._a] - p[self._b]
         dist2 = np.einsum("ij,ij->i", d, d)
         # |M(w) / ts - I| <= |w| ts / 2: a screw closes at most that much |v| faster than the line
-        spin = np.zeros(n) if w is None else np.sqrt(np.einsum("ij,ij->i", w, w))  # |w| per vehicle
-        speed = np.sqrt(np.einsum("ij,ij->i", v0, v0))
-        bend = 0.5 * ts * spin * speed
-        # the whole swarm at once: no pair closes faster than its two fastest vehicles could
-        fastest = 2.0 * float(speed.max() + bend.max())
-        if self.rate * (np.sqrt(dist2.min()) - self.d_min) >= fastest:
+        speed2 = np.einsum("ij,ij->i", v0, v0)
+        spin2 = None if w is None else np.einsum("ij,ij->i", w, w)
+        # the whole swarm at once: no pair closes faster than twice the largest speed, bent by
+        # the largest spin (bounds from scalars: no per-vehicle pass in the steady state)
+        spin_max = 0.0 if spin2 is None else math.sqrt(spin2.max())
+        fastest = 2.0 * math.sqrt(speed2.max()) * (1.0 + 0.5 * ts * spin_max)
+        if self.rate * (math.sqrt(dist2.min()) - self.d_min) >= fastest:
             return v0
+        spin = np.zeros(n) if w is None else np.sqrt(spin2)  # |w| per vehicle
+        bend = 0.5 * ts * spin * np.sqrt(speed2)
         near = np.flatnonzero(dist2 < self.reach ** 2)
         a, b = self._a[near], self._b[near]
         dist = np.sqrt(dist2[near])
