@@ -153,7 +153,7 @@ class CondensedBackend:
             w[b, b] += g
             w[a, b] -= g
             w[b, a] -= g
-        self.w = w
+        self.w, self._w2 = w, 2.0 * w
         wk = np.ones(H)
         wk[-1] = cfg.terminal_weight
         # square roots of the stage weights, folded into S and s; None for the default all-ones
@@ -181,6 +181,7 @@ class CondensedBackend:
         self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
         self.pairs = self._range
         self._range_mu = np.zeros((len(self._range), H))  # last tick's range multipliers, shifted
+        self._range_held = False  # whether any is nonzero (they are >= 0)
         self.fallback: QpBackend | None = None
         if n <= FALLBACK_MAX:
             every = tuple((a, b) for a in range(n) for b in range(a + 1, n)) if cfg.d_min is not None else ()
@@ -241,39 +242,44 @@ class CondensedBackend:
         n, H = self.n, self.H
         return t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
 
-    def _rows(self, p: np.ndarray, normals, since: tuple | None = None,
-              above: float = 1e-9) -> tuple[list, list, list]:
+    def _rows(self, p: np.ndarray, normals, since: tuple | None = None, above: float = 1e-9,
+              moved: np.ndarray | None = None) -> tuple[list, list, list]:
         """Every candidate state-constraint row's value a U - b at the positions ``p``, per group
         ((n, H, faces) for the box, (pairs, H) for the pairs), what it takes to materialise its
         rows, and per group an upper bound on the largest value of each moving unit (vehicle for
-        the box, pair for the pairs; exact without ``since``).
+        the box, pair for the pairs; exact without ``since``; one for the whole group when a
+        float).
 
         ``since`` = (positions, bounds) of an earlier evaluation, moved by how far the positions
-        moved (``_moved``). Units whose rows cannot have passed ``above`` are not evaluated
-        (-inf), a group none of whose can is None.
+        moved (``_moved``; ``moved`` (n,) when the caller knows it). Units whose rows cannot have
+        passed ``above`` are not evaluated (-inf), a group none of whose can is None.
         A screen at the solution then costs O(n + pairs), not O(pairs H) gathers (at 50
-        vehicles, 1275 pairs: 330 -> 90 us; at 6, steady state: no gather)."""
+        vehicles, 1275 pairs: 330 -> 90 us), and nothing per unit when no row can be near (the
+        steady state)."""
         n, H = self.n, self.H
-        moved = None
+        specs = self._specs(normals)
         if since is not None:
             p0, tops = since
-            moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
+            if moved is None:
+                moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
+            clear = self._clear(tops, moved, above)
+            if clear is not None:
+                return [None] * len(specs), specs, clear
             moved_tops = self._moved(tops, moved, normals)
         vals: list[np.ndarray | None] = []
-        specs, bounds = [], []
+        bounds: list = []
         if self.face_ax.size:
-            if moved is None:
+            if since is None:
                 vals.append(self.face_sign * (p[..., self.face_ax] - self.face_bound))
                 bounds.append(vals[-1].reshape(n, -1).max(axis=1))
             else:
-                bounds.append(moved_tops[len(specs)])
+                bounds.append(moved_tops[0])
                 sel = np.flatnonzero(bounds[-1] > above)
                 bv = None
                 if sel.size:
                     bv = np.full((n, H, self.face_ax.size), -np.inf)
                     bv[sel] = self.face_sign * (p[sel][..., self.face_ax] - self.face_bound)
                 vals.append(bv)
-            specs.append(("box",))
         if self.pairs.size:
             a, b, nh = normals
 
@@ -281,19 +287,32 @@ class CondensedBackend:
                 return self.pairs[sel, 2:3] * np.einsum("pka,pka->pk", nh[sel], p[a[sel]] - p[b[sel]]) \
                     - self.pairs[sel, 3:4]
 
-            if moved is None:
+            if since is None:
                 vals.append(pair_values(slice(None)))
                 bounds.append(vals[-1].max(axis=1))
             else:
-                bounds.append(moved_tops[len(specs)])
+                bounds.append(moved_tops[len(bounds)])
                 sel = np.flatnonzero(bounds[-1] > above)
                 pv = None
                 if sel.size:
                     pv = np.full((len(self.pairs), H), -np.inf)
                     pv[sel] = pair_values(sel)
                 vals.append(pv)
-            specs.append(("pair", a, b, nh))
         return vals, specs, bounds
+
+    def _specs(self, normals: tuple) -> list[tuple]:
+        """The candidate row groups present (``_rows``), with what materialising their rows takes."""
+        return ([("box",)] if self.face_ax.size else []) + ([("pair", *normals)] if self.pairs.size else [])
+
+    def _clear(self, tops: list, moved: np.ndarray, above: float) -> list[float] | None:
+        """Per group one bound on every row's value once each vehicle moved by at most ``moved``
+        from where ``tops`` (``_rows``' bounds) were, when none of them can exceed ``above``
+        (else None): the largest top plus the largest move (twice for a pair). A few scalar
+        reductions, where ``_moved`` is a pass per unit."""
+        far = float(moved.max())
+        kinds = ([1.0] if self.face_ax.size else []) + ([2.0] if self.pairs.size else [])
+        out = [(t if isinstance(t, float) else float(t.max())) + k * far for t, k in zip(tops, kinds)]
+        return out if all(v <= above for v in out) else None
 
     def _moved(self, tops: list, moved: np.ndarray, normals: tuple) -> list[np.ndarray]:
         """Per group (``_rows``), each unit's largest row value once each vehicle's positions
@@ -308,6 +327,8 @@ class CondensedBackend:
     def _may_pass(self, bounds: list, moved: np.ndarray, normals: tuple, above: float) -> bool:
         """Whether a row can exceed ``above`` once each vehicle's positions moved by at most
         ``moved`` (n,) from where ``bounds`` (``_rows``) were taken."""
+        if self._clear(bounds, moved, above) is not None:
+            return False
         return any(bool((u > above).any()) for u in self._moved(bounds, moved, normals))
 
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -323,7 +344,7 @@ class CondensedBackend:
             ax, sign = self.face_ax[f], self.face_sign[f]
             ca = sign[:, None] * T[i, k, ax]
             none = np.full(i.size, -1)
-            return Rows(i, ca, none, np.zeros_like(ca), sign * (self.face_bound[f] - t[i, k, ax]), none)
+            return Rows(i, ca, none, np.zeros(ca.shape), sign * (self.face_bound[f] - t[i, k, ax]), none)
         i, k = sel
         _, a, b, nh = spec
         sg, bd = self.pairs[i, 2], self.pairs[i, 3]
@@ -342,7 +363,7 @@ class CondensedBackend:
         and a binding range constraint oscillates with growing amplitude (1 um of asymmetry
         became 0.29 m in 80 ticks). As rows: two tangents per tight pair and stage, weight mu/|d|.
         """
-        if not self._range_mu.size or not self._range_mu.any():  # (multipliers are >= 0)
+        if not self._range_held:
             return None
         j, k = np.nonzero(self._range_mu > 0)
         if j.size == 0:
@@ -394,9 +415,10 @@ class CondensedBackend:
         self._prep = self._prepare(x0, xref, uref, xbar, ubar, sep_pairs)
 
     def feedback(self, x0: np.ndarray) -> dict[str, Any] | None:
-        """The feedback phase: the prepared QP solved from the measured ``x0`` (canonicalised
-        like the prediction), which enters it linearly; None when nothing is prepared. Its
-        "x" may be a function forming the plan's states (not needed for the setpoints)."""
+        """The feedback phase: the prepared QP solved from the measured poses ``x0`` (either sign:
+        the one on the reference's side is taken), which enter it linearly; None when nothing
+        is prepared. Its "x" may be a function forming the plan's states (not needed for the
+        setpoints)."""
         prep, self._prep = self._prep, None
         return None if prep is None else self._feedback(prep, x0)
 
@@ -441,15 +463,19 @@ class CondensedBackend:
         xref, uref, Sw, system = prep.xref, prep.uref, prep.s_weighted, prep.system
         S, T = prep.aug[..., _C0:], prep.pos[..., _C0:]
         # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
-        e0 = dq.IDENTITY - (prep.emap @ x0[..., None])[..., 0]
+        y = (prep.emap @ x0[..., None])[..., 0]  # vec8(x0* x_d,0), 1 - e_0
+        flip = y[:, :1] < 0  # Re(x0* x_d,0) < 0: -x0 is the same pose on the reference's side
+        if flip.any():  # (dq.canonicalize, read off the product the error needs anyway)
+            x0, y = np.where(flip, -x0, x0), np.where(flip, -y, y)
+        e0 = dq.IDENTITY - y
         change = prep.phi @ (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
         s = prep.aug[..., 0] + change[:, :8 * H].reshape(n, H, 8)
         dt = change[:, 8 * H:].reshape(n, H, 3)
         t = prep.pos[..., 0] + dt
         sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
-        ws = self.w @ sw
-        g = 2.0 * (ws[:, None] @ Sw)[:, 0]
-        c0 = float(sw.ravel() @ ws.ravel())
+        ws = self._w2 @ sw
+        g = (ws[:, None] @ Sw)[:, 0]
+        c0 = 0.5 * float(sw.ravel() @ ws.ravel())
         if prep.ref_cost is not None:
             g += prep.ref_cost[0]
             c0 += prep.ref_cost[1]
@@ -461,7 +487,8 @@ class CondensedBackend:
 
         # the rows at the warm start: the prepared positions moved by the measured pose
         u0, p0 = prep.u0, prep.p0 + dt
-        vals, specs, bounds = self._rows(p0, prep.normals, (prep.p0, prep.tops), -_SCREEN_MARGIN)
+        moved = np.sqrt(np.einsum("nka,nka->nk", dt, dt).max(axis=1))  # (n,) p0 - prep.p0 = dt
+        vals, specs, bounds = self._rows(p0, prep.normals, (prep.p0, prep.tops), -_SCREEN_MARGIN, moved)
         since = (p0, bounds)
         seen: list[np.ndarray | None] = [None] * len(vals)  # working flags per candidate row
 
@@ -509,12 +536,13 @@ class CondensedBackend:
         viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)
         if ok:  # (no multiplier: no input at a bound, the steady state; then None is the same warm start)
             self._u, self._lam = self._shift(U), self._shift(res.lam) if res.lam.any() else None
-        if ok and self._range_mu.size and (len(res.rows) or self._range_mu.any()):
+        if ok and self._range_mu.size and (len(res.rows) or self._range_held):
             mu = np.zeros(self._range_mu.size)
             rng = (res.rows.tag >= 0) & (res.rows.tag < mu.size)
             mu[res.rows.tag[rng]] = res.mu[rng]
             mu = mu.reshape(self._range_mu.shape)
             self._range_mu = np.concatenate([mu[:, 1:], mu[:, -1:]], axis=1)
+            self._range_held = bool(self._range_mu.any())
         if not ok:
             self.reset()
         u = np.zeros((n, H, 6))

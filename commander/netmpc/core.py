@@ -191,13 +191,14 @@ class NetMpc:
                 return self._fail(t0, active, "non-finite reference for an active vehicle")
             pin, notes = self._subgraph(act)
             fed = None
+            sel = act if act.size < n else slice(None)  # (all active: views, not gathers)
             if prepared:  # RTI feedback phase only
-                fed = prep.problem.feedback(dq.canonicalize(poses[act], prep.xr[:, 0]))
+                fed = prep.problem.feedback(poses[sel])
             sol = fed if fed is not None else self._solve(act, pin, poses, x_ref, u_ref)
         except Exception as exc:  # a control loop must never die on one tick
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
-        return self._result(t0, act, active, poses[act], sol, notes, prepared=fed is not None)
+        return self._result(t0, act, sel, active, poses[sel], sol, notes, prepared=fed is not None)
 
     def _solve(self, act: np.ndarray, pin: np.ndarray, poses: np.ndarray, x_ref: np.ndarray,
                u_ref: np.ndarray) -> dict[str, Any]:
@@ -265,18 +266,19 @@ class NetMpc:
             self._px[act], self._px_new = formed(x), None
         return np.where(self._pvalid[:, None, None], self._px, np.nan)
 
-    def _result(self, t0: float, act: np.ndarray, active: np.ndarray, poses: np.ndarray, sol: dict[str, Any],
-                notes: list[str], prepared: bool) -> TickResult:
+    def _result(self, t0: float, act: np.ndarray, sel: np.ndarray | slice, active: np.ndarray,
+                poses: np.ndarray, sol: dict[str, Any], notes: list[str], prepared: bool) -> TickResult:
+        """``sel``: ``act``, or a slice of every vehicle when all are active."""
         n = self.n
         if not sol["ok"]:
             self._pvalid[act] = False
             return self._fail(t0, active, sol["status"], sol["iterations"], tuple(notes))
         U = sol["u"]
-        self._px_new, self._pu[act] = (act, sol["x"]), U
+        self._px_new, self._pu[sel] = (act, sol["x"]), U
         self._pvalid[:] = False
-        self._pvalid[act] = True
+        self._pvalid[sel] = True
         u = np.zeros((n, 6))
-        u[act] = np.minimum(np.maximum(U[:, 0], -self._umax), self._umax)
+        u[sel] = np.minimum(np.maximum(U[:, 0], -self._umax), self._umax)
         cfg = self.cfg
         if cfg.d_min is not None and cfg.barrier_rate > 0 and act.size > 1:  # the last word on separation
             m = act.size
@@ -285,10 +287,10 @@ class NetMpc:
                 self._filters[m] = SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
                                                     reach, cfg.ts)
             try:
-                u[act, 3:] = self._filters[m](dq.translation(poses), u[act, 3:], u[act, :3])
+                u[sel, 3:] = self._filters[m](dq.translation(poses), u[sel, 3:], u[sel, :3])
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
-                u[act, 3:] = 0.0
+                u[sel, 3:] = 0.0
                 notes.append("separation filter failed: hover")
         return TickResult(u=u, active=active, ok=True, status="ok", solve_time=time.perf_counter() - t0,
                           iterations=sol["iterations"], cost=sol["cost"], slack=max(sol["slack"], 0.0),

@@ -341,7 +341,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     n, nb = g.shape
     d = np.maximum(system.diag, 1e-12)
     d_hi, d_lo = d * hi, d * lo  # lam + d (u - hi) > 0 as lam + d u > d hi: two products fewer a guess
-    zero = np.zeros_like(g)  # (never written to: the multipliers of a guess with no input at a bound)
+    zero = np.zeros(g.shape)  # (never written to: the multipliers of a guess with no input at a bound)
     u = np.minimum(np.maximum(u0 if u0 is not None else zero, lo), hi)
     lam = lam0 if lam0 is not None else zero  # (not written to either)
     mu = np.zeros(len(rows))
