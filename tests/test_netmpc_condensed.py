@@ -220,6 +220,13 @@ def test_feedback_phase_solves_the_prepared_qp_from_the_measured_pose():
     # the measured pose enters linearly: the split is exactly the whole solve from it
     whole = CondensedBackend(cfg, layout_for(adj, pin), model).solve(measured, xr, ur, xbar, ubar, every)
     assert np.abs(fed["u"] - whole["u"]).max() < 1e-12 and fed["iterations"] == whole["iterations"]
+    # a pose is x or -x (double cover): the feedback takes the sign on the reference's side itself
+    twin = CondensedBackend(cfg, layout_for(adj, pin), model)
+    twin.prepare(predicted, xr, ur, xbar, ubar, np.array(every))
+    flipped = np.where(np.arange(6)[:, None] % 2 == 0, -measured, measured)
+    other = twin.feedback(flipped)
+    assert np.abs(other["u"] - whole["u"]).max() < 1e-12 and other["cost"] == pytest.approx(whole["cost"])
+    assert np.allclose(other["x"]()[:, 0], measured, atol=1e-12)
 
 
 def test_netmpc_prepared_ticks_fly_the_hexagon_climb():
@@ -388,3 +395,17 @@ def test_screen_by_movement_finds_every_violated_row():
     clear = [np.minimum(b, -1e-3) for b in since[1]]
     assert not cond._may_pass(clear, np.full(n, 4e-4), prep.normals, 1e-9)
     assert cond._may_pass(clear, np.full(n, 6e-4), prep.normals, 1e-9)  # two vehicles of a pair
+    # with no row that can be near (the steady state) nothing is evaluated and each group's
+    # bound is one float, which bounds like the arrays it came from (less tightly)
+    vals, _, tops = cond._rows(p0 + 1e-4, prep.normals, (p0, clear))
+    assert vals == [None, None] and all(isinstance(b, float) for b in tops)
+    assert tops[0] >= clear[0].max() + 1e-4 and tops[1] >= clear[1].max() + 2e-4
+    assert not cond._may_pass(tops, np.full(n, 1e-4), prep.normals, 1e-9)
+    assert cond._may_pass(tops, np.full(n, 6e-4), prep.normals, 1e-9)
+    p = p0 + 0.01  # a move that can bring rows past their bound: per unit again, none missed
+    vals, _, tops = cond._rows(p, prep.normals, (p0, clear))
+    full = cond._rows(p, prep.normals)[0]
+    for group in (0, 1):
+        assert not isinstance(tops[group], float)
+        q = np.full_like(full[group], -np.inf) if vals[group] is None else vals[group]
+        assert np.all(full[group][np.isinf(q)] <= 1e-9)
