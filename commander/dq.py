@@ -275,6 +275,13 @@ def error(x: Array, x_d: Array) -> Array:
     return (ca.DM(IDENTITY) if _is_sym(xe) else IDENTITY) - xe
 
 
+def error_matrix(x_d: Array) -> Array:
+    """M with error(x, x_d) = 1 - M vec8(x): M = H-8(x_d) C8 (vec8(x* x_d) = H-8(x_d) C8 x)."""
+    if _is_sym(x_d):
+        return ca.mtimes(hminus8(x_d), ca.DM(C8))
+    return hminus8(x_d) * _C8_DIAG  # (C8 diagonal: its columns scaled)
+
+
 # ------------------------------------------------------------------------ exp and log
 def _sinc_terms(phi2, like: Array):
     """cos(phi), sin(phi)/phi and (cos(phi) - sin(phi)/phi)/phi^2 as functions of phi^2."""

@@ -48,6 +48,12 @@ def test_error_is_linear_in_state():
     lin = 1 * dq.IDENTITY - np.einsum("nij,jk,nk->ni", dq.hminus8(xd), dq.C8, x)
     assert np.allclose(dq.error(x, xd), lin, atol=1e-12)
     assert np.allclose(dq.error(xd, xd), 0, atol=1e-12)
+    # error_matrix is that map, numeric and symbolic
+    assert np.allclose(dq.IDENTITY - np.einsum("nij,nj->ni", dq.error_matrix(xd), x), dq.error(x, xd),
+                       atol=1e-12)
+    sym = ca.SX.sym("xd", 8)
+    m = ca.Function("m", [sym], [dq.error_matrix(sym)])
+    assert np.allclose(np.array(m(xd[0])), dq.error_matrix(xd[0]), atol=1e-15)
 
 
 def test_pose_round_trip_and_unit_norm():

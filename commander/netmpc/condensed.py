@@ -73,7 +73,7 @@ class _Prepared:
     xbar: np.ndarray
     ubar: np.ndarray
     e0: np.ndarray  # (n, 8) the predicted initial error
-    emap: np.ndarray  # (n, 8, 8) M with e_0 = 1 - M x_0 (dq.error for this tick's x_d,0)
+    emap: np.ndarray  # (n, 8, 8) M with e_0 = 1 - M x_0 (dq.error_matrix of this tick's x_d,0)
     aug: np.ndarray  # (n, H, 8, 9 + nb) [s_k | Phi_k | S_k] for k = 1..H
     pos: np.ndarray  # (n, H, 3, 9 + nb) the same for the positions
     phi: np.ndarray  # (n, 11 H, 8) [Phi_k; the positions' Phi_k], contiguous: one product per feedback
@@ -216,7 +216,8 @@ class CondensedBackend:
     def _condense(self, x0, xref, xbar, ubar) -> tuple:
         n, H, mf = self.n, self.H, self.mf
         ae, be, ce, pa, pb, pc, pb1 = self._linearise(xref, xbar, ubar)
-        e0 = dq.error(x0, xref[:, 0])
+        emap = dq.error_matrix(xref[:, 0])
+        e0 = dq.IDENTITY - (emap @ x0[..., None])[..., 0]
         # [s_k | Phi_k | S_k] as one (8, 9 + nb) matrix per vehicle and stage: the offset, its
         # sensitivity to e_0 (for the feedback phase) and the inputs'. e_{k+1} = Ae_k e_k + Be_k
         # u_k + ce_k is then one batched product over the columns that can be nonzero before
@@ -234,7 +235,7 @@ class CondensedBackend:
         pos = pa @ aug[:, :H]
         pos[..., _C0:].reshape(n, H, 3, H, mf)[:, kk, :, kk] += pb.transpose(1, 0, 2, 3)
         pos[..., 0] += pc
-        return e0, aug[:, 1:], pos, pb1
+        return emap, e0, aug[:, 1:], pos, pb1
 
     # ------------------------------------------------------------------------- rows
     def _positions(self, T, t, u: np.ndarray) -> np.ndarray:
@@ -434,7 +435,7 @@ class CondensedBackend:
             self.pairs = np.concatenate([self._range, sep])
         else:
             self.pairs = self._range
-        e0, aug, pos, pb1 = self._condense(x0, xref, xbar, ubar)
+        emap, e0, aug, pos, pb1 = self._condense(x0, xref, xbar, ubar)
         S = aug[..., _C0:]
         # the default needs no weighting pass over S: a view of the workspace
         Sw = (S if self._wk_root is None else S * self._wk_root[None, :, None, None]).reshape(n, 8 * H, nb)
@@ -451,7 +452,6 @@ class CondensedBackend:
         reach = np.sqrt(np.einsum("nkab,nkab->nk", T, T).max(axis=1))
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float((uref ** 2).sum())) \
             if cfg.input_cost == "deviation" else None
-        emap = dq.hminus8(xref[:, 0]) @ dq.C8  # vec8(x* x_d) = H-8(x_d) C8 x
         phi = np.concatenate([aug[..., 1:_C0].reshape(n, 8 * H, 8), pos[..., 1:_C0].reshape(n, 3 * H, 8)],
                              axis=1)
         return _Prepared(xref, uref, xbar, ubar, e0, emap, aug, pos, phi, pb1, Sw, system, normals, u0, p0,

@@ -50,8 +50,7 @@ def error_map(xd: ca.SX) -> tuple[ca.SX, ca.SX]:
 
     M^-1 = C8 H-8(xd*) for a unit xd (H-8(xd*) H-8(xd) = H-8(xd xd*) = I).
     """
-    c8 = ca.DM(dq.C8)
-    return ca.mtimes(dq.hminus8(xd), c8), ca.mtimes(c8, dq.hminus8(dq.conj(xd)))
+    return dq.error_matrix(xd), ca.mtimes(ca.DM(dq.C8), dq.hminus8(dq.conj(xd)))
 
 
 def error_state_linearisation(model: VehicleModel) -> ca.Function:
@@ -79,28 +78,37 @@ def error_state_linearisation(model: VehicleModel) -> ca.Function:
 
 
 _COMPILED: dict[float, ca.Function] = {}
+# compiled where it runs (a temp dir per process, never shipped), so for the host's own CPU
+_JIT_FLAGS = (["-O2", "-march=native"], ["-O2"])
 _JIT_DIR: list[tempfile.TemporaryDirectory] = []  # made on first use, removed when the process exits
 
 
 def compiled_error_linearisation(model: VehicleModel, count: int) -> ca.Function:
     """``error_state_linearisation`` mapped over ``count`` columns, compiled to C once per Ts.
 
-    CasADi's JIT (the system C compiler) runs the ~3600 instructions per point ~4x faster than
-    its virtual machine (docs/performance.md); without a compiler the virtual machine is used.
+    CasADi's JIT (the system C compiler) runs the ~3800 instructions per point ~4x faster than
+    its virtual machine (docs/performance.md), for this machine's instruction set (its FMA:
+    15 % faster than generic x86-64) when the compiler knows it; without a compiler the virtual
+    machine is used.
     """
     if model.ts not in _COMPILED:
         if not _JIT_DIR:
             _JIT_DIR.append(tempfile.TemporaryDirectory(prefix="netmpc-jit-"))
         fn = error_state_linearisation(model)
         ins = [ca.SX.sym(nm, *fn.size_in(i)) for i, nm in enumerate(fn.name_in())]
-        try:
-            _COMPILED[model.ts] = ca.Function(
-                "dq_lin_e_c", ins, fn.call(ins), fn.name_in(), fn.name_out(),
-                {"cse": True, "jit": True, "jit_cleanup": False, "compiler": "shell",
-                 # sources and library in a private temp dir removed at exit (not the user's cwd)
-                 "jit_options": {"flags": ["-O2"], "verbose": False, "directory": _JIT_DIR[0].name,
-                                 "cleanup": False}})
-        except RuntimeError as exc:  # no C compiler: same function, interpreted
-            logging.getLogger(__name__).warning("no JIT for the DQ linearisation (%s); interpreted", exc)
+        log = logging.getLogger(__name__)
+        for flags in _JIT_FLAGS:
+            try:
+                _COMPILED[model.ts] = ca.Function(
+                    "dq_lin_e_c", ins, fn.call(ins), fn.name_in(), fn.name_out(),
+                    {"cse": True, "jit": True, "jit_cleanup": False, "compiler": "shell",
+                     # sources and library in a private temp dir removed at exit (not the user's cwd)
+                     "jit_options": {"flags": flags, "verbose": False, "directory": _JIT_DIR[0].name,
+                                     "cleanup": False}})
+                break
+            except RuntimeError as exc:
+                log.debug("JIT of the DQ linearisation with %s failed: %s", flags, exc)
+        else:  # no C compiler: the same function, interpreted
+            log.warning("no JIT for the DQ linearisation (no working C compiler); interpreted")
             _COMPILED[model.ts] = fn
     return model.mapped_fn(_COMPILED[model.ts], count)
