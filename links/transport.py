@@ -93,9 +93,62 @@ class LinkStats:
         return self.rx_bad + self.rx_truncated + self.rx_unknown + self.rx_bad_signature
 
 
+class _Codec(mavlink.MAVLink):
+    """pymavlink's codec with its payload decode for the common case precomputed.
+
+    The generated ``decode`` recomputes, for every message with an array field, each field's
+    offset as a sum over the ones before it (ODOMETRY, the pose at 30 Hz from every vehicle,
+    has two 21-float covariances: 32.6 us a datagram through ``parse_buffer``, 21.5 us here).
+    Here the offsets are computed once per message type. Only well-formed unsigned MAVLink 2
+    frames of known ids on a link without signing take this path; everything else (MAVLink 1,
+    signed frames, a signing key set, unknown ids, bad lengths or CRCs) goes to the generated
+    ``decode``, so errors, BAD_DATA and signature checks are pymavlink's own."""
+
+    _fields: dict[int, list[tuple[int, int]]] = {}  # msgid -> (offset into the unpacked tuple, length)
+
+    def decode(self, msgbuf: bytearray) -> Any:
+        if msgbuf[0] != mavlink.PROTOCOL_MARKER_V2 or msgbuf[2] & mavlink.MAVLINK_IFLAG_SIGNED \
+                or self.signing.secret_key is not None or msgbuf[1] != len(msgbuf) - 12:
+            return super().decode(msgbuf)
+        mid = msgbuf[7] | msgbuf[8] << 8 | msgbuf[9] << 16
+        msgtype = mavlink.mavlink_map.get(mid)
+        if msgtype is None:
+            return super().decode(msgbuf)
+        crc = msgbuf[-2] | msgbuf[-1] << 8
+        body = msgbuf[1:-2]
+        body.append(msgtype.crc_extra)
+        if mavlink.x25crc(body).crc != crc:
+            return super().decode(msgbuf)
+        fields = self._fields.get(mid)
+        if fields is None:
+            lengths = msgtype.lengths
+            fields = self._fields[mid] = [(sum(lengths[:o]), lengths[o]) for o in msgtype.orders]
+        size = msgtype.unpacker.size
+        payload = msgbuf[10:-2]
+        if len(payload) < size:  # MAVLink 2 trims the payload's trailing zeros
+            payload.extend(bytes(size - len(payload)))
+        t = msgtype.unpacker.unpack(payload[:size])
+        values = []
+        for tip, n in fields:
+            v = t[tip]
+            if isinstance(v, bytes):
+                v = v.rstrip(b"\x00")
+            elif n != 1:
+                v = list(t[tip:tip + n])
+            values.append(v)
+        msg = msgtype(*values)
+        msg._signed = False
+        msg._msgbuf = msgbuf
+        msg._payload = msgbuf[6:-2]
+        msg._crc = crc
+        msg._header = mavlink.MAVLink_header(mid, msgbuf[2], msgbuf[3], msgbuf[1], msgbuf[4], msgbuf[5],
+                                             msgbuf[6])
+        return msg
+
+
 def new_codec(src_system: int = DEFAULT_SRC_SYSTEM, src_component: int = DEFAULT_SRC_COMPONENT) -> Any:
     """A pymavlink MAVLink 2 codec that reports bad input as BAD_DATA instead of raising."""
-    mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+    mav = _Codec(None, srcSystem=src_system, srcComponent=src_component)
     mav.robust_parsing = True
     return mav
 

@@ -145,6 +145,41 @@ def test_parse_address_and_errors():
             parse_address(bad)
 
 
+def test_codec_decodes_every_message_as_pymavlink_does():
+    # the endpoint's codec decodes unsigned MAVLink 2 frames itself (field offsets precomputed):
+    # every message of the dialect, full and with MAVLink 2's trailing zeros trimmed, random
+    # payloads, must come out as pymavlink's own decode gives it; a bad CRC is BAD_DATA in both
+    from links.transport import new_codec
+
+    rng = np.random.default_rng(7)
+    checked = 0
+    for mid, msgtype in sorted(mavlink.mavlink_map.items()):
+        size = msgtype.unpacker.size
+        for trim in (0, size // 2):
+            payload = bytearray(rng.integers(0, 256, size, dtype=np.uint8).tobytes())
+            if trim:
+                payload[size - trim:] = bytes(trim)
+                payload = payload.rstrip(b"\x00") or bytearray(1)
+            header = bytearray([0xFD, len(payload), 0, 0, int(rng.integers(256)), int(rng.integers(1, 255)),
+                                int(rng.integers(256)), mid & 0xFF, (mid >> 8) & 0xFF, mid >> 16])
+            body = header[1:] + payload + bytes([msgtype.crc_extra])
+            crc = mavlink.x25crc(body).crc
+            frame = bytes(header + payload + bytes([crc & 0xFF, crc >> 8]))
+            ref, ours = mavlink.MAVLink(None), new_codec()
+            ref.robust_parsing = True
+            (a,), (b,) = ref.parse_buffer(frame), ours.parse_buffer(frame)
+            assert a.get_type() == b.get_type() == msgtype.msgname
+            fields = [sorted((k, repr(v)) for k, v in vars(m).items() if k != "_header") for m in (a, b)]
+            assert fields[0] == fields[1], msgtype.msgname  # (the raw strings too: "_text_raw")
+            assert vars(a.get_header()) == vars(b.get_header())
+            assert (a.get_crc(), bytes(a.get_payload()), bytes(a.get_msgbuf()), a.get_signed()) == \
+                (b.get_crc(), bytes(b.get_payload()), bytes(b.get_msgbuf()), b.get_signed())
+            checked += 1
+            bad = frame[:-1] + bytes([frame[-1] ^ 0x5A])
+            assert ours.parse_buffer(bad)[0].get_type() == ref.parse_buffer(bad)[0].get_type() == "BAD_DATA"
+    assert checked > 400
+
+
 def test_ned_enu_and_attitude_conventions():
     np.testing.assert_allclose(frames.ned_to_enu([1.0, 2.0, 3.0]), [2.0, 1.0, -3.0])
     np.testing.assert_allclose(frames.enu_to_ned(frames.ned_to_enu([1.0, 2.0, 3.0])), [1.0, 2.0, 3.0])
