@@ -192,6 +192,23 @@ def test_compiled_linearisation_leaves_no_files_behind(tmp_path):
     assert list(tmp_path.iterdir()) == [] and "WARNING" not in out.stderr
 
 
+def test_compiled_linearisation_falls_back_when_the_compiler_refuses_flags(tmp_path):
+    # -march=native first; a compiler that refuses it gets the generic flags (no warning), one
+    # that refuses everything leaves the interpreted function (with a warning)
+    import subprocess
+    import sys
+
+    for flags, compiled in (("(['-O2', '-mno-such-option'], ['-O2'])", True),
+                            ("(['-mno-such-option'],)", False)):
+        code = ("import commander.netmpc.model as m; m._JIT_FLAGS = " + flags + "; "
+                "print(m.compiled_error_linearisation(m.VehicleModel(0.2), 2).name())")
+        out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert ("dq_lin_e_c" in out.stdout) == compiled, out.stderr
+        assert ("no JIT for the DQ linearisation" in out.stderr) != compiled, out.stderr
+
+
 def test_feedback_phase_solves_the_prepared_qp_from_the_measured_pose():
     # RTI split: linearised around a predicted pose, solved from another (measured) one; the
     # sparse QP given the same linearisation point and the measured pose is the reference
