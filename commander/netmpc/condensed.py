@@ -180,8 +180,8 @@ class CondensedBackend:
         rng = sorted(lay.range_pairs) if cfg.d_max is not None else []
         self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
         self.pairs = self._range
-        self._range_mu = np.zeros((len(self._range), H))  # last tick's range multipliers, shifted
-        self._range_held = False  # whether any is nonzero (they are >= 0)
+        # last tick's range multipliers (>= 0), shifted; None while all are zero (the usual case)
+        self._range_mu: np.ndarray | None = None
         self.fallback: QpBackend | None = None
         if n <= FALLBACK_MAX:
             every = tuple((a, b) for a in range(n) for b in range(a + 1, n)) if cfg.d_min is not None else ()
@@ -364,11 +364,9 @@ class CondensedBackend:
         and a binding range constraint oscillates with growing amplitude (1 um of asymmetry
         became 0.29 m in 80 ticks). As rows: two tangents per tight pair and stage, weight mu/|d|.
         """
-        if not self._range_held:
+        if self._range_mu is None:
             return None
         j, k = np.nonzero(self._range_mu > 0)
-        if j.size == 0:
-            return None
         a, b = self._range[j, 0].astype(int), self._range[j, 1].astype(int)
         db = pb1[a, k] - pb1[b, k]
         dist = np.linalg.norm(db, axis=1)
@@ -536,13 +534,13 @@ class CondensedBackend:
         viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)
         if ok:  # (no multiplier: no input at a bound, the steady state; then None is the same warm start)
             self._u, self._lam = self._shift(U), self._shift(res.lam) if res.lam.any() else None
-        if ok and self._range_mu.size and (len(res.rows) or self._range_held):
-            mu = np.zeros(self._range_mu.size)
+        if ok and len(self._range) and (len(res.rows) or self._range_mu is not None):
+            mu = np.zeros(len(self._range) * H)
             rng = (res.rows.tag >= 0) & (res.rows.tag < mu.size)
             mu[res.rows.tag[rng]] = res.mu[rng]
-            mu = mu.reshape(self._range_mu.shape)
-            self._range_mu = np.concatenate([mu[:, 1:], mu[:, -1:]], axis=1)
-            self._range_held = bool(self._range_mu.any())
+            mu = mu.reshape(len(self._range), H)
+            mu = np.concatenate([mu[:, 1:], mu[:, -1:]], axis=1)
+            self._range_mu = mu if mu.any() else None
         if not ok:
             self.reset()
         u = np.zeros((n, H, 6))
