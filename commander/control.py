@@ -103,8 +103,12 @@ def estimate_now(snapshots: Snapshots, policy: StalePolicy,
     yaw_rate = np.zeros(m) if snapshots.yaw_rate is None else snapshots.yaw_rate
     heard = np.all(np.isfinite(pose), axis=1)
     keep = heard & (age <= policy.drop)
-    fresh = np.where(age > policy.predict, "predicted", "fresh")
-    states = np.where(~heard, "missing", np.where(~keep, "dropped", fresh)).tolist()
+    states = ["missing" if not h else "dropped" if not k else "predicted" if a > policy.predict else "fresh"
+              for h, k, a in zip(heard.tolist(), keep.tolist(), age.tolist())]
+    if keep.all() and np.isfinite(vel).all():  # the usual tick, without the masks (a zero step is exact)
+        u = np.zeros((m, 6))
+        u[:, 2], u[:, 3:] = yaw_rate, vel
+        return dq.step(pose, u * (age + lookahead)[:, None], 1.0), states
     poses = np.where(keep[:, None], pose, np.nan)
     dt = np.where(keep, np.minimum(age, policy.drop) + lookahead, 0.0)
     u = np.zeros((m, 6))

@@ -14,6 +14,7 @@ Conventions (DESIGN section 3): pose ``x = r + eps (1/2) p r``; twist in the ine
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
@@ -78,7 +79,8 @@ def _cross(p: Array, a: Array) -> Array:
     """p x a of 3-blocks."""
     if _is_sym(p) or _is_sym(a):
         return ca.cross(p, a)
-    return p[..., _NEXT] * a[..., _PREV] - p[..., _PREV] * a[..., _NEXT]
+    p, a = np.asarray(p, dtype=float), np.asarray(a, dtype=float)
+    return p.take(_NEXT, axis=-1) * a.take(_PREV, axis=-1) - p.take(_PREV, axis=-1) * a.take(_NEXT, axis=-1)
 
 
 def _fn(x: Array):
@@ -147,14 +149,44 @@ def hminus8(x: Array) -> Array:
     return np.swapaxes((x @ _PRODUCT_RIGHT).reshape(*x.shape[:-1], 8, 8), -1, -2)
 
 
+def _table(parts: Callable[[list, list], list], m: int, k: int) -> np.ndarray:
+    """The bilinear map ``parts`` (an m- and a k-vector's components -> components) as a table T
+    with parts(a, b)_i = sum_jl a_j T[j, l, i] b_l, read off the component formula on basis pairs
+    (one source of truth), reshaped (m, k out): numeric batches then take two matmuls, not one
+    small op per term (~1.4 us each, whatever the batch)."""
+    t = np.array([[parts(list(ej), list(el)) for el in np.eye(k)] for ej in np.eye(m)])
+    return t.reshape(m, -1)
+
+
+def _bilinear(a: np.ndarray, table: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a T b per batch element (``_table``): (..., m), (m, k out), (..., k) -> (..., out)."""
+    mat = (a @ table).reshape(*a.shape[:-1], b.shape[-1], -1)
+    return (b[..., None, :] @ mat)[..., 0, :]
+
+
+_Q_PRODUCT = _table(_qmul, 4, 4)
+_Q_PRODUCT_RIGHT = _Q_PRODUCT.reshape(4, 4, 4).transpose(1, 0, 2).reshape(4, 16)
+
+
 def hplus4(q: Array) -> Array:
     """H+4(q): vec4(q p) = H+4(q) vec4(p) for quaternions (w x y z), batched over leading axes."""
-    return _matrix(_h4plus(_parts(q, 4)), q)
+    if _is_sym(q):
+        return _matrix(_h4plus(_parts(q, 4)), q)
+    q = np.asarray(q, dtype=float)
+    return np.swapaxes((q @ _Q_PRODUCT).reshape(*q.shape[:-1], 4, 4), -1, -2)
 
 
 def hminus4(q: Array) -> Array:
     """H-4(q): vec4(p q) = H-4(q) vec4(p)."""
-    return _matrix(_h4minus(_parts(q, 4)), q)
+    if _is_sym(q):
+        return _matrix(_h4minus(_parts(q, 4)), q)
+    q = np.asarray(q, dtype=float)
+    return np.swapaxes((q @ _Q_PRODUCT_RIGHT).reshape(*q.shape[:-1], 4, 4), -1, -2)
+
+
+def qmul(a: Array, b: Array) -> Array:
+    """Quaternion product a b (w x y z), batched over leading axes (numpy)."""
+    return _bilinear(np.asarray(a, dtype=float), _Q_PRODUCT, np.asarray(b, dtype=float))
 
 
 # -------------------------------------------------------------------- dual quaternions
@@ -163,9 +195,7 @@ def _mul_parts(pa: list, pb: list) -> list:
     return r + [u + v for u, v in zip(_qmul(pa[:4], pb[4:]), _qmul(pa[4:], pb[:4]))]
 
 
-# vec8(a b) = a @ _PRODUCT @ b per batch element, read off the component formula on basis pairs
-# (one source of truth): numeric products become two batched matmuls instead of ~60 small ops
-_PRODUCT = np.array([[_mul_parts(list(ej), list(ek)) for ek in np.eye(8)] for ej in np.eye(8)]).reshape(8, 64)
+_PRODUCT = _table(_mul_parts, 8, 8)  # vec8(a b) = a T b
 _PRODUCT_RIGHT = _PRODUCT.reshape(8, 8, 8).transpose(1, 0, 2).reshape(8, 64)  # the same, by the right factor
 
 
@@ -173,9 +203,7 @@ def mul(a: Array, b: Array) -> Array:
     """Product a b."""
     if _is_sym(a) or _is_sym(b):
         return _join(_mul_parts(_parts(a, 8), _parts(b, 8)), a if _is_sym(a) else b)
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    m = (a @ _PRODUCT).reshape(*a.shape[:-1], 8, 8)  # m[..., k, i] = sum_j a_j P[j, k, i]
-    return (b[..., None, :] @ m)[..., 0, :]
+    return _bilinear(np.asarray(a, dtype=float), _PRODUCT, np.asarray(b, dtype=float))
 
 
 def conj(x: Array) -> Array:
@@ -201,10 +229,7 @@ def _translation_parts(c: list) -> list:
     return [2.0 * t[1], 2.0 * t[2], 2.0 * t[3]]
 
 
-# p = d @ _TRANSLATION @ r per batch element (bilinear in the dual and primary parts), read off
-# the component formula like _PRODUCT: a pose batch's positions in two matmuls, not ~30 small ops
-_TRANSLATION = np.array([[_translation_parts([*er, *ed]) for er in np.eye(4)]
-                         for ed in np.eye(4)]).reshape(4, 12)
+_TRANSLATION = _table(lambda d, r: _translation_parts([*r, *d]), 4, 4)  # p = d T r (dual, primary parts)
 
 
 def translation(x: Array) -> Array:
@@ -212,8 +237,7 @@ def translation(x: Array) -> Array:
     if _is_sym(x):
         return _join(_translation_parts(_parts(x, 8)), x)
     x = np.asarray(x, dtype=float)
-    m = (x[..., 4:] @ _TRANSLATION).reshape(*x.shape[:-1], 4, 3)  # m[..., k, i] = sum_j d_j T[j, k, i]
-    return (x[..., None, :4] @ m)[..., 0, :]
+    return _bilinear(x[..., 4:], _TRANSLATION, x[..., :4])
 
 
 def rotation(x: Array) -> Array:
@@ -237,8 +261,12 @@ def from_pose(p: Array, q: Array) -> Array:
     r = q, d = (1/2) (0, p) q = (1/2) (-p.q_v, q_0 p + p x q_v)."""
     if not (_is_sym(p) or _is_sym(q)):
         p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
-    q0, qv = (q[0], q[1:4]) if _is_sym(q) else (q[..., :1], q[..., 1:])
+        return _cat(q, _bilinear(p, _FROM_POSE, q))
+    q0, qv = q[0], q[1:4]
     return _cat(q, -0.5 * _dot(p, qv), 0.5 * (q0 * p + _cross(p, qv)))
+
+
+_FROM_POSE = _table(lambda p, q: [0.5 * v for v in _qmul([0.0, *p], q)], 3, 4)  # d = p T q
 
 
 def yaw_quaternion(yaw: Array) -> Array:
@@ -290,11 +318,14 @@ def _sinc_terms(phi2, like: Array):
     # numeric, one branch for the whole batch when it can: a hovering swarm is all small
     count = None if _is_sym(like) else np.count_nonzero(small)
     if count != 0:
-        cos_s = 1 - phi2 / 2 + phi2 * phi2 / 24
-        s_s = 1 - phi2 / 6 + phi2 * phi2 / 120
-        c3_s = -1.0 / 3 + phi2 / 30 - phi2 * phi2 / 840
-        if count is not None and count == np.size(small):
-            return cos_s, s_s, c3_s
+        if count is None:
+            cos_s, s_s, c3_s = (c0 + phi2 * (c1 + phi2 * c2) for c0, c1, c2 in _SERIES.T.tolist())
+        else:  # the three series in one pass (numeric ops cost per call, not per element)
+            p2 = np.asarray(phi2)[..., None]
+            series = _SERIES[0] + p2 * (_SERIES[1] + p2 * _SERIES[2])
+            cos_s, s_s, c3_s = series[..., 0], series[..., 1], series[..., 2]
+            if count == np.size(small):
+                return cos_s, s_s, c3_s
     safe2 = phi2 if count == 0 else _where(small, 1.0, phi2, like)
     phi = f.sqrt(safe2)
     cos_b = f.cos(phi)
@@ -303,6 +334,10 @@ def _sinc_terms(phi2, like: Array):
     if count == 0:
         return cos_b, s_b, c3_b
     return _where(small, cos_s, cos_b, like), _where(small, s_s, s_b, like), _where(small, c3_s, c3_b, like)
+
+
+# cos(phi), sin(phi)/phi, (cos(phi) - sin(phi)/phi)/phi^2 to second order in phi^2 (rows: powers)
+_SERIES = np.array([[1.0, 1.0, -1.0 / 3], [-1.0 / 2, -1.0 / 6, 1.0 / 30], [1.0 / 24, 1.0 / 120, -1.0 / 840]])
 
 
 def exp(h: Array) -> Array:
@@ -348,7 +383,11 @@ def twist(w: Array, v: Array, p: Array) -> Array:
     """Inertial-frame twist xi = w + eps (v + p x w) (eq. 10) from world angular/linear velocity."""
     if not any(_is_sym(t) for t in (w, v, p)):
         w, v, p = (np.asarray(t, dtype=float) for t in (w, v, p))
-    z = 0.0 * (w[0] if _is_sym(w) else w[..., :1])
+        d = v + _cross(p, w)
+        xi = np.zeros(d.shape[:-1] + (8,))
+        xi[..., 1:4], xi[..., 5:8] = w, d
+        return xi
+    z = 0.0 * w[0]
     return _cat(z, w, z, v + _cross(p, w))
 
 

@@ -86,8 +86,7 @@ _FRAMES = dq.hplus4(_Q_ENU_NED) @ dq.hminus4(_Q_FRD_FLU)  # its own inverse up t
 
 
 def _unit_w_positive(q: np.ndarray) -> np.ndarray:
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.negative(q, out=q, where=q[..., :1] < 0)
+    return q * np.copysign(1.0 / np.sqrt(np.einsum("...i,...i->...", q, q)), q[..., 0])[..., None]
 
 
 def q_ned_frd_to_enu_flu(q_wxyz: np.ndarray | list | tuple, q_world: np.ndarray | None = None) -> np.ndarray:

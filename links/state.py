@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -495,11 +496,22 @@ def world_states(states: Sequence[VehicleState]) -> tuple[np.ndarray, np.ndarray
           and s.q_ned is not None]
     if ok:
         sel = [states[i] for i in ok]
-        anchors = [s.anchor for s in sel]
-        p, v, q = world_poses(np.array([a.offset for a in anchors]), np.array([a.rot for a in anchors]),
-                              np.array([a.quat for a in anchors]),
+        p, v, q = world_poses(*_stacked_anchors(tuple(s.anchor for s in sel)),
                               np.array([s.p_ned for s in sel]), np.array([s.v_ned for s in sel]),
                               np.array([s.q_ned for s in sel]))
         poses[ok], vel[ok] = dq.from_pose(p, q), v
         ages[ok] = [s.age("local_position") for s in sel]
     return poses, vel, ages
+
+
+_last_anchors: list = [(), ()]  # the last swarm's anchors and their maps stacked
+
+
+def _stacked_anchors(anchors: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(offset, rot, quat) of many anchors stacked, reused while they are the same objects
+    (anchors are frozen and replaced, never changed): 50 us a tick at 50 vehicles otherwise."""
+    last, stacked = _last_anchors
+    if len(last) != len(anchors) or not all(map(operator.is_, last, anchors)):
+        stacked = tuple(np.array([getattr(a, f) for a in anchors]) for f in ("offset", "rot", "quat"))
+        _last_anchors[:] = anchors, stacked
+    return stacked
