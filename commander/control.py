@@ -15,7 +15,7 @@ import collections
 import logging
 import statistics
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -72,6 +72,7 @@ class TickOutcome:
     dropped: list[int] = field(default_factory=list)
     predicted: list[int] = field(default_factory=list)
     wall_time: float = 0.0
+    acted: bool = False  # its setpoints went to ``submit``'s ``act`` when the answer was read
 
 
 @dataclass
@@ -84,7 +85,7 @@ class Submitted:
     predicted: list[int]
     hold: dict[int, tuple[np.ndarray, float]]
     solve: asyncio.Future | None = None
-    outcome: TickOutcome | None = None
+    outcome: TickOutcome | None = None  # decided without the solver, or on its answer's arrival
 
 
 def estimate_now(snapshots: Snapshots, policy: StalePolicy,
@@ -158,11 +159,11 @@ class ControlTick:
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
         self._prepared: tuple[np.ndarray, np.ndarray] | None = None  # the solver holds these refs
 
-    def _call(self, name: str, *args: Any) -> asyncio.Future:
-        """NetMpc.<name>(*args) in the solver process."""
+    def _call(self, name: str, *args: Any, then: Any = None) -> asyncio.Future:
+        """NetMpc.<name>(*args) in the solver process (``then``: SolverProcess.call's)."""
         if self._proc.lost:  # replaced lazily: the tick that found it dead held instead
             self._restart()
-        fut = self._proc.call(name, *args)
+        fut = self._proc.call(name, *args, then=then)
         # a late answer (deadline passed) or a lost process is logged where it matters: the
         # future is looked at here so that asyncio does not report it as never retrieved
         fut.add_done_callback(lambda f: f.cancelled() or f.exception())
@@ -193,10 +194,14 @@ class ControlTick:
         p = self._prepared
         return p is not None and p[0] is x_ref and p[1] is u_ref and not self._proc.lost
 
-    def submit(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float) -> Submitted:
+    def submit(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float,
+               act: Callable[[dict[int, tuple[np.ndarray, float]]], None] | None = None) -> Submitted:
         """The tick's first half, synchronous: poses estimated and the solve handed to the
         solver process, so that it can start from inside the telemetry callback that made
-        the snapshot fresh (the event loop parses the rest of the burst meanwhile)."""
+        the snapshot fresh (the event loop parses the rest of the burst meanwhile).
+
+        ``act(setpoints)``, if given, is called with the answer's setpoints from the callback
+        that reads it, on time (``collect`` then says ``acted``), not a loop pass later."""
         start = time.perf_counter()
         poses, dropped, predicted = self.gather(snapshots)
         hold = {sysid: (np.zeros(3), 0.0) for sysid in self.ids if sysid not in dropped}
@@ -207,17 +212,29 @@ class ControlTick:
             sub.outcome = TickOutcome(hold, None, poses, True, dropped, predicted)
         elif len(dropped) == len(self.ids):
             sub.outcome = TickOutcome({}, None, poses, False, dropped, predicted)
-        elif self._holds(x_ref, u_ref):
-            sub.solve = self._call("tick_prepared", poses, t)
         else:
-            sub.solve = self._call("tick", poses, x_ref, u_ref, t)
+            then = None if act is None else self._on_answer(sub, act)
+            if self._holds(x_ref, u_ref):
+                sub.solve = self._call("tick_prepared", poses, t, then=then)
+            else:
+                sub.solve = self._call("tick", poses, x_ref, u_ref, t, then=then)
         self._prepared = None
         return sub
 
+    def _on_answer(self, sub: Submitted, act: Callable[[dict], None]) -> Callable[[bool, Any], None]:
+        def then(ok: bool, value: Any) -> None:
+            if ok and isinstance(value, TickResult):
+                out = self._outcome(sub, value)
+                act(out.setpoints)
+                out.acted = True
+                sub.outcome = out
+        return then
+
     async def collect(self, sub: Submitted) -> TickOutcome:
         """The tick's second half: the solver's answer within the deadline (from ``submit``)."""
-        out = sub.outcome if sub.outcome is not None else await self._answer(sub)
-        out.wall_time = time.perf_counter() - sub.start
+        out = sub.outcome if sub.solve is None else await self._answer(sub)
+        if not out.wall_time:  # (an answer's outcome has its own: when it was read)
+            out.wall_time = time.perf_counter() - sub.start
         return out
 
     async def _answer(self, sub: Submitted) -> TickOutcome:
@@ -226,7 +243,6 @@ class ControlTick:
         try:
             left = self.deadline - (time.perf_counter() - sub.start)
             result = await _within(sub.solve, max(left, 0.0))
-            self._recent.append(time.perf_counter() - sub.start)
         except SolverLost as exc:
             log.error("Net-MPC solver process lost (%s): holding", exc)
             return TickOutcome(hold, None, poses, False, dropped, predicted)
@@ -237,14 +253,19 @@ class ControlTick:
         except Exception as exc:  # tick() promises not to raise; a bug must still not stop the loop
             log.error("Net-MPC raised %r: holding", exc)
             return TickOutcome(hold, None, poses, False, dropped, predicted)
+        out = sub.outcome if sub.outcome is not None else self._outcome(sub, result)
+        self._recent.append(out.wall_time)
+        return out
+
+    def _outcome(self, sub: Submitted, result: TickResult) -> TickOutcome:
+        """The setpoints of an answer (holds when it failed), its wall time taken now."""
         if not result.ok:
-            return TickOutcome(hold, result, poses, False, dropped, predicted)
-        setpoints = {
-            sysid: (np.asarray(result.u[i, 3:6], float), float(result.u[i, 2]))
-            for i, sysid in enumerate(self.ids)
-            if result.active[i]
-        }
-        return TickOutcome(setpoints, result, poses, False, dropped, predicted)
+            setpoints = sub.hold
+        else:
+            setpoints = {sysid: (np.asarray(result.u[i, 3:6], float), float(result.u[i, 2]))
+                         for i, sysid in enumerate(self.ids) if result.active[i]}
+        return TickOutcome(setpoints, result, sub.poses, False, sub.dropped, sub.predicted,
+                           wall_time=time.perf_counter() - sub.start)
 
     async def run(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float) -> TickOutcome:
         """One whole tick: ``submit``, then ``collect``."""

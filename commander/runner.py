@@ -57,6 +57,7 @@ class Launch:
     start: float  # perf_counter when the snapshot was taken
     snapshots: Snapshots
     solve: Submitted
+    latencies: list[float]  # of the setpoints sent as the answer was read (TickOutcome.acted)
 
 
 class State(enum.Enum):
@@ -624,7 +625,24 @@ class MissionRunner:
             x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
         tick_start = time.perf_counter()
         snapshots = self._snapshots()
-        return Launch(t, x_ref, u_ref, tick_start, snapshots, self.control.submit(snapshots, x_ref, u_ref, t))
+        lat: list[float] = []
+
+        def act(setpoints: dict) -> None:  # from the solver pipe's reader, as the answer is read
+            lat.extend(self._send(setpoints, snapshots, tick_start))
+
+        return Launch(t, x_ref, u_ref, tick_start, snapshots,
+                      self.control.submit(snapshots, x_ref, u_ref, t, act), lat)
+
+    def _send(self, setpoints: dict, snapshots: Snapshots, tick_start: float) -> list[float]:
+        """Stream the setpoints; returns their telemetry-to-setpoint latencies (the age of the pose
+        used at the snapshot plus the time since)."""
+        age = dict(zip(snapshots.ids, snapshots.age.tolist()))
+        lat = []
+        for sysid, (v_enu, yaw_rate) in setpoints.items():
+            self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=self.setpoint_ttl)
+            if sysid in age:
+                lat.append(age[sysid] + time.perf_counter() - tick_start)
+        return lat
 
     async def _tick(self, launch: Launch, next_due: float) -> None:
         """The rest of one control period (``_launch`` started it); ``next_due``: when the next
@@ -632,12 +650,7 @@ class MissionRunner:
         assert self._mission_t0 is not None
         t, x_ref, tick_start, snapshots = launch.t, launch.x_ref, launch.start, launch.snapshots
         out = await self.control.collect(launch.solve)
-        lat = []  # telemetry-to-setpoint latency: age of the pose used + time until its setpoint left
-        age = dict(zip(snapshots.ids, snapshots.age.tolist()))
-        for sysid, (v_enu, yaw_rate) in out.setpoints.items():
-            self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=self.setpoint_ttl)
-            if sysid in age:
-                lat.append(age[sysid] + time.perf_counter() - tick_start)
+        lat = launch.latencies if out.acted else self._send(out.setpoints, snapshots, tick_start)
         if out.result is not None and out.result.ok:  # the next tick's preparation phase, now
             t_next = next_due - self._mission_t0 + self.control.lookahead  # not t + Ts: the lock moves ticks
             self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))

@@ -6,20 +6,27 @@ busy parsing the very telemetry burst the tick starts on. Measured on this machi
 trip with the arrays of a 50-vehicle tick: 0.70 ms through the pool, 0.20 ms through a pipe
 whose reader is the loop (``loop.add_reader``), with no thread in between.
 
-Requests are answered in order; each call returns an asyncio future. A dead process fails
-every pending future with :class:`SolverLost`; the owner starts a new one.
+Requests are answered in order; each call returns an asyncio future, and may name a function
+called with the answer as soon as it is read, before the future's waiters wake (a pass of the
+event loop later: with 50 vehicles each pass parses telemetry first). A dead process fails every
+pending future with :class:`SolverLost`; the owner starts a new one.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import logging
 import multiprocessing
 import os
 import signal
+from collections.abc import Callable
 from typing import Any
 
 from commander.netmpc import NetMpc
+
+log = logging.getLogger(__name__)
+Then = Callable[[bool, Any], None]  # (ok, the result or the exception raised)
 
 
 class SolverLost(RuntimeError):
@@ -54,7 +61,7 @@ class SolverProcess:
         self._proc = ctx.Process(target=_serve, args=(child, mpc), name="netmpc-solver", daemon=True)
         self._proc.start()
         child.close()
-        self._pending: collections.deque[tuple[str, asyncio.Future]] = collections.deque()
+        self._pending: collections.deque[tuple[str, asyncio.Future, Then | None]] = collections.deque()
         self._loop: asyncio.AbstractEventLoop | None = None
         self.lost = False
 
@@ -65,9 +72,11 @@ class SolverProcess:
     @property
     def busy(self) -> bool:
         """A tick was sent and its answer has not come back yet."""
-        return any(name == "tick" for name, _ in self._pending)
+        return any(name.startswith("tick") for name, _, _ in self._pending)
 
-    def call(self, name: str, *args: Any) -> asyncio.Future:
+    def call(self, name: str, *args: Any, then: Then | None = None) -> asyncio.Future:
+        """``name(*args)`` in the process; ``then(ok, value)`` runs on its answer, if it comes
+        while the future is still pending (not cancelled: on time)."""
         loop = asyncio.get_running_loop()
         if self._loop is not loop:
             if self._loop is not None:
@@ -84,7 +93,7 @@ class SolverProcess:
             self._lose(exc)
             fut.set_exception(SolverLost(f"the solver process is gone ({exc})"))
             return fut
-        self._pending.append((name, fut))
+        self._pending.append((name, fut, then))
         return fut
 
     def _on_reply(self) -> None:
@@ -95,9 +104,14 @@ class SolverProcess:
             return
         if not self._pending:
             return
-        _, fut = self._pending.popleft()
+        _, fut, then = self._pending.popleft()
         if fut.done():  # given up on (a deadline): the answer is late and dropped
             return
+        if then is not None:
+            try:
+                then(ok, value)
+            except Exception:  # the caller's; the answer still reaches the future
+                log.exception("handling the solver's answer failed")
         if ok:
             fut.set_result(value)
         else:
@@ -109,7 +123,7 @@ class SolverProcess:
             self._loop.remove_reader(self._conn.fileno())
             self._loop = None
         while self._pending:
-            _, fut = self._pending.popleft()
+            _, fut, _ = self._pending.popleft()
             if not fut.done():
                 fut.set_exception(SolverLost(f"the solver process died ({why!r})"))
 

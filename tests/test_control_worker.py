@@ -3,6 +3,7 @@
 import asyncio
 import os
 import signal
+import time
 
 import numpy as np
 
@@ -65,7 +66,7 @@ async def test_a_prepared_tick_sends_the_poses_alone():
     ct, snaps, xr, ur = await one_vehicle_3m_west_of_its_slot()
     sent = []
     call = ct._proc.call
-    ct._proc.call = lambda name, *args: (sent.append((name, len(args))), call(name, *args))[1]
+    ct._proc.call = lambda name, *args, **kw: (sent.append((name, len(args))), call(name, *args, **kw))[1]
     try:
         await ct.run(snaps, xr, ur, 0.0)
         ct.prepare(xr, ur)
@@ -112,6 +113,35 @@ async def test_a_solve_past_its_deadline_holds_and_its_late_answer_is_dropped():
         out = await ct.run(snaps, xr, ur, 0.4)
         assert out.result is not None and out.result.ok and not out.deadline_miss
         assert out.setpoints[1][0][0] > 0.5
+    finally:
+        ct.close()
+
+
+async def test_setpoints_go_out_as_the_answer_is_read_and_never_late():
+    # submit's act() gets the answer's setpoints in the pipe reader's callback, before the
+    # coroutine awaiting collect() resumes; an answer past the deadline never reaches it
+    ct, snaps, xr, ur = await one_vehicle_3m_west_of_its_slot()
+    acted: list = []
+    try:
+        ct.prepare(xr, ur)
+        sub = ct.submit(snaps, xr, ur, 0.2, act=lambda sp: acted.append((sub.solve.done(), sp)))
+        out = await ct.collect(sub)
+        assert out.result.ok and out.result.prepared and out.acted
+        (resolved, sp), = acted
+        assert not resolved  # called before the future was resolved, let alone awaited
+        assert sp is out.setpoints and sp[1][0][0] > 0.5
+        assert 0 < out.wall_time <= time.perf_counter() - sub.start
+        acted.clear()
+        ct.deadline = 1e-4
+        ct.prepare(xr, ur)
+        out = await ct.collect(ct.submit(snaps, xr, ur, 0.4, act=lambda sp: acted.append(sp)))
+        assert out.deadline_miss and not out.acted and np.all(out.setpoints[1][0] == 0)
+        assert ct._proc.busy  # a prepared tick past its deadline holds the solver like a whole one
+        for _ in range(200):
+            if not ct._proc.busy:
+                break
+            await asyncio.sleep(0.01)
+        assert not ct._proc.busy and acted == []  # its answer came late and was dropped
     finally:
         ct.close()
 

@@ -167,17 +167,40 @@ def test_codec_decodes_every_message_as_pymavlink_does():
             frame = bytes(header + payload + bytes([crc & 0xFF, crc >> 8]))
             ref, ours = mavlink.MAVLink(None), new_codec()
             ref.robust_parsing = True
-            (a,), (b,) = ref.parse_buffer(frame), ours.parse_buffer(frame)
-            assert a.get_type() == b.get_type() == msgtype.msgname
-            fields = [sorted((k, repr(v)) for k, v in vars(m).items() if k != "_header") for m in (a, b)]
-            assert fields[0] == fields[1], msgtype.msgname  # (the raw strings too: "_text_raw")
-            assert vars(a.get_header()) == vars(b.get_header())
-            assert (a.get_crc(), bytes(a.get_payload()), bytes(a.get_msgbuf()), a.get_signed()) == \
-                (b.get_crc(), bytes(b.get_payload()), bytes(b.get_msgbuf()), b.get_signed())
+            # through the byte-stream parser and as one datagram (the endpoint's way)
+            (a,), (b,), (c,) = ref.parse_buffer(frame), ours.parse_buffer(frame), ours.parse_datagram(frame)
+            for m in (b, c):
+                assert a.get_type() == m.get_type() == msgtype.msgname
+                fields = [sorted((k, repr(v)) for k, v in vars(x).items() if k != "_header") for x in (a, m)]
+                assert fields[0] == fields[1], msgtype.msgname  # (the raw strings too: "_text_raw")
+                assert vars(a.get_header()) == vars(m.get_header())
+                assert (a.get_crc(), bytes(a.get_payload()), bytes(a.get_msgbuf()), a.get_signed()) == \
+                    (m.get_crc(), bytes(m.get_payload()), bytes(m.get_msgbuf()), m.get_signed())
+            assert ours.total_packets_received == 2 and ours.total_bytes_received == 2 * len(frame)
+            # and packed again: the same bytes as pymavlink's pack, with the same sequence number
+            ref.seq = ours.seq = int(rng.integers(256))
+            ref.srcSystem, ref.srcComponent = ours.srcSystem, ours.srcComponent
+            assert ours.pack(a) == bytes(a.pack(ref)), msgtype.msgname
             checked += 1
             bad = frame[:-1] + bytes([frame[-1] ^ 0x5A])
-            assert ours.parse_buffer(bad)[0].get_type() == ref.parse_buffer(bad)[0].get_type() == "BAD_DATA"
+            assert ours.parse_datagram(bad)[0].get_type() == ref.parse_buffer(bad)[0].get_type() == "BAD_DATA"
+            assert ours.total_receive_errors == 1
     assert checked > 400
+
+
+def test_a_datagram_that_is_not_one_plain_frame_is_parsed_as_a_byte_stream():
+    from links.transport import new_codec
+
+    tx = new_codec(7, 1)
+    hb = bytes(tx.pack(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)))
+    ping = bytes(tx.pack(mavlink.MAVLink_ping_message(5, 9, 0, 0)))
+    v1 = bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(tx, force_mavlink1=True))
+    for data in (hb + ping, b"\x00\x13" + hb, hb[:-3], v1, hb + b"\xfd"):
+        ours, ref = new_codec(), mavlink.MAVLink(None)
+        ref.robust_parsing = True
+        got, want = ours.parse_datagram(data), ref.parse_buffer(data) or []
+        assert [m.get_type() for m in got] == [m.get_type() for m in want], data
+        assert ours.buf_len() == ref.buf_len()
 
 
 def test_ned_enu_and_attitude_conventions():
