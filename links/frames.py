@@ -99,7 +99,7 @@ def q_ned_frd_to_enu_flu(q_wxyz: np.ndarray | list | tuple, q_world: np.ndarray 
     """
     q = np.asarray(q_wxyz, dtype=float) @ _FRAMES.T
     if q_world is not None:
-        q = (dq.hplus4(q_world) @ q[..., None])[..., 0]
+        q = dq.qmul(q_world, q)
     return _unit_w_positive(q)
 
 
@@ -107,7 +107,7 @@ def q_enu_flu_to_ned_frd(q_wxyz: np.ndarray | list | tuple, q_world: np.ndarray 
     """Inverse of :func:`q_ned_frd_to_enu_flu` (what SET_ATTITUDE_TARGET wants)."""
     q = np.asarray(q_wxyz, dtype=float)
     if q_world is not None:
-        q = (dq.hplus4(np.asarray(q_world, dtype=float) * [1.0, -1.0, -1.0, -1.0]) @ q[..., None])[..., 0]
+        q = dq.qmul(np.asarray(q_world, dtype=float) * [1.0, -1.0, -1.0, -1.0], q)
     return _unit_w_positive(q @ _FRAMES.T)
 
 
