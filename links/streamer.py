@@ -37,49 +37,42 @@ def heartbeat_message() -> Any:
 
 
 class Periodic:
-    """Run ``fn()`` every ``period`` seconds on the loop, drift-free, until stopped; ``defer``
-    moves the schedule (a timer chain, not a task: a run can be moved without a cancellation)."""
+    """Run ``fn()`` every ``period`` seconds on the loop, drift-free, until stopped."""
 
     def __init__(self, period: float, fn: Callable[[], None], name: str) -> None:
         self.period, self.fn, self.name = period, fn, name
-        self._timer: asyncio.TimerHandle | None = None
-        self._due = 0.0
+        self._task: asyncio.Task | None = None
 
     @property
     def running(self) -> bool:
-        return self._timer is not None
+        return self._task is not None and not self._task.done()
 
     def start(self) -> None:
         if not self.running:
-            self._at(asyncio.get_running_loop().time())
+            self._task = asyncio.get_running_loop().create_task(self._run(), name=self.name)
 
     async def stop(self) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+            self._task = None
 
-    def defer(self, delay: float) -> None:
-        """The next run ``delay`` s from now, then every period from there."""
-        if self._timer is not None:
-            self._timer.cancel()
-            self._at(asyncio.get_running_loop().time() + delay)
-
-    def _at(self, due: float) -> None:
-        self._due = due
-        self._timer = asyncio.get_running_loop().call_at(due, self._run)
-
-    def _run(self) -> None:
-        try:
-            self.fn()
-        except Exception:
-            log.exception("%s: tick failed", self.name)
-        if self._timer is None:  # stopped meanwhile
-            return
-        now = asyncio.get_running_loop().time()
-        due = self._due + self.period
-        if due < now - max(5 * self.period, 0.25):  # loop stalled: resync rather than burst
-            due = now
-        self._at(due)
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        t_next = loop.time()
+        while True:
+            try:
+                self.fn()
+            except Exception:
+                log.exception("%s: tick failed", self.name)
+            t_next += self.period
+            now = loop.time()
+            if t_next < now - max(5 * self.period, 0.25):  # loop stalled: resync rather than burst
+                t_next = now
+            await asyncio.sleep(max(0.0, t_next - now))
 
 
 class GcsHeartbeat(Periodic):
@@ -148,9 +141,6 @@ class SetpointStreamer(Periodic):
         self.setpoint = Setpoint(v, float(yaw_rate), self.clock() + ttl)
         if self.running:
             self._tick()  # a new command goes out now, not at the next stream slot (latency)
-            # and the stream's own sends half a period from each new command: a controller's
-            # burst of commands (one per vehicle) then never meets the stream's sends
-            self.defer(0.5 * self.period)
 
     def set_position_enu(self, p_enu: Any, yaw: float = 0.0, ttl: float = 0.5) -> None:
         """World-ENU position (m) and ENU heading (rad) valid for ttl; sent in the vehicle's frame."""

@@ -400,34 +400,6 @@ async def test_setpoint_ttl_expires_into_hold():
         peer.close()
 
 
-async def test_a_new_setpoint_goes_out_at_once_and_the_stream_half_a_period_later():
-    # a controller sends each vehicle its new setpoint at once; the stream's own sends then come
-    # half a period later and every period from there, so they never meet the next burst of
-    # commands (at 20 Hz against 5 Hz ticks: the stream's sends at +25, 75, 125, 175 ms)
-    from links.streamer import SetpointStreamer
-
-    loop = asyncio.get_running_loop()
-    sent: list[tuple[float, float]] = []
-    st = SetpointStreamer(lambda m: sent.append((loop.time(), m.vx)), 1, lambda: None, rate_hz=20.0)
-    st.start()
-    try:
-        await asyncio.sleep(0.12)
-        while loop.time() - sent[-1][0] < 0.04:  # 40 ms after a stream send: the next is 10 ms away
-            await asyncio.sleep(0.001)
-        t_new, k = loop.time(), len(sent)
-        st.set_velocity_enu([0.0, 1.0, 0.0], ttl=1.0)  # ENU north = NED x
-        assert len(sent) == k + 1 and sent[k][1] == 1.0  # at once
-        await asyncio.sleep(0.2)
-        after = [t - t_new for t, _ in sent[k + 1:]]
-        assert after[0] >= 0.024, after  # not 10 ms later, as the stream's old schedule had it
-        gaps = np.diff(after[:4])
-        assert np.all(gaps >= 0.049) and np.all(gaps < 0.1), gaps  # then every period
-        assert all(vx == 1.0 for _, vx in sent[k:])
-    finally:
-        await st.stop()
-    assert not st.running
-
-
 async def test_signing_both_sides_and_unsigned_dropped():
     key = decode_key("swarm-test-key")
     port, peer = await fake_vehicle(sysid=2, key=key)
