@@ -23,7 +23,7 @@ import numpy as np
 
 from commander import dq
 from commander.netmpc import NetMpc, TickResult
-from commander.solver_process import SolverLost, SolverProcess
+from commander.solver_process import SolverLost, SolverProcess, Then
 
 log = logging.getLogger(__name__)
 
@@ -159,7 +159,7 @@ class ControlTick:
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
         self._prepared: tuple[np.ndarray, np.ndarray] | None = None  # the solver holds these refs
 
-    def _call(self, name: str, *args: Any, then: Any = None) -> asyncio.Future:
+    def _call(self, name: str, *args: Any, then: Then | None = None) -> asyncio.Future:
         """NetMpc.<name>(*args) in the solver process (``then``: SolverProcess.call's)."""
         if self._proc.lost:  # replaced lazily: the tick that found it dead held instead
             self._restart()
@@ -221,7 +221,8 @@ class ControlTick:
         self._prepared = None
         return sub
 
-    def _on_answer(self, sub: Submitted, act: Callable[[dict], None]) -> Callable[[bool, Any], None]:
+    def _on_answer(self, sub: Submitted, act: Callable[[dict], None]) -> Then:
+        """The solver's ``then`` for a tick: its outcome formed and acted on as the answer is read."""
         def then(ok: bool, value: Any) -> None:
             if ok and isinstance(value, TickResult):
                 out = self._outcome(sub, value)
