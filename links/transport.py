@@ -96,7 +96,8 @@ class LinkStats:
 
 
 class _Codec(mavlink.MAVLink):
-    """pymavlink's codec with its payload decode for the common case precomputed.
+    """pymavlink's codec with the common case of its decode, its parse of a datagram and its
+    pack done here (the telemetry burst and the setpoints are the commander's hot path).
 
     The generated ``decode`` recomputes, for every message with an array field, each field's
     offset as a sum over the ones before it (ODOMETRY, the pose at 30 Hz from every vehicle,
