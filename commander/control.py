@@ -106,20 +106,15 @@ def estimate_now(snapshots: Snapshots, policy: StalePolicy,
     keep = heard & (age <= policy.drop)
     states = ["missing" if not h else "dropped" if not k else "predicted" if a > policy.predict else "fresh"
               for h, k, a in zip(heard.tolist(), keep.tolist(), age.tolist())]
-    if keep.all() and np.isfinite(vel).all():  # the usual tick, without the masks (a zero step is exact)
-        u = np.zeros((m, 6))
-        u[:, 2], u[:, 3:] = yaw_rate, vel
-        return dq.step(pose, u * (age + lookahead)[:, None], 1.0), states
-    poses = np.where(keep[:, None], pose, np.nan)
-    dt = np.where(keep, np.minimum(age, policy.drop) + lookahead, 0.0)
-    u = np.zeros((m, 6))
     moving = keep & np.all(np.isfinite(vel), axis=1)
-    u[moving, 2] = yaw_rate[moving]
-    u[moving, 3:] = vel[moving]
-    move = np.isfinite(poses[:, 0]) & (dt > 0) & np.any(u != 0, axis=1)
-    if move.any():
-        # exp(dt xi / 2): the step over dt of the twist u is the step over 1 s of dt u
-        poses[move] = dq.step(poses[move], u[move] * dt[move, None], 1.0)
+    u = np.zeros((m, 6))
+    u[:, 2] = np.where(moving, yaw_rate, 0.0)
+    u[:, 3:] = np.where(moving[:, None], vel, 0.0)
+    # exp(dt xi / 2): the step over dt of the twist u is the step over 1 s of dt u. One batch of
+    # every row, no gathers: a vehicle that does not move steps by exactly nothing, a NaN row
+    # (not kept) stays NaN
+    dt = np.where(keep, age + lookahead, 0.0)
+    poses = dq.step(np.where(keep[:, None], pose, np.nan), u * dt[:, None], 1.0)
     return poses, states
 
 
@@ -234,7 +229,7 @@ class ControlTick:
     async def collect(self, sub: Submitted) -> TickOutcome:
         """The tick's second half: the solver's answer within the deadline (from ``submit``)."""
         out = sub.outcome if sub.solve is None else await self._answer(sub)
-        if not out.wall_time:  # (an answer's outcome has its own: when it was read)
+        if not out.acted:  # (an acted one's wall time is when its answer was read)
             out.wall_time = time.perf_counter() - sub.start
         return out
 

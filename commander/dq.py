@@ -125,6 +125,26 @@ def _h4minus(q: list) -> list[list]:
     return [[q1, -q2, -q3, -q4], [q2, q1, q4, -q3], [q3, -q4, q1, q2], [q4, q3, -q2, q1]]
 
 
+def _table(parts: Callable[[list, list], list], m: int, k: int) -> np.ndarray:
+    """The bilinear map ``parts`` (an m- and a k-vector's components -> components) as a table T
+    with parts(a, b)_i = sum_jl a_j T[j, l, i] b_l, read off the component formula on basis pairs
+    (one source of truth), reshaped (m, k out): numeric batches then take two matmuls, not one
+    small op per term (~1.4 us each, whatever the batch)."""
+    t = np.array([[parts(list(ej), list(el)) for el in np.eye(k)] for ej in np.eye(m)])
+    return t.reshape(m, -1)
+
+
+def _fixed(a: np.ndarray, table: np.ndarray, k: int) -> np.ndarray:
+    """The map b -> parts(a, b) of ``_table`` per batch element, as M with parts(a, b) = b M:
+    (..., m) -> (..., k, out). Transposed, the matrices H+ / H- of a product."""
+    return (a @ table).reshape(*a.shape[:-1], k, -1)
+
+
+def _bilinear(a: np.ndarray, table: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """parts(a, b) per batch element (``_table``): (..., m), (m, k out), (..., k) -> (..., out)."""
+    return (b[..., None, :] @ _fixed(a, table, b.shape[-1]))[..., 0, :]
+
+
 def _h8(h4, x: Array) -> Array:
     c = _parts(x, 8)
     p, d = h4(c[:4]), h4(c[4:])
@@ -137,31 +157,14 @@ def hplus8(x: Array) -> Array:
     """H+8(x) (eq. 4): vec8(x y) = H+8(x) vec8(y)."""
     if _is_sym(x):
         return _h8(_h4plus, x)
-    x = np.asarray(x, dtype=float)  # read off the product table: one matmul, not 64 stacked entries
-    return np.swapaxes((x @ _PRODUCT).reshape(*x.shape[:-1], 8, 8), -1, -2)
+    return np.swapaxes(_fixed(np.asarray(x, dtype=float), _PRODUCT, 8), -1, -2)
 
 
 def hminus8(x: Array) -> Array:
     """H-8(x) (eq. 4): vec8(y x) = H-8(x) vec8(y)."""
     if _is_sym(x):
         return _h8(_h4minus, x)
-    x = np.asarray(x, dtype=float)
-    return np.swapaxes((x @ _PRODUCT_RIGHT).reshape(*x.shape[:-1], 8, 8), -1, -2)
-
-
-def _table(parts: Callable[[list, list], list], m: int, k: int) -> np.ndarray:
-    """The bilinear map ``parts`` (an m- and a k-vector's components -> components) as a table T
-    with parts(a, b)_i = sum_jl a_j T[j, l, i] b_l, read off the component formula on basis pairs
-    (one source of truth), reshaped (m, k out): numeric batches then take two matmuls, not one
-    small op per term (~1.4 us each, whatever the batch)."""
-    t = np.array([[parts(list(ej), list(el)) for el in np.eye(k)] for ej in np.eye(m)])
-    return t.reshape(m, -1)
-
-
-def _bilinear(a: np.ndarray, table: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a T b per batch element (``_table``): (..., m), (m, k out), (..., k) -> (..., out)."""
-    mat = (a @ table).reshape(*a.shape[:-1], b.shape[-1], -1)
-    return (b[..., None, :] @ mat)[..., 0, :]
+    return np.swapaxes(_fixed(np.asarray(x, dtype=float), _PRODUCT_RIGHT, 8), -1, -2)
 
 
 _Q_PRODUCT = _table(_qmul, 4, 4)
@@ -172,20 +175,20 @@ def hplus4(q: Array) -> Array:
     """H+4(q): vec4(q p) = H+4(q) vec4(p) for quaternions (w x y z), batched over leading axes."""
     if _is_sym(q):
         return _matrix(_h4plus(_parts(q, 4)), q)
-    q = np.asarray(q, dtype=float)
-    return np.swapaxes((q @ _Q_PRODUCT).reshape(*q.shape[:-1], 4, 4), -1, -2)
+    return np.swapaxes(_fixed(np.asarray(q, dtype=float), _Q_PRODUCT, 4), -1, -2)
 
 
 def hminus4(q: Array) -> Array:
     """H-4(q): vec4(p q) = H-4(q) vec4(p)."""
     if _is_sym(q):
         return _matrix(_h4minus(_parts(q, 4)), q)
-    q = np.asarray(q, dtype=float)
-    return np.swapaxes((q @ _Q_PRODUCT_RIGHT).reshape(*q.shape[:-1], 4, 4), -1, -2)
+    return np.swapaxes(_fixed(np.asarray(q, dtype=float), _Q_PRODUCT_RIGHT, 4), -1, -2)
 
 
 def qmul(a: Array, b: Array) -> Array:
-    """Quaternion product a b (w x y z), batched over leading axes (numpy)."""
+    """Quaternion product a b (w x y z), batched over leading axes."""
+    if _is_sym(a) or _is_sym(b):
+        return _join(_qmul(_parts(a, 4), _parts(b, 4)), a if _is_sym(a) else b)
     return _bilinear(np.asarray(a, dtype=float), _Q_PRODUCT, np.asarray(b, dtype=float))
 
 
@@ -259,14 +262,17 @@ def normalize(x: Array) -> Array:
 def from_pose(p: Array, q: Array) -> Array:
     """Unit DQ from position p (3) and unit quaternion q (w, x, y, z) (eq. 8):
     r = q, d = (1/2) (0, p) q = (1/2) (-p.q_v, q_0 p + p x q_v)."""
-    if not (_is_sym(p) or _is_sym(q)):
-        p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
-        return _cat(q, _bilinear(p, _FROM_POSE, q))
-    q0, qv = q[0], q[1:4]
-    return _cat(q, -0.5 * _dot(p, qv), 0.5 * (q0 * p + _cross(p, qv)))
+    if _is_sym(p) or _is_sym(q):
+        return _cat(q, _join(_pose_dual(_parts(p, 3), _parts(q, 4)), q if _is_sym(q) else p))
+    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+    return _cat(q, _bilinear(p, _FROM_POSE, q))
 
 
-_FROM_POSE = _table(lambda p, q: [0.5 * v for v in _qmul([0.0, *p], q)], 3, 4)  # d = p T q
+def _pose_dual(p: list, q: list) -> list:
+    return [0.5 * v for v in _qmul([0.0 * q[0], *p], q)]
+
+
+_FROM_POSE = _table(_pose_dual, 3, 4)  # d = p T q
 
 
 def yaw_quaternion(yaw: Array) -> Array:
@@ -318,12 +324,14 @@ def _sinc_terms(phi2, like: Array):
     # numeric, one branch for the whole batch when it can: a hovering swarm is all small
     count = None if _is_sym(like) else np.count_nonzero(small)
     if count != 0:
+        def series(x, c0, c1, c2):
+            return c0 + x * (c1 + x * c2)
+
         if count is None:
-            cos_s, s_s, c3_s = (c0 + phi2 * (c1 + phi2 * c2) for c0, c1, c2 in _SERIES.T.tolist())
-        else:  # the three series in one pass (numeric ops cost per call, not per element)
-            p2 = np.asarray(phi2)[..., None]
-            series = _SERIES[0] + p2 * (_SERIES[1] + p2 * _SERIES[2])
-            cos_s, s_s, c3_s = series[..., 0], series[..., 1], series[..., 2]
+            cos_s, s_s, c3_s = (series(phi2, *c) for c in _SERIES.T.tolist())
+        else:  # the three in one pass (numeric ops cost per call, not per element)
+            both = series(np.asarray(phi2)[..., None], *_SERIES)
+            cos_s, s_s, c3_s = both[..., 0], both[..., 1], both[..., 2]
             if count == np.size(small):
                 return cos_s, s_s, c3_s
     safe2 = phi2 if count == 0 else _where(small, 1.0, phi2, like)

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from commander import dq
 from sim_stub import config as C
 from sim_stub.params import NAMES, decode, encode
 from sim_stub.vehicle import ACCEPTED, DENIED, IN_AIR, LS_LANDING, LS_TAKEOFF, UNSUPPORTED, Vehicle
@@ -358,9 +359,7 @@ class MavlinkIO:
         vel = ph.v + ph.noise_v
         vel_ned = _ned(vel)
         q_enu = ph.attitude()
-        from sim_stub.physics import qmul
-
-        q_ned = qmul(qmul(np.broadcast_to(_Q_T, q_enu.shape), q_enu), np.broadcast_to(_Q_F, q_enu.shape))
+        q_ned = dq.qmul(dq.qmul(_Q_T, q_enu), _Q_F)
         w, x, y, z = q_ned.T
         roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)) + ph.noise_a[:, 0]
         pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1, 1)) + ph.noise_a[:, 1]

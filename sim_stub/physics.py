@@ -18,16 +18,6 @@ G = 9.80665
 _Z8 = np.zeros(4)
 
 
-def _q8(q: np.ndarray) -> np.ndarray:
-    """Quaternion(s) (...,4) as rotation-only DQs (...,8), to reuse dq.mul for products."""
-    return np.concatenate([q, np.zeros(q.shape[:-1] + (4,))], axis=-1)
-
-
-def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Quaternion product through the DQ algebra (real part of a rotation-only DQ product)."""
-    return dq.mul(_q8(a), _q8(b))[..., :4]
-
-
 def tilt_quaternion(thrust_dir: np.ndarray) -> np.ndarray:
     """Shortest rotation taking world +z to the unit vectors thrust_dir (n,3)."""
     t = thrust_dir / np.linalg.norm(thrust_dir, axis=-1, keepdims=True)
@@ -47,7 +37,7 @@ def tilt_from_rp(roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:
     z = np.zeros_like(roll)
     qy = np.stack([cp, z, sp, z], axis=-1)
     qx = np.stack([cr, sr, z, z], axis=-1)
-    return qmul(qy, qx)
+    return dq.qmul(qy, qx)
 
 
 class Physics:
@@ -98,7 +88,7 @@ class Physics:
 
     def attitude(self) -> np.ndarray:
         """(n,4) full attitude quaternion ENU<-FLU (tilt applied to the heading)."""
-        return qmul(self.tilt, self.x[:, :4])
+        return dq.qmul(self.tilt, self.x[:, :4])
 
     def truth(self, i: int | slice = slice(None)) -> np.ndarray:
         """Unit DQ pose(s) with the full attitude, world ENU."""
@@ -130,7 +120,7 @@ class Physics:
             v_new = v_new + (np.asarray(p.wind) * 0.05 + self.gust * 0.2) * dt / max(p.tau, dt)
         # --- attitude-command vehicles: thrust along body up, gravity, linear drag
         if self.att_mode.any():
-            q_att = qmul(tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1]), self.x[:, :4])
+            q_att = dq.qmul(tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1]), self.x[:, :4])
             up = self._rotate(q_att, np.array([0.0, 0.0, 1.0]))
             a = up * (G * self.thrust / self.hover_thrust)[:, None] - np.array([0.0, 0.0, G])
             a = a - 0.3 * self.v
@@ -168,8 +158,8 @@ class Physics:
             tq = tilt_quaternion(thrust_dir) if p.tilt else np.tile([1.0, 0, 0, 0], (self.n, 1))
             if self.att_mode.any():
                 # express the heading-frame roll/pitch setpoint as a world-frame tilt
-                qa = qmul(
-                    qmul(self.x[:, :4], tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1])),
+                qa = dq.qmul(
+                    dq.qmul(self.x[:, :4], tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1])),
                     self.x[:, :4] * np.array([1.0, -1, -1, -1]),
                 )
                 tq = np.where(self.att_mode[:, None], qa, tq)
@@ -186,7 +176,7 @@ class Physics:
         """Rotate vector v by quaternions q (n,4) using the DQ algebra's products."""
         vq = np.broadcast_to(np.concatenate([[0.0], v]), q.shape)
         qc = q * np.array([1.0, -1, -1, -1])
-        return qmul(qmul(q, vq), qc)[:, 1:]
+        return dq.qmul(dq.qmul(q, vq), qc)[:, 1:]
 
     def place(self, i: int, pos: np.ndarray, yaw: float) -> None:
         """Teleport vehicle i (tests, resets)."""
