@@ -179,34 +179,73 @@ def test_large_ring_solved_without_fallback(monkeypatch):
     assert np.abs(c["u"] - s["u"]).max() < 1e-5 * np.abs(s["u"]).max()
 
 
-def test_compiled_linearisation_leaves_no_files_behind(tmp_path):
-    # CasADi's JIT writes C sources; they go to a private temp dir, never the operator's cwd
+def test_compiled_code_leaves_no_files_behind(tmp_path):
+    # CasADi's JIT and the condensing's compile write C sources; they go to a private temp dir,
+    # never the operator's cwd
     import subprocess
     import sys
 
     code = ("from commander.netmpc.model import VehicleModel, compiled_error_linearisation as c; "
-            "print(c(VehicleModel(0.2), 2).name())")
+            "from commander.netmpc import native; "
+            "print(c(VehicleModel(0.2), 2).name(), native.kernels() is not None)")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                          timeout=120)
-    assert out.returncode == 0 and "dq_lin_e_c" in out.stdout, out.stderr
+    assert out.returncode == 0 and "dq_lin_e_c True" in out.stdout, out.stderr
     assert list(tmp_path.iterdir()) == [] and "WARNING" not in out.stderr
 
 
-def test_compiled_linearisation_falls_back_when_the_compiler_refuses_flags(tmp_path):
+def test_compiled_code_falls_back_when_the_compiler_refuses_flags(tmp_path):
     # -march=native first; a compiler that refuses it gets the generic flags (no warning), one
-    # that refuses everything leaves the interpreted function (with a warning)
+    # that refuses everything leaves the interpreted linearisation and numpy's condensing (with
+    # a warning each), and that backend still solves
     import subprocess
     import sys
 
-    for flags, compiled in (("(['-O2', '-mno-such-option'], ['-O2'])", True),
-                            ("(['-mno-such-option'],)", False)):
-        code = ("import commander.netmpc.model as m; m._JIT_FLAGS = " + flags + "; "
-                "print(m.compiled_error_linearisation(m.VehicleModel(0.2), 2).name())")
+    for flags, compiled in (("(['-mno-such-option'], [])", True), ("(['-mno-such-option'],)", False)):
+        code = ("import numpy as np; import commander.netmpc.model as m; m.native.FLAGS = " + flags + "; "
+                "from commander.bench import ClosedLoop; c = ClosedLoop(6, rti=True).fly(3); "
+                "b = next(iter(c.mpc._problems.values())); "
+                "print(m.compiled_error_linearisation(m.VehicleModel(0.2), 2).name(), b._c is not None, "
+                "c.fails, np.isfinite(c.x).all())")
         out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                              timeout=120)
         assert out.returncode == 0, out.stderr
-        assert ("dq_lin_e_c" in out.stdout) == compiled, out.stderr
+        name, kernel, fails, finite = out.stdout.split()
+        assert ("dq_lin_e_c" in name) == compiled and kernel == str(compiled), out.stdout
+        assert fails == "0" and finite == "True", out.stdout
         assert ("no JIT for the DQ linearisation" in out.stderr) != compiled, out.stderr
+        assert ("no compiled condensing" in out.stderr) != compiled, out.stderr
+
+
+@pytest.mark.parametrize("terminal_weight", [1.0, 3.0])
+def test_compiled_condensing_is_numpys(terminal_weight):
+    # the C loops against the numpy ones on the same linearisation, mid-climb (inputs at their
+    # bounds, every stage different), through the whole preparation's products
+    from commander.bench import ClosedLoop
+
+    cl = ClosedLoop(6, rti=True, terminal_weight=terminal_weight).fly(4)
+    be = next(iter(cl.mpc._problems.values()))
+    assert be._c is not None
+    p = be._prep
+    args = (p.xbar[:, 0], p.xref, p.xbar, p.ubar)
+    emap, e0, aug, pos, pb1, reach = (np.array(a) for a in be._condense(*args))
+    S = aug[..., condensed._C0:]
+    be._sw[:] = (S if be._wk_root is None else S * be._wk_root[None, :, None, None]).reshape(6, 8 * H, be.nb)
+    stats = [np.array(a) for a in be._column_stats()]
+    be._aug[:, 1:] = be._pos[:] = be._reach[:] = np.nan  # nothing carried over from the C pass
+    be._aug[:, 1:, :, condensed._C0:] = 0.0
+    be._pos[..., condensed._C0:] = 0.0
+    c, be._c = be._c, None
+    try:
+        ref = be._condense(*args)
+        ref_stats = be._column_stats()
+    finally:
+        be._c = c
+    assert np.abs(aug).max() > 0.1 and np.abs(S).max() > 0.01
+    for got, want in zip((emap, e0, aug, pos, pb1, reach), ref):
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+    for got, want in zip(stats, ref_stats):
+        assert np.allclose(got, want, rtol=1e-10, atol=1e-12)
 
 
 def test_feedback_phase_solves_the_prepared_qp_from_the_measured_pose():

@@ -26,9 +26,10 @@ import scipy.sparse as sp
 
 from commander import dq
 
+from . import native
 from .config import MpcConfig
 from .model import VehicleModel, compiled_error_linearisation
-from .pdas import KroneckerSystem, Rows, solve
+from .pdas import KroneckerSystem, Rows, column_stats, solve
 from .problem import Layout
 from .qp import QpBackend
 
@@ -133,6 +134,8 @@ class CondensedBackend:
         # the condensing's workspace, columns [offset | d/d e_0 (8) | inputs], see _condense
         self._aug = np.zeros((n, H + 1, 8, _C0 + self.nb))
         self._aug[:, 0, :, 1:_C0] = np.eye(8)
+        self._pos = np.zeros((n, H, 3, _C0 + self.nb))
+        self._reach = np.zeros(n)
         self._prep: _Prepared | None = None
         self._states: _States | None = None  # the last solution's, until formed
         lin = compiled_error_linearisation(model, n * H)
@@ -158,10 +161,21 @@ class CondensedBackend:
         wk[-1] = cfg.terminal_weight
         # square roots of the stage weights, folded into S and s; None for the default all-ones
         self._wk_root = None if cfg.terminal_weight == 1.0 else np.sqrt(wk)
+        # S with those folded in: the workspace's view, else a buffer of its own
+        S = self._aug[:, 1:, :, _C0:]
+        self._sw = S.reshape(n, 8 * H, self.nb) if self._wk_root is None else np.zeros((n, 8 * H, self.nb))
+        self._stats = (np.zeros((n, self.nb)), np.zeros((8 * H, self.nb)), np.zeros(n))  # column_stats(sw)
+        self._c = native.kernels()  # the condensing's loops compiled (None: numpy runs them)
+        self._fr = np.arange(6, dtype=np.intc)[self.free]
+        ptr = native.ptr  # (~3 us each: taken once, for memory that stays put)
+        self._c_args = (n, H, mf, ptr(self._fr), _C0 + self.nb,
+                        *map(ptr, [*self._out[:6], self._aug, self._pos, self._reach]))
+        self._c_stats_args = (n, H, mf, ptr(self._sw), self._sw.strides[0] // 8, self._sw.strides[1] // 8,
+                              *map(ptr, self._stats))
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis
         self._w_op = w if n <= 256 else sp.csr_matrix(w)
         self._s_eig: tuple[np.ndarray, np.ndarray] | None = None  # and its input basis, refreshed
-        self._s_bar = np.zeros((8 * H, self.nb))
+        self._s_bar, self._s_bar2 = np.zeros((8 * H, self.nb)), 0.0  # and its squared norm
         self._refresh = False
         self.hi = np.tile(umax[self.free], H)[None].repeat(n, 0)
         self.lo = -self.hi
@@ -198,44 +212,55 @@ class CondensedBackend:
         self._lam = self._u = None
 
     # ----------------------------------------------------------------- linearise + condense
-    def _linearise(self, xref, xbar, ubar) -> tuple:
+    def _linearise(self, xref, xbar, ubar) -> None:
         """The compiled linearisation over all vehicles x stages, through CasADi's buffer API
         (numpy memory in and out: converting its DM outputs cost more than evaluating them)."""
-        n, H = self.n, self.H
+        H = self.H
         xb, ub, xb1, xd, xd1 = self._in
         xb[:], ub[:], xb1[:], xd[:], xd1[:] = xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:]
         self._eval()
-        ae, be, ce, pa, pb, pc, pb1 = self._out
-
-        def blocks(m, rows, width):  # memory (cols, width, rows) -> (n, H, rows, width)
-            return m.reshape(n, H, width, rows).transpose(0, 1, 3, 2)
-
-        return (blocks(ae, 8, 8), blocks(be, 8, 6)[..., self.free], ce.reshape(n, H, 8),
-                blocks(pa, 3, 8), blocks(pb, 3, 6)[..., self.free], pc.reshape(n, H, 3), pb1.reshape(n, H, 3))
 
     def _condense(self, x0, xref, xbar, ubar) -> tuple:
-        n, H, mf = self.n, self.H, self.mf
-        ae, be, ce, pa, pb, pc, pb1 = self._linearise(xref, xbar, ubar)
+        """[s_k | Phi_k | S_k] as one (8, 9 + nb) matrix per vehicle and stage: the offset, its
+        sensitivity to e_0 (for the feedback phase) and the inputs', and the same for the
+        positions; by condense.c, or by numpy without a compiler (``_condense_numpy``)."""
+        n, H = self.n, self.H
+        self._linearise(xref, xbar, ubar)
         emap = dq.error_matrix(xref[:, 0])
         e0 = dq.IDENTITY - (emap @ x0[..., None])[..., 0]
-        # [s_k | Phi_k | S_k] as one (8, 9 + nb) matrix per vehicle and stage: the offset, its
-        # sensitivity to e_0 (for the feedback phase) and the inputs'. e_{k+1} = Ae_k e_k + Be_k
-        # u_k + ce_k is then one batched product over the columns that can be nonzero before
-        # stage k (S is block lower triangular), with the B_k placed beforehand. The buffer is
-        # reused: above the block diagonal it stays zero, Phi_0 = I from its allocation.
-        aug = self._aug
-        aug[:, 0, :, 0] = e0
+        self._aug[:, 0, :, 0] = e0
+        if self._c is not None:
+            self._c.condense(*self._c_args)
+        else:
+            self._condense_numpy()
+        return emap, e0, self._aug[:, 1:], self._pos, self._out[6].reshape(n, H, 3), self._reach
+
+    def _condense_numpy(self) -> None:
+        """condense.c's ``condense`` in batched products over the vehicles. e_{k+1} = Ae_k e_k +
+        Be_k u_k + ce_k is one product over the columns that can be nonzero before stage k (S is
+        block lower triangular), with the B_k placed beforehand. The workspace is reused: above
+        the block diagonal it stays zero, Phi_0 = I from its allocation."""
+        n, H, mf = self.n, self.H, self.mf
+
+        def blocks(m, rows, width):  # CasADi's memory (cols, width, rows) -> (n, H, rows, width)
+            return m.reshape(n, H, width, rows).transpose(0, 1, 3, 2)
+
+        ae, be, ce, pa, pb, pc, _ = self._out
+        ae, be, pa, pb = blocks(ae, 8, 8), blocks(be, 8, 6)[..., self.free], blocks(pa, 3, 8), \
+            blocks(pb, 3, 6)[..., self.free]
+        aug, pos = self._aug, self._pos
         kk = np.arange(H)
         aug[:, 1:, :, _C0:].reshape(n, H, 8, H, mf)[:, kk, :, kk] = be.transpose(1, 0, 2, 3)  # all B_k
         for k in range(H):
             c = _C0 + k * mf
             np.matmul(ae[:, k], aug[:, k, :, :c], out=aug[:, k + 1, :, :c])
-            aug[:, k + 1, :, 0] += ce[:, k]
+            aug[:, k + 1, :, 0] += ce.reshape(n, H, 8)[:, k]
         # positions p_{k+1} = Pa_k e_k + Pb_k u_k + pc_k, all stages in one product
-        pos = pa @ aug[:, :H]
+        np.matmul(pa, aug[:, :H], out=pos)
         pos[..., _C0:].reshape(n, H, 3, H, mf)[:, kk, :, kk] += pb.transpose(1, 0, 2, 3)
-        pos[..., 0] += pc
-        return emap, e0, aug[:, 1:], pos, pb1
+        pos[..., 0] += pc.reshape(n, H, 3)
+        T = pos[..., _C0:]
+        self._reach[:] = np.sqrt(np.einsum("nkab,nkab->nk", T, T).max(axis=1))
 
     # ------------------------------------------------------------------------- rows
     def _positions(self, T, t, u: np.ndarray) -> np.ndarray:
@@ -389,10 +414,20 @@ class CondensedBackend:
         moved by more than 2.5 % (~5 % of the Gram matrix) or the last tick's CG needed more
         than 3 iterations per solve (an eigh is ~0.3 ms: a third of a 6-vehicle tick, nothing at
         100 vehicles where CG iterations cost ~1 ms each)."""
-        moved = np.linalg.norm(sbar - self._s_bar) > 0.025 * np.linalg.norm(self._s_bar)
-        if self._s_eig is None or moved or self._refresh:
-            self._s_eig, self._s_bar = np.linalg.eigh(sbar.T @ sbar), sbar
+        d = (sbar - self._s_bar).ravel()
+        if self._s_eig is None or d @ d > 0.025 ** 2 * self._s_bar2 or self._refresh:
+            self._s_eig, self._s_bar = np.linalg.eigh(sbar.T @ sbar), sbar.copy()  # (sbar: a buffer)
+            self._s_bar2 = float(sbar.ravel() @ sbar.ravel())
         return self._s_eig
+
+    def _column_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """pdas.column_stats of the weighted sensitivities, into the backend's buffers."""
+        if self._c is not None:
+            self._c.column_stats(*self._c_stats_args)
+        else:
+            for buf, v in zip(self._stats, column_stats(self._sw)):
+                buf[:] = v
+        return self._stats
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
         """A plan (n, H mf) moved one stage on, the last stage repeated: the next warm start."""
@@ -433,21 +468,22 @@ class CondensedBackend:
             self.pairs = np.concatenate([self._range, sep])
         else:
             self.pairs = self._range
-        emap, e0, aug, pos, pb1 = self._condense(x0, xref, xbar, ubar)
+        emap, e0, aug, pos, pb1, reach = self._condense(x0, xref, xbar, ubar)
         S = aug[..., _C0:]
         # the default needs no weighting pass over S: a view of the workspace
-        Sw = (S if self._wk_root is None else S * self._wk_root[None, :, None, None]).reshape(n, 8 * H, nb)
+        Sw = self._sw
+        if self._wk_root is not None:
+            np.multiply(S, self._wk_root[None, :, None, None], out=Sw.reshape(S.shape))
         T = pos[..., _C0:]
         curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
-        sbar = np.einsum("nij->ij", Sw) / n  # (a strided mean is twice as slow)
-        system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(sbar), curvature,
-                                 sbar=sbar, tol=_CG_TOL, u_tol=_CG_U_TOL)
+        stats = self._column_stats()
+        system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(stats[1]),
+                                 curvature, stats=stats, tol=_CG_TOL, u_tol=_CG_U_TOL)
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
         normals = self._pair_normals(pb1)
         p0 = self._positions(T, pos[..., 0], u0)
-        reach = np.sqrt(np.einsum("nkab,nkab->nk", T, T).max(axis=1))
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float((uref ** 2).sum())) \
             if cfg.input_cost == "deviation" else None
         phi = np.concatenate([aug[..., 1:_C0].reshape(n, 8 * H, 8), pos[..., 1:_C0].reshape(n, 3 * H, 8)],

@@ -7,11 +7,12 @@ all vehicles x horizon with ``Function.map`` so a tick costs one call, not n H P
 from __future__ import annotations
 
 import logging
-import tempfile
 
 import casadi as ca
 
 from commander import dq
+
+from . import native
 
 
 class VehicleModel:
@@ -78,9 +79,6 @@ def error_state_linearisation(model: VehicleModel) -> ca.Function:
 
 
 _COMPILED: dict[float, ca.Function] = {}
-# compiled where it runs (a temp dir per process, never shipped), so for the host's own CPU
-_JIT_FLAGS = (["-O2", "-march=native"], ["-O2"])
-_JIT_DIR: list[tempfile.TemporaryDirectory] = []  # made on first use, removed when the process exits
 
 
 def compiled_error_linearisation(model: VehicleModel, count: int) -> ca.Function:
@@ -92,19 +90,17 @@ def compiled_error_linearisation(model: VehicleModel, count: int) -> ca.Function
     machine is used.
     """
     if model.ts not in _COMPILED:
-        if not _JIT_DIR:
-            _JIT_DIR.append(tempfile.TemporaryDirectory(prefix="netmpc-jit-"))
         fn = error_state_linearisation(model)
         ins = [ca.SX.sym(nm, *fn.size_in(i)) for i, nm in enumerate(fn.name_in())]
         log = logging.getLogger(__name__)
-        for flags in _JIT_FLAGS:
+        for flags in native.FLAGS:
             try:
                 _COMPILED[model.ts] = ca.Function(
                     "dq_lin_e_c", ins, fn.call(ins), fn.name_in(), fn.name_out(),
                     {"cse": True, "jit": True, "jit_cleanup": False, "compiler": "shell",
                      # sources and library in a private temp dir removed at exit (not the user's cwd)
-                     "jit_options": {"flags": flags, "verbose": False, "directory": _JIT_DIR[0].name,
-                                     "cleanup": False}})
+                     "jit_options": {"flags": ["-O2", *flags], "verbose": False,
+                                     "directory": native.build_dir(), "cleanup": False}})
                 break
             except RuntimeError as exc:
                 log.debug("JIT of the DQ linearisation with %s failed: %s", flags, exc)

@@ -60,6 +60,17 @@ class System(Protocol):
 _ALIKE = 0.25
 
 
+def column_stats(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ss, sbar, spread) of s (n, R, nb): each vehicle's column sums of squares (n, nb), the
+    mean over vehicles (R, nb) and |S_i - S_bar|_F^2 (n,), without a copy of s (as condense.c's
+    ``column_stats``)."""
+    n = s.shape[0]
+    ss = np.einsum("nij,nij->nj", s, s)
+    sbar = np.einsum("nij->ij", s) / n  # (a strided mean is twice as slow)
+    spread = ss.sum(axis=1) - 2 * np.einsum("nij,ij->n", s, sbar) + float((sbar ** 2).sum())
+    return ss, sbar, spread
+
+
 class KroneckerSystem:
     """K = 2 S^T (W kron I8) S + 2 r I with S block-diagonal over vehicles, never formed.
 
@@ -70,7 +81,8 @@ class KroneckerSystem:
     vehicle's own body frame, so near the references the S_i differ only by the headings: CG
     needs a handful of iterations, whatever the graph's conditioning (far from them, the yaw
     columns grow with each vehicle's offset: see ``uniform``).
-    ``s_eig`` may be an older tick's spectrum (it only has to be close: CG corrects the rest).
+    ``s_eig`` may be an older tick's spectrum (it only has to be close: CG corrects the rest);
+    ``stats`` are ``column_stats(s)`` when the caller has them.
     ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
     curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is each
     vehicle's masked diagonal block instead (block Jacobi).
@@ -79,7 +91,7 @@ class KroneckerSystem:
     def __init__(self, s: np.ndarray, w: np.ndarray | sp.csr_matrix, r: float,
                  w_eig: tuple[np.ndarray, np.ndarray], s_eig: tuple[np.ndarray, np.ndarray],
                  extra: tuple[Rows, np.ndarray] | None = None, tol: float = 1e-10, max_iter: int = 300,
-                 sbar: np.ndarray | None = None, u_tol: float = 0.0) -> None:
+                 stats: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, u_tol: float = 0.0) -> None:
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
@@ -89,16 +101,13 @@ class KroneckerSystem:
         # K >= 2 r I (also on the tight rows' null space), so a residual below 2 r u_tol puts the
         # solution within u_tol (2-norm over the whole plan) of the exact one, however small
         self._floor = (2.0 * r * u_tol) ** 2
-        ss = np.einsum("nij,nij->nj", s, s)
+        ss, sbar, spread = column_stats(s) if stats is None else stats
         self.diag = 2.0 * w.diagonal()[:, None] * ss + 2.0 * r
         lam_w, self.vw = w_eig
         lam_s, self.vs = s_eig
         # the Kronecker preconditioner assumes S_i ~ S_bar; far from the references (a formation
         # change of tens of metres) the yaw columns differ with each vehicle's offset
-        sbar = s.mean(axis=0) if sbar is None else sbar
-        nbar = float((sbar ** 2).sum())  # |S_i - S_bar|^2 without a copy of S:
-        spread = ss.sum(axis=1) - 2 * np.einsum("nij,ij->n", s, sbar) + nbar
-        self.uniform = bool(spread.max() <= _ALIKE ** 2 * nbar)
+        self.uniform = bool(spread.max() <= _ALIKE ** 2 * float((sbar ** 2).sum()))
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
         self.iterations = 0
         self._blocks: np.ndarray | None = None  # block Jacobi: each vehicle's 2 w_ii S^T S + 2 r I

@@ -1,0 +1,146 @@
+/* The condensing's loops (condensed.py), compiled for the host by native.py.
+ *
+ * numpy runs them as ~40 batched calls a tick, and at a few vehicles the calls, not the
+ * arithmetic, are the cost; here they are one pass over the workspace, in the same layouts.
+ * Every loop over columns is contiguous, for the compiler to vectorise.
+ */
+#include <math.h>
+#include <stddef.h>
+
+typedef double v4 __attribute__((vector_size(32)));
+typedef double v4u __attribute__((vector_size(32), aligned(8), may_alias)); /* unaligned access */
+
+/* out (8 rows of stride C) = A in, po (3 rows) = Pa in, on columns [0, c): four columns at a time,
+ * each row of in loaded once for all eleven products (a product per row pair loads and stores
+ * the output at every step: 2.2x slower). tri: A's upper-right quarter is zero. */
+static void product(const double *restrict A, const double *restrict Pa, const double *restrict in, int C, int c,
+                    double *restrict out, double *restrict po, int tri)
+{
+    int j = 0;
+    for (; j + 4 <= c; j += 4) {
+        v4 x[8];
+        for (int m = 0; m < 8; ++m)
+            x[m] = *(const v4u *)(in + (size_t)m * C + j);
+        for (int r = 0; r < 8; ++r) {
+            v4 acc = A[r] * x[0];
+            const int me = (tri && r < 4) ? 4 : 8;
+            for (int m = 1; m < me; ++m)
+                acc += A[m * 8 + r] * x[m];
+            *(v4u *)(out + (size_t)r * C + j) = acc;
+        }
+        for (int r = 0; r < 3; ++r) {
+            v4 acc = Pa[r] * x[0];
+            for (int m = 1; m < 8; ++m)
+                acc += Pa[m * 3 + r] * x[m];
+            *(v4u *)(po + (size_t)r * C + j) = acc;
+        }
+    }
+    for (; j < c; ++j) {
+        double x[8];
+        for (int m = 0; m < 8; ++m)
+            x[m] = in[(size_t)m * C + j];
+        for (int r = 0; r < 8; ++r) {
+            double acc = 0.0;
+            for (int m = 0; m < 8; ++m)
+                acc += A[m * 8 + r] * x[m];
+            out[(size_t)r * C + j] = acc;
+        }
+        for (int r = 0; r < 3; ++r) {
+            double acc = 0.0;
+            for (int m = 0; m < 8; ++m)
+                acc += Pa[m * 3 + r] * x[m];
+            po[(size_t)r * C + j] = acc;
+        }
+    }
+}
+
+/* The recursion e_{k+1} = Ae_k e_k + Be_k u_k + ce_k on [s_k | Phi_k | S_k] (aug, row-major
+ * (n, H+1, 8, C), C = 9 + H mf; stage 0 holds [e_0 | I | 0]) and the positions
+ * p_{k+1} = Pa_k e_k + Pb_k u_k + pc_k on the same columns (pos, (n, H, 3, C)), as
+ * CondensedBackend._condense_numpy. The linearisation is CasADi's memory: per point (vehicle
+ * i, stage k; p = i H + k) column-major blocks Ae 8x8, Be 8x6, ce 8, Pa 3x8, Pb 3x6, pc 3; fr
+ * (mf) are Be's and Pb's columns that are inputs. Columns past stage k's inputs are never
+ * written: they stay the zeros they were allocated as. Ae's upper-right quarter is zero (a
+ * product of DQ multiplication matrices) and is skipped when it is. reach[i] = max_k |T_k|_F,
+ * T the positions' input columns. */
+void condense(int n, int H, int mf, const int *restrict fr, int C,
+              const double *restrict ae, const double *restrict be, const double *restrict ce,
+              const double *restrict pa, const double *restrict pb, const double *restrict pc,
+              double *restrict aug, double *restrict pos, double *restrict reach)
+{
+    for (int i = 0; i < n; ++i) {
+        double top = 0.0;
+        for (int k = 0; k < H; ++k) {
+            const size_t p = (size_t)i * H + k;
+            const double *A = ae + 64 * p, *B = be + 48 * p, *Pa = pa + 24 * p, *Pb = pb + 18 * p;
+            const double *in = aug + ((size_t)i * (H + 1) + k) * 8 * C;
+            double *out = aug + ((size_t)i * (H + 1) + k + 1) * 8 * C;
+            double *po = pos + p * 3 * C;
+            const int c = 9 + k * mf;
+            int tri = 1;
+            for (int m = 4; m < 8; ++m)
+                for (int r = 0; r < 4; ++r)
+                    tri &= A[m * 8 + r] == 0.0;
+            product(A, Pa, in, C, c, out, po, tri);
+            for (int r = 0; r < 8; ++r) {
+                out[(size_t)r * C] += ce[8 * p + r];
+                for (int j = 0; j < mf; ++j)
+                    out[(size_t)r * C + c + j] = B[fr[j] * 8 + r];
+            }
+            double t2 = 0.0;
+            for (int r = 0; r < 3; ++r) {
+                po[(size_t)r * C] += pc[3 * p + r];
+                for (int j = 0; j < mf; ++j)
+                    po[(size_t)r * C + c + j] = Pb[fr[j] * 3 + r];
+                for (int j = 9; j < c + mf; ++j)
+                    t2 += po[(size_t)r * C + j] * po[(size_t)r * C + j];
+            }
+            top = t2 > top ? t2 : top;
+        }
+        reach[i] = sqrt(top);
+    }
+}
+
+/* For KroneckerSystem: s (n, 8H, nb = H mf) at strides (vs, rs) in doubles, columns contiguous,
+ * block lower triangular (row block k's columns from (k+1) mf on are zero and not read).
+ * ss (n, nb) its column sums of squares, sbar (8H, nb) the mean over vehicles, spread (n)
+ * |S_i - S_bar|_F^2. */
+void column_stats(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, ptrdiff_t rs,
+                  double *restrict ss, double *restrict sbar, double *restrict spread)
+{
+    const int nb = H * mf, R = 8 * H;
+    for (size_t q = 0; q < (size_t)R * nb; ++q)
+        sbar[q] = 0.0;
+    for (size_t q = 0; q < (size_t)n * nb; ++q)
+        ss[q] = 0.0;
+    for (int i = 0; i < n; ++i) {
+        double *restrict si = ss + (size_t)i * nb;
+        for (int r = 0; r < R; ++r) {
+            const double *restrict x = s + i * vs + r * rs;
+            double *restrict b = sbar + (size_t)r * nb;
+            const int w = (r / 8 + 1) * mf;
+            for (int j = 0; j < w; ++j) {
+                si[j] += x[j] * x[j];
+                b[j] += x[j];
+            }
+        }
+    }
+    for (size_t q = 0; q < (size_t)R * nb; ++q)
+        sbar[q] /= n;
+    double acc[nb]; /* per column: one running sum would be a chain of dependent adds */
+    for (int i = 0; i < n; ++i) {
+        for (int j = 0; j < nb; ++j)
+            acc[j] = 0.0;
+        for (int r = 0; r < R; ++r) {
+            const double *restrict x = s + i * vs + r * rs;
+            const double *restrict b = sbar + (size_t)r * nb;
+            const int w = (r / 8 + 1) * mf;
+            for (int j = 0; j < w; ++j)
+                acc[j] += (x[j] - b[j]) * (x[j] - b[j]);
+        }
+        double d2 = 0.0;
+        for (int j = 0; j < nb; ++j)
+            d2 += acc[j];
+        spread[i] = d2;
+    }
+}

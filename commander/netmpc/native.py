@@ -1,0 +1,70 @@
+"""Code compiled where it runs: CasADi's JIT of the linearisation and the condensing's C loops.
+
+Both are built by the system C compiler in one private temp dir per process (removed at exit,
+never the operator's cwd), for the host's own CPU when the compiler knows it (-march=native:
+its FMA), else generic; without a compiler the callers keep their interpreted / numpy paths.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import subprocess
+import tempfile
+from importlib import resources
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+FLAGS = (["-march=native"], [])  # the host tuning, tried in order (each caller sets its -O)
+_DIR: list[tempfile.TemporaryDirectory] = []  # made on first use
+_KERNELS: list[ctypes.CDLL | None] = []  # loaded on first use (None: no compiler)
+_PTR = ctypes.c_void_p
+_I = ctypes.c_int
+
+
+def build_dir() -> str:
+    if not _DIR:
+        _DIR.append(tempfile.TemporaryDirectory(prefix="netmpc-jit-"))
+    return _DIR[0].name
+
+
+def kernels() -> ctypes.CDLL | None:
+    """condense.c's functions (``condense``, ``column_stats``) with their signatures; None when
+    no flags compile it (logged once)."""
+    if not _KERNELS:
+        _KERNELS.append(_compile())
+    return _KERNELS[0]
+
+
+def _compile() -> ctypes.CDLL | None:
+    src = resources.files(__package__).joinpath("condense.c")
+    out = os.path.join(build_dir(), "condense.so")
+    cc = os.environ.get("CC", "cc")
+    with resources.as_file(src) as path:
+        for flags in FLAGS:
+            cmd = [cc, "-O3", *flags, "-shared", "-fPIC", "-o", out, str(path), "-lm"]
+            try:
+                done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+            except (OSError, subprocess.TimeoutExpired) as exc:
+                log.debug("compiling the condensing with %s failed: %s", flags, exc)
+                continue
+            if done.returncode == 0:
+                break
+            log.debug("compiling the condensing with %s failed: %s", flags, done.stderr.strip())
+        else:
+            log.warning("no compiled condensing (no working C compiler); numpy runs it")
+            return None
+    lib = ctypes.CDLL(out)
+    lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 9
+    lib.condense.restype = None
+    lib.column_stats.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, _PTR, _PTR]
+    lib.column_stats.restype = None
+    return lib
+
+
+def ptr(a: np.ndarray) -> int:
+    """The address of ``a``'s first element (C-contiguous float64 / int32 callers' arrays)."""
+    return a.ctypes.data
