@@ -77,6 +77,27 @@ def test_model_jacobian_matches_finite_differences():
     assert isinstance(m.mapped("lin", 4), ca.Function)
 
 
+def test_compiled_point_functions_are_dqs():
+    # the plan's states and the linearisation point, compiled from commander.dq's formulas and
+    # batched through the buffer API, against the numpy ones: poses on both sides of the double
+    # cover, off the unit manifold as a linear model's prediction is
+    from commander.netmpc.model import Batched, compiled, hold_point, plan_state, point_function
+
+    rng = np.random.default_rng(5)
+    xd = dq.from_pose(rng.normal(size=(3, 4, 3)), dq.normalize(rng.normal(size=(3, 4, 8)))[..., :4])
+    e = 0.05 * rng.normal(size=(3, 4, 8))
+    x = dq.mul(xd, dq.conj(dq.IDENTITY - e))
+    x = np.where(rng.random((3, 4, 1)) < 0.5, -x, x)
+    plan = Batched(compiled(point_function("dq_plan_state", plan_state)), (3, 4))
+    hold = Batched(compiled(point_function("dq_hold_point", hold_point)), (3, 4))
+    assert "_c" in plan._fn.name() and "_c" in hold._fn.name()  # the JIT'd ones
+    assert np.allclose(plan(xd, e)[0], dq.mul(xd, dq.conj(dq.IDENTITY - e)), rtol=0, atol=1e-14)
+    side, held = (a.copy() for a in hold(x, xd))
+    assert np.allclose(side, dq.canonicalize(x, xd), rtol=0, atol=1e-14)
+    assert np.allclose(held, dq.canonicalize(dq.normalize(x), xd), rtol=0, atol=1e-14)
+    assert (np.sign(side[..., 0]) != np.sign(x[..., 0])).any()  # some were flipped
+
+
 def test_moving_reference_tracked_with_feed_forward():
     v = np.array([1.0, 0.5, 0.2])
     x0 = dq.from_position_yaw(HEXAGON, np.zeros(6))

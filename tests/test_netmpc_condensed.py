@@ -185,9 +185,9 @@ def test_compiled_code_leaves_no_files_behind(tmp_path):
     import subprocess
     import sys
 
-    code = ("from commander.netmpc.model import VehicleModel, compiled_error_linearisation as c; "
+    code = ("from commander.netmpc.model import VehicleModel, compiled, error_state_linearisation as e; "
             "from commander.netmpc import native; "
-            "print(c(VehicleModel(0.2), 2).name(), native.kernels() is not None)")
+            "print(compiled(e(VehicleModel(0.2)), 0.2).name(), native.kernels() is not None)")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0 and "dq_lin_e_c True" in out.stdout, out.stderr
@@ -205,22 +205,23 @@ def test_compiled_code_falls_back_when_the_compiler_refuses_flags(tmp_path):
         code = ("import numpy as np; import commander.netmpc.model as m; m.native.FLAGS = " + flags + "; "
                 "from commander.bench import ClosedLoop; c = ClosedLoop(6, rti=True).fly(3); "
                 "b = next(iter(c.mpc._problems.values())); "
-                "print(m.compiled_error_linearisation(m.VehicleModel(0.2), 2).name(), b._c is not None, "
-                "c.fails, np.isfinite(c.x).all())")
+                "lin = m.compiled(m.error_state_linearisation(m.VehicleModel(0.2)), 0.2); "
+                "print(lin.name(), b._c is not None, c.fails, np.isfinite(c.x).all())")
         out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                              timeout=120)
         assert out.returncode == 0, out.stderr
         name, kernel, fails, finite = out.stdout.split()
         assert ("dq_lin_e_c" in name) == compiled and kernel == str(compiled), out.stdout
         assert fails == "0" and finite == "True", out.stdout
-        assert ("no JIT for the DQ linearisation" in out.stderr) != compiled, out.stderr
+        assert ("no JIT for dq_lin_e" in out.stderr) != compiled, out.stderr
+        assert ("no JIT for dq_plan_state" in out.stderr) != compiled, out.stderr
         assert ("no compiled condensing" in out.stderr) != compiled, out.stderr
 
 
 @pytest.mark.parametrize("terminal_weight", [1.0, 3.0])
 def test_compiled_condensing_is_numpys(terminal_weight):
     # the C loops against the numpy ones on the same linearisation, mid-climb (inputs at their
-    # bounds, every stage different), through the whole preparation's products
+    # bounds, every stage different): the condensing, the system's statistics, the pair rows
     from commander.bench import ClosedLoop
 
     cl = ClosedLoop(6, rti=True, terminal_weight=terminal_weight).fly(4)
@@ -228,24 +229,32 @@ def test_compiled_condensing_is_numpys(terminal_weight):
     assert be._c is not None
     p = be._prep
     args = (p.xbar[:, 0], p.xref, p.xbar, p.ubar)
-    emap, e0, aug, pos, pb1, reach = (np.array(a) for a in be._condense(*args))
+    emap, e0, aug, pos, pb1, reach, phi = (np.array(a) for a in be._condense(*args))
     S = aug[..., condensed._C0:]
     be._sw[:] = (S if be._wk_root is None else S * be._wk_root[None, :, None, None]).reshape(6, 8 * H, be.nb)
     stats = [np.array(a) for a in be._column_stats()]
-    be._aug[:, 1:] = be._pos[:] = be._reach[:] = np.nan  # nothing carried over from the C pass
+    p0 = p.p0 + np.random.default_rng(0).normal(scale=0.5, size=p.p0.shape)  # rows at other positions
+    assert len(be.pairs) and be.face_ax.size
+    rows = be._prepared_rows(pb1, p0)
+    normals, tops = [np.array(a) for a in rows[0]], [np.array(a) for a in rows[1]]
+    be._aug[:, 1:] = be._pos[:] = be._reach[:] = be._phi[:] = np.nan  # nothing carried over from the C pass
     be._aug[:, 1:, :, condensed._C0:] = 0.0
     be._pos[..., condensed._C0:] = 0.0
     c, be._c = be._c, None
     try:
         ref = be._condense(*args)
         ref_stats = be._column_stats()
+        ref_rows = be._prepared_rows(pb1, p0)
     finally:
         be._c = c
     assert np.abs(aug).max() > 0.1 and np.abs(S).max() > 0.01
-    for got, want in zip((emap, e0, aug, pos, pb1, reach), ref):
+    for got, want in zip((emap, e0, aug, pos, pb1, reach, phi), ref):
         assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
     for got, want in zip(stats, ref_stats):
         assert np.allclose(got, want, rtol=1e-10, atol=1e-12)
+    for got, want in zip([*normals, *tops], [*ref_rows[0], *ref_rows[1]]):
+        assert got.shape == want.shape and np.allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert np.isfinite(tops[-1]).all() and np.ptp(tops[-1]) > 1e-3
 
 
 def test_feedback_phase_solves_the_prepared_qp_from_the_measured_pose():

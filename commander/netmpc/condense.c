@@ -62,11 +62,12 @@ static void product(const double *restrict A, const double *restrict Pa, const d
  * (mf) are Be's and Pb's columns that are inputs. Columns past stage k's inputs are never
  * written: they stay the zeros they were allocated as. Ae's upper-right quarter is zero (a
  * product of DQ multiplication matrices) and is skipped when it is. reach[i] = max_k |T_k|_F,
- * T the positions' input columns. */
+ * T the positions' input columns; phi (n, 11 H, 8) the Phi_k of the states, then of the
+ * positions, contiguous for the feedback's one product. */
 void condense(int n, int H, int mf, const int *restrict fr, int C,
               const double *restrict ae, const double *restrict be, const double *restrict ce,
               const double *restrict pa, const double *restrict pb, const double *restrict pc,
-              double *restrict aug, double *restrict pos, double *restrict reach)
+              double *restrict aug, double *restrict pos, double *restrict reach, double *restrict phi)
 {
     for (int i = 0; i < n; ++i) {
         double top = 0.0;
@@ -82,16 +83,22 @@ void condense(int n, int H, int mf, const int *restrict fr, int C,
                 for (int r = 0; r < 4; ++r)
                     tri &= A[m * 8 + r] == 0.0;
             product(A, Pa, in, C, c, out, po, tri);
+            double *ph = phi + ((size_t)i * 11 * H + 8 * k) * 8;          /* Phi_k's rows */
+            double *pp = phi + ((size_t)i * 11 * H + 8 * H + 3 * k) * 8;  /* the positions' */
             for (int r = 0; r < 8; ++r) {
                 out[(size_t)r * C] += ce[8 * p + r];
                 for (int j = 0; j < mf; ++j)
                     out[(size_t)r * C + c + j] = B[fr[j] * 8 + r];
+                for (int j = 0; j < 8; ++j)
+                    ph[8 * r + j] = out[(size_t)r * C + 1 + j];
             }
             double t2 = 0.0;
             for (int r = 0; r < 3; ++r) {
                 po[(size_t)r * C] += pc[3 * p + r];
                 for (int j = 0; j < mf; ++j)
                     po[(size_t)r * C + c + j] = Pb[fr[j] * 3 + r];
+                for (int j = 0; j < 8; ++j)
+                    pp[8 * r + j] = po[(size_t)r * C + 1 + j];
                 for (int j = 9; j < c + mf; ++j)
                     t2 += po[(size_t)r * C + j] * po[(size_t)r * C + j];
             }
@@ -142,5 +149,35 @@ void column_stats(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, 
         for (int j = 0; j < nb; ++j)
             d2 += acc[j];
         spread[i] = d2;
+    }
+}
+
+/* The pair rows at the warm start (CondensedBackend._pair_normals and _rows): pair q =
+ * (a, b, sign, bound) (pairs, P x 4) has at stage k the direction nh = d / sqrt(|d|^2 + 1e-12),
+ * d = pb1[a,k] - pb1[b,k] (pb1, p: (n, H, 3)), and the row value sign nh.(p[a,k] - p[b,k]) -
+ * bound; top[q] is its largest over the stages. */
+void pair_rows(int P, int H, const double *restrict pairs, const double *restrict pb1,
+               const double *restrict p, double *restrict nh, double *restrict top)
+{
+    for (int q = 0; q < P; ++q) {
+        const size_t a = (size_t)pairs[4 * q] * H * 3, b = (size_t)pairs[4 * q + 1] * H * 3;
+        const double sign = pairs[4 * q + 2], bound = pairs[4 * q + 3];
+        double best = -INFINITY;
+        for (int k = 0; k < H; ++k) {
+            double d[3], len2 = 1e-12, v = 0.0;
+            for (int x = 0; x < 3; ++x) {
+                d[x] = pb1[a + 3 * k + x] - pb1[b + 3 * k + x];
+                len2 += d[x] * d[x];
+            }
+            const double inv = 1.0 / sqrt(len2);
+            double *o = nh + ((size_t)q * H + k) * 3;
+            for (int x = 0; x < 3; ++x) {
+                o[x] = d[x] * inv;
+                v += o[x] * (p[a + 3 * k + x] - p[b + 3 * k + x]);
+            }
+            v = sign * v - bound;
+            best = v > best ? v : best;
+        }
+        top[q] = best;
     }
 }

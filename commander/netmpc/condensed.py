@@ -28,7 +28,7 @@ from commander import dq
 
 from . import native
 from .config import MpcConfig
-from .model import VehicleModel, compiled_error_linearisation
+from .model import Batched, VehicleModel, compiled, error_state_linearisation, plan_state, point_function
 from .pdas import KroneckerSystem, Rows, column_stats, solve
 from .problem import Layout
 from .qp import QpBackend
@@ -94,17 +94,18 @@ class _States:
     the setpoints need only U, so this waits for the next preparation (the backend forms it
     before the workspace that S is a view of changes)."""
 
-    def __init__(self, xref: np.ndarray, e0: np.ndarray, S: np.ndarray, s: np.ndarray, U: np.ndarray) -> None:
-        self._args: tuple | None = (xref, e0, S, s, U)
+    def __init__(self, form: Batched, xref: np.ndarray, e0: np.ndarray, S: np.ndarray, s: np.ndarray,
+                 U: np.ndarray) -> None:
+        self._args: tuple | None = (form, xref, e0, S, s, U)
         self._x: np.ndarray | None = None
 
     def __call__(self) -> np.ndarray:
         if self._args is not None:
-            xref, e0, S, s, U = self._args
+            form, xref, e0, S, s, U = self._args
             n, H = s.shape[:2]
             e = np.concatenate([e0[:, None], (S.reshape(n, 8 * H, -1) @ U[..., None]).reshape(n, H, 8) + s],
                                axis=1)
-            self._x, self._args = dq.mul(xref, dq.conj(dq.IDENTITY - e)), None
+            self._x, self._args = form(xref, e)[0].copy(), None  # model.plan_state, compiled
         return self._x
 
 
@@ -136,18 +137,12 @@ class CondensedBackend:
         self._aug[:, 0, :, 1:_C0] = np.eye(8)
         self._pos = np.zeros((n, H, 3, _C0 + self.nb))
         self._reach = np.zeros(n)
+        self._phi = np.zeros((n, 11 * H, 8))  # [Phi_k; the positions' Phi_k] (_Prepared.phi)
         self._prep: _Prepared | None = None
         self._states: _States | None = None  # the last solution's, until formed
-        lin = compiled_error_linearisation(model, n * H)
-        self._buf, self._eval = lin.buffer()
-        self._out = [np.zeros((lin.size2_out(j), lin.size1_out(j))) for j in range(lin.n_out())]
-        for j, o in enumerate(self._out):
-            self._buf.set_res(j, memoryview(o))
-        # the inputs' memory, registered once: a CasADi (r, cols) matrix is column-major, so the
-        # C-ordered numpy (n, H, r) is its memory (a tick copies into these, no set_arg)
-        self._in = [np.zeros((n, H, lin.size1_in(i))) for i in range(lin.n_in())]
-        for i, a in enumerate(self._in):
-            self._buf.set_arg(i, memoryview(a))
+        self._lin = Batched(compiled(error_state_linearisation(model), model.ts), (n, H))
+        self._out = self._lin.outs
+        self._plan_state = Batched(compiled(point_function("dq_plan_state", plan_state)), (n, H + 1))
         pin = np.array(lay.pin if lay.pin else (1.0,) * n, float)
         w = np.diag(cfg.q * pin)
         for a, b, wt in lay.edges:
@@ -169,7 +164,8 @@ class CondensedBackend:
         self._fr = np.arange(6, dtype=np.intc)[self.free]
         ptr = native.ptr  # (~3 us each: taken once, for memory that stays put)
         self._c_args = (n, H, mf, ptr(self._fr), _C0 + self.nb,
-                        *map(ptr, [*self._out[:6], self._aug, self._pos, self._reach]))
+                        *map(ptr, [*self._out[:6], self._aug, self._pos, self._reach, self._phi]))
+        self._pb1_ptr = ptr(self._out[6])
         self._c_stats_args = (n, H, mf, ptr(self._sw), self._sw.strides[0] // 8, self._sw.strides[1] // 8,
                               *map(ptr, self._stats))
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis
@@ -196,6 +192,7 @@ class CondensedBackend:
         self.pairs = self._range
         # last tick's range multipliers (>= 0), shifted; None while all are zero (the usual case)
         self._range_mu: np.ndarray | None = None
+        self._pair_buf: tuple = ((), ())  # _prepared_rows' normals and tops (and their addresses), grown
         self.fallback: QpBackend | None = None
         if n <= FALLBACK_MAX:
             every = tuple((a, b) for a in range(n) for b in range(a + 1, n)) if cfg.d_min is not None else ()
@@ -216,14 +213,13 @@ class CondensedBackend:
         """The compiled linearisation over all vehicles x stages, through CasADi's buffer API
         (numpy memory in and out: converting its DM outputs cost more than evaluating them)."""
         H = self.H
-        xb, ub, xb1, xd, xd1 = self._in
-        xb[:], ub[:], xb1[:], xd[:], xd1[:] = xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:]
-        self._eval()
+        self._lin(xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:])
 
     def _condense(self, x0, xref, xbar, ubar) -> tuple:
         """[s_k | Phi_k | S_k] as one (8, 9 + nb) matrix per vehicle and stage: the offset, its
         sensitivity to e_0 (for the feedback phase) and the inputs', and the same for the
-        positions; by condense.c, or by numpy without a compiler (``_condense_numpy``)."""
+        positions, with each vehicle's reach and the Phi_k stacked (``_Prepared``); by
+        condense.c, or by numpy without a compiler (``_condense_numpy``)."""
         n, H = self.n, self.H
         self._linearise(xref, xbar, ubar)
         emap = dq.error_matrix(xref[:, 0])
@@ -233,7 +229,7 @@ class CondensedBackend:
             self._c.condense(*self._c_args)
         else:
             self._condense_numpy()
-        return emap, e0, self._aug[:, 1:], self._pos, self._out[6].reshape(n, H, 3), self._reach
+        return emap, e0, self._aug[:, 1:], self._pos, self._out[6].reshape(n, H, 3), self._reach, self._phi
 
     def _condense_numpy(self) -> None:
         """condense.c's ``condense`` in batched products over the vehicles. e_{k+1} = Ae_k e_k +
@@ -261,6 +257,8 @@ class CondensedBackend:
         pos[..., 0] += pc.reshape(n, H, 3)
         T = pos[..., _C0:]
         self._reach[:] = np.sqrt(np.einsum("nkab,nkab->nk", T, T).max(axis=1))
+        np.concatenate([aug[:, 1:, :, 1:_C0].reshape(n, 8 * H, 8), pos[..., 1:_C0].reshape(n, 3 * H, 8)],
+                       axis=1, out=self._phi)
 
     # ------------------------------------------------------------------------- rows
     def _positions(self, T, t, u: np.ndarray) -> np.ndarray:
@@ -296,7 +294,7 @@ class CondensedBackend:
         bounds: list = []
         if self.face_ax.size:
             if since is None:
-                vals.append(self.face_sign * (p[..., self.face_ax] - self.face_bound))
+                vals.append(self._box_values(p))
                 bounds.append(vals[-1].reshape(n, -1).max(axis=1))
             else:
                 bounds.append(moved_tops[0])
@@ -304,7 +302,7 @@ class CondensedBackend:
                 bv = None
                 if sel.size:
                     bv = np.full((n, H, self.face_ax.size), -np.inf)
-                    bv[sel] = self.face_sign * (p[sel][..., self.face_ax] - self.face_bound)
+                    bv[sel] = self._box_values(p[sel])
                 vals.append(bv)
         if self.pairs.size:
             a, b, nh = normals
@@ -325,6 +323,28 @@ class CondensedBackend:
                     pv[sel] = pair_values(sel)
                 vals.append(pv)
         return vals, specs, bounds
+
+    def _box_values(self, p: np.ndarray) -> np.ndarray:
+        """The box rows' values (..., H, faces) at the positions ``p`` (..., H, 3)."""
+        return self.face_sign * (p[..., self.face_ax] - self.face_bound)
+
+    def _prepared_rows(self, pb1: np.ndarray, p0: np.ndarray) -> tuple[tuple, list]:
+        """The pair rows' normals (``_pair_normals``) and ``_rows``' bounds at the warm start
+        ``p0``, the pairs' in one pass by condense.c when it is compiled (at 50 vehicles, 1225
+        pairs x 15 stages: numpy's gathers and products took ~1 ms)."""
+        if self._c is None or not self.pairs.size:
+            normals = self._pair_normals(pb1)
+            return normals, self._rows(p0, normals)[2]
+        n_pairs = len(self.pairs)
+        if len(self._pair_buf[1]) < n_pairs:
+            nh, top = np.zeros((n_pairs, self.H, 3)), np.zeros(n_pairs)
+            self._pair_buf = (nh, top, native.ptr(nh), native.ptr(top))
+        nh, top, nh_ptr, top_ptr = self._pair_buf
+        self._c.pair_rows(n_pairs, self.H, native.ptr(self.pairs), self._pb1_ptr, native.ptr(p0), nh_ptr,
+                          top_ptr)
+        nh, top = nh[:n_pairs], top[:n_pairs]
+        box = [self._box_values(p0).reshape(self.n, -1).max(axis=1)] if self.face_ax.size else []
+        return (self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int), nh), [*box, top]
 
     def _specs(self, normals: tuple) -> list[tuple]:
         """The candidate row groups present (``_rows``), with what materialising their rows takes."""
@@ -457,7 +477,7 @@ class CondensedBackend:
         return None if prep is None else self._feedback(prep, x0)
 
     def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs) -> _Prepared:
-        cfg, n, H, nb = self.cfg, self.n, self.H, self.nb
+        cfg, n, nb = self.cfg, self.n, self.nb
         self._prep = None  # the workspace is about to change under any earlier preparation
         if self._states is not None:  # ... and under the last solution's states
             self._states()
@@ -468,7 +488,7 @@ class CondensedBackend:
             self.pairs = np.concatenate([self._range, sep])
         else:
             self.pairs = self._range
-        emap, e0, aug, pos, pb1, reach = self._condense(x0, xref, xbar, ubar)
+        emap, e0, aug, pos, pb1, reach, phi = self._condense(x0, xref, xbar, ubar)
         S = aug[..., _C0:]
         # the default needs no weighting pass over S: a view of the workspace
         Sw = self._sw
@@ -482,14 +502,12 @@ class CondensedBackend:
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
-        normals = self._pair_normals(pb1)
         p0 = self._positions(T, pos[..., 0], u0)
+        normals, tops = self._prepared_rows(pb1, p0)
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float((uref ** 2).sum())) \
             if cfg.input_cost == "deviation" else None
-        phi = np.concatenate([aug[..., 1:_C0].reshape(n, 8 * H, 8), pos[..., 1:_C0].reshape(n, 3 * H, 8)],
-                             axis=1)
         return _Prepared(xref, uref, xbar, ubar, e0, emap, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
-                         self._rows(p0, normals)[2], reach, ref_cost)
+                         tops, reach, ref_cost)
 
     def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
@@ -581,7 +599,7 @@ class CondensedBackend:
             self.reset()
         u = np.zeros((n, H, 6))
         u[..., self.free] = U.reshape(n, H, mf)
-        self._states = _States(xref, e0, S, s, U)
+        self._states = _States(self._plan_state, xref, e0, S, s, U)
         cost = float(U.ravel() @ (0.5 * res.ku + g).ravel()) + c0 + cfg.slack_weight * float(viol.sum())
         status = "ok" if ok else "non-finite solution"
         if ok and not res.converged:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -15,7 +16,7 @@ from commander import dq
 from .condensed import CondensedBackend, formed
 from .config import MpcConfig
 from .distributed import DistributedBackend, LocalKey, LocalSolver
-from .model import VehicleModel
+from .model import Batched, VehicleModel, compiled, hold_point, point_function
 from .nlp import NlpBackend
 from .problem import layout_for
 from .qp import QpBackend
@@ -115,6 +116,7 @@ class NetMpc:
         self._prepared: _Preparation | None = None
         self._next_refs: tuple[Any, Any] | None = None  # the last prepare's references (tick_prepared)
         self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
+        self._hold: dict[int, Batched] = {}  # _linearisation_point's, by active vehicle count
         self.prepare_time = 0.0  # s, wall time of the last preparation
 
     # ------------------------------------------------------------------ problem cache
@@ -206,7 +208,7 @@ class NetMpc:
         xr = canonical_references(x_ref[act])
         ur = u_ref[act]
         x0 = dq.canonicalize(poses[act], xr[:, 0])
-        xbar, ubar = self._linearisation_point(act, x0, xr, ur)
+        _, xbar, ubar = self._linearisation_point(act, x0, xr, ur)
         if self.cfg.mode == "distributed":  # neighbour separation slots are chosen per tick inside
             prob = self.problem(act, pin)
             return prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
@@ -234,13 +236,14 @@ class NetMpc:
             self._next_refs = x_ref, u_ref
             n, H = self.n, self.cfg.horizon
             act = np.flatnonzero(self._pvalid)
+            sel = act if act.size < n else slice(None)  # (all active: views, not gathers)
+            # (a sum is finite iff every entry is: one reduction each)
             if x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6) or not (
-                    np.all(np.isfinite(x_ref[act])) and np.all(np.isfinite(u_ref[act]))):
+                    math.isfinite(float(x_ref[sel].sum())) and math.isfinite(float(u_ref[sel].sum()))):
                 return False
-            xr, ur = canonical_references(x_ref[act]), u_ref[act]
-            x0 = dq.canonicalize(self.plan()[act, 1], xr[:, 0])  # where the plan puts them next tick
+            xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
             prob = self.problem(act, self._subgraph(act)[0])
-            xbar, ubar = self._linearisation_point(act, x0, xr, ur)
+            x0, xbar, ubar = self._linearisation_point(act, None, xr, ur)
             prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0))
             self._prepared = _Preparation(act, x_ref, u_ref, xr, prob)
         except Exception:
@@ -296,19 +299,27 @@ class NetMpc:
                           iterations=sol["iterations"], cost=sol["cost"], slack=max(sol["slack"], 0.0),
                           notes=tuple(notes), prepared=prepared)
 
-    def _linearisation_point(self, act: np.ndarray, x0: np.ndarray, xr: np.ndarray,
-                             ur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Previous plan shifted by one step (first tick / new vehicle: hold at x0, u = u_ref)."""
+    def _linearisation_point(self, act: np.ndarray, x0: np.ndarray | None, xr: np.ndarray,
+                             ur: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x0, xbar, ubar): the previous plan shifted by one step (first tick / new vehicle: hold
+        at x0, u = u_ref), from the measured poses ``x0``, or (None; every vehicle in the plan)
+        from where the plan puts them next, x0 = its next states on the references' side."""
         valid = self._pvalid[act]
-        px, pu = self.plan()[act], self._pu[act]
+        sel = act if act.size < self.n else slice(None)
+        px, pu = self.plan()[sel], self._pu[sel]
         xbar = np.concatenate([px[:, 1:], px[:, -1:]], axis=1)
         ubar = np.concatenate([pu[:, 1:], pu[:, -1:]], axis=1)
-        if not valid.all():
-            xbar[~valid] = x0[~valid, None]
-            ubar[~valid] = np.clip(ur[~valid], -self._umax, self._umax)
-        xbar[:, 0] = x0
-        xbar = dq.canonicalize(dq.normalize(xbar), xr)
-        return xbar, ubar
+        if x0 is not None:
+            if not valid.all():
+                xbar[~valid] = x0[~valid, None]
+                ubar[~valid] = np.clip(ur[~valid], -self._umax, self._umax)
+            xbar[:, 0] = x0
+        m = len(act)
+        if m not in self._hold:
+            hold = compiled(point_function("dq_hold_point", hold_point))
+            self._hold[m] = Batched(hold, (m, self.cfg.horizon + 1))
+        side, held = self._hold[m](xbar, xr)  # model.hold_point, compiled
+        return (side[:, 0].copy() if x0 is None else x0), held.copy(), ubar
 
     def _fail(self, t0: float, active: np.ndarray, status: str, iterations: int = 0,
               notes: tuple[str, ...] = ()) -> TickResult:

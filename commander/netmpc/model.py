@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 
 import casadi as ca
+import numpy as np
 
 from commander import dq
 
@@ -78,33 +79,75 @@ def error_state_linearisation(model: VehicleModel) -> ca.Function:
                        ["Ae", "Be", "ce", "Pa", "Pb", "pc", "pb1"])
 
 
-_COMPILED: dict[float, ca.Function] = {}
+def plan_state(xd: ca.SX, e: ca.SX) -> ca.SX:
+    """The state x = x_d (1 - e)* of an error e on the reference x_d (the inverse of dq.error)."""
+    return dq.mul(xd, dq.conj(ca.DM(dq.IDENTITY) - e))
 
 
-def compiled_error_linearisation(model: VehicleModel, count: int) -> ca.Function:
-    """``error_state_linearisation`` mapped over ``count`` columns, compiled to C once per Ts.
+def hold_point(x: ca.SX, xc: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """A plan's state on the side of x_c, and as a linearisation point (the nearest unit DQ)."""
+    return dq.canonicalize(x, xc), dq.canonicalize(dq.normalize(x), xc)
 
-    CasADi's JIT (the system C compiler) runs the ~3800 instructions per point ~4x faster than
-    its virtual machine (docs/performance.md), for this machine's instruction set (its FMA:
-    15 % faster than generic x86-64) when the compiler knows it; without a compiler the virtual
-    machine is used.
+
+def point_function(name: str, f) -> ca.Function:
+    """``f(a, b)`` of two DQs (a DQ or a tuple of them) as a Function of one point (for
+    ``compiled`` and ``Batched``)."""
+    a, b = ca.SX.sym("a", 8), ca.SX.sym("b", 8)
+    out = f(a, b)
+    return ca.Function(name, [a, b], list(out) if isinstance(out, tuple) else [out])
+
+
+_COMPILED: dict[tuple[str, float], ca.Function] = {}
+
+
+def compiled(fn: ca.Function, key: float = 0.0) -> ca.Function:
+    """``fn`` (an SX Function of one point) compiled to C once per process and ``key``.
+
+    CasADi's JIT (the system C compiler) runs the linearisation's ~3800 instructions per point
+    ~4x faster than its virtual machine (docs/performance.md), for this machine's instruction
+    set (its FMA: 15 % faster than generic x86-64) when the compiler knows it; without a
+    compiler the virtual machine is used.
     """
-    if model.ts not in _COMPILED:
-        fn = error_state_linearisation(model)
+    name = fn.name()
+    if (name, key) not in _COMPILED:
         ins = [ca.SX.sym(nm, *fn.size_in(i)) for i, nm in enumerate(fn.name_in())]
         log = logging.getLogger(__name__)
         for flags in native.FLAGS:
             try:
-                _COMPILED[model.ts] = ca.Function(
-                    "dq_lin_e_c", ins, fn.call(ins), fn.name_in(), fn.name_out(),
+                _COMPILED[name, key] = ca.Function(
+                    name + "_c", ins, fn.call(ins), fn.name_in(), fn.name_out(),
                     {"cse": True, "jit": True, "jit_cleanup": False, "compiler": "shell",
                      # sources and library in a private temp dir removed at exit (not the user's cwd)
                      "jit_options": {"flags": ["-O2", *flags], "verbose": False,
                                      "directory": native.build_dir(), "cleanup": False}})
                 break
             except RuntimeError as exc:
-                log.debug("JIT of the DQ linearisation with %s failed: %s", flags, exc)
+                log.debug("JIT of %s with %s failed: %s", name, flags, exc)
         else:  # no C compiler: the same function, interpreted
-            log.warning("no JIT for the DQ linearisation (no working C compiler); interpreted")
-            _COMPILED[model.ts] = fn
-    return model.mapped_fn(_COMPILED[model.ts], count)
+            log.warning("no JIT for %s (no working C compiler); interpreted", name)
+            _COMPILED[name, key] = fn
+    return _COMPILED[name, key]
+
+
+class Batched:
+    """A Function of one point evaluated over many through CasADi's buffer API, on numpy memory
+    registered once: ``ins`` / ``outs`` (lead + (numel,)) per argument, a point per row (a CasADi
+    (rows, cols) matrix is column-major: each point's block is a row's memory). Converting DM
+    arguments and results cost more than evaluating them."""
+
+    def __init__(self, fn: ca.Function, lead: tuple[int, ...]) -> None:
+        self._fn = fn
+        self._buf, self._eval = fn.map(int(np.prod(lead)), "serial").buffer()
+        self.ins = [np.zeros((*lead, fn.numel_in(i))) for i in range(fn.n_in())]
+        self.outs = [np.zeros((*lead, fn.numel_out(j))) for j in range(fn.n_out())]
+        for i, a in enumerate(self.ins):
+            self._buf.set_arg(i, memoryview(a))
+        for j, o in enumerate(self.outs):
+            self._buf.set_res(j, memoryview(o))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        """The outputs at ``args`` (copied in; the outputs are the buffers, valid until the next call)."""
+        for buf, a in zip(self.ins, args):
+            buf[:] = a
+        self._eval()
+        return self.outs

@@ -32,7 +32,7 @@ def build_dir() -> str:
 
 
 def kernels() -> ctypes.CDLL | None:
-    """condense.c's functions (``condense``, ``column_stats``) with their signatures; None when
+    """condense.c's functions (``condense``, ``column_stats``, ``pair_rows``) with their signatures; None when
     no flags compile it (logged once)."""
     if not _KERNELS:
         _KERNELS.append(_compile())
@@ -58,10 +58,12 @@ def _compile() -> ctypes.CDLL | None:
             log.warning("no compiled condensing (no working C compiler); numpy runs it")
             return None
     lib = ctypes.CDLL(out)
-    lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 9
+    lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 10
     lib.condense.restype = None
     lib.column_stats.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, _PTR, _PTR]
     lib.column_stats.restype = None
+    lib.pair_rows.argtypes = [_I, _I] + [_PTR] * 5
+    lib.pair_rows.restype = None
     return lib
 
 
