@@ -255,6 +255,11 @@ def test_compiled_condensing_is_numpys(terminal_weight):
     for got, want in zip([*normals, *tops], [*ref_rows[0], *ref_rows[1]]):
         assert got.shape == want.shape and np.allclose(got, want, rtol=1e-12, atol=1e-12)
     assert np.isfinite(tops[-1]).all() and np.ptp(tops[-1]) > 1e-3
+    # a pair naming a vehicle the layout does not have is an error, never a read outside the arrays
+    pairs, be.pairs = be.pairs, np.concatenate([be.pairs, [[0.0, 6.0, -1.0, -1.0]]])
+    with pytest.raises(IndexError, match=f"pair row {len(pairs)} names vehicles"):
+        be._prepared_rows(pb1, p0)
+    be.pairs = pairs
 
 
 def test_feedback_phase_solves_the_prepared_qp_from_the_measured_pose():

@@ -155,12 +155,16 @@ void column_stats(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, 
 /* The pair rows at the warm start (CondensedBackend._pair_normals and _rows): pair q =
  * (a, b, sign, bound) (pairs, P x 4) has at stage k the direction nh = d / sqrt(|d|^2 + 1e-12),
  * d = pb1[a,k] - pb1[b,k] (pb1, p: (n, H, 3)), and the row value sign nh.(p[a,k] - p[b,k]) -
- * bound; top[q] is its largest over the stages. */
-void pair_rows(int P, int H, const double *restrict pairs, const double *restrict pb1,
-               const double *restrict p, double *restrict nh, double *restrict top)
+ * bound; top[q] is its largest over the stages. Returns the first pair with a vehicle not in
+ * [0, n) (nothing read for it or after it), else -1. */
+int pair_rows(int n, int P, int H, const double *restrict pairs, const double *restrict pb1,
+              const double *restrict p, double *restrict nh, double *restrict top)
 {
     for (int q = 0; q < P; ++q) {
-        const size_t a = (size_t)pairs[4 * q] * H * 3, b = (size_t)pairs[4 * q + 1] * H * 3;
+        const double ia = pairs[4 * q], ib = pairs[4 * q + 1];
+        if (!(ia >= 0 && ia < n && ib >= 0 && ib < n))
+            return q;
+        const size_t a = (size_t)ia * H * 3, b = (size_t)ib * H * 3;
         const double sign = pairs[4 * q + 2], bound = pairs[4 * q + 3];
         double best = -INFINITY;
         for (int k = 0; k < H; ++k) {
@@ -180,4 +184,5 @@ void pair_rows(int P, int H, const double *restrict pairs, const double *restric
         }
         top[q] = best;
     }
+    return -1;
 }

@@ -340,8 +340,10 @@ class CondensedBackend:
             nh, top = np.zeros((n_pairs, self.H, 3)), np.zeros(n_pairs)
             self._pair_buf = (nh, top, native.ptr(nh), native.ptr(top))
         nh, top, nh_ptr, top_ptr = self._pair_buf
-        self._c.pair_rows(n_pairs, self.H, native.ptr(self.pairs), self._pb1_ptr, native.ptr(p0), nh_ptr,
-                          top_ptr)
+        bad = self._c.pair_rows(self.n, n_pairs, self.H, native.ptr(self.pairs), self._pb1_ptr,
+                                native.ptr(p0), nh_ptr, top_ptr)
+        if bad >= 0:
+            raise IndexError(f"pair row {bad} names vehicles {self.pairs[bad, :2]} of {self.n}")
         nh, top = nh[:n_pairs], top[:n_pairs]
         box = [self._box_values(p0).reshape(self.n, -1).max(axis=1)] if self.face_ax.size else []
         return (self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int), nh), [*box, top]

@@ -62,8 +62,8 @@ def _compile() -> ctypes.CDLL | None:
     lib.condense.restype = None
     lib.column_stats.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, _PTR, _PTR]
     lib.column_stats.restype = None
-    lib.pair_rows.argtypes = [_I, _I] + [_PTR] * 5
-    lib.pair_rows.restype = None
+    lib.pair_rows.argtypes = [_I, _I, _I] + [_PTR] * 5
+    lib.pair_rows.restype = _I
     return lib
 
 
