@@ -198,6 +198,7 @@ def test_compiled_code_falls_back_when_the_compiler_refuses_flags(tmp_path):
     # -march=native first; a compiler that refuses it gets the generic flags (no warning), one
     # that refuses everything leaves the interpreted linearisation and numpy's condensing (with
     # a warning each), and that backend still solves
+    import os
     import subprocess
     import sys
 
@@ -216,6 +217,12 @@ def test_compiled_code_falls_back_when_the_compiler_refuses_flags(tmp_path):
         assert ("no JIT for dq_lin_e" in out.stderr) != compiled, out.stderr
         assert ("no JIT for dq_plan_state" in out.stderr) != compiled, out.stderr
         assert ("no compiled condensing" in out.stderr) != compiled, out.stderr
+    # no compiler at all (CC names none): numpy's condensing, with the warning
+    code = "from commander.netmpc import native; print(native.kernels())"
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=60, env={**os.environ, "CC": "/no/such/cc"})
+    assert out.returncode == 0 and out.stdout.strip() == "None", out.stdout + out.stderr
+    assert "no compiled condensing (no working C compiler)" in out.stderr
 
 
 @pytest.mark.parametrize("terminal_weight", [1.0, 3.0])

@@ -10,7 +10,8 @@ primal-dual active-set method of pdas.py, warm-started from the previous tick.
 Why: an interior-point solver pays ~10 factorisations per tick whether or not anything is
 active, and a sparse solver interface pays its own overhead per call; here a steady-state tick
 is one preconditioned CG solve of a few iterations (cost linear in n per iteration), with the
-linearisation compiled to C once per process when a compiler exists.
+linearisation and the condensing's loops compiled to C once per process when a compiler exists
+(model.compiled, native.py).
 """
 
 from __future__ import annotations
@@ -210,8 +211,7 @@ class CondensedBackend:
 
     # ----------------------------------------------------------------- linearise + condense
     def _linearise(self, xref, xbar, ubar) -> None:
-        """The compiled linearisation over all vehicles x stages, through CasADi's buffer API
-        (numpy memory in and out: converting its DM outputs cost more than evaluating them)."""
+        """The compiled linearisation over all vehicles x stages, into ``self._out`` (Batched)."""
         H = self.H
         self._lin(xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:])
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import os
+import shlex
 import subprocess
 import tempfile
 from importlib import resources
@@ -42,10 +43,10 @@ def kernels() -> ctypes.CDLL | None:
 def _compile() -> ctypes.CDLL | None:
     src = resources.files(__package__).joinpath("condense.c")
     out = os.path.join(build_dir(), "condense.so")
-    cc = os.environ.get("CC", "cc")
+    cc = shlex.split(os.environ.get("CC", "cc"))
     with resources.as_file(src) as path:
         for flags in FLAGS:
-            cmd = [cc, "-O3", *flags, "-shared", "-fPIC", "-o", out, str(path), "-lm"]
+            cmd = [*cc, "-O3", *flags, "-shared", "-fPIC", "-o", out, str(path), "-lm"]
             try:
                 done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
             except (OSError, subprocess.TimeoutExpired) as exc:
