@@ -13,8 +13,16 @@ typedef double v4u __attribute__((vector_size(32), aligned(8), may_alias)); /* u
 /* out (8 rows of stride C) = A in, po (3 rows) = Pa in, on columns [0, c): four columns at a time,
  * each row of in loaded once for all eleven products (a product per row pair loads and stores
  * the output at every step: 2.2x slower). tri: A's upper-right quarter is zero. */
-static void product(const double *restrict A, const double *restrict Pa, const double *restrict in, int C, int c,
-                    double *restrict out, double *restrict po, int tri)
+static inline double dot8(const double *a, int lda, const double *x)
+{
+    double s = 0.0;
+    for (int m = 0; m < 8; ++m)
+        s += a[m * lda] * x[m];
+    return s;
+}
+
+static void product(const double *restrict A, const double *restrict Pa, const double *restrict in,
+                    int C, int c, double *restrict out, double *restrict po, int tri)
 {
     int j = 0;
     for (; j + 4 <= c; j += 4) {
@@ -35,23 +43,27 @@ static void product(const double *restrict A, const double *restrict Pa, const d
             *(v4u *)(po + (size_t)r * C + j) = acc;
         }
     }
-    for (; j < c; ++j) {
+    for (; j < c; ++j) { /* the last columns, one at a time */
         double x[8];
         for (int m = 0; m < 8; ++m)
             x[m] = in[(size_t)m * C + j];
-        for (int r = 0; r < 8; ++r) {
-            double acc = 0.0;
-            for (int m = 0; m < 8; ++m)
-                acc += A[m * 8 + r] * x[m];
-            out[(size_t)r * C + j] = acc;
-        }
-        for (int r = 0; r < 3; ++r) {
-            double acc = 0.0;
-            for (int m = 0; m < 8; ++m)
-                acc += Pa[m * 3 + r] * x[m];
-            po[(size_t)r * C + j] = acc;
-        }
+        for (int r = 0; r < 8; ++r)
+            out[(size_t)r * C + j] = dot8(A + r, 8, x);
+        for (int r = 0; r < 3; ++r)
+            po[(size_t)r * C + j] = dot8(Pa + r, 3, x);
     }
+}
+
+/* Row o of stage k's block, its product done: the offset added, the inputs' columns of stage k
+ * set from the column-major block M (ld rows, the row's entry first), Phi's columns copied. */
+static void finish_row(double *restrict o, double offset, const double *restrict M, int ld,
+                       const int *restrict fr, int mf, int c, double *restrict ph)
+{
+    o[0] += offset;
+    for (int j = 0; j < mf; ++j)
+        o[c + j] = M[fr[j] * ld];
+    for (int j = 0; j < 8; ++j)
+        ph[j] = o[1 + j];
 }
 
 /* The recursion e_{k+1} = Ae_k e_k + Be_k u_k + ce_k on [s_k | Phi_k | S_k] (aug, row-major
@@ -67,7 +79,8 @@ static void product(const double *restrict A, const double *restrict Pa, const d
 void condense(int n, int H, int mf, const int *restrict fr, int C,
               const double *restrict ae, const double *restrict be, const double *restrict ce,
               const double *restrict pa, const double *restrict pb, const double *restrict pc,
-              double *restrict aug, double *restrict pos, double *restrict reach, double *restrict phi)
+              double *restrict aug, double *restrict pos, double *restrict reach,
+              double *restrict phi)
 {
     for (int i = 0; i < n; ++i) {
         double top = 0.0;
@@ -85,20 +98,11 @@ void condense(int n, int H, int mf, const int *restrict fr, int C,
             product(A, Pa, in, C, c, out, po, tri);
             double *ph = phi + ((size_t)i * 11 * H + 8 * k) * 8;          /* Phi_k's rows */
             double *pp = phi + ((size_t)i * 11 * H + 8 * H + 3 * k) * 8;  /* the positions' */
-            for (int r = 0; r < 8; ++r) {
-                out[(size_t)r * C] += ce[8 * p + r];
-                for (int j = 0; j < mf; ++j)
-                    out[(size_t)r * C + c + j] = B[fr[j] * 8 + r];
-                for (int j = 0; j < 8; ++j)
-                    ph[8 * r + j] = out[(size_t)r * C + 1 + j];
-            }
+            for (int r = 0; r < 8; ++r)
+                finish_row(out + (size_t)r * C, ce[8 * p + r], B + r, 8, fr, mf, c, ph + 8 * r);
             double t2 = 0.0;
             for (int r = 0; r < 3; ++r) {
-                po[(size_t)r * C] += pc[3 * p + r];
-                for (int j = 0; j < mf; ++j)
-                    po[(size_t)r * C + c + j] = Pb[fr[j] * 3 + r];
-                for (int j = 0; j < 8; ++j)
-                    pp[8 * r + j] = po[(size_t)r * C + 1 + j];
+                finish_row(po + (size_t)r * C, pc[3 * p + r], Pb + r, 3, fr, mf, c, pp + 8 * r);
                 for (int j = 9; j < c + mf; ++j)
                     t2 += po[(size_t)r * C + j] * po[(size_t)r * C + j];
             }
