@@ -10,9 +10,7 @@
 typedef double v4 __attribute__((vector_size(32)));
 typedef double v4u __attribute__((vector_size(32), aligned(8), may_alias)); /* unaligned access */
 
-/* out (8 rows of stride C) = A in, po (3 rows) = Pa in, on columns [0, c): four columns at a time,
- * each row of in loaded once for all eleven products (a product per row pair loads and stores
- * the output at every step: 2.2x slower). tri: A's upper-right quarter is zero. */
+/* sum_m a[m lda] x[m]: a row of a column-major block times x */
 static inline double dot8(const double *a, int lda, const double *x)
 {
     double s = 0.0;
@@ -21,6 +19,9 @@ static inline double dot8(const double *a, int lda, const double *x)
     return s;
 }
 
+/* out (8 rows of stride C) = A in, po (3 rows) = Pa in, on columns [0, c): four columns at a
+ * time, each row of in loaded once for all eleven products (a product per row pair loads and
+ * stores the output at every step: 2.2x slower). tri: A's upper-right quarter is zero. */
 static void product(const double *restrict A, const double *restrict Pa, const double *restrict in,
                     int C, int c, double *restrict out, double *restrict po, int tri)
 {
