@@ -88,9 +88,10 @@ def test_compiled_point_functions_are_dqs():
     e = 0.05 * rng.normal(size=(3, 4, 8))
     x = dq.mul(xd, dq.conj(dq.IDENTITY - e))
     x = np.where(rng.random((3, 4, 1)) < 0.5, -x, x)
-    plan = Batched(compiled(point_function("dq_plan_state", plan_state)), (3, 4))
-    hold = Batched(compiled(point_function("dq_hold_point", hold_point)), (3, 4))
-    assert "_c" in plan._fn.name() and "_c" in hold._fn.name()  # the JIT'd ones
+    fns = [compiled(point_function(name, f)) for name, f in (("dq_plan_state", plan_state),
+                                                              ("dq_hold_point", hold_point))]
+    assert [f.name() for f in fns] == ["dq_plan_state_c", "dq_hold_point_c"]  # the JIT'd ones
+    plan, hold = (Batched(f, (3, 4)) for f in fns)
     assert np.allclose(plan(xd, e)[0], dq.mul(xd, dq.conj(dq.IDENTITY - e)), rtol=0, atol=1e-14)
     side, held = (a.copy() for a in hold(x, xd))
     assert np.allclose(side, dq.canonicalize(x, xd), rtol=0, atol=1e-14)

@@ -193,7 +193,7 @@ class CondensedBackend:
         self.pairs = self._range
         # last tick's range multipliers (>= 0), shifted; None while all are zero (the usual case)
         self._range_mu: np.ndarray | None = None
-        self._pair_buf: tuple = ((), ())  # _prepared_rows' normals and tops (and their addresses), grown
+        self._pair_buf: tuple | None = None  # _prepared_rows' normals, tops and their addresses, grown
         self.fallback: QpBackend | None = None
         if n <= FALLBACK_MAX:
             every = tuple((a, b) for a in range(n) for b in range(a + 1, n)) if cfg.d_min is not None else ()
@@ -336,7 +336,7 @@ class CondensedBackend:
             normals = self._pair_normals(pb1)
             return normals, self._rows(p0, normals)[2]
         n_pairs = len(self.pairs)
-        if len(self._pair_buf[1]) < n_pairs:
+        if self._pair_buf is None or len(self._pair_buf[1]) < n_pairs:
             nh, top = np.zeros((n_pairs, self.H, 3)), np.zeros(n_pairs)
             self._pair_buf = (nh, top, native.ptr(nh), native.ptr(top))
         nh, top, nh_ptr, top_ptr = self._pair_buf
@@ -346,7 +346,7 @@ class CondensedBackend:
             raise IndexError(f"pair row {bad} names vehicles {self.pairs[bad, :2]} of {self.n}")
         nh, top = nh[:n_pairs], top[:n_pairs]
         box = [self._box_values(p0).reshape(self.n, -1).max(axis=1)] if self.face_ax.size else []
-        return (self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int), nh), [*box, top]
+        return (*self._pair_ends(), nh), [*box, top]
 
     def _specs(self, normals: tuple) -> list[tuple]:
         """The candidate row groups present (``_rows``), with what materialising their rows takes."""
@@ -379,9 +379,13 @@ class CondensedBackend:
             return False
         return any(bool((u > above).any()) for u in self._moved(bounds, moved, normals))
 
+    def _pair_ends(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each pair row's two vehicles (indices into the layout)."""
+        return self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
+
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
-        a, b = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
+        a, b = self._pair_ends()
         db = pb1[a] - pb1[b]  # (P, H, 3)
         return a, b, db / np.sqrt(np.einsum("pka,pka->pk", db, db) + 1e-12)[..., None]
 

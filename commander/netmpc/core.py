@@ -60,6 +60,12 @@ class _Preparation:
                 and (u_ref is self.u_ref or np.array_equal(u_ref, self.u_ref)))
 
 
+def _selector(act: np.ndarray, n: int) -> np.ndarray | slice:
+    """``act`` as an index into arrays of the ``n`` vehicles: a slice when every one is active
+    (views, not gathers)."""
+    return act if act.size < n else slice(None)
+
+
 def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
     """Vehicles with a path (in adj) to a vehicle with pin > 0."""
     seen = pin > 0
@@ -193,7 +199,7 @@ class NetMpc:
                 return self._fail(t0, active, "non-finite reference for an active vehicle")
             pin, notes = self._subgraph(act)
             fed = None
-            sel = act if act.size < n else slice(None)  # (all active: views, not gathers)
+            sel = _selector(act, n)
             if prepared:  # RTI feedback phase only
                 fed = prep.problem.feedback(poses[sel])
             sol = fed if fed is not None else self._solve(act, pin, poses, x_ref, u_ref)
@@ -236,7 +242,7 @@ class NetMpc:
             self._next_refs = x_ref, u_ref
             n, H = self.n, self.cfg.horizon
             act = np.flatnonzero(self._pvalid)
-            sel = act if act.size < n else slice(None)  # (all active: views, not gathers)
+            sel = _selector(act, n)
             # (a sum is finite iff every entry is: one reduction each)
             if x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6) or not (
                     math.isfinite(float(x_ref[sel].sum())) and math.isfinite(float(u_ref[sel].sum()))):
@@ -305,7 +311,7 @@ class NetMpc:
         at x0, u = u_ref), from the measured poses ``x0``, or (None; every vehicle in the plan)
         from where the plan puts them next, x0 = its next states on the references' side."""
         valid = self._pvalid[act]
-        sel = act if act.size < self.n else slice(None)
+        sel = _selector(act, self.n)
         px, pu = self.plan()[sel], self._pu[sel]
         xbar = np.concatenate([px[:, 1:], px[:, -1:]], axis=1)
         ubar = np.concatenate([pu[:, 1:], pu[:, -1:]], axis=1)

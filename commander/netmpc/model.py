@@ -136,7 +136,6 @@ class Batched:
     arguments and results cost more than evaluating them."""
 
     def __init__(self, fn: ca.Function, lead: tuple[int, ...]) -> None:
-        self._fn = fn
         self._buf, self._eval = fn.map(int(np.prod(lead)), "serial").buffer()
         self.ins = [np.zeros((*lead, fn.numel_in(i))) for i in range(fn.n_in())]
         self.outs = [np.zeros((*lead, fn.numel_out(j))) for j in range(fn.n_out())]
