@@ -77,21 +77,46 @@ def test_model_jacobian_matches_finite_differences():
     assert isinstance(m.mapped("lin", 4), ca.Function)
 
 
+@pytest.mark.parametrize("count", [1, 7, 90])
+def test_pointwise_kernels_are_casadis_virtual_machine(count):
+    # the linearisation emitted as 4-lane C against CasADi evaluating the same SX instructions,
+    # at point counts that leave a partial last group; the inputs include zero angular rates
+    # (the exponential's small-angle branch) and large ones
+    from commander.netmpc import pointwise
+    from commander.netmpc.model import Batched, error_state_linearisation
+
+    fn = error_state_linearisation(VehicleModel(TS))
+    rng = np.random.default_rng(count)
+    pose = lambda: dq.from_position_yaw(rng.normal(scale=5.0, size=(count, 3)), rng.normal(size=count))  # noqa: E731
+    u = rng.normal(scale=2.0, size=(count, 6))
+    u[::3, :3] = 0.0
+    args = [pose(), u, pose(), pose(), pose()]
+    fast = Batched(fn, (count,))
+    assert fast.compiled
+    got = [o.copy() for o in fast(*args)]
+    for j, m in enumerate(fn.map(count)(*(a.T for a in args))):  # (rows, count cols): point p's block
+        rows, cols = fn.size_out(j)  # ... column-major, as a point's row of the buffer
+        want = np.array(m).reshape(rows, count, cols).transpose(1, 2, 0).reshape(count, -1)
+        assert np.allclose(got[j], want, rtol=1e-13, atol=1e-13), fn.name_out(j)
+    with pytest.raises(ValueError, match="not emitted"):
+        x = ca.SX.sym("x")
+        pointwise.source(ca.Function("f", [x], [ca.erf(x)]), "f")
+
+
 def test_compiled_point_functions_are_dqs():
     # the plan's states and the linearisation point, compiled from commander.dq's formulas and
     # batched through the buffer API, against the numpy ones: poses on both sides of the double
     # cover, off the unit manifold as a linear model's prediction is
-    from commander.netmpc.model import Batched, compiled, hold_point, plan_state, point_function
+    from commander.netmpc.model import Batched, hold_point, plan_state, point_function
 
     rng = np.random.default_rng(5)
     xd = dq.from_pose(rng.normal(size=(3, 4, 3)), dq.normalize(rng.normal(size=(3, 4, 8)))[..., :4])
     e = 0.05 * rng.normal(size=(3, 4, 8))
     x = dq.mul(xd, dq.conj(dq.IDENTITY - e))
     x = np.where(rng.random((3, 4, 1)) < 0.5, -x, x)
-    fns = [compiled(point_function(name, f)) for name, f in (("dq_plan_state", plan_state),
-                                                              ("dq_hold_point", hold_point))]
-    assert [f.name() for f in fns] == ["dq_plan_state_c", "dq_hold_point_c"]  # the JIT'd ones
-    plan, hold = (Batched(f, (3, 4)) for f in fns)
+    plan, hold = (Batched(point_function(name, f), (3, 4)) for name, f in (("dq_plan_state", plan_state),
+                                                                            ("dq_hold_point", hold_point)))
+    assert plan.compiled and hold.compiled
     assert np.allclose(plan(xd, e)[0], dq.mul(xd, dq.conj(dq.IDENTITY - e)), rtol=0, atol=1e-14)
     side, held = (a.copy() for a in hold(x, xd))
     assert np.allclose(side, dq.canonicalize(x, xd), rtol=0, atol=1e-14)

@@ -68,7 +68,8 @@ def test_active_set_kkt_on_a_random_problem():
     s = rng.normal(size=(n, 24, nb))
     w = 2.0 * np.eye(n) + np.diag(ring_graph(n).sum(1)) - ring_graph(n)
     sbar = s.mean(axis=0)
-    system = pdas.KroneckerSystem(s, sp.csr_matrix(w), 0.1, np.linalg.eigh(w), np.linalg.eigh(sbar.T @ sbar))
+    basis = pdas.KroneckerBasis(sp.csr_matrix(w), 0.1, np.linalg.eigh(sbar.T @ sbar))
+    system = pdas.KroneckerSystem(s, basis)
     g = rng.normal(scale=300.0, size=(n, nb))
     hi = np.full((n, nb), 1.0)
     rows = pdas.Rows(ia=rng.integers(0, n, 20), ca=rng.normal(size=(20, nb)), ib=np.full(20, -1),
@@ -107,7 +108,7 @@ def test_tight_rows_are_equalities_of_one_projected_cg_solve(alike):
         size=(n, 24, nb))
     w = 2.0 * np.eye(n) + np.diag(ring_graph(n).sum(1)) - ring_graph(n)
     sbar = s.mean(axis=0)
-    system = pdas.KroneckerSystem(s, w, 0.1, np.linalg.eigh(w), np.linalg.eigh(sbar.T @ sbar), tol=1e-10)
+    system = pdas.KroneckerSystem(s, pdas.KroneckerBasis(w, 0.1, np.linalg.eigh(sbar.T @ sbar)), tol=1e-10)
     assert system.uniform == alike
     free = rng.random((n, nb)) > 0.25
     cols = rng.normal(size=(n, nb, t))
@@ -142,8 +143,8 @@ def test_cg_stops_at_the_input_tolerance():
     sbar = s.mean(axis=0)
 
     def system(tol):
-        return pdas.KroneckerSystem(s, w, 0.1, np.linalg.eigh(w), np.linalg.eigh(sbar.T @ sbar),
-                                    tol=1e-6, u_tol=tol)
+        return pdas.KroneckerSystem(s, pdas.KroneckerBasis(w, 0.1, np.linalg.eigh(sbar.T @ sbar)), tol=1e-6,
+                                    u_tol=tol)
 
     k = np.stack([system(0.0).matvec(e.reshape(n, nb)).ravel() for e in np.eye(n * nb)], axis=1)
     free = np.ones((n, nb), bool)
@@ -180,42 +181,43 @@ def test_large_ring_solved_without_fallback(monkeypatch):
 
 
 def test_compiled_code_leaves_no_files_behind(tmp_path):
-    # CasADi's JIT and the condensing's compile write C sources; they go to a private temp dir,
-    # never the operator's cwd
+    # the point functions' and the condensing's compiles write C sources; they go to a private
+    # temp dir, never the operator's cwd
     import subprocess
     import sys
 
-    code = ("from commander.netmpc.model import VehicleModel, compiled, error_state_linearisation as e; "
+    code = ("from commander.netmpc.model import VehicleModel, Batched, error_state_linearisation as e; "
             "from commander.netmpc import native; "
-            "print(compiled(e(VehicleModel(0.2)), 0.2).name(), native.kernels() is not None)")
+            "print(Batched(e(VehicleModel(0.2)), (2, 3)).compiled, native.kernels() is not None)")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                          timeout=120)
-    assert out.returncode == 0 and "dq_lin_e_c True" in out.stdout, out.stderr
+    assert out.returncode == 0 and out.stdout.split() == ["True", "True"], out.stdout + out.stderr
     assert list(tmp_path.iterdir()) == [] and "WARNING" not in out.stderr
 
 
 def test_compiled_code_falls_back_when_the_compiler_refuses_flags(tmp_path):
     # -march=native first; a compiler that refuses it gets the generic flags (no warning), one
-    # that refuses everything leaves the interpreted linearisation and numpy's condensing (with
-    # a warning each), and that backend still solves
+    # that refuses everything leaves CasADi's virtual machine for the point functions and numpy
+    # for the condensing (with a warning each), and that backend still solves
     import os
     import subprocess
     import sys
 
     for flags, compiled in (("(['-mno-such-option'], [])", True), ("(['-mno-such-option'],)", False)):
-        code = ("import numpy as np; import commander.netmpc.model as m; m.native.FLAGS = " + flags + "; "
+        code = ("import numpy as np; import commander.netmpc.model as m; "
+                "from commander.netmpc import native; native.FLAGS = " + flags + "; "
                 "from commander.bench import ClosedLoop; c = ClosedLoop(6, rti=True).fly(3); "
                 "b = next(iter(c.mpc._problems.values())); "
-                "lin = m.compiled(m.error_state_linearisation(m.VehicleModel(0.2)), 0.2); "
-                "print(lin.name(), b._c is not None, c.fails, np.isfinite(c.x).all())")
+                "lin = m.Batched(m.error_state_linearisation(m.VehicleModel(0.2)), (2, 3)); "
+                "print(lin.compiled, b._c is not None, c.fails, np.isfinite(c.x).all())")
         out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                              timeout=120)
         assert out.returncode == 0, out.stderr
-        name, kernel, fails, finite = out.stdout.split()
-        assert ("dq_lin_e_c" in name) == compiled and kernel == str(compiled), out.stdout
+        lin, kernel, fails, finite = out.stdout.split()
+        assert lin == kernel == str(compiled), out.stdout
         assert fails == "0" and finite == "True", out.stdout
-        assert ("no JIT for dq_lin_e" in out.stderr) != compiled, out.stderr
-        assert ("no JIT for dq_plan_state" in out.stderr) != compiled, out.stderr
+        for name in ("dq_lin_e", "dq_plan_state", "dq_hold_point"):
+            assert (f"no compiled {name} (no working C compiler)" in out.stderr) != compiled, out.stderr
         assert ("no compiled condensing" in out.stderr) != compiled, out.stderr
     # no compiler at all (CC names none): numpy's condensing, with the warning
     code = "from commander.netmpc import native; print(native.kernels())"

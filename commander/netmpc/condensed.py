@@ -29,8 +29,8 @@ from commander import dq
 
 from . import native
 from .config import MpcConfig
-from .model import Batched, VehicleModel, compiled, error_state_linearisation, plan_state, point_function
-from .pdas import KroneckerSystem, Rows, column_stats, solve
+from .model import Batched, VehicleModel, error_state_linearisation, plan_state, point_function
+from .pdas import KroneckerBasis, KroneckerSystem, Rows, column_stats, solve
 from .problem import Layout
 from .qp import QpBackend
 
@@ -74,7 +74,8 @@ class _Prepared:
     uref: np.ndarray
     xbar: np.ndarray
     ubar: np.ndarray
-    e0: np.ndarray  # (n, 8) the predicted initial error
+    x0: np.ndarray  # (n, 8) the pose prepared around (the plan's next state)
+    e0: np.ndarray  # (n, 8) its error
     emap: np.ndarray  # (n, 8, 8) M with e_0 = 1 - M x_0 (dq.error_matrix of this tick's x_d,0)
     aug: np.ndarray  # (n, H, 8, 9 + nb) [s_k | Phi_k | S_k] for k = 1..H
     pos: np.ndarray  # (n, H, 3, 9 + nb) the same for the positions
@@ -141,9 +142,9 @@ class CondensedBackend:
         self._phi = np.zeros((n, 11 * H, 8))  # [Phi_k; the positions' Phi_k] (_Prepared.phi)
         self._prep: _Prepared | None = None
         self._states: _States | None = None  # the last solution's, until formed
-        self._lin = Batched(compiled(error_state_linearisation(model), model.ts), (n, H))
+        self._lin = Batched(error_state_linearisation(model), (n, H))
         self._out = self._lin.outs
-        self._plan_state = Batched(compiled(point_function("dq_plan_state", plan_state)), (n, H + 1))
+        self._plan_state = Batched(point_function("dq_plan_state", plan_state), (n, H + 1))
         pin = np.array(lay.pin if lay.pin else (1.0,) * n, float)
         w = np.diag(cfg.q * pin)
         for a, b, wt in lay.edges:
@@ -169,10 +170,10 @@ class CondensedBackend:
         self._pb1_ptr = ptr(self._out[6])
         self._c_stats_args = (n, H, mf, ptr(self._sw), self._sw.strides[0] // 8, self._sw.strides[1] // 8,
                               *map(ptr, self._stats))
-        self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis
         self._w_op = w if n <= 256 else sp.csr_matrix(w)
-        self._s_eig: tuple[np.ndarray, np.ndarray] | None = None  # and its input basis, refreshed
-        self._s_bar, self._s_bar2 = np.zeros((8 * H, self.nb)), 0.0  # and its squared norm
+        self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis ...
+        self._basis: KroneckerBasis | None = None  # ... with S_bar's, refreshed (_input_basis)
+        self._s_bar, self._s_bar2 = np.zeros((8 * H, self.nb)), 0.0  # the S_bar of the last refresh, |.|^2
         self._refresh = False
         self.hi = np.tile(umax[self.free], H)[None].repeat(n, 0)
         self.lo = -self.hi
@@ -191,6 +192,8 @@ class CondensedBackend:
         rng = sorted(lay.range_pairs) if cfg.d_max is not None else []
         self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
         self.pairs = self._range
+        self._ends = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)  # each pair row's vehicles
+        self._sep_pairs: np.ndarray | None = None  # the separation pairs of self.pairs (_set_pairs)
         # last tick's range multipliers (>= 0), shifted; None while all are zero (the usual case)
         self._range_mu: np.ndarray | None = None
         self._pair_buf: tuple | None = None  # _prepared_rows' normals, tops and their addresses, grown
@@ -203,6 +206,7 @@ class CondensedBackend:
         self._lam: np.ndarray | None = None
         self._u: np.ndarray | None = None
         self._no_rows = Rows.empty(self.nb)
+        self._still = np.zeros(n)  # a whole tick's moves from the pose prepared around
         self.cg_iterations = 0
         self.build_time = time.perf_counter() - t0
 
@@ -346,7 +350,7 @@ class CondensedBackend:
             raise IndexError(f"pair row {bad} names vehicles {self.pairs[bad, :2]} of {self.n}")
         nh, top = nh[:n_pairs], top[:n_pairs]
         box = [self._box_values(p0).reshape(self.n, -1).max(axis=1)] if self.face_ax.size else []
-        return (*self._pair_ends(), nh), [*box, top]
+        return (*self._ends, nh), [*box, top]
 
     def _specs(self, normals: tuple) -> list[tuple]:
         """The candidate row groups present (``_rows``), with what materialising their rows takes."""
@@ -379,13 +383,27 @@ class CondensedBackend:
             return False
         return any(bool((u > above).any()) for u in self._moved(bounds, moved, normals))
 
-    def _pair_ends(self) -> tuple[np.ndarray, np.ndarray]:
-        """Each pair row's two vehicles (indices into the layout)."""
-        return self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
+    def _set_pairs(self, sep_pairs: np.ndarray | None) -> None:
+        """The pair rows: the range pairs', then a d_min row per separation pair (the same
+        pairs as the last tick's, the usual case, keep their rows)."""
+        last = self._sep_pairs
+        if sep_pairs is not None:
+            sep_pairs = np.asarray(sep_pairs)
+        if sep_pairs is last or (sep_pairs is not None and last is not None and sep_pairs.shape == last.shape
+                                 and np.array_equal(sep_pairs, last)):
+            return
+        self._sep_pairs = sep_pairs
+        if sep_pairs is None or not len(sep_pairs):
+            self.pairs = self._range
+        else:
+            sep = np.empty((len(sep_pairs), 4))
+            sep[:, :2], sep[:, 2], sep[:, 3] = sep_pairs, -1.0, -self.cfg.d_min
+            self.pairs = np.concatenate([self._range, sep])
+        self._ends = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
 
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
-        a, b = self._pair_ends()
+        a, b = self._ends
         db = pb1[a] - pb1[b]  # (P, H, 3)
         return a, b, db / np.sqrt(np.einsum("pka,pka->pk", db, db) + 1e-12)[..., None]
 
@@ -435,16 +453,19 @@ class CondensedBackend:
         wt = np.tile(self._range_mu[j, k] / np.maximum(dist, 1e-9), 2)
         return rows, wt
 
-    def _input_spectrum(self, sbar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Eigen-decomposition of S_bar^T S_bar for the preconditioner, recomputed only when S_bar
-        moved by more than 2.5 % (~5 % of the Gram matrix) or the last tick's CG needed more
-        than 3 iterations per solve (an eigh is ~0.3 ms: a third of a 6-vehicle tick, nothing at
-        100 vehicles where CG iterations cost ~1 ms each)."""
+    def _input_basis(self, sbar: np.ndarray) -> KroneckerBasis:
+        """The preconditioner's basis, with S_bar^T S_bar's eigen-decomposition recomputed only
+        when S_bar moved by more than 2.5 % (~5 % of the Gram matrix) or the last tick's CG
+        needed more than 3 iterations per solve (an eigh is ~0.3 ms: a third of a 6-vehicle
+        tick, nothing at 100 vehicles where CG iterations cost ~1 ms each)."""
         d = (sbar - self._s_bar).ravel()
-        if self._s_eig is None or d @ d > 0.025 ** 2 * self._s_bar2 or self._refresh:
-            self._s_eig, self._s_bar = np.linalg.eigh(sbar.T @ sbar), sbar.copy()  # (sbar: a buffer)
+        if self._basis is None or d @ d > 0.025 ** 2 * self._s_bar2 or self._refresh:
+            s_eig = np.linalg.eigh(sbar.T @ sbar)
+            self._basis = KroneckerBasis(self._w_op, self.cfg.r, s_eig, self._w_eig) \
+                if self._basis is None else self._basis.refreshed(s_eig)
+            self._s_bar = sbar.copy()  # (sbar: a buffer)
             self._s_bar2 = float(sbar.ravel() @ sbar.ravel())
-        return self._s_eig
+        return self._basis
 
     def _column_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """pdas.column_stats of the weighted sensitivities, into the backend's buffers."""
@@ -463,9 +484,10 @@ class CondensedBackend:
     # -------------------------------------------------------------------------- solve
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
               ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> dict[str, Any]:
-        """One RTI step (arrays as QpBackend.solve); ``sep_pairs``: (P, 2) pairs kept >= d_min apart
-        this tick (rows are built per tick, so a changing set costs no rebuild)."""
-        sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs), x0)
+        """One RTI step (arrays as QpBackend.solve: x0 on the references' side); ``sep_pairs``:
+        (P, 2) pairs kept >= d_min apart this tick (rows are built per tick, so a changing set
+        costs no rebuild)."""
+        sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs))
         return dict(sol, x=formed(sol["x"]))
 
     def prepare(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
@@ -488,12 +510,7 @@ class CondensedBackend:
         if self._states is not None:  # ... and under the last solution's states
             self._states()
             self._states = None
-        if cfg.d_min is not None and sep_pairs is not None and len(sep_pairs):
-            sep = np.empty((len(sep_pairs), 4))
-            sep[:, :2], sep[:, 2], sep[:, 3] = sep_pairs, -1.0, -cfg.d_min
-            self.pairs = np.concatenate([self._range, sep])
-        else:
-            self.pairs = self._range
+        self._set_pairs(sep_pairs if cfg.d_min is not None and sep_pairs is not None else None)
         emap, e0, aug, pos, pb1, reach, phi = self._condense(x0, xref, xbar, ubar)
         S = aug[..., _C0:]
         # the default needs no weighting pass over S: a view of the workspace
@@ -503,8 +520,8 @@ class CondensedBackend:
         T = pos[..., _C0:]
         curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
         stats = self._column_stats()
-        system = KroneckerSystem(Sw, self._w_op, cfg.r, self._w_eig, self._input_spectrum(stats[1]),
-                                 curvature, stats=stats, tol=_CG_TOL, u_tol=_CG_U_TOL)
+        system = KroneckerSystem(Sw, self._input_basis(stats[1]), curvature, stats=stats, tol=_CG_TOL,
+                                 u_tol=_CG_U_TOL)
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
@@ -512,24 +529,32 @@ class CondensedBackend:
         normals, tops = self._prepared_rows(pb1, p0)
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float((uref ** 2).sum())) \
             if cfg.input_cost == "deviation" else None
-        return _Prepared(xref, uref, xbar, ubar, e0, emap, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
-                         tops, reach, ref_cost)
+        return _Prepared(xref, uref, xbar, ubar, x0, e0, emap, aug, pos, phi, pb1, Sw, system, normals, u0,
+                         p0, tops, reach, ref_cost)
 
-    def _feedback(self, prep: _Prepared, x0: np.ndarray) -> dict[str, Any]:
+    def _feedback(self, prep: _Prepared, x0: np.ndarray | None = None) -> dict[str, Any]:
+        """The QP from the measured poses ``x0``; None: at the pose prepared around (a whole
+        tick: the offsets and rows as prepared)."""
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
         deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
         xref, uref, Sw, system = prep.xref, prep.uref, prep.s_weighted, prep.system
         S, T = prep.aug[..., _C0:], prep.pos[..., _C0:]
-        # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
-        y = (prep.emap @ x0[..., None])[..., 0]  # vec8(x0* x_d,0), 1 - e_0
-        flip = y[:, :1] < 0  # Re(x0* x_d,0) < 0: -x0 is the same pose on the reference's side
-        if flip.any():  # (dq.canonicalize, read off the product the error needs anyway)
-            x0, y = np.where(flip, -x0, x0), np.where(flip, -y, y)
-        e0 = dq.IDENTITY - y
-        change = prep.phi @ (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
-        s = prep.aug[..., 0] + change[:, :8 * H].reshape(n, H, 8)
-        dt = change[:, 8 * H:].reshape(n, H, 3)
-        t = prep.pos[..., 0] + dt
+        if x0 is None:
+            x0, e0, p0, moved = prep.x0, prep.e0, prep.p0, self._still
+            s, t = prep.aug[..., 0], prep.pos[..., 0]
+        else:  # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
+            y = (prep.emap @ x0[..., None])[..., 0]  # vec8(x0* x_d,0), 1 - e_0
+            flip = y[:, :1] < 0  # Re(x0* x_d,0) < 0: -x0 is the same pose on the reference's side
+            if flip.any():  # (dq.canonicalize, read off the product the error needs anyway)
+                x0, y = np.where(flip, -x0, x0), np.where(flip, -y, y)
+            e0 = dq.IDENTITY - y
+            change = prep.phi @ (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
+            s = prep.aug[..., 0] + change[:, :8 * H].reshape(n, H, 8)
+            dt = change[:, 8 * H:].reshape(n, H, 3)
+            t = prep.pos[..., 0] + dt
+            # the rows at the warm start: the prepared positions moved by the measured pose
+            p0 = prep.p0 + dt
+            moved = np.sqrt(np.einsum("nka,nka->nk", dt, dt).max(axis=1))  # (n,) p0 - prep.p0 = dt
         sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
         ws = self._w2 @ sw
         g = (ws[:, None] @ Sw)[:, 0]
@@ -543,9 +568,7 @@ class CondensedBackend:
             g = g + rows_c.adjoint(-wt * rows_c.b, n)
             c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
 
-        # the rows at the warm start: the prepared positions moved by the measured pose
-        u0, p0 = prep.u0, prep.p0 + dt
-        moved = np.sqrt(np.einsum("nka,nka->nk", dt, dt).max(axis=1))  # (n,) p0 - prep.p0 = dt
+        u0 = prep.u0
         vals, specs, bounds = self._rows(p0, prep.normals, (prep.p0, prep.tops), -_SCREEN_MARGIN, moved)
         since = (p0, bounds)
         seen: list[np.ndarray | None] = [None] * len(vals)  # working flags per candidate row

@@ -16,7 +16,7 @@ from commander import dq
 from .condensed import CondensedBackend, formed
 from .config import MpcConfig
 from .distributed import DistributedBackend, LocalKey, LocalSolver
-from .model import Batched, VehicleModel, compiled, hold_point, point_function
+from .model import Batched, VehicleModel, hold_point, point_function
 from .nlp import NlpBackend
 from .problem import layout_for
 from .qp import QpBackend
@@ -64,6 +64,11 @@ def _selector(act: np.ndarray, n: int) -> np.ndarray | slice:
     """``act`` as an index into arrays of the ``n`` vehicles: a slice when every one is active
     (views, not gathers)."""
     return act if act.size < n else slice(None)
+
+
+def _finite(*arrays: np.ndarray) -> bool:
+    """Every entry finite (a sum is finite iff every entry is: one reduction each)."""
+    return all(math.isfinite(float(a.sum())) for a in arrays)
 
 
 def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
@@ -189,32 +194,30 @@ class NetMpc:
             if poses.shape != (n, 8) or x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6):
                 return self._fail(t0, active, f"bad shapes: poses {poses.shape}, x_ref {x_ref.shape}, "
                                   f"u_ref {u_ref.shape}; want ({n},8), ({n},{H + 1},8), ({n},{H},6)")
-            active = np.all(np.isfinite(poses), axis=1)
+            active = np.isfinite(poses).all(axis=1)
             act = np.flatnonzero(active)
             if act.size == 0:
                 return self._fail(t0, active, "no vehicle with a valid pose")
+            sel = _selector(act, n)
             prep, self._prepared = self._prepared, None
             prepared = prep is not None and prep.matches(act, x_ref, u_ref)  # (refs checked by prepare)
-            if not prepared and not (np.isfinite(x_ref[act]).all() and np.isfinite(u_ref[act]).all()):
+            if not prepared and not _finite(x_ref[sel], u_ref[sel]):
                 return self._fail(t0, active, "non-finite reference for an active vehicle")
             pin, notes = self._subgraph(act)
             fed = None
-            sel = _selector(act, n)
             if prepared:  # RTI feedback phase only
                 fed = prep.problem.feedback(poses[sel])
-            sol = fed if fed is not None else self._solve(act, pin, poses, x_ref, u_ref)
+            sol = fed if fed is not None else self._solve(act, sel, pin, poses, x_ref, u_ref)
         except Exception as exc:  # a control loop must never die on one tick
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
         return self._result(t0, act, sel, active, poses[sel], sol, notes, prepared=fed is not None)
 
-    def _solve(self, act: np.ndarray, pin: np.ndarray, poses: np.ndarray, x_ref: np.ndarray,
-               u_ref: np.ndarray) -> dict[str, Any]:
+    def _solve(self, act: np.ndarray, sel: np.ndarray | slice, pin: np.ndarray, poses: np.ndarray,
+               x_ref: np.ndarray, u_ref: np.ndarray) -> dict[str, Any]:
         """A whole real-time iteration from the measured poses (no preparation to use)."""
-        xr = canonical_references(x_ref[act])
-        ur = u_ref[act]
-        x0 = dq.canonicalize(poses[act], xr[:, 0])
-        _, xbar, ubar = self._linearisation_point(act, x0, xr, ur)
+        xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
+        x0, xbar, ubar = self._linearisation_point(act, poses[sel], xr, ur)
         if self.cfg.mode == "distributed":  # neighbour separation slots are chosen per tick inside
             prob = self.problem(act, pin)
             return prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
@@ -243,9 +246,8 @@ class NetMpc:
             n, H = self.n, self.cfg.horizon
             act = np.flatnonzero(self._pvalid)
             sel = _selector(act, n)
-            # (a sum is finite iff every entry is: one reduction each)
-            if x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6) or not (
-                    math.isfinite(float(x_ref[sel].sum())) and math.isfinite(float(u_ref[sel].sum()))):
+            if x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6) or \
+                    not _finite(x_ref[sel], u_ref[sel]):
                 return False
             xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
             prob = self.problem(act, self._subgraph(act)[0])
@@ -270,10 +272,14 @@ class NetMpc:
     def plan(self) -> np.ndarray:
         """(n, H+1, 8) the last tick's predicted poses (NaN rows: vehicles not in it), formed
         from its solution on first use: the next preparation needs them, the setpoints do not."""
+        return np.where(self._pvalid[:, None, None], self._plan_states(), np.nan)
+
+    def _plan_states(self) -> np.ndarray:
+        """The last plan's states, formed if they are pending (rows of vehicles not in it: stale)."""
         if self._px_new is not None:
             act, x = self._px_new
             self._px[act], self._px_new = formed(x), None
-        return np.where(self._pvalid[:, None, None], self._px, np.nan)
+        return self._px
 
     def _result(self, t0: float, act: np.ndarray, sel: np.ndarray | slice, active: np.ndarray,
                 poses: np.ndarray, sol: dict[str, Any], notes: list[str], prepared: bool) -> TickResult:
@@ -308,11 +314,11 @@ class NetMpc:
     def _linearisation_point(self, act: np.ndarray, x0: np.ndarray | None, xr: np.ndarray,
                              ur: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x0, xbar, ubar): the previous plan shifted by one step (first tick / new vehicle: hold
-        at x0, u = u_ref), from the measured poses ``x0``, or (None; every vehicle in the plan)
-        from where the plan puts them next, x0 = its next states on the references' side."""
+        at x0, u = u_ref), from the measured poses ``x0`` (either sign), or (None; every vehicle
+        in the plan) from where the plan puts them next; x0 on the references' side."""
         valid = self._pvalid[act]
         sel = _selector(act, self.n)
-        px, pu = self.plan()[sel], self._pu[sel]
+        px, pu = self._plan_states()[sel], self._pu[sel]
         xbar = np.concatenate([px[:, 1:], px[:, -1:]], axis=1)
         ubar = np.concatenate([pu[:, 1:], pu[:, -1:]], axis=1)
         if x0 is not None:
@@ -322,10 +328,9 @@ class NetMpc:
             xbar[:, 0] = x0
         m = len(act)
         if m not in self._hold:
-            hold = compiled(point_function("dq_hold_point", hold_point))
-            self._hold[m] = Batched(hold, (m, self.cfg.horizon + 1))
+            self._hold[m] = Batched(point_function("dq_hold_point", hold_point), (m, self.cfg.horizon + 1))
         side, held = self._hold[m](xbar, xr)  # model.hold_point, compiled
-        return (side[:, 0].copy() if x0 is None else x0), held.copy(), ubar
+        return side[:, 0].copy(), held.copy(), ubar
 
     def _fail(self, t0: float, active: np.ndarray, status: str, iterations: int = 0,
               notes: tuple[str, ...] = ()) -> TickResult:

@@ -6,6 +6,7 @@ all vehicles x horizon with ``Function.map`` so a tick costs one call, not n H P
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import casadi as ca
@@ -13,7 +14,7 @@ import numpy as np
 
 from commander import dq
 
-from . import native
+from . import pointwise
 
 
 class VehicleModel:
@@ -91,54 +92,31 @@ def hold_point(x: ca.SX, xc: ca.SX) -> tuple[ca.SX, ca.SX]:
 
 def point_function(name: str, f) -> ca.Function:
     """``f(a, b)`` of two DQs (a DQ or a tuple of them) as a Function of one point (for
-    ``compiled`` and ``Batched``)."""
+    ``Batched``)."""
     a, b = ca.SX.sym("a", 8), ca.SX.sym("b", 8)
     out = f(a, b)
     return ca.Function(name, [a, b], list(out) if isinstance(out, tuple) else [out])
 
 
-_COMPILED: dict[tuple[str, float], ca.Function] = {}
-
-
-def compiled(fn: ca.Function, key: float = 0.0) -> ca.Function:
-    """``fn`` (an SX Function of one point) compiled to C once per process and ``key``.
-
-    CasADi's JIT (the system C compiler) runs the linearisation's ~3800 instructions per point
-    ~4x faster than its virtual machine (docs/performance.md), for this machine's instruction
-    set (its FMA: 15 % faster than generic x86-64) when the compiler knows it; without a
-    compiler the virtual machine is used.
-    """
-    name = fn.name()
-    if (name, key) not in _COMPILED:
-        ins = [ca.SX.sym(nm, *fn.size_in(i)) for i, nm in enumerate(fn.name_in())]
-        log = logging.getLogger(__name__)
-        for flags in native.FLAGS:
-            try:
-                _COMPILED[name, key] = ca.Function(
-                    name + "_c", ins, fn.call(ins), fn.name_in(), fn.name_out(),
-                    {"cse": True, "jit": True, "jit_cleanup": False, "compiler": "shell",
-                     # sources and library in a private temp dir removed at exit (not the user's cwd)
-                     "jit_options": {"flags": ["-O2", *flags], "verbose": False,
-                                     "directory": native.build_dir(), "cleanup": False}})
-                break
-            except RuntimeError as exc:
-                log.debug("JIT of %s with %s failed: %s", name, flags, exc)
-        else:  # no C compiler: the same function, interpreted
-            log.warning("no JIT for %s (no working C compiler); interpreted", name)
-            _COMPILED[name, key] = fn
-    return _COMPILED[name, key]
-
-
 class Batched:
-    """A Function of one point evaluated over many through CasADi's buffer API, on numpy memory
-    registered once: ``ins`` / ``outs`` (lead + (numel,)) per argument, a point per row (a CasADi
-    (rows, cols) matrix is column-major: each point's block is a row's memory). Converting DM
-    arguments and results cost more than evaluating them."""
+    """A Function of one point evaluated over many on numpy memory: ``ins`` / ``outs`` (lead +
+    (numel,)) per argument, a point per row (a CasADi (rows, cols) matrix is column-major:
+    each point's block is a row's memory). Compiled as a loop over the points, four at a time
+    (pointwise.py: the linearisation's 90 points a tick at 6 vehicles took 97 us as CasADi's
+    JIT'd map, 30 us so); without a C compiler CasADi's virtual machine runs it (~25x slower)."""
 
     def __init__(self, fn: ca.Function, lead: tuple[int, ...]) -> None:
-        self._buf, self._eval = fn.map(int(np.prod(lead)), "serial").buffer()
+        count = int(np.prod(lead))
         self.ins = [np.zeros((*lead, fn.numel_in(i))) for i in range(fn.n_in())]
         self.outs = [np.zeros((*lead, fn.numel_out(j))) for j in range(fn.n_out())]
+        kernel = pointwise.kernel(fn)
+        self.compiled = kernel is not None
+        if kernel is not None:
+            self._eval = functools.partial(kernel, count, pointwise.pointers(self.ins),
+                                           pointwise.pointers(self.outs))
+            return
+        _interpreted(fn.name())
+        self._buf, self._eval = fn.map(count, "serial").buffer()
         for i, a in enumerate(self.ins):
             self._buf.set_arg(i, memoryview(a))
         for j, o in enumerate(self.outs):
@@ -150,3 +128,9 @@ class Batched:
             buf[:] = a
         self._eval()
         return self.outs
+
+
+@functools.cache
+def _interpreted(name: str) -> None:
+    logging.getLogger(__name__).warning("no compiled %s (no working C compiler); CasADi's virtual machine "
+                                        "runs it", name)

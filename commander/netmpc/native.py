@@ -40,25 +40,32 @@ def kernels() -> ctypes.CDLL | None:
     return _KERNELS[0]
 
 
-def _compile() -> ctypes.CDLL | None:
-    src = resources.files(__package__).joinpath("condense.c")
-    out = os.path.join(build_dir(), "condense.so")
+def compile_source(src: str, name: str, opt: str = "-O3") -> ctypes.CDLL | None:
+    """C source compiled to a library in the build dir and loaded; None when no flags compile
+    it (the caller says what runs instead)."""
+    path = os.path.join(build_dir(), name + ".c")
+    out = os.path.join(build_dir(), name + ".so")
+    with open(path, "w") as f:
+        f.write(src)
     cc = shlex.split(os.environ.get("CC", "cc"))
-    with resources.as_file(src) as path:
-        for flags in FLAGS:
-            cmd = [*cc, "-O3", *flags, "-shared", "-fPIC", "-o", out, str(path), "-lm"]
-            try:
-                done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-            except (OSError, subprocess.TimeoutExpired) as exc:
-                log.debug("compiling the condensing with %s failed: %s", flags, exc)
-                continue
-            if done.returncode == 0:
-                break
-            log.debug("compiling the condensing with %s failed: %s", flags, done.stderr.strip())
-        else:
-            log.warning("no compiled condensing (no working C compiler); numpy runs it")
-            return None
-    lib = ctypes.CDLL(out)
+    for flags in FLAGS:
+        cmd = [*cc, opt, *flags, "-shared", "-fPIC", "-o", out, path, "-lm"]
+        try:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            log.debug("compiling %s with %s failed: %s", name, flags, exc)
+            continue
+        if done.returncode == 0:
+            return ctypes.CDLL(out)
+        log.debug("compiling %s with %s failed: %s", name, flags, done.stderr.strip())
+    return None
+
+
+def _compile() -> ctypes.CDLL | None:
+    lib = compile_source(resources.files(__package__).joinpath("condense.c").read_text(), "condense")
+    if lib is None:
+        log.warning("no compiled condensing (no working C compiler); numpy runs it")
+        return None
     lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 10
     lib.condense.restype = None
     lib.column_stats.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, _PTR, _PTR]

@@ -71,6 +71,24 @@ def column_stats(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ss, sbar, spread
 
 
+class KroneckerBasis:
+    """What K and its preconditioner take from the graph W (fixed) and from S_bar^T S_bar's
+    spectrum (refreshed now and then, ``KroneckerSystem``): made once per refresh, not per tick.
+    ``w_eig``: W's eigen-decomposition when the caller has it."""
+
+    def __init__(self, w: np.ndarray | sp.csr_matrix, r: float, s_eig: tuple[np.ndarray, np.ndarray],
+                 w_eig: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.w, self.r = w, r  # w dense for small swarms: a sparse product's call overhead is ~10 us
+        self.w2, self.w2_diag = 2.0 * w, 2.0 * w.diagonal()
+        self.w_eig = w_eig if w_eig is not None else np.linalg.eigh(w.toarray() if sp.issparse(w) else w)
+        (lam_w, self.vw), (lam_s, self.vs) = self.w_eig, s_eig
+        self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
+
+    def refreshed(self, s_eig: tuple[np.ndarray, np.ndarray]) -> KroneckerBasis:
+        """The same graph with a new S_bar spectrum."""
+        return KroneckerBasis(self.w, self.r, s_eig, self.w_eig)
+
+
 class KroneckerSystem:
     """K = 2 S^T (W kron I8) S + 2 r I with S block-diagonal over vehicles, never formed.
 
@@ -81,34 +99,32 @@ class KroneckerSystem:
     vehicle's own body frame, so near the references the S_i differ only by the headings: CG
     needs a handful of iterations, whatever the graph's conditioning (far from them, the yaw
     columns grow with each vehicle's offset: see ``uniform``).
-    ``s_eig`` may be an older tick's spectrum (it only has to be close: CG corrects the rest);
+    ``basis`` may hold an older tick's spectrum (it only has to be close: CG corrects the rest);
     ``stats`` are ``column_stats(s)`` when the caller has them.
     ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
     curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is each
     vehicle's masked diagonal block instead (block Jacobi).
     """
 
-    def __init__(self, s: np.ndarray, w: np.ndarray | sp.csr_matrix, r: float,
-                 w_eig: tuple[np.ndarray, np.ndarray], s_eig: tuple[np.ndarray, np.ndarray],
-                 extra: tuple[Rows, np.ndarray] | None = None, tol: float = 1e-10, max_iter: int = 300,
+    def __init__(self, s: np.ndarray, basis: KroneckerBasis, extra: tuple[Rows, np.ndarray] | None = None,
+                 tol: float = 1e-10, max_iter: int = 300,
                  stats: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, u_tol: float = 0.0) -> None:
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
-        self.w = w  # dense for small swarms: a sparse product's call overhead is ~10 us
-        self._w2 = 2.0 * w
-        self.r, self.tol, self.max_iter = r, tol, max_iter
+        self.w, self._w2, self.r = basis.w, basis.w2, basis.r
+        self.vw, self.vs, self.scale = basis.vw, basis.vs, basis.scale
+        self.tol, self.max_iter = tol, max_iter
         # K >= 2 r I (also on the tight rows' null space), so a residual below 2 r u_tol puts the
         # solution within u_tol (2-norm over the whole plan) of the exact one, however small
-        self._floor = (2.0 * r * u_tol) ** 2
+        self._floor = (2.0 * self.r * u_tol) ** 2
         ss, sbar, spread = column_stats(s) if stats is None else stats
-        self.diag = 2.0 * w.diagonal()[:, None] * ss + 2.0 * r
-        lam_w, self.vw = w_eig
-        lam_s, self.vs = s_eig
+        self.diag = basis.w2_diag[:, None] * ss
+        self.diag += 2.0 * self.r
         # the Kronecker preconditioner assumes S_i ~ S_bar; far from the references (a formation
         # change of tens of metres) the yaw columns differ with each vehicle's offset
-        self.uniform = bool(spread.max() <= _ALIKE ** 2 * float((sbar ** 2).sum()))
-        self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
+        sb = sbar.ravel()
+        self.uniform = bool(spread.max() <= _ALIKE ** 2 * float(sb @ sb))
         self.iterations = 0
         self._blocks: np.ndarray | None = None  # block Jacobi: each vehicle's 2 w_ii S^T S + 2 r I
         self._inv = self._inv_free = np.zeros(0)
