@@ -238,14 +238,14 @@ def test_compiled_condensing_is_numpys(terminal_weight):
     assert be._c is not None
     p = be._prep
     args = (p.xbar[:, 0], p.xref, p.xbar, p.ubar)
-    emap, e0, aug, pos, pb1, reach, phi = (np.array(a) for a in be._condense(*args))
+    e0, aug, pos, pb1, reach, phi = (np.array(a) for a in be._condense(*args))
     S = aug[..., condensed._C0:]
     be._sw[:] = (S if be._wk_root is None else S * be._wk_root[None, :, None, None]).reshape(6, 8 * H, be.nb)
     stats = [np.array(a) for a in be._column_stats()]
-    p0 = p.p0 + np.random.default_rng(0).normal(scale=0.5, size=p.p0.shape)  # rows at other positions
+    be._p0[:] = p.p0 + np.random.default_rng(0).normal(scale=0.5, size=p.p0.shape)  # rows elsewhere
     assert len(be.pairs) and be.face_ax.size
-    rows = be._prepared_rows(pb1, p0)
-    normals, tops = [np.array(a) for a in rows[0]], [np.array(a) for a in rows[1]]
+    rows = be._prepared_rows(pb1)
+    normals, tops, peaks = [np.array(a) for a in rows[0]], [np.array(a) for a in rows[1]], rows[2]
     be._aug[:, 1:] = be._pos[:] = be._reach[:] = be._phi[:] = np.nan  # nothing carried over from the C pass
     be._aug[:, 1:, :, condensed._C0:] = 0.0
     be._pos[..., condensed._C0:] = 0.0
@@ -253,21 +253,22 @@ def test_compiled_condensing_is_numpys(terminal_weight):
     try:
         ref = be._condense(*args)
         ref_stats = be._column_stats()
-        ref_rows = be._prepared_rows(pb1, p0)
+        ref_rows = be._prepared_rows(pb1)
     finally:
         be._c = c
     assert np.abs(aug).max() > 0.1 and np.abs(S).max() > 0.01
-    for got, want in zip((emap, e0, aug, pos, pb1, reach, phi), ref):
+    for got, want in zip((e0, aug, pos, pb1, reach, phi), ref):
         assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
     for got, want in zip(stats, ref_stats):
         assert np.allclose(got, want, rtol=1e-10, atol=1e-12)
     for got, want in zip([*normals, *tops], [*ref_rows[0], *ref_rows[1]]):
         assert got.shape == want.shape and np.allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert np.allclose(peaks, ref_rows[2], rtol=1e-12, atol=1e-12) and len(peaks) == 2
     assert np.isfinite(tops[-1]).all() and np.ptp(tops[-1]) > 1e-3
     # a pair naming a vehicle the layout does not have is an error, never a read outside the arrays
     pairs, be.pairs = be.pairs, np.concatenate([be.pairs, [[0.0, 6.0, -1.0, -1.0]]])
     with pytest.raises(IndexError, match=f"pair row {len(pairs)} names vehicles"):
-        be._prepared_rows(pb1, p0)
+        be._prepared_rows(pb1)
     be.pairs = pairs
 
 

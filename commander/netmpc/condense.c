@@ -191,3 +191,25 @@ int pair_rows(int n, int P, int H, const double *restrict pairs, const double *r
     }
     return -1;
 }
+
+/* The box rows at the positions p (n, H, 3) (CondensedBackend._box_values): face f is the row
+ * sg[f] (p[i,k,ax[f]] - bd[f]) <= 0; top[i] is vehicle i's largest over stages and faces.
+ * Returns the largest of all. */
+double box_rows(int n, int H, int F, const int *restrict ax, const double *restrict sg,
+                const double *restrict bd, const double *restrict p, double *restrict top)
+{
+    double peak = -INFINITY;
+    for (int i = 0; i < n; ++i) {
+        double best = -INFINITY;
+        for (int k = 0; k < H; ++k) {
+            const double *x = p + ((size_t)i * H + k) * 3;
+            for (int f = 0; f < F; ++f) {
+                const double v = sg[f] * (x[ax[f]] - bd[f]);
+                best = v > best ? v : best;
+            }
+        }
+        top[i] = best;
+        peak = best > peak ? best : peak;
+    }
+    return peak;
+}

@@ -25,11 +25,9 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from commander import dq
-
 from . import native
 from .config import MpcConfig
-from .model import Batched, VehicleModel, error_state_linearisation, plan_state, point_function
+from .model import Batched, VehicleModel, error_on_side, error_state_linearisation, plan_state, point_function
 from .pdas import KroneckerBasis, KroneckerSystem, Rows, column_stats, solve
 from .problem import Layout
 from .qp import QpBackend
@@ -76,7 +74,6 @@ class _Prepared:
     ubar: np.ndarray
     x0: np.ndarray  # (n, 8) the pose prepared around (the plan's next state)
     e0: np.ndarray  # (n, 8) its error
-    emap: np.ndarray  # (n, 8, 8) M with e_0 = 1 - M x_0 (dq.error_matrix of this tick's x_d,0)
     aug: np.ndarray  # (n, H, 8, 9 + nb) [s_k | Phi_k | S_k] for k = 1..H
     pos: np.ndarray  # (n, H, 3, 9 + nb) the same for the positions
     phi: np.ndarray  # (n, 11 H, 8) [Phi_k; the positions' Phi_k], contiguous: one product per feedback
@@ -86,7 +83,8 @@ class _Prepared:
     normals: tuple
     u0: np.ndarray  # (n, nb) the warm start
     p0: np.ndarray  # (n, H, 3) the positions there (predicted pose) ...
-    tops: list  # ... and the state-constraint rows' largest values (CondensedBackend._rows)
+    tops: list  # ... and the state-constraint rows' largest values (CondensedBackend._rows) ...
+    peaks: list[float]  # ... and their largest, per group
     reach: np.ndarray  # (n,) max_k |T_k|_F: vehicle i's positions move by at most reach_i |du_i|
     ref_cost: tuple[np.ndarray, float] | None  # the input reference's gradient and constant
 
@@ -105,9 +103,11 @@ class _States:
         if self._args is not None:
             form, xref, e0, S, s, U = self._args
             n, H = s.shape[:2]
-            e = np.concatenate([e0[:, None], (S.reshape(n, 8 * H, -1) @ U[..., None]).reshape(n, H, 8) + s],
-                               axis=1)
-            self._x, self._args = form(xref, e)[0].copy(), None  # model.plan_state, compiled
+            e = form.ins[1]  # (the errors formed in the compiled function's own input buffer)
+            e[:, 0] = e0
+            np.matmul(S.reshape(n, 8 * H, -1), U[..., None], out=e[:, 1:].reshape(n, 8 * H, 1))
+            e[:, 1:] += s
+            self._x, self._args = form(xref)[0].copy(), None  # model.plan_state, compiled
         return self._x
 
 
@@ -145,6 +145,7 @@ class CondensedBackend:
         self._lin = Batched(error_state_linearisation(model), (n, H))
         self._out = self._lin.outs
         self._plan_state = Batched(point_function("dq_plan_state", plan_state), (n, H + 1))
+        self._on_side = Batched(point_function("dq_error_on_side", error_on_side), (n,))
         pin = np.array(lay.pin if lay.pin else (1.0,) * n, float)
         w = np.diag(cfg.q * pin)
         for a, b, wt in lay.edges:
@@ -168,6 +169,8 @@ class CondensedBackend:
         self._c_args = (n, H, mf, ptr(self._fr), _C0 + self.nb,
                         *map(ptr, [*self._out[:6], self._aug, self._pos, self._reach, self._phi]))
         self._pb1_ptr = ptr(self._out[6])
+        self._p0 = np.zeros((n, H, 3))  # the warm start's positions (_Prepared.p0)
+        self._p0_ptr = ptr(self._p0)
         self._c_stats_args = (n, H, mf, ptr(self._sw), self._sw.strides[0] // 8, self._sw.strides[1] // 8,
                               *map(ptr, self._stats))
         self._w_op = w if n <= 256 else sp.csr_matrix(w)
@@ -188,6 +191,10 @@ class CondensedBackend:
         self.face_ax = np.array([f[0] for f in faces], int)
         self.face_sign = np.array([f[1] for f in faces], float)
         self.face_bound = np.array([f[2] for f in faces], float)
+        self._box_top = np.zeros(n)  # each vehicle's largest box row at the warm start (_prepared_rows)
+        self._face_ax = self.face_ax.astype(np.intc)
+        box = [self._face_ax, self.face_sign, self.face_bound, self._p0, self._box_top]
+        self._c_box_args = (n, H, self.face_ax.size, *map(native.ptr, box))
         # pair rows (a, b, sign, bound): sign * dist <= bound; separation pairs come per tick
         rng = sorted(lay.range_pairs) if cfg.d_max is not None else []
         self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
@@ -226,14 +233,13 @@ class CondensedBackend:
         condense.c, or by numpy without a compiler (``_condense_numpy``)."""
         n, H = self.n, self.H
         self._linearise(xref, xbar, ubar)
-        emap = dq.error_matrix(xref[:, 0])
-        e0 = dq.IDENTITY - (emap @ x0[..., None])[..., 0]
+        e0 = self._on_side(x0, xref[:, 0])[1].copy()  # (x0 is on the references' side)
         self._aug[:, 0, :, 0] = e0
         if self._c is not None:
             self._c.condense(*self._c_args)
         else:
             self._condense_numpy()
-        return emap, e0, self._aug[:, 1:], self._pos, self._out[6].reshape(n, H, 3), self._reach, self._phi
+        return e0, self._aug[:, 1:], self._pos, self._out[6].reshape(n, H, 3), self._reach, self._phi
 
     def _condense_numpy(self) -> None:
         """condense.c's ``condense`` in batched products over the vehicles. e_{k+1} = Ae_k e_k +
@@ -265,13 +271,16 @@ class CondensedBackend:
                        axis=1, out=self._phi)
 
     # ------------------------------------------------------------------------- rows
-    def _positions(self, T, t, u: np.ndarray) -> np.ndarray:
-        """The positions (n, H, 3) at the inputs ``u``."""
+    def _positions(self, T, t, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The positions (n, H, 3) at the inputs ``u`` (into ``out``)."""
         n, H = self.n, self.H
-        return t + (T.reshape(n, 3 * H, self.nb) @ u[..., None]).reshape(n, H, 3)
+        p = np.matmul(T.reshape(n, 3 * H, self.nb), u[..., None],
+                      out=None if out is None else out.reshape(n, 3 * H, 1)).reshape(n, H, 3)
+        p += t
+        return p
 
     def _rows(self, p: np.ndarray, normals, since: tuple | None = None, above: float = 1e-9,
-              moved: np.ndarray | None = None) -> tuple[list, list, list]:
+              moved: np.ndarray | None = None, peaks: list[float] | None = None) -> tuple[list, list, list]:
         """Every candidate state-constraint row's value a U - b at the positions ``p``, per group
         ((n, H, faces) for the box, (pairs, H) for the pairs), what it takes to materialise its
         rows, and per group an upper bound on the largest value of each moving unit (vehicle for
@@ -280,7 +289,8 @@ class CondensedBackend:
 
         ``since`` = (positions, bounds) of an earlier evaluation, moved by how far the positions
         moved (``_moved``; ``moved`` (n,) when the caller knows it). Units whose rows cannot have
-        passed ``above`` are not evaluated (-inf), a group none of whose can is None.
+        passed ``above`` are not evaluated (-inf), a group none of whose can is None. ``peaks``:
+        the bounds' largest per group, when the caller has them.
         A screen at the solution then costs O(n + pairs), not O(pairs H) gathers (at 50
         vehicles, 1275 pairs: 330 -> 90 us), and nothing per unit when no row can be near (the
         steady state)."""
@@ -290,7 +300,7 @@ class CondensedBackend:
             p0, tops = since
             if moved is None:
                 moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
-            clear = self._clear(tops, moved, above)
+            clear = self._clear(tops, moved, above, peaks)
             if clear is not None:
                 return [None] * len(specs), specs, clear
             moved_tops = self._moved(tops, moved, normals)
@@ -332,38 +342,47 @@ class CondensedBackend:
         """The box rows' values (..., H, faces) at the positions ``p`` (..., H, 3)."""
         return self.face_sign * (p[..., self.face_ax] - self.face_bound)
 
-    def _prepared_rows(self, pb1: np.ndarray, p0: np.ndarray) -> tuple[tuple, list]:
-        """The pair rows' normals (``_pair_normals``) and ``_rows``' bounds at the warm start
-        ``p0``, the pairs' in one pass by condense.c when it is compiled (at 50 vehicles, 1225
-        pairs x 15 stages: numpy's gathers and products took ~1 ms)."""
-        if self._c is None or not self.pairs.size:
+    def _prepared_rows(self, pb1: np.ndarray) -> tuple[tuple, list, list[float]]:
+        """The pair rows' normals (``_pair_normals``), ``_rows``' bounds at the warm start's
+        positions ``self._p0`` and their largest per group, by condense.c when it is compiled
+        (at 50 vehicles, 1225 pairs x 15 stages: numpy's gathers and products took ~1 ms)."""
+        if self._c is None:
             normals = self._pair_normals(pb1)
-            return normals, self._rows(p0, normals)[2]
+            tops = self._rows(self._p0, normals)[2]
+            return normals, tops, [float(t.max()) for t in tops]
+        tops, peaks = [], []
+        if self.face_ax.size:
+            peaks.append(self._c.box_rows(*self._c_box_args))
+            tops.append(self._box_top)
+        if not self.pairs.size:
+            return self._pair_normals(pb1), tops, peaks
         n_pairs = len(self.pairs)
         if self._pair_buf is None or len(self._pair_buf[1]) < n_pairs:
             nh, top = np.zeros((n_pairs, self.H, 3)), np.zeros(n_pairs)
             self._pair_buf = (nh, top, native.ptr(nh), native.ptr(top))
         nh, top, nh_ptr, top_ptr = self._pair_buf
         bad = self._c.pair_rows(self.n, n_pairs, self.H, native.ptr(self.pairs), self._pb1_ptr,
-                                native.ptr(p0), nh_ptr, top_ptr)
+                                self._p0_ptr, nh_ptr, top_ptr)
         if bad >= 0:
             raise IndexError(f"pair row {bad} names vehicles {self.pairs[bad, :2]} of {self.n}")
         nh, top = nh[:n_pairs], top[:n_pairs]
-        box = [self._box_values(p0).reshape(self.n, -1).max(axis=1)] if self.face_ax.size else []
-        return (*self._ends, nh), [*box, top]
+        return (*self._ends, nh), [*tops, top], [*peaks, float(top.max())]
 
     def _specs(self, normals: tuple) -> list[tuple]:
         """The candidate row groups present (``_rows``), with what materialising their rows takes."""
         return ([("box",)] if self.face_ax.size else []) + ([("pair", *normals)] if self.pairs.size else [])
 
-    def _clear(self, tops: list, moved: np.ndarray, above: float) -> list[float] | None:
+    def _clear(self, tops: list, moved: np.ndarray, above: float,
+               peaks: list[float] | None = None) -> list[float] | None:
         """Per group one bound on every row's value once each vehicle moved by at most ``moved``
-        from where ``tops`` (``_rows``' bounds) were, when none of them can exceed ``above``
-        (else None): the largest top plus the largest move (twice for a pair). A few scalar
-        reductions, where ``_moved`` is a pass per unit."""
+        from where ``tops`` (``_rows``' bounds; ``peaks`` their largest) were, when none of them
+        can exceed ``above`` (else None): the largest top plus the largest move (twice for a
+        pair). A few scalar reductions, where ``_moved`` is a pass per unit."""
         far = float(moved.max())
         kinds = ([1.0] if self.face_ax.size else []) + ([2.0] if self.pairs.size else [])
-        out = [(t if isinstance(t, float) else float(t.max())) + k * far for t, k in zip(tops, kinds)]
+        if peaks is None:
+            peaks = [t if isinstance(t, float) else float(t.max()) for t in tops]
+        out = [t + k * far for t, k in zip(peaks, kinds)]
         return out if all(v <= above for v in out) else None
 
     def _moved(self, tops: list, moved: np.ndarray, normals: tuple) -> list[np.ndarray]:
@@ -511,7 +530,7 @@ class CondensedBackend:
             self._states()
             self._states = None
         self._set_pairs(sep_pairs if cfg.d_min is not None and sep_pairs is not None else None)
-        emap, e0, aug, pos, pb1, reach, phi = self._condense(x0, xref, xbar, ubar)
+        e0, aug, pos, pb1, reach, phi = self._condense(x0, xref, xbar, ubar)
         S = aug[..., _C0:]
         # the default needs no weighting pass over S: a view of the workspace
         Sw = self._sw
@@ -525,12 +544,12 @@ class CondensedBackend:
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
-        p0 = self._positions(T, pos[..., 0], u0)
-        normals, tops = self._prepared_rows(pb1, p0)
+        p0 = self._positions(T, pos[..., 0], u0, self._p0)
+        normals, tops, peaks = self._prepared_rows(pb1)
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float((uref ** 2).sum())) \
             if cfg.input_cost == "deviation" else None
-        return _Prepared(xref, uref, xbar, ubar, x0, e0, emap, aug, pos, phi, pb1, Sw, system, normals, u0,
-                         p0, tops, reach, ref_cost)
+        return _Prepared(xref, uref, xbar, ubar, x0, e0, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
+                         tops, peaks, reach, ref_cost)
 
     def _feedback(self, prep: _Prepared, x0: np.ndarray | None = None) -> dict[str, Any]:
         """The QP from the measured poses ``x0``; None: at the pose prepared around (a whole
@@ -543,11 +562,7 @@ class CondensedBackend:
             x0, e0, p0, moved = prep.x0, prep.e0, prep.p0, self._still
             s, t = prep.aug[..., 0], prep.pos[..., 0]
         else:  # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
-            y = (prep.emap @ x0[..., None])[..., 0]  # vec8(x0* x_d,0), 1 - e_0
-            flip = y[:, :1] < 0  # Re(x0* x_d,0) < 0: -x0 is the same pose on the reference's side
-            if flip.any():  # (dq.canonicalize, read off the product the error needs anyway)
-                x0, y = np.where(flip, -x0, x0), np.where(flip, -y, y)
-            e0 = dq.IDENTITY - y
+            x0, e0 = (a.copy() for a in self._on_side(x0, xref[:, 0]))  # x0 on the references' side
             change = prep.phi @ (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
             s = prep.aug[..., 0] + change[:, :8 * H].reshape(n, H, 8)
             dt = change[:, 8 * H:].reshape(n, H, 3)
@@ -569,7 +584,8 @@ class CondensedBackend:
             c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
 
         u0 = prep.u0
-        vals, specs, bounds = self._rows(p0, prep.normals, (prep.p0, prep.tops), -_SCREEN_MARGIN, moved)
+        vals, specs, bounds = self._rows(p0, prep.normals, (prep.p0, prep.tops), -_SCREEN_MARGIN, moved,
+                                         prep.peaks)
         since = (p0, bounds)
         seen: list[np.ndarray | None] = [None] * len(vals)  # working flags per candidate row
 

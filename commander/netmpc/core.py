@@ -318,18 +318,20 @@ class NetMpc:
         in the plan) from where the plan puts them next; x0 on the references' side."""
         valid = self._pvalid[act]
         sel = _selector(act, self.n)
+        m = len(act)
+        if m not in self._hold:
+            self._hold[m] = Batched(point_function("dq_hold_point", hold_point), (m, self.cfg.horizon + 1))
+        hold = self._hold[m]  # model.hold_point, compiled
         px, pu = self._plan_states()[sel], self._pu[sel]
-        xbar = np.concatenate([px[:, 1:], px[:, -1:]], axis=1)
+        xbar = hold.ins[0]  # (the shifted plan formed in the compiled function's input buffer)
+        xbar[:, :-1], xbar[:, -1] = px[:, 1:], px[:, -1]
         ubar = np.concatenate([pu[:, 1:], pu[:, -1:]], axis=1)
         if x0 is not None:
             if not valid.all():
                 xbar[~valid] = x0[~valid, None]
                 ubar[~valid] = np.clip(ur[~valid], -self._umax, self._umax)
             xbar[:, 0] = x0
-        m = len(act)
-        if m not in self._hold:
-            self._hold[m] = Batched(point_function("dq_hold_point", hold_point), (m, self.cfg.horizon + 1))
-        side, held = self._hold[m](xbar, xr)  # model.hold_point, compiled
+        side, held = hold(None, xr)
         return side[:, 0].copy(), held.copy(), ubar
 
     def _fail(self, t0: float, active: np.ndarray, status: str, iterations: int = 0,

@@ -85,6 +85,12 @@ def plan_state(xd: ca.SX, e: ca.SX) -> ca.SX:
     return dq.mul(xd, dq.conj(ca.DM(dq.IDENTITY) - e))
 
 
+def error_on_side(x: ca.SX, xd: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """A pose on the side of x_d (x and -x are one pose) and its error e = 1 - x* x_d there."""
+    xs = dq.canonicalize(x, xd)
+    return xs, dq.error(xs, xd)
+
+
 def hold_point(x: ca.SX, xc: ca.SX) -> tuple[ca.SX, ca.SX]:
     """A plan's state on the side of x_c, and as a linearisation point (the nearest unit DQ)."""
     return dq.canonicalize(x, xc), dq.canonicalize(dq.normalize(x), xc)
@@ -123,9 +129,11 @@ class Batched:
             self._buf.set_res(j, memoryview(o))
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
-        """The outputs at ``args`` (copied in; the outputs are the buffers, valid until the next call)."""
+        """The outputs at ``args`` (copied in; those not given or None keep what their buffers
+        hold); the outputs are the buffers, valid until the next call."""
         for buf, a in zip(self.ins, args):
-            buf[:] = a
+            if a is not None:
+                buf[:] = a
         self._eval()
         return self.outs
 

@@ -33,8 +33,8 @@ def build_dir() -> str:
 
 
 def kernels() -> ctypes.CDLL | None:
-    """condense.c's functions (``condense``, ``column_stats``, ``pair_rows``) with their signatures; None when
-    no flags compile it (logged once)."""
+    """condense.c's functions (``condense``, ``column_stats``, ``pair_rows``, ``box_rows``) with their
+    signatures; None when no flags compile it (logged once)."""
     if not _KERNELS:
         _KERNELS.append(_compile())
     return _KERNELS[0]
@@ -72,6 +72,8 @@ def _compile() -> ctypes.CDLL | None:
     lib.column_stats.restype = None
     lib.pair_rows.argtypes = [_I, _I, _I] + [_PTR] * 5
     lib.pair_rows.restype = _I
+    lib.box_rows.argtypes = [_I, _I, _I] + [_PTR] * 5
+    lib.box_rows.restype = ctypes.c_double
     return lib
 
 
