@@ -241,7 +241,8 @@ def test_compiled_condensing_is_numpys(terminal_weight):
     e0, aug, pos, pb1, reach, phi = (np.array(a) for a in be._condense(*args))
     S = aug[..., condensed._C0:]
     be._sw[:] = (S if be._wk_root is None else S * be._wk_root[None, :, None, None]).reshape(6, 8 * H, be.nb)
-    stats = [np.array(a) for a in be._column_stats()]
+    ss, sbar, spread = be._column_stats()  # (the C leaves the spread to be computed on demand)
+    stats = [np.array(ss), np.array(sbar), np.array(spread())]
     be._p0[:] = p.p0 + np.random.default_rng(0).normal(scale=0.5, size=p.p0.shape)  # rows elsewhere
     assert len(be.pairs) and be.face_ax.size
     rows = be._prepared_rows(pb1)
@@ -360,7 +361,7 @@ def test_separation_filter_keeps_a_scramble_apart():
         sep.append(closest)
         if rate:
             assert np.linalg.norm(p - targets, axis=1).max() < 0.05
-            assert sum(f.solves for f in mpc._filters.values()) > 0
+            assert sum(f.solves for f, _ in mpc._filters.values()) > 0
     assert sep[0] >= 1.0 > sep[1]  # without the filter the linearised rows let a pair in (0.96 m)
 
     # the filter alone: a head-on pair slows to hold d_min, sideways motion is left alone

@@ -76,13 +76,23 @@ static void finish_row(double *restrict o, double offset, const double *restrict
  * written: they stay the zeros they were allocated as. Ae's upper-right quarter is zero (a
  * product of DQ multiplication matrices) and is skipped when it is. reach[i] = max_k |T_k|_F,
  * T the positions' input columns; phi (n, 11 H, 8) the Phi_k of the states, then of the
- * positions, contiguous for the feedback's one product. */
+ * positions, contiguous for the feedback's one product. And, while S_k's rows are at hand (a
+ * pass over S less: at 6 vehicles S is 345 KB, a pass ~15 us), KroneckerSystem's column
+ * statistics of S weighted by wroot (H, the stage weights' square roots): ss (n, nb) each
+ * vehicle's column sums of squares and sbar (8H, nb) the mean over vehicles (column_spread
+ * gives the rest). */
 void condense(int n, int H, int mf, const int *restrict fr, int C,
               const double *restrict ae, const double *restrict be, const double *restrict ce,
               const double *restrict pa, const double *restrict pb, const double *restrict pc,
               double *restrict aug, double *restrict pos, double *restrict reach,
-              double *restrict phi)
+              double *restrict phi, const double *restrict wroot, double *restrict ss,
+              double *restrict sbar)
 {
+    const int nb = H * mf;
+    for (size_t q = 0; q < (size_t)8 * H * nb; ++q)
+        sbar[q] = 0.0;
+    for (size_t q = 0; q < (size_t)n * nb; ++q)
+        ss[q] = 0.0;
     for (int i = 0; i < n; ++i) {
         double top = 0.0;
         for (int k = 0; k < H; ++k) {
@@ -99,8 +109,17 @@ void condense(int n, int H, int mf, const int *restrict fr, int C,
             product(A, Pa, in, C, c, out, po, tri);
             double *ph = phi + ((size_t)i * 11 * H + 8 * k) * 8;          /* Phi_k's rows */
             double *pp = phi + ((size_t)i * 11 * H + 8 * H + 3 * k) * 8;  /* the positions' */
-            for (int r = 0; r < 8; ++r)
-                finish_row(out + (size_t)r * C, ce[8 * p + r], B + r, 8, fr, mf, c, ph + 8 * r);
+            double *restrict si = ss + (size_t)i * nb;
+            const double wk = wroot[k], w2 = wk * wk, wn = wk / n;
+            for (int r = 0; r < 8; ++r) {
+                double *o = out + (size_t)r * C;
+                finish_row(o, ce[8 * p + r], B + r, 8, fr, mf, c, ph + 8 * r);
+                double *restrict b = sbar + ((size_t)8 * k + r) * nb;
+                for (int j = 0; j < c + mf - 9; ++j) {
+                    si[j] += w2 * o[9 + j] * o[9 + j];
+                    b[j] += wn * o[9 + j];
+                }
+            }
             double t2 = 0.0;
             for (int r = 0; r < 3; ++r) {
                 finish_row(po + (size_t)r * C, pc[3 * p + r], Pb + r, 3, fr, mf, c, pp + 8 * r);
@@ -113,32 +132,13 @@ void condense(int n, int H, int mf, const int *restrict fr, int C,
     }
 }
 
-/* For KroneckerSystem: s (n, 8H, nb = H mf) at strides (vs, rs) in doubles, columns contiguous,
- * block lower triangular (row block k's columns from (k+1) mf on are zero and not read).
- * ss (n, nb) its column sums of squares, sbar (8H, nb) the mean over vehicles, spread (n)
- * |S_i - S_bar|_F^2. */
-void column_stats(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, ptrdiff_t rs,
-                  double *restrict ss, double *restrict sbar, double *restrict spread)
+/* For KroneckerSystem, after condense: s (n, 8H, nb = H mf) at strides (vs, rs) in doubles,
+ * columns contiguous, block lower triangular (row block k's columns from (k+1) mf on are zero
+ * and not read), sbar (8H, nb) its mean over vehicles: spread (n) |S_i - S_bar|_F^2. */
+void column_spread(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, ptrdiff_t rs,
+                   const double *restrict sbar, double *restrict spread)
 {
     const int nb = H * mf, R = 8 * H;
-    for (size_t q = 0; q < (size_t)R * nb; ++q)
-        sbar[q] = 0.0;
-    for (size_t q = 0; q < (size_t)n * nb; ++q)
-        ss[q] = 0.0;
-    for (int i = 0; i < n; ++i) {
-        double *restrict si = ss + (size_t)i * nb;
-        for (int r = 0; r < R; ++r) {
-            const double *restrict x = s + i * vs + r * rs;
-            double *restrict b = sbar + (size_t)r * nb;
-            const int w = (r / 8 + 1) * mf;
-            for (int j = 0; j < w; ++j) {
-                si[j] += x[j] * x[j];
-                b[j] += x[j];
-            }
-        }
-    }
-    for (size_t q = 0; q < (size_t)R * nb; ++q)
-        sbar[q] /= n;
     double acc[nb]; /* per column: one running sum would be a chain of dependent adds */
     for (int i = 0; i < n; ++i) {
         for (int j = 0; j < nb; ++j)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -166,13 +167,15 @@ class CondensedBackend:
         self._c = native.kernels()  # the condensing's loops compiled (None: numpy runs them)
         self._fr = np.arange(6, dtype=np.intc)[self.free]
         ptr = native.ptr  # (~3 us each: taken once, for memory that stays put)
+        self._wroot = np.ones(H) if self._wk_root is None else self._wk_root
         self._c_args = (n, H, mf, ptr(self._fr), _C0 + self.nb,
-                        *map(ptr, [*self._out[:6], self._aug, self._pos, self._reach, self._phi]))
+                        *map(ptr, [*self._out[:6], self._aug, self._pos, self._reach, self._phi, self._wroot,
+                                   *self._stats[:2]]))
         self._pb1_ptr = ptr(self._out[6])
         self._p0 = np.zeros((n, H, 3))  # the warm start's positions (_Prepared.p0)
         self._p0_ptr = ptr(self._p0)
-        self._c_stats_args = (n, H, mf, ptr(self._sw), self._sw.strides[0] // 8, self._sw.strides[1] // 8,
-                              *map(ptr, self._stats))
+        self._c_spread_args = (n, H, mf, ptr(self._sw), self._sw.strides[0] // 8, self._sw.strides[1] // 8,
+                               ptr(self._stats[1]), ptr(self._stats[2]))
         self._w_op = w if n <= 256 else sp.csr_matrix(w)
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis ...
         self._basis: KroneckerBasis | None = None  # ... with S_bar's, refreshed (_input_basis)
@@ -486,19 +489,24 @@ class CondensedBackend:
             self._s_bar2 = float(sbar.ravel() @ sbar.ravel())
         return self._basis
 
-    def _column_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """pdas.column_stats of the weighted sensitivities, into the backend's buffers."""
+    def _column_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | Callable[[], np.ndarray]]:
+        """pdas.column_stats of the weighted sensitivities, in the backend's buffers: condense.c
+        leaves the sums there, and the spread is a function, evaluated only if CG iterates."""
         if self._c is not None:
-            self._c.column_stats(*self._c_stats_args)
-        else:
-            for buf, v in zip(self._stats, column_stats(self._sw)):
-                buf[:] = v
+            return self._stats[0], self._stats[1], self._spread
+        for buf, v in zip(self._stats, column_stats(self._sw)):
+            buf[:] = v
         return self._stats
+
+    def _spread(self) -> np.ndarray:
+        self._c.column_spread(*self._c_spread_args)
+        return self._stats[2]
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
         """A plan (n, H mf) moved one stage on, the last stage repeated: the next warm start."""
-        a = a.reshape(self.n, self.H, self.mf)
-        return np.concatenate([a[:, 1:], a[:, -1:]], axis=1).reshape(self.n, self.nb)
+        out, mf = np.empty_like(a), self.mf
+        out[:, :-mf], out[:, -mf:] = a[:, mf:], a[:, -mf:]
+        return out
 
     # -------------------------------------------------------------------------- solve
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
@@ -573,7 +581,7 @@ class CondensedBackend:
         sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
         ws = self._w2 @ sw
         g = (ws[:, None] @ Sw)[:, 0]
-        c0 = 0.5 * float(sw.ravel() @ ws.ravel())
+        c0 = 0.5 * float(np.vdot(sw, ws))
         if prep.ref_cost is not None:
             g += prep.ref_cost[0]
             c0 += prep.ref_cost[1]
@@ -645,7 +653,9 @@ class CondensedBackend:
         u = np.zeros((n, H, 6))
         u[..., self.free] = U.reshape(n, H, mf)
         self._states = _States(self._plan_state, xref, e0, S, s, U)
-        cost = float(U.ravel() @ (0.5 * res.ku + g).ravel()) + c0 + cfg.slack_weight * float(viol.sum())
+        cost = 0.5 * float(np.vdot(U, res.ku)) + float(np.vdot(U, g)) + c0
+        if viol.size:
+            cost += cfg.slack_weight * float(viol.sum())
         status = "ok" if ok else "non-finite solution"
         if ok and not res.converged:
             log.debug("active-set iteration cap (%d): bounded-time RTI step", res.iterations)

@@ -16,7 +16,7 @@ from commander import dq
 from .condensed import CondensedBackend, formed
 from .config import MpcConfig
 from .distributed import DistributedBackend, LocalKey, LocalSolver
-from .model import Batched, VehicleModel, hold_point, point_function
+from .model import Batched, VehicleModel, hold_point, point_function, position_function
 from .nlp import NlpBackend
 from .problem import layout_for
 from .qp import QpBackend
@@ -126,7 +126,7 @@ class NetMpc:
         self._subgraphs: dict[bytes, tuple[np.ndarray, list[str]]] = {}
         self._prepared: _Preparation | None = None
         self._next_refs: tuple[Any, Any] | None = None  # the last prepare's references (tick_prepared)
-        self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
+        self._filters: dict[int, tuple[SeparationFilter, Batched]] = {}  # and positions, by active count
         self._hold: dict[int, Batched] = {}  # _linearisation_point's, by active vehicle count
         self.prepare_time = 0.0  # s, wall time of the last preparation
 
@@ -299,10 +299,11 @@ class NetMpc:
             m = act.size
             if m not in self._filters:
                 reach = cfg.d_min + 4.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts  # two ticks closing
-                self._filters[m] = SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
-                                                    reach, cfg.ts)
+                self._filters[m] = (SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
+                                                     reach, cfg.ts), Batched(position_function(), (m,)))
+            separation, positions = self._filters[m]
             try:
-                u[sel, 3:] = self._filters[m](dq.translation(poses), u[sel, 3:], u[sel, :3])
+                u[sel, 3:] = separation(positions(poses)[0], u[sel, 3:], u[sel, :3])
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
                 u[sel, 3:] = 0.0

@@ -96,6 +96,12 @@ def hold_point(x: ca.SX, xc: ca.SX) -> tuple[ca.SX, ca.SX]:
     return dq.canonicalize(x, xc), dq.canonicalize(dq.normalize(x), xc)
 
 
+def position_function() -> ca.Function:
+    """A pose's position (dq.translation) as a Function of one point (for ``Batched``)."""
+    x = ca.SX.sym("x", 8)
+    return ca.Function("dq_position", [x], [dq.translation(x)])
+
+
 def point_function(name: str, f) -> ca.Function:
     """``f(a, b)`` of two DQs (a DQ or a tuple of them) as a Function of one point (for
     ``Batched``)."""

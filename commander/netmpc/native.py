@@ -33,7 +33,7 @@ def build_dir() -> str:
 
 
 def kernels() -> ctypes.CDLL | None:
-    """condense.c's functions (``condense``, ``column_stats``, ``pair_rows``, ``box_rows``) with their
+    """condense.c's functions (``condense``, ``column_spread``, ``pair_rows``, ``box_rows``) with their
     signatures; None when no flags compile it (logged once)."""
     if not _KERNELS:
         _KERNELS.append(_compile())
@@ -66,10 +66,10 @@ def _compile() -> ctypes.CDLL | None:
     if lib is None:
         log.warning("no compiled condensing (no working C compiler); numpy runs it")
         return None
-    lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 10
+    lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 13
     lib.condense.restype = None
-    lib.column_stats.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, _PTR, _PTR]
-    lib.column_stats.restype = None
+    lib.column_spread.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, _PTR]
+    lib.column_spread.restype = None
     lib.pair_rows.argtypes = [_I, _I, _I] + [_PTR] * 5
     lib.pair_rows.restype = _I
     lib.box_rows.argtypes = [_I, _I, _I] + [_PTR] * 5

@@ -27,6 +27,7 @@ boxes met, rows soft), refined by the next tick.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -100,7 +101,8 @@ class KroneckerSystem:
     needs a handful of iterations, whatever the graph's conditioning (far from them, the yaw
     columns grow with each vehicle's offset: see ``uniform``).
     ``basis`` may hold an older tick's spectrum (it only has to be close: CG corrects the rest);
-    ``stats`` are ``column_stats(s)`` when the caller has them.
+    ``stats`` are ``column_stats(s)`` when the caller has them (the spread may be a function
+    giving it: it is needed only when CG iterates).
     ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
     curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is each
     vehicle's masked diagonal block instead (block Jacobi).
@@ -108,7 +110,8 @@ class KroneckerSystem:
 
     def __init__(self, s: np.ndarray, basis: KroneckerBasis, extra: tuple[Rows, np.ndarray] | None = None,
                  tol: float = 1e-10, max_iter: int = 300,
-                 stats: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, u_tol: float = 0.0) -> None:
+                 stats: tuple[np.ndarray, np.ndarray, np.ndarray | Callable[[], np.ndarray]] | None = None,
+                 u_tol: float = 0.0) -> None:
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
@@ -121,13 +124,18 @@ class KroneckerSystem:
         ss, sbar, spread = column_stats(s) if stats is None else stats
         self.diag = basis.w2_diag[:, None] * ss
         self.diag += 2.0 * self.r
-        # the Kronecker preconditioner assumes S_i ~ S_bar; far from the references (a formation
-        # change of tens of metres) the yaw columns differ with each vehicle's offset
-        sb = sbar.ravel()
-        self.uniform = bool(spread.max() <= _ALIKE ** 2 * float(sb @ sb))
+        self._sbar, self._spread = sbar, spread
         self.iterations = 0
         self._blocks: np.ndarray | None = None  # block Jacobi: each vehicle's 2 w_ii S^T S + 2 r I
         self._inv = self._inv_free = np.zeros(0)
+
+    @functools.cached_property
+    def uniform(self) -> bool:
+        """Whether the Kronecker preconditioner fits: it assumes S_i ~ S_bar, and far from the
+        references (a formation change of tens of metres) the yaw columns differ with each
+        vehicle's offset. (Asked only when CG iterates: a settled tick does not.)"""
+        spread = self._spread() if callable(self._spread) else self._spread
+        return bool(spread.max() <= _ALIKE ** 2 * float(np.vdot(self._sbar, self._sbar)))
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
         squeeze = v.ndim == 2
@@ -166,10 +174,8 @@ class KroneckerSystem:
             self._inv_free = free.copy()
         return self._inv
 
-    def _preconditioner(self, free: np.ndarray
-                        ) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray | None]:
-        """M^-1 on vectors (n, nb, k), zero off F; and the mask (None: every variable free)."""
-        m = None if free.all() else free[..., None].astype(float)
+    def _preconditioner(self, free: np.ndarray, m: np.ndarray | None) -> Callable[[np.ndarray], np.ndarray]:
+        """M^-1 on vectors (n, nb, k), zero off F (``m``: F's mask, None: every variable free)."""
         if self.uniform:  # masked Kronecker: still close while the vehicles are alike
             def prec(v):
                 return self._precondition(v) if m is None else self._precondition(v) * m
@@ -182,7 +188,7 @@ class KroneckerSystem:
 
             def prec(v):  # (masked: LU may leave rounding where the fixed blocks are exact zeros)
                 return inv @ v if m is None else inv @ v * m
-        return prec, m
+        return prec
 
     def solve(self, free: np.ndarray, rhs: np.ndarray, cols: np.ndarray | None = None,
               d: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -198,12 +204,14 @@ class KroneckerSystem:
         pseudo-inverse: the least-squares split. The search directions stay zero off F, so
         K p is the whole product K_.F p_F: accumulated, it gives K x with no product of its
         own."""
-        prec, m = self._preconditioner(free)
+        m = None if free.all() else free[..., None].astype(float)
         b = rhs if m is None else rhs * m
         t = 0 if cols is None else cols.shape[2]
+        # (built on first use: a settled tick's right-hand side is below the floor, no iteration)
+        prec = self._preconditioner(free, m) if t else None
 
         def dot(a, v):
-            return float(a.ravel() @ v.ravel())
+            return float(np.vdot(a, v))
 
         if t:
             c = cols if m is None else cols * m
@@ -237,6 +245,8 @@ class KroneckerSystem:
         it, p, rz = 0, None, 1.0
         while it < self.max_iter and rr > stop:  # (none: x = 0 is within it, a settled hold)
             it += 1
+            if prec is None:
+                prec = self._preconditioner(free, m)
             z = prec(res) if z is None else z
             rz_new = dot(res, z)
             p = z if p is None else z + (rz_new / max(rz, 1e-300)) * p
@@ -365,7 +375,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     ``deadline`` (a time.perf_counter() value): no new iteration starts after it."""
     n, nb = g.shape
     d = np.maximum(system.diag, 1e-12)
-    d_hi, d_lo = d * hi, d * lo  # lam + d (u - hi) > 0 as lam + d u > d hi: two products fewer a guess
+    d_hi = d_lo = None  # lam + d (u - hi) > 0 as lam + d u > d hi (made when a multiplier is nonzero)
     zero = np.zeros(g.shape)  # (never written to: the multipliers of a guess with no input at a bound)
     u = np.minimum(np.maximum(u0 if u0 is not None else zero, lo), hi)
     lam = lam0 if lam0 is not None else zero  # (not written to either)
@@ -377,8 +387,13 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     none = np.zeros(0, bool)
     while it < max_iter and (deadline is None or time.perf_counter() < deadline):
         it += 1
-        shifted = lam + d * u
-        up, dn = shifted > d_hi, shifted < d_lo
+        if lam is zero:  # (d > 0: u - hi and d (u - hi) have one sign)
+            up, dn = u > hi, u < lo
+        else:
+            if d_hi is None:
+                d_hi, d_lo = d * hi, d * lo
+            shifted = lam + d * u
+            up, dn = shifted > d_hi, shifted < d_lo
         if not len(rows):  # (the usual steady state: no state constraint near its bound)
             sat = tight = none
         else:
@@ -409,10 +424,11 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
         ufix = np.where(up, hi, np.where(dn, lo, 0.0)) if bounded else None
         kfix = system.matvec(ufix) if bounded else None
         base = g + kfix if bounded else g
-        mu = np.where(sat, rho, 0.0)
-        if sat.any():
-            base = base + rows.adjoint(mu, n)
-        if tight.any():  # held at their bound: a (y + ufix) = b on each tight row
+        if len(rows):
+            mu = np.where(sat, rho, 0.0)
+            if sat.any():
+                base = base + rows.adjoint(mu, n)
+        if len(rows) and tight.any():  # held at their bound: a (y + ufix) = b on each tight row
             ti = np.flatnonzero(tight)
             x, kx, mu[ti] = system.solve(free, -base[..., None], rows.columns(tight, n),
                                          -rows.subset(ti).value(ufix) if bounded else rows.b[ti])

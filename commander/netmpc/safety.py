@@ -69,7 +69,8 @@ class SeparationFilter:
 
     def __init__(self, n: int, d_min: float, v_max: np.ndarray, rate: float, reach: float, ts: float) -> None:
         self.n, self.d_min, self.rate, self.reach, self.ts = n, d_min, rate, reach, ts
-        self.vmax = np.broadcast_to(np.asarray(v_max, float), (n, 3))
+        self.vmax = np.broadcast_to(np.asarray(v_max, float), (n, 3)).copy()  # (plain arrays: faster ufuncs)
+        self._vmin = -self.vmax
         self._a, self._b = np.triu_indices(n, 1)
         self._hessian = sp.eye(3 * n, format="csc") * 2.0
         self._box = sp.vstack([sp.eye(3 * n), -sp.eye(3 * n)], format="csc")
@@ -83,8 +84,8 @@ class SeparationFilter:
         """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min; ``p`` (n, 3) positions,
         ``w`` (n, 3) the angular velocities sent with them (None: no vehicle turns)."""
         n, ts = self.n, self.ts
-        v0 = np.minimum(np.maximum(v, -self.vmax), self.vmax)
-        d = p[self._a] - p[self._b]
+        v0 = np.minimum(np.maximum(v, self._vmin), self.vmax)
+        d = p.take(self._a, 0) - p.take(self._b, 0)
         dist2 = np.einsum("ij,ij->i", d, d)
         # |M(w) / ts - I| <= |w| ts / 2: a screw closes at most that much |v| faster than the line
         speed2 = np.einsum("ij,ij->i", v0, v0)
