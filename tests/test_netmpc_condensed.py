@@ -241,8 +241,8 @@ def test_compiled_condensing_is_numpys(terminal_weight):
     e0, aug, pos, pb1, reach, phi = (np.array(a) for a in be._condense(*args))
     S = aug[..., condensed._C0:]
     be._sw[:] = (S if be._wk_root is None else S * be._wk_root[None, :, None, None]).reshape(6, 8 * H, be.nb)
-    ss, sbar, spread = be._column_stats()  # (the C leaves the spread to be computed on demand)
-    stats = [np.array(ss), np.array(sbar), np.array(spread())]
+    ss, sbar, _ = be._column_stats()  # (the C leaves the spread for a refresh of the basis)
+    stats = [np.array(ss), np.array(sbar), np.array(be._spread())]
     be._p0[:] = p.p0 + np.random.default_rng(0).normal(scale=0.5, size=p.p0.shape)  # rows elsewhere
     assert len(be.pairs) and be.face_ax.size
     rows = be._prepared_rows(pb1)

@@ -56,15 +56,17 @@ static void product(const double *restrict A, const double *restrict Pa, const d
 }
 
 /* Row o of stage k's block, its product done: the offset added, the inputs' columns of stage k
- * set from the column-major block M (ld rows, the row's entry first), Phi's columns copied. */
+ * set from the column-major block M (ld rows, the row's entry first), Phi's columns copied
+ * (unless ph is NULL). */
 static void finish_row(double *restrict o, double offset, const double *restrict M, int ld,
                        const int *restrict fr, int mf, int c, double *restrict ph)
 {
     o[0] += offset;
     for (int j = 0; j < mf; ++j)
         o[c + j] = M[fr[j] * ld];
-    for (int j = 0; j < 8; ++j)
-        ph[j] = o[1 + j];
+    if (ph)
+        for (int j = 0; j < 8; ++j)
+            ph[j] = o[1 + j];
 }
 
 /* The recursion e_{k+1} = Ae_k e_k + Be_k u_k + ce_k on [s_k | Phi_k | S_k] (aug, row-major
@@ -80,13 +82,14 @@ static void finish_row(double *restrict o, double offset, const double *restrict
  * pass over S less: at 6 vehicles S is 345 KB, a pass ~15 us), KroneckerSystem's column
  * statistics of S weighted by wroot (H, the stage weights' square roots): ss (n, nb) each
  * vehicle's column sums of squares and sbar (8H, nb) the mean over vehicles (column_spread
- * gives the rest). */
+ * gives the rest). Without with_phi (a whole tick: the feedback is at the pose prepared
+ * around) Phi's columns are neither computed nor copied: a fifth of the products. */
 void condense(int n, int H, int mf, const int *restrict fr, int C,
               const double *restrict ae, const double *restrict be, const double *restrict ce,
               const double *restrict pa, const double *restrict pb, const double *restrict pc,
               double *restrict aug, double *restrict pos, double *restrict reach,
               double *restrict phi, const double *restrict wroot, double *restrict ss,
-              double *restrict sbar)
+              double *restrict sbar, int with_phi)
 {
     const int nb = H * mf;
     for (size_t q = 0; q < (size_t)8 * H * nb; ++q)
@@ -106,14 +109,20 @@ void condense(int n, int H, int mf, const int *restrict fr, int C,
             for (int m = 4; m < 8; ++m)
                 for (int r = 0; r < 4; ++r)
                     tri &= A[m * 8 + r] == 0.0;
-            product(A, Pa, in, C, c, out, po, tri);
-            double *ph = phi + ((size_t)i * 11 * H + 8 * k) * 8;          /* Phi_k's rows */
-            double *pp = phi + ((size_t)i * 11 * H + 8 * H + 3 * k) * 8;  /* the positions' */
+            double *ph = NULL, *pp = NULL;
+            if (with_phi) {
+                product(A, Pa, in, C, c, out, po, tri);
+                ph = phi + ((size_t)i * 11 * H + 8 * k) * 8;          /* Phi_k's rows */
+                pp = phi + ((size_t)i * 11 * H + 8 * H + 3 * k) * 8;  /* the positions' */
+            } else { /* the offset's column, then the inputs' */
+                product(A, Pa, in, C, 1, out, po, tri);
+                product(A, Pa, in + 9, C, c - 9, out + 9, po + 9, tri);
+            }
             double *restrict si = ss + (size_t)i * nb;
             const double wk = wroot[k], w2 = wk * wk, wn = wk / n;
             for (int r = 0; r < 8; ++r) {
                 double *o = out + (size_t)r * C;
-                finish_row(o, ce[8 * p + r], B + r, 8, fr, mf, c, ph + 8 * r);
+                finish_row(o, ce[8 * p + r], B + r, 8, fr, mf, c, ph ? ph + 8 * r : NULL);
                 double *restrict b = sbar + ((size_t)8 * k + r) * nb;
                 for (int j = 0; j < c + mf - 9; ++j) {
                     si[j] += w2 * o[9 + j] * o[9 + j];
@@ -122,7 +131,7 @@ void condense(int n, int H, int mf, const int *restrict fr, int C,
             }
             double t2 = 0.0;
             for (int r = 0; r < 3; ++r) {
-                finish_row(po + (size_t)r * C, pc[3 * p + r], Pb + r, 3, fr, mf, c, pp + 8 * r);
+                finish_row(po + (size_t)r * C, pc[3 * p + r], Pb + r, 3, fr, mf, c, pp ? pp + 8 * r : NULL);
                 for (int j = 9; j < c + mf; ++j)
                     t2 += po[(size_t)r * C + j] * po[(size_t)r * C + j];
             }

@@ -19,7 +19,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,7 +28,7 @@ import scipy.sparse as sp
 from . import native
 from .config import MpcConfig
 from .model import Batched, VehicleModel, error_on_side, error_state_linearisation, plan_state, point_function
-from .pdas import KroneckerBasis, KroneckerSystem, Rows, column_stats, solve
+from .pdas import KroneckerBasis, KroneckerSystem, Rows, alike, column_stats, solve
 from .problem import Layout
 from .qp import QpBackend
 
@@ -77,7 +76,8 @@ class _Prepared:
     e0: np.ndarray  # (n, 8) its error
     aug: np.ndarray  # (n, H, 8, 9 + nb) [s_k | Phi_k | S_k] for k = 1..H
     pos: np.ndarray  # (n, H, 3, 9 + nb) the same for the positions
-    phi: np.ndarray  # (n, 11 H, 8) [Phi_k; the positions' Phi_k], contiguous: one product per feedback
+    phi: np.ndarray | None  # (n, 11 H, 8) [Phi_k; the positions' Phi_k], contiguous: one product per
+    # feedback (None: only a feedback at x0)
     pb1: np.ndarray
     s_weighted: np.ndarray  # (n, 8H, nb) S with the stage weights
     system: KroneckerSystem
@@ -229,20 +229,22 @@ class CondensedBackend:
         H = self.H
         self._lin(xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:])
 
-    def _condense(self, x0, xref, xbar, ubar) -> tuple:
+    def _condense(self, x0, xref, xbar, ubar, phi: bool = True) -> tuple:
         """[s_k | Phi_k | S_k] as one (8, 9 + nb) matrix per vehicle and stage: the offset, its
         sensitivity to e_0 (for the feedback phase) and the inputs', and the same for the
-        positions, with each vehicle's reach and the Phi_k stacked (``_Prepared``); by
-        condense.c, or by numpy without a compiler (``_condense_numpy``)."""
+        positions, with each vehicle's reach and the Phi_k stacked (``_Prepared``; None without
+        ``phi``, for a whole tick: condense.c then skips them); by condense.c, or by numpy
+        without a compiler (``_condense_numpy``)."""
         n, H = self.n, self.H
         self._linearise(xref, xbar, ubar)
         e0 = self._on_side(x0, xref[:, 0])[1].copy()  # (x0 is on the references' side)
         self._aug[:, 0, :, 0] = e0
         if self._c is not None:
-            self._c.condense(*self._c_args)
+            self._c.condense(*self._c_args, phi)
         else:
             self._condense_numpy()
-        return e0, self._aug[:, 1:], self._pos, self._out[6].reshape(n, H, 3), self._reach, self._phi
+        return e0, self._aug[:, 1:], self._pos, self._out[6].reshape(n, H, 3), self._reach, \
+            self._phi if phi else None
 
     def _condense_numpy(self) -> None:
         """condense.c's ``condense`` in batched products over the vehicles. e_{k+1} = Ae_k e_k +
@@ -476,30 +478,34 @@ class CondensedBackend:
         return rows, wt
 
     def _input_basis(self, sbar: np.ndarray) -> KroneckerBasis:
-        """The preconditioner's basis, with S_bar^T S_bar's eigen-decomposition recomputed only
-        when S_bar moved by more than 2.5 % (~5 % of the Gram matrix) or the last tick's CG
-        needed more than 3 iterations per solve (an eigh is ~0.3 ms: a third of a 6-vehicle
-        tick, nothing at 100 vehicles where CG iterations cost ~1 ms each)."""
+        """The preconditioner's basis, with S_bar^T S_bar's eigen-decomposition and the
+        preconditioner's kind (pdas.alike, a pass over S) recomputed only when S_bar moved by
+        more than 2.5 % (~5 % of the Gram matrix) or the last tick's CG needed more than 3
+        iterations per solve (an eigh is ~0.3 ms: a third of a 6-vehicle tick, nothing at 100
+        vehicles where CG iterations cost ~1 ms each; a kind gone stale costs CG iterations,
+        which refresh it)."""
         d = (sbar - self._s_bar).ravel()
         if self._basis is None or d @ d > 0.025 ** 2 * self._s_bar2 or self._refresh:
-            s_eig = np.linalg.eigh(sbar.T @ sbar)
-            self._basis = KroneckerBasis(self._w_op, self.cfg.r, s_eig, self._w_eig) \
-                if self._basis is None else self._basis.refreshed(s_eig)
+            s_eig, uniform = np.linalg.eigh(sbar.T @ sbar), alike(self._spread(), sbar)
+            self._basis = KroneckerBasis(self._w_op, self.cfg.r, s_eig, self._w_eig, uniform) \
+                if self._basis is None else self._basis.refreshed(s_eig, uniform)
             self._s_bar = sbar.copy()  # (sbar: a buffer)
             self._s_bar2 = float(sbar.ravel() @ sbar.ravel())
         return self._basis
 
-    def _column_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | Callable[[], np.ndarray]]:
+    def _column_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """pdas.column_stats of the weighted sensitivities, in the backend's buffers: condense.c
-        leaves the sums there, and the spread is a function, evaluated only if CG iterates."""
+        leaves the sums there, the spread waits for a refresh of the basis (``_spread``)."""
         if self._c is not None:
-            return self._stats[0], self._stats[1], self._spread
+            return self._stats[0], self._stats[1], None
         for buf, v in zip(self._stats, column_stats(self._sw)):
             buf[:] = v
         return self._stats
 
     def _spread(self) -> np.ndarray:
-        self._c.column_spread(*self._c_spread_args)
+        """The column statistics' spread, after ``_column_stats``."""
+        if self._c is not None:
+            self._c.column_spread(*self._c_spread_args)
         return self._stats[2]
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
@@ -514,7 +520,7 @@ class CondensedBackend:
         """One RTI step (arrays as QpBackend.solve: x0 on the references' side); ``sep_pairs``:
         (P, 2) pairs kept >= d_min apart this tick (rows are built per tick, so a changing set
         costs no rebuild)."""
-        sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs))
+        sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs, phi=False))
         return dict(sol, x=formed(sol["x"]))
 
     def prepare(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
@@ -531,14 +537,15 @@ class CondensedBackend:
         prep, self._prep = self._prep, None
         return None if prep is None else self._feedback(prep, x0)
 
-    def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs) -> _Prepared:
+    def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs, phi: bool = True) -> _Prepared:
+        """``phi``: for a feedback from another pose (``_condense``)."""
         cfg, n, nb = self.cfg, self.n, self.nb
         self._prep = None  # the workspace is about to change under any earlier preparation
         if self._states is not None:  # ... and under the last solution's states
             self._states()
             self._states = None
         self._set_pairs(sep_pairs if cfg.d_min is not None and sep_pairs is not None else None)
-        e0, aug, pos, pb1, reach, phi = self._condense(x0, xref, xbar, ubar)
+        e0, aug, pos, pb1, reach, phi = self._condense(x0, xref, xbar, ubar, phi)
         S = aug[..., _C0:]
         # the default needs no weighting pass over S: a view of the workspace
         Sw = self._sw

@@ -27,7 +27,6 @@ boxes met, rows soft), refined by the next tick.
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -72,22 +71,31 @@ def column_stats(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ss, sbar, spread
 
 
+def alike(spread: np.ndarray, sbar: np.ndarray) -> bool:
+    """Whether the Kronecker preconditioner fits vehicles of this ``column_stats`` spread and
+    mean: it assumes S_i ~ S_bar, and far from the references (a formation change of tens of
+    metres) the yaw columns differ with each vehicle's offset."""
+    return bool(spread.max() <= _ALIKE ** 2 * float(np.vdot(sbar, sbar)))
+
+
 class KroneckerBasis:
     """What K and its preconditioner take from the graph W (fixed) and from S_bar^T S_bar's
     spectrum (refreshed now and then, ``KroneckerSystem``): made once per refresh, not per tick.
-    ``w_eig``: W's eigen-decomposition when the caller has it."""
+    ``w_eig``: W's eigen-decomposition when the caller has it; ``uniform``: the preconditioner's
+    kind (``alike``) decided with the spectrum, else by each system from its own statistics."""
 
     def __init__(self, w: np.ndarray | sp.csr_matrix, r: float, s_eig: tuple[np.ndarray, np.ndarray],
-                 w_eig: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        self.w, self.r = w, r  # w dense for small swarms: a sparse product's call overhead is ~10 us
+                 w_eig: tuple[np.ndarray, np.ndarray] | None = None, uniform: bool | None = None) -> None:
+        self.w, self.r, self.uniform = w, r, uniform  # w dense for small swarms: a sparse product's
+        # call overhead is ~10 us
         self.w2, self.w2_diag = 2.0 * w, 2.0 * w.diagonal()
         self.w_eig = w_eig if w_eig is not None else np.linalg.eigh(w.toarray() if sp.issparse(w) else w)
         (lam_w, self.vw), (lam_s, self.vs) = self.w_eig, s_eig
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
 
-    def refreshed(self, s_eig: tuple[np.ndarray, np.ndarray]) -> KroneckerBasis:
+    def refreshed(self, s_eig: tuple[np.ndarray, np.ndarray], uniform: bool | None = None) -> KroneckerBasis:
         """The same graph with a new S_bar spectrum."""
-        return KroneckerBasis(self.w, self.r, s_eig, self.w_eig)
+        return KroneckerBasis(self.w, self.r, s_eig, self.w_eig, uniform)
 
 
 class KroneckerSystem:
@@ -99,10 +107,10 @@ class KroneckerSystem:
     and of S_bar^T S_bar, O(n^2 nb + n nb^2). In error coordinates the inputs act through each
     vehicle's own body frame, so near the references the S_i differ only by the headings: CG
     needs a handful of iterations, whatever the graph's conditioning (far from them, the yaw
-    columns grow with each vehicle's offset: see ``uniform``).
+    columns grow with each vehicle's offset: see ``alike``).
     ``basis`` may hold an older tick's spectrum (it only has to be close: CG corrects the rest);
-    ``stats`` are ``column_stats(s)`` when the caller has them (the spread may be a function
-    giving it: it is needed only when CG iterates).
+    ``stats`` are ``column_stats(s)`` when the caller has them (the spread may be None when
+    ``basis`` decides the preconditioner's kind).
     ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
     curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is each
     vehicle's masked diagonal block instead (block Jacobi).
@@ -110,7 +118,7 @@ class KroneckerSystem:
 
     def __init__(self, s: np.ndarray, basis: KroneckerBasis, extra: tuple[Rows, np.ndarray] | None = None,
                  tol: float = 1e-10, max_iter: int = 300,
-                 stats: tuple[np.ndarray, np.ndarray, np.ndarray | Callable[[], np.ndarray]] | None = None,
+                 stats: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
                  u_tol: float = 0.0) -> None:
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
@@ -124,18 +132,10 @@ class KroneckerSystem:
         ss, sbar, spread = column_stats(s) if stats is None else stats
         self.diag = basis.w2_diag[:, None] * ss
         self.diag += 2.0 * self.r
-        self._sbar, self._spread = sbar, spread
+        self.uniform = basis.uniform if basis.uniform is not None else alike(spread, sbar)
         self.iterations = 0
         self._blocks: np.ndarray | None = None  # block Jacobi: each vehicle's 2 w_ii S^T S + 2 r I
         self._inv = self._inv_free = np.zeros(0)
-
-    @functools.cached_property
-    def uniform(self) -> bool:
-        """Whether the Kronecker preconditioner fits: it assumes S_i ~ S_bar, and far from the
-        references (a formation change of tens of metres) the yaw columns differ with each
-        vehicle's offset. (Asked only when CG iterates: a settled tick does not.)"""
-        spread = self._spread() if callable(self._spread) else self._spread
-        return bool(spread.max() <= _ALIKE ** 2 * float(np.vdot(self._sbar, self._sbar)))
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
         squeeze = v.ndim == 2
@@ -150,11 +150,18 @@ class KroneckerSystem:
         return out[..., 0] if squeeze else out
 
     def _precondition(self, v: np.ndarray) -> np.ndarray:
+        """(V_W kron V_S) diag(scale) (V_W kron V_S)^T v, the input basis applied to each
+        vehicle's right-hand sides as rows of one matrix (one product, where a batch of
+        (nb, nb) x (nb, k) products was one BLAS call per vehicle: 4x the time at 6 vehicles)."""
         n, nb, k = v.shape
-        y = (self.vw.T @ v.reshape(n, nb * k)).reshape(n, nb, k)
-        y = (self.vs.T @ y) * self.scale[..., None]
-        y = self.vs @ y
-        return (self.vw @ y.reshape(n, nb * k)).reshape(n, nb, k)
+        y = self.vw.T @ v.reshape(n, nb * k)
+        if k == 1:
+            y = ((y @ self.vs) * self.scale) @ self.vs.T
+        else:
+            y = y.reshape(n, nb, k).transpose(0, 2, 1).reshape(n * k, nb) @ self.vs
+            y = (y.reshape(n, k, nb) * self.scale[:, None]).reshape(n * k, nb) @ self.vs.T
+            y = y.reshape(n, k, nb).transpose(0, 2, 1).reshape(n, nb * k)
+        return (self.vw @ y).reshape(n, nb, k)
 
     def _block_inverse(self, free: np.ndarray) -> np.ndarray:
         """Inverses of each vehicle's own diagonal block of K_FF (fixed rows/columns -> identity);
