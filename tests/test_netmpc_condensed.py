@@ -1,5 +1,7 @@
 """The condensed backend (default): same RTI QP as the sparse hpipm one, solved by pdas.py."""
 
+import copy
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -237,6 +239,14 @@ def test_compiled_condensing_is_numpys(terminal_weight):
     be = next(iter(cl.mpc._problems.values()))
     assert be._c is not None
     p = be._prep
+    # K v over S's nonzero half (condense.c) against numpy's products over all of S
+    numpy_k = copy.copy(p.system)
+    numpy_k._product = None
+    v = np.random.default_rng(1).normal(size=(6, be.nb))
+    want = numpy_k.matvec(v)
+    assert p.system._product is not None and np.abs(want).max() > 1.0
+    assert np.allclose(p.system.matvec(v), want, rtol=1e-12, atol=1e-10)
+    assert np.allclose(p.system.matvec(v[..., None])[..., 0], want, rtol=1e-12, atol=1e-10)
     args = (p.xbar[:, 0], p.xref, p.xbar, p.ubar)
     e0, aug, pos, pb1, reach, phi = (np.array(a) for a in be._condense(*args))
     S = aug[..., condensed._C0:]

@@ -222,3 +222,50 @@ double box_rows(int n, int H, int F, const int *restrict ax, const double *restr
     }
     return peak;
 }
+
+/* K v = 2 S^T (W kron I8) S v + 2 r v for one right-hand side (KroneckerSystem.matvec): s (n, 8H,
+ * nb = H mf) at strides (vs, rs) in doubles, block lower triangular as in column_spread (its
+ * zero half neither read nor multiplied); w2 = 2 W dense (n, n), its zeros skipped; v, out
+ * (n, nb); y, z (n, 8H) workspace. */
+void kron_matvec(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, ptrdiff_t rs,
+                 const double *restrict w2, double two_r, const double *restrict v,
+                 double *restrict y, double *restrict z, double *restrict out)
+{
+    const int nb = H * mf, R = 8 * H;
+    for (int i = 0; i < n; ++i)
+        for (int r = 0; r < R; ++r) {
+            const double *restrict x = s + i * vs + r * rs, *restrict vi = v + (size_t)i * nb;
+            const int w = (r / 8 + 1) * mf;
+            v4 acc4 = {0.0, 0.0, 0.0, 0.0}; /* four running sums: one would be a chain of adds */
+            int j = 0;
+            for (; j + 4 <= w; j += 4)
+                acc4 += *(const v4u *)(x + j) * *(const v4u *)(vi + j);
+            double acc = (acc4[0] + acc4[1]) + (acc4[2] + acc4[3]);
+            for (; j < w; ++j)
+                acc += x[j] * vi[j];
+            y[(size_t)i * R + r] = acc;
+        }
+    for (size_t q = 0; q < (size_t)n * R; ++q)
+        z[q] = 0.0;
+    for (int i = 0; i < n; ++i)
+        for (int l = 0; l < n; ++l) {
+            const double c = w2[(size_t)i * n + l];
+            if (c == 0.0)
+                continue;
+            for (int r = 0; r < R; ++r)
+                z[(size_t)i * R + r] += c * y[(size_t)l * R + r];
+        }
+    for (int i = 0; i < n; ++i) {
+        double *restrict o = out + (size_t)i * nb;
+        const double *restrict vi = v + (size_t)i * nb;
+        for (int j = 0; j < nb; ++j)
+            o[j] = two_r * vi[j];
+        for (int r = 0; r < R; ++r) {
+            const double *restrict x = s + i * vs + r * rs;
+            const double c = z[(size_t)i * R + r];
+            const int w = (r / 8 + 1) * mf;
+            for (int j = 0; j < w; ++j)
+                o[j] += x[j] * c;
+        }
+    }
+}

@@ -176,6 +176,9 @@ class CondensedBackend:
         self._p0_ptr = ptr(self._p0)
         self._c_spread_args = (n, H, mf, ptr(self._sw), self._sw.strides[0] // 8, self._sw.strides[1] // 8,
                                ptr(self._stats[1]), ptr(self._stats[2]))
+        nb = self.nb  # kron_matvec's v, workspace and K v:
+        self._kv = [np.zeros((n, nb)), np.zeros((n, 8 * H)), np.zeros((n, 8 * H)), np.zeros((n, nb))]
+        self._c_kv_args = (*self._c_spread_args[:6], ptr(self._w2), 2.0 * cfg.r, *map(ptr, self._kv))
         self._w_op = w if n <= 256 else sp.csr_matrix(w)
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis ...
         self._basis: KroneckerBasis | None = None  # ... with S_bar's, refreshed (_input_basis)
@@ -502,6 +505,12 @@ class CondensedBackend:
             buf[:] = v
         return self._stats
 
+    def _product(self, v: np.ndarray) -> np.ndarray:
+        """KroneckerSystem's K v (without its extra term) by condense.c."""
+        self._kv[0][:] = v
+        self._c.kron_matvec(*self._c_kv_args)
+        return self._kv[3].copy()
+
     def _spread(self) -> np.ndarray:
         """The column statistics' spread, after ``_column_stats``."""
         if self._c is not None:
@@ -555,7 +564,7 @@ class CondensedBackend:
         curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
         stats = self._column_stats()
         system = KroneckerSystem(Sw, self._input_basis(stats[1]), curvature, stats=stats, tol=_CG_TOL,
-                                 u_tol=_CG_U_TOL)
+                                 u_tol=_CG_U_TOL, product=self._product if self._c is not None else None)
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)

@@ -112,14 +112,17 @@ class KroneckerSystem:
     ``stats`` are ``column_stats(s)`` when the caller has them (the spread may be None when
     ``basis`` decides the preconditioner's kind).
     ``extra`` = (rows C, weights c): a low-rank term C^T diag(c) C added to K (the constraint
-    curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is each
-    vehicle's masked diagonal block instead (block Jacobi).
+    curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is
+    each vehicle's masked diagonal block instead (block Jacobi). ``product``: K v without
+    ``extra`` for one v (n, nb), when the caller has a faster one (condensed.py: over S's
+    nonzero half, in C).
     """
 
     def __init__(self, s: np.ndarray, basis: KroneckerBasis, extra: tuple[Rows, np.ndarray] | None = None,
                  tol: float = 1e-10, max_iter: int = 300,
                  stats: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
-                 u_tol: float = 0.0) -> None:
+                 u_tol: float = 0.0, product: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        self._product = product
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
@@ -140,10 +143,13 @@ class KroneckerSystem:
     def matvec(self, v: np.ndarray) -> np.ndarray:
         squeeze = v.ndim == 2
         v3 = v[..., None] if squeeze else v
-        y = self.s @ v3  # (n, 8H, k)
-        z = (self._w2 @ y.reshape(self.n, -1)).reshape(y.shape)
-        out = (z.transpose(0, 2, 1) @ self.s).transpose(0, 2, 1)  # S^T z as (z^T S)^T
-        out += (2.0 * self.r) * v3
+        if self._product is not None and v3.shape[2] == 1:
+            out = self._product(v3[..., 0])[..., None]
+        else:
+            y = self.s @ v3  # (n, 8H, k)
+            z = (self._w2 @ y.reshape(self.n, -1)).reshape(y.shape)
+            out = (z.transpose(0, 2, 1) @ self.s).transpose(0, 2, 1)  # S^T z as (z^T S)^T
+            out += (2.0 * self.r) * v3
         if self.extra is not None:
             c, wt = self.extra
             out += c.transpose_times(wt[:, None] * c.times(v3), self.n)
