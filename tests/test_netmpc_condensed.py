@@ -276,6 +276,22 @@ def test_compiled_condensing_is_numpys(terminal_weight):
         assert got.shape == want.shape and np.allclose(got, want, rtol=1e-12, atol=1e-12)
     assert np.allclose(peaks, ref_rows[2], rtol=1e-12, atol=1e-12) and len(peaks) == 2
     assert np.isfinite(tops[-1]).all() and np.ptp(tops[-1]) > 1e-3
+    # the positions and the plan's errors at given inputs, over T's and S's nonzero halves
+    rng = np.random.default_rng(2)
+    u, ds = rng.normal(size=(6, be.nb)), rng.normal(size=(6, H, 8))
+    at = []
+    for kernels in (c, None):
+        be._c = kernels
+        be._errors(u, ds)()
+        at.append((be._warm_positions(u).copy(), be._plan_state.ins[1][:, 1:].copy()))
+    be._c = c
+    for got, want in zip(*at):
+        assert np.abs(want).max() > 1.0 and np.allclose(got, want, rtol=1e-12, atol=1e-12)
+    # a whole tick's condensing (no Phi) has the same offsets, sensitivities and positions
+    _, whole, whole_pos, *_ = be._condense(*args, phi=False)
+    for got, want in ((whole, aug), (whole_pos, pos)):
+        assert np.allclose(got[..., 0], want[..., 0], rtol=1e-12, atol=1e-12)
+        assert np.allclose(got[..., condensed._C0:], want[..., condensed._C0:], rtol=1e-12, atol=1e-12)
     # a pair naming a vehicle the layout does not have is an error, never a read outside the arrays
     pairs, be.pairs = be.pairs, np.concatenate([be.pairs, [[0.0, 6.0, -1.0, -1.0]]])
     with pytest.raises(IndexError, match=f"pair row {len(pairs)} names vehicles"):

@@ -269,3 +269,27 @@ void kron_matvec(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, p
         }
     }
 }
+
+/* The condensed rows at inputs x (n, nb = H mf): out[i ovs + r] = row[0] + row[9:] . x_i for the
+ * rows of base (n vehicles at stride vs, H rb rows at stride rs, in doubles: the workspace's
+ * offset column, then Phi's, then the inputs'), row r of stage block k reading its (k+1) mf
+ * leading input columns (the others are zero): the states' errors (rb = 8) or the positions
+ * (rb = 3). */
+void offset_matvec(int n, int H, int mf, int rb, const double *restrict base, ptrdiff_t vs,
+                   ptrdiff_t rs, const double *restrict x, double *restrict out, ptrdiff_t ovs)
+{
+    const int nb = H * mf, R = rb * H;
+    for (int i = 0; i < n; ++i)
+        for (int r = 0; r < R; ++r) {
+            const double *restrict row = base + i * vs + r * rs, *restrict xi = x + (size_t)i * nb;
+            const int w = (r / rb + 1) * mf;
+            v4 acc4 = {0.0, 0.0, 0.0, 0.0};
+            int j = 0;
+            for (; j + 4 <= w; j += 4)
+                acc4 += *(const v4u *)(row + 9 + j) * *(const v4u *)(xi + j);
+            double acc = (acc4[0] + acc4[1]) + (acc4[2] + acc4[3]);
+            for (; j < w; ++j)
+                acc += row[9 + j] * xi[j];
+            out[i * ovs + r] = row[0] + acc;
+        }
+}

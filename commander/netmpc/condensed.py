@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -93,21 +94,18 @@ class _Prepared:
 class _States:
     """The plan's states x_k = x_d,k (1 - e_k)*, e_k = S_k U + s_k, formed on the first call:
     the setpoints need only U, so this waits for the next preparation (the backend forms it
-    before the workspace that S is a view of changes)."""
+    before the workspace that S is a view of changes). ``errors()`` writes e_1..e_H into the
+    compiled function's own input buffer (CondensedBackend._errors)."""
 
-    def __init__(self, form: Batched, xref: np.ndarray, e0: np.ndarray, S: np.ndarray, s: np.ndarray,
-                 U: np.ndarray) -> None:
-        self._args: tuple | None = (form, xref, e0, S, s, U)
+    def __init__(self, form: Batched, xref: np.ndarray, e0: np.ndarray, errors: Callable[[], None]) -> None:
+        self._args: tuple | None = (form, xref, e0, errors)
         self._x: np.ndarray | None = None
 
     def __call__(self) -> np.ndarray:
         if self._args is not None:
-            form, xref, e0, S, s, U = self._args
-            n, H = s.shape[:2]
-            e = form.ins[1]  # (the errors formed in the compiled function's own input buffer)
-            e[:, 0] = e0
-            np.matmul(S.reshape(n, 8 * H, -1), U[..., None], out=e[:, 1:].reshape(n, 8 * H, 1))
-            e[:, 1:] += s
+            form, xref, e0, errors = self._args
+            form.ins[1][:, 0] = e0
+            errors()
             self._x, self._args = form(xref)[0].copy(), None  # model.plan_state, compiled
         return self._x
 
@@ -178,6 +176,11 @@ class CondensedBackend:
                                ptr(self._stats[1]), ptr(self._stats[2]))
         nb = self.nb  # kron_matvec's v, workspace and K v:
         self._kv = [np.zeros((n, nb)), np.zeros((n, 8 * H)), np.zeros((n, 8 * H)), np.zeros((n, nb))]
+        self._x_in = np.zeros((n, nb))  # offset_matvec's inputs: the states' errors and warm positions
+        C, e_out = _C0 + nb, ptr(self._plan_state.ins[1]) + 8 * 8  # (from e_1 on)
+        s1 = ptr(self._aug) + 8 * C * 8  # (stage 1's rows)
+        self._c_errors_args = (n, H, mf, 8, s1, (H + 1) * 8 * C, C, ptr(self._x_in), e_out, (H + 1) * 8)
+        self._c_p0_args = (n, H, mf, 3, ptr(self._pos), H * 3 * C, C, ptr(self._x_in), self._p0_ptr, 3 * H)
         self._c_kv_args = (*self._c_spread_args[:6], ptr(self._w2), 2.0 * cfg.r, *map(ptr, self._kv))
         self._w_op = w if n <= 256 else sp.csr_matrix(w)
         self._w_eig = np.linalg.eigh(w)  # fixed per graph: the preconditioner's vehicle basis ...
@@ -205,7 +208,6 @@ class CondensedBackend:
         rng = sorted(lay.range_pairs) if cfg.d_max is not None else []
         self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
         self.pairs = self._range
-        self._ends = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)  # each pair row's vehicles
         self._sep_pairs: np.ndarray | None = None  # the separation pairs of self.pairs (_set_pairs)
         # last tick's range multipliers (>= 0), shifted; None while all are zero (the usual case)
         self._range_mu: np.ndarray | None = None
@@ -369,7 +371,7 @@ class CondensedBackend:
             nh, top = np.zeros((n_pairs, self.H, 3)), np.zeros(n_pairs)
             self._pair_buf = (nh, top, native.ptr(nh), native.ptr(top))
         nh, top, nh_ptr, top_ptr = self._pair_buf
-        bad = self._c.pair_rows(self.n, n_pairs, self.H, native.ptr(self.pairs), self._pb1_ptr,
+        bad = self._c.pair_rows(self.n, n_pairs, self.H, self._pairs_ptr, self._pb1_ptr,
                                 self._p0_ptr, nh_ptr, top_ptr)
         if bad >= 0:
             raise IndexError(f"pair row {bad} names vehicles {self.pairs[bad, :2]} of {self.n}")
@@ -426,7 +428,17 @@ class CondensedBackend:
             sep = np.empty((len(sep_pairs), 4))
             sep[:, :2], sep[:, 2], sep[:, 3] = sep_pairs, -1.0, -self.cfg.d_min
             self.pairs = np.concatenate([self._range, sep])
-        self._ends = self.pairs[:, 0].astype(int), self.pairs[:, 1].astype(int)
+
+    @property
+    def pairs(self) -> np.ndarray:
+        """(P, 4) the pair rows (a, b, sign, bound): sign * dist <= bound."""
+        return self._pairs
+
+    @pairs.setter
+    def pairs(self, pairs: np.ndarray) -> None:
+        self._pairs = np.ascontiguousarray(pairs, dtype=float)
+        self._ends = self._pairs[:, 0].astype(int), self._pairs[:, 1].astype(int)  # each row's vehicles
+        self._pairs_ptr = native.ptr(self._pairs)
 
     def _pair_normals(self, pb1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
@@ -505,6 +517,32 @@ class CondensedBackend:
             buf[:] = v
         return self._stats
 
+    def _errors(self, U: np.ndarray, ds: np.ndarray | None) -> Callable[[], None]:
+        """A function writing e_k = S_k U + s_k (k = 1..H), the workspace's offsets moved by
+        ``ds`` (None: as prepared), into the plan states' input buffer (``_States``): by
+        condense.c over S's nonzero half, while the workspace is this solution's."""
+        def write() -> None:
+            e = self._plan_state.ins[1][:, 1:]
+            if self._c is not None:
+                self._x_in[:] = U
+                self._c.offset_matvec(*self._c_errors_args)
+            else:
+                S = self._aug[:, 1:, :, _C0:].reshape(self.n, 8 * self.H, self.nb)
+                np.matmul(S, U[..., None], out=e.reshape(self.n, 8 * self.H, 1))
+                e += self._aug[:, 1:, :, 0]
+            if ds is not None:
+                e += ds
+        return write
+
+    def _warm_positions(self, u0: np.ndarray) -> np.ndarray:
+        """The positions at the warm start ``u0``, into ``self._p0`` (by condense.c over T's
+        nonzero half)."""
+        if self._c is None:
+            return self._positions(self._pos[..., _C0:], self._pos[..., 0], u0, self._p0)
+        self._x_in[:] = u0
+        self._c.offset_matvec(*self._c_p0_args)
+        return self._p0
+
     def _product(self, v: np.ndarray) -> np.ndarray:
         """KroneckerSystem's K v (without its extra term) by condense.c."""
         self._kv[0][:] = v
@@ -519,9 +557,7 @@ class CondensedBackend:
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
         """A plan (n, H mf) moved one stage on, the last stage repeated: the next warm start."""
-        out, mf = np.empty_like(a), self.mf
-        out[:, :-mf], out[:, -mf:] = a[:, mf:], a[:, -mf:]
-        return out
+        return np.concatenate([a[:, self.mf:], a[:, -self.mf:]], axis=1)
 
     # -------------------------------------------------------------------------- solve
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
@@ -568,9 +604,9 @@ class CondensedBackend:
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
-        p0 = self._positions(T, pos[..., 0], u0, self._p0)
+        p0 = self._warm_positions(u0)
         normals, tops, peaks = self._prepared_rows(pb1)
-        ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float((uref ** 2).sum())) \
+        ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float(np.vdot(uref, uref))) \
             if cfg.input_cost == "deviation" else None
         return _Prepared(xref, uref, xbar, ubar, x0, e0, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
                          tops, peaks, reach, ref_cost)
@@ -581,14 +617,15 @@ class CondensedBackend:
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
         deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
         xref, uref, Sw, system = prep.xref, prep.uref, prep.s_weighted, prep.system
-        S, T = prep.aug[..., _C0:], prep.pos[..., _C0:]
+        T = prep.pos[..., _C0:]
         if x0 is None:
             x0, e0, p0, moved = prep.x0, prep.e0, prep.p0, self._still
-            s, t = prep.aug[..., 0], prep.pos[..., 0]
+            s, t, ds = prep.aug[..., 0], prep.pos[..., 0], None
         else:  # the measured pose enters through e_0 alone: offsets move by Phi_k (e_0 - e_0 predicted)
             x0, e0 = (a.copy() for a in self._on_side(x0, xref[:, 0]))  # x0 on the references' side
             change = prep.phi @ (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
-            s = prep.aug[..., 0] + change[:, :8 * H].reshape(n, H, 8)
+            ds = change[:, :8 * H].reshape(n, H, 8)
+            s = prep.aug[..., 0] + ds
             dt = change[:, 8 * H:].reshape(n, H, 3)
             t = prep.pos[..., 0] + dt
             # the rows at the warm start: the prepared positions moved by the measured pose
@@ -668,7 +705,7 @@ class CondensedBackend:
             self.reset()
         u = np.zeros((n, H, 6))
         u[..., self.free] = U.reshape(n, H, mf)
-        self._states = _States(self._plan_state, xref, e0, S, s, U)
+        self._states = _States(self._plan_state, xref, e0, self._errors(U, ds))
         cost = 0.5 * float(np.vdot(U, res.ku)) + float(np.vdot(U, g)) + c0
         if viol.size:
             cost += cfg.slack_weight * float(viol.sum())

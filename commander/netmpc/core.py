@@ -84,13 +84,12 @@ def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
 
 def canonical_references(x_ref: np.ndarray) -> np.ndarray:
     """Make each vehicle's reference sequence sign-continuous along the horizon (double cover)."""
-    r = x_ref[..., None, :4]
-    flip = (r[:, 1:] @ r[:, :-1].swapaxes(-1, -2))[..., 0] < 0  # (m, H, 1): sign change per step
+    flip = np.einsum("mka,mka->mk", x_ref[:, 1:, :4], x_ref[:, :-1, :4]) < 0  # (m, H): sign changes
     if not flip.any():  # (the usual case)
         return x_ref
-    sign = np.concatenate([np.ones((x_ref.shape[0], 1, 1)), np.cumprod(np.where(flip, -1.0, 1.0), axis=1)],
+    sign = np.concatenate([np.ones((x_ref.shape[0], 1)), np.cumprod(np.where(flip, -1.0, 1.0), axis=1)],
                           axis=1)
-    return x_ref * sign
+    return x_ref * sign[..., None]
 
 
 class NetMpc:
@@ -117,6 +116,8 @@ class NetMpc:
         self._problems: dict[tuple, CondensedBackend | QpBackend | NlpBackend | DistributedBackend] = {}
         self._local: dict[LocalKey, LocalSolver] = {}  # distributed: local problems by structure
         H = config.horizon
+        self._every = np.arange(n)  # the active vehicles' indices when every pose is valid
+        self._every.setflags(write=False)
         self._px = np.tile(dq.IDENTITY, (n, H + 1, 1))  # the last plan's states: see plan()
         self._px_new: tuple[np.ndarray, Any] | None = None  # (act, states or a function forming them)
         self._pu = np.zeros((n, H, 6))
@@ -194,8 +195,11 @@ class NetMpc:
             if poses.shape != (n, 8) or x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6):
                 return self._fail(t0, active, f"bad shapes: poses {poses.shape}, x_ref {x_ref.shape}, "
                                   f"u_ref {u_ref.shape}; want ({n},8), ({n},{H + 1},8), ({n},{H},6)")
-            active = np.isfinite(poses).all(axis=1)
-            act = np.flatnonzero(active)
+            if _finite(poses):  # (the usual case: one reduction)
+                active, act = np.ones(n, bool), self._every
+            else:
+                active = np.isfinite(poses).all(axis=1)
+                act = np.flatnonzero(active)
             if act.size == 0:
                 return self._fail(t0, active, "no vehicle with a valid pose")
             sel = _selector(act, n)
