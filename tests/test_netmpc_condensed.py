@@ -247,6 +247,17 @@ def test_compiled_condensing_is_numpys(terminal_weight):
     assert p.system._product is not None and np.abs(want).max() > 1.0
     assert np.allclose(p.system.matvec(v), want, rtol=1e-12, atol=1e-10)
     assert np.allclose(p.system.matvec(v[..., None])[..., 0], want, rtol=1e-12, atol=1e-10)
+    # ... and CG in one call (every input free, no rows) against numpy's iterations
+    numpy_k._pcg = None
+    free, rhs = np.ones((6, be.nb), bool), 100.0 * v[..., None]
+    assert p.system._pcg is not None and p.system.uniform
+    for tol in (1e-6, 1e-12):  # (a few iterations, then many)
+        p.system.tol = numpy_k.tol = tol
+        i0, j0 = p.system.iterations, numpy_k.iterations
+        got, want = p.system.solve(free, rhs), numpy_k.solve(free, rhs)
+        assert p.system.iterations - i0 == numpy_k.iterations - j0 > 1
+        for a, b in zip(got[:2], want[:2]):
+            assert a.shape == b.shape and np.allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max())
     args = (p.xbar[:, 0], p.xref, p.xbar, p.ubar)
     e0, aug, pos, pb1, reach, phi = (np.array(a) for a in be._condense(*args))
     S = aug[..., condensed._C0:]

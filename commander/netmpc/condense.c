@@ -293,3 +293,101 @@ void offset_matvec(int n, int H, int mf, int rb, const double *restrict base, pt
             out[i * ovs + r] = row[0] + acc;
         }
 }
+
+static double dot(const double *restrict a, const double *restrict b, size_t m)
+{
+    v4 acc4 = {0.0, 0.0, 0.0, 0.0};
+    size_t j = 0;
+    for (; j + 4 <= m; j += 4)
+        acc4 += *(const v4u *)(a + j) * *(const v4u *)(b + j);
+    double acc = (acc4[0] + acc4[1]) + (acc4[2] + acc4[3]);
+    for (; j < m; ++j)
+        acc += a[j] * b[j];
+    return acc;
+}
+
+/* z = (V_W kron V_S) diag(scale) (V_W kron V_S)^T v (KroneckerSystem._precondition) for v, z
+ * (n, nb): vw (n, n), vs and vst = vs^T (nb, nb), scale (n, nb), all row-major; y1, y2 (n, nb)
+ * workspace. Every inner loop runs along a row. */
+static void kron_precondition(int n, int nb, const double *restrict vw, const double *restrict vs,
+                              const double *restrict vst, const double *restrict scale,
+                              const double *restrict v, double *restrict y1, double *restrict y2,
+                              double *restrict z)
+{
+    const size_t m = (size_t)n * nb;
+    for (size_t q = 0; q < m; ++q)
+        y1[q] = y2[q] = z[q] = 0.0;
+    for (int i = 0; i < n; ++i) /* y1 = V_W^T v */
+        for (int a = 0; a < n; ++a) {
+            const double c = vw[(size_t)i * n + a];
+            for (int j = 0; j < nb; ++j)
+                y1[(size_t)a * nb + j] += c * v[(size_t)i * nb + j];
+        }
+    for (int a = 0; a < n; ++a) { /* y2 = (y1 V_S) scale */
+        double *restrict o = y2 + (size_t)a * nb;
+        for (int j = 0; j < nb; ++j) {
+            const double c = y1[(size_t)a * nb + j];
+            for (int k = 0; k < nb; ++k)
+                o[k] += c * vs[(size_t)j * nb + k];
+        }
+        for (int k = 0; k < nb; ++k)
+            o[k] *= scale[(size_t)a * nb + k];
+    }
+    for (size_t q = 0; q < m; ++q)
+        y1[q] = 0.0;
+    for (int a = 0; a < n; ++a) { /* y1 = y2 V_S^T */
+        double *restrict o = y1 + (size_t)a * nb;
+        for (int k = 0; k < nb; ++k) {
+            const double c = y2[(size_t)a * nb + k];
+            for (int j = 0; j < nb; ++j)
+                o[j] += c * vst[(size_t)k * nb + j];
+        }
+    }
+    for (int i = 0; i < n; ++i) /* z = V_W y1 */
+        for (int a = 0; a < n; ++a) {
+            const double c = vw[(size_t)i * n + a];
+            for (int j = 0; j < nb; ++j)
+                z[(size_t)i * nb + j] += c * y1[(size_t)a * nb + j];
+        }
+}
+
+/* KroneckerSystem.solve's preconditioned CG with every variable free and no rows, in one call:
+ * K x = b from x = 0 (K v by kron_matvec, the preconditioner by kron_precondition), until
+ * |r|^2 <= max(tol2 max(|b|^2, 1e-300), floor) (KroneckerSystem's test) or max_iter
+ * iterations. Writes x and K x (n, nb); work holds 6 n nb + 2 n 8H doubles. Returns the
+ * iterations. */
+int kron_pcg(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, ptrdiff_t rs,
+             const double *restrict w2, double two_r, const double *restrict vw,
+             const double *restrict vsb, const double *restrict vst, const double *restrict scale,
+             const double *restrict b, double tol2, double floor, int max_iter, double *restrict x,
+             double *restrict kx, double *restrict work)
+{
+    const int nb = H * mf;
+    const size_t m = (size_t)n * nb;
+    double *res = work, *z = work + m, *p = work + 2 * m, *kp = work + 3 * m, *y1 = work + 4 * m,
+           *y2 = work + 5 * m, *my = work + 6 * m, *mz = my + (size_t)n * 8 * H;
+    for (size_t q = 0; q < m; ++q) {
+        x[q] = kx[q] = 0.0;
+        res[q] = b[q];
+    }
+    double rr = dot(res, res, m), rz = 1.0;
+    const double stop = fmax(tol2 * fmax(rr, 1e-300), floor);
+    int it = 0;
+    while (it < max_iter && rr > stop) {
+        kron_precondition(n, nb, vw, vsb, vst, scale, res, y1, y2, z);
+        const double rz_new = dot(res, z, m), beta = it ? rz_new / (rz > 1e-300 ? rz : 1e-300) : 0.0;
+        for (size_t q = 0; q < m; ++q)
+            p[q] = it ? z[q] + beta * p[q] : z[q];
+        rz = rz_new;
+        ++it;
+        kron_matvec(n, H, mf, s, vs, rs, w2, two_r, p, my, mz, kp);
+        const double pkp = dot(p, kp, m), alpha = rz / (pkp > 1e-300 ? pkp : 1e-300);
+        for (size_t q = 0; q < m; ++q) {
+            x[q] += alpha * p[q];
+            kx[q] += alpha * kp[q];
+            res[q] -= alpha * kp[q];
+        }
+        rr = dot(res, res, m);
+    }
+    return it;
+}

@@ -16,6 +16,7 @@ linearisation and the condensing's loops compiled to C once per process when a c
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -63,6 +64,11 @@ _CG_TOL = 1e-6
 # right-hand side is telemetry rounding, for 1e-20: 3 CG iterations a tick in flight for nothing.
 _CG_U_TOL = 1e-6
 _C0 = 9  # workspace columns before the inputs': the offset s_k and its sensitivity to e_0
+# Up to this many vehicles CG runs in one call to condense.c (its preconditioner's products are
+# plain loops); above, numpy's CG with BLAS products for the preconditioner is the faster. A
+# 4-iteration solve: 151 / 639 / 1467 / 4509 us at n = 6 / 25 / 50 / 100, against 333 / 723 /
+# 1338 / 3882 us.
+_PCG_MAX = 32
 
 
 @dataclass
@@ -177,6 +183,9 @@ class CondensedBackend:
         nb = self.nb  # kron_matvec's v, workspace and K v:
         self._kv = [np.zeros((n, nb)), np.zeros((n, 8 * H)), np.zeros((n, 8 * H)), np.zeros((n, nb))]
         self._x_in = np.zeros((n, nb))  # offset_matvec's inputs: the states' errors and warm positions
+        self._pcg_x, self._pcg_kx = np.zeros((n, nb)), np.zeros((n, nb))  # kron_pcg's x, K x and work
+        self._pcg_work = np.zeros(6 * n * nb + 2 * n * 8 * H)
+        self._c_pcg_out = tuple(map(ptr, (self._pcg_x, self._pcg_kx, self._pcg_work)))
         C, e_out = _C0 + nb, ptr(self._plan_state.ins[1]) + 8 * 8  # (from e_1 on)
         s1 = ptr(self._aug) + 8 * C * 8  # (stage 1's rows)
         self._c_errors_args = (n, H, mf, 8, s1, (H + 1) * 8 * C, C, ptr(self._x_in), e_out, (H + 1) * 8)
@@ -187,6 +196,7 @@ class CondensedBackend:
         self._basis: KroneckerBasis | None = None  # ... with S_bar's, refreshed (_input_basis)
         self._s_bar, self._s_bar2 = np.zeros((8 * H, self.nb)), 0.0  # the S_bar of the last refresh, |.|^2
         self._refresh = False
+        self._c_system: dict[str, Any] = {}  # KroneckerSystem's product and pcg, by condense.c
         self.hi = np.tile(umax[self.free], H)[None].repeat(n, 0)
         self.lo = -self.hi
         box_lo, box_hi = np.full(3, -np.inf), np.full(3, np.inf)
@@ -505,6 +515,12 @@ class CondensedBackend:
             self._basis = KroneckerBasis(self._w_op, self.cfg.r, s_eig, self._w_eig, uniform) \
                 if self._basis is None else self._basis.refreshed(s_eig, uniform)
             self._s_bar = sbar.copy()  # (sbar: a buffer)
+            if self._c is not None:  # the system's products by condense.c, on this basis
+                self._c_system = {"product": self._product}
+                if self.n <= _PCG_MAX:
+                    b = self._basis
+                    addresses = tuple(map(native.ptr, (b.vw, b.vs, b.vs_t, b.scale)))
+                    self._c_system["pcg"] = functools.partial(self._pcg, addresses)
             self._s_bar2 = float(sbar.ravel() @ sbar.ravel())
         return self._basis
 
@@ -542,6 +558,15 @@ class CondensedBackend:
         self._x_in[:] = u0
         self._c.offset_matvec(*self._c_p0_args)
         return self._p0
+
+    def _pcg(self, basis: tuple, b: np.ndarray, tol2: float, floor: float,
+             max_iter: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """KroneckerSystem's pcg (every input free, no rows) by condense.c; ``basis``: the
+        addresses of the KroneckerBasis' arrays (``_input_basis``)."""
+        self._kv[0][:] = b
+        it = self._c.kron_pcg(*self._c_kv_args[:8], *basis, self._c_kv_args[8], tol2, floor, max_iter,
+                              *self._c_pcg_out)
+        return self._pcg_x.copy(), self._pcg_kx.copy(), it
 
     def _product(self, v: np.ndarray) -> np.ndarray:
         """KroneckerSystem's K v (without its extra term) by condense.c."""
@@ -600,7 +625,7 @@ class CondensedBackend:
         curvature = self._range_curvature(T, pos[..., 0], pb1)  # its b is the feedback's
         stats = self._column_stats()
         system = KroneckerSystem(Sw, self._input_basis(stats[1]), curvature, stats=stats, tol=_CG_TOL,
-                                 u_tol=_CG_U_TOL, product=self._product if self._c is not None else None)
+                                 u_tol=_CG_U_TOL, **self._c_system)
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)

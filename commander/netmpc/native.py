@@ -34,8 +34,8 @@ def build_dir() -> str:
 
 def kernels() -> ctypes.CDLL | None:
     """condense.c's functions (``condense``, ``column_spread``, ``pair_rows``, ``box_rows``,
-    ``kron_matvec``, ``offset_matvec``) with their signatures; None when no flags compile it
-    (logged once)."""
+    ``kron_matvec``, ``offset_matvec``, ``kron_pcg``) with their signatures; None when no flags
+    compile it (logged once)."""
     if not _KERNELS:
         _KERNELS.append(_compile())
     return _KERNELS[0]
@@ -81,6 +81,9 @@ def _compile() -> ctypes.CDLL | None:
     lib.offset_matvec.argtypes = [_I, _I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, _PTR,
                                   ctypes.c_ssize_t]
     lib.offset_matvec.restype = None
+    lib.kron_pcg.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, ctypes.c_double] + \
+        [_PTR] * 5 + [ctypes.c_double, ctypes.c_double, _I] + [_PTR] * 3
+    lib.kron_pcg.restype = _I
     return lib
 
 

@@ -90,7 +90,9 @@ class KroneckerBasis:
         # call overhead is ~10 us
         self.w2, self.w2_diag = 2.0 * w, 2.0 * w.diagonal()
         self.w_eig = w_eig if w_eig is not None else np.linalg.eigh(w.toarray() if sp.issparse(w) else w)
-        (lam_w, self.vw), (lam_s, self.vs) = self.w_eig, s_eig
+        (lam_w, vw), (lam_s, vs) = self.w_eig, s_eig
+        # row-major, and V_S^T too (for loops along rows: condense.c's kron_pcg)
+        self.vw, self.vs, self.vs_t = (np.ascontiguousarray(a) for a in (vw, vs, vs.T))
         self.scale = 1.0 / (2.0 * lam_w[:, None] * np.maximum(lam_s, 0.0)[None] + 2.0 * r)  # (n, nb)
 
     def refreshed(self, s_eig: tuple[np.ndarray, np.ndarray], uniform: bool | None = None) -> KroneckerBasis:
@@ -115,14 +117,16 @@ class KroneckerSystem:
     curvature of an SQP Hessian), left to CG. When the S_i are unlike, the preconditioner is
     each vehicle's masked diagonal block instead (block Jacobi). ``product``: K v without
     ``extra`` for one v (n, nb), when the caller has a faster one (condensed.py: over S's
-    nonzero half, in C).
+    nonzero half, in C); ``pcg(b, tol^2, floor, max_iter) -> (x, K x, iterations)``: ``solve``'s
+    CG with the Kronecker preconditioner, every variable free and no rows, likewise.
     """
 
     def __init__(self, s: np.ndarray, basis: KroneckerBasis, extra: tuple[Rows, np.ndarray] | None = None,
                  tol: float = 1e-10, max_iter: int = 300,
                  stats: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
-                 u_tol: float = 0.0, product: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
-        self._product = product
+                 u_tol: float = 0.0, product: Callable[[np.ndarray], np.ndarray] | None = None,
+                 pcg: Callable[..., tuple[np.ndarray, np.ndarray, int]] | None = None) -> None:
+        self._product, self._pcg = product, pcg
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
@@ -220,6 +224,11 @@ class KroneckerSystem:
         m = None if free.all() else free[..., None].astype(float)
         b = rhs if m is None else rhs * m
         t = 0 if cols is None else cols.shape[2]
+        if not t and m is None and self._pcg is not None and self.extra is None and self.uniform and \
+                rhs.shape[2] == 1:  # (the steady state: the caller's CG in one call)
+            x, kx, it = self._pcg(rhs[..., 0], self.tol ** 2, self._floor, self.max_iter)
+            self.iterations += it
+            return x[..., None], kx[..., None], np.zeros(0)
         # (built on first use: a settled tick's right-hand side is below the floor, no iteration)
         prec = self._preconditioner(free, m) if t else None
 
