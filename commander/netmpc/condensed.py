@@ -319,7 +319,7 @@ class CondensedBackend:
         if since is not None:
             p0, tops = since
             if moved is None:
-                moved = np.sqrt(np.einsum("nka,nka->nk", p - p0, p - p0).max(axis=1))  # (n,)
+                moved = np.sqrt(np.vecdot(p - p0, p - p0).max(axis=1))  # (n,)
             clear = self._clear(tops, moved, above, peaks)
             if clear is not None:
                 return [None] * len(specs), specs, clear
@@ -342,7 +342,7 @@ class CondensedBackend:
             a, b, nh = normals
 
             def pair_values(sel):
-                return self.pairs[sel, 2:3] * np.einsum("pka,pka->pk", nh[sel], p[a[sel]] - p[b[sel]]) \
+                return self.pairs[sel, 2:3] * np.vecdot(nh[sel], p[a[sel]] - p[b[sel]]) \
                     - self.pairs[sel, 3:4]
 
             if since is None:
@@ -454,7 +454,7 @@ class CondensedBackend:
         """(a, b, n_hat): each pair row's direction, from the linearisation point (once a tick)."""
         a, b = self._ends
         db = pb1[a] - pb1[b]  # (P, H, 3)
-        return a, b, db / np.sqrt(np.einsum("pka,pka->pk", db, db) + 1e-12)[..., None]
+        return a, b, db / np.sqrt(np.vecdot(db, db) + 1e-12)[..., None]
 
     def _materialise(self, spec, sel: tuple[np.ndarray, ...], T, t) -> Rows:
         """Rows for the entries ``sel`` (index arrays) of one candidate group."""
@@ -470,7 +470,7 @@ class CondensedBackend:
         ai, bi, nk = a[i], b[i], nh[i, k]
         ca = sg[:, None] * np.einsum("ra,raj->rj", nk, T[ai, k])
         cb = -sg[:, None] * np.einsum("ra,raj->rj", nk, T[bi, k])
-        off = sg * np.einsum("ra,ra->r", nk, t[ai, k] - t[bi, k])
+        off = sg * np.vecdot(nk, t[ai, k] - t[bi, k])
         return Rows(ai, ca, bi, cb, bd - off, i * self.H + k)  # tag: pair index x stage
 
     def _range_curvature(self, T, t, pb1) -> tuple[Rows, np.ndarray] | None:
@@ -497,7 +497,7 @@ class CondensedBackend:
         for tv in (t1, t2):
             ca = np.einsum("ra,raj->rj", tv, T[a, k])
             cb = -np.einsum("ra,raj->rj", tv, T[b, k])
-            off = np.einsum("ra,ra->r", tv, t[a, k] - t[b, k] - db)  # row value c U + off
+            off = np.vecdot(tv, t[a, k] - t[b, k] - db)  # row value c U + off
             rows = rows.extend(Rows(a, ca, b, cb, -off, np.full(a.size, -1)))
         wt = np.tile(self._range_mu[j, k] / np.maximum(dist, 1e-9), 2)
         return rows, wt
@@ -655,7 +655,7 @@ class CondensedBackend:
             t = prep.pos[..., 0] + dt
             # the rows at the warm start: the prepared positions moved by the measured pose
             p0 = prep.p0 + dt
-            moved = np.sqrt(np.einsum("nka,nka->nk", dt, dt).max(axis=1))  # (n,) p0 - prep.p0 = dt
+            moved = np.sqrt(np.vecdot(dt, dt).max(axis=1))  # (n,) p0 - prep.p0 = dt
         sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
         ws = self._w2 @ sw
         g = (ws[:, None] @ Sw)[:, 0]
@@ -693,7 +693,7 @@ class CondensedBackend:
 
         def screen(u):  # violated at u (the positions only when a row can have come near)
             du = u - u0
-            if not self._may_pass(bounds, prep.reach * np.sqrt(np.einsum("ij,ij->i", du, du)), prep.normals,
+            if not self._may_pass(bounds, prep.reach * np.sqrt(np.vecdot(du, du)), prep.normals,
                                   1e-9):
                 return None
             return admit(self._rows(self._positions(T, t, u), prep.normals, since)[0], 1e-9)

@@ -84,7 +84,7 @@ def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
 
 def canonical_references(x_ref: np.ndarray) -> np.ndarray:
     """Make each vehicle's reference sequence sign-continuous along the horizon (double cover)."""
-    flip = np.einsum("mka,mka->mk", x_ref[:, 1:, :4], x_ref[:, :-1, :4]) < 0  # (m, H): sign changes
+    flip = np.vecdot(x_ref[:, 1:, :4], x_ref[:, :-1, :4]) < 0  # (m, H): sign changes
     if not flip.any():  # (the usual case)
         return x_ref
     sign = np.concatenate([np.ones((x_ref.shape[0], 1)), np.cumprod(np.where(flip, -1.0, 1.0), axis=1)],
@@ -145,7 +145,7 @@ class NetMpc:
         reach = cfg.d_min + 2.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts * cfg.horizon
         pos = dq.translation(x0)
         d = pos[pairs[:, 0]] - pos[pairs[:, 1]]
-        return pairs[np.einsum("pa,pa->p", d, d) < reach ** 2]
+        return pairs[np.vecdot(d, d) < reach ** 2]
 
     def problem(self, act: np.ndarray, pin: np.ndarray,
                 sep: tuple = ()) -> CondensedBackend | QpBackend | NlpBackend | DistributedBackend:

@@ -340,7 +340,7 @@ class Rows:
         if len(self) >= self._SPARSE_FROM:
             return self.matrix(u.shape[0]) @ u.ravel() - self.b
         ib = np.maximum(self.ib, 0)
-        return np.einsum("rj,rj->r", self.ca, u[self.ia]) + np.einsum("rj,rj->r", self.cb, u[ib]) - self.b
+        return np.vecdot(self.ca, u[self.ia]) + np.vecdot(self.cb, u[ib]) - self.b
 
     def adjoint(self, mu: np.ndarray, n: int) -> np.ndarray:
         """A^T mu as (n, nb)."""

@@ -86,10 +86,10 @@ class SeparationFilter:
         n, ts = self.n, self.ts
         v0 = np.minimum(np.maximum(v, self._vmin), self.vmax)
         d = p.take(self._a, 0) - p.take(self._b, 0)
-        dist2 = np.einsum("ij,ij->i", d, d)
+        dist2 = np.vecdot(d, d)
         # |M(w) / ts - I| <= |w| ts / 2: a screw closes at most that much |v| faster than the line
-        speed2 = np.einsum("ij,ij->i", v0, v0)
-        spin2 = None if w is None else np.einsum("ij,ij->i", w, w)
+        speed2 = np.vecdot(v0, v0)
+        spin2 = None if w is None else np.vecdot(w, w)
         # the whole swarm at once: no pair closes faster than twice the largest speed, bent by
         # the largest spin (bounds from scalars: no per-vehicle pass in the steady state)
         spin_max = 0.0 if spin2 is None else math.sqrt(spin2.max())
@@ -103,7 +103,7 @@ class SeparationFilter:
         dist = np.sqrt(dist2[near])
         unit = d[near] / np.maximum(dist, 1e-9)[:, None]
         bound = self.rate * np.maximum(dist - self.d_min, 0.0)  # closing speed allowed, per row
-        closing = np.einsum("ij,ij->i", unit, v0[b] - v0[a])  # -u^T (v_a - v_b), straight
+        closing = np.vecdot(unit, v0[b] - v0[a])  # -u^T (v_a - v_b), straight
         if np.all(closing + bend[a] + bend[b] <= bound):  # both motions safe as they are (steady state)
             return v0
         # straight rows: coefficients on (v_a, v_b) of the closing speed -u^T (D_a - D_b) / ts
@@ -119,7 +119,7 @@ class SeparationFilter:
                 np.concatenate([lim, bound[turn]])
 
         def excess(x: np.ndarray) -> np.ndarray:
-            return np.einsum("ij,ij->i", ca, x[ra]) + np.einsum("ij,ij->i", cb, x[rb]) - lim
+            return np.vecdot(ca, x[ra]) + np.vecdot(cb, x[rb]) - lim
 
         start = excess(v0)
         if not np.any(start > 0):
