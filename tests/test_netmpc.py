@@ -103,6 +103,23 @@ def test_pointwise_kernels_are_casadis_virtual_machine(count):
         pointwise.source(ca.Function("f", [x], [ca.erf(x)]), "f")
 
 
+def test_references_made_sign_continuous():
+    # x and -x are one pose: a reference sequence that flips sign along the horizon is made
+    # continuous (each stage on the previous one's side, the first kept), a continuous one is
+    # left as it is
+    from commander.netmpc.core import canonical_references
+
+    rng = np.random.default_rng(2)
+    yaw = np.cumsum(rng.normal(scale=0.3, size=(4, H + 1)), axis=1)
+    x = dq.from_position_yaw(rng.normal(size=(4, H + 1, 3)), yaw)
+    flipped = np.where(rng.random((4, H + 1, 1)) < 0.4, -x, x)
+    out = canonical_references(flipped)
+    assert np.array_equal(out[:, 0], flipped[:, 0]) and not np.array_equal(out, flipped)
+    assert (np.vecdot(out[:, 1:, :4], out[:, :-1, :4]) > 0).all()
+    assert np.array_equal(np.abs(out), np.abs(x))  # each stage itself or its negative
+    assert canonical_references(x) is x
+
+
 def test_compiled_point_functions_are_dqs():
     # the plan's states and the linearisation point, compiled from commander.dq's formulas and
     # batched through the buffer API, against the numpy ones: poses on both sides of the double

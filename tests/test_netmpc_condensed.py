@@ -398,7 +398,7 @@ def test_separation_filter_keeps_a_scramble_apart():
         sep.append(closest)
         if rate:
             assert np.linalg.norm(p - targets, axis=1).max() < 0.05
-            assert sum(f.solves for f, _ in mpc._filters.values()) > 0
+            assert sum(f.solves for f in mpc._filters.values()) > 0
     assert sep[0] >= 1.0 > sep[1]  # without the filter the linearised rows let a pair in (0.96 m)
 
     # the filter alone: a head-on pair slows to hold d_min, sideways motion is left alone

@@ -126,6 +126,7 @@ class CondensedBackend:
 
     def __init__(self, cfg: MpcConfig, lay: Layout, model: VehicleModel) -> None:
         t0 = time.perf_counter()
+        native.start_kernels()  # (compiling beside the point functions, which start below)
         if lay.n_nbr:
             raise ValueError("the condensed backend solves centralised layouts only")
         self.cfg, self.lay = cfg, lay

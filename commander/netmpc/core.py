@@ -127,8 +127,10 @@ class NetMpc:
         self._subgraphs: dict[bytes, tuple[np.ndarray, list[str]]] = {}
         self._prepared: _Preparation | None = None
         self._next_refs: tuple[Any, Any] | None = None  # the last prepare's references (tick_prepared)
-        self._filters: dict[int, tuple[SeparationFilter, Batched]] = {}  # and positions, by active count
-        self._hold: dict[int, Batched] = {}  # _linearisation_point's, by active vehicle count
+        self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
+        # model.hold_point and the positions, compiled, by active vehicle count (_point_functions)
+        self._hold: dict[int, Batched] = {}
+        self._positions: dict[int, Batched] = {}
         self.prepare_time = 0.0  # s, wall time of the last preparation
 
     # ------------------------------------------------------------------ problem cache
@@ -152,6 +154,7 @@ class NetMpc:
         """The prebuilt problem for an active subset (built on first use, then cached)."""
         key = (tuple(act.tolist()), tuple(pin.tolist()), sep)
         if key not in self._problems:
+            self._point_functions(len(act))
             lay = layout_for(self.adjacency[np.ix_(act, act)], pin, sep)
             if self.cfg.mode == "distributed":
                 self._problems[key] = DistributedBackend(self.cfg, self.adjacency[np.ix_(act, act)], pin,
@@ -221,13 +224,16 @@ class NetMpc:
                x_ref: np.ndarray, u_ref: np.ndarray) -> dict[str, Any]:
         """A whole real-time iteration from the measured poses (no preparation to use)."""
         xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
+        # distributed: neighbour separation slots are chosen per tick inside; condensed: separation
+        # rows are built per tick (no rebuild when pairs change). Either problem is fetched first:
+        # a first build's compiles then run beside the linearisation point's
+        prob = self.problem(act, pin) if self.cfg.condensed or self.cfg.mode == "distributed" else None
         x0, xbar, ubar = self._linearisation_point(act, poses[sel], xr, ur)
-        if self.cfg.mode == "distributed":  # neighbour separation slots are chosen per tick inside
-            prob = self.problem(act, pin)
+        if self.cfg.mode == "distributed":
             return prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
         sep = self._sep_pairs(act, x0)
-        if self.cfg.condensed:  # separation rows are built per tick: no rebuild when pairs change
-            return self.problem(act, pin).solve(x0, xr, ur, xbar, ubar, sep)
+        if prob is not None:
+            return prob.solve(x0, xr, ur, xbar, ubar, sep)
         return self.problem(act, pin, tuple(map(tuple, sep.tolist()))).solve(x0, xr, ur, xbar, ubar)
 
     def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
@@ -303,11 +309,11 @@ class NetMpc:
             m = act.size
             if m not in self._filters:
                 reach = cfg.d_min + 4.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts  # two ticks closing
-                self._filters[m] = (SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
-                                                     reach, cfg.ts), Batched(position_function(), (m,)))
-            separation, positions = self._filters[m]
+                self._filters[m] = SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
+                                                    reach, cfg.ts)
             try:
-                u[sel, 3:] = separation(positions(poses)[0], u[sel, 3:], u[sel, :3])
+                positions = self._point_functions(m)[1](poses)[0]
+                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3])
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
                 u[sel, 3:] = 0.0
@@ -323,10 +329,7 @@ class NetMpc:
         in the plan) from where the plan puts them next; x0 on the references' side."""
         valid = self._pvalid[act]
         sel = _selector(act, self.n)
-        m = len(act)
-        if m not in self._hold:
-            self._hold[m] = Batched(point_function("dq_hold_point", hold_point), (m, self.cfg.horizon + 1))
-        hold = self._hold[m]  # model.hold_point, compiled
+        hold = self._point_functions(len(act))[0]
         px, pu = self._plan_states()[sel], self._pu[sel]
         xbar = hold.ins[0]  # (the shifted plan formed in the compiled function's input buffer)
         xbar[:, :-1], xbar[:, -1] = px[:, 1:], px[:, -1]
@@ -338,6 +341,14 @@ class NetMpc:
             xbar[:, 0] = x0
         side, held = hold(None, xr)
         return side[:, 0].copy(), held.copy(), ubar
+
+    def _point_functions(self, m: int) -> tuple[Batched, Batched]:
+        """The compiled hold point (model.hold_point) and positions for ``m`` active vehicles
+        (made with their problem: compiling beside its own functions)."""
+        if m not in self._hold:
+            self._hold[m] = Batched(point_function("dq_hold_point", hold_point), (m, self.cfg.horizon + 1))
+            self._positions[m] = Batched(position_function(), (m,))
+        return self._hold[m], self._positions[m]
 
     def _fail(self, t0: float, active: np.ndarray, status: str, iterations: int = 0,
               notes: tuple[str, ...] = ()) -> TickResult:

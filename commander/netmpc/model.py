@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Callable
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -118,21 +120,33 @@ class Batched:
     JIT'd map, 30 us so); without a C compiler CasADi's virtual machine runs it (~25x slower)."""
 
     def __init__(self, fn: ca.Function, lead: tuple[int, ...]) -> None:
-        count = int(np.prod(lead))
+        self._fn, self._count = fn, int(np.prod(lead))
         self.ins = [np.zeros((*lead, fn.numel_in(i))) for i in range(fn.n_in())]
         self.outs = [np.zeros((*lead, fn.numel_out(j))) for j in range(fn.n_out())]
-        kernel = pointwise.kernel(fn)
-        self.compiled = kernel is not None
-        if kernel is not None:
-            self._eval = functools.partial(kernel, count, pointwise.pointers(self.ins),
-                                           pointwise.pointers(self.outs))
-            return
-        _interpreted(fn.name())
-        self._buf, self._eval = fn.map(count, "serial").buffer()
-        for i, a in enumerate(self.ins):
-            self._buf.set_arg(i, memoryview(a))
-        for j, o in enumerate(self.outs):
-            self._buf.set_res(j, memoryview(o))
+        self._kernel = pointwise.kernel(fn)  # (compiling in the background from now)
+        self._eval: Callable[[], Any] | None = None
+        self._buf: Any = None  # CasADi's buffer when its virtual machine runs it
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the compiled loop runs it (waits for the compiler)."""
+        self._evaluator()
+        return self._buf is None
+
+    def _evaluator(self) -> Callable[[], Any]:
+        if self._eval is None:
+            f = self._kernel.function
+            if f is not None:
+                self._eval = functools.partial(f, self._count, pointwise.pointers(self.ins),
+                                               pointwise.pointers(self.outs))
+            else:
+                _interpreted(self._fn.name())
+                self._buf, self._eval = self._fn.map(self._count, "serial").buffer()
+                for i, a in enumerate(self.ins):
+                    self._buf.set_arg(i, memoryview(a))
+                for j, o in enumerate(self.outs):
+                    self._buf.set_res(j, memoryview(o))
+        return self._eval
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
         """The outputs at ``args`` (copied in; those not given or None keep what their buffers
@@ -140,7 +154,7 @@ class Batched:
         for buf, a in zip(self.ins, args):
             if a is not None:
                 buf[:] = a
-        self._eval()
+        (self._eval or self._evaluator())()
         return self.outs
 
 

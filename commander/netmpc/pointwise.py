@@ -100,23 +100,35 @@ def source(fn: ca.Function, name: str) -> str:
     return "\n".join(lines)
 
 
-def kernel(fn: ca.Function) -> ctypes._CFuncPtr | None:
-    """``fn``'s loop over points (``source``), compiled once per process and source; None
-    without a working compiler."""
-    return _load(fn.name(), source(fn, "pw"))
+def kernel(fn: ca.Function) -> Kernel:
+    """``fn``'s loop over points (``source``), compiling (once per process and source) from now."""
+    return _kernel(fn.name(), source(fn, "pw"))
+
+
+class Kernel:
+    """A ``source`` being compiled; ``function`` waits for it."""
+
+    def __init__(self, build: native.Build) -> None:
+        self._build = build
+
+    @functools.cached_property
+    def function(self) -> ctypes._CFuncPtr | None:
+        """``void pw(int N, const double *const *in, double *const *out)``; None without a
+        working compiler."""
+        lib = self._build.library()
+        if lib is None:
+            return None
+        f = lib.pw
+        f.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
+        f.restype = None
+        return f
 
 
 @functools.cache
-def _load(fn_name: str, src: str) -> ctypes._CFuncPtr | None:
+def _kernel(fn_name: str, src: str) -> Kernel:
     # one library per source (functions of one name may differ, e.g. by Ts): a name loaded twice
     # would be the first library again
-    lib = native.compile_source(src, f"pw_{fn_name}_{hashlib.sha1(src.encode()).hexdigest()[:12]}", "-O2")
-    if lib is None:
-        return None
-    f = lib.pw
-    f.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
-    f.restype = None
-    return f
+    return Kernel(native.Build(src, f"pw_{fn_name}_{hashlib.sha1(src.encode()).hexdigest()[:12]}", "-O2"))
 
 
 def pointers(arrays: list[np.ndarray]) -> ctypes.Array:
