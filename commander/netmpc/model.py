@@ -1,7 +1,8 @@
 """The per-vehicle symbolic DQ model, built once from commander.dq (no formula re-derived here).
 
-One CasADi Function per piece (step, its Jacobians, position and its Jacobian), evaluated over
-all vehicles x horizon with ``Function.map`` so a tick costs one call, not n H Python calls.
+One CasADi Function per piece (step, its Jacobians, position and its Jacobian), and the
+point functions the condensed backend evaluates over all vehicles x horizon in one call
+(``Batched``: compiled loops over the points, pointwise.py), not n H Python calls.
 """
 
 from __future__ import annotations

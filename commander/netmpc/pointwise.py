@@ -51,6 +51,8 @@ def source(fn: ca.Function, name: str) -> str:
     it does not know."""
     if not fn.is_a("SXFunction") or not _dense(fn):
         raise ValueError(f"{fn.name()}: only SX functions with dense arguments are emitted")
+    ins = fn.sx_in()
+    fn = ca.Function(fn.name(), ins, fn.call(ins), {"cse": True})  # (common subexpressions once)
     lines = [_HEADER, f"void {name}(int N, const double *const *in, double *const *out)", "{",
              "    for (int p = 0; p < N; p += 4) {",
              "        const size_t q[4] = {p, p + 1 < N ? p + 1 : N - 1, p + 2 < N ? p + 2 : N - 1,"
