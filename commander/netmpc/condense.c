@@ -1,8 +1,10 @@
-/* The condensing's loops (condensed.py), compiled for the host by native.py.
+/* The condensed backend's loops (condensed.py, pdas.py's KroneckerSystem), compiled for the
+ * host by native.py: the condensing, the rows at the warm start, K v and CG.
  *
- * numpy runs them as ~40 batched calls a tick, and at a few vehicles the calls, not the
- * arithmetic, are the cost; here they are one pass over the workspace, in the same layouts.
- * Every loop over columns is contiguous, for the compiler to vectorise.
+ * numpy runs them as dozens of batched calls a tick, and at a few vehicles the calls, not the
+ * arithmetic, are the cost; here each is one pass, in numpy's layouts, over the nonzero half
+ * of the block lower triangular sensitivities. Every loop over columns is contiguous, for the
+ * compiler to vectorise.
  */
 #include <math.h>
 #include <stddef.h>
@@ -223,6 +225,19 @@ double box_rows(int n, int H, int F, const int *restrict ax, const double *restr
     return peak;
 }
 
+/* a . b over m entries, in four running sums (one would be a chain of dependent adds) */
+static double dot(const double *restrict a, const double *restrict b, size_t m)
+{
+    v4 acc4 = {0.0, 0.0, 0.0, 0.0};
+    size_t j = 0;
+    for (; j + 4 <= m; j += 4)
+        acc4 += *(const v4u *)(a + j) * *(const v4u *)(b + j);
+    double acc = (acc4[0] + acc4[1]) + (acc4[2] + acc4[3]);
+    for (; j < m; ++j)
+        acc += a[j] * b[j];
+    return acc;
+}
+
 /* K v = 2 S^T (W kron I8) S v + 2 r v for one right-hand side (KroneckerSystem.matvec): s (n, 8H,
  * nb = H mf) at strides (vs, rs) in doubles, block lower triangular as in column_spread (its
  * zero half neither read nor multiplied); w2 = 2 W dense (n, n), its zeros skipped; v, out
@@ -234,16 +249,8 @@ void kron_matvec(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, p
     const int nb = H * mf, R = 8 * H;
     for (int i = 0; i < n; ++i)
         for (int r = 0; r < R; ++r) {
-            const double *restrict x = s + i * vs + r * rs, *restrict vi = v + (size_t)i * nb;
             const int w = (r / 8 + 1) * mf;
-            v4 acc4 = {0.0, 0.0, 0.0, 0.0}; /* four running sums: one would be a chain of adds */
-            int j = 0;
-            for (; j + 4 <= w; j += 4)
-                acc4 += *(const v4u *)(x + j) * *(const v4u *)(vi + j);
-            double acc = (acc4[0] + acc4[1]) + (acc4[2] + acc4[3]);
-            for (; j < w; ++j)
-                acc += x[j] * vi[j];
-            y[(size_t)i * R + r] = acc;
+            y[(size_t)i * R + r] = dot(s + i * vs + r * rs, v + (size_t)i * nb, w);
         }
     for (size_t q = 0; q < (size_t)n * R; ++q)
         z[q] = 0.0;
@@ -281,29 +288,9 @@ void offset_matvec(int n, int H, int mf, int rb, const double *restrict base, pt
     const int nb = H * mf, R = rb * H;
     for (int i = 0; i < n; ++i)
         for (int r = 0; r < R; ++r) {
-            const double *restrict row = base + i * vs + r * rs, *restrict xi = x + (size_t)i * nb;
-            const int w = (r / rb + 1) * mf;
-            v4 acc4 = {0.0, 0.0, 0.0, 0.0};
-            int j = 0;
-            for (; j + 4 <= w; j += 4)
-                acc4 += *(const v4u *)(row + 9 + j) * *(const v4u *)(xi + j);
-            double acc = (acc4[0] + acc4[1]) + (acc4[2] + acc4[3]);
-            for (; j < w; ++j)
-                acc += row[9 + j] * xi[j];
-            out[i * ovs + r] = row[0] + acc;
+            const double *row = base + i * vs + r * rs;
+            out[i * ovs + r] = row[0] + dot(row + 9, x + (size_t)i * nb, (r / rb + 1) * mf);
         }
-}
-
-static double dot(const double *restrict a, const double *restrict b, size_t m)
-{
-    v4 acc4 = {0.0, 0.0, 0.0, 0.0};
-    size_t j = 0;
-    for (; j + 4 <= m; j += 4)
-        acc4 += *(const v4u *)(a + j) * *(const v4u *)(b + j);
-    double acc = (acc4[0] + acc4[1]) + (acc4[2] + acc4[3]);
-    for (; j < m; ++j)
-        acc += a[j] * b[j];
-    return acc;
 }
 
 /* z = (V_W kron V_S) diag(scale) (V_W kron V_S)^T v (KroneckerSystem._precondition) for v, z

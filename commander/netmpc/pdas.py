@@ -86,8 +86,8 @@ class KroneckerBasis:
 
     def __init__(self, w: np.ndarray | sp.csr_matrix, r: float, s_eig: tuple[np.ndarray, np.ndarray],
                  w_eig: tuple[np.ndarray, np.ndarray] | None = None, uniform: bool | None = None) -> None:
-        self.w, self.r, self.uniform = w, r, uniform  # w dense for small swarms: a sparse product's
-        # call overhead is ~10 us
+        # (w dense for small swarms: a sparse product's call overhead is ~10 us)
+        self.w, self.r, self.uniform = w, r, uniform
         self.w2, self.w2_diag = 2.0 * w, 2.0 * w.diagonal()
         self.w_eig = w_eig if w_eig is not None else np.linalg.eigh(w.toarray() if sp.issparse(w) else w)
         (lam_w, vw), (lam_s, vs) = self.w_eig, s_eig
@@ -161,8 +161,9 @@ class KroneckerSystem:
 
     def _precondition(self, v: np.ndarray) -> np.ndarray:
         """(V_W kron V_S) diag(scale) (V_W kron V_S)^T v, the input basis applied to each
-        vehicle's right-hand sides as rows of one matrix (one product, where a batch of
-        (nb, nb) x (nb, k) products was one BLAS call per vehicle: 4x the time at 6 vehicles)."""
+        vehicle's right-hand sides as rows of one matrix: one product, where a batch of (nb, nb)
+        x (nb, k) products is one BLAS call per vehicle (3 right-hand sides at 6 vehicles: 65 ->
+        46 us; one: the same)."""
         n, nb, k = v.shape
         y = self.vw.T @ v.reshape(n, nb * k)
         if k == 1:
