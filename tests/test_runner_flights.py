@@ -87,9 +87,12 @@ async def test_vehicle_death_others_complete(tmp_path):
 
 
 async def test_link_drop_and_rejoin(tmp_path):
-    mission = quick(flight={"phases": [{"name": "form", "duration": 14.0}]})
+    # the drop (stub time) must fall in the mission, after the OFFBOARD switch (~5 s here, after
+    # the first tick's compiles; 10 s once they ran one after the other, and the drop then hit
+    # the switch)
+    mission = quick(flight={"phases": [{"name": "form", "duration": 19.0}]})
     summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
-                         faults={"vehicles": {2: {"link_drop": [[10.0, 13.0]]}}})
+                         faults={"vehicles": {2: {"link_drop": [[15.0, 18.0]]}}})
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
     v2 = [e for e in flight.events if e["vehicle"] == 2]
