@@ -116,6 +116,11 @@ class _States:
         return self._x
 
 
+def finite(*arrays: np.ndarray) -> bool:
+    """Every entry finite (a sum is finite iff every entry is: one reduction each)."""
+    return all(math.isfinite(float(a.sum())) for a in arrays)
+
+
 def formed(x: np.ndarray | _States) -> np.ndarray:
     """A solution's states ("x"), formed if they were left to be formed on demand."""
     return x() if callable(x) else x
@@ -714,7 +719,7 @@ class CondensedBackend:
                 self._u, self._lam = self._shift(u_fb), None
                 return dict(sol, iterations=res.iterations + sol["iterations"])
         U = res.u
-        ok = math.isfinite(float(U.sum()))  # (one reduction: a sum is finite iff every entry is)
+        ok = finite(U)
         self.cg_iterations = system.iterations
         self._refresh = system.iterations > 3 * max(res.iterations - 1, 1)
         viol = np.maximum(res.rows.value(U), 0.0) if len(res.rows) else np.zeros(0)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -13,7 +12,7 @@ import numpy as np
 
 from commander import dq
 
-from .condensed import CondensedBackend, formed
+from .condensed import CondensedBackend, finite, formed
 from .config import MpcConfig
 from .distributed import DistributedBackend, LocalKey, LocalSolver
 from .model import Batched, VehicleModel, hold_point, point_function, position_function
@@ -64,11 +63,6 @@ def _selector(act: np.ndarray, n: int) -> np.ndarray | slice:
     """``act`` as an index into arrays of the ``n`` vehicles: a slice when every one is active
     (views, not gathers)."""
     return act if act.size < n else slice(None)
-
-
-def _finite(*arrays: np.ndarray) -> bool:
-    """Every entry finite (a sum is finite iff every entry is: one reduction each)."""
-    return all(math.isfinite(float(a.sum())) for a in arrays)
 
 
 def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
@@ -198,7 +192,7 @@ class NetMpc:
             if poses.shape != (n, 8) or x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6):
                 return self._fail(t0, active, f"bad shapes: poses {poses.shape}, x_ref {x_ref.shape}, "
                                   f"u_ref {u_ref.shape}; want ({n},8), ({n},{H + 1},8), ({n},{H},6)")
-            if _finite(poses):  # (the usual case: one reduction)
+            if finite(poses):  # (the usual case: one reduction)
                 active, act = np.ones(n, bool), self._every
             else:
                 active = np.isfinite(poses).all(axis=1)
@@ -208,7 +202,7 @@ class NetMpc:
             sel = _selector(act, n)
             prep, self._prepared = self._prepared, None
             prepared = prep is not None and prep.matches(act, x_ref, u_ref)  # (refs checked by prepare)
-            if not prepared and not _finite(x_ref[sel], u_ref[sel]):
+            if not prepared and not finite(x_ref[sel], u_ref[sel]):
                 return self._fail(t0, active, "non-finite reference for an active vehicle")
             pin, notes = self._subgraph(act)
             fed = None
@@ -257,7 +251,7 @@ class NetMpc:
             act = np.flatnonzero(self._pvalid)
             sel = _selector(act, n)
             if x_ref.shape != (n, H + 1, 8) or u_ref.shape != (n, H, 6) or \
-                    not _finite(x_ref[sel], u_ref[sel]):
+                    not finite(x_ref[sel], u_ref[sel]):
                 return False
             xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
             prob = self.problem(act, self._subgraph(act)[0])

@@ -130,14 +130,14 @@ class KroneckerSystem:
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
-        self.w, self._w2, self.r = basis.w, basis.w2, basis.r
+        self._w2, self._w2_diag, self.r = basis.w2, basis.w2_diag, basis.r
         self.vw, self.vs, self.scale = basis.vw, basis.vs, basis.scale
         self.tol, self.max_iter = tol, max_iter
         # K >= 2 r I (also on the tight rows' null space), so a residual below 2 r u_tol puts the
         # solution within u_tol (2-norm over the whole plan) of the exact one, however small
         self._floor = (2.0 * self.r * u_tol) ** 2
         ss, sbar, spread = column_stats(s) if stats is None else stats
-        self.diag = basis.w2_diag[:, None] * ss
+        self.diag = self._w2_diag[:, None] * ss
         self.diag += 2.0 * self.r
         self.uniform = basis.uniform if basis.uniform is not None else alike(spread, sbar)
         self.iterations = 0
@@ -178,7 +178,7 @@ class KroneckerSystem:
         """Inverses of each vehicle's own diagonal block of K_FF (fixed rows/columns -> identity);
         only the vehicles whose free set changed since the last call are inverted again."""
         if self._blocks is None:
-            self._blocks = 2.0 * self.w.diagonal()[:, None, None] * (self.s.transpose(0, 2, 1) @ self.s)
+            self._blocks = self._w2_diag[:, None, None] * (self.s.transpose(0, 2, 1) @ self.s)
             self._blocks[:, np.arange(self.nb), np.arange(self.nb)] += 2.0 * self.r
             self._inv, redo = np.empty_like(self._blocks), np.arange(self.n)
         else:

@@ -138,7 +138,7 @@ class SeparationFilter:
                                          np.concatenate([lim[k], box]), cone, self._settings).solve()
             if sol.status != clarabel.SolverStatus.Solved:
                 break
-            out = np.clip(np.asarray(sol.x).reshape(n, 3), -self.vmax, self.vmax)
+            out = np.clip(np.asarray(sol.x).reshape(n, 3), self._vmin, self.vmax)
             over = excess(out) > _ROW_TOL
             if not over.any():
                 return out
