@@ -57,6 +57,9 @@ class Snapshots:
                          pick(self.age, np.inf), yaw_rate)
 
 
+Setpoints = dict[int, tuple[tuple[float, float, float], float]]  # sysid -> (v_enu, yaw_rate)
+
+
 @dataclass(frozen=True)
 class StalePolicy:
     predict: float = 0.5  # s: past this age a vehicle is predicted from its last state
@@ -65,7 +68,7 @@ class StalePolicy:
 
 @dataclass
 class TickOutcome:
-    setpoints: dict[int, tuple[np.ndarray, float]]  # sysid -> (v_enu (3,), yaw_rate)
+    setpoints: Setpoints
     result: TickResult | None
     poses: np.ndarray  # (n,8) poses fed to the solver (NaN rows = dropped)
     deadline_miss: bool
@@ -83,7 +86,7 @@ class Submitted:
     poses: np.ndarray
     dropped: list[int]
     predicted: list[int]
-    hold: dict[int, tuple[np.ndarray, float]]
+    hold: Setpoints
     solve: asyncio.Future | None = None
     outcome: TickOutcome | None = None  # decided without the solver, or on its answer's arrival
 
@@ -190,7 +193,7 @@ class ControlTick:
         return p is not None and p[0] is x_ref and p[1] is u_ref and not self._proc.lost
 
     def submit(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float,
-               act: Callable[[dict[int, tuple[np.ndarray, float]]], None] | None = None) -> Submitted:
+               act: Callable[[Setpoints], None] | None = None) -> Submitted:
         """The tick's first half, synchronous: poses estimated and the solve handed to the
         solver process, so that it can start from inside the telemetry callback that made
         the snapshot fresh (the event loop parses the rest of the burst meanwhile).
@@ -199,7 +202,7 @@ class ControlTick:
         that reads it, on time (``collect`` then says ``acted``), not a loop pass later."""
         start = time.perf_counter()
         poses, dropped, predicted = self.gather(snapshots)
-        hold = {sysid: (np.zeros(3), 0.0) for sysid in self.ids if sysid not in dropped}
+        hold = {sysid: ((0.0, 0.0, 0.0), 0.0) for sysid in self.ids if sysid not in dropped}
         sub = Submitted(start, poses, dropped, predicted, hold)
         if self._proc.busy:
             # the previous solve is still running past its deadline: do not queue another
@@ -257,9 +260,9 @@ class ControlTick:
         """The setpoints of an answer (holds when it failed), its wall time taken now."""
         if not result.ok:
             setpoints = sub.hold
-        else:
-            setpoints = {sysid: (np.asarray(result.u[i, 3:6], float), float(result.u[i, 2]))
-                         for i, sysid in enumerate(self.ids) if result.active[i]}
+        else:  # (plain floats: the 50 sends after this would each unbox numpy scalars)
+            setpoints = {sysid: ((u[3], u[4], u[5]), u[2])
+                         for sysid, u, on in zip(self.ids, result.u.tolist(), result.active.tolist()) if on}
         return TickOutcome(setpoints, result, sub.poses, False, sub.dropped, sub.predicted,
                            wall_time=time.perf_counter() - sub.start)
 

@@ -35,7 +35,7 @@ from links.state import (
     VehicleState,
     encode_px4_mode,
 )
-from links.streamer import Periodic, Setpoint
+from links.streamer import Periodic, Setpoint, velocity_setpoint
 from links.transport import LinkError, parse_address
 from links.vehicle import (
     LOST_AFTER,
@@ -174,10 +174,7 @@ class MavsdkOffboard:
         return self.v.state.mode == "OFFBOARD"
 
     def set_velocity_enu(self, v_xyz: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
-        v = np.asarray(v_xyz, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(v)) and math.isfinite(yaw_rate) and ttl > 0):
-            raise ValueError(f"vehicle {self.v.sysid}: bad setpoint v={v_xyz} yaw_rate={yaw_rate} ttl={ttl}")
-        self.setpoint = Setpoint(v, float(yaw_rate), time.monotonic() + ttl)
+        self.setpoint = velocity_setpoint(v_xyz, yaw_rate, ttl, time.monotonic(), self.v.sysid)
 
     def set_position_enu(self, p_xyz: Any, yaw: float = 0.0, ttl: float = 0.5) -> None:
         """World ENU position and heading, mapped into the vehicle's local frame (PositionNedYaw)."""
@@ -186,7 +183,7 @@ class MavsdkOffboard:
             raise ValueError(
                 f"vehicle {self.v.sysid}: bad or unanchored position setpoint p={p_xyz} yaw={yaw}"
             )
-        self.setpoint = Setpoint(np.zeros(3), 0.0, time.monotonic() + ttl, p, float(yaw))
+        self.setpoint = Setpoint((0.0, 0.0, 0.0), 0.0, time.monotonic() + ttl, p, float(yaw))
 
     def hold(self) -> None:
         self.setpoint = None

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from links.frames import VehicleAnchor, enu_to_ned
+from links.frames import VehicleAnchor
 
 log = logging.getLogger(__name__)
 
@@ -90,11 +90,26 @@ class GcsHeartbeat(Periodic):
 
 @dataclass
 class Setpoint:
-    v_enu: np.ndarray
+    v_enu: tuple[float, float, float]
     yaw_rate: float  # rad/s about world +z (ENU, counter-clockwise)
     expires: float  # monotonic time
     p_enu: np.ndarray | None = None  # a position setpoint (world ENU) instead of a velocity
     yaw: float = 0.0  # ENU heading of a position setpoint
+
+
+def velocity_setpoint(v_enu: Any, yaw_rate: Any, ttl: float, now: float, vehicle: int) -> Setpoint:
+    """A checked velocity setpoint, in plain floats: it is made for every vehicle between the
+    solve and the sends, where each numpy call on three numbers costs microseconds (a reduction
+    2.3 us)."""
+    try:
+        x, y, z = map(float, v_enu)
+        w = float(yaw_rate)
+        ok = math.isfinite(x + y + z + w) and ttl > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"vehicle {vehicle}: bad setpoint v={v_enu} yaw_rate={yaw_rate} ttl={ttl}")
+    return Setpoint((x, y, z), w, now + ttl)
 
 
 class SetpointStreamer(Periodic):
@@ -126,19 +141,14 @@ class SetpointStreamer(Periodic):
         self.sent = 0
         self.holds = 0  # hold messages sent (no setpoint yet, or expired)
         self.expired = 0  # setpoints that reached their ttl
-        self.last_v_ned = np.zeros(3)
+        self.last_v_ned = (0.0, 0.0, 0.0)
         self.last_yaw_rate_ned = 0.0
         self._t0 = clock()
         super().__init__(1.0 / rate_hz, self._tick, f"setpoints-{target_system}")
 
     def set_velocity_enu(self, v_enu: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
         """New world-ENU velocity (m/s) and yaw rate (rad/s) valid for ttl seconds."""
-        v = np.asarray(v_enu, dtype=float).reshape(3)
-        if not (all(map(math.isfinite, v.tolist())) and math.isfinite(yaw_rate) and ttl > 0):
-            raise ValueError(
-                f"vehicle {self.target_system}: bad setpoint v={v_enu} yaw_rate={yaw_rate} ttl={ttl}"
-            )
-        self.setpoint = Setpoint(v, float(yaw_rate), self.clock() + ttl)
+        self.setpoint = velocity_setpoint(v_enu, yaw_rate, ttl, self.clock(), self.target_system)
         if self.running:
             self._tick()  # a new command goes out now, not at the next stream slot (latency)
 
@@ -151,7 +161,7 @@ class SetpointStreamer(Periodic):
             raise ValueError(
                 f"vehicle {self.target_system}: position setpoint before the vehicle is anchored"
             )
-        self.setpoint = Setpoint(np.zeros(3), 0.0, self.clock() + ttl, p, float(yaw))
+        self.setpoint = Setpoint((0.0, 0.0, 0.0), 0.0, self.clock() + ttl, p, float(yaw))
 
     def hold(self) -> None:
         """Drop the current setpoint: the stream sends zero velocity from now on."""
@@ -168,7 +178,7 @@ class SetpointStreamer(Periodic):
             log.info("vehicle %d: setpoint expired (ttl) -> hold", self.target_system)
             self.setpoint = sp = None
         if sp is None:
-            v_ned, yr = np.zeros(3), 0.0
+            v_ned, yr = (0.0, 0.0, 0.0), 0.0
             self.holds += 1
         elif sp.p_enu is not None:
             anchor = self._anchor()
@@ -177,24 +187,27 @@ class SetpointStreamer(Periodic):
             return
         else:
             anchor = self._anchor()
-            v_ned = anchor.velocity_to_local(sp.v_enu) if anchor is not None else enu_to_ned(sp.v_enu)
+            e, n, u = sp.v_enu
+            v_ned = anchor.velocity_xyz_to_local(e, n, u) if anchor is not None else (n, e, -u)
             yr = -sp.yaw_rate
         self.send_velocity_ned(v_ned, yr)
 
-    def _send_target(self, mask: int, p: Any = (0.0, 0.0, 0.0), v: Any = (0.0, 0.0, 0.0),
-                     yaw: float = 0.0, yaw_rate: float = 0.0) -> None:
-        """One SET_POSITION_TARGET_LOCAL_NED; ``mask`` says which fields PX4 reads."""
+    def _send_target(self, mask: int, p: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                     v: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw: float = 0.0,
+                     yaw_rate: float = 0.0) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED; ``mask`` says which fields PX4 reads (on the path
+        from the solve to the vehicles, once per vehicle: plain floats, no array operations)."""
         t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
-        msg = mavlink.MAVLink_set_position_target_local_ned_message(
+        self._send_fn(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, self.target_system, self.target_component, FRAME_LOCAL_NED, mask,
-            *map(float, p), *map(float, v), 0.0, 0.0, 0.0, float(yaw), float(yaw_rate),
-        )
-        self._send_fn(msg)
+            *p, *v, 0.0, 0.0, 0.0, yaw, yaw_rate))
         self.sent += 1
 
-    def send_position_ned(self, p_ned: np.ndarray, yaw_ned: float) -> None:
-        self._send_target(MASK_POSITION_YAW, p=p_ned, yaw=yaw_ned)
+    def send_position_ned(self, p_ned: Any, yaw_ned: float) -> None:
+        x, y, z = np.asarray(p_ned, dtype=float).tolist()
+        self._send_target(MASK_POSITION_YAW, p=(x, y, z), yaw=float(yaw_ned))
 
-    def send_velocity_ned(self, v_ned: np.ndarray, yaw_rate_ned: float) -> None:
-        self._send_target(MASK_VELOCITY_YAWRATE, v=v_ned, yaw_rate=yaw_rate_ned)
-        self.last_v_ned, self.last_yaw_rate_ned = np.asarray(v_ned, dtype=float), yaw_rate_ned
+    def send_velocity_ned(self, v_ned: Any, yaw_rate_ned: float) -> None:
+        vx, vy, vz = map(float, v_ned)
+        self.last_v_ned, self.last_yaw_rate_ned = (vx, vy, vz), float(yaw_rate_ned)
+        self._send_target(MASK_VELOCITY_YAWRATE, v=self.last_v_ned, yaw_rate=self.last_yaw_rate_ned)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import operator
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,6 +30,15 @@ DEFAULT_SRC_COMPONENT = 190  # MAV_COMP_ID_MISSIONPLANNER, what ground stations 
 
 MessageHandler = Callable[[Any, tuple[str, int]], None]
 _HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, incompat, compat, seq, sys, comp, id (24 bit)
+
+
+def _x25(buf: bytes) -> int:
+    return mavlink.x25crc(buf).crc
+
+
+# MAVLink's CRC through the accelerated function pymavlink's x25crc wraps (fastcrc, one of its
+# requirements; 0.12 against 1.1 us for a setpoint frame), its own class where that is missing
+_crc = getattr(mavlink, "mcrf4xx", None) or _x25
 
 
 class LinkError(Exception):
@@ -108,7 +118,8 @@ class _Codec(mavlink.MAVLink):
     ``decode``, so errors, BAD_DATA and signature checks are pymavlink's own."""
 
     _fields: dict[int, list[tuple[int, int]]] = {}  # msgid -> (offset into the unpacked tuple, length)
-    _scalars: dict[int, tuple[str, ...]] = {}  # msgid -> its fields in wire order; () if not all scalars
+    # msgid -> its fields in wire order, one getter for all (None: not all scalars)
+    _scalars: dict[int, operator.attrgetter | None] = {}
 
     def decode(self, msgbuf: bytearray) -> Any:
         if msgbuf[0] != mavlink.PROTOCOL_MARKER_V2 or msgbuf[2] & mavlink.MAVLINK_IFLAG_SIGNED \
@@ -121,7 +132,7 @@ class _Codec(mavlink.MAVLink):
         crc = msgbuf[-2] | msgbuf[-1] << 8
         body = msgbuf[1:-2]
         body.append(msgtype.crc_extra)
-        if mavlink.x25crc(body).crc != crc:
+        if _crc(body) != crc:
             return super().decode(msgbuf)
         fields = self._fields.get(mid)
         if fields is None:
@@ -168,21 +179,20 @@ class _Codec(mavlink.MAVLink):
 
     def pack(self, msg: Any) -> bytes:
         """``msg.pack(self)``: the same bytes, built here for unsigned messages of scalar fields
-        (the setpoints; 8.5 -> 5.4 us), by pymavlink otherwise (arrays, strings, signing)."""
+        (the setpoints; 6.0 -> 3.0 us), by pymavlink otherwise (arrays, strings, signing)."""
         kind = type(msg)
-        names = self._scalars.get(kind.id)
-        if names is None:
-            scalar = all(n == 1 for n in kind.lengths) and "s" not in kind.unpacker.format
-            names = self._scalars[kind.id] = tuple(kind.ordered_fieldnames) if scalar else ()
-        if not names or self.signing.sign_outgoing:
-            return bytes(msg.pack(self))
-        payload = kind.unpacker.pack(*[getattr(msg, f) for f in names])
-        payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 trims trailing zeros
         mid = kind.id
+        fields = self._scalars.get(mid, False)
+        if fields is False:
+            scalar = all(n == 1 for n in kind.lengths) and "s" not in kind.unpacker.format \
+                and len(kind.lengths) > 1  # (attrgetter of one name gives no tuple)
+            fields = self._scalars[mid] = operator.attrgetter(*kind.ordered_fieldnames) if scalar else None
+        if fields is None or self.signing.sign_outgoing:
+            return bytes(msg.pack(self))
+        payload = kind.unpacker.pack(*fields(msg)).rstrip(b"\x00") or b"\x00"  # MAVLink 2 trims zeros
         frame = _HEADER.pack(mavlink.PROTOCOL_MARKER_V2, len(payload), 0, 0, self.seq, self.srcSystem,
                              self.srcComponent, mid & 0xFFFF, mid >> 16) + payload
-        crc = mavlink.x25crc(frame[1:] + bytes((kind.crc_extra,))).crc
-        return frame + bytes((crc & 0xFF, crc >> 8))
+        return frame + _crc(frame[1:] + bytes((kind.crc_extra,))).to_bytes(2, "little")
 
 
 def new_codec(src_system: int = DEFAULT_SRC_SYSTEM, src_component: int = DEFAULT_SRC_COMPONENT) -> Any:

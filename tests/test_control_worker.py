@@ -37,7 +37,7 @@ async def test_solver_process_solves_and_a_dead_one_is_replaced():
         assert ct.worker_cpu_time() > 0
         os.kill(ct.worker_pid, signal.SIGKILL)
         out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.2), 10)
-        assert out.result is None and np.all(out.setpoints[1][0] == 0)  # a hold, not a hang
+        assert out.result is None and out.setpoints[1][0] == (0.0, 0.0, 0.0)  # a hold, not a hang
         out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.4), 10)  # a new solver process
         assert out.result is not None and out.result.ok and out.setpoints[1][0][0] > 0.5
     finally:
@@ -100,7 +100,7 @@ async def test_a_solve_past_its_deadline_holds_and_its_late_answer_is_dropped():
     try:
         ct.deadline = 1e-4  # no solve is that fast
         out = await ct.run(snaps, xr, ur, 0.0)
-        assert out.deadline_miss and out.result is None and np.all(out.setpoints[1][0] == 0)
+        assert out.deadline_miss and out.result is None and out.setpoints[1][0] == (0.0, 0.0, 0.0)
         assert ct.deadline_misses == 1 and ct._proc.busy  # the solve goes on in the solver
         late = await ct.run(snaps, xr, ur, 0.2)  # still busy: no second request is queued
         assert late.deadline_miss and ct.deadline_misses == 2
@@ -135,7 +135,7 @@ async def test_setpoints_go_out_as_the_answer_is_read_and_never_late():
         ct.deadline = 1e-4
         ct.prepare(xr, ur)
         out = await ct.collect(ct.submit(snaps, xr, ur, 0.4, act=lambda sp: acted.append(sp)))
-        assert out.deadline_miss and not out.acted and np.all(out.setpoints[1][0] == 0)
+        assert out.deadline_miss and not out.acted and out.setpoints[1][0] == (0.0, 0.0, 0.0)
         assert ct._proc.busy  # a prepared tick past its deadline holds the solver like a whole one
         for _ in range(200):
             if not ct._proc.busy:

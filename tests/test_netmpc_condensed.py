@@ -1,13 +1,14 @@
 """The condensed backend (default): same RTI QP as the sparse hpipm one, solved by pdas.py."""
 
 import copy
+import functools
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
 from commander import dq
-from commander.netmpc import MpcConfig, VehicleModel, condensed, pdas
+from commander.netmpc import MpcConfig, VehicleModel, condensed, native, pdas
 from commander.netmpc.bench_tick import HEXAGON, ground_start, paper_graph, ring_graph, static_reference
 from commander.netmpc.condensed import CondensedBackend
 from commander.netmpc.problem import layout_for
@@ -99,18 +100,27 @@ def test_active_set_kkt_on_a_random_problem():
     assert np.abs(kx - system.matvec(x)).max() < 1e-9 * np.abs(kx).max()
 
 
-@pytest.mark.parametrize("alike", [True, False])
-def test_tight_rows_are_equalities_of_one_projected_cg_solve(alike):
+def _jacobi(kind: str):
+    if kind == "numpy":
+        return pdas.InverseJacobi
+    assert native.kernels() is not None
+    return functools.partial(condensed._CholeskyJacobi, native.kernels())
+
+
+@pytest.mark.parametrize("alike, jacobi", [(True, "numpy"), (False, "numpy"), (False, "compiled")])
+def test_tight_rows_are_equalities_of_one_projected_cg_solve(alike, jacobi):
     # the KKT system [K_FF C^T; C 0] [x; mu] = [rhs; d] solved densely is the reference, for both
-    # preconditioners (vehicles alike: Kronecker; unlike: block Jacobi), with some inputs fixed,
-    # a row repeated (dependent) and a row whose every variable is fixed (it drops out)
+    # preconditioners (vehicles alike: Kronecker; unlike: block Jacobi, numpy's inverses or
+    # condense.c's factors), with some inputs fixed, a row repeated (dependent) and a row whose
+    # every variable is fixed (it drops out)
     rng = np.random.default_rng(11)
     n, nb, t = 4, 10, 6
     s = rng.normal(size=(n, 24, nb)) if not alike else rng.normal(size=(24, nb)) + 0.01 * rng.normal(
         size=(n, 24, nb))
     w = 2.0 * np.eye(n) + np.diag(ring_graph(n).sum(1)) - ring_graph(n)
     sbar = s.mean(axis=0)
-    system = pdas.KroneckerSystem(s, pdas.KroneckerBasis(w, 0.1, np.linalg.eigh(sbar.T @ sbar)), tol=1e-10)
+    system = pdas.KroneckerSystem(s, pdas.KroneckerBasis(w, 0.1, np.linalg.eigh(sbar.T @ sbar)), tol=1e-10,
+                                  jacobi=_jacobi(jacobi))
     assert system.uniform == alike
     free = rng.random((n, nb)) > 0.25
     cols = rng.normal(size=(n, nb, t))
@@ -133,6 +143,35 @@ def test_tight_rows_are_equalities_of_one_projected_cg_solve(alike):
     grad = kx.ravel()[f] - rhs.ravel()[f] + c.T @ mu[:5]
     assert np.abs(grad).max() < 1e-7 * np.abs(rhs).max()  # K x - rhs + C^T mu = 0 on F
     assert mu[2] == pytest.approx(mu[3]) and mu[5] == 0.0  # the least-squares split, like lstsq's
+
+
+def test_compiled_block_jacobi_is_numpys():
+    # condense.c's Cholesky factors of each block on its free variables against numpy's inverses
+    # of the masked blocks: vehicles with every input free, some, and none; then a refactoring
+    # of two vehicles whose free sets changed; one and three right-hand sides
+    rng = np.random.default_rng(5)
+    n, nb = 5, 12
+    a = rng.normal(size=(n, nb, nb))
+    blocks = a @ a.transpose(0, 2, 1) + 0.5 * np.eye(nb)
+    free = rng.random((n, nb)) > 0.4
+    free[0], free[1] = True, False
+    later = free.copy()
+    later[2], later[4, :5] = ~free[2], True
+    compiled, ref = _jacobi("compiled")(n, nb), pdas.InverseJacobi(n, nb)
+    for f, redo in ((free, np.arange(n)), (later, np.array([2, 4]))):
+        compiled.factor(blocks, f, redo)
+        ref.factor(blocks, f, redo)
+        for k in (1, 3):
+            v = rng.normal(size=(n, nb, k))
+            got, want = compiled.apply(v), ref.apply(v)
+            assert np.abs(want).max() > 0.1 and np.all(got[~f] == 0.0)
+            assert np.allclose(got, want, rtol=1e-10, atol=1e-12)
+            assert np.allclose(np.einsum("nij,njk->nik", blocks * (f[:, :, None] & f[:, None, :]), got)[f],
+                               v[f], rtol=1e-10, atol=1e-10)  # the masked block times M^-1 v is v on F
+    bad = blocks.copy()
+    bad[3] = -np.eye(nb)
+    with pytest.raises(np.linalg.LinAlgError, match="vehicle 3's block"):
+        compiled.factor(bad, free, np.arange(n))
 
 
 def test_cg_stops_at_the_input_tolerance():

@@ -378,3 +378,70 @@ int kron_pcg(int n, int H, int mf, const double *restrict s, ptrdiff_t vs, ptrdi
     }
     return it;
 }
+
+/* Block Jacobi for K_FF (KroneckerSystem's preconditioner when the vehicles are unlike): vehicle
+ * i's block (blocks + i nb^2, nb x nb row-major, symmetric positive definite) restricted to its
+ * free variables (free[i nb + j] != 0), Cholesky-factored in their order: idx[i nb ...] lists
+ * them, nf[i] counts them, the lower factor's row a is L[i nb^2 + a nb ...] (its 1 / diagonal in
+ * dinv[i nb + a]). Only the nredo vehicles listed in redo are factored, and only their free part
+ * costs: in a formation change about a third of the inputs sit at a bound (LAPACK's inverse of
+ * every whole block took 5 ms at 50 vehicles). Returns the first vehicle whose block is not
+ * positive definite, or -1. */
+int block_factor(int nb, const double *restrict blocks, const unsigned char *restrict free,
+                 const int *restrict redo, int nredo, double *restrict L, double *restrict dinv,
+                 int *restrict idx, int *restrict nf)
+{
+    for (int r = 0; r < nredo; ++r) {
+        const int i = redo[r];
+        const double *restrict B = blocks + (size_t)i * nb * nb;
+        int *restrict ix = idx + (size_t)i * nb;
+        double *restrict Li = L + (size_t)i * nb * nb, *restrict di = dinv + (size_t)i * nb;
+        int m = 0;
+        for (int j = 0; j < nb; ++j)
+            if (free[(size_t)i * nb + j])
+                ix[m++] = j;
+        nf[i] = m;
+        for (int a = 0; a < m; ++a) { /* row a of L from the rows above it (Cholesky-Banachiewicz) */
+            const double *restrict Ba = B + (size_t)ix[a] * nb;
+            double *restrict La = Li + (size_t)a * nb;
+            for (int b = 0; b < a; ++b)
+                La[b] = (Ba[ix[b]] - dot(La, Li + (size_t)b * nb, b)) * di[b];
+            const double d = Ba[ix[a]] - dot(La, La, a);
+            if (!(d > 0.0))
+                return i;
+            La[a] = sqrt(d);
+            di[a] = 1.0 / La[a];
+        }
+    }
+    return -1;
+}
+
+/* out = M^-1 v for v, out (n, nb, k) row-major, M block_factor's blocks: zero off each vehicle's
+ * free variables. work holds nb doubles. */
+void block_solve(int n, int nb, int k, const double *restrict L, const double *restrict dinv,
+                 const int *restrict idx, const int *restrict nf, const double *restrict v,
+                 double *restrict out, double *restrict work)
+{
+    for (size_t q = 0; q < (size_t)n * nb * k; ++q)
+        out[q] = 0.0;
+    for (int i = 0; i < n; ++i) {
+        const double *restrict Li = L + (size_t)i * nb * nb, *restrict di = dinv + (size_t)i * nb;
+        const int *restrict ix = idx + (size_t)i * nb;
+        const int m = nf[i];
+        const double *restrict vi = v + (size_t)i * nb * k;
+        double *restrict oi = out + (size_t)i * nb * k;
+        for (int c = 0; c < k; ++c) {
+            for (int a = 0; a < m; ++a) /* L y = v_F */
+                work[a] = (vi[(size_t)ix[a] * k + c] - dot(Li + (size_t)a * nb, work, a)) * di[a];
+            for (int a = m - 1; a >= 0; --a) { /* L^T x = y, along L's rows */
+                const double xa = work[a] * di[a];
+                const double *restrict La = Li + (size_t)a * nb;
+                work[a] = xa;
+                for (int b = 0; b < a; ++b)
+                    work[b] -= La[b] * xa;
+            }
+            for (int a = 0; a < m; ++a)
+                oi[(size_t)ix[a] * k + c] = work[a];
+        }
+    }
+}

@@ -30,7 +30,7 @@ import scipy.sparse as sp
 from . import native
 from .config import MpcConfig
 from .model import Batched, VehicleModel, error_on_side, error_state_linearisation, plan_state, point_function
-from .pdas import KroneckerBasis, KroneckerSystem, Rows, alike, column_stats, solve
+from .pdas import KroneckerBasis, KroneckerSystem, Rows, alike, column_stats, solve, warm_free
 from .problem import Layout
 from .qp import QpBackend
 
@@ -114,6 +114,32 @@ class _States:
             errors()
             self._x, self._args = form(xref)[0].copy(), None  # model.plan_state, compiled
         return self._x
+
+
+class _CholeskyJacobi:
+    """pdas' block Jacobi by condense.c: each block Cholesky-factored on its free variables
+    alone (``block_factor``), applied by two triangular solves."""
+
+    def __init__(self, lib: Any, n: int, nb: int) -> None:
+        self._lib, self.n, self.nb = lib, n, nb
+        self._bufs = (np.empty((n, nb, nb)), np.empty((n, nb)), np.zeros((n, nb), np.int32),
+                      np.zeros(n, np.int32))
+        self._work = np.empty(nb)
+        self._ptrs = tuple(map(native.ptr, self._bufs))
+
+    def factor(self, blocks: np.ndarray, free: np.ndarray, redo: np.ndarray) -> None:
+        ptr = native.ptr
+        fr, rd = np.ascontiguousarray(free).view(np.uint8), redo.astype(np.int32)
+        bad = self._lib.block_factor(self.nb, ptr(blocks), ptr(fr), ptr(rd), len(rd), *self._ptrs)
+        if bad >= 0:
+            raise np.linalg.LinAlgError(f"vehicle {bad}'s block of K is not positive definite")
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        v = np.ascontiguousarray(v)
+        out = np.empty_like(v)
+        self._lib.block_solve(self.n, self.nb, v.shape[2], *self._ptrs, native.ptr(v), native.ptr(out),
+                              native.ptr(self._work))
+        return out
 
 
 def finite(*arrays: np.ndarray) -> bool:
@@ -522,7 +548,8 @@ class CondensedBackend:
                 if self._basis is None else self._basis.refreshed(s_eig, uniform)
             self._s_bar = sbar.copy()  # (sbar: a buffer)
             if self._c is not None:  # the system's products by condense.c, on this basis
-                self._c_system = {"product": self._product}
+                self._c_system = {"product": self._product,
+                                  "jacobi": functools.partial(_CholeskyJacobi, self._c)}
                 if self.n <= _PCG_MAX:
                     b = self._basis
                     addresses = tuple(map(native.ptr, (b.vw, b.vs, b.vs_t, b.scale)))
@@ -635,6 +662,9 @@ class CondensedBackend:
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
+        # unlike vehicles: the block Jacobi of the warm start's sets, before the pose is measured
+        # (the feedback refactors only the vehicles whose sets its iterations change)
+        system.factor(warm_free(system, self.lo, self.hi, u0, self._lam))
         p0 = self._warm_positions(u0)
         normals, tops, peaks = self._prepared_rows(pb1)
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float(np.vdot(uref, uref))) \

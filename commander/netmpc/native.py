@@ -37,8 +37,8 @@ def build_dir() -> str:
 
 def kernels() -> ctypes.CDLL | None:
     """condense.c's functions (``condense``, ``column_spread``, ``pair_rows``, ``box_rows``,
-    ``kron_matvec``, ``offset_matvec``, ``kron_pcg``) with their signatures; None when no flags
-    compile it (logged once)."""
+    ``kron_matvec``, ``offset_matvec``, ``kron_pcg``, ``block_factor``, ``block_solve``) with their
+    signatures; None when no flags compile it (logged once)."""
     if not _KERNELS:
         start_kernels()
         _KERNELS.append(_signed(_CONDENSE[0].library()))
@@ -72,6 +72,10 @@ def _signed(lib: ctypes.CDLL | None) -> ctypes.CDLL | None:
     lib.kron_pcg.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, ctypes.c_double] + \
         [_PTR] * 5 + [ctypes.c_double, ctypes.c_double, _I] + [_PTR] * 3
     lib.kron_pcg.restype = _I
+    lib.block_factor.argtypes = [_I, _PTR, _PTR, _PTR, _I] + [_PTR] * 4
+    lib.block_factor.restype = _I
+    lib.block_solve.argtypes = [_I, _I, _I] + [_PTR] * 7
+    lib.block_solve.restype = None
     return lib
 
 

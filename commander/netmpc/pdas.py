@@ -60,6 +60,36 @@ class System(Protocol):
 _ALIKE = 0.25
 
 
+class Jacobi(Protocol):
+    """Block Jacobi's M^-1: ``factor(blocks, free, redo)`` takes the listed vehicles' blocks
+    (n, nb, nb) on their free variables (free (n, nb) bool, the whole current set); ``apply(v)``
+    is M^-1 v for v (n, nb, k), zero off the free variables."""
+
+    def factor(self, blocks: np.ndarray, free: np.ndarray, redo: np.ndarray) -> None: ...
+
+    def apply(self, v: np.ndarray) -> np.ndarray: ...
+
+
+class InverseJacobi:
+    """numpy's block Jacobi: each masked block inverted whole, its fixed rows and columns
+    made identity (then masked: LU may leave rounding where the fixed blocks are exact zeros)."""
+
+    def __init__(self, n: int, nb: int) -> None:
+        self._inv = np.empty((n, nb, nb))
+        self._mask: np.ndarray | None = None
+
+    def factor(self, blocks: np.ndarray, free: np.ndarray, redo: np.ndarray) -> None:
+        f = free[redo].astype(float)
+        blk = blocks[redo] * (f[:, :, None] * f[:, None, :])
+        i, j = np.nonzero(~free[redo])
+        blk[i, j, j] = 1.0
+        self._inv[redo] = np.linalg.inv(blk)
+        self._mask = None if free.all() else free[..., None].astype(float)
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        return self._inv @ v if self._mask is None else self._inv @ v * self._mask
+
+
 def column_stats(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(ss, sbar, spread) of s (n, R, nb): each vehicle's column sums of squares (n, nb), the
     mean over vehicles (R, nb) and |S_i - S_bar|_F^2 (n,), without a copy of s (as condense.c's
@@ -118,15 +148,17 @@ class KroneckerSystem:
     each vehicle's masked diagonal block instead (block Jacobi). ``product``: K v without
     ``extra`` for one v (n, nb), when the caller has a faster one (condensed.py: over S's
     nonzero half, in C); ``pcg(b, tol^2, floor, max_iter) -> (x, K x, iterations)``: ``solve``'s
-    CG with the Kronecker preconditioner, every variable free and no rows, likewise.
+    CG with the Kronecker preconditioner, every variable free and no rows, likewise; ``jacobi(n,
+    nb)``: the block Jacobi's implementation (``Jacobi``; numpy's by default).
     """
 
     def __init__(self, s: np.ndarray, basis: KroneckerBasis, extra: tuple[Rows, np.ndarray] | None = None,
                  tol: float = 1e-10, max_iter: int = 300,
                  stats: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
                  u_tol: float = 0.0, product: Callable[[np.ndarray], np.ndarray] | None = None,
-                 pcg: Callable[..., tuple[np.ndarray, np.ndarray, int]] | None = None) -> None:
-        self._product, self._pcg = product, pcg
+                 pcg: Callable[..., tuple[np.ndarray, np.ndarray, int]] | None = None,
+                 jacobi: Callable[[int, int], Jacobi] = InverseJacobi) -> None:
+        self._product, self._pcg, self._make_jacobi = product, pcg, jacobi
         self.extra = extra if extra is not None and len(extra[0]) else None
         self.s = s  # (n, 8H, nb), weights already folded in
         self.n, _, self.nb = s.shape
@@ -142,7 +174,8 @@ class KroneckerSystem:
         self.uniform = basis.uniform if basis.uniform is not None else alike(spread, sbar)
         self.iterations = 0
         self._blocks: np.ndarray | None = None  # block Jacobi: each vehicle's 2 w_ii S^T S + 2 r I
-        self._inv = self._inv_free = np.zeros(0)
+        self._jacobi: Jacobi | None = None  # ... factored for the free set _factored
+        self._factored = np.zeros(0, bool)
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
         squeeze = v.ndim == 2
@@ -174,23 +207,23 @@ class KroneckerSystem:
             y = y.reshape(n, k, nb).transpose(0, 2, 1).reshape(n, nb * k)
         return (self.vw @ y).reshape(n, nb, k)
 
-    def _block_inverse(self, free: np.ndarray) -> np.ndarray:
-        """Inverses of each vehicle's own diagonal block of K_FF (fixed rows/columns -> identity);
-        only the vehicles whose free set changed since the last call are inverted again."""
-        if self._blocks is None:
+    def factor(self, free: np.ndarray) -> None:
+        """The block Jacobi preconditioner (unlike vehicles) of this free set, ahead of
+        ``solve`` when the caller knows the set (a preparation phase: the warm start's); only
+        the vehicles whose free set changed since are factored again. Nothing to do for the
+        Kronecker preconditioner."""
+        if self.uniform:
+            return
+        if self._jacobi is None:
             self._blocks = self._w2_diag[:, None, None] * (self.s.transpose(0, 2, 1) @ self.s)
             self._blocks[:, np.arange(self.nb), np.arange(self.nb)] += 2.0 * self.r
-            self._inv, redo = np.empty_like(self._blocks), np.arange(self.n)
+            self._jacobi, redo = self._make_jacobi(self.n, self.nb), np.arange(self.n)
+        elif np.array_equal(free, self._factored):
+            return
         else:
-            redo = np.flatnonzero((free != self._inv_free).any(axis=1))
-        if redo.size:
-            f = free[redo].astype(float)
-            blk = self._blocks[redo] * (f[:, :, None] * f[:, None, :])
-            i, j = np.nonzero(~free[redo])
-            blk[i, j, j] = 1.0
-            self._inv[redo] = np.linalg.inv(blk)
-            self._inv_free = free.copy()
-        return self._inv
+            redo = np.flatnonzero((free != self._factored).any(axis=1))
+        self._jacobi.factor(self._blocks, free, redo)
+        self._factored = free.copy()
 
     def _preconditioner(self, free: np.ndarray, m: np.ndarray | None) -> Callable[[np.ndarray], np.ndarray]:
         """M^-1 on vectors (n, nb, k), zero off F (``m``: F's mask, None: every variable free)."""
@@ -199,13 +232,11 @@ class KroneckerSystem:
                 return self._precondition(v) if m is None else self._precondition(v) * m
         else:
             # unlike vehicles (far from their references, each with its own active bounds) break
-            # the Kronecker structure: invert each vehicle's masked block exactly and leave only
+            # the Kronecker structure: solve with each vehicle's masked block exactly and leave only
             # the graph coupling to CG (CG iterations per solve in a 50-vehicle scramble: 300+
             # (unconverged) -> ~13-20)
-            inv = self._block_inverse(free)
-
-            def prec(v):  # (masked: LU may leave rounding where the fixed blocks are exact zeros)
-                return inv @ v if m is None else inv @ v * m
+            self.factor(free)
+            prec = self._jacobi.apply
         return prec
 
     def solve(self, free: np.ndarray, rhs: np.ndarray, cols: np.ndarray | None = None,
@@ -389,6 +420,25 @@ class Result:
     ku: np.ndarray  # (n, nb) K u, for the caller's cost
 
 
+def _at_bounds(u: np.ndarray, lam: np.ndarray, d: np.ndarray,
+               scaled: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The guess of which inputs hold their upper / lower bound: lam + d (u - hi) > 0 as
+    lam + d u > d hi (``scaled`` = (d lo, d hi)). (Without multipliers it is u > hi: d > 0.)"""
+    shifted = lam + d * u
+    return shifted > scaled[1], shifted < scaled[0]
+
+
+def warm_free(system: System, lo: np.ndarray, hi: np.ndarray, u0: np.ndarray, lam0: np.ndarray | None
+              ) -> np.ndarray:
+    """The free set of ``solve``'s first iteration from this warm start: a real-time iteration
+    knows it before the pose, to factor the system's preconditioner ahead (``factor``)."""
+    if lam0 is None:  # (the warm start is clipped into the boxes: every input free)
+        return np.ones(u0.shape, bool)
+    d = np.maximum(system.diag, 1e-12)
+    up, dn = _at_bounds(np.minimum(np.maximum(u0, lo), hi), lam0, d, (d * lo, d * hi))
+    return ~(up | dn)
+
+
 def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: Rows, rho: float,
           lam0: np.ndarray | None = None, u0: np.ndarray | None = None, screen=None,
           max_iter: int = 12, max_tight: int = 48, deadline: float | None = None) -> Result:
@@ -398,7 +448,7 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     ``deadline`` (a time.perf_counter() value): no new iteration starts after it."""
     n, nb = g.shape
     d = np.maximum(system.diag, 1e-12)
-    d_hi = d_lo = None  # lam + d (u - hi) > 0 as lam + d u > d hi (made when a multiplier is nonzero)
+    scaled = None  # (d lo, d hi), made when a multiplier is nonzero
     zero = np.zeros(g.shape)  # (never written to: the multipliers of a guess with no input at a bound)
     u = np.minimum(np.maximum(u0 if u0 is not None else zero, lo), hi)
     lam = lam0 if lam0 is not None else zero  # (not written to either)
@@ -410,13 +460,12 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     none = np.zeros(0, bool)
     while it < max_iter and (deadline is None or time.perf_counter() < deadline):
         it += 1
-        if lam is zero:  # (d > 0: u - hi and d (u - hi) have one sign)
+        if lam is zero:
             up, dn = u > hi, u < lo
         else:
-            if d_hi is None:
-                d_hi, d_lo = d * hi, d * lo
-            shifted = lam + d * u
-            up, dn = shifted > d_hi, shifted < d_lo
+            if scaled is None:
+                scaled = (d * lo, d * hi)
+            up, dn = _at_bounds(u, lam, d, scaled)
         if not len(rows):  # (the usual steady state: no state constraint near its bound)
             sat = tight = none
         else:
