@@ -374,6 +374,19 @@ async def test_commands_ack_denied_rejected_and_timeout():
         peer.close()
 
 
+def test_bad_setpoints_are_refused_naming_the_vehicle():
+    from links.streamer import velocity_setpoint
+
+    sp = velocity_setpoint(np.array([1.0, -2.0, 0.5]), np.float64(0.25), 0.4, 10.0, 3)
+    assert sp.v_enu == (1.0, -2.0, 0.5) and type(sp.v_enu[0]) is float and sp.yaw_rate == 0.25
+    assert sp.expires == pytest.approx(10.4)
+    for v, yr, ttl in (([math.nan, 0, 0], 0.0, 0.5), ([0, 0], 0.0, 0.5), ([0, 0, 0, 0], 0.0, 0.5),
+                       (["a", 0, 0], 0.0, 0.5), (None, 0.0, 0.5), ([0, 0, 0], math.inf, 0.5),
+                       ([0, 0, 0], "x", 0.5), ([0, 0, 0], 0.0, 0.0), ([1e308, 1e308, 0], 0.0, 0.5)):
+        with pytest.raises(ValueError, match="vehicle 3: bad setpoint"):
+            velocity_setpoint(v, yr, ttl, 0.0, 3)
+
+
 async def test_setpoint_ttl_expires_into_hold():
     port, peer = await fake_vehicle(sysid=1, local_ned=(5.0, -3.0, 0.0))
     v = await links.connect(f"udpin://127.0.0.1:{port}", timeout=5, setpoint_rate=25.0)
@@ -514,6 +527,44 @@ def test_odometry_carries_the_pose_in_local_ned_only():
     np.testing.assert_allclose(st.v_ned, [math.cos(yaw), math.sin(yaw), 0.5], atol=1e-6)
     st.apply_mavlink(mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0))
     np.testing.assert_allclose(st.q_ned, q, atol=1e-7)  # ATTITUDE does not override it
+
+
+async def test_tlog_writes_a_loop_pass_at_once_and_loses_nothing(tmp_path):
+    # inside a loop the records of one pass go out in one write once the pass is over; without
+    # a loop each at once; close writes what is still held; pymavlink reads every record back
+    from pymavlink import mavutil
+
+    from links.tlog import TlogWriter
+    from links.transport import new_codec
+
+    codec = new_codec(1, 1)
+    frames_ = [bytes(codec.pack(mavlink.MAVLink_heartbeat_message(2, 12, 0, i, 4, 3))) for i in range(5)]
+    path = tmp_path / "x.tlog"
+    w = TlogWriter(path)
+    size = [0]
+
+    def grown() -> int:
+        new, size[0] = path.stat().st_size - size[0], path.stat().st_size
+        return new
+
+    for f in frames_[:3]:
+        w.write(f)
+    assert grown() == 0  # held for this pass ...
+    await asyncio.sleep(0)
+    assert grown() == 3 * (8 + len(frames_[0]))  # ... written after it
+    w.write(frames_[3])
+    w.close()  # what the pass still held
+    assert grown() == 8 + len(frames_[0])
+    w.write(frames_[4])  # closed: dropped, not raised
+    w2 = TlogWriter(path)  # appends
+    await asyncio.get_running_loop().run_in_executor(None, w2.write, frames_[4])  # no loop in that thread
+    assert grown() == 8 + len(frames_[4])
+    w2.close()
+    mlog = mavutil.mavlink_connection(str(path))
+    got = []
+    while (m := mlog.recv_match()) is not None:
+        got.append(m.custom_mode)
+    assert got == [0, 1, 2, 3, 4]
 
 
 async def test_tlog_records_both_directions(tmp_path):

@@ -448,6 +448,44 @@ def test_separation_filter_keeps_a_scramble_apart():
     assert np.array_equal(f(p, np.array([[-1.0, 0, 0], [1.0, 0, 0]])), [[-1.0, 0, 0], [1.0, 0, 0]])
 
 
+def test_filter_solves_for_the_vehicles_of_its_rows_alone():
+    # 8 vehicles crowded, 6 far from everyone: the QP's variables are the crowd's, the others
+    # keep their velocities, and the result is the QP over every vehicle and every pair within
+    # reach, solved whole (Clarabel) as the reference
+    import clarabel
+
+    from commander.netmpc.safety import SeparationFilter
+
+    rng = np.random.default_rng(3)
+    n, vmax, rate, reach = 14, np.array([3.0, 3.0, 2.0]), 2.5, 5.0
+    p = np.full((n, 3), 5.0)
+    p[:8, :2] = rng.uniform(0.0, 4.0, (8, 2))
+    p[8:, 0], p[8:, 1] = 100.0 + 10.0 * np.arange(6), 0.0
+    v = rng.normal(scale=2.0, size=(n, 3))
+    f = SeparationFilter(n, 1.0, vmax, rate, reach, TS)
+    out = f(p, v)
+    v0 = np.clip(v, -vmax, vmax)
+    assert f.solves == 1 and np.array_equal(out[8:], v0[8:]) and not np.allclose(out[:8], v0[:8], atol=1e-3)
+    a, b = np.triu_indices(n, 1)
+    d = p[a] - p[b]
+    dist = np.linalg.norm(d, axis=1)
+    near = dist < reach
+    a, b, unit = a[near], b[near], d[near] / dist[near, None]
+    rows = np.zeros((len(a), 3 * n))
+    for r, (i, j) in enumerate(zip(a, b)):
+        rows[r, 3 * i:3 * i + 3], rows[r, 3 * j:3 * j + 3] = -unit[r], unit[r]  # closing speed <= bound
+    lim = rate * np.maximum(dist[near] - 1.0, 0.0)
+    big = sp.csc_matrix(np.vstack([rows, np.eye(3 * n), -np.eye(3 * n)]))
+    settings = clarabel.DefaultSettings()
+    settings.verbose, settings.tol_gap_abs, settings.tol_gap_rel = False, 1e-12, 1e-12
+    ref = clarabel.DefaultSolver(sp.csc_matrix(2.0 * np.eye(3 * n)), -2.0 * v0.ravel(), big,
+                                 np.concatenate([lim, np.tile(vmax, n), np.tile(vmax, n)]),
+                                 [clarabel.NonnegativeConeT(big.shape[0])], settings).solve()
+    assert ref.status == clarabel.SolverStatus.Solved
+    assert np.abs(out - np.asarray(ref.x).reshape(n, 3)).max() < 1e-5
+    assert (rows @ out.ravel() - lim).max() < 1e-6
+
+
 def test_filter_holds_the_exact_step_of_turning_vehicles():
     # the screw of a held DQ twist (dq.step) and the straight line PX4 flies: both kept
     from commander.netmpc.safety import SeparationFilter, held_twist_displacement

@@ -58,6 +58,17 @@ def held_twist_displacement(w: np.ndarray, ts: float) -> np.ndarray:
     return dq.translation(dq.step(np.broadcast_to(dq.IDENTITY, (n, 3, 8)), u, ts)).transpose(0, 2, 1)
 
 
+def _rows(coef: np.ndarray, ends: np.ndarray, m: int) -> sp.csc_matrix:
+    """[pair rows; I; -I] (the boxes) over m variables in one construction (scipy's stacking
+    cost more than the smaller problem saved): row r has coef[r] (6) on the velocities of the
+    variables' vehicles ends[r] (2)."""
+    k, diag = len(coef), np.arange(m)
+    cols = (3 * ends[:, :, None] + np.arange(3)).reshape(k, 6)
+    return sp.csc_matrix((np.concatenate([coef.ravel(), np.ones(m), -np.ones(m)]),
+                          (np.concatenate([np.repeat(np.arange(k), 6), k + diag, k + m + diag]),
+                           np.concatenate([cols.ravel(), diag, diag]))), shape=(k + 2 * m, m))
+
+
 class SeparationFilter:
     """The filter for ``n`` vehicles and the tick ``ts``.
 
@@ -65,15 +76,15 @@ class SeparationFilter:
     feasible iterates; OSQP's ADMM took up to 0.6 s on the degenerate crowds of a 100-vehicle
     scramble) on sparse matrices (each row touches two vehicles), over a working set: the rows
     the MPC's velocities violate or nearly meet; rows the solution violates are added and it
-    is solved again. A solution meeting every row of a subset is the whole problem's solution."""
+    is solved again. A solution meeting every row of a subset is the whole problem's solution.
+    Only the vehicles of working rows are variables: the objective is separable, so every other
+    vehicle's optimum is its own velocity, which the rows outside the set are then checked at."""
 
     def __init__(self, n: int, d_min: float, v_max: np.ndarray, rate: float, reach: float, ts: float) -> None:
         self.n, self.d_min, self.rate, self.reach, self.ts = n, d_min, rate, reach, ts
         self.vmax = np.broadcast_to(np.asarray(v_max, float), (n, 3)).copy()  # (plain arrays: faster ufuncs)
         self._vmin = -self.vmax
         self._a, self._b = np.triu_indices(n, 1)
-        self._hessian = sp.eye(3 * n, format="csc") * 2.0
-        self._box = sp.vstack([sp.eye(3 * n), -sp.eye(3 * n)], format="csc")
         self._settings = clarabel.DefaultSettings()
         self._settings.verbose = False
         # the objective is |v - v_mpc|^2: a duality gap of g leaves v off by ~sqrt(g)
@@ -126,19 +137,20 @@ class SeparationFilter:
             return v0
         working = start > -_WORKING_MARGIN
         self.solves += 1
-        box = np.concatenate([self.vmax.ravel(), self.vmax.ravel()])
         for _ in range(_ROUNDS):
             k = np.flatnonzero(working)
-            cols = np.concatenate([3 * ra[k, None] + np.arange(3), 3 * rb[k, None] + np.arange(3)], axis=1)
-            pairs = sp.csc_matrix((np.concatenate([ca[k], cb[k]], axis=1).ravel(),
-                                   (np.repeat(np.arange(k.size), 6), cols.ravel())), shape=(k.size, 3 * n))
-            rows = sp.vstack([pairs, self._box], format="csc")
+            who, at = np.unique(np.concatenate([ra[k], rb[k]]), return_inverse=True)  # the variables
+            m = 3 * who.size
+            rows = _rows(np.concatenate([ca[k], cb[k]], axis=1), at.reshape(2, -1).T, m)
             cone = [clarabel.NonnegativeConeT(rows.shape[0])]
-            sol = clarabel.DefaultSolver(self._hessian, -2.0 * v0.ravel(), rows,
-                                         np.concatenate([lim[k], box]), cone, self._settings).solve()
+            box = self.vmax[who].ravel()
+            hessian = sp.csc_matrix((np.full(m, 2.0), np.arange(m), np.arange(m + 1)), shape=(m, m))
+            sol = clarabel.DefaultSolver(hessian, -2.0 * v0[who].ravel(), rows,
+                                         np.concatenate([lim[k], box, box]), cone, self._settings).solve()
             if sol.status != clarabel.SolverStatus.Solved:
                 break
-            out = np.clip(np.asarray(sol.x).reshape(n, 3), self._vmin, self.vmax)
+            out = v0.copy()
+            out[who] = np.clip(np.asarray(sol.x).reshape(-1, 3), self._vmin[who], self.vmax[who])
             over = excess(out) > _ROW_TOL
             if not over.any():
                 return out
