@@ -398,7 +398,7 @@ class VehicleState:
             return
         p, q = (msg.x, msg.y, msg.z), msg.q
         v = (msg.vx, msg.vy, msg.vz)
-        if not all(map(math.isfinite, (*p, *v))) or not self.update_attitude(
+        if not math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2]) or not self.update_attitude(
                 q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
             return
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:
@@ -481,7 +481,8 @@ class VehicleState:
 
 def _unit(q: Any) -> bool:
     """Finite and of unit norm to 1 % (PX4's float32 quaternions are unit to ~1e-7)."""
-    n2 = sum(float(c) * float(c) for c in q)
+    w, x, y, z = map(float, q)
+    n2 = w * w + x * x + y * y + z * z
     return math.isfinite(n2) and abs(n2 - 1.0) < 0.02
 
 

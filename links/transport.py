@@ -30,6 +30,7 @@ DEFAULT_SRC_COMPONENT = 190  # MAV_COMP_ID_MISSIONPLANNER, what ground stations 
 
 MessageHandler = Callable[[Any, tuple[str, int]], None]
 _HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, incompat, compat, seq, sys, comp, id (24 bit)
+_FieldPlan = tuple[Callable[[tuple], tuple], list[tuple[int, int, int]], list[int]]
 
 
 def _x25(buf: bytes) -> int:
@@ -117,7 +118,7 @@ class _Codec(mavlink.MAVLink):
     signed frames, a signing key set, unknown ids, bad lengths or CRCs) goes to the generated
     ``decode``, so errors, BAD_DATA and signature checks are pymavlink's own."""
 
-    _fields: dict[int, list[tuple[int, int]]] = {}  # msgid -> (offset into the unpacked tuple, length)
+    _fields: dict[int, _FieldPlan] = {}  # msgid -> how its fields come out of the unpacked tuple
     # msgid -> its fields in wire order, one getter for all (None: not all scalars)
     _scalars: dict[int, operator.attrgetter | None] = {}
 
@@ -134,23 +135,20 @@ class _Codec(mavlink.MAVLink):
         body.append(msgtype.crc_extra)
         if _crc(body) != crc:
             return super().decode(msgbuf)
-        fields = self._fields.get(mid)
-        if fields is None:
-            lengths = msgtype.lengths
-            fields = self._fields[mid] = [(sum(lengths[:o]), lengths[o]) for o in msgtype.orders]
         size = msgtype.unpacker.size
         payload = msgbuf[10:-2]
         if len(payload) < size:  # MAVLink 2 trims the payload's trailing zeros
             payload.extend(bytes(size - len(payload)))
         t = msgtype.unpacker.unpack(payload[:size])
-        values = []
-        for tip, n in fields:
-            v = t[tip]
-            if isinstance(v, bytes):
-                v = v.rstrip(b"\x00")
-            elif n != 1:
-                v = list(t[tip:tip + n])
-            values.append(v)
+        plan = self._fields.get(mid)
+        if plan is None:
+            plan = self._fields[mid] = _field_plan(msgtype, t)
+        firsts, arrays, strings = plan
+        values = list(firsts(t))
+        for f, o, n in arrays:
+            values[f] = list(t[o:o + n])
+        for f in strings:
+            values[f] = values[f].rstrip(b"\x00")
         msg = msgtype(*values)
         msg._signed = False
         msg._msgbuf = msgbuf
@@ -193,6 +191,19 @@ class _Codec(mavlink.MAVLink):
         frame = _HEADER.pack(mavlink.PROTOCOL_MARKER_V2, len(payload), 0, 0, self.seq, self.srcSystem,
                              self.srcComponent, mid & 0xFFFF, mid >> 16) + payload
         return frame + _crc(frame[1:] + bytes((kind.crc_extra,))).to_bytes(2, "little")
+
+
+def _field_plan(msgtype: Any, t: tuple) -> _FieldPlan:
+    """``_Codec._fields``' entry of a message type, from one unpacked payload ``t`` (the struct
+    format decides which items are strings, not the data): one getter of every field's first
+    item, the arrays' (field, offset, length), the strings' fields (their NULs stripped)."""
+    lengths = msgtype.lengths
+    fields = [(sum(lengths[:o]), lengths[o]) for o in msgtype.orders]
+    offsets = [o for o, _ in fields]
+    firsts = operator.itemgetter(*offsets) if len(offsets) > 1 else lambda t, o=offsets[0]: (t[o],)
+    strings = [f for f, (o, _) in enumerate(fields) if isinstance(t[o], bytes)]
+    arrays = [(f, o, n) for f, (o, n) in enumerate(fields) if n != 1 and f not in strings]
+    return firsts, arrays, strings
 
 
 def new_codec(src_system: int = DEFAULT_SRC_SYSTEM, src_component: int = DEFAULT_SRC_COMPONENT) -> Any:
