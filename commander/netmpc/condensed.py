@@ -662,9 +662,9 @@ class CondensedBackend:
         # every row at the warm start, now: the feedback re-evaluates only those the measured
         # pose can have moved near their bound (at 50 vehicles, 1225 pairs x 15 stages)
         u0 = self._u if self._u is not None else ubar[..., self.free].reshape(n, nb)
-        # unlike vehicles: the block Jacobi of the warm start's sets, before the pose is measured
-        # (the feedback refactors only the vehicles whose sets its iterations change)
-        system.factor(warm_free(system, self.lo, self.hi, u0, self._lam))
+        if not system.uniform:  # unlike vehicles: the block Jacobi of the warm start's sets, now,
+            # before the pose (the feedback refactors only the vehicles whose sets it changes)
+            system.factor(warm_free(system, self.lo, self.hi, u0, self._lam))
         p0 = self._warm_positions(u0)
         normals, tops, peaks = self._prepared_rows(pb1)
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float(np.vdot(uref, uref))) \
