@@ -112,8 +112,10 @@ class _Codec(mavlink.MAVLink):
 
     The generated ``decode`` recomputes, for every message with an array field, each field's
     offset as a sum over the ones before it (ODOMETRY, the pose at 30 Hz from every vehicle,
-    has two 21-float covariances: 32.6 us a datagram through ``parse_buffer``, 21.5 us here).
-    Here the offsets are computed once per message type. Only well-formed unsigned MAVLink 2
+    has two 21-float covariances: 32.6 us a datagram through ``parse_buffer``). Here each
+    message type's fields come out of the unpacked tuple by one item getter, the arrays and
+    strings patched after it (ODOMETRY 11.2 us; 15.2 with a loop over the fields, computing
+    the offsets once). Only well-formed unsigned MAVLink 2
     frames of known ids on a link without signing take this path; everything else (MAVLink 1,
     signed frames, a signing key set, unknown ids, bad lengths or CRCs) goes to the generated
     ``decode``, so errors, BAD_DATA and signature checks are pymavlink's own."""
