@@ -125,7 +125,8 @@ class _CholeskyJacobi:
         self._bufs = (np.empty((n, nb, nb)), np.empty((n, nb)), np.zeros((n, nb), np.int32),
                       np.zeros(n, np.int32))
         self._work = np.empty(nb)
-        self._ptrs = tuple(map(native.ptr, self._bufs))
+        self._ptrs = tuple(map(native.ptr, self._bufs))  # (taken once: ~3 us each, per CG iteration)
+        self._work_ptr = native.ptr(self._work)
 
     def factor(self, blocks: np.ndarray, free: np.ndarray, redo: np.ndarray) -> None:
         ptr = native.ptr
@@ -138,7 +139,7 @@ class _CholeskyJacobi:
         v = np.ascontiguousarray(v)
         out = np.empty_like(v)
         self._lib.block_solve(self.n, self.nb, v.shape[2], *self._ptrs, native.ptr(v), native.ptr(out),
-                              native.ptr(self._work))
+                              self._work_ptr)
         return out
 
 

@@ -218,10 +218,10 @@ class KroneckerSystem:
             self._blocks = self._w2_diag[:, None, None] * (self.s.transpose(0, 2, 1) @ self.s)
             self._blocks[:, np.arange(self.nb), np.arange(self.nb)] += 2.0 * self.r
             self._jacobi, redo = self._make_jacobi(self.n, self.nb), np.arange(self.n)
-        elif np.array_equal(free, self._factored):
-            return
         else:
             redo = np.flatnonzero((free != self._factored).any(axis=1))
+            if not redo.size:
+                return
         self._jacobi.factor(self._blocks, free, redo)
         self._factored = free.copy()
 
@@ -428,14 +428,19 @@ def _at_bounds(u: np.ndarray, lam: np.ndarray, d: np.ndarray,
     return shifted > scaled[1], shifted < scaled[0]
 
 
+def _start(system: System, lo: np.ndarray, hi: np.ndarray, u0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``solve``'s scaling d (K's diagonal, floored) and first iterate (the warm start in the boxes)."""
+    return np.maximum(system.diag, 1e-12), np.minimum(np.maximum(u0, lo), hi)
+
+
 def warm_free(system: System, lo: np.ndarray, hi: np.ndarray, u0: np.ndarray, lam0: np.ndarray | None
               ) -> np.ndarray:
     """The free set of ``solve``'s first iteration from this warm start: a real-time iteration
     knows it before the pose, to factor the system's preconditioner ahead (``factor``)."""
     if lam0 is None:  # (the warm start is clipped into the boxes: every input free)
         return np.ones(u0.shape, bool)
-    d = np.maximum(system.diag, 1e-12)
-    up, dn = _at_bounds(np.minimum(np.maximum(u0, lo), hi), lam0, d, (d * lo, d * hi))
+    d, u = _start(system, lo, hi, u0)
+    up, dn = _at_bounds(u, lam0, d, (d * lo, d * hi))
     return ~(up | dn)
 
 
@@ -447,10 +452,9 @@ def solve(system: System, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: R
     never cost anything and no violated row is missed. ``u0``, ``lam0``: warm start.
     ``deadline`` (a time.perf_counter() value): no new iteration starts after it."""
     n, nb = g.shape
-    d = np.maximum(system.diag, 1e-12)
     scaled = None  # (d lo, d hi), made when a multiplier is nonzero
     zero = np.zeros(g.shape)  # (never written to: the multipliers of a guess with no input at a bound)
-    u = np.minimum(np.maximum(u0 if u0 is not None else zero, lo), hi)
+    d, u = _start(system, lo, hi, u0 if u0 is not None else zero)
     lam = lam0 if lam0 is not None else zero  # (not written to either)
     mu = np.zeros(len(rows))
     kappa: np.ndarray | None = None
