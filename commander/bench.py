@@ -244,7 +244,32 @@ def _table(out: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def replay_main(args: argparse.Namespace) -> int:
+    """``--replay LOG``: the log's ticks re-solved per solver (commander.replay)."""
+    from commander.flightlog import FlightLogError
+    from commander.replay import DEFAULT_SOLVERS, find_mission, read_log, replay, table
+
+    if args.mission is not None and len(args.mission) > 1:
+        print(f"swarm bench: --replay takes one --mission, got {len(args.mission)}", file=sys.stderr)
+        return 2
+    try:
+        flight = read_log(args.replay)
+        mission = find_mission(flight, args.mission[0] if args.mission else None)
+        solvers = tuple(args.solver or DEFAULT_SOLVERS)
+        rti = "never" if args.no_rti else args.replay_rti
+        with tqdm(total=len(flight.ticks) * len(solvers) * max(1, args.repeats), desc="swarm bench --replay",
+                  unit="tick", file=sys.stderr, disable=args.no_progress) as bar:
+            out = replay(flight, mission, solvers, args.repeats, rti=rti, progress=bar)
+    except (FlightLogError, MissionError, ValueError, OSError) as exc:
+        print(f"swarm bench: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, indent=2) if args.json else table(out))
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.replay:
+        return replay_main(args)
     if args.flight:
         from commander.bench_flight import bench_flight, table
 
@@ -252,7 +277,8 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(rows, indent=2) if args.json else table(rows))
         return 0
     try:
-        missions = tuple(load_mission(name) for name in args.mission)
+        names = ["hexagon"] if args.mission is None else args.mission
+        missions = tuple(load_mission(name) for name in names)
     except MissionError as exc:
         print(f"swarm bench: {exc}", file=sys.stderr)
         return 2
@@ -268,15 +294,16 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser("bench", help="per-tick Net-MPC timing, QP vs ipopt (closed loop, transients)",
                        description=__doc__)
     p.add_argument("--ticks", type=int, default=50, help="measured ticks per run (after 2 warm-up)")
-    p.add_argument("--repeats", type=int, default=3,
+    p.add_argument("--repeats", "--repeat", type=int, default=3,
                    help="runs per configuration, alternating with the others of the same n (default 3)")
     p.add_argument("--n", type=int, nargs="+", default=list(QP_SIZES), help="QP swarm sizes")
     p.add_argument("--ipopt-n", type=int, nargs="*", default=list(IPOPT_SIZES), help="ipopt swarm sizes")
     p.add_argument("--solver", nargs="+", default=None,
                    help="QP solvers, side by side: pdas (default) and/or CasADi conic plugins (hpipm, ...)")
-    p.add_argument("--mission", nargs="*", default=["hexagon"], metavar="NAME",
+    p.add_argument("--mission", nargs="*", default=None, metavar="NAME",
                    help="mission files / scenario names flown as in `swarm replicate`, QP against ipopt "
-                        "(default: hexagon, the paper's scenario 1; none: --mission)")
+                        "(default: hexagon, the paper's scenario 1; none: --mission); with --replay: "
+                        "the log's mission (default: the log header's source, or mission.yaml beside it)")
     p.add_argument("--baseline-max-n", type=int, default=12,
                    help="run solvers other than pdas only up to this n (default 12)")
     p.add_argument("--mode", nargs="+", choices=("central", "distributed"), default=["central"],
@@ -285,11 +312,19 @@ def add_parser(sub: Any) -> None:
                    help="skip central QP rows above this n (they take seconds per tick)")
     p.add_argument("--budget", type=float, default=None,
                    help="seconds per configuration; stops early (the ticks column says how many ran)")
+    p.add_argument("--replay", metavar="LOG", default=None,
+                   help="instead: re-solve every tick of a controller log (flight.jsonl[.gz]) with each "
+                        "--solver (pdas, ipopt, CasADi conic plugins), --repeats times")
+    p.add_argument("--replay-rti", choices=("flown", "always", "never"), default="flown",
+                   help="with --replay: which ticks run only the RTI feedback phase on a preparation made "
+                        "the tick before: those the flight ran so (default), every one after an ok tick "
+                        "(as if the flight had been on time), none (as --no-rti)")
     p.add_argument("--flight", type=int, nargs="+", metavar="N", default=None,
                    help="instead: closed loop with N stub vehicles over UDP (latency, misses, CPU)")
     p.add_argument("--flight-seconds", type=float, default=60.0, help="mission phase length of --flight")
     p.add_argument("--no-rti", action="store_true",
-                   help="no 'central rti' rows (the default QP with prepare after each tick, as flown)")
+                   help="no 'central rti' rows (the default QP with prepare after each tick, as flown); "
+                        "with --replay: every tick solved in full, not as flown")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
