@@ -143,6 +143,24 @@ class _CholeskyJacobi:
         return out
 
 
+def obstacle_normals(pb1: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(n, H, k, 3) unit directions from the obstacles' centres ``c`` (k, 3) to the positions
+    ``pb1`` (n, H, 3) of the linearisation point: the half-spaces the obstacle rows keep."""
+    d = pb1[:, :, None, :] - c
+    return d / np.sqrt(np.vecdot(d, d) + 1e-12)[..., None]
+
+
+def obstacle_values(p: np.ndarray, normals: np.ndarray, c: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(n, H, k) the obstacle rows r - n.(p - c) <= 0 at the positions ``p`` (n, H, 3)."""
+    return r - np.vecdot(normals, p[:, :, None, :] - c)
+
+
+def _obstacles_of(normals: tuple) -> tuple | None:
+    """The obstacle group of a rows' normals tuple ((a, b, n_hat) of the pairs, then (normals,
+    centres, radii) of the obstacles when a tick has any: CondensedBackend._with_obstacles)."""
+    return normals[3] if len(normals) > 3 else None
+
+
 def finite(*arrays: np.ndarray) -> bool:
     """Every entry finite (a sum is finite iff every entry is: one reduction each)."""
     return all(math.isfinite(float(a.sum())) for a in arrays)
@@ -153,10 +171,21 @@ def formed(x: np.ndarray | _States) -> np.ndarray:
     return x() if callable(x) else x
 
 
+def _point_functions(model: VehicleModel) -> tuple[Any, Any, Any]:
+    """The linearisation, plan state and error-on-side Functions of ``model``, made once: every
+    active subset's backend shares them and their compiled loops (VehicleModel.function)."""
+    return (model.function("dq_lin_e", lambda: error_state_linearisation(model)),
+            model.function("dq_plan_state", lambda: point_function("dq_plan_state", plan_state)),
+            model.function("dq_error_on_side", lambda: point_function("dq_error_on_side", error_on_side)))
+
+
 class CondensedBackend:
     """One condensed RTI QP for a fixed layout; ``solve`` has the signature of QpBackend's."""
 
-    def __init__(self, cfg: MpcConfig, lay: Layout, model: VehicleModel) -> None:
+    def __init__(self, cfg: MpcConfig, lay: Layout, model: VehicleModel, fallback: bool = True) -> None:
+        """``fallback``: build the sparse fallback QP now (up to FALLBACK_MAX vehicles, ~0.8 s at
+        6); False leaves it to ``build_fallback`` (a problem built inside a tick: until then an
+        unsettled active set keeps its bounded-time iterate, as above FALLBACK_MAX)."""
         t0 = time.perf_counter()
         native.start_kernels()  # (compiling beside the point functions, which start below)
         if lay.n_nbr:
@@ -180,10 +209,11 @@ class CondensedBackend:
         self._phi = np.zeros((n, 11 * H, 8))  # [Phi_k; the positions' Phi_k] (_Prepared.phi)
         self._prep: _Prepared | None = None
         self._states: _States | None = None  # the last solution's, until formed
-        self._lin = Batched(error_state_linearisation(model), (n, H))
+        lin, form, on_side = _point_functions(model)
+        self._lin = Batched(lin, (n, H))
         self._out = self._lin.outs
-        self._plan_state = Batched(point_function("dq_plan_state", plan_state), (n, H + 1))
-        self._on_side = Batched(point_function("dq_error_on_side", error_on_side), (n,))
+        self._plan_state = Batched(form, (n, H + 1))
+        self._on_side = Batched(on_side, (n,))
         pin = np.array(lay.pin if lay.pin else (1.0,) * n, float)
         w = np.diag(cfg.q * pin)
         for a, b, wt in lay.edges:
@@ -256,10 +286,9 @@ class CondensedBackend:
         self._range_mu: np.ndarray | None = None
         self._pair_buf: tuple | None = None  # _prepared_rows' normals, tops and their addresses, grown
         self.fallback: QpBackend | None = None
-        if n <= FALLBACK_MAX:
-            every = tuple((a, b) for a in range(n) for b in range(a + 1, n)) if cfg.d_min is not None else ()
-            self.fallback = QpBackend(cfg, Layout(n, 0, lay.pin, lay.edges, lay.range_pairs, every), model,
-                                      cfg.conic_solver)
+        self._model = model
+        if fallback:
+            self.build_fallback()
         self.fallbacks = 0
         self._lam: np.ndarray | None = None
         self._u: np.ndarray | None = None
@@ -269,7 +298,24 @@ class CondensedBackend:
         self.build_time = time.perf_counter() - t0
 
     def reset(self) -> None:
-        self._lam = self._u = None
+        """Forget the warm start (inputs, multipliers): a failed solve, or a problem not used for
+        a while (its active set back after a dropout)."""
+        self._lam = self._u = self._range_mu = None
+
+    @property
+    def fallback_pending(self) -> bool:
+        """Whether this problem should have a sparse fallback QP that ``build_fallback`` has not built."""
+        return self.fallback is None and self.n <= FALLBACK_MAX
+
+    def build_fallback(self) -> None:
+        """The sparse QP solving the ticks whose active set does not settle (up to FALLBACK_MAX
+        vehicles; CasADi's symbolic build and hpipm's setup, ~0.8 s at 6 vehicles)."""
+        if not self.fallback_pending:
+            return
+        cfg, lay, n = self.cfg, self.lay, self.n
+        every = tuple((a, b) for a in range(n) for b in range(a + 1, n)) if cfg.d_min is not None else ()
+        self.fallback = QpBackend(cfg, Layout(n, 0, lay.pin, lay.edges, lay.range_pairs, every), self._model,
+                                  cfg.conic_solver)
 
     # ----------------------------------------------------------------- linearise + condense
     def _linearise(self, xref, xbar, ubar) -> None:
@@ -353,7 +399,7 @@ class CondensedBackend:
             p0, tops = since
             if moved is None:
                 moved = np.sqrt(np.vecdot(p - p0, p - p0).max(axis=1))  # (n,)
-            clear = self._clear(tops, moved, above, peaks)
+            clear = self._clear(tops, moved, above, normals, peaks)
             if clear is not None:
                 return [None] * len(specs), specs, clear
             moved_tops = self._moved(tops, moved, normals)
@@ -372,7 +418,7 @@ class CondensedBackend:
                     bv[sel] = self._box_values(p[sel])
                 vals.append(bv)
         if self.pairs.size:
-            a, b, nh = normals
+            a, b, nh = normals[:3]
 
             def pair_values(sel):
                 return self.pairs[sel, 2:3] * np.vecdot(nh[sel], p[a[sel]] - p[b[sel]]) \
@@ -389,6 +435,19 @@ class CondensedBackend:
                     pv = np.full((len(self.pairs), H), -np.inf)
                     pv[sel] = pair_values(sel)
                 vals.append(pv)
+        if _obstacles_of(normals) is not None:
+            if since is None:
+                vals.append(obstacle_values(p, *_obstacles_of(normals)))
+                bounds.append(vals[-1].reshape(n, -1).max(axis=1))
+            else:
+                bounds.append(moved_tops[len(bounds)])
+                sel = np.flatnonzero(bounds[-1] > above)
+                ov = None
+                if sel.size:
+                    on, c, r = _obstacles_of(normals)
+                    ov = np.full(on.shape[:3], -np.inf)
+                    ov[sel] = obstacle_values(p[sel], on[sel], c, r)
+                vals.append(ov)
         return vals, specs, bounds
 
     def _box_values(self, p: np.ndarray) -> np.ndarray:
@@ -423,16 +482,31 @@ class CondensedBackend:
 
     def _specs(self, normals: tuple) -> list[tuple]:
         """The candidate row groups present (``_rows``), with what materialising their rows takes."""
-        return ([("box",)] if self.face_ax.size else []) + ([("pair", *normals)] if self.pairs.size else [])
+        return ([("box",)] if self.face_ax.size else []) + \
+            ([("pair", *normals[:3])] if self.pairs.size else []) + \
+            ([("obstacle", *_obstacles_of(normals))] if _obstacles_of(normals) is not None else [])
 
-    def _clear(self, tops: list, moved: np.ndarray, above: float,
+    def _with_obstacles(self, normals: tuple, tops: list, peaks: list[float], pb1: np.ndarray,
+                        p0: np.ndarray, obstacles: np.ndarray | None) -> tuple[tuple, list, list[float]]:
+        """The prepared rows (``_prepared_rows``) with this tick's obstacle rows added as a last
+        group (normals from the linearisation point, values at the warm start ``p0``): obstacles
+        arrive with the measured poses, so the preparation does not depend on them."""
+        if obstacles is None:
+            return normals, tops, peaks
+        c, r = obstacles[:, :3], obstacles[:, 3]
+        on = obstacle_normals(pb1, c)
+        top = obstacle_values(p0, on, c, r).reshape(self.n, -1).max(axis=1)
+        return (*normals[:3], (on, c, r)), [*tops, top], [*peaks, float(top.max())]
+
+    def _clear(self, tops: list, moved: np.ndarray, above: float, normals: tuple,
                peaks: list[float] | None = None) -> list[float] | None:
         """Per group one bound on every row's value once each vehicle moved by at most ``moved``
         from where ``tops`` (``_rows``' bounds; ``peaks`` their largest) were, when none of them
         can exceed ``above`` (else None): the largest top plus the largest move (twice for a
         pair). A few scalar reductions, where ``_moved`` is a pass per unit."""
         far = float(moved.max())
-        kinds = ([1.0] if self.face_ax.size else []) + ([2.0] if self.pairs.size else [])
+        kinds = ([1.0] if self.face_ax.size else []) + ([2.0] if self.pairs.size else []) + \
+            ([1.0] if _obstacles_of(normals) is not None else [])
         if peaks is None:
             peaks = [t if isinstance(t, float) else float(t.max()) for t in tops]
         out = [t + k * far for t, k in zip(peaks, kinds)]
@@ -441,17 +515,19 @@ class CondensedBackend:
     def _moved(self, tops: list, moved: np.ndarray, normals: tuple) -> list[np.ndarray]:
         """Per group (``_rows``), each unit's largest row value once each vehicle's positions
         moved by at most ``moved`` (n,) from where ``tops`` were: a row's normal is a unit
-        vector, so a box row moves by at most |dp| and a pair row by |dp_a| + |dp_b|."""
+        vector, so a box or obstacle row moves by at most |dp| and a pair row by |dp_a| + |dp_b|."""
         out = [tops[0] + moved] if self.face_ax.size else []
         if self.pairs.size:
-            a, b, _ = normals
+            a, b = normals[:2]
             out.append(tops[len(out)] + moved[a] + moved[b])
+        if _obstacles_of(normals) is not None:
+            out.append(tops[len(out)] + moved)
         return out
 
     def _may_pass(self, bounds: list, moved: np.ndarray, normals: tuple, above: float) -> bool:
         """Whether a row can exceed ``above`` once each vehicle's positions moved by at most
         ``moved`` (n,) from where ``bounds`` (``_rows``) were taken."""
-        if self._clear(bounds, moved, above) is not None:
+        if self._clear(bounds, moved, above, normals) is not None:
             return False
         return any(bool((u > above).any()) for u in self._moved(bounds, moved, normals))
 
@@ -497,6 +573,13 @@ class CondensedBackend:
             ca = sign[:, None] * T[i, k, ax]
             none = np.full(i.size, -1)
             return Rows(i, ca, none, np.zeros(ca.shape), sign * (self.face_bound[f] - t[i, k, ax]), none)
+        if spec[0] == "obstacle":  # r - n.(p - c) <= 0 with p = T U + t
+            i, k, o = sel
+            _, on, c, r = spec
+            nk = on[i, k, o]
+            ca = -np.einsum("ra,raj->rj", nk, T[i, k])
+            none = np.full(i.size, -1)
+            return Rows(i, ca, none, np.zeros(ca.shape), np.vecdot(nk, t[i, k] - c[o]) - r[o], none)
         i, k = sel
         _, a, b, nh = spec
         sg, bd = self.pairs[i, 2], self.pairs[i, 3]
@@ -620,11 +703,15 @@ class CondensedBackend:
 
     # -------------------------------------------------------------------------- solve
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
-              ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> dict[str, Any]:
+              ubar: np.ndarray, sep_pairs: np.ndarray | None = None,
+              obstacles: np.ndarray | None = None) -> dict[str, Any]:
         """One RTI step (arrays as QpBackend.solve: x0 on the references' side); ``sep_pairs``:
         (P, 2) pairs kept >= d_min apart this tick (rows are built per tick, so a changing set
-        costs no rebuild)."""
-        sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs, phi=False))
+        costs no rebuild); ``obstacles``: (k, 4) spheres [x, y, z, r] every vehicle's predicted
+        positions stay out of (soft rows as the pairs', static over the horizon; None or k = 0:
+        none)."""
+        sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs, phi=False),
+                             obstacles=obstacles)
         return dict(sol, x=formed(sol["x"]))
 
     def prepare(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
@@ -633,13 +720,14 @@ class CondensedBackend:
         ``solve`` around a predicted pose ``x0`` (the plan's next state) except the QP solve."""
         self._prep = self._prepare(x0, xref, uref, xbar, ubar, sep_pairs)
 
-    def feedback(self, x0: np.ndarray) -> dict[str, Any] | None:
+    def feedback(self, x0: np.ndarray, obstacles: np.ndarray | None = None) -> dict[str, Any] | None:
         """The feedback phase: the prepared QP solved from the measured poses ``x0`` (either sign:
         the one on the reference's side is taken), which enter it linearly; None when nothing
         is prepared. Its "x" may be a function forming the plan's states (not needed for the
-        setpoints)."""
+        setpoints). ``obstacles`` as in ``solve``: they come with the poses, so the preparation
+        does not need them."""
         prep, self._prep = self._prep, None
-        return None if prep is None else self._feedback(prep, x0)
+        return None if prep is None else self._feedback(prep, x0, obstacles)
 
     def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs, phi: bool = True) -> _Prepared:
         """``phi``: for a feedback from another pose (``_condense``)."""
@@ -673,9 +761,10 @@ class CondensedBackend:
         return _Prepared(xref, uref, xbar, ubar, x0, e0, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
                          tops, peaks, reach, ref_cost)
 
-    def _feedback(self, prep: _Prepared, x0: np.ndarray | None = None) -> dict[str, Any]:
+    def _feedback(self, prep: _Prepared, x0: np.ndarray | None = None,
+                  obstacles: np.ndarray | None = None) -> dict[str, Any]:
         """The QP from the measured poses ``x0``; None: at the pose prepared around (a whole
-        tick: the offsets and rows as prepared)."""
+        tick: the offsets and rows as prepared). ``obstacles``: as in ``solve``."""
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
         deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
         xref, uref, Sw, system = prep.xref, prep.uref, prep.s_weighted, prep.system
@@ -707,8 +796,11 @@ class CondensedBackend:
             c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
 
         u0 = prep.u0
-        vals, specs, bounds = self._rows(p0, prep.normals, (prep.p0, prep.tops), -_SCREEN_MARGIN, moved,
-                                         prep.peaks)
+        if obstacles is not None and not len(obstacles):
+            obstacles = None
+        normals, tops, peaks = self._with_obstacles(prep.normals, prep.tops, prep.peaks, prep.pb1, prep.p0,
+                                                    obstacles)
+        vals, specs, bounds = self._rows(p0, normals, (prep.p0, tops), -_SCREEN_MARGIN, moved, peaks)
         since = (p0, bounds)
         seen: list[np.ndarray | None] = [None] * len(vals)  # working flags per candidate row
 
@@ -730,17 +822,19 @@ class CondensedBackend:
 
         def screen(u):  # violated at u (the positions only when a row can have come near)
             du = u - u0
-            if not self._may_pass(bounds, prep.reach * np.sqrt(np.vecdot(du, du)), prep.normals,
-                                  1e-9):
+            if not self._may_pass(bounds, prep.reach * np.sqrt(np.vecdot(du, du)), normals, 1e-9):
                 return None
-            return admit(self._rows(self._positions(T, t, u), prep.normals, since)[0], 1e-9)
+            return admit(self._rows(self._positions(T, t, u), normals, since)[0], 1e-9)
 
-        # with an exact fallback at hand, give up early (6 iterations: a settling tick takes 2-4)
-        fb = self.fallback is not None
+        # with an exact fallback at hand, give up early (6 iterations: a settling tick takes 2-4);
+        # the sparse QP has no obstacle rows, so a tick with obstacles keeps its bounded-time
+        # iterate, as above FALLBACK_MAX (the safety filter has the last word on them)
+        small = n <= FALLBACK_MAX
+        fb = self.fallback is not None and obstacles is None
         res = solve(system, g, self.lo, self.hi, working, cfg.slack_weight, lam0=self._lam, u0=u0,
-                    screen=screen, deadline=deadline, max_tight=48 if fb else _TIGHT_LARGE,
-                    max_iter=6 if fb else _ITER_LARGE)
-        if not res.converged and self.fallback is not None:
+                    screen=screen, deadline=deadline, max_tight=48 if small else _TIGHT_LARGE,
+                    max_iter=6 if small else _ITER_LARGE)
+        if not res.converged and fb:
             sol = self.fallback.solve(x0, xref, uref, prep.xbar, prep.ubar)
             self.fallbacks += 1
             log.debug("active set did not settle in %d iterations: sparse QP fallback (%s)", res.iterations,

@@ -45,6 +45,10 @@ class MpcConfig:
     # separation safety filter on the first input (safety.py): pairs close in no faster than
     # barrier_rate (|p_a - p_b| - d_min) (1/s, < 1/ts); 0 turns it off
     barrier_rate: float = 2.5
+    # sparse backends (qp_solver other than "pdas", ipopt, distributed): obstacle slots per
+    # vehicle (NetMpc.tick's obstacles: the nearest this many within reach enter its problem,
+    # the others only the separation filter); the condensed backend takes every obstacle
+    obstacle_slots: int = 2
     sweeps: int = 1  # distributed: Jacobi sweeps per tick (1 = one exchange per tick)
     jacobi_damping: float = 1.0  # distributed: convex combination of new and old neighbour plans
 
@@ -65,6 +69,8 @@ class MpcConfig:
             raise ValueError("mode 'distributed' needs backend 'qp' (local RTI QPs)")
         if not 0 < self.solve_budget <= 1:
             raise ValueError(f"solve_budget must be in (0, 1] (a share of ts), got {self.solve_budget}")
+        if self.obstacle_slots < 0:
+            raise ValueError(f"obstacle_slots must be >= 0, got {self.obstacle_slots}")
         if self.sweeps < 1:
             raise ValueError(f"sweeps must be >= 1, got {self.sweeps}")
         if not 0 < self.jacobi_damping <= 1:

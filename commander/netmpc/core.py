@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Sequence
@@ -12,16 +13,18 @@ import numpy as np
 
 from commander import dq
 
-from .condensed import CondensedBackend, finite, formed
+from .condensed import FALLBACK_MAX, CondensedBackend, finite, formed
 from .config import MpcConfig
 from .distributed import DistributedBackend, LocalKey, LocalSolver
 from .model import Batched, VehicleModel, hold_point, point_function, position_function
 from .nlp import NlpBackend
-from .problem import layout_for
+from .problem import layout_for, obstacle_slots
 from .qp import QpBackend
 from .safety import SeparationFilter
 
 log = logging.getLogger(__name__)
+
+Backend = CondensedBackend | QpBackend | NlpBackend | DistributedBackend
 
 # Above this many active vehicles, d_min pairs are only those that can meet within the horizon
 # (all pairs would grow like n^2); a change of that set rebuilds (and caches) the problem.
@@ -76,6 +79,20 @@ def _reachable(adj: np.ndarray, pin: np.ndarray) -> np.ndarray:
     return seen
 
 
+def as_obstacles(obstacles: Any) -> tuple[np.ndarray | None, str]:
+    """(obstacles as a (k, 4) float array, or None for none (k = 0 too); "" or why they are bad)."""
+    if obstacles is None:
+        return None, ""
+    obs = np.asarray(obstacles, dtype=float)
+    if obs.size == 0:
+        return None, ""
+    if obs.ndim != 2 or obs.shape[1] != 4:
+        return None, f"bad obstacles: shape {obs.shape}, want (k, 4) rows [x, y, z, r]"
+    if not finite(obs) or np.any(obs[:, 3] < 0):
+        return None, "bad obstacles: non-finite entries or a negative radius"
+    return obs, ""
+
+
 def canonical_references(x_ref: np.ndarray) -> np.ndarray:
     """Make each vehicle's reference sequence sign-continuous along the horizon (double cover)."""
     flip = np.vecdot(x_ref[:, 1:, :4], x_ref[:, :-1, :4]) < 0  # (m, H): sign changes
@@ -107,7 +124,7 @@ class NetMpc:
         if len(self.ids) != n:
             raise ValueError(f"{len(self.ids)} ids for {n} vehicles")
         self.model = VehicleModel(config.ts)
-        self._problems: dict[tuple, CondensedBackend | QpBackend | NlpBackend | DistributedBackend] = {}
+        self._problems: dict[tuple, Backend] = {}
         self._local: dict[LocalKey, LocalSolver] = {}  # distributed: local problems by structure
         H = config.horizon
         self._every = np.arange(n)  # the active vehicles' indices when every pose is valid
@@ -126,6 +143,10 @@ class NetMpc:
         self._hold: dict[int, Batched] = {}
         self._positions: dict[int, Batched] = {}
         self.prepare_time = 0.0  # s, wall time of the last preparation
+        self._last_problem: Any = None  # the last tick's problem (NetMpc._switch)
+        # sparse backends: obstacles whose surface a vehicle can reach within the horizon get its slots
+        self._obstacle_reach = float(np.linalg.norm(config.v_max)) * config.ts * H
+        self.builds = 0  # problems built (by a tick, a preparation or prebuild)
 
     # ------------------------------------------------------------------ problem cache
     def _sep_pairs(self, act: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -143,25 +164,78 @@ class NetMpc:
         d = pos[pairs[:, 0]] - pos[pairs[:, 1]]
         return pairs[np.vecdot(d, d) < reach ** 2]
 
-    def problem(self, act: np.ndarray, pin: np.ndarray,
-                sep: tuple = ()) -> CondensedBackend | QpBackend | NlpBackend | DistributedBackend:
-        """The prebuilt problem for an active subset (built on first use, then cached)."""
+    def problem(self, act: np.ndarray, pin: np.ndarray, sep: tuple = (),
+                fallback: bool | None = None) -> Backend:
+        """The prebuilt problem for an active subset (built on first use, then cached).
+
+        ``fallback`` (condensed): build its sparse fallback QP now; None: only for the first
+        problem (the warm-up tick). A later one is built inside a tick (a vehicle left or came
+        back): without it that takes ~3 ms instead of ~0.8 s, and ``prebuild`` adds it."""
         key = (tuple(act.tolist()), tuple(pin.tolist()), sep)
         if key not in self._problems:
             self._point_functions(len(act))
-            lay = layout_for(self.adjacency[np.ix_(act, act)], pin, sep)
-            if self.cfg.mode == "distributed":
-                self._problems[key] = DistributedBackend(self.cfg, self.adjacency[np.ix_(act, act)], pin,
-                                                         self.model, self._local)
-            elif self.cfg.condensed:
-                self._problems[key] = CondensedBackend(self.cfg, lay, self.model)
-            elif self.cfg.backend == "qp":
-                self._problems[key] = QpBackend(self.cfg, lay, self.model)
+            cfg, adj = self.cfg, self.adjacency[np.ix_(act, act)]
+            if cfg.mode == "distributed":
+                prob: Any = DistributedBackend(cfg, adj, pin, self.model, self._local)
+            elif cfg.condensed:
+                prob = CondensedBackend(cfg, layout_for(adj, pin), self.model,
+                                        fallback=not self._problems if fallback is None else fallback)
+            elif cfg.backend == "qp":
+                prob = QpBackend(cfg, layout_for(adj, pin, sep, cfg.obstacle_slots), self.model)
             else:
-                self._problems[key] = NlpBackend(self.cfg, lay, self.model)
-            log.info("built %s problem for vehicles %s in %.3f s", self.cfg.backend,
-                     [self.ids[i] for i in act], self._problems[key].build_time)
+                prob = NlpBackend(cfg, layout_for(adj, pin, sep, cfg.obstacle_slots), self.model)
+            self._problems[key] = prob
+            self.builds += 1
+            log.info("built %s problem for vehicles %s in %.3f s", cfg.backend, [self.ids[i] for i in act],
+                     prob.build_time)
         return self._problems[key]
+
+    def prebuild(self, budget_s: float | None = None) -> bool:
+        """Build ahead what a tick would otherwise build when vehicles leave or come back: the
+        problems of the whole swarm and of every set with one vehicle fewer (each with its
+        sparse fallback QP, ~0.8 s apiece at 6 vehicles), the fallbacks a tick left out, and the
+        per-size functions and filters. For the solver's idle time (warm-up): each piece blocks
+        the solver while it builds. Above FALLBACK_MAX vehicles a condensed problem is built
+        inside its first tick (a few ms, ~7 MB at 50 vehicles: not 50 of them ahead). Stops
+        starting pieces once ``budget_s`` is spent; returns whether everything is built."""
+        t_end = None if budget_s is None else time.perf_counter() + budget_s
+        for piece in self._prebuild_pieces():
+            if t_end is not None and time.perf_counter() > t_end:
+                return False
+            piece()
+        return True
+
+    def _prebuild_pieces(self) -> Any:
+        """``prebuild``'s pieces, lazily (each a callable), only those not built yet."""
+        cfg, n = self.cfg, self.n
+        sets = [self._every] + ([np.delete(self._every, i) for i in range(n)] if n > 1 else [])
+        for act in sets:
+            m = act.size
+            if m not in self._hold:
+                yield functools.partial(self._point_functions, m)
+            if cfg.barrier_rate > 0 and m not in self._filters:
+                yield functools.partial(self._filters.__setitem__, m, self._filter(m))
+            if cfg.condensed and FALLBACK_MAX < m < n:
+                continue
+            sep = self._prebuilt_sep(m)
+            if sep is None:  # (sparse QP above _ALL_PAIRS_MAX: its pairs follow the geometry)
+                continue
+            pin = self._subgraph(act)[0]
+            if (tuple(act.tolist()), tuple(pin.tolist()), sep) not in self._problems:
+                yield functools.partial(self.problem, act, pin, sep, True)
+        for prob in list(self._problems.values()):
+            if isinstance(prob, CondensedBackend) and prob.fallback_pending:
+                yield prob.build_fallback
+
+    def _prebuilt_sep(self, m: int) -> tuple | None:
+        """The separation-pair key of ``m`` active vehicles' problem (``problem``'s ``sep``); None
+        when it depends on where they are."""
+        cfg = self.cfg
+        if cfg.condensed or cfg.mode == "distributed" or cfg.d_min is None:
+            return ()
+        if m > _ALL_PAIRS_MAX:
+            return None
+        return tuple(map(tuple, np.stack(np.triu_indices(m, 1), axis=1).tolist()))
 
     def _subgraph(self, act: np.ndarray) -> tuple[np.ndarray, list[str]]:
         """Pin weights of the active subgraph (cached per active set): followers cut off from
@@ -180,12 +254,22 @@ class NetMpc:
         return pin, list(notes)
 
     # ------------------------------------------------------------------------- tick
-    def tick(self, poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float = 0.0) -> TickResult:
-        """One control period; never raises on bad data or a solver failure (see TickResult)."""
+    def tick(self, poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float = 0.0,
+             obstacles: np.ndarray | None = None) -> TickResult:
+        """One control period; never raises on bad data or a solver failure (see TickResult).
+
+        ``obstacles``: (k, 4) rows [x, y, z, r] in world ENU, spheres every active vehicle's
+        predicted positions stay out of (soft rows with the separation rows' L1 penalty, static
+        over the horizon: the caller grows r for their motion) and that the separation filter
+        keeps the first input from approaching (vehicles outside the problem: dropped, taken by
+        a pilot). k may change every tick; None or k = 0: none."""
         t0 = time.perf_counter()
         n, H = self.n, self.cfg.horizon
         active = np.zeros(n, bool)
         try:
+            obs, bad = as_obstacles(obstacles)
+            if bad:
+                return self._fail(t0, active, bad)
             poses = np.asarray(poses, dtype=float)
             x_ref = np.asarray(x_ref, dtype=float)
             u_ref = np.asarray(u_ref, dtype=float)
@@ -207,15 +291,18 @@ class NetMpc:
             pin, notes = self._subgraph(act)
             fed = None
             if prepared:  # RTI feedback phase only
-                fed = prep.problem.feedback(poses[sel])
-            sol = fed if fed is not None else self._solve(act, sel, pin, poses, x_ref, u_ref)
+                self._switch(prep.problem)
+                fed = prep.problem.feedback(poses[sel], obs)
+            sol = fed if fed is not None else self._solve(act, sel, pin, poses, x_ref, u_ref, obs, notes)
         except Exception as exc:  # a control loop must never die on one tick
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
-        return self._result(t0, act, sel, active, poses[sel], sol, notes, prepared=fed is not None)
+        return self._result(t0, act, sel, active, poses[sel], sol, notes, prepared=fed is not None,
+                            obstacles=obs)
 
     def _solve(self, act: np.ndarray, sel: np.ndarray | slice, pin: np.ndarray, poses: np.ndarray,
-               x_ref: np.ndarray, u_ref: np.ndarray) -> dict[str, Any]:
+               x_ref: np.ndarray, u_ref: np.ndarray, obs: np.ndarray | None = None,
+               notes: list[str] | None = None) -> dict[str, Any]:
         """A whole real-time iteration from the measured poses (no preparation to use)."""
         xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
         # distributed: neighbour separation slots are chosen per tick inside; condensed: separation
@@ -223,12 +310,39 @@ class NetMpc:
         # a first build's compiles then run beside the linearisation point's
         prob = self.problem(act, pin) if self.cfg.condensed or self.cfg.mode == "distributed" else None
         x0, xbar, ubar = self._linearisation_point(act, poses[sel], xr, ur)
-        if self.cfg.mode == "distributed":
-            return prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping)
+        if prob is not None and not self.cfg.condensed:  # distributed
+            self._switch(prob)
+            sol = prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping, obstacles=obs)
+            self._obstacles_left(sol, notes)
+            return sol
         sep = self._sep_pairs(act, x0)
         if prob is not None:
-            return prob.solve(x0, xr, ur, xbar, ubar, sep)
-        return self.problem(act, pin, tuple(map(tuple, sep.tolist()))).solve(x0, xr, ur, xbar, ubar)
+            self._switch(prob)
+            return prob.solve(x0, xr, ur, xbar, ubar, sep, obs)
+        prob = self.problem(act, pin, tuple(map(tuple, sep.tolist())))
+        self._switch(prob)
+        if obs is None:
+            return prob.solve(x0, xr, ur, xbar, ubar)
+        slots, left = obstacle_slots(self._point_functions(len(act))[1](x0)[0], obs, self.cfg.obstacle_slots,
+                                     self._obstacle_reach)
+        sol = prob.solve(x0, xr, ur, xbar, ubar, obstacles=slots)
+        self._obstacles_left({"obstacles_left": left}, notes)
+        return sol
+
+    def _switch(self, prob: Any) -> None:
+        """The problem of this tick: a different one than the last tick's (the active set changed)
+        starts from the plan, not from the warm start it was left with (possibly long ago)."""
+        if prob is not self._last_problem:
+            if self._last_problem is not None:
+                prob.reset()
+            self._last_problem = prob
+
+    @staticmethod
+    def _obstacles_left(sol: dict[str, Any], notes: list[str] | None) -> None:
+        left = sol.get("obstacles_left", 0)
+        if left and notes is not None:
+            notes.append(f"{left} obstacle(s) within reach beyond the problem's obstacle slots: "
+                         "left to the separation filter")
 
     def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
         """The preparation phase of the next tick's real-time iteration (condensed backend).
@@ -264,14 +378,16 @@ class NetMpc:
         self.prepare_time = time.perf_counter() - t0
         return True
 
-    def tick_prepared(self, poses: np.ndarray, t: float = 0.0) -> TickResult:
+    def tick_prepared(self, poses: np.ndarray, t: float = 0.0,
+                      obstacles: np.ndarray | None = None) -> TickResult:
         """``tick`` on the references given to the last ``prepare`` (whether or not it could
         prepare; once): a solver in another process is then sent the poses alone, not the references
-        again (a request of 3.4 KB instead of 90.6 KB at n = 50)."""
+        again (a request of 3.4 KB instead of 90.6 KB at n = 50). ``obstacles`` as in ``tick``
+        (they come with the poses: the preparation does not depend on them)."""
         if self._next_refs is None:
             return self._fail(time.perf_counter(), np.zeros(self.n, bool), "no references prepared")
         (x_ref, u_ref), self._next_refs = self._next_refs, None
-        return self.tick(poses, x_ref, u_ref, t)
+        return self.tick(poses, x_ref, u_ref, t, obstacles)
 
     def plan(self) -> np.ndarray:
         """(n, H+1, 8) the last tick's predicted poses (NaN rows: vehicles not in it), formed
@@ -286,7 +402,8 @@ class NetMpc:
         return self._px
 
     def _result(self, t0: float, act: np.ndarray, sel: np.ndarray | slice, active: np.ndarray,
-                poses: np.ndarray, sol: dict[str, Any], notes: list[str], prepared: bool) -> TickResult:
+                poses: np.ndarray, sol: dict[str, Any], notes: list[str], prepared: bool,
+                obstacles: np.ndarray | None = None) -> TickResult:
         """``sel``: ``act``, or a slice of every vehicle when all are active."""
         n = self.n
         if not sol["ok"]:
@@ -299,15 +416,13 @@ class NetMpc:
         u = np.zeros((n, 6))
         u[sel] = np.minimum(np.maximum(U[:, 0], -self._umax), self._umax)
         cfg = self.cfg
-        if cfg.d_min is not None and cfg.barrier_rate > 0 and act.size > 1:  # the last word on separation
-            m = act.size
+        if cfg.barrier_rate > 0 and ((cfg.d_min is not None and act.size > 1) or obstacles is not None):
+            m = act.size  # the last word on separation
             if m not in self._filters:
-                reach = cfg.d_min + 4.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts  # two ticks closing
-                self._filters[m] = SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate,
-                                                    reach, cfg.ts)
+                self._filters[m] = self._filter(m)
             try:
                 positions = self._point_functions(m)[1](poses)[0]
-                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3])
+                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3], obstacles)
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
                 u[sel, 3:] = 0.0
@@ -336,12 +451,21 @@ class NetMpc:
         side, held = hold(None, xr)
         return side[:, 0].copy(), held.copy(), ubar
 
+    def _filter(self, m: int) -> SeparationFilter:
+        cfg = self.cfg
+        reach = (cfg.d_min or 0.0) + 4.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts  # two ticks closing
+        return SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate, reach, cfg.ts)
+
     def _point_functions(self, m: int) -> tuple[Batched, Batched]:
         """The compiled hold point (model.hold_point) and positions for ``m`` active vehicles
-        (made with their problem: compiling beside its own functions)."""
+        (made with their problem: compiling beside its own functions; the Functions are the
+        model's, so another m reuses their compiled loops)."""
         if m not in self._hold:
-            self._hold[m] = Batched(point_function("dq_hold_point", hold_point), (m, self.cfg.horizon + 1))
-            self._positions[m] = Batched(position_function(), (m,))
+            model = self.model
+            self._hold[m] = Batched(model.function("dq_hold_point", lambda: point_function("dq_hold_point",
+                                                                                           hold_point)),
+                                    (m, self.cfg.horizon + 1))
+            self._positions[m] = Batched(model.function("dq_position", position_function), (m,))
         return self._hold[m], self._positions[m]
 
     def _fail(self, t0: float, active: np.ndarray, status: str, iterations: int = 0,

@@ -31,7 +31,7 @@ from commander import dq
 
 from .config import MpcConfig
 from .model import VehicleModel
-from .problem import Layout
+from .problem import Layout, obstacle_slots
 from .qp import SOLVER_OPTIONS, QpBackend
 
 log = logging.getLogger(__name__)
@@ -60,14 +60,14 @@ class LocalSolver:
         lay = Layout(n_own=1, n_nbr=S, pin=(key.pin,),
                      edges=tuple((0, 1 + j, w) for j, w in enumerate(key.weights)),
                      range_pairs=tuple((0, 1 + j) for j in range(deg)),
-                     sep_pairs=tuple((0, 1 + j) for j in range(S)))
+                     sep_pairs=tuple((0, 1 + j) for j in range(S)), n_obs=cfg.obstacle_slots)
         qp = QpBackend(cfg, lay, model, "qrqp")  # only its data Function is used (qrqp: cheap to build)
         self.prob, self.slots = qp.prob, S
         self.h_sp, self.a_sp = qp.conic.sparsity_in("h"), qp.conic.sparsity_in("a")
         self.nz, self.ng = qp.nz, qp.ng
         H, W = cfg.horizon, cfg.horizon + 1
-        names = ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0"]
-        shapes = [(8, W), (6, H), (8, W), (6, H), (8, S * W), (3, S * W), (8, 1)]
+        names = ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0", "obs"]
+        shapes = [(8, W), (6, H), (8, W), (6, H), (8, S * W), (3, S * W), (8, 1), (4, cfg.obstacle_slots)]
         args = [ca.MX.sym(nm, *sh) for nm, sh in zip(names, shapes)]
         h, g, a, lba, uba, c0 = qp.data(*args)
         # expanded to SX: one flat instruction list per vehicle, no MX virtual-machine overhead
@@ -161,6 +161,7 @@ class DistributedBackend:
         self.shift = np.concatenate([off_z + np.arange(mem.size)[:, None] * loc.nz + loc.prob.shift[None]
                                      for mem, loc, off_z, _ in self.groups], axis=None).ravel()
         self.reach = (cfg.d_min or 0.0) + 2.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts * cfg.horizon
+        self.obstacle_reach = float(np.linalg.norm(cfg.v_max)) * cfg.ts * cfg.horizon  # (static obstacles)
         self.build_time = time.perf_counter() - t0
         log.debug("distributed backend: %d vehicles in %d groups, %d vars, built in %.3f s", n,
                   len(self.groups), self.nz, self.build_time)
@@ -191,16 +192,21 @@ class DistributedBackend:
         return out
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
-              ubar: np.ndarray, sweeps: int = 1, damping: float = 1.0) -> dict[str, Any]:
+              ubar: np.ndarray, sweeps: int = 1, damping: float = 1.0,
+              obstacles: np.ndarray | None = None) -> dict[str, Any]:
         """``sweeps`` Jacobi sweeps around the linearisation (xbar, ubar); the first sweep's
-        neighbour predictions are xbar itself (the shifted previous plans)."""
+        neighbour predictions are xbar itself (the shifted previous plans). ``obstacles`` (k, 4):
+        each vehicle's nearest cfg.obstacle_slots within reach enter its local problem (how many
+        more were within reach: the result's "obstacles_left")."""
         n, H = self.n, self.cfg.horizon
         W = H + 1
         e0 = dq.error(x0, xref[:, 0])
         e_hat = dq.error(xbar, xref)
         p_hat = dq.translation(xbar)
         e_hat[:, 0] = e0
-        extra = self._extra_slots(dq.translation(x0))
+        here = dq.translation(x0)
+        obs, left = obstacle_slots(here, obstacles, self.cfg.obstacle_slots, self.obstacle_reach)
+        extra = self._extra_slots(here)
         slots = [np.concatenate([self.nbrs[i], extra[i]]).astype(int) for i in range(n)]
         fixed = []
         for mem, loc, _, _ in self.groups:
@@ -218,7 +224,8 @@ class DistributedBackend:
                 if dummy.any():
                     ne[dummy] = 0.0
                     npos[dummy] = (p_hat[mem][:, None] + _DUMMY_OFFSET)[dummy]
-                args += base + [ne.reshape(-1, 8).T, npos.reshape(-1, 3).T, e0[mem].T]
+                args += base + [ne.reshape(-1, 8).T, npos.reshape(-1, 3).T, e0[mem].T,
+                                obs[mem].reshape(-1, 4).T]
             h, g, a, lba, uba, c0 = self.data(*args)
             kw: dict[str, Any] = dict(h=ca.DM(self.h_sp, h), g=g, a=ca.DM(self.a_sp, a), lba=lba, uba=uba,
                                       lbx=self.lbz, ubx=self.ubz)
@@ -259,7 +266,8 @@ class DistributedBackend:
         if not ok:
             self.reset()
         x = dq.mul(xref, dq.conj(dq.IDENTITY - E))
-        return {"ok": ok, "status": status, "x": x, "u": U, "slack": slack, "cost": cost, "iterations": it}
+        return {"ok": ok, "status": status, "x": x, "u": U, "slack": slack, "cost": cost, "iterations": it,
+                "obstacles_left": left}
 
 
 __all__ = ["DistributedBackend", "LocalSolver", "LocalKey", "SEP_SLOTS"]

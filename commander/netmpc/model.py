@@ -35,6 +35,15 @@ class VehicleModel:
         )
         self.pos = ca.Function("dq_pos", [x], [p, ca.jacobian(p, x)], ["x"], ["p", "J"])
         self._maps: dict[tuple[str, int], ca.Function] = {}
+        self._functions: dict[str, ca.Function] = {}
+
+    def function(self, name: str, make: Callable[[], ca.Function]) -> ca.Function:
+        """The Function ``make()`` for this model under ``name``, made once: each problem of an
+        active subset, built inside a tick after a dropout, then reuses its compiled loop
+        (``Batched``) instead of writing its C source again (~20 ms a Function)."""
+        if name not in self._functions:
+            self._functions[name] = make()
+        return self._functions[name]
 
     def mapped(self, name: str, count: int) -> ca.Function:
         """``name`` ("step", "lin", "pos") mapped over ``count`` columns (cached)."""
@@ -124,7 +133,7 @@ class Batched:
         self._fn, self._count = fn, int(np.prod(lead))
         self.ins = [np.zeros((*lead, fn.numel_in(i))) for i in range(fn.n_in())]
         self.outs = [np.zeros((*lead, fn.numel_out(j))) for j in range(fn.n_out())]
-        self._kernel = pointwise.kernel(fn)  # (compiling in the background from now)
+        self._kernel = _kernel(fn)  # (compiling in the background from now)
         self._eval: Callable[[], Any] | None = None
         self._buf: Any = None  # CasADi's buffer when its virtual machine runs it
 
@@ -157,6 +166,16 @@ class Batched:
                 buf[:] = a
         (self._eval or self._evaluator())()
         return self.outs
+
+
+_KERNELS: dict[int, tuple[ca.Function, Any]] = {}  # id(fn) -> (fn, kernel): fn kept, so its id stays its own
+
+
+def _kernel(fn: ca.Function) -> Any:
+    """pointwise.kernel(fn), once per Function object (writing its source out is the cost)."""
+    if id(fn) not in _KERNELS:
+        _KERNELS[id(fn)] = (fn, pointwise.kernel(fn))
+    return _KERNELS[id(fn)][1]
 
 
 @functools.cache

@@ -13,9 +13,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from commander import dq
+
 from .config import MpcConfig
 from .model import VehicleModel
-from .problem import Layout, build_problem
+from .problem import Layout, build_problem, obstacle_slots
 
 log = logging.getLogger(__name__)
 
@@ -24,7 +26,7 @@ IPOPT_OPTIONS: dict[str, Any] = {
     "ipopt.acceptable_tol": 1e-8, "ipopt.max_iter": 500, "error_on_fail": False,
 }
 
-_PARAMS = ["x0", "xref", "uref", "nbr_x", "nbr_xref"]
+_PARAMS = ["x0", "xref", "uref", "nbr_x", "nbr_xref", "obs"]
 
 
 class NlpBackend:
@@ -48,12 +50,16 @@ class NlpBackend:
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
               ubar: np.ndarray, nbr_x: np.ndarray | None = None,
-              nbr_xref: np.ndarray | None = None) -> dict[str, Any]:
-        """Solve from a warm start (previous solution shifted, else xbar/ubar)."""
-        m = self.lay.n_nbr
+              nbr_xref: np.ndarray | None = None, obstacles: np.ndarray | None = None) -> dict[str, Any]:
+        """Solve from a warm start (previous solution shifted, else xbar/ubar); ``obstacles``
+        (n, n_obs, 4) each vehicle's obstacle slots (problem.obstacle_slots; None: all unused)."""
+        m, K = self.lay.n_nbr, self.lay.n_obs
+        if K and obstacles is None:
+            obstacles = obstacle_slots(dq.translation(x0), None, K, 0.0)[0]
         parts = [x0.T, xref.reshape(-1, 8).T, uref.reshape(-1, 6).T,
                  np.zeros((8, 0)) if not m else nbr_x.reshape(-1, 8).T,
-                 np.zeros((8, 0)) if not m else nbr_xref.reshape(-1, 8).T]
+                 np.zeros((8, 0)) if not m else nbr_xref.reshape(-1, 8).T,
+                 np.zeros((4, 0)) if not K else obstacles.reshape(-1, 4).T]
         p = np.concatenate([np.asarray(a).ravel(order="F") for a in parts])
         lbx = self.prob.lbz.copy()
         ubx = self.prob.ubz.copy()

@@ -44,6 +44,7 @@ class Layout:
     edges: tuple[tuple[int, int, float], ...] = ()  # (a, b, weight) formation edges, a own
     range_pairs: tuple[tuple[int, int], ...] = ()  # |p_a - p_b| <= d_max, a own
     sep_pairs: tuple[tuple[int, int], ...] = ()  # |p_a - p_b| >= d_min, a own
+    n_obs: int = 0  # obstacle slots per own vehicle: |p_i - c| >= r, (c, r) a parameter per slot
 
 
 @dataclass
@@ -92,11 +93,12 @@ class _Variables:
 def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -> Problem:
     """Cost and constraints for ``lay`` (see module docstring). Parameters, by name:
 
-    x0 (8, n_own), xref (8, n_own (H+1)), uref (6, n_own H), nbr_x and nbr_xref (8, n_nbr (H+1));
+    x0 (8, n_own), xref (8, n_own (H+1)), uref (6, n_own H), nbr_x and nbr_xref (8, n_nbr (H+1)),
+    obs (4, n_own n_obs) the obstacle slots (as build_linear_problem's);
     in "linear" mode also xbar (8, n_own (H+1)), ubar (6, n_own H), f (8, n_own H),
     A (8, 8 n_own H), B (8, 6 n_own H). Columns are vehicle-major: column i (H+1) + k.
     """
-    H, n, m = cfg.horizon, lay.n_own, lay.n_nbr
+    H, n, m, K = cfg.horizon, lay.n_own, lay.n_nbr, lay.n_obs
     W = H + 1
     linear = mode == "linear"
     P = {
@@ -105,6 +107,7 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
         "uref": ca.SX.sym("uref", 6, n * H),
         "nbr_x": ca.SX.sym("nbr_x", 8, m * W),
         "nbr_xref": ca.SX.sym("nbr_xref", 8, m * W),
+        "obs": ca.SX.sym("obs", 4, n * K),
     }
     if linear:
         P.update(
@@ -124,6 +127,7 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
     U = [[ca.SX.sym(f"u{i}_{k}", 6) for k in range(H)] for i in range(n)]
     Sb = [[ca.SX.sym(f"sb{i}_{k}") for k in range(W)] for i in range(n)] if box else None
     Sp = [[ca.SX.sym(f"sp{j}_{k}") for k in range(W)] for j in range(len(pairs))]
+    So = [[ca.SX.sym(f"so{j}_{k}") for k in range(W)] for j in range(n * K)]
     zv = _Variables()
     add = zv.add
     ix = np.zeros((n, W, 8), int)
@@ -143,6 +147,8 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
                     isl.extend(add(Sb[i][k], 0.0, INF))
             for j in range(len(pairs)):
                 isl.extend(add(Sp[j][k], 0.0, INF))
+            for j in range(n * K):
+                isl.extend(add(So[j][k], 0.0, INF))
     z = ca.vertcat(*zv.syms)
 
     # ---- helpers on own / neighbour slots
@@ -185,6 +191,7 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
             J += cfg.r * ca.sumsqr(du)
     slacks = [Sb[i][k] for i in range(n) for k in range(1, W)] if box else []
     slacks += [Sp[j][k] for j in range(len(pairs)) for k in range(1, W)]
+    slacks += [So[j][k] for j in range(n * K) for k in range(1, W)]
     if slacks:
         s = ca.vertcat(*slacks)
         J += cfg.slack_weight * ca.sum1(s) + 1e-6 * ca.sumsqr(s)  # tiny quadratic keeps H PD
@@ -232,6 +239,16 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
                 con(dist - Sp[j][k], -INF, cfg.d_max)
             if (a, b) in sep and cfg.d_min is not None:
                 con(dist + Sp[j][k], cfg.d_min, INF)
+        for i in range(n):
+            for j in range(K):
+                c, r = P["obs"][:3, i * K + j], P["obs"][3, i * K + j]
+                d = pos(i, k) - c
+                if linear:
+                    db = pos_bar(i, k) - c
+                    dist = ca.dot(db, d) / ca.sqrt(ca.sumsqr(db) + 1e-12)
+                else:
+                    dist = ca.sqrt(ca.sumsqr(d) + 1e-12)
+                con(dist - r + So[i * K + j][k], 0.0, INF)
     g = ca.vertcat(*gv.syms) if gv.syms else ca.SX(0, 1)
 
     # ---- shift map: variable of stage k <- same variable of stage k+1 (last stage repeated)
@@ -245,13 +262,37 @@ def build_problem(cfg: MpcConfig, lay: Layout, model: VehicleModel, mode: str) -
                    np.array(zv.ub, float), ix, iu, np.array(isl, int), shift)
 
 
-def layout_for(adjacency: np.ndarray, pin: np.ndarray, sep_pairs: tuple[tuple[int, int], ...] = ()) -> Layout:
+def layout_for(adjacency: np.ndarray, pin: np.ndarray, sep_pairs: tuple[tuple[int, int], ...] = (),
+               n_obs: int = 0) -> Layout:
     """Centralised layout (no neighbours) from a (sub)graph's adjacency and pin weights."""
     n = adjacency.shape[0]
     edges = tuple((a, b, float(adjacency[a, b])) for a in range(n) for b in range(a + 1, n)
                   if adjacency[a, b] != 0)
     return Layout(n_own=n, pin=tuple(float(p) for p in pin), edges=edges,
-                  range_pairs=tuple((a, b) for a, b, _ in edges), sep_pairs=tuple(sep_pairs))
+                  range_pairs=tuple((a, b) for a, b, _ in edges), sep_pairs=tuple(sep_pairs), n_obs=n_obs)
+
+
+DUMMY_OBSTACLE = np.array([1e3, 0.0, 0.0, 0.0])  # an unused obstacle slot: a point 1 km from its vehicle
+
+
+def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray | None, slots: int,
+                   reach: float) -> tuple[np.ndarray, int]:
+    """(m, slots, 4) per vehicle (positions ``pos`` (m, 3)) the nearest ``slots`` obstacles [x,
+    y, z, r] whose surface is within ``reach``, nearest first, unused slots a point 1 km away
+    (never binding: the sparsity stays fixed); and how many within reach had no slot."""
+    out = np.broadcast_to(DUMMY_OBSTACLE, (len(pos), slots, 4)).copy()
+    out[..., :3] += pos[:, None]
+    if obstacles is None or not len(obstacles):
+        return out, 0
+    d = pos[:, None] - obstacles[None, :, :3]
+    gap = np.sqrt(np.vecdot(d, d)) - obstacles[:, 3]  # (m, k) to each surface
+    near = gap < reach
+    left = int(np.maximum(near.sum(axis=1) - slots, 0).sum())
+    order = np.argsort(np.where(near, gap, np.inf), axis=1)[:, :slots]
+    take = np.take_along_axis(near, order, axis=1)  # (m, <= slots)
+    i, j = np.nonzero(take)
+    out[i, j] = obstacles[order[i, j]]
+    return out, left
 
 
 def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
@@ -263,9 +304,11 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
     constraints at k+1, which are written through stage k (p_{k+1} = Pa e_k + Pb u_k + pc). Rows:
     [gap_0 con_0 | ... | gap_{H-1} con_{H-1}], gap_k: Ae e_k + Be u_k + ce - e_{k+1} = 0.
     Parameters (columns i H + k): Ae, Be, ce, Pa, Pb, pc, pb1, uref; neighbours: nbr_e (8, m (H+1))
-    their predicted errors, nbr_p (3, m (H+1)) their predicted positions.
+    their predicted errors, nbr_p (3, m (H+1)) their predicted positions; obstacles: obs (4,
+    n n_obs), column i n_obs + j vehicle i's slot j [c; r] (kept out of: a half-space from the
+    linearisation point's position, like the pairs', with a slack per stage of its own).
     """
-    H, n, m = cfg.horizon, lay.n_own, lay.n_nbr
+    H, n, m, K = cfg.horizon, lay.n_own, lay.n_nbr, lay.n_obs
     W = H + 1
     P = {
         "Ae": ca.SX.sym("Ae", 8, 8 * n * H), "Be": ca.SX.sym("Be", 8, 6 * n * H),
@@ -273,7 +316,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
         "Pb": ca.SX.sym("Pb", 3, 6 * n * H), "pc": ca.SX.sym("pc", 3, n * H),
         "pb1": ca.SX.sym("pb1", 3, n * H), "uref": ca.SX.sym("uref", 6, n * H),
         "nbr_e": ca.SX.sym("nbr_e", 8, m * W), "nbr_p": ca.SX.sym("nbr_p", 3, m * W),
-        "e0": ca.SX.sym("e0", 8, n),
+        "e0": ca.SX.sym("e0", 8, n), "obs": ca.SX.sym("obs", 4, n * K),
     }
     box = cfg.z_min is not None or cfg.geofence is not None
     pairs = sorted(set(lay.range_pairs if cfg.d_max is not None else ()) |
@@ -294,6 +337,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
     # variables instead of 5 n + n_pairs, which is what the Riccati cost of hpipm grows with
     sbk = [ca.SX.sym(f"sb_{k}") for k in range(H)]
     spk = [ca.SX.sym(f"sp_{k}") for k in range(H)]
+    sok = [ca.SX.sym(f"so_{k}") for k in range(H)]
     Sb = [sbk for _ in range(n)] if box else None
     Sp = [spk for _ in range(len(pairs))]
     zv = _Variables()
@@ -313,6 +357,8 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
                 isl.extend(add(sbk[k], 0.0, INF))
             if pairs:
                 isl.extend(add(spk[k], 0.0, INF))
+            if K:
+                isl.extend(add(sok[k], 0.0, INF))
     z = ca.vertcat(*zv.syms)
 
     def err(a, k):
@@ -332,7 +378,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
         for k in range(H):
             du = U[i][k] - P["uref"][:, _col(i, k, H)] if cfg.input_cost == "deviation" else U[i][k]
             J += cfg.r * ca.sumsqr(du)
-    slacks = (sbk if box else []) + (spk if pairs else [])
+    slacks = (sbk if box else []) + (spk if pairs else []) + (sok if K else [])
     if slacks:
         s = ca.vertcat(*slacks)
         J += cfg.slack_weight * ca.sum1(s) + 1e-6 * ca.sumsqr(s)  # tiny quadratic keeps H PD
@@ -378,13 +424,18 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout) -> Problem:
                 con(dist - Sp[j][k], -INF, cfg.d_max)
             if (a, b) in sep and cfg.d_min is not None:
                 con(dist + Sp[j][k], cfg.d_min, INF)
+        for i in range(n):
+            for j in range(K):
+                c, r = P["obs"][:3, i * K + j], P["obs"][3, i * K + j]
+                nb = pbar1[i] - c
+                con(ca.dot(nb, pos1[i] - c) / ca.sqrt(ca.sumsqr(nb) + 1e-12) - r + sok[k], 0.0, INF)
     g = ca.vertcat(*gv.syms)
     shift = np.arange(zv.count)
     for i in range(n):
         shift[ix[i, 1:-1].ravel()] = ix[i, 2:].ravel()
         shift[iu[i, :-1][:, free].ravel()] = iu[i, 1:][:, free].ravel()
     rows_at.append(gv.count)
-    nsl = int(box) + int(bool(pairs))
+    nsl = int(box) + int(bool(pairs)) + int(K > 0)
     ocp = {"N": [H], "nx": [0] + [8 * n] * H, "nu": [n * free.size + nsl] * H + [0],
            "ng": [rows_at[k + 1] - rows_at[k] - 8 * n for k in range(H)] + [0]}
     return Problem(z, P, J, g, np.array(gv.lb, float), np.array(gv.ub, float), np.array(zv.lb, float),

@@ -24,7 +24,7 @@ from commander import dq
 
 from .config import MpcConfig
 from .model import VehicleModel, error_state_linearisation
-from .problem import Layout, Problem, build_linear_problem
+from .problem import Layout, Problem, build_linear_problem, obstacle_slots
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ class QpBackend:
         hess, grad = ca.hessian(prob.cost, z)
         Acon = ca.jacobian(prob.g, z)
         g0 = ca.substitute(prob.g, z, zero)
-        names = ["Ae", "Be", "ce", "Pa", "Pb", "pc", "pb1", "uref", "nbr_e", "nbr_p", "e0"]
+        names = ["Ae", "Be", "ce", "Pa", "Pb", "pc", "pb1", "uref", "nbr_e", "nbr_p", "e0", "obs"]
         outs = [hess, ca.substitute(grad, z, zero), Acon, prob.lbg - g0, prob.ubg - g0,
                 ca.substitute(prob.cost, z, zero)]
         assemble = ca.Function("qp_assemble", [P[k] for k in names], outs, names,
@@ -75,13 +75,14 @@ class QpBackend:
         xref, uref = ca.MX.sym("xref", 8, n * W), ca.MX.sym("uref", 6, n * H)
         nbr_e, nbr_p = ca.MX.sym("nbr_e", 8, m * W), ca.MX.sym("nbr_p", 3, m * W)
         e0 = ca.MX.sym("e0", 8, n)
+        obs = ca.MX.sym("obs", 4, n * lay.n_obs)
         now = [i * W + k for i in range(n) for k in range(H)]
         nxt = [i * W + k + 1 for i in range(n) for k in range(H)]
         lin = model.mapped_fn(error_state_linearisation(model), n * H)
         res = lin(xbar[:, now], ubar, xbar[:, nxt], xref[:, now], xref[:, nxt])
-        out = assemble(*res, uref, nbr_e, nbr_p, e0)
-        self.data = ca.Function("qp_data", [xbar, ubar, xref, uref, nbr_e, nbr_p, e0], list(out),
-                                ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0"],
+        out = assemble(*res, uref, nbr_e, nbr_p, e0, obs)
+        self.data = ca.Function("qp_data", [xbar, ubar, xref, uref, nbr_e, nbr_p, e0, obs], list(out),
+                                ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0", "obs"],
                                 ["h", "g", "a", "lba", "uba", "c0"])
         opts = dict(SOLVER_OPTIONS.get(self.solver_name, {}))
         if self.solver_name == "hpipm":
@@ -93,7 +94,7 @@ class QpBackend:
         self.z: np.ndarray | None = None  # warm start (previous solution), lam_x, lam_a
         self.lam_x = np.zeros(self.nz)
         self.lam_a = np.zeros(self.ng)
-        self._empty8, self._empty3 = np.zeros((8, 0)), np.zeros((3, 0))
+        self._empty8, self._empty3, self._empty4 = np.zeros((8, 0)), np.zeros((3, 0)), np.zeros((4, 0))
         self.build_time = time.perf_counter() - t0
         log.debug("qp backend %s: %d vars, %d rows, built in %.3f s", self.solver_name, self.nz, self.ng,
                   self.build_time)
@@ -105,14 +106,20 @@ class QpBackend:
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
               ubar: np.ndarray, nbr_e: np.ndarray | None = None,
-              nbr_p: np.ndarray | None = None) -> dict[str, Any]:
+              nbr_p: np.ndarray | None = None, obstacles: np.ndarray | None = None) -> dict[str, Any]:
         """One RTI step. Arrays (n, H+1, 8) / (n, H, 6) / (n, 8); neighbours' predicted errors
-        (m, H+1, 8) and positions (m, H+1, 3). Returns the plan (poses) and stats."""
+        (m, H+1, 8) and positions (m, H+1, 3); ``obstacles`` (n, n_obs, 4) each vehicle's
+        obstacle slots (problem.obstacle_slots; None: all unused). Returns the plan (poses) and
+        stats."""
         ne = self._empty8 if not self.lay.n_nbr else nbr_e.reshape(-1, 8).T
         npos = self._empty3 if not self.lay.n_nbr else nbr_p.reshape(-1, 3).T
+        K = self.lay.n_obs
+        if K and obstacles is None:
+            obstacles = obstacle_slots(dq.translation(x0), None, K, 0.0)[0]
+        obs = obstacles.reshape(-1, 4).T if K else self._empty4
         e0 = dq.error(x0, xref[:, 0])
         h, g, a, lba, uba, c0 = self.data(xbar.reshape(-1, 8).T, ubar.reshape(-1, 6).T,
-                                          xref.reshape(-1, 8).T, uref.reshape(-1, 6).T, ne, npos, e0.T)
+                                          xref.reshape(-1, 8).T, uref.reshape(-1, 6).T, ne, npos, e0.T, obs)
         if self.z is not None:
             zw = self.z[self.prob.shift]
         else:

@@ -21,6 +21,10 @@ IEEE T-RO 2017). D is linear in the velocity for two motions, and both are held:
   M(w) = integral over the tick of exp(t [w]x), which bends off the straight line when the
   vehicle turns (8.5 cm per tick at 1 rad/s and 4 m/s); rows only for turning vehicles.
 
+Obstacles (spheres [x, y, z, r]: vehicles outside the problem, on stale data or flown by a
+pilot) get the same condition for one moving vehicle, h = |p_a - c| - r:
+-u^T D_a >= -rate Ts max(h, 0) with u = (p_a - c) / |p_a - c|.
+
 Zero velocities meet every row, so the QP is always feasible in exact arithmetic. The MPC's
 plan is left as it is; the next tick re-plans from where the vehicles are. One small sparse
 QP over the 3 n velocities; when the MPC's velocities already satisfy every row (the
@@ -80,20 +84,25 @@ class SeparationFilter:
     Only the vehicles of working rows are variables: the objective is separable, so every other
     vehicle's optimum is its own velocity, which the rows outside the set are then checked at."""
 
-    def __init__(self, n: int, d_min: float, v_max: np.ndarray, rate: float, reach: float, ts: float) -> None:
+    def __init__(self, n: int, d_min: float | None, v_max: np.ndarray, rate: float, reach: float,
+                 ts: float) -> None:
+        """``d_min`` None: no pair rows (obstacles only)."""
         self.n, self.d_min, self.rate, self.reach, self.ts = n, d_min, rate, reach, ts
         self.vmax = np.broadcast_to(np.asarray(v_max, float), (n, 3)).copy()  # (plain arrays: faster ufuncs)
         self._vmin = -self.vmax
-        self._a, self._b = np.triu_indices(n, 1)
+        self._top_speed = float(np.sqrt(np.vecdot(self.vmax, self.vmax).max())) if n else 0.0
+        self._a, self._b = np.triu_indices(n if d_min is not None else 0, 1)
         self._settings = clarabel.DefaultSettings()
         self._settings.verbose = False
         # the objective is |v - v_mpc|^2: a duality gap of g leaves v off by ~sqrt(g)
         self._settings.tol_gap_abs = self._settings.tol_gap_rel = 1e-12
         self.solves = 0  # ticks on which the MPC's velocities had to be changed
 
-    def __call__(self, p: np.ndarray, v: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-        """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min; ``p`` (n, 3) positions,
-        ``w`` (n, 3) the angular velocities sent with them (None: no vehicle turns)."""
+    def __call__(self, p: np.ndarray, v: np.ndarray, w: np.ndarray | None = None,
+                 obstacles: np.ndarray | None = None) -> np.ndarray:
+        """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min and each vehicle out of
+        the ``obstacles`` (k, 4) spheres [x, y, z, r] (None: none); ``p`` (n, 3) positions, ``w``
+        (n, 3) the angular velocities sent with them (None: no vehicle turns)."""
         n, ts = self.n, self.ts
         v0 = np.minimum(np.maximum(v, self._vmin), self.vmax)
         d = p.take(self._a, 0) - p.take(self._b, 0)
@@ -105,7 +114,9 @@ class SeparationFilter:
         # the largest spin (bounds from scalars: no per-vehicle pass in the steady state)
         spin_max = 0.0 if spin2 is None else math.sqrt(spin2.max())
         fastest = 2.0 * math.sqrt(speed2.max()) * (1.0 + 0.5 * ts * spin_max)
-        if self.rate * (math.sqrt(dist2.min()) - self.d_min) >= fastest:
+        obs = None if obstacles is None or not len(obstacles) else _obstacle_gaps(p, obstacles)
+        pairs_clear = not dist2.size or self.rate * (math.sqrt(dist2.min()) - self.d_min) >= fastest
+        if pairs_clear and (obs is None or self.rate * float(obs[0].min()) >= 0.5 * fastest):
             return v0
         spin = np.zeros(n) if w is None else np.sqrt(spin2)  # |w| per vehicle
         bend = 0.5 * ts * spin * np.sqrt(speed2)
@@ -113,21 +124,35 @@ class SeparationFilter:
         a, b = self._a[near], self._b[near]
         dist = np.sqrt(dist2[near])
         unit = d[near] / np.maximum(dist, 1e-9)[:, None]
-        bound = self.rate * np.maximum(dist - self.d_min, 0.0)  # closing speed allowed, per row
+        bound = self.rate * np.maximum(dist - self.d_min, 0.0) if self.d_min is not None else dist
         closing = np.vecdot(unit, v0[b] - v0[a])  # -u^T (v_a - v_b), straight
-        if np.all(closing + bend[a] + bend[b] <= bound):  # both motions safe as they are (steady state)
-            return v0
+        # obstacle rows: one vehicle each (its partner column: itself, coefficient 0); those any
+        # velocity in the box could violate (the solution's, not only the MPC's, must be checked)
+        zero = np.zeros((0, 3))
+        oa, ounit, obound = np.zeros(0, int), zero, np.zeros(0)
+        if obs is not None:
+            gap, towards = obs
+            oi, oo = np.nonzero(self.rate * gap < self._top_speed * (1.0 + 0.5 * ts * spin_max))
+            oa, ounit = oi, towards[oi, oo]
+            obound = self.rate * np.maximum(gap[oi, oo], 0.0)
+        oclosing = -np.vecdot(ounit, v0[oa])
+        if np.all(closing + bend[a] + bend[b] <= bound) and np.all(oclosing + bend[oa] <= obound):
+            return v0  # both motions safe as they are (steady state)
         # straight rows: coefficients on (v_a, v_b) of the closing speed -u^T (D_a - D_b) / ts
-        ca, cb, ra, rb, lim = -unit, unit, a, b, bound
+        ca, cb = np.concatenate([-unit, -ounit]), np.concatenate([unit, np.zeros_like(ounit)])
+        ra, rb, lim = np.concatenate([a, oa]), np.concatenate([b, oa]), np.concatenate([bound, obound])
         turn = np.flatnonzero((spin[a] > 0) | (spin[b] > 0))
-        if turn.size:
+        oturn = np.flatnonzero(spin[oa] > 0)
+        if turn.size or oturn.size:
             assert w is not None
             m = held_twist_displacement(w, ts) / ts  # (n, 3, 3)
             ua = np.einsum("rij,ri->rj", m[a[turn]], unit[turn])  # M_a^T u
             ub = np.einsum("rij,ri->rj", m[b[turn]], unit[turn])
-            ca, cb = np.concatenate([ca, -ua]), np.concatenate([cb, ub])
-            ra, rb, lim = np.concatenate([ra, a[turn]]), np.concatenate([rb, b[turn]]), \
-                np.concatenate([lim, bound[turn]])
+            uo = np.einsum("rij,ri->rj", m[oa[oturn]], ounit[oturn])
+            ca, cb = np.concatenate([ca, -ua, -uo]), np.concatenate([cb, ub, np.zeros_like(uo)])
+            ra = np.concatenate([ra, a[turn], oa[oturn]])
+            rb = np.concatenate([rb, b[turn], oa[oturn]])
+            lim = np.concatenate([lim, bound[turn], obound[oturn]])
 
         def excess(x: np.ndarray) -> np.ndarray:
             return np.vecdot(ca, x[ra]) + np.vecdot(cb, x[rb]) - lim
@@ -159,5 +184,13 @@ class SeparationFilter:
         log.warning("separation filter found no velocities meeting every row (Clarabel: %s, %d rows "
                     "working): the vehicles of its rows hover", sol.status, int(working.sum()))
         out = v0.copy()
-        out[np.unique(np.concatenate([a, b]))] = 0.0
+        out[np.unique(np.concatenate([ra, rb]))] = 0.0
         return out
+
+
+def _obstacle_gaps(p: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(gap (n, k), unit (n, k, 3)): each vehicle's distance to each obstacle's surface and the
+    direction from its centre to the vehicle."""
+    d = p[:, None, :] - obstacles[None, :, :3]
+    dist = np.sqrt(np.vecdot(d, d))
+    return dist - obstacles[:, 3], d / np.maximum(dist, 1e-9)[..., None]
