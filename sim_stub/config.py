@@ -12,11 +12,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from commander.identify import AxisModel
+
 # Rates in Hz of *simulated* time, keyed by MAVLink message id.
 HEARTBEAT, SYS_STATUS, GPS_RAW_INT, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 24, 30, 31
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN = 32, 33, 49
 BATTERY_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, AUTOPILOT_VERSION = 147, 245, 242, 148
 ODOMETRY = 331
+SYSTEM_TIME, SCALED_PRESSURE, SERVO_OUTPUT_RAW, VFR_HUD = 2, 29, 36, 74
+ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, HIGHRES_IMU, TIMESYNC = 83, 85, 105, 111
+ALTITUDE, VIBRATION = 141, 241
 
 DEFAULT_STREAMS: dict[int, float] = {
     HEARTBEAT: 1.0,
@@ -33,6 +38,41 @@ DEFAULT_STREAMS: dict[int, float] = {
     GPS_GLOBAL_ORIGIN: 0.2,
 }
 
+# What real PX4 v1.16 SIH streams on its API link, per PX4 second: one vehicle of
+# px4-sih-v1.16/hexagon-flight/flight.tlog (`python -m sim_stub.fit_response`; ATTITUDE,
+# ATTITUDE_QUATERNION, LOCAL_POSITION_NED and GLOBAL_POSITION_INT from the 1.1 s before the commander
+# changed them). Left out: DISTANCE_SENSOR, POSITION_TARGET_GLOBAL_INT, ESTIMATOR_STATUS, PING,
+# MISSION_CURRENT, OPEN_DRONE_ID_* (nothing the stub has a value for).
+PX4_STREAMS: dict[int, float] = {
+    ATTITUDE: 100.0,
+    ATTITUDE_QUATERNION: 50.0,
+    GLOBAL_POSITION_INT: 50.0,
+    HIGHRES_IMU: 50.0,
+    LOCAL_POSITION_NED: 30.0,
+    ODOMETRY: 30.0,
+    VFR_HUD: 10.0,
+    ALTITUDE: 10.0,
+    TIMESYNC: 10.0,
+    ATTITUDE_TARGET: 10.0,
+    POSITION_TARGET_LOCAL_NED: 10.0,
+    SERVO_OUTPUT_RAW: 10.0,
+    GPS_RAW_INT: 8.0,
+    SYS_STATUS: 5.0,
+    EXTENDED_SYS_STATE: 5.0,
+    HEARTBEAT: 1.0,
+    SYSTEM_TIME: 1.0,
+    SCALED_PRESSURE: 1.0,
+    HOME_POSITION: 0.5,
+    BATTERY_STATUS: 0.5,
+    VIBRATION: 0.5,
+}
+
+# PX4's velocity answer to offboard velocity setpoints, fitted on the position-derived velocity of
+# px4-sih-v1.16/step-responses: `python -m sim_stub.fit_response` prints these lines (docs/stub.md).
+PX4_XY = AxisModel(gain=1.047, tau=0.503, slow_share=0.240, tau_slow=19.97, delay=0.114)
+PX4_Z = AxisModel(gain=1.021, tau=0.166, slow_share=0.171, tau_slow=5.78, delay=0.081)
+PX4_YAW = AxisModel(gain=0.964, tau=0.336, delay=0.121)
+
 # The GCS link (to 14550) carries a lighter set, like PX4's "normal" mavlink mode.
 GCS_STREAM_CAP_HZ = 10.0
 GCS_STREAMS_LEFT_OUT = (ODOMETRY,)  # an onboard (API link) stream
@@ -41,7 +81,10 @@ GCS_STREAMS_LEFT_OUT = (ODOMETRY,)  # an onboard (API link) stream
 @dataclass(frozen=True)
 class Profile:
     """Motion model parameters. ``ideal``: commanded velocity is the velocity (the paper's
-    pure kinematics). ``realistic``: first-order response, limits, tilt, wind, noise."""
+    pure kinematics). ``realistic``: first-order response, limits, tilt, wind, noise. ``px4``:
+    what real PX4 v1.16 SIH did (docs/stub.md): its fitted velocity response, its take-off that
+    stops roughly at the requested height, its vertical estimate drifting on the ground, its
+    message set and rates."""
 
     name: str = "ideal"
     tau: float = 0.0  # s, first-order velocity time constant (0 = instantaneous)
@@ -54,6 +97,14 @@ class Profile:
     vel_noise: float = 0.0  # m/s
     att_noise: float = 0.0  # rad
     tilt: bool = False  # attitude telemetry tilts with acceleration
+    # fitted response (xy, z, yaw rate) in place of tau / a_max / yaw_tau
+    response: tuple[AxisModel, AxisModel, AxisModel] | None = None
+    # NAV_TAKEOFF stops at this fraction of the requested height, drawn per vehicle from the seed
+    takeoff_spread: tuple[float, float] | None = None
+    # m, amplitude range (drawn per vehicle) of the vertical estimate's wander on the ground
+    z_drift: tuple[float, float] = (0.0, 0.0)
+    z_drift_period: float = 30.0  # s, the wander's slowest period
+    streams: tuple[tuple[int, float], ...] | None = None  # default streams (else DEFAULT_STREAMS)
 
 
 PROFILES: dict[str, Profile] = {
@@ -70,6 +121,18 @@ PROFILES: dict[str, Profile] = {
         vel_noise=0.03,
         att_noise=0.002,
         tilt=True,
+    ),
+    "px4": Profile(
+        name="px4",
+        v_max=12.0,
+        pos_noise=0.02,
+        vel_noise=0.03,
+        att_noise=0.002,
+        tilt=True,
+        response=(PX4_XY, PX4_Z, PX4_YAW),
+        takeoff_spread=(1.8 / 2.5, 3.0 / 2.5),  # takeoff-abort: 1.8-3.0 m for 2.5 m
+        z_drift=(0.4, 0.6),  # takeoff-abort: "GPS Vertical Pos Drift too high"
+        streams=tuple(PX4_STREAMS.items()),
     ),
 }
 
@@ -94,13 +157,21 @@ class StubConfig:
     api_ports: list[int] | None = None  # explicit destination port per vehicle (tests: free ports)
     gcs_local_port_base: int | None = None  # default: gcs_port + 4020 + i (PX4: 18570+i)
     physics_rate: float = 100.0  # Hz of simulated time, minimum
-    streams: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_STREAMS))
+    streams: dict[int, float] | None = None  # None: the profile's (DEFAULT_STREAMS, or PX4_STREAMS)
     params: dict[str, float] = field(default_factory=dict)  # PX4 parameter overrides
     boot_time: float = 2.0  # s simulated before pre-arm checks pass (PX4 SITL: ~5 s)
     offboard_warmup: float = 1.0  # s of >2 Hz setpoint stream before OFFBOARD is accepted
     battery_capacity_s: float = 1200.0  # s of hover flight from 100 % to 0 %
     seed: int | None = 0
     peer_timeout: float = 10.0  # wall s: forget a replying peer that went quiet
+
+    def __post_init__(self) -> None:
+        if self.streams is None:
+            try:
+                own = self.profile_obj().streams
+            except ValueError:
+                own = None  # an unknown profile is reported by Stub(), where it is used
+            self.streams = dict(own) if own is not None else dict(DEFAULT_STREAMS)
 
     def profile_obj(self) -> Profile:
         if isinstance(self.profile, Profile):

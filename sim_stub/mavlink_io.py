@@ -353,6 +353,7 @@ class MavlinkIO:
         t = st.sim_time()
         pos = ph.pos + ph.noise_p
         drift = np.array([v.faults.gps_offset(t) for v in st.vehicles])
+        drift[:, 2] += [v.est_z for v in st.vehicles]  # px4: the vertical estimate's drift
         spawn = st.spawn
         rel = pos - spawn
         local = np.stack([rel[:, 1], rel[:, 0], -rel[:, 2]], axis=1) + _ned(drift)
@@ -376,6 +377,7 @@ class MavlinkIO:
             "geo": geo,
             "rel_alt": pos[:, 2] + drift[:, 2] - st.home_enu_z(),  # drifts with alt (same estimate)
             "yawspeed": -ph.wz,
+            "acc_ned": _ned(ph.acc),
         }
 
     def pump(self) -> None:
@@ -601,6 +603,79 @@ def _autopilot_version(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
     )
 
 
+def _highres_imu(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    """Specific force in FRD (level-attitude approximation) and the barometer."""
+    a = s["acc_ned"][i]
+    yaw = float(s["yaw"][i])
+    c, sn = math.cos(yaw), math.sin(yaw)
+    ax, ay = c * a[0] + sn * a[1], -sn * a[0] + c * a[1]
+    alt = float(s["geo"][i][2])
+    press = 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588
+    return mavlink.MAVLink_highres_imu_message(
+        int(float(s["t"]) * 1e6), float(ax), float(ay), float(a[2] - 9.80665), 0.0, 0.0,
+        float(s["yawspeed"][i]), 0.21, 0.0, 0.42, float(press), 0.0, alt, 25.0, 0x1FFF, 0,
+    )
+
+
+def _vfr_hud(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    vv = s["vel_ned"][i]
+    gs = math.hypot(vv[0], vv[1])
+    hdg = int(math.degrees(float(s["yaw"][i])) % 360)
+    return mavlink.MAVLink_vfr_hud_message(
+        float(gs), float(gs), hdg, 50 if v.armed else 0, float(s["geo"][i][2]), float(-vv[2])
+    )
+
+
+def _altitude(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    amsl = float(s["geo"][i][2])
+    local = float(-s["local"][i][2])
+    rel = float(s["rel_alt"][i])
+    return mavlink.MAVLink_altitude_message(
+        int(float(s["t"]) * 1e6), amsl, amsl, local, rel, math.nan, math.nan
+    )
+
+
+def _timesync(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    """PX4 asks the other end for its clock (tc1 = 0) ten times a second."""
+    return mavlink.MAVLink_timesync_message(0, int(float(s["t"]) * 1e9))
+
+
+def _attitude_target(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    q = s["q"][i]
+    return mavlink.MAVLink_attitude_target_message(
+        _ms(s), 0, [float(c) for c in q], 0.0, 0.0, float(s["yawspeed"][i]), v.params["MPC_THR_HOVER"]
+    )
+
+
+def _position_target_local(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    sp = v.sp_vel if v.sp_kind in ("vel", "pos") else np.zeros(3)
+    return mavlink.MAVLink_position_target_local_ned_message(
+        _ms(s), mavlink.MAV_FRAME_LOCAL_NED, 0x5C7, 0.0, 0.0, 0.0,
+        float(sp[1]), float(sp[0]), float(-sp[2]), 0.0, 0.0, 0.0, 0.0, float(-v.sp_yawrate),
+    )
+
+
+def _servo_output(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    pwm = 1500 if v.armed else 900
+    return mavlink.MAVLink_servo_output_raw_message(
+        int(float(s["t"]) * 1e6) & 0xFFFFFFFF, 0, *([pwm] * 4 + [0] * 12)
+    )
+
+
+def _system_time(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    return mavlink.MAVLink_system_time_message(int(time.time() * 1e6), _ms(s))
+
+
+def _scaled_pressure(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    alt = float(s["geo"][i][2])
+    return mavlink.MAVLink_scaled_pressure_message(_ms(s), 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588, 0.0,
+                                                   2500, 0)
+
+
+def _vibration(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
+    return mavlink.MAVLink_vibration_message(int(float(s["t"]) * 1e6), 0.01, 0.01, 0.01, 0, 0, 0)
+
+
 BUILDERS = {
     C.HEARTBEAT: _heartbeat,
     C.SYS_STATUS: _sys_status,
@@ -615,5 +690,15 @@ BUILDERS = {
     C.GPS_GLOBAL_ORIGIN: _origin,
     C.BATTERY_STATUS: _battery,
     C.AUTOPILOT_VERSION: _autopilot_version,
+    C.HIGHRES_IMU: _highres_imu,
+    C.VFR_HUD: _vfr_hud,
+    C.ALTITUDE: _altitude,
+    C.TIMESYNC: _timesync,
+    C.ATTITUDE_TARGET: _attitude_target,
+    C.POSITION_TARGET_LOCAL_NED: _position_target_local,
+    C.SERVO_OUTPUT_RAW: _servo_output,
+    C.SYSTEM_TIME: _system_time,
+    C.SCALED_PRESSURE: _scaled_pressure,
+    C.VIBRATION: _vibration,
 }
 _ = (IN_AIR, LS_LANDING, LS_TAKEOFF)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from commander import dq
+from commander.identify import AxisModel, pole_factor
 from sim_stub.config import Profile
 
 G = 9.80665
@@ -75,6 +76,8 @@ class Physics:
         self.noise_a = np.zeros((n, 3))
         self._pos = dq.translation(self.x)
         self._yaw = dq.yaw(self.x)
+        if profile.response is not None:
+            self.response = Response(n, profile.response)
 
     # ----------------------------------------------------------------- read-outs
     @property
@@ -105,7 +108,11 @@ class Physics:
         v_old = self.v.copy()
         # --- velocity-command vehicles
         v_cmd = np.clip(np.nan_to_num(self.v_cmd), -self.v_lim, self.v_lim)
-        if p.tau > 0.0:
+        wz_cmd = np.nan_to_num(self.wz_cmd)
+        if p.response is not None:
+            v_resp, wz_resp = self.response.step(v_cmd, wz_cmd, dt, move)
+            dv = v_resp - self.v
+        elif p.tau > 0.0:
             dv = (v_cmd - self.v) * min(1.0, dt / p.tau)
         else:
             dv = v_cmd - self.v
@@ -129,8 +136,9 @@ class Physics:
         v_new = np.clip(v_new, -3.0 * self.v_lim - 5.0, 3.0 * self.v_lim + 5.0)
         v_new = np.where(move[:, None], v_new, 0.0)
         # --- yaw rate
-        wz_cmd = np.nan_to_num(self.wz_cmd)
-        if p.yaw_tau > 0.0:
+        if p.response is not None:
+            wz = wz_resp
+        elif p.yaw_tau > 0.0:
             wz = self.wz + (wz_cmd - self.wz) * min(1.0, dt / p.yaw_tau)
         else:
             wz = wz_cmd
@@ -145,6 +153,8 @@ class Physics:
         if below.any():
             pos[below, 2] = self.ground[below]
             v_new[below, 2] = np.maximum(v_new[below, 2], 0.0)
+            if p.response is not None:
+                self.response.ground(below)
             x[below] = dq.from_pose(pos[below], x[below, :4])
         self.x = dq.normalize(x)
         self.acc = (v_new - v_old) / dt
@@ -182,5 +192,91 @@ class Physics:
         """Teleport vehicle i (tests, resets)."""
         self.x[i] = dq.from_position_yaw(np.asarray(pos, float), np.asarray(yaw, float))
         self.v[i] = 0.0
+        if self.profile.response is not None:
+            self.response.reset(i)
         self._pos = dq.translation(self.x)
         self._yaw = dq.yaw(self.x)
+
+
+class Response:
+    """The fitted velocity response (commander.identify's model) of n vehicles, world ENU:
+    a dead time (a buffer of past commands), then a fast and a slow first-order pole per axis,
+    the fast one acceleration-limited over the horizontal plane. Same equations as
+    identify.simulate, vectorised over vehicles."""
+
+    def __init__(self, n: int, models: tuple[AxisModel, AxisModel, AxisModel]) -> None:
+        xy, z, yaw = models
+        self.models = models
+        # per column: east, north, up, yaw rate
+        cols = (xy, xy, z, yaw)
+        self.delay = np.array([m.delay for m in cols])
+        self.g_fast = np.array([m.gain * (1.0 - m.slow_share) for m in cols])
+        self.g_slow = np.array([m.gain * m.slow_share for m in cols])
+        self.tau = np.array([m.tau for m in cols])
+        self.tau_slow = np.array([m.tau_slow for m in cols])
+        self.acc = np.array([xy.acc_max, z.acc_max, yaw.acc_max])
+        self.fast = np.zeros((n, 4))
+        self.slow = np.zeros((n, 4))
+        size = max(8, int(np.ceil(max(self.delay.max(), 0.0) / 0.002)) + 8)
+        self.hist_t = np.full(size, -np.inf)  # ring buffer of past commands and their times
+        self.hist_u = np.zeros((size, n, 4))
+        self.head = -1
+        self.t = 0.0
+
+    def _delayed(self) -> np.ndarray:
+        """(n,4) the newest command at least `delay` old, per column."""
+        out = np.empty_like(self.fast)
+        order = (self.head - np.arange(len(self.hist_t))) % len(self.hist_t)  # newest first
+        times = self.hist_t[order]
+        for c in range(4):
+            k = np.nonzero(times <= self.t - self.delay[c] + 1e-9)[0]
+            out[:, c] = self.hist_u[order[k[0]], :, c] if len(k) else 0.0
+        return out
+
+    def step(
+        self, v_cmd: np.ndarray, wz_cmd: np.ndarray, dt: float, move: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if dt > 0 and len(self.hist_t) * dt < self.delay.max() + 2 * dt:
+            self._grow(int(np.ceil((self.delay.max() + 2 * dt) / dt)) + 8)
+        self.head = (self.head + 1) % len(self.hist_t)
+        self.hist_t[self.head] = self.t
+        self.hist_u[self.head, :, :3] = v_cmd
+        self.hist_u[self.head, :, 3] = wz_cmd
+        self.t += dt
+        u = self._delayed()
+        af = np.array([pole_factor(dt, t) for t in self.tau])
+        as_ = np.array([pole_factor(dt, t) for t in self.tau_slow])
+        df = (self.g_fast * u - self.fast) * af
+        for cols, lim in (((0, 1), self.acc[0]), ((2,), self.acc[1]), ((3,), self.acc[2])):
+            if np.isfinite(lim):
+                sl = list(cols)
+                mag = np.linalg.norm(df[:, sl], axis=1, keepdims=True)
+                scale = np.where(mag > lim * dt, lim * dt / np.maximum(mag, 1e-12), 1.0)
+                df[:, sl] = df[:, sl] * scale
+        self.fast += df
+        self.slow += (self.g_slow * u - self.slow) * as_
+        still = ~move
+        self.fast[still] = 0.0
+        self.slow[still] = 0.0
+        v = self.fast + self.slow
+        return v[:, :3].copy(), v[:, 3].copy()
+
+    def _grow(self, size: int) -> None:
+        """More history when the step got shorter than the buffer was sized for."""
+        order = (self.head - np.arange(len(self.hist_t)))[::-1] % len(self.hist_t)  # oldest first
+        t_old, u_old = self.hist_t[order], self.hist_u[order]
+        self.hist_t = np.full(size, -np.inf)
+        self.hist_u = np.zeros((size,) + u_old.shape[1:])
+        keep = min(size, len(t_old))
+        self.hist_t[:keep] = t_old[-keep:]
+        self.hist_u[:keep] = u_old[-keep:]
+        self.head = keep - 1
+
+    def ground(self, below: np.ndarray) -> None:
+        """On the ground the vertical answer cannot point down."""
+        self.fast[below, 2] = np.maximum(self.fast[below, 2], 0.0)
+        self.slow[below, 2] = np.maximum(self.slow[below, 2], 0.0)
+
+    def reset(self, i: int) -> None:
+        self.fast[i] = 0.0
+        self.slow[i] = 0.0

@@ -55,6 +55,8 @@ ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 ARM_FORCE_MAGIC = 21196
 HOLD_GAIN = 1.0  # 1/s, position-hold P gain
 SP_GAP_MAX = 0.5  # s: a setpoint stream must be faster than 2 Hz
+Z_WANDER = 0.03  # m, slow wander of the drifted vertical estimate around its amplitude
+Z_RISE = 0.5  # s, how soon after boot the vertical estimate has drifted
 
 
 def enu_to_ned(v: np.ndarray) -> np.ndarray:
@@ -128,6 +130,18 @@ class Vehicle:
             "setpoints_refused": 0,
         }
         self.statustexts: list[str] = []
+        # px4 profile: where NAV_TAKEOFF stops, and the vertical estimate's wander on the ground
+        prof = stub.physics.profile
+        seed = stub.config.seed if stub.config.seed is not None else 0
+        rng = np.random.default_rng([seed, self.sysid])
+        lo, hi = prof.takeoff_spread or (1.0, 1.0)
+        self.takeoff_factor = float(rng.uniform(lo, hi))
+        zlo, zhi = prof.z_drift
+        self.z_drift_amp = float(rng.uniform(zlo + Z_WANDER, zhi - Z_WANDER)) if zhi > 0 else 0.0
+        self.z_drift_sign = float(rng.choice([-1.0, 1.0]))
+        self.z_drift_phase = float(rng.uniform(0.0, 2 * math.pi))
+        self.ground_clock = 0.0  # s on the ground: the wander's clock (it stops in the air)
+        self.est_z = self._drift(0.0)  # m, vertical estimate minus truth (world up)
 
     # ------------------------------------------------------------------ views
     @property
@@ -181,6 +195,19 @@ class Vehicle:
         log.info("vehicle %d: %s", self.sysid, msg)
         self.stub.io.statustext(self, msg, severity)
 
+    def _drift(self, tg: float) -> float:
+        """Vertical estimate error after tg s on the ground: a quick rise to the vehicle's
+        amplitude ("GPS Vertical Pos Drift too high") and a slow wander around it."""
+        if self.z_drift_amp <= 0.0:
+            return 0.0
+        period = self.stub.physics.profile.z_drift_period
+        wander = Z_WANDER * math.sin(2 * math.pi * tg / period + self.z_drift_phase)
+        return self.z_drift_sign * (self.z_drift_amp * (1.0 - math.exp(-tg / Z_RISE)) + wander)
+
+    def estimate_offset(self) -> np.ndarray:
+        """World ENU estimate minus truth (what PX4's EKF would get wrong)."""
+        return np.array([0.0, 0.0, self.est_z])
+
     # ------------------------------------------------------------------ state
     def set_mode(self, ms: tuple[int, int], reason: str = "") -> None:
         if ms == self.main_sub:
@@ -209,7 +236,8 @@ class Vehicle:
         self.ground_since = t
         self.landed_since = None
         if not self.in_air():
-            self.home_enu = self.ph.pos[self.idx].copy()
+            # PX4 takes home from its estimate at arming, drifted or not
+            self.home_enu = self.ph.pos[self.idx] + self.estimate_offset()
         self.text("Armed by external command")
 
     def disarm(self, why: str = "") -> None:
@@ -274,7 +302,7 @@ class Vehicle:
                 e, n, _ = self.stub.geo_to_enu(lat, lon, self.stub.config.home[2])
                 pos[0], pos[1] = e, n
             if math.isfinite(p[6]):
-                pos[2] = p[6] - self.stub.config.home[2]
+                pos[2] = p[6] - self.stub.config.home[2] - self.est_z  # PX4 flies its estimate there
             self.set_mode(LOITER)
             self.hold_pos = pos
             return ACCEPTED
@@ -359,7 +387,8 @@ class Vehicle:
             cur_ned = enu_to_ned(cur)
             pn = [_finite(v, c, 1e6) for v, c in zip((m.x, m.y, m.z), cur_ned)]
             rel = to_enu(*pn)
-            self.sp_pos = (rel + self.ph.pos[self.idx]) if body else (rel + self.spawn)
+            local0 = self.spawn - self.estimate_offset()  # PX4 flies its estimate to the setpoint
+            self.sp_pos = (rel + self.ph.pos[self.idx]) if body else (rel + local0)
             self.sp_kind = "pos"
         else:
             self.sp_kind = "vel"
@@ -437,6 +466,9 @@ class Vehicle:
         pos = ph.pos[i]
         yaw = float(ph.yaw[i])
         vz = float(ph.v[i, 2])
+        if self.landed_state == ON_GROUND and self.z_drift_amp > 0.0:
+            self.ground_clock += dt
+            self.est_z = self._drift(self.ground_clock)
         if self.armed:
             self.battery = max(
                 0.0, self.battery - dt * self.faults.battery_drain / self.stub.config.battery_capacity_s
@@ -460,7 +492,7 @@ class Vehicle:
             v = HOLD_GAIN * (self.hold_pos - pos)
             wz = 2.0 * wrap(self.hold_yaw - yaw)
         elif ms == TAKEOFF:
-            err = self.takeoff_alt - agl
+            err = self.takeoff_alt * self.takeoff_factor - agl  # px4: roughly the requested height
             v = HOLD_GAIN * (self.hold_pos - pos)
             v[2] = min(P["MPC_TKO_SPEED"], 1.5 * err + 0.1)
             wz = 2.0 * wrap(self.hold_yaw - yaw)

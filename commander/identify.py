@@ -1,0 +1,286 @@
+"""Identify how an autopilot's velocity answers commanded velocity, from a recorded step programme.
+
+Pure functions over arrays, so that the stub's ``px4`` profile (sim_stub/fit_response.py) and a
+later ``swarm identify`` command fit the same model the same way. The model, per axis group
+(horizontal x/y together, vertical z, yaw rate), is a dead time followed by two first-order poles
+in parallel, the fast one optionally acceleration-limited::
+
+    u_d(t) = u(t - delay)
+    f' = clip((gain * (1 - slow_share) * u_d - f) / tau, |f'| <= acc_max)   (norm over the group)
+    s' = (gain * slow_share * u_d - s) / tau_slow
+    v  = f + s
+
+``slow_share = 0`` is a plain first-order lag with gain. PX4's velocity loop (a PI against the
+airframe's drag) answers this way: a fast rise to most of the command, then a slow creep, which
+is why it never reaches the command in a 6 s step.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+DT = 0.01  # s, simulation step of the fit (the stub's physics rate)
+
+
+@dataclass(frozen=True)
+class AxisModel:
+    """Velocity response of one axis group (see the module docstring)."""
+
+    gain: float = 1.0
+    tau: float = 0.0  # s, fast pole (0 = instantaneous)
+    slow_share: float = 0.0  # fraction of the gain through the slow pole
+    tau_slow: float = 1.0  # s
+    delay: float = 0.0  # s, dead time
+    acc_max: float = math.inf  # m/s^2 (rad/s^2 for yaw), limit on the fast pole's rate
+
+    @property
+    def order(self) -> int:
+        return 1 if self.slow_share <= 0.0 else 2
+
+
+def pole_factor(dt: float, tau: float) -> float:
+    """Exact discrete step of a first-order pole: x += (target - x) * pole_factor."""
+    return 1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)
+
+
+# ---------------------------------------------------------------------- recording
+@dataclass
+class StepRecording:
+    """A setpoint programme and the autopilot's odometry, both on the autopilot's clock."""
+
+    t_sp: np.ndarray  # (m,) s, when each setpoint took effect (autopilot clock)
+    sp: np.ndarray  # (m,4) vx, vy, vz (NED) m/s, yaw rate rad/s
+    phases: list[str]  # (m,) programme phase of each setpoint
+    t: np.ndarray  # (k,) s, odometry time (autopilot clock)
+    pos: np.ndarray  # (k,3) local NED m
+    vel_odo: np.ndarray  # (k,3) the odometry's own velocity, NED m/s
+    yaw: np.ndarray  # (k,) rad, unwrapped
+
+
+def clock_map(
+    host_t: np.ndarray, dev_t: np.ndarray, half_window: int = 25
+) -> Callable[[np.ndarray], np.ndarray]:
+    """Host time -> device time, through a moving median of the offset of each received sample.
+
+    A SITL autopilot's clock runs slower than the host's by a varying few percent (PX4 SIH here:
+    0.85-0.98), so setpoints stamped by the host must be moved onto the autopilot's clock before
+    they are compared with its response."""
+    off = dev_t - host_t
+    n = len(off)
+    med = np.array([np.median(off[max(0, i - half_window):i + half_window + 1]) for i in range(n)])
+    return lambda x: np.asarray(x, float) + np.interp(x, host_t, med)
+
+
+def load_step_recording(directory: str | Path) -> StepRecording:
+    """setpoints.csv + odometry.csv.gz (the px4-sih-v1.16 step-responses layout)."""
+    d = Path(directory)
+    with open(d / "setpoints.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    ts = np.array([float(r["t"]) for r in rows])
+    sp = np.array([[float(r[k]) for k in ("vx", "vy", "vz", "yaw_rate")] for r in rows])
+    with gzip.open(d / "odometry.csv.gz", "rt") as f:
+        o = np.genfromtxt(f, delimiter=",", names=True)
+    host = o["t"]
+    t = o["time_usec"] * 1e-6
+    to_dev = clock_map(host, t)
+    q = np.stack([o["qw"], o["qx"], o["qy"], o["qz"]], axis=1)
+    w, x, y, z = q.T
+    yaw = np.unwrap(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y**2 + z**2)))
+    return StepRecording(
+        t_sp=to_dev(ts),
+        sp=sp,
+        phases=[r["phase"] for r in rows],
+        t=t,
+        pos=np.stack([o["x"], o["y"], o["z"]], axis=1),
+        vel_odo=np.stack([o["vx"], o["vy"], o["vz"]], axis=1),
+        yaw=yaw,
+    )
+
+
+def position_velocity(t: np.ndarray, x: np.ndarray, half_window: float = 0.1) -> np.ndarray:
+    """Central difference of x (k,...) over +-half_window s of t: velocity without the estimator's
+    own velocity lag (PX4's ODOMETRY velocity comes later than its position says)."""
+    lo = np.searchsorted(t, t - half_window)
+    hi = np.searchsorted(t, t + half_window, side="right") - 1
+    span = (t[hi] - t[lo]).reshape((-1,) + (1,) * (x.ndim - 1))
+    return (x[hi] - x[lo]) / np.where(span > 0, span, np.inf)
+
+
+def phase_spans(rec: StepRecording) -> list[tuple[str, float, float, np.ndarray]]:
+    """(phase, start, end, setpoint at the start) for each phase of the programme, in order."""
+    out = []
+    starts = [i for i in range(len(rec.phases)) if i == 0 or rec.phases[i] != rec.phases[i - 1]]
+    for j, i in enumerate(starts):
+        end = rec.t_sp[starts[j + 1]] if j + 1 < len(starts) else rec.t_sp[-1]
+        out.append((rec.phases[i], float(rec.t_sp[i]), float(end), rec.sp[i]))
+    return out
+
+
+def airborne_mask(rec: StepRecording, min_height: float = 1.0) -> np.ndarray:
+    """Odometry samples from the climb to the programme's end more than min_height above the
+    take-off point: near the ground PX4's land detector and ground contact, not its velocity
+    loop, decide the motion (the recording's multi-step sank there and stood still)."""
+    spans = phase_spans(rec)
+    t_climb = next(s for name, s, _, sp in spans if sp[2] < 0.0)
+    ground = float(np.median(rec.pos[(rec.t > t_climb - 3.0) & (rec.t < t_climb), 2]))
+    height = ground - rec.pos[:, 2]
+    return (rec.t >= t_climb) & (rec.t <= rec.t_sp[-1]) & (height > min_height)
+
+
+# ---------------------------------------------------------------------- simulation
+def _integral_knots(t_sp: np.ndarray, u: np.ndarray, t_end: float) -> tuple[np.ndarray, np.ndarray]:
+    """Knots of the running integral of the zero-order-held command (exact, piecewise linear)."""
+    tk = np.append(t_sp, max(t_end, t_sp[-1]) + 1.0)
+    c = np.concatenate([np.zeros((1, u.shape[1])), np.cumsum(u * np.diff(tk)[:, None], axis=0)])
+    return tk, c
+
+
+def held_input(t_sp: np.ndarray, u: np.ndarray, grid: np.ndarray, delay: float, dt: float = DT) -> np.ndarray:
+    """The command seen by each step [t-dt, t) of grid, delayed: the step's mean of the held
+    command, so that the dead time acts continuously (a fit can move it by less than dt)."""
+    tk, c = _integral_knots(t_sp, u, float(grid[-1]))
+    hi = grid - delay
+    lo = hi - dt
+    out = np.empty((len(grid), u.shape[1]))
+    for j in range(u.shape[1]):
+        out[:, j] = (np.interp(hi, tk, c[:, j]) - np.interp(lo, tk, c[:, j])) / dt
+    before = lo < t_sp[0]
+    out[before] = 0.0  # nothing was commanded before the programme
+    return out
+
+
+def simulate(
+    model: AxisModel, t_sp: np.ndarray, u: np.ndarray, grid: np.ndarray, dt: float = DT
+) -> np.ndarray:
+    """Velocity (len(grid), k) of the model answering the held commands u (m, k) from rest."""
+    ud = held_input(t_sp, np.atleast_2d(u.T).T, grid, model.delay, dt)
+    g_fast = model.gain * (1.0 - model.slow_share)
+    g_slow = model.gain * model.slow_share
+    af, as_ = pole_factor(dt, model.tau), pole_factor(dt, model.tau_slow)
+    lim = model.acc_max * dt
+    k = ud.shape[1]
+    if not math.isfinite(lim):
+        from scipy.signal import lfilter
+
+        f = lfilter([af * g_fast], [1.0, af - 1.0], ud, axis=0)
+        s = lfilter([as_ * g_slow], [1.0, as_ - 1.0], ud, axis=0) if g_slow else 0.0
+        return f + s
+    out = np.empty_like(ud)
+    f = [0.0] * k
+    s = [0.0] * k
+    rows = ud.tolist()
+    for i, row in enumerate(rows):
+        df = [(g_fast * row[j] - f[j]) * af for j in range(k)]
+        m = math.sqrt(sum(d * d for d in df))
+        if m > lim:
+            df = [d * lim / m for d in df]
+        for j in range(k):
+            f[j] += df[j]
+            s[j] += (g_slow * row[j] - s[j]) * as_
+        out[i] = [f[j] + s[j] for j in range(k)]
+    return out
+
+
+# ---------------------------------------------------------------------- fitting
+_NAMES = ("gain", "tau", "slow_share", "tau_slow", "delay", "acc_max")
+_BOUNDS = {
+    "gain": (0.3, 1.5),
+    "tau": (0.01, 3.0),
+    "slow_share": (0.0, 0.9),
+    "tau_slow": (0.3, 60.0),
+    "delay": (0.0, 0.4),
+    "acc_max": (0.3, 30.0),
+}
+
+
+@dataclass(frozen=True)
+class Fit:
+    model: AxisModel
+    rms: float  # m/s (rad/s), over the fitted samples
+    samples: int
+
+
+def fit_axis(
+    t_sp: np.ndarray,
+    u: np.ndarray,
+    t: np.ndarray,
+    y: np.ndarray,
+    mask: np.ndarray,
+    free: Sequence[str] = ("gain", "tau", "delay"),
+    start: AxisModel | None = None,
+    dt: float = DT,
+) -> Fit:
+    """Least-squares fit of the free parameters of an AxisModel: the simulated answer to the
+    commands u (m, k) against the measured velocity y (len(t), k) on the masked samples."""
+    from scipy.optimize import least_squares
+
+    base = start or AxisModel(gain=1.0, tau=0.4, slow_share=0.2 if "slow_share" in free else 0.0,
+                              tau_slow=5.0, delay=0.1, acc_max=5.0 if "acc_max" in free else math.inf)
+    free = list(free)
+    grid = np.arange(t[mask][0] - 5.0, t[mask][-1] + dt, dt)
+    grid = grid[grid >= t_sp[0]]
+    u = np.atleast_2d(u.T).T
+    y = np.atleast_2d(y.T).T
+
+    def model_of(p: np.ndarray) -> AxisModel:
+        return replace(base, **{n: float(v) for n, v in zip(free, p)})
+
+    def resid(p: np.ndarray) -> np.ndarray:
+        v = simulate(model_of(p), t_sp, u, grid, dt)
+        sim = np.stack([np.interp(t[mask], grid, v[:, j]) for j in range(u.shape[1])], axis=1)
+        return (sim - y[mask]).ravel()
+
+    lo = [_BOUNDS[n][0] for n in free]
+    hi = [_BOUNDS[n][1] for n in free]
+    best = None
+    for d0 in (0.05, 0.15):  # two starts of the dead time: the cost is not convex in it
+        p0 = [min(max(getattr(base, n) if n != "delay" else d0, a), b) for n, a, b in zip(free, lo, hi)]
+        r = least_squares(resid, p0, bounds=(lo, hi), x_scale="jac", diff_step=1e-3)
+        if best is None or r.cost < best.cost:
+            best = r
+    assert best is not None
+    return Fit(model_of(best.x), float(np.sqrt(np.mean(best.fun**2))), int(mask.sum()))
+
+
+# ---------------------------------------------------------------------- step metrics
+def time_to_fraction(
+    t: np.ndarray, v: np.ndarray, t0: float, t1: float, command: float, fraction: float = 0.632,
+    baseline: float = 0.5,
+) -> float:
+    """Time after t0 at which v first covers `fraction` of the change from its mean over the
+    `baseline` s before t0 to `command`; NaN if it never does before t1."""
+    before = (t >= t0 - baseline) & (t < t0)
+    v0 = float(np.mean(v[before])) if before.any() else 0.0
+    span = command - v0
+    inside = (t >= t0) & (t < t1)
+    if not inside.any() or abs(span) < 1e-9:
+        return math.nan
+    frac = (v[inside] - v0) / span
+    hit = np.nonzero(frac >= fraction)[0]
+    return float(t[inside][hit[0]] - t0) if len(hit) else math.nan
+
+
+# the README's 6 s steps (3-4 s vertically): phase name, axis (0 x, 1 y, 2 z, 3 yaw)
+STEPS: tuple[tuple[str, int], ...] = (("vx+1", 0), ("vx+3", 0), ("vy-2", 1), ("up 1", 2), ("down 1", 2))
+
+
+def step_times(rec: StepRecording, t: np.ndarray, vel: np.ndarray) -> dict[str, float]:
+    """63 % time of each step of STEPS in the velocity vel (len(t), 3 or 4) on the recording's clock."""
+    out = {}
+    spans = {name: (a, b, sp) for name, a, b, sp in phase_spans(rec)}
+    for name, axis in STEPS:
+        if name in spans:
+            a, b, sp = spans[name]
+            out[name] = time_to_fraction(t, vel[:, axis], a, b, float(sp[axis]))
+    return out
+
+
+def rms_by_axis(err: np.ndarray) -> list[float]:
+    return [float(np.sqrt(np.mean(err[:, j] ** 2))) for j in range(err.shape[1])]

@@ -1,0 +1,219 @@
+"""Fit the ``px4`` profile to the real PX4 v1.16 SIH recordings and measure its message rates.
+
+    python -m sim_stub.fit_response [--data /work/shared/data/px4-sih-v1.16]
+
+prints the fitted velocity response per axis group (the numbers in config.PX4_XY / PX4_Z /
+PX4_YAW), the fit quality (RMS, 63 % times against PX4's) of the ``px4`` and ``realistic``
+profiles replayed through the stub's physics, and the per-message rates of one vehicle of the
+hexagon flight's .tlog (the numbers in config.PX4_STREAMS).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import logging
+import math
+import os
+import shutil
+import struct
+import tempfile
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from commander import identify as ident
+from sim_stub.config import PROFILES, Profile
+
+log = logging.getLogger(__name__)
+DATA = Path(os.environ.get("SWARM_PX4_RECORDINGS", "/work/shared/data/px4-sih-v1.16"))
+STEP_DIR = "step-responses"
+TLOG = "hexagon-flight/flight.tlog.gz"
+
+
+# ------------------------------------------------------------------- velocity fit
+@dataclass
+class ResponseFit:
+    xy: ident.Fit
+    z: ident.Fit
+    yaw: ident.Fit
+
+
+def fit_px4(rec: ident.StepRecording) -> ResponseFit:
+    """Two poles and a dead time per axis group, on the position-derived velocity (yaw: the
+    attitude-derived yaw rate) of the airborne samples."""
+    vel = ident.position_velocity(rec.t, rec.pos)
+    wz = ident.position_velocity(rec.t, rec.yaw)
+    mask = ident.airborne_mask(rec)
+    two = ("gain", "tau", "slow_share", "tau_slow", "delay")
+    return ResponseFit(
+        xy=ident.fit_axis(rec.t_sp, rec.sp[:, :2], rec.t, vel[:, :2], mask, two),
+        z=ident.fit_axis(rec.t_sp, rec.sp[:, 2:3], rec.t, vel[:, 2:3], mask, two),
+        yaw=ident.fit_axis(rec.t_sp, rec.sp[:, 3:4], rec.t, wz, mask, ("gain", "tau", "delay")),
+    )
+
+
+def replay(profile: Profile, rec: ident.StepRecording, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The setpoint programme (on PX4's clock) fed to one vehicle of the stub's Physics, airborne
+    from the start so that ground contact does not enter: (grid, velocity NED + yaw rate (len, 4)).
+    The vehicle's own velocity and yaw rate, as its physics integrates them."""
+    from sim_stub.physics import Physics
+
+    ph = Physics(np.array([[0.0, 0.0, 100.0]]), np.array([0.0]), profile, seed=0)
+    ph.ground[:] = -1e9
+    ph.frozen[:] = False
+    grid = np.arange(rec.t_sp[0], rec.t_sp[-1], dt)
+    idx = np.clip(np.searchsorted(rec.t_sp, grid, side="right") - 1, 0, None)
+    out = np.empty((len(grid), 4))
+    for k, i in enumerate(idx):
+        vx, vy, vz, yr = rec.sp[i]
+        ph.v_cmd[0] = (vy, vx, -vz)  # NED -> ENU
+        ph.wz_cmd[0] = -yr
+        ph.step(dt)
+        out[k] = (ph.v[0, 1], ph.v[0, 0], -ph.v[0, 2], -ph.wz[0])
+    return grid, out
+
+
+@dataclass
+class Quality:
+    rms_pos: list[float]  # x, y, z vs the position-derived velocity; yaw vs the attitude-derived
+    rms_odo: list[float]  # x, y, z vs PX4's ODOMETRY velocity
+    t63: dict[str, float]  # the replay's 63 % times
+    t63_px4: dict[str, float]  # PX4's, on the position-derived velocity
+    t63_px4_odo: dict[str, float]  # PX4's, on its ODOMETRY velocity
+
+
+def quality(profile: Profile, rec: ident.StepRecording) -> Quality:
+    grid, v = replay(profile, rec)
+    vt = np.stack([np.interp(rec.t, grid, v[:, j]) for j in range(4)], axis=1)
+    vel = ident.position_velocity(rec.t, rec.pos)
+    wz = ident.position_velocity(rec.t, rec.yaw)
+    m = ident.airborne_mask(rec)
+    ref = np.concatenate([vel, wz[:, None]], axis=1)
+    return Quality(
+        rms_pos=ident.rms_by_axis((vt - ref)[m]),
+        rms_odo=ident.rms_by_axis((vt[:, :3] - rec.vel_odo)[m]),
+        t63=ident.step_times(rec, grid, v),
+        t63_px4=ident.step_times(rec, rec.t, vel),
+        t63_px4_odo=ident.step_times(rec, rec.t, rec.vel_odo),
+    )
+
+
+# ------------------------------------------------------------------- tlog rates
+def _frames(buf: bytes) -> list[tuple[float, int, int, bytes]]:
+    """(timestamp s, sysid, msgid, frame) of every frame of a pymavlink/MAVProxy .tlog (8-byte
+    big-endian microseconds, then the frame): a scan, not a decode, so unknown ids count too."""
+    out = []
+    i, n = 0, len(buf)
+    while i + 10 < n:
+        ts = struct.unpack_from(">Q", buf, i)[0] * 1e-6
+        j = i + 8
+        if buf[j] == 0xFD:
+            size = 12 + buf[j + 1] + (13 if buf[j + 2] & 1 else 0)
+            sysid, mid = buf[j + 5], buf[j + 7] | (buf[j + 8] << 8) | (buf[j + 9] << 16)
+        elif buf[j] == 0xFE:
+            size = 8 + buf[j + 1]
+            sysid, mid = buf[j + 3], buf[j + 5]
+        else:
+            i += 1
+            continue
+        out.append((ts, sysid, mid, buf[j:j + size]))
+        i = j + size
+    return out
+
+
+@dataclass
+class StreamRates:
+    host: dict[int, float]  # msg id -> per host second
+    px4: dict[int, float]  # msg id -> per PX4 second (host rate / PX4 clock speed)
+    clock_speed: float  # PX4 seconds per host second (from ODOMETRY time_usec)
+    window: dict[int, float]  # s of host time each rate was measured over
+    unknown_ids: list[int]  # msg ids the common dialect does not know
+
+
+def tlog_rates(path: str | Path, sysid: int = 1) -> StreamRates:
+    """Per-message rates of one vehicle's stream. A rate the ground station changed with
+    SET_MESSAGE_INTERVAL is measured only up to that command (PX4's default before it)."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    with tempfile.TemporaryDirectory() as tmp:
+        plain = Path(tmp) / "flight.tlog"
+        with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
+            shutil.copyfileobj(src, dst)
+        frames = _frames(plain.read_bytes())
+    dec = mavlink.MAVLink(None)
+    dec.robust_parsing = True
+    changed: dict[int, float] = {}
+    odo: list[tuple[float, int]] = []
+    times: dict[int, list[float]] = defaultdict(list)
+    for ts, sid, mid, fr in frames:
+        if mid == mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
+            m = dec.decode(bytearray(fr))
+            if m.target_system == sysid and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                changed.setdefault(int(m.param1), ts)
+        if sid != sysid:
+            continue
+        times[mid].append(ts)
+        if mid == mavlink.MAVLINK_MSG_ID_ODOMETRY:
+            odo.append((ts, dec.decode(bytearray(fr)).time_usec))
+    t_end = max(t[-1] for t in times.values())
+    t_start = min(t[0] for t in times.values())
+    speed = (odo[-1][1] - odo[0][1]) * 1e-6 / (odo[-1][0] - odo[0][0])
+    host, px4, window = {}, {}, {}
+    for mid, ts in times.items():
+        end = changed.get(mid, t_end)
+        n = sum(1 for t in ts if t < end)
+        span = end - t_start
+        if n < 2 or span <= 0:
+            continue
+        host[mid] = n / span
+        px4[mid] = host[mid] / speed
+        window[mid] = span
+    unknown = sorted(mid for mid in times if mid not in mavlink.mavlink_map)
+    return StreamRates(host, px4, speed, window, unknown)
+
+
+# ------------------------------------------------------------------- entry
+def _model_line(name: str, f: ident.Fit) -> str:
+    m = f.model
+    return (f"{name} = AxisModel(gain={m.gain:.3f}, tau={m.tau:.3f}, slow_share={m.slow_share:.3f}, "
+            f"tau_slow={m.tau_slow:.2f}, delay={m.delay:.3f})  # rms {f.rms:.3f} on {f.samples} samples")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=DATA, help="the px4-sih-v1.16 recordings directory")
+    ap.add_argument("--no-rates", action="store_true", help="skip the .tlog rates")
+    args = ap.parse_args(argv)
+    rec = ident.load_step_recording(args.data / STEP_DIR)
+    fit = fit_px4(rec)
+    print("# fitted on the position-derived velocity (central difference over 0.2 s of PX4's time_usec)")
+    print(_model_line("PX4_XY", fit.xy))
+    print(_model_line("PX4_Z", fit.z))
+    print(_model_line("PX4_YAW", fit.yaw))
+    for name in ("px4", "realistic"):
+        q = quality(PROFILES[name], rec)
+        print(f"\nprofile {name}: RMS vs position-derived x/y/z/yaw "
+              + " ".join(f"{r:.3f}" for r in q.rms_pos)
+              + " | vs ODOMETRY velocity x/y/z " + " ".join(f"{r:.3f}" for r in q.rms_odo))
+        print("  63 % time   stub   PX4(pos)  ratio   PX4(odometry)")
+        for step, t in q.t63.items():
+            p, po = q.t63_px4[step], q.t63_px4_odo[step]
+            print(f"  {step:8s} {t:6.2f}  {p:6.2f}  {t / p if p else math.nan:6.2f}  {po:6.2f}")
+    if not args.no_rates:
+        r = tlog_rates(args.data / TLOG)
+        from pymavlink.dialects.v20 import common as mavlink
+
+        print(f"\n.tlog vehicle 1: PX4 clock {r.clock_speed:.3f} s per host s;"
+              " rates (Hz, host / PX4 s, window s)")
+        for mid in sorted(r.host, key=lambda k: -r.px4[k]):
+            name = mavlink.mavlink_map[mid].msgname if mid in mavlink.mavlink_map else f"unknown {mid}"
+            print(f"  {mid:6d} {name:28s} {r.host[mid]:7.2f} {r.px4[mid]:7.2f}  {r.window[mid]:6.1f}")
+        print("  unknown ids:", r.unknown_ids or "none (the .tlog holds no development-dialect frames)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
