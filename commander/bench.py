@@ -1,4 +1,5 @@
-"""`swarm bench`: per-tick Net-MPC timing in closed loop, the QP backend against ipopt (issue 6).
+"""`swarm bench`: per-tick Net-MPC timing in closed loop, the QP backend against ipopt; with
+``--replay LOG``, every tick of a flight's controller log solved again (commander/replay.py).
 
 Each configuration flies a hexagon-like formation (the paper's graph for n = 6, rings otherwise)
 from perturbed starts on the ground, on the exact ``dq.step`` kinematics, so the climb with

@@ -270,6 +270,7 @@ class Run:
     ok: np.ndarray  # (T,) bool
     prepared: np.ndarray  # (T,) bool, only the feedback phase ran
     built: np.ndarray  # (T,) bool, the tick built (and compiled) a problem or function first
+    fallback: np.ndarray  # (T,) bool, the condensed QP's active set did not settle: the sparse QP solved it
     u: np.ndarray  # (T, n, 6)
     status: list[str]
     iterations: np.ndarray  # (T,)
@@ -280,6 +281,11 @@ class Run:
 def _cache_size(mpc: NetMpc) -> int:
     """Problems and compiled functions NetMpc has built so far (a growth: a build in the tick)."""
     return len(mpc._problems) + len(mpc._filters) + len(mpc._hold)
+
+
+def _fallbacks(mpc: NetMpc) -> int:
+    """Ticks the condensed problems handed to their sparse-QP fallback so far (as bench counts)."""
+    return sum(getattr(p, "fallbacks", 0) for p in mpc._problems.values())
 
 
 def replay_run(inputs: Sequence[TickInput], mission: Mission, solver: str, rti: str = "flown",
@@ -294,7 +300,7 @@ def replay_run(inputs: Sequence[TickInput], mission: Mission, solver: str, rti: 
     mission_cfg = solver_config(mission, solver)
     mpc = NetMpc(mission_cfg, mission.graph.adjacency, mission.graph.pinned, mission.ids)
     T, n = len(inputs), mpc.n
-    run = Run(solver, np.zeros(T), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool),
+    run = Run(solver, np.zeros(T), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool),
               np.zeros((T, n, 6)), [""] * T, np.zeros(T, int))
     first = inputs[0]
     x0, u0 = mission.reference(0.0, mission_cfg.horizon, mission_cfg.ts)
@@ -303,13 +309,13 @@ def replay_run(inputs: Sequence[TickInput], mission: Mission, solver: str, rti: 
     run.build_time = time.perf_counter() - t0
     prepared_next = False
     for k, inp in enumerate(inputs):
-        size = _cache_size(mpc)
+        size, fell = _cache_size(mpc), _fallbacks(mpc)
         if prepared_next:
             res = mpc.tick_prepared(inp.logged.poses, inp.logged.t)
         else:
             res = mpc.tick(inp.logged.poses, inp.x_ref, inp.u_ref, inp.logged.t)
         run.times[k], run.ok[k], run.prepared[k] = res.solve_time, res.ok, res.prepared
-        run.built[k] = _cache_size(mpc) > size
+        run.built[k], run.fallback[k] = _cache_size(mpc) > size, _fallbacks(mpc) > fell
         run.u[k], run.status[k], run.iterations[k] = res.u, res.status, res.iterations
         nxt = inputs[k + 1] if k + 1 < T else None
         prepared_next = bool(res.ok and nxt is not None and (rti == "always" or rti == "flown"
@@ -348,6 +354,7 @@ def run_stats(run: Run, inputs: Sequence[TickInput], deadline: float) -> dict[st
     return {"ticks": int(t.size), "median": float(np.median(t)), "p90": _pct(t, 90), "p99": _pct(t, 99),
             "max": float(t.max()), "over_deadline": int(np.sum(t > deadline)), "fails": int(np.sum(~run.ok)),
             "feedback_ticks": int(run.prepared.sum()), "built_ticks": int(run.built.sum()),
+            "fallbacks": int(run.fallback.sum()),
             "prep_median": float(np.median(run.prep_times)) if run.prep_times else None,
             "build_s": run.build_time, "compared": int(cmp.size),
             "du_max": float(cmp.max()) if cmp.size else None,
@@ -356,7 +363,8 @@ def run_stats(run: Run, inputs: Sequence[TickInput], deadline: float) -> dict[st
 
 def slowest(run: Run, inputs: Sequence[TickInput], count: int = 8) -> list[dict[str, Any]]:
     """The slowest ticks with what sets them apart: the first ticks, a full solve (not the
-    feedback phase), a build, a change of the active set, the flight's own tick."""
+    feedback phase), a build, the sparse-QP fallback, a change of the active set, the flight's
+    own tick."""
     order = np.argsort(run.times)[::-1][:count]
     out = []
     for k in order.tolist():
@@ -364,6 +372,7 @@ def slowest(run: Run, inputs: Sequence[TickInput], count: int = 8) -> list[dict[
         changed = k > 0 and not np.array_equal(lg.active, inputs[k - 1].logged.active)
         out.append({"index": k, "tick": lg.tick, "t": lg.t, "time": float(run.times[k]),
                     "phase": "feedback" if run.prepared[k] else "full", "built": bool(run.built[k]),
+                    "fallback": bool(run.fallback[k]),
                     "active": int(lg.active.sum()), "active_changed": bool(changed),
                     "iterations": int(run.iterations[k]), "status": run.status[k],
                     "flight_prepared": lg.prepared, "flight_on_time": lg.on_time})
@@ -393,10 +402,10 @@ def replay(log: ReplayLog, mission: Mission, solvers: Sequence[str] = DEFAULT_SO
         meds = [x["median"] for x in st]
         mid = int(np.argsort(meds)[len(meds) // 2])
         row: dict[str, Any] = {"solver": s}
-        for key in ("ticks", "median", "p90", "p99", "max", "over_deadline", "fails", "feedback_ticks",
-                    "built_ticks", "build_s", "compared"):
+        counts = ("ticks", "over_deadline", "fails", "feedback_ticks", "built_ticks", "fallbacks", "compared")
+        for key in ("median", "p90", "p99", "max", "build_s", *counts):
             row[key] = _median([x[key] for x in st])
-        for key in ("ticks", "over_deadline", "fails", "feedback_ticks", "built_ticks", "compared"):
+        for key in counts:
             row[key] = int(round(row[key]))
         row["prep_median"] = _median([x["prep_median"] for x in st if x["prep_median"] is not None])
         row["du_max"] = max((x["du_max"] for x in st if x["du_max"] is not None), default=None)
@@ -405,6 +414,11 @@ def replay(log: ReplayLog, mission: Mission, solvers: Sequence[str] = DEFAULT_SO
         row["repeat_medians"], row["repeat_p99"] = meds, [x["p99"] for x in st]
         row["repeat_max"] = [x["max"] for x in st]
         row["slowest"] = slowest(runs[s][mid], inputs)
+        med = runs[s][mid]  # its ticks, for a look at where the time goes (--json)
+        row["per_tick"] = {"tick": [inp.logged.tick for inp in inputs], "time": med.times.tolist(),
+                           "feedback": med.prepared.tolist(), "fallback": med.fallback.tolist(),
+                           "iterations": med.iterations.tolist(),
+                           "ok": med.ok.tolist()}
         rows.append(row)
     lg = log.ticks
     return {"log": str(log.path), "mission": mission.name, "mission_source": mission.source, "n": log.n,
@@ -434,8 +448,8 @@ def table(out: dict[str, Any]) -> str:
         lines.append(f"skipped: {out['bad_lines']} unreadable line(s), {out['idle_ticks']} tick(s) with no "
                      "vehicle in the problem")
     lines.append(f"{'solver':>8} {'ticks':>5} {'median ms':>9} {'spread ms':>13} {'p90 ms':>8} {'p99 ms':>8} "
-                 f"{'max ms':>8} {'>deadline':>9} {'fails':>5} {'ratio':>6} {'prep ms':>7} {'build s':>7} "
-                 f"{'max|du|':>8} {'match':>6}")
+                 f"{'max ms':>8} {'>deadline':>9} {'fails':>5} {'fallbacks':>9} {'ratio':>6} {'prep ms':>7} "
+                 f"{'build s':>7} {'max|du|':>8} {'match':>6}")
     for r in out["rows"]:
         meds = r["repeat_medians"]
         spread = f"{1e3 * min(meds):.2f}-{1e3 * max(meds):.2f}"
@@ -443,8 +457,8 @@ def table(out: dict[str, Any]) -> str:
         match = "-" if r["du_match"] is None else f"{100 * r['du_match']:.0f}%"
         lines.append(f"{r['solver']:>8} {r['ticks']:>5} {_ms(r['median'], 9)} {spread:>13} "
                      f"{_ms(r['p90'], 8)} {_ms(r['p99'], 8)} {_ms(r['max'], 8)} {r['over_deadline']:>9} "
-                     f"{r['fails']:>5} {r['ratio']:>5.1f}x {_ms(r['prep_median'], 7)} {r['build_s']:>7.2f} "
-                     f"{du:>8} {match:>6}")
+                     f"{r['fails']:>5} {r['fallbacks']:>9} {r['ratio']:>5.1f}x {_ms(r['prep_median'], 7)} "
+                     f"{r['build_s']:>7.2f} {du:>8} {match:>6}")
     first = out["rows"][0]
     lines.append(f"(median over repeats; spread: the repeats' medians; ratio: median / {first['solver']}'s; "
                  f"max|du|: worst |u - u_logged| on the {first['compared']} ticks the flight solved on time; "
@@ -452,7 +466,8 @@ def table(out: dict[str, Any]) -> str:
     for r in out["rows"]:
         lines.append(f"slowest ticks, {r['solver']}:")
         for s in r["slowest"][:5]:
-            tags = [s["phase"]] + ["build"] * s["built"] + ["active set changed"] * s["active_changed"]
+            tags = [s["phase"]] + ["build"] * s["built"] + ["sparse-QP fallback"] * s["fallback"] \
+                + ["active set changed"] * s["active_changed"]
             if s["index"] < 3:
                 tags.append(f"tick {s['index'] + 1} of the replay")
             tags.append("flight " + ("on time" if s["flight_on_time"] else "late/failed"))

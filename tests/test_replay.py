@@ -124,7 +124,8 @@ def test_replay_table_and_json(flown):
     assert hpipm["fails"] == 0 and hpipm["du_max"] is not None
     assert out["deadline"] == pytest.approx(mission.failsafe.deadline * mission.ts)
     text = table(out)
-    assert "pdas" in text and "hpipm" in text and "slowest ticks" in text
+    assert "pdas" in text and "hpipm" in text and "slowest ticks" in text and "fallbacks" in text
+    assert len(pdas["per_tick"]["time"]) == TICKS and pdas["fallbacks"] == sum(pdas["per_tick"]["fallback"])
     json.dumps(out)  # --json's
 
 
