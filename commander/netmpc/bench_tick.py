@@ -118,7 +118,7 @@ def measure(n: int, drop: int, prebuild: bool, obstacles: bool) -> dict[str, lis
         tick(x, None, None)
     near = _near_obstacles(targets, 3) if obstacles else None
     for k in range(2 * _STEADY):
-        tick(x, near if k % 2 else None, "steady k=3" if k % 2 else "steady")
+        tick(x, near if k % 2 else None, "steady k=3" if k % 2 and obstacles else "steady")
     for k in range(_GONE):
         gone = x.copy()
         gone[drop] = np.nan
