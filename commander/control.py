@@ -76,6 +76,7 @@ class TickOutcome:
     predicted: list[int] = field(default_factory=list)
     wall_time: float = 0.0
     acted: bool = False  # its setpoints went to ``submit``'s ``act`` when the answer was read
+    note: str = ""  # why it held without an answer ("solver restarting", "solver lost")
 
 
 @dataclass
@@ -145,34 +146,87 @@ async def _within(fut: asyncio.Future, timeout: float) -> Any:
 
 class ControlTick:
     """Owns the Net-MPC and the solver process that solves it (commander.solver_process: a
-    copy of ``mpc`` made before the first solve), one tick at a time."""
+    copy of ``mpc`` made before the first solve), one tick at a time.
 
-    def __init__(self, mpc: NetMpc, ids: list[int], deadline: float, policy: StalePolicy | None = None):
-        self.mpc = mpc
+    The process starts in ``start`` (off the event loop). One that dies, or that leaves a call
+    unanswered for ``hang_after`` s (a hang, or a stopped process), is killed and replaced off
+    the loop; meanwhile every tick holds (``TickOutcome.note``), and those holds are not
+    deadline misses: the solver was not asked. ``mpc`` may be a function making it (called in a
+    thread by ``start``: the build holds the interpreter for about a second)."""
+
+    def __init__(self, mpc: NetMpc | Callable[[], NetMpc], ids: list[int], deadline: float,
+                 policy: StalePolicy | None = None, hang_after: float = 2.0):
+        self.mpc: NetMpc | None = mpc if isinstance(mpc, NetMpc) else None
+        self._make = (lambda: mpc) if isinstance(mpc, NetMpc) else mpc
         self.ids = list(ids)
         self.deadline = deadline
         self.policy = policy or StalePolicy()
+        self.hang_after = hang_after
         self.deadline_misses = 0
-        self._proc = SolverProcess(mpc)
+        self.restarts = 0  # solver processes replaced
+        self.down_since: float | None = None  # monotonic s since no solver answers (None: one does)
+        self._proc: SolverProcess | None = None
+        self._replacing: asyncio.Task | None = None
+        self._last: tuple[Any, ...] | None = None  # the last tick's arguments: a replacement's warm-up
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
         self._prepared: tuple[np.ndarray, np.ndarray] | None = None  # the solver holds these refs
 
+    async def start(self) -> None:
+        """Build the Net-MPC (if given a maker) and start its process, both in a thread."""
+        if self.mpc is None:
+            self.mpc = await asyncio.to_thread(self._make)
+        if self._proc is None:
+            self._proc = await asyncio.to_thread(SolverProcess, self.mpc)
+
+    @property
+    def ready(self) -> bool:
+        """A solver process is up and not being replaced."""
+        return self._proc is not None and not self._proc.lost and self._replacing is None
+
     def _call(self, name: str, *args: Any, then: Then | None = None) -> asyncio.Future:
         """NetMpc.<name>(*args) in the solver process (``then``: SolverProcess.call's)."""
-        if self._proc.lost:  # replaced lazily: the tick that found it dead held instead
-            self._restart()
+        assert self._proc is not None
         fut = self._proc.call(name, *args, then=then)
         # a late answer (deadline passed) or a lost process is logged where it matters: the
         # future is looked at here so that asyncio does not report it as never retrieved
         fut.add_done_callback(lambda f: f.cancelled() or f.exception())
         return fut
 
-    def _restart(self) -> None:
-        """A dead solver process is replaced by a fresh one (cold: its first solve rebuilds)."""
-        log.error("Net-MPC solver process lost: starting a new one, holding meanwhile")
-        self._proc.close()
-        self._proc = SolverProcess(self.mpc)
-        self._prepared = None
+    def _check_solver(self) -> None:
+        """Replace a process that died or hangs (off the loop; the ticks hold meanwhile)."""
+        proc = self._proc
+        if proc is None or self._replacing is not None:
+            return
+        if not proc.lost and proc.waiting() > self.hang_after:
+            log.error("Net-MPC solver process %s has not answered for %.1f s: killing it", proc.pid,
+                      proc.waiting())
+            proc.kill(f"no answer for {self.hang_after:g} s")
+        if proc.lost:
+            log.error("Net-MPC solver process lost: starting a new one, holding meanwhile")
+            self.down_since = time.monotonic()
+            self._prepared = None
+            self._replacing = asyncio.get_running_loop().create_task(self._replace(proc))
+
+    async def _replace(self, old: SolverProcess) -> None:
+        try:
+            await asyncio.to_thread(old.close)
+            while True:
+                proc = await asyncio.to_thread(SolverProcess, self.mpc)
+                self._proc = proc
+                if self._last is None:
+                    break
+                try:  # the first solve builds the problem again: before any tick is asked for
+                    await asyncio.wait_for(self._call("tick", *self._last), 120.0)
+                    break
+                except (SolverLost, asyncio.TimeoutError) as exc:
+                    log.error("new Net-MPC solver process failed its first solve (%r): another", exc)
+                    proc.kill("failed its first solve")
+                    await asyncio.to_thread(proc.close)
+            self.restarts += 1
+            log.warning("Net-MPC solver back after %.1f s", time.monotonic() - (self.down_since or 0.0))
+            self.down_since = None
+        finally:
+            self._replacing = None
 
     @property
     def lookahead(self) -> float:
@@ -190,32 +244,39 @@ class ControlTick:
     def _holds(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
         """Whether the solver process was sent these very references to prepare."""
         p = self._prepared
-        return p is not None and p[0] is x_ref and p[1] is u_ref and not self._proc.lost
+        return p is not None and p[0] is x_ref and p[1] is u_ref and self.ready
 
     def submit(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float,
-               act: Callable[[Setpoints], None] | None = None) -> Submitted:
+               act: Callable[[Setpoints], None] | None = None,
+               obstacles: np.ndarray | None = None) -> Submitted:
         """The tick's first half, synchronous: poses estimated and the solve handed to the
         solver process, so that it can start from inside the telemetry callback that made
         the snapshot fresh (the event loop parses the rest of the burst meanwhile).
 
         ``act(setpoints)``, if given, is called with the answer's setpoints from the callback
-        that reads it, on time (``collect`` then says ``acted``), not a loop pass later."""
+        that reads it, on time (``collect`` then says ``acted``), not a loop pass later.
+        ``obstacles``: NetMpc.tick's, (k, 4) spheres [x, y, z, r] world ENU (None: none)."""
         start = time.perf_counter()
         poses, dropped, predicted = self.gather(snapshots)
         hold = {sysid: ((0.0, 0.0, 0.0), 0.0) for sysid in self.ids if sysid not in dropped}
         sub = Submitted(start, poses, dropped, predicted, hold)
-        if self._proc.busy:
+        self._check_solver()
+        if not self.ready:
+            sub.outcome = TickOutcome(hold, None, poses, False, dropped, predicted, note="solver restarting")
+        elif self._proc.busy:
             # the previous solve is still running past its deadline: do not queue another
             self.deadline_misses += 1
             sub.outcome = TickOutcome(hold, None, poses, True, dropped, predicted)
         elif len(dropped) == len(self.ids):
             sub.outcome = TickOutcome({}, None, poses, False, dropped, predicted)
         else:
+            self._last = (poses, x_ref, u_ref, t)
             then = None if act is None else self._on_answer(sub, act)
+            extra = () if obstacles is None else (obstacles,)
             if self._holds(x_ref, u_ref):
-                sub.solve = self._call("tick_prepared", poses, t, then=then)
+                sub.solve = self._call("tick_prepared", poses, t, *extra, then=then)
             else:
-                sub.solve = self._call("tick", poses, x_ref, u_ref, t, then=then)
+                sub.solve = self._call("tick", poses, x_ref, u_ref, t, *extra, then=then)
         self._prepared = None
         return sub
 
@@ -244,7 +305,7 @@ class ControlTick:
             result = await _within(sub.solve, max(left, 0.0))
         except SolverLost as exc:
             log.error("Net-MPC solver process lost (%s): holding", exc)
-            return TickOutcome(hold, None, poses, False, dropped, predicted)
+            return TickOutcome(hold, None, poses, False, dropped, predicted, note="solver lost")
         except asyncio.TimeoutError:
             self.deadline_misses += 1
             log.warning("Net-MPC missed its %.0f ms deadline: holding", self.deadline * 1e3)
@@ -275,23 +336,35 @@ class ControlTick:
         idle rest of the period, so the next ``run`` with these references only pays for the
         feedback phase between telemetry and setpoint. Not awaited; a failure only means the
         next tick solves in full."""
-        if self._proc.busy:
-            return  # a solve past its deadline still holds the solver
+        if not self.ready or self._proc.busy:
+            return  # a solve past its deadline still holds the solver, or there is none
         self._call("prepare", x_ref, u_ref)
         self._prepared = x_ref, u_ref
 
-    async def warm_up(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
-        """First solve without a deadline: builds (and caches) the problem before flight needs it."""
-        poses, _, _ = self.gather(snapshots)
-        await self._call("tick", poses, x_ref, u_ref, 0.0)
+    async def warm_up(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray,
+                      timeout: float = 120.0) -> TickResult:
+        """First solve without a deadline, on the poses as heard, however old (on the ground they
+        are the state): builds the problem before flight needs it."""
+        await self.start()
+        poses = snapshots.select(self.ids).pose if snapshots.ids != tuple(self.ids) else snapshots.pose
+        self._last = (poses, x_ref, u_ref, 0.0)
+        return await asyncio.wait_for(self._call("tick", poses, x_ref, u_ref, 0.0), timeout)
+
+    async def prebuild(self, timeout: float = 120.0) -> bool:
+        """NetMpc.prebuild in the solver process: the problems of every "one vehicle fewer" set,
+        so a vehicle leaving in flight costs no build (seconds, on the ground only)."""
+        return bool(await asyncio.wait_for(self._call("prebuild"), timeout))
 
     @property
     def worker_pid(self) -> int | None:
-        return self._proc.pid
+        return None if self._proc is None else self._proc.pid
 
     def worker_cpu_time(self) -> float:
         """CPU seconds used so far by the solver process (Linux /proc only)."""
-        return self._proc.cpu_time()
+        return 0.0 if self._proc is None else self._proc.cpu_time()
 
     def close(self) -> None:
-        self._proc.close()
+        if self._replacing is not None:
+            self._replacing.cancel()
+        if self._proc is not None:
+            self._proc.close()

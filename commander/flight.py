@@ -1,8 +1,9 @@
 """`swarm fly` and `swarm demo`: connect (or start the stub), fly a mission, write the logs.
 
 Both jobs share one path: load and check the mission, connect the swarm through `links`,
-run the MissionRunner with Ctrl-C / SIGTERM mapped to "hold then land", then write the
-report from the controller log. Every expected failure prints one line and exits non-zero.
+run the MissionRunner with Ctrl-C / SIGTERM mapped to its interrupt (see MissionRunner.interrupt),
+then write the report from the controller log. Every expected failure prints one line and exits
+non-zero; the flight's whole log (tracebacks included) is in ``commander.log`` beside it.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Any
 
 from commander.mission import MISSIONS_DIR, Mission, MissionError, load_mission
 from commander.runner import MissionRunner, Summary
+from sim_stub.config import PROFILES
 
 log = logging.getLogger(__name__)
 
@@ -82,12 +84,46 @@ async def fly(
 
     ``on_runner(runner)`` is called once the runner exists (benchmarks and tests watch it).
     """
-    import links
 
     link = link or mission.link.get("backend", "pymavlink")
     if dashboard:  # a typo must not cost the last flight's logs: checked before they are opened
         _address(dashboard)
     log_dir.mkdir(parents=True, exist_ok=True)
+    with _log_file(log_dir / "commander.log"):
+        return await _fly(mission, urls, link=link, log_dir=log_dir, origin=origin, truth=truth,
+                          dashboard=dashboard, wait_for_start=wait_for_start, connect_timeout=connect_timeout,
+                          progress=progress, mpc_overrides=mpc_overrides, signing_key=signing_key,
+                          on_runner=on_runner)
+
+
+@contextlib.contextmanager
+def _log_file(path: Path) -> Any:
+    """Everything logged at INFO and above during the flight, to ``path`` (besides the console)."""
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    level, quiet = root.level, [h for h in root.handlers if h.level == logging.NOTSET]
+    if level > logging.INFO:  # the console keeps the level it was given
+        for h in quiet:
+            h.setLevel(level)
+        root.setLevel(logging.INFO)
+    root.addHandler(handler)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+        for h in quiet:
+            h.setLevel(logging.NOTSET)
+        handler.close()
+
+
+async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, origin: Any, truth: Any,
+               dashboard: str | None, wait_for_start: bool, connect_timeout: float | None, progress: bool,
+               mpc_overrides: dict[str, Any] | None, signing_key: bytes | None, on_runner: Any) -> Summary:
+    import links
+
     tlog = log_dir / "flight.tlog"
     timeout = connect_timeout if connect_timeout is not None else mission.failsafe.connect_timeout
     try:
@@ -137,7 +173,8 @@ async def fly(
     try:
         from commander.report import write_report
 
-        runner.report_dir = str(write_report(runner.flight_log_path, log_dir / "report"))
+        if runner.ticks:  # (a flight that ended on the ground has nothing to plot)
+            runner.report_dir = str(write_report(runner.flight_log_path, log_dir / "report"))
     except Exception as exc:  # the flight is over and logged: a plotting problem must not hide that
         log.error("report failed: %s", exc)
     if board is not None:
@@ -214,6 +251,8 @@ async def demo(
 # ---------------------------------------------------------------------------- CLI
 def _print_summary(s: Summary) -> None:
     print(f"mission {s.mission}: {s.state} ({s.reason})")
+    if s.failsafe and s.failsafe != s.reason:
+        print(f"  ended by: {s.failsafe}")
     print(f"  ticks {s.ticks}, deadline misses {s.deadline_misses}, solver failures {s.solver_failures}")
     if s.final_error is not None:
         print(f"  final tracking error {s.final_error:.3g} m")
@@ -227,7 +266,17 @@ def _run(coro: Any) -> int:
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
     _print_summary(summary)
-    return 0 if summary.state == "done" else 1
+    return exit_status(summary)
+
+
+def exit_status(s: Summary) -> int:
+    """0: the mission completed; 130: the operator interrupted it; 1: aborted, or a failsafe
+    ended it (the summary names which)."""
+    if s.state == "done" and not s.failsafe:
+        return 0
+    if s.state == "done" and s.failsafe == "interrupted by the operator":
+        return 130
+    return 1
 
 
 def run_fly(args: argparse.Namespace) -> int:
@@ -282,7 +331,7 @@ def add_parser(sub: Any) -> None:
     d = sub.add_parser("demo", help="start the built-in stub and fly a mission against it")
     d.add_argument("mission", nargs="?", help="mission YAML (default: the paper's hexagon)")
     d.add_argument("--link", choices=("pymavlink", "mavsdk"), default=None)
-    d.add_argument("--profile", choices=("ideal", "realistic"), default=None)
+    d.add_argument("--profile", choices=tuple(sorted(PROFILES)), default=None)
     d.add_argument("--speed", type=float, default=1.0)
     d.add_argument("--faults", default=None, help="stub fault YAML")
     d.add_argument("--base-port", type=int, default=14540)

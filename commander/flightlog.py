@@ -22,6 +22,7 @@ A crash loses at most the line being written; the reader skips a truncated last 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -52,10 +53,19 @@ class FlightLogWriter:
         self._write({"type": "header", "format": FORMAT, "started": time.time(), **header})
 
     def _write(self, record: dict[str, Any]) -> None:
+        """One line, on disk before this returns. The first write that fails (a full disk)
+        raises; the log is closed then, keeping every line before it, and later writes do
+        nothing, so that the safe stop that follows can still log its events elsewhere."""
         if self._file is None:
             return
-        self._file.write(json.dumps(_clean(record), allow_nan=False, default=_json_default) + "\n")
-        self._file.flush()
+        try:
+            self._file.write(json.dumps(_clean(record), allow_nan=False, default=_json_default) + "\n")
+            self._file.flush()
+        except OSError:
+            f, self._file = self._file, None
+            with contextlib.suppress(OSError):
+                f.close()
+            raise
 
     def tick(self, **fields: Any) -> None:
         for key in ("measured", "desired", "u", "truth"):
@@ -71,8 +81,9 @@ class FlightLogWriter:
 
     def close(self) -> None:
         if self._file is not None:
-            self._file.close()
-            self._file = None
+            f, self._file = self._file, None
+            with contextlib.suppress(OSError):
+                f.close()
 
 
 def _clean(obj: Any) -> Any:

@@ -29,6 +29,7 @@ from commander.reference import (
     StaticFormation,
     Trajectory,
 )
+from sim_stub.config import PROFILES
 
 MISSIONS_DIR = Path(__file__).resolve().parents[1] / "missions"
 ACTIONS = ("hold", "land", "rtl")
@@ -218,6 +219,9 @@ class Failsafe:
     deadline: float = 0.8  # fraction of Ts a solve may take
     max_solver_failures: int = 3  # consecutive failed solves before the solver_failure action
     max_deadline_misses: int = 5  # consecutive misses before the deadline_miss action
+    solver_hang_timeout: float = 0.5  # s a solver call may go unanswered before its process is replaced
+    solver_restart_timeout: float = 30.0  # s without a solver (replaced) before the solver_failure action
+    ready_timeout: float = 30.0  # s in OFFBOARD for the Net-MPC's first on-time tick, else abort
 
 
 @dataclass(frozen=True)
@@ -727,7 +731,7 @@ def _simulation(ctx: _Ctx, s: Any, vehicles: tuple[VehicleSpec, ...]) -> Simulat
         min_separation=ctx.number(d, "min_separation", "simulation", b.min_separation, ge=0),
         perturbation=ctx.number(d, "perturbation", "simulation", b.perturbation, ge=0),
         yaw_range=ctx.number(d, "yaw_range", "simulation", b.yaw_range, ge=0),
-        profile=ctx.string(d, "profile", "simulation", b.profile, choices=("ideal", "realistic")),
+        profile=ctx.string(d, "profile", "simulation", b.profile, choices=tuple(sorted(PROFILES))),
     )
 
 

@@ -1,14 +1,22 @@
 """The mission runner: an explicit state machine that flies a connected swarm through a mission.
 
-CONNECTED -> PREFLIGHT -> ARM -> TAKEOFF -> OFFBOARD -> (mission phases) -> LAND | RTL | HOLD
--> DONE, with ABORTED from any state. Every transition and every failsafe is logged (logging
-and the controller log). The Net-MPC runs once per Ts on a worker thread (commander.control);
-telemetry and setpoint streaming live in the links' own tasks and never wait for it.
+CONNECTED -> PREFLIGHT -> WARMUP -> ARM -> TAKEOFF -> OFFBOARD -> (mission phases) -> LAND |
+RTL | HOLD -> DONE, with ABORTED from any state. Every transition and every failsafe is logged
+(logging and the controller log). The Net-MPC runs once per Ts in its own process
+(commander.control); telemetry and setpoint streaming live in the links' own tasks and never
+wait for it.
+
+Never worse than no commander (DESIGN section 7): an interrupt before take-off leaves every
+vehicle disarmed on the ground; any exception ends in the safe stop; a mode the commander did
+not command means a pilot or PX4 has the vehicle, and it is not commanded again until the
+operator says ``rejoin``; a per-vehicle event acts on that vehicle; a vehicle outside the
+problem stays an obstacle; a swarm-wide RTL or land is staggered (commander.staggered).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import enum
 import logging
 import math
@@ -25,7 +33,8 @@ from commander.control import ControlTick, Snapshots, StalePolicy, Submitted
 from commander.flightlog import FlightLogWriter
 from commander.mission import Mission
 from commander.netmpc import NetMpc
-from links.state import world_states
+from commander.staggered import land_staggered, rtl_layered
+from links.state import PILOT_MODES, world_states
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -45,6 +54,16 @@ _FRESH_GRACE = 0.002  # s
 # the next millisecond, and the failsafe checks run before the wait (at 50 vehicles the wait
 # began 1.6 ms late, while the burst it waits for was already arriving).
 _WAKE_EARLY = 0.002  # s
+# Take-off counts as done this close below the altitude asked, when PX4 gives no mode change
+# (its own take-off stops near, not at, the altitude: 1.8-3.0 m for 2.5 m seen on v1.16 SIH).
+_TAKEOFF_TOLERANCE = 0.5  # m
+# A vehicle outside the problem is a sphere whose radius grows with the age of its last pose
+# (MissionRunner._obstacles).
+_PX4_OFFBOARD_LOSS = 1.0  # s, PX4's COM_OF_LOSS_T default
+_OBSTACLE_BRAKE = 1.0  # m/s^2
+_OBSTACLE_DRIFT = 0.05  # m/s
+_OBSTACLE_DRIFT_MAX = 0.5  # m, a position hold's wander
+_OBSTACLE_GROWTH_MAX = 10.0  # m
 
 
 @dataclass
@@ -63,6 +82,7 @@ class Launch:
 class State(enum.Enum):
     CONNECTED = "connected"
     PREFLIGHT = "preflight"
+    WARMUP = "warmup"
     ARM = "arm"
     TAKEOFF = "takeoff"
     OFFBOARD = "offboard"
@@ -78,17 +98,29 @@ class MissionAbort(Exception):
     """The mission cannot go on; the message names the vehicle and the reason."""
 
 
+# A later request replaces an earlier one only if it is more cautious: a land asked while an
+# RTL is under way wins, a hold asked during a land does not.
+SEVERITY = {"hold": 0, "rtl": 1, "land": 2}
+
+
 @dataclass
 class VehicleTrack:
     """The runner's view of one vehicle beyond its telemetry."""
 
     sysid: int
     in_problem: bool = True  # fed to the Net-MPC
-    excluded: str = ""  # why the vehicle left the mission for good ("" = still in it)
+    excluded: str = ""  # why the vehicle left the mission ("" = still in it)
+    taken: str = ""  # the mode a pilot or PX4 took it into: never commanded again ("" = ours)
     link_lost: bool = False
     reentering: bool = False
+    saw_takeoff: bool = False  # PX4 showed AUTO.TAKEOFF after our NAV_TAKEOFF
     error: float | None = None
     slot: np.ndarray | None = None
+
+    @property
+    def ours(self) -> bool:
+        """The commander may command it (no pilot or PX4 failsafe has it)."""
+        return not self.taken
 
 
 @dataclass
@@ -97,12 +129,14 @@ class Summary:
     state: str
     reason: str
     ticks: int
-    deadline_misses: int
+    deadline_misses: int  # once the mission's first phase had started
     solver_failures: int
     flight_log: str
     tlog: str | None
     events: list[str] = field(default_factory=list)
     final_error: float | None = None
+    failsafe: str = ""  # the failsafe (or interrupt) that ended the mission, "" if none
+    first_tick_after_offboard: float | None = None  # s from OFFBOARD to the first solved tick
 
 
 class MissionRunner:
@@ -128,7 +162,8 @@ class MissionRunner:
         self.fs = mission.failsafe
         self.ts = mission.ts
         self.hold_timeout = hold_timeout
-        # a setpoint outlives one missed tick, never two (then the streamer holds)
+        # a setpoint outlives the period it was made for and one more; a missed tick sends a
+        # hold at once, so the TTL only matters if the commander itself stalls
         self.setpoint_ttl = float(mission.link.get("setpoint_ttl", 2.5 * self.ts))
         self.tlog_path = tlog_path
         self.state = State.CONNECTED
@@ -155,15 +190,19 @@ class MissionRunner:
             },
         )
         self.events: list[str] = []
-        self.mpc = NetMpc(mission.mpc_config(**(mpc_overrides or {})), mission.graph.adjacency,
-                          mission.graph.pinned, self.ids)
+        cfg = mission.mpc_config(**(mpc_overrides or {}))
+        graph = mission.graph
+        # built in a thread at warm-up (about a second of CasADi): never on the event loop
         self.control = ControlTick(
-            self.mpc,
+            lambda: NetMpc(cfg, graph.adjacency, graph.pinned, self.ids),
             self.ids,
             deadline=self.fs.deadline * self.ts,
             policy=StalePolicy(predict=self.fs.telemetry_timeout,
                                drop=self.fs.telemetry_timeout + self.fs.predict_time),
+            hang_after=self.fs.solver_hang_timeout,
         )
+        for v in self.vehicles.values():
+            v.telemetry.lost_after = self.fs.lost_timeout
         self.ticks = 0
         self.solver_failures = 0
         self._consecutive_failures = 0
@@ -174,8 +213,13 @@ class MissionRunner:
         self._start = asyncio.Event()
         if not wait_for_start:
             self._start.set()
-        self._ground_z: dict[int, float] = {}
         self._request: tuple[str, str] | None = None  # (action, reason) asked by failsafe/operator
+        self._requested = asyncio.Event()  # set with every request: waits end on it
+        self._armed_at: dict[int, float] = {}  # when each accepted our ARM (monotonic s)
+        self._took_off = False  # NAV_TAKEOFF was sent: from here an end action means flying
+        self._misses_before_mission = 0  # the warm-up's misses: not the mission's
+        self._offboard_at: float | None = None
+        self.first_tick_after_offboard: float | None = None
         self.last_tick: dict[str, Any] = {}
         self.report_dir: str | None = None
 
@@ -195,15 +239,28 @@ class MissionRunner:
         return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def request(self, action: str, reason: str) -> None:
-        """Ask the flight loop to end with ``action`` (hold/land/rtl); the first ask wins."""
-        if self._request is None:
+        """Ask the flight loop to end with ``action`` (hold/land/rtl). Every ask is logged; a
+        later one replaces an earlier one only if it is more cautious (SEVERITY)."""
+        old = self._request
+        if old is None or SEVERITY[action] > SEVERITY[old[0]]:
             self._request = (action, reason)
             self.event("request", f"{action} requested: {reason}", level=logging.WARNING)
+        else:
+            self.event("request", f"{action} asked ({reason}); {old[0]} already under way",
+                       level=logging.WARNING)
+        self._requested.set()
 
     def interrupt(self) -> None:
-        """Ctrl-C / SIGTERM: every vehicle holds, then lands (never left in OFFBOARD)."""
+        """Ctrl-C / SIGTERM. Before take-off: nothing more is sent but disarms, every vehicle
+        stays on the ground. After: ``failsafe.interrupt`` (land by default; hold holds until
+        the operator decides or the hold times out, then lands)."""
         self.request(self.fs.actions.get("interrupt", "land"), "interrupted by the operator")
         self._start.set()
+
+    def _check_request(self) -> None:
+        """Between the steps up to the mission: an ask ends the flight here."""
+        if self._request is not None:
+            raise _EndFlight
 
     # ------------------------------------------------------------------ operator interface
     async def command(self, name: str, vehicle: int | None = None) -> tuple[bool, str]:
@@ -223,11 +280,14 @@ class MissionRunner:
             if self.state in (State.HOLD, State.LAND, State.RTL):
                 await self._end_all(action)
             return True, f"{action} for all vehicles"
-        if name == "land":
+        if name in ("land", "rejoin"):
             if vehicle is None:
-                return False, "land needs a vehicle id"
+                return False, f"{name} needs a vehicle id"
             if vehicle not in self.vehicles:
                 raise LookupError(f"unknown vehicle {vehicle}")
+        if name == "rejoin":
+            return await self._rejoin(vehicle)
+        if name == "land":
             self._exclude(vehicle, "operator: land")
             try:
                 await self.vehicles[vehicle].action.land()
@@ -291,9 +351,11 @@ class MissionRunner:
             await self._start.wait()
             try:
                 await self._preflight()
+                await self._warm_up()
                 await self._arm()
                 await self._takeoff()
                 await self._enter_offboard()
+                await self._await_ready()
                 await self._fly_phases()
             except _EndFlight:
                 pass
@@ -301,7 +363,10 @@ class MissionRunner:
                 end, self.reason = self._request
             else:
                 self.reason = "mission complete"
-            await self._finish(end)
+            if self._took_off:
+                await self._finish(end)
+            else:
+                await self._disarm_all()
             self.transition(State.DONE, self.reason)
         except MissionAbort as exc:
             self.reason = str(exc)
@@ -313,6 +378,12 @@ class MissionRunner:
             await asyncio.shield(self._safe_stop())
             self.transition(State.ABORTED, self.reason)
             raise
+        except Exception as exc:  # a bug or the machine (a full disk): never abandon the swarm
+            log.exception("unexpected error in state %s: safe stop", self.state.value)
+            self.reason = f"unexpected error in {self.state.value}: {type(exc).__name__}: {exc}"
+            self.event("abort", self.reason, level=logging.ERROR)
+            await self._safe_stop()
+            self.transition(State.ABORTED, self.reason)
         finally:
             self.control.close()
         return self.summary()
@@ -323,12 +394,14 @@ class MissionRunner:
             state=self.state.value,
             reason=self.reason,
             ticks=self.ticks,
-            deadline_misses=self.control.deadline_misses,
+            deadline_misses=self.control.deadline_misses - self._misses_before_mission,
             solver_failures=self.solver_failures,
             flight_log=str(self.flight_log_path),
             tlog=self.tlog_path,
             events=list(self.events),
             final_error=self.last_tick.get("tracking_error"),
+            failsafe=self._request[1] if self._request is not None else "",
+            first_tick_after_offboard=self.first_tick_after_offboard,
         )
 
     def _active(self) -> list[int]:
@@ -357,23 +430,50 @@ class MissionRunner:
         self.transition(State.PREFLIGHT)
         deadline = time.monotonic() + self.fs.connect_timeout
         while True:
+            self._check_request()
             problems = {s: self._preflight_problem(s) for s in self.ids}
             bad = {s: why for s, why in problems.items() if why}
             if not bad:
                 break
-            if self._request is not None:
-                raise _EndFlight
             if time.monotonic() > deadline:
                 sysid, why = next(iter(bad.items()))
                 raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: {why}")
-            await asyncio.sleep(0.2)
-        for sysid in self.ids:
-            self._ground_z[sysid] = float(self.vehicles[sysid].telemetry.position_enu[2])
+            await self._pause(0.2)
         self.event("preflight", "pre-flight checks passed for all vehicles")
-        # Build the Net-MPC now, on the ground: the build holds the interpreter for a while and
-        # must not starve the setpoint streams that OFFBOARD depends on later.
+
+    async def _warm_up(self) -> None:
+        """Build the Net-MPC and solve once, on the ground: the build (CasADi, the native code)
+        must not happen in flight, nor starve the setpoint streams that OFFBOARD depends on."""
+        self.transition(State.WARMUP)
         x_ref, u_ref = self.mission.reference(0.0, self.mission.horizon, self.ts)
-        await self.control.warm_up(self._snapshots(), x_ref, u_ref)
+        t0 = time.monotonic()
+        res = await self._unless_requested(self.control.warm_up(self._snapshots(), x_ref, u_ref))
+        self.event("warmup", f"Net-MPC built and solved once in {time.monotonic() - t0:.1f} s "
+                   f"({res.status}, {res.solve_time * 1e3:.0f} ms)")
+        if not res.ok:
+            raise MissionAbort(f"Net-MPC warm-up failed: {res.status}")
+        t0 = time.monotonic()
+        await self._unless_requested(self.control.prebuild())
+        self.event("warmup", f"problems for every vehicle leaving built in {time.monotonic() - t0:.1f} s")
+        self._check_request()
+
+    async def _unless_requested(self, coro: Any) -> Any:
+        """``coro``'s result, or _EndFlight as soon as an end is requested."""
+        task = asyncio.ensure_future(coro)
+        asked = asyncio.ensure_future(self._requested.wait())
+        try:
+            await asyncio.wait({task, asked}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            asked.cancel()
+        if not task.done():
+            task.cancel()
+            raise _EndFlight
+        return task.result()
+
+    async def _pause(self, seconds: float) -> None:
+        """Sleep, cut short by a request."""
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(self._requested.wait(), seconds)
 
     async def _on_all(self, step: Callable[[Any], Any], refused: str) -> None:
         """Run ``step(vehicle)`` on every vehicle at once; the first refusal aborts, naming it."""
@@ -391,17 +491,59 @@ class MissionRunner:
 
     async def _arm(self) -> None:
         self.transition(State.ARM)
-        await self._on_all(lambda v: v.action.arm(), "to arm")
+
+        async def arm(v: Any) -> None:
+            await v.action.arm()
+            self._armed_at[v.sysid] = time.monotonic()
+
+        await self._on_all(arm, "to arm")
+        self._check_request()  # asked while arming: _disarm_all follows
+
+    async def _disarm_all(self) -> None:
+        """The flight ends before take-off: every vehicle of ours that was sent ARM (its HEARTBEAT
+        may not say so yet) or shows armed is disarmed."""
+        armed = [s for s in self.ids if self.tracks[s].ours and self._maybe_flying(s)]
+
+        async def one(sysid: int) -> None:
+            try:
+                await self.vehicles[sysid].action.disarm()
+            except Exception as exc:
+                self.event("failsafe", f"disarm refused: {exc}", sysid, logging.ERROR)
+
+        await asyncio.gather(*(one(s) for s in armed))
+        if armed:
+            await self._wait_disarmed(armed, 10.0)
+
+    async def _wait_disarmed(self, ids: list[int], timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if not any(self.vehicles[s].telemetry.armed for s in ids):
+                self.event("landed", "all vehicles disarmed on the ground")
+                return
+            await asyncio.sleep(0.1)
+        self.event("landed", f"vehicles {[s for s in ids if self.vehicles[s].telemetry.armed]} still armed",
+                   level=logging.ERROR)
 
     async def _takeoff(self) -> None:
+        """PX4's take-off, done when PX4 says so: it leaves AUTO.TAKEOFF (for AUTO.LOITER) once
+        near the altitude it flies to, which may be a metre off ours. Failing that signal, the
+        height above PX4's own HOME_POSITION (set at arming, so a vertical estimate that drifted
+        on the ground drifted the home with it) within a tolerance of the altitude asked. A
+        vehicle that stays below half of it is still caught."""
         self.transition(State.TAKEOFF)
         alt = self.mission.flight.takeoff_altitude
+        self._took_off = True
         await self._on_all(lambda v: v.action.takeoff(alt), "to take off")
 
         def up(sysid: int) -> bool:
-            tel = self.vehicles[sysid].telemetry
-            p = tel.position_enu
-            return bool(tel.in_air) and p is not None and p[2] - self._ground_z[sysid] >= 0.9 * alt
+            tel, tr = self.vehicles[sysid].telemetry, self.tracks[sysid]
+            if tel.mode == "AUTO.TAKEOFF":
+                tr.saw_takeoff = True
+            h = tel.height_above_home
+            if not tel.in_air or not (math.isfinite(h) and h >= 0.5 * alt):
+                return False
+            px4_done = tr.saw_takeoff and tel.mode in ("AUTO.LOITER", "AUTO.HOLD")
+            return px4_done or h >= alt - _TAKEOFF_TOLERANCE
 
         await self._wait_all(up, 30.0 + 2 * alt, "take-off altitude")
 
@@ -411,22 +553,67 @@ class MissionRunner:
             pending = [s for s in self._active() if not pred(s)]
             if not pending:
                 return
-            if self._request is not None and self.state not in (State.LAND, State.RTL, State.HOLD):
-                raise _EndFlight
+            self._check_request()
             if time.monotonic() > deadline:
-                raise MissionAbort(f"vehicle {pending[0]} did not reach {what} within {timeout:g} s")
+                s = pending[0]
+                tel = self.vehicles[s].telemetry
+                raise MissionAbort(f"vehicle {s} did not reach {what} within {timeout:g} s (mode {tel.mode}, "
+                                   f"{tel.height_above_home:.2f} m above home, {tel.landed_state})")
             await asyncio.sleep(0.05)
 
     async def _enter_offboard(self) -> None:
         self.transition(State.OFFBOARD)
 
         async def start(v: Any) -> None:
-            v.offboard.hold()
+            v.offboard.hold_velocity()
             await v.offboard.start(prestream=1.0)
 
         await self._on_all(start, "OFFBOARD")
         # an ACK is not the mode: wait until every vehicle's HEARTBEAT says OFFBOARD
         await self._wait_all(lambda s: self.vehicles[s].telemetry.mode == "OFFBOARD", 5.0, "OFFBOARD mode")
+        self._offboard_at = time.monotonic()
+
+    async def _await_ready(self) -> None:
+        """The first phase starts once the Net-MPC has answered a tick on the measured state within
+        its deadline. Until then the vehicles hover in OFFBOARD; those ticks' misses are not the
+        mission's. A solver that cannot meet the deadline (an uncompiled fallback on a slow
+        machine) never flies the mission: after ``failsafe.ready_timeout`` the flight aborts."""
+        self.phase_name = "ready"
+        self._mission_t0 = time.monotonic()
+        deadline = self._mission_t0 + self.fs.ready_timeout
+        next_tick = time.monotonic()
+        said = False
+        try:
+            while True:
+                self._supervise()
+                shift, launch = await self._fresh_telemetry(next_tick, self._launch)
+                next_tick += self.ts + shift
+                await self._tick(launch, next_tick)
+                self._check_request()
+                out = self.last_tick
+                if out.get("ok") and not out.get("deadline_miss"):
+                    assert self._offboard_at is not None
+                    self.first_tick_after_offboard = time.monotonic() - self._offboard_at
+                    self.event("ready", f"Net-MPC answered on time {self.first_tick_after_offboard:.2f} s "
+                               f"after OFFBOARD ({out['solve_time'] * 1e3:.1f} ms)")
+                    break
+                if not said:
+                    self.event("ready", "hovering in OFFBOARD until the Net-MPC answers a tick on time "
+                               f"({out.get('status')})")
+                    said = True
+                if time.monotonic() > deadline:
+                    raise MissionAbort(f"Net-MPC not ready within {self.fs.ready_timeout:g} s of OFFBOARD: "
+                                       f"last tick {out.get('status')} in {_ms(out.get('solve_time'))} ms, "
+                                       f"deadline {self.control.deadline * 1e3:.0f} ms")
+                delay = next_tick - _WAKE_EARLY - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                else:
+                    next_tick = time.monotonic()
+        finally:
+            self._misses_before_mission = self.control.deadline_misses
+            self._consecutive_misses = 0
+            self._planned = None
 
     async def _fly_phases(self) -> None:
         self.transition(State.MISSION)
@@ -502,7 +689,7 @@ class MissionRunner:
                 except Exception as exc:  # not into the telemetry parser: to the mission loop
                     started.set_exception(exc)
 
-        def land(state: Any) -> None:
+        def arrive(state: Any) -> None:  # a pose arrived
             arrived[id(state)] = time.monotonic()
             if len(arrived) == len(states):
                 go()
@@ -515,7 +702,7 @@ class MissionRunner:
             if len(arrived) >= half:
                 loop.call_later(max(half_came() + _FRESH_GRACE - now, 0.0), go)
             for s in states:
-                s.on_local_position = land
+                s.on_local_position = arrive
         try:
             await asyncio.wait_for(asyncio.shield(started), max(due + 0.25 * self.ts - now, 0.0))
         except asyncio.TimeoutError:
@@ -534,7 +721,9 @@ class MissionRunner:
         return Snapshots(ids, *world_states([self.vehicles[s].telemetry.state for s in ids]))
 
     def _supervise(self) -> None:
-        """Per-vehicle failsafes before a tick: lost links, OFFBOARD left, geofence, battery."""
+        """Per-vehicle failsafes before a tick: lost links, stale data, a mode we did not command,
+        geofence, battery. Each acts on its own vehicle (``_vehicle_action``); the mission ends
+        only when no vehicle is left in it."""
         lim = self.mission.limits
         for sysid in self._active():
             v, tr = self.vehicles[sysid], self.tracks[sysid]
@@ -543,51 +732,76 @@ class MissionRunner:
             if lost and not tr.link_lost:
                 tr.link_lost = True
                 self.event("failsafe", "link lost", sysid, logging.WARNING)
-                if self.fs.actions.get("vehicle_lost", "drop") != "drop":
-                    self._vehicle_action(sysid, self.fs.actions["vehicle_lost"], "link lost")
+                if self._vehicle_action(sysid, "vehicle_lost", "link lost"):
                     continue
             elif not lost and tr.link_lost:
                 tr.link_lost = False
                 self.event("rejoin", "link back", sysid)
+            if not lost and tel.mode not in ("OFFBOARD", "UNKNOWN") and not tel.mode.startswith("UNKNOWN("):
+                # we left it in OFFBOARD: a pilot or PX4 (offboard loss, a failsafe) took it
+                self._taken(sysid, tel.mode)
+                continue
             stale = tel.age("local_position") > self.fs.telemetry_timeout + self.fs.predict_time
             if tr.in_problem and stale:
                 tr.in_problem = False
                 self.event("vehicle_dropped", "telemetry stale: dropped from the problem", sysid,
                            logging.WARNING)
-            elif not tr.in_problem and not stale and not tr.link_lost:
-                if tel.mode == "OFFBOARD":
-                    tr.in_problem = True
-                    self.event("rejoin", "telemetry fresh again: back in the problem", sysid)
-                elif not tr.reentering:
-                    tr.reentering = True
-                    asyncio.get_running_loop().create_task(self._reenter(sysid))
-            if tr.in_problem and not stale and tel.mode not in ("OFFBOARD", "UNKNOWN"):
-                # left OFFBOARD while we could hear it: the pilot or PX4 took over
-                self.event("failsafe", f"left OFFBOARD (now {tel.mode})", sysid, logging.WARNING)
-                act = self.fs.actions.get("offboard_lost", "drop")
-                self._vehicle_action(sysid, act, f"left OFFBOARD for {tel.mode}")
-                continue
+                if self._vehicle_action(sysid, "stale_telemetry", "telemetry stale"):
+                    continue
+            elif not tr.in_problem and not stale and not tr.link_lost and tel.mode == "OFFBOARD":
+                tr.in_problem = True  # still in the OFFBOARD we left it in: ours again
+                self.event("rejoin", "telemetry fresh again: back in the problem", sysid)
             p = tel.position_enu
             if p is not None and lim.geofence is not None and not bool(lim.inside(np.asarray(p))):
                 self.event("failsafe", f"outside the geofence at {np.round(p, 2).tolist()}", sysid,
                            logging.ERROR)
-                self.request(self.fs.actions.get("geofence", "land"), f"vehicle {sysid} left the geofence")
+                self._vehicle_action(sysid, "geofence", "left the geofence")
+                continue
             bat = tel.battery
             if math.isfinite(bat) and bat * 100 < self.fs.low_battery_percent:
                 self.event("failsafe", f"battery low ({bat:.0%})", sysid, logging.ERROR)
-                self.request(self.fs.actions.get("low_battery", "rtl"), f"vehicle {sysid} battery low")
+                self._vehicle_action(sysid, "low_battery", f"battery low ({bat:.0%})")
+        if self.state == State.MISSION and not self._active():
+            self.request("land", "no vehicle left in the mission")
 
-    async def _reenter(self, sysid: int) -> None:
-        """A vehicle whose link came back after PX4's offboard-loss failsafe: take it back."""
-        v = self.vehicles[sysid]
+    def _taken(self, sysid: int, mode: str) -> None:
+        """``sysid`` is in a mode the commander did not command. A pilot's mode: never commanded
+        again. PX4's own (a failsafe's hold, RTL, land): the mission's ``offboard_lost`` action,
+        if any, then the same."""
+        tr = self.tracks[sysid]
+        self.event("failsafe", f"left OFFBOARD (now {mode}): "
+                   + ("a pilot has it" if mode in PILOT_MODES else "PX4 has it"), sysid, logging.WARNING)
+        why = f"left OFFBOARD for {mode}"
+        if mode not in PILOT_MODES and self._vehicle_action(sysid, "offboard_lost", why):
+            tr.taken = mode  # (after the action: it was the operator's, written in the mission)
+            return
+        self._exclude(sysid, why)
+        tr.taken = mode
+
+    async def _rejoin(self, sysid: int) -> tuple[bool, str]:
+        """The operator takes a vehicle back: OFFBOARD from wherever it is, then the problem."""
+        tr, v = self.tracks[sysid], self.vehicles[sysid]
+        if self.state != State.MISSION:
+            return False, f"no mission phase to rejoin (state {self.state.value})"
+        if not v.telemetry.connected or not v.telemetry.in_air:
+            return False, f"vehicle {sysid} is not connected and in the air"
+        if tr.reentering:
+            return False, f"vehicle {sysid} is re-entering already"
+        tr.reentering = True
         try:
-            self.event("rejoin", f"re-entering OFFBOARD from {v.telemetry.mode}", sysid)
-            v.offboard.hold()
+            self.event("rejoin", f"operator: re-entering OFFBOARD from {v.telemetry.mode}", sysid)
+            v.offboard.hold_velocity()
             await v.offboard.start(prestream=1.0)
         except Exception as exc:
             self.event("failsafe", f"could not re-enter OFFBOARD: {exc}", sysid, logging.WARNING)
+            return False, f"vehicle {sysid} could not re-enter OFFBOARD: {exc}"
         finally:
-            self.tracks[sysid].reentering = False
+            tr.reentering = False
+        tr.taken = tr.excluded = ""
+        tr.link_lost = False
+        tr.in_problem = True
+        self.event("rejoin", "back in the problem", sysid)
+        return True, f"vehicle {sysid} back in the mission"
 
     def _exclude(self, sysid: int, why: str) -> None:
         tr = self.tracks[sysid]
@@ -596,20 +810,34 @@ class MissionRunner:
             tr.in_problem = False
             self.event("vehicle_dropped", f"left the mission: {why}", sysid, logging.WARNING)
 
-    def _vehicle_action(self, sysid: int, action: str, why: str) -> None:
-        self._exclude(sysid, why)
+    def _vehicle_action(self, sysid: int, event: str, why: str) -> bool:
+        """The mission's action for ``event`` on this one vehicle. ``drop`` keeps it flying
+        where it is (in the problem again once its data is fresh); hold, land and rtl take it out
+        of the mission and are sent until its mode shows them. Returns whether it left."""
+        action = self.fs.actions.get(event, "drop")
         if action == "drop":
-            return
+            return False
+        self._exclude(sysid, f"{why}: {action}")
         v = self.vehicles[sysid]
-        coro = {"hold": v.action.hold, "land": v.action.land, "rtl": v.action.rtl}[action]
+        want = {"hold": ("AUTO.LOITER",), "land": ("AUTO.LAND",), "rtl": ("AUTO.RTL", "AUTO.LAND")}[action]
 
         async def run() -> None:
-            try:
-                await coro()
-            except Exception as exc:
-                self.event("failsafe", f"{action} failed: {exc}", sysid, logging.ERROR)
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and v.telemetry.mode not in PILOT_MODES:
+                tel = v.telemetry
+                if tel.mode in want or (tel.connected and not tel.armed):
+                    return
+                try:
+                    await {"hold": v.action.hold, "land": v.action.land, "rtl": v.action.rtl}[action]()
+                except Exception as exc:
+                    self.event("failsafe", f"{action} not taken yet: {exc}", sysid, logging.WARNING)
+                await asyncio.sleep(0.5)
+            if v.telemetry.mode not in (*want, *PILOT_MODES):
+                self.event("failsafe", f"{action} never took effect", sysid, logging.ERROR)
 
+        self.event("failsafe", f"{why}: {action} for this vehicle", sysid, logging.WARNING)
         asyncio.get_running_loop().create_task(run())
+        return True
 
     def _launch(self) -> Launch:
         """A tick's start, synchronous (it may run inside a telemetry callback): the reference,
@@ -631,7 +859,35 @@ class MissionRunner:
             lat.extend(self._send(setpoints, snapshots, tick_start))
 
         return Launch(t, x_ref, u_ref, tick_start, snapshots,
-                      self.control.submit(snapshots, x_ref, u_ref, t, act), lat)
+                      self.control.submit(snapshots, x_ref, u_ref, t, act, self._obstacles()), lat)
+
+    def _obstacles(self) -> np.ndarray | None:
+        """Vehicles outside the problem that may still fly, as spheres for the others to keep out
+        of: ``d_min`` around the last known position, grown by how far the vehicle may have gone
+        since. The model: PX4 flies its last setpoint until the stream's hold or its own
+        offboard-loss hold (at most ``setpoint_ttl`` + COM_OF_LOSS_T), then brakes at
+        _OBSTACLE_BRAKE, and then holds to within _OBSTACLE_DRIFT_MAX, reached at
+        _OBSTACLE_DRIFT. Fresh telemetry (a pilot flying it) keeps the sphere on the vehicle.
+        None when there are none."""
+        d_min = self.mission.limits.d_min
+        if d_min is None:
+            return None
+        rows = []
+        for s in self.ids:
+            tr, tel = self.tracks[s], self.vehicles[s].telemetry
+            if tr.in_problem and not tr.excluded:
+                continue
+            p = tel.position_enu
+            if p is None or (tel.landed_state == "ON_GROUND" and not tel.armed):
+                continue
+            age = min(tel.age("local_position"), 1e3)
+            v = tel.velocity_enu
+            speed = float(np.linalg.norm(v)) if v is not None and np.all(np.isfinite(v)) else 0.0
+            coast = min(age, self.setpoint_ttl + _PX4_OFFBOARD_LOSS)
+            grow = speed * coast + speed * speed / (2 * _OBSTACLE_BRAKE) + min(_OBSTACLE_DRIFT * age,
+                                                                                _OBSTACLE_DRIFT_MAX)
+            rows.append((*(float(c) for c in p), d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
+        return np.array(rows) if rows else None
 
     def _send(self, setpoints: dict, snapshots: Snapshots, tick_start: float) -> list[float]:
         """Stream the setpoints; returns their telemetry-to-setpoint latencies (the age of the pose
@@ -657,7 +913,12 @@ class MissionRunner:
             self.control.prepare(self._planned[1], self._planned[2])
         self.ticks += 1
         res = out.result
-        if out.deadline_miss:
+        counted = self.phase_name != "ready"  # the warm-up's ticks are not the mission's
+        down = self.control.down_since
+        if down is not None and counted and time.monotonic() - down > self.fs.solver_restart_timeout:
+            self.request(self.fs.actions.get("solver_failure", "hold"),
+                         f"no Net-MPC solver for {time.monotonic() - down:.0f} s")
+        if out.deadline_miss and counted:
             self._consecutive_misses += 1
             self.event("deadline_miss",
                        f"Net-MPC missed its deadline ({self.control.deadline_misses} so far)",
@@ -665,7 +926,7 @@ class MissionRunner:
             if self._consecutive_misses >= self.fs.max_deadline_misses:
                 self.request(self.fs.actions.get("deadline_miss", "hold"),
                              f"{self._consecutive_misses} consecutive deadline misses")
-        else:
+        elif not out.deadline_miss:
             self._consecutive_misses = 0
         if res is not None and not res.ok:
             self.solver_failures += 1
@@ -694,7 +955,10 @@ class MissionRunner:
             "solve_time": out.wall_time,
             "tracking_error": tracking,
             "formation_error": formation,
-            "status": "deadline_miss" if out.deadline_miss else (res.status if res is not None else "hold"),
+            "status": "deadline_miss" if out.deadline_miss else (
+                res.status if res is not None else (out.note or "hold")),
+            "ok": bool(res.ok) if res is not None else False,
+            "deadline_miss": out.deadline_miss,
             "latency": float(np.median(lat)) if lat else None,
         }
         self.flog.tick(
@@ -726,36 +990,61 @@ class MissionRunner:
             # hold until the operator decides (dashboard / interrupt), then land
             deadline = time.monotonic() + self.hold_timeout
             self._request = None
-            while time.monotonic() < deadline and self._request is None:
-                await asyncio.sleep(0.1)
+            self._requested.clear()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._requested.wait(), max(deadline - time.monotonic(), 0.0))
             action = self._request[0] if self._request and self._request[0] != "hold" else "land"
             self.transition({"land": State.LAND, "rtl": State.RTL}[action], "after hold")
             await self._end_all(action)
         await self._wait_landed()
 
-    async def _end_all(self, action: str) -> None:
-        async def one(sysid: int) -> None:
-            v = self.vehicles[sysid]
-            try:
-                await {"hold": v.action.hold, "land": v.action.land, "rtl": v.action.rtl}[action]()
-            except Exception as exc:
-                self.event("failsafe", f"{action} refused: {exc}", sysid, logging.ERROR)
-            v.offboard.hold()
+    def _maybe_flying(self, sysid: int) -> bool:
+        """Armed or in the air, or accepted our ARM with no HEARTBEAT since to say otherwise
+        (PX4 sends one a second: an interrupt right after the ARM must not miss the vehicle)."""
+        tel = self.vehicles[sysid].telemetry
+        if tel.armed or tel.in_air:
+            return True
+        at = self._armed_at.get(sysid)
+        return at is not None and time.monotonic() - tel.age("heartbeat") <= at
 
-        reachable = [s for s in self.ids if self.vehicles[s].telemetry.connected
-                     and (self.vehicles[s].telemetry.armed or self.vehicles[s].telemetry.in_air)]
-        await asyncio.gather(*(one(s) for s in reachable))
+    def _ours_flying(self) -> list[int]:
+        """Vehicles the commander may command that may be flying and can hear it."""
+        return [s for s in self.ids if self.tracks[s].ours and self.vehicles[s].telemetry.connected
+                and self._maybe_flying(s)]
+
+    async def _end_all(self, action: str) -> None:
+        """The swarm-wide end: hold at once (each stops where it is); land and RTL staggered so
+        that the vehicles keep ``d_min`` apart (commander.staggered). Never a vehicle a pilot or
+        PX4 has taken."""
+        ids = self._ours_flying()
+        if not ids:
+            return
+        vehicles = {s: self.vehicles[s] for s in ids}
+        d_min = self.mission.limits.d_min or 1.0
+        if action == "hold":
+            await asyncio.gather(*(self._command(s, "hold") for s in ids))
+        elif action == "land":
+            await land_staggered(vehicles, d_min, self._command, self.event)
+        else:
+            await rtl_layered(vehicles, d_min, self._command, self.event)
+
+    async def _command(self, sysid: int, action: str) -> None:
+        v = self.vehicles[sysid]
+        try:
+            await {"hold": v.action.hold, "land": v.action.land, "rtl": v.action.rtl,
+                   "disarm": v.action.disarm}[action]()
+        except Exception as exc:
+            self.event("failsafe", f"{action} refused: {exc}", sysid, logging.ERROR)
+        v.offboard.hold_velocity()
 
     async def _wait_landed(self) -> None:
-        """Until every reachable vehicle is down and disarmed; the patience grows with height
-        (PX4 descends at MPC_LAND_SPEED, 0.7 m/s by default)."""
-        heights = [self.vehicles[s].telemetry.position_enu[2] - self._ground_z.get(s, 0.0)
-                   for s in self.ids if self.vehicles[s].telemetry.position_enu is not None]
-        timeout = 30.0 + max([0.0, *heights]) / 0.5
+        """Until every reachable vehicle of ours is down and disarmed; the patience grows with
+        height (PX4 descends at MPC_LAND_SPEED, 0.7 m/s by default)."""
+        heights = [self.vehicles[s].telemetry.height_above_home for s in self.ids]
+        timeout = 30.0 + max([0.0, *(h for h in heights if math.isfinite(h))]) / 0.5
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            flying = [s for s in self.ids if self.vehicles[s].telemetry.connected
-                      and (self.vehicles[s].telemetry.armed or self.vehicles[s].telemetry.in_air)]
+            flying = self._ours_flying()
             if not flying:
                 self.event("landed", "all reachable vehicles landed and disarmed")
                 return
@@ -764,21 +1053,22 @@ class MissionRunner:
         self.event("landed", f"vehicles {flying} still armed after {timeout:.0f} s", level=logging.ERROR)
 
     async def _safe_stop(self) -> None:
-        """After an abort: land whoever flies, disarm whoever sits armed on the ground."""
-        for sysid in self.ids:
-            v = self.vehicles[sysid]
-            tel = v.telemetry
-            if not tel.connected:
-                continue
-            try:
-                if tel.in_air:
-                    await v.action.land()
-                elif tel.armed:
-                    await v.action.disarm()
-            except Exception as exc:
-                self.event("failsafe", f"safe stop failed: {exc}", sysid, logging.ERROR)
-        if any(self.vehicles[s].telemetry.in_air for s in self.ids):
-            await self._wait_landed()
+        """After an abort or an error: land whoever of ours flies (staggered), disarm whoever
+        sits armed on the ground; never a vehicle a pilot has."""
+        try:
+            # after NAV_TAKEOFF a vehicle still on the ground may be on its way up: it lands
+            flying = [s for s in self._ours_flying() if self._took_off or self.vehicles[s].telemetry.in_air]
+            grounded = [s for s in self._ours_flying() if s not in flying]
+            await asyncio.gather(*(self._command(s, "disarm") for s in grounded))
+            if flying:
+                await land_staggered({s: self.vehicles[s] for s in flying}, self.mission.limits.d_min or 1.0,
+                                     self._command, self.event)
+                await self._wait_landed()
+        except Exception:  # the last line of defence: say so, and send LAND to everyone of ours
+            log.exception("safe stop failed: landing every vehicle at once")
+            for s in self._ours_flying():
+                with contextlib.suppress(Exception):
+                    await self.vehicles[s].action.land()
 
     def close(self) -> None:
         self.flog.close()
@@ -786,6 +1076,10 @@ class MissionRunner:
 
 class _EndFlight(Exception):
     pass
+
+
+def _ms(x: Any) -> str:
+    return "-" if x is None else f"{x * 1e3:.0f}"
 
 
 def _finite(x: Any) -> float | None:

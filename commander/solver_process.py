@@ -9,7 +9,8 @@ whose reader is the loop (``loop.add_reader``), with no thread in between.
 Requests are answered in order; each call returns an asyncio future, and may name a function
 called with the answer as soon as it is read, before the future's waiters wake (a pass of the
 event loop later: with 50 vehicles each pass parses telemetry first). A dead process fails every
-pending future with :class:`SolverLost`; the owner starts a new one.
+pending future with :class:`SolverLost`; the owner starts a new one. Starting and closing block
+(a spawn, ~160 kB of pickled problem through a pipe, a join): owners do them off the event loop.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -61,7 +63,8 @@ class SolverProcess:
         self._proc = ctx.Process(target=_serve, args=(child, mpc), name="netmpc-solver", daemon=True)
         self._proc.start()
         child.close()
-        self._pending: collections.deque[tuple[str, asyncio.Future, Then | None]] = collections.deque()
+        # (name, future, then, when sent: monotonic s)
+        self._pending: collections.deque[tuple[str, asyncio.Future, Then | None, float]] = collections.deque()
         self._loop: asyncio.AbstractEventLoop | None = None
         self.lost = False
 
@@ -72,7 +75,11 @@ class SolverProcess:
     @property
     def busy(self) -> bool:
         """A tick was sent and its answer has not come back yet."""
-        return any(name.startswith("tick") for name, _, _ in self._pending)
+        return any(name.startswith("tick") for name, _, _, _ in self._pending)
+
+    def waiting(self) -> float:
+        """Seconds the oldest unanswered call has waited (0 with none): a hang shows here."""
+        return time.monotonic() - self._pending[0][3] if self._pending else 0.0
 
     def call(self, name: str, *args: Any, then: Then | None = None) -> asyncio.Future:
         """``name(*args)`` in the process; ``then(ok, value)`` runs on its answer, if it comes
@@ -93,7 +100,7 @@ class SolverProcess:
             self._lose(exc)
             fut.set_exception(SolverLost(f"the solver process is gone ({exc})"))
             return fut
-        self._pending.append((name, fut, then))
+        self._pending.append((name, fut, then, time.monotonic()))
         return fut
 
     def _on_reply(self) -> None:
@@ -104,7 +111,7 @@ class SolverProcess:
             return
         if not self._pending:
             return
-        _, fut, then = self._pending.popleft()
+        _, fut, then, _ = self._pending.popleft()
         if fut.done():  # given up on (a deadline): the answer is late and dropped
             return
         if then is not None:
@@ -123,9 +130,18 @@ class SolverProcess:
             self._loop.remove_reader(self._conn.fileno())
             self._loop = None
         while self._pending:
-            _, fut, _ = self._pending.popleft()
+            _, fut, _, _ = self._pending.popleft()
             if not fut.done():
                 fut.set_exception(SolverLost(f"the solver process died ({why!r})"))
+
+    def kill(self, why: str) -> None:
+        """SIGKILL now (a stopped or hung process too) and fail what is pending; never blocks
+        (``close`` reaps it)."""
+        try:
+            self._proc.kill()
+        except (OSError, ValueError):
+            pass
+        self._lose(SolverLost(why))
 
     def cpu_time(self) -> float:
         """CPU seconds the process has used (Linux /proc; 0 where unreadable)."""

@@ -138,6 +138,16 @@ class MavsdkAction:
     async def hold(self) -> None:
         await self._call(MAV_CMD_DO_SET_MODE, self.v._action.hold)
 
+    async def get_param(self, name: str, timeout: float = 3.0) -> float:
+        """A numeric PX4 parameter (MAVSDK's param plugin: float, else int)."""
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        p = ParamAsync(self.v._system)
+        try:
+            return float(await asyncio.wait_for(p.get_param_float(name), timeout))
+        except Exception:
+            return float(await asyncio.wait_for(p.get_param_int(name), timeout))
+
     async def set_mode(self, mode: str) -> None:
         """The modes MAVSDK can request: AUTO.LOITER/HOLD, AUTO.LAND, AUTO.RTL, OFFBOARD."""
         main, sub = encode_px4_mode(mode)
@@ -185,7 +195,8 @@ class MavsdkOffboard:
             )
         self.setpoint = Setpoint((0.0, 0.0, 0.0), 0.0, time.monotonic() + ttl, p, float(yaw))
 
-    def hold(self) -> None:
+    def hold_velocity(self) -> None:
+        """Zero velocity from now on, in OFFBOARD (not ``Action.hold``: AUTO.LOITER)."""
         self.setpoint = None
 
     def _current_yaw_ned(self) -> float:

@@ -37,6 +37,8 @@ PX4_MAIN = {
     8: "RATTITUDE",
     9: "TERMINATION",
 }
+# Modes only a pilot selects (RC or a ground station): a vehicle in one is flown by a person.
+PILOT_MODES = frozenset({"MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED", "RATTITUDE"})
 PX4_AUTO_SUB = {
     1: "READY",
     2: "TAKEOFF",
@@ -245,6 +247,14 @@ class VehicleState:
     @property
     def in_air(self) -> bool:
         return self.landed_state in (2, 3, 4)
+
+    @property
+    def height_above_home(self) -> float:
+        """m above PX4's HOME_POSITION (set at arming), in its own local frame: an estimate that
+        drifted on the ground drifted the home with it. NaN until both are known."""
+        if self.p_ned is not None and self.home_local_ned is not None:
+            return float(self.home_local_ned[2] - self.p_ned[2])
+        return float(self.relative_alt)
 
     @property
     def position_enu(self) -> np.ndarray | None:

@@ -46,8 +46,9 @@ class VehicleTimeout(Exception):
 class Telemetry:
     """Read-only view of one vehicle's state; everything in the swarm's world ENU frame."""
 
-    def __init__(self, state: VehicleState) -> None:
+    def __init__(self, state: VehicleState, lost_after: float = LOST_AFTER) -> None:
         self.state = state
+        self.lost_after = lost_after  # s without HEARTBEAT before ``connected`` is False
 
     @property
     def pose(self) -> np.ndarray | None:
@@ -104,12 +105,16 @@ class Telemetry:
         return self.state.home
 
     @property
+    def height_above_home(self) -> float:
+        return self.state.height_above_home
+
+    @property
     def anchored(self) -> bool:
         return self.state.anchor is not None
 
     @property
     def connected(self) -> bool:
-        return self.state.age("heartbeat") < LOST_AFTER
+        return self.state.age("heartbeat") < self.lost_after
 
     def age(self, field: str) -> float:
         return self.state.age(field)
@@ -134,9 +139,35 @@ class Telemetry:
 class Action:
     """Arm/disarm, take-off, land, RTL, hold and mode changes through COMMAND_LONG."""
 
-    def __init__(self, commands: CommandSender, state: VehicleState) -> None:
+    def __init__(self, commands: CommandSender, state: VehicleState,
+                 send: Callable[[Any], Any] | None = None) -> None:
         self.commands = commands
         self.state = state
+        self._send = send
+        self._params: dict[str, asyncio.Future] = {}  # PARAM_VALUE awaited, by name
+
+    async def get_param(self, name: str, timeout: float = 1.0, attempts: int = 3) -> float:
+        """A PX4 parameter's value (PARAM_REQUEST_READ, answered by PARAM_VALUE)."""
+        if self._send is None:
+            raise VehicleTimeout(f"vehicle {self.state.sysid}: no link to read parameter {name} on")
+        loop = asyncio.get_running_loop()
+        for _ in range(attempts):
+            fut = self._params.setdefault(name, loop.create_future())
+            self._send(mavlink.MAVLink_param_request_read_message(
+                self.commands.target_system, self.commands.target_component, name.encode(), -1))
+            try:
+                return await asyncio.wait_for(asyncio.shield(fut), timeout)
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                if fut.done():
+                    self._params.pop(name, None)
+        raise VehicleTimeout(f"vehicle {self.state.sysid}: parameter {name} not answered")
+
+    def on_param(self, msg: Any) -> None:
+        fut = self._params.get(msg.param_id)
+        if fut is not None and not fut.done():
+            fut.set_result(float(msg.param_value))
 
     async def arm(self, force: bool = False) -> None:
         await self.commands.command_long(MAV_CMD_ARM_DISARM, (1, FORCE_MAGIC if force else 0))
@@ -214,8 +245,9 @@ class Offboard:
         """World ENU position (m) and heading (rad), mapped into the vehicle's own local frame."""
         self.streamer.set_position_enu(p_xyz, yaw, ttl)
 
-    def hold(self) -> None:
-        """Zero velocity from now on (the stream keeps running, so PX4 stays in OFFBOARD)."""
+    def hold_velocity(self) -> None:
+        """Zero velocity from now on (the stream keeps running, so PX4 stays in OFFBOARD; not
+        ``Action.hold``, which leaves OFFBOARD for AUTO.LOITER)."""
         self.streamer.hold()
 
     async def start(self, prestream: float = 1.0, attempts: int = 3) -> None:
@@ -265,7 +297,7 @@ class MavlinkVehicle:
             self.send, sysid, compid, source_system=ep.mav.srcSystem, source_component=ep.mav.srcComponent
         )
         self.telemetry = Telemetry(self.state)
-        self.action = Action(self.commands, self.state)
+        self.action = Action(self.commands, self.state, self.send)
         self.streamer = SetpointStreamer(self.send, sysid, lambda: self.state.anchor, setpoint_rate, compid)
         self.offboard = Offboard(self.streamer, self.action, self.state)
         self._unsub = ep.subscribe(sysid, self._on_message)
@@ -280,8 +312,12 @@ class MavlinkVehicle:
         return self.link.endpoint.send(msg, self.sysid)
 
     def _on_message(self, msg: Any, addr: tuple[str, int]) -> None:
-        if msg.get_type() == "COMMAND_ACK":
+        kind = msg.get_type()
+        if kind == "COMMAND_ACK":
             self.commands.on_ack(msg)
+            return
+        if kind == "PARAM_VALUE":
+            self.action.on_param(msg)
             return
         if msg.get_srcComponent() != self.compid:
             return  # camera, gimbal, companion computer: not the autopilot

@@ -35,11 +35,44 @@ async def test_solver_process_solves_and_a_dead_one_is_replaced():
         assert out.setpoints[1][0][0] > 0.5  # flies towards the reference, 3 m east
         assert ct.worker_pid not in (None, os.getpid())  # solved elsewhere
         assert ct.worker_cpu_time() > 0
-        os.kill(ct.worker_pid, signal.SIGKILL)
+        dead = ct.worker_pid
+        os.kill(dead, signal.SIGKILL)
         out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.2), 10)
         assert out.result is None and out.setpoints[1][0] == (0.0, 0.0, 0.0)  # a hold, not a hang
-        out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.4), 10)  # a new solver process
+        # replaced off the event loop: holds (not deadline misses) until the new one has solved
+        t0 = time.monotonic()
+        while not ct.ready:
+            out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.3), 10)
+            assert out.result is None and out.note == "solver restarting" and not out.deadline_miss
+            assert time.monotonic() - t0 < 60
+            await asyncio.sleep(0.05)
+        assert ct.worker_pid != dead and ct.restarts == 1 and ct.deadline_misses == 0
+        out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.4), 10)  # the new solver process
         assert out.result is not None and out.result.ok and out.setpoints[1][0][0] > 0.5
+    finally:
+        ct.close()
+
+
+async def test_a_stopped_solver_process_is_killed_and_replaced():
+    ct, snaps, xr, ur = await one_vehicle_3m_west_of_its_slot()
+    ct.deadline, ct.hang_after = 0.1, 0.3
+    try:
+        stopped = ct.worker_pid
+        os.kill(stopped, signal.SIGSTOP)
+        out = await ct.run(snaps, xr, ur, 0.0)
+        assert out.deadline_miss and out.setpoints[1][0] == (0.0, 0.0, 0.0)
+        await asyncio.sleep(0.35)
+        out = await ct.run(snaps, xr, ur, 0.2)  # unanswered for longer than hang_after: killed
+        assert out.note == "solver restarting" and not out.deadline_miss
+        t0 = time.monotonic()
+        while not ct.ready:
+            assert time.monotonic() - t0 < 60
+            await asyncio.sleep(0.05)
+        stat = f"/proc/{stopped}/stat"
+        state = open(stat).read().rsplit(")", 1)[-1].split()[:1] if os.path.exists(stat) else []
+        assert state in ([], ["Z"]), state  # gone (or a zombie), not stopped
+        out = await asyncio.wait_for(ct.run(snaps, xr, ur, 0.4), 10)
+        assert out.result is not None and out.result.ok
     finally:
         ct.close()
 

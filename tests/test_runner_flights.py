@@ -1,4 +1,5 @@
-"""The mission runner flying the stub over real UDP MAVLink: nominal flight and the faults of issue 4."""
+"""The mission runner flying the stub over real UDP MAVLink: a nominal flight and faults (the
+safety-critical ones are in test_flight_safety.py)."""
 
 from __future__ import annotations
 
@@ -86,22 +87,6 @@ async def test_vehicle_death_others_complete(tmp_path):
     assert np.all(final_errors(flight)[:3] < 0.05)
 
 
-async def test_link_drop_and_rejoin(tmp_path):
-    # the drop (stub time) must fall in the mission, after the OFFBOARD switch (~5 s here, after
-    # the first tick's compiles; 10 s once they ran one after the other, and the drop then hit
-    # the switch)
-    mission = quick(flight={"phases": [{"name": "form", "duration": 19.0}]})
-    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
-                         faults={"vehicles": {2: {"link_drop": [[15.0, 18.0]]}}})
-    assert summary.state == "done", summary.reason
-    flight = read_flight_log(summary.flight_log)
-    v2 = [e for e in flight.events if e["vehicle"] == 2]
-    assert any(e["event"] == "vehicle_dropped" for e in v2)
-    assert any(e["event"] == "rejoin" for e in v2)
-    assert flight.ticks[-1]["active"][1], "vehicle 2 did not rejoin the problem"
-    assert final_errors(flight)[1] < 0.05
-
-
 async def test_refusal_to_arm_aborts_cleanly(tmp_path):
     mission = load_mission(QUICK)
     summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
@@ -111,17 +96,19 @@ async def test_refusal_to_arm_aborts_cleanly(tmp_path):
     assert summary.ticks == 0
 
 
-async def test_solver_past_deadline_holds_and_counts(tmp_path):
-    mission = quick(failsafe={"deadline": 0.0005, "max_deadline_misses": 5})
+async def test_solver_that_cannot_meet_its_deadline_never_flies_the_mission(tmp_path):
+    """Every tick misses (a 0.1 ms deadline): the swarm hovers in OFFBOARD on holds, the first
+    phase never starts, and after failsafe.ready_timeout the flight aborts and lands."""
+    mission = quick(failsafe={"deadline": 0.0005, "ready_timeout": 3.0})
     summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False)
-    assert summary.state == "done"
-    assert summary.deadline_misses >= 5
-    assert "deadline" in summary.reason
+    assert summary.state == "aborted"
+    assert "not ready" in summary.reason and "deadline" in summary.reason, summary.reason
+    assert summary.deadline_misses == 0  # the warm-up's misses are not the mission's
     flight = read_flight_log(summary.flight_log)
-    misses = [t for t in flight.ticks if t["deadline_miss"]]
-    assert len(misses) == summary.deadline_misses
-    # every missed tick commanded a hold (zero velocity), never a stale input
-    assert all(np.allclose(np.nan_to_num(np.array(t["u"], float)), 0.0) for t in misses)
+    assert flight.ticks and all(t["phase"] == "ready" for t in flight.ticks)
+    # every tick commanded a hold (zero velocity), never a stale input
+    assert all(np.allclose(np.nan_to_num(np.array(t["u"], float)), 0.0) for t in flight.ticks)
+    assert any("landed and disarmed" in e["detail"] for e in flight.events)
 
 
 def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
@@ -155,31 +142,6 @@ async def test_same_mission_over_the_mavsdk_link(tmp_path):
     flight = read_flight_log(summary.flight_log)
     assert len(flight.t) >= 30 and all(flight.ticks[-1]["active"])
     assert np.all(final_errors(flight) < 0.05)
-
-
-async def test_low_battery_failsafe_lands_the_swarm(tmp_path):
-    mission = quick(failsafe={"low_battery": "land", "low_battery_percent": 20.0},
-                    flight={"phases": [{"name": "form", "duration": 30.0}]})
-    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
-                         faults={"vehicles": {2: {"battery": 0.3, "battery_drain": 25.0}}})
-    assert summary.state == "done"
-    assert "battery" in summary.reason and "vehicle 2" in summary.reason
-    flight = read_flight_log(summary.flight_log)
-    assert failsafe_events(flight, 2, "battery")
-    assert flight.t[-1] < 25.0, "the mission should have been cut short"
-    assert any("landed and disarmed" in e["detail"] for e in flight.events)
-
-
-async def test_geofence_breach_lands_the_swarm(tmp_path):
-    # vehicle 3's GPS runs away faster than it can fly: its estimate leaves the 20 m box
-    mission = quick(flight={"phases": [{"name": "form", "duration": 30.0}]})
-    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
-                         faults={"vehicles": {3: {"gps_drift": {"start": 9.0, "rate": [8.0, 0.0, 0.0]}}}})
-    assert summary.state == "done"
-    assert "geofence" in summary.reason and "vehicle 3" in summary.reason
-    flight = read_flight_log(summary.flight_log)
-    assert failsafe_events(flight, 3, "geofence")
-    assert any("landed and disarmed" in e["detail"] for e in flight.events)
 
 
 async def test_pilot_taking_a_vehicle_out_of_offboard(tmp_path):

@@ -21,8 +21,8 @@ from aiohttp import web
 log = logging.getLogger(__name__)
 
 #: Commands the dashboard forwards; "land" is the only one that needs a vehicle id.
-KNOWN_COMMANDS: tuple[str, ...] = ("start", "hold_all", "land_all", "rtl_all", "land")
-VEHICLE_COMMANDS: frozenset[str] = frozenset({"land"})
+KNOWN_COMMANDS: tuple[str, ...] = ("start", "hold_all", "land_all", "rtl_all", "land", "rejoin")
+VEHICLE_COMMANDS: frozenset[str] = frozenset({"land", "rejoin"})
 #: Host names that count as loopback: binding anything else (even 127.0.0.2) needs a token.
 LOOPBACK_HOSTS: frozenset[str] = frozenset({"127.0.0.1", "localhost", "::1"})
 #: Report files the page may fetch (no HTML: it would run with the dashboard's origin).

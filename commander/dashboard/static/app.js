@@ -175,6 +175,12 @@ function renderTable(s) {
       btn.dataset.vehicle = v.id;
       btn.dataset.confirm = `Land vehicle ${v.id}?`;
       cell(tr, 9).appendChild(btn);
+      const back = document.createElement("button");
+      back.textContent = "Rejoin";
+      back.dataset.command = "rejoin";
+      back.dataset.vehicle = v.id;
+      back.dataset.confirm = `Take vehicle ${v.id} back into the formation (OFFBOARD)?`;
+      cell(tr, 9).appendChild(back);
     }
     const st = v.state || "ok";
     tr.className = "st-" + st;
