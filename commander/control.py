@@ -149,8 +149,9 @@ class ControlTick:
     copy of ``mpc`` made before the first solve), one tick at a time.
 
     The process starts in ``start`` (off the event loop). One that dies, or that leaves a call
-    unanswered for ``hang_after`` s (a hang, or a stopped process), is killed and replaced off
-    the loop; meanwhile every tick holds (``TickOutcome.note``), and those holds are not
+    unanswered for ``hang_after`` s without using CPU meanwhile (stopped, deadlocked, blocked: a
+    slow solve on a loaded machine is not a hang, it is a deadline miss), is killed and replaced
+    off the loop; meanwhile every tick holds (``TickOutcome.note``), and those holds are not
     deadline misses: the solver was not asked. ``mpc`` may be a function making it (called in a
     thread by ``start``: the build holds the interpreter for about a second)."""
 
@@ -168,6 +169,7 @@ class ControlTick:
         self._proc: SolverProcess | None = None
         self._replacing: asyncio.Task | None = None
         self._last: tuple[Any, ...] | None = None  # the last tick's arguments: a replacement's warm-up
+        self._cpu: tuple[float, float] | None = None  # (when, CPU s) of the solver, while a call waits
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
         self._prepared: tuple[np.ndarray, np.ndarray] | None = None  # the solver holds these refs
 
@@ -197,15 +199,31 @@ class ControlTick:
         proc = self._proc
         if proc is None or self._replacing is not None:
             return
-        if not proc.lost and proc.waiting() > self.hang_after:
-            log.error("Net-MPC solver process %s has not answered for %.1f s: killing it", proc.pid,
-                      proc.waiting())
+        if not proc.lost and self._hung(proc):
+            log.error("Net-MPC solver process %s has not answered for %.1f s and is not running: "
+                      "killing it", proc.pid, proc.waiting())
             proc.kill(f"no answer for {self.hang_after:g} s")
         if proc.lost:
             log.error("Net-MPC solver process lost: starting a new one, holding meanwhile")
             self.down_since = time.monotonic()
             self._prepared = None
             self._replacing = asyncio.get_running_loop().create_task(self._replace(proc))
+
+    def _hung(self, proc: SolverProcess) -> bool:
+        """A call has waited over ``hang_after`` and the process used no CPU for that long (or is
+        stopped). Where /proc is unreadable, waiting alone decides."""
+        if proc.waiting() <= self.hang_after:
+            self._cpu = None
+            return False
+        state, cpu = proc.sample()
+        if state in ("T", "t", "Z", "X"):
+            return True
+        now = time.monotonic()
+        if state == "?" or self._cpu is None or cpu > self._cpu[1]:
+            if self._cpu is None or cpu > self._cpu[1]:
+                self._cpu = (now, cpu)
+            return state == "?"
+        return now - self._cpu[0] > self.hang_after
 
     async def _replace(self, old: SolverProcess) -> None:
         try:

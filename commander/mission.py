@@ -219,7 +219,7 @@ class Failsafe:
     deadline: float = 0.8  # fraction of Ts a solve may take
     max_solver_failures: int = 3  # consecutive failed solves before the solver_failure action
     max_deadline_misses: int = 5  # consecutive misses before the deadline_miss action
-    solver_hang_timeout: float = 0.5  # s a solver call may go unanswered before its process is replaced
+    solver_hang_timeout: float = 0.5  # s a call may go unanswered, the solver idle, before it is replaced
     solver_restart_timeout: float = 30.0  # s without a solver (replaced) before the solver_failure action
     ready_timeout: float = 30.0  # s in OFFBOARD for the Net-MPC's first on-time tick, else abort
 

@@ -217,6 +217,7 @@ class MissionRunner:
         self._requested = asyncio.Event()  # set with every request: waits end on it
         self._armed_at: dict[int, float] = {}  # when each accepted our ARM (monotonic s)
         self._took_off = False  # NAV_TAKEOFF was sent: from here an end action means flying
+        self._ended_by = ""  # the request (failsafe, operator, interrupt) that ended the mission
         self._misses_before_mission = 0  # the warm-up's misses: not the mission's
         self._offboard_at: float | None = None
         self.first_tick_after_offboard: float | None = None
@@ -361,6 +362,7 @@ class MissionRunner:
                 pass
             if self._request is not None:
                 end, self.reason = self._request
+                self._ended_by = self.reason
             else:
                 self.reason = "mission complete"
             if self._took_off:
@@ -400,7 +402,7 @@ class MissionRunner:
             tlog=self.tlog_path,
             events=list(self.events),
             final_error=self.last_tick.get("tracking_error"),
-            failsafe=self._request[1] if self._request is not None else "",
+            failsafe=self._ended_by,
             first_tick_after_offboard=self.first_tick_after_offboard,
         )
 
@@ -537,13 +539,8 @@ class MissionRunner:
 
         def up(sysid: int) -> bool:
             tel, tr = self.vehicles[sysid].telemetry, self.tracks[sysid]
-            if tel.mode == "AUTO.TAKEOFF":
-                tr.saw_takeoff = True
-            h = tel.height_above_home
-            if not tel.in_air or not (math.isfinite(h) and h >= 0.5 * alt):
-                return False
-            px4_done = tr.saw_takeoff and tel.mode in ("AUTO.LOITER", "AUTO.HOLD")
-            return px4_done or h >= alt - _TAKEOFF_TOLERANCE
+            tr.saw_takeoff = tr.saw_takeoff or tel.mode == "AUTO.TAKEOFF"
+            return takeoff_done(tel.in_air, tel.mode, tr.saw_takeoff, tel.height_above_home, alt)
 
         await self._wait_all(up, 30.0 + 2 * alt, "take-off altitude")
 
@@ -1076,6 +1073,15 @@ class MissionRunner:
 
 class _EndFlight(Exception):
     pass
+
+
+def takeoff_done(in_air: bool, mode: str, saw_takeoff: bool, height: float, altitude: float) -> bool:
+    """PX4's take-off is done: in the air, at least half way up (``height`` above PX4's home),
+    and either PX4 has left AUTO.TAKEOFF for its hold, or the vehicle is within
+    _TAKEOFF_TOLERANCE of ``altitude``."""
+    if not in_air or not (math.isfinite(height) and height >= 0.5 * altitude):
+        return False
+    return (saw_takeoff and mode in ("AUTO.LOITER", "AUTO.HOLD")) or height >= altitude - _TAKEOFF_TOLERANCE
 
 
 def _ms(x: Any) -> str:

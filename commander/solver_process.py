@@ -145,11 +145,16 @@ class SolverProcess:
 
     def cpu_time(self) -> float:
         """CPU seconds the process has used (Linux /proc; 0 where unreadable)."""
+        return self.sample()[1]
+
+    def sample(self) -> tuple[str, float]:
+        """(scheduler state letter, CPU seconds) from Linux /proc: "T" is stopped, "Z" dead;
+        ("?", 0.0) where unreadable."""
         try:
             fields = open(f"/proc/{self._proc.pid}/stat").read().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            return fields[0], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
         except (OSError, ValueError, IndexError):
-            return 0.0
+            return "?", 0.0
 
     def close(self) -> None:
         if self._loop is not None and not self._loop.is_closed():

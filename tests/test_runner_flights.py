@@ -187,3 +187,14 @@ async def test_pilot_taking_a_vehicle_out_of_offboard(tmp_path):
     assert not last[1] and last[0] and last[2] and last[3]
     assert np.all(final_errors(flight)[[0, 2, 3]] < 0.05)
     assert any("landed and disarmed" in e["detail"] for e in flight.events)
+
+
+async def test_px4_take_off_over_the_mavsdk_link(tmp_path):
+    """The px4 stub profile stops its take-off near, not at, the altitude asked, and its vertical
+    estimate drifted on the ground: the MAVSDK backend counts the take-off by PX4's rules too."""
+    mission = quick(flight={"phases": [{"name": "form", "duration": 3.0}]})
+    summary = await demo(mission, link="mavsdk", profile="px4", log_dir=tmp_path,
+                         base_port=free_port_block(4), progress=False)
+    assert summary.state == "done" and summary.reason == "mission complete", summary.reason
+    flight = read_flight_log(summary.flight_log)
+    assert [e for e in flight.events if "offboard -> mission" in e["detail"]]
