@@ -81,26 +81,43 @@ def clock_map(
 def load_step_recording(directory: str | Path) -> StepRecording:
     """setpoints.csv + odometry.csv.gz (the px4-sih-v1.16 step-responses layout)."""
     d = Path(directory)
-    with open(d / "setpoints.csv", newline="") as f:
+    return load_csv_pair(d / "setpoints.csv", d / "odometry.csv.gz")
+
+
+def yaw_of_quaternion(q: np.ndarray) -> np.ndarray:
+    """Unwrapped yaw (rad) of quaternions q (k,4) w, x, y, z."""
+    w, x, y, z = np.asarray(q, float).T
+    return np.unwrap(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y**2 + z**2)))
+
+
+def _open_text(path: Path):  # noqa: ANN202 - a text stream, plain or gzip (by content, not by name)
+    with open(path, "rb") as f:
+        gz = f.read(2) == b"\x1f\x8b"
+    return gzip.open(path, "rt") if gz else open(path, newline="")  # noqa: SIM115
+
+
+def load_csv_pair(setpoints: str | Path, odometry: str | Path) -> StepRecording:
+    """A setpoint CSV (t, [phase], vx, vy, vz, [yaw_rate]) and an odometry CSV, plain or gzip (t,
+    [time_usec], x, y, z, qw, qx, qy, qz, vx, vy, vz). With time_usec the setpoints move onto the
+    autopilot's clock (clock_map); without it both stay on the host's."""
+    with _open_text(Path(setpoints)) as f:
         rows = list(csv.DictReader(f))
     ts = np.array([float(r["t"]) for r in rows])
-    sp = np.array([[float(r[k]) for k in ("vx", "vy", "vz", "yaw_rate")] for r in rows])
-    with gzip.open(d / "odometry.csv.gz", "rt") as f:
+    sp = np.array([[float(r.get(k) or 0.0) for k in ("vx", "vy", "vz", "yaw_rate")] for r in rows])
+    with _open_text(Path(odometry)) as f:
         o = np.genfromtxt(f, delimiter=",", names=True)
     host = o["t"]
-    t = o["time_usec"] * 1e-6
+    t = o["time_usec"] * 1e-6 if "time_usec" in o.dtype.names else host
     to_dev = clock_map(host, t)
     q = np.stack([o["qw"], o["qx"], o["qy"], o["qz"]], axis=1)
-    w, x, y, z = q.T
-    yaw = np.unwrap(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y**2 + z**2)))
     return StepRecording(
         t_sp=to_dev(ts),
         sp=sp,
-        phases=[r["phase"] for r in rows],
+        phases=[r.get("phase") or "" for r in rows],
         t=t,
         pos=np.stack([o["x"], o["y"], o["z"]], axis=1),
         vel_odo=np.stack([o["vx"], o["vy"], o["vz"]], axis=1),
-        yaw=yaw,
+        yaw=yaw_of_quaternion(q),
     )
 
 
@@ -284,3 +301,90 @@ def step_times(rec: StepRecording, t: np.ndarray, vel: np.ndarray) -> dict[str, 
 
 def rms_by_axis(err: np.ndarray) -> list[float]:
     return [float(np.sqrt(np.mean(err[:, j] ** 2))) for j in range(err.shape[1])]
+
+
+# ---------------------------------------------------------------------- identification (swarm identify)
+# axis name -> columns of StepRecording.sp (vx, vy, vz NED, yaw rate); x and y together are the
+# stub's horizontal group (one model for both, as sim_stub's Response uses it)
+AXES: dict[str, tuple[int, ...]] = {"x": (0,), "y": (1,), "xy": (0, 1), "z": (2,), "yaw": (3,)}
+FREE: dict[int, tuple[str, ...]] = {
+    1: ("gain", "tau", "delay"),
+    2: ("gain", "tau", "slow_share", "tau_slow", "delay"),
+}
+# Relative penalty per free parameter on the held-out RMS: the two-pole model (5 parameters) has to
+# beat the first-order one (3) by more than ~4.4 % on data it was not fitted to.
+ORDER_PENALTY = 0.025
+
+
+def penalised_score(rms: float, n_free: int, penalty: float = ORDER_PENALTY) -> float:
+    return rms * (1.0 + penalty * n_free)
+
+
+def height_mask(
+    rec: StepRecording, ground: float, t_from: float | None = None, min_height: float = 1.0
+) -> np.ndarray:
+    """Odometry samples from t_from (default: the first setpoint) to the last setpoint more than
+    min_height above ground (NED z): the general form of airborne_mask for recordings without a
+    named climb phase."""
+    lo = rec.t_sp[0] if t_from is None else t_from
+    return (rec.t >= lo) & (rec.t <= rec.t_sp[-1]) & (ground - rec.pos[:, 2] > min_height)
+
+
+def variation_split(
+    t_sp: np.ndarray, u: np.ndarray, t_lo: float, t_hi: float, holdout: float,
+    active: np.ndarray | None = None,
+) -> tuple[float, float]:
+    """(split time, total variation): the latest command change, counting only changes between two
+    `active` setpoints (default all) inside [t_lo, t_hi], from which on at least `holdout` of the
+    command's total variation there happens. Holding out from there keeps command changes in the
+    held-out part even when a flight ends quietly (a hover, a formation held) or its end cannot be used."""
+    u = np.atleast_2d(np.asarray(u, float).T).T
+    inside = (t_sp >= t_lo) & (t_sp <= t_hi)
+    if active is not None:
+        inside &= active
+    if inside.sum() < 2:
+        return t_hi, 0.0
+    du = np.linalg.norm(np.diff(u, axis=0), axis=1) * (inside[1:] & inside[:-1])  # du[j] at t_sp[j + 1]
+    total = float(du.sum())
+    if total <= 0.0:
+        return t_hi, 0.0
+    before = np.cumsum(du) - du  # variation before each change
+    j = np.nonzero((du > 0) & (before <= (1.0 - holdout) * total * (1 + 1e-12)))[0][-1]
+    return float(t_sp[j + 1]), total
+
+
+def predict(
+    model: AxisModel, t_sp: np.ndarray, u: np.ndarray, t: np.ndarray, t_from: float, dt: float = DT
+) -> np.ndarray:
+    """The model's free-run answer (len(t), k) at times t, simulated from rest at t_from (a
+    prediction from the commands alone, as fit_axis simulates it; NaN before t_from)."""
+    u = np.atleast_2d(np.asarray(u, float).T).T
+    start = max(t_from, float(t_sp[0]))
+    grid = np.arange(start, max(float(t[-1]), start) + dt, dt)
+    v = simulate(model, t_sp, u, grid, dt)
+    out = np.stack([np.interp(t, grid, v[:, j]) for j in range(u.shape[1])], axis=1)
+    out[t < start] = np.nan
+    return out
+
+
+def vaf(y: np.ndarray, y_model: np.ndarray) -> float:
+    """Variance accounted for, %: 100 (1 - var(y - y_model) / var(y)), over all columns together."""
+    y, e = np.asarray(y, float).ravel(), (np.asarray(y, float) - np.asarray(y_model, float)).ravel()
+    var = float(np.var(y))
+    return math.nan if var <= 0.0 else 100.0 * (1.0 - float(np.var(e)) / var)
+
+
+def rms(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(err))))
+
+
+def at_bounds(model: AxisModel, free: Sequence[str], tol: float = 1e-3) -> list[str]:
+    """The free parameters fit_axis left on a bound of its box: the model could not follow the data
+    there (a pulse the autopilot's limits cut off, an estimate that wanders)."""
+    out = []
+    for n in free:
+        lo, hi = _BOUNDS[n]
+        v = getattr(model, n)
+        if abs(v - lo) <= tol * max(1.0, abs(lo)) or abs(v - hi) <= tol * max(1.0, abs(hi)):
+            out.append(n)
+    return out
