@@ -301,7 +301,8 @@ class ControlTick:
     def _on_answer(self, sub: Submitted, act: Callable[[dict], None]) -> Then:
         """The solver's ``then`` for a tick: its outcome formed and acted on as the answer is read."""
         def then(ok: bool, value: Any) -> None:
-            if ok and isinstance(value, TickResult):
+            # (read after the deadline but before its timer ran: late all the same, not acted on)
+            if ok and isinstance(value, TickResult) and time.perf_counter() - sub.start <= self.deadline:
                 out = self._outcome(sub, value)
                 act(out.setpoints)
                 out.acted = True
@@ -332,6 +333,9 @@ class ControlTick:
             log.error("Net-MPC raised %r: holding", exc)
             return TickOutcome(hold, None, poses, False, dropped, predicted)
         out = sub.outcome if sub.outcome is not None else self._outcome(sub, result)
+        if not out.acted and out.wall_time > self.deadline:  # late, though its timer had not run yet
+            self.deadline_misses += 1
+            return TickOutcome(hold, None, poses, True, dropped, predicted)
         self._recent.append(out.wall_time)
         return out
 

@@ -19,7 +19,7 @@ from flightutil import fly_stub, quick, until
 from commander import dq
 from commander.flightlog import read_flight_log
 from commander.runner import State
-from sim_stub.vehicle import POSCTL
+from sim_stub.vehicle import LOITER, POSCTL
 
 pytestmark = pytest.mark.flight
 
@@ -260,3 +260,66 @@ async def test_a_vehicle_outside_the_problem_stays_an_obstacle(tmp_path):
     late = mission_samples[len(mission_samples) // 3:]
     closest = min(float(np.linalg.norm(watch.truth[k][0] - watch.truth[k][j])) for k in late for j in (1, 2))
     assert closest >= 0.9 * mission.limits.d_min, f"flew within {closest:.2f} m of the pilot's vehicle"
+
+
+# ------------------------------------------------------------------ every failsafe setting takes effect
+async def test_vehicle_lost_and_offboard_lost_settings(tmp_path):
+    """vehicle_lost: land for vehicle 2 (its link drops past lost_timeout; LAND reaches it once the
+    link is back); offboard_lost: rtl for vehicle 3 (PX4 switches it to its hold)."""
+    mission = quick(flight={"phases": [{"name": "form", "duration": 16.0}]},
+                    failsafe={"vehicle_lost": "land", "offboard_lost": "rtl"})
+
+    async def script(stub, runner):
+        stub.vehicle(3).params.set("RTL_RETURN_ALT", 5.0)
+        await in_mission(runner, 10)
+        t = stub.sim_time()
+        stub.inject(2, link_drop=[(t, t + 3.0)])
+        stub.vehicle(3).set_mode(LOITER)  # as PX4 does on a failsafe of its own
+
+    summary, watch, stub = await fly_stub(mission, tmp_path, script)
+    assert summary.state == "done" and summary.reason == "mission complete", summary.reason
+    flight = read_flight_log(summary.flight_log)
+    assert events(flight, 2, "link lost") and events(flight, 3, "PX4 has it")
+    seen = {s: {m for _, _, ms in watch.samples for v, m in ms.items() if v == s} for s in (1, 2, 3, 4)}
+    assert "LAND" in seen[2] and "RTL" in seen[3], seen
+    assert flight.ticks[-1]["active"][0] and flight.ticks[-1]["active"][3]
+
+
+@pytest.mark.parametrize("event", ["deadline_miss", "solver_failure"])
+async def test_swarm_events_take_their_setting(tmp_path, event):
+    """deadline_miss: land (every tick misses once the deadline is cut mid-mission) and
+    solver_failure: rtl (every solve fails: the obstacles handed to it are malformed)."""
+    action = {"deadline_miss": "land", "solver_failure": "rtl"}[event]
+    mission = quick(flight={"phases": [{"name": "form", "duration": 30.0}]}, failsafe={event: action})
+
+    async def script(stub, runner):
+        for v in stub.vehicles:
+            v.params.set("RTL_RETURN_ALT", 5.0)
+        await in_mission(runner, 10)
+        if event == "deadline_miss":
+            runner.control.deadline = 1e-4
+        else:
+            runner._obstacles = lambda: np.full((1, 4), np.nan)
+
+    summary, watch, stub = await fly_stub(mission, tmp_path, script)
+    assert summary.state == "done", summary.reason
+    assert summary.failsafe and ("deadline" if event == "deadline_miss" else "solver") in summary.failsafe
+    assert summary.state == "done" and all_down(stub)
+    seen = {m for _, st, ms in watch.samples if st != "mission" for m in ms.values()}
+    assert ("LAND" if action == "land" else "RTL") in seen, seen
+
+
+async def test_interrupt_hold_holds_then_lands(tmp_path):
+    mission = quick(flight={"phases": [{"name": "form", "duration": 30.0}]}, failsafe={"interrupt": "hold"})
+
+    async def script(stub, runner):
+        runner.hold_timeout = 3.0
+        await in_mission(runner, 10)
+        runner.interrupt()
+
+    summary, watch, stub = await fly_stub(mission, tmp_path, script)
+    assert "interrupted" in summary.reason and all_down(stub)
+    states = [st for _, st, _ in watch.samples]
+    assert "hold" in states and "land" in states and states.index("hold") < states.index("land")
+    held = {m for _, st, ms in watch.samples if st == "hold" for m in ms.values()}
+    assert held == {"HOLD"}, held
