@@ -79,10 +79,12 @@ async def fly(
     mpc_overrides: dict[str, Any] | None = None,
     signing_key: bytes | None = None,
     on_runner: Any = None,
+    console: bool = False,
 ) -> Summary:
     """Connect the swarm and fly; the caller owns the event loop (and the stub, if any).
 
     ``on_runner(runner)`` is called once the runner exists (benchmarks and tests watch it).
+    ``console``: operator commands from standard input (commander.console).
     """
 
     link = link or mission.link.get("backend", "pymavlink")
@@ -93,7 +95,7 @@ async def fly(
         return await _fly(mission, urls, link=link, log_dir=log_dir, origin=origin, truth=truth,
                           dashboard=dashboard, wait_for_start=wait_for_start, connect_timeout=connect_timeout,
                           progress=progress, mpc_overrides=mpc_overrides, signing_key=signing_key,
-                          on_runner=on_runner)
+                          on_runner=on_runner, console=console)
 
 
 @contextlib.contextmanager
@@ -121,7 +123,8 @@ def _log_file(path: Path) -> Any:
 
 async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, origin: Any, truth: Any,
                dashboard: str | None, wait_for_start: bool, connect_timeout: float | None, progress: bool,
-               mpc_overrides: dict[str, Any] | None, signing_key: bytes | None, on_runner: Any) -> Summary:
+               mpc_overrides: dict[str, Any] | None, signing_key: bytes | None, on_runner: Any,
+               console: bool) -> Summary:
     import links
 
     tlog = log_dir / "flight.tlog"
@@ -158,6 +161,11 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
     board = None
     stop = asyncio.Event()
     bar = asyncio.create_task(_progress(runner, stop)) if progress else None
+    typed = None
+    if console:
+        from commander.console import serve_stdin
+
+        typed = asyncio.create_task(serve_stdin(runner))
     try:
         if dashboard:
             board = await _start_dashboard(runner, dashboard)
@@ -166,6 +174,10 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
         stop.set()
         if bar is not None:
             await bar
+        if typed is not None:
+            typed.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await typed
         for sig in installed:
             loop.remove_signal_handler(sig)
         runner.close()
@@ -223,6 +235,7 @@ async def demo(
     seed: int | None = None,
     mpc_overrides: dict[str, Any] | None = None,
     stub_overrides: dict[str, Any] | None = None,
+    console: bool = False,
 ) -> Summary:
     """Start the stub in this process, spawned at the mission's initial positions, and fly."""
     from sim_stub import Stub, StubConfig
@@ -245,7 +258,8 @@ async def demo(
     urls = [f"udpin://127.0.0.1:{base_port + i}" for i in range(mission.n)]
     async with Stub(cfg) as stub:
         return await fly(mission, urls, link=link, log_dir=log_dir, origin=home, truth=stub.truth_poses,
-                         dashboard=dashboard, progress=progress, mpc_overrides=mpc_overrides)
+                         dashboard=dashboard, progress=progress, mpc_overrides=mpc_overrides,
+                         console=console)
 
 
 # ---------------------------------------------------------------------------- CLI
@@ -296,7 +310,12 @@ def run_fly(args: argparse.Namespace) -> int:
     log_dir = Path(args.log_dir) / time.strftime("%Y%m%d-%H%M%S")
     return _run(fly(mission, urls, link=args.link, log_dir=log_dir, dashboard=args.dashboard,
                     wait_for_start=args.dashboard is not None and args.wait,
-                    connect_timeout=args.connect_timeout, signing_key=key))
+                    connect_timeout=args.connect_timeout, signing_key=key, console=_console(args)))
+
+
+def _console(args: argparse.Namespace) -> bool:
+    """Operator commands from the terminal: by default when standard input is one."""
+    return sys.stdin.isatty() if args.console is None else args.console
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -307,7 +326,8 @@ def run_demo(args: argparse.Namespace) -> int:
         return 2
     dashboard = None if args.no_dashboard else args.dashboard
     return _run(demo(mission, link=args.link, log_dir=Path(args.log_dir), base_port=args.base_port,
-                     speed=args.speed, profile=args.profile, faults=args.faults, dashboard=dashboard))
+                     speed=args.speed, profile=args.profile, faults=args.faults, dashboard=dashboard,
+                     console=_console(args)))
 
 
 def add_parser(sub: Any) -> None:
@@ -326,6 +346,7 @@ def add_parser(sub: Any) -> None:
                    help="MAVLink 2 signing key (32 bytes, 64 hex digits or a passphrase); "
                         "default: $MAVLINK_SIGNING_KEY, else unsigned")
     p.add_argument("--log-dir", default="logs")
+    _console_flags(p)
     p.set_defaults(func=run_fly)
 
     d = sub.add_parser("demo", help="start the built-in stub and fly a mission against it")
@@ -338,4 +359,11 @@ def add_parser(sub: Any) -> None:
     d.add_argument("--dashboard", default="127.0.0.1:8080", metavar="HOST:PORT")
     d.add_argument("--no-dashboard", action="store_true")
     d.add_argument("--log-dir", default="out/demo")
+    _console_flags(d)
     d.set_defaults(func=run_demo)
+
+
+def _console_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--console", action=argparse.BooleanOptionalAction, default=None,
+                   help="operator commands typed on standard input (hold, land, rtl, land N, rejoin N); "
+                        "default: when it is a terminal")

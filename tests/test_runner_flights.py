@@ -112,25 +112,38 @@ async def test_solver_that_cannot_meet_its_deadline_never_flies_the_mission(tmp_
 
 
 def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
+    """`swarm demo` in a subprocess: an operator types commands on its console (one vehicle landed,
+    a typo answered), then Ctrl-C lands the rest and the exit status says interrupted."""
     base = free_port_block(4)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "commander.cli", "demo", str(QUICK), "--no-dashboard",
+        [sys.executable, "-m", "commander.cli", "demo", str(QUICK), "--no-dashboard", "--console",
          "--base-port", str(base), "--log-dir", str(tmp_path)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )
+    seen = []
     try:
         for line in proc.stderr:
+            seen.append(line)
             if "s] form " in line:  # the progress line shows the mission phase
+                break
+        proc.stdin.write("land 2\nbogus\n")
+        proc.stdin.flush()
+        for line in proc.stderr:
+            seen.append(line)
+            if "unknown command" in line:
                 break
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=90)
     finally:
         proc.kill()
+    err = "".join(seen) + err
     assert "Traceback" not in err
-    assert "interrupted" in out
+    assert "ok: vehicle 2 landing" in err and "unknown command 'bogus'" in err
+    assert "interrupted" in out and proc.returncode == 130
     flight = read_flight_log(tmp_path / "flight.jsonl")
     details = [e["detail"] for e in flight.events]
     assert any("interrupted" in d for d in details)
+    assert any("operator: land" in d for d in details)
     assert any("landed and disarmed" in d for d in details)
 
 
