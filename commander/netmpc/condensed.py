@@ -27,10 +27,10 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import native
+from . import dense, native
 from .config import MpcConfig
 from .model import Batched, VehicleModel, error_on_side, error_state_linearisation, plan_state, point_function
-from .pdas import KroneckerBasis, KroneckerSystem, Rows, alike, column_stats, solve, warm_free
+from .pdas import KroneckerBasis, KroneckerSystem, Result, Rows, alike, column_stats, solve, warm_free
 from .problem import Layout
 from .qp import QpBackend
 
@@ -41,6 +41,7 @@ _SCREEN_MARGIN = 0.5  # m: rows within this of active at the warm start are work
 # many separation rows at their bound, where the method can cycle) is re-solved by the sparse
 # interior-point QP (qp.py, prebuilt): exact, at hpipm's cost, on those rare ticks only.
 FALLBACK_MAX = 12
+DENSE_MAX = FALLBACK_MAX  # ... and solved exactly by DAQP on K formed (dense.py) up to this many
 # Above it, rows held tight per active-set iteration; the others wait for the next iteration /
 # tick. (When each was one more CG right-hand side, 49 made one iteration ~170 ms at n = 50;
 # with the projected CG 48 cost little more, but the 50-vehicle bench's slowest tick went from
@@ -95,6 +96,37 @@ class _Prepared:
     peaks: list[float]  # ... and their largest, per group
     reach: np.ndarray  # (n,) max_k |T_k|_F: vehicle i's positions move by at most reach_i |du_i|
     ref_cost: tuple[np.ndarray, float] | None  # the input reference's gradient and constant
+
+
+ROW_KINDS = ("box", "range", "separation", "obstacle")  # CondensedQp.kind indexes these
+
+
+@dataclass
+class CondensedQp:
+    """One tick's condensed QP whole, U flattened (n nb,):
+
+        min 1/2 U^T K U + g^T U + rho sum_r max(0, (A U - b)_r)   s.t.  lo <= U <= hi
+
+    with every state-constraint row that can pass its bound inside the input boxes (the rest
+    cannot matter), where pdas screens them lazily; for solvers that want the problem in one
+    piece and for the corpus of benchmarks/qp_solvers.py. ``u0``, ``lam0``: the tick's warm
+    start, (n, nb) as pdas takes them."""
+
+    system: KroneckerSystem  # K, never formed unless asked (``k``)
+    g: np.ndarray  # (n, nb)
+    lo: np.ndarray  # (n, nb)
+    hi: np.ndarray  # (n, nb)
+    rows: Rows  # A U <= b
+    kind: np.ndarray  # (R,) int, index into ROW_KINDS
+    rho: float
+    u0: np.ndarray
+    lam0: np.ndarray | None
+
+    def k(self, dense: bool = True) -> np.ndarray | sp.csr_matrix:
+        return self.system.matrix(dense)
+
+    def a(self) -> sp.csr_matrix:
+        return self.rows.matrix(self.g.shape[0])
 
 
 class _States:
@@ -289,7 +321,12 @@ class CondensedBackend:
         self._model = model
         if fallback:
             self.build_fallback()
-        self.fallbacks = 0
+        self.fallbacks = 0  # ticks pdas did not solve: dense.solve (DAQP) did, or the sparse QP
+        self.sparse_fallbacks = 0  # ... the sparse QP (DAQP failed)
+        self._dense_next = False  # the next tick goes to DAQP directly (rows active: a scramble)
+        # called with (CondensedQp, pdas' Result or None when the tick went to DAQP directly, pdas'
+        # time in s) on each tick, before any sparse fallback (benchmarks/qp_solvers.py's corpus)
+        self.observer: Callable[[CondensedQp, Result | None, float], None] | None = None
         self._lam: np.ndarray | None = None
         self._u: np.ndarray | None = None
         self._no_rows = Rows.empty(self.nb)
@@ -370,6 +407,28 @@ class CondensedBackend:
                        axis=1, out=self._phi)
 
     # ------------------------------------------------------------------------- rows
+    def whole_rows(self, p: np.ndarray, normals: tuple, T: np.ndarray,
+                   t: np.ndarray) -> tuple[Rows, np.ndarray]:
+        """Every candidate row (``_rows`` at the positions ``p``) that the input boxes let pass its
+        bound, materialised, with its kind (ROW_KINDS)."""
+        vals, specs, _ = self._rows(p, normals)
+        rows, kinds = self._no_rows, []
+        for v, spec in zip(vals, specs):
+            got = self._materialise(spec, np.nonzero(np.isfinite(v)), T, t)
+            kind = {"box": 0, "obstacle": 3}.get(spec[0])
+            kinds.append(np.full(len(got), kind) if kind is not None else
+                         np.where(got.tag < len(self._range) * self.H, 1, 2))
+            rows = rows.extend(got)
+        kind = np.concatenate(kinds) if kinds else np.zeros(0, int)
+        if not len(rows):
+            return rows, kind
+        a = rows.matrix(self.n)
+        top = abs(a) @ self.hi.ravel() - rows.b  # the row's largest value in the boxes (lo = -hi)
+        keep = np.flatnonzero(top > 0)
+        out = rows.subset(keep)
+        out._a = a[keep]  # (Rows.matrix's cache)
+        return out, kind[keep]
+
     def _positions(self, T, t, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The positions (n, H, 3) at the inputs ``u`` (into ``out``)."""
         n, H = self.n, self.H
@@ -618,6 +677,33 @@ class CondensedBackend:
         wt = np.tile(self._range_mu[j, k] / np.maximum(dist, 1e-9), 2)
         return rows, wt
 
+    def _dense(self, system: KroneckerSystem, g: np.ndarray, rows: Rows, u: np.ndarray,
+               lam: np.ndarray | None) -> Result | None:
+        """The tick's QP with every row (``whole_rows``) solved exactly by dense.solve, its
+        working set started from the iterate ``u``, ``lam`` (bounds with a multiplier, rows at
+        or past their bound there); None if DAQP fails."""
+        n, nb = self.n, self.nb
+        nu = n * nb
+        active, lower = np.zeros(nu + len(rows), bool), None
+        if lam is not None:
+            active[:nu], lower = lam.ravel() != 0, lam.ravel() < 0
+        working = None
+        if len(rows):
+            val = rows.value(u)
+            active[nu:], working = val > -1e-6, val > -_SCREEN_MARGIN
+        try:
+            r = dense.solve(system.matrix(dense=True), g.ravel(), self.lo.ravel(), self.hi.ravel(),
+                            rows.matrix(n), rows.b, self.cfg.slack_weight, active, lower, working)
+        except np.linalg.LinAlgError as exc:
+            log.warning("dense QP: %s", exc)
+            return None
+        if not r.ok or not finite(r.u):
+            log.warning("dense QP: DAQP exit flag %d after %d iterations", r.flag, r.iterations)
+            return None
+        u_new = r.u.reshape(n, nb)
+        return Result(u=u_new, lam=r.lam.reshape(n, nb), mu=r.mu, rows=rows, iterations=r.iterations,
+                      converged=True, ku=system.matvec(u_new))
+
     def _input_basis(self, sbar: np.ndarray) -> KroneckerBasis:
         """The preconditioner's basis, with S_bar^T S_bar's eigen-decomposition and the
         preconditioner's kind (pdas.alike, a pass over S) recomputed only when S_bar moved by
@@ -826,17 +912,41 @@ class CondensedBackend:
                 return None
             return admit(self._rows(self._positions(T, t, u), normals, since)[0], 1e-9)
 
-        # with an exact fallback at hand, give up early (6 iterations: a settling tick takes 2-4);
-        # the sparse QP has no obstacle rows, so a tick with obstacles keeps its bounded-time
-        # iterate, as above FALLBACK_MAX (the safety filter has the last word on them)
-        small = n <= FALLBACK_MAX
+        # pdas gives up early at n <= DENSE_MAX (6 iterations: a settling tick takes 2-4): DAQP then
+        # solves the tick exactly on K formed (dense.py), hot-started from pdas' last sets, and
+        # the ticks after it while state-constraint rows stay active (a scramble, where pdas
+        # cycles); above DENSE_MAX a tick is pdas' bounded-time iterate
+        small = n <= DENSE_MAX
+        lam0 = self._lam
+
+        def active_set() -> Result:
+            return solve(system, g, self.lo, self.hi, working, cfg.slack_weight, lam0=lam0, u0=u0,
+                         screen=screen, deadline=deadline, max_tight=48 if small else _TIGHT_LARGE,
+                         max_iter=6 if small else _ITER_LARGE)
+
+        t_solve = time.perf_counter()
+        res = first = None if small and self._dense_next else active_set()
+        t_solve = time.perf_counter() - t_solve
+        if small and (res is None or not res.converged):
+            exact = self._dense(system, g, self.whole_rows(p0, normals, T, t)[0],
+                                u0 if res is None else res.u, lam0 if res is None else res.lam)
+            self._dense_next = exact is not None and bool((exact.mu > 0).any())
+            if exact is not None:
+                self.fallbacks += 1
+                res = exact
+            elif res is None:
+                res = active_set()
+        elif small:
+            self._dense_next = False
+        if self.observer is not None:
+            rows, kind = self.whole_rows(p0, normals, T, t)
+            self.observer(CondensedQp(system, g, self.lo, self.hi, rows, kind, cfg.slack_weight, u0, lam0),
+                          first, t_solve)
         fb = self.fallback is not None and obstacles is None
-        res = solve(system, g, self.lo, self.hi, working, cfg.slack_weight, lam0=self._lam, u0=u0,
-                    screen=screen, deadline=deadline, max_tight=48 if small else _TIGHT_LARGE,
-                    max_iter=6 if small else _ITER_LARGE)
-        if not res.converged and fb:
+        if not res.converged and fb:  # (DAQP failed: not seen in any corpus QP, docs/solvers.md)
             sol = self.fallback.solve(x0, xref, uref, prep.xbar, prep.ubar)
             self.fallbacks += 1
+            self.sparse_fallbacks += 1
             log.debug("active set did not settle in %d iterations: sparse QP fallback (%s)", res.iterations,
                       sol["status"])
             if sol["ok"]:

@@ -192,6 +192,30 @@ class KroneckerSystem:
             out += c.transpose_times(wt[:, None] * c.times(v3), self.n)
         return out[..., 0] if squeeze else out
 
+    def matrix(self, dense: bool = True) -> np.ndarray | sp.csr_matrix:
+        """K itself, (n nb, n nb): dense, or sparse with the blocks of W's nonzeros (for a solver
+        that factors K, and the corpus of benchmarks/qp_solvers.py)."""
+        n, nb = self.n, self.nb
+        w2 = self._w2.toarray() if sp.issparse(self._w2) else np.asarray(self._w2)
+        i, j = np.nonzero(w2)
+        blocks = w2[i, j, None, None] * (self.s[i].transpose(0, 2, 1) @ self.s[j])  # (nnz, nb, nb)
+        if dense:
+            k = np.zeros((n, nb, n, nb))
+            k[i, :, j, :] = blocks
+            k = k.reshape(n * nb, n * nb)
+            k[np.diag_indices(n * nb)] += 2.0 * self.r
+        else:
+            rows = (i[:, None, None] * nb + np.arange(nb)[None, :, None]).repeat(nb, axis=2)
+            cols = (j[:, None, None] * nb + np.arange(nb)[None, None, :]).repeat(nb, axis=1)
+            k = sp.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(n * nb, n * nb))
+            k = k + sp.identity(n * nb, format="csr") * (2.0 * self.r)
+        if self.extra is not None:
+            c, wt = self.extra
+            a = c.matrix(n)
+            ck = a.T @ sp.diags(wt) @ a
+            k = k + (ck.toarray() if dense else ck)
+        return k
+
     def _precondition(self, v: np.ndarray) -> np.ndarray:
         """(V_W kron V_S) diag(scale) (V_W kron V_S)^T v, the input basis applied to each
         vehicle's right-hand sides as rows of one matrix: one product, where a batch of (nb, nb)
