@@ -321,5 +321,5 @@ async def test_interrupt_hold_holds_then_lands(tmp_path):
     assert "interrupted" in summary.reason and all_down(stub)
     states = [st for _, st, _ in watch.samples]
     assert "hold" in states and "land" in states and states.index("hold") < states.index("land")
-    held = {m for _, st, ms in watch.samples if st == "hold" for m in ms.values()}
-    assert held == {"HOLD"}, held
+    held = watch.modes_while("hold")
+    assert all("HOLD" in m for m in held.values()) and len(held) == 4, held
