@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 CHROMIUM := /usr/bin/chromium
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test lint bench replicate clean
+.PHONY: demo test check lint bench replicate clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,11 @@ demo: $(STAMP)
 test: $(STAMP) $(CHROMIUM)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# The fast tier while developing: everything but the whole-mission flights (pytest -m flight).
+check: $(STAMP) $(CHROMIUM)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not flight"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 from netutil import free_port_block
 
@@ -20,6 +21,8 @@ from commander import dq
 from commander.flight import demo
 from commander.flightlog import read_flight_log
 from commander.mission import load_mission, parse_mission
+
+pytestmark = pytest.mark.flight
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = ROOT / "tests" / "data" / "missions" / "quick_square4.yaml"
