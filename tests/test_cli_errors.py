@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -15,8 +18,13 @@ BAD = ROOT / "tests" / "data" / "missions_bad"
 
 
 def swarm(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "commander.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+    """`swarm ARGS` from a scratch directory (a failed flight still leaves its logs in ./logs)."""
+    scratch = tempfile.mkdtemp(prefix="swarm-cli-")
+    try:
+        return subprocess.run([sys.executable, "-m", "commander.cli", *args], capture_output=True, text=True,
+                              timeout=timeout, cwd=scratch, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
