@@ -596,8 +596,9 @@ def main() -> int:
             qps = [qps[i] for i in np.linspace(0, len(qps) - 1, args.limit).astype(int)]
         if not qps:
             continue
-        # dense K (DAQP, hpipm's one stage) only up to DENSE_MAX vehicles: at 50, K is 3000^2
-        solvers = [s for s in args.solvers if (qps[0].n <= cd.DENSE_MAX or s not in _DENSE_ONLY) and _have(s)]
+        # dense K (DAQP, hpipm's one stage) only up to FALLBACK_MAX vehicles: at 50, K is 3000^2
+        dense_ok = qps[0].n <= cd.FALLBACK_MAX
+        solvers = [s for s in args.solvers if (dense_ok or s not in _DENSE_ONLY) and _have(s)]
         t0 = time.perf_counter()
         res = measure(qps, solvers, args.repeats)
         rows = sum(len(q.rows.b) for q in qps) / len(qps)

@@ -41,7 +41,10 @@ _SCREEN_MARGIN = 0.5  # m: rows within this of active at the warm start are work
 # many separation rows at their bound, where the method can cycle) is re-solved by the sparse
 # interior-point QP (qp.py, prebuilt): exact, at hpipm's cost, on those rare ticks only.
 FALLBACK_MAX = 12
-DENSE_MAX = FALLBACK_MAX  # ... and solved exactly by DAQP on K formed (dense.py) up to this many
+# Up to this many, such a tick is solved by DAQP on K formed instead (dense.py; the sparse QP stays
+# the last resort): at 6 vehicles a real-PX4 scramble tick 14 ms against hpipm's 51-141 ms, at 12
+# (K 720 x 720) 138 ms against ~25 ms (benchmarks/qp_solvers.py, docs/solvers.md)
+DENSE_MAX = 6
 # Above it, rows held tight per active-set iteration; the others wait for the next iteration /
 # tick. (When each was one more CG right-hand side, 49 made one iteration ~170 ms at n = 50;
 # with the projected CG 48 cost little more, but the 50-vehicle bench's slowest tick went from
@@ -99,6 +102,7 @@ class _Prepared:
 
 
 ROW_KINDS = ("box", "range", "separation", "obstacle")  # CondensedQp.kind indexes these
+_BOX = ROW_KINDS.index("box")
 
 
 @dataclass
@@ -323,7 +327,7 @@ class CondensedBackend:
             self.build_fallback()
         self.fallbacks = 0  # ticks pdas did not solve: dense.solve (DAQP) did, or the sparse QP
         self.sparse_fallbacks = 0  # ... the sparse QP (DAQP failed)
-        self._dense_next = False  # the next tick goes to DAQP directly (rows active: a scramble)
+        self._dense_next = False  # the next tick goes to DAQP directly (pair rows active: a scramble)
         # called with (CondensedQp, pdas' Result or None when the tick went to DAQP directly, pdas'
         # time in s) on each tick, before any sparse fallback (benchmarks/qp_solvers.py's corpus)
         self.observer: Callable[[CondensedQp, Result | None, float], None] | None = None
@@ -912,11 +916,12 @@ class CondensedBackend:
                 return None
             return admit(self._rows(self._positions(T, t, u), normals, since)[0], 1e-9)
 
-        # pdas gives up early at n <= DENSE_MAX (6 iterations: a settling tick takes 2-4): DAQP then
-        # solves the tick exactly on K formed (dense.py), hot-started from pdas' last sets, and
-        # the ticks after it while state-constraint rows stay active (a scramble, where pdas
-        # cycles); above DENSE_MAX a tick is pdas' bounded-time iterate
-        small = n <= DENSE_MAX
+        # with an exact fallback at hand (n <= FALLBACK_MAX) pdas gives up early (6 iterations: a
+        # settling tick takes 2-4); up to DENSE_MAX vehicles DAQP then solves the tick exactly on K
+        # formed (dense.py), hot-started from pdas' last sets, and the ticks after it while rows
+        # other than the box's stay active (separation, range: a scramble, where pdas cycles; the
+        # climb's ground-floor rows go back to pdas); above FALLBACK_MAX a tick is pdas' iterate
+        small, use_dense = n <= FALLBACK_MAX, n <= DENSE_MAX
         lam0 = self._lam
 
         def active_set() -> Result:
@@ -925,18 +930,19 @@ class CondensedBackend:
                          max_iter=6 if small else _ITER_LARGE)
 
         t_solve = time.perf_counter()
-        res = first = None if small and self._dense_next else active_set()
+        res = first = None if use_dense and self._dense_next else active_set()
         t_solve = time.perf_counter() - t_solve
-        if small and (res is None or not res.converged):
-            exact = self._dense(system, g, self.whole_rows(p0, normals, T, t)[0],
-                                u0 if res is None else res.u, lam0 if res is None else res.lam)
-            self._dense_next = exact is not None and bool((exact.mu > 0).any())
+        if use_dense and (res is None or not res.converged):
+            rows, kind = self.whole_rows(p0, normals, T, t)
+            start = (u0, lam0) if res is None else (res.u, res.lam)
+            exact = self._dense(system, g, rows, *start)
+            self._dense_next = exact is not None and bool((exact.mu[kind != _BOX] > 0).any())
             if exact is not None:
                 self.fallbacks += 1
                 res = exact
             elif res is None:
                 res = active_set()
-        elif small:
+        elif use_dense:
             self._dense_next = False
         if self.observer is not None:
             rows, kind = self.whole_rows(p0, normals, T, t)

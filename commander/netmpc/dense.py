@@ -3,7 +3,7 @@
     min_U  1/2 U^T K U + g^T U + rho sum_r max(0, a_r U - b_r)   s.t.  lo <= U <= hi
 
 For the ticks whose pdas active set does not settle (a scramble: many separation rows at their
-bound, where pdas cycles): up to condensed.FALLBACK_MAX vehicles K is small (n nb <= 720)
+bound, where pdas cycles): up to condensed.DENSE_MAX vehicles K is small (n nb = 360 at 6)
 and a dense Cholesky is ~1 ms. DAQP's own setup factors K and forms A R^-1 in plain C loops
 (~25 ms at n nb = 360 here), so the transformation to its least-distance form is done here
 with LAPACK / BLAS: K = L L^T, v = L^T U + L^-1 g turns the cost into 1/2 |v|^2 and every
