@@ -1,4 +1,5 @@
-"""Mission files: YAML schema, loading and validation (schema reference: the README, "Missions").
+"""Mission files: YAML schema, loading and validation (schema reference: the README, "Missions";
+the `vehicle_response` and `estimator` sections: docs/missions.md).
 
 Every problem in a mission file is reported as one MissionError whose message names the file,
 the field (dotted path, e.g. ``limits.d_min``) and the problem, so the CLI can print one line
@@ -12,13 +13,16 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 import yaml
 
 from commander import dq
+from commander.estimation import KINDS, EstimatorSpec
 from commander.graph import TOPOLOGIES, Graph, GraphError, from_edges, topology_edges
+from commander.identify import AxisModel
 from commander.reference import (
     CircleFormation,
     Climb,
@@ -244,6 +248,43 @@ class MetricsSpec:
     steady_window: int = 10  # ticks
 
 
+# The `vehicle_response` axes (identify's names: x, y, z in PX4's local NED, yaw the yaw rate) and the
+# order of the commander's world-ENU twist columns in those names: east = y, north = x, up = z.
+RESPONSE_AXES = ("xy", "x", "y", "z", "yaw")
+AXIS_NAMES = ("x", "y", "z", "yaw")
+ENU_AXES = ("y", "x", "z", "yaw")
+_AXIS_KEYS = ("order", "gain", "tau", "delay", "slow_share", "tau_slow", "acc_max")
+_MAX_DELAY = 2.0  # s: beyond this a dead time is a unit mistake (ms), and the delay line grows long
+
+
+@dataclass(frozen=True)
+class VehicleResponse:
+    """The identified velocity response (docs/missions.md): top-level axes and per-vehicle overrides.
+
+    An axis given nowhere is the paper's kinematics, ``AxisModel()`` (gain 1, no lag, no dead time)."""
+
+    velocity: str = "position"  # which measured velocity the models describe: position | odometry
+    axes: Mapping[str, AxisModel] = field(default_factory=lambda: MappingProxyType({}))
+    vehicles: Mapping[int, Mapping[str, AxisModel]] = field(default_factory=lambda: MappingProxyType({}))
+
+    def axis(self, sysid: int, name: str) -> AxisModel:
+        """The model of axis `name` (x, y, z, yaw) for vehicle `sysid`.
+
+        The vehicle's own section wins over the top level; within a level `x`/`y` win over `xy`."""
+        if name not in AXIS_NAMES:
+            raise ValueError(f"unknown axis {name!r} (axes: {', '.join(AXIS_NAMES)})")
+        keys = (name, "xy") if name in ("x", "y") else (name,)
+        for level in (self.vehicles.get(sysid, {}), self.axes):
+            for k in keys:
+                if k in level:
+                    return level[k]
+        return AxisModel()
+
+    def enu_axes(self, sysid: int) -> tuple[AxisModel, AxisModel, AxisModel, AxisModel]:
+        """The models of the commander's twist columns (east, north, up, yaw rate) for `sysid`."""
+        return tuple(self.axis(sysid, a) for a in ENU_AXES)  # type: ignore[return-value]
+
+
 @dataclass(frozen=True)
 class Mission:
     """A validated mission: vehicles, graph, reference, controller, limits, flight, failsafes."""
@@ -262,6 +303,8 @@ class Mission:
     metrics: MetricsSpec
     origin: tuple[float, float, float] | None = None  # lat, lon, alt (AMSL) of the ENU origin
     link: Mapping[str, Any] = field(default_factory=dict)
+    response: VehicleResponse | None = None  # None: the paper's kinematics (the twist commanded is flown)
+    estimator: EstimatorSpec = field(default_factory=EstimatorSpec)
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -364,7 +407,7 @@ class _StrictLoader(yaml.SafeLoader):
 
 
 _TOP = ("name", "description", "origin", "vehicles", "graph", "formation", "trajectory", "controller",
-        "limits", "flight", "failsafe", "simulation", "metrics", "link")
+        "limits", "flight", "failsafe", "simulation", "metrics", "link", "vehicle_response", "estimator")
 
 
 def load_mission(path: str | Path) -> Mission:
@@ -431,10 +474,12 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
         "setpoint_rate": ctx.number(link, "setpoint_rate", "link", default=20.0, gt=0),
         "setpoint_ttl": ctx.number(link, "setpoint_ttl", "link", default=0.5, gt=0),
     }
+    response = _vehicle_response(ctx, top["vehicle_response"], ids) if "vehicle_response" in top else None
+    estimator = _estimator(ctx, top.get("estimator"), response, ids)
     mission = Mission(name=name, description=description, source=ctx.source, vehicles=vehicles, graph=graph,
                       controller=controller, limits=limits, reference_model=Reference(formation, trajectory),
                       flight=flight, failsafe=failsafe, simulation=simulation, metrics=metrics, origin=origin,
-                      link=link_out)
+                      link=link_out, response=response, estimator=estimator)
     _cross_checks(ctx, mission)
     return mission
 
@@ -744,6 +789,86 @@ def _metrics(ctx: _Ctx, s: Any) -> MetricsSpec:
     if m.converge_tolerance > m.settle_tolerance:
         raise ctx.fail("metrics.converge_tolerance", "must be <= metrics.settle_tolerance")
     return m
+
+
+def _axis_model(ctx: _Ctx, s: Any, path: str) -> AxisModel:
+    """One AXIS of `vehicle_response` (docs/identify.md) as identify.AxisModel."""
+    d = ctx.section(s, path, _AXIS_KEYS, required=("order", "gain", "tau", "delay"))
+    order = ctx.integer(d, "order", path)
+    if order not in (1, 2):
+        raise ctx.fail(_join(path, "order"), f"must be 1 or 2, got {order}")
+    gain = ctx.number(d, "gain", path, gt=0)
+    tau = ctx.number(d, "tau", path, ge=0)
+    delay = ctx.number(d, "delay", path, ge=0)
+    if delay > _MAX_DELAY:
+        raise ctx.fail(_join(path, "delay"), f"must be <= {_MAX_DELAY:g} s (seconds, not ms), got {delay:g}")
+    acc = ctx.number(d, "acc_max", path, math.inf, gt=0)
+    if order == 1:
+        for k in ("slow_share", "tau_slow"):
+            if k in d:
+                raise ctx.fail(_join(path, k), "only for order: 2")
+        return AxisModel(gain=gain, tau=tau, delay=delay, acc_max=acc)
+    share = ctx.number(d, "slow_share", path, gt=0)
+    if share >= 1:
+        raise ctx.fail(_join(path, "slow_share"), f"must be < 1 (a share of the gain), got {share:g}")
+    tau_slow = ctx.number(d, "tau_slow", path, gt=0)
+    return AxisModel(gain=gain, tau=tau, slow_share=share, tau_slow=tau_slow, delay=delay, acc_max=acc)
+
+
+def _axes(ctx: _Ctx, d: Mapping, path: str) -> Mapping[str, AxisModel]:
+    return MappingProxyType({k: _axis_model(ctx, d[k], _join(path, k)) for k in RESPONSE_AXES if k in d})
+
+
+def _vehicle_response(ctx: _Ctx, s: Any, ids: tuple[int, ...]) -> VehicleResponse:
+    path = "vehicle_response"
+    d = ctx.section(s, path, ("velocity", *RESPONSE_AXES, "vehicles"))
+    velocity = ctx.string(d, "velocity", path, "position", choices=("position", "odometry"))
+    axes = _axes(ctx, d, path)
+    per: dict[int, Mapping[str, AxisModel]] = {}
+    vd = d.get("vehicles")
+    if vd is not None and not isinstance(vd, Mapping):
+        raise ctx.fail(f"{path}.vehicles", f"must be a mapping from system id to axes, got {_tname(vd)}")
+    for sysid, axes_v in (vd or {}).items():
+        p = f"{path}.vehicles.{sysid}"
+        if isinstance(sysid, bool) or not isinstance(sysid, int):
+            raise ctx.fail(p, f"must be a vehicle's MAVLink system id (an integer), got {_tname(sysid)}")
+        if sysid not in ids:
+            known = ", ".join(map(str, ids))
+            raise ctx.fail(p, f"unknown vehicle id {sysid} (the mission's vehicles: {known})")
+        vdd = ctx.section(axes_v, p, RESPONSE_AXES)
+        if not vdd:
+            raise ctx.fail(p, f"gives no axis ({', '.join(RESPONSE_AXES)})")
+        per[sysid] = _axes(ctx, vdd, p)
+    if not axes and not per:
+        raise ctx.fail(path, f"gives no axis ({', '.join(RESPONSE_AXES)}) and no vehicles")
+    return VehicleResponse(velocity, axes, MappingProxyType(per))
+
+
+def _estimator(ctx: _Ctx, s: Any, response: VehicleResponse | None, ids: tuple[int, ...]) -> EstimatorSpec:
+    path = "estimator"
+    names = [f.name for f in dataclasses.fields(EstimatorSpec)]
+    d = ctx.section(s, path, names)
+    b = EstimatorSpec()
+    spec = EstimatorSpec(
+        enabled=ctx.boolean(d, "enabled", path, response is not None),
+        kind=ctx.string(d, "kind", path, b.kind, choices=KINDS),
+        measurement_std=ctx.number(d, "measurement_std", path, b.measurement_std, gt=0),
+        velocity_std=ctx.number(d, "velocity_std", path, b.velocity_std, gt=0),
+        disturbance_std=ctx.number(d, "disturbance_std", path, b.disturbance_std, gt=0),
+        disturbance_max=ctx.number(d, "disturbance_max", path, b.disturbance_max, gt=0),
+        max_age=ctx.number(d, "max_age", path, b.max_age, gt=0),
+        gate=ctx.number(d, "gate", path, b.gate, gt=0),
+    )
+    if spec.enabled and spec.kind == "acceleration":
+        # an acceleration moves the velocity only through the velocity loop's lag: no lag, no estimate
+        resp = response or VehicleResponse()
+        for sysid in ids:
+            for name in AXIS_NAMES:
+                if resp.axis(sysid, name).tau <= 0:
+                    raise ctx.fail("estimator.kind",
+                                   f"acceleration needs a lag (tau > 0) on every axis, but vehicle {sysid}'s "
+                                   f"{name} has none (give vehicle_response.{name}, or use velocity_bias)")
+    return spec
 
 
 def _cross_checks(ctx: _Ctx, m: Mission) -> None:

@@ -1,0 +1,9 @@
+name: bad
+vehicles: [1, 2, 3]
+graph: {topology: ring, leader: all}
+formation:
+  type: static
+  slots: [[0, 0, 0], [2, 0, 0], [4, 0, 0]]
+trajectory: {type: hover, point: [0, 0, 10]}
+vehicle_response:
+  xy: {order: 1, gain: 0.9, tau: 0.4, delay: 120}

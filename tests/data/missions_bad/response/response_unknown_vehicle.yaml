@@ -1,0 +1,10 @@
+name: bad
+vehicles: [1, 2, 3]
+graph: {topology: ring, leader: all}
+formation:
+  type: static
+  slots: [[0, 0, 0], [2, 0, 0], [4, 0, 0]]
+trajectory: {type: hover, point: [0, 0, 10]}
+vehicle_response:
+  vehicles:
+    9: {z: {order: 1, gain: 0.8, tau: 0.26, delay: 0.06}}
