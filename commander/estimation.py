@@ -300,7 +300,7 @@ class AxisEstimator:
         hd = ed.sum(axis=1)
         y_hat = np.einsum("ni,ni->n", hx, self.x) + bu.sum(axis=1) * u + hd * self.d
         h = np.concatenate([hx[:, :p], hd[:, None]], axis=1)  # over (poles, d)
-        ph = np.einsum("nij,nj->ni", self.cov, h)
+        ph = (self.cov @ h[:, :, None])[:, :, 0]
         var = np.einsum("ni,ni->n", h, ph) + sp.measurement_std**2 + sp.velocity_std**2 * s
         lim = sp.gate * np.sqrt(var)
         nu = np.where(used, np.clip(np.where(used, y, 0.0) - y_hat, -lim, lim), 0.0)
@@ -310,7 +310,7 @@ class AxisEstimator:
         self.cov -= k[:, :, None] * ph[:, None, :]
         # --- prediction to now
         self.x = self.x @ a.T + u[:, None] * b[:, 0] + self.d[:, None] * e[:, 0]
-        cov = np.einsum("ij,njk,lk->nil", f, self.cov, f)
+        cov = f @ self.cov @ f.T
         cov[:, 0, 0] += sp.velocity_std**2 * dt
         cov[:, p, p] += sp.disturbance_std**2 * dt
         self.cov = 0.5 * (cov + cov.transpose(0, 2, 1))
