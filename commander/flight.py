@@ -185,8 +185,9 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
     try:
         from commander.report import write_report
 
-        if runner.ticks:  # (a flight that ended on the ground has nothing to plot)
-            runner.report_dir = str(write_report(runner.flight_log_path, log_dir / "report"))
+        if runner.ticks:  # (a flight that ended on the ground has nothing to plot; off the loop: seconds)
+            runner.report_dir = str(await asyncio.to_thread(write_report, runner.flight_log_path,
+                                                            log_dir / "report"))
     except Exception as exc:  # the flight is over and logged: a plotting problem must not hide that
         log.error("report failed: %s", exc)
     if board is not None:
