@@ -150,3 +150,14 @@ def test_identify_yaml_round_trip():
     text = identify_cli.to_yaml([one, two], "position", "swarm identify flight.tlog")
     r = mission(**yaml.safe_load(text)).response
     assert r.axis(1, "x") == m2 and r.axis(3, "z") == m1 and r.axis(3, "x") == AxisModel()
+
+
+def test_missions_doc_example_loads():
+    """The example of docs/missions.md, as written there."""
+    text = (ROOT / "docs" / "missions.md").read_text()
+    block = re.search(r"## Example\n\n```yaml\n(.*?)```", text, re.S).group(1)
+    m = mission(**yaml.safe_load(block))
+    assert m.response.velocity == "odometry"
+    assert m.response.axis(2, "x") == m.response.axis(2, "y") == m.response.axis(1, "x")
+    assert m.response.axis(3, "z").gain == 0.785 and m.response.axis(1, "z").gain == 0.924
+    assert m.estimator.enabled and m.estimator.measurement_std == 0.05
