@@ -270,7 +270,7 @@ class Run:
     ok: np.ndarray  # (T,) bool
     prepared: np.ndarray  # (T,) bool, only the feedback phase ran
     built: np.ndarray  # (T,) bool, the tick built (and compiled) a problem or function first
-    fallback: np.ndarray  # (T,) bool, the condensed QP's active set did not settle: the sparse QP solved it
+    fallback: np.ndarray  # (T,) bool, the active set did not settle: DAQP or the sparse QP solved it
     u: np.ndarray  # (T, n, 6)
     status: list[str]
     iterations: np.ndarray  # (T,)
@@ -284,7 +284,7 @@ def _cache_size(mpc: NetMpc) -> int:
 
 
 def _fallbacks(mpc: NetMpc) -> int:
-    """Ticks the condensed problems handed to their sparse-QP fallback so far (as bench counts)."""
+    """Ticks the condensed problems handed to their fallback (DAQP or the sparse QP) so far."""
     return sum(getattr(p, "fallbacks", 0) for p in mpc._problems.values())
 
 
@@ -363,7 +363,7 @@ def run_stats(run: Run, inputs: Sequence[TickInput], deadline: float) -> dict[st
 
 def slowest(run: Run, inputs: Sequence[TickInput], count: int = 8) -> list[dict[str, Any]]:
     """The slowest ticks with what sets them apart: the first ticks, a full solve (not the
-    feedback phase), a build, the sparse-QP fallback, a change of the active set, the flight's
+    feedback phase), a build, the fallback (DAQP or the sparse QP), a change of the active set, the flight's
     own tick."""
     order = np.argsort(run.times)[::-1][:count]
     out = []
@@ -466,7 +466,7 @@ def table(out: dict[str, Any]) -> str:
     for r in out["rows"]:
         lines.append(f"slowest ticks, {r['solver']}:")
         for s in r["slowest"][:5]:
-            tags = [s["phase"]] + ["build"] * s["built"] + ["sparse-QP fallback"] * s["fallback"] \
+            tags = [s["phase"]] + ["build"] * s["built"] + ["fallback"] * s["fallback"] \
                 + ["active set changed"] * s["active_changed"]
             if s["index"] < 3:
                 tags.append(f"tick {s['index'] + 1} of the replay")

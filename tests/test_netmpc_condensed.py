@@ -201,11 +201,13 @@ def test_cg_stops_at_the_input_tolerance():
     assert loose.iterations == 0 and not x.any()  # below the floor: x = 0 is the answer
 
 
-def test_unsettled_active_set_falls_back_to_the_sparse_qp(monkeypatch):
+def test_an_unsettled_active_set_is_solved_exactly(monkeypatch):
+    """pdas capped at one iteration: the tick goes to the exact solver (DAQP at this size), which
+    agrees with the sparse QP to hpipm's own tolerance (1e-8)."""
     monkeypatch.setattr(condensed, "solve", lambda *a, **k: pdas.solve(*a, **{**k, "max_iter": 1}))
     cond, c, s = both(MpcConfig(), paper_graph(), np.ones(6), ground_start(HEXAGON, seed=3), HEXAGON)
     assert cond.fallbacks == 1 and c["ok"]
-    assert np.abs(c["u"] - s["u"]).max() < 1e-9
+    assert np.abs(c["u"] - s["u"]).max() < 1e-7
 
 
 def test_large_ring_solved_without_fallback(monkeypatch):
