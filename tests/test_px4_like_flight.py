@@ -29,10 +29,21 @@ def _events(log: Path) -> list[dict]:
     return [r for r in map(json.loads, log.read_text().splitlines()) if r["type"] == "event"]
 
 
+def _vehicles_share() -> None:
+    """One stub process plays four PX4 processes: the scheduler's weight of about four (nice -6,
+    1.25x a step), where allowed; CPU-busy neighbours then take from it what they would take
+    from PX4 SITL."""
+    try:
+        os.nice(-6)
+    except OSError:
+        pass
+
+
 def _fly(mission: Path, base: int, log_dir: Path, env: dict) -> tuple[int, str, Path]:
     sim = subprocess.Popen([sys.executable, "-m", "commander.cli", "sim", "-n", "4", "--profile", "px4",
                             "--base-port", str(base), "--gcs-port", str(base + 10), "--spacing", "3"],
-                           cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                           cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                           preexec_fn=_vehicles_share)
     try:
         urls = [a for i in range(4) for a in ("--connect", f"udpin://127.0.0.1:{base + i}")]
         fly = subprocess.run([sys.executable, "-m", "commander.cli", "fly", str(mission), *urls,
