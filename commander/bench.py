@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from commander import dq
+from commander.identify import AxisModel
 from commander.mission import Mission, MissionError, load_mission
 from commander.netmpc import MpcConfig, NetMpc
 from commander.netmpc.bench_tick import ground_start, scenario, static_reference
@@ -43,15 +44,32 @@ def bench_config(n: int, backend: str = "qp", **overrides: Any) -> MpcConfig:
     return MpcConfig(**kw)
 
 
+def response_models(name: str) -> tuple[AxisModel, AxisModel, AxisModel, AxisModel]:
+    """The four ENU column models (east, north, up, yaw rate) of a RESPONSES name."""
+    if name != "px4":
+        raise ValueError(f"unknown response {name!r} (known: {', '.join(RESPONSES)})")
+    from sim_stub.config import PX4_XY, PX4_YAW, PX4_Z  # (the fit of real PX4 v1.16 SIH, docs/stub.md)
+
+    return PX4_XY, PX4_XY, PX4_Z, PX4_YAW
+
+
+RESPONSES = ("px4",)
+
+
 class ClosedLoop:
     """One configuration flying the benchmark scenario on the exact kinematics, a tick per ``step``."""
 
     def __init__(self, n: int, backend: str = "qp", warmup: int = 2, seed: int = 0, rti: bool = False,
-                 **overrides: Any) -> None:
+                 response: str | None = None, **overrides: Any) -> None:
+        """``response``: a RESPONSES name: the vehicles answer through those models (simulated
+        exactly, the state known to the MPC as a perfect estimator's), which the MPC predicts."""
         self.n, self.backend, self.warmup, self.rti = n, backend, warmup, rti
         self.cfg = bench_config(n, backend, **overrides)
         adj, self.targets = scenario(n)
-        self.mpc = NetMpc(self.cfg, adj, np.ones(n))
+        models = None if response is None else [response_models(response)] * n
+        self.mpc = NetMpc(self.cfg, adj, np.ones(n), response=models)
+        self.resp = self.mpc.response
+        self.resp_x = None if self.resp is None else self.resp.rest()
         self.xr, self.ur = static_reference(self.targets, self.cfg.horizon)
         self.x = ground_start(self.targets, seed)
         self.k = 0
@@ -64,13 +82,18 @@ class ClosedLoop:
         # rti: as the runner's solver process is asked (control.py), the poses alone on the
         # references of the last preparation
         if self.rti and self.k:
-            res = self.mpc.tick_prepared(self.x, t)
+            res = self.mpc.tick_prepared(self.x, t, response_state=self.resp_x)
         else:
-            res = self.mpc.tick(self.x, self.xr, self.ur, t)
+            res = self.mpc.tick(self.x, self.xr, self.ur, t, response_state=self.resp_x)
         if self.k >= self.warmup:
             self.times.append(res.solve_time)
             self.fails += not res.ok
-        self.x = dq.step(self.x, res.u, self.cfg.ts)
+        if self.resp is None:
+            self.x = dq.step(self.x, res.u, self.cfg.ts)
+        else:  # the pose moves by the actual twist's period mean
+            still = np.zeros((self.n, 4))
+            self.x = dq.step(self.x, self.resp.mean_twist(self.resp_x, res.u, still), self.cfg.ts)
+            self.resp_x = self.resp.step(self.resp_x, res.u, still)
         if self.rti and self.mpc.prepare(self.xr, self.ur) and self.k >= self.warmup:
             # as a flight runs it (runner): the next tick is only the QP's feedback phase
             self.prep_times.append(self.mpc.prepare_time)
@@ -145,6 +168,7 @@ def side_by_side(configs: list[tuple[int, str, dict[str, Any]]], ticks: int, rep
         cfg = loops[0].cfg
         mode = f"mission:{overrides['mission'].name}" if "mission" in overrides else cfg.mode
         mode += " rti" if overrides.get("rti") else ""
+        mode += f" +{overrides['response']}" if overrides.get("response") else ""
         prep = [x for lp in loops for x in lp.prep_times]
         rows.append({"n": n, "backend": backend, "solver": cfg.qp_solver if backend == "qp" else "ipopt",
                      "prep_median": float(np.median(prep)) if prep else None,
@@ -175,7 +199,7 @@ def fit_exponent(rows: list[dict[str, Any]]) -> float | None:
 def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, budget_s: float | None,
         progress: bool = True, solvers: tuple[str, ...] = (), modes: tuple[str, ...] = ("central",),
         central_max_n: int | None = None, baseline_max_n: int = 12, repeats: int = 3,
-        missions: tuple[Mission, ...] = (), rti: bool = True) -> dict[str, Any]:
+        missions: tuple[Mission, ...] = (), rti: bool = True, response: str | None = None) -> dict[str, Any]:
     """All configurations in one process, those of one n side by side (``side_by_side``): the
     QP per solver and mode, and ipopt where asked; then the ratios (per repeat) and the fits.
     Solvers other than the default "pdas" (CasADi plugins on the sparse QP) run up to
@@ -191,6 +215,8 @@ def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, bud
         groups[n] = [(n, "qp", {"mode": m, "qp_solver": s}) for s in solvers for m in modes
                      if n in qp_sizes and not (m == "central" and big)
                      and not (s != "pdas" and n > baseline_max_n)]
+        if response and n in qp_sizes and "central" in modes and not big and "pdas" in solvers:
+            groups[n].append((n, "qp", {"mode": "central", "qp_solver": "pdas", "response": response}))
         if rti and n in qp_sizes and "central" in modes and not big and "pdas" in solvers:
             groups[n].append((n, "qp", {"mode": "central", "qp_solver": "pdas", "rti": True}))
         if n in ipopt_sizes:
@@ -208,6 +234,7 @@ def run(qp_sizes: tuple[int, ...], ipopt_sizes: tuple[int, ...], ticks: int, bud
     ratios, exps = {}, {}
     for s in solvers:
         split = ("central rti",) if rti and s == "pdas" else ()
+        split += (f"central +{response}",) if response and s == "pdas" else ()
         for m in modes + split + tuple(str(k) for k in groups if isinstance(k, str)):
             qp = [r for r in rows if r["backend"] == "qp" and r["mode"] == m and r["solver"] == s]
             if not m.startswith("mission:"):
@@ -286,7 +313,7 @@ def main(args: argparse.Namespace) -> int:
     out = run(tuple(args.n), tuple(args.ipopt_n), args.ticks, args.budget, progress=not args.no_progress,
               solvers=tuple(args.solver or ()), modes=tuple(args.mode), central_max_n=args.central_max_n,
               baseline_max_n=args.baseline_max_n, repeats=args.repeats, missions=missions,
-              rti=not args.no_rti)
+              rti=not args.no_rti, response=args.response)
     print(json.dumps(out, indent=2) if args.json else _table(out))
     return 0
 
@@ -326,6 +353,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--no-rti", action="store_true",
                    help="no 'central rti' rows (the default QP with prepare after each tick, as flown); "
                         "with --replay: every tick solved in full, not as flown")
+    p.add_argument("--response", choices=RESPONSES, default=None,
+                   help="also the default QP predicting this velocity response (mode 'central +px4'), flying "
+                        "vehicles that answer through it")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)

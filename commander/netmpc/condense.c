@@ -71,6 +71,30 @@ static void finish_row(double *restrict o, double offset, const double *restrict
             ph[j] = o[1 + j];
 }
 
+/* finish_row when the step's input is the actual twist ua = G U + f (a response model): the
+ * row of M times stage k's row block of G, gk (H mf: [j mf + a] = g_a(k - j), j <= k), on the
+ * inputs' columns of stages 0..k (the product left the earlier ones, this one is set), and
+ * times f_k (mf) on the offset. */
+static void finish_row_response(double *restrict o, double offset, const double *restrict M, int ld,
+                                const int *restrict fr, int mf, int c, double *restrict ph,
+                                const double *restrict gk, const double *restrict fk)
+{
+    double m[mf];
+    for (int a = 0; a < mf; ++a)
+        m[a] = M[fr[a] * ld];
+    for (int a = 0; a < mf; ++a)
+        offset += m[a] * fk[a];
+    o[0] += offset;
+    for (int j = 9; j < c; j += mf)
+        for (int a = 0; a < mf; ++a)
+            o[j + a] += m[a] * gk[j - 9 + a];
+    for (int a = 0; a < mf; ++a)
+        o[c + a] = m[a] * gk[c - 9 + a];
+    if (ph)
+        for (int j = 0; j < 8; ++j)
+            ph[j] = o[1 + j];
+}
+
 /* The recursion e_{k+1} = Ae_k e_k + Be_k u_k + ce_k on [s_k | Phi_k | S_k] (aug, row-major
  * (n, H+1, 8, C), C = 9 + H mf; stage 0 holds [e_0 | I | 0]) and the positions
  * p_{k+1} = Pa_k e_k + Pb_k u_k + pc_k on the same columns (pos, (n, H, 3, C)), as
@@ -85,13 +109,15 @@ static void finish_row(double *restrict o, double offset, const double *restrict
  * statistics of S weighted by wroot (H, the stage weights' square roots): ss (n, nb) each
  * vehicle's column sums of squares and sbar (8H, nb) the mean over vehicles (column_spread
  * gives the rest). Without with_phi (a whole tick: the feedback is at the pose prepared
- * around) Phi's columns are neither computed nor copied: a fifth of the products. */
+ * around) Phi's columns are neither computed nor copied: a fifth of the products. With gt
+ * (n, H, H mf) and fv (n, H, mf) not NULL the input is the actual twist G U + f of a response
+ * model (finish_row_response; G per vehicle, gt's [i, k] its stage-k row block per axis). */
 void condense(int n, int H, int mf, const int *restrict fr, int C,
               const double *restrict ae, const double *restrict be, const double *restrict ce,
               const double *restrict pa, const double *restrict pb, const double *restrict pc,
               double *restrict aug, double *restrict pos, double *restrict reach,
               double *restrict phi, const double *restrict wroot, double *restrict ss,
-              double *restrict sbar, int with_phi)
+              double *restrict sbar, int with_phi, const double *restrict gt, const double *restrict fv)
 {
     const int nb = H * mf;
     for (size_t q = 0; q < (size_t)8 * H * nb; ++q)
@@ -124,7 +150,11 @@ void condense(int n, int H, int mf, const int *restrict fr, int C,
             const double wk = wroot[k], w2 = wk * wk, wn = wk / n;
             for (int r = 0; r < 8; ++r) {
                 double *o = out + (size_t)r * C;
-                finish_row(o, ce[8 * p + r], B + r, 8, fr, mf, c, ph ? ph + 8 * r : NULL);
+                if (gt)
+                    finish_row_response(o, ce[8 * p + r], B + r, 8, fr, mf, c, ph ? ph + 8 * r : NULL,
+                                        gt + p * nb, fv + p * mf);
+                else
+                    finish_row(o, ce[8 * p + r], B + r, 8, fr, mf, c, ph ? ph + 8 * r : NULL);
                 double *restrict b = sbar + ((size_t)8 * k + r) * nb;
                 for (int j = 0; j < c + mf - 9; ++j) {
                     si[j] += w2 * o[9 + j] * o[9 + j];
@@ -133,7 +163,11 @@ void condense(int n, int H, int mf, const int *restrict fr, int C,
             }
             double t2 = 0.0;
             for (int r = 0; r < 3; ++r) {
-                finish_row(po + (size_t)r * C, pc[3 * p + r], Pb + r, 3, fr, mf, c, pp ? pp + 8 * r : NULL);
+                if (gt)
+                    finish_row_response(po + (size_t)r * C, pc[3 * p + r], Pb + r, 3, fr, mf, c,
+                                        pp ? pp + 8 * r : NULL, gt + p * nb, fv + p * mf);
+                else
+                    finish_row(po + (size_t)r * C, pc[3 * p + r], Pb + r, 3, fr, mf, c, pp ? pp + 8 * r : NULL);
                 for (int j = 9; j < c + mf; ++j)
                     t2 += po[(size_t)r * C + j] * po[(size_t)r * C + j];
             }

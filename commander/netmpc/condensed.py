@@ -33,6 +33,7 @@ from .model import Batched, VehicleModel, error_on_side, error_state_linearisati
 from .pdas import KroneckerBasis, KroneckerSystem, Result, Rows, alike, column_stats, solve, warm_free
 from .problem import Layout
 from .qp import QpBackend
+from .response import TickResponse
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +100,7 @@ class _Prepared:
     peaks: list[float]  # ... and their largest, per group
     reach: np.ndarray  # (n,) max_k |T_k|_F: vehicle i's positions move by at most reach_i |du_i|
     ref_cost: tuple[np.ndarray, float] | None  # the input reference's gradient and constant
+    response: bool = False  # the prediction is response-aware (no sparse fallback: it has none)
 
 
 ROW_KINDS = ("box", "range", "separation", "obstacle")  # CondensedQp.kind indexes these
@@ -364,29 +366,41 @@ class CondensedBackend:
         H = self.H
         self._lin(xbar[:, :H], ubar, xbar[:, 1:], xref[:, :H], xref[:, 1:])
 
-    def _condense(self, x0, xref, xbar, ubar, phi: bool = True) -> tuple:
+    def _condense(self, x0, xref, xbar, ubar, phi: bool = True,
+                  response: TickResponse | None = None) -> tuple:
         """[s_k | Phi_k | S_k] as one (8, 9 + nb) matrix per vehicle and stage: the offset, its
         sensitivity to e_0 (for the feedback phase) and the inputs', and the same for the
         positions, with each vehicle's reach and the Phi_k stacked (``_Prepared``; None without
         ``phi``, for a whole tick: condense.c then skips them); by condense.c, or by numpy
-        without a compiler (``_condense_numpy``)."""
+        without a compiler (``_condense_numpy``). With a ``response`` the step is linearised at
+        the commands' actual twist and condensed onto the commands by numpy (``_condense_numpy``)."""
         n, H = self.n, self.H
-        self._linearise(xref, xbar, ubar)
+        self._linearise(xref, xbar, ubar if response is None else response.actual(ubar))
         e0 = self._on_side(x0, xref[:, 0])[1].copy()  # (x0 is on the references' side)
         self._aug[:, 0, :, 0] = e0
-        if self._c is not None:
-            self._c.condense(*self._c_args, phi)
+        if self._c is None:
+            self._condense_numpy(response)
+        elif response is None:
+            self._c.condense(*self._c_args, phi, None, None)
         else:
-            self._condense_numpy()
+            gt = np.ascontiguousarray(response.markov(n))
+            fv = np.ascontiguousarray(response.f[..., self.free])
+            self._c.condense(*self._c_args, phi, native.ptr(gt), native.ptr(fv))
         return e0, self._aug[:, 1:], self._pos, self._out[6].reshape(n, H, 3), self._reach, \
             self._phi if phi else None
 
-    def _condense_numpy(self) -> None:
+    def _condense_numpy(self, response: TickResponse | None = None) -> None:
         """condense.c's ``condense`` in batched products over the vehicles. e_{k+1} = Ae_k e_k +
         Be_k u_k + ce_k is one product over the columns that can be nonzero before stage k (S is
         block lower triangular), with the B_k placed beforehand. The workspace is reused: above
-        the block diagonal it stays zero, Phi_0 = I from its allocation."""
+        the block diagonal it stays zero, Phi_0 = I from its allocation.
+
+        ``response``: the step's input is the actual twist ua = G U + f (response.py), so stage k
+        adds Be_k (G_k U + f_k): G_k's row block has a column per earlier command (j <= k), per
+        axis g(k - j); S keeps its block lower-triangular pattern, at about the same cost."""
         n, H, mf = self.n, self.H, self.mf
+        if response is not None:
+            return self._condense_response(response)
 
         def blocks(m, rows, width):  # CasADi's memory (cols, width, rows) -> (n, H, rows, width)
             return m.reshape(n, H, width, rows).transpose(0, 1, 3, 2)
@@ -405,6 +419,35 @@ class CondensedBackend:
         np.matmul(pa, aug[:, :H], out=pos)
         pos[..., _C0:].reshape(n, H, 3, H, mf)[:, kk, :, kk] += pb.transpose(1, 0, 2, 3)
         pos[..., 0] += pc.reshape(n, H, 3)
+        T = pos[..., _C0:]
+        self._reach[:] = np.sqrt(np.einsum("nkab,nkab->nk", T, T).max(axis=1))
+        np.concatenate([aug[:, 1:, :, 1:_C0].reshape(n, 8 * H, 8), pos[..., 1:_C0].reshape(n, 3 * H, 8)],
+                       axis=1, out=self._phi)
+
+    def _condense_response(self, response: TickResponse) -> None:
+        """``_condense_numpy`` with the step driven by the actual twist ua = G U + f."""
+        n, H, mf, nb = self.n, self.H, self.mf, self.nb
+
+        def blocks(m, rows, width):  # CasADi's memory (cols, width, rows) -> (n, H, rows, width)
+            return m.reshape(n, H, width, rows).transpose(0, 1, 3, 2)
+
+        ae, be, ce, pa, pb, pc, _ = self._out
+        ae, be, pa, pb = blocks(ae, 8, 8), blocks(be, 8, 6)[..., self.free], blocks(pa, 3, 8), \
+            blocks(pb, 3, 6)[..., self.free]
+        gt = response.markov(n)  # (n, H, H, mf): [i, k, j, a] = g_a(k - j), 0 for j > k
+        f = response.f[..., self.free]  # (n, H, mf)
+        bg = be[:, :, :, None, :] * gt[:, :, None]  # (n, H, 8, H, mf): Be_k G_k
+        aug, pos = self._aug, self._pos
+        cs = ce.reshape(n, H, 8) + (be @ f[..., None])[..., 0]
+        for k in range(H):
+            c = _C0 + k * mf
+            np.matmul(ae[:, k], aug[:, k, :, :c], out=aug[:, k + 1, :, :c])
+            aug[:, k + 1, :, c:] = 0.0
+            aug[:, k + 1, :, _C0:c + mf] += bg[:, k, :, :k + 1].reshape(n, 8, (k + 1) * mf)
+            aug[:, k + 1, :, 0] += cs[:, k]
+        np.matmul(pa, aug[:, :H], out=pos)
+        pos[..., _C0:] += (pb[:, :, :, None, :] * gt[:, :, None]).reshape(n, H, 3, nb)
+        pos[..., 0] += pc.reshape(n, H, 3) + (pb @ f[..., None])[..., 0]
         T = pos[..., _C0:]
         self._reach[:] = np.sqrt(np.einsum("nkab,nkab->nk", T, T).max(axis=1))
         np.concatenate([aug[:, 1:, :, 1:_C0].reshape(n, 8 * H, 8), pos[..., 1:_C0].reshape(n, 3 * H, 8)],
@@ -794,14 +837,15 @@ class CondensedBackend:
     # -------------------------------------------------------------------------- solve
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
               ubar: np.ndarray, sep_pairs: np.ndarray | None = None,
-              obstacles: np.ndarray | None = None) -> dict[str, Any]:
+              obstacles: np.ndarray | None = None, response: TickResponse | None = None) -> dict[str, Any]:
         """One RTI step (arrays as QpBackend.solve: x0 on the references' side); ``sep_pairs``:
         (P, 2) pairs kept >= d_min apart this tick (rows are built per tick, so a changing set
         costs no rebuild); ``obstacles``: (k, 4) spheres [x, y, z, r] every vehicle's predicted
         positions stay out of (soft rows as the pairs', static over the horizon; None or k = 0:
-        none)."""
-        sol = self._feedback(self._prepare(x0, xref, uref, xbar, ubar, sep_pairs, phi=False),
-                             obstacles=obstacles)
+        none). ``response``: the actual twist is G U + f, not U (response.py); ubar stays the
+        commands' plan (the warm start), the linearisation is at its actual twist."""
+        prep = self._prepare(x0, xref, uref, xbar, ubar, sep_pairs, phi=False, response=response)
+        sol = self._feedback(prep, obstacles=obstacles)
         return dict(sol, x=formed(sol["x"]))
 
     def prepare(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
@@ -819,15 +863,16 @@ class CondensedBackend:
         prep, self._prep = self._prep, None
         return None if prep is None else self._feedback(prep, x0, obstacles)
 
-    def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs, phi: bool = True) -> _Prepared:
-        """``phi``: for a feedback from another pose (``_condense``)."""
+    def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs, phi: bool = True,
+                 response: TickResponse | None = None) -> _Prepared:
+        """``phi``: for a feedback from another pose (``_condense``); ``response``: as in ``solve``."""
         cfg, n, nb = self.cfg, self.n, self.nb
         self._prep = None  # the workspace is about to change under any earlier preparation
         if self._states is not None:  # ... and under the last solution's states
             self._states()
             self._states = None
         self._set_pairs(sep_pairs if cfg.d_min is not None and sep_pairs is not None else None)
-        e0, aug, pos, pb1, reach, phi = self._condense(x0, xref, xbar, ubar, phi)
+        e0, aug, pos, pb1, reach, phi = self._condense(x0, xref, xbar, ubar, phi, response)
         S = aug[..., _C0:]
         # the default needs no weighting pass over S: a view of the workspace
         Sw = self._sw
@@ -849,7 +894,7 @@ class CondensedBackend:
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float(np.vdot(uref, uref))) \
             if cfg.input_cost == "deviation" else None
         return _Prepared(xref, uref, xbar, ubar, x0, e0, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
-                         tops, peaks, reach, ref_cost)
+                         tops, peaks, reach, ref_cost, response is not None)
 
     def _feedback(self, prep: _Prepared, x0: np.ndarray | None = None,
                   obstacles: np.ndarray | None = None) -> dict[str, Any]:
@@ -948,7 +993,7 @@ class CondensedBackend:
             rows, kind = self.whole_rows(p0, normals, T, t)
             self.observer(CondensedQp(system, g, self.lo, self.hi, rows, kind, cfg.slack_weight, u0, lam0),
                           first, t_solve)
-        fb = self.fallback is not None and obstacles is None
+        fb = self.fallback is not None and obstacles is None and not prep.response
         if not res.converged and fb:  # (DAQP failed: not seen in any corpus QP, docs/solvers.md)
             sol = self.fallback.solve(x0, xref, uref, prep.xbar, prep.ubar)
             self.fallbacks += 1

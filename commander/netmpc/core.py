@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from commander import dq
+from commander.identify import AxisModel
 
 from .condensed import FALLBACK_MAX, CondensedBackend, finite, formed
 from .config import MpcConfig
@@ -20,6 +21,7 @@ from .model import Batched, VehicleModel, hold_point, point_function, position_f
 from .nlp import NlpBackend
 from .problem import layout_for, obstacle_slots
 from .qp import QpBackend
+from .response import SwarmResponse, TickResponse
 from .safety import SeparationFilter
 
 log = logging.getLogger(__name__)
@@ -107,7 +109,15 @@ class NetMpc:
     """Networked MPC of a swarm in DQ space (DESIGN section 4); one ``tick`` per control period."""
 
     def __init__(self, config: MpcConfig, adjacency: np.ndarray, pinned: np.ndarray,
-                 ids: Sequence[int] | None = None) -> None:
+                 ids: Sequence[int] | None = None, response: Sequence[Sequence[AxisModel]] | None = None,
+                 response_kind: str = "velocity_bias") -> None:
+        """``response``: per vehicle 4 AxisModels (ENU columns east, north, up, yaw rate; e.g.
+        Mission.response.enu_axes(id)) through which a vehicle answers its commands, or None for the
+        paper's kinematics (the command is the twist). Then the prediction's twist is the models'
+        period-mean velocity driven by the commands and the disturbance d of ``response_kind``
+        (estimation.KINDS), from the response state ``tick`` is given (response.py). Only the
+        condensed backend (backend "qp", qp_solver "pdas", mode "central") predicts so; any other
+        configuration with a response is refused here (ValueError)."""
         adjacency = np.asarray(adjacency, dtype=float)
         pinned = np.asarray(pinned, dtype=float).ravel()
         n = adjacency.shape[0]
@@ -124,6 +134,20 @@ class NetMpc:
         if len(self.ids) != n:
             raise ValueError(f"{len(self.ids)} ids for {n} vehicles")
         self.model = VehicleModel(config.ts)
+        self.response: SwarmResponse | None = None
+        if response is not None:
+            if not config.condensed:
+                raise ValueError("a response model needs the condensed backend (backend 'qp', qp_solver "
+                                 f"'pdas', mode 'central'); got backend {config.backend!r}, qp_solver "
+                                 f"{config.qp_solver!r}, mode {config.mode!r}, which predict the kinematics "
+                                 "only")
+            if len(response) != n:
+                raise ValueError(f"response models for {len(response)} vehicles, want {n}")
+            self.response = SwarmResponse(response, config.ts, config.horizon,
+                                          np.flatnonzero(np.array(config.u_max) > 0), response_kind)
+            # the response state predicted from the commands sent, for ticks given none
+            self._resp_x = self.response.rest()
+            self._resp_d = np.zeros((n, 4))
         self._problems: dict[tuple, Backend] = {}
         self._local: dict[LocalKey, LocalSolver] = {}  # distributed: local problems by structure
         H = config.horizon
@@ -255,19 +279,30 @@ class NetMpc:
 
     # ------------------------------------------------------------------------- tick
     def tick(self, poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float = 0.0,
-             obstacles: np.ndarray | None = None) -> TickResult:
+             obstacles: np.ndarray | None = None, response_state: Any = None,
+             disturbance: Any = None) -> TickResult:
         """One control period; never raises on bad data or a solver failure (see TickResult).
 
         ``obstacles``: (k, 4) rows [x, y, z, r] in world ENU, spheres every active vehicle's
         predicted positions stay out of (soft rows with the separation rows' L1 penalty, static
         over the horizon: the caller grows r for their motion) and that the separation filter
         keeps the first input from approaching (vehicles outside the problem: dropped, taken by
-        a pilot). k may change every tick; None or k = 0: none."""
+        a pilot). k may change every tick; None or k = 0: none.
+
+        With a ``response`` (constructor): ``response_state`` is each vehicle's response state
+        now, in estimation.response_matrices' order per column (east, north, up, yaw rate): an
+        (n, 4, >= width) array (entries past a column's nx ignored; response.estimator_state
+        gives it from a SwarmEstimator) or per vehicle 4 vectors; ``disturbance`` (n, 4) the d of
+        those columns (None: 0). Without a state the one predicted from the commands this NetMpc
+        sent is used (open loop: no measurement). Both are ignored without a response."""
         t0 = time.perf_counter()
         n, H = self.n, self.cfg.horizon
         active = np.zeros(n, bool)
         try:
             obs, bad = as_obstacles(obstacles)
+            if bad:
+                return self._fail(t0, active, bad)
+            resp_in, bad = self._response_inputs(response_state, disturbance)
             if bad:
                 return self._fail(t0, active, bad)
             poses = np.asarray(poses, dtype=float)
@@ -293,17 +328,39 @@ class NetMpc:
             if prepared:  # RTI feedback phase only
                 self._switch(prep.problem)
                 fed = prep.problem.feedback(poses[sel], obs)
-            sol = fed if fed is not None else self._solve(act, sel, pin, poses, x_ref, u_ref, obs, notes)
+            resp = None if resp_in is None else self.response.tick(act, *resp_in)
+            sol = fed if fed is not None else \
+                self._solve(act, sel, pin, poses, x_ref, u_ref, obs, notes, resp)
         except Exception as exc:  # a control loop must never die on one tick
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
-        return self._result(t0, act, sel, active, poses[sel], sol, notes, prepared=fed is not None,
-                            obstacles=obs)
+        res = self._result(t0, act, sel, active, poses[sel], sol, notes, prepared=fed is not None,
+                           obstacles=obs)
+        if resp_in is not None:  # the open-loop prediction of the state the next tick sees
+            self._resp_x, self._resp_d = self.response.step(resp_in[0], res.u, resp_in[1]), resp_in[1]
+        return res
+
+    def _response_inputs(self, states: Any, d: Any) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+        """((states (n, 4, width), d (n, 4)) or None without a response, "" or why they are bad)."""
+        if self.response is None:
+            return None, ""
+        try:
+            x = self._resp_x if states is None else self.response.state_array(states)
+            dd = self._resp_d if d is None and states is None else \
+                np.zeros((self.n, 4)) if d is None else np.asarray(d, float)
+        except (ValueError, TypeError) as exc:
+            return None, f"bad response_state: {exc}"
+        if dd.shape != (self.n, 4):
+            return None, f"bad disturbance: shape {dd.shape}, want ({self.n}, 4)"
+        if not finite(x, dd):
+            return None, "bad response_state or disturbance: non-finite entries"
+        return (x, dd), ""
 
     def _solve(self, act: np.ndarray, sel: np.ndarray | slice, pin: np.ndarray, poses: np.ndarray,
                x_ref: np.ndarray, u_ref: np.ndarray, obs: np.ndarray | None = None,
-               notes: list[str] | None = None) -> dict[str, Any]:
-        """A whole real-time iteration from the measured poses (no preparation to use)."""
+               notes: list[str] | None = None, resp: TickResponse | None = None) -> dict[str, Any]:
+        """A whole real-time iteration from the measured poses (no preparation to use); ``resp``:
+        the response-aware prediction (condensed only, NetMpc.__init__)."""
         xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
         # distributed: neighbour separation slots are chosen per tick inside; condensed: separation
         # rows are built per tick (no rebuild when pairs change). Either problem is fetched first:
@@ -318,7 +375,8 @@ class NetMpc:
         sep = self._sep_pairs(act, x0)
         if prob is not None:
             self._switch(prob)
-            return prob.solve(x0, xr, ur, xbar, ubar, sep, obs)
+            return prob.solve(x0, xr, ur, xbar, ubar, sep, obs) if resp is None else \
+                prob.solve(x0, xr, ur, xbar, ubar, sep, obs, response=resp)
         prob = self.problem(act, pin, tuple(map(tuple, sep.tolist())))
         self._switch(prob)
         if obs is None:
@@ -351,10 +409,12 @@ class NetMpc:
         these same references (and the same vehicles) only solves the QP from the measured
         poses, which enter it linearly: the solve between telemetry and setpoint shrinks to
         that (Diehl's RTI split). Any other next tick solves in full. Returns whether a
-        preparation was made; never raises.
+        preparation was made; never raises. Not with a response model: its free response comes
+        with the next state estimate, so those ticks solve in full.
         """
         self._prepared, self._next_refs = None, (x_ref, u_ref)
-        if not self.cfg.condensed or self.cfg.mode == "distributed" or not self._pvalid.any():
+        if not self.cfg.condensed or self.cfg.mode == "distributed" or not self._pvalid.any() or \
+                self.response is not None:
             return False
         t0 = time.perf_counter()
         try:
@@ -378,8 +438,8 @@ class NetMpc:
         self.prepare_time = time.perf_counter() - t0
         return True
 
-    def tick_prepared(self, poses: np.ndarray, t: float = 0.0,
-                      obstacles: np.ndarray | None = None) -> TickResult:
+    def tick_prepared(self, poses: np.ndarray, t: float = 0.0, obstacles: np.ndarray | None = None,
+                      response_state: Any = None, disturbance: Any = None) -> TickResult:
         """``tick`` on the references given to the last ``prepare`` (whether or not it could
         prepare; once): a solver in another process is then sent the poses alone, not the references
         again (a request of 3.4 KB instead of 90.6 KB at n = 50). ``obstacles`` as in ``tick``
@@ -387,7 +447,7 @@ class NetMpc:
         if self._next_refs is None:
             return self._fail(time.perf_counter(), np.zeros(self.n, bool), "no references prepared")
         (x_ref, u_ref), self._next_refs = self._next_refs, None
-        return self.tick(poses, x_ref, u_ref, t, obstacles)
+        return self.tick(poses, x_ref, u_ref, t, obstacles, response_state, disturbance)
 
     def plan(self) -> np.ndarray:
         """(n, H+1, 8) the last tick's predicted poses (NaN rows: vehicles not in it), formed

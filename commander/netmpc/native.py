@@ -164,7 +164,7 @@ def _signed(lib: ctypes.CDLL | None) -> ctypes.CDLL | None:
     if lib is None:
         log.warning("no compiled condensing (no working C compiler); numpy runs it")
         return None
-    lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 13 + [_I]
+    lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 13 + [_I, _PTR, _PTR]
     lib.condense.restype = None
     lib.column_spread.argtypes = [_I, _I, _I, _PTR, ctypes.c_ssize_t, ctypes.c_ssize_t, _PTR, _PTR]
     lib.column_spread.restype = None

@@ -1,0 +1,223 @@
+"""Response-aware Net-MPC prediction (commander/netmpc/response.py): the actual twist through the
+vehicles' velocity response, condensed onto the commands; closed loop on the stub's px4 physics."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from commander import dq
+from commander.estimation import EstimatorSpec, SwarmEstimator, mean_velocity_matrices, response_matrices
+from commander.identify import AxisModel
+from commander.netmpc import MpcConfig, NetMpc
+from commander.netmpc.bench_tick import ground_start, scenario, static_reference
+from commander.netmpc.condensed import CondensedBackend
+from commander.netmpc.model import VehicleModel
+from commander.netmpc.problem import layout_for
+from commander.netmpc.response import SwarmResponse, TickResponse, axis_prediction, estimator_state
+from sim_stub.config import PROFILES, PX4_XY, PX4_YAW, PX4_Z
+from sim_stub.physics import Physics
+
+PX4 = (PX4_XY, PX4_XY, PX4_Z, PX4_YAW)
+
+
+def _free_cfg(**kw) -> MpcConfig:
+    """No state constraints: the plan is then the linearised prediction alone."""
+    return MpcConfig(horizon=15, ts=0.2, d_min=None, d_max=None, z_min=None, geofence=None, **kw)
+
+
+@pytest.mark.parametrize("model", [PX4_XY, PX4_Z, PX4_YAW, AxisModel(gain=0.9, tau=0.3, delay=0.45)])
+def test_axis_prediction_is_the_simulated_mean_velocity(model: AxisModel) -> None:
+    ts, H = 0.2, 12
+    a, b, e, _ = response_matrices(model, ts)
+    cm, dm, em = mean_velocity_matrices(model, ts)
+    p = axis_prediction(model, ts, H, "velocity_bias")
+    rng = np.random.default_rng(3)
+    x0, u, d = rng.normal(size=a.shape[0]), rng.normal(size=H), 0.3
+    x, want = x0.copy(), []
+    for k in range(H):
+        want.append(float(cm[0] @ x + dm[0, 0] * u[k] + em[0, 0] * d))
+        x = a @ x + b[:, 0] * u[k] + e[:, 0] * d
+    g = np.array([[p.g[k - j] if k >= j else 0.0 for j in range(H)] for k in range(H)])
+    np.testing.assert_allclose(g @ u + p.o @ x0 + p.gamma * d, want, rtol=0, atol=1e-12)
+
+
+def test_swarm_response_maps_and_steady_state() -> None:
+    n, H = 3, 10
+    resp = SwarmResponse([PX4] * 2 + [(AxisModel(),) * 4], 0.2, H, [2, 3, 4, 5])
+    assert len(resp.maps) == 2 and len(resp.groups(np.arange(3))) == 2
+    assert len(resp.groups(np.array([0, 1]))) == 1
+    u = np.zeros((n, 6))
+    u[:, 2:] = [0.2, 1.0, -0.5, 0.3]
+    x = resp.rest(u)
+    # held commands from their steady state: the mean twist is gain * u, and stays
+    for _ in range(3):
+        mt = resp.mean_twist(x, u, np.zeros((n, 4)))
+        np.testing.assert_allclose(mt[0, 2:], np.array([PX4_YAW.gain, PX4_XY.gain, PX4_XY.gain, PX4_Z.gain])
+                                   * u[0, 2:], atol=1e-9)
+        x = resp.step(x, u, np.zeros((n, 4)))
+    tr = resp.tick(np.arange(n), x, np.zeros((n, 4)))
+    ua = tr.actual(np.repeat(u[:, None], H, axis=1))
+    np.testing.assert_allclose(ua[0, :, 3], PX4_XY.gain * 1.0, atol=1e-9)
+    np.testing.assert_allclose(ua[2, :, 2:], np.repeat(u[2:, None, 2:], H, axis=1)[0], atol=1e-6)
+
+
+def _identity_response(n: int, cfg: MpcConfig) -> TickResponse:
+    mf, H = 4, cfg.horizon
+    return TickResponse([(slice(None), np.eye(H * mf))], np.zeros((n, H, 6)), np.arange(2, 6))
+
+
+def test_identity_response_is_bit_identical_in_the_condensed_backend() -> None:
+    """G = I, f = 0 through the response path (condense.c's finish_row_response, the actual-twist
+    linearisation) gives exactly today's QP: the response only adds terms."""
+    n = 6
+    cfg = MpcConfig()
+    adj, targets = scenario(n)
+    model = VehicleModel(cfg.ts)
+    a, b = (CondensedBackend(cfg, layout_for(adj, np.ones(n)), model, fallback=False) for _ in range(2))
+    xr, ur = static_reference(targets, cfg.horizon)
+    x = ground_start(targets)
+    xbar = np.repeat(x[:, None], cfg.horizon + 1, axis=1)
+    ubar = np.zeros((n, cfg.horizon, 6))
+    for _ in range(4):
+        sa = a.solve(x, xr, ur, xbar, ubar)
+        sb = b.solve(x, xr, ur, xbar, ubar, response=_identity_response(n, cfg))
+        assert sa["ok"] and sb["ok"]
+        assert np.array_equal(sa["u"], sb["u"]) and sa["cost"] == sb["cost"]
+        x, xbar = sa["x"][:, 1], np.concatenate([sa["x"][:, 1:], sa["x"][:, -1:]], axis=1)
+        ubar = np.concatenate([sa["u"][:, 1:], sa["u"][:, -1:]], axis=1)
+
+
+def test_kinematic_models_match_no_response() -> None:
+    """identify's AxisModel() is the paper's kinematics: same commands as without a response."""
+    n = 6
+    cfg = MpcConfig()
+    adj, targets = scenario(n)
+    xr, ur = static_reference(targets, cfg.horizon)
+    runs = []
+    for resp in (None, [(AxisModel(),) * 4] * n):
+        mpc, x, us = NetMpc(cfg, adj, np.ones(n), response=resp), ground_start(targets), []
+        for k in range(5):
+            r = mpc.tick(x, xr, ur, 0.2 * k)
+            assert r.ok, r.status
+            us.append(r.u)
+            x = dq.step(x, r.u, cfg.ts)
+        runs.append(np.array(us))
+    np.testing.assert_allclose(runs[0], runs[1], atol=1e-6)
+    assert np.abs(runs[0]).max() > 0.1
+
+
+def _plan_error(numpy_path: bool = False, ticks: int = 4) -> tuple[list[float], np.ndarray]:
+    """The plan's positions against the DQ steps of its own actual twist, per tick, on a plant
+    that answers exactly through the model (no constraints: only the linearisation differs)."""
+    n = 6
+    cfg = _free_cfg()
+    adj, targets = scenario(n)
+    xr, ur = static_reference(targets, cfg.horizon)
+    mpc = NetMpc(cfg, adj, np.ones(n), response=[PX4] * n)
+    if numpy_path:
+        mpc._problems[((*range(n),), (1.0,) * n, ())] = p = CondensedBackend(
+            cfg, layout_for(adj, np.ones(n)), mpc.model, fallback=False)
+        p._c = None
+    rng = np.random.default_rng(0)
+    xs = mpc.response.state_array(mpc.response.rest() + 0.2 * rng.normal(size=(n, 4, mpc.response.width)))
+    d = 0.1 * rng.normal(size=(n, 4))
+    x, errs, us = ground_start(targets), [], []
+    for k in range(ticks):
+        r = mpc.tick(x, xr, ur, 0.2 * k, response_state=xs, disturbance=d)
+        assert r.ok, r.status
+        us.append(r.u)
+        plan = mpc.plan()
+        ua = mpc.response.tick(np.arange(n), xs, d).actual(mpc._pu)
+        xx, e = plan[:, 0], 0.0
+        for j in range(cfg.horizon):
+            xx = dq.step(xx, ua[:, j], cfg.ts)
+            e = max(e, float(np.abs(dq.translation(xx) - dq.translation(plan[:, j + 1])).max()))
+        errs.append(e)
+        x = dq.step(x, mpc.response.mean_twist(xs, r.u, d), cfg.ts)
+        xs = mpc.response.step(xs, r.u, d)
+    return errs, np.array(us)
+
+
+def test_plan_follows_the_actual_twist_and_numpy_matches_c() -> None:
+    errs, u_c = _plan_error()
+    # real-time iterations: the plan's linearisation error (0.26 m on the first tick, from a hold
+    # far from the plan) shrinks tick by tick to millimetres (what is left: the yaw disturbance's turn)
+    assert errs[-1] < 5e-3 and errs[-1] < 0.05 * errs[0]
+    errs_np, u_np = _plan_error(numpy_path=True)
+    np.testing.assert_allclose(u_np, u_c, atol=1e-8)
+
+
+@pytest.mark.parametrize("over", [dict(qp_solver="hpipm"), dict(backend="ipopt"), dict(mode="distributed")])
+def test_other_backends_refuse_a_response(over: dict) -> None:
+    adj, _ = scenario(6)
+    with pytest.raises(ValueError, match="condensed backend"):
+        NetMpc(MpcConfig(**over), adj, np.ones(6), response=[PX4] * 6)
+
+
+def test_bad_response_inputs_fail_the_tick() -> None:
+    n = 6
+    cfg = MpcConfig()
+    adj, targets = scenario(n)
+    xr, ur = static_reference(targets, cfg.horizon)
+    mpc = NetMpc(cfg, adj, np.ones(n), response=[PX4] * n)
+    x = ground_start(targets)
+    r = mpc.tick(x, xr, ur, response_state=np.zeros((n, 4, 1)))
+    assert not r.ok and "bad response_state" in r.status
+    r = mpc.tick(x, xr, ur, response_state=mpc.response.rest(), disturbance=np.zeros(3))
+    assert not r.ok and "bad disturbance" in r.status
+    states = [[np.zeros(k) for k in row] for row in mpc.response.nx]  # per vehicle 4 vectors
+    assert mpc.tick(x, xr, ur, response_state=states).ok
+    assert not mpc.prepare(xr, ur)  # (no RTI split with a response: the next tick solves in full)
+
+
+# ------------------------------------------------------------------ closed loop on the stub's physics
+def _fly(response: bool, wind: tuple[float, float, float] = (0.0, 0.0, 0.0), use_d: bool = True,
+         ticks: int = 150) -> tuple[np.ndarray, np.ndarray]:
+    """A triangle flown on the px4 profile's physics (no noise), the estimator fed the true
+    velocity: (max position error per tick, the estimator's final d)."""
+    n, dt = 3, 0.01
+    ang = 2 * np.pi * np.arange(n) / n
+    targets = np.stack([4 * np.cos(ang), 4 * np.sin(ang), np.full(n, 8.0)], axis=1)
+    cfg = MpcConfig(horizon=15, ts=0.2, d_min=1.0, d_max=None)
+    models = [PX4] * n
+    mpc = NetMpc(cfg, np.ones((n, n)) - np.eye(n), np.ones(n), response=models if response else None)
+    est = SwarmEstimator(models, EstimatorSpec(enabled=True), cfg.ts)
+    prof = dataclasses.replace(PROFILES["px4"], pos_noise=0.0, vel_noise=0.0, att_noise=0.0, wind=wind)
+    ph = Physics(targets + np.array([6.0, -3.0, -3.0]), np.zeros(n), prof, seed=0)
+    ph.frozen[:] = False
+    xr, ur = static_reference(targets, cfg.horizon)
+    u, errs = np.zeros((n, 6)), []
+    for k in range(ticks):
+        if k:
+            est.update(u[:, [3, 4, 5, 2]], np.concatenate([ph.v, ph.wz[:, None]], axis=1), 0.0, cfg.ts)
+        xs, d = estimator_state(est)
+        r = mpc.tick(ph.x, xr, ur, k * cfg.ts, response_state=xs, disturbance=d if use_d else None)
+        assert r.ok, r.status
+        u = r.u
+        ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
+        for _ in range(round(cfg.ts / dt)):
+            ph.step(dt)
+        errs.append(float(np.linalg.norm(ph.pos - targets, axis=1).max()))
+    return np.array(errs), est.d
+
+
+def test_closed_loop_px4_response_converges_closer() -> None:
+    kin, _ = _fly(False)
+    resp, _ = _fly(True)
+    last = slice(-50, None)  # the last 10 s
+    assert resp[last].mean() < 0.5 * kin[last].mean()
+    assert resp[last].max() < 0.01
+
+
+def test_closed_loop_disturbance_removes_the_wind_offset() -> None:
+    wind = (6.0, -4.0, 0.0)  # the stub adds 0.05 wind to the velocity: a 0.36 m/s drift
+    kin, _ = _fly(False, wind)
+    no_d, _ = _fly(True, wind, use_d=False)
+    with_d, d = _fly(True, wind)
+    last = slice(-50, None)
+    assert kin[last].mean() > 0.05 and no_d[last].mean() > 0.05  # an offset without d ...
+    assert with_d[last].max() < 0.2 * min(kin[last].mean(), no_d[last].mean())  # ... removed with it
+    np.testing.assert_allclose(d[:, :2], np.tile(0.05 * np.array(wind[:2]), (3, 1)), atol=0.03)
