@@ -221,3 +221,27 @@ def test_closed_loop_disturbance_removes_the_wind_offset() -> None:
     assert kin[last].mean() > 0.05 and no_d[last].mean() > 0.05  # an offset without d ...
     assert with_d[last].max() < 0.2 * min(kin[last].mean(), no_d[last].mean())  # ... removed with it
     np.testing.assert_allclose(d[:, :2], np.tile(0.05 * np.array(wind[:2]), (3, 1)), atol=0.03)
+
+
+def test_dropout_and_mixed_models() -> None:
+    """A vehicle without a pose leaves the problem (its rows of the response with it); vehicles
+    with different models get their own G."""
+    n = 6
+    cfg = MpcConfig()
+    adj, targets = scenario(n)
+    xr, ur = static_reference(targets, cfg.horizon)
+    models = [PX4] * 3 + [(AxisModel(gain=0.9, tau=0.3, delay=0.25),) * 4] * 3
+    mpc = NetMpc(cfg, adj, np.ones(n), response=models)
+    assert len(mpc.response.maps) == 2
+    x = ground_start(targets)
+    xs = mpc.response.rest()
+    for k in range(4):
+        poses = x.copy()
+        if k >= 2:
+            poses[4] = np.nan
+        r = mpc.tick(poses, xr, ur, 0.2 * k, response_state=xs)
+        assert r.ok, r.status
+        assert r.active.sum() == (5 if k >= 2 else 6) and not (k >= 2 and r.u[4].any())
+        x = dq.step(x, mpc.response.mean_twist(xs, r.u, np.zeros((n, 4))), cfg.ts)
+        xs = mpc.response.step(xs, r.u, np.zeros((n, 4)))
+    assert np.abs(r.u[:, 3:]).max() > 0.1
