@@ -35,8 +35,28 @@ class SolverLost(RuntimeError):
     """The solver process died (or was never reachable)."""
 
 
+# The solver's scheduling priority (nice) where the system allows it. A controller shares the
+# machine with simulators, loggers and other vehicles' processes; at equal weight, six CPU-busy
+# neighbours on two cores left it a fifth of a core and scramble ticks missed their deadline.
+SOLVER_NICE = -10
+
+
+def _prioritise() -> str:
+    """Raise this process's priority to SOLVER_NICE; "" or why not."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, min(SOLVER_NICE, os.getpriority(os.PRIO_PROCESS, 0)))
+        return ""
+    except OSError as exc:  # not root and no CAP_SYS_NICE: the default share
+        return f"solver left at normal priority ({exc.strerror}); a loaded machine may cost deadlines"
+
+
 def _serve(conn: Any, mpc: NetMpc) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the commander's to handle (hold, land)
+    why = _prioritise()
+    if why:
+        conn.send((False, RuntimeWarning(why)))  # (read by the parent as its first reply: see __init__)
+    else:
+        conn.send((True, None))
     while True:
         try:
             request = conn.recv()
@@ -67,6 +87,21 @@ class SolverProcess:
         self._pending: collections.deque[tuple[str, asyncio.Future, Then | None, float]] = collections.deque()
         self._loop: asyncio.AbstractEventLoop | None = None
         self.lost = False
+        self._greeting()
+
+    def _greeting(self, timeout: float = 120.0) -> None:
+        """The child's first word: whether it got its priority (blocks until it is up: callers
+        start processes off the event loop)."""
+        try:
+            if not self._conn.poll(timeout):
+                raise EOFError(f"no word within {timeout:g} s")
+            ok, why = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            self.lost = True
+            log.error("the solver process did not start: %s", exc)
+            return
+        if not ok:
+            log.warning("%s", why)
 
     @property
     def pid(self) -> int | None:
