@@ -266,14 +266,17 @@ class ControlTick:
 
     def submit(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray, t: float,
                act: Callable[[Setpoints], None] | None = None,
-               obstacles: np.ndarray | None = None) -> Submitted:
+               obstacles: np.ndarray | None = None, response: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> Submitted:
         """The tick's first half, synchronous: poses estimated and the solve handed to the
         solver process, so that it can start from inside the telemetry callback that made
         the snapshot fresh (the event loop parses the rest of the burst meanwhile).
 
         ``act(setpoints)``, if given, is called with the answer's setpoints from the callback
         that reads it, on time (``collect`` then says ``acted``), not a loop pass later.
-        ``obstacles``: NetMpc.tick's, (k, 4) spheres [x, y, z, r] world ENU (None: none)."""
+        ``obstacles``: NetMpc.tick's, (k, 4) spheres [x, y, z, r] world ENU (None: none).
+        ``response``: NetMpc.tick's (response_state, disturbance), from the estimator (None: the
+        problem has no response model)."""
         start = time.perf_counter()
         poses, dropped, predicted = self.gather(snapshots)
         hold = {sysid: ((0.0, 0.0, 0.0), 0.0) for sysid in self.ids if sysid not in dropped}
@@ -290,7 +293,9 @@ class ControlTick:
         else:
             self._last = (poses, x_ref, u_ref, t)
             then = None if act is None else self._on_answer(sub, act)
-            extra = () if obstacles is None else (obstacles,)
+            extra: tuple = () if obstacles is None else (obstacles,)
+            if response is not None:
+                extra = (obstacles, *response)
             if self._holds(x_ref, u_ref):
                 sub.solve = self._call("tick_prepared", poses, t, *extra, then=then)
             else:

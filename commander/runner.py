@@ -30,9 +30,11 @@ import numpy as np
 
 from commander import dq
 from commander.control import ControlTick, Snapshots, StalePolicy, Submitted
+from commander.estimation import SwarmEstimator
 from commander.flightlog import FlightLogWriter
 from commander.mission import Mission
 from commander.netmpc import NetMpc
+from commander.netmpc.response import estimator_state
 from commander.staggered import land_staggered, rtl_layered
 from links.state import PILOT_MODES, world_states
 
@@ -192,9 +194,18 @@ class MissionRunner:
         self.events: list[str] = []
         cfg = mission.mpc_config(**(mpc_overrides or {}))
         graph = mission.graph
+        # the vehicles' identified velocity response (None: the paper's kinematics) and its
+        # disturbance estimator (offset-free tracking)
+        response = None if mission.response is None else [mission.response.enu_axes(s) for s in self.ids]
+        kind = mission.estimator.kind
+        self.estimator = (SwarmEstimator.for_mission(mission)
+                          if response is not None and mission.estimator.enabled else None)
+        self._u_sent = np.zeros((len(self.ids), 4))  # last commands sent: east, north, up, yaw rate
+        self._estimated_at: float | None = None
         # built in a thread at warm-up (about a second of CasADi): never on the event loop
         self.control = ControlTick(
-            lambda: NetMpc(cfg, graph.adjacency, graph.pinned, self.ids),
+            lambda: NetMpc(cfg, graph.adjacency, graph.pinned, self.ids, response=response,
+                           response_kind=kind),
             self.ids,
             deadline=self.fs.deadline * self.ts,
             policy=StalePolicy(predict=self.fs.telemetry_timeout,
@@ -856,7 +867,22 @@ class MissionRunner:
             lat.extend(self._send(setpoints, snapshots, tick_start))
 
         return Launch(t, x_ref, u_ref, tick_start, snapshots,
-                      self.control.submit(snapshots, x_ref, u_ref, t, act, self._obstacles()), lat)
+                      self.control.submit(snapshots, x_ref, u_ref, t, act, self._obstacles(),
+                                          self._estimate(snapshots)), lat)
+
+    def _estimate(self, snapshots: Snapshots) -> tuple[np.ndarray, np.ndarray] | None:
+        """The estimator's update with the last period's commands and the measured velocities:
+        the response state and disturbance the Net-MPC predicts from (None without a response)."""
+        if self.estimator is None:
+            return None
+        snaps = snapshots if snapshots.ids == tuple(self.ids) else snapshots.select(self.ids)
+        yaw_rate = np.zeros(len(self.ids)) if snaps.yaw_rate is None else snaps.yaw_rate
+        y = np.column_stack([snaps.velocity, yaw_rate])
+        now = time.monotonic()
+        dt = self.ts if self._estimated_at is None else min(max(now - self._estimated_at, 1e-3), 2 * self.ts)
+        self._estimated_at = now
+        self.estimator.update(self._u_sent, y, snaps.age, dt)
+        return estimator_state(self.estimator)
 
     def _obstacles(self) -> np.ndarray | None:
         """Vehicles outside the problem that may still fly, as spheres for the others to keep out
@@ -947,6 +973,8 @@ class MissionRunner:
             if sysid in out.setpoints:
                 vel, yr = out.setpoints[sysid]
                 u[i, 2], u[i, 3:] = yr, vel
+        self._u_sent = u[:, [3, 4, 5, 2]]  # (what the vehicles fly until the next tick)
+        disturbance = None if self.estimator is None else self.estimator.d.tolist()
         self.last_tick = {
             "t": t,
             "solve_time": out.wall_time,
@@ -957,6 +985,7 @@ class MissionRunner:
             "ok": bool(res.ok) if res is not None else False,
             "deadline_miss": out.deadline_miss,
             "latency": float(np.median(lat)) if lat else None,
+            "disturbance": disturbance,
         }
         self.flog.tick(
             t=t,
@@ -976,6 +1005,7 @@ class MissionRunner:
             cost=_finite(res.cost) if res is not None else None,
             prepared=bool(res.prepared) if res is not None else False,
             mpc_time=res.solve_time if res is not None else None,
+            disturbance=disturbance,
             truth=self.truth() if self.truth is not None else None,
         )
 
