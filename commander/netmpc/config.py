@@ -1,4 +1,4 @@
-"""Net-MPC configuration (contract: /work/contracts.md, DESIGN section 4)."""
+"""Net-MPC configuration: weights, limits, solver choice (the formulation: README, "Net-MPC")."""
 
 from __future__ import annotations
 

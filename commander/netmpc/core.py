@@ -1,4 +1,4 @@
-"""NetMpc: the per-tick API (contract in /work/contracts.md) over the backends and modes."""
+"""NetMpc: the per-tick API over the backends and modes (NetMpc.tick documents the contract)."""
 
 from __future__ import annotations
 
