@@ -135,7 +135,7 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 
 def beats_paper(scenario: str, m: dict[str, Any]) -> bool:
-    """The acceptance test of issue 2 for one scenario's metrics."""
+    """Whether one scenario's metrics beat the paper's Table 2 (the replication's acceptance)."""
     p = PAPER[scenario]
     val = m[p["metric"]]
     ok = val is not None and val <= p["error"]

@@ -1,4 +1,4 @@
-"""Issue 2 acceptance: the paper's scenarios in closed loop with the real Net-MPC (both backends).
+"""The paper's scenarios in closed loop with the real Net-MPC (both backends).
 
 QP backend: all three scenarios over their full length (the paper's iteration counts).
 ipopt backend (~0.15-0.5 s per tick): scenario 1 in full; scenarios 2 and 3 over a SHORTENED
