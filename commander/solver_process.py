@@ -35,19 +35,33 @@ class SolverLost(RuntimeError):
     """The solver process died (or was never reachable)."""
 
 
-# The solver's scheduling priority (nice) where the system allows it. A controller shares the
-# machine with simulators, loggers and other vehicles' processes; at equal weight, six CPU-busy
-# neighbours on two cores left it a fifth of a core and scramble ticks missed their deadline.
+# The solver's scheduling where the system allows it. A controller shares the machine with
+# simulators, loggers and other vehicles' processes (PX4 SITL instances, themselves real-time
+# threads where permitted). At equal weight, six CPU-busy neighbours on two cores left it a fifth
+# of a core and scramble ticks missed their deadline; at nice -10 a 5 ms computation still took
+# 9 ms median and 17 ms p90 there, under SCHED_FIFO 4.9 / 5.1 ms (benchmarks/scheduling.py).
+# The solver is real-time by default, as flight software on Linux is (PX4's own threads are
+# SCHED_FIFO); the kernel's real-time throttling (95 % of each second) and the commander's
+# deadline and hang checks bound what a runaway solve can take. Without the right (not root,
+# no CAP_SYS_NICE, RLIMIT_RTPRIO 0) it falls back to a nice value, then to the default share.
+SOLVER_RT_PRIORITY = 10  # SCHED_FIFO 1..99: above every normal process, below the kernel's threads (50)
 SOLVER_NICE = -10
 
 
 def _prioritise() -> str:
-    """Raise this process's priority to SOLVER_NICE; "" or why not."""
+    """Make this process real-time (SOLVER_RT_PRIORITY), else raise it to SOLVER_NICE; "" when
+    real-time, else what it got and why."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(SOLVER_RT_PRIORITY))
+        return ""
+    except (OSError, AttributeError) as exc:  # (AttributeError: no sched_setscheduler, not Linux)
+        rt = getattr(exc, "strerror", None) or str(exc)
     try:
         os.setpriority(os.PRIO_PROCESS, 0, min(SOLVER_NICE, os.getpriority(os.PRIO_PROCESS, 0)))
-        return ""
+        return f"solver not real-time ({rt}), at nice {SOLVER_NICE}: a loaded machine may cost deadlines"
     except OSError as exc:  # not root and no CAP_SYS_NICE: the default share
-        return f"solver left at normal priority ({exc.strerror}); a loaded machine may cost deadlines"
+        return (f"solver not real-time ({rt}) and left at normal priority ({exc.strerror}); "
+                "a loaded machine may cost deadlines")
 
 
 def _serve(conn: Any, mpc: NetMpc) -> None:
@@ -91,14 +105,23 @@ class SolverProcess:
 
     def _greeting(self, timeout: float = 120.0) -> None:
         """The child's first word: whether it got its priority (blocks until it is up: callers
-        start processes off the event loop)."""
+        start processes off the event loop). A child that dies first (an import that fails, the
+        problem not unpickling) is noticed at once: until the child has taken its end of the
+        pipe, the parent's copy keeps the pipe open, so no end-of-file would tell."""
+        until = time.monotonic() + timeout
         try:
-            if not self._conn.poll(timeout):
-                raise EOFError(f"no word within {timeout:g} s")
+            while not self._conn.poll(0.2):
+                if not self._proc.is_alive():
+                    raise EOFError(f"it exited with code {self._proc.exitcode} before answering")
+                if time.monotonic() > until:
+                    raise EOFError(f"no word within {timeout:g} s")
             ok, why = self._conn.recv()
         except (EOFError, OSError) as exc:
             self.lost = True
-            log.error("the solver process did not start: %s", exc)
+            self._proc.join(1.0)
+            code = self._proc.exitcode
+            log.error("the solver process did not start: %s", exc if str(exc) or code is None
+                      else f"it exited with code {code} before answering")
             return
         if not ok:
             log.warning("%s", why)

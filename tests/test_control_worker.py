@@ -195,3 +195,55 @@ def test_snapshots_are_moved_to_when_their_setpoints_act():
     assert np.array_equal(poses[1], pose)  # no velocity: as heard
     assert np.allclose(dq.translation(poses[2]), [1.0, 4.1, 5.0])  # 1.05 s at 2 m/s north
     assert np.all(np.isnan(poses[3:]))
+
+
+async def test_the_solver_process_runs_real_time_where_permitted():
+    """Flight software on Linux runs its control loop SCHED_FIFO; CI runs as root, so it is here."""
+    from commander.solver_process import SOLVER_RT_PRIORITY
+
+    ct, *_ = await one_vehicle_3m_west_of_its_slot()
+    try:
+        if os.geteuid() != 0:
+            assert os.sched_getscheduler(ct.worker_pid) == os.SCHED_OTHER
+        else:
+            assert os.sched_getscheduler(ct.worker_pid) == os.SCHED_FIFO
+            assert os.sched_getparam(ct.worker_pid).sched_priority == SOLVER_RT_PRIORITY
+    finally:
+        ct.close()
+
+
+def test_without_the_right_the_solver_says_what_priority_it_got():
+    """As on a companion computer where the commander lacks CAP_SYS_NICE (dropped with util-linux's
+    setpriv when the tests run as root)."""
+    import shutil
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-c", "from commander.solver_process import _prioritise; print(_prioritise())"]
+    if os.geteuid() == 0:
+        assert shutil.which("setpriv"), "util-linux's setpriv is needed to drop CAP_SYS_NICE"
+        cmd = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice", *cmd]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert out.returncode == 0, out.stderr
+    assert "solver not real-time (Operation not permitted)" in out.stdout
+    assert "left at normal priority (Permission denied)" in out.stdout
+
+
+class _DiesOnArrival:
+    """Unpickles by exiting: a solver process that dies before its first word."""
+
+    def __reduce__(self):
+        return os._exit, (3,)
+
+
+def test_a_solver_process_that_dies_at_start_is_lost_at_once_not_after_the_timeout(caplog):
+    from commander.solver_process import SolverProcess
+
+    t0 = time.monotonic()
+    proc = SolverProcess(_DiesOnArrival())
+    try:
+        assert proc.lost and time.monotonic() - t0 < 20
+        assert "did not start: it exited with code 3 before answering" in caplog.text
+    finally:
+        proc.close()
