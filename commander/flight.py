@@ -20,6 +20,7 @@ from typing import Any
 
 from commander.mission import MISSIONS_DIR, Mission, MissionError, load_mission
 from commander.runner import MissionRunner, Summary
+from commander.stall import LoopWatchdog
 from sim_stub.config import PROFILES
 
 log = logging.getLogger(__name__)
@@ -160,6 +161,7 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
             installed.append(sig)
     board = None
     stop = asyncio.Event()
+    watchdog = LoopWatchdog()
     bar = asyncio.create_task(_progress(runner, stop)) if progress else None
     typed = None
     if console:
@@ -172,6 +174,7 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
         summary = await runner.run()
     finally:
         stop.set()
+        watchdog.close()
         if bar is not None:
             await bar
         if typed is not None:
@@ -296,7 +299,7 @@ def exit_status(s: Summary) -> int:
 
 def run_fly(args: argparse.Namespace) -> int:
     try:
-        mission = load_mission(args.mission)
+        mission = load_mission(args.mission, args.response)
         urls = mission_urls(mission, args.connect)
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
@@ -321,7 +324,7 @@ def _console(args: argparse.Namespace) -> bool:
 
 def run_demo(args: argparse.Namespace) -> int:
     try:
-        mission = load_mission(args.mission or DEFAULT_DEMO)
+        mission = load_mission(args.mission or DEFAULT_DEMO, args.response)
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
@@ -329,6 +332,13 @@ def run_demo(args: argparse.Namespace) -> int:
     return _run(demo(mission, link=args.link, log_dir=Path(args.log_dir), base_port=args.base_port,
                      speed=args.speed, profile=args.profile, faults=args.faults, dashboard=dashboard,
                      console=_console(args)))
+
+
+def _response_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--response", metavar="FILE", default=None,
+                   help="the vehicles' identified response (swarm identify --yaml's file, e.g. "
+                        "missions/responses/px4-sih-v1.16.yaml): the Net-MPC predicts it, the "
+                        "estimator removes steady offsets; replaces the mission's own")
 
 
 def add_parser(sub: Any) -> None:
@@ -341,6 +351,7 @@ def add_parser(sub: Any) -> None:
                    help="vehicle link backend (default: the mission's link.backend, else pymavlink)")
     p.add_argument("--dashboard", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT")
     p.add_argument("--wait", action="store_true", help="with --dashboard: wait for 'start' on the page")
+    _response_option(p)
     p.add_argument("--connect-timeout", type=float, default=None, metavar="S",
                    help="seconds to wait for every vehicle (default: the mission's failsafe.connect_timeout)")
     p.add_argument("--signing-key", metavar="FILE", default=None,
@@ -356,6 +367,7 @@ def add_parser(sub: Any) -> None:
     d.add_argument("--profile", choices=tuple(sorted(PROFILES)), default=None)
     d.add_argument("--speed", type=float, default=1.0)
     d.add_argument("--faults", default=None, help="stub fault YAML")
+    _response_option(d)
     d.add_argument("--base-port", type=int, default=14540)
     d.add_argument("--dashboard", default="127.0.0.1:8080", metavar="HOST:PORT")
     d.add_argument("--no-dashboard", action="store_true")

@@ -410,27 +410,47 @@ _TOP = ("name", "description", "origin", "vehicles", "graph", "formation", "traj
         "limits", "flight", "failsafe", "simulation", "metrics", "link", "vehicle_response", "estimator")
 
 
-def load_mission(path: str | Path) -> Mission:
-    """Load and validate a mission file (a path, or a scenario name found in missions/)."""
+def load_mission(path: str | Path, response: str | Path | None = None) -> Mission:
+    """Load and validate a mission file (a path, or a scenario name found in missions/).
+    ``response``: a file with a ``vehicle_response`` section (as ``swarm identify --yaml`` writes
+    it) and optionally an ``estimator`` one, which replace the mission's: one identification
+    of an airframe serves every mission flown with it."""
     p = Path(path)
     if not p.exists() and p.suffix == "" and (MISSIONS_DIR / f"{p.name}.yaml").exists():
         p = MISSIONS_DIR / f"{p.name}.yaml"
+    data = _read_yaml(p, _scenario_names)
+    if response is None:
+        return parse_mission(data, str(p))
+    extra = _read_yaml(Path(response))
+    if not isinstance(extra, dict) or "vehicle_response" not in extra or set(extra) - {"vehicle_response",
+                                                                                         "estimator"}:
+        keys = sorted(extra) if isinstance(extra, dict) else type(extra).__name__
+        raise MissionError(f"{response}: want a vehicle_response section (and optionally estimator), "
+                           f"as swarm identify --yaml writes; got {keys}")
+    if isinstance(data, dict):
+        data = {**data, **extra}
+    return parse_mission(data, f"{p} with {response}")
+
+
+def _scenario_names() -> str:
+    return ", or one of: " + ", ".join(sorted(f.stem for f in MISSIONS_DIR.glob("*.yaml")))
+
+
+def _read_yaml(p: Path, names: Callable[[], str] = lambda: "") -> Any:
     source = str(p)
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        names = ", ".join(sorted(f.stem for f in MISSIONS_DIR.glob("*.yaml")))
-        raise MissionError(f"{source}: file not found (a path, or one of: {names})") from None
+        raise MissionError(f"{source}: file not found (a path{names()})") from None
     except (OSError, UnicodeDecodeError) as e:
         raise MissionError(f"{source}: cannot read: {e}") from None
     try:
-        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 (a SafeLoader subclass)
+        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]
         raise MissionError(f"{source}: <yaml>: {where}invalid YAML ({problem})") from None
-    return parse_mission(data, source)
 
 
 def parse_mission(data: Any, source: str = "<mission>") -> Mission:

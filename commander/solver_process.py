@@ -38,8 +38,9 @@ class SolverLost(RuntimeError):
 # The solver's scheduling where the system allows it. A controller shares the machine with
 # simulators, loggers and other vehicles' processes (PX4 SITL instances, themselves real-time
 # threads where permitted). At equal weight, six CPU-busy neighbours on two cores left it a fifth
-# of a core and scramble ticks missed their deadline; at nice -10 a 5 ms computation still took
-# 9 ms median and 17 ms p90 there, under SCHED_FIFO 4.9 / 5.1 ms (benchmarks/scheduling.py).
+# of a core and scramble ticks missed their deadline. A 5.8 ms computation beside six busy
+# processes (benchmarks/scheduling.py): nice 0 13.6 ms median, 25.9 max; nice -10 5.8 / 10.8;
+# SCHED_FIFO 5.1 / 7.6.
 # The solver is real-time by default, as flight software on Linux is (PX4's own threads are
 # SCHED_FIFO); the kernel's real-time throttling (95 % of each second) and the commander's
 # deadline and hang checks bound what a runaway solve can take. Without the right (not root,

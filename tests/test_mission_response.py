@@ -161,3 +161,29 @@ def test_missions_doc_example_loads():
     assert m.response.axis(2, "x") == m.response.axis(2, "y") == m.response.axis(1, "x")
     assert m.response.axis(3, "z").gain == 0.785 and m.response.axis(1, "z").gain == 0.924
     assert m.estimator.enabled and m.estimator.measurement_std == 0.05
+
+
+def test_a_response_file_flies_any_mission():
+    """The shipped PX4 fit (swarm identify's file) replaces a mission's kinematics; identify's own
+    output is such a file."""
+    px4 = ROOT / "missions" / "responses" / "px4-sih-v1.16.yaml"
+    plain = load_mission(ROOT / "missions" / "hexagon.yaml")
+    m = load_mission(ROOT / "missions" / "hexagon.yaml", px4)
+    assert plain.response is None and m.response is not None and m.estimator.enabled
+    xy = m.response.axis(1, "x")
+    assert (xy.gain, xy.tau, xy.delay) == pytest.approx((1.0083, 0.3217, 0.1719))
+    assert m.controller == plain.controller and m.ids == plain.ids
+
+
+def test_a_bad_response_file_names_itself(tmp_path):
+    mission = ROOT / "missions" / "hexagon.yaml"
+    with pytest.raises(MissionError, match=r"nope\.yaml: file not found"):
+        load_mission(mission, tmp_path / "nope.yaml")
+    other = tmp_path / "other.yaml"
+    other.write_text("name: x\nvehicles: [1]\n")
+    with pytest.raises(MissionError, match=r"other\.yaml: want a vehicle_response .* \['name', 'vehicles'\]"):
+        load_mission(mission, other)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("vehicle_response:\n  xy: {order: 1, gain: -1, tau: 0.3, delay: 0.1}\n")
+    with pytest.raises(MissionError, match=r"hexagon\.yaml with .*bad\.yaml: vehicle_response\.xy\.gain"):
+        load_mission(mission, bad)

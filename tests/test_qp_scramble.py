@@ -6,7 +6,6 @@ hexagon flown here on the exact kinematics, and one tick of the real-PX4 hexagon
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -53,10 +52,8 @@ def crossing_start(targets: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def crossing() -> tuple[ClosedLoop, list]:
-    """12 ticks of the hexagon from the crossing start, every tick's QP and pdas' own result.
-    The whole Ts is the solve budget: the first tick's QP takes DAQP ~600 iterations, and a
-    budget that ends first (``test_daqp_out_of_time...``) flies other QPs than the exact ones."""
-    loop = ClosedLoop(6, warmup=0, solve_budget=1.0)
+    """12 ticks of the hexagon from the crossing start, every tick's QP and pdas' own result."""
+    loop = ClosedLoop(6, warmup=0)
     loop.x = crossing_start(loop.targets)
     got: list = []
     loop.step()  # (builds the problem)
@@ -141,31 +138,3 @@ def test_dense_result_matches_pdas_where_pdas_settles():
         r = dense.solve(k, g, lo, hi, a, b, rho)
         check(k, g, lo, hi, a, b, rho, kind, r)
         assert np.abs(r.u - u).max() <= 1e-5 * max(1.0, np.abs(u).max())
-
-
-def test_daqp_stops_at_its_deadline_and_says_so():
-    system, g, lo, hi, rows, kind, rho, *_ = _stored()
-    k, a = system.matrix(dense=True), rows.matrix(g.shape[0])
-    whole = dense.solve(k, g.ravel(), lo.ravel(), hi.ravel(), a, rows.b, rho)
-    t0 = time.perf_counter()
-    cut = dense.solve(k, g.ravel(), lo.ravel(), hi.ravel(), a, rows.b, rho, deadline=t0 + 1e-4)
-    assert whole.ok and not cut.ok and cut.iterations < whole.iterations
-    assert cut.flag in (dense.TIMED_OUT, 0)  # (0: the deadline passed before DAQP's first round)
-    past = dense.solve(k, g.ravel(), lo.ravel(), hi.ravel(), a, rows.b, rho, deadline=t0 - 1.0)
-    assert not past.ok and past.iterations == 0
-
-
-def test_out_of_time_the_backend_flies_pdas_bounded_iterate():
-    """A solve budget shorter than the crossing's first QP takes DAQP: the tick answers with
-    pdas' iterate (no sparse QP, which takes longer still), counted; the crossing still keeps
-    every pair apart."""
-    loop = ClosedLoop(6, warmup=0, solve_budget=0.02)  # 4 ms
-    loop.x = crossing_start(loop.targets)
-    for _ in range(12):
-        loop.step()
-    prob = next(iter(loop.mpc._problems.values()))
-    assert prob.timeouts >= 1 and prob.sparse_fallbacks == 0
-    assert loop.fails == 0
-    p = dq.translation(loop.x)
-    d = np.linalg.norm(p[:, None] - p[None], axis=-1)[np.triu_indices(6, 1)]
-    assert d.min() >= loop.cfg.d_min - 1e-6

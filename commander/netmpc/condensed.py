@@ -329,7 +329,6 @@ class CondensedBackend:
             self.build_fallback()
         self.fallbacks = 0  # ticks pdas did not solve: dense.solve (DAQP) did, or the sparse QP
         self.sparse_fallbacks = 0  # ... the sparse QP (DAQP failed)
-        self.timeouts = 0  # ticks DAQP ran out of time on: pdas' bounded-time iterate instead
         self._dense_next = False  # the next tick goes to DAQP directly (pair rows active: a scramble)
         # called with (CondensedQp, pdas' Result or None when the tick went to DAQP directly, pdas'
         # time in s) on each tick, before any sparse fallback (benchmarks/qp_solvers.py's corpus)
@@ -726,10 +725,10 @@ class CondensedBackend:
         return rows, wt
 
     def _dense(self, system: KroneckerSystem, g: np.ndarray, rows: Rows, u: np.ndarray,
-               lam: np.ndarray | None, deadline: float) -> Result | None:
+               lam: np.ndarray | None) -> Result | None:
         """The tick's QP with every row (``whole_rows``) solved exactly by dense.solve, its
         working set started from the iterate ``u``, ``lam`` (bounds with a multiplier, rows at
-        or past their bound there); None if DAQP fails or reaches ``deadline``."""
+        or past their bound there); None if DAQP fails."""
         n, nb = self.n, self.nb
         nu = n * nb
         active, lower = np.zeros(nu + len(rows), bool), None
@@ -744,17 +743,12 @@ class CondensedBackend:
             active, lower = None, None
         try:
             r = dense.solve(system.matrix(dense=True), g.ravel(), self.lo.ravel(), self.hi.ravel(),
-                            rows.matrix(n), rows.b, self.cfg.slack_weight, active, lower, working,
-                            deadline=deadline)
+                            rows.matrix(n), rows.b, self.cfg.slack_weight, active, lower, working)
         except np.linalg.LinAlgError as exc:
             log.warning("dense QP: %s", exc)
             return None
         if not r.ok or not finite(r.u):
-            if r.flag == dense.TIMED_OUT or time.perf_counter() >= deadline:
-                self.timeouts += 1
-                log.debug("dense QP: out of time after %d iterations", r.iterations)
-            else:
-                log.warning("dense QP: DAQP exit flag %d after %d iterations", r.flag, r.iterations)
+            log.warning("dense QP: DAQP exit flag %d after %d iterations", r.flag, r.iterations)
             return None
         u_new = r.u.reshape(n, nb)
         return Result(u=u_new, lam=r.lam.reshape(n, nb), mu=r.mu, rows=rows, iterations=r.iterations,
@@ -989,25 +983,20 @@ class CondensedBackend:
         if use_dense and (res is None or not res.converged):
             rows, kind = self.whole_rows(p0, normals, T, t)
             start = (u0, lam0) if res is None else (res.u, res.lam)
-            # straight to DAQP, it keeps a quarter of the budget for pdas' iterate if it runs out
-            until = deadline if res is not None else deadline - 0.25 * cfg.solve_budget * cfg.ts
-            exact = self._dense(system, g, rows, *start, deadline=until)
+            exact = self._dense(system, g, rows, *start)
             self._dense_next = exact is not None and bool((exact.mu[kind != _BOX] > 0).any())
             if exact is not None:
                 self.fallbacks += 1
                 res = exact
-            elif res is None:  # (a bounded-time step, as above FALLBACK_MAX; the deadline is near)
-                res = solve(system, g, self.lo, self.hi, working, cfg.slack_weight, lam0=lam0, u0=u0,
-                            screen=screen, max_tight=48, max_iter=_ITER_LARGE)
+            elif res is None:
+                res = active_set()
         elif use_dense:
             self._dense_next = False
         if self.observer is not None:
             rows, kind = self.whole_rows(p0, normals, T, t)
             self.observer(CondensedQp(system, g, self.lo, self.hi, rows, kind, cfg.slack_weight, u0, lam0),
                           first, t_solve)
-        # the sparse QP (hpipm: 50-140 ms at 6 vehicles) only with half the budget left
-        fb = self.fallback is not None and obstacles is None and not prep.response and \
-            deadline - time.perf_counter() > 0.5 * cfg.solve_budget * cfg.ts
+        fb = self.fallback is not None and obstacles is None and not prep.response
         if not res.converged and fb:  # (DAQP failed: not seen in any corpus QP, docs/solvers.md)
             sol = self.fallback.solve(x0, xref, uref, prep.xbar, prep.ubar)
             self.fallbacks += 1

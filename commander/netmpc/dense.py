@@ -15,7 +15,6 @@ negligible): the exact L1 penalty of pdas, so the two agree on every solved QP
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,13 +28,12 @@ _NO_BOUND = 1e30
 # (smaller values let DAQP leave violated rows with no multiplier: not the L1 problem)
 _RHO_SOFT = 1e12
 ITER_LIMIT = 2000
-# DAQP's exit flags 1 (optimal) and 2 (optimal, soft constraints violated); -7: its time limit
-SOLVED = (1, 2)
-TIMED_OUT = -7
+# DAQP's exit flags 1 (optimal) and 2 (optimal, soft constraints violated)
+_SOLVED = (1, 2)
 # iterations without progress before DAQP gives up as cycling (its default 10): at 10 it gave up
 # (exit flag -2) on 5 of the 40 scramble QPs of a loaded square_chain flight on the px4 stub;
-# at 1000 it solves all 40 (QPs kept from that flight, hot-started: median 20 ms, max 250 ms,
-# the deadline cuts that short)
+# at 1000 it solves all 40 (the QPs kept from that flight: median 20 ms, p99 125 ms with the
+# backend's cold start rule, condensed._dense)
 _CYCLE_TOL = 1000
 
 
@@ -52,15 +50,13 @@ class DenseResult:
 def solve(k: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: sp.csr_matrix | np.ndarray,
           b: np.ndarray, rho: float, active: np.ndarray | None = None, lower: np.ndarray | None = None,
           working: np.ndarray | None = None, iter_limit: int = ITER_LIMIT,
-          max_rounds: int = 8, deadline: float | None = None) -> DenseResult:
+          max_rounds: int = 8) -> DenseResult:
     """The QP above, U flattened (N,), rows a (R, N). ``active`` (N + R,) bool: the working
     set to start from (the bounds, then the rows: a hot start, e.g. pdas' last sets), ``lower``
     (N,) bool: which of the active bounds are lower ones; DAQP corrects a wrong guess in its
     own iterations. ``working`` (R,) bool: the rows given to DAQP first (those near their bound;
     None: all); rows found violated at its solution join them and DAQP starts again from that
-    solution's active set (at most ``max_rounds`` rounds: then not ok), K factored once.
-    ``deadline`` (a time.perf_counter() value): DAQP stops there (its time limit, per round),
-    not ok: a scramble QP can take it 1000 iterations, longer than a tick."""
+    solution's active set (at most ``max_rounds`` rounds: then not ok), K factored once."""
 
     import daqp
 
@@ -75,8 +71,6 @@ def solve(k: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: sp.cs
     low = np.zeros(n, bool) if lower is None else lower & act[:n]
     iterations, flag, u, y = 0, 0, np.zeros(n), np.zeros(n)
     for _ in range(max_rounds):
-        if deadline is not None and time.perf_counter() >= deadline:
-            break
         idx = np.flatnonzero(sel)
         m = np.empty((n + idx.size, n))
         m[:n] = linv_t
@@ -92,16 +86,11 @@ def solve(k: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: sp.cs
         model.settings = {"iter_limit": iter_limit, "rho_soft": _RHO_SOFT, "w_soft": rho, "eq_reduction": -1,
                           "cycle_tol": _CYCLE_TOL}
         model.setup(np.eye(n), np.zeros(n), m, bu, bl, sense)
-        if deadline is not None:  # (DAQP's time limit counts its iterations, not its setup)
-            left = deadline - time.perf_counter()
-            if left <= 0:
-                break
-            model.settings = {"time_limit": left}
         v, _, flag, info = model.solve()
         iterations += int(info["iterations"])
         u = linv_t @ (np.asarray(v) - w)
         y = np.asarray(info["lam"])  # (the LDP rows' multipliers are the QP's: DAQP undoes its scaling)
-        if flag not in SOLVED:
+        if flag not in _SOLVED:
             break
         new = (ad @ u - b > 1e-9) & ~sel
         if not new.any():
