@@ -1,6 +1,6 @@
 """Formation-tracking metrics from logged arrays (shared by `swarm replicate` and `swarm report`).
 
-Definitions (README, "Metrics"): with eps_i(k) = |p_i(k) - p_i^d(k)| the position
+Definitions (docs/missions.md, "Metrics"): with eps_i(k) = |p_i(k) - p_i^d(k)| the position
 error of vehicle i at tick k and E(k) = max_i eps_i(k) the worst vehicle,
 
 - converged tick k_c: the first tick from which E(k) <= converge_tol for *every* later tick

@@ -312,7 +312,8 @@ class MissionRunner:
         """A JSON-ready snapshot for the dashboard (cheap: no awaits)."""
         edges = [[a, b] for a, b in self.mission.graph.edges]
         vehicles = []
-        for sysid in self.ids:
+        d = self.last_tick.get("disturbance")  # (per vehicle, in self.ids' order, or None)
+        for i, sysid in enumerate(self.ids):
             v, tr = self.vehicles[sysid], self.tracks[sysid]
             tel = v.telemetry
             p = tel.position_enu
@@ -339,6 +340,8 @@ class MissionRunner:
                 "slot": None if tr.slot is None else [float(c) for c in tr.slot],
                 "error": tr.error,
                 "state": st,
+                # the estimator's d (east, north, up, yaw rate: m/s, or m/s^2 for an acceleration kind)
+                "disturbance": None if d is None else [_finite(c) for c in d[i]],
             })
         return {
             "mission": self.mission.name,

@@ -1,6 +1,6 @@
 """Fit the ``px4`` profile to the real PX4 v1.16 SIH recordings and measure its message rates.
 
-    python -m sim_stub.fit_response [--data /work/shared/data/px4-sih-v1.16]
+    python -m sim_stub.fit_response [--data DIR]  (default: $SWARM_PX4_RECORDINGS)
 
 prints the fitted velocity response per axis group (the numbers in config.PX4_XY / PX4_Z /
 PX4_YAW), the fit quality (RMS, 63 % times against PX4's) of the ``px4`` and ``realistic``

@@ -222,7 +222,7 @@ class Vehicle:
         elif ms == RTL:
             self.rtl_phase = 0
             self.rtl_alt = None  # fixed on the first RTL tick: max(RTL_RETURN_ALT, current)
-        elif ms == TAKEOFF:
+        elif ms in (TAKEOFF, LAND):  # (PX4 lands where it is, not where it last held)
             self.hold_pos = self.ph.pos[self.idx].copy()
             self.hold_yaw = float(self.ph.yaw[self.idx])
         if reason:

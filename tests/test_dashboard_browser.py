@@ -116,6 +116,11 @@ async def test_page_shows_vehicles_states_and_live_updates(page, demo):
     await wait_for(lambda: _eq(page.inner_text("#phase"), "formation"), timeout=1.0, what="phase")
     await wait_for(lambda: _contains(page.inner_text('#vehicles tr[data-id="2"]'), "1.2, -3.5, 7.8"),
                    timeout=1.0, what="position")
+    # the disturbance estimator's d, per vehicle (none without a vehicle response: a dash)
+    assert await page.inner_text('#vehicles tr[data-id="1"] td.dist') == "—"
+    control.v[1]["disturbance"] = [0.412, -0.05, 0.0, 0.01]
+    await wait_for(lambda: _eq(page.inner_text('#vehicles tr[data-id="1"] td.dist'), "0.41, -0.05, 0.00"),
+                   timeout=1.0, what="disturbance")
 
 
 async def _eq(coro, value):

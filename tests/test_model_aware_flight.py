@@ -35,7 +35,8 @@ async def test_response_and_estimator_remove_the_wind_offset(tmp_path):
                         # (PX4's vertical estimate drifts 0.4-0.6 m on the ground: a fence floor needs room)
                         limits={"geofence": {"min": [-20.0, -20.0, -2.0], "max": [20.0, 20.0, 15.0]}},
                         replace={"vehicle_response": response} if response else None)
-        summary, _, _ = await fly_stub(mission, tmp_path / name, profile=windy)
+        runners = []
+        summary, _, _ = await fly_stub(mission, tmp_path / name, profile=windy, hook=runners.append)
         assert summary.state == "done" and summary.reason == "mission complete", summary.reason
         flight = read_flight_log(summary.flight_log)
         last = [k for k, t in enumerate(flight.ticks) if t["t"] > flight.ticks[-1]["t"] - 5.0]
@@ -46,6 +47,11 @@ async def test_response_and_estimator_remove_the_wind_offset(tmp_path):
         if response:
             d = np.array(flight.ticks[-1]["disturbance"])
             assert d.shape == (4, 4)
+            # the dashboard's rows carry it (the wind, 0.3 m/s east and -0.2 north, seen as a bias)
+            shown = np.array([v["disturbance"] for v in runners[0].status()["vehicles"]])
+            assert shown.shape == (4, 4) and np.allclose(shown, d)
+        else:
+            assert all(v["disturbance"] is None for v in runners[0].status()["vehicles"])
     print("horizontal steady RMS over the last 5 s, m:", steady)
     assert steady["model-aware"] < 0.02
     assert steady["model-aware"] < 0.5 * steady["kinematic"]

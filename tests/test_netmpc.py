@@ -169,7 +169,7 @@ def test_range_constraint_binds_and_is_honoured():
     d = np.linalg.norm(dq.translation(xs[:, 0]) - dq.translation(xs[:, 1]), axis=-1)
     assert d[-1] > 7.9  # it binds
     # a binding range constraint held by one RTI step per tick is a limit cycle of a few cm
-    # (the first-order position model under yaw; README, Known limitations), not a drift
+    # (the first-order position model under yaw), not a drift
     assert d.max() <= 8.0 + 0.08
     assert res[-1].slack < 1e-6  # feasible: no slack used
 

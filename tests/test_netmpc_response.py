@@ -170,7 +170,40 @@ def test_bad_response_inputs_fail_the_tick() -> None:
     assert not r.ok and "bad disturbance" in r.status
     states = [[np.zeros(k) for k in row] for row in mpc.response.nx]  # per vehicle 4 vectors
     assert mpc.tick(x, xr, ur, response_state=states).ok
-    assert not mpc.prepare(xr, ur)  # (no RTI split with a response: the next tick solves in full)
+    assert mpc.prepare(xr, ur)  # (the RTI split with a response: the next tick's state enters its feedback)
+
+
+def test_rti_feedback_takes_the_measured_response_state():
+    """Prepared around the response state predicted from the commands sent, a tick that measures
+    another one answers as a whole tick from it does, to first order: the change of the free
+    response goes through the prepared stages, as the pose's does."""
+    n = 6
+    cfg = _free_cfg()
+    adj, targets = scenario(n)
+    xr, ur = static_reference(targets, cfg.horizon)
+    start = dq.from_position_yaw(targets + np.array([1.5, -1.0, 0.5]), np.zeros(n))
+
+    def after_one_tick() -> NetMpc:
+        mpc = NetMpc(cfg, adj, np.ones(n), response=[PX4] * n)
+        assert mpc.tick(start, xr, ur, response_state=mpc.response.rest()).ok
+        return mpc
+
+    prepared, whole = after_one_tick(), after_one_tick()
+    assert prepared.prepare(xr, ur)
+    pose = prepared.plan()[:, 1]  # the pose prepared around (measured as predicted)
+    predicted, d = prepared._resp_x.copy(), np.zeros((n, 4))
+    measured = predicted.copy()
+    measured[:, :2, 0] += 0.15  # the horizontal answer 0.15 m/s ahead of the prediction
+    fed = prepared.tick_prepared(pose, response_state=measured, disturbance=d)
+    full = whole.tick(pose, xr, ur, response_state=measured, disturbance=d)
+    assert fed.prepared and not full.prepared and fed.ok and full.ok
+    ignoring = after_one_tick()  # prepared the same, fed the state it predicted: the change left out
+    assert ignoring.prepare(xr, ur)
+    blind = ignoring.tick_prepared(pose, response_state=predicted, disturbance=d)
+    # what is left is the RTI's own linearisation error (stages taken at the prepared twist, on
+    # the second tick of a 2 m transient: 14 % here, linear in the change like the part fed back)
+    off, left_out = np.abs(fed.u - full.u).max(), np.abs(blind.u - full.u).max()
+    assert left_out > 0.05 and off < 0.2 * left_out, (off, left_out)
 
 
 # ------------------------------------------------------------------ closed loop on the stub's physics

@@ -172,6 +172,41 @@ async def test_offboard_refused_without_stream_then_loss_failsafe():
         await _close(stub, [g])
 
 
+async def test_land_after_offboard_lands_where_it_is():
+    """PX4's LAND descends in place: not back to where the vehicle last held (its take-off point)."""
+    stub, (g,) = await _stub(1, speed=4.0, params={"MPC_LAND_SPEED": 2.0})
+    v = stub.vehicles[0]
+    try:
+        await stub.sleep(2.2)
+        assert (await g.command(1, 400, 1)).result == 0
+        stop = asyncio.Event()
+        task = asyncio.create_task(_stream_velocity(g, stop, vz_ned=-1.0))
+        await stub.sleep(1.2)
+        assert (await g.command(1, 176, 1, 6, 0)).result == 0
+        await stub.sleep(2.0)
+        stop.set()
+        await task
+        east = asyncio.Event()  # then 2 m/s east (NED y) for 2 s
+        task = asyncio.create_task(_stream_east(g, east))
+        await stub.sleep(2.0)
+        at_land = v.position_enu().copy()
+        assert at_land[0] > 2.0 and at_land[2] > 1.0
+        assert (await g.command(1, 21)).result == 0
+        east.set()
+        await task
+        await g.wait_for("HEARTBEAT", lambda m: not m.base_mode & 128, timeout=30)
+        assert np.hypot(*(v.position_enu()[:2] - at_land[:2])) < 1.0, (v.position_enu(), at_land)
+    finally:
+        await _close(stub, [g])
+
+
+async def _stream_east(g: Gcs, stop: asyncio.Event) -> None:
+    while not stop.is_set():
+        g.send(mavlink.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, 1, 0x5C7, 0, 0, 0, 0.0, 2.0, 0.0, 0, 0, 0, 0, 0))
+        await asyncio.sleep(0.05)
+
+
 async def test_garbage_foreign_and_insane_setpoints_leave_it_running():
     stub, (g,) = await _stub(1, speed=4.0)
     v = stub.vehicles[0]

@@ -1,4 +1,4 @@
-"""The stub's ``px4`` profile against the real PX4 v1.16 SIH recordings (shared/data/px4-sih-v1.16).
+"""The stub's ``px4`` profile against the real PX4 v1.16 SIH recordings ($SWARM_PX4_RECORDINGS).
 
 The velocity fit replays the recorded setpoint programme into the stub's physics (no UDP); take-off,
 the ground drift and the stream rates are checked over real UDP with a pymavlink ground station.

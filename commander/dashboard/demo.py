@@ -57,7 +57,8 @@ class DemoControl:
                              "landed": v["landed"], "battery": v["battery"],
                              "position": [round(c, 3) for c in v["pos"]], "yaw": v["yaw"],
                              "slot": None if slot is None else [round(c, 3) for c in slot],
-                             "error": None if err is None else round(err, 3), "state": v["state"]})
+                             "error": None if err is None else round(err, 3), "state": v["state"],
+                             "disturbance": v.get("disturbance")})
         formation = None
         if self.started and not self.done and errors:
             formation = sum(errors) / len(errors) * 0.6

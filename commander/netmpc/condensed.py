@@ -101,6 +101,11 @@ class _Prepared:
     reach: np.ndarray  # (n,) max_k |T_k|_F: vehicle i's positions move by at most reach_i |du_i|
     ref_cost: tuple[np.ndarray, float] | None  # the input reference's gradient and constant
     response: bool = False  # the prediction is response-aware (no sparse fallback: it has none)
+    # with a response, for a feedback from another response state: the free response prepared
+    # around (n, H, mf) and the stage matrices (Ae, Be, Pa, Pb over the free inputs) its change
+    # goes through
+    free_response: np.ndarray | None = None
+    stages: tuple[np.ndarray, ...] | None = None
 
 
 ROW_KINDS = ("box", "range", "separation", "obstacle")  # CondensedQp.kind indexes these
@@ -402,10 +407,8 @@ class CondensedBackend:
         if response is not None:
             return self._condense_response(response)
 
-        def blocks(m, rows, width):  # CasADi's memory (cols, width, rows) -> (n, H, rows, width)
-            return m.reshape(n, H, width, rows).transpose(0, 1, 3, 2)
-
         ae, be, ce, pa, pb, pc, _ = self._out
+        blocks = self._blocks
         ae, be, pa, pb = blocks(ae, 8, 8), blocks(be, 8, 6)[..., self.free], blocks(pa, 3, 8), \
             blocks(pb, 3, 6)[..., self.free]
         aug, pos = self._aug, self._pos
@@ -428,10 +431,8 @@ class CondensedBackend:
         """``_condense_numpy`` with the step driven by the actual twist ua = G U + f."""
         n, H, mf, nb = self.n, self.H, self.mf, self.nb
 
-        def blocks(m, rows, width):  # CasADi's memory (cols, width, rows) -> (n, H, rows, width)
-            return m.reshape(n, H, width, rows).transpose(0, 1, 3, 2)
-
         ae, be, ce, pa, pb, pc, _ = self._out
+        blocks = self._blocks
         ae, be, pa, pb = blocks(ae, 8, 8), blocks(be, 8, 6)[..., self.free], blocks(pa, 3, 8), \
             blocks(pb, 3, 6)[..., self.free]
         gt = response.markov(n)  # (n, H, H, mf): [i, k, j, a] = g_a(k - j), 0 for j > k
@@ -852,19 +853,23 @@ class CondensedBackend:
         return dict(sol, x=formed(sol["x"]))
 
     def prepare(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
-                ubar: np.ndarray, sep_pairs: np.ndarray | None = None) -> None:
+                ubar: np.ndarray, sep_pairs: np.ndarray | None = None,
+                response: TickResponse | None = None) -> None:
         """The preparation phase of a real-time iteration, before the pose is measured: all of
-        ``solve`` around a predicted pose ``x0`` (the plan's next state) except the QP solve."""
-        self._prep = self._prepare(x0, xref, uref, xbar, ubar, sep_pairs)
+        ``solve`` around a predicted pose ``x0`` (the plan's next state) except the QP solve.
+        ``response``: the response-aware prediction from the predicted response state."""
+        self._prep = self._prepare(x0, xref, uref, xbar, ubar, sep_pairs, response=response)
 
-    def feedback(self, x0: np.ndarray, obstacles: np.ndarray | None = None) -> dict[str, Any] | None:
+    def feedback(self, x0: np.ndarray, obstacles: np.ndarray | None = None,
+                 response: TickResponse | None = None) -> dict[str, Any] | None:
         """The feedback phase: the prepared QP solved from the measured poses ``x0`` (either sign:
         the one on the reference's side is taken), which enter it linearly; None when nothing
         is prepared. Its "x" may be a function forming the plan's states (not needed for the
         setpoints). ``obstacles`` as in ``solve``: they come with the poses, so the preparation
-        does not need them."""
+        does not need them. ``response``: the prediction from the measured response state (a
+        preparation with a response); its free response enters linearly too."""
         prep, self._prep = self._prep, None
-        return None if prep is None else self._feedback(prep, x0, obstacles)
+        return None if prep is None else self._feedback(prep, x0, obstacles, response)
 
     def _prepare(self, x0, xref, uref, xbar, ubar, sep_pairs, phi: bool = True,
                  response: TickResponse | None = None) -> _Prepared:
@@ -896,13 +901,37 @@ class CondensedBackend:
         normals, tops, peaks = self._prepared_rows(pb1)
         ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float(np.vdot(uref, uref))) \
             if cfg.input_cost == "deviation" else None
-        return _Prepared(xref, uref, xbar, ubar, x0, e0, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
+        prep = _Prepared(xref, uref, xbar, ubar, x0, e0, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
                          tops, peaks, reach, ref_cost, response is not None)
+        if response is not None and phi is not None:  # (copies: the next linearisation reuses _out)
+            ae, be, _, pa, pb, _, _ = self._out
+            prep.free_response = response.f[..., self.free].copy()
+            prep.stages = (self._blocks(ae, 8, 8).copy(), self._blocks(be, 8, 6)[..., self.free].copy(),
+                           self._blocks(pa, 3, 8).copy(), self._blocks(pb, 3, 6)[..., self.free].copy())
+        return prep
 
-    def _feedback(self, prep: _Prepared, x0: np.ndarray | None = None,
-                  obstacles: np.ndarray | None = None) -> dict[str, Any]:
+    def _blocks(self, m: np.ndarray, rows: int, width: int) -> np.ndarray:
+        """CasADi's memory (cols, width, rows) of one linearisation output -> (n, H, rows, width)."""
+        return m.reshape(self.n, self.H, width, rows).transpose(0, 1, 3, 2)
+
+    def _free_response_change(self, prep: _Prepared, response: TickResponse) -> tuple[np.ndarray, np.ndarray]:
+        """(ds (n, H, 8), dt (n, H, 3)): the errors' and positions' offsets moved by the free
+        response's change since the preparation, through the prepared stages (the RTI's linear
+        feedback, as for the pose): e_{k+1} += Ae_k de_k + Be_k df_k, p_{k+1} += Pa_k de_k + Pb_k df_k."""
+        ae, be, pa, pb = prep.stages
+        df = response.f[..., self.free] - prep.free_response  # (n, H, mf)
+        n, H = self.n, self.H
+        de = np.zeros((n, H + 1, 8))
+        for k in range(H):
+            de[:, k + 1] = (ae[:, k] @ de[:, k, :, None] + be[:, k] @ df[:, k, :, None])[..., 0]
+        dt = (pa @ de[:, :H, :, None] + pb @ df[..., None])[..., 0]
+        return de[:, 1:], dt
+
+    def _feedback(self, prep: _Prepared, x0: np.ndarray | None = None, obstacles: np.ndarray | None = None,
+                  response: TickResponse | None = None) -> dict[str, Any]:
         """The QP from the measured poses ``x0``; None: at the pose prepared around (a whole
-        tick: the offsets and rows as prepared). ``obstacles``: as in ``solve``."""
+        tick: the offsets and rows as prepared). ``obstacles``: as in ``solve``; ``response``: as
+        in ``feedback``."""
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
         deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
         xref, uref, Sw, system = prep.xref, prep.uref, prep.s_weighted, prep.system
@@ -914,8 +943,11 @@ class CondensedBackend:
             x0, e0 = (a.copy() for a in self._on_side(x0, xref[:, 0]))  # x0 on the references' side
             change = prep.phi @ (e0 - prep.e0)[..., None]  # (batched matmuls: half an einsum's time)
             ds = change[:, :8 * H].reshape(n, H, 8)
-            s = prep.aug[..., 0] + ds
             dt = change[:, 8 * H:].reshape(n, H, 3)
+            if prep.stages is not None and response is not None:
+                ds_f, dt_f = self._free_response_change(prep, response)
+                ds, dt = ds + ds_f, dt + dt_f
+            s = prep.aug[..., 0] + ds
             t = prep.pos[..., 0] + dt
             # the rows at the warm start: the prepared positions moved by the measured pose
             p0 = prep.p0 + dt

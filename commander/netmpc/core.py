@@ -325,10 +325,11 @@ class NetMpc:
                 return self._fail(t0, active, "non-finite reference for an active vehicle")
             pin, notes = self._subgraph(act)
             fed = None
+            resp = None if resp_in is None else self.response.tick(act, *resp_in)
             if prepared:  # RTI feedback phase only
                 self._switch(prep.problem)
-                fed = prep.problem.feedback(poses[sel], obs)
-            resp = None if resp_in is None else self.response.tick(act, *resp_in)
+                fed = prep.problem.feedback(poses[sel], obs) if resp is None else \
+                    prep.problem.feedback(poses[sel], obs, response=resp)
             sol = fed if fed is not None else \
                 self._solve(act, sel, pin, poses, x_ref, u_ref, obs, notes, resp)
         except Exception as exc:  # a control loop must never die on one tick
@@ -409,12 +410,12 @@ class NetMpc:
         these same references (and the same vehicles) only solves the QP from the measured
         poses, which enter it linearly: the solve between telemetry and setpoint shrinks to
         that (Diehl's RTI split). Any other next tick solves in full. Returns whether a
-        preparation was made; never raises. Not with a response model: its free response comes
-        with the next state estimate, so those ticks solve in full.
+        preparation was made; never raises. With a response model the preparation predicts the
+        response state open loop from the commands sent; the next tick's measured state moves
+        the free response, which enters the feedback linearly, like the pose.
         """
         self._prepared, self._next_refs = None, (x_ref, u_ref)
-        if not self.cfg.condensed or self.cfg.mode == "distributed" or not self._pvalid.any() or \
-                self.response is not None:
+        if not self.cfg.condensed or self.cfg.mode == "distributed" or not self._pvalid.any():
             return False
         t0 = time.perf_counter()
         try:
@@ -430,7 +431,11 @@ class NetMpc:
             xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
             prob = self.problem(act, self._subgraph(act)[0])
             x0, xbar, ubar = self._linearisation_point(act, None, xr, ur)
-            prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0))
+            if self.response is None:
+                prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0))
+            else:
+                prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0),
+                             response=self.response.tick(act, self._resp_x, self._resp_d))
             self._prepared = _Preparation(act, x_ref, u_ref, xr, prob)
         except Exception:
             log.exception("net-mpc preparation failed (the next tick solves in full)")

@@ -174,13 +174,13 @@ function renderTable(s) {
       btn.dataset.command = "land";
       btn.dataset.vehicle = v.id;
       btn.dataset.confirm = `Land vehicle ${v.id}?`;
-      cell(tr, 9).appendChild(btn);
+      cell(tr, 10).appendChild(btn);
       const back = document.createElement("button");
       back.textContent = "Rejoin";
       back.dataset.command = "rejoin";
       back.dataset.vehicle = v.id;
       back.dataset.confirm = `Take vehicle ${v.id} back into the formation (OFFBOARD)?`;
-      cell(tr, 9).appendChild(back);
+      cell(tr, 10).appendChild(back);
     }
     const st = v.state || "ok";
     tr.className = "st-" + st;
@@ -202,6 +202,10 @@ function renderTable(s) {
     cell(tr, 7).className = "err";
     const p = v.position || [];
     cell(tr, 8).textContent = p.length === 3 ? p.map((c) => c.toFixed(1)).join(", ") : "—";
+    const d = v.disturbance || [];
+    cell(tr, 9).textContent = d.length >= 3 && d.slice(0, 3).every((c) => c != null)
+      ? d.slice(0, 3).map((c) => c.toFixed(2)).join(", ") : "—";
+    cell(tr, 9).className = "dist";
   }
   for (const tr of [...tbody.children]) if (!seen.has(tr.dataset.id)) tr.remove();
 }
