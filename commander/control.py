@@ -23,7 +23,7 @@ import numpy as np
 
 from commander import dq
 from commander.netmpc import NetMpc, TickResult
-from commander.solver_process import SolverLost, SolverProcess, Then
+from commander.solver_process import SOLVER_RT_PRIORITY, SolverLost, SolverProcess, Then
 
 log = logging.getLogger(__name__)
 
@@ -235,6 +235,7 @@ class ControlTick:
                     break
                 try:  # the first solve builds the problem again: before any tick is asked for
                     await asyncio.wait_for(self._call("tick", *self._last), 120.0)
+                    await self.realtime()
                     break
                 except (SolverLost, asyncio.TimeoutError) as exc:
                     log.error("new Net-MPC solver process failed its first solve (%r): another", exc)
@@ -376,6 +377,15 @@ class ControlTick:
         poses = snapshots.select(self.ids).pose if snapshots.ids != tuple(self.ids) else snapshots.pose
         self._last = (poses, x_ref, u_ref, 0.0)
         return await asyncio.wait_for(self._call("tick", poses, x_ref, u_ref, 0.0), timeout)
+
+    async def realtime(self, timeout: float = 10.0) -> None:
+        """Make the solver process real-time (solver_process), once its problems are built: its
+        ticks then take a core whenever they run; logged if the system does not permit it."""
+        why = await asyncio.wait_for(self._call("realtime"), timeout)
+        if why:
+            log.warning("%s", why)
+        else:
+            log.info("solver process %s real-time (SCHED_FIFO %d)", self.worker_pid, SOLVER_RT_PRIORITY)
 
     async def prebuild(self, timeout: float = 120.0) -> bool:
         """NetMpc.prebuild in the solver process: the problems of every "one vehicle fewer" set,

@@ -471,6 +471,7 @@ class MissionRunner:
         t0 = time.monotonic()
         await self._unless_requested(self.control.prebuild())
         self.event("warmup", f"problems for every vehicle leaving built in {time.monotonic() - t0:.1f} s")
+        await self._unless_requested(self.control.realtime())  # (only now: a build is seconds of CPU)
         self._check_request()
 
     async def _unless_requested(self, coro: Any) -> Any:

@@ -41,33 +41,38 @@ class SolverLost(RuntimeError):
 # of a core and scramble ticks missed their deadline. A 5.8 ms computation beside six busy
 # processes (benchmarks/scheduling.py): nice 0 13.6 ms median, 25.9 max; nice -10 5.8 / 10.8;
 # SCHED_FIFO 5.1 / 7.6.
-# The solver is real-time by default, as flight software on Linux is (PX4's own threads are
-# SCHED_FIFO); the kernel's real-time throttling (95 % of each second) and the commander's
-# deadline and hang checks bound what a runaway solve can take. Without the right (not root,
-# no CAP_SYS_NICE, RLIMIT_RTPRIO 0) it falls back to a nice value, then to the default share.
+# The solver becomes real-time (``SolverProcess.call("realtime")``) once its problems are built, as
+# flight software on Linux runs its control loop (PX4's own threads are SCHED_FIFO): not before,
+# since a first build is seconds of CPU, and a real-time process that long leaves its core to
+# nobody else (two commanders building at once on two cores stalled their event loops 1.1 s).
+# The kernel's real-time throttling (95 % of each second) and the commander's deadline and hang
+# checks bound what a runaway solve can take. Without the right (not root, no CAP_SYS_NICE,
+# RLIMIT_RTPRIO 0) it stays at a nice value, or at the default share.
 SOLVER_RT_PRIORITY = 10  # SCHED_FIFO 1..99: above every normal process, below the kernel's threads (50)
 SOLVER_NICE = -10
 
 
-def _prioritise() -> str:
-    """Make this process real-time (SOLVER_RT_PRIORITY), else raise it to SOLVER_NICE; "" when
-    real-time, else what it got and why."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(SOLVER_RT_PRIORITY))
-        return ""
-    except (OSError, AttributeError) as exc:  # (AttributeError: no sched_setscheduler, not Linux)
-        rt = getattr(exc, "strerror", None) or str(exc)
+def _prioritise(realtime: bool) -> str:
+    """Make this process real-time (SOLVER_RT_PRIORITY) if ``realtime`` and permitted, else raise
+    it to SOLVER_NICE; "" when it got what was asked, else what it got and why."""
+    rt = ""
+    if realtime:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(SOLVER_RT_PRIORITY))
+            return ""
+        except (OSError, AttributeError) as exc:  # (AttributeError: no sched_setscheduler, not Linux)
+            rt = f"solver not real-time ({getattr(exc, 'strerror', None) or exc})"
     try:
         os.setpriority(os.PRIO_PROCESS, 0, min(SOLVER_NICE, os.getpriority(os.PRIO_PROCESS, 0)))
-        return f"solver not real-time ({rt}), at nice {SOLVER_NICE}: a loaded machine may cost deadlines"
+        return f"{rt}, at nice {SOLVER_NICE}: a loaded machine may cost deadlines" if rt else ""
     except OSError as exc:  # not root and no CAP_SYS_NICE: the default share
-        return (f"solver not real-time ({rt}) and left at normal priority ({exc.strerror}); "
+        return (f"{rt or 'solver'} left at normal priority ({exc.strerror}); "
                 "a loaded machine may cost deadlines")
 
 
 def _serve(conn: Any, mpc: NetMpc) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the commander's to handle (hold, land)
-    why = _prioritise()
+    why = _prioritise(realtime=False)
     if why:
         conn.send((False, RuntimeWarning(why)))  # (read by the parent as its first reply: see __init__)
     else:
@@ -81,7 +86,8 @@ def _serve(conn: Any, mpc: NetMpc) -> None:
             return
         name, args = request
         try:
-            reply: tuple[bool, Any] = (True, getattr(mpc, name)(*args))
+            reply: tuple[bool, Any] = (True, _prioritise(realtime=True) if name == "realtime" else
+                                       getattr(mpc, name)(*args))
         except Exception as exc:  # noqa: BLE001 - the caller decides; the process lives on
             reply = (False, exc)
         conn.send(reply)

@@ -202,7 +202,9 @@ async def test_the_solver_process_runs_real_time_where_permitted():
     from commander.solver_process import SOLVER_RT_PRIORITY
 
     ct, *_ = await one_vehicle_3m_west_of_its_slot()
-    try:
+    try:  # not while it builds (seconds of CPU a real-time process would keep from everyone)
+        assert os.sched_getscheduler(ct.worker_pid) == os.SCHED_OTHER
+        await ct.realtime()
         if os.geteuid() != 0:
             assert os.sched_getscheduler(ct.worker_pid) == os.SCHED_OTHER
         else:
@@ -219,7 +221,7 @@ def test_without_the_right_the_solver_says_what_priority_it_got():
     import subprocess
     import sys
 
-    cmd = [sys.executable, "-c", "from commander.solver_process import _prioritise; print(_prioritise())"]
+    cmd = [sys.executable, "-c", "from commander.solver_process import _prioritise; print(_prioritise(True))"]
     if os.geteuid() == 0:
         assert shutil.which("setpriv"), "util-linux's setpriv is needed to drop CAP_SYS_NICE"
         cmd = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice", *cmd]
