@@ -429,7 +429,8 @@ def load_mission(path: str | Path, response: str | Path | None = None) -> Missio
                            f"as swarm identify --yaml writes; got {keys}")
     if isinstance(data, dict):
         data = {**data, **extra}
-    return parse_mission(data, f"{p} with {response}")
+    # (errors name both files; the mission stays its own file, as logs and reports know it)
+    return dataclasses.replace(parse_mission(data, f"{p} with {response}"), source=str(p))
 
 
 def _scenario_names() -> str:

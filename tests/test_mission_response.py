@@ -173,6 +173,7 @@ def test_a_response_file_flies_any_mission():
     xy = m.response.axis(1, "x")
     assert (xy.gain, xy.tau, xy.delay) == pytest.approx((1.0083, 0.3217, 0.1719))
     assert m.controller == plain.controller and m.ids == plain.ids
+    assert m.source == plain.source  # (a report finds its paper scenario by the mission's file)
 
 
 def test_a_bad_response_file_names_itself(tmp_path):
