@@ -113,8 +113,8 @@ class SolverProcess:
     def _greeting(self, timeout: float = 120.0) -> None:
         """The child's first word: whether it got its priority (blocks until it is up: callers
         start processes off the event loop). A child that dies first (an import that fails, the
-        problem not unpickling) is noticed at once: until the child has taken its end of the
-        pipe, the parent's copy keeps the pipe open, so no end-of-file would tell."""
+        problem not unpickling) is reported at once, with its exit code: its liveness is polled
+        beside the pipe."""
         until = time.monotonic() + timeout
         try:
             while not self._conn.poll(0.2):

@@ -57,7 +57,6 @@ def solve(k: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: sp.cs
     own iterations. ``working`` (R,) bool: the rows given to DAQP first (those near their bound;
     None: all); rows found violated at its solution join them and DAQP starts again from that
     solution's active set (at most ``max_rounds`` rounds: then not ok), K factored once."""
-
     import daqp
 
     n, r = g.size, len(b)
