@@ -307,7 +307,9 @@ STUB_STEPS = ((0.0, (0.0, 0.0, -1.0, 0.0)), (4.0, (0.0, 0.0, 0.0, 0.0)), (6.0, (
 
 
 async def test_stub_flight_tlog_recovers_realistic(tmp_path: Path) -> None:
-    speed = 4.0
+    # (the stub runs faster than the wall clock: a wall-clock stall of the setpoint stream is
+    # speed x longer in simulated time, and at 4x a loaded suite measured 69 ms of dead time)
+    speed = 2.0
     stub, (g,) = await open_stub(1, gcs_cls=TlogGcs, speed=speed, profile="realistic", seed=2,
                                  streams={C.HEARTBEAT: 2.0, C.ODOMETRY: 30.0})
     path = tmp_path / "flight.tlog"
