@@ -81,6 +81,11 @@ class Launch:
     latencies: list[float]  # of the setpoints sent as the answer was read (TickOutcome.acted)
 
 
+# m: how far below the geofence floor a vehicle on the ground may read before arming (its vertical
+# estimate's drift; the take-off rule tolerates the same)
+_GROUND_DRIFT = 1.0
+
+
 class State(enum.Enum):
     CONNECTED = "connected"
     PREFLIGHT = "preflight"
@@ -436,8 +441,15 @@ class MissionRunner:
         p = tel.position_enu
         if p is None:
             return "no position"
-        if lim.geofence is not None and not bool(lim.inside(np.asarray(p))):
-            return f"outside the geofence at {np.round(p, 2).tolist()}"
+        if lim.geofence is not None:
+            # on the ground PX4's vertical estimate drifts by up to a metre (0.4-0.6 m in the
+            # recorded SITL flights): a floor at the ground must not fail a grounded vehicle
+            q = np.array(p, float)
+            floor = float(lim.geofence[0][2])
+            if floor - _GROUND_DRIFT <= q[2] < floor:
+                q[2] = floor
+            if not bool(lim.inside(q)):
+                return f"outside the geofence at {np.round(p, 2).tolist()}"
         return None
 
     async def _preflight(self) -> None:

@@ -40,3 +40,22 @@ def test_height_is_against_px4s_home_not_a_sample_before_arming():
     s.update_home(GeoPoint(47.0, 8.0, 488.55), (0.0, 0.0, -0.55))  # set at arming, from the estimate
     s.update_local_position((0.0, 0.0, -2.35), (0.0, 0.0, 0.0))  # 1.8 m of real climb
     assert s.height_above_home == pytest.approx(1.8)
+
+
+@pytest.mark.flight
+async def test_preflight_fence_floor_tolerates_a_drifted_ground_estimate(tmp_path):
+    """PX4's vertical estimate drifts 0.4-0.6 m on the ground: a vehicle reading 0.6 m below the
+    fence floor (at -0.5 m, the ground) passes its pre-flight checks; one reading 1.6 m below is
+    outside and the flight aborts before anything arms."""
+    from flightutil import fly_stub, quick
+
+    mission = quick(flight={"phases": [{"name": "form", "duration": 1.0}]})
+    assert mission.limits.geofence[0][2] == -0.5
+    spawn = [(float(x), float(y), 0.0) for x, y, _ in mission.initial_positions(None)]
+    drifted = [spawn[0], (spawn[1][0], spawn[1][1], -1.1), *spawn[2:]]
+    summary, _, _ = await fly_stub(mission, tmp_path / "drifted", spawn=drifted)
+    assert summary.state == "done" and summary.reason == "mission complete", summary.reason
+    below = [spawn[0], (spawn[1][0], spawn[1][1], -2.1), *spawn[2:]]
+    summary, _, _ = await fly_stub(mission, tmp_path / "below", spawn=below)
+    assert summary.state == "aborted" and "vehicle 2" in summary.reason
+    assert "outside the geofence" in summary.reason and summary.ticks == 0
