@@ -328,8 +328,7 @@ class NetMpc:
             resp = None if resp_in is None else self.response.tick(act, *resp_in)
             if prepared:  # RTI feedback phase only
                 self._switch(prep.problem)
-                fed = prep.problem.feedback(poses[sel], obs) if resp is None else \
-                    prep.problem.feedback(poses[sel], obs, response=resp)
+                fed = prep.problem.feedback(poses[sel], obs, response=resp)
             sol = fed if fed is not None else \
                 self._solve(act, sel, pin, poses, x_ref, u_ref, obs, notes, resp)
         except Exception as exc:  # a control loop must never die on one tick
@@ -431,11 +430,8 @@ class NetMpc:
             xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
             prob = self.problem(act, self._subgraph(act)[0])
             x0, xbar, ubar = self._linearisation_point(act, None, xr, ur)
-            if self.response is None:
-                prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0))
-            else:
-                prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0),
-                             response=self.response.tick(act, self._resp_x, self._resp_d))
+            resp = None if self.response is None else self.response.tick(act, self._resp_x, self._resp_d)
+            prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0), response=resp)
             self._prepared = _Preparation(act, x_ref, u_ref, xr, prob)
         except Exception:
             log.exception("net-mpc preparation failed (the next tick solves in full)")
