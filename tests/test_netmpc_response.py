@@ -278,3 +278,75 @@ def test_dropout_and_mixed_models() -> None:
         x = dq.step(x, mpc.response.mean_twist(xs, r.u, np.zeros((n, 4))), cfg.ts)
         xs = mpc.response.step(xs, r.u, np.zeros((n, 4)))
     assert np.abs(r.u[:, 3:]).max() > 0.1
+
+
+# ------------------------------------------------------------------ the input target
+def test_input_target_flies_the_reference_twist() -> None:
+    """G target + f follows the reference twist (past the dead time) where G u_ref + f lags it;
+    the components outside the response (roll and pitch rates) stay the reference's."""
+    n, H = 2, 15
+    resp = SwarmResponse([PX4] * n, 0.2, H, free=range(6))
+    u_ref = np.zeros((n, H, 6))
+    u_ref[..., 3] = np.minimum(0.2 * np.arange(H), 1.0)  # a ramp to 1 m/s east ...
+    u_ref[1, :, 4] = 0.5  # ... and, for the second vehicle, 0.5 m/s north held
+    u_ref[..., 0] = 0.1
+    x, d = resp.rest(), np.zeros((n, 4))
+    d[1, 1] = 0.2  # a bias the target must cancel
+    tick = resp.tick(np.arange(n), x, d, u_ref)
+    target = tick.target
+    assert target.shape == u_ref.shape and np.array_equal(target[..., :2], u_ref[..., :2])
+    follows = np.abs(tick.actual(target) - u_ref)[:, 2:H - 3, 3:5].max()
+    lags = np.abs(tick.actual(u_ref) - u_ref)[:, 2:H - 3, 3:5].max()
+    assert follows < 0.05 and lags > 0.3, (follows, lags)
+    assert resp.tick(np.arange(n), x, d).target is None
+
+
+def _track_moving(response: bool, ticks: int = 120) -> np.ndarray:
+    """Three vehicles in a line, the leader alone pinned (the followers see only their chain
+    neighbours), their reference moving east at 1 m/s then turning north at t = 10 s (2 s
+    blend), flown on the px4 physics with its own response model: the max error per tick."""
+    n, H, ts, dt = 3, 15, 0.2, 0.01
+    slots = np.array([[0.0, 0.0, 8.0], [-2.0, 0.0, 8.0], [-4.0, 0.0, 8.0]])
+    cfg = MpcConfig(horizon=H, ts=ts, d_min=1.0, d_max=None)
+    adj = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], float)
+    models = [PX4] * n
+    mpc = NetMpc(cfg, adj, np.array([1.0, 0.0, 0.0]), response=models if response else None)
+    est = SwarmEstimator(models, EstimatorSpec(enabled=True), ts)
+    prof = dataclasses.replace(PROFILES["px4"], pos_noise=0.0, vel_noise=0.0, att_noise=0.0)
+    ph = Physics(slots.copy(), np.zeros(n), prof, seed=0)
+    ph.frozen[:], ph.ground[:] = False, 0.0
+
+    def velocity(t: np.ndarray) -> np.ndarray:
+        turn = np.clip((t - 10.0) / 2.0, 0.0, 1.0)
+        ramp = np.clip(t / 2.0, 0.0, 1.0)
+        return np.stack([ramp * (1.0 - turn), ramp * turn, 0.0 * t], axis=-1)
+
+    fine = np.arange(0.0, (ticks + H + 1) * ts, dt)
+    path = np.cumsum(velocity(fine), axis=0) * dt  # the leader's reference displacement
+    u, errs = np.zeros((n, 6)), []
+    for k in range(ticks):
+        t = k * ts + ts * np.arange(H + 1)
+        p = path[np.round(t / dt).astype(int)]
+        xr = dq.from_position_yaw((slots[:, None] + p[None]).reshape(-1, 3), np.zeros(n * (H + 1)))
+        ur = np.zeros((n, H, 6))
+        ur[..., 3:] = velocity(t[:H])[None]
+        if k:
+            est.update(u[:, [3, 4, 5, 2]], np.concatenate([ph.v, ph.wz[:, None]], axis=1), 0.0, ts)
+        xs, d = estimator_state(est)
+        r = mpc.tick(ph.x, xr.reshape(n, H + 1, 8), ur, k * ts, response_state=xs, disturbance=d)
+        assert r.ok, r.status
+        u = r.u
+        ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
+        for _ in range(round(ts / dt)):
+            ph.step(dt)
+        errs.append(float(np.linalg.norm(ph.pos - (slots + path[round((k + 1) * ts / dt)]), axis=1).max()))
+    return np.array(errs)
+
+
+def test_followers_keep_formation_through_a_turn_with_the_response() -> None:
+    """The response's input target leads the followers' commands through the lag: a kinematic
+    prediction (commands = twist) leaves the chain behind on the move and in the turn."""
+    kin, resp = _track_moving(False), _track_moving(True)
+    moving = slice(15, None)  # after the first 3 s
+    assert resp[moving].max() < 0.12, resp[moving].max()  # (0.08 m: the turn; kinematic 0.76 m)
+    assert resp[moving].max() < 0.2 * kin[moving].max(), (resp[moving].max(), kin[moving].max())

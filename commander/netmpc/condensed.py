@@ -899,8 +899,7 @@ class CondensedBackend:
             system.factor(warm_free(system, self.lo, self.hi, u0, self._lam))
         p0 = self._warm_positions(u0)
         normals, tops, peaks = self._prepared_rows(pb1)
-        ref_cost = (-2.0 * cfg.r * uref[..., self.free].reshape(n, nb), cfg.r * float(np.vdot(uref, uref))) \
-            if cfg.input_cost == "deviation" else None
+        ref_cost = self._ref_cost(uref, response)
         prep = _Prepared(xref, uref, xbar, ubar, x0, e0, aug, pos, phi, pb1, Sw, system, normals, u0, p0,
                          tops, peaks, reach, ref_cost, response is not None)
         if response is not None and phi is not None:  # (copies: the next linearisation reuses _out)
@@ -909,6 +908,15 @@ class CondensedBackend:
             prep.stages = (self._blocks(ae, 8, 8).copy(), self._blocks(be, 8, 6)[..., self.free].copy(),
                            self._blocks(pa, 3, 8).copy(), self._blocks(pb, 3, 6)[..., self.free].copy())
         return prep
+
+    def _ref_cost(self, uref: np.ndarray, response: TickResponse | None) -> tuple[np.ndarray, float] | None:
+        """The "deviation" input cost's gradient and constant: r |U - target|^2, the target being
+        the reference twist or, with a response, the commands that fly it (SwarmResponse.target)."""
+        if self.cfg.input_cost != "deviation":
+            return None
+        target = uref if response is None or response.target is None else response.target
+        return (-2.0 * self.cfg.r * target[..., self.free].reshape(self.n, self.nb),
+                self.cfg.r * float(np.vdot(target, target)))
 
     def _blocks(self, m: np.ndarray, rows: int, width: int) -> np.ndarray:
         """CasADi's memory (cols, width, rows) of one linearisation output -> (n, H, rows, width)."""
@@ -956,9 +964,11 @@ class CondensedBackend:
         ws = self._w2 @ sw
         g = (ws[:, None] @ Sw)[:, 0]
         c0 = 0.5 * float(np.vdot(sw, ws))
-        if prep.ref_cost is not None:
-            g += prep.ref_cost[0]
-            c0 += prep.ref_cost[1]
+        ref_cost = prep.ref_cost if response is None or response.target is None else \
+            self._ref_cost(uref, response)  # (the measured response state moves the target)
+        if ref_cost is not None:
+            g += ref_cost[0]
+            c0 += ref_cost[1]
         curvature = self._range_curvature(T, t, prep.pb1)
         if curvature is not None:
             rows_c, wt = curvature

@@ -325,7 +325,8 @@ class NetMpc:
                 return self._fail(t0, active, "non-finite reference for an active vehicle")
             pin, notes = self._subgraph(act)
             fed = None
-            resp = None if resp_in is None else self.response.tick(act, *resp_in)
+            resp = None if resp_in is None else \
+                self.response.tick(act, *resp_in, self._target_ref(u_ref[sel]))
             if prepared:  # RTI feedback phase only
                 self._switch(prep.problem)
                 fed = prep.problem.feedback(poses[sel], obs, response=resp)
@@ -339,6 +340,11 @@ class NetMpc:
         if resp_in is not None:  # the open-loop prediction of the state the next tick sees
             self._resp_x, self._resp_d = self.response.step(resp_in[0], res.u, resp_in[1]), resp_in[1]
         return res
+
+    def _target_ref(self, u_ref: np.ndarray) -> np.ndarray | None:
+        """The reference twist the response's input target follows: only a "deviation" input
+        cost measures from a reference (the paper's penalises the commands themselves)."""
+        return u_ref if self.cfg.input_cost == "deviation" else None
 
     def _response_inputs(self, states: Any, d: Any) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
         """((states (n, 4, width), d (n, 4)) or None without a response, "" or why they are bad)."""
@@ -430,7 +436,8 @@ class NetMpc:
             xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
             prob = self.problem(act, self._subgraph(act)[0])
             x0, xbar, ubar = self._linearisation_point(act, None, xr, ur)
-            resp = None if self.response is None else self.response.tick(act, self._resp_x, self._resp_d)
+            resp = None if self.response is None else \
+                self.response.tick(act, self._resp_x, self._resp_d, self._target_ref(ur))
             prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0), response=resp)
             self._prepared = _Preparation(act, x_ref, u_ref, xr, prob)
         except Exception:

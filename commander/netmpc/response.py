@@ -25,6 +25,8 @@ from commander.identify import AxisModel
 if TYPE_CHECKING:
     from commander.estimation import SwarmEstimator
 
+# the input target's regularisation (SwarmResponse.target), against Markov parameters of order 0.1-0.5
+TARGET_WEIGHT = 1e-2
 # the twist component (w_x, w_y, w_z, v_x, v_y, v_z) of each ENU response column (east, north, up, yaw rate)
 COLUMN_INPUT = (3, 4, 5, 2)
 
@@ -78,6 +80,9 @@ class TickResponse:
     groups: list[tuple[np.ndarray | slice, np.ndarray]]  # (rows, G (H mf, H mf)) per distinct G
     f: np.ndarray  # (m, H, 6) the free response
     free: np.ndarray  # the free input components (U's layout: stage-major, then these)
+    # (m, H, 6) the commands whose actual twist follows the reference twist (SwarmResponse.target):
+    # what the input cost's "deviation" is measured from (None: the reference twist itself)
+    target: np.ndarray | None = None
 
     def markov(self, m: int) -> np.ndarray:
         """(m, H, H, mf) per vehicle G's per-axis blocks: [i, k, j, a] = g_a(k - j) (0 for j > k)."""
@@ -112,7 +117,8 @@ class SwarmResponse:
     ``kind``: the disturbance's (estimation.KINDS)."""
 
     def __init__(self, models: Sequence[Sequence[AxisModel]], ts: float, horizon: int,
-                 free: Sequence[int], kind: str = "velocity_bias") -> None:
+                 free: Sequence[int], kind: str = "velocity_bias",
+                 target_weight: float = TARGET_WEIGHT) -> None:
         self.n, self.H, self.kind = len(models), horizon, kind
         self.free = np.asarray(free, int)
         cache: dict[AxisModel, AxisPrediction] = {}
@@ -136,6 +142,7 @@ class SwarmResponse:
                 keys[key] = len(self.maps)
                 self.maps.append(self._map(self.axes[i]))
             self.group[i] = keys[key]
+        self.inverses = [self._inverse(g, target_weight) for g in self.maps]
         # free response per column, padded to the widest state: f[v, k, c] = O[v, c, k] . x[v, c] + gam d
         self._o = np.zeros((self.n, 4, horizon, self.width))
         self._gamma = np.zeros((self.n, 4, horizon))
@@ -158,6 +165,33 @@ class SwarmResponse:
             if comp in COLUMN_INPUT:  # (w_x, w_y free: their actual rate stays 0)
                 g[:, a, :, a] = toeplitz_block(axes[COLUMN_INPUT.index(comp)].g)
         return g.reshape(H * mf, H * mf)
+
+    @staticmethod
+    def _inverse(g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        """(K G^T, eps K) with K = (G^T G + eps I)^-1: the regularised least-squares inverse of G."""
+        k = np.linalg.inv(g.T @ g + eps * np.eye(g.shape[0]))
+        return k @ g.T, eps * k
+
+    def target(self, act: np.ndarray, f: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
+        """(m, H, 6) the commands U whose actual twist G U + f follows ``u_ref`` (m, H, 6):
+        min |G U + f - u_ref|^2 + eps |U - u_ref|^2 per vehicle. The offset-free MPC's input
+        target (Muske & Badgwell): it leads the reference through the lag and dead time and
+        cancels the estimated disturbance, so that the input cost no longer pulls the vehicle
+        behind its reference; eps only decides the horizon's last commands, which the dead
+        time hides from the twist."""
+        m, H = u_ref.shape[:2]
+        mf = len(self.free)
+        ur = u_ref[..., self.free].reshape(m, H * mf)
+        rest = ur - f[..., self.free].reshape(m, H * mf)
+        out = np.array(u_ref, float)
+        grp = self.group[act]
+        for k in np.unique(grp):
+            rows = np.flatnonzero(grp == k)
+            kg, ke = self.inverses[int(k)]
+            sub = out[rows]
+            sub[..., self.free] = (rest[rows] @ kg.T + ur[rows] @ ke.T).reshape(len(rows), H, mf)
+            out[rows] = sub
+        return out
 
     def groups(self, act: np.ndarray) -> list[tuple[np.ndarray | slice, np.ndarray]]:
         """[(rows of the active vehicles, G)] per distinct G among ``act`` (a slice when one for all)."""
@@ -196,9 +230,13 @@ class SwarmResponse:
         out[..., list(COLUMN_INPUT)] = f
         return out
 
-    def tick(self, act: np.ndarray, x: np.ndarray, d: np.ndarray) -> TickResponse:
-        """The prediction of the vehicles ``act`` this tick from the states x (n, 4, width) and d (n, 4)."""
-        return TickResponse(self.groups(act), self.free_response(x, d)[act], self.free)
+    def tick(self, act: np.ndarray, x: np.ndarray, d: np.ndarray, u_ref: np.ndarray | None = None
+             ) -> TickResponse:
+        """The prediction of the vehicles ``act`` this tick from the states x (n, 4, width) and d
+        (n, 4); with ``u_ref`` (m, H, 6) of those vehicles, also their input target."""
+        f = self.free_response(x, d)[act]
+        target = None if u_ref is None else self.target(act, f, u_ref)
+        return TickResponse(self.groups(act), f, self.free, target)
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
         """(n, 4, width) the states one period on under the commands u (n, 6) held and d (n, 4)."""
