@@ -299,6 +299,9 @@ def test_input_target_flies_the_reference_twist() -> None:
     lags = np.abs(tick.actual(u_ref) - u_ref)[:, 2:H - 3, 3:5].max()
     assert follows < 0.05 and lags > 0.3, (follows, lags)
     assert resp.tick(np.arange(n), x, d).target is None
+    # from the reference's own states, not the vehicle's: a vehicle still moving gets the same target
+    moving = resp.tick(np.arange(n), resp.rest(np.full((n, 6), 2.0)), d, u_ref)
+    np.testing.assert_array_equal(moving.target, target)
 
 
 def _track_moving(response: bool, ticks: int = 120) -> np.ndarray:
@@ -348,5 +351,6 @@ def test_followers_keep_formation_through_a_turn_with_the_response() -> None:
     prediction (commands = twist) leaves the chain behind on the move and in the turn."""
     kin, resp = _track_moving(False), _track_moving(True)
     moving = slice(15, None)  # after the first 3 s
-    assert resp[moving].max() < 0.12, resp[moving].max()  # (0.08 m: the turn; kinematic 0.76 m)
-    assert resp[moving].max() < 0.2 * kin[moving].max(), (resp[moving].max(), kin[moving].max())
+    assert resp[moving].max() < 0.08, resp[moving].max()  # (0.05 m; kinematic 0.76 m)
+    assert resp[moving].max() < 0.1 * kin[moving].max(), (resp[moving].max(), kin[moving].max())
+    assert resp[-10:].max() < 0.005  # 10 s after the turn

@@ -148,6 +148,8 @@ class NetMpc:
             # the response state predicted from the commands sent, for ticks given none
             self._resp_x = self.response.rest()
             self._resp_d = np.zeros((n, 4))
+            # the response states of the reference flown by the input targets (SwarmResponse.target)
+            self._target_x = self.response.rest()
         self._problems: dict[tuple, Backend] = {}
         self._local: dict[LocalKey, LocalSolver] = {}  # distributed: local problems by structure
         H = config.horizon
@@ -326,7 +328,7 @@ class NetMpc:
             pin, notes = self._subgraph(act)
             fed = None
             resp = None if resp_in is None else \
-                self.response.tick(act, *resp_in, self._target_ref(u_ref[sel]))
+                self.response.tick(act, *resp_in, self._target_ref(u_ref[sel]), self._target_x)
             if prepared:  # RTI feedback phase only
                 self._switch(prep.problem)
                 fed = prep.problem.feedback(poses[sel], obs, response=resp)
@@ -339,6 +341,10 @@ class NetMpc:
                            obstacles=obs)
         if resp_in is not None:  # the open-loop prediction of the state the next tick sees
             self._resp_x, self._resp_d = self.response.step(resp_in[0], res.u, resp_in[1]), resp_in[1]
+            if resp is not None and resp.target is not None:  # ... and the reference's, on its target
+                u_t = np.zeros((n, 6))
+                u_t[act] = resp.target[:, 0]
+                self._target_x[act] = self.response.step(self._target_x, u_t, resp_in[1])[act]
         return res
 
     def _target_ref(self, u_ref: np.ndarray) -> np.ndarray | None:
@@ -437,7 +443,7 @@ class NetMpc:
             prob = self.problem(act, self._subgraph(act)[0])
             x0, xbar, ubar = self._linearisation_point(act, None, xr, ur)
             resp = None if self.response is None else \
-                self.response.tick(act, self._resp_x, self._resp_d, self._target_ref(ur))
+                self.response.tick(act, self._resp_x, self._resp_d, self._target_ref(ur), self._target_x)
             prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0), response=resp)
             self._prepared = _Preparation(act, x_ref, u_ref, xr, prob)
         except Exception:

@@ -172,16 +172,21 @@ class SwarmResponse:
         k = np.linalg.inv(g.T @ g + eps * np.eye(g.shape[0]))
         return k @ g.T, eps * k
 
-    def target(self, act: np.ndarray, f: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
-        """(m, H, 6) the commands U whose actual twist G U + f follows ``u_ref`` (m, H, 6):
-        min |G U + f - u_ref|^2 + eps |U - u_ref|^2 per vehicle. The offset-free MPC's input
-        target (Muske & Badgwell): it leads the reference through the lag and dead time and
-        cancels the estimated disturbance, so that the input cost no longer pulls the vehicle
-        behind its reference; eps only decides the horizon's last commands, which the dead
-        time hides from the twist."""
+    def target(self, act: np.ndarray, x: np.ndarray, d: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
+        """(m, H, 6) the commands U of the vehicles ``act`` whose actual twist G U + f follows
+        ``u_ref`` (m, H, 6): min |G U + f - u_ref|^2 + eps |U - u_ref|^2 per vehicle, f the free
+        response from the *reference's* response states x (n, 4, width) (where the earlier
+        targets have brought the response, NetMpc keeps them) under the disturbance d (n, 4).
+        The offset-free MPC's input target (Muske & Badgwell): it leads the reference through
+        the lag and dead time and cancels the estimated disturbance, so that the input cost no
+        longer pulls the vehicle behind its reference. It depends on the reference and d only:
+        the vehicle's own transient is the tracking cost's to correct (a target from the
+        measured state would brake every vehicle hard in a scramble). eps only decides the
+        horizon's last commands, which the dead time hides from the twist."""
         m, H = u_ref.shape[:2]
         mf = len(self.free)
         ur = u_ref[..., self.free].reshape(m, H * mf)
+        f = self.free_response(x, d)[act]
         rest = ur - f[..., self.free].reshape(m, H * mf)
         out = np.array(u_ref, float)
         grp = self.group[act]
@@ -230,12 +235,14 @@ class SwarmResponse:
         out[..., list(COLUMN_INPUT)] = f
         return out
 
-    def tick(self, act: np.ndarray, x: np.ndarray, d: np.ndarray, u_ref: np.ndarray | None = None
-             ) -> TickResponse:
+    def tick(self, act: np.ndarray, x: np.ndarray, d: np.ndarray, u_ref: np.ndarray | None = None,
+             x_target: np.ndarray | None = None) -> TickResponse:
         """The prediction of the vehicles ``act`` this tick from the states x (n, 4, width) and d
-        (n, 4); with ``u_ref`` (m, H, 6) of those vehicles, also their input target."""
+        (n, 4); with ``u_ref`` (m, H, 6) of those vehicles, also their input target, from the
+        reference's response states ``x_target`` (n, 4, width; default: at rest)."""
         f = self.free_response(x, d)[act]
-        target = None if u_ref is None else self.target(act, f, u_ref)
+        target = None if u_ref is None else \
+            self.target(act, self.rest() if x_target is None else x_target, d, u_ref)
         return TickResponse(self.groups(act), f, self.free, target)
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
