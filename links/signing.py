@@ -3,17 +3,23 @@
 The key comes from a file or an environment variable, in any of the forms the MAVLink tools use:
 32 raw bytes, 64 hex digits, or a passphrase (key = SHA-256(passphrase), MAVProxy's convention).
 A signed endpoint signs everything it sends and drops — and counts — every incoming packet that
-is unsigned or badly signed (``LinkStats.rx_bad_signature``). MAVSDK has no signing support.
+is unsigned (``LinkStats.rx_unsigned``), signed with another key (``rx_signature_mismatch``), or
+correctly signed but replayed or too old (``rx_replayed``); ``rx_bad_signature`` is their sum.
+The signature is checked before the timestamp is (links.transport's codec): a forged frame can
+never advance a stream's timestamp. The key is never logged. MAVSDK has no signing support.
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import time
 from pathlib import Path
 
 from links.transport import MavEndpoint
+
+log = logging.getLogger(__name__)
 
 SIGNING_EPOCH = 1420070400  # 2015-01-01T00:00:00Z
 DEFAULT_ENV = "MAVLINK_SIGNING_KEY"
@@ -73,3 +79,4 @@ def enable_signing(endpoint: MavEndpoint, key: bytes, link_id: int = 0) -> None:
     s.link_id = link_id & 0xFF
     s.timestamp = signing_timestamp()
     endpoint.require_signing = True
+    log.info("%s: signing enabled (link id %d)", endpoint.address, s.link_id)

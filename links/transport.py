@@ -3,20 +3,36 @@
 One :class:`MavEndpoint` owns one UDP socket and one pymavlink ``MAVLink`` codec object. It is
 either a per-vehicle link (PX4 SITL API port, ``udpin://0.0.0.0:14540``) or a shared one that
 many vehicles talk to (the 14550 GCS convention); either way incoming messages are
-demultiplexed by source system id to the subscribers of that id, and each system's last source
-address is remembered so that replies go back to whichever address that system talks from.
+demultiplexed by source system id to the subscribers of that id, and replies to a system go to
+the address it is pinned to (below).
 
 Every datagram is parsed on its own (UDP preserves message boundaries): garbage, truncated,
 bad-CRC, badly signed and unknown-id packets are counted in :class:`LinkStats` and dropped, never
 raised, so a hostile or noisy link cannot take the commander down.
+
+A system id is pinned to the address (host, port) it was first heard from. Anyone can put any
+system id in a MAVLink header, so a frame carrying a pinned id from another address is dropped
+before any subscriber sees it (``LinkStats.rx_spoofed``, one WARNING per id and address, the
+address listed by :meth:`MavEndpoint.foreign_addresses`), and the commander never learns that
+address as a destination. A vehicle that really moved (PX4 restarted on a new port) is re-pinned
+by a HEARTBEAT from its new address once the pinned one has been silent ``repin_after`` seconds.
+
+With signing on, the codec verifies a frame's signature before it looks at, or keeps, the
+frame's timestamp: pymavlink's own check stores the timestamp first, so one forged frame stamped
+2^48-1 made every genuine frame after it "old". Rejections are counted apart: unsigned
+(``rx_unsigned``), wrong signature (``rx_signature_mismatch``), and a genuine frame replayed or
+too old (``rx_replayed``).
 """
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import hmac
 import logging
 import operator
 import struct
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,6 +47,9 @@ DEFAULT_SRC_COMPONENT = 190  # MAV_COMP_ID_MISSIONPLANNER, what ground stations 
 MessageHandler = Callable[[Any, tuple[str, int]], None]
 _HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, incompat, compat, seq, sys, comp, id (24 bit)
 _FieldPlan = tuple[Callable[[tuple], tuple], list[tuple[int, int, int]], list[int]]
+REPIN_AFTER = 3.0  # s the pinned address must be silent before a system id may move (MAVSDK's lost timeout)
+MAX_FOREIGN = 64  # foreign addresses remembered per system id
+NEW_STREAM_WINDOW = 6_000_000  # 10 us units: a new signed stream may be up to a minute behind us
 
 
 def _x25(buf: bytes) -> int:
@@ -94,7 +113,10 @@ class LinkStats:
     rx_bad: int = 0  # garbage, bad CRC, bad length, bad prefix
     rx_truncated: int = 0  # bytes left over at the end of a datagram
     rx_unknown: int = 0  # message ids the common dialect does not know (PX4 development dialect)
-    rx_bad_signature: int = 0  # unsigned or badly signed while signing is required
+    rx_unsigned: int = 0  # unsigned (MAVLink 1 or 2) while signing is required
+    rx_signature_mismatch: int = 0  # signed, but not with our key (forged, or another key)
+    rx_replayed: int = 0  # correctly signed, but not newer than its stream's last, or too old
+    rx_spoofed: int = 0  # a pinned system id from another address
     rx_foreign: int = 0  # parsed fine but nobody subscribed to that system id
     tx_messages: int = 0
     tx_bytes: int = 0
@@ -102,8 +124,13 @@ class LinkStats:
     unknown_ids: dict[int, int] = field(default_factory=dict)
 
     @property
+    def rx_bad_signature(self) -> int:
+        """Every frame the signing check turned away, whatever the reason."""
+        return self.rx_unsigned + self.rx_signature_mismatch + self.rx_replayed
+
+    @property
     def rx_dropped(self) -> int:
-        return self.rx_bad + self.rx_truncated + self.rx_unknown + self.rx_bad_signature
+        return self.rx_bad + self.rx_truncated + self.rx_unknown + self.rx_bad_signature + self.rx_spoofed
 
 
 class _Codec(mavlink.MAVLink):
@@ -118,15 +145,51 @@ class _Codec(mavlink.MAVLink):
     the offsets once). Only well-formed unsigned MAVLink 2
     frames of known ids on a link without signing take this path; everything else (MAVLink 1,
     signed frames, a signing key set, unknown ids, bad lengths or CRCs) goes to the generated
-    ``decode``, so errors, BAD_DATA and signature checks are pymavlink's own."""
+    ``decode``, so errors and BAD_DATA are pymavlink's own; its signature check is replaced
+    (``check_signature``) and a rejection's reason names why (unsigned, mismatch, replay)."""
 
     _fields: dict[int, _FieldPlan] = {}  # msgid -> how its fields come out of the unpacked tuple
     # msgid -> its fields in wire order, one getter for all (None: not all scalars)
     _scalars: dict[int, operator.attrgetter | None] = {}
 
+    _signature_reject: str | None = None  # why check_signature last said no
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        """MAVLink 2 signing's check in the order the protocol asks: the signature (SHA-256 of
+        key + frame up to the timestamp, first 6 bytes) first; only a frame signed with our key
+        may then be judged by its timestamp, and only an accepted one's timestamp is kept."""
+        s = self.signing
+        assert s.secret_key is not None
+        digest = hashlib.sha256(s.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            self._signature_reject = "mismatch"
+            return False
+        timestamp = int.from_bytes(msgbuf[-12:-6], "little")
+        stream = (msgbuf[-13], srcSystem, srcComponent)  # (link id, system, component)
+        last = s.stream_timestamps.get(stream)
+        stale = timestamp + NEW_STREAM_WINDOW < s.timestamp if last is None else timestamp <= last
+        if stale:
+            self._signature_reject = "replay"
+            return False
+        s.stream_timestamps[stream] = timestamp
+        s.timestamp = max(s.timestamp, timestamp)  # (our next send is stamped after it)
+        return True
+
+    def _decode_signed(self, msgbuf: bytearray) -> Any:
+        self._signature_reject = None
+        try:
+            return super().decode(msgbuf)
+        except mavlink.MAVError as e:
+            if e.message != "Invalid signature":
+                raise
+            why = self._signature_reject or "unsigned"  # (not asked: no signature to check)
+            raise mavlink.MAVError(f"Invalid signature ({why})") from None
+
     def decode(self, msgbuf: bytearray) -> Any:
+        if self.signing.secret_key is not None:
+            return self._decode_signed(msgbuf)
         if msgbuf[0] != mavlink.PROTOCOL_MARKER_V2 or msgbuf[2] & mavlink.MAVLINK_IFLAG_SIGNED \
-                or self.signing.secret_key is not None or msgbuf[1] != len(msgbuf) - 12:
+                or msgbuf[1] != len(msgbuf) - 12:
             return super().decode(msgbuf)
         mid = msgbuf[7] | msgbuf[8] << 8 | msgbuf[9] << 16
         msgtype = mavlink.mavlink_map.get(mid)
@@ -215,6 +278,10 @@ def new_codec(src_system: int = DEFAULT_SRC_SYSTEM, src_component: int = DEFAULT
     return mav
 
 
+def _host_port(addr: tuple) -> str:
+    return f"{addr[0]}:{addr[1]}"
+
+
 def _reset_parser(mav: Any) -> None:
     mav.buf = bytearray()
     mav.buf_index = 0
@@ -237,7 +304,7 @@ class MavEndpoint:
 
     Create with :meth:`open`. ``subscribe(sysid, handler)`` registers ``handler(msg, addr)`` for a
     system (``None`` = every system); ``send(msg, sysid)`` packs through the codec (sequence
-    numbers, signing) and sends to that system's last known address.
+    numbers, signing) and sends to the address that system is pinned to (``peers``).
     """
 
     def __init__(self, address: Address, src_system: int, src_component: int) -> None:
@@ -251,6 +318,10 @@ class MavEndpoint:
         self.require_signing = False
         # taps(raw_message_bytes, incoming) see every accepted message and every send (tlog)
         self.taps: list[Callable[[bytes, bool], None]] = []
+        self.repin_after = REPIN_AFTER
+        self.clock: Callable[[], float] = time.monotonic
+        self._heard: dict[int, float] = {}  # sysid -> when its pinned address last sent it
+        self._foreign: dict[int, dict[tuple[str, int], int]] = {}  # sysid -> foreign address -> frames
 
     # ------------------------------------------------------------------ lifecycle
     @classmethod
@@ -328,10 +399,15 @@ class MavEndpoint:
         st = self.stats
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            if "signature" in str(getattr(msg, "reason", "")):
-                st.rx_bad_signature += 1
-            else:
+            reason = str(getattr(msg, "reason", ""))
+            if "signature" not in reason:
                 st.rx_bad += 1
+            elif "(replay)" in reason:
+                st.rx_replayed += 1
+            elif "(mismatch)" in reason:
+                st.rx_signature_mismatch += 1
+            else:
+                st.rx_unsigned += 1
             return
         if isinstance(msg, mavlink.MAVLink_unknown):
             st.rx_unknown += 1
@@ -341,26 +417,60 @@ class MavEndpoint:
             return
         if self.require_signing and not getattr(msg, "_signed", False):
             # pymavlink accepts unknown ids and (with a callback) some unsigned ones: be strict
-            st.rx_bad_signature += 1
+            st.rx_unsigned += 1
+            return
+        sysid = msg.get_srcSystem()
+        pinned = self.peers.get(sysid)
+        if pinned is not None and pinned != addr and not self._repin(sysid, pinned, addr, msg):
+            st.rx_spoofed += 1
             return
         st.rx_messages += 1
         for tap in self.taps:
             tap(bytes(msg.get_msgbuf()), True)
-        sysid = msg.get_srcSystem()
         handlers = self._handlers.get(sysid, []) + self._handlers.get(None, [])
         if not handlers:
             st.rx_foreign += 1
             return
+        if sysid not in self.peers:
+            log.info("%s: system %d pinned to %s", self.address, sysid, _host_port(addr))
         self.peers[sysid] = addr
+        self._heard[sysid] = self.clock()
         for h in list(handlers):
             try:
                 h(msg, addr)
             except Exception:  # a handler bug must not kill the receive path
                 log.exception("%s: handler failed on %s from %d", self.address, mtype, sysid)
 
+    def _repin(self, sysid: int, pinned: tuple[str, int], addr: tuple[str, int], msg: Any) -> bool:
+        """Whether a frame of ``sysid`` from ``addr``, not its pinned address, may be believed:
+        only an autopilot's HEARTBEAT once the pinned address has been silent ``repin_after`` s,
+        which moves the pin there; anything else is a spoof, logged once per address."""
+        silent = self.clock() - self._heard.get(sysid, -float("inf"))
+        if silent >= self.repin_after and msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS:
+            log.warning("%s: system %d re-pinned from %s to %s (old address silent %.1f s)",
+                        self.address, sysid, _host_port(pinned), _host_port(addr), silent)
+            self.peers[sysid] = addr
+            foreign = self._foreign.get(sysid)
+            if foreign is not None:
+                foreign.pop(addr, None)
+            return True
+        foreign = self._foreign.setdefault(sysid, {})
+        if addr not in foreign:
+            if len(foreign) >= MAX_FOREIGN:  # a spray from many ports: counted, not all remembered
+                return False
+            log.warning("%s: system %d spoofed from %s (pinned to %s): its frames are dropped",
+                        self.address, sysid, _host_port(addr), _host_port(pinned))
+        foreign[addr] = foreign.get(addr, 0) + 1
+        return False
+
+    def foreign_addresses(self, sysid: int) -> dict[tuple[str, int], int]:
+        """Addresses that claimed ``sysid`` while it was pinned elsewhere, with the frames each
+        sent (a copy; for the dashboard)."""
+        return dict(self._foreign.get(sysid, {}))
+
     # ------------------------------------------------------------------ send
     def destination(self, sysid: int | None) -> tuple[str, int] | None:
-        """Where a message for sysid goes: its last source address, else the udpout remote."""
+        """Where a message for sysid goes: its pinned address, else the udpout remote."""
         if sysid is not None and sysid in self.peers:
             return self.peers[sysid]
         if self._remote is not None:

@@ -3,8 +3,9 @@
 ``vehicle.telemetry`` (state, pose in world ENU, ages), ``vehicle.action`` (arm, disarm, takeoff,
 land, rtl, hold, set_mode) and ``vehicle.offboard`` (start, stop, set_velocity_enu, hold). This
 module is the pymavlink backend: a :class:`MavlinkLink` owns one UDP endpoint and its GCS
-heartbeat, and hands out one :class:`MavlinkVehicle` per system id on it. ``links.mavsdk_link``
-implements the same three plugin objects on MAVSDK.
+heartbeat, and hands out one :class:`MavlinkVehicle` per system id on it; the endpoint pins each
+id to its first address and drops other sources claiming it (``MavlinkVehicle.spoofers``).
+``links.mavsdk_link`` implements the same three plugin objects on MAVSDK.
 """
 
 from __future__ import annotations
@@ -368,6 +369,12 @@ class MavlinkVehicle:
         """The endpoint's LinkStats (dropped packets by reason)."""
         return self.link.endpoint.stats
 
+    @property
+    def spoofers(self) -> dict[tuple[str, int], int]:
+        """(host, port) of every other source that claimed this vehicle's system id while it
+        was pinned to its own address, with the frames each sent (all dropped, never answered)."""
+        return self.link.endpoint.foreign_addresses(self.sysid)
+
     async def _shutdown(self) -> None:
         await self.streamer.stop()
         for t in self._tasks:
@@ -387,6 +394,7 @@ class MavlinkLink:
 
     def __init__(self, endpoint: MavEndpoint, swarm: SwarmOrigin, setpoint_rate: float = 20.0) -> None:
         self.endpoint = endpoint
+        endpoint.repin_after = LOST_AFTER  # a vehicle may move address once it counts as lost
         self.swarm = swarm
         self.setpoint_rate = setpoint_rate
         self.vehicles: dict[int, MavlinkVehicle] = {}
