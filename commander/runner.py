@@ -347,6 +347,8 @@ class MissionRunner:
                 "state": st,
                 # the estimator's d (east, north, up, yaw rate: m/s, or m/s^2 for an acceleration kind)
                 "disturbance": None if d is None else [_finite(c) for c in d[i]],
+                # other sources claiming this vehicle's system id (dropped by the link: links/transport.py)
+                "spoofers": sorted(f"{h}:{port}" for h, port in getattr(v, "spoofers", {})),
             })
         return {
             "mission": self.mission.name,

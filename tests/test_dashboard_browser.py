@@ -121,6 +121,11 @@ async def test_page_shows_vehicles_states_and_live_updates(page, demo):
     control.v[1]["disturbance"] = [0.412, -0.05, 0.0, 0.01]
     await wait_for(lambda: _eq(page.inner_text('#vehicles tr[data-id="1"] td.dist'), "0.41, -0.05, 0.00"),
                    timeout=1.0, what="disturbance")
+    # another source claiming vehicle 2's system id (dropped by the link) is shown on its row
+    control.v[2]["spoofers"] = ["127.0.0.1:40999"]
+    row2 = '#vehicles tr[data-id="2"]'
+    await wait_for(lambda: _contains(page.inner_text(row2), "spoofed by 127.0.0.1:40999"), timeout=1.0,
+                   what="spoofers")
 
 
 async def _eq(coro, value):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
+import socket
 
 import numpy as np
 import pytest
@@ -323,3 +324,50 @@ async def test_interrupt_hold_holds_then_lands(tmp_path):
     assert "hold" in states and "land" in states and states.index("hold") < states.index("land")
     held = watch.modes_while("hold")
     assert all("HOLD" in m for m in held.values()) and len(held) == 4, held
+
+
+# ------------------------------------------------------------------ spoofed vehicle ids
+async def test_a_spoofed_system_id_neither_takes_the_vehicle_nor_gets_an_answer(tmp_path):
+    """Another source sends MAVLink 1 HEARTBEATs with vehicle 2's system id and custom mode 0
+    (which once made vehicle 2 "leave OFFBOARD" and landed the whole swarm): the flight goes on,
+    vehicle 2 stays in the mission, the dashboard's status names the source, and nothing is
+    sent to it."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    mission = quick(flight={"phases": [{"name": "form", "duration": 10.0}]})
+    spoofer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    spoofer.bind(("127.0.0.1", 0))
+    spoofer.setblocking(False)
+    port = spoofer.getsockname()[1]
+    seen: dict[str, list] = {}
+
+    async def script(stub, runner):
+        await in_mission(runner, 5)
+        mav = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
+        target = ("127.0.0.1", stub.config.base_port + 1)  # vehicle 2's link on the commander
+        for _ in range(25):
+            spoofer.sendto(bytes(mavlink.MAVLink_heartbeat_message(2, 12, 1, 0, 4, 3)
+                                 .pack(mav, force_mavlink1=True)), target)
+            await asyncio.sleep(0.04)
+        await asyncio.sleep(0.5)
+        seen["status"] = runner.status()["vehicles"]
+
+    try:
+        summary, watch, stub = await fly_stub(mission, tmp_path, script)
+        answered = 0
+        while True:
+            try:
+                spoofer.recv(4096)
+            except BlockingIOError:
+                break
+            answered += 1
+    finally:
+        spoofer.close()
+    assert summary.state == "done" and summary.reason == "mission complete", summary.reason
+    v2 = next(v for v in seen["status"] if v["id"] == 2)
+    assert v2["mode"] == "OFFBOARD" and v2["state"] == "ok", v2
+    assert v2["spoofers"] == [f"127.0.0.1:{port}"], v2["spoofers"]
+    assert all(not v["spoofers"] for v in seen["status"] if v["id"] != 2)
+    assert answered == 0
+    flight = read_flight_log(summary.flight_log)
+    assert not events(flight, 2, "left OFFBOARD")

@@ -58,7 +58,7 @@ class DemoControl:
                              "position": [round(c, 3) for c in v["pos"]], "yaw": v["yaw"],
                              "slot": None if slot is None else [round(c, 3) for c in slot],
                              "error": None if err is None else round(err, 3), "state": v["state"],
-                             "disturbance": v.get("disturbance")})
+                             "disturbance": v.get("disturbance"), "spoofers": v.get("spoofers", [])})
         formation = None
         if self.started and not self.done and errors:
             formation = sum(errors) / len(errors) * 0.6

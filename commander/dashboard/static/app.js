@@ -193,7 +193,8 @@ function renderTable(s) {
     }
     c0.firstChild.style.background = vehicleColor(v.id);  // CSSOM, allowed by the CSP
     cell(tr, 1).innerHTML = `<span class="badge st-${st}">${STATE_LABEL[st] || st}</span>`;
-    cell(tr, 2).textContent = fmt(v.link_age, 1, " s");
+    cell(tr, 2).textContent = fmt(v.link_age, 1, " s") +
+      (v.spoofers && v.spoofers.length ? " ⚠ spoofed by " + v.spoofers.join(", ") : "");
     cell(tr, 3).textContent = v.mode;
     cell(tr, 4).textContent = v.armed ? "armed" : "disarmed";
     cell(tr, 5).textContent = v.landed;
