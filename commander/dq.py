@@ -288,6 +288,11 @@ def from_position_yaw(p: Array, yaw: Array) -> Array:
     return from_pose(p, yaw_quaternion(yaw))
 
 
+def level(x: Array) -> Array:
+    """The pose without its roll and pitch: same position and heading, attitude level."""
+    return from_position_yaw(translation(x), yaw(x))
+
+
 def yaw(x: Array) -> Array:
     """Heading (rotation about +z, ZYX convention) of a pose."""
     w, a, b, c = _parts(x, 4)

@@ -354,3 +354,62 @@ def test_followers_keep_formation_through_a_turn_with_the_response() -> None:
     assert resp[moving].max() < 0.08, resp[moving].max()  # (0.05 m; kinematic 0.76 m)
     assert resp[moving].max() < 0.1 * kin[moving].max(), (resp[moving].max(), kin[moving].max())
     assert resp[-10:].max() < 0.005  # 10 s after the turn
+
+
+# ------------------------------------------------------------------ tilt in the measured poses
+def test_roll_and_pitch_of_the_measured_pose_are_ignored() -> None:
+    """With roll and pitch rates bounded to 0 (a multirotor) the tick from a tilted pose is the
+    tick from its level pose: the tilt is the autopilot's, made to accelerate."""
+    n = 6
+    cfg = MpcConfig()
+    adj, targets = scenario(n)
+    xr, ur = static_reference(targets, cfg.horizon)
+    x = ground_start(targets)
+    tilt = dq.from_pose(np.zeros((n, 3)), np.tile([np.cos(0.2), np.sin(0.2), 0.0, 0.0], (n, 1)))
+    # rolled 23 deg in the body frame: same position and heading
+    np.testing.assert_allclose(dq.translation(dq.mul(x, tilt)), dq.translation(x), atol=1e-12)
+    np.testing.assert_allclose(dq.yaw(dq.mul(x, tilt)), dq.yaw(x), atol=1e-12)
+    seen, level = NetMpc(cfg, adj, np.ones(n)), NetMpc(cfg, adj, np.ones(n))
+    for k in range(5):  # (the plan carries the pose into the next linearisation)
+        a, b = seen.tick(dq.mul(x, tilt), xr, ur, 0.2 * k), level.tick(x, xr, ur, 0.2 * k)
+        assert a.ok and b.ok
+        np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+        x = dq.step(x, b.u, cfg.ts)
+
+
+def _scramble(seed: int, ticks: int = 60) -> float:
+    """Six vehicles from a 3 m take-off grid to the hexagon on the px4 physics, the commander
+    measuring the full attitude (tilted by the acceleration, as PX4's ATTITUDE is), response-aware
+    with the RTI split: the largest slot error after ``ticks``."""
+    n, ts, dt = 6, 0.2, 0.01
+    ang = np.pi / 3 * np.arange(n)
+    targets = np.stack([2 * np.cos(ang), 2 * np.sin(ang), np.full(n, 10.0)], axis=1)
+    cfg = MpcConfig(horizon=15, ts=ts, d_min=1.0, d_max=50.0, z_min=0.0)
+    mpc = NetMpc(cfg, np.ones((n, n)) - np.eye(n), np.ones(n), response=[PX4] * n)
+    est = SwarmEstimator([PX4] * n, EstimatorSpec(enabled=True), ts)
+    prof = dataclasses.replace(PROFILES["px4"], pos_noise=0.0, vel_noise=0.0, att_noise=0.0)
+    rng = np.random.default_rng(seed)
+    spawn = np.array([[3.0 * (i % 3), 3.0 * (i // 3), 2.5] for i in rng.permutation(n)])
+    ph = Physics(spawn, np.zeros(n), prof, seed=seed)
+    ph.frozen[:], ph.ground[:] = False, 0.0
+    xr, ur = static_reference(targets, cfg.horizon)
+    u = np.zeros((n, 6))
+    for k in range(ticks):
+        est.update(u[:, [3, 4, 5, 2]], np.concatenate([ph.v, ph.wz[:, None]], axis=1), 0.0, ts)
+        xs, d = estimator_state(est)
+        r = mpc.tick_prepared(ph.truth(), k * ts, None, xs, d) if k else \
+            mpc.tick(ph.truth(), xr, ur, 0.0, response_state=xs, disturbance=d)
+        assert r.ok, r.status
+        mpc.prepare(xr, ur)
+        u = r.u
+        ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
+        for _ in range(round(ts / dt)):
+            ph.step(dt)
+    return float(np.linalg.norm(ph.pos - targets, axis=1).max())
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_a_tilting_scramble_converges(seed: int) -> None:
+    """Kept in the pose, the tilt of these two take-off orders sent yaw spinning and the swarm
+    apart (17 m after 12 s); level, both settle."""
+    assert _scramble(seed) < 0.1

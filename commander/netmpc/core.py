@@ -320,6 +320,13 @@ class NetMpc:
                 act = np.flatnonzero(active)
             if act.size == 0:
                 return self._fail(t0, active, "no vehicle with a valid pose")
+            if self.cfg.tilt_rate_max == 0.0:
+                # a multirotor's roll and pitch are its autopilot's, made to accelerate: the model
+                # cannot change them, and kept in the pose they turn the DQ error's translation part
+                # (1/2 x* t x) into a tilted frame, which yaw then chases (a px4 scramble at 25 deg
+                # of tilt diverged to 17 m). The heading and the position are what is controlled
+                poses = poses.copy()
+                poses[act] = dq.level(poses[act])
             sel = _selector(act, n)
             prep, self._prepared = self._prepared, None
             prepared = prep is not None and prep.matches(act, x_ref, u_ref)  # (refs checked by prepare)
