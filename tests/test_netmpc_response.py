@@ -17,6 +17,7 @@ from commander.netmpc.condensed import CondensedBackend
 from commander.netmpc.model import VehicleModel
 from commander.netmpc.problem import layout_for
 from commander.netmpc.response import SwarmResponse, TickResponse, axis_prediction, estimator_state
+from commander.netmpc.safety import SeparationFilter
 from sim_stub.config import PROFILES, PX4_XY, PX4_YAW, PX4_Z
 from sim_stub.physics import Physics
 
@@ -413,3 +414,37 @@ def test_a_tilting_scramble_converges(seed: int) -> None:
     """Kept in the pose, the tilt of these two take-off orders sent yaw spinning and the swarm
     apart (17 m after 12 s); level, both settle."""
     assert _scramble(seed) < 0.1
+
+
+# ------------------------------------------------------------------ the separation filter's look-ahead
+def _head_on(preview: bool, speed: float = 3.0) -> float:
+    """Two vehicles commanded straight at each other at ``speed`` every tick, through the
+    separation filter alone, on the px4 physics: the closest they come."""
+    n, ts, H, dt = 2, 0.2, 15, 0.01
+    resp = SwarmResponse([PX4] * n, ts, H, free=[2, 3, 4, 5])
+    est = SwarmEstimator([PX4] * n, EstimatorSpec(enabled=True), ts)
+    filt = SeparationFilter(n, 1.0, np.array([5.0, 5.0, 3.0]), 2.5, 5.0, ts)
+    prof = dataclasses.replace(PROFILES["px4"], pos_noise=0.0, vel_noise=0.0, att_noise=0.0)
+    ph = Physics(np.array([[-8.0, 0.0, 5.0], [8.0, 0.0, 5.0]]), np.zeros(n), prof, seed=0)
+    ph.frozen[:], ph.ground[:] = False, 0.0
+    want = np.array([[speed, 0.0, 0.0], [-speed, 0.0, 0.0]])
+    v, closest = np.zeros((n, 3)), np.inf
+    for _ in range(40):
+        sent = np.concatenate([v, np.zeros((n, 1))], axis=1)
+        est.update(sent, np.concatenate([ph.v, ph.wz[:, None]], axis=1), 0.0, ts)
+        xs, d = estimator_state(est)
+        ahead = resp.preview(np.arange(n), resp.free_response(xs, d)) if preview else None
+        v = filt(ph.pos.copy(), want, None, None, ahead)
+        ph.v_cmd[:] = v
+        for _ in range(round(ts / dt)):
+            ph.step(dt)
+            closest = min(closest, float(np.linalg.norm(ph.pos[0] - ph.pos[1])))
+    return closest
+
+
+def test_separation_filter_looks_past_the_response_lag() -> None:
+    """A command barely moves a PX4 vehicle within its tick (dead time, lag): the filter's rows
+    on the next tick's straight displacement let two vehicles closing at 6 m/s meet; over the
+    response's look-ahead they stop at d_min."""
+    assert _head_on(False) < 0.5  # (1 cm)
+    assert _head_on(True) > 0.95  # (0.985 m)

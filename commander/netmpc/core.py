@@ -345,7 +345,7 @@ class NetMpc:
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
         res = self._result(t0, act, sel, active, poses[sel], sol, notes, prepared=fed is not None,
-                           obstacles=obs)
+                           obstacles=obs, response=resp)
         if resp_in is not None:  # the open-loop prediction of the state the next tick sees
             self._resp_x, self._resp_d = self.response.step(resp_in[0], res.u, resp_in[1]), resp_in[1]
             if resp is not None and resp.target is not None:  # ... and the reference's, on its target
@@ -484,8 +484,9 @@ class NetMpc:
 
     def _result(self, t0: float, act: np.ndarray, sel: np.ndarray | slice, active: np.ndarray,
                 poses: np.ndarray, sol: dict[str, Any], notes: list[str], prepared: bool,
-                obstacles: np.ndarray | None = None) -> TickResult:
-        """``sel``: ``act``, or a slice of every vehicle when all are active."""
+                obstacles: np.ndarray | None = None, response: TickResponse | None = None) -> TickResult:
+        """``sel``: ``act``, or a slice of every vehicle when all are active; ``response``: the
+        tick's prediction, whose look-ahead the separation filter then uses (safety.py)."""
         n = self.n
         if not sol["ok"]:
             self._pvalid[act] = False
@@ -503,7 +504,8 @@ class NetMpc:
                 self._filters[m] = self._filter(m)
             try:
                 positions = self._point_functions(m)[1](poses)[0]
-                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3], obstacles)
+                preview = None if response is None else self.response.preview(act, response.f)
+                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3], obstacles, preview)
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
                 u[sel, 3:] = 0.0

@@ -13,6 +13,7 @@ s -> s + S f (condensed.py). Roll and pitch rates stay 0 (a multirotor's tilt is
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -143,6 +144,14 @@ class SwarmResponse:
                 self.maps.append(self._map(self.axes[i]))
             self.group[i] = keys[key]
         self.inverses = [self._inverse(g, target_weight) for g in self.maps]
+        # the separation filter's look-ahead (safety.py): K ticks, past the slowest dead time and
+        # fast lag of the translation axes, and each vehicle's displacement per unit command held
+        # over them, ts sum_{i<K} s_i with s_i = sum_{j<=i} g_j the step response's period means
+        lag = max(m.delay + m.tau for row in models for m in row[:3])
+        self.lookahead = int(min(max(math.ceil(lag / ts) + 1, 1), horizon))
+        k = self.lookahead
+        self.preview_gain = np.array([[ts * np.cumsum(p.g[:k]).sum() for p in row[:3]] for row in self.axes])
+        self._ts = ts
         # free response per column, padded to the widest state: f[v, k, c] = O[v, c, k] . x[v, c] + gam d
         self._o = np.zeros((self.n, 4, horizon, self.width))
         self._gamma = np.zeros((self.n, 4, horizon))
@@ -197,6 +206,12 @@ class SwarmResponse:
             sub[..., self.free] = (rest[rows] @ kg.T + ur[rows] @ ke.T).reshape(len(rows), H, mf)
             out[rows] = sub
         return out
+
+    def preview(self, act: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """(F (m, 3), S (m, 3), K) of the vehicles ``act`` with the free response f (m, H, 6):
+        over the next K ticks a command v held moves each by F + S v (world ENU)."""
+        k = self.lookahead
+        return self._ts * f[:, :k, 3:].sum(axis=1), self.preview_gain[act], k
 
     def groups(self, act: np.ndarray) -> list[tuple[np.ndarray | slice, np.ndarray]]:
         """[(rows of the active vehicles, G)] per distinct G among ``act`` (a slice when one for all)."""

@@ -25,7 +25,15 @@ Obstacles (spheres [x, y, z, r]: vehicles outside the problem, on stale data or 
 pilot) get the same condition for one moving vehicle, h = |p_a - c| - r:
 -u^T D_a >= -rate Ts max(h, 0) with u = (p_a - c) / |p_a - c|.
 
-Zero velocities meet every row, so the QP is always feasible in exact arithmetic. The MPC's
+With a vehicle response (response.py: a lag and a dead time between the command and the
+vehicle's velocity) a tick's command barely moves the vehicle within that tick: its straight
+displacement is mostly the free response. The rows then look ahead K ticks, over which the
+command held moves each vehicle by D = F + S v (F the free response's displacement, S the
+command's, per axis: SwarmResponse.preview), and ask h after K ticks >= (1 - rate Ts)^K h:
+
+    u^T (D_a - D_b) >= -(1 - (1 - rate Ts)^K) max(h, 0).
+
+Zero velocities meet every row without a response, so the QP is always feasible in exact arithmetic. The MPC's
 plan is left as it is; the next tick re-plans from where the vehicles are. One small sparse
 QP over the 3 n velocities; when the MPC's velocities already satisfy every row (the
 steady state) it is not solved.
@@ -99,10 +107,14 @@ class SeparationFilter:
         self.solves = 0  # ticks on which the MPC's velocities had to be changed
 
     def __call__(self, p: np.ndarray, v: np.ndarray, w: np.ndarray | None = None,
-                 obstacles: np.ndarray | None = None) -> np.ndarray:
+                 obstacles: np.ndarray | None = None,
+                 preview: tuple[np.ndarray, np.ndarray, int] | None = None) -> np.ndarray:
         """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min and each vehicle out of
         the ``obstacles`` (k, 4) spheres [x, y, z, r] (None: none); ``p`` (n, 3) positions, ``w``
-        (n, 3) the angular velocities sent with them (None: no vehicle turns)."""
+        (n, 3) the angular velocities sent with them (None: no vehicle turns). ``preview``
+        (F (n, 3), S (n, 3), K): the vehicles' response over K ticks (module docstring)."""
+        if preview is not None:
+            return self._ahead(p, v, obstacles, *preview)
         n, ts = self.n, self.ts
         v0 = np.minimum(np.maximum(v, self._vmin), self.vmax)
         d = p.take(self._a, 0) - p.take(self._b, 0)
@@ -154,6 +166,39 @@ class SeparationFilter:
             rb = np.concatenate([rb, b[turn], oa[oturn]])
             lim = np.concatenate([lim, bound[turn], obound[oturn]])
 
+        return self._solve(v0, ca, cb, ra, rb, lim)
+
+    def _ahead(self, p: np.ndarray, v: np.ndarray, obstacles: np.ndarray | None, free: np.ndarray,
+               gain: np.ndarray, k: int) -> np.ndarray:
+        """The filter with the response's look-ahead: rows on the displacement over ``k`` ticks,
+        D = free + gain v, in m/s of that displacement's mean (the rows' units without one)."""
+        horizon = k * self.ts
+        v0 = np.minimum(np.maximum(v, self._vmin), self.vmax)
+        decay = (1.0 - (1.0 - min(self.rate * self.ts, 1.0)) ** k) / horizon  # 1/s: rate's analogue
+        # the farthest any vehicle can move in the look-ahead, for the pairs worth a row
+        far = np.sqrt(np.vecdot(free, free)) + np.sqrt(np.vecdot(gain * self.vmax, gain * self.vmax))
+        d = p.take(self._a, 0) - p.take(self._b, 0)
+        dist = np.sqrt(np.vecdot(d, d))
+        obs = None if obstacles is None or not len(obstacles) else _obstacle_gaps(p, obstacles)
+        near = np.flatnonzero(dist < (self.d_min or 0.0) + far.take(self._a) + far.take(self._b))
+        a, b = self._a[near], self._b[near]
+        unit = d[near] / np.maximum(dist[near], 1e-9)[:, None]
+        bound = decay * np.maximum(dist[near] - self.d_min, 0.0) if self.d_min is not None else dist[near]
+        oa, ounit, obound = np.zeros(0, int), np.zeros((0, 3)), np.zeros(0)
+        if obs is not None:
+            gap, towards = obs
+            oa, oo = np.nonzero(gap < far[:, None])
+            ounit, obound = towards[oa, oo], decay * np.maximum(gap[oa, oo], 0.0)
+        # closing over the look-ahead: -u^T (D_a - D_b) / horizon <= bound, D = free + gain v
+        ca = np.concatenate([-unit * gain[a], -ounit * gain[oa]]) / horizon
+        cb = np.concatenate([unit * gain[b], np.zeros_like(ounit)]) / horizon
+        lim = np.concatenate([bound + np.vecdot(unit, free[a] - free[b]) / horizon,
+                              obound + np.vecdot(ounit, free[oa]) / horizon])
+        return self._solve(v0, ca, cb, np.concatenate([a, oa]), np.concatenate([b, oa]), lim)
+
+    def _solve(self, v0: np.ndarray, ca: np.ndarray, cb: np.ndarray, ra: np.ndarray, rb: np.ndarray,
+               lim: np.ndarray) -> np.ndarray:
+        """The velocities nearest v0 meeting ca^T v[ra] + cb^T v[rb] <= lim (working-set Clarabel)."""
         def excess(x: np.ndarray) -> np.ndarray:
             return np.vecdot(ca, x[ra]) + np.vecdot(cb, x[rb]) - lim
 
@@ -180,7 +225,8 @@ class SeparationFilter:
             if not over.any():
                 return out
             working |= over
-        # zero velocities meet every row: the vehicles of the rows hover
+        # zero velocities meet every row (without a response; with one, they brake hardest): the
+        # vehicles of the rows hover
         log.warning("separation filter found no velocities meeting every row (Clarabel: %s, %d rows "
                     "working): the vehicles of its rows hover", sol.status, int(working.sum()))
         out = v0.copy()
