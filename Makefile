@@ -22,14 +22,18 @@ $(CHROMIUM):
 demo: $(STAMP)
 	$(BIN)/swarm demo
 
+# Two pytest workers (pytest-xdist): the flights mostly wait on simulated time, so two run side by
+# side on a 2-core machine in about half the serial time; WORKERS=0 runs the suite in one process.
+WORKERS ?= 2
+
 test: $(STAMP) $(CHROMIUM)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(WORKERS)
 
 # The fast tier while developing: everything but the whole-mission flights (pytest -m flight).
 check: $(STAMP) $(CHROMIUM)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not flight"
+	$(BIN)/python -m pytest -q -n $(WORKERS) -m "not flight"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
