@@ -267,8 +267,15 @@ async def demo(
 
 
 # ---------------------------------------------------------------------------- CLI
+def outcome(s: Summary) -> str:
+    """The flight's ending in a word: a mission a failsafe or the operator ended is not "done"."""
+    if s.state == "done" and s.failsafe:
+        return "interrupted" if s.failsafe == "interrupted by the operator" else "ended by a failsafe"
+    return s.state
+
+
 def _print_summary(s: Summary) -> None:
-    print(f"mission {s.mission}: {s.state} ({s.reason})")
+    print(f"mission {s.mission}: {outcome(s)} ({s.reason})")
     if s.failsafe and s.failsafe != s.reason:
         print(f"  ended by: {s.failsafe}")
     print(f"  ticks {s.ticks}, deadline misses {s.deadline_misses}, solver failures {s.solver_failures}")

@@ -84,3 +84,21 @@ def test_signing_key_problems(tmp_path):
     # MAVSDK cannot sign: refused up front rather than flying unsigned
     one_line_error(swarm("fly", QUICK, "--link", "mavsdk", "--signing-key", str(key),
                          "--connect", f"udpin://127.0.0.1:{free_ports(1)[0]}"), "signing")
+
+
+@pytest.mark.parametrize(("state", "failsafe", "word", "code"), [
+    ("done", "", "done", 0),
+    ("done", "5 consecutive deadline misses", "ended by a failsafe", 1),
+    ("done", "interrupted by the operator", "interrupted", 130),
+    ("aborted", "", "aborted", 1),
+])
+def test_the_summary_and_exit_status_name_how_the_flight_ended(capsys, state, failsafe, word, code) -> None:
+    """A mission a failsafe ended is not reported "done" (nor exits 0)."""
+    from commander.flight import _print_summary, exit_status
+    from commander.runner import Summary
+
+    s = Summary("hexagon", state, failsafe or "mission complete", 82, 15, 0, "flight.jsonl", None,
+                failsafe=failsafe)
+    _print_summary(s)
+    assert capsys.readouterr().out.splitlines()[0] == f"mission hexagon: {word} ({s.reason})"
+    assert exit_status(s) == code
