@@ -134,9 +134,12 @@ async def test_a_solve_past_its_deadline_holds_and_its_late_answer_is_dropped():
         ct.deadline = 1e-4  # no solve is that fast
         out = await ct.run(snaps, xr, ur, 0.0)
         assert out.deadline_miss and out.result is None and out.setpoints[1][0] == (0.0, 0.0, 0.0)
-        assert ct.deadline_misses == 1 and ct._proc.busy  # the solve goes on in the solver
-        late = await ct.run(snaps, xr, ur, 0.2)  # still busy: no second request is queued
-        assert late.deadline_miss and ct.deadline_misses == 2
+        # the solve goes on in the solver (whether it is still busy now is a race with a 1-vehicle
+        # solve of ~1 ms: the suite's load decides it); the next tick misses too, and the late
+        # answer never becomes a tick's setpoints
+        assert ct.deadline_misses == 1
+        late = await ct.run(snaps, xr, ur, 0.2)
+        assert late.deadline_miss and ct.deadline_misses == 2 and late.setpoints[1][0] == (0.0, 0.0, 0.0)
         for _ in range(200):
             if not ct._proc.busy:
                 break
