@@ -323,8 +323,9 @@ class NetMpc:
             if self.cfg.tilt_rate_max == 0.0:
                 # a multirotor's roll and pitch are its autopilot's, made to accelerate: the model
                 # cannot change them, and kept in the pose they turn the DQ error's translation part
-                # (1/2 x* t x) into a tilted frame, which yaw then chases (a px4 scramble at 25 deg
-                # of tilt diverged to 17 m). The heading and the position are what is controlled
+                # (1/2 x* t x) into a tilted frame, which yaw then chases (response-aware scrambles on
+                # the px4 stub's tilting physics diverged to 17 m in 3 of 12 take-off orders). The
+                # heading and the position are what is controlled
                 poses = poses.copy()
                 poses[act] = dq.level(poses[act])
             sel = _selector(act, n)

@@ -189,9 +189,8 @@ class SwarmResponse:
         The offset-free MPC's input target (Muske & Badgwell): it leads the reference through
         the lag and dead time and cancels the estimated disturbance, so that the input cost no
         longer pulls the vehicle behind its reference. It depends on the reference and d only:
-        the vehicle's own transient is the tracking cost's to correct (a target from the
-        measured state would brake every vehicle hard in a scramble). eps only decides the
-        horizon's last commands, which the dead time hides from the twist."""
+        the vehicle's own transient is the tracking cost's to correct, not the input cost's.
+        eps only decides the horizon's last commands, which the dead time hides from the twist."""
         m, H = u_ref.shape[:2]
         mf = len(self.free)
         ur = u_ref[..., self.free].reshape(m, H * mf)
