@@ -33,10 +33,10 @@ command's, per axis: SwarmResponse.preview), and ask h after K ticks >= (1 - rat
 
     u^T (D_a - D_b) >= -(1 - (1 - rate Ts)^K) max(h, 0).
 
-Zero velocities meet every row without a response, so the QP is always feasible in exact arithmetic. The MPC's
-plan is left as it is; the next tick re-plans from where the vehicles are. One small sparse
-QP over the 3 n velocities; when the MPC's velocities already satisfy every row (the
-steady state) it is not solved.
+Zero velocities meet every row without a response, so the QP is always feasible in exact
+arithmetic. The MPC's plan is left as it is; the next tick re-plans from where the vehicles
+are. One small sparse QP over the 3 n velocities; when the MPC's velocities already satisfy
+every row (the steady state) it is not solved.
 """
 
 from __future__ import annotations
