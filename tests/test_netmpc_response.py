@@ -448,3 +448,53 @@ def test_separation_filter_looks_past_the_response_lag() -> None:
     response's look-ahead they stop at d_min."""
     assert _head_on(False) < 0.5  # (1 cm)
     assert _head_on(True) > 0.95  # (0.985 m)
+
+
+# ------------------------------------------------------------------ a wind step
+def _wind_step(mode: str) -> tuple[float, float | None, float]:
+    """The hexagon held on the realistic profile's physics (noise on, no gusts), measured as the
+    commander measures (position and velocity noise), a 3 m/s wind switched on after 15 s:
+    (largest horizontal error after it, s until it is last above 5 cm, mean of the last 5 s).
+    ``mode``: "estimator" (response + disturbance), "response" alone, or "kinematic"."""
+    from commander.mission import load_mission
+
+    m = load_mission("hexagon", None if mode == "kinematic" else "missions/responses/stub-realistic.yaml")
+    cfg = m.mpc_config(backend="qp")
+    models = None if m.response is None else [m.response.enu_axes(s) for s in m.ids]
+    mpc = NetMpc(cfg, m.graph.adjacency, m.graph.pinned, ids=m.ids, response=models)
+    est = SwarmEstimator.for_mission(m) if mode == "estimator" else None
+    calm = dataclasses.replace(PROFILES["realistic"], wind=(0.0, 0.0, 0.0), wind_gust=0.0)
+    xr, ur = m.reference(0.0, cfg.horizon, cfg.ts)
+    slots = dq.translation(xr[:, 0])
+    ph = Physics(slots.copy(), np.zeros(m.n), calm, seed=2)
+    ph.frozen[:], ph.ground[:] = False, 0.0
+    u, errs, step = np.zeros((m.n, 6)), [], 75
+    for k in range(200):
+        if k == step:
+            ph.profile = dataclasses.replace(calm, wind=(3.0, 0.0, 0.0))
+        xs = d = None
+        if est is not None:
+            est.update(u[:, [3, 4, 5, 2]], np.column_stack([ph.v + ph.noise_v, ph.wz]), 0.0, cfg.ts)
+            xs, d = estimator_state(est)
+        r = mpc.tick(dq.from_pose(ph.pos + ph.noise_p, ph.attitude()), xr, ur, k * cfg.ts,
+                     response_state=xs, disturbance=d)
+        assert r.ok, r.status
+        u = r.u
+        ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
+        for _ in range(20):
+            ph.step(0.01)
+        errs.append(float(np.linalg.norm((ph.pos - slots)[:, :2], axis=1).max()))
+    after = np.array(errs[step:])
+    above = np.flatnonzero(after >= 0.05)
+    return float(after.max()), None if not above.size else (above[-1] + 1) * cfg.ts, float(after[-25:].mean())
+
+
+def test_a_wind_step_is_absorbed_by_the_disturbance_estimate() -> None:
+    """With the estimator the swarm is back within 5 cm a few seconds after a 3 m/s wind step
+    (measured: 7.8 cm at most, the last tick above 5 cm 3.6 s after the step) and holds ~2 cm;
+    without it the wind's offset stays (response alone 14 cm, kinematic 10 cm)."""
+    peak, back, steady = _wind_step("estimator")
+    assert peak < 0.1 and back is not None and back < 5.0 and steady < 0.03, (peak, back, steady)
+    for mode in ("response", "kinematic"):
+        other = _wind_step(mode)
+        assert other[2] > 0.06 and other[2] > 2.5 * steady, (mode, other)
