@@ -68,15 +68,22 @@ def signing_timestamp(now: float | None = None) -> int:
     return int(max(0.0, now - SIGNING_EPOCH) * 100_000)
 
 
-def enable_signing(endpoint: MavEndpoint, key: bytes, link_id: int = 0) -> None:
-    """Sign everything sent on the endpoint; drop (and count) unsigned / badly signed input."""
+def sign_with(mav, key: bytes, link_id: int = 0, sign_outgoing: bool = True):
+    """Set a pymavlink MAVLink codec's signing state: the key, its link id, the timestamp from
+    now; returns that state (pymavlink's MAVLinkSigning)."""
     if len(key) != 32:
         raise SigningError(f"signing key must be 32 bytes, got {len(key)}")
-    s = endpoint.mav.signing
+    s = mav.signing
     s.secret_key = key
-    s.sign_outgoing = True
-    s.allow_unsigned_callback = None
+    s.sign_outgoing = sign_outgoing
     s.link_id = link_id & 0xFF
     s.timestamp = signing_timestamp()
+    return s
+
+
+def enable_signing(endpoint: MavEndpoint, key: bytes, link_id: int = 0) -> None:
+    """Sign everything sent on the endpoint; drop (and count) unsigned / badly signed input."""
+    s = sign_with(endpoint.mav, key, link_id)
+    s.allow_unsigned_callback = None
     endpoint.require_signing = True
     log.info("%s: signing enabled (link id %d)", endpoint.address, s.link_id)

@@ -1,8 +1,12 @@
-"""Free UDP ports on 127.0.0.1 for tests (never the real PX4 ports, never colliding)."""
+"""Tests over real sockets: free UDP ports on 127.0.0.1 (never the real PX4 ports, never
+colliding) and waiting for what arrives over them."""
 
 from __future__ import annotations
 
+import asyncio
 import socket
+import time
+from collections.abc import Callable
 
 
 def free_ports(n: int) -> list[int]:
@@ -37,3 +41,13 @@ def free_port_block(n: int) -> int:
             for t in socks:
                 t.close()
     raise RuntimeError("no free port block")
+
+
+async def eventually(pred: Callable[[], bool], timeout: float = 3.0) -> bool:
+    """Whether ``pred()`` holds within ``timeout`` s (polled every 20 ms)."""
+    t = time.monotonic() + timeout
+    while time.monotonic() < t:
+        if pred():
+            return True
+        await asyncio.sleep(0.02)
+    return pred()

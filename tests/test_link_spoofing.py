@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 import pytest
-from netutil import free_ports
+from netutil import eventually, free_ports
 from pymavlink.dialects.v20 import common as mavlink
 
 import links
-from links.signing import decode_key, enable_signing, signing_timestamp
+from links.signing import decode_key, enable_signing, sign_with, signing_timestamp
 from links.transport import MavEndpoint
 
 HOME = (47.397742, 8.545594, 488.0)
@@ -39,10 +39,7 @@ class Peer(asyncio.DatagramProtocol):
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.mav.robust_parsing = True
         if key is not None:
-            self.mav.signing.secret_key = key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.link_id = 1
-            self.mav.signing.timestamp = signing_timestamp()
+            sign_with(self.mav, key, link_id=1)
         self.p_ned = p_ned
         self.paused = False
         self.received = 0
@@ -141,15 +138,6 @@ def spoofed_odometry() -> mavlink.MAVLink_odometry_message:
 
 def spoofed_local_position() -> mavlink.MAVLink_local_position_ned_message:
     return mavlink.MAVLink_local_position_ned_message(0, 100.0, -80.0, -40.0, 3.0, 3.0, 0.0)
-
-
-async def eventually(pred, timeout: float = 3.0) -> bool:
-    t = time.monotonic() + timeout
-    while time.monotonic() < t:
-        if pred():
-            return True
-        await asyncio.sleep(0.02)
-    return pred()
 
 
 async def connected(url: str, sysids: list[int]) -> links.MavlinkLink:
@@ -317,10 +305,7 @@ class SignedSender:
         self.sock.bind((LOOPBACK, 0))
         self.target = (LOOPBACK, target_port)
         self.mav = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
-        self.mav.signing.secret_key = key
-        self.mav.signing.sign_outgoing = True
-        self.mav.signing.link_id = 1
-        self.mav.signing.timestamp = signing_timestamp()
+        sign_with(self.mav, key, link_id=1)
 
     def frame(self) -> bytes:
         buf = bytes(mavlink.MAVLink_heartbeat_message(2, 12, 1, OFFBOARD, 4, 3).pack(self.mav))

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from netutil import free_port_block
+from netutil import eventually, free_port_block
 
 import links
 from commander import dq
@@ -257,9 +257,9 @@ async def test_denied_command_and_silent_port_timeout_and_garbage():
             assert not v.telemetry.stale(0.3)
             await stub.sleep(cfg.boot_time)
             await v.action.arm()  # still commanding fine
-            assert await _wait(lambda: v.telemetry.armed and stub.vehicles[0].armed)
+            assert await eventually(lambda: v.telemetry.armed and stub.vehicles[0].armed)
             await v.action.disarm()
-            assert await _wait(lambda: not v.telemetry.armed and not stub.vehicles[0].armed)
+            assert await eventually(lambda: not v.telemetry.armed and not stub.vehicles[0].armed)
         finally:
             await v.close()
         s.close()
@@ -290,15 +290,6 @@ async def test_denied_command_and_silent_port_timeout_and_garbage():
         silent.close()
 
 
-async def _wait(pred, timeout: float = 2.0) -> bool:
-    t = time.monotonic() + timeout
-    while time.monotonic() < t:
-        if pred():
-            return True
-        await asyncio.sleep(0.02)
-    return False
-
-
 async def test_shared_gcs_endpoint_demultiplexed_by_sysid():
     """All vehicles also stream to one GCS port (the 14550 convention): one endpoint, 3 vehicles."""
     gcs = free_port_block(1)
@@ -316,7 +307,7 @@ async def test_shared_gcs_endpoint_demultiplexed_by_sysid():
             await stub.sleep(cfg.boot_time)
             v3 = swarm.by_id(3)
             await v3.action.arm()
-            assert await _wait(lambda: stub.vehicles[2].armed and v3.telemetry.armed)
+            assert await eventually(lambda: stub.vehicles[2].armed and v3.telemetry.armed)
             assert not stub.vehicles[0].armed and not stub.vehicles[1].armed
             await v3.action.disarm()
         finally:

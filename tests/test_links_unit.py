@@ -20,7 +20,7 @@ import links
 from commander import dq
 from links import frames
 from links.commands import CommandDenied, CommandRejected, CommandTimeout
-from links.signing import decode_key, enable_signing, load_key
+from links.signing import decode_key, enable_signing, load_key, sign_with
 from links.state import decode_px4_mode, encode_px4_mode
 from links.transport import LinkError, MavEndpoint, parse_address
 
@@ -45,10 +45,7 @@ class FakePx4(asyncio.DatagramProtocol):
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.mav.robust_parsing = True
         if key is not None:
-            self.mav.signing.secret_key = key
-            self.mav.signing.sign_outgoing = sign
-            self.mav.signing.link_id = 1
-            self.mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+            sign_with(self.mav, key, link_id=1, sign_outgoing=sign)
         self.p = np.array(local_ned, dtype=float)
         self.origin = origin
         self.results: dict[int, list[int]] = {}  # command -> results to answer, in order (last repeats)
