@@ -208,20 +208,36 @@ def test_rti_feedback_takes_the_measured_response_state():
 
 
 # ------------------------------------------------------------------ closed loop on the stub's physics
+def _airborne(spawn: np.ndarray, profile: object = "px4", seed: int = 0, **over: object) -> Physics:
+    """The stub's physics of vehicles in the air at ``spawn`` (n, 3), noise off unless ``over``
+    sets it (a profile name or a Profile, fields replaced by ``over``)."""
+    base = PROFILES[profile] if isinstance(profile, str) else profile
+    quiet = {"pos_noise": 0.0, "vel_noise": 0.0, "att_noise": 0.0} if isinstance(profile, str) else {}
+    ph = Physics(np.asarray(spawn, float), np.zeros(len(spawn)), dataclasses.replace(base, **(quiet | over)),
+                 seed=seed)
+    ph.frozen[:], ph.ground[:] = False, 0.0
+    return ph
+
+
+def _fly_period(ph: Physics, u: np.ndarray, ts: float, dt: float = 0.01) -> None:
+    """The commands u (n, 6) held over one control period, at the stub's physics step."""
+    ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
+    for _ in range(round(ts / dt)):
+        ph.step(dt)
+
+
 def _fly(response: bool, wind: tuple[float, float, float] = (0.0, 0.0, 0.0), use_d: bool = True,
          ticks: int = 150) -> tuple[np.ndarray, np.ndarray]:
     """A triangle flown on the px4 profile's physics (no noise), the estimator fed the true
     velocity: (max position error per tick, the estimator's final d)."""
-    n, dt = 3, 0.01
+    n = 3
     ang = 2 * np.pi * np.arange(n) / n
     targets = np.stack([4 * np.cos(ang), 4 * np.sin(ang), np.full(n, 8.0)], axis=1)
     cfg = MpcConfig(horizon=15, ts=0.2, d_min=1.0, d_max=None)
     models = [PX4] * n
     mpc = NetMpc(cfg, np.ones((n, n)) - np.eye(n), np.ones(n), response=models if response else None)
     est = SwarmEstimator(models, EstimatorSpec(enabled=True), cfg.ts)
-    prof = dataclasses.replace(PROFILES["px4"], pos_noise=0.0, vel_noise=0.0, att_noise=0.0, wind=wind)
-    ph = Physics(targets + np.array([6.0, -3.0, -3.0]), np.zeros(n), prof, seed=0)
-    ph.frozen[:] = False
+    ph = _airborne(targets + np.array([6.0, -3.0, -3.0]), wind=wind)
     xr, ur = static_reference(targets, cfg.horizon)
     u, errs = np.zeros((n, 6)), []
     for k in range(ticks):
@@ -231,9 +247,7 @@ def _fly(response: bool, wind: tuple[float, float, float] = (0.0, 0.0, 0.0), use
         r = mpc.tick(ph.x, xr, ur, k * cfg.ts, response_state=xs, disturbance=d if use_d else None)
         assert r.ok, r.status
         u = r.u
-        ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
-        for _ in range(round(cfg.ts / dt)):
-            ph.step(dt)
+        _fly_period(ph, u, cfg.ts)
         errs.append(float(np.linalg.norm(ph.pos - targets, axis=1).max()))
     return np.array(errs), est.d
 
@@ -316,9 +330,7 @@ def _track_moving(response: bool, ticks: int = 120) -> np.ndarray:
     models = [PX4] * n
     mpc = NetMpc(cfg, adj, np.array([1.0, 0.0, 0.0]), response=models if response else None)
     est = SwarmEstimator(models, EstimatorSpec(enabled=True), ts)
-    prof = dataclasses.replace(PROFILES["px4"], pos_noise=0.0, vel_noise=0.0, att_noise=0.0)
-    ph = Physics(slots.copy(), np.zeros(n), prof, seed=0)
-    ph.frozen[:], ph.ground[:] = False, 0.0
+    ph = _airborne(slots)
 
     def velocity(t: np.ndarray) -> np.ndarray:
         turn = np.clip((t - 10.0) / 2.0, 0.0, 1.0)
@@ -340,9 +352,7 @@ def _track_moving(response: bool, ticks: int = 120) -> np.ndarray:
         r = mpc.tick(ph.x, xr.reshape(n, H + 1, 8), ur, k * ts, response_state=xs, disturbance=d)
         assert r.ok, r.status
         u = r.u
-        ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
-        for _ in range(round(ts / dt)):
-            ph.step(dt)
+        _fly_period(ph, u, ts, dt)
         errs.append(float(np.linalg.norm(ph.pos - (slots + path[round((k + 1) * ts / dt)]), axis=1).max()))
     return np.array(errs)
 
@@ -388,11 +398,8 @@ def _scramble(seed: int, ticks: int = 60) -> float:
     cfg = MpcConfig(horizon=15, ts=ts, d_min=1.0, d_max=50.0, z_min=0.0)
     mpc = NetMpc(cfg, np.ones((n, n)) - np.eye(n), np.ones(n), response=[PX4] * n)
     est = SwarmEstimator([PX4] * n, EstimatorSpec(enabled=True), ts)
-    prof = dataclasses.replace(PROFILES["px4"], pos_noise=0.0, vel_noise=0.0, att_noise=0.0)
     rng = np.random.default_rng(seed)
-    spawn = np.array([[3.0 * (i % 3), 3.0 * (i // 3), 2.5] for i in rng.permutation(n)])
-    ph = Physics(spawn, np.zeros(n), prof, seed=seed)
-    ph.frozen[:], ph.ground[:] = False, 0.0
+    ph = _airborne(np.array([[3.0 * (i % 3), 3.0 * (i // 3), 2.5] for i in rng.permutation(n)]), seed=seed)
     xr, ur = static_reference(targets, cfg.horizon)
     u = np.zeros((n, 6))
     for k in range(ticks):
@@ -403,9 +410,7 @@ def _scramble(seed: int, ticks: int = 60) -> float:
         assert r.ok, r.status
         mpc.prepare(xr, ur)
         u = r.u
-        ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
-        for _ in range(round(ts / dt)):
-            ph.step(dt)
+        _fly_period(ph, u, ts, dt)
     return float(np.linalg.norm(ph.pos - targets, axis=1).max())
 
 
@@ -424,9 +429,7 @@ def _head_on(preview: bool, speed: float = 3.0) -> float:
     resp = SwarmResponse([PX4] * n, ts, H, free=[2, 3, 4, 5])
     est = SwarmEstimator([PX4] * n, EstimatorSpec(enabled=True), ts)
     filt = SeparationFilter(n, 1.0, np.array([5.0, 5.0, 3.0]), 2.5, 5.0, ts)
-    prof = dataclasses.replace(PROFILES["px4"], pos_noise=0.0, vel_noise=0.0, att_noise=0.0)
-    ph = Physics(np.array([[-8.0, 0.0, 5.0], [8.0, 0.0, 5.0]]), np.zeros(n), prof, seed=0)
-    ph.frozen[:], ph.ground[:] = False, 0.0
+    ph = _airborne(np.array([[-8.0, 0.0, 5.0], [8.0, 0.0, 5.0]]))
     want = np.array([[speed, 0.0, 0.0], [-speed, 0.0, 0.0]])
     v, closest = np.zeros((n, 3)), np.inf
     for _ in range(40):
@@ -466,8 +469,7 @@ def _wind_step(mode: str) -> tuple[float, float | None, float]:
     calm = dataclasses.replace(PROFILES["realistic"], wind=(0.0, 0.0, 0.0), wind_gust=0.0)
     xr, ur = m.reference(0.0, cfg.horizon, cfg.ts)
     slots = dq.translation(xr[:, 0])
-    ph = Physics(slots.copy(), np.zeros(m.n), calm, seed=2)
-    ph.frozen[:], ph.ground[:] = False, 0.0
+    ph = _airborne(slots, calm, seed=2)
     u, errs, step = np.zeros((m.n, 6)), [], 75
     for k in range(200):
         if k == step:
@@ -480,9 +482,7 @@ def _wind_step(mode: str) -> tuple[float, float | None, float]:
                      response_state=xs, disturbance=d)
         assert r.ok, r.status
         u = r.u
-        ph.v_cmd[:], ph.wz_cmd[:] = u[:, 3:], u[:, 2]
-        for _ in range(20):
-            ph.step(0.01)
+        _fly_period(ph, u, cfg.ts)
         errs.append(float(np.linalg.norm((ph.pos - slots)[:, :2], axis=1).max()))
     after = np.array(errs[step:])
     above = np.flatnonzero(after >= 0.05)
