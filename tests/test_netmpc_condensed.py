@@ -412,6 +412,37 @@ def test_netmpc_prepared_ticks_fly_the_hexagon_climb():
     assert not mpc.prepare(np.zeros((6, H + 1, 8)) * np.nan, ur)  # bad references: nothing prepared
 
 
+def test_prepared_scramble_tick_moves_the_daqp_model_solved_in_the_preparation(monkeypatch):
+    # a crossing start (each vehicle to the opposite slot): the ticks go to DAQP; the next
+    # tick's QP is then solved in its preparation, at the predicted pose, and the feedback only
+    # moves its bounds (dense.Warm). Twin controllers on the same poses, the second solving
+    # each feedback's QP afresh (what resolve falls back to): the same solutions, to DAQP's
+    # tolerance, in a fraction of the iterations
+    from commander.netmpc import NetMpc, dense
+
+    cfg = MpcConfig(z_min=0.0, d_min=1.0)
+    start = HEXAGON[(np.arange(6) + 3) % 6]
+    xr, ur = static_reference(HEXAGON, H)
+    warm, fresh = (NetMpc(cfg, paper_graph(), np.ones(6)) for _ in range(2))
+    resolve = dense.resolve
+    x = dq.from_position_yaw(start, np.zeros(6))
+    iters = []
+    for k in range(12):
+        out = []
+        for mpc, how in ((warm, resolve), (fresh, lambda *a: None)):
+            monkeypatch.setattr(dense, "resolve", how)
+            res = mpc.tick(x, xr, ur, k * TS) if k == 0 else mpc.tick_prepared(x, k * TS)
+            assert res.ok and res.prepared == (k > 0)
+            assert mpc.prepare(xr, ur)
+            out.append(res)
+        assert np.abs(out[0].u - out[1].u).max() <= 1e-6
+        iters.append((out[0].iterations, out[1].iterations))
+        x = dq.step(x, out[0].u + 0.05 * np.sin(k + np.arange(36).reshape(6, 6)), TS)  # off the plan
+    assert next(iter(warm._problems.values())).fallbacks >= 8  # DAQP solved them: a scramble
+    moved, full = np.array(iters[1:]).sum(axis=0)
+    assert moved < full / 10
+
+
 def test_separation_filter_keeps_a_scramble_apart():
     # 9 vehicles on a 3 m grid swap places through the middle (d_min = 1 m): the filter keeps
     # every pair out of d_min on the exact kinematics, and the swarm still gets there. Up to 12

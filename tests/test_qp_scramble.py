@@ -117,6 +117,38 @@ def test_real_px4_scramble_tick():
     assert hot.u.size == nu
 
 
+@pytest.mark.parametrize("shift", [0.02, 6.0])  # a pose moved; rows that can no longer all hold
+def test_resolve_moves_a_solved_model_to_other_bounds(shift):
+    # the RTI feedback of a scramble tick: the model solved at one pose (dense.Warm) moved to
+    # the bounds of another; the KKT conditions hold there as for a fresh solve. At shift 6 m
+    # the rows conflict: rows violated at the optimum (where DAQP's slack bookkeeping does not
+    # survive an update) take solve's rounds
+    system, g, lo, hi, rows, _, rho, _, _ = _stored()
+    k, a = system.matrix(dense=True), rows.matrix(g.shape[0])
+    g, lo, hi = g.ravel(), lo.ravel(), hi.ravel()
+    keys = 3 * np.arange(len(rows)) + 1  # (any ascending names)
+    fac = dense.factor(k)
+    rng = np.random.default_rng(2)
+    g2 = g + rng.normal(scale=0.002 * np.abs(g).max(), size=g.size)
+    b2 = rows.b - shift * rng.random(len(rows))
+    warm = dense.solve(fac, g, lo, hi, a, rows.b, rho, keys=keys).warm
+    assert warm is not None and warm.active.any()
+    moved = dense.resolve(warm, g2, lo, hi, a, b2, keys, rho)
+    fresh = dense.solve(fac, g2, lo, hi, a, b2, rho)
+    assert np.abs(moved.u - fresh.u).max() <= 1e-7 * max(1.0, np.abs(fresh.u).max())
+    if shift < 0.1:
+        check(k, g2, lo, hi, a, b2, rho, np.full(len(rows), -1), moved)
+        assert moved.iterations < fresh.iterations / 3
+    else:  # (DAQP's multipliers are not the L1 problem's on violated rows: the cost instead)
+        assert (a @ fresh.u - b2).max() > 1e-3  # (the case meant: rows violated at the optimum)
+        cost = lambda u: 0.5 * u @ k @ u + g2 @ u + rho * np.maximum(a @ u - b2, 0).sum()  # noqa: E731
+        assert cost(moved.u) <= cost(fresh.u) + 1e-9 * abs(cost(fresh.u))
+    # a row the model held active is gone from the tick: resolve declines, the caller solves afresh
+    warm = dense.solve(fac, g, lo, hi, a, rows.b, rho, keys=keys).warm
+    keep = keys != warm.keys[warm.active][0]
+    assert dense.resolve(warm, g2, lo, hi, a[keep], b2[keep], keys[keep], rho) is None
+
+
 def _arrays(qp: condensed.CondensedQp) -> tuple:
     """The QP's arrays, taken at once: its S is a view of the backend's workspace."""
     return (qp.k(), qp.g.ravel().copy(), qp.lo.ravel().copy(), qp.hi.ravel().copy(), qp.a(), qp.rows.b.copy(),

@@ -106,7 +106,8 @@ class _Prepared:
     # goes through
     free_response: np.ndarray | None = None
     stages: tuple[np.ndarray, ...] | None = None
-    dense_factor: dense.Factor | None = None  # K's factors, when DAQP is expected to solve the tick
+    dense_factor: dense.Factor | None = None  # K's factors, when DAQP is expected to solve the tick ...
+    dense_warm: dense.Warm | None = None  # ... and its QP solved at the predicted pose
 
 
 ROW_KINDS = ("box", "range", "separation", "obstacle")  # CondensedQp.kind indexes these
@@ -456,27 +457,51 @@ class CondensedBackend:
                        axis=1, out=self._phi)
 
     # ------------------------------------------------------------------------- rows
-    def whole_rows(self, p: np.ndarray, normals: tuple, T: np.ndarray,
-                   t: np.ndarray) -> tuple[Rows, np.ndarray]:
-        """Every candidate row (``_rows`` at the positions ``p``) that the input boxes let pass its
-        bound, materialised, with its kind (ROW_KINDS)."""
-        vals, specs, _ = self._rows(p, normals)
-        rows, kinds = self._no_rows, []
-        for v, spec in zip(vals, specs):
-            got = self._materialise(spec, np.nonzero(np.isfinite(v)), T, t)
+    def whole_rows(self, normals: tuple, T: np.ndarray,
+                   t: np.ndarray) -> tuple[Rows, np.ndarray, np.ndarray]:
+        """Every candidate row (``_rows``' groups) that the input boxes let pass its bound,
+        materialised, with its kind (ROW_KINDS) and its key: the same row has the same key at any
+        positions ``t`` of one linearisation (ascending: the groups' entries in order). Each row's
+        largest value in the boxes is bounded first from each vehicle's reach per axis, |T| hi,
+        so that only rows that can pass are materialised (in a scramble ~1/3 of the ~900
+        candidates at n = 6: most box faces are out of reach)."""
+        reach = (np.abs(T) @ self.hi[:, None, :, None])[..., 0]  # (n, H, 3): max |p - t| per axis
+        rows, kinds, keys, base = self._no_rows, [], [], 0
+        for spec in self._specs(normals):
+            may = self._reachable(spec, reach, t)
+            flat = np.flatnonzero(may)
+            got = self._materialise(spec, np.unravel_index(flat, may.shape), T, t)
             kind = {"box": 0, "obstacle": 3}.get(spec[0])
             kinds.append(np.full(len(got), kind) if kind is not None else
                          np.where(got.tag < len(self._range) * self.H, 1, 2))
+            keys.append(base + flat)
+            base += may.size
             rows = rows.extend(got)
         kind = np.concatenate(kinds) if kinds else np.zeros(0, int)
+        key = np.concatenate(keys) if keys else np.zeros(0, int)
         if not len(rows):
-            return rows, kind
+            return rows, kind, key
         a = rows.matrix(self.n)
         top = abs(a) @ self.hi.ravel() - rows.b  # the row's largest value in the boxes (lo = -hi)
         keep = np.flatnonzero(top > 0)
         out = rows.subset(keep)
         out._a = a[keep]  # (Rows.matrix's cache)
-        return out, kind[keep]
+        return out, kind[keep], key[keep]
+
+    def _reachable(self, spec: tuple, reach: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Which rows of one candidate group (shaped as ``_rows``' values) may pass their bound
+        somewhere in the input boxes: exact for a box face (its row is +-T's axis row), an upper
+        bound from |n_x| reach_x for pair and obstacle rows (whole_rows then tests them exactly)."""
+        if spec[0] == "box":  # sign (t + T U)_ax - bound <= 0
+            f = self.face_ax
+            return reach[..., f] + self.face_sign * (t[..., f] - self.face_bound) > 0
+        if spec[0] == "obstacle":  # r - n.(t + T U - c) <= 0
+            _, on, c, r = spec
+            return np.einsum("ikoa,ika->iko", np.abs(on), reach) + obstacle_values(t, on, c, r) > 0
+        _, a, b, nh = spec  # sg n.(p_a - p_b) <= bd
+        sg, bd = self.pairs[:, 2:3], self.pairs[:, 3:4]
+        spread = np.vecdot(np.abs(nh), reach[a] + reach[b])
+        return spread + sg * np.vecdot(nh, t[a] - t[b]) - bd > 0
 
     def _positions(self, T, t, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The positions (n, H, 3) at the inputs ``u`` (into ``out``)."""
@@ -727,36 +752,40 @@ class CondensedBackend:
         return rows, wt
 
     def _dense(self, system: KroneckerSystem, fac: dense.Factor | None, g: np.ndarray, rows: Rows,
-               u: np.ndarray, lam: np.ndarray | None) -> Result | None:
-        """The tick's QP with every row (``whole_rows``) solved exactly by dense.solve (K's factors
-        ``fac`` from the preparation, else formed now), its working set started from the iterate
-        ``u``, ``lam`` (bounds with a multiplier, rows at or past their bound there); None if DAQP
-        fails."""
+               keys: np.ndarray, u: np.ndarray, lam: np.ndarray | None,
+               warm: dense.Warm | None = None) -> tuple[Result | None, dense.Warm | None]:
+        """The tick's QP with every row (``whole_rows``, named by ``keys``) solved exactly by DAQP
+        (dense.py; K's factors ``fac`` from the preparation, else formed now): from ``warm``, the
+        same QP solved in the preparation, when given (dense.resolve), else its working set started
+        from the iterate ``u``, ``lam`` (bounds with a multiplier, rows at or past their bound
+        there). None if DAQP fails; and the solved model, for ``warm``."""
         n, nb = self.n, self.nb
         nu = n * nb
-        active, lower = np.zeros(nu + len(rows), bool), None
-        if lam is not None:
-            active[:nu], lower = lam.ravel() != 0, lam.ravel() < 0
-        working = None
-        if len(rows):
-            val = rows.value(u)
-            active[nu:], working = val > -1e-6, val > -_SCREEN_MARGIN
-        if active.sum() > nu // 2:  # (DAQP's setup factors the working set, ~|A|^2 N: at 513 of
-            # a scramble's 635 constraints 15-50 ms; a cold start's iterations cost less)
-            active, lower = None, None
+        lo, hi, a, rho = self.lo.ravel(), self.hi.ravel(), rows.matrix(n), self.cfg.slack_weight
         try:
-            fac = fac or dense.factor(system.matrix(dense=True))
-            r = dense.solve(fac, g.ravel(), self.lo.ravel(), self.hi.ravel(), rows.matrix(n), rows.b,
-                            self.cfg.slack_weight, active, lower, working)
+            r = None if warm is None else dense.resolve(warm, g.ravel(), lo, hi, a, rows.b, keys, rho)
+            if r is None:
+                active, lower = np.zeros(nu + len(rows), bool), None
+                if lam is not None:
+                    active[:nu], lower = lam.ravel() != 0, lam.ravel() < 0
+                working = None
+                if len(rows):
+                    val = rows.value(u)
+                    active[nu:], working = val > -1e-6, val > -_SCREEN_MARGIN
+                if active.sum() > nu // 2:  # (DAQP's setup factors the working set, ~|A|^2 N: at 513
+                    # of a scramble's 635 constraints 15-50 ms; a cold start's iterations cost less)
+                    active, lower = None, None
+                fac = fac or dense.factor(system.matrix(dense=True))
+                r = dense.solve(fac, g.ravel(), lo, hi, a, rows.b, rho, active, lower, working, keys=keys)
         except np.linalg.LinAlgError as exc:
             log.warning("dense QP: %s", exc)
-            return None
+            return None, None
         if not r.ok or not finite(r.u):
             log.warning("dense QP: DAQP exit flag %d after %d iterations", r.flag, r.iterations)
-            return None
+            return None, None
         u_new = r.u.reshape(n, nb)
         return Result(u=u_new, lam=r.lam.reshape(n, nb), mu=r.mu, rows=rows, iterations=r.iterations,
-                      converged=True, ku=system.matvec(u_new))
+                      converged=True, ku=system.matvec(u_new)), r.warm
 
     def _input_basis(self, sbar: np.ndarray) -> KroneckerBasis:
         """The preconditioner's basis, with S_bar^T S_bar's eigen-decomposition and the
@@ -863,10 +892,19 @@ class CondensedBackend:
         ``response``: the response-aware prediction from the predicted response state."""
         self._prep = self._prepare(x0, xref, uref, xbar, ubar, sep_pairs, response=response)
         if self._dense_next and self.n <= DENSE_MAX:  # (DAQP solved the last tick: a scramble)
-            try:
-                self._prep.dense_factor = dense.factor(self._prep.system.matrix(dense=True))
-            except np.linalg.LinAlgError:  # (the feedback tries again, and says why)
-                pass
+            self._prepare_dense(self._prep)
+
+    def _prepare_dense(self, prep: _Prepared) -> None:
+        """A scramble tick's DAQP work, done in the preparation: K's factors, and the QP solved at
+        the predicted pose, which the feedback then moves to the measured one (dense.Warm)."""
+        try:
+            prep.dense_factor = dense.factor(prep.system.matrix(dense=True))
+        except np.linalg.LinAlgError:  # (the feedback tries again, and says why)
+            return
+        t = prep.pos[..., 0]
+        g, _ = self._gradient(prep, prep.aug[..., 0], t)
+        rows, _, key = self.whole_rows(prep.normals, prep.pos[..., _C0:], t)
+        _, prep.dense_warm = self._dense(prep.system, prep.dense_factor, g, rows, key, prep.u0, self._lam)
 
     def feedback(self, x0: np.ndarray, obstacles: np.ndarray | None = None,
                  response: TickResponse | None = None) -> dict[str, Any] | None:
@@ -943,6 +981,27 @@ class CondensedBackend:
         dt = (pa @ de[:, :H, :, None] + pb @ df[..., None])[..., 0]
         return de[:, 1:], dt
 
+    def _gradient(self, prep: _Prepared, s: np.ndarray, t: np.ndarray,
+                  response: TickResponse | None = None) -> tuple[np.ndarray, float]:
+        """The QP's gradient (n, nb) and constant at the errors' offsets ``s`` (n, H, 8) and the
+        positions' ``t`` (n, H, 3) of the prepared linearisation; ``response`` as in ``feedback``."""
+        n, H = self.n, self.H
+        sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
+        ws = self._w2 @ sw
+        g = (ws[:, None] @ prep.s_weighted)[:, 0]
+        c0 = 0.5 * float(np.vdot(sw, ws))
+        ref_cost = prep.ref_cost if response is None or response.target is None else \
+            self._ref_cost(prep.uref, response)  # (the measured response state moves the target)
+        if ref_cost is not None:
+            g += ref_cost[0]
+            c0 += ref_cost[1]
+        curvature = self._range_curvature(prep.pos[..., _C0:], t, prep.pb1)
+        if curvature is not None:
+            rows_c, wt = curvature
+            g = g + rows_c.adjoint(-wt * rows_c.b, n)
+            c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
+        return g, c0
+
     def _feedback(self, prep: _Prepared, x0: np.ndarray | None = None, obstacles: np.ndarray | None = None,
                   response: TickResponse | None = None) -> dict[str, Any]:
         """The QP from the measured poses ``x0``; None: at the pose prepared around (a whole
@@ -950,7 +1009,7 @@ class CondensedBackend:
         in ``feedback``."""
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
         deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
-        xref, uref, Sw, system = prep.xref, prep.uref, prep.s_weighted, prep.system
+        xref, uref, system = prep.xref, prep.uref, prep.system
         T = prep.pos[..., _C0:]
         if x0 is None:
             x0, e0, p0, moved = prep.x0, prep.e0, prep.p0, self._still
@@ -968,20 +1027,7 @@ class CondensedBackend:
             # the rows at the warm start: the prepared positions moved by the measured pose
             p0 = prep.p0 + dt
             moved = np.sqrt(np.vecdot(dt, dt).max(axis=1))  # (n,) p0 - prep.p0 = dt
-        sw = (s if self._wk_root is None else s * self._wk_root[None, :, None]).reshape(n, 8 * H)
-        ws = self._w2 @ sw
-        g = (ws[:, None] @ Sw)[:, 0]
-        c0 = 0.5 * float(np.vdot(sw, ws))
-        ref_cost = prep.ref_cost if response is None or response.target is None else \
-            self._ref_cost(uref, response)  # (the measured response state moves the target)
-        if ref_cost is not None:
-            g += ref_cost[0]
-            c0 += ref_cost[1]
-        curvature = self._range_curvature(T, t, prep.pb1)
-        if curvature is not None:
-            rows_c, wt = curvature
-            g = g + rows_c.adjoint(-wt * rows_c.b, n)
-            c0 += 0.5 * float((wt * rows_c.b ** 2).sum())
+        g, c0 = self._gradient(prep, s, t, response)
 
         u0 = prep.u0
         if obstacles is not None and not len(obstacles):
@@ -1031,9 +1077,9 @@ class CondensedBackend:
         res = first = None if use_dense and self._dense_next else active_set()
         t_solve = time.perf_counter() - t_solve
         if use_dense and (res is None or not res.converged):
-            rows, kind = self.whole_rows(p0, normals, T, t)
+            rows, kind, key = self.whole_rows(normals, T, t)
             start = (u0, lam0) if res is None else (res.u, res.lam)
-            exact = self._dense(system, prep.dense_factor, g, rows, *start)
+            exact, _ = self._dense(system, prep.dense_factor, g, rows, key, *start, warm=prep.dense_warm)
             self._dense_next = exact is not None and bool((exact.mu[kind != _BOX] > 0).any())
             if exact is not None:
                 self.fallbacks += 1
@@ -1043,7 +1089,7 @@ class CondensedBackend:
         elif use_dense:
             self._dense_next = False
         if self.observer is not None:
-            rows, kind = self.whole_rows(p0, normals, T, t)
+            rows, kind, _ = self.whole_rows(normals, T, t)
             self.observer(CondensedQp(system, g, self.lo, self.hi, rows, kind, cfg.slack_weight, u0, lam0),
                           first, t_solve)
         fb = self.fallback is not None and obstacles is None and not prep.response

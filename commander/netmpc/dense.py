@@ -16,6 +16,7 @@ negligible): the exact L1 penalty of pdas, so the two agree on every solved QP
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sl
@@ -52,6 +53,21 @@ def factor(k: np.ndarray) -> Factor:
 
 
 @dataclass
+class Warm:
+    """A solved least-distance model, to solve again at other bounds. Its constraint matrix
+    [L^-T; A_w L^-T] depends on K and the rows' coefficients alone, and the pose of a real-time
+    iteration's feedback moves only the bounds: DAQP's update keeps the working set and its
+    factorisation, so the feedback of a QP solved in the preparation at the predicted pose takes
+    ~2 iterations and no setup (a setup with a hot start, ~1-2 ms, then 30-60 iterations)."""
+
+    model: Any  # daqp.Model
+    fac: Factor
+    keys: np.ndarray  # (R_w,) ascending: the caller's keys of the rows it holds
+    rows: np.ndarray  # (R_w, N) A_w L^-T
+    active: np.ndarray  # (R_w,) bool: the rows with a multiplier at its solution
+
+
+@dataclass
 class DenseResult:
     u: np.ndarray  # (N,)
     lam: np.ndarray  # (N,) bound multipliers (> 0 at hi, < 0 at lo)
@@ -59,18 +75,20 @@ class DenseResult:
     iterations: int
     ok: bool
     flag: int  # DAQP's exit flag
+    warm: Warm | None = None  # the solved model (``solve`` with ``keys``)
 
 
 def solve(k: np.ndarray | Factor, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
           a: sp.csr_matrix | np.ndarray, b: np.ndarray, rho: float, active: np.ndarray | None = None,
           lower: np.ndarray | None = None, working: np.ndarray | None = None,
-          iter_limit: int = ITER_LIMIT, max_rounds: int = 8) -> DenseResult:
+          iter_limit: int = ITER_LIMIT, max_rounds: int = 8, keys: np.ndarray | None = None) -> DenseResult:
     """The QP above, U flattened (N,), rows a (R, N), K (or its ``factor``). ``active`` (N + R,)
     bool: the working set to start from (the bounds, then the rows: a hot start, e.g. pdas' last
     sets), ``lower`` (N,) bool: which of the active bounds are lower ones; DAQP corrects a wrong
     guess in its own iterations. ``working`` (R,) bool: the rows given to DAQP first (those near their bound;
     None: all); rows found violated at its solution join them and DAQP starts again from that
-    solution's active set (at most ``max_rounds`` rounds: then not ok), K factored once."""
+    solution's active set (at most ``max_rounds`` rounds: then not ok), K factored once.
+    ``keys`` (R,) ascending: the rows' names, to keep the solved model (``DenseResult.warm``)."""
     import daqp
 
     n, r = g.size, len(b)
@@ -109,10 +127,57 @@ def solve(k: np.ndarray | Factor, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         if not new.any():
             mu = np.zeros(r)
             mu[idx] = np.clip(y[n:], 0.0, rho)
-            return DenseResult(u, y[:n], mu, iterations, True, int(flag))
+            warm = None if keys is None else Warm(model, fac, keys[idx], m[n:], y[n:] != 0)
+            return DenseResult(u, y[:n], mu, iterations, True, int(flag), warm)
         act[:] = False  # the next round starts from this solution's active set and the new rows
         act[:n], low = y[:n] != 0, y[:n] < 0
         act[n + idx] = y[n:] != 0
         act[n:][new] = True
         sel |= new
     return DenseResult(u, y[:n], np.zeros(r), iterations, False, int(flag))
+
+
+def resolve(warm: Warm, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: sp.csr_matrix | np.ndarray,
+            b: np.ndarray, keys: np.ndarray, rho: float) -> DenseResult | None:
+    """``solve``'s QP with the gradient ``g`` and the rows' bounds ``b`` moved, from a model
+    ``warm`` solved with the same K, boxes and row coefficients (rows named by ``keys``, as
+    there): its bounds are updated and DAQP goes on from its working set. Rows it lacks join as
+    in ``solve``'s rounds when violated at its solution. None when a row active there is gone."""
+    n, r = g.size, len(b)
+    chol, linv_t = warm.fac.chol, warm.fac.linv_t
+    pos = np.searchsorted(keys, warm.keys).clip(max=max(r - 1, 0))
+    found = keys[pos] == warm.keys if r else np.zeros(len(warm.keys), bool)
+    if (warm.active & ~found).any():
+        return None
+    w = sl.solve_triangular(chol, g, lower=True)
+    bound_shift = linv_t @ w
+    b_w = np.where(found, b[pos] if r else 0.0, _NO_BOUND)  # (a row out of reach now: never active)
+    warm.model.update(bupper=np.concatenate([hi + bound_shift, b_w + warm.rows @ w]),
+                      blower=np.concatenate([lo + bound_shift, np.full(b_w.size, -_NO_BOUND)]))
+    v, _, flag, info = warm.model.solve()
+    if flag not in _SOLVED:
+        return None
+    u = linv_t @ (np.asarray(v) - w)
+    y = np.asarray(info["lam"])
+    held = np.zeros(r, bool)
+    held[pos[found]] = True
+    ad = a.toarray() if sp.issparse(a) else np.asarray(a)
+    over = ad @ u - b > 1e-9
+    if (over & held).any():  # (a soft row left violated: DAQP's slack bookkeeping does not always
+        # survive an update of the bounds, seen 2 of 96 replayed scramble ticks worse than a fresh
+        # solve; solve's own rounds then start from this solution's active set)
+        new = over
+        held &= ~over
+    else:
+        new = over & ~held
+    if new.any():  # rounds as in solve, from this solution's active set
+        act = np.zeros(n + r, bool)
+        act[:n] = y[:n] != 0
+        act[n + pos[found]] = y[n:][found] != 0
+        act[n:][new] = True
+        res = solve(warm.fac, g, lo, hi, ad, b, rho, act, y[:n] < 0, held | new)
+        res.iterations += int(info["iterations"])
+        return res
+    mu = np.zeros(r)
+    mu[pos[found]] = np.clip(y[n:][found], 0.0, rho)
+    return DenseResult(u, y[:n], mu, int(info["iterations"]), True, int(flag))
