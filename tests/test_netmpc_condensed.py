@@ -443,10 +443,43 @@ def test_prepared_scramble_tick_moves_the_daqp_model_solved_in_the_preparation(m
     assert moved < full / 10
 
 
+def test_twelve_vehicle_rejoin_is_solved_by_daqp_not_the_sparse_qp():
+    # the soak's ring of 12 flying its square: a vehicle out for 10 s (holding where it was)
+    # rejoins 2.8 m from its slot; pdas' 6 iterations do not settle that tick. DAQP hot-started
+    # from pdas' sets solves it (37-81 ms, where the sparse hpipm QP took 196-250 ms and the
+    # soak's rejoins missed the 160 ms deadline: benchmarks in docs/solvers.md)
+    from pathlib import Path
+
+    from commander.mission import load_mission
+    from commander.netmpc import NetMpc
+    from commander.replay import solver_config
+
+    m = load_mission(Path(__file__).parents[1] / "missions" / "soak.yaml")
+    cfg = solver_config(m, "pdas")
+    mpc = NetMpc(cfg, m.graph.adjacency, m.graph.pinned, m.ids)
+    t0, ts, gone = 40.0, cfg.ts, range(30, 80)
+    x = m.reference(t0, cfg.horizon, ts)[0][:, 0].copy()
+    for k in range(90):
+        t = t0 + k * ts
+        poses = x.copy()
+        if k in gone:
+            poses[4] = np.nan
+        res = mpc.tick(poses, *m.reference(t, cfg.horizon, ts), t)
+        assert res.ok
+        u = np.nan_to_num(res.u)
+        if k in gone:
+            u[4] = 0.0
+        x = dq.step(x, u, ts)
+    whole = mpc._problems[next(k for k in mpc._problems if len(k[0]) == 12)]
+    assert whole.fallbacks >= 1 and whole.sparse_fallbacks == 0
+    slots = dq.translation(m.reference(t0 + 90 * ts, cfg.horizon, ts)[0][:, 0])
+    assert np.linalg.norm(dq.translation(x) - slots, axis=1)[4] < 0.5  # back in the ring
+
+
 def test_separation_filter_keeps_a_scramble_apart():
     # 9 vehicles on a 3 m grid swap places through the middle (d_min = 1 m): the filter keeps
     # every pair out of d_min on the exact kinematics, and the swarm still gets there. Up to 12
-    # vehicles a tick that does not settle goes to the sparse QP, and a whole Ts of budget
+    # vehicles a tick that does not settle goes to DAQP, and a whole Ts of budget
     # leaves the iteration caps, not the clock, to stop the active set: the same on any machine
     from commander.netmpc import NetMpc
     from commander.netmpc.safety import SeparationFilter

@@ -43,9 +43,16 @@ _SCREEN_MARGIN = 0.5  # m: rows within this of active at the warm start are work
 # interior-point QP (qp.py, prebuilt): exact, at hpipm's cost, on those rare ticks only.
 FALLBACK_MAX = 12
 # Up to this many, such a tick is solved by DAQP on K formed instead (dense.py; the sparse QP stays
-# the last resort): at 6 vehicles a real-PX4 scramble tick 14 ms against hpipm's 51-141 ms, at 12
-# (K 720 x 720) 138 ms against ~25 ms (benchmarks/qp_solvers.py, docs/solvers.md)
-DENSE_MAX = 6
+# the last resort while the solve budget lasts): at 6 vehicles a real-PX4 scramble tick 14 ms
+# against hpipm's 51-141 ms; at 12 (K 720 x 720) a soak ring's rejoin tick 37-81 ms against
+# 196-250 ms, a crossing scramble 1 tick over the deadline against 15 (docs/solvers.md)
+DENSE_MAX = 12
+# DAQP may run this many Ts from the start of a feedback (or a preparation), then the capped pdas
+# iterate stands: a bound for the pathological QP (a 12-vehicle crossing from the ground took
+# DAQP 2228 iterations, 1.4 s), not a deadline. Cut at the solve budget, or at one Ts, DAQP
+# finished none of that crossing's QPs on the loaded machine (~100-400 ms each) and the swarm
+# stayed 14-22 m from its slots: a late exact tick moves a scramble on, a capped one did not
+_DENSE_TIME = 5.0
 # Above it, rows held tight per active-set iteration; the others wait for the next iteration /
 # tick. (When each was one more CG right-hand side, 49 made one iteration ~170 ms at n = 50;
 # with the projected CG 48 cost little more, but the 50-vehicle bench's slowest tick went from
@@ -752,18 +759,20 @@ class CondensedBackend:
         return rows, wt
 
     def _dense(self, system: KroneckerSystem, fac: dense.Factor | None, g: np.ndarray, rows: Rows,
-               keys: np.ndarray, u: np.ndarray, lam: np.ndarray | None,
+               keys: np.ndarray, u: np.ndarray, lam: np.ndarray | None, deadline: float,
                warm: dense.Warm | None = None) -> tuple[Result | None, dense.Warm | None]:
         """The tick's QP with every row (``whole_rows``, named by ``keys``) solved exactly by DAQP
         (dense.py; K's factors ``fac`` from the preparation, else formed now): from ``warm``, the
         same QP solved in the preparation, when given (dense.resolve), else its working set started
         from the iterate ``u``, ``lam`` (bounds with a multiplier, rows at or past their bound
-        there). None if DAQP fails; and the solved model, for ``warm``."""
+        there), DAQP stopped at the ``deadline``. None if DAQP fails; and the solved model, for
+        ``warm``."""
         n, nb = self.n, self.nb
         nu = n * nb
         lo, hi, a, rho = self.lo.ravel(), self.hi.ravel(), rows.matrix(n), self.cfg.slack_weight
         try:
-            r = None if warm is None else dense.resolve(warm, g.ravel(), lo, hi, a, rows.b, keys, rho)
+            r = None if warm is None else \
+                dense.resolve(warm, g.ravel(), lo, hi, a, rows.b, keys, rho, deadline)
             if r is None:
                 active, lower = np.zeros(nu + len(rows), bool), None
                 if lam is not None:
@@ -776,7 +785,8 @@ class CondensedBackend:
                     # of a scramble's 635 constraints 15-50 ms; a cold start's iterations cost less)
                     active, lower = None, None
                 fac = fac or dense.factor(system.matrix(dense=True))
-                r = dense.solve(fac, g.ravel(), lo, hi, a, rows.b, rho, active, lower, working, keys=keys)
+                r = dense.solve(fac, g.ravel(), lo, hi, a, rows.b, rho, active, lower, working, keys=keys,
+                                deadline=deadline)
         except np.linalg.LinAlgError as exc:
             log.warning("dense QP: %s", exc)
             return None, None
@@ -904,7 +914,9 @@ class CondensedBackend:
         t = prep.pos[..., 0]
         g, _ = self._gradient(prep, prep.aug[..., 0], t)
         rows, _, key = self.whole_rows(prep.normals, prep.pos[..., _C0:], t)
-        _, prep.dense_warm = self._dense(prep.system, prep.dense_factor, g, rows, key, prep.u0, self._lam)
+        deadline = time.perf_counter() + _DENSE_TIME * self.cfg.ts
+        _, prep.dense_warm = self._dense(prep.system, prep.dense_factor, g, rows, key, prep.u0, self._lam,
+                                         deadline)
 
     def feedback(self, x0: np.ndarray, obstacles: np.ndarray | None = None,
                  response: TickResponse | None = None) -> dict[str, Any] | None:
@@ -1008,7 +1020,8 @@ class CondensedBackend:
         tick: the offsets and rows as prepared). ``obstacles``: as in ``solve``; ``response``: as
         in ``feedback``."""
         cfg, n, H, mf, nb = self.cfg, self.n, self.H, self.mf, self.nb
-        deadline = time.perf_counter() + cfg.solve_budget * cfg.ts
+        t_start = time.perf_counter()
+        deadline = t_start + cfg.solve_budget * cfg.ts
         xref, uref, system = prep.xref, prep.uref, prep.system
         T = prep.pos[..., _C0:]
         if x0 is None:
@@ -1079,7 +1092,8 @@ class CondensedBackend:
         if use_dense and (res is None or not res.converged):
             rows, kind, key = self.whole_rows(normals, T, t)
             start = (u0, lam0) if res is None else (res.u, res.lam)
-            exact, _ = self._dense(system, prep.dense_factor, g, rows, key, *start, warm=prep.dense_warm)
+            exact, _ = self._dense(system, prep.dense_factor, g, rows, key, *start,
+                                   t_start + _DENSE_TIME * cfg.ts, prep.dense_warm)
             self._dense_next = exact is not None and bool((exact.mu[kind != _BOX] > 0).any())
             if exact is not None:
                 self.fallbacks += 1
@@ -1093,7 +1107,8 @@ class CondensedBackend:
             self.observer(CondensedQp(system, g, self.lo, self.hi, rows, kind, cfg.slack_weight, u0, lam0),
                           first, t_solve)
         fb = self.fallback is not None and obstacles is None and not prep.response
-        if not res.converged and fb:  # (DAQP failed: not seen in any corpus QP, docs/solvers.md)
+        if not res.converged and fb and time.perf_counter() < deadline:  # (DAQP failed, not for
+            # time: not seen in any corpus QP, docs/solvers.md; past the budget pdas' iterate stands)
             sol = self.fallback.solve(x0, xref, uref, prep.xbar, prep.ubar)
             self.fallbacks += 1
             self.sparse_fallbacks += 1

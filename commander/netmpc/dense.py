@@ -15,6 +15,7 @@ negligible): the exact L1 penalty of pdas, so the two agree on every solved QP
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,6 +53,16 @@ def factor(k: np.ndarray) -> Factor:
     return Factor(chol, sl.lapack.dtrtri(chol, lower=1)[0].T)
 
 
+def _run(model: Any, iter_limit: int, deadline: float | None) -> tuple[np.ndarray, int, dict, int]:
+    """DAQP's solve bounded by ``iter_limit`` iterations and the ``deadline`` (perf_counter;
+    DAQP's own time limit, exit flag -7): a 12-vehicle crossing QP took 2228 iterations, 1.4 s.
+    (x, exit flag, info, iterations)."""
+    left = 0.0 if deadline is None else max(deadline - time.perf_counter(), 1e-4)  # (0: no limit)
+    model.settings = {"iter_limit": iter_limit, "time_limit": left}
+    v, _, flag, info = model.solve()
+    return np.asarray(v), int(flag), info, int(info["iterations"])
+
+
 @dataclass
 class Warm:
     """A solved least-distance model, to solve again at other bounds. Its constraint matrix
@@ -81,14 +92,16 @@ class DenseResult:
 def solve(k: np.ndarray | Factor, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
           a: sp.csr_matrix | np.ndarray, b: np.ndarray, rho: float, active: np.ndarray | None = None,
           lower: np.ndarray | None = None, working: np.ndarray | None = None,
-          iter_limit: int = ITER_LIMIT, max_rounds: int = 8, keys: np.ndarray | None = None) -> DenseResult:
+          iter_limit: int = ITER_LIMIT, max_rounds: int = 8, keys: np.ndarray | None = None,
+          deadline: float | None = None) -> DenseResult:
     """The QP above, U flattened (N,), rows a (R, N), K (or its ``factor``). ``active`` (N + R,)
     bool: the working set to start from (the bounds, then the rows: a hot start, e.g. pdas' last
     sets), ``lower`` (N,) bool: which of the active bounds are lower ones; DAQP corrects a wrong
     guess in its own iterations. ``working`` (R,) bool: the rows given to DAQP first (those near their bound;
     None: all); rows found violated at its solution join them and DAQP starts again from that
     solution's active set (at most ``max_rounds`` rounds: then not ok), K factored once.
-    ``keys`` (R,) ascending: the rows' names, to keep the solved model (``DenseResult.warm``)."""
+    ``keys`` (R,) ascending: the rows' names, to keep the solved model (``DenseResult.warm``).
+    ``deadline`` (perf_counter): DAQP stops there, not ok (_run)."""
     import daqp
 
     n, r = g.size, len(b)
@@ -114,12 +127,11 @@ def solve(k: np.ndarray | Factor, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         sense[np.flatnonzero(np.concatenate([act[:n], act[n:][idx]]))] |= _ACTIVE
         sense[:n][low] |= _LOWER
         model = daqp.Model()
-        model.settings = {"iter_limit": iter_limit, "rho_soft": _RHO_SOFT, "w_soft": rho, "eq_reduction": -1,
-                          "cycle_tol": _CYCLE_TOL}
+        model.settings = {"rho_soft": _RHO_SOFT, "w_soft": rho, "eq_reduction": -1, "cycle_tol": _CYCLE_TOL}
         model.setup(np.eye(n), np.zeros(n), m, bu, bl, sense)
-        v, _, flag, info = model.solve()
-        iterations += int(info["iterations"])
-        u = linv_t @ (np.asarray(v) - w)
+        v, flag, info, done = _run(model, iter_limit - iterations, deadline)
+        iterations += done
+        u = linv_t @ (v - w)
         y = np.asarray(info["lam"])  # (the LDP rows' multipliers are the QP's: DAQP undoes its scaling)
         if flag not in _SOLVED:
             break
@@ -138,11 +150,12 @@ def solve(k: np.ndarray | Factor, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
 
 
 def resolve(warm: Warm, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: sp.csr_matrix | np.ndarray,
-            b: np.ndarray, keys: np.ndarray, rho: float) -> DenseResult | None:
+            b: np.ndarray, keys: np.ndarray, rho: float, deadline: float | None = None) -> DenseResult | None:
     """``solve``'s QP with the gradient ``g`` and the rows' bounds ``b`` moved, from a model
     ``warm`` solved with the same K, boxes and row coefficients (rows named by ``keys``, as
     there): its bounds are updated and DAQP goes on from its working set. Rows it lacks join as
-    in ``solve``'s rounds when violated at its solution. None when a row active there is gone."""
+    in ``solve``'s rounds when violated at its solution. None when a row active there is gone
+    (or DAQP does not finish by the ``deadline``)."""
     n, r = g.size, len(b)
     chol, linv_t = warm.fac.chol, warm.fac.linv_t
     pos = np.searchsorted(keys, warm.keys).clip(max=max(r - 1, 0))
@@ -154,10 +167,10 @@ def resolve(warm: Warm, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: sp.csr
     b_w = np.where(found, b[pos] if r else 0.0, _NO_BOUND)  # (a row out of reach now: never active)
     warm.model.update(bupper=np.concatenate([hi + bound_shift, b_w + warm.rows @ w]),
                       blower=np.concatenate([lo + bound_shift, np.full(b_w.size, -_NO_BOUND)]))
-    v, _, flag, info = warm.model.solve()
+    v, flag, info, done = _run(warm.model, ITER_LIMIT, deadline)
     if flag not in _SOLVED:
         return None
-    u = linv_t @ (np.asarray(v) - w)
+    u = linv_t @ (v - w)
     y = np.asarray(info["lam"])
     held = np.zeros(r, bool)
     held[pos[found]] = True
@@ -175,9 +188,9 @@ def resolve(warm: Warm, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: sp.csr
         act[:n] = y[:n] != 0
         act[n + pos[found]] = y[n:][found] != 0
         act[n:][new] = True
-        res = solve(warm.fac, g, lo, hi, ad, b, rho, act, y[:n] < 0, held | new)
-        res.iterations += int(info["iterations"])
+        res = solve(warm.fac, g, lo, hi, ad, b, rho, act, y[:n] < 0, held | new, deadline=deadline)
+        res.iterations += done
         return res
     mu = np.zeros(r)
     mu[pos[found]] = np.clip(y[n:][found], 0.0, rho)
-    return DenseResult(u, y[:n], mu, int(info["iterations"]), True, int(flag))
+    return DenseResult(u, y[:n], mu, done, True, flag)
