@@ -54,6 +54,11 @@ _FRESH_LEAD = 0.001  # s
 # (starting as soon as half had one left the other half a whole stream period old: the
 # 50-vehicle steady-state latency went from 11 to 24 ms)
 _FRESH_GRACE = 0.002  # s
+# The schedule moves by at most this much a tick towards the telemetry's phase (next_due): a
+# burst lost or late shifts one tick's start by up to a stream period, and followed whole it
+# moved every later tick, never back (a pose before the due time is only fresh within
+# _FRESH_WINDOW): the 30-minute soak ran 8711 ticks in 1800 s (mean period 206.7 ms), not 9000.
+_LOCK_STEP = 0.002  # s
 # The sleep before a tick ends this much before its due time: epoll rounds its timeout up to
 # the next millisecond, and the failsafe checks run before the wait (at 50 vehicles the wait
 # began 1.6 ms late, while the burst it waits for was already arriving).
@@ -149,6 +154,12 @@ class Summary:
     links: dict[str, dict[str, int]] = field(default_factory=dict)  # endpoint -> its LinkStats counters
     tick_ms: tuple[float, float, float] | None = None  # the mission's ticks: median, p99, max wall time
     latency_ms: float | None = None  # the largest pose-to-setpoint latency of a tick, ms
+
+
+def next_due(due: float, shift: float, ts: float) -> float:
+    """The next tick's due time after one due at ``due`` whose telemetry came ``shift`` after
+    it (_fresh_telemetry): one Ts later, moved towards that phase by at most _LOCK_STEP."""
+    return due + ts + min(max(shift, -_LOCK_STEP), _LOCK_STEP)
 
 
 class MissionRunner:
@@ -651,7 +662,7 @@ class MissionRunner:
             while True:
                 self._supervise()
                 shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                next_tick += self.ts + shift
+                next_tick = next_due(next_tick, shift, self.ts)
                 await self._tick(launch, next_tick)
                 self._check_request()
                 out = self.last_tick
@@ -700,7 +711,7 @@ class MissionRunner:
                 while True:
                     self._supervise()  # while the telemetry is on its way: not in the pose's age
                     shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                    next_tick += self.ts + shift  # the next tick's due time
+                    next_tick = next_due(next_tick, shift, self.ts)
                     await self._tick(launch, next_tick)
                     if self._request is not None:
                         return

@@ -1,10 +1,11 @@
 """The runner's tick schedule: a tick starts on fresh telemetry and the schedule locks to it."""
 
 import asyncio
+import random
 import time
 from types import SimpleNamespace
 
-from commander.runner import _FRESH_GRACE, _FRESH_LEAD, _FRESH_WINDOW, MissionRunner
+from commander.runner import _FRESH_GRACE, _FRESH_LEAD, _FRESH_WINDOW, MissionRunner, next_due
 
 
 class Telemetry:
@@ -122,3 +123,31 @@ async def test_an_arrival_racing_the_timeout_starts_the_tick_once():
         shift, started = await MissionRunner._fresh_telemetry(runner(tels, ts=0.04), due, start)
         await asyncio.sleep(0.005)
         assert len(calls) == 1 and started == 1
+
+
+async def test_the_schedule_keeps_its_period_through_lost_and_late_bursts():
+    # six vehicles streaming poses at 6 per period with 1-3 ms of jitter; a burst in five lost
+    # and one in ten late by 10-25 ms, for everyone. The tick starts on fresh poses and the schedule locks
+    # to them, yet the mean period stays Ts: following a late burst whole moved every later tick
+    # (each late burst added up to a stream period, none was ever taken back: the soak's 206.7
+    # ms mean period at Ts = 200 ms)
+    loop = asyncio.get_running_loop()
+    ts, per, ticks = 0.06, 0.01, 60
+    rng = random.Random(3)
+    tels = [Telemetry(time.monotonic() - 1.0) for _ in range(6)]
+    t0 = time.monotonic() + 0.004
+    for k in range(ticks * 6 + 12):
+        if rng.random() < 0.2:
+            continue  # the whole burst lost
+        late = rng.random() < 0.1
+        for tel in tels:
+            at = t0 + k * per + rng.uniform(0.001, 0.003) + (rng.uniform(0.010, 0.025) if late else 0.0)
+            loop.call_at(at, tel.arrive)
+    due, starts = time.monotonic(), []
+    for _ in range(ticks):
+        shift, started = await MissionRunner._fresh_telemetry(runner(tels, ts), due, time.monotonic)
+        starts.append(started)
+        due = next_due(due, shift, ts)
+        await asyncio.sleep(max(due - 0.002 - time.monotonic(), 0.0))
+    mean = (starts[-1] - starts[10]) / (ticks - 11)
+    assert abs(mean - ts) < 0.01 * ts, mean
