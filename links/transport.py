@@ -80,28 +80,65 @@ class LinkError(Exception):
     """A connection string that cannot be used, or a send with no known destination."""
 
 
+UDP_MODES = ("udpin", "udpout")
+STREAM_MODES = ("serial", "tcp", "tcpin")  # byte streams (links.stream): no datagram boundaries
+DEFAULT_BAUD = 57600  # a SiK telemetry radio's serial rate (MAVSDK's default too)
+MAX_BAUD = 12_000_000
+_FORMS = ("udpin://HOST:PORT, udpout://HOST:PORT, tcp://HOST:PORT, tcpin://HOST:PORT, "
+          "serial:///DEV[:BAUD] or /DEV[:BAUD]")
+_ALIASES = {"udp": "udpin", "tcpout": "tcp", "serial_flowcontrol": "serial"}  # MAVSDK's other spellings
+
+
 @dataclass(frozen=True)
 class Address:
-    """A parsed connection string: ``udpin://HOST:PORT`` listens, ``udpout://HOST:PORT`` sends."""
+    """A parsed connection string. UDP and TCP: ``host``/``port``; serial: ``host`` is the device
+    path and ``port`` the baud rate (one shape, so every address is a (str, int) pair)."""
 
-    mode: str  # "udpin" | "udpout"
+    mode: str  # "udpin" | "udpout" | "tcp" | "tcpin" | "serial"
     host: str
     port: int
 
+    @property
+    def stream(self) -> bool:
+        """A byte stream (serial, TCP): frames must be found in it, not read one a datagram."""
+        return self.mode in STREAM_MODES
+
+    @property
+    def baud(self) -> int | None:
+        return self.port if self.mode == "serial" else None
+
     def __str__(self) -> str:
+        if self.mode == "serial":
+            return f"serial://{self.host}:{self.port}"
         return f"{self.mode}://{self.host}:{self.port}"
 
 
 def parse_address(url: str) -> Address:
-    """Parse a MAVSDK-style connection string (``udp://:14540`` is accepted as ``udpin``)."""
-    if not isinstance(url, str) or "://" not in url:
-        raise LinkError(f"connection string {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
-    scheme, rest = url.split("://", 1)
-    scheme = scheme.lower()
-    if scheme == "udp":
-        scheme = "udpin"
-    if scheme not in ("udpin", "udpout"):
-        raise LinkError(f"connection string {url!r}: unsupported scheme {scheme!r} (udpin/udpout)")
+    """Parse a connection string as MAVSDK and pymavlink users write them: ``udpin://``,
+    ``udpout://`` (``udp://`` is ``udpin``), ``tcp://HOST:PORT`` (a client; ``tcpout://`` too),
+    ``tcpin://HOST:PORT`` (a server), ``serial:///dev/ttyUSB0:57600`` and the bare
+    ``/dev/ttyACM0:115200`` (pymavlink's ``/dev/ttyACM0,115200`` too; the baud rate defaults to
+    57600). pymavlink's ``udpin:HOST:PORT`` (one colon, no slashes) is accepted for every scheme.
+    Anything else raises LinkError naming the problem in one line."""
+    if not isinstance(url, str) or not url.strip():
+        raise LinkError(f"connection string {url!r}: empty; expected one of {_FORMS}")
+    url = url.strip()
+    if url.startswith("/"):
+        return _serial(url, url)
+    scheme, sep, rest = url.partition("://")
+    if not sep:  # pymavlink's "udpin:0.0.0.0:14550", "tcp:localhost:5760"
+        scheme, sep, rest = url.partition(":")
+        if not sep or scheme.lower() not in (*UDP_MODES, *STREAM_MODES, *_ALIASES):
+            raise LinkError(f"connection string {url!r}: expected one of {_FORMS}")
+    scheme = _ALIASES.get(scheme.lower(), scheme.lower())
+    if scheme == "serial":
+        if not rest.startswith("/"):
+            raise LinkError(f"connection string {url!r}: serial needs an absolute device path "
+                            "(serial:///dev/ttyUSB0:57600)")
+        return _serial(url, rest)
+    if scheme not in (*UDP_MODES, "tcp", "tcpin"):
+        raise LinkError(f"connection string {url!r}: unsupported scheme {scheme!r} "
+                        "(udpin, udpout, tcp, tcpin, serial)")
     host, sep, port_s = rest.rpartition(":")
     if not sep:
         raise LinkError(f"connection string {url!r}: missing port")
@@ -111,11 +148,35 @@ def parse_address(url: str) -> Address:
         raise LinkError(f"connection string {url!r}: bad port {port_s!r}") from None
     if not 0 <= port <= 65535:
         raise LinkError(f"connection string {url!r}: port {port} out of range")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]  # an IPv6 literal
+    if "/" in host or " " in host:
+        raise LinkError(f"connection string {url!r}: bad host {host!r}")
+    listens = scheme in ("udpin", "tcpin")
     if not host:
-        host = "0.0.0.0" if scheme == "udpin" else "127.0.0.1"
-    if scheme == "udpout" and port == 0:
-        raise LinkError(f"connection string {url!r}: udpout needs a destination port")
+        host = "0.0.0.0" if listens else "127.0.0.1"
+    if not listens and port == 0:
+        raise LinkError(f"connection string {url!r}: {scheme} needs a destination port")
     return Address(scheme, host, port)
+
+
+def _serial(url: str, rest: str) -> Address:
+    """``/dev/X[:BAUD]`` or ``/dev/X[,BAUD]`` (a device path never holds ':' or ',' on Linux)."""
+    cut = max(rest.rfind(":"), rest.rfind(","))
+    device, baud_s = (rest[:cut], rest[cut + 1:]) if cut >= 0 else (rest, "")
+    if device in ("", "/") or device.endswith("/"):
+        raise LinkError(f"connection string {url!r}: missing serial device path")
+    if not baud_s:
+        if cut >= 0:
+            raise LinkError(f"connection string {url!r}: missing baud rate after {rest[cut]!r}")
+        return Address("serial", device, DEFAULT_BAUD)
+    try:
+        baud = int(baud_s)
+    except ValueError:
+        raise LinkError(f"connection string {url!r}: bad baud rate {baud_s!r}") from None
+    if not 50 <= baud <= MAX_BAUD:
+        raise LinkError(f"connection string {url!r}: baud rate {baud} out of range (50..{MAX_BAUD})")
+    return Address("serial", device, baud)
 
 
 @dataclass
@@ -126,7 +187,8 @@ class LinkStats:
     rx_bytes: int = 0
     rx_messages: int = 0
     rx_bad: int = 0  # garbage, bad CRC, bad length, bad prefix
-    rx_truncated: int = 0  # bytes left over at the end of a datagram
+    rx_truncated: int = 0  # bytes left over at the end of a datagram (of a stream: when it ended)
+    rx_bad_bytes: int = 0  # a stream's bytes skipped to find the next frame (serial noise, garbage)
     rx_unknown: int = 0  # message ids the common dialect does not know (PX4 development dialect)
     rx_unsigned: int = 0  # unsigned (MAVLink 1 or 2) while signing is required
     rx_signature_mismatch: int = 0  # signed, but not with our key (forged, or another key)
@@ -386,9 +448,16 @@ class MavEndpoint:
         src_system: int = DEFAULT_SRC_SYSTEM,
         src_component: int = DEFAULT_SRC_COMPONENT,
     ) -> MavEndpoint:
-        """Bind (udpin) or connect (udpout) the socket; raises LinkError with the cause."""
+        """Bind (udpin) or connect (udpout) the socket, or open the byte stream (serial, tcp,
+        tcpin: links.stream); raises LinkError with the cause."""
         addr = parse_address(url) if isinstance(url, str) else url
         ep = cls(addr, src_system, src_component)
+        if addr.stream:
+            from links.stream import open_stream
+
+            ep._transport = await open_stream(ep, addr)  # type: ignore[assignment]
+            log.info("%s: open", addr)
+            return ep
         loop = asyncio.get_running_loop()
         try:
             if addr.mode == "udpin":

@@ -137,7 +137,7 @@ def test_parse_address_and_errors():
     assert parse_address("udpin://0.0.0.0:14540") == links.transport.Address("udpin", "0.0.0.0", 14540)
     assert parse_address("udp://:14541").mode == "udpin"
     assert parse_address("udpout://127.0.0.1:14550").host == "127.0.0.1"
-    for bad in ("tcp://x:1", "udpin://host", "udpin://h:99999", "14540", "udpout://h:0"):
+    for bad in ("ftp://x:1", "udpin://host", "udpin://h:99999", "14540", "udpout://h:0"):
         with pytest.raises(LinkError, match="connection string"):
             parse_address(bad)
 
