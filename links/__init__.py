@@ -18,6 +18,7 @@ import logging
 from collections.abc import Sequence
 from typing import Any
 
+from links import budget
 from links.commands import CommandDenied, CommandError, CommandRejected, CommandTimeout
 from links.frames import GeoPoint, SwarmFrame
 from links.state import SwarmOrigin, VehicleState
@@ -106,19 +107,34 @@ async def connect_swarm(
     setpoint_rate: float = 20.0,
     src_system: int = 255,
     tlog: str | None = None,
+    ts: float | None = None,
+    bandwidth: float | None = None,
+    margin: float = budget.MARGIN,
 ) -> Swarm:
     """Connect a swarm: one URL per vehicle, or one shared URL with ``sysids`` (or ``count``).
 
     The world origin is ``origin`` (lat, lon, alt AMSL) or else the first vehicle's home.
     ``tlog``: path of a .tlog recording every accepted incoming and every sent message
     (pymavlink backend; MAVSDK owns its sockets).
+    ``ts`` (the tick): links with a capacity (serial, or ``bandwidth`` in B/s) get a stream plan
+    (links/budget.py) that fits their vehicles at this tick, setpoints once a tick; a link it
+    cannot fit is a LinkError before anything is opened.
     Raises LinkError (bad URL / socket), VehicleTimeout naming the vehicle that did not show up.
     """
     if backend not in BACKENDS:
         raise LinkError(f"unknown link backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     url_list = [urls] if isinstance(urls, str) else list(urls)
+    shared = len(url_list) == 1 and (sysids is not None and len(sysids) > 1 or (count or 1) > 1)
+    plans: dict[str, budget.LinkPlan] = {}
     for u in url_list:
-        parse_address(u)  # fail early with a clear message
+        addr = parse_address(u)  # fail early with a clear message
+        if ts is not None and backend == "pymavlink":
+            n = (len(sysids) if sysids is not None else count or 1) if shared else 1
+            p = budget.plan(addr, n, ts, bandwidth, margin)
+            if not p.fits:
+                raise LinkError(f"{addr}: link budget: {p.problem}")
+            if p.capacity is not None:
+                plans[u] = p
     swarm_origin = SwarmOrigin(_as_geo(origin))
     if backend == "mavsdk":
         if signing_key is not None:
@@ -157,12 +173,16 @@ async def connect_swarm(
         )
         if writer is not None:
             lk.endpoint.taps.append(lambda data, incoming: writer.write(data))
+        p = plans.get(url)
+        if p is not None:
+            lk.plan, lk.setpoint_rate = p, p.setpoint_hz
+            log.info("%s", "; ".join(p.lines()))
         links.append(lk)
         return lk
 
     try:
         vehicles = []
-        if len(url_list) == 1 and (sysids is not None and len(sysids) > 1 or (count or 1) > 1):
+        if shared:
             link = await open_link(url_list[0])
             ids = list(sysids) if sysids is not None else await link.discover(count or 1, timeout)
             if sysids is not None:

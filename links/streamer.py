@@ -24,6 +24,7 @@ from links.frames import VehicleAnchor
 
 log = logging.getLogger(__name__)
 
+GAP = 1.25  # periods without a setpoint before a gap-filling stream sends one
 MASK_VELOCITY_YAWRATE = 0x5C7  # ignore position, acceleration and yaw: vx vy vz + yaw_rate
 MASK_POSITION_YAW = 0x9F8  # ignore velocity, acceleration and yaw rate: x y z + yaw
 FRAME_LOCAL_NED = 1
@@ -127,6 +128,7 @@ class SetpointStreamer(Periodic):
         rate_hz: float = 20.0,
         target_component: int = 1,
         clock: Callable[[], float] = time.monotonic,
+        fill_gaps: bool = False,
     ) -> None:
         if not 1.0 <= rate_hz <= 100.0:
             raise ValueError(
@@ -144,7 +146,20 @@ class SetpointStreamer(Periodic):
         self.last_v_ned = (0.0, 0.0, 0.0)
         self.last_yaw_rate_ned = 0.0
         self._t0 = clock()
-        super().__init__(1.0 / rate_hz, self._tick, f"setpoints-{target_system}")
+        # On a budgeted link (links/budget.py) the stream only fills gaps: it looks four times a
+        # period and sends when nothing went out for GAP periods, so while the tick sends one
+        # setpoint a period the stream adds none (a fixed-phase stream beside the tick sent up to
+        # two a period), and without the tick it still sends > 2 Hz at rate_hz >= 2.5.
+        self.fill_gaps = fill_gaps
+        self._last_send = -math.inf
+        period = 1.0 / rate_hz
+        super().__init__(period / 4 if fill_gaps else period, self._stream_tick, f"setpoints-{target_system}")
+        self._gap = GAP * period
+
+    def _stream_tick(self) -> None:
+        if self.fill_gaps and self.clock() - self._last_send < self._gap:
+            return
+        self._tick()
 
     def set_velocity_enu(self, v_enu: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
         """New world-ENU velocity (m/s) and yaw rate (rad/s) valid for ttl seconds."""
@@ -197,7 +212,8 @@ class SetpointStreamer(Periodic):
                      yaw_rate: float = 0.0) -> None:
         """One SET_POSITION_TARGET_LOCAL_NED; ``mask`` says which fields PX4 reads (on the path
         from the solve to the vehicles, once per vehicle: plain floats, no array operations)."""
-        t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
+        self._last_send = now = self.clock()
+        t_ms = int((now - self._t0) * 1000) & 0xFFFFFFFF
         self._send_fn(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, self.target_system, self.target_component, FRAME_LOCAL_NED, mask,
             *p, *v, 0.0, 0.0, 0.0, yaw, yaw_rate))

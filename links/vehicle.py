@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from links.budget import LinkPlan
 from links.commands import CommandRejected, CommandSender
 from links.frames import GeoPoint
 from links.state import MAV_TYPE_GCS, Health, SwarmOrigin, VehicleState, decode_px4_mode, encode_px4_mode
@@ -41,6 +42,10 @@ MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_RTL = 20
 FORCE_MAGIC = 21196
 TRIMMED_GLOBAL_POSITION_HZ = 5.0  # (PX4: ~50 Hz)
+# replies, not streams: a plan never asks for their interval
+NOT_STREAMS = frozenset({mavlink.MAVLINK_MSG_ID_COMMAND_ACK, mavlink.MAVLINK_MSG_ID_PARAM_VALUE,
+                         mavlink.MAVLINK_MSG_ID_STATUSTEXT, mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL,
+                         mavlink.MAVLINK_MSG_ID_PING, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION})
 ODOMETRY_WAIT = 2.0  # s after the first HEARTBEAT for ODOMETRY before the pose comes from two streams
 
 
@@ -311,7 +316,11 @@ class MavlinkVehicle:
         )
         self.telemetry = Telemetry(self.state)
         self.action = Action(self.commands, self.state, self.send)
-        self.streamer = SetpointStreamer(self.send, sysid, lambda: self.state.anchor, setpoint_rate, compid)
+        plan = getattr(link, "plan", None)
+        budgeted = plan is not None and plan.capacity is not None
+        self.streamer = SetpointStreamer(self.send, sysid, lambda: self.state.anchor, setpoint_rate, compid,
+                                         fill_gaps=budgeted)
+        self.seen_ids: set[int] = set()  # message ids this vehicle sent (the streams a plan may stop)
         self.offboard = Offboard(self.streamer, self.action, self.state)
         self._unsub = ep.subscribe(sysid, self._on_message)
         self._tasks: list[asyncio.Task] = []
@@ -325,6 +334,7 @@ class MavlinkVehicle:
         return self.link.endpoint.send(msg, self.sysid)
 
     def _on_message(self, msg: Any, addr: tuple[str, int]) -> None:
+        self.seen_ids.add(msg.get_msgId())
         kind = msg.get_type()
         if kind == "COMMAND_ACK":
             self.commands.on_ack(msg)
@@ -351,6 +361,10 @@ class MavlinkVehicle:
         repeat it (without it, ATTITUDE still repeats ATTITUDE_QUATERNION). GLOBAL_POSITION_INT
         (~50 Hz) only anchors a vehicle that sends no origin. With the stub: 53 messages a second
         per vehicle (~78 with the pose from two streams, ~178 untrimmed)."""
+        plan = getattr(self.link, "plan", None)
+        if plan is not None and plan.capacity is not None:
+            await self._apply_plan(plan.streams)
+            return
         try:
             gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
             await self.action.set_message_rate(gpi, TRIMMED_GLOBAL_POSITION_HZ)
@@ -364,6 +378,29 @@ class MavlinkVehicle:
                 await self.action.set_message_rate(getattr(mavlink, f"MAVLINK_MSG_ID_{name}"), None)
         except Exception as e:  # the vehicle streams as it likes: more to parse, nothing wrong
             log.info("%s: telemetry streams left as they are (%s)", self.name, e)
+
+    async def _apply_plan(self, streams: dict[int, float]) -> None:
+        """A budgeted link's plan (links/budget.py): its streams at its rates first, then, once
+        the vehicle is anchored (HOME_POSITION and GPS_GLOBAL_ORIGIN may be what anchors it),
+        every other stream it sends stopped, twice a second apart for the late ones."""
+        async def rate(mid: int, hz: float | None) -> None:
+            try:
+                await self.action.set_message_rate(mid, hz)
+            except Exception as e:  # one refused stream is more bytes, not a failure
+                log.info("%s: stream %d at %s Hz: %s", self.name, mid, hz, e)
+
+        for mid, hz in streams.items():
+            await rate(mid, hz)
+        with contextlib.suppress(VehicleTimeout):
+            await self.telemetry.wait_for(lambda s: s.pose is not None, 30.0, "anchored pose")
+        stopped: set[int] = set()
+        for _ in range(2):
+            for mid in sorted(self.seen_ids - set(streams) - stopped - NOT_STREAMS):
+                stopped.add(mid)
+                await rate(mid, None)
+            await asyncio.sleep(1.0)
+        log.info("%s: streams as planned (%s); stopped %s", self.name,
+                 ", ".join(f"{m} {hz:g} Hz" for m, hz in streams.items()), sorted(stopped))
 
     async def wait_ready(self, timeout: float = 10.0, anchored: bool = True) -> None:
         """Wait for a HEARTBEAT and (by default) an anchored pose in the world frame."""
@@ -414,6 +451,7 @@ class MavlinkLink:
         endpoint.repin_after = LOST_AFTER  # a vehicle may move address once it counts as lost
         self.swarm = swarm
         self.setpoint_rate = setpoint_rate
+        self.plan: LinkPlan | None = None  # the link budget's stream plan (set before vehicles are made)
         self.vehicles: dict[int, MavlinkVehicle] = {}
         self.heartbeat = GcsHeartbeat(endpoint.broadcast)  # (to the vehicles' pinned addresses only)
         endpoint.on_pin.append(self._greet)

@@ -78,6 +78,20 @@ PX4_YAW = AxisModel(gain=0.964, tau=0.336, delay=0.121)
 # g tan(45 deg) of horizontal acceleration. The step responses never reach it; a scramble does.
 PX4_TILT_ACC = 9.81 * math.tan(math.radians(45.0))
 
+# A telemetry radio's link (swarm sim --serial) starts with what fits six vehicles on a 57600-baud
+# SiK radio (about 330 B/s a vehicle), as PX4 fits its TELEM port's streams to MAV_x_RATE; the
+# commander's link budget then asks for what it needs (links/budget.py).
+RADIO_STREAMS: dict[int, float] = {
+    HEARTBEAT: 1.0,
+    SYS_STATUS: 1.0,
+    EXTENDED_SYS_STATE: 1.0,
+    LOCAL_POSITION_NED: 2.0,
+    ATTITUDE: 2.0,
+    GLOBAL_POSITION_INT: 1.0,
+    GPS_GLOBAL_ORIGIN: 0.2,
+    HOME_POSITION: 0.2,
+}
+
 # The GCS link (to 14550) carries a lighter set, like PX4's "normal" mavlink mode.
 GCS_STREAM_CAP_HZ = 10.0
 GCS_STREAMS_LEFT_OUT = (ODOMETRY,)  # an onboard (API link) stream
@@ -170,6 +184,11 @@ class StubConfig:
     seed: int | None = 0
     peer_timeout: float = 10.0  # wall s: forget a replying peer that went quiet
     signing_key: bytes | None = None  # MAVLink 2 signing: sign everything, take only signed frames
+    # every vehicle on one byte stream instead of a UDP port each (sim_stub/stream_link.py):
+    serial: str | None = None  # path of a pseudo-terminal paced as a telemetry radio
+    baud: int = 57600  # its serial rate
+    air_rate: float | None = None  # its air rate, bit/s (None: a SiK radio's for the baud rate)
+    tcp: tuple[str, int] | None = None  # or a TCP server at (host, port), unpaced
 
     def __post_init__(self) -> None:
         if self.streams is None:

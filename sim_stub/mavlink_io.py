@@ -149,11 +149,15 @@ class MavlinkIO:
         self.loop = asyncio.get_event_loop()
         self.snap: dict[str, np.ndarray] = {}
         self._current: Link | None = None  # the link a command arrived on (replies go there)
+        self.stream: Any = None  # sim_stub.stream_link.SharedStream, when the vehicles share one
 
     # ------------------------------------------------------------ endpoints
     async def open(self) -> None:
         cfg = self.stub.config
         self.loop = asyncio.get_running_loop()
+        if cfg.serial is not None or cfg.tcp is not None:
+            await self._open_stream(cfg)
+            return
         for v in self.stub.vehicles:
             i = v.idx
             if cfg.local_ports is not None:
@@ -177,7 +181,21 @@ class MavlinkIO:
                 )
                 self.links[i].append(glink)
 
+    async def _open_stream(self, cfg: Any) -> None:
+        """Every vehicle's API link on one byte stream (a radio's pseudo-terminal, or TCP)."""
+        from sim_stub.stream_link import SharedStream
+
+        self.stream = SharedStream(self, path=cfg.serial, tcp=cfg.tcp, baud=cfg.baud, air_rate=cfg.air_rate)
+        await self.stream.open()
+        rates = C.RADIO_STREAMS if cfg.serial is not None else cfg.streams
+        for v in self.stub.vehicles:
+            link = Link(self, v, "api", ("stream", 0), rates)
+            self.stream.attach(link)
+            self.links[v.idx].append(link)
+
     def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
         for links in self.links:
             for ln in links:
                 if ln.transport is not None:

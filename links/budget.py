@@ -1,0 +1,177 @@
+"""A link's byte budget: what it can carry, and which telemetry and setpoint rates fit in it.
+
+A telemetry radio is the field's bottleneck. The model (the stub paces its pseudo-terminal by
+the same numbers, sim_stub/stream_link.py):
+
+- the serial line is 8N1: 10 bits a byte, ``baud / 10`` bytes/s in each direction;
+- a SiK radio carries both directions over one half-duplex air link (TDM). Its default air rate
+  is 64 kbit/s for a 57600-baud serial side; the air link's own framing (preamble, sync word,
+  header and CRC per packet of at most 252 bytes, TDM guard time and turnarounds) is assumed to
+  take 15 % of it, so a 57600-baud radio carries 64000 / 8 * 0.85 = 6800 bytes/s of MAVLink in
+  both directions together (the air rate scales with the baud rate: AIR_PER_BAUD);
+- ``link.bandwidth`` (bytes/s, both directions together) replaces the air rate: a mesh radio, a
+  UART straight to a flight controller (give it as about ``2 * baud / 10``), a slow TCP tunnel.
+
+The plan asks each vehicle for what the commander reads, at the least the tick needs, and no
+more: the pose as LOCAL_POSITION_NED + ATTITUDE (80 bytes, against 244 for ODOMETRY, which
+repeats them with two 21-float covariances) at 1/Ts (more when there is room), HEARTBEAT,
+SYS_STATUS and EXTENDED_SYS_STATE at 1 Hz (a vehicle is lost after 3 s without them),
+GLOBAL_POSITION_INT at 0.5 Hz (anchoring); everything else off. Setpoints go once a tick (the
+streamer only fills gaps, links/streamer.py). All of it must fit in each direction and in the
+air with MARGIN spare (commands, acknowledgements, retries, parameter reads take the rest).
+Frame sizes are MAVLink 2's largest (every extension, nothing trimmed), so the plan holds
+whatever the values are.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from links.transport import Address
+
+AIR_PER_BAUD = 64000 / 57600  # SiK: default AIR_SPEED 64 (kbit/s) for SERIAL_SPEED 57
+AIR_EFFICIENCY = 0.85  # share of the air rate left for payload (packet framing, TDM guard)
+MARGIN = 0.2  # share of each capacity left unplanned
+POSE_MAX_HZ = 30.0  # PX4's own estimator output rate on its API link
+PX4_MIN_SETPOINT_HZ = 2.5  # PX4 leaves OFFBOARD below ~2 Hz of setpoints
+TLOG_RECORD = 8  # bytes a .tlog adds to each frame (its microsecond timestamp)
+GCS_HEARTBEAT_HZ = 1.0
+
+M = mavlink
+POSE = (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE)
+FIXED: dict[int, float] = {  # msgid -> Hz, per vehicle
+    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.5,
+}
+SETPOINT = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+
+
+def frame_bytes(msgid: int) -> int:
+    """A MAVLink 2 frame's largest size: header 10, payload with extensions, CRC 2 (unsigned)."""
+    return M.mavlink_map[msgid].unpacker.size + 12
+
+
+def name(msgid: int) -> str:
+    return M.mavlink_map[msgid].msgname
+
+
+@dataclass(frozen=True)
+class Capacity:
+    """Bytes/s a link carries: each direction's, and both together's (the air)."""
+
+    up: float
+    down: float
+    shared: float
+    source: str  # how it was found (for the printout)
+
+
+def capacity(address: Address, bandwidth: float | None = None) -> Capacity | None:
+    """The link's capacity, or None where nothing bounds it (UDP, TCP without ``bandwidth``)."""
+    if bandwidth is not None:
+        bw = float(bandwidth)
+        if address.mode == "serial":
+            line = address.port / 10
+            return Capacity(line, line, bw, f"{address.port} baud, link.bandwidth {bw:g} B/s")
+        return Capacity(bw, bw, bw, f"link.bandwidth {bw:g} B/s")
+    if address.mode != "serial":
+        return None
+    line = address.port / 10
+    air = address.port * AIR_PER_BAUD / 8 * AIR_EFFICIENCY
+    return Capacity(line, line, air, f"{address.port} baud: {line:.0f} B/s each way, SiK air {air:.0f} B/s")
+
+
+@dataclass
+class LinkPlan:
+    """What one link's vehicles are asked to stream, and what that costs."""
+
+    address: Address
+    vehicles: int
+    ts: float
+    capacity: Capacity | None
+    margin: float = MARGIN
+    pose_hz: float = 0.0
+    setpoint_hz: float = 0.0
+    streams: dict[int, float] = field(default_factory=dict)  # msgid -> Hz, per vehicle (telemetry)
+    down: float = 0.0  # B/s, all vehicles
+    up: float = 0.0
+    problem: str | None = None
+
+    @property
+    def fits(self) -> bool:
+        return self.problem is None
+
+    @property
+    def total(self) -> float:
+        return self.down + self.up
+
+    @property
+    def tlog(self) -> float:
+        """B/s the .tlog grows by (every frame both ways, and its timestamp)."""
+        frames = self.vehicles * (sum(self.streams.values()) + self.setpoint_hz) + GCS_HEARTBEAT_HZ
+        return self.total + TLOG_RECORD * frames
+
+    def lines(self) -> list[str]:
+        """The budget as ``swarm check`` prints it."""
+        c = self.capacity
+        if c is None:
+            return [f"link {self.address}: {self.vehicles} vehicles, no capacity bound (UDP/TCP without "
+                    f"link.bandwidth): streams as the vehicles send them"]
+        out = [f"link {self.address}: {self.vehicles} vehicles, {c.source}, margin {self.margin:.0%}"]
+        if self.pose_hz:
+            streams = ", ".join(f"{name(m)} {hz:g}" for m, hz in self.streams.items())
+            out.append(f"  per vehicle: {streams} Hz; setpoints {self.setpoint_hz:g} Hz")
+        use = self.total / c.shared
+        out.append(f"  down {self.down:.0f} B/s of {c.down:.0f}, up {self.up:.0f} of {c.up:.0f}, "
+                   f"both {self.total:.0f} of {c.shared:.0f} ({use:.0%}); .tlog {self.tlog:.0f} B/s")
+        if self.problem:
+            out.append(f"  does not fit: {self.problem}")
+        return out
+
+
+def _costs(n: int, setpoint_hz: float, shared_heartbeat: bool) -> tuple[float, float, float]:
+    """(fixed down, down per Hz of pose, up) in B/s for ``n`` vehicles."""
+    fixed = n * sum(hz * frame_bytes(m) for m, hz in FIXED.items())
+    per_hz = n * sum(frame_bytes(m) for m in POSE)
+    beats = 1 if shared_heartbeat else n  # one GCS heartbeat per link address
+    heartbeat = frame_bytes(M.MAVLINK_MSG_ID_HEARTBEAT)
+    up = n * setpoint_hz * frame_bytes(SETPOINT) + beats * GCS_HEARTBEAT_HZ * heartbeat
+    return fixed, per_hz, up
+
+
+def plan(address: Address, vehicles: int, ts: float, bandwidth: float | None = None,
+         margin: float = MARGIN) -> LinkPlan:
+    """The rates ``vehicles`` vehicles sharing ``address`` are asked for at tick ``ts``: the pose
+    at 1/Ts or faster (up to POSE_MAX_HZ, as far as the link has room), or a problem saying why
+    even 1/Ts does not fit."""
+    p = LinkPlan(address, vehicles, ts, capacity(address, bandwidth), margin)
+    if p.capacity is None:
+        return p
+    tick_hz = 1.0 / ts
+    p.setpoint_hz = max(tick_hz, PX4_MIN_SETPOINT_HZ)
+    fixed, per_hz, up = _costs(vehicles, p.setpoint_hz, shared_heartbeat=True)
+    c, keep = p.capacity, 1.0 - margin
+    room = min((c.down * keep - fixed) / per_hz, (c.shared * keep - fixed - up) / per_hz)
+    pose = min(POSE_MAX_HZ, math.floor(room / tick_hz) * tick_hz) if room >= tick_hz else tick_hz
+    p.pose_hz = max(pose, tick_hz)
+    p.streams = {POSE[0]: p.pose_hz, POSE[1]: p.pose_hz, **FIXED}
+    p.down, p.up = fixed + per_hz * p.pose_hz, up
+    if up > c.up * keep:
+        p.problem = f"setpoints need {up:.0f} B/s up, {c.up * keep:.0f} with the margin"
+    elif room < tick_hz:
+        p.problem = (f"the pose at 1/Ts = {tick_hz:g} Hz needs {p.total:.0f} B/s, "
+                     f"{min(c.shared, c.down + c.up) * keep:.0f} with the margin")
+    return p
+
+
+def max_vehicles(address: Address, ts: float, bandwidth: float | None = None, margin: float = MARGIN,
+                 limit: int = 255) -> int:
+    """How many vehicles the link carries at tick ``ts`` (0: not even one)."""
+    n = 0
+    while n < limit and plan(address, n + 1, ts, bandwidth, margin).fits:
+        n += 1
+    return n
