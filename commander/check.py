@@ -69,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{m.source}: valid mission '{m.name}', {m.n} vehicles {list(m.ids)}, "
           f"graph {len(m.graph.edges)} edges (algebraic connectivity {m.graph.algebraic_connectivity:.3g})")
     problems = feasibility(m)
+    problems += link_budget(m, args.connect)
     for p in problems:
         print(f"  infeasible: {p}")
     if args.no_sim:
@@ -86,6 +87,30 @@ def run(args: argparse.Namespace) -> int:
     return 1 if problems or met["solver_failures"] else 0
 
 
+def link_budget(m: Mission, connect: list[str] | None) -> list[str]:
+    """Print each link's budget (links/budget.py: what its vehicles stream at the mission's tick);
+    the problems of the links it cannot fit."""
+    from commander.flight import mission_urls
+    from links.budget import plan_swarm
+    from links.transport import LinkError
+
+    urls = mission_urls(m, connect)
+    try:
+        plans = plan_swarm(urls, m.n, m.ts, m.link.get("bandwidth"), m.link.get("margin", 0.2))
+    except LinkError as exc:
+        return [str(exc)]
+    problems = []
+    for p in plans:
+        if p.capacity is None and len(plans) > 1:
+            continue  # (a UDP port each: nothing to say per vehicle)
+        for line in p.lines():
+            print(f"  {line}")
+        if not p.fits:
+            problems.append(f"link {p.address} cannot carry {p.vehicles} vehicles at Ts = {m.ts:g} s: "
+                            f"{p.problem}")
+    return problems
+
+
 def _f(v: Any) -> str:
     return "-" if v is None else f"{v:.3g}"
 
@@ -94,5 +119,7 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser("check", help="validate a mission and dry-run it without flying")
     p.add_argument("mission")
     p.add_argument("--no-sim", action="store_true", help="only validate and check the reference")
+    p.add_argument("--connect", action="append", metavar="URL",
+                   help="the links to budget, as swarm fly's --connect (default: the mission's)")
     p.add_argument("--max-seconds", type=float, default=60.0, help="dry-run length cap (s)")
     p.set_defaults(func=run)

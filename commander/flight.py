@@ -40,6 +40,8 @@ def mission_urls(mission: Mission, connect: list[str] | None, base_port: int = 1
     """Connection strings: --connect, else the mission's per-vehicle ones, else PX4 SITL ports."""
     if connect:
         return connect
+    if mission.link.get("connection"):
+        return [mission.link["connection"]]  # one link for every vehicle (a radio)
     urls = [v.connection for v in mission.vehicles]
     if all(urls):
         return urls  # type: ignore[return-value]
@@ -235,6 +237,9 @@ async def _connect(mission: Mission, urls: list[str], link: str, origin: Any, ti
             timeout=timeout,
             signing_key=signing_key,
             setpoint_rate=mission.link.get("setpoint_rate", 20.0),
+            ts=mission.ts,  # (links with a capacity get a stream plan that fits this tick)
+            bandwidth=mission.link.get("bandwidth"),
+            margin=mission.link.get("margin", 0.2),
             **({"tlog": str(tlog)} if link == "pymavlink" else {}),  # MAVSDK hides its raw frames
         )
     except (links.VehicleTimeout, links.LinkError, OSError) as exc:

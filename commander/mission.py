@@ -489,12 +489,20 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
                   ctx.number(o, "alt", "origin"))
         if origin[0] > 90 or origin[1] > 180:
             raise ctx.fail("origin", f"lat/lon out of range: {origin[:2]}")
-    link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl"))
+    link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl", "connection",
+                                                "bandwidth", "margin"))
     link_out = {
         "backend": ctx.string(link, "backend", "link", default="pymavlink", choices=("pymavlink", "mavsdk")),
         "setpoint_rate": ctx.number(link, "setpoint_rate", "link", default=20.0, gt=0),
         "setpoint_ttl": ctx.number(link, "setpoint_ttl", "link", default=0.5, gt=0),
+        # one link every vehicle shares (a radio, a mesh): links/budget.py plans what it carries
+        "connection": _connection(ctx, link, "link"),
+        "bandwidth": ctx.number(link, "bandwidth", "link", default=None, gt=0, allow_none=True),
+        "margin": ctx.number(link, "margin", "link", default=0.2, ge=0),
     }
+    if link_out["margin"] >= 0.9:
+        raise ctx.fail("link.margin", f"must be below 0.9 (the share of the link left unplanned), got "
+                       f"{link_out['margin']:g}")
     response = _vehicle_response(ctx, top["vehicle_response"], ids) if "vehicle_response" in top else None
     estimator = _estimator(ctx, top.get("estimator"), response, ids)
     mission = Mission(name=name, description=description, source=ctx.source, vehicles=vehicles, graph=graph,
@@ -520,11 +528,24 @@ def _vehicles(ctx: _Ctx, v: Any) -> tuple[VehicleSpec, ...]:
             raise ctx.fail(f"{path}.id", f"MAVLink system ids are 1..255, got {vid}")
         if any(o.id == vid for o in out):
             raise ctx.fail(f"{path}.id", f"duplicate vehicle id {vid}")
-        conn = ctx.string(d, "connection", path, default=None)
+        conn = _connection(ctx, d, path)
         init = ctx.vector(d["initial"], f"{path}.initial") if d.get("initial") is not None else None
         yaw0 = ctx.number(d, "initial_yaw", path, default=None, allow_none=True)
         out.append(VehicleSpec(vid, conn, init, yaw0))  # type: ignore[arg-type]
     return tuple(out)
+
+
+def _connection(ctx: _Ctx, d: Mapping, path: str) -> str | None:
+    """A connection string, checked as links parses it (a typo fails at load, not at connect)."""
+    from links.transport import LinkError, parse_address
+
+    conn = ctx.string(d, "connection", path, default=None)
+    if conn is not None:
+        try:
+            parse_address(conn)
+        except LinkError as e:
+            raise ctx.fail(f"{path}.connection", str(e)) from None
+    return conn
 
 
 def _graph(ctx: _Ctx, g: Any, ids: tuple[int, ...]) -> Graph:

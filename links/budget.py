@@ -128,8 +128,6 @@ class LinkPlan:
         use = self.total / c.shared
         out.append(f"  down {self.down:.0f} B/s of {c.down:.0f}, up {self.up:.0f} of {c.up:.0f}, "
                    f"both {self.total:.0f} of {c.shared:.0f} ({use:.0%}); .tlog {self.tlog:.0f} B/s")
-        if self.problem:
-            out.append(f"  does not fit: {self.problem}")
         return out
 
 
@@ -175,3 +173,14 @@ def max_vehicles(address: Address, ts: float, bandwidth: float | None = None, ma
     while n < limit and plan(address, n + 1, ts, bandwidth, margin).fits:
         n += 1
     return n
+
+
+def plan_swarm(urls: list[str], vehicles: int, ts: float, bandwidth: float | None = None,
+               margin: float = MARGIN) -> list[LinkPlan]:
+    """The plan of each link of a swarm: one URL shared by ``vehicles``, or one URL each (as
+    links.connect_swarm opens them). Raises LinkError on a malformed URL."""
+    from links.transport import parse_address
+
+    if len(urls) == 1:
+        return [plan(parse_address(urls[0]), vehicles, ts, bandwidth, margin)]
+    return [plan(parse_address(u), 1, ts, bandwidth, margin) for u in urls]

@@ -30,8 +30,26 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing key (as swarm fly's): the vehicles sign everything and "
                         "drop unsigned frames; default: $MAVLINK_SIGNING_KEY, else unsigned")
+    p.add_argument("--serial", metavar="PATH", default=None,
+                   help="serve every vehicle on one pseudo-terminal, linked at PATH and paced as a "
+                        "telemetry radio (connect with serial://PATH:BAUD)")
+    p.add_argument("--baud", type=int, default=57600, help="--serial's baud rate (default 57600)")
+    p.add_argument("--air-rate", type=float, default=None, metavar="BIT/S",
+                   help="--serial's radio air rate (default: a SiK radio's, 64000 at 57600 baud)")
+    p.add_argument("--tcp", metavar="HOST:PORT", default=None,
+                   help="serve every vehicle on one TCP server (connect with tcp://HOST:PORT)")
     p.set_defaults(func=run)
     return p
+
+
+def _tcp(where: str | None) -> tuple[str, int] | None:
+    """``--tcp HOST:PORT`` (ValueError naming the problem)."""
+    if where is None:
+        return None
+    host, sep, port = where.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"--tcp {where!r}: expected HOST:PORT")
+    return host or "127.0.0.1", int(port)
 
 
 async def _main(cfg: StubConfig) -> None:
@@ -44,6 +62,15 @@ async def _main(cfg: StubConfig) -> None:
             pass
     async with Stub(cfg) as stub:
         ports = stub.ports()
+        if stub.io.stream is not None:
+            s = stub.io.stream
+            where = (f"serial://{cfg.serial}:{cfg.baud} (air {s.air_rate:.0f} bit/s)" if cfg.serial
+                     else "tcp://{}:{}".format(*s.local))
+            print(f"swarm sim: {cfg.vehicles} vehicles on {where}, speed {cfg.speed}, profile "
+                  f"{stub.physics.profile.name}; Ctrl-C to stop", flush=True)
+            await stop.wait()
+            print("swarm sim: stopped", flush=True)
+            return
         print(
             f"swarm sim: {cfg.vehicles} vehicles, API links {cfg.host}:{cfg.base_port}"
             f"..{cfg.base_port + cfg.vehicles - 1} (local ports {ports[0]}..{ports[-1]}), "
@@ -74,7 +101,15 @@ def run(args: argparse.Namespace) -> int:
             host=args.host,
             spacing=args.spacing,
             signing_key=key,
+            serial=args.serial,
+            baud=args.baud,
+            air_rate=args.air_rate,
+            tcp=_tcp(args.tcp),
         )
+        if args.serial is not None and args.tcp is not None:
+            raise ValueError("--serial and --tcp: choose one")
+        if not 50 <= args.baud <= 12_000_000:
+            raise ValueError(f"--baud {args.baud}: out of range (50..12000000)")
         stub_check = Stub(cfg)  # validate config and faults before binding anything
         del stub_check
     except (ValueError, FaultError) as exc:
@@ -83,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         asyncio.run(_main(cfg))
     except OSError as exc:
-        print(f"swarm sim: cannot bind UDP ports: {exc}", file=sys.stderr)
+        print(f"swarm sim: cannot open its links: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("swarm sim: stopped", flush=True)

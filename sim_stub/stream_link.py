@@ -44,7 +44,9 @@ STREAM_ADDR = ("stream", 0)  # the one "address" every vehicle's frames come fro
 
 class Pacer:
     """Frames out at the radio's pace: ``write(frame)`` is called when the frame would have
-    crossed. Two clocks, the serial line's and the air's: each says when it is next free."""
+    crossed. Two clocks, the serial line's and the air's, say when each is next free; a frame's
+    arrival is fixed when it is queued, so a timer that fires late (a busy loop) delivers every
+    frame that is due at once: it adds latency, never loses the link's rate."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, write: Any, baud: int, air_rate: float | None,
                  buffer: int = RADIO_BUFFER) -> None:
@@ -52,47 +54,51 @@ class Pacer:
         self.line = baud / 10  # B/s
         self.air = air_rate / 8 * AIR_EFFICIENCY if air_rate else math.inf
         self.buffer = buffer
-        self.queue: deque[bytes] = deque()
+        self.queue: deque[tuple[float, bytes]] = deque()  # (arrival, frame)
         self.queued = 0
         self.line_free = self.air_free = 0.0
-        self.busy = False
+        self._timer: asyncio.TimerHandle | None = None
         self.sent = self.dropped = self.bytes_down = self.bytes_up = 0
+        self.dropped_ids: dict[int, int] = {}  # message id -> frames dropped (the buffer was full)
+        self.last_drop = -math.inf  # loop time of the last drop
 
     def send(self, frame: bytes) -> None:
         if self.queued + len(frame) > self.buffer:
             self.dropped += 1
+            mid = int.from_bytes(frame[7:10], "little") if frame[:1] == b"\xfd" else frame[5]
+            self.dropped_ids[mid] = self.dropped_ids.get(mid, 0) + 1
+            self.last_drop = self.loop.time()
             return
-        self.queue.append(frame)
+        start = max(self.loop.time(), self.line_free, self.air_free)
+        self.line_free = start + len(frame) / self.line
+        self.air_free = start + len(frame) / self.air
+        self.queue.append((max(self.line_free, self.air_free), frame))
         self.queued += len(frame)
-        if not self.busy:
-            self._next()
+        if self._timer is None:
+            self._timer = self.loop.call_at(self.queue[0][0], self._deliver)
 
     def uplink(self, n: int) -> None:
-        """``n`` bytes from the ground crossed the air: what waits to go down waits longer."""
+        """``n`` bytes from the ground crossed the air: what goes down next waits for them."""
         self.bytes_up += n
         self.air_free = max(self.air_free, self.loop.time()) + n / self.air
 
-    def _next(self) -> None:
-        if not self.queue:
-            self.busy = False
-            return
-        self.busy = True
-        frame = self.queue[0]
-        now = self.loop.time()
-        start = max(now, self.line_free, self.air_free)
-        self.line_free = start + len(frame) / self.line
-        self.air_free = start + len(frame) / self.air
-        self.loop.call_at(max(self.line_free, self.air_free), self._deliver)
-
     def _deliver(self) -> None:
-        frame = self.queue.popleft()
-        self.queued -= len(frame)
-        self.sent += 1
-        self.bytes_down += len(frame)
-        self._write(frame)
-        self._next()
+        self._timer = None
+        now = self.loop.time()
+        while self.queue and self.queue[0][0] <= now + 1e-4:
+            _, frame = self.queue.popleft()
+            self.queued -= len(frame)
+            self.sent += 1
+            self.bytes_down += len(frame)
+            self._write(frame)
+        if self.queue:
+            self._timer = self.loop.call_at(self.queue[0][0], self._deliver)
 
     def clear(self) -> None:
+        """Forget what waits (the radio lost its power)."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = None
         self.queue.clear()
         self.queued = 0
 

@@ -105,22 +105,32 @@ async def fly_stub(
     profile: str | None = None,
     spawn: list[tuple[float, float, float]] | None = None,
     hook: Callable[[MissionRunner], None] | None = None,
+    stream: str | None = None,
+    baud: int = 57600,
     **fly_kw: Any,
 ) -> tuple[Summary, Watch, Any]:
     """Fly ``mission`` against a stub in this process; returns (summary, watch, stub).
-    ``hook(runner)`` runs as soon as the runner exists, before it starts."""
+    ``hook(runner)`` runs as soon as the runner exists, before it starts. ``stream``: every
+    vehicle on one link, "serial" (a pseudo-terminal at ``baud``, in log_dir) or "tcp"."""
     from sim_stub import Stub, StubConfig
 
     base = free_port_block(mission.n)
     home = mission.origin or DEFAULT_HOME
     if spawn is None:
         spawn = [(float(x), float(y), 0.0) for x, y, _ in mission.initial_positions(None)]
+    radio = str(log_dir / "radio") if stream == "serial" else None
     cfg = StubConfig(vehicles=mission.n, base_port=base, home=home, spawn=spawn, faults=faults,
-                     profile=profile or mission.simulation.profile)
+                     profile=profile or mission.simulation.profile, serial=radio, baud=baud,
+                     tcp=("127.0.0.1", 0) if stream == "tcp" else None)
     urls = [f"udpin://127.0.0.1:{base + i}" for i in range(mission.n)]
     box: dict[str, MissionRunner] = {}
     watch, stop = Watch(), asyncio.Event()
+    log_dir.mkdir(parents=True, exist_ok=True)
     async with Stub(cfg) as stub:
+        if stream == "serial":
+            urls = [f"serial://{radio}:{baud}"]
+        elif stream == "tcp":
+            urls = ["tcp://{}:{}".format(*stub.io.stream.local)]
         watcher = asyncio.create_task(_watch(stub, box, watch, stop))
         ready = asyncio.Event()
 
