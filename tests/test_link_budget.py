@@ -1,0 +1,179 @@
+"""links/budget.py: a link's capacity, the stream plan that fits its vehicles at a tick, the
+gap-filling setpoint stream, `swarm check`'s budget and the mission's link fields; and the stub's
+radio pacing (sim_stub/stream_link.py): bytes take the time the radio takes."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from commander.mission import MissionError, parse_mission
+from links import budget
+from links.streamer import SetpointStreamer
+from links.transport import parse_address
+
+ROOT = Path(__file__).resolve().parents[1]
+HEXAGON = ROOT / "missions" / "hexagon.yaml"
+RADIO = parse_address("serial:///dev/ttyUSB0:57600")
+
+
+def test_capacity_of_each_kind_of_link():
+    c = budget.capacity(RADIO)
+    assert (c.up, c.down) == (5760, 5760)  # 8N1
+    assert c.shared == pytest.approx(6800)  # SiK: 64 kbit/s air, 85 % of it for MAVLink
+    assert budget.capacity(parse_address("udpin://0.0.0.0:14540")) is None
+    assert budget.capacity(parse_address("tcp://127.0.0.1:5760")) is None
+    assert budget.capacity(parse_address("tcp://127.0.0.1:5760"), bandwidth=2000).shared == 2000
+    uart = budget.capacity(parse_address("/dev/ttyS1:921600"), bandwidth=184320)
+    assert (uart.up, uart.shared) == (92160, 184320)
+
+
+def test_six_vehicles_fit_a_57600_baud_radio_at_ts_0_2_and_seven_do_not():
+    six = budget.plan(RADIO, 6, 0.2)
+    assert six.fits and six.pose_hz == 5.0 and six.setpoint_hz == 5.0
+    assert six.streams[budget.POSE[0]] == 5.0 and budget.M.MAVLINK_MSG_ID_ODOMETRY not in six.streams
+    assert six.total <= 0.8 * six.capacity.shared and six.down == 3060 and six.up == 1971
+    seven = budget.plan(RADIO, 7, 0.2)
+    assert not seven.fits and "1/Ts = 5 Hz" in seven.problem
+    assert budget.max_vehicles(RADIO, 0.2) == 6
+    assert budget.max_vehicles(RADIO, 0.1) == 3
+    assert budget.max_vehicles(RADIO, 0.2, margin=0.0) == 8
+
+
+def test_a_roomy_link_gets_a_faster_pose_up_to_px4s():
+    assert budget.plan(RADIO, 1, 0.2).pose_hz == 30.0
+    p = budget.plan(RADIO, 3, 0.2)
+    assert p.fits and 5.0 < p.pose_hz < 30.0 and p.pose_hz % 5.0 == 0
+    assert p.total <= 0.8 * p.capacity.shared
+
+
+def test_plan_lines_and_the_tlog_rate():
+    p = budget.plan(RADIO, 6, 0.2)
+    text = "\n".join(p.lines())
+    assert "LOCAL_POSITION_NED 5" in text and "(74%)" in text and ".tlog" in text
+    frames = 6 * (sum(p.streams.values()) + p.setpoint_hz) + 1
+    assert p.tlog == pytest.approx(p.total + 8 * frames)
+    assert "no capacity bound" in budget.plan(parse_address("udpin://:14540"), 6, 0.2).lines()[0]
+
+
+def test_setpoints_once_a_tick_on_a_budgeted_link():
+    # a tick every 0.2 s sets a new setpoint (sent at once); the gap-filling stream at 5 Hz adds
+    # none while the tick runs, and keeps > 2 Hz going when it stops
+    async def run(fill_gaps: bool) -> tuple[int, int]:
+        sent: list[float] = []
+        s = SetpointStreamer(lambda m: sent.append(time.monotonic()), 1, lambda: None, 5.0,
+                             fill_gaps=fill_gaps)
+        s.start()
+        for _ in range(10):
+            s.set_velocity_enu((1.0, 0.0, 0.0), ttl=1.0)
+            await asyncio.sleep(0.2)
+        ticking = len(sent)
+        await asyncio.sleep(1.0)
+        await s.stop()
+        return ticking, len(sent) - ticking
+
+    ticking, idle = asyncio.run(run(True))
+    assert 10 <= ticking <= 12 and idle >= 3
+    ticking_fixed, _ = asyncio.run(run(False))
+    assert ticking_fixed >= 18  # (a fixed-phase stream beside the tick: about two a tick)
+
+
+def _hexagon(**link) -> dict:
+    data = yaml.safe_load(HEXAGON.read_text())
+    data["link"] = link
+    return data
+
+
+def test_mission_link_fields_and_their_errors():
+    m = parse_mission(_hexagon(connection="serial:///dev/ttyUSB0:57600", bandwidth=4000, margin=0.1),
+                      "m.yaml")
+    assert m.link["connection"] == "serial:///dev/ttyUSB0:57600" and m.link["bandwidth"] == 4000
+    for link, why in [({"connection": "serial:///dev/ttyUSB0:fast"}, "bad baud rate 'fast'"),
+                      ({"bandwidth": 0}, "link.bandwidth: must be > 0"),
+                      ({"margin": 0.95}, "must be below 0.9"),
+                      ({"bandwidth": "fast"}, "must be a number")]:
+        with pytest.raises(MissionError, match=why):
+            parse_mission(_hexagon(**link), "m.yaml")
+    data = _hexagon()
+    data["vehicles"] = [{"id": 1, "connection": "tcp://host"}, 2, 3, 4, 5, 6]
+    with pytest.raises(MissionError, match=r"vehicles\[0\].connection.*missing port"):
+        parse_mission(data, "m.yaml")
+
+
+def _check(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "commander.cli", "check", *args, "--no-sim"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+
+
+def test_check_prints_the_budget_and_refuses_a_link_too_slow(tmp_path):
+    r = _check(str(HEXAGON), "--connect", "serial:///dev/ttyUSB0:57600")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "link serial:///dev/ttyUSB0:57600: 6 vehicles" in r.stdout and "(74%)" in r.stdout
+    r = _check(str(HEXAGON), "--connect", "/dev/ttyUSB0:38400")
+    assert r.returncode == 1
+    assert "infeasible: link serial:///dev/ttyUSB0:38400 cannot carry 6 vehicles at Ts = 0.2 s" in r.stdout
+    slow = tmp_path / "slow.yaml"
+    slow.write_text(yaml.safe_dump(_hexagon(connection="tcp://127.0.0.1:5760", bandwidth=3000)))
+    r = _check(str(slow))
+    assert r.returncode == 1 and "cannot carry 6 vehicles" in r.stdout
+    r = _check(str(HEXAGON), "--connect", "serial:///dev/ttyUSB0:fast")
+    assert r.returncode == 1 and "bad baud rate 'fast'" in r.stdout
+
+
+# ------------------------------------------------------------------------------ the stub's radio
+def test_pacer_takes_the_radios_time():
+    from sim_stub.stream_link import Pacer
+
+    async def run() -> tuple[float, list[float], int]:
+        loop = asyncio.get_running_loop()
+        got: list[float] = []
+        p = Pacer(loop, lambda f: got.append(loop.time()), 57600, None, buffer=100_000)
+        t0 = loop.time()
+        for _ in range(100):
+            p.send(bytes(100))  # 10 kB: 1.74 s at 5760 B/s
+        await asyncio.sleep(2.0)
+        return t0, got, p.dropped
+
+    t0, got, dropped = asyncio.run(run())
+    assert len(got) == 100 and dropped == 0
+    assert got[0] - t0 == pytest.approx(100 / 5760, abs=0.01)
+    assert got[-1] - t0 == pytest.approx(10_000 / 5760, rel=0.03)
+
+
+def test_pacer_shares_the_air_and_drops_what_its_buffer_cannot_hold():
+    from sim_stub.stream_link import Pacer
+
+    async def run() -> tuple[float, Pacer]:
+        loop = asyncio.get_running_loop()
+        got: list[float] = []
+        p = Pacer(loop, lambda f: got.append(loop.time()), 57600, 64000, buffer=2048)
+        t0 = loop.time()
+        p.uplink(3400)  # half a second of air taken by the ground
+        for _ in range(30):
+            p.send(bytes(100))  # 3 kB into a 2 kB buffer
+        await asyncio.sleep(1.0)
+        return got[0] - t0, p
+
+    first, p = asyncio.run(run())
+    assert first == pytest.approx(0.5 + 100 / 6800, abs=0.02)
+    assert p.dropped == 10 and p.sent == 20
+
+
+def test_stub_serves_a_radio_at_its_path_and_the_cli_rejects_bad_options(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "commander.cli", "sim", "--serial", str(tmp_path / "r"),
+                        "--tcp", "127.0.0.1:5760"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and "--serial and --tcp: choose one" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "commander.cli", "sim", "--tcp", "nowhere"],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and "expected HOST:PORT" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "commander.cli", "sim", "--serial", str(tmp_path / "r"),
+                        "--baud", "0"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and "--baud 0" in r.stderr
+    assert not os.path.exists(tmp_path / "r")
