@@ -107,6 +107,7 @@ async def fly_stub(
     hook: Callable[[MissionRunner], None] | None = None,
     stream: str | None = None,
     baud: int = 57600,
+    params: dict[str, float] | None = None,
     **fly_kw: Any,
 ) -> tuple[Summary, Watch, Any]:
     """Fly ``mission`` against a stub in this process; returns (summary, watch, stub).
@@ -121,7 +122,7 @@ async def fly_stub(
     radio = str(log_dir / "radio") if stream == "serial" else None
     cfg = StubConfig(vehicles=mission.n, base_port=base, home=home, spawn=spawn, faults=faults,
                      profile=profile or mission.simulation.profile, serial=radio, baud=baud,
-                     tcp=("127.0.0.1", 0) if stream == "tcp" else None)
+                     tcp=("127.0.0.1", 0) if stream == "tcp" else None, params=params or {})
     urls = [f"udpin://127.0.0.1:{base + i}" for i in range(mission.n)]
     box: dict[str, MissionRunner] = {}
     watch, stop = Watch(), asyncio.Event()

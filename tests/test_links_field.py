@@ -82,3 +82,33 @@ async def test_hexagon_on_one_tcp_connection(tmp_path, udp_hexagon):
     rms, rms_udp = formation_rms(summary), formation_rms(udp_hexagon)
     print(f"formation RMS over the last 5 s: TCP {rms:.4f} m, UDP {rms_udp:.4f} m")
     assert rms <= 2 * max(rms_udp, 0.005)
+
+
+async def test_radio_pulled_out_mid_flight_and_back(tmp_path):
+    # 2 s without the radio in the hold: every vehicle's telemetry goes stale (1.5 s) and it is
+    # dropped from the problem; the commander reopens the device, and each vehicle, still in the
+    # OFFBOARD it was left in (COM_OF_LOSS_T 5 s, as set for a radio link), rejoins
+    from flightutil import until
+
+    mission = load_mission(HEXAGON)
+    pulled: dict[str, float] = {}
+
+    async def pull(stub, runner) -> None:
+        await until(lambda: runner.status()["phase"] == "hold", 120, "the hold phase")
+        await asyncio.sleep(1.0)
+        stub.io.stream.unplug()
+        pulled["at"] = asyncio.get_running_loop().time()
+        await asyncio.sleep(2.0)
+        stub.io.stream.replug()
+
+    summary, _, stub = await fly_stub(mission, tmp_path, pull, stream="serial", params={"COM_OF_LOSS_T": 5.0})
+    assert pulled, "the radio was never pulled"
+    assert summary.state == "done", summary.reason
+    flight = read_flight_log(summary.flight_log)
+    dropped = {e["vehicle"] for e in flight.events if e["event"] == "vehicle_dropped"}
+    rejoined = {e["vehicle"] for e in flight.events if e["event"] == "rejoin"
+                and "telemetry fresh again" in e["detail"]}
+    assert dropped == set(mission.ids) and rejoined == set(mission.ids)
+    log = (tmp_path / "commander.log").read_text()
+    assert "lost:" in log and ": back" in log and "Traceback" not in log
+    assert formation_rms(summary) < 0.05  # the formation held again by the end of the hold
