@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -311,7 +312,11 @@ class TcpServerStream(StreamTransport):
 
 
 def _reason(e: BaseException) -> str:
-    err = getattr(e, "strerror", None) or (e.args[1] if len(getattr(e, "args", ())) > 1 else None)
+    """The cause in a few words (pyserial's own text repeats the path and the errno)."""
+    args = getattr(e, "args", ())
+    if args and isinstance(args[0], int) and args[0] > 0:
+        return os.strerror(args[0])
+    err = getattr(e, "strerror", None) or (args[1] if len(args) > 1 else None)
     return str(err or e).splitlines()[0]
 
 
