@@ -24,6 +24,7 @@ from commander.adoption import AdoptError, Resume, check_airborne, last_log, res
 from commander.mission import MISSIONS_DIR, Mission, MissionError, load_mission
 from commander.runner import MissionRunner, Summary, make_netmpc
 from commander.stall import LoopWatchdog
+from links.transport import LinkError, parse_address
 from sim_stub.config import PROFILES
 
 log = logging.getLogger(__name__)
@@ -87,8 +88,11 @@ async def fly(
     on_runner: Any = None,
     console: bool = False,
     resume: Resume | None = None,
+    forward: list[str] | None = None,
 ) -> Summary:
     """Connect the swarm and fly; the caller owns the event loop (and the stub, if any).
+
+    ``forward``: ground stations (connection strings) that see every vehicle (links.forward).
 
     ``on_runner(runner)`` is called once the runner exists (benchmarks and tests watch it).
     ``console``: operator commands from standard input (commander.console).
@@ -103,7 +107,7 @@ async def fly(
         return await _fly(mission, urls, link=link, log_dir=log_dir, origin=origin, truth=truth,
                           dashboard=dashboard, wait_for_start=wait_for_start, connect_timeout=connect_timeout,
                           progress=progress, mpc_overrides=mpc_overrides, signing_key=signing_key,
-                          on_runner=on_runner, console=console, resume=resume)
+                          on_runner=on_runner, console=console, resume=resume, forward=forward)
 
 
 @contextlib.contextmanager
@@ -132,7 +136,7 @@ def _log_file(path: Path) -> Any:
 async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, origin: Any, truth: Any,
                dashboard: str | None, wait_for_start: bool, connect_timeout: float | None, progress: bool,
                mpc_overrides: dict[str, Any] | None, signing_key: bytes | None, on_runner: Any,
-               console: bool, resume: Resume | None) -> Summary:
+               console: bool, resume: Resume | None, forward: list[str] | None = None) -> Summary:
     tlog = log_dir / "flight.tlog"
     timeout = connect_timeout if connect_timeout is not None else mission.failsafe.connect_timeout
     # adopting, every second counts: the Net-MPC is built while the swarm connects (PX4 holds it)
@@ -147,6 +151,7 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
         except AdoptError as exc:
             await swarm.close()
             raise FlightError(f"--adopt: {exc}") from None
+    stations = await _forward(swarm, forward or [])
     runner = MissionRunner(mission, swarm, log_dir, truth=truth, wait_for_start=wait_for_start,
                            tlog_path=str(tlog) if tlog.exists() else None, mpc_overrides=mpc_overrides,
                            resume=resume, mpc=mpc)
@@ -186,6 +191,8 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
         for sig in installed:
             loop.remove_signal_handler(sig)
         runner.close()
+        for f in stations:
+            f.close()
         await swarm.close()
     try:
         from commander.report import write_report
@@ -209,6 +216,30 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
                 loop.remove_signal_handler(sig)
         await board.stop()
     return summary
+
+
+async def _forward(swarm: Any, urls: list[str]) -> list[Any]:
+    """A links.forward.Forwarder per ground station over the swarm's links; FlightError (the
+    swarm closed) when one cannot be opened."""
+    if not urls:
+        return []
+    import links
+    from links.forward import Forwarder
+
+    lks = list({id(v.link): v.link for v in swarm.vehicles if hasattr(v, "link")}.values())
+    if not lks:
+        await swarm.close()
+        raise FlightError("--forward: needs the pymavlink link backend (MAVSDK owns its sockets)")
+    out: list[Any] = []
+    try:
+        for u in urls:
+            out.append(await Forwarder.open(u, lks))
+    except links.LinkError as exc:
+        for f in out:
+            f.close()
+        await swarm.close()
+        raise FlightError(f"--forward: {exc}") from None
+    return out
 
 
 async def _built(build: Any) -> Any:
@@ -390,8 +421,10 @@ def run_fly(args: argparse.Namespace) -> int:
     try:
         mission = load_mission(args.mission, args.response)
         urls = mission_urls(mission, args.connect)
-    except MissionError as exc:
-        print(f"swarm: {exc}", file=sys.stderr)
+        for u in args.forward or []:
+            parse_address(u)
+    except (MissionError, LinkError) as exc:
+        print(f"swarm: {'--forward: ' if isinstance(exc, LinkError) else ''}{exc}", file=sys.stderr)
         return 2
     from links.signing import SigningError, load_key
 
@@ -414,7 +447,7 @@ def run_fly(args: argparse.Namespace) -> int:
     return _run(fly(mission, urls, link=args.link, log_dir=new_log_dir(Path(args.log_dir)),
                     dashboard=args.dashboard, wait_for_start=args.dashboard is not None and args.wait,
                     connect_timeout=args.connect_timeout, signing_key=key, console=_console(args),
-                    resume=resume))
+                    resume=resume, forward=args.forward))
 
 
 def new_log_dir(root: Path) -> Path:
@@ -463,6 +496,9 @@ def add_parser(sub: Any) -> None:
                         "default: the mission's, else udpin://0.0.0.0:14540+i")
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default=None,
                    help="vehicle link backend (default: the mission's link.backend, else pymavlink)")
+    p.add_argument("--forward", action="append", metavar="URL",
+                   help="relay every vehicle to a ground station and its commands back (repeat), "
+                        "e.g. udpout://127.0.0.1:14550 for QGroundControl (docs/links.md)")
     p.add_argument("--dashboard", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT")
     p.add_argument("--wait", action="store_true", help="with --dashboard: wait for 'start' on the page")
     _response_option(p)

@@ -112,3 +112,33 @@ async def test_radio_pulled_out_mid_flight_and_back(tmp_path):
     log = (tmp_path / "commander.log").read_text()
     assert "lost:" in log and ": back" in log and "Traceback" not in log
     assert formation_rms(summary) < 0.05  # the formation held again by the end of the hold
+
+
+async def test_hexagon_through_forward_with_mavproxy_attached(tmp_path):
+    # a real MAVProxy (not a dependency: skipped where it is not installed) listens where the
+    # commander forwards; it must see all six vehicles of the radio, and the flight not notice
+    import shutil
+    import subprocess
+    import sys
+
+    from netutil import free_port_block
+
+    exe = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
+    if not Path(exe).exists():
+        pytest.skip("MAVProxy is not installed (pip install MAVProxy)")
+    port = free_port_block(1)
+    mp = subprocess.Popen([sys.executable, exe, f"--master=udpin:127.0.0.1:{port}", "--daemon",
+                           "--non-interactive", f"--state-basedir={tmp_path}"],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    try:
+        mission = load_mission(HEXAGON)
+        summary, _, _ = await fly_stub(mission, tmp_path / "flight", stream="serial",
+                                          forward=[f"udpout://127.0.0.1:{port}"])
+    finally:
+        mp.terminate()
+        out, _ = mp.communicate(timeout=30)
+    assert summary.state == "done", summary.reason
+    assert summary.deadline_misses == 0
+    detected = [line for line in out.splitlines() if line.startswith("Detected vehicle")]
+    print("MAVProxy:", detected)
+    assert {int(line.split()[2].split(":")[0]) for line in detected} == set(mission.ids)
