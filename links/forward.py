@@ -96,6 +96,8 @@ class Forwarder:
                 self.to_vehicles += 1
 
     def close(self) -> None:
+        log.info("%s: %d frames forwarded to the station, %d of its frames to the vehicles, %d stream "
+                 "requests blocked", self.station.address, self.to_station, self.to_vehicles, self.blocked)
         for ep, tap in self._untaps:
             if tap in ep.taps:
                 ep.taps.remove(tap)
