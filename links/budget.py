@@ -38,6 +38,9 @@ MARGIN = 0.2  # share of each capacity left unplanned
 POSE_MAX_HZ = 30.0  # PX4's own estimator output rate on its API link
 PX4_MIN_SETPOINT_HZ = 2.5  # PX4 leaves OFFBOARD below ~2 Hz of setpoints
 TLOG_RECORD = 8  # bytes a .tlog adds to each frame (its microsecond timestamp)
+# RTK corrections cost their rate times this on the air: GPS_RTCM_DATA adds 14 bytes of framing to
+# each fragment of at most 180, and RTCM3 frames of 70 bytes or more are assumed (links/rtcm.py)
+RTCM_OVERHEAD = 1.2
 GCS_HEARTBEAT_HZ = 1.0
 
 M = mavlink
@@ -99,6 +102,7 @@ class LinkPlan:
     streams: dict[int, float] = field(default_factory=dict)  # msgid -> Hz, per vehicle (telemetry)
     down: float = 0.0  # B/s, all vehicles
     up: float = 0.0
+    rtcm: float = 0.0  # B/s of RTCM3 corrections (sent once per link address: part of ``up``)
     problem: str | None = None
 
     @property
@@ -124,7 +128,9 @@ class LinkPlan:
         out = [f"link {self.address}: {self.vehicles} vehicles, {c.source}, margin {self.margin:.0%}"]
         if self.pose_hz:
             streams = ", ".join(f"{name(m)} {hz:g}" for m, hz in self.streams.items())
-            out.append(f"  per vehicle: {streams} Hz; setpoints {self.setpoint_hz:g} Hz")
+            rtk = (f"; RTCM {self.rtcm:g} B/s for the link ({self.rtcm * RTCM_OVERHEAD:.0f} on air)"
+                   if self.rtcm else "")
+            out.append(f"  per vehicle: {streams} Hz; setpoints {self.setpoint_hz:g} Hz{rtk}")
         use = self.total / c.shared
         out.append(f"  down {self.down:.0f} B/s of {c.down:.0f}, up {self.up:.0f} of {c.up:.0f}, "
                    f"both {self.total:.0f} of {c.shared:.0f} ({use:.0%}); .tlog {self.tlog:.0f} B/s")
@@ -142,16 +148,17 @@ def _costs(n: int, setpoint_hz: float, shared_heartbeat: bool) -> tuple[float, f
 
 
 def plan(address: Address, vehicles: int, ts: float, bandwidth: float | None = None,
-         margin: float = MARGIN) -> LinkPlan:
+         margin: float = MARGIN, rtcm: float = 0.0) -> LinkPlan:
     """The rates ``vehicles`` vehicles sharing ``address`` are asked for at tick ``ts``: the pose
     at 1/Ts or faster (up to POSE_MAX_HZ, as far as the link has room), or a problem saying why
     even 1/Ts does not fit."""
-    p = LinkPlan(address, vehicles, ts, capacity(address, bandwidth), margin)
+    p = LinkPlan(address, vehicles, ts, capacity(address, bandwidth), margin, rtcm=rtcm)
     if p.capacity is None:
         return p
     tick_hz = 1.0 / ts
     p.setpoint_hz = max(tick_hz, PX4_MIN_SETPOINT_HZ)
     fixed, per_hz, up = _costs(vehicles, p.setpoint_hz, shared_heartbeat=True)
+    up += rtcm * RTCM_OVERHEAD
     c, keep = p.capacity, 1.0 - margin
     room = min((c.down * keep - fixed) / per_hz, (c.shared * keep - fixed - up) / per_hz)
     pose = min(POSE_MAX_HZ, math.floor(room / tick_hz) * tick_hz) if room >= tick_hz else tick_hz
@@ -167,20 +174,20 @@ def plan(address: Address, vehicles: int, ts: float, bandwidth: float | None = N
 
 
 def max_vehicles(address: Address, ts: float, bandwidth: float | None = None, margin: float = MARGIN,
-                 limit: int = 255) -> int:
+                 limit: int = 255, rtcm: float = 0.0) -> int:
     """How many vehicles the link carries at tick ``ts`` (0: not even one)."""
     n = 0
-    while n < limit and plan(address, n + 1, ts, bandwidth, margin).fits:
+    while n < limit and plan(address, n + 1, ts, bandwidth, margin, rtcm).fits:
         n += 1
     return n
 
 
 def plan_swarm(urls: list[str], vehicles: int, ts: float, bandwidth: float | None = None,
-               margin: float = MARGIN) -> list[LinkPlan]:
+               margin: float = MARGIN, rtcm: float = 0.0) -> list[LinkPlan]:
     """The plan of each link of a swarm: one URL shared by ``vehicles``, or one URL each (as
     links.connect_swarm opens them). Raises LinkError on a malformed URL."""
     from links.transport import parse_address
 
     if len(urls) == 1:
-        return [plan(parse_address(urls[0]), vehicles, ts, bandwidth, margin)]
-    return [plan(parse_address(u), 1, ts, bandwidth, margin) for u in urls]
+        return [plan(parse_address(urls[0]), vehicles, ts, bandwidth, margin, rtcm)]
+    return [plan(parse_address(u), 1, ts, bandwidth, margin, rtcm) for u in urls]

@@ -51,6 +51,8 @@ CAPABILITIES = (
     | S.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | S.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
+RTK_AGE = 2.0  # s (simulated) after the last correction that the fix stays RTK
+RTCM_KEEP = 4096  # reassembled RTCM3 frames kept per vehicle (tests compare them byte for byte)
 MAX_CATCHUP = 4  # messages of one stream sent per wake-up when the clock runs fast
 # what a controller closes its loop on, sent first in a burst (then the other streams in their order)
 _SEND_RANK = {C.ODOMETRY: 0, C.LOCAL_POSITION_NED: 1, C.ATTITUDE_QUATERNION: 2, C.ATTITUDE: 3}
@@ -150,6 +152,9 @@ class MavlinkIO:
         self.snap: dict[str, np.ndarray] = {}
         self._current: Link | None = None  # the link a command arrived on (replies go there)
         self.stream: Any = None  # sim_stub.stream_link.SharedStream, when the vehicles share one
+        # RTK corrections per vehicle index: GPS_RTCM_DATA reassembled (links.rtcm), when last
+        self.rtcm: dict[int, Any] = {}
+        self.rtcm_last: dict[int, float] = {}
 
     # ------------------------------------------------------------ endpoints
     async def open(self) -> None:
@@ -321,7 +326,27 @@ class MavlinkIO:
             return
         if mid == S.MAVLINK_MSG_ID_SYSTEM_TIME:
             return
+        if mid == S.MAVLINK_MSG_ID_GPS_RTCM_DATA:
+            self.on_rtcm(veh, m, t)
+            return
         # anything else: ignored, as PX4 ignores messages it has no handler for
+
+    def on_rtcm(self, veh: Vehicle, m: Any, t: float) -> None:
+        """A GPS_RTCM_DATA fragment, as PX4 hands it to its GPS: reassembled into RTCM3 frames
+        (links.rtcm.Reassembler), each CRC-checked; the fix is RTK while corrections arrive."""
+        from links.rtcm import Reassembler, RtcmFramer
+
+        r = self.rtcm.get(veh.idx)
+        if r is None:
+            r = self.rtcm[veh.idx] = Reassembler()
+            r.checker = RtcmFramer()  # type: ignore[attr-defined]
+        n = len(r.frames)
+        r.add(int(m.flags), bytes(m.data[: m.len]))
+        for frame in r.frames[n:]:
+            r.checker.feed(frame)  # type: ignore[attr-defined]
+        if len(r.frames) > RTCM_KEEP:
+            del r.frames[: len(r.frames) - RTCM_KEEP]
+        self.rtcm_last[veh.idx] = t
 
     def send_param(self, link: Link, veh: Vehicle, name: str, addrs: list | None = None) -> None:
         pt = veh.params.type(name)
@@ -558,12 +583,14 @@ def _i16(x: float) -> int:
 
 def _gps_raw(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
     g, vv = s["geo"][i], s["vel_ned"][i]
-    ok = io.stub.sim_time() >= io.stub.config.boot_time
+    now = io.stub.sim_time()
+    ok = now >= io.stub.config.boot_time
+    rtk = now - io.rtcm_last.get(i, -math.inf) < RTK_AGE  # (corrections arriving: an RTK fix)
     vel = int(math.hypot(vv[0], vv[1]) * 100)
     cog = int((math.degrees(math.atan2(vv[1], vv[0])) % 360) * 100)
     return mavlink.MAVLink_gps_raw_int_message(
         int(float(s["t"]) * 1e6),
-        3 if ok else 1,
+        (6 if rtk else 3) if ok else 1,  # GPS_FIX_TYPE_RTK_FIXED / 3D_FIX / NO_FIX
         int(round(g[0] * 1e7)),
         int(round(g[1] * 1e7)),
         int(round(g[2] * 1000)),
