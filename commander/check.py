@@ -96,7 +96,8 @@ def link_budget(m: Mission, connect: list[str] | None) -> list[str]:
 
     urls = mission_urls(m, connect)
     try:
-        plans = plan_swarm(urls, m.n, m.ts, m.link.get("bandwidth"), m.link.get("margin", 0.2))
+        plans = plan_swarm(urls, m.n, m.ts, m.link.get("bandwidth"), m.link.get("margin", 0.2),
+                           m.link.get("rtcm_rate", 0.0))
     except LinkError as exc:
         return [str(exc)]
     problems = []

@@ -89,8 +89,11 @@ async def fly(
     console: bool = False,
     resume: Resume | None = None,
     forward: list[str] | None = None,
+    rtcm: str | None = None,
 ) -> Summary:
     """Connect the swarm and fly; the caller owns the event loop (and the stub, if any).
+
+    ``rtcm``: an RTCM3 source (serial or tcp URL) relayed to every vehicle (links.rtcm).
 
     ``forward``: ground stations (connection strings) that see every vehicle (links.forward).
 
@@ -107,7 +110,7 @@ async def fly(
         return await _fly(mission, urls, link=link, log_dir=log_dir, origin=origin, truth=truth,
                           dashboard=dashboard, wait_for_start=wait_for_start, connect_timeout=connect_timeout,
                           progress=progress, mpc_overrides=mpc_overrides, signing_key=signing_key,
-                          on_runner=on_runner, console=console, resume=resume, forward=forward)
+                          on_runner=on_runner, console=console, resume=resume, forward=forward, rtcm=rtcm)
 
 
 @contextlib.contextmanager
@@ -136,7 +139,8 @@ def _log_file(path: Path) -> Any:
 async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, origin: Any, truth: Any,
                dashboard: str | None, wait_for_start: bool, connect_timeout: float | None, progress: bool,
                mpc_overrides: dict[str, Any] | None, signing_key: bytes | None, on_runner: Any,
-               console: bool, resume: Resume | None, forward: list[str] | None = None) -> Summary:
+               console: bool, resume: Resume | None, forward: list[str] | None = None,
+               rtcm: str | None = None) -> Summary:
     tlog = log_dir / "flight.tlog"
     timeout = connect_timeout if connect_timeout is not None else mission.failsafe.connect_timeout
     # adopting, every second counts: the Net-MPC is built while the swarm connects (PX4 holds it)
@@ -152,6 +156,8 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
             await swarm.close()
             raise FlightError(f"--adopt: {exc}") from None
     stations = await _forward(swarm, forward or [])
+    if rtcm is not None:
+        stations.append(await _rtcm(swarm, rtcm, stations))
     runner = MissionRunner(mission, swarm, log_dir, truth=truth, wait_for_start=wait_for_start,
                            tlog_path=str(tlog) if tlog.exists() else None, mpc_overrides=mpc_overrides,
                            resume=resume, mpc=mpc)
@@ -242,6 +248,23 @@ async def _forward(swarm: Any, urls: list[str]) -> list[Any]:
     return out
 
 
+async def _rtcm(swarm: Any, url: str, others: list[Any]) -> Any:
+    """The RTK corrections relay (links.rtcm.RtcmRelay) reading ``url``; FlightError (everything
+    closed) when it cannot be opened."""
+    import links
+    from links.rtcm import RtcmRelay
+
+    relay = RtcmRelay(list({id(v.link): v.link for v in swarm.vehicles if hasattr(v, "link")}.values()))
+    try:
+        await relay.open(url)
+    except links.LinkError as exc:
+        for f in others:
+            f.close()
+        await swarm.close()
+        raise FlightError(f"--rtcm: {exc}") from None
+    return relay
+
+
 async def _built(build: Any) -> Any:
     """The Net-MPC built beside the connect, or None (the runner's warm-up builds it again, and
     reports a failure as it does any): a thread's build cannot be cancelled, only awaited."""
@@ -271,6 +294,7 @@ async def _connect(mission: Mission, urls: list[str], link: str, origin: Any, ti
             ts=mission.ts,  # (links with a capacity get a stream plan that fits this tick)
             bandwidth=mission.link.get("bandwidth"),
             margin=mission.link.get("margin", 0.2),
+            rtcm=mission.link.get("rtcm_rate", 0.0),
             **({"tlog": str(tlog)} if link == "pymavlink" else {}),  # MAVSDK hides its raw frames
         )
     except (links.VehicleTimeout, links.LinkError, OSError) as exc:
@@ -421,10 +445,10 @@ def run_fly(args: argparse.Namespace) -> int:
     try:
         mission = load_mission(args.mission, args.response)
         urls = mission_urls(mission, args.connect)
-        for u in args.forward or []:
+        for u in [*(args.forward or []), *([args.rtcm] if args.rtcm else [])]:
             parse_address(u)
     except (MissionError, LinkError) as exc:
-        print(f"swarm: {'--forward: ' if isinstance(exc, LinkError) else ''}{exc}", file=sys.stderr)
+        print(f"swarm: {exc}", file=sys.stderr)
         return 2
     from links.signing import SigningError, load_key
 
@@ -447,7 +471,7 @@ def run_fly(args: argparse.Namespace) -> int:
     return _run(fly(mission, urls, link=args.link, log_dir=new_log_dir(Path(args.log_dir)),
                     dashboard=args.dashboard, wait_for_start=args.dashboard is not None and args.wait,
                     connect_timeout=args.connect_timeout, signing_key=key, console=_console(args),
-                    resume=resume, forward=args.forward))
+                    resume=resume, forward=args.forward, rtcm=args.rtcm))
 
 
 def new_log_dir(root: Path) -> Path:
@@ -499,6 +523,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--forward", action="append", metavar="URL",
                    help="relay every vehicle to a ground station and its commands back (repeat), "
                         "e.g. udpout://127.0.0.1:14550 for QGroundControl (docs/links.md)")
+    p.add_argument("--rtcm", metavar="URL", default=None,
+                   help="RTK corrections: an RTCM3 stream (serial:///dev/ttyACM1:115200 from a GNSS base, "
+                        "tcp://HOST:PORT from a caster) sent to every vehicle as GPS_RTCM_DATA; give its "
+                        "rate as the mission's link.rtcm_rate for the link budget (docs/links.md)")
     p.add_argument("--dashboard", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT")
     p.add_argument("--wait", action="store_true", help="with --dashboard: wait for 'start' on the page")
     _response_option(p)

@@ -490,7 +490,7 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
         if origin[0] > 90 or origin[1] > 180:
             raise ctx.fail("origin", f"lat/lon out of range: {origin[:2]}")
     link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl", "connection",
-                                                "bandwidth", "margin"))
+                                                "bandwidth", "margin", "rtcm_rate"))
     link_out = {
         "backend": ctx.string(link, "backend", "link", default="pymavlink", choices=("pymavlink", "mavsdk")),
         "setpoint_rate": ctx.number(link, "setpoint_rate", "link", default=20.0, gt=0),
@@ -499,6 +499,7 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
         "connection": _connection(ctx, link, "link"),
         "bandwidth": ctx.number(link, "bandwidth", "link", default=None, gt=0, allow_none=True),
         "margin": ctx.number(link, "margin", "link", default=0.2, ge=0),
+        "rtcm_rate": ctx.number(link, "rtcm_rate", "link", default=0.0, ge=0),  # B/s of RTK corrections
     }
     if link_out["margin"] >= 0.9:
         raise ctx.fail("link.margin", f"must be below 0.9 (the share of the link left unplanned), got "

@@ -133,3 +133,32 @@ async def test_rtcm_reaches_every_vehicle_byte_for_byte(tmp_path, kind):
             assert all(stub.io.build(24, v).fix_type == 3 for v in stub.vehicles)  # and not after
         finally:
             await swarm.close()
+
+
+async def test_relay_reads_a_tcp_source_and_bad_sources_are_one_line(tmp_path):
+    from types import SimpleNamespace
+
+    from links.transport import LinkError
+
+    frames = stream(12, seed=4)
+
+    async def caster(reader, writer):
+        writer.write(b"".join(frames))
+        await writer.drain()
+        writer.close()
+
+    srv = await asyncio.start_server(caster, "127.0.0.1", 0)
+    port = srv.sockets[0].getsockname()[1]
+    sent: list = []
+    relay = RtcmRelay([SimpleNamespace(endpoint=SimpleNamespace(broadcast=lambda m: sent.append(m) or 1))])
+    await relay.open(f"tcp://127.0.0.1:{port}")
+    await asyncio.sleep(0.3)
+    relay.close()
+    srv.close()
+    assert relay.stats.frames == 12 and len(sent) == sum(len(fragments(f, 0)) for f in frames)
+    for url, why in [("udpin://0.0.0.0:14550", "serial:// or tcp://"),
+                     (f"serial://{tmp_path}/ttyACM9:115200", "cannot open"),
+                     ("tcp://127.0.0.1:1", "cannot open")]:
+        with pytest.raises(LinkError, match=why) as e:
+            await RtcmRelay([]).open(url)
+        assert "\n" not in str(e.value)
