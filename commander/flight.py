@@ -447,6 +447,8 @@ def run_fly(args: argparse.Namespace) -> int:
         urls = mission_urls(mission, args.connect)
         for u in [*(args.forward or []), *([args.rtcm] if args.rtcm else [])]:
             parse_address(u)
+        if args.rtcm and parse_address(args.rtcm).mode not in ("serial", "tcp"):
+            raise LinkError(f"--rtcm {args.rtcm!r}: an RTCM3 source is serial:// (a GNSS base) or tcp://")
     except (MissionError, LinkError) as exc:
         print(f"swarm: {exc}", file=sys.stderr)
         return 2

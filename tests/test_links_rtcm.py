@@ -162,3 +162,23 @@ async def test_relay_reads_a_tcp_source_and_bad_sources_are_one_line(tmp_path):
         with pytest.raises(LinkError, match=why) as e:
             await RtcmRelay([]).open(url)
         assert "\n" not in str(e.value)
+
+
+async def test_companion_computer_on_a_uart(tmp_path):
+    # the commander beside its one vehicle, over a 921600-baud UART (a pty here): the plan asks
+    # for the pose at PX4's 30 Hz, and it comes at that rate through the serial link
+    cfg = StubConfig(vehicles=1, serial=str(tmp_path / "ttyAMA0"), baud=921600)
+    url = f"serial://{tmp_path / 'ttyAMA0'}:921600"
+    p = budget.plan(parse_address(url), 1, 0.2, bandwidth=2 * 92160)
+    assert p.fits and p.pose_hz == 30.0
+    async with Stub(cfg):
+        swarm = await links.connect_swarm([url], ts=0.2, bandwidth=2 * 92160, timeout=20)
+        try:
+            v = swarm.vehicles[0]
+            await asyncio.sleep(3.5)  # (the plan applied once the vehicle is anchored)
+            n0 = v.state.messages
+            await asyncio.sleep(2.0)
+            rate = (v.state.messages - n0) / 2.0
+            assert 60 <= rate <= 70  # LOCAL_POSITION_NED + ATTITUDE at 30 Hz, and the 1 Hz ones
+        finally:
+            await swarm.close()
