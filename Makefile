@@ -12,6 +12,9 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	# MAVProxy for the interop flight (tests/test_links_field.py): its console alone, without the
+	# OpenCV and VTK its map and GUI modules pull in
+	$(BIN)/python -m pip install -q --no-deps MAVProxy
 	touch $(STAMP)
 
 # The dashboard's browser tests drive Debian's Chromium (Playwright never downloads a browser here).
