@@ -39,6 +39,9 @@ class Snapshots:
     velocity: np.ndarray  # (m, 3) m/s
     age: np.ndarray  # (m,) s since each pose was measured
     yaw_rate: np.ndarray | None = None  # (m,) rad/s; None: not measured (0)
+    # (m, 3) m: the autopilots' own position standard deviations along east, north, up (NaN:
+    # not reported); None: none reports one. The separation margin (NetMpc.tick's position_sigma)
+    sigma: np.ndarray | None = None
 
     def select(self, ids: Sequence[int]) -> Snapshots:
         """The rows of ``ids`` in that order (ids not here: nothing heard)."""
@@ -53,8 +56,9 @@ class Snapshots:
             return out
 
         yaw_rate = None if self.yaw_rate is None else pick(self.yaw_rate, 0.0)
+        sigma = None if self.sigma is None else pick(self.sigma, np.nan)
         return Snapshots(tuple(ids), pick(self.pose, np.nan), pick(self.velocity, np.nan),
-                         pick(self.age, np.inf), yaw_rate)
+                         pick(self.age, np.inf), yaw_rate, sigma)
 
 
 Setpoints = dict[int, tuple[tuple[float, float, float], float]]  # sysid -> (v_enu, yaw_rate)
@@ -297,12 +301,25 @@ class ControlTick:
             extra: tuple = () if obstacles is None else (obstacles,)
             if response is not None:
                 extra = (obstacles, *response)
+            sigma = self._sigma(snapshots)
+            if sigma is not None:
+                extra = (obstacles, *(response or (None, None)), sigma)
             if self._holds(x_ref, u_ref):
                 sub.solve = self._call("tick_prepared", poses, t, *extra, then=then)
             else:
                 sub.solve = self._call("tick", poses, x_ref, u_ref, t, *extra, then=then)
         self._prepared = None
         return sub
+
+    def _sigma(self, snapshots: Snapshots) -> np.ndarray | None:
+        """NetMpc.tick's position_sigma: the snapshots' in this tick's vehicle order (None when no
+        vehicle reports one: the separation rows then carry no margin)."""
+        sigma = snapshots.sigma
+        if sigma is None:
+            return None
+        if snapshots.ids != tuple(self.ids):
+            sigma = snapshots.select(self.ids).sigma
+        return sigma if np.isfinite(sigma).any() else None
 
     def _on_answer(self, sub: Submitted, act: Callable[[dict], None]) -> Then:
         """The solver's ``then`` for a tick: its outcome formed and acted on as the answer is read."""

@@ -38,7 +38,7 @@ from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.netmpc.response import estimator_state
 from commander.staggered import land_staggered, rtl_layered
-from links.state import PILOT_MODES, world_states
+from links.state import PILOT_MODES, world_position_sigma, world_states
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -801,7 +801,8 @@ class MissionRunner:
 
     def _snapshots(self) -> Snapshots:
         ids = tuple(s for s in self.ids if self.tracks[s].in_problem and not self.tracks[s].excluded)
-        return Snapshots(ids, *world_states([self.vehicles[s].telemetry.state for s in ids]))
+        states = [self.vehicles[s].telemetry.state for s in ids]
+        return Snapshots(ids, *world_states(states), sigma=world_position_sigma(states))
 
     def _supervise(self) -> None:
         """Per-vehicle failsafes before a tick: lost links, stale data, a mode we did not command,

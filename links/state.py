@@ -178,6 +178,10 @@ class VehicleState:
         self.p_ned: np.ndarray | None = None
         self.v_ned: np.ndarray | None = None
         self.local_time_ms = 0
+        # (3,) m^2: the estimator's own variance of its NED position (None: not reported), from
+        # ODOMETRY's pose_covariance or, without it, ESTIMATOR_STATUS's accuracies
+        self.position_var: np.ndarray | None = None
+        self._position_var_from = ""
         self.q_ned: np.ndarray | None = None  # FRD -> NED
         self.rates_frd: np.ndarray | None = None
         self.global_position: GeoPoint | None = None
@@ -431,7 +435,28 @@ class VehicleState:
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:
             v = frd_to_ned(q, v)
         self._quat_seen = self._odometry_seen = True
+        self._odometry_variance(msg.pose_covariance)
         self.update_local_position(p, v, msg.time_usec // 1000)  # last: the tick may start on it
+
+    def _odometry_variance(self, cov: Any) -> None:
+        """The position variances on ODOMETRY's pose covariance diagonal (upper triangle, row
+        major: entries 0, 6, 11; PX4 v1.16 sends NaN off the diagonal). A NaN first entry means
+        unknown: then ESTIMATOR_STATUS's, if it comes, is kept."""
+        var = (cov[0], cov[6], cov[11])
+        if all(math.isfinite(c) and c >= 0.0 for c in var):
+            self.position_var, self._position_var_from = np.array(var, dtype=float), "odometry"
+        elif self._position_var_from == "odometry":
+            self.position_var, self._position_var_from = None, ""
+
+    def _estimator_status(self, horizontal: float, vertical: float) -> None:
+        """ESTIMATOR_STATUS's 1-sigma accuracies (PX4: pos_horiz_accuracy = sqrt(var_N + var_E),
+        0.29 m for 0.042 + 0.042 m^2 in px4-sih-v1.16), used when ODOMETRY carries none."""
+        if self._position_var_from == "odometry":
+            return
+        if math.isfinite(horizontal) and math.isfinite(vertical) and horizontal >= 0 and vertical >= 0:
+            h2 = horizontal * horizontal / 2.0
+            self.position_var = np.array([h2, h2, vertical * vertical])
+            self._position_var_from = "estimator_status"
 
     def apply_mavlink(self, msg: Any) -> None:
         """Update from one pymavlink message of this system (unknown types are ignored)."""
@@ -483,6 +508,8 @@ class VehicleState:
             self.update_extended_state(msg.landed_state)
         elif t == "GPS_RAW_INT":
             self.update_gps(msg.fix_type, msg.satellites_visible)
+        elif t == "ESTIMATOR_STATUS":
+            self._estimator_status(msg.pos_horiz_accuracy, msg.pos_vert_accuracy)
         elif t == "STATUSTEXT":
             self.last_text = msg.text
             self.touch("status_text")
@@ -530,6 +557,18 @@ def world_states(states: Sequence[VehicleState]) -> tuple[np.ndarray, np.ndarray
         poses[ok], vel[ok] = dq.from_pose(p, q), v
         ages[ok] = [s.age("local_position") for s in sel]
     return poses, vel, ages
+
+
+def world_position_sigma(states: Sequence[VehicleState]) -> np.ndarray:
+    """(m, 3) m: each vehicle's estimator standard deviation of its position along world east,
+    north and up (NaN where it reports none). The anchors' rotations are the identity to ~1e-5
+    (VehicleAnchor.rot), so the diagonal NED variances only swap axes."""
+    out = np.full((len(states), 3), np.nan)
+    for i, s in enumerate(states):
+        var = s.position_var
+        if var is not None:
+            out[i] = var[1], var[0], var[2]
+    return np.sqrt(out)
 
 
 _last_anchors: list = [(), ()]  # the last swarm's anchors and their maps stacked

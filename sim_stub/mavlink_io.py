@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from commander import dq
 from sim_stub import config as C
+from sim_stub.config import Profile
 from sim_stub.params import NAMES, decode, encode
 from sim_stub.vehicle import ACCEPTED, DENIED, IN_AIR, LS_LANDING, LS_TAKEOFF, UNSUPPORTED, Vehicle
 
@@ -155,6 +156,7 @@ class MavlinkIO:
         # RTK corrections per vehicle index: GPS_RTCM_DATA reassembled (links.rtcm), when last
         self.rtcm: dict[int, Any] = {}
         self.rtcm_last: dict[int, float] = {}
+        self.odometry_covariances = odometry_covariances(stub.physics.profile)
 
     # ------------------------------------------------------------ endpoints
     async def open(self) -> None:
@@ -549,15 +551,40 @@ def _local(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
     )
 
 
+_UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # a NaN first element means unknown
+_DIAGONAL = (0, 6, 11, 15, 18, 20)  # the 6 x 6 upper triangle's diagonal, row-major
+
+
+def covariance(variances: tuple[float, ...]) -> list[float]:
+    """ODOMETRY's 21-float covariance as PX4 v1.16 fills it: the variances on the diagonal, NaN
+    off it (px4-sih-v1.16/hexagon-flight: x, y 0.042 m^2, z 0.082, every other entry NaN);
+    unknown (NaN first) when every variance is 0 (the noise-free ``ideal`` profile)."""
+    if not any(variances):
+        return _UNKNOWN_COVARIANCE
+    out = [math.nan] * 21
+    for k, var in zip(_DIAGONAL, variances):
+        out[k] = float(var)
+    return out
+
+
+def odometry_covariances(profile: Profile) -> tuple[list[float], list[float]]:
+    """(pose, velocity) covariances consistent with the profile's telemetry noise: each
+    message's position, attitude and velocity carry independent normal errors of those
+    standard deviations (physics.Physics's noise)."""
+    pos, att, vel = profile.pos_noise ** 2, profile.att_noise ** 2, profile.vel_noise ** 2
+    return covariance((pos, pos, pos, att, att, att)), covariance((vel, vel, vel, 0.0, 0.0, 0.0))
+
+
 def _odometry(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
-    """As PX4 v1.14+ sends its EKF: the local position and velocity, both in LOCAL_NED."""
+    """As PX4 v1.14+ sends its EKF: the local position and velocity, both in LOCAL_NED, with
+    the covariances of the profile's noise."""
     p, vv, q = s["local"][i], s["vel_ned"][i], s["q"][i]
-    unknown = [math.nan] + [0.0] * 20  # covariances: a NaN first element means unknown
+    pose_cov, vel_cov = io.odometry_covariances
     return mavlink.MAVLink_odometry_message(
         int(float(s["t"]) * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
         float(p[0]), float(p[1]), float(p[2]), [float(c) for c in q],
         float(vv[0]), float(vv[1]), float(vv[2]), 0.0, 0.0, float(s["yawspeed"][i]),
-        unknown, unknown, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+        pose_cov, vel_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
     )
 
 

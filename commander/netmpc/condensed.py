@@ -334,6 +334,10 @@ class CondensedBackend:
         self._range = np.array([(a, b, 1.0, cfg.d_max) for a, b in rng], float).reshape(-1, 4)
         self.pairs = self._range
         self._sep_pairs: np.ndarray | None = None  # the separation pairs of self.pairs (_set_pairs)
+        # (P,) m added to d_min per separation pair (position uncertainty: NetMpc sets it before a
+        # solve or a preparation, in the pairs' order; None: none)
+        self.separation_margin: np.ndarray | None = None
+        self._sep_margin: np.ndarray | None = None  # the margin of self.pairs
         # last tick's range multipliers (>= 0), shifted; None while all are zero (the usual case)
         self._range_mu: np.ndarray | None = None
         self._pair_buf: tuple | None = None  # _prepared_rows' normals, tops and their addresses, grown
@@ -672,20 +676,28 @@ class CondensedBackend:
         return any(bool((u > above).any()) for u in self._moved(bounds, moved, normals))
 
     def _set_pairs(self, sep_pairs: np.ndarray | None) -> None:
-        """The pair rows: the range pairs', then a d_min row per separation pair (the same
-        pairs as the last tick's, the usual case, keep their rows)."""
-        last = self._sep_pairs
+        """The pair rows: the range pairs', then a d_min row per separation pair, d_min plus its
+        ``separation_margin`` (the same pairs and margins as the last tick's, the usual case,
+        keep their rows)."""
+        last, margin = self._sep_pairs, self.separation_margin
         if sep_pairs is not None:
             sep_pairs = np.asarray(sep_pairs)
-        if sep_pairs is last or (sep_pairs is not None and last is not None and sep_pairs.shape == last.shape
-                                 and np.array_equal(sep_pairs, last)):
+            if margin is not None and margin.shape != (len(sep_pairs),):
+                margin = None  # (set for another set of pairs)
+        same_margin = margin is self._sep_margin or (margin is not None and self._sep_margin is not None
+                                                     and np.array_equal(margin, self._sep_margin))
+        if same_margin and (sep_pairs is last or (sep_pairs is not None and last is not None
+                                                  and sep_pairs.shape == last.shape
+                                                  and np.array_equal(sep_pairs, last))):
             return
-        self._sep_pairs = sep_pairs
+        self._sep_pairs, self._sep_margin = sep_pairs, margin
         if sep_pairs is None or not len(sep_pairs):
             self.pairs = self._range
         else:
             sep = np.empty((len(sep_pairs), 4))
             sep[:, :2], sep[:, 2], sep[:, 3] = sep_pairs, -1.0, -self.cfg.d_min
+            if margin is not None:
+                sep[:, 3] -= margin
             self.pairs = np.concatenate([self._range, sep])
 
     @property

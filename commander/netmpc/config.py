@@ -45,6 +45,12 @@ class MpcConfig:
     # separation safety filter on the first input (safety.py): pairs close in no faster than
     # barrier_rate (|p_a - p_b| - d_min) (1/s, < 1/ts); 0 turns it off
     barrier_rate: float = 2.5
+    # the filter's pairs keep d_min + min(sigma_margin sigma_ab, sigma_margin_max) on the measured
+    # poses, sigma_ab the standard deviation of the pair's measured separation from the
+    # autopilots' reported position covariances (safety.py): d_min then holds on the true
+    # positions to sigma_margin sigmas. 0 turns either off; vehicles reporting none add nothing
+    sigma_margin: float = 3.0
+    sigma_margin_max: float = 0.3  # m: a vehicle with a bad estimate widens its pairs up to this
     # sparse backends (qp_solver other than "pdas", ipopt, distributed): obstacle slots per
     # vehicle (NetMpc.tick's obstacles: the nearest this many within reach enter its problem,
     # the others only the separation filter); the condensed backend takes every obstacle
@@ -69,6 +75,9 @@ class MpcConfig:
             raise ValueError("mode 'distributed' needs backend 'qp' (local RTI QPs)")
         if not 0 < self.solve_budget <= 1:
             raise ValueError(f"solve_budget must be in (0, 1] (a share of ts), got {self.solve_budget}")
+        if not (self.sigma_margin >= 0 and self.sigma_margin_max >= 0):
+            raise ValueError(f"sigma_margin and sigma_margin_max must be >= 0, got {self.sigma_margin}, "
+                             f"{self.sigma_margin_max}")
         if self.obstacle_slots < 0:
             raise ValueError(f"obstacle_slots must be >= 0, got {self.obstacle_slots}")
         if self.sweeps < 1:

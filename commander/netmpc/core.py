@@ -161,6 +161,8 @@ class NetMpc:
         self._prepared: _Preparation | None = None
         self._next_refs: tuple[Any, Any] | None = None  # the last prepare's references (tick_prepared)
         self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
+        self._sigma_capped: set[int] = set()  # vehicles whose position sigma is past the margin's cap
+        self._sigma: np.ndarray | None = None  # the last tick's position sigma (n, 3), capped
         # model.hold_point and the positions, compiled, by active vehicle count (_point_functions)
         self._hold: dict[int, Batched] = {}
         self._positions: dict[int, Batched] = {}
@@ -279,7 +281,7 @@ class NetMpc:
     # ------------------------------------------------------------------------- tick
     def tick(self, poses: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, t: float = 0.0,
              obstacles: np.ndarray | None = None, response_state: Any = None,
-             disturbance: Any = None) -> TickResult:
+             disturbance: Any = None, position_sigma: Any = None) -> TickResult:
         """One control period; never raises on bad data or a solver failure (see TickResult).
 
         ``obstacles``: (k, 4) rows [x, y, z, r] in world ENU, spheres every active vehicle's
@@ -293,7 +295,11 @@ class NetMpc:
         (n, 4, >= width) array (entries past a column's nx ignored; response.estimator_state
         gives it from a SwarmEstimator) or per vehicle 4 vectors; ``disturbance`` (n, 4) the d of
         those columns (None: 0). Without a state the one predicted from the commands this NetMpc
-        sent is used (open loop: no measurement). Both are ignored without a response."""
+        sent is used (open loop: no measurement). Both are ignored without a response.
+
+        ``position_sigma``: (n, 3) each pose's position standard deviation along east, north, up
+        (m, the autopilot's covariance; NaN: not reported, 0), which widens the separation
+        filter's pairs (MpcConfig.sigma_margin); None: the poses are taken as exact."""
         t0 = time.perf_counter()
         n, H = self.n, self.cfg.horizon
         active = np.zeros(n, bool)
@@ -301,6 +307,10 @@ class NetMpc:
             obs, bad = as_obstacles(obstacles)
             if bad:
                 return self._fail(t0, active, bad)
+            sigma, bad = self._position_sigma(position_sigma)
+            if bad:
+                return self._fail(t0, active, bad)
+            self._sigma = sigma
             resp_in, bad = self._response_inputs(response_state, disturbance)
             if bad:
                 return self._fail(t0, active, bad)
@@ -343,7 +353,7 @@ class NetMpc:
             log.exception("net-mpc tick failed")
             return self._fail(t0, active, f"exception: {type(exc).__name__}: {exc}")
         res = self._result(t0, act, sel, active, poses[sel], sol, notes, prepared=fed is not None,
-                           obstacles=obs, response=resp)
+                           obstacles=obs, response=resp, sigma=None if sigma is None else sigma[sel])
         if resp_in is not None:  # the open-loop prediction of the state the next tick sees
             self._resp_x, self._resp_d = self.response.step(resp_in[0], res.u, resp_in[1]), resp_in[1]
             if resp is not None and resp.target is not None:  # ... and the reference's, on its target
@@ -356,6 +366,49 @@ class NetMpc:
         """The reference twist the response's input target follows: only a "deviation" input
         cost measures from a reference (the paper's penalises the commands themselves)."""
         return u_ref if self.cfg.input_cost == "deviation" else None
+
+    def _position_sigma(self, sigma: Any) -> tuple[np.ndarray | None, str]:
+        """(sigma (n, 3) finite and >= 0, or None; "" or why it is bad): NaN (not reported) is 0,
+        above what the cap allows it is the cap's (logged once as the vehicle goes past it and
+        once as it comes back: a vehicle with a bad estimate)."""
+        cfg = self.cfg
+        if sigma is None or cfg.sigma_margin <= 0 or cfg.sigma_margin_max <= 0:
+            return None, ""
+        try:
+            s = np.asarray(sigma, dtype=float)
+        except (ValueError, TypeError) as exc:
+            return None, f"bad position_sigma: {exc}"
+        if s.shape != (self.n, 3):
+            return None, f"bad position_sigma: shape {s.shape}, want ({self.n}, 3)"
+        if np.any(s < 0):
+            return None, "bad position_sigma: negative entries"
+        # one vehicle alone can take up the whole margin: sigma_margin * its sigma * sqrt(2) (two
+        # such) is the cap; past that its pairs are at the cap whatever it reports
+        top = cfg.sigma_margin_max / cfg.sigma_margin
+        s = np.nan_to_num(s, nan=0.0, posinf=top)
+        over = (s > top).any(axis=1)
+        if over.any() or self._sigma_capped:
+            now = {self.ids[i] for i in np.flatnonzero(over)}
+            for v in sorted(now - self._sigma_capped):
+                log.warning("vehicle %d reports a position sigma of %.2f m: its separation margin is "
+                            "capped at %.2f m", v, float(s[self.ids.index(v)].max()), cfg.sigma_margin_max)
+            for v in sorted(self._sigma_capped - now):
+                log.info("vehicle %d's position sigma is back under %.2f m", v, top)
+            self._sigma_capped = now
+            s = np.minimum(s, top)
+        return s, ""
+
+    def _pair_margins(self, act: np.ndarray, sep: np.ndarray) -> np.ndarray | None:
+        """(P,) m: the condensed QP's margin on d_min for the separation pairs ``sep`` (into
+        ``act``), min(k sqrt(s_a^2 + s_b^2), cap) with s each vehicle's largest axis sigma (the
+        rows' directions change along the horizon), to the millimetre (a steady sigma keeps its
+        rows); None without a sigma."""
+        cfg, sigma = self.cfg, self._sigma
+        if sigma is None or not len(sep):
+            return None
+        worst = (sigma[act] ** 2).max(axis=1)
+        m = np.minimum(cfg.sigma_margin * np.sqrt(worst[sep[:, 0]] + worst[sep[:, 1]]), cfg.sigma_margin_max)
+        return np.round(m, 3)
 
     def _response_inputs(self, states: Any, d: Any) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
         """((states (n, 4, width), d (n, 4)) or None without a response, "" or why they are bad)."""
@@ -393,6 +446,7 @@ class NetMpc:
         sep = self._sep_pairs(act, x0)
         if prob is not None:
             self._switch(prob)
+            prob.separation_margin = self._pair_margins(act, sep)
             return prob.solve(x0, xr, ur, xbar, ubar, sep, obs) if resp is None else \
                 prob.solve(x0, xr, ur, xbar, ubar, sep, obs, response=resp)
         prob = self.problem(act, pin, tuple(map(tuple, sep.tolist())))
@@ -450,7 +504,9 @@ class NetMpc:
             x0, xbar, ubar = self._linearisation_point(act, None, xr, ur)
             resp = None if self.response is None else \
                 self.response.tick(act, self._resp_x, self._resp_d, self._target_ref(ur), self._target_x)
-            prob.prepare(x0, xr, ur, xbar, ubar, self._sep_pairs(act, x0), response=resp)
+            sep = self._sep_pairs(act, x0)
+            prob.separation_margin = self._pair_margins(act, sep)  # (the last tick's sigma)
+            prob.prepare(x0, xr, ur, xbar, ubar, sep, response=resp)
             self._prepared = _Preparation(act, x_ref, u_ref, xr, prob)
         except Exception:
             log.exception("net-mpc preparation failed (the next tick solves in full)")
@@ -459,7 +515,8 @@ class NetMpc:
         return True
 
     def tick_prepared(self, poses: np.ndarray, t: float = 0.0, obstacles: np.ndarray | None = None,
-                      response_state: Any = None, disturbance: Any = None) -> TickResult:
+                      response_state: Any = None, disturbance: Any = None,
+                      position_sigma: Any = None) -> TickResult:
         """``tick`` on the references given to the last ``prepare`` (whether or not it could
         prepare; once): a solver in another process is then sent the poses alone, not the references
         again (a request of 3.4 KB instead of 90.6 KB at n = 50). ``obstacles`` as in ``tick``
@@ -467,7 +524,7 @@ class NetMpc:
         if self._next_refs is None:
             return self._fail(time.perf_counter(), np.zeros(self.n, bool), "no references prepared")
         (x_ref, u_ref), self._next_refs = self._next_refs, None
-        return self.tick(poses, x_ref, u_ref, t, obstacles, response_state, disturbance)
+        return self.tick(poses, x_ref, u_ref, t, obstacles, response_state, disturbance, position_sigma)
 
     def plan(self) -> np.ndarray:
         """(n, H+1, 8) the last tick's predicted poses (NaN rows: vehicles not in it), formed
@@ -483,9 +540,11 @@ class NetMpc:
 
     def _result(self, t0: float, act: np.ndarray, sel: np.ndarray | slice, active: np.ndarray,
                 poses: np.ndarray, sol: dict[str, Any], notes: list[str], prepared: bool,
-                obstacles: np.ndarray | None = None, response: TickResponse | None = None) -> TickResult:
+                obstacles: np.ndarray | None = None, response: TickResponse | None = None,
+                sigma: np.ndarray | None = None) -> TickResult:
         """``sel``: ``act``, or a slice of every vehicle when all are active; ``response``: the
-        tick's prediction, whose look-ahead the separation filter then uses (safety.py)."""
+        tick's prediction, whose look-ahead the separation filter then uses (safety.py);
+        ``sigma``: the active vehicles' position standard deviations (the filter's margins)."""
         n = self.n
         if not sol["ok"]:
             self._pvalid[act] = False
@@ -504,7 +563,7 @@ class NetMpc:
             try:
                 positions = self._point_functions(m)[1](poses)[0]
                 preview = None if response is None else self.response.preview(act, response)
-                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3], obstacles, preview)
+                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3], obstacles, preview, sigma)
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
                 u[sel, 3:] = 0.0
@@ -536,7 +595,8 @@ class NetMpc:
     def _filter(self, m: int) -> SeparationFilter:
         cfg = self.cfg
         reach = (cfg.d_min or 0.0) + 4.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts  # two ticks closing
-        return SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate, reach, cfg.ts)
+        return SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate, reach, cfg.ts,
+                                cfg.sigma_margin, cfg.sigma_margin_max)
 
     def _point_functions(self, m: int) -> tuple[Batched, Batched]:
         """The compiled hold point (model.hold_point) and positions for ``m`` active vehicles

@@ -40,6 +40,14 @@ acceleration: the extra distance each of the two covers before it stops, braking
 hardest command, at its speed towards the other (``_braking``). Two realistic-profile
 vehicles closing at 5 m/s each (4 m/s^2) met within 2 cm without it, and stop at 0.99 m.
 
+With the autopilots' own position uncertainty (NetMpc.tick's position_sigma: each vehicle's
+standard deviation along east, north, up, from ODOMETRY's covariance) the pair's h is taken
+from d_min + m_ab, m_ab = min(k sigma_ab, margin_max), sigma_ab the standard deviation of the
+measured separation along the pair's line, sqrt(u^2 . (sigma_a^2 + sigma_b^2)) (independent
+errors): the rows then hold d_min on the true positions, not only on the measured ones, to k
+sigma. The cap keeps a vehicle with a bad estimate from pushing every other vehicle away (its
+pairs widen to at most margin_max; NetMpc logs it).
+
 Zero velocities meet every row without a response, so the QP is always feasible in exact
 arithmetic. The MPC's plan is left as it is; the next tick re-plans from where the vehicles
 are. One small sparse QP over the 3 n velocities; when the MPC's velocities already satisfy
@@ -101,9 +109,11 @@ class SeparationFilter:
     vehicle's optimum is its own velocity, which the rows outside the set are then checked at."""
 
     def __init__(self, n: int, d_min: float | None, v_max: np.ndarray, rate: float, reach: float,
-                 ts: float) -> None:
-        """``d_min`` None: no pair rows (obstacles only)."""
+                 ts: float, sigmas: float = 0.0, margin_max: float = 0.0) -> None:
+        """``d_min`` None: no pair rows (obstacles only). ``sigmas`` (k) and ``margin_max`` (m):
+        the pairs' margin for the position uncertainty (module docstring; 0: none)."""
         self.n, self.d_min, self.rate, self.reach, self.ts = n, d_min, rate, reach, ts
+        self.sigmas, self.margin_max = sigmas, margin_max
         self.vmax = np.broadcast_to(np.asarray(v_max, float), (n, 3)).copy()  # (plain arrays: faster ufuncs)
         self._vmin = -self.vmax
         self._top_speed = float(np.sqrt(np.vecdot(self.vmax, self.vmax).max())) if n else 0.0
@@ -115,19 +125,39 @@ class SeparationFilter:
         self.solves = 0  # ticks on which the MPC's velocities had to be changed
         self._looks: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # look-ahead K: (span, shrink)
 
+    def margins(self, unit: np.ndarray, a: np.ndarray, b: np.ndarray,
+                sigma: np.ndarray | None) -> np.ndarray | float:
+        """(len(a),) m: the pairs (a, b)'s margin for position uncertainty along their lines
+        ``unit``, min(k sigma_ab, margin_max) (module docstring); 0.0 without a sigma."""
+        if sigma is None or self.sigmas <= 0 or self.margin_max <= 0:
+            return 0.0
+        var = sigma * sigma
+        return np.minimum(self.sigmas * np.sqrt(np.vecdot(unit * unit, var[a] + var[b])), self.margin_max)
+
+    def _sigma(self, sigma: np.ndarray | None) -> np.ndarray | None:
+        """The sigma array the margins use: None when it adds none (none given, or all 0)."""
+        if sigma is None or self.sigmas <= 0 or self.margin_max <= 0 or self.d_min is None:
+            return None
+        return sigma if sigma.any() else None
+
     def __call__(self, p: np.ndarray, v: np.ndarray, w: np.ndarray | None = None,
                  obstacles: np.ndarray | None = None,
-                 preview: Preview | None = None) -> np.ndarray:
+                 preview: Preview | None = None, sigma: np.ndarray | None = None) -> np.ndarray:
         """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min and each vehicle out of
         the ``obstacles`` (k, 4) spheres [x, y, z, r] (None: none); ``p`` (n, 3) positions, ``w``
         (n, 3) the angular velocities sent with them (None: no vehicle turns). ``preview``: the
-        vehicles' response over the look-ahead (module docstring)."""
+        vehicles' response over the look-ahead (module docstring). ``sigma`` (n, 3) m: each
+        position's standard deviation along east, north, up (finite, >= 0; None: exact)."""
+        sigma = self._sigma(sigma)
         if preview is not None:
-            return self._ahead(p, v, obstacles, preview)
+            return self._ahead(p, v, obstacles, preview, sigma)
         n, ts = self.n, self.ts
         v0 = np.minimum(np.maximum(v, self._vmin), self.vmax)
         d = p.take(self._a, 0) - p.take(self._b, 0)
         dist2 = np.vecdot(d, d)
+        # the widest margin any pair can have this tick (the clear test below is over all pairs)
+        widest = 0.0 if sigma is None else min(self.sigmas * math.sqrt(2.0 * float((sigma * sigma).max())),
+                                               self.margin_max)
         # |M(w) / ts - I| <= |w| ts / 2: a screw closes at most that much |v| faster than the line
         speed2 = np.vecdot(v0, v0)
         spin2 = None if w is None else np.vecdot(w, w)
@@ -136,16 +166,17 @@ class SeparationFilter:
         spin_max = 0.0 if spin2 is None else math.sqrt(spin2.max())
         fastest = 2.0 * math.sqrt(speed2.max()) * (1.0 + 0.5 * ts * spin_max)
         obs = None if obstacles is None or not len(obstacles) else _obstacle_gaps(p, obstacles)
-        pairs_clear = not dist2.size or self.rate * (math.sqrt(dist2.min()) - self.d_min) >= fastest
+        pairs_clear = not dist2.size or self.rate * (math.sqrt(dist2.min()) - self.d_min - widest) >= fastest
         if pairs_clear and (obs is None or self.rate * float(obs[0].min()) >= 0.5 * fastest):
             return v0
         spin = np.zeros(n) if w is None else np.sqrt(spin2)  # |w| per vehicle
         bend = 0.5 * ts * spin * np.sqrt(speed2)
-        near = np.flatnonzero(dist2 < self.reach ** 2)
+        near = np.flatnonzero(dist2 < (self.reach + widest) ** 2)
         a, b = self._a[near], self._b[near]
         dist = np.sqrt(dist2[near])
         unit = d[near] / np.maximum(dist, 1e-9)[:, None]
-        bound = self.rate * np.maximum(dist - self.d_min, 0.0) if self.d_min is not None else dist
+        bound = self.rate * np.maximum(dist - self.d_min - self.margins(unit, a, b, sigma), 0.0) \
+            if self.d_min is not None else dist
         closing = np.vecdot(unit, v0[b] - v0[a])  # -u^T (v_a - v_b), straight
         # obstacle rows: one vehicle each (its partner column: itself, coefficient 0); those any
         # velocity in the box could violate (the solution's, not only the MPC's, must be checked)
@@ -177,7 +208,8 @@ class SeparationFilter:
 
         return self._solve(v0, ca, cb, ra, rb, lim)
 
-    def _ahead(self, p: np.ndarray, v: np.ndarray, obstacles: np.ndarray | None, pv: Preview) -> np.ndarray:
+    def _ahead(self, p: np.ndarray, v: np.ndarray, obstacles: np.ndarray | None, pv: Preview,
+               sigma: np.ndarray | None = None) -> np.ndarray:
         """The filter with the response's look-ahead: rows after each tick j = 1..K, on the
         displacement D_j = free_j + gain_j v, in m/s of that displacement's mean."""
         k = pv.ticks
@@ -193,7 +225,7 @@ class SeparationFilter:
         dist = np.sqrt(np.vecdot(d, d))
         unit = d / np.maximum(dist, 1e-9)[:, None]
         a, b = self._a, self._b
-        gap = dist - (self.d_min or 0.0)
+        gap = dist - (self.d_min or 0.0) - self.margins(unit, a, b, sigma)
         limited = bool(np.isfinite(pv.acc_max).any())
         if limited:  # the stopping distance the linear model misses, each vehicle towards the other
             gap -= self._braking(pv, a, -unit) + self._braking(pv, b, unit)
