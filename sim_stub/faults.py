@@ -15,10 +15,18 @@ YAML layout (times are simulated seconds since the stub started)::
         battery: 0.18         # initial charge fraction (low battery)
         battery_drain: 3.0    # drain multiplier
         refuse_arm: true      # pre-arm check fails, arming denied
+        wind: {at: 30, speed: 3.0, direction: 270}   # wind step (or a list of them), below
+
+``wind``: from ``at`` (sim s) the mean wind is ``speed`` (m/s, horizontal) blowing from
+``direction`` (degrees clockwise from north, as a weather report gives it: 270 is a west wind,
+pushing east), in place of the profile's own (``Profile.wind``; its gusts stay). A list is a
+sequence of such steps; before the first one the profile's wind blows. The stub's velocity loop
+rejects most of it (physics.py: a steady 5 % of the wind reaches the velocity).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -42,6 +50,18 @@ class VehicleFaults:
     battery: float = 1.0
     battery_drain: float = 1.0
     refuse_arm: bool = False
+    # wind steps: (at sim s, world ENU mean wind m/s), in time order (``wind`` in the YAML)
+    wind_steps: list[tuple[float, tuple[float, float, float]]] = field(default_factory=list)
+
+    def wind(self, t: float) -> tuple[float, float, float] | None:
+        """The mean wind (world ENU, m/s) the last step before ``t`` set; None before any (the
+        profile's)."""
+        out = None
+        for at, w in self.wind_steps:
+            if at > t:
+                break
+            out = w
+        return out
 
     def link_down(self, t: float) -> bool:
         """True while the link is dropped or the vehicle is dead at simulated time t."""
@@ -104,11 +124,27 @@ class VehicleFaults:
             self.battery_drain = max(0.0, float(val))
         elif key == "refuse_arm":
             self.refuse_arm = bool(val)
+        elif key == "wind":
+            steps = val if isinstance(val, list) else [val]
+            self.wind_steps = sorted((_wind_step(step) for step in steps), key=lambda s: s[0])
         else:
             known = sorted(
-                {f.name for f in fields(self)} - {"gps_drift_start", "gps_drift_rate"} | {"loss", "gps_drift"}
+                {f.name for f in fields(self)} - {"gps_drift_start", "gps_drift_rate", "wind_steps"}
+                | {"loss", "gps_drift", "wind"}
             )
             raise ValueError(f"unknown fault; known: {known}")
+
+
+def _wind_step(step: Any) -> tuple[float, tuple[float, float, float]]:
+    """{at, speed, direction} -> (at, world ENU wind blowing from ``direction``)."""
+    if not isinstance(step, dict) or set(step) - {"at", "speed", "direction"} or "at" not in step:
+        raise ValueError("expected {at: s, speed: m/s, direction: deg from north the wind blows from}"
+                         f" (or a list of them), got {step!r}")
+    at, speed, direction = float(step["at"]), float(step.get("speed", 0.0)), float(step.get("direction", 0.0))
+    if not all(math.isfinite(x) for x in (at, speed, direction)) or at < 0 or speed < 0:
+        raise ValueError(f"at and speed must be finite and >= 0, direction finite, got {step!r}")
+    toward = math.radians(direction + 180.0)  # the bearing it blows towards, clockwise from north
+    return at, (speed * math.sin(toward), speed * math.cos(toward), 0.0)
 
 
 def load_faults(src: Any, n: int, where: str = "faults") -> list[VehicleFaults]:

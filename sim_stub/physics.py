@@ -71,6 +71,8 @@ class Physics:
         self.frozen = np.ones(n, dtype=bool)
         self.v_lim = np.tile([12.0, 12.0, 3.0], (n, 1))
         self.gust = np.zeros((n, 3))
+        # (n,3) m/s world ENU mean wind per vehicle: the profile's, or a wind step's (faults.py)
+        self.wind = np.tile(np.asarray(profile.wind, float), (n, 1))
         self.noise_p = np.zeros((n, 3))
         self.noise_v = np.zeros((n, 3))
         self.noise_a = np.zeros((n, 3))
@@ -121,10 +123,10 @@ class Physics:
             lim = p.a_max * dt
             dv = np.where(mag > lim, dv * (lim / np.maximum(mag, 1e-12)), dv)
         v_new = self.v + dv
-        if p.wind_gust > 0.0 or any(p.wind):
+        if p.wind_gust > 0.0 or self.wind.any():
             # gusts are a disturbance the velocity loop rejects with its time constant
             self.gust += self.rng.normal(0.0, p.wind_gust * np.sqrt(dt), self.gust.shape) - self.gust * dt
-            v_new = v_new + (np.asarray(p.wind) * 0.05 + self.gust * 0.2) * dt / max(p.tau, dt)
+            v_new = v_new + (self.wind * 0.05 + self.gust * 0.2) * dt / max(p.tau, dt)
         # --- attitude-command vehicles: thrust along body up, gravity, linear drag
         if self.att_mode.any():
             q_att = dq.qmul(tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1]), self.x[:, :4])

@@ -474,6 +474,9 @@ class Vehicle:
         if self.faults.dead(t):
             ph.frozen[i] = True
             return
+        if self.faults.wind_steps:
+            w = self.faults.wind(t)
+            ph.wind[i] = ph.profile.wind if w is None else w
         agl = float(ph.agl()[i])
         pos = ph.pos[i]
         yaw = float(ph.yaw[i])
