@@ -476,7 +476,10 @@ class Vehicle:
             return
         if self.faults.wind_steps:
             w = self.faults.wind(t)
-            ph.wind[i] = ph.profile.wind if w is None else w
+            w = ph.profile.wind if w is None else w
+            if not np.array_equal(ph.wind[i], w):
+                log.info("vehicle %d: wind now (%.2f, %.2f, %.2f) m/s ENU at sim t %.3f", self.sysid, *w, t)
+                ph.wind[i] = w
         agl = float(ph.agl()[i])
         pos = ph.pos[i]
         yaw = float(ph.yaw[i])

@@ -151,6 +151,8 @@ def test_netmpc_takes_position_sigma_and_logs_a_capped_vehicle(caplog: pytest.Lo
     assert exact.ok and exact.u[0, 3] - exact.u[1, 3] > 0.1  # 5 cm out: closing at 2.5 * 0.05
     res = mpc.tick(poses, x_ref, u_ref, position_sigma=np.full((n, 3), 0.02))
     assert res.ok and res.u[0, 3] - res.u[1, 3] <= 1e-6  # inside d_min + 8.5 cm: no closer
+    # the condensed QP's pair row too: |p_a - p_b| >= d_min + k sqrt(s_a^2 + s_b^2)
+    assert mpc._last_problem.pairs[-1, 3] == pytest.approx(-(1.0 + round(3.0 * math.hypot(0.02, 0.02), 3)))
     with caplog.at_level("WARNING", logger="commander.netmpc.core"):
         bad = np.array([[2.0, 2.0, 2.0], [0.02, 0.02, 0.02]])
         assert mpc.tick(poses, x_ref, u_ref, position_sigma=bad).ok
