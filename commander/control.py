@@ -23,6 +23,7 @@ import numpy as np
 
 from commander import dq
 from commander.netmpc import NetMpc, TickResult
+from commander.netmpc.core import sigma_cap
 from commander.solver_process import SOLVER_RT_PRIORITY, SolverLost, SolverProcess, Then
 
 log = logging.getLogger(__name__)
@@ -176,6 +177,7 @@ class ControlTick:
         self._cpu: tuple[float, float] | None = None  # (when, CPU s) of the solver, while a call waits
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
         self._prepared: tuple[np.ndarray, np.ndarray] | None = None  # the solver holds these refs
+        self._capped: set[int] = set()  # vehicles whose position sigma is past the margin's cap
 
     async def start(self) -> None:
         """Build the Net-MPC (if given a maker) and start its process, both in a thread."""
@@ -319,7 +321,25 @@ class ControlTick:
             return None
         if snapshots.ids != tuple(self.ids):
             sigma = snapshots.select(self.ids).sigma
-        return sigma if np.isfinite(sigma).any() else None
+        if not np.isfinite(sigma).any():
+            return None
+        if self.mpc is not None:
+            self._log_capped(sigma, sigma_cap(self.mpc.cfg), self.mpc.cfg.sigma_margin_max)
+        return sigma
+
+    def _log_capped(self, sigma: np.ndarray, cap: float, margin_max: float) -> None:
+        """Log a vehicle whose reported position sigma goes past ``cap`` (a bad estimate: its
+        separation margin is held at ``margin_max``) and when it comes back, once each."""
+        over = sigma.max(axis=1) > cap  # (NaN: not over)
+        if not over.any() and not self._capped:
+            return
+        now = {sysid for sysid, o in zip(self.ids, over.tolist()) if o}
+        for sysid in sorted(now - self._capped):
+            log.warning("vehicle %d reports a position sigma of %.2f m: its separation margin is held at "
+                        "%.2f m", sysid, float(np.nanmax(sigma[self.ids.index(sysid)])), margin_max)
+        for sysid in sorted(self._capped - now):
+            log.info("vehicle %d's position sigma is back under %.2f m", sysid, cap)
+        self._capped = now
 
     def _on_answer(self, sub: Submitted, act: Callable[[dict], None]) -> Then:
         """The solver's ``then`` for a tick: its outcome formed and acted on as the answer is read."""

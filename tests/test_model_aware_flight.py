@@ -1,7 +1,7 @@
-"""Model-aware, offset-free flight: the px4 stub in a steady wind, over UDP MAVLink.
+"""Model-aware, offset-free flight: the px4 stub in a steady wind, then a wind step, over UDP MAVLink.
 
 The mission names the vehicles' identified response (the px4 profile's own fit) and runs the
-disturbance estimator; the same flight with the paper's kinematics is the baseline beside it.
+disturbance estimator; the same flight with the estimator off is the baseline beside it.
 """
 
 from __future__ import annotations
@@ -51,16 +51,17 @@ def _rms(err: np.ndarray) -> float:
 
 
 async def test_response_and_estimator_remove_the_wind_offset(tmp_path):
-    """A steady wind, then a 3 m/s wind step mid-hold: with the response and the disturbance
-    estimator the offset goes back to ~1 cm; with the paper's kinematics (no estimator) it stays."""
+    """A steady wind, then a 3 m/s wind step mid-hold, both flights predicting the vehicles'
+    response: with the disturbance estimator the offset goes back to ~1 cm within seconds;
+    without it the step's offset stays."""
     windy = dataclasses.replace(PROFILES["px4"], wind=(0.3, -0.2, 0.0), pos_noise=0.0, vel_noise=0.0)
+    response = {"velocity": "odometry", "xy": _axis(PX4_XY), "z": _axis(PX4_Z), "yaw": _axis(PX4_YAW)}
     steady, before, settle = {}, {}, {}
-    for name, response in (("kinematic", None), ("model-aware", {
-            "velocity": "odometry", "xy": _axis(PX4_XY), "z": _axis(PX4_Z), "yaw": _axis(PX4_YAW)})):
+    for name, estimate in (("estimator off", False), ("estimator on", True)):
         mission = quick(flight={"phases": [{"name": "form", "duration": 25.0}]},
                         # (PX4's vertical estimate drifts 0.4-0.6 m on the ground: a fence floor needs room)
                         limits={"geofence": {"min": [-20.0, -20.0, -2.0], "max": [20.0, 20.0, 15.0]}},
-                        replace={"vehicle_response": response} if response else None)
+                        replace={"vehicle_response": response, "estimator": {"enabled": estimate}})
         runners: list = []
         step: dict = {}
         summary, _, _ = await fly_stub(mission, tmp_path / name, _wind_step(step), profile=windy,
@@ -76,7 +77,7 @@ async def test_response_and_estimator_remove_the_wind_offset(tmp_path):
         before[name] = _rms(err[(t > step["t"] - 5.0) & (t < step["t"])])
         out = np.flatnonzero((t > step["t"]) & (err.max(axis=1) >= SETTLED))
         settle[name] = float(t[out[-1]] - step["t"]) if out.size else 0.0
-        if response:
+        if estimate:
             d = np.array(flight.ticks[-1]["disturbance"])
             assert d.shape == (4, 4)
             # the dashboard's rows carry it (the wind, now 3 m/s from the west, seen as a bias)
@@ -86,6 +87,6 @@ async def test_response_and_estimator_remove_the_wind_offset(tmp_path):
             assert all(v["disturbance"] is None for v in runners[0].status()["vehicles"])
     print("horizontal truth RMS, m: 5 s before the step", before, "last 5 s", steady,
           f"; s after the step until every vehicle stays under {SETTLED} m:", settle)
-    assert steady["model-aware"] < 0.02
-    assert steady["model-aware"] < 0.5 * steady["kinematic"]
-    assert settle["model-aware"] <= 5.0
+    assert steady["estimator on"] < 0.02
+    assert steady["estimator on"] < 0.5 * steady["estimator off"]
+    assert settle["estimator on"] <= 5.0

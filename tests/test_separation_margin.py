@@ -16,6 +16,7 @@ import pytest
 from test_stub_support import close_stub, open_stub
 
 from commander import dq
+from commander.control import ControlTick, Snapshots
 from commander.netmpc import MpcConfig, NetMpc
 from commander.netmpc.safety import SeparationFilter
 from links.state import VehicleState, world_position_sigma
@@ -137,9 +138,10 @@ def test_margin_is_capped() -> None:
     assert out[0, 0] - out[1, 0] == pytest.approx(2.5 * (1.5 - 1.3), abs=1e-6)
 
 
-def test_netmpc_takes_position_sigma_and_logs_a_capped_vehicle(caplog: pytest.LogCaptureFixture) -> None:
-    """NetMpc.tick's position_sigma reaches the filter: two vehicles told to swap stop at d_min +
-    margin; a vehicle past the cap is logged once; a bad shape fails the tick with its reason."""
+def test_netmpc_takes_position_sigma_and_caps_it() -> None:
+    """NetMpc.tick's position_sigma reaches the filter and the condensed QP's pair rows: two
+    vehicles told to swap stop at d_min + margin; a vehicle with a bad estimate widens the pair to
+    the cap, no more; a bad shape fails the tick with its reason."""
     n, H = 2, 5
     cfg = MpcConfig(horizon=H, ts=TS, d_min=1.0, z_min=None, d_max=None)
     mpc = NetMpc(cfg, np.array([[0.0, 1.0], [1.0, 0.0]]), np.ones(n))
@@ -153,11 +155,29 @@ def test_netmpc_takes_position_sigma_and_logs_a_capped_vehicle(caplog: pytest.Lo
     assert res.ok and res.u[0, 3] - res.u[1, 3] <= 1e-6  # inside d_min + 8.5 cm: no closer
     # the condensed QP's pair row too: |p_a - p_b| >= d_min + k sqrt(s_a^2 + s_b^2)
     assert mpc._last_problem.pairs[-1, 3] == pytest.approx(-(1.0 + round(3.0 * math.hypot(0.02, 0.02), 3)))
-    with caplog.at_level("WARNING", logger="commander.netmpc.core"):
-        bad = np.array([[2.0, 2.0, 2.0], [0.02, 0.02, 0.02]])
-        assert mpc.tick(poses, x_ref, u_ref, position_sigma=bad).ok
-        assert mpc.tick(poses, x_ref, u_ref, position_sigma=bad).ok
-    capped = [r for r in caplog.records if "separation margin is capped" in r.getMessage()]
-    assert len(capped) == 1 and "vehicle 1" in capped[0].getMessage()
+    far = dq.from_position_yaw(np.array([[0.0, 0.0, 10.0], [1.5, 0.0, 10.0]]), np.zeros(n))
+    bad = mpc.tick(far, x_ref, u_ref, position_sigma=np.array([[5.0, 5.0, np.inf], [0.02, np.nan, 0.02]]))
+    assert bad.ok and bad.u[0, 3] - bad.u[1, 3] == pytest.approx(2.5 * (1.5 - 1.3), abs=1e-6)
+    assert mpc._last_problem.pairs[-1, 3] == pytest.approx(-1.3)
     wrong = mpc.tick(poses, x_ref, u_ref, position_sigma=np.zeros((3, 3)))
     assert not wrong.ok and "position_sigma" in wrong.status
+
+
+def test_a_capped_vehicle_is_logged_once(caplog: pytest.LogCaptureFixture) -> None:
+    """The commander's side (ControlTick, in its own process: the log it keeps) logs a vehicle as
+    its sigma goes past the cap and as it comes back, once each; the sigma goes to the solver."""
+    cfg = MpcConfig(horizon=3, ts=TS, d_min=1.0, z_min=None, d_max=None)
+    ct = ControlTick(NetMpc(cfg, np.array([[0.0, 1.0], [1.0, 0.0]]), np.ones(2), ids=[3, 7]), [3, 7], 0.16)
+    pose = np.tile(dq.IDENTITY, (2, 1))
+
+    def snaps(sigma: np.ndarray | None) -> Snapshots:
+        return Snapshots((3, 7), pose, np.zeros((2, 3)), np.zeros(2), sigma=sigma)
+
+    assert ct._sigma(snaps(None)) is None and ct._sigma(snaps(np.full((2, 3), np.nan))) is None
+    with caplog.at_level("INFO", logger="commander.control"):
+        for s in ([0.02, 0.02], [0.02, 0.5], [0.02, 0.5], [0.02, 0.02]):
+            got = ct._sigma(snaps(np.repeat(np.array(s)[:, None], 3, axis=1)))
+            assert got is not None and got[1, 0] == s[1]
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2 and "vehicle 7 reports a position sigma of 0.50 m" in lines[0]
+    assert "vehicle 7's position sigma is back" in lines[1]

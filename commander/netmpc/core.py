@@ -95,6 +95,12 @@ def as_obstacles(obstacles: Any) -> tuple[np.ndarray | None, str]:
     return obs, ""
 
 
+def sigma_cap(cfg: MpcConfig) -> float:
+    """m: the position sigma past which a vehicle's pairs are at sigma_margin_max whatever it
+    reports (one such vehicle alone takes up the whole margin: sigma_margin * sigma)."""
+    return cfg.sigma_margin_max / cfg.sigma_margin if cfg.sigma_margin > 0 else float("inf")
+
+
 def canonical_references(x_ref: np.ndarray) -> np.ndarray:
     """Make each vehicle's reference sequence sign-continuous along the horizon (double cover)."""
     flip = np.vecdot(x_ref[:, 1:, :4], x_ref[:, :-1, :4]) < 0  # (m, H): sign changes
@@ -161,7 +167,6 @@ class NetMpc:
         self._prepared: _Preparation | None = None
         self._next_refs: tuple[Any, Any] | None = None  # the last prepare's references (tick_prepared)
         self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
-        self._sigma_capped: set[int] = set()  # vehicles whose position sigma is past the margin's cap
         self._sigma: np.ndarray | None = None  # the last tick's position sigma (n, 3), capped
         # model.hold_point and the positions, compiled, by active vehicle count (_point_functions)
         self._hold: dict[int, Batched] = {}
@@ -369,8 +374,8 @@ class NetMpc:
 
     def _position_sigma(self, sigma: Any) -> tuple[np.ndarray | None, str]:
         """(sigma (n, 3) finite and >= 0, or None; "" or why it is bad): NaN (not reported) is 0,
-        above what the cap allows it is the cap's (logged once as the vehicle goes past it and
-        once as it comes back: a vehicle with a bad estimate)."""
+        above what the cap allows (``sigma_cap``) it is the cap's: a vehicle with a bad estimate
+        widens its pairs to sigma_margin_max, no more (ControlTick logs it)."""
         cfg = self.cfg
         if sigma is None or cfg.sigma_margin <= 0 or cfg.sigma_margin_max <= 0:
             return None, ""
@@ -382,21 +387,8 @@ class NetMpc:
             return None, f"bad position_sigma: shape {s.shape}, want ({self.n}, 3)"
         if np.any(s < 0):
             return None, "bad position_sigma: negative entries"
-        # one vehicle alone can take up the whole margin: sigma_margin * its sigma * sqrt(2) (two
-        # such) is the cap; past that its pairs are at the cap whatever it reports
-        top = cfg.sigma_margin_max / cfg.sigma_margin
-        s = np.nan_to_num(s, nan=0.0, posinf=top)
-        over = (s > top).any(axis=1)
-        if over.any() or self._sigma_capped:
-            now = {self.ids[i] for i in np.flatnonzero(over)}
-            for v in sorted(now - self._sigma_capped):
-                log.warning("vehicle %d reports a position sigma of %.2f m: its separation margin is "
-                            "capped at %.2f m", v, float(s[self.ids.index(v)].max()), cfg.sigma_margin_max)
-            for v in sorted(self._sigma_capped - now):
-                log.info("vehicle %d's position sigma is back under %.2f m", v, top)
-            self._sigma_capped = now
-            s = np.minimum(s, top)
-        return s, ""
+        top = sigma_cap(cfg)
+        return np.minimum(np.nan_to_num(s, nan=0.0, posinf=top), top), ""
 
     def _pair_margins(self, act: np.ndarray, sep: np.ndarray) -> np.ndarray | None:
         """(P,) m: the condensed QP's margin on d_min for the separation pairs ``sep`` (into
