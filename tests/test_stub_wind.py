@@ -31,7 +31,7 @@ def test_wind_steps_load_per_vehicle(tmp_path) -> None:
         assert why in str(err.value)
 
 
-def test_wind_step_reaches_the_physics() -> None:
+async def test_wind_step_reaches_the_physics() -> None:
     """From the step on, the stepped vehicle's velocity carries 5 % of the new wind (the stub's
     velocity loop rejects the rest); the other vehicle keeps the profile's wind."""
     prof = PROFILES["realistic"]
