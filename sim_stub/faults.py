@@ -20,8 +20,9 @@ YAML layout (times are simulated seconds since the stub started)::
 ``wind``: from ``at`` (sim s) the mean wind is ``speed`` (m/s, horizontal) blowing from
 ``direction`` (degrees clockwise from north, as a weather report gives it: 270 is a west wind,
 pushing east), in place of the profile's own (``Profile.wind``; its gusts stay). A list is a
-sequence of such steps; before the first one the profile's wind blows. The stub's velocity loop
-rejects most of it (physics.py: a steady 5 % of the wind reaches the velocity).
+sequence of such steps; before the first one (and with ``wind: []``) the profile's wind blows.
+The stub's velocity loop rejects most of it (physics.py: a steady 5 % of the wind reaches the
+velocity).
 """
 
 from __future__ import annotations

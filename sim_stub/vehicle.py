@@ -96,6 +96,7 @@ class Vehicle:
         self.spawn = np.asarray(spawn, dtype=float)  # world ENU, also the local NED origin
         self.yaw0 = yaw0
         self.faults = faults
+        self._windy = False  # a wind step of the faults blows (else the profile's wind)
         self.params = params
         self.params.set("MAV_SYS_ID", self.sysid)
         self.main_sub: tuple[int, int] = LOITER
@@ -474,8 +475,9 @@ class Vehicle:
         if self.faults.dead(t):
             ph.frozen[i] = True
             return
-        if self.faults.wind_steps:
+        if self.faults.wind_steps or self._windy:  # (steps taken away: the profile's wind again)
             w = self.faults.wind(t)
+            self._windy = w is not None
             w = ph.profile.wind if w is None else w
             if not np.array_equal(ph.wind[i], w):
                 log.info("vehicle %d: wind now (%.2f, %.2f, %.2f) m/s ENU at sim t %.3f", self.sysid, *w, t)

@@ -43,6 +43,9 @@ async def test_wind_step_reaches_the_physics() -> None:
     stub._advance(1.5)
     assert ph.wind[0] == pytest.approx([0.0, 3.0, 0.0])  # from the south: pushing north
     assert ph.wind[1] == pytest.approx(prof.wind)
+    stub.inject(1, wind=[])  # taken away: the profile's wind again
+    stub._advance(1.6)
+    assert ph.wind[0] == pytest.approx(prof.wind)
     # the velocity it makes, in flight with a zero command (no gusts, no noise): 0.05 of the wind
     calm = Physics(np.zeros((1, 3)) + [0.0, 0.0, 10.0], np.zeros(1), PROFILES["ideal"], seed=0)
     calm.frozen[:] = False
