@@ -23,6 +23,7 @@ import numpy as np
 
 from commander import dq
 from commander.netmpc import NetMpc, TickResult
+from commander.netmpc.core import sigma_cap
 from commander.solver_process import SOLVER_RT_PRIORITY, SolverLost, SolverProcess, Then
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,9 @@ class Snapshots:
     velocity: np.ndarray  # (m, 3) m/s
     age: np.ndarray  # (m,) s since each pose was measured
     yaw_rate: np.ndarray | None = None  # (m,) rad/s; None: not measured (0)
+    # (m, 3) m: the autopilots' own position standard deviations along east, north, up (NaN:
+    # not reported); None: none reports one. The separation margin (NetMpc.tick's position_sigma)
+    sigma: np.ndarray | None = None
 
     def select(self, ids: Sequence[int]) -> Snapshots:
         """The rows of ``ids`` in that order (ids not here: nothing heard)."""
@@ -53,8 +57,9 @@ class Snapshots:
             return out
 
         yaw_rate = None if self.yaw_rate is None else pick(self.yaw_rate, 0.0)
+        sigma = None if self.sigma is None else pick(self.sigma, np.nan)
         return Snapshots(tuple(ids), pick(self.pose, np.nan), pick(self.velocity, np.nan),
-                         pick(self.age, np.inf), yaw_rate)
+                         pick(self.age, np.inf), yaw_rate, sigma)
 
 
 Setpoints = dict[int, tuple[tuple[float, float, float], float]]  # sysid -> (v_enu, yaw_rate)
@@ -172,6 +177,7 @@ class ControlTick:
         self._cpu: tuple[float, float] | None = None  # (when, CPU s) of the solver, while a call waits
         self._recent: collections.deque[float] = collections.deque(maxlen=10)  # solve times, s
         self._prepared: tuple[np.ndarray, np.ndarray] | None = None  # the solver holds these refs
+        self._capped: set[int] = set()  # vehicles whose position sigma is past the margin's cap
 
     async def start(self) -> None:
         """Build the Net-MPC (if given a maker) and start its process, both in a thread."""
@@ -297,12 +303,43 @@ class ControlTick:
             extra: tuple = () if obstacles is None else (obstacles,)
             if response is not None:
                 extra = (obstacles, *response)
+            sigma = self._sigma(snapshots)
+            if sigma is not None:
+                extra = (obstacles, *(response or (None, None)), sigma)
             if self._holds(x_ref, u_ref):
                 sub.solve = self._call("tick_prepared", poses, t, *extra, then=then)
             else:
                 sub.solve = self._call("tick", poses, x_ref, u_ref, t, *extra, then=then)
         self._prepared = None
         return sub
+
+    def _sigma(self, snapshots: Snapshots) -> np.ndarray | None:
+        """NetMpc.tick's position_sigma: the snapshots' in this tick's vehicle order (None when no
+        vehicle reports one: the separation rows then carry no margin)."""
+        sigma = snapshots.sigma
+        if sigma is None:
+            return None
+        if snapshots.ids != tuple(self.ids):
+            sigma = snapshots.select(self.ids).sigma
+        if not np.isfinite(sigma).any():
+            return None
+        if self.mpc is not None:
+            self._log_capped(sigma, sigma_cap(self.mpc.cfg), self.mpc.cfg.sigma_margin_max)
+        return sigma
+
+    def _log_capped(self, sigma: np.ndarray, cap: float, margin_max: float) -> None:
+        """Log a vehicle whose reported position sigma goes past ``cap`` (a bad estimate: its
+        separation margin is held at ``margin_max``) and when it comes back, once each."""
+        over = sigma.max(axis=1) > cap  # (NaN: not over)
+        if not over.any() and not self._capped:
+            return
+        now = {sysid for sysid, o in zip(self.ids, over.tolist()) if o}
+        for sysid in sorted(now - self._capped):
+            log.warning("vehicle %d reports a position sigma of %.2f m: its separation margin is held at "
+                        "%.2f m", sysid, float(np.nanmax(sigma[self.ids.index(sysid)])), margin_max)
+        for sysid in sorted(self._capped - now):
+            log.info("vehicle %d's position sigma is back under %.2f m", sysid, cap)
+        self._capped = now
 
     def _on_answer(self, sub: Submitted, act: Callable[[dict], None]) -> Then:
         """The solver's ``then`` for a tick: its outcome formed and acted on as the answer is read."""
