@@ -33,6 +33,7 @@ from commander.reference import (
     StaticFormation,
     Trajectory,
 )
+from commander.route import DEFAULT_ACCELERATION, YAW_MODES, Route
 from sim_stub.config import PROFILES
 
 MISSIONS_DIR = Path(__file__).resolve().parents[1] / "missions"
@@ -477,18 +478,12 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
     limits = _limits(ctx, top.get("limits"))
     controller = _controller(ctx, top.get("controller"))
     formation = _formation(ctx, top["formation"], ids)
-    trajectory = _trajectory(ctx, top["trajectory"])
+    origin = _origin(ctx, top.get("origin"))
+    trajectory = _trajectory(ctx, top["trajectory"], origin, limits)
     flight = _flight(ctx, top.get("flight"))
     failsafe = _failsafe(ctx, top.get("failsafe"))
     simulation = _simulation(ctx, top.get("simulation"), vehicles)
     metrics = _metrics(ctx, top.get("metrics"))
-    origin = None
-    if top.get("origin") is not None:
-        o = ctx.section(top["origin"], "origin", ("lat", "lon", "alt"), required=("lat", "lon", "alt"))
-        origin = (ctx.number(o, "lat", "origin", ge=-90), ctx.number(o, "lon", "origin", ge=-180),
-                  ctx.number(o, "alt", "origin"))
-        if origin[0] > 90 or origin[1] > 180:
-            raise ctx.fail("origin", f"lat/lon out of range: {origin[:2]}")
     link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl", "connection",
                                                 "bandwidth", "margin", "rtcm_rate"))
     link_out = {
@@ -693,15 +688,31 @@ def _formation(ctx: _Ctx, s: Any, ids: tuple[int, ...]) -> Formation:
     return CircleFormation(n, mean, amp, per, rate, phase, z_off, yaw)
 
 
-def _trajectory(ctx: _Ctx, s: Any) -> Trajectory:
+def _origin(ctx: _Ctx, s: Any) -> tuple[float, float, float] | None:
+    if s is None:
+        return None
+    o = ctx.section(s, "origin", ("lat", "lon", "alt"), required=("lat", "lon", "alt"))
+    origin = (ctx.number(o, "lat", "origin", ge=-90), ctx.number(o, "lon", "origin", ge=-180),
+              ctx.number(o, "alt", "origin"))
+    if origin[0] > 90 or origin[1] > 180:
+        raise ctx.fail("origin", f"lat/lon out of range: {origin[:2]}")
+    return origin
+
+
+def _trajectory(ctx: _Ctx, s: Any, origin: tuple[float, float, float] | None = None,
+                limits: Limits | None = None) -> Trajectory:
     d = ctx.section(s, "trajectory", ("type", "point", "start", "velocity", "z_max", "vertices", "square",
-                                      "period", "laps", "blend", "start_time"), required=("type",))
-    kind = ctx.string(d, "type", "trajectory", choices=("hover", "climb", "polygon"))
+                                      "period", "laps", "blend", "start_time", *ROUTE_KEYS),
+                    required=("type",))
+    kind = ctx.string(d, "type", "trajectory", choices=("hover", "climb", "polygon", "route"))
     allowed = {"hover": ("type", "point"), "climb": ("type", "start", "velocity", "z_max"),
-               "polygon": ("type", "vertices", "square", "period", "laps", "blend", "start_time")}[kind]
+               "polygon": ("type", "vertices", "square", "period", "laps", "blend", "start_time"),
+               "route": ("type", "start_time", *ROUTE_KEYS)}[kind]
     for k in d:
         if k not in allowed:
-            raise ctx.fail(f"trajectory.{k}", f"not a field of type: {kind} (fields: {', '.join(allowed)})")
+            raise ctx.fail(f"trajectory.{k}", f"unknown key for type: {kind} (fields: {', '.join(allowed)})")
+    if kind == "route":
+        return _route(ctx, d, origin, limits or Limits())
     if kind == "hover":
         return Hover(ctx.vector(d.get("point", (0.0, 0.0, 10.0)), "trajectory.point"))  # type: ignore[arg-type]
     if kind == "climb":
@@ -732,6 +743,119 @@ def _trajectory(ctx: _Ctx, s: Any) -> Trajectory:
     blend = ctx.number(d, "blend", "trajectory", 4.0, ge=0)
     start = ctx.number(d, "start_time", "trajectory", 0.0, ge=0)
     return Polygon(verts, period, laps, blend, start)  # type: ignore[arg-type]
+
+
+ROUTE_KEYS = ("waypoints", "speed", "acceleration", "yaw")
+_WAYPOINT_KEYS = ("enu", "lat", "lon", "alt", "rel_alt", "speed", "loiter")
+_NEEDS_ORIGIN = "lat/lon needs the mission's origin (the ENU frame): add origin: {lat, lon, alt}"
+_MAX_ROUTE_RANGE = 50_000.0  # m from the origin: beyond, a tangent-plane route is a typo (lat/lon swapped)
+
+
+def _geodetic(ctx: _Ctx, path: str, origin: tuple[float, float, float] | None, lat: float, lon: float,
+              alt: float) -> tuple[float, float, float]:
+    """A geodetic point (alt AMSL, as the origin's) in the mission's ENU frame, through pymap3d."""
+    import pymap3d
+
+    if not -90 <= lat <= 90:
+        raise ctx.fail(f"{path}.lat", f"must be in [-90, 90] degrees, got {lat:g}")
+    if not -180 <= lon <= 180:
+        raise ctx.fail(f"{path}.lon", f"must be in [-180, 180] degrees, got {lon:g}")
+    if origin is None:
+        raise ctx.fail(path, _NEEDS_ORIGIN)
+    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *origin)
+    r = math.hypot(e, n)
+    if r > _MAX_ROUTE_RANGE:
+        raise ctx.fail(path, f"is {r / 1000:.0f} km from the origin (more than {_MAX_ROUTE_RANGE / 1000:.0f} "
+                             f"km: lat and lon swapped?)")
+    return float(e), float(n), float(u)
+
+
+def _waypoint(ctx: _Ctx, w: Any, path: str, origin: tuple[float, float, float] | None
+              ) -> tuple[tuple[float, float, float], dict]:
+    """One waypoint: [x, y, z] (ENU m), {enu: [x, y, z], ...} or {lat, lon, alt | rel_alt, ...}."""
+    if isinstance(w, Sequence) and not isinstance(w, (str, bytes)):
+        return ctx.vector(w, path), {}  # type: ignore[return-value]
+    d = ctx.section(w, path, _WAYPOINT_KEYS)
+    geo = [k for k in ("lat", "lon", "alt", "rel_alt") if k in d]
+    if "enu" in d and geo:
+        raise ctx.fail(path, f"mixes frames: enu and {', '.join(geo)} (give one: enu: [x, y, z], or lat, lon "
+                             "with alt or rel_alt)")
+    if "enu" in d:
+        return ctx.vector(d["enu"], f"{path}.enu"), d  # type: ignore[return-value]
+    if not geo:
+        raise ctx.fail(path, "has no coordinates (give [x, y, z], enu: [x, y, z], or lat, lon with alt "
+                             "(AMSL) or rel_alt (m above the origin))")
+    for k in ("lat", "lon"):
+        if k not in d:
+            raise ctx.fail(f"{path}.{k}", "missing (a geodetic waypoint needs lat and lon)")
+    if ("alt" in d) == ("rel_alt" in d):
+        raise ctx.fail(path, "needs exactly one of alt (AMSL) or rel_alt (m above the origin)"
+                       if "alt" not in d else "gives both alt (AMSL) and rel_alt: give one")
+    lat, lon = ctx.number(d, "lat", path), ctx.number(d, "lon", path)
+    if "alt" in d:
+        alt = ctx.number(d, "alt", path)
+    else:
+        rel = ctx.number(d, "rel_alt", path)
+        if origin is None:
+            raise ctx.fail(path, _NEEDS_ORIGIN)
+        alt = origin[2] + rel
+    return _geodetic(ctx, path, origin, lat, lon, alt), d
+
+
+def _route(ctx: _Ctx, d: Mapping, origin: tuple[float, float, float] | None, limits: Limits) -> Route:
+    """A `route` trajectory (commander/route.py), every leg within limits.v_max on every axis."""
+    if "waypoints" not in d:
+        raise ctx.fail("trajectory.waypoints", "missing required field")
+    raw = ctx.listof(d["waypoints"], "trajectory.waypoints")
+    if len(raw) < 2:
+        raise ctx.fail("trajectory.waypoints", f"needs at least 2 waypoints, got {len(raw)}")
+    default_speed = ctx.number(d, "speed", "trajectory", None, gt=0, allow_none=True)
+    acc = ctx.number(d, "acceleration", "trajectory", DEFAULT_ACCELERATION, gt=0)
+    start = ctx.number(d, "start_time", "trajectory", 0.0, ge=0)
+    points, speeds, loiters = [], [], []
+    for k, w in enumerate(raw):
+        path = f"trajectory.waypoints[{k}]"
+        p, wd = _waypoint(ctx, w, path, origin)
+        if k == 0 and "speed" in wd:
+            raise ctx.fail(f"{path}.speed", "the first waypoint has no leg flown to it (a waypoint's speed "
+                                            "is its incoming leg's; set trajectory.speed)")
+        loiters.append(ctx.number(wd, "loiter", path, 0.0, ge=0))
+        if k > 0:
+            sp = ctx.number(wd, "speed", path, default_speed, gt=0, allow_none=True)
+            if sp is None:
+                raise ctx.fail(f"{path}.speed", "missing (give it here or a default trajectory.speed)")
+            leg = np.subtract(p, points[-1])
+            dist = float(np.linalg.norm(leg))
+            if dist < 1e-3:
+                raise ctx.fail(path, "repeats the previous waypoint (a zero-length leg; use loiter to wait)")
+            comp = np.abs(leg) / dist * sp
+            for a, name in enumerate("xyz"):
+                if comp[a] > limits.v_max[a] + 1e-9:
+                    field_ = f"{path}.speed" if "speed" in wd else "trajectory.speed"
+                    raise ctx.fail(field_, f"{sp:g} m/s on the leg to waypoint {k} is {comp[a]:.2f} m/s "
+                                           f"along {name}, above limits.v_max {limits.v_max[a]:g}")
+            speeds.append(sp)
+        if limits.geofence is not None and not bool(limits.inside(np.asarray(p))):
+            raise ctx.fail(path, f"ENU {[round(c, 2) for c in p]} is outside limits.geofence "
+                                 f"{[list(b) for b in limits.geofence]}")
+        points.append(p)
+    yaw = ctx.section(d.get("yaw", {"mode": "fixed"}), "trajectory.yaw", ("mode", "yaw", "point"),
+                      required=("mode",))
+    mode = ctx.string(yaw, "mode", "trajectory.yaw", choices=YAW_MODES)
+    for k, only in (("yaw", "fixed"), ("point", "towards")):
+        if k in yaw and mode != only:
+            raise ctx.fail(f"trajectory.yaw.{k}", f"only with mode: {only}")
+    fixed = ctx.number(yaw, "yaw", "trajectory.yaw", 0.0)
+    point = None
+    if mode == "towards":
+        if "point" not in yaw:
+            raise ctx.fail("trajectory.yaw.point", "missing (mode: towards faces a point)")
+        point, pd = _waypoint(ctx, yaw["point"], "trajectory.yaw.point", origin)
+        for k in ("speed", "loiter"):
+            if k in pd:
+                raise ctx.fail(f"trajectory.yaw.point.{k}", "only for waypoints")
+    return Route(tuple(points), tuple(speeds), tuple(loiters), acc, mode, fixed, point,  # type: ignore[arg-type]
+                 limits.yaw_rate_max, start)
 
 
 def _flight(ctx: _Ctx, s: Any) -> Flight:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from commander import dq
+from commander.route import Route
 
 
 # ------------------------------------------------------------------- trajectories
@@ -154,7 +155,7 @@ class Polygon:
         return (self._sharp(s) - self._sharp(s - self.blend)) / self.blend
 
 
-Trajectory = Hover | Climb | Polygon
+Trajectory = Hover | Climb | Polygon | Route
 
 
 # --------------------------------------------------------------------- formations
@@ -253,7 +254,12 @@ class Reference:
         return self.trajectory.velocity(t)[..., None, :] + self.formation.offset_rate(t)
 
     def yaws(self, t: np.ndarray) -> np.ndarray:
-        return self.formation.yaw(np.asarray(t, float))
+        """Slot headings (..., n); a route's heading (its yaw mode) adds to them."""
+        t = np.asarray(t, float)
+        y = self.formation.yaw(t)
+        if isinstance(self.trajectory, Route):
+            y = y + self.trajectory.yaw(t, self.positions(t))
+        return y
 
     def poses(self, t: np.ndarray) -> np.ndarray:
         """Desired unit DQs (..., n, 8)."""

@@ -1,0 +1,214 @@
+"""The `route` trajectory: waypoints flown leg by leg, each leg at its own speed, with loiters.
+
+The sharp path visits the waypoints (world ENU) in order, at each leg's constant speed, and rests
+at a waypoint with a loiter. The reference is its trailing moving average over ``blend`` seconds,
+as the polygon's: ``c(t) = (1/B) * integral of s over [t - t0 - B, t - t0]``. Its velocity is
+``(s(t) - s(t - B)) / B``: continuous, and a convex combination of leg velocities, so it never
+exceeds a leg's speed on any axis. Its acceleration is ``(v_s(t) - v_s(t - B)) / B`` with v_s
+the sharp (piecewise-constant) velocity: the blend B is the smallest (>= ``min_blend``) for which
+every pair of sharp velocities less than B apart differs by at most ``acceleration * B``, so the
+acceleration bound holds exactly, however short the legs. A loiter of L seconds rests the sharp
+path for L + B, so the reference holds the waypoint exactly for L seconds; it decelerates into
+it and accelerates out over B each. Without a loiter the corner is cut (by about
+speed * B / 8 * sqrt(2) at a right angle).
+
+Yaw modes: ``fixed`` (one heading), ``track`` (the leg's heading, blended the same way, so the
+yaw rate is bounded by ``yaw_rate_max`` exactly too; during a loiter the vehicle turns in place
+to the next leg) and ``towards`` (each vehicle faces a point from its own desired position).
+Headings are ENU (rad from east, counter-clockwise) and add to the formation's slot headings.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+YAW_MODES = ("fixed", "track", "towards")
+DEFAULT_ACCELERATION = 1.0  # m/s^2: a third of PX4's MPC_ACC_HOR default, room for the feedback
+MIN_BLEND = 1.0  # s
+
+
+@dataclass(frozen=True)
+class Route:
+    """Waypoints ``points`` (m, 3) ENU, ``speeds`` (m - 1) per leg, ``loiters`` (m) s per waypoint."""
+
+    points: tuple[tuple[float, float, float], ...]
+    speeds: tuple[float, ...]
+    loiters: tuple[float, ...]
+    acceleration: float = DEFAULT_ACCELERATION
+    yaw_mode: str = "fixed"
+    yaw_fixed: float = 0.0
+    yaw_point: tuple[float, float, float] | None = None
+    yaw_rate_max: float = math.inf
+    start_time: float = 0.0
+    min_blend: float = MIN_BLEND
+    blend: float = field(init=False)
+    arrivals: np.ndarray = field(init=False, repr=False, compare=False)  # sharp arrival time per waypoint
+    _knots: np.ndarray = field(init=False, repr=False, compare=False)
+    _pts: np.ndarray = field(init=False, repr=False, compare=False)
+    _prim: np.ndarray = field(init=False, repr=False, compare=False)
+    _ybreaks: np.ndarray = field(init=False, repr=False, compare=False)
+    _yvals: np.ndarray = field(init=False, repr=False, compare=False)
+    _yprim: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.yaw_mode not in YAW_MODES:
+            raise ValueError(f"yaw mode must be one of {YAW_MODES}, got {self.yaw_mode!r}")
+        p = np.asarray(self.points, float)
+        if len(p) < 2 or len(self.speeds) != len(p) - 1 or len(self.loiters) != len(p):
+            raise ValueError("a route needs m >= 2 points, m - 1 speeds and m loiters")
+        b = self.min_blend
+        for _ in range(100):  # the blend's fixed point: the peak difference grows with the window
+            knots, pts, yb, yv = self._layout(b)
+            need = _peak_step(*_velocity_segments(knots, pts), b) / self.acceleration
+            if self.yaw_mode == "track":
+                need = max(need, _peak_step(*_step_segments(yb, yv), b) / self.yaw_rate_max)
+            if need <= b * (1 + 1e-9):
+                break
+            b = need
+        object.__setattr__(self, "blend", b)
+        knots, pts, yb, yv = self._layout(b)
+        object.__setattr__(self, "_knots", knots)
+        object.__setattr__(self, "_pts", pts)
+        area = 0.5 * (pts[1:] + pts[:-1]) * np.diff(knots)[:, None]  # trapezoids: exact, s is linear
+        prim = np.vstack([np.zeros(3), np.cumsum(area, axis=0)])
+        object.__setattr__(self, "_prim", prim)
+        object.__setattr__(self, "_ybreaks", yb)
+        object.__setattr__(self, "_yvals", yv)
+        object.__setattr__(self, "_yprim", np.concatenate([[0.0], np.cumsum(yv[:-1] * np.diff(yb))]))
+
+    # ------------------------------------------------------------------ the sharp path
+    def _layout(self, b: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Knots/points of the sharp path for blend b, and the sharp track heading's steps."""
+        p = np.asarray(self.points, float)
+        heads = _leg_headings(p)
+        t = float(self.loiters[0])
+        knots, pts = [0.0], [p[0]]
+        if t > 0:
+            knots.append(t)
+            pts.append(p[0])
+        ybreaks, yvals = [0.0], [heads[0]]
+        arrivals = [0.0]
+        for k in range(1, len(p)):
+            t += float(np.linalg.norm(p[k] - p[k - 1])) / self.speeds[k - 1]
+            knots.append(t)
+            pts.append(p[k])
+            arrivals.append(t)
+            loiter = float(self.loiters[k])
+            if k < len(p) - 1:
+                ybreaks.append(t + (0.5 * (b + loiter) if loiter > 0 else 0.0))
+                yvals.append(heads[k])
+                if loiter > 0:
+                    t += loiter + b
+                    knots.append(t)
+                    pts.append(p[k])
+            elif loiter > 0:
+                t += loiter
+                knots.append(t)
+                pts.append(p[k])
+        object.__setattr__(self, "arrivals", np.asarray(arrivals))
+        return np.asarray(knots), np.asarray(pts), np.asarray(ybreaks), np.asarray(yvals)
+
+    @property
+    def duration(self) -> float:
+        """Time from which the reference rests at the last waypoint."""
+        return self.start_time + float(self._knots[-1]) + self.blend
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(np.diff(np.asarray(self.points, float), axis=0), axis=1).sum())
+
+    def hold_windows(self) -> list[tuple[int, float, float]]:
+        """(waypoint, t_from, t_to) of every loiter at an intermediate waypoint: the reference rests there."""
+        out = []
+        for k in range(1, len(self.points) - 1):
+            if self.loiters[k] > 0:
+                t0 = self.start_time + float(self.arrivals[k]) + self.blend
+                out.append((k, t0, t0 + float(self.loiters[k])))
+        return out
+
+    def _primitive(self, s: np.ndarray) -> np.ndarray:
+        kn, pt, pr = self._knots, self._pts, self._prim
+        sc = np.clip(s, kn[0], kn[-1])
+        j = np.clip(np.searchsorted(kn, sc, side="right") - 1, 0, len(kn) - 2)
+        h = (sc - kn[j])[..., None]
+        slope = (pt[j + 1] - pt[j]) / (kn[j + 1] - kn[j])[..., None]
+        inside = pr[j] + pt[j] * h + 0.5 * slope * h * h
+        before = np.minimum(s - kn[0], 0.0)[..., None] * pt[0]
+        after = np.maximum(s - kn[-1], 0.0)[..., None] * pt[-1]
+        return inside + before + after
+
+    def _sharp(self, s: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(s, self._knots, self._pts[:, a]) for a in range(3)], axis=-1)
+
+    def position(self, t: np.ndarray) -> np.ndarray:
+        s = np.asarray(t, float) - self.start_time
+        return (self._primitive(s) - self._primitive(s - self.blend)) / self.blend
+
+    def velocity(self, t: np.ndarray) -> np.ndarray:
+        s = np.asarray(t, float) - self.start_time
+        return (self._sharp(s) - self._sharp(s - self.blend)) / self.blend
+
+    # ------------------------------------------------------------------------- yaw
+    def _yaw_primitive(self, s: np.ndarray) -> np.ndarray:
+        yb, yv, yp = self._ybreaks, self._yvals, self._yprim
+        j = np.clip(np.searchsorted(yb, s, side="right") - 1, 0, len(yb) - 1)
+        return yp[j] + yv[j] * (s - yb[j])
+
+    def yaw(self, t: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """Headings (..., n) at times t (...), for vehicles at desired ``positions`` (..., n, 3)."""
+        t = np.asarray(t, float)
+        shape = positions.shape[:-1]
+        if self.yaw_mode == "fixed":
+            return np.full(shape, self.yaw_fixed)
+        if self.yaw_mode == "towards":
+            assert self.yaw_point is not None
+            d = np.asarray(self.yaw_point, float) - positions
+            return np.arctan2(d[..., 1], d[..., 0])
+        s = t - self.start_time
+        y = (self._yaw_primitive(s) - self._yaw_primitive(s - self.blend)) / self.blend
+        return np.broadcast_to(y[..., None], shape).copy()
+
+
+def _leg_headings(p: np.ndarray) -> np.ndarray:
+    """Unwrapped ENU heading of each leg (a vertical leg keeps its neighbour's; the turn is the short one)."""
+    d = np.diff(p, axis=0)
+    horiz = np.hypot(d[:, 0], d[:, 1]) > 1e-6
+    raw = np.arctan2(d[:, 1], d[:, 0])
+    if not horiz.any():
+        return np.zeros(len(d))
+    first = int(np.argmax(horiz))
+    out = np.empty(len(d))
+    prev = raw[first]
+    for k in range(len(d)):
+        if horiz[k]:
+            prev = prev + (raw[k] - prev + math.pi) % (2 * math.pi) - math.pi
+        out[k] = prev
+    return out
+
+
+def _velocity_segments(knots: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sharp velocity as segments (start, end, value): at rest before and after the path."""
+    v = np.diff(pts, axis=0) / np.diff(knots)[:, None]
+    start = np.concatenate([[-np.inf], knots])
+    end = np.concatenate([knots, [np.inf]])
+    return start, end, np.vstack([np.zeros(3), v, np.zeros(3)])
+
+
+def _step_segments(breaks: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A step signal (value j from breaks[j] on, the first also before) as segments."""
+    start = np.concatenate([[-np.inf], breaks[1:]])
+    end = np.concatenate([breaks[1:], [np.inf]])
+    return start, end, np.asarray(values, float).reshape(len(breaks), -1)
+
+
+def _peak_step(start: np.ndarray, end: np.ndarray, values: np.ndarray, b: float) -> float:
+    """max |y(t) - y(t - b)| of a piecewise-constant y (segment j: values[j] on [start[j], end[j])):
+    over the pairs (i, j) for which some t has t - b in segment i and t in segment j."""
+    lo = np.maximum(start[None, :], start[:, None] + b)  # [i, j]
+    hi = np.minimum(end[None, :], end[:, None] + b)
+    diff = np.linalg.norm(values[None, :, :] - values[:, None, :], axis=-1)
+    ok = lo < hi
+    return float(diff[ok].max()) if ok.any() else 0.0
