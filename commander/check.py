@@ -17,6 +17,7 @@ import numpy as np
 
 from commander import dq
 from commander.mission import Mission, MissionError, load_mission
+from commander.route import Route
 
 
 def mission_duration(m: Mission) -> float:
@@ -60,6 +61,45 @@ def feasibility(m: Mission, dt: float | None = None) -> list[str]:
     return problems
 
 
+def route_report(m: Mission, dt: float = 0.05) -> tuple[str | None, list[str]]:
+    """A route's summary line and its problems over the WHOLE route (not only the phases): slot
+    speeds within v_max, yaw rate within yaw_rate_max, slots inside the geofence, and phases long
+    enough to reach the last waypoint. (None, []) for other trajectories."""
+    r = m.reference_model.trajectory
+    if not isinstance(r, Route):
+        return None, []
+    t = np.arange(0.0, r.duration + 2 * dt, dt)
+    ref = m.reference_model
+    p, v = ref.positions(t), ref.velocities(t)  # (T, n, 3)
+    lim = m.limits
+    problems = []
+    vmax = np.abs(v).max(axis=(0, 1))
+    for axis, name in enumerate("xyz"):
+        if vmax[axis] > lim.v_max[axis] + 1e-6:
+            problems.append(f"route: slot speed along {name} reaches {vmax[axis]:.2f} m/s > v_max "
+                            f"{lim.v_max[axis]:g}")
+    acc = float(np.linalg.norm(np.diff(r.velocity(t), axis=0), axis=-1).max() / dt)
+    dyaw = np.diff(ref.yaws(t), axis=0)
+    yaw_rate = float(np.abs((dyaw + np.pi) % (2 * np.pi) - np.pi).max() / dt)
+    if yaw_rate > lim.yaw_rate_max + 1e-6:
+        problems.append(f"route: yaw rate reaches {yaw_rate:.2f} rad/s > yaw_rate_max {lim.yaw_rate_max:g} "
+                        f"(yaw mode {r.yaw_mode})")
+    if lim.geofence is not None:
+        out = ~lim.inside(p)
+        if out.any():
+            k, i = np.argwhere(out)[0]
+            problems.append(f"route: vehicle {m.ids[i]}'s slot leaves the geofence at t = {t[k]:.1f} s "
+                            f"({[round(float(c), 2) for c in p[k, i]]})")
+    if m.flight.phases and mission_duration(m) < r.duration - 1e-6:
+        problems.append(f"route: the flight's phases end at {mission_duration(m):.1f} s, before the route "
+                        f"reaches its last waypoint at {r.duration:.1f} s")
+    speed = float(np.linalg.norm(r.velocity(t), axis=-1).max())
+    line = (f"route: {len(r.points)} waypoints, {r.length:.1f} m, at the last waypoint at t = "
+            f"{r.duration:.1f} s (blend {r.blend:.2f} s), peak speed {speed:.2f} m/s, peak acceleration "
+            f"{acc:.2f} m/s^2 (limit {r.acceleration:g}), peak yaw rate {yaw_rate:.2f} rad/s")
+    return line, problems
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         m = load_mission(args.mission)
@@ -69,6 +109,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"{m.source}: valid mission '{m.name}', {m.n} vehicles {list(m.ids)}, "
           f"graph {len(m.graph.edges)} edges (algebraic connectivity {m.graph.algebraic_connectivity:.3g})")
     problems = feasibility(m)
+    line, route_problems = route_report(m)
+    if line is not None:
+        print(f"  {line}")
+    problems += route_problems
     problems += link_budget(m, args.connect)
     for p in problems:
         print(f"  infeasible: {p}")

@@ -1041,8 +1041,14 @@ def _estimator(ctx: _Ctx, s: Any, response: VehicleResponse | None, ids: tuple[i
 def _cross_checks(ctx: _Ctx, m: Mission) -> None:
     """Checks that need several sections: positions inside the geofence, separation, range."""
     lim = m.limits
+    end = m.simulation.duration
+    samples = 201
+    traj = m.reference_model.trajectory
+    if isinstance(traj, Route):  # the whole route, however long the simulation (every 0.25 s)
+        end = max(end, traj.duration)
+        samples = max(samples, int(end / 0.25) + 1)
     check: list[tuple[str, Callable[[], np.ndarray]]] = [
-        ("formation", lambda: m.reference_model.positions(np.linspace(0, m.simulation.duration, 201)))
+        ("formation", lambda: m.reference_model.positions(np.linspace(0, end, samples)))
     ]
     if m.simulation.initial == "explicit":
         check.append(("vehicles", lambda: m.initial_positions()[None]))
