@@ -6,7 +6,7 @@ as the polygon's: ``c(t) = (1/B) * integral of s over [t - t0 - B, t - t0]``. It
 ``(s(t) - s(t - B)) / B``: continuous, and a convex combination of leg velocities, so it never
 exceeds a leg's speed on any axis. Its acceleration is ``(v_s(t) - v_s(t - B)) / B`` with v_s
 the sharp (piecewise-constant) velocity: the blend B is the smallest (>= ``min_blend``) for which
-every pair of sharp velocities less than B apart differs by at most ``acceleration * B``, so the
+every pair of sharp velocities B apart differs by at most ``acceleration * B``, so the
 acceleration bound holds exactly, however short the legs. A loiter of L seconds rests the sharp
 path for L + B, so the reference holds the waypoint exactly for L seconds; it decelerates into
 it and accelerates out over B each. Without a loiter the corner is cut (by about
@@ -59,15 +59,12 @@ class Route:
         p = np.asarray(self.points, float)
         if len(p) < 2 or len(self.speeds) != len(p) - 1 or len(self.loiters) != len(p):
             raise ValueError("a route needs m >= 2 points, m - 1 speeds and m loiters")
-        b = self.min_blend
-        for _ in range(100):  # the blend's fixed point: the peak difference grows with the window
-            knots, pts, yb, yv = self._layout(b)
-            need = _peak_step(*_velocity_segments(knots, pts), b) / self.acceleration
-            if self.yaw_mode == "track":
-                need = max(need, _peak_step(*_step_segments(yb, yv), b) / self.yaw_rate_max)
-            if need <= b * (1 + 1e-9):
-                break
-            b = need
+        vmax = max(self.speeds)
+        cap = max(self.min_blend, 2 * vmax / self.acceleration)  # any blend >= 2 max|v| / a meets |a|
+        b = self._smallest_blend(self.yaw_mode == "track", 10 * cap)
+        if b is None:  # the track turns faster on average than yaw_rate_max: bound |a| only
+            b = self._smallest_blend(False, 2 * cap)  # (swarm check reports the yaw rate)
+            assert b is not None
         object.__setattr__(self, "blend", b)
         knots, pts, yb, yv = self._layout(b)
         object.__setattr__(self, "_knots", knots)
@@ -78,6 +75,21 @@ class Route:
         object.__setattr__(self, "_ybreaks", yb)
         object.__setattr__(self, "_yvals", yv)
         object.__setattr__(self, "_yprim", np.concatenate([[0.0], np.cumsum(yv[:-1] * np.diff(yb))]))
+
+    def _smallest_blend(self, with_yaw: bool, cap: float) -> float | None:
+        """The smallest blend (to 5 %) from min_blend up whose window meets the bounds, None above
+        cap: 5 % steps, as the peak difference is not monotone in the window once it spans several
+        short legs."""
+        b = self.min_blend
+        while b <= cap * 1.05:
+            knots, pts, yb, yv = self._layout(b)
+            need = _peak_step(*_velocity_segments(knots, pts), b) / self.acceleration
+            if with_yaw:
+                need = max(need, _peak_step(*_step_segments(yb, yv), b) / self.yaw_rate_max)
+            if need <= b * (1 + 1e-9):
+                return b
+            b = min(need, 1.05 * b)
+        return None
 
     # ------------------------------------------------------------------ the sharp path
     def _layout(self, b: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
