@@ -247,7 +247,8 @@ async def test_stub_flies_a_geodetic_route_to_its_last_waypoint(tmp_path):
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
     slots = np.asarray(m.reference_model.formation.offsets)
-    np.testing.assert_allclose(dq.translation(flight.desired[-1]), np.asarray(r.points[-1]) + slots, atol=1e-6)
+    last = np.asarray(r.points[-1]) + slots
+    np.testing.assert_allclose(dq.translation(flight.desired[-1]), last, atol=1e-6)
     err = np.linalg.norm(dq.translation(flight.truth[-1]) - dq.translation(flight.desired[-1]), axis=-1)
     assert np.all(err < 0.1), err
     # on the way: the leader's reference passed over the middle waypoint (the loiter held it)
