@@ -1068,18 +1068,23 @@ def _cross_checks(ctx: _Ctx, m: Mission) -> None:
             raise ctx.fail("formation", f"desired altitude {float(p[..., 2].min()):g} is below limits.z_min "
                                         f"{lim.z_min:g}")
         if what == "formation":
-            diff = p[:, :, None, :] - p[:, None, :, :]
-            dist = np.linalg.norm(diff, axis=-1)
-            if lim.d_min is not None and m.n > 1:
-                iu = np.triu_indices(m.n, 1)
-                dmin = float(dist[:, iu[0], iu[1]].min())
-                if dmin < lim.d_min:
-                    raise ctx.fail("formation", f"two slots come {dmin:.3g} m apart, closer than "
-                                                f"limits.d_min {lim.d_min:g}")
+            # in blocks of samples: a long route times n^2 pairs would not fit in memory at once
+            iu = np.triu_indices(m.n, 1)
+            ea = np.array([m.ids.index(i) for i, _ in m.graph.edges], int)
+            eb = np.array([m.ids.index(j) for _, j in m.graph.edges], int)
+            dmin, dmax = math.inf, np.zeros(len(ea))
+            for k in range(0, len(p), 256):
+                blk = p[k:k + 256]
+                dist = np.linalg.norm(blk[:, :, None, :] - blk[:, None, :, :], axis=-1)
+                if m.n > 1:
+                    dmin = min(dmin, float(dist[:, iu[0], iu[1]].min()))
+                if len(ea):
+                    dmax = np.maximum(dmax, dist[:, ea, eb].max(axis=0))
+            if lim.d_min is not None and m.n > 1 and dmin < lim.d_min:
+                raise ctx.fail("formation", f"two slots come {dmin:.3g} m apart, closer than "
+                                            f"limits.d_min {lim.d_min:g}")
             if lim.d_max is not None:
-                for i, j in m.graph.edges:
-                    a, b = m.ids.index(i), m.ids.index(j)
-                    dm = float(dist[:, a, b].max())
+                for (i, j), dm in zip(m.graph.edges, dmax):
                     if dm > lim.d_max:
                         raise ctx.fail("formation", f"linked vehicles {i} and {j} are {dm:.3g} m apart, "
                                                     f"beyond limits.d_max {lim.d_max:g}")

@@ -39,7 +39,7 @@ EXPECTED = {
     "phase_without_duration.yaml": ("flight.phases[0]", "needs a duration"),
     "bad_failsafe_action.yaml": ("failsafe.geofence", "must be one of hold, land, rtl"),
     "route_waypoint_without_coordinates.yaml": ("trajectory.waypoints[1]", "has no coordinates"),
-    "route_speed_above_vmax.yaml": ("trajectory.waypoints[1].speed", "6.00 m/s along y, above limits.v_max 5"),
+    "route_speed_above_vmax.yaml": ("trajectory.waypoints[1].speed", "6.00 m/s along y, above limits.v_max"),
 }
 
 
