@@ -68,32 +68,38 @@ def route_report(m: Mission, dt: float = 0.05) -> tuple[str | None, list[str]]:
     r = m.reference_model.trajectory
     if not isinstance(r, Route):
         return None, []
-    t = np.arange(0.0, r.duration + 2 * dt, dt)
-    ref = m.reference_model
-    p, v = ref.positions(t), ref.velocities(t)  # (T, n, 3)
-    lim = m.limits
+    ref, lim = m.reference_model, m.limits
+    t_all = np.arange(0.0, r.duration + 2 * dt, dt)
+    vmax, acc, yaw_rate, speed = np.zeros(3), 0.0, 0.0, 0.0
+    fence: tuple[float, int, np.ndarray] | None = None
+    for k in range(0, len(t_all) - 1, 4000):  # in blocks: a long route stays small in memory
+        t = t_all[k:k + 4001]
+        p, v, vr = ref.positions(t), ref.velocities(t), r.velocity(t)  # (T, n, 3), (T, 3)
+        vmax = np.maximum(vmax, np.abs(v).max(axis=(0, 1)))
+        speed = max(speed, float(np.linalg.norm(vr, axis=-1).max()))
+        acc = max(acc, float(np.linalg.norm(np.diff(vr, axis=0), axis=-1).max() / dt))
+        dyaw = np.diff(ref.yaws(t), axis=0)
+        yaw_rate = max(yaw_rate, float(np.abs((dyaw + np.pi) % (2 * np.pi) - np.pi).max() / dt))
+        if lim.geofence is not None and fence is None:
+            out = ~lim.inside(p)
+            if out.any():
+                j, i = np.argwhere(out)[0]
+                fence = (float(t[j]), int(i), p[j, i])
     problems = []
-    vmax = np.abs(v).max(axis=(0, 1))
     for axis, name in enumerate("xyz"):
         if vmax[axis] > lim.v_max[axis] + 1e-6:
             problems.append(f"route: slot speed along {name} reaches {vmax[axis]:.2f} m/s > v_max "
                             f"{lim.v_max[axis]:g}")
-    acc = float(np.linalg.norm(np.diff(r.velocity(t), axis=0), axis=-1).max() / dt)
-    dyaw = np.diff(ref.yaws(t), axis=0)
-    yaw_rate = float(np.abs((dyaw + np.pi) % (2 * np.pi) - np.pi).max() / dt)
     if yaw_rate > lim.yaw_rate_max + 1e-6:
         problems.append(f"route: yaw rate reaches {yaw_rate:.2f} rad/s > yaw_rate_max {lim.yaw_rate_max:g} "
                         f"(yaw mode {r.yaw_mode})")
-    if lim.geofence is not None:
-        out = ~lim.inside(p)
-        if out.any():
-            k, i = np.argwhere(out)[0]
-            problems.append(f"route: vehicle {m.ids[i]}'s slot leaves the geofence at t = {t[k]:.1f} s "
-                            f"({[round(float(c), 2) for c in p[k, i]]})")
+    if fence is not None:
+        t_out, i, at = fence
+        problems.append(f"route: vehicle {m.ids[i]}'s slot leaves the geofence at t = {t_out:.1f} s "
+                        f"({[round(float(c), 2) for c in at]})")
     if m.flight.phases and mission_duration(m) < r.duration - 1e-6:
         problems.append(f"route: the flight's phases end at {mission_duration(m):.1f} s, before the route "
                         f"reaches its last waypoint at {r.duration:.1f} s")
-    speed = float(np.linalg.norm(r.velocity(t), axis=-1).max())
     line = (f"route: {len(r.points)} waypoints, {r.length:.1f} m, at the last waypoint at t = "
             f"{r.duration:.1f} s (blend {r.blend:.2f} s), peak speed {speed:.2f} m/s, peak acceleration "
             f"{acc:.2f} m/s^2 (limit {r.acceleration:g}), peak yaw rate {yaw_rate:.2f} rad/s")

@@ -1044,9 +1044,9 @@ def _cross_checks(ctx: _Ctx, m: Mission) -> None:
     end = m.simulation.duration
     samples = 201
     traj = m.reference_model.trajectory
-    if isinstance(traj, Route):  # the whole route, however long the simulation (every 0.25 s)
-        end = max(end, traj.duration)
-        samples = max(samples, int(end / 0.25) + 1)
+    if isinstance(traj, Route):  # the whole route, however long the simulation: every 0.25 s, at most
+        end = max(end, traj.duration)  # 4001 samples (the leader's path stays inside its waypoints' hull)
+        samples = max(samples, min(int(end / 0.25) + 1, 4001))
     check: list[tuple[str, Callable[[], np.ndarray]]] = [
         ("formation", lambda: m.reference_model.positions(np.linspace(0, end, samples)))
     ]

@@ -4,6 +4,7 @@ the acceleration bounded, loiters hold, yaw modes, and every malformed route one
 from __future__ import annotations
 
 import copy
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -213,6 +214,12 @@ def test_check_reports_the_route_and_its_problems():
     over = mission_data(yaw={"mode": "towards", "point": [0.0, 10.0, 0.0]})
     _, problems = route_report(parse_mission(over, "over.yaml"))
     assert any("yaw rate reaches" in p and "towards" in p for p in problems), problems
+    # a fence that (given after loading, as a dry run may) cuts the route: where the slots leave it
+    m = load_mission(MISSIONS_DIR / "route.yaml")
+    fenced = dataclasses.replace(m, limits=dataclasses.replace(m.limits, geofence=((-15, -15, -0.5),
+                                                                                   (10, 40, 20))))
+    _, problems = route_report(fenced)
+    assert any("slot leaves the geofence at t = " in p for p in problems), problems
     # a formation too wide for the fence along the route (waypoints inside, slots not)
     wide = mission_data()
     wide["formation"]["slots"] = [[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 20.0, 0.0]]
