@@ -22,6 +22,7 @@ import numpy as np
 
 from commander import dq
 from links.frames import GeoPoint, SwarmFrame, VehicleAnchor, euler_ned_to_quat, frd_to_ned, world_poses
+from links.timesync import ClockSync
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,10 @@ _ODOMETRY_VELOCITY_FRAMES = (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD)
 # ms: a pose stamped this much before the newest one is the autopilot rebooted (its clock starts
 # again at 0), not a late datagram; a pose stamped less before it arrived out of order
 _REBOOT_JUMP_MS = 10_000
+# s: a pose stamped this far after its arrival (mapped to our clock) says the clock offset is
+# wrong, not that the pose is fresh; its age counts from its arrival
+_FUTURE_TOLERANCE = 0.05
+NO_TIMESYNC_AFTER = 3.0  # s of poses without a clock offset before that is logged (once)
 
 ORIGIN_PRIORITY = {"gps_global_origin": 3, "home_position": 2, "global_minus_local": 1, "given": 4}
 
@@ -140,7 +145,12 @@ class Health:
 
 
 class VehicleState:
-    """Latest telemetry of one vehicle; ``age(field)`` is monotonic seconds since its update."""
+    """Latest telemetry of one vehicle; ``age(field)`` is monotonic seconds since its update.
+
+    A pose's age (``local_position``, ``attitude``) counts from when the vehicle sampled it, its
+    stamp mapped onto our clock by ``timesync`` (TIMESYNC round trips), whenever that map is
+    known; never from later than its arrival: a late datagram looks as old as it is, a stamp
+    that maps into the future (a wrong offset) does not make a pose fresher than its arrival."""
 
     FIELDS = (
         "heartbeat",
@@ -168,6 +178,10 @@ class VehicleState:
         self.clock = clock
         self._stamp: dict[str, float] = {}
         self.created = clock()
+        self.timesync = ClockSync(f"vehicle {sysid}", clock)
+        self.pose_delay = math.nan  # s from the last pose's sampling to its arrival (NaN: unknown)
+        self.future_stamps = 0  # poses stamped after their arrival beyond the tolerance
+        self._said_no_sync = False
         self.fallback_origin_after = fallback_origin_after
         # raw
         self.autopilot = 0
@@ -217,6 +231,29 @@ class VehicleState:
     # ------------------------------------------------------------------ ages
     def touch(self, name: str) -> None:
         self._stamp[name] = self.clock()
+
+    def _touch_sampled(self, name: str, time_ms: int) -> None:
+        """Stamp ``name`` with when the vehicle sampled it (``time_ms``, its boot clock), mapped
+        to our clock; its arrival where that map is unknown, or the stamp maps after it."""
+        now = self.clock()
+        sampled = self.timesync.to_local(time_ms * 1e-3) if time_ms > 0 else None
+        if sampled is None:
+            self._stamp[name] = now
+            if not self._said_no_sync and time_ms > 0 and now - self.created > NO_TIMESYNC_AFTER:
+                self._said_no_sync = True
+                log.info("vehicle %d: no clock offset (no TIMESYNC answer): pose ages count from "
+                         "arrival, a late pose looks fresh", self.sysid)
+            return
+        if name != "local_position":
+            self._stamp[name] = min(now, sampled)
+            return
+        self.pose_delay = now - sampled
+        if sampled > now + _FUTURE_TOLERANCE:
+            self.future_stamps += 1
+            if self.future_stamps == 1:
+                log.warning("vehicle %d: pose stamped %.3f s after its arrival: its age counts "
+                            "from arrival", self.sysid, sampled - now)
+        self._stamp[name] = min(now, sampled)
 
     def age(self, name: str) -> float:
         """Seconds since the field was last updated (inf if never)."""
@@ -314,29 +351,33 @@ class VehicleState:
         """A pose stamped before the newest one taken: UDP delivered it out of order (after a
         latency spike the delayed datagrams arrive among fresh ones). Taking it would move the
         vehicle back in time and stamp the old pose fresh. Unstamped poses (0) are never late."""
-        late = 0 < time_ms < self.local_time_ms and self.local_time_ms - time_ms < _REBOOT_JUMP_MS
+        back = 0 < time_ms < self.local_time_ms
+        late = back and self.local_time_ms - time_ms < _REBOOT_JUMP_MS
         if late:
             self.out_of_order += 1
+        elif back:  # the clock started again: its offset to ours is not the one measured
+            self.timesync.reset(f"rebooted: pose stamp back from {self.local_time_ms} to {time_ms} ms")
         return late
 
     def update_local_position(self, p_ned: Any, v_ned: Any, time_ms: int = 0) -> None:
-        if self._late(int(time_ms)):
+        time_ms = int(time_ms)
+        if self._late(time_ms):
             return
         self.p_ned = np.asarray(p_ned, dtype=float)
         self.v_ned = np.asarray(v_ned, dtype=float)
-        self.local_time_ms = int(time_ms)
-        self.touch("local_position")
+        self.local_time_ms = time_ms
+        self._touch_sampled("local_position", time_ms)
         if self.on_local_position is not None:
             self.on_local_position(self)
 
-    def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0)) -> bool:
+    def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0), time_ms: int = 0) -> bool:
         """Whether it was taken: a quaternion that is not unit (garbage, or all zeros for
         "unknown") is a lost sample."""
         if not _unit(q_ned_frd):
             return False
         self.q_ned = np.asarray(q_ned_frd, dtype=float)
         self.rates_frd = np.asarray(rates_frd, dtype=float)
-        self.touch("attitude")
+        self._touch_sampled("attitude", int(time_ms))
         return True
 
     def update_global_position(self, geo: GeoPoint, relative_alt: float = math.nan, time_ms: int = 0) -> None:
@@ -423,15 +464,16 @@ class VehicleState:
             return
         p, q = (msg.x, msg.y, msg.z), msg.q
         v = (msg.vx, msg.vy, msg.vz)
-        if self._late(msg.time_usec // 1000):  # (before its attitude is taken)
+        ms = msg.time_usec // 1000
+        if self._late(ms):  # (before its attitude is taken)
             return
         if not math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2]) or not self.update_attitude(
-                q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
+                q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed), ms):
             return
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:
             v = frd_to_ned(q, v)
         self._quat_seen = self._odometry_seen = True
-        self.update_local_position(p, v, msg.time_usec // 1000)  # last: the tick may start on it
+        self.update_local_position(p, v, ms)  # last: the tick may start on it
 
     def apply_mavlink(self, msg: Any) -> None:
         """Update from one pymavlink message of this system (unknown types are ignored)."""
@@ -447,13 +489,14 @@ class VehicleState:
             self.update_local_position((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.time_boot_ms)
         elif t == "ATTITUDE_QUATERNION":
             rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            if self.update_attitude((msg.q1, msg.q2, msg.q3, msg.q4), rates):
+            if self.update_attitude((msg.q1, msg.q2, msg.q3, msg.q4), rates, msg.time_boot_ms):
                 self._quat_seen = True
         elif t == "ATTITUDE":
             if not self._quat_seen:
                 self.update_attitude(
                     euler_ned_to_quat(msg.roll, msg.pitch, msg.yaw),
                     (msg.rollspeed, msg.pitchspeed, msg.yawspeed),
+                    msg.time_boot_ms,
                 )
         elif t == "GLOBAL_POSITION_INT":
             self.update_global_position(
@@ -503,6 +546,8 @@ class VehicleState:
             "armable": self.health.armable,
             "origin_source": self.origin_source,
             "ages": {k: round(a, 3) for k, a in self.ages().items()},
+            "pose_delay": round(self.pose_delay, 4) if math.isfinite(self.pose_delay) else None,
+            "clock": self.timesync.summary(),
         }
 
 

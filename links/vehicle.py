@@ -25,6 +25,7 @@ from links.commands import CommandRejected, CommandSender
 from links.frames import GeoPoint
 from links.state import MAV_TYPE_GCS, Health, SwarmOrigin, VehicleState, decode_px4_mode, encode_px4_mode
 from links.streamer import GcsHeartbeat, SetpointStreamer, heartbeat_message
+from links.timesync import REQUEST_HZ
 from links.transport import DEFAULT_SRC_COMPONENT, DEFAULT_SRC_SYSTEM, LinkError, MavEndpoint
 
 log = logging.getLogger(__name__)
@@ -334,7 +335,27 @@ class MavlinkVehicle:
             return
         if msg.get_srcComponent() != self.compid:
             return  # camera, gimbal, companion computer: not the autopilot
+        if kind == "TIMESYNC":
+            self._on_timesync(msg)
+            return
         self.state.apply_mavlink(msg)
+
+    def _on_timesync(self, msg: Any) -> None:
+        """The vehicle's answer to our request (its clock in ``tc1``), or its own request
+        (``tc1 = 0``, PX4 sends ten a second), answered as a ground station does: ``tc1`` our
+        clock (ns), ``ts1`` echoed. Only frames from the vehicle's pinned address get here."""
+        if msg.tc1 == 0:
+            self.send(mavlink.MAVLink_timesync_message(int(self.state.clock() * 1e9), msg.ts1))
+        else:
+            self.state.timesync.on_reply(msg.tc1, msg.ts1)
+
+    async def _request_timesync(self) -> None:
+        """TIMESYNC requests at REQUEST_HZ for as long as the vehicle lives: the map from its
+        boot clock to ours that the pose ages count on (``links.timesync``)."""
+        sync = self.state.timesync
+        while True:
+            self.send(mavlink.MAVLink_timesync_message(0, sync.request()))
+            await asyncio.sleep(1.0 / REQUEST_HZ)
 
     async def _request_origins(self) -> None:
         """Ask for HOME_POSITION and GPS_GLOBAL_ORIGIN (PX4 sends them rarely or only on request)."""
@@ -370,7 +391,8 @@ class MavlinkVehicle:
         await self.telemetry.wait_for(lambda s: s.age("heartbeat") < LOST_AFTER, timeout, "HEARTBEAT")
         if not self._tasks:
             loop = asyncio.get_running_loop()
-            self._tasks += [loop.create_task(self._request_origins()), loop.create_task(self._trim_streams())]
+            self._tasks += [loop.create_task(self._request_origins()), loop.create_task(self._trim_streams()),
+                            loop.create_task(self._request_timesync())]
         if anchored:
             await self.telemetry.wait_for(
                 lambda s: s.pose is not None, timeout, "anchored pose (origin + local position + attitude)"

@@ -290,6 +290,7 @@ class MavlinkIO:
             return
         if mid == S.MAVLINK_MSG_ID_TIMESYNC:
             if m.tc1 == 0:  # (the dialect's TIMESYNC has tc1 and ts1, and target ids in newer ones)
+                # as PX4 v1.16: tc1 = its boot clock (ns) now, ts1 echoed, to the asker only
                 now_ns = int(self.stub.sim_time() * 1e9)
                 extra = (m.get_srcSystem(), m.get_srcComponent())[: len(_TIMESYNC_FIELDS) - 2]
                 link.send(mavlink.MAVLink_timesync_message(now_ns, m.ts1, *extra), reply)
@@ -358,7 +359,7 @@ class MavlinkIO:
         """Telemetry quantities for all vehicles at once (vectorised)."""
         st = self.stub
         ph = st.physics
-        t = st.sim_time()
+        t = st.physics_time  # the stamp: when this physics state was, not when it is sent (PX4's)
         pos = ph.pos + ph.noise_p
         drift = np.array([v.faults.gps_offset(t) for v in st.vehicles])
         drift[:, 2] += [v.est_z for v in st.vehicles]  # px4: the vertical estimate's drift
@@ -644,8 +645,8 @@ def _altitude(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
 
 
 def _timesync(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
-    """PX4 asks the other end for its clock (tc1 = 0) ten times a second."""
-    return mavlink.MAVLink_timesync_message(0, int(float(s["t"]) * 1e9))
+    """PX4 asks the other end for its clock (tc1 = 0) ten times a second; ts1 its boot clock now."""
+    return mavlink.MAVLink_timesync_message(0, int(io.stub.sim_time() * 1e9))
 
 
 def _attitude_target(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:

@@ -63,6 +63,12 @@ class Stub:
             else self._t_phys
         )
 
+    @property
+    def physics_time(self) -> float:
+        """Simulated seconds of the physics state (its last step): what telemetry is stamped
+        with, as PX4 stamps an estimate with its sample's time, however late it is sent."""
+        return self._t_phys
+
     async def sleep(self, sim_seconds: float) -> None:
         """Sleep for a span of simulated time."""
         await asyncio.sleep(sim_seconds / self.config.speed)
