@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from flightutil import fly_stub, quick, until
-from netutil import eventually
+from netutil import eventually, free_ports
 from pymavlink.dialects.v20 import common as mavlink
 
 import links
@@ -319,3 +319,72 @@ async def test_a_vehicle_flying_on_late_telemetry_leaves_the_problem(tmp_path):
     assert any("telemetry stale" in w for w in words), words
     assert any("back in the problem" in w for w in words), words
     assert flight.ticks[-1]["active"][1], "vehicle 2 did not come back into the problem"
+
+
+# ------------------------------------------------------------------ a spoofer's clock
+def timed_peer(sysid: int, gcs_port: int):
+    """test_link_spoofing's PX4-like peer, its poses stamped with a boot clock (started 30 s
+    before it) that it answers TIMESYNC with, as PX4 does."""
+    from test_link_spoofing import Peer
+
+    class TimedPeer(Peer):
+        def __init__(self) -> None:
+            super().__init__(sysid, gcs_port)
+            self.boot = asyncio.get_running_loop().time() - 30.0
+            self.dec = mavlink.MAVLink(None)
+            self.dec.robust_parsing = True
+
+        def clock_ns(self) -> int:
+            return int((asyncio.get_running_loop().time() - self.boot) * 1e9)
+
+        def datagram_received(self, data: bytes, addr) -> None:
+            self.received += 1
+            for m in self.dec.parse_buffer(data) or []:
+                if m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                    self.send(mavlink.MAVLink_timesync_message(self.clock_ns(), m.ts1))
+
+        async def _stream(self) -> None:
+            lat, lon, alt = HOME
+            while True:
+                ms = self.clock_ns() // 1_000_000
+                self.send(mavlink.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3))
+                self.send(mavlink.MAVLink_local_position_ned_message(ms, *self.p_ned, 0.0, 0.0, 0.0))
+                self.send(mavlink.MAVLink_attitude_quaternion_message(ms, 1.0, 0.0, 0.0, 0.0, 0, 0, 0))
+                self.send(mavlink.MAVLink_home_position_message(
+                    int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+                await asyncio.sleep(0.04)
+
+    return TimedPeer()
+
+
+async def test_a_spoofers_timesync_moves_no_clock_and_gets_no_answer():
+    """A second source with the vehicle's system id answers our pending requests with a clock
+    100 s off, and asks for ours: the offset stays the vehicle's, nothing goes to the spoofer."""
+    from test_link_spoofing import LOOPBACK, Spoofer, connected
+
+    gcs, vport, sport = free_ports(3)
+    peer = timed_peer(2, gcs)
+    await peer.start(vport)
+    spoofer = Spoofer(sport, 2, gcs)
+    link = await connected(f"udpin://{LOOPBACK}:{gcs}", [2])
+    v = link.vehicle(2)
+    try:
+        sync = v.state.timesync
+        assert await eventually(lambda: sync.known, 5.0)
+        boot = sync.to_local(0.0)
+        assert boot == pytest.approx(peer.boot, abs=0.01)
+        taken = sync.samples
+        for _ in range(30):
+            for ts1 in list(sync._pending):  # (the spoofer knows our requests: the worst case)
+                spoofer.send(mavlink.MAVLink_timesync_message(peer.clock_ns() + 100_000_000_000, ts1))
+            spoofer.send(mavlink.MAVLink_timesync_message(0, 12345))
+            await asyncio.sleep(0.04)
+        assert sync.to_local(0.0) == pytest.approx(boot, abs=0.01)
+        assert sync.rejected_outliers == 0 and sync.resets == 0 and sync.samples > taken
+        assert v.state.age("local_position") < 0.1
+        assert spoofer.received() == 0
+        assert link.endpoint.stats.rx_spoofed == spoofer.sent
+    finally:
+        await link.close()
+        peer.close()
+        spoofer.close()
