@@ -350,6 +350,10 @@ class MissionRunner:
             vehicles.append({
                 "id": sysid,
                 "link_age": _finite(tel.age("heartbeat")),
+                # s since the pose was sampled (its stamp mapped by TIMESYNC), its delivery's part
+                # and the vehicle's clock offset (None where no TIMESYNC map: ages by arrival)
+                "pose_age": _finite(age),
+                **_clock(getattr(tel, "state", None)),
                 "mode": tel.mode,
                 "armed": bool(tel.armed),
                 "landed": tel.landed_state,
@@ -1202,6 +1206,14 @@ def _finite(x: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) else None
+
+
+def _clock(state: Any) -> dict[str, Any]:
+    """The dashboard's view of a vehicle's clock map (links.timesync); None where unknown."""
+    sync = getattr(state, "timesync", None)
+    if sync is None or not sync.known:
+        return {"pose_delay": None, "clock_offset": None}
+    return {"pose_delay": _finite(state.pose_delay), "clock_offset": _finite(sync.offset)}
 
 
 def _origin(swarm: Any) -> list[float] | None:

@@ -194,6 +194,8 @@ function renderTable(s) {
     c0.firstChild.style.background = vehicleColor(v.id);  // CSSOM, allowed by the CSP
     cell(tr, 1).innerHTML = `<span class="badge st-${st}">${STATE_LABEL[st] || st}</span>`;
     cell(tr, 2).textContent = fmt(v.link_age, 1, " s") +
+      (v.pose_age == null ? "" : " · pose " + fmt(v.pose_age, 2, " s")) +
+      (v.pose_delay == null ? "" : " (delivered " + fmt(v.pose_delay * 1000, 0, " ms") + " late)") +
       (v.spoofers && v.spoofers.length ? " ⚠ spoofed by " + v.spoofers.join(", ") : "");
     cell(tr, 3).textContent = v.mode;
     cell(tr, 4).textContent = v.armed ? "armed" : "disarmed";
