@@ -294,6 +294,24 @@ async def test_stub_answers_timesync_with_its_boot_clock():
             await swarm.close()
 
 
+async def test_stub_stamps_telemetry_with_its_physics_time():
+    """A pose is stamped with when its physics state was, as PX4 stamps an estimate with its
+    sample's time: the stub's loop starved for 0.3 s between its physics step and the send
+    (or a REQUEST_MESSAGE answered between steps) sends the old state with its old stamp."""
+    import time
+
+    from test_links_stub import stub_config
+
+    cfg = stub_config(1, speed=1.0)
+    async with Stub(cfg) as stub:
+        await asyncio.sleep(0.5)
+        time.sleep(0.3)  # (the loop blocked: physics stands still, the clock does not)
+        stub.io.snapshot()
+        odo = stub.io.build(mavlink.MAVLINK_MSG_ID_ODOMETRY, stub.vehicle(1))
+        assert stub.sim_time() - odo.time_usec * 1e-6 > 0.29
+        assert odo.time_usec * 1e-6 == pytest.approx(stub.physics_time, abs=1e-6)
+
+
 # ------------------------------------------------------------------ a flight on late telemetry
 async def test_a_vehicle_flying_on_late_telemetry_leaves_the_problem(tmp_path):
     """Vehicle 2's telemetry arrives 2 s late for 3 s (the stub's latency fault): its poses
