@@ -752,7 +752,7 @@ class MissionRunner:
         loop = asyncio.get_running_loop()
         now = time.monotonic()
         arrived = {id(s): now - a for s in states
-                   if (a := s.age("local_position")) <= now - due + _FRESH_WINDOW}
+                   if (a := s.arrival_age("local_position")) <= now - due + _FRESH_WINDOW}
         started: asyncio.Future = loop.create_future()
 
         def half_came() -> float:  # when the half-th pose arrived

@@ -177,6 +177,7 @@ class VehicleState:
         self.swarm = swarm if swarm is not None else SwarmOrigin()
         self.clock = clock
         self._stamp: dict[str, float] = {}
+        self._arrival: dict[str, float] = {}  # when each sampled field last arrived (our clock)
         self.created = clock()
         self.timesync = ClockSync(f"vehicle {sysid}", clock)
         self.pose_delay = math.nan  # s from the last pose's sampling to its arrival (NaN: unknown)
@@ -236,13 +237,14 @@ class VehicleState:
         """Stamp ``name`` with when the vehicle sampled it (``time_ms``, its boot clock), mapped
         to our clock; its arrival where that map is unknown, or the stamp maps after it."""
         now = self.clock()
+        self._arrival[name] = now
         sampled = self.timesync.to_local(time_ms * 1e-3) if time_ms > 0 else None
         if sampled is None:
             self._stamp[name] = now
             if not self._said_no_sync and time_ms > 0 and now - self.created > NO_TIMESYNC_AFTER:
                 self._said_no_sync = True
-                log.info("vehicle %d: no clock offset (no TIMESYNC answer): pose ages count from "
-                         "arrival, a late pose looks fresh", self.sysid)
+                log.info("vehicle %d: no clock offset (no usable TIMESYNC answer): pose ages count "
+                         "from arrival, a late pose looks fresh", self.sysid)
             return
         if name != "local_position":
             self._stamp[name] = min(now, sampled)
@@ -258,6 +260,12 @@ class VehicleState:
     def age(self, name: str) -> float:
         """Seconds since the field was last updated (inf if never)."""
         t = self._stamp.get(name)
+        return math.inf if t is None else self.clock() - t
+
+    def arrival_age(self, name: str) -> float:
+        """Seconds since a pose field's datagram arrived (inf if never): for what waits on
+        deliveries (the tick's phase lock to the telemetry), never for how old the pose is."""
+        t = self._arrival.get(name)
         return math.inf if t is None else self.clock() - t
 
     def ages(self) -> dict[str, float]:

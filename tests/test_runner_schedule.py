@@ -8,7 +8,8 @@ from commander.runner import _FRESH_GRACE, _FRESH_LEAD, _FRESH_WINDOW, MissionRu
 
 
 class Telemetry:
-    """A vehicle's LOCAL_POSITION_NED receive time and arrival hook, as VehicleState has them."""
+    """A vehicle's LOCAL_POSITION_NED receive time and arrival hook, as VehicleState has them
+    (the schedule locks to arrivals, not to how old the poses are)."""
 
     def __init__(self, stamp: float) -> None:
         self.stamp = stamp
@@ -16,7 +17,7 @@ class Telemetry:
         self.on_local_position = None
         self.arriving = False  # inside its own arrival hook
 
-    def age(self, name: str) -> float:
+    def arrival_age(self, name: str) -> float:
         assert name == "local_position"
         return time.monotonic() - self.stamp
 
