@@ -288,7 +288,9 @@ async def test_stub_answers_timesync_with_its_boot_clock():
             await eventually(lambda: v.state.timesync.known, 5.0)
             sync = v.state.timesync
             boot = sync.to_local(0.0)  # when the stub's clock read 0, in ours
-            assert boot == pytest.approx(asyncio.get_running_loop().time() - stub.sim_time(), abs=0.01)
+            # to half the longest round trip it takes (MAX_RTT), and the two clocks read here
+            truth = asyncio.get_running_loop().time() - stub.sim_time()
+            assert boot == pytest.approx(truth, abs=MAX_RTT / 2 + 0.005)
             assert sync.last_rtt < MAX_RTT
         finally:
             await swarm.close()
@@ -390,14 +392,14 @@ async def test_a_spoofers_timesync_moves_no_clock_and_gets_no_answer():
         sync = v.state.timesync
         assert await eventually(lambda: sync.known, 5.0)
         boot = sync.to_local(0.0)
-        assert boot == pytest.approx(peer.boot, abs=0.01)
+        assert boot == pytest.approx(peer.boot, abs=MAX_RTT / 2 + 0.005)
         taken = sync.samples
         for _ in range(30):
             for ts1 in list(sync._pending):  # (the spoofer knows our requests: the worst case)
                 spoofer.send(mavlink.MAVLink_timesync_message(peer.clock_ns() + 100_000_000_000, ts1))
             spoofer.send(mavlink.MAVLink_timesync_message(0, 12345))
             await asyncio.sleep(0.04)
-        assert sync.to_local(0.0) == pytest.approx(boot, abs=0.01)
+        assert sync.to_local(0.0) == pytest.approx(boot, abs=MAX_RTT / 2)
         assert sync.rejected_outliers == 0 and sync.resets == 0 and sync.samples > taken
         assert v.state.age("local_position") < 0.1
         assert spoofer.received() == 0
