@@ -54,7 +54,7 @@ _FRESH_LEAD = 0.001  # s
 # (starting as soon as half had one left the other half a whole stream period old: the
 # 50-vehicle steady-state latency went from 11 to 24 ms)
 _FRESH_GRACE = 0.002  # s
-# The schedule moves by at most this much a tick towards the telemetry's phase (next_due): a
+# The schedule moves by at most this much a tick towards the telemetry's phase (schedule_next): a
 # burst lost or late shifts one tick's start by up to a stream period, and followed whole it
 # moved every later tick, never back (a pose before the due time is only fresh within
 # _FRESH_WINDOW): the 30-minute soak ran 8711 ticks in 1800 s (mean period 206.7 ms), not 9000.
@@ -156,7 +156,7 @@ class Summary:
     latency_ms: float | None = None  # the largest pose-to-setpoint latency of a tick, ms
 
 
-def next_due(due: float, shift: float, ts: float) -> float:
+def schedule_next(due: float, shift: float, ts: float) -> float:
     """The next tick's due time after one due at ``due`` whose telemetry came ``shift`` after
     it (_fresh_telemetry): one Ts later, moved towards that phase by at most _LOCK_STEP."""
     return due + ts + min(max(shift, -_LOCK_STEP), _LOCK_STEP)
@@ -361,6 +361,10 @@ class MissionRunner:
             vehicles.append({
                 "id": sysid,
                 "link_age": _finite(tel.age("heartbeat")),
+                # s since the pose was sampled (its stamp mapped by TIMESYNC), its delivery's part
+                # and the vehicle's clock offset (None where no TIMESYNC map: ages by arrival)
+                "pose_age": _finite(age),
+                **_clock(getattr(tel, "state", None)),
                 "mode": tel.mode,
                 "armed": bool(tel.armed),
                 "landed": tel.landed_state,
@@ -662,7 +666,7 @@ class MissionRunner:
             while True:
                 self._supervise()
                 shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                next_tick = next_due(next_tick, shift, self.ts)
+                next_tick = schedule_next(next_tick, shift, self.ts)
                 await self._tick(launch, next_tick)
                 self._check_request()
                 out = self.last_tick
@@ -711,7 +715,7 @@ class MissionRunner:
                 while True:
                     self._supervise()  # while the telemetry is on its way: not in the pose's age
                     shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                    next_tick = next_due(next_tick, shift, self.ts)
+                    next_tick = schedule_next(next_tick, shift, self.ts)
                     await self._tick(launch, next_tick)
                     if self._request is not None:
                         return
@@ -759,7 +763,7 @@ class MissionRunner:
         loop = asyncio.get_running_loop()
         now = time.monotonic()
         arrived = {id(s): now - a for s in states
-                   if (a := s.age("local_position")) <= now - due + _FRESH_WINDOW}
+                   if (a := s.arrival_age("local_position")) <= now - due + _FRESH_WINDOW}
         started: asyncio.Future = loop.create_future()
 
         def half_came() -> float:  # when the half-th pose arrived
@@ -1214,6 +1218,14 @@ def _finite(x: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) else None
+
+
+def _clock(state: Any) -> dict[str, Any]:
+    """The dashboard's view of a vehicle's clock map (links.timesync); None where unknown."""
+    sync = getattr(state, "timesync", None)
+    if sync is None or not sync.known:
+        return {"pose_delay": None, "clock_offset": None}
+    return {"pose_delay": _finite(state.pose_delay), "clock_offset": _finite(sync.offset)}
 
 
 def _origin(swarm: Any) -> list[float] | None:

@@ -5,11 +5,12 @@ import random
 import time
 from types import SimpleNamespace
 
-from commander.runner import _FRESH_GRACE, _FRESH_LEAD, _FRESH_WINDOW, MissionRunner, next_due
+from commander.runner import _FRESH_GRACE, _FRESH_LEAD, _FRESH_WINDOW, MissionRunner, schedule_next
 
 
 class Telemetry:
-    """A vehicle's LOCAL_POSITION_NED receive time and arrival hook, as VehicleState has them."""
+    """A vehicle's LOCAL_POSITION_NED receive time and arrival hook, as VehicleState has them
+    (the schedule locks to arrivals, not to how old the poses are)."""
 
     def __init__(self, stamp: float) -> None:
         self.stamp = stamp
@@ -17,7 +18,7 @@ class Telemetry:
         self.on_local_position = None
         self.arriving = False  # inside its own arrival hook
 
-    def age(self, name: str) -> float:
+    def arrival_age(self, name: str) -> float:
         assert name == "local_position"
         return time.monotonic() - self.stamp
 
@@ -147,7 +148,7 @@ async def test_the_schedule_keeps_its_period_through_lost_and_late_bursts():
     for _ in range(ticks):
         shift, started = await MissionRunner._fresh_telemetry(runner(tels, ts), due, time.monotonic)
         starts.append(started)
-        due = next_due(due, shift, ts)
+        due = schedule_next(due, shift, ts)
         await asyncio.sleep(max(due - 0.002 - time.monotonic(), 0.0))
     mean = (starts[-1] - starts[10]) / (ticks - 11)
     assert abs(mean - ts) < 0.01 * ts, mean
