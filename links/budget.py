@@ -16,7 +16,9 @@ The plan asks each vehicle for what the commander reads, at the least the tick n
 more: the pose as LOCAL_POSITION_NED + ATTITUDE (80 bytes, against 244 for ODOMETRY, which
 repeats them with two 21-float covariances) at 1/Ts (more when there is room), HEARTBEAT,
 SYS_STATUS and EXTENDED_SYS_STATE at 1 Hz (a vehicle is lost after 3 s without them),
-GLOBAL_POSITION_INT at 0.5 Hz (anchoring); everything else off. Setpoints go once a tick (the
+GLOBAL_POSITION_INT at 0.5 Hz (anchoring); everything else off, the vehicle's own TIMESYNC
+requests too. The pose ages' clock map (links/timesync.py) takes one TIMESYNC round trip a second
+per vehicle (TIMESYNC_HZ; 5 on an unbudgeted link). Setpoints go once a tick (the
 streamer only fills gaps, links/streamer.py). All of it must fit in each direction and in the
 air with MARGIN spare (commands, acknowledgements, retries, parameter reads take the rest).
 Frame sizes are MAVLink 2's largest (every extension, nothing trimmed), so the plan holds
@@ -42,6 +44,7 @@ TLOG_RECORD = 8  # bytes a .tlog adds to each frame (its microsecond timestamp)
 # each fragment of at most 180, and RTCM3 frames of 70 bytes or more are assumed (links/rtcm.py)
 RTCM_OVERHEAD = 1.2
 GCS_HEARTBEAT_HZ = 1.0
+TIMESYNC_HZ = 1.0  # our TIMESYNC requests a second per vehicle on a budgeted link (each answered)
 
 M = mavlink
 POSE = (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE)
@@ -139,11 +142,12 @@ class LinkPlan:
 
 def _costs(n: int, setpoint_hz: float, shared_heartbeat: bool) -> tuple[float, float, float]:
     """(fixed down, down per Hz of pose, up) in B/s for ``n`` vehicles."""
-    fixed = n * sum(hz * frame_bytes(m) for m, hz in FIXED.items())
+    sync = TIMESYNC_HZ * frame_bytes(M.MAVLINK_MSG_ID_TIMESYNC)  # a request up, its answer down
+    fixed = n * (sum(hz * frame_bytes(m) for m, hz in FIXED.items()) + sync)
     per_hz = n * sum(frame_bytes(m) for m in POSE)
     beats = 1 if shared_heartbeat else n  # one GCS heartbeat per link address
     heartbeat = frame_bytes(M.MAVLINK_MSG_ID_HEARTBEAT)
-    up = n * setpoint_hz * frame_bytes(SETPOINT) + beats * GCS_HEARTBEAT_HZ * heartbeat
+    up = n * (setpoint_hz * frame_bytes(SETPOINT) + sync) + beats * GCS_HEARTBEAT_HZ * heartbeat
     return fixed, per_hz, up
 
 

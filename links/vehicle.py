@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from links.budget import LinkPlan
+from links.budget import TIMESYNC_HZ, LinkPlan
 from links.commands import CommandRejected, CommandSender
 from links.frames import GeoPoint
 from links.state import MAV_TYPE_GCS, Health, SwarmOrigin, VehicleState, decode_px4_mode, encode_px4_mode
@@ -321,6 +321,7 @@ class MavlinkVehicle:
         budgeted = plan is not None and plan.capacity is not None
         self.streamer = SetpointStreamer(self.send, sysid, lambda: self.state.anchor, setpoint_rate, compid,
                                          fill_gaps=budgeted)
+        self._budgeted = budgeted  # (TIMESYNC: links.budget.TIMESYNC_HZ, the vehicle's requests unanswered)
         self.seen_ids: set[int] = set()  # message ids this vehicle sent (the streams a plan may stop)
         self.offboard = Offboard(self.streamer, self.action, self.state)
         self._unsub = ep.subscribe(sysid, self._on_message)
@@ -355,17 +356,20 @@ class MavlinkVehicle:
         (``tc1 = 0``, PX4 sends ten a second), answered as a ground station does: ``tc1`` our
         clock (ns), ``ts1`` echoed. Only frames from the vehicle's pinned address get here."""
         if msg.tc1 == 0:
-            self.send(mavlink.MAVLink_timesync_message(int(self.state.clock() * 1e9), msg.ts1))
+            if not self._budgeted:  # (a radio's bytes go to the plan: its stream is stopped there)
+                self.send(mavlink.MAVLink_timesync_message(int(self.state.clock() * 1e9), msg.ts1))
         else:
             self.state.timesync.on_reply(msg.tc1, msg.ts1)
 
     async def _request_timesync(self) -> None:
-        """TIMESYNC requests at REQUEST_HZ for as long as the vehicle lives: the map from its
-        boot clock to ours that the pose ages count on (``links.timesync``)."""
+        """TIMESYNC requests at REQUEST_HZ (TIMESYNC_HZ on a budgeted link) for as long as the
+        vehicle lives: the map from its boot clock to ours that the pose ages count on
+        (``links.timesync``)."""
         sync = self.state.timesync
+        period = 1.0 / (TIMESYNC_HZ if self._budgeted else REQUEST_HZ)
         while True:
             self.send(mavlink.MAVLink_timesync_message(0, sync.request()))
-            await asyncio.sleep(1.0 / REQUEST_HZ)
+            await asyncio.sleep(period)
 
     async def _request_origins(self) -> None:
         """Ask for HOME_POSITION and GPS_GLOBAL_ORIGIN (PX4 sends them rarely or only on request)."""

@@ -39,12 +39,12 @@ def test_six_vehicles_fit_a_57600_baud_radio_at_ts_0_2_and_seven_do_not():
     six = budget.plan(RADIO, 6, 0.2)
     assert six.fits and six.pose_hz == 5.0 and six.setpoint_hz == 5.0
     assert six.streams[budget.POSE[0]] == 5.0 and budget.M.MAVLINK_MSG_ID_ODOMETRY not in six.streams
-    assert six.total <= 0.8 * six.capacity.shared and six.down == 3060 and six.up == 1971
+    assert six.total <= 0.8 * six.capacity.shared and six.down == 3228 and six.up == 2139
     seven = budget.plan(RADIO, 7, 0.2)
     assert not seven.fits and "1/Ts = 5 Hz" in seven.problem
     assert budget.max_vehicles(RADIO, 0.2) == 6
     assert budget.max_vehicles(RADIO, 0.1) == 3
-    assert budget.max_vehicles(RADIO, 0.2, margin=0.0) == 8
+    assert budget.max_vehicles(RADIO, 0.2, margin=0.0) == 7
 
 
 def test_a_roomy_link_gets_a_faster_pose_up_to_px4s():
@@ -57,7 +57,7 @@ def test_a_roomy_link_gets_a_faster_pose_up_to_px4s():
 def test_plan_lines_and_the_tlog_rate():
     p = budget.plan(RADIO, 6, 0.2)
     text = "\n".join(p.lines())
-    assert "LOCAL_POSITION_NED 5" in text and "(74%)" in text and ".tlog" in text
+    assert "LOCAL_POSITION_NED 5" in text and "(79%)" in text and ".tlog" in text
     frames = 6 * (sum(p.streams.values()) + p.setpoint_hz) + 1
     assert p.tlog == pytest.approx(p.total + 8 * frames)
     assert "no capacity bound" in budget.plan(parse_address("udpin://:14540"), 6, 0.2).lines()[0]
@@ -115,7 +115,7 @@ def _check(*args: str) -> subprocess.CompletedProcess:
 def test_check_prints_the_budget_and_refuses_a_link_too_slow(tmp_path):
     r = _check(str(HEXAGON), "--connect", "serial:///dev/ttyUSB0:57600")
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "link serial:///dev/ttyUSB0:57600: 6 vehicles" in r.stdout and "(74%)" in r.stdout
+    assert "link serial:///dev/ttyUSB0:57600: 6 vehicles" in r.stdout and "(79%)" in r.stdout
     r = _check(str(HEXAGON), "--connect", "/dev/ttyUSB0:38400")
     assert r.returncode == 1
     assert "infeasible: link serial:///dev/ttyUSB0:38400 cannot carry 6 vehicles at Ts = 0.2 s" in r.stdout
