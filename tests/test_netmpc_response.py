@@ -537,7 +537,7 @@ def _wind_step(mode: str) -> tuple[float, float | None, float]:
     u, errs, step = np.zeros((m.n, 6)), [], 75
     for k in range(200):
         if k == step:
-            ph.profile = dataclasses.replace(calm, wind=(3.0, 0.0, 0.0))
+            ph.wind[:] = (3.0, 0.0, 0.0)  # (every vehicle's mean wind, as the stub's wind step sets it)
         xs = d = None
         if est is not None:
             est.update(u[:, [3, 4, 5, 2]], np.column_stack([ph.v + ph.noise_v, ph.wz]), 0.0, cfg.ts)
