@@ -89,7 +89,8 @@ class Profile:
     pure kinematics). ``realistic``: first-order response, limits, tilt, wind, noise. ``px4``:
     what real PX4 v1.16 SIH did (docs/stub.md): its fitted velocity response, its take-off that
     stops roughly at the requested height, its vertical estimate drifting on the ground, its
-    message set and rates."""
+    message set and rates. ``thrust``: a point mass with a thrust vector (sim_stub/thrust.py) that
+    flies attitude setpoints as PX4 does and velocity setpoints through a PX4-like velocity loop."""
 
     name: str = "ideal"
     tau: float = 0.0  # s, first-order velocity time constant (0 = instantaneous)
@@ -110,6 +111,12 @@ class Profile:
     z_drift: tuple[float, float] = (0.0, 0.0)
     z_drift_period: float = 30.0  # s, the wander's slowest period
     streams: tuple[tuple[int, float], ...] | None = None  # default streams (else DEFAULT_STREAMS)
+    # thrust-vector dynamics (sim_stub/thrust.py) in place of a velocity response: attitude
+    # setpoints act one loop lower, velocity setpoints go through a PX4-like velocity controller
+    thrust: bool = False
+    att_tau: float = 0.1  # s, first-order attitude (up axis and heading) response
+    drag: float = 0.3  # 1/s, linear drag on the air-relative velocity
+    hover_thrust: float | None = None  # the thrust that really hovers (None: MPC_THR_HOVER's value)
 
 
 PROFILES: dict[str, Profile] = {
@@ -138,6 +145,15 @@ PROFILES: dict[str, Profile] = {
         takeoff_spread=(1.8 / 2.5, 3.0 / 2.5),  # takeoff-abort: 1.8-3.0 m for 2.5 m
         z_drift=(0.4, 0.6),  # takeoff-abort: "GPS Vertical Pos Drift too high"
         streams=tuple(PX4_STREAMS.items()),
+    ),
+    "thrust": Profile(
+        name="thrust",
+        v_max=12.0,
+        pos_noise=0.01,
+        vel_noise=0.02,
+        att_noise=0.002,
+        tilt=True,
+        thrust=True,
     ),
 }
 

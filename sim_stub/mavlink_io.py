@@ -650,8 +650,10 @@ def _timesync(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
 
 def _attitude_target(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
     q = s["q"][i]
+    ph = v.ph
+    thrust = float(ph.dyn.thrust[i]) if ph.profile.thrust else v.params["MPC_THR_HOVER"]
     return mavlink.MAVLink_attitude_target_message(
-        _ms(s), 0, [float(c) for c in q], 0.0, 0.0, float(s["yawspeed"][i]), v.params["MPC_THR_HOVER"]
+        _ms(s), 0, [float(c) for c in q], 0.0, 0.0, float(s["yawspeed"][i]), thrust
     )
 
 

@@ -28,6 +28,9 @@ PARAM_DEFS: dict[str, tuple[float, int, float, float]] = {
     "MPC_LAND_SPEED": (0.7, REAL32, 0.6, 2.0),
     "MPC_XY_CRUISE": (5.0, REAL32, 3.0, 20.0),
     "MPC_THR_HOVER": (0.5, REAL32, 0.1, 0.8),
+    "MPC_THR_MIN": (0.12, REAL32, 0.05, 1.0),
+    "MPC_THR_MAX": (1.0, REAL32, 0.0, 1.0),
+    "MPC_TILTMAX_AIR": (45.0, REAL32, 20.0, 89.0),  # deg
     "RTL_RETURN_ALT": (30.0, REAL32, 0.0, 150.0),
     "BAT_LOW_THR": (0.15, REAL32, 0.12, 0.5),
     "BAT_CRIT_THR": (0.07, REAL32, 0.05, 0.5),

@@ -14,6 +14,7 @@ import numpy as np
 from commander import dq
 from commander.identify import AxisModel, pole_factor
 from sim_stub.config import Profile
+from sim_stub.thrust import ThrustDynamics
 
 G = 9.80665
 _Z8 = np.zeros(4)
@@ -49,6 +50,9 @@ class Physics:
       ``att_mode`` (n,) bool: follow ``att_rp`` (n,2) roll/pitch (FLU, heading frame) and
       ``thrust`` (n,) [0..1] instead of the velocity command, ``frozen`` (n,) bool: no motion
       (on the ground disarmed, or dead), ``v_lim`` (n,3) per-axis speed limits.
+    The ``thrust`` profile also reads ``att_yaw`` (n,) the attitude setpoint's heading (NaN: keep
+    the current one), ``hover_thrust``, ``tilt_max`` (rad), ``thr_min``, ``thr_max`` (PX4's
+    MPC_THR_HOVER, MPC_TILTMAX_AIR, MPC_THR_MIN/MAX, for its velocity loop).
     """
 
     def __init__(self, spawn: np.ndarray, yaw0: np.ndarray, profile: Profile, seed: int | None = 0) -> None:
@@ -78,6 +82,12 @@ class Physics:
         self._yaw = dq.yaw(self.x)
         if profile.response is not None:
             self.response = Response(n, profile.response)
+        self.att_yaw = np.full(n, np.nan)
+        self.tilt_max = np.full(n, np.radians(45.0))
+        self.thr_min = np.full(n, 0.12)
+        self.thr_max = np.ones(n)
+        if profile.thrust:
+            self.dyn = ThrustDynamics(n, profile.att_tau, profile.drag)
 
     # ----------------------------------------------------------------- read-outs
     @property
@@ -106,6 +116,10 @@ class Physics:
         p = self.profile
         move = ~self.frozen
         v_old = self.v.copy()
+        if p.thrust:
+            v_new, wz = self._thrust_step(dt, move)
+            self._advance(v_new, wz, v_old, dt, move)
+            return
         # --- velocity-command vehicles
         v_cmd = np.clip(np.nan_to_num(self.v_cmd), -self.v_lim, self.v_lim)
         wz_cmd = np.nan_to_num(self.wz_cmd)
@@ -127,7 +141,8 @@ class Physics:
             v_new = v_new + (np.asarray(p.wind) * 0.05 + self.gust * 0.2) * dt / max(p.tau, dt)
         # --- attitude-command vehicles: thrust along body up, gravity, linear drag
         if self.att_mode.any():
-            q_att = dq.qmul(tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1]), self.x[:, :4])
+            # heading, then the roll/pitch setpoint in the heading frame
+            q_att = dq.qmul(self.x[:, :4], tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1]))
             up = self._rotate(q_att, np.array([0.0, 0.0, 1.0]))
             a = up * (G * self.thrust / self.hover_thrust)[:, None] - np.array([0.0, 0.0, G])
             a = a - 0.3 * self.v
@@ -142,6 +157,40 @@ class Physics:
             wz = self.wz + (wz_cmd - self.wz) * min(1.0, dt / p.yaw_tau)
         else:
             wz = wz_cmd
+        self._advance(v_new, wz, v_old, dt, move)
+
+    def _thrust_step(self, dt: float, move: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The thrust profile's velocity and yaw rate after dt (sim_stub/thrust.py)."""
+        p, dyn = self.profile, self.dyn
+        v_cmd = np.clip(np.nan_to_num(self.v_cmd), -self.v_lim, self.v_lim)
+        up_v, thr_v = dyn.velocity_loop(v_cmd, self.v, dt, self.hover_thrust, self.tilt_max,
+                                        self.thr_min, self.thr_max)
+        att = self.att_mode
+        if att.any():
+            yaw_sp = np.where(np.isfinite(self.att_yaw), self.att_yaw, self._yaw)
+            q_sp = dq.qmul(dq.from_position_yaw(np.zeros((self.n, 3)), yaw_sp)[:, :4],
+                           tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1]))
+            up_a = self._rotate(q_sp, np.array([0.0, 0.0, 1.0]))
+            up_sp = np.where(att[:, None], up_a, up_v)
+            thrust = np.where(att, self.thrust, thr_v)
+        else:
+            up_sp, thrust = up_v, thr_v
+        hover_true = np.full(self.n, p.hover_thrust) if p.hover_thrust is not None else self.hover_thrust
+        v_new = dyn.step(self.v, dt, up_sp, thrust, hover_true, move, np.asarray(p.wind, float))
+        # heading: the attitude loop's in attitude mode, the commanded rate's lag otherwise
+        k = 1.0 if p.yaw_tau <= 0.0 else min(1.0, dt / p.yaw_tau)
+        wz_v = self.wz + (np.nan_to_num(self.wz_cmd) - self.wz) * k
+        wz_a = np.where(np.isfinite(self.att_yaw),
+                        np.arctan2(np.sin(self.att_yaw - self._yaw), np.cos(self.att_yaw - self._yaw))
+                        / max(p.att_tau, dt), np.nan_to_num(self.wz_cmd))
+        return v_new, np.where(att, wz_a, wz_v)
+
+    def _advance(self, v_new: np.ndarray, wz: np.ndarray, v_old: np.ndarray, dt: float,
+                 move: np.ndarray) -> None:
+        """Pose, ground contact, tilt telemetry and noise from the new velocity and yaw rate."""
+        p = self.profile
+        v_new = np.clip(v_new, -3.0 * self.v_lim - 5.0, 3.0 * self.v_lim + 5.0)
+        v_new = np.where(move[:, None], v_new, 0.0)
         wz = np.where(move, np.clip(wz, -6.0, 6.0), 0.0)
         # --- the DQ kinematics of the core library, all vehicles in one call
         u = np.zeros((self.n, 6))
@@ -155,6 +204,8 @@ class Physics:
             v_new[below, 2] = np.maximum(v_new[below, 2], 0.0)
             if p.response is not None:
                 self.response.ground(below)
+            if p.thrust:
+                self.dyn.ground(below)
             x[below] = dq.from_pose(pos[below], x[below, :4])
         self.x = dq.normalize(x)
         self.acc = (v_new - v_old) / dt
@@ -163,7 +214,9 @@ class Physics:
         self._pos = pos
         self._yaw = dq.yaw(self.x)
         # --- tilt for attitude telemetry
-        if self.att_mode.any() or p.tilt:
+        if p.thrust:
+            self.tilt = tilt_quaternion(self.dyn.up)
+        elif self.att_mode.any() or p.tilt:
             thrust_dir = self.acc + np.array([0.0, 0.0, G])
             tq = tilt_quaternion(thrust_dir) if p.tilt else np.tile([1.0, 0, 0, 0], (self.n, 1))
             if self.att_mode.any():
@@ -194,6 +247,8 @@ class Physics:
         self.v[i] = 0.0
         if self.profile.response is not None:
             self.response.reset(i)
+        if self.profile.thrust:
+            self.dyn.reset(i)
         self._pos = dq.translation(self.x)
         self._yaw = dq.yaw(self.x)
 

@@ -418,11 +418,22 @@ class Vehicle:
         return True
 
     def setpoint_attitude(self, m: Any, t: float) -> bool:
-        """SET_ATTITUDE_TARGET: attitude + thrust (mask 0x07) or body rates + thrust (0x80)."""
+        """SET_ATTITUDE_TARGET, read as PX4's mavlink_receiver reads it: attitude + thrust unless
+        bit 0x80 (attitude ignore) is set, else body rates + thrust when neither the roll (0x01)
+        nor the pitch rate (0x02) is ignored. The quaternion rotates body FRD into local NED. A
+        multicopter's collective thrust is -thrust_body[2] with 0x20 (THRUST_BODY_SET, newer
+        MAVLink), else ``thrust`` (0..1); with 0x40 (throttle ignore) and no thrust_body, PX4's
+        setpoint is zero-initialised: zero thrust."""
         mask = int(m.type_mask)
         att_ok = not (mask & 0x80)
-        rates_ok = (mask & 0x07) != 0x07
-        thrust = self.sp_thrust if mask & 0x40 else float(m.thrust)  # 0x40: thrust ignored
+        rates_ok = not (mask & 0x01) and not (mask & 0x02)
+        body = getattr(m, "thrust_body", None)
+        if mask & 0x20 and body is not None and len(body) == 3:
+            thrust = -float(body[2])
+        elif not mask & 0x40:
+            thrust = float(m.thrust)
+        else:
+            thrust = 0.0
         if not math.isfinite(thrust):
             return self._refuse()  # and a refused setpoint changes nothing
         if att_ok:
@@ -445,7 +456,7 @@ class Vehicle:
             r = [
                 _finite(m.body_roll_rate, 0.0, 10.0),
                 _finite(m.body_pitch_rate, 0.0, 10.0),
-                _finite(m.body_yaw_rate, 0.0, 10.0),
+                0.0 if mask & 0x04 else _finite(m.body_yaw_rate, 0.0, 10.0),
             ]
             self.sp_rates = np.array([r[0], -r[1], -r[2]])
             if self.sp_kind != "rates":
@@ -565,7 +576,11 @@ class Vehicle:
         if att:
             ph.att_rp[i] = self.sp_rp
             ph.thrust[i] = self.sp_thrust
+            ph.att_yaw[i] = self.sp_yaw if self.sp_kind == "att" and self.sp_yaw is not None else math.nan
         ph.hover_thrust[i] = P["MPC_THR_HOVER"]
+        ph.tilt_max[i] = math.radians(P["MPC_TILTMAX_AIR"])
+        ph.thr_min[i] = P["MPC_THR_MIN"]
+        ph.thr_max[i] = P["MPC_THR_MAX"]
 
     def _rtl(self, pos: np.ndarray, agl: float, yaw: float) -> tuple[np.ndarray, float]:
         P = self.params
