@@ -5,6 +5,11 @@ when it stops, so the stream runs on its own task at a fixed rate regardless of 
 controller produces a new setpoint. Every setpoint carries a time-to-live: once it expires the
 stream keeps going but sends a hold (zero velocity, zero yaw rate) — a stale command is never
 repeated, e.g. when the controller stalls or a solve misses its deadline.
+
+In the attitude output mode a setpoint is an acceleration and a yaw rate, sent as
+SET_ATTITUDE_TARGET (links/attitude.py) and re-derived at every send (the heading moves at the
+commanded rate). Its hold is the same velocity hold: an expired attitude setpoint is never
+repeated, PX4's velocity loop takes over until the next one.
 """
 
 from __future__ import annotations
@@ -20,7 +25,8 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from links.frames import VehicleAnchor
+from links.attitude import MASK_ATTITUDE_THRUST, HoverThrust, ThrustLimits, attitude_from_acceleration
+from links.frames import VehicleAnchor, wrap_pi
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +100,9 @@ class Setpoint:
     yaw_rate: float  # rad/s about world +z (ENU, counter-clockwise)
     expires: float  # monotonic time
     p_enu: np.ndarray | None = None  # a position setpoint (world ENU) instead of a velocity
-    yaw: float = 0.0  # ENU heading of a position setpoint
+    yaw: float = 0.0  # ENU heading of a position setpoint, or of an attitude one when it was set
+    acc_enu: tuple[float, float, float] | None = None  # an acceleration (attitude setpoint), m/s^2
+    made: float = 0.0  # monotonic time it was set (an attitude setpoint's heading moves from it)
 
 
 def velocity_setpoint(v_enu: Any, yaw_rate: Any, ttl: float, now: float, vehicle: int) -> Setpoint:
@@ -143,6 +151,14 @@ class SetpointStreamer(Periodic):
         self.expired = 0  # setpoints that reached their ttl
         self.last_v_ned = (0.0, 0.0, 0.0)
         self.last_yaw_rate_ned = 0.0
+        # the attitude output mode (configure_attitude): limits, hover thrust, what went out last
+        self.limits: ThrustLimits | None = None
+        self.hover: HoverThrust | None = None
+        self.yaw_lead = 0.1  # s: the heading setpoint leads by the attitude loop's lag
+        self.attitude_sent = 0
+        self.last_attitude: tuple[list[float], float] | None = None  # (q NED, thrust)
+        self.peak_tilt = 0.0  # rad, the largest tilt sent
+        self._att_prev: tuple[float, float, bool] | None = None  # (time, thrust cos tilt, saturated)
         self._t0 = clock()
         super().__init__(1.0 / rate_hz, self._tick, f"setpoints-{target_system}")
 
@@ -162,6 +178,30 @@ class SetpointStreamer(Periodic):
                 f"vehicle {self.target_system}: position setpoint before the vehicle is anchored"
             )
         self.setpoint = Setpoint((0.0, 0.0, 0.0), 0.0, self.clock() + ttl, p, float(yaw))
+
+    def configure_attitude(self, limits: ThrustLimits, yaw_lead: float = 0.1) -> None:
+        """Accept acceleration setpoints (``set_acceleration_enu``) within these limits, the hover
+        thrust estimate starting at ``limits.hover``."""
+        self.limits = limits
+        self.hover = HoverThrust(limits.hover, self.target_system)
+        self.yaw_lead = yaw_lead
+
+    def set_acceleration_enu(self, a_enu: Any, yaw_rate: float, ttl: float, yaw_enu: float,
+                             vz_up: float | None = None) -> None:
+        """New world-ENU acceleration (m/s^2) and yaw rate (rad/s) from heading ``yaw_enu`` (the
+        vehicle's now), valid for ttl; ``vz_up`` (measured vertical velocity) refines the hover
+        thrust. Needs configure_attitude first."""
+        if self.limits is None or self.hover is None:
+            raise ValueError(f"vehicle {self.target_system}: acceleration setpoint without the "
+                             "attitude output mode configured")
+        sp = velocity_setpoint(a_enu, yaw_rate, ttl, self.clock(), self.target_system)
+        if not math.isfinite(yaw_enu):
+            raise ValueError(f"vehicle {self.target_system}: bad heading {yaw_enu}")
+        self.hover.observe(self.clock(), vz_up)
+        self.setpoint = Setpoint((0.0, 0.0, 0.0), sp.yaw_rate, sp.expires, yaw=float(yaw_enu),
+                                 acc_enu=sp.v_enu, made=self.clock())
+        if self.running:
+            self._tick()
 
     def hold(self) -> None:
         """Drop the current setpoint: the stream sends zero velocity from now on."""
@@ -185,12 +225,42 @@ class SetpointStreamer(Periodic):
             assert anchor is not None
             self.send_position_ned(anchor.position_to_local(sp.p_enu), anchor.yaw_to_local(sp.yaw))
             return
+        elif sp.acc_enu is not None:
+            self._send_attitude(sp)
+            return
         else:
             anchor = self._anchor()
             e, n, u = sp.v_enu
             v_ned = anchor.velocity_xyz_to_local(e, n, u) if anchor is not None else (n, e, -u)
             yr = -sp.yaw_rate
+        if self.hover is not None:
+            self.hover.interrupt()  # PX4's velocity loop flies now: no hover thrust evidence
+            self._att_prev = None
         self.send_velocity_ned(v_ned, yr)
+
+    def _send_attitude(self, sp: Setpoint) -> None:
+        """SET_ATTITUDE_TARGET (q + thrust) for an acceleration setpoint, in the vehicle's frame."""
+        assert self.limits is not None and self.hover is not None
+        anchor = self._anchor()
+        e, n, u = sp.acc_enu  # type: ignore[misc]
+        a_ned = anchor.velocity_xyz_to_local(e, n, u) if anchor is not None else (n, e, -u)
+        yaw_enu = wrap_pi(sp.yaw + sp.yaw_rate * (self.clock() - sp.made + self.yaw_lead))
+        yaw_ned = anchor.yaw_to_local(yaw_enu) if anchor is not None else wrap_pi(math.pi / 2 - yaw_enu)
+        q, thrust, tilt = attitude_from_acceleration(a_ned, yaw_ned, self.hover.value, self.limits)
+        lim = self.limits
+        saturated = thrust in (lim.thr_min, lim.thr_max) or tilt >= lim.tilt_max - 1e-9
+        now = self.clock()
+        if self._att_prev is not None:  # the thrust sent last was held until now
+            t_prev, tz_prev, sat_prev = self._att_prev
+            self.hover.flown(tz_prev, min(now - t_prev, 2 * self.period), sat_prev)
+        self._att_prev = (now, thrust * math.cos(tilt), saturated)
+        self.peak_tilt = max(self.peak_tilt, tilt)
+        self.last_attitude = (q, thrust)
+        t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
+        self._send_fn(mavlink.MAVLink_set_attitude_target_message(
+            t_ms, self.target_system, self.target_component, MASK_ATTITUDE_THRUST, q, 0.0, 0.0, 0.0, thrust))
+        self.sent += 1
+        self.attitude_sent += 1
 
     def _send_target(self, mask: int, p: tuple[float, float, float] = (0.0, 0.0, 0.0),
                      v: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw: float = 0.0,

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from links.attitude import ThrustLimits
 from links.commands import CommandRejected, CommandSender
 from links.frames import GeoPoint
 from links.state import MAV_TYPE_GCS, Health, SwarmOrigin, VehicleState, decode_px4_mode, encode_px4_mode
@@ -232,7 +233,8 @@ class Action:
 
 
 class Offboard:
-    """Offboard velocity control: a setpoint stream with TTL + the OFFBOARD mode switch."""
+    """Offboard control: a setpoint stream with TTL (velocity, or attitude from an acceleration)
+    + the OFFBOARD mode switch."""
 
     def __init__(self, streamer: SetpointStreamer, action: Action, state: VehicleState) -> None:
         self.streamer = streamer
@@ -250,6 +252,37 @@ class Offboard:
     def set_position_enu(self, p_xyz: Any, yaw: float = 0.0, ttl: float = 0.5) -> None:
         """World ENU position (m) and heading (rad), mapped into the vehicle's own local frame."""
         self.streamer.set_position_enu(p_xyz, yaw, ttl)
+
+    async def attitude_limits(self, timeout: float = 1.0) -> ThrustLimits:
+        """PX4's MPC_THR_HOVER, MPC_TILTMAX_AIR, MPC_THR_MIN and MPC_THR_MAX as ThrustLimits; an
+        unanswered parameter keeps PX4's default (logged)."""
+        d = ThrustLimits()
+        got = {"MPC_THR_HOVER": d.hover, "MPC_TILTMAX_AIR": math.degrees(d.tilt_max),
+               "MPC_THR_MIN": d.thr_min, "MPC_THR_MAX": d.thr_max}
+        for name in list(got):
+            try:
+                got[name] = await self.action.get_param(name, timeout=timeout)
+            except VehicleTimeout as exc:
+                log.warning("vehicle %d: %s unread (%s), PX4's default %.3g", self.state.sysid, name, exc,
+                            got[name])
+        return ThrustLimits(got["MPC_THR_HOVER"], math.radians(got["MPC_TILTMAX_AIR"]),
+                            got["MPC_THR_MIN"], got["MPC_THR_MAX"])
+
+    def configure_attitude(self, limits: ThrustLimits) -> None:
+        """Let ``set_acceleration_enu`` stream attitude setpoints within these limits."""
+        self.streamer.configure_attitude(limits)
+
+    def set_acceleration_enu(self, a_xyz: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
+        """World ENU acceleration (m/s^2) and yaw rate (rad/s), valid for ttl seconds, sent as
+        SET_ATTITUDE_TARGET from the vehicle's heading now; a velocity hold while the heading is
+        unknown (no attitude yet)."""
+        yaw = self.state.yaw_enu
+        if yaw is None or not math.isfinite(yaw):
+            self.streamer.hold()
+            return
+        v = self.state.velocity_enu
+        vz = float(v[2]) if v is not None else None
+        self.streamer.set_acceleration_enu(a_xyz, yaw_rate, ttl, float(yaw), vz)
 
     def hold_velocity(self) -> None:
         """Zero velocity from now on (the stream keeps running, so PX4 stays in OFFBOARD; not

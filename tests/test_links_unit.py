@@ -81,7 +81,7 @@ class FakePx4(asyncio.DatagramProtocol):
                 res = seq.pop(0) if len(seq) > 1 else seq[0]
                 if res >= 0:
                     self.send(mavlink.MAVLink_command_ack_message(m.command, res, 0, 0, 255, 190))
-            elif t == "SET_POSITION_TARGET_LOCAL_NED":
+            elif t in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"):
                 self.setpoints.append((time.monotonic(), m))
 
     async def start(self) -> FakePx4:
