@@ -60,6 +60,15 @@ class Snapshots:
 Setpoints = dict[int, tuple[tuple[float, float, float], float]]  # sysid -> (v_enu, yaw_rate)
 
 
+class Hold(tuple):
+    """A setpoint that is a hold, not a command: ((0, 0, 0), 0) like any zero velocity, but told
+    apart where a zero input is not a hold (the attitude mode's zero acceleration keeps the
+    velocity; a hold must be PX4's velocity hold)."""
+
+
+HOLD = Hold(((0.0, 0.0, 0.0), 0.0))
+
+
 @dataclass(frozen=True)
 class StalePolicy:
     predict: float = 0.5  # s: past this age a vehicle is predicted from its last state
@@ -280,7 +289,7 @@ class ControlTick:
         problem has no response model)."""
         start = time.perf_counter()
         poses, dropped, predicted = self.gather(snapshots)
-        hold = {sysid: ((0.0, 0.0, 0.0), 0.0) for sysid in self.ids if sysid not in dropped}
+        hold = {sysid: HOLD for sysid in self.ids if sysid not in dropped}
         sub = Submitted(start, poses, dropped, predicted, hold)
         self._check_solver()
         if not self.ready:

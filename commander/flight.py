@@ -383,7 +383,7 @@ def exit_status(s: Summary) -> int:
 
 def run_fly(args: argparse.Namespace) -> int:
     try:
-        mission = load_mission(args.mission, args.response)
+        mission = load_mission(args.mission, args.response, args.setpoints)
         urls = mission_urls(mission, args.connect)
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
@@ -433,7 +433,7 @@ def _console(args: argparse.Namespace) -> bool:
 
 def run_demo(args: argparse.Namespace) -> int:
     try:
-        mission = load_mission(args.mission or DEFAULT_DEMO, args.response)
+        mission = load_mission(args.mission or DEFAULT_DEMO, args.response, args.setpoints)
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
@@ -448,6 +448,9 @@ def _response_option(p: argparse.ArgumentParser) -> None:
                    help="the vehicles' identified response (swarm identify --yaml's file, e.g. "
                         "missions/responses/px4-sih-v1.16.yaml): the Net-MPC predicts it, the "
                         "estimator removes steady offsets; replaces the mission's own")
+    p.add_argument("--setpoints", choices=("velocity", "attitude"), default=None,
+                   help="output mode, replacing the mission's link.setpoints: velocity setpoints, or "
+                        "attitude + thrust from the Net-MPC's acceleration (docs/flying.md)")
 
 
 def add_parser(sub: Any) -> None:

@@ -42,7 +42,9 @@ class AxisModel:
 
     @property
     def order(self) -> int:
-        return 1 if self.slow_share <= 0.0 else 2
+        # (a negative share is a second pole subtracted: the attitude mode's lag behind its
+        # integrator, commander/attitude_mode.py; the fits and the mission files never give one)
+        return 1 if self.slow_share == 0.0 else 2
 
 
 def pole_factor(dt: float, tau: float) -> float:

@@ -20,6 +20,7 @@ import numpy as np
 import yaml
 
 from commander import dq
+from commander.attitude_mode import SETPOINT_MODES, AttitudeMode
 from commander.estimation import KINDS, EstimatorSpec
 from commander.graph import TOPOLOGIES, Graph, GraphError, from_edges, topology_edges
 from commander.identify import AxisModel
@@ -305,6 +306,8 @@ class Mission:
     link: Mapping[str, Any] = field(default_factory=dict)
     response: VehicleResponse | None = None  # None: the paper's kinematics (the twist commanded is flown)
     estimator: EstimatorSpec = field(default_factory=EstimatorSpec)
+    # link.setpoints: attitude (the commanded input is an acceleration, sent as attitude + thrust)
+    attitude: AttitudeMode | None = None
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -324,6 +327,8 @@ class Mission:
 
         kw = dict(self.controller)
         kw.update({k: getattr(self.limits, k) for k in _LIMIT_FIELDS})
+        if self.attitude is not None:  # the input is an acceleration: its box is the input bound
+            kw["v_max"] = self.attitude.accel_box()
         kw.update(overrides)
         return MpcConfig(**kw)
 
@@ -410,15 +415,20 @@ _TOP = ("name", "description", "origin", "vehicles", "graph", "formation", "traj
         "limits", "flight", "failsafe", "simulation", "metrics", "link", "vehicle_response", "estimator")
 
 
-def load_mission(path: str | Path, response: str | Path | None = None) -> Mission:
+def load_mission(path: str | Path, response: str | Path | None = None, setpoints: str | None = None
+                 ) -> Mission:
     """Load and validate a mission file (a path, or a scenario name found in missions/).
     ``response``: a file with a ``vehicle_response`` section (as ``swarm identify --yaml`` writes
     it) and optionally an ``estimator`` one, which replace the mission's: one identification
-    of an airframe serves every mission flown with it."""
+    of an airframe serves every mission flown with it. ``setpoints``: replaces the mission's
+    ``link.setpoints`` (velocity | attitude), so one mission file flies in either output mode."""
     p = Path(path)
     if not p.exists() and p.suffix == "" and (MISSIONS_DIR / f"{p.name}.yaml").exists():
         p = MISSIONS_DIR / f"{p.name}.yaml"
     data = _read_yaml(p, _scenario_names)
+    if setpoints is not None and isinstance(data, dict):
+        link = data.get("link")
+        data = {**data, "link": {**(link if isinstance(link, dict) else {}), "setpoints": setpoints}}
     if response is None:
         return parse_mission(data, str(p))
     extra = _read_yaml(Path(response))
@@ -489,20 +499,54 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
                   ctx.number(o, "alt", "origin"))
         if origin[0] > 90 or origin[1] > 180:
             raise ctx.fail("origin", f"lat/lon out of range: {origin[:2]}")
-    link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl"))
+    link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl", "setpoints",
+                                                 "attitude"))
     link_out = {
         "backend": ctx.string(link, "backend", "link", default="pymavlink", choices=("pymavlink", "mavsdk")),
         "setpoint_rate": ctx.number(link, "setpoint_rate", "link", default=20.0, gt=0),
         "setpoint_ttl": ctx.number(link, "setpoint_ttl", "link", default=0.5, gt=0),
+        "setpoints": ctx.string(link, "setpoints", "link", default="velocity", choices=SETPOINT_MODES),
     }
-    response = _vehicle_response(ctx, top["vehicle_response"], ids) if "vehicle_response" in top else None
-    estimator = _estimator(ctx, top.get("estimator"), response, ids)
+    attitude = _attitude(ctx, link, link_out, top)
+    if attitude is not None:
+        response = VehicleResponse("odometry", MappingProxyType(
+            {"xy": attitude.axis_model(), "z": attitude.axis_model(), "yaw": attitude.yaw_model()}))
+    else:
+        response = _vehicle_response(ctx, top["vehicle_response"], ids) if "vehicle_response" in top else None
+    # attitude mode: a constant acceleration error (hover thrust, wind), not a velocity bias
+    estimator = _estimator(ctx, top.get("estimator"), response, ids,
+                           "acceleration" if attitude is not None else EstimatorSpec().kind)
     mission = Mission(name=name, description=description, source=ctx.source, vehicles=vehicles, graph=graph,
                       controller=controller, limits=limits, reference_model=Reference(formation, trajectory),
                       flight=flight, failsafe=failsafe, simulation=simulation, metrics=metrics, origin=origin,
-                      link=link_out, response=response, estimator=estimator)
+                      link=link_out, response=response, estimator=estimator, attitude=attitude)
     _cross_checks(ctx, mission)
     return mission
+
+
+_ATTITUDE_KEYS = tuple(f.name for f in dataclasses.fields(AttitudeMode))
+
+
+def _attitude(ctx: _Ctx, link: Mapping, link_out: Mapping, top: Mapping) -> AttitudeMode | None:
+    """`link.attitude` (docs/missions.md) when `link.setpoints` is attitude, else None."""
+    path = "link.attitude"
+    if link_out["setpoints"] != "attitude":
+        if "attitude" in link:
+            raise ctx.fail(path, "only with link.setpoints: attitude")
+        return None
+    if link_out["backend"] != "pymavlink":
+        raise ctx.fail("link.setpoints", "attitude needs link.backend pymavlink (the MAVSDK backend sends "
+                                         "velocity setpoints only)")
+    if "vehicle_response" in top:
+        raise ctx.fail("vehicle_response", "describes PX4's velocity loop, which attitude setpoints bypass: "
+                                           "give the attitude loop in link.attitude (att_tau, drag) instead")
+    d = ctx.section(link.get("attitude"), path, _ATTITUDE_KEYS)
+    base = AttitudeMode()
+    kw = {k: ctx.number(d, k, path, getattr(base, k), ge=0) for k in _ATTITUDE_KEYS}
+    try:
+        return AttitudeMode(**kw)
+    except ValueError as e:
+        raise ctx.fail(path, str(e)) from None
 
 
 def _vehicles(ctx: _Ctx, v: Any) -> tuple[VehicleSpec, ...]:
@@ -865,14 +909,15 @@ def _vehicle_response(ctx: _Ctx, s: Any, ids: tuple[int, ...]) -> VehicleRespons
     return VehicleResponse(velocity, axes, MappingProxyType(per))
 
 
-def _estimator(ctx: _Ctx, s: Any, response: VehicleResponse | None, ids: tuple[int, ...]) -> EstimatorSpec:
+def _estimator(ctx: _Ctx, s: Any, response: VehicleResponse | None, ids: tuple[int, ...],
+               kind: str = EstimatorSpec().kind) -> EstimatorSpec:
     path = "estimator"
     names = [f.name for f in dataclasses.fields(EstimatorSpec)]
     d = ctx.section(s, path, names)
     b = EstimatorSpec()
     spec = EstimatorSpec(
         enabled=ctx.boolean(d, "enabled", path, response is not None),
-        kind=ctx.string(d, "kind", path, b.kind, choices=KINDS),
+        kind=ctx.string(d, "kind", path, kind, choices=KINDS),
         measurement_std=ctx.number(d, "measurement_std", path, b.measurement_std, gt=0),
         velocity_std=ctx.number(d, "velocity_std", path, b.velocity_std, gt=0),
         disturbance_std=ctx.number(d, "disturbance_std", path, b.disturbance_std, gt=0),

@@ -37,6 +37,7 @@ from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.netmpc.response import estimator_state
+from commander.output import configure_attitude, send_setpoint
 from commander.staggered import land_staggered, rtl_layered
 from links.state import PILOT_MODES, world_states
 
@@ -202,8 +203,9 @@ class MissionRunner:
                 "origin": _origin(swarm),
                 "d_max": mission.limits.d_max,
                 "d_min": mission.limits.d_min,
-                "v_max": list(mission.limits.v_max),
+                "v_max": list(mission.mpc.v_max),  # the input bound (attitude mode: the acceleration box)
                 "yaw_rate_max": mission.limits.yaw_rate_max,
+                "setpoints": mission.link.get("setpoints", "velocity"),
             },
         )
         self.events: list[str] = []
@@ -629,7 +631,9 @@ class MissionRunner:
         self.transition(State.OFFBOARD)
 
         async def start(v: Any) -> None:
-            v.offboard.hold_velocity()
+            v.offboard.hold_velocity()  # (attitude mode too: OFFBOARD starts from a velocity hold)
+            if self.mission.attitude is not None:
+                await configure_attitude(v, self.mission.attitude)
             await v.offboard.start(prestream=1.0)
 
         await self._on_all(start, "OFFBOARD")
@@ -981,8 +985,9 @@ class MissionRunner:
         used at the snapshot plus the time since)."""
         age = dict(zip(snapshots.ids, snapshots.age.tolist()))
         lat = []
-        for sysid, (v_enu, yaw_rate) in setpoints.items():
-            self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=self.setpoint_ttl)
+        attitude = self.mission.attitude is not None
+        for sysid, sp in setpoints.items():
+            send_setpoint(self.vehicles[sysid].offboard, sp, self.setpoint_ttl, attitude)
             if sysid in age:
                 lat.append(age[sysid] + time.perf_counter() - tick_start)
         return lat
