@@ -68,6 +68,9 @@ _PX4_OFFBOARD_LOSS = 1.0  # s, PX4's COM_OF_LOSS_T default
 _OBSTACLE_BRAKE = 1.0  # m/s^2
 _OBSTACLE_DRIFT = 0.05  # m/s
 _OBSTACLE_DRIFT_MAX = 0.5  # m, a position hold's wander
+# s on PX4's velocity hold before a mode command, in attitude mode: its velocity loop has taken the
+# vehicle over from the commander's attitude setpoints (a few of its ~0.3 s lags) before AUTO.*
+_HANDBACK = 0.3
 _OBSTACLE_GROWTH_MAX = 10.0  # m
 
 
@@ -895,9 +898,12 @@ class MissionRunner:
             return False
         self._exclude(sysid, f"{why}: {action}")
         v = self.vehicles[sysid]
+        v.offboard.hold_velocity()  # (attitude mode: PX4's velocity loop, not the last attitude)
         want = {"hold": ("AUTO.LOITER",), "land": ("AUTO.LAND",), "rtl": ("AUTO.RTL", "AUTO.LAND")}[action]
 
         async def run() -> None:
+            if self.mission.attitude is not None:
+                await asyncio.sleep(_HANDBACK)
             deadline = time.monotonic() + 30.0
             while time.monotonic() < deadline and v.telemetry.mode not in PILOT_MODES:
                 tel = v.telemetry
@@ -1119,6 +1125,10 @@ class MissionRunner:
         ids = self._ours_flying()
         if not ids:
             return
+        for s in ids:  # every vehicle through a velocity hold first (attitude mode: no last attitude)
+            self.vehicles[s].offboard.hold_velocity()
+        if self.mission.attitude is not None:
+            await asyncio.sleep(_HANDBACK)
         vehicles = {s: self.vehicles[s] for s in ids}
         d_min = self.mission.limits.d_min or 1.0
         if action == "hold":

@@ -204,8 +204,12 @@ class SetpointStreamer(Periodic):
             self._tick()
 
     def hold(self) -> None:
-        """Drop the current setpoint: the stream sends zero velocity from now on."""
+        """Drop the current setpoint: the stream sends zero velocity from now on (at once when it
+        was sending a command: a mode command that follows finds PX4 on its velocity loop)."""
+        was = self.setpoint
         self.setpoint = None
+        if was is not None and self.running:
+            self._tick()
 
     @property
     def holding(self) -> bool:

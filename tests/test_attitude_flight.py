@@ -1,0 +1,74 @@
+"""Flights in the attitude output mode over real UDP against the stub's thrust profile: OFFBOARD is
+entered behind a velocity hold and handed over to attitude setpoints, and every fallback (a hung
+solver's missed deadlines, the end of the mission) goes back through PX4's velocity loop, never a
+stale attitude."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+from flightutil import fly_stub, quick, until
+
+from commander import dq
+from commander.flightlog import read_flight_log
+from commander.runner import State
+
+pytestmark = pytest.mark.flight
+
+
+async def test_offboard_in_attitude_mode_starts_and_falls_back_through_velocity_holds(tmp_path):
+    mission = quick(link={"setpoints": "attitude"}, flight={"phases": [{"name": "form", "duration": 16.0}]})
+    trace: list[tuple[float, str, dict[int, tuple[str, str | None]]]] = []
+    seen: dict = {}
+
+    async def sample(stub, runner) -> None:
+        loop = asyncio.get_running_loop()
+        while runner.state.value not in ("done", "aborted"):
+            kinds = {v.sysid: (v.mode, v.sp_kind) for v in stub.vehicles}
+            trace.append((loop.time(), runner.state.value, kinds))
+            await asyncio.sleep(0.02)
+
+    async def script(stub, runner) -> None:
+        task = asyncio.create_task(sample(stub, runner))
+        await until(lambda: runner.state == State.MISSION and runner.ticks >= 30, 90, "mission ticks")
+        pid = runner.control.worker_pid
+        seen["stopped"] = asyncio.get_running_loop().time()
+        os.kill(pid, signal.SIGSTOP)  # a hung solver: its ticks miss their deadline -> holds
+        try:
+            await asyncio.sleep(0.6)
+            seen["during"] = {v.sysid: (v.mode, v.sp_kind) for v in stub.vehicles}
+        finally:
+            try:  # (the runner may have replaced it already: a hung solver is killed)
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        await until(lambda: runner.control.worker_pid != pid, 30, "a new solver process")
+        seen["peak_tilt"] = stub.physics.dyn.peak_tilt.copy()
+        await task
+
+    summary, watch, stub = await fly_stub(mission, tmp_path, script, profile="thrust")
+    assert summary.state == "done", summary.reason
+    first_offboard = next(s for _, _, s in trace if any(m == "OFFBOARD" for m, _ in s.values()))
+    assert all(k == "vel" for m, k in first_offboard.values() if m == "OFFBOARD"), first_offboard
+    # handed over: attitude setpoints while the mission ran on time
+    flying = [s for t, st, s in trace if st == "mission" and t < seen["stopped"]]
+    assert sum(all(k == "att" for _, k in s.values()) for s in flying) > 0.8 * len(flying)
+    # the hung solver's holds are velocity holds, still in OFFBOARD
+    assert all(m == "OFFBOARD" and k == "vel" for m, k in seen["during"].values()), seen["during"]
+    # the end: each vehicle was on a velocity hold (for 0.3 s) when it left OFFBOARD for the landing
+    for sysid in range(1, mission.n + 1):
+        kinds = [s[sysid] for _, _, s in trace]
+        k = next(i for i, (m, _) in enumerate(kinds) if m == "LAND")
+        assert kinds[k - 10:k] == [("OFFBOARD", "vel")] * 10, (sysid, kinds[k - 12:k + 1])
+    assert math.degrees(float(np.max(seen["peak_tilt"]))) <= 45.0 + 0.5
+    flight = read_flight_log(summary.flight_log)
+    final = np.linalg.norm(dq.translation(flight.truth[-1]) - dq.translation(flight.desired[-1]), axis=-1)
+    assert np.all(final < 0.25), final  # it went on toward its slots on the new solver (back ~6 s before)
+    print(f"attitude flight: final errors {np.round(final, 3).tolist()} m, peak tilt "
+          f"{math.degrees(float(np.max(seen['peak_tilt']))):.1f} deg, largest loop stall "
+          f"{watch.max_lag * 1e3:.0f} ms")
