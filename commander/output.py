@@ -37,3 +37,13 @@ async def configure_attitude(vehicle: Any, mode: AttitudeMode) -> None:
     vehicle.offboard.configure_attitude(lim)
     log.info("vehicle %d: attitude setpoints, hover thrust %.3f, tilt <= %.1f deg, thrust %.2f..%.2f",
              vehicle.offboard.state.sysid, lim.hover, math.degrees(lim.tilt_max), lim.thr_min, lim.thr_max)
+
+
+def hover_report(vehicles: dict[int, Any]) -> str:
+    """The hover thrust estimates (links.attitude.HoverThrust) of the vehicles, for the log."""
+    parts = []
+    for sysid, v in vehicles.items():
+        h = getattr(v.offboard.streamer, "hover", None)
+        if h is not None:
+            parts.append(f"{sysid}: {h.value:.3f} (MPC_THR_HOVER {h.initial:.3f}, {h.updates} updates)")
+    return "hover thrust " + ", ".join(parts) if parts else "hover thrust: none estimated"

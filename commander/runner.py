@@ -37,7 +37,7 @@ from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.netmpc.response import estimator_state
-from commander.output import configure_attitude, send_setpoint
+from commander.output import configure_attitude, hover_report, send_setpoint
 from commander.staggered import land_staggered, rtl_layered
 from links.state import PILOT_MODES, world_states
 
@@ -71,6 +71,7 @@ _OBSTACLE_DRIFT_MAX = 0.5  # m, a position hold's wander
 # s on PX4's velocity hold before a mode command, in attitude mode: its velocity loop has taken the
 # vehicle over from the commander's attitude setpoints (a few of its ~0.3 s lags) before AUTO.*
 _HANDBACK = 0.3
+_HOVER_LOG_TICKS = 50  # attitude mode: the hover thrust estimates go into the log every 50 ticks
 _OBSTACLE_GROWTH_MAX = 10.0  # m
 
 
@@ -1010,6 +1011,8 @@ class MissionRunner:
             self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))
             self.control.prepare(self._planned[1], self._planned[2])
         self.ticks += 1
+        if self.mission.attitude is not None and self.ticks % _HOVER_LOG_TICKS == 0:
+            self.event("hover_thrust", hover_report(self.vehicles))
         res = out.result
         counted = self.phase_name != "ready"  # the warm-up's ticks are not the mission's
         if counted and out.wall_time is not None:

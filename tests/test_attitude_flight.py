@@ -67,6 +67,8 @@ async def test_offboard_in_attitude_mode_starts_and_falls_back_through_velocity_
         assert kinds[k - 10:k] == [("OFFBOARD", "vel")] * 10, (sysid, kinds[k - 12:k + 1])
     assert math.degrees(float(np.max(seen["peak_tilt"]))) <= 45.0 + 0.5
     flight = read_flight_log(summary.flight_log)
+    hover = [e["detail"] for e in flight.events if e["event"] == "hover_thrust"]
+    assert hover and all(f"{s}: 0.5" in hover[-1] for s in range(1, 5)), hover  # (the stub hovers at 0.5)
     final = np.linalg.norm(dq.translation(flight.truth[-1]) - dq.translation(flight.desired[-1]), axis=-1)
     assert np.all(final < 0.25), final  # it went on toward its slots on the new solver (back ~6 s before)
     print(f"attitude flight: final errors {np.round(final, 3).tolist()} m, peak tilt "
