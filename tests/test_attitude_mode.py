@@ -165,3 +165,28 @@ def test_a_1_m_s_lateral_step_reaches_63_percent_in_half_the_velocity_loop_time(
     assert 0.5 <= out["raw"] <= 0.9
     assert out["attitude"] <= 0.5 * out["raw"], out
     assert out["attitude"] < out["velocity"], out
+
+
+def test_a_hold_in_attitude_mode_is_a_velocity_hold_and_so_is_an_expired_setpoint() -> None:
+    """The control's holds (missed deadline, failed solve) are marked, and in attitude mode they
+    reach PX4 as its zero-velocity setpoint, not as a zero acceleration (which keeps the velocity);
+    an acceleration setpoint past its TTL ends the same way."""
+    from commander.control import HOLD, Hold
+    from commander.output import send_setpoint
+
+    assert isinstance(HOLD, Hold) and HOLD == ((0.0, 0.0, 0.0), 0.0)
+    ls = Lockstep()
+    ls.fly_offboard(velocity(0.0, 0.0, 0.0))
+    ls.sp = None
+    off = Offboard(ls)
+    m = mission()
+    off.streamer.configure_attitude(m.attitude.limits())
+    for sp, kind in ((((1.0, 0.0, 0.0), 0.1), "att"), (HOLD, "vel"), (((0.0, 0.0, 0.0), 0.0), "att")):
+        send_setpoint(off, sp, 0.5, attitude=True)
+        off.streamer._tick()
+        assert ls.v.sp_kind == kind, (sp, ls.v.sp_kind)
+    for _ in range(12):  # 0.6 s without a new setpoint: past the TTL
+        ls.run(0.05)
+        off.streamer._tick()
+    assert ls.v.sp_kind == "vel" and off.streamer.expired == 1
+    assert np.allclose(ls.v.sp_vel, 0.0)
