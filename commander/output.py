@@ -13,10 +13,16 @@ import logging
 import math
 from typing import Any
 
+import numpy as np
+
 from commander.attitude_mode import AttitudeMode
 from commander.control import Hold
 
 log = logging.getLogger(__name__)
+
+# PX4's velocity-loop P gains (MPC_XY_VEL_P_ACC, MPC_Z_VEL_P_ACC defaults), 1/s: how a velocity hold
+# brakes, for the estimator's record of what a held vehicle flew in attitude mode
+_HOLD_GAIN = np.array([1.8, 1.8, 4.0])
 
 
 def send_setpoint(offboard: Any, sp: tuple, ttl: float, attitude: bool) -> None:
@@ -28,6 +34,19 @@ def send_setpoint(offboard: Any, sp: tuple, ttl: float, attitude: bool) -> None:
         offboard.hold_velocity()
     else:
         offboard.set_acceleration_enu(cmd, yaw_rate, ttl=ttl)
+
+
+def flown_input(sp: tuple, velocity: Any, ts: float, attitude: bool) -> tuple[np.ndarray, float]:
+    """(the twist's linear command, yaw rate) the vehicle flies until the next tick, for the
+    estimator: the setpoint itself, except a hold in attitude mode: PX4's velocity loop braking
+    from the measured ``velocity`` (world ENU), as the period's mean acceleration
+    v (exp(-K ts) - 1) / ts. Recorded as a zero acceleration instead, the braking would look like
+    a disturbance to the estimator, and the next ticks would cancel one that is not there."""
+    cmd, yaw_rate = sp
+    if not (attitude and isinstance(sp, Hold)):
+        return np.asarray(cmd, float), float(yaw_rate)
+    v = np.zeros(3) if velocity is None else np.nan_to_num(np.asarray(velocity, float))
+    return v * (np.exp(-_HOLD_GAIN * ts) - 1.0) / ts, 0.0
 
 
 async def configure_attitude(vehicle: Any, mode: AttitudeMode) -> None:

@@ -37,7 +37,7 @@ from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.netmpc.response import estimator_state
-from commander.output import configure_attitude, hover_report, send_setpoint
+from commander.output import configure_attitude, flown_input, hover_report, send_setpoint
 from commander.staggered import land_staggered, rtl_layered
 from links.state import PILOT_MODES, world_states
 
@@ -1051,9 +1051,11 @@ class MissionRunner:
         tracking = float(finite.max()) if finite.size else None
         formation = _formation_error(out.poses, desired, self.mission.graph.adjacency)
         u = np.zeros((len(self.ids), 6))
+        attitude = self.mission.attitude is not None
         for i, sysid in enumerate(self.ids):
             if sysid in out.setpoints:
-                vel, yr = out.setpoints[sysid]
+                vel, yr = flown_input(out.setpoints[sysid], self.vehicles[sysid].telemetry.velocity_enu,
+                                      self.ts, attitude)
                 u[i, 2], u[i, 3:] = yr, vel
         self._u_sent = u[:, [3, 4, 5, 2]]  # (what the vehicles fly until the next tick)
         disturbance = None if self.estimator is None else self.estimator.d.tolist()

@@ -277,7 +277,10 @@ class Offboard:
         SET_ATTITUDE_TARGET from the vehicle's heading now; a velocity hold while the heading is
         unknown (no attitude yet)."""
         yaw = self.state.yaw_enu
-        if yaw is None or not math.isfinite(yaw):
+        if yaw is None or not math.isfinite(yaw) or self.streamer.limits is None:
+            if self.streamer.limits is None:  # (configure_attitude never ran: a bug, not a crash)
+                log.error("vehicle %d: acceleration setpoint without attitude limits: velocity hold",
+                          self.state.sysid)
             self.streamer.hold()
             return
         v = self.state.velocity_enu

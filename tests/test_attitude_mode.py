@@ -190,3 +190,19 @@ def test_a_hold_in_attitude_mode_is_a_velocity_hold_and_so_is_an_expired_setpoin
         off.streamer._tick()
     assert ls.v.sp_kind == "vel" and off.streamer.expired == 1
     assert np.allclose(ls.v.sp_vel, 0.0)
+
+
+def test_the_estimator_is_told_a_hold_brakes() -> None:
+    """In attitude mode a hold is PX4's velocity loop braking: the estimator records that (the
+    period's mean acceleration under its P gains), not the zero acceleration the hold's tuple
+    says, which would read as a disturbance and be cancelled on the next ticks."""
+    from commander.control import HOLD
+    from commander.output import flown_input
+
+    v = np.array([1.0, -0.5, 0.2])
+    a, yr = flown_input(HOLD, v, 0.2, attitude=True)
+    want = v * (np.exp(-np.array([1.8, 1.8, 4.0]) * 0.2) - 1.0) / 0.2
+    assert np.allclose(a, want) and yr == 0.0 and np.all(a * v < 0)
+    assert np.allclose(flown_input(HOLD, v, 0.2, attitude=False)[0], 0.0)  # velocity mode: it is 0
+    assert np.allclose(flown_input(((0.5, 0.0, 0.0), 0.1), v, 0.2, attitude=True)[0], [0.5, 0.0, 0.0])
+    assert np.allclose(flown_input(HOLD, None, 0.2, attitude=True)[0], 0.0)
