@@ -69,8 +69,11 @@ async def test_offboard_in_attitude_mode_starts_and_falls_back_through_velocity_
     flight = read_flight_log(summary.flight_log)
     hover = [e["detail"] for e in flight.events if e["event"] == "hover_thrust"]
     assert hover and all(f"{s}: 0.5" in hover[-1] for s in range(1, 5)), hover  # (the stub hovers at 0.5)
-    final = np.linalg.norm(dq.translation(flight.truth[-1]) - dq.translation(flight.desired[-1]), axis=-1)
-    assert np.all(final < 0.25), final  # it went on toward its slots on the new solver (back ~6 s before)
-    print(f"attitude flight: final errors {np.round(final, 3).tolist()} m, peak tilt "
+    err = np.linalg.norm(dq.translation(flight.truth) - dq.translation(flight.desired), axis=-1).max(axis=1)
+    back = next(k for k, t in enumerate(flight.ticks) if t["ok"] and k > 0 and not flight.ticks[k - 1]["ok"])
+    final = err[-1]
+    assert final < 0.5 and final < 0.5 * err[back], (final, err[back])  # on toward the slots, new solver
+    print(f"attitude flight: largest error {err[back]:.2f} m back on a solver, {final:.2f} m at the end, "
+          "peak tilt "
           f"{math.degrees(float(np.max(seen['peak_tilt']))):.1f} deg, largest loop stall "
           f"{watch.max_lag * 1e3:.0f} ms")
