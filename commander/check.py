@@ -17,6 +17,7 @@ import numpy as np
 
 from commander import dq
 from commander.mission import Mission, MissionError, load_mission
+from commander.route import Route
 
 
 def mission_duration(m: Mission) -> float:
@@ -60,6 +61,51 @@ def feasibility(m: Mission, dt: float | None = None) -> list[str]:
     return problems
 
 
+def route_report(m: Mission, dt: float = 0.05) -> tuple[str | None, list[str]]:
+    """A route's summary line and its problems over the WHOLE route (not only the phases): slot
+    speeds within v_max, yaw rate within yaw_rate_max, slots inside the geofence, and phases long
+    enough to reach the last waypoint. (None, []) for other trajectories."""
+    r = m.reference_model.trajectory
+    if not isinstance(r, Route):
+        return None, []
+    ref, lim = m.reference_model, m.limits
+    t_all = np.arange(0.0, r.duration + 2 * dt, dt)
+    vmax, acc, yaw_rate, speed = np.zeros(3), 0.0, 0.0, 0.0
+    fence: tuple[float, int, np.ndarray] | None = None
+    for k in range(0, len(t_all) - 1, 4000):  # in blocks: a long route stays small in memory
+        t = t_all[k:k + 4001]
+        p, v, vr = ref.positions(t), ref.velocities(t), r.velocity(t)  # (T, n, 3), (T, 3)
+        vmax = np.maximum(vmax, np.abs(v).max(axis=(0, 1)))
+        speed = max(speed, float(np.linalg.norm(vr, axis=-1).max()))
+        acc = max(acc, float(np.linalg.norm(np.diff(vr, axis=0), axis=-1).max() / dt))
+        dyaw = np.diff(ref.yaws(t), axis=0)
+        yaw_rate = max(yaw_rate, float(np.abs((dyaw + np.pi) % (2 * np.pi) - np.pi).max() / dt))
+        if lim.geofence is not None and fence is None:
+            out = ~lim.inside(p)
+            if out.any():
+                j, i = np.argwhere(out)[0]
+                fence = (float(t[j]), int(i), p[j, i])
+    problems = []
+    for axis, name in enumerate("xyz"):
+        if vmax[axis] > lim.v_max[axis] + 1e-6:
+            problems.append(f"route: slot speed along {name} reaches {vmax[axis]:.2f} m/s > v_max "
+                            f"{lim.v_max[axis]:g}")
+    if yaw_rate > lim.yaw_rate_max + 1e-6:
+        problems.append(f"route: yaw rate reaches {yaw_rate:.2f} rad/s > yaw_rate_max {lim.yaw_rate_max:g} "
+                        f"(yaw mode {r.yaw_mode})")
+    if fence is not None:
+        t_out, i, at = fence
+        problems.append(f"route: vehicle {m.ids[i]}'s slot leaves the geofence at t = {t_out:.1f} s "
+                        f"({[round(float(c), 2) for c in at]})")
+    if m.flight.phases and mission_duration(m) < r.duration - 1e-6:
+        problems.append(f"route: the flight's phases end at {mission_duration(m):.1f} s, before the route "
+                        f"reaches its last waypoint at {r.duration:.1f} s")
+    line = (f"route: {len(r.points)} waypoints, {r.length:.1f} m, at the last waypoint at t = "
+            f"{r.duration:.1f} s (blend {r.blend:.2f} s), peak speed {speed:.2f} m/s, peak acceleration "
+            f"{acc:.2f} m/s^2 (limit {r.acceleration:g}), peak yaw rate {yaw_rate:.2f} rad/s")
+    return line, problems
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         m = load_mission(args.mission)
@@ -69,6 +115,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"{m.source}: valid mission '{m.name}', {m.n} vehicles {list(m.ids)}, "
           f"graph {len(m.graph.edges)} edges (algebraic connectivity {m.graph.algebraic_connectivity:.3g})")
     problems = feasibility(m)
+    line, route_problems = route_report(m)
+    if line is not None:
+        print(f"  {line}")
+    problems += route_problems
+    problems += link_budget(m, args.connect)
     for p in problems:
         print(f"  infeasible: {p}")
     if args.no_sim:
@@ -86,6 +137,31 @@ def run(args: argparse.Namespace) -> int:
     return 1 if problems or met["solver_failures"] else 0
 
 
+def link_budget(m: Mission, connect: list[str] | None) -> list[str]:
+    """Print each link's budget (links/budget.py: what its vehicles stream at the mission's tick);
+    the problems of the links it cannot fit."""
+    from commander.flight import mission_urls
+    from links.budget import plan_swarm
+    from links.transport import LinkError
+
+    urls = mission_urls(m, connect)
+    try:
+        plans = plan_swarm(urls, m.n, m.ts, m.link.get("bandwidth"), m.link.get("margin", 0.2),
+                           m.link.get("rtcm_rate", 0.0))
+    except LinkError as exc:
+        return [str(exc)]
+    problems = []
+    for p in plans:
+        if p.capacity is None and len(plans) > 1:
+            continue  # (a UDP port each: nothing to say per vehicle)
+        for line in p.lines():
+            print(f"  {line}")
+        if not p.fits:
+            problems.append(f"link {p.address} cannot carry {p.vehicles} vehicles at Ts = {m.ts:g} s: "
+                            f"{p.problem}")
+    return problems
+
+
 def _f(v: Any) -> str:
     return "-" if v is None else f"{v:.3g}"
 
@@ -94,5 +170,7 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser("check", help="validate a mission and dry-run it without flying")
     p.add_argument("mission")
     p.add_argument("--no-sim", action="store_true", help="only validate and check the reference")
+    p.add_argument("--connect", action="append", metavar="URL",
+                   help="the links to budget, as swarm fly's --connect (default: the mission's)")
     p.add_argument("--max-seconds", type=float, default=60.0, help="dry-run length cap (s)")
     p.set_defaults(func=run)

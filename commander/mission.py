@@ -34,6 +34,7 @@ from commander.reference import (
     StaticFormation,
     Trajectory,
 )
+from commander.route import DEFAULT_ACCELERATION, YAW_MODES, Route
 from sim_stub.config import PROFILES
 
 MISSIONS_DIR = Path(__file__).resolve().parents[1] / "missions"
@@ -487,26 +488,28 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
     limits = _limits(ctx, top.get("limits"))
     controller = _controller(ctx, top.get("controller"))
     formation = _formation(ctx, top["formation"], ids)
-    trajectory = _trajectory(ctx, top["trajectory"])
+    origin = _origin(ctx, top.get("origin"))
+    trajectory = _trajectory(ctx, top["trajectory"], origin, limits)
     flight = _flight(ctx, top.get("flight"))
     failsafe = _failsafe(ctx, top.get("failsafe"))
     simulation = _simulation(ctx, top.get("simulation"), vehicles)
     metrics = _metrics(ctx, top.get("metrics"))
-    origin = None
-    if top.get("origin") is not None:
-        o = ctx.section(top["origin"], "origin", ("lat", "lon", "alt"), required=("lat", "lon", "alt"))
-        origin = (ctx.number(o, "lat", "origin", ge=-90), ctx.number(o, "lon", "origin", ge=-180),
-                  ctx.number(o, "alt", "origin"))
-        if origin[0] > 90 or origin[1] > 180:
-            raise ctx.fail("origin", f"lat/lon out of range: {origin[:2]}")
-    link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl", "setpoints",
-                                                 "attitude"))
+    link = ctx.section(top.get("link"), "link", ("backend", "setpoint_rate", "setpoint_ttl", "connection",
+                                                "bandwidth", "margin", "rtcm_rate", "setpoints", "attitude"))
     link_out = {
         "backend": ctx.string(link, "backend", "link", default="pymavlink", choices=("pymavlink", "mavsdk")),
         "setpoint_rate": ctx.number(link, "setpoint_rate", "link", default=20.0, gt=0),
         "setpoint_ttl": ctx.number(link, "setpoint_ttl", "link", default=0.5, gt=0),
+        # one link every vehicle shares (a radio, a mesh): links/budget.py plans what it carries
+        "connection": _connection(ctx, link, "link"),
+        "bandwidth": ctx.number(link, "bandwidth", "link", default=None, gt=0, allow_none=True),
+        "margin": ctx.number(link, "margin", "link", default=0.2, ge=0),
+        "rtcm_rate": ctx.number(link, "rtcm_rate", "link", default=0.0, ge=0),  # B/s of RTK corrections
         "setpoints": ctx.string(link, "setpoints", "link", default="velocity", choices=SETPOINT_MODES),
     }
+    if link_out["margin"] >= 0.9:
+        raise ctx.fail("link.margin", f"must be below 0.9 (the share of the link left unplanned), got "
+                       f"{link_out['margin']:g}")
     attitude = _attitude(ctx, link, link_out, top)
     if attitude is not None:
         response = VehicleResponse("odometry", MappingProxyType(
@@ -564,11 +567,24 @@ def _vehicles(ctx: _Ctx, v: Any) -> tuple[VehicleSpec, ...]:
             raise ctx.fail(f"{path}.id", f"MAVLink system ids are 1..255, got {vid}")
         if any(o.id == vid for o in out):
             raise ctx.fail(f"{path}.id", f"duplicate vehicle id {vid}")
-        conn = ctx.string(d, "connection", path, default=None)
+        conn = _connection(ctx, d, path)
         init = ctx.vector(d["initial"], f"{path}.initial") if d.get("initial") is not None else None
         yaw0 = ctx.number(d, "initial_yaw", path, default=None, allow_none=True)
         out.append(VehicleSpec(vid, conn, init, yaw0))  # type: ignore[arg-type]
     return tuple(out)
+
+
+def _connection(ctx: _Ctx, d: Mapping, path: str) -> str | None:
+    """A connection string, checked as links parses it (a typo fails at load, not at connect)."""
+    from links.transport import LinkError, parse_address
+
+    conn = ctx.string(d, "connection", path, default=None)
+    if conn is not None:
+        try:
+            parse_address(conn)
+        except LinkError as e:
+            raise ctx.fail(f"{path}.connection", str(e)) from None
+    return conn
 
 
 def _graph(ctx: _Ctx, g: Any, ids: tuple[int, ...]) -> Graph:
@@ -715,15 +731,31 @@ def _formation(ctx: _Ctx, s: Any, ids: tuple[int, ...]) -> Formation:
     return CircleFormation(n, mean, amp, per, rate, phase, z_off, yaw)
 
 
-def _trajectory(ctx: _Ctx, s: Any) -> Trajectory:
+def _origin(ctx: _Ctx, s: Any) -> tuple[float, float, float] | None:
+    if s is None:
+        return None
+    o = ctx.section(s, "origin", ("lat", "lon", "alt"), required=("lat", "lon", "alt"))
+    origin = (ctx.number(o, "lat", "origin", ge=-90), ctx.number(o, "lon", "origin", ge=-180),
+              ctx.number(o, "alt", "origin"))
+    if origin[0] > 90 or origin[1] > 180:
+        raise ctx.fail("origin", f"lat/lon out of range: {origin[:2]}")
+    return origin
+
+
+def _trajectory(ctx: _Ctx, s: Any, origin: tuple[float, float, float] | None = None,
+                limits: Limits | None = None) -> Trajectory:
     d = ctx.section(s, "trajectory", ("type", "point", "start", "velocity", "z_max", "vertices", "square",
-                                      "period", "laps", "blend", "start_time"), required=("type",))
-    kind = ctx.string(d, "type", "trajectory", choices=("hover", "climb", "polygon"))
+                                      "period", "laps", "blend", "start_time", *ROUTE_KEYS),
+                    required=("type",))
+    kind = ctx.string(d, "type", "trajectory", choices=("hover", "climb", "polygon", "route"))
     allowed = {"hover": ("type", "point"), "climb": ("type", "start", "velocity", "z_max"),
-               "polygon": ("type", "vertices", "square", "period", "laps", "blend", "start_time")}[kind]
+               "polygon": ("type", "vertices", "square", "period", "laps", "blend", "start_time"),
+               "route": ("type", "start_time", *ROUTE_KEYS)}[kind]
     for k in d:
         if k not in allowed:
-            raise ctx.fail(f"trajectory.{k}", f"not a field of type: {kind} (fields: {', '.join(allowed)})")
+            raise ctx.fail(f"trajectory.{k}", f"unknown key for type: {kind} (fields: {', '.join(allowed)})")
+    if kind == "route":
+        return _route(ctx, d, origin, limits or Limits())
     if kind == "hover":
         return Hover(ctx.vector(d.get("point", (0.0, 0.0, 10.0)), "trajectory.point"))  # type: ignore[arg-type]
     if kind == "climb":
@@ -754,6 +786,119 @@ def _trajectory(ctx: _Ctx, s: Any) -> Trajectory:
     blend = ctx.number(d, "blend", "trajectory", 4.0, ge=0)
     start = ctx.number(d, "start_time", "trajectory", 0.0, ge=0)
     return Polygon(verts, period, laps, blend, start)  # type: ignore[arg-type]
+
+
+ROUTE_KEYS = ("waypoints", "speed", "acceleration", "yaw")
+_WAYPOINT_KEYS = ("enu", "lat", "lon", "alt", "rel_alt", "speed", "loiter")
+_NEEDS_ORIGIN = "lat/lon needs the mission's origin (the ENU frame): add origin: {lat, lon, alt}"
+_MAX_ROUTE_RANGE = 50_000.0  # m from the origin: beyond, a tangent-plane route is a typo (lat/lon swapped)
+
+
+def _geodetic(ctx: _Ctx, path: str, origin: tuple[float, float, float] | None, lat: float, lon: float,
+              alt: float) -> tuple[float, float, float]:
+    """A geodetic point (alt AMSL, as the origin's) in the mission's ENU frame, through pymap3d."""
+    import pymap3d
+
+    if not -90 <= lat <= 90:
+        raise ctx.fail(f"{path}.lat", f"must be in [-90, 90] degrees, got {lat:g}")
+    if not -180 <= lon <= 180:
+        raise ctx.fail(f"{path}.lon", f"must be in [-180, 180] degrees, got {lon:g}")
+    if origin is None:
+        raise ctx.fail(path, _NEEDS_ORIGIN)
+    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *origin)
+    r = math.hypot(e, n)
+    if r > _MAX_ROUTE_RANGE:
+        raise ctx.fail(path, f"is {r / 1000:.0f} km from the origin (more than {_MAX_ROUTE_RANGE / 1000:.0f} "
+                             f"km: lat and lon swapped?)")
+    return float(e), float(n), float(u)
+
+
+def _waypoint(ctx: _Ctx, w: Any, path: str, origin: tuple[float, float, float] | None
+              ) -> tuple[tuple[float, float, float], dict]:
+    """One waypoint: [x, y, z] (ENU m), {enu: [x, y, z], ...} or {lat, lon, alt | rel_alt, ...}."""
+    if isinstance(w, Sequence) and not isinstance(w, (str, bytes)):
+        return ctx.vector(w, path), {}  # type: ignore[return-value]
+    d = ctx.section(w, path, _WAYPOINT_KEYS)
+    geo = [k for k in ("lat", "lon", "alt", "rel_alt") if k in d]
+    if "enu" in d and geo:
+        raise ctx.fail(path, f"mixes frames: enu and {', '.join(geo)} (give one: enu: [x, y, z], or lat, lon "
+                             "with alt or rel_alt)")
+    if "enu" in d:
+        return ctx.vector(d["enu"], f"{path}.enu"), d  # type: ignore[return-value]
+    if not geo:
+        raise ctx.fail(path, "has no coordinates (give [x, y, z], enu: [x, y, z], or lat, lon with alt "
+                             "(AMSL) or rel_alt (m above the origin))")
+    for k in ("lat", "lon"):
+        if k not in d:
+            raise ctx.fail(f"{path}.{k}", "missing (a geodetic waypoint needs lat and lon)")
+    if ("alt" in d) == ("rel_alt" in d):
+        raise ctx.fail(path, "needs exactly one of alt (AMSL) or rel_alt (m above the origin)"
+                       if "alt" not in d else "gives both alt (AMSL) and rel_alt: give one")
+    lat, lon = ctx.number(d, "lat", path), ctx.number(d, "lon", path)
+    if "alt" in d:
+        alt = ctx.number(d, "alt", path)
+    else:
+        rel = ctx.number(d, "rel_alt", path)
+        if origin is None:
+            raise ctx.fail(path, _NEEDS_ORIGIN)
+        alt = origin[2] + rel
+    return _geodetic(ctx, path, origin, lat, lon, alt), d
+
+
+def _route(ctx: _Ctx, d: Mapping, origin: tuple[float, float, float] | None, limits: Limits) -> Route:
+    """A `route` trajectory (commander/route.py), every leg within limits.v_max on every axis."""
+    if "waypoints" not in d:
+        raise ctx.fail("trajectory.waypoints", "missing required field")
+    raw = ctx.listof(d["waypoints"], "trajectory.waypoints")
+    if len(raw) < 2:
+        raise ctx.fail("trajectory.waypoints", f"needs at least 2 waypoints, got {len(raw)}")
+    default_speed = ctx.number(d, "speed", "trajectory", None, gt=0, allow_none=True)
+    acc = ctx.number(d, "acceleration", "trajectory", DEFAULT_ACCELERATION, gt=0)
+    start = ctx.number(d, "start_time", "trajectory", 0.0, ge=0)
+    points, speeds, loiters = [], [], []
+    for k, w in enumerate(raw):
+        path = f"trajectory.waypoints[{k}]"
+        p, wd = _waypoint(ctx, w, path, origin)
+        if k == 0 and "speed" in wd:
+            raise ctx.fail(f"{path}.speed", "the first waypoint has no leg flown to it (a waypoint's speed "
+                                            "is its incoming leg's; set trajectory.speed)")
+        loiters.append(ctx.number(wd, "loiter", path, 0.0, ge=0))
+        if k > 0:
+            sp = ctx.number(wd, "speed", path, default_speed, gt=0, allow_none=True)
+            if sp is None:
+                raise ctx.fail(f"{path}.speed", "missing (give it here or a default trajectory.speed)")
+            leg = np.subtract(p, points[-1])
+            dist = float(np.linalg.norm(leg))
+            if dist < 1e-3:
+                raise ctx.fail(path, "repeats the previous waypoint (a zero-length leg; use loiter to wait)")
+            comp = np.abs(leg) / dist * sp
+            for a, name in enumerate("xyz"):
+                if comp[a] > limits.v_max[a] + 1e-9:
+                    field_ = f"{path}.speed" if "speed" in wd else "trajectory.speed"
+                    raise ctx.fail(field_, f"{sp:g} m/s on the leg to waypoint {k} is {comp[a]:.2f} m/s "
+                                           f"along {name}, above limits.v_max {limits.v_max[a]:g}")
+            speeds.append(sp)
+        if limits.geofence is not None and not bool(limits.inside(np.asarray(p))):
+            raise ctx.fail(path, f"ENU {[round(c, 2) for c in p]} is outside limits.geofence "
+                                 f"{[list(b) for b in limits.geofence]}")
+        points.append(p)
+    yaw = ctx.section(d.get("yaw", {"mode": "fixed"}), "trajectory.yaw", ("mode", "yaw", "point"),
+                      required=("mode",))
+    mode = ctx.string(yaw, "mode", "trajectory.yaw", choices=YAW_MODES)
+    for k, only in (("yaw", "fixed"), ("point", "towards")):
+        if k in yaw and mode != only:
+            raise ctx.fail(f"trajectory.yaw.{k}", f"only with mode: {only}")
+    fixed = ctx.number(yaw, "yaw", "trajectory.yaw", 0.0)
+    point = None
+    if mode == "towards":
+        if "point" not in yaw:
+            raise ctx.fail("trajectory.yaw.point", "missing (mode: towards faces a point)")
+        point, pd = _waypoint(ctx, yaw["point"], "trajectory.yaw.point", origin)
+        for k in ("speed", "loiter"):
+            if k in pd:
+                raise ctx.fail(f"trajectory.yaw.point.{k}", "only for waypoints")
+    return Route(tuple(points), tuple(speeds), tuple(loiters), acc, mode, fixed, point,  # type: ignore[arg-type]
+                 limits.yaw_rate_max, start)
 
 
 def _flight(ctx: _Ctx, s: Any) -> Flight:
@@ -940,8 +1085,14 @@ def _estimator(ctx: _Ctx, s: Any, response: VehicleResponse | None, ids: tuple[i
 def _cross_checks(ctx: _Ctx, m: Mission) -> None:
     """Checks that need several sections: positions inside the geofence, separation, range."""
     lim = m.limits
+    end = m.simulation.duration
+    samples = 201
+    traj = m.reference_model.trajectory
+    if isinstance(traj, Route):  # the whole route, however long the simulation: every 0.25 s, at most
+        end = max(end, traj.duration)  # 4001 samples (the leader's path stays inside its waypoints' hull)
+        samples = max(samples, min(int(end / 0.25) + 1, 4001))
     check: list[tuple[str, Callable[[], np.ndarray]]] = [
-        ("formation", lambda: m.reference_model.positions(np.linspace(0, m.simulation.duration, 201)))
+        ("formation", lambda: m.reference_model.positions(np.linspace(0, end, samples)))
     ]
     if m.simulation.initial == "explicit":
         check.append(("vehicles", lambda: m.initial_positions()[None]))
@@ -961,18 +1112,23 @@ def _cross_checks(ctx: _Ctx, m: Mission) -> None:
             raise ctx.fail("formation", f"desired altitude {float(p[..., 2].min()):g} is below limits.z_min "
                                         f"{lim.z_min:g}")
         if what == "formation":
-            diff = p[:, :, None, :] - p[:, None, :, :]
-            dist = np.linalg.norm(diff, axis=-1)
-            if lim.d_min is not None and m.n > 1:
-                iu = np.triu_indices(m.n, 1)
-                dmin = float(dist[:, iu[0], iu[1]].min())
-                if dmin < lim.d_min:
-                    raise ctx.fail("formation", f"two slots come {dmin:.3g} m apart, closer than "
-                                                f"limits.d_min {lim.d_min:g}")
+            # in blocks of samples: a long route times n^2 pairs would not fit in memory at once
+            iu = np.triu_indices(m.n, 1)
+            ea = np.array([m.ids.index(i) for i, _ in m.graph.edges], int)
+            eb = np.array([m.ids.index(j) for _, j in m.graph.edges], int)
+            dmin, dmax = math.inf, np.zeros(len(ea))
+            for k in range(0, len(p), 256):
+                blk = p[k:k + 256]
+                dist = np.linalg.norm(blk[:, :, None, :] - blk[:, None, :, :], axis=-1)
+                if m.n > 1:
+                    dmin = min(dmin, float(dist[:, iu[0], iu[1]].min()))
+                if len(ea):
+                    dmax = np.maximum(dmax, dist[:, ea, eb].max(axis=0))
+            if lim.d_min is not None and m.n > 1 and dmin < lim.d_min:
+                raise ctx.fail("formation", f"two slots come {dmin:.3g} m apart, closer than "
+                                            f"limits.d_min {lim.d_min:g}")
             if lim.d_max is not None:
-                for i, j in m.graph.edges:
-                    a, b = m.ids.index(i), m.ids.index(j)
-                    dm = float(dist[:, a, b].max())
+                for (i, j), dm in zip(m.graph.edges, dmax):
                     if dm > lim.d_max:
                         raise ctx.fail("formation", f"linked vehicles {i} and {j} are {dm:.3g} m apart, "
                                                     f"beyond limits.d_max {lim.d_max:g}")

@@ -39,7 +39,7 @@ from commander.netmpc import NetMpc
 from commander.netmpc.response import estimator_state
 from commander.output import configure_attitude, flown_input, hover_report, send_setpoint
 from commander.staggered import land_staggered, rtl_layered
-from links.state import PILOT_MODES, world_states
+from links.state import PILOT_MODES, world_position_sigma, world_states
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -55,6 +55,11 @@ _FRESH_LEAD = 0.001  # s
 # (starting as soon as half had one left the other half a whole stream period old: the
 # 50-vehicle steady-state latency went from 11 to 24 ms)
 _FRESH_GRACE = 0.002  # s
+# The schedule moves by at most this much a tick towards the telemetry's phase (schedule_next): a
+# burst lost or late shifts one tick's start by up to a stream period, and followed whole it
+# moved every later tick, never back (a pose before the due time is only fresh within
+# _FRESH_WINDOW): the 30-minute soak ran 8711 ticks in 1800 s (mean period 206.7 ms), not 9000.
+_LOCK_STEP = 0.002  # s
 # The sleep before a tick ends this much before its due time: epoll rounds its timeout up to
 # the next millisecond, and the failsafe checks run before the wait (at 50 vehicles the wait
 # began 1.6 ms late, while the burst it waits for was already arriving).
@@ -154,6 +159,12 @@ class Summary:
     links: dict[str, dict[str, int]] = field(default_factory=dict)  # endpoint -> its LinkStats counters
     tick_ms: tuple[float, float, float] | None = None  # the mission's ticks: median, p99, max wall time
     latency_ms: float | None = None  # the largest pose-to-setpoint latency of a tick, ms
+
+
+def schedule_next(due: float, shift: float, ts: float) -> float:
+    """The next tick's due time after one due at ``due`` whose telemetry came ``shift`` after
+    it (_fresh_telemetry): one Ts later, moved towards that phase by at most _LOCK_STEP."""
+    return due + ts + min(max(shift, -_LOCK_STEP), _LOCK_STEP)
 
 
 class MissionRunner:
@@ -356,6 +367,10 @@ class MissionRunner:
             vehicles.append({
                 "id": sysid,
                 "link_age": _finite(tel.age("heartbeat")),
+                # s since the pose was sampled (its stamp mapped by TIMESYNC), its delivery's part
+                # and the vehicle's clock offset (None where no TIMESYNC map: ages by arrival)
+                "pose_age": _finite(age),
+                **_clock(getattr(tel, "state", None)),
                 "mode": tel.mode,
                 "armed": bool(tel.armed),
                 "landed": tel.landed_state,
@@ -659,7 +674,7 @@ class MissionRunner:
             while True:
                 self._supervise()
                 shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                next_tick += self.ts + shift
+                next_tick = schedule_next(next_tick, shift, self.ts)
                 await self._tick(launch, next_tick)
                 self._check_request()
                 out = self.last_tick
@@ -708,7 +723,7 @@ class MissionRunner:
                 while True:
                     self._supervise()  # while the telemetry is on its way: not in the pose's age
                     shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                    next_tick += self.ts + shift  # the next tick's due time
+                    next_tick = schedule_next(next_tick, shift, self.ts)
                     await self._tick(launch, next_tick)
                     if self._request is not None:
                         return
@@ -756,7 +771,7 @@ class MissionRunner:
         loop = asyncio.get_running_loop()
         now = time.monotonic()
         arrived = {id(s): now - a for s in states
-                   if (a := s.age("local_position")) <= now - due + _FRESH_WINDOW}
+                   if (a := s.arrival_age("local_position")) <= now - due + _FRESH_WINDOW}
         started: asyncio.Future = loop.create_future()
 
         def half_came() -> float:  # when the half-th pose arrived
@@ -798,7 +813,8 @@ class MissionRunner:
 
     def _snapshots(self) -> Snapshots:
         ids = tuple(s for s in self.ids if self.tracks[s].in_problem and not self.tracks[s].excluded)
-        return Snapshots(ids, *world_states([self.vehicles[s].telemetry.state for s in ids]))
+        states = [self.vehicles[s].telemetry.state for s in ids]
+        return Snapshots(ids, *world_states(states), sigma=world_position_sigma(states))
 
     def _supervise(self) -> None:
         """Per-vehicle failsafes before a tick: lost links, stale data, a mode we did not command,
@@ -1222,6 +1238,14 @@ def _finite(x: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) else None
+
+
+def _clock(state: Any) -> dict[str, Any]:
+    """The dashboard's view of a vehicle's clock map (links.timesync); None where unknown."""
+    sync = getattr(state, "timesync", None)
+    if sync is None or not sync.known:
+        return {"pose_delay": None, "clock_offset": None}
+    return {"pose_delay": _finite(state.pose_delay), "clock_offset": _finite(sync.offset)}
 
 
 def _origin(swarm: Any) -> list[float] | None:

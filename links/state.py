@@ -22,6 +22,7 @@ import numpy as np
 
 from commander import dq
 from links.frames import GeoPoint, SwarmFrame, VehicleAnchor, euler_ned_to_quat, frd_to_ned, world_poses
+from links.timesync import ClockSync
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,10 @@ _ODOMETRY_VELOCITY_FRAMES = (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD)
 # ms: a pose stamped this much before the newest one is the autopilot rebooted (its clock starts
 # again at 0), not a late datagram; a pose stamped less before it arrived out of order
 _REBOOT_JUMP_MS = 10_000
+# s: a pose stamped this far after its arrival (mapped to our clock) says the clock offset is
+# wrong, not that the pose is fresh; its age counts from its arrival
+_FUTURE_TOLERANCE = 0.05
+NO_TIMESYNC_AFTER = 3.0  # s of poses without a clock offset before that is logged (once)
 
 ORIGIN_PRIORITY = {"gps_global_origin": 3, "home_position": 2, "global_minus_local": 1, "given": 4}
 
@@ -140,7 +145,12 @@ class Health:
 
 
 class VehicleState:
-    """Latest telemetry of one vehicle; ``age(field)`` is monotonic seconds since its update."""
+    """Latest telemetry of one vehicle; ``age(field)`` is monotonic seconds since its update.
+
+    A pose's age (``local_position``, ``attitude``) counts from when the vehicle sampled it, its
+    stamp mapped onto our clock by ``timesync`` (TIMESYNC round trips), whenever that map is
+    known; never from later than its arrival: a late datagram looks as old as it is, a stamp
+    that maps into the future (a wrong offset) does not make a pose fresher than its arrival."""
 
     FIELDS = (
         "heartbeat",
@@ -167,7 +177,12 @@ class VehicleState:
         self.swarm = swarm if swarm is not None else SwarmOrigin()
         self.clock = clock
         self._stamp: dict[str, float] = {}
+        self._arrival: dict[str, float] = {}  # when each sampled field last arrived (our clock)
         self.created = clock()
+        self.timesync = ClockSync(f"vehicle {sysid}", clock)
+        self.pose_delay = math.nan  # s from the last pose's sampling to its arrival (NaN: unknown)
+        self.future_stamps = 0  # poses stamped after their arrival beyond the tolerance
+        self._said_no_sync = False
         self.fallback_origin_after = fallback_origin_after
         # raw
         self.autopilot = 0
@@ -178,6 +193,10 @@ class VehicleState:
         self.p_ned: np.ndarray | None = None
         self.v_ned: np.ndarray | None = None
         self.local_time_ms = 0
+        # (3,) m^2: the estimator's own variance of its NED position (None: not reported), from
+        # ODOMETRY's pose_covariance or, without it, ESTIMATOR_STATUS's accuracies
+        self.position_var: np.ndarray | None = None
+        self._position_var_from = ""
         self.q_ned: np.ndarray | None = None  # FRD -> NED
         self.rates_frd: np.ndarray | None = None
         self.global_position: GeoPoint | None = None
@@ -218,9 +237,39 @@ class VehicleState:
     def touch(self, name: str) -> None:
         self._stamp[name] = self.clock()
 
+    def _touch_sampled(self, name: str, time_ms: int) -> None:
+        """Stamp ``name`` with when the vehicle sampled it (``time_ms``, its boot clock), mapped
+        to our clock; its arrival where that map is unknown, or the stamp maps after it."""
+        now = self.clock()
+        self._arrival[name] = now
+        sampled = self.timesync.to_local(time_ms * 1e-3) if time_ms > 0 else None
+        if sampled is None:
+            self._stamp[name] = now
+            if not self._said_no_sync and time_ms > 0 and now - self.created > NO_TIMESYNC_AFTER:
+                self._said_no_sync = True
+                log.info("vehicle %d: no clock offset (no usable TIMESYNC answer): pose ages count "
+                         "from arrival, a late pose looks fresh", self.sysid)
+            return
+        if name != "local_position":
+            self._stamp[name] = min(now, sampled)
+            return
+        self.pose_delay = now - sampled
+        if sampled > now + _FUTURE_TOLERANCE:
+            self.future_stamps += 1
+            if self.future_stamps == 1:
+                log.warning("vehicle %d: pose stamped %.3f s after its arrival: its age counts "
+                            "from arrival", self.sysid, sampled - now)
+        self._stamp[name] = min(now, sampled)
+
     def age(self, name: str) -> float:
         """Seconds since the field was last updated (inf if never)."""
         t = self._stamp.get(name)
+        return math.inf if t is None else self.clock() - t
+
+    def arrival_age(self, name: str) -> float:
+        """Seconds since a pose field's datagram arrived (inf if never): for what waits on
+        deliveries (the tick's phase lock to the telemetry), never for how old the pose is."""
+        t = self._arrival.get(name)
         return math.inf if t is None else self.clock() - t
 
     def ages(self) -> dict[str, float]:
@@ -314,29 +363,33 @@ class VehicleState:
         """A pose stamped before the newest one taken: UDP delivered it out of order (after a
         latency spike the delayed datagrams arrive among fresh ones). Taking it would move the
         vehicle back in time and stamp the old pose fresh. Unstamped poses (0) are never late."""
-        late = 0 < time_ms < self.local_time_ms and self.local_time_ms - time_ms < _REBOOT_JUMP_MS
+        back = 0 < time_ms < self.local_time_ms
+        late = back and self.local_time_ms - time_ms < _REBOOT_JUMP_MS
         if late:
             self.out_of_order += 1
+        elif back:  # the clock started again: its offset to ours is not the one measured
+            self.timesync.reset(f"rebooted: pose stamp back from {self.local_time_ms} to {time_ms} ms")
         return late
 
     def update_local_position(self, p_ned: Any, v_ned: Any, time_ms: int = 0) -> None:
-        if self._late(int(time_ms)):
+        time_ms = int(time_ms)
+        if self._late(time_ms):
             return
         self.p_ned = np.asarray(p_ned, dtype=float)
         self.v_ned = np.asarray(v_ned, dtype=float)
-        self.local_time_ms = int(time_ms)
-        self.touch("local_position")
+        self.local_time_ms = time_ms
+        self._touch_sampled("local_position", time_ms)
         if self.on_local_position is not None:
             self.on_local_position(self)
 
-    def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0)) -> bool:
+    def update_attitude(self, q_ned_frd: Any, rates_frd: Any = (0.0, 0.0, 0.0), time_ms: int = 0) -> bool:
         """Whether it was taken: a quaternion that is not unit (garbage, or all zeros for
         "unknown") is a lost sample."""
         if not _unit(q_ned_frd):
             return False
         self.q_ned = np.asarray(q_ned_frd, dtype=float)
         self.rates_frd = np.asarray(rates_frd, dtype=float)
-        self.touch("attitude")
+        self._touch_sampled("attitude", int(time_ms))
         return True
 
     def update_global_position(self, geo: GeoPoint, relative_alt: float = math.nan, time_ms: int = 0) -> None:
@@ -423,15 +476,37 @@ class VehicleState:
             return
         p, q = (msg.x, msg.y, msg.z), msg.q
         v = (msg.vx, msg.vy, msg.vz)
-        if self._late(msg.time_usec // 1000):  # (before its attitude is taken)
+        ms = msg.time_usec // 1000
+        if self._late(ms):  # (before its attitude is taken)
             return
         if not math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2]) or not self.update_attitude(
-                q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
+                q, (msg.rollspeed, msg.pitchspeed, msg.yawspeed), ms):
             return
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:
             v = frd_to_ned(q, v)
         self._quat_seen = self._odometry_seen = True
-        self.update_local_position(p, v, msg.time_usec // 1000)  # last: the tick may start on it
+        self._odometry_variance(msg.pose_covariance)
+        self.update_local_position(p, v, ms)  # last: the tick may start on it
+
+    def _odometry_variance(self, cov: Any) -> None:
+        """The position variances on ODOMETRY's pose covariance diagonal (upper triangle, row
+        major: entries 0, 6, 11; PX4 v1.16 sends NaN off the diagonal). A NaN first entry means
+        unknown: then ESTIMATOR_STATUS's, if it comes, is kept."""
+        var = (cov[0], cov[6], cov[11])
+        if all(math.isfinite(c) and c >= 0.0 for c in var):
+            self.position_var, self._position_var_from = np.array(var, dtype=float), "odometry"
+        elif self._position_var_from == "odometry":
+            self.position_var, self._position_var_from = None, ""
+
+    def _estimator_status(self, horizontal: float, vertical: float) -> None:
+        """ESTIMATOR_STATUS's 1-sigma accuracies (PX4: pos_horiz_accuracy = sqrt(var_N + var_E),
+        0.29 m for 0.042 + 0.042 m^2 in px4-sih-v1.16), used when ODOMETRY carries none."""
+        if self._position_var_from == "odometry":
+            return
+        if math.isfinite(horizontal) and math.isfinite(vertical) and horizontal >= 0 and vertical >= 0:
+            h2 = horizontal * horizontal / 2.0
+            self.position_var = np.array([h2, h2, vertical * vertical])
+            self._position_var_from = "estimator_status"
 
     def apply_mavlink(self, msg: Any) -> None:
         """Update from one pymavlink message of this system (unknown types are ignored)."""
@@ -447,13 +522,14 @@ class VehicleState:
             self.update_local_position((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.time_boot_ms)
         elif t == "ATTITUDE_QUATERNION":
             rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            if self.update_attitude((msg.q1, msg.q2, msg.q3, msg.q4), rates):
+            if self.update_attitude((msg.q1, msg.q2, msg.q3, msg.q4), rates, msg.time_boot_ms):
                 self._quat_seen = True
         elif t == "ATTITUDE":
             if not self._quat_seen:
                 self.update_attitude(
                     euler_ned_to_quat(msg.roll, msg.pitch, msg.yaw),
                     (msg.rollspeed, msg.pitchspeed, msg.yawspeed),
+                    msg.time_boot_ms,
                 )
         elif t == "GLOBAL_POSITION_INT":
             self.update_global_position(
@@ -483,6 +559,8 @@ class VehicleState:
             self.update_extended_state(msg.landed_state)
         elif t == "GPS_RAW_INT":
             self.update_gps(msg.fix_type, msg.satellites_visible)
+        elif t == "ESTIMATOR_STATUS":
+            self._estimator_status(msg.pos_horiz_accuracy, msg.pos_vert_accuracy)
         elif t == "STATUSTEXT":
             self.last_text = msg.text
             self.touch("status_text")
@@ -503,6 +581,8 @@ class VehicleState:
             "armable": self.health.armable,
             "origin_source": self.origin_source,
             "ages": {k: round(a, 3) for k, a in self.ages().items()},
+            "pose_delay": round(self.pose_delay, 4) if math.isfinite(self.pose_delay) else None,
+            "clock": self.timesync.summary(),
         }
 
 
@@ -530,6 +610,18 @@ def world_states(states: Sequence[VehicleState]) -> tuple[np.ndarray, np.ndarray
         poses[ok], vel[ok] = dq.from_pose(p, q), v
         ages[ok] = [s.age("local_position") for s in sel]
     return poses, vel, ages
+
+
+def world_position_sigma(states: Sequence[VehicleState]) -> np.ndarray:
+    """(m, 3) m: each vehicle's estimator standard deviation of its position along world east,
+    north and up (NaN where it reports none). The anchors' rotations are the identity to ~1e-5
+    (VehicleAnchor.rot), so the diagonal NED variances only swap axes."""
+    out = np.full((len(states), 3), np.nan)
+    for i, s in enumerate(states):
+        var = s.position_var
+        if var is not None:
+            out[i] = var[1], var[0], var[2]
+    return np.sqrt(out)
 
 
 _last_anchors: list = [(), ()]  # the last swarm's anchors and their maps stacked

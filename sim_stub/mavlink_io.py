@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from commander import dq
 from sim_stub import config as C
+from sim_stub.config import Profile
 from sim_stub.params import NAMES, decode, encode
 from sim_stub.vehicle import ACCEPTED, DENIED, IN_AIR, LS_LANDING, LS_TAKEOFF, UNSUPPORTED, Vehicle
 
@@ -51,6 +52,8 @@ CAPABILITIES = (
     | S.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | S.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
+RTK_AGE = 2.0  # s (simulated) after the last correction that the fix stays RTK
+RTCM_KEEP = 4096  # reassembled RTCM3 frames kept per vehicle (tests compare them byte for byte)
 MAX_CATCHUP = 4  # messages of one stream sent per wake-up when the clock runs fast
 # what a controller closes its loop on, sent first in a burst (then the other streams in their order)
 _SEND_RANK = {C.ODOMETRY: 0, C.LOCAL_POSITION_NED: 1, C.ATTITUDE_QUATERNION: 2, C.ATTITUDE: 3}
@@ -149,11 +152,19 @@ class MavlinkIO:
         self.loop = asyncio.get_event_loop()
         self.snap: dict[str, np.ndarray] = {}
         self._current: Link | None = None  # the link a command arrived on (replies go there)
+        self.stream: Any = None  # sim_stub.stream_link.SharedStream, when the vehicles share one
+        # RTK corrections per vehicle index: GPS_RTCM_DATA reassembled (links.rtcm), when last
+        self.rtcm: dict[int, Any] = {}
+        self.rtcm_last: dict[int, float] = {}
+        self.odometry_covariances = odometry_covariances(stub.physics.profile)
 
     # ------------------------------------------------------------ endpoints
     async def open(self) -> None:
         cfg = self.stub.config
         self.loop = asyncio.get_running_loop()
+        if cfg.serial is not None or cfg.tcp is not None:
+            await self._open_stream(cfg)
+            return
         for v in self.stub.vehicles:
             i = v.idx
             if cfg.local_ports is not None:
@@ -177,7 +188,21 @@ class MavlinkIO:
                 )
                 self.links[i].append(glink)
 
+    async def _open_stream(self, cfg: Any) -> None:
+        """Every vehicle's API link on one byte stream (a radio's pseudo-terminal, or TCP)."""
+        from sim_stub.stream_link import SharedStream
+
+        self.stream = SharedStream(self, path=cfg.serial, tcp=cfg.tcp, baud=cfg.baud, air_rate=cfg.air_rate)
+        await self.stream.open()
+        rates = C.RADIO_STREAMS if cfg.serial is not None else cfg.streams
+        for v in self.stub.vehicles:
+            link = Link(self, v, "api", ("stream", 0), rates)
+            self.stream.attach(link)
+            self.links[v.idx].append(link)
+
     def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
         for links in self.links:
             for ln in links:
                 if ln.transport is not None:
@@ -290,6 +315,7 @@ class MavlinkIO:
             return
         if mid == S.MAVLINK_MSG_ID_TIMESYNC:
             if m.tc1 == 0:  # (the dialect's TIMESYNC has tc1 and ts1, and target ids in newer ones)
+                # as PX4 v1.16: tc1 = its boot clock (ns) now, ts1 echoed, to the asker only
                 now_ns = int(self.stub.sim_time() * 1e9)
                 extra = (m.get_srcSystem(), m.get_srcComponent())[: len(_TIMESYNC_FIELDS) - 2]
                 link.send(mavlink.MAVLink_timesync_message(now_ns, m.ts1, *extra), reply)
@@ -303,7 +329,27 @@ class MavlinkIO:
             return
         if mid == S.MAVLINK_MSG_ID_SYSTEM_TIME:
             return
+        if mid == S.MAVLINK_MSG_ID_GPS_RTCM_DATA:
+            self.on_rtcm(veh, m, t)
+            return
         # anything else: ignored, as PX4 ignores messages it has no handler for
+
+    def on_rtcm(self, veh: Vehicle, m: Any, t: float) -> None:
+        """A GPS_RTCM_DATA fragment, as PX4 hands it to its GPS: reassembled into RTCM3 frames
+        (links.rtcm.Reassembler), each CRC-checked; the fix is RTK while corrections arrive."""
+        from links.rtcm import Reassembler, RtcmFramer
+
+        r = self.rtcm.get(veh.idx)
+        if r is None:
+            r = self.rtcm[veh.idx] = Reassembler()
+            r.checker = RtcmFramer()  # type: ignore[attr-defined]
+        n = len(r.frames)
+        r.add(int(m.flags), bytes(m.data[: m.len]))
+        for frame in r.frames[n:]:
+            r.checker.feed(frame)  # type: ignore[attr-defined]
+        if len(r.frames) > RTCM_KEEP:
+            del r.frames[: len(r.frames) - RTCM_KEEP]
+        self.rtcm_last[veh.idx] = t
 
     def send_param(self, link: Link, veh: Vehicle, name: str, addrs: list | None = None) -> None:
         pt = veh.params.type(name)
@@ -358,7 +404,7 @@ class MavlinkIO:
         """Telemetry quantities for all vehicles at once (vectorised)."""
         st = self.stub
         ph = st.physics
-        t = st.sim_time()
+        t = st.physics_time  # the stamp: when this physics state was, not when it is sent (PX4's)
         pos = ph.pos + ph.noise_p
         drift = np.array([v.faults.gps_offset(t) for v in st.vehicles])
         drift[:, 2] += [v.est_z for v in st.vehicles]  # px4: the vertical estimate's drift
@@ -506,15 +552,40 @@ def _local(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
     )
 
 
+_UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # a NaN first element means unknown
+_DIAGONAL = (0, 6, 11, 15, 18, 20)  # the 6 x 6 upper triangle's diagonal, row-major
+
+
+def covariance(variances: tuple[float, ...]) -> list[float]:
+    """ODOMETRY's 21-float covariance as PX4 v1.16 fills it: the variances on the diagonal, NaN
+    off it (px4-sih-v1.16/hexagon-flight: x, y 0.042 m^2, z 0.082, every other entry NaN);
+    unknown (NaN first) when every variance is 0 (the noise-free ``ideal`` profile)."""
+    if not any(variances):
+        return _UNKNOWN_COVARIANCE
+    out = [math.nan] * 21
+    for k, var in zip(_DIAGONAL, variances):
+        out[k] = float(var)
+    return out
+
+
+def odometry_covariances(profile: Profile) -> tuple[list[float], list[float]]:
+    """(pose, velocity) covariances consistent with the profile's telemetry noise: each
+    message's position, attitude and velocity carry independent normal errors of those
+    standard deviations (physics.Physics's noise)."""
+    pos, att, vel = profile.pos_noise ** 2, profile.att_noise ** 2, profile.vel_noise ** 2
+    return covariance((pos, pos, pos, att, att, att)), covariance((vel, vel, vel, 0.0, 0.0, 0.0))
+
+
 def _odometry(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
-    """As PX4 v1.14+ sends its EKF: the local position and velocity, both in LOCAL_NED."""
+    """As PX4 v1.14+ sends its EKF: the local position and velocity, both in LOCAL_NED, with
+    the covariances of the profile's noise."""
     p, vv, q = s["local"][i], s["vel_ned"][i], s["q"][i]
-    unknown = [math.nan] + [0.0] * 20  # covariances: a NaN first element means unknown
+    pose_cov, vel_cov = io.odometry_covariances
     return mavlink.MAVLink_odometry_message(
         int(float(s["t"]) * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
         float(p[0]), float(p[1]), float(p[2]), [float(c) for c in q],
         float(vv[0]), float(vv[1]), float(vv[2]), 0.0, 0.0, float(s["yawspeed"][i]),
-        unknown, unknown, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+        pose_cov, vel_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
     )
 
 
@@ -540,12 +611,14 @@ def _i16(x: float) -> int:
 
 def _gps_raw(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
     g, vv = s["geo"][i], s["vel_ned"][i]
-    ok = io.stub.sim_time() >= io.stub.config.boot_time
+    now = io.stub.sim_time()
+    ok = now >= io.stub.config.boot_time
+    rtk = now - io.rtcm_last.get(i, -math.inf) < RTK_AGE  # (corrections arriving: an RTK fix)
     vel = int(math.hypot(vv[0], vv[1]) * 100)
     cog = int((math.degrees(math.atan2(vv[1], vv[0])) % 360) * 100)
     return mavlink.MAVLink_gps_raw_int_message(
         int(float(s["t"]) * 1e6),
-        3 if ok else 1,
+        (6 if rtk else 3) if ok else 1,  # GPS_FIX_TYPE_RTK_FIXED / 3D_FIX / NO_FIX
         int(round(g[0] * 1e7)),
         int(round(g[1] * 1e7)),
         int(round(g[2] * 1000)),
@@ -644,8 +717,8 @@ def _altitude(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
 
 
 def _timesync(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
-    """PX4 asks the other end for its clock (tc1 = 0) ten times a second."""
-    return mavlink.MAVLink_timesync_message(0, int(float(s["t"]) * 1e9))
+    """PX4 asks the other end for its clock (tc1 = 0) ten times a second; ts1 its boot clock now."""
+    return mavlink.MAVLink_timesync_message(0, int(io.stub.sim_time() * 1e9))
 
 
 def _attitude_target(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:

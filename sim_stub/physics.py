@@ -75,6 +75,8 @@ class Physics:
         self.frozen = np.ones(n, dtype=bool)
         self.v_lim = np.tile([12.0, 12.0, 3.0], (n, 1))
         self.gust = np.zeros((n, 3))
+        # (n,3) m/s world ENU mean wind per vehicle: the profile's, or a wind step's (faults.py)
+        self.wind = np.tile(np.asarray(profile.wind, float), (n, 1))
         self.noise_p = np.zeros((n, 3))
         self.noise_v = np.zeros((n, 3))
         self.noise_a = np.zeros((n, 3))
@@ -135,10 +137,10 @@ class Physics:
             lim = p.a_max * dt
             dv = np.where(mag > lim, dv * (lim / np.maximum(mag, 1e-12)), dv)
         v_new = self.v + dv
-        if p.wind_gust > 0.0 or any(p.wind):
+        if p.wind_gust > 0.0 or self.wind.any():
             # gusts are a disturbance the velocity loop rejects with its time constant
             self.gust += self.rng.normal(0.0, p.wind_gust * np.sqrt(dt), self.gust.shape) - self.gust * dt
-            v_new = v_new + (np.asarray(p.wind) * 0.05 + self.gust * 0.2) * dt / max(p.tau, dt)
+            v_new = v_new + (self.wind * 0.05 + self.gust * 0.2) * dt / max(p.tau, dt)
         # --- attitude-command vehicles: thrust along body up, gravity, linear drag
         if self.att_mode.any():
             # heading, then the roll/pitch setpoint in the heading frame
@@ -176,7 +178,7 @@ class Physics:
         else:
             up_sp, thrust = up_v, thr_v
         hover_true = np.full(self.n, p.hover_thrust) if p.hover_thrust is not None else self.hover_thrust
-        v_new = dyn.step(self.v, dt, up_sp, thrust, hover_true, move, np.asarray(p.wind, float))
+        v_new = dyn.step(self.v, dt, up_sp, thrust, hover_true, move, self.wind)
         # heading: the attitude loop's in attitude mode, the commanded rate's lag otherwise
         k = 1.0 if p.yaw_tau <= 0.0 else min(1.0, dt / p.yaw_tau)
         wz_v = self.wz + (np.nan_to_num(self.wz_cmd) - self.wz) * k
