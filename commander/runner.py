@@ -37,6 +37,7 @@ from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.netmpc.response import estimator_state
+from commander.output import configure_attitude, flown_input, hover_report, send_setpoint
 from commander.staggered import land_staggered, rtl_layered
 from links.state import PILOT_MODES, world_position_sigma, world_states
 
@@ -72,6 +73,10 @@ _PX4_OFFBOARD_LOSS = 1.0  # s, PX4's COM_OF_LOSS_T default
 _OBSTACLE_BRAKE = 1.0  # m/s^2
 _OBSTACLE_DRIFT = 0.05  # m/s
 _OBSTACLE_DRIFT_MAX = 0.5  # m, a position hold's wander
+# s on PX4's velocity hold before a mode command, in attitude mode: its velocity loop has taken the
+# vehicle over from the commander's attitude setpoints (a few of its ~0.3 s lags) before AUTO.*
+_HANDBACK = 0.3
+_HOVER_LOG_TICKS = 50  # attitude mode: the hover thrust estimates go into the log every 50 ticks
 _OBSTACLE_GROWTH_MAX = 10.0  # m
 
 
@@ -213,8 +218,9 @@ class MissionRunner:
                 "origin": _origin(swarm),
                 "d_max": mission.limits.d_max,
                 "d_min": mission.limits.d_min,
-                "v_max": list(mission.limits.v_max),
+                "v_max": list(mission.mpc.v_max),  # the input bound (attitude mode: the acceleration box)
                 "yaw_rate_max": mission.limits.yaw_rate_max,
+                "setpoints": mission.link.get("setpoints", "velocity"),
             },
         )
         self.events: list[str] = []
@@ -644,7 +650,9 @@ class MissionRunner:
         self.transition(State.OFFBOARD)
 
         async def start(v: Any) -> None:
-            v.offboard.hold_velocity()
+            v.offboard.hold_velocity()  # (attitude mode too: OFFBOARD starts from a velocity hold)
+            if self.mission.attitude is not None:
+                await configure_attitude(v, self.mission.attitude)
             await v.offboard.start(prestream=1.0)
 
         await self._on_all(start, "OFFBOARD")
@@ -907,9 +915,12 @@ class MissionRunner:
             return False
         self._exclude(sysid, f"{why}: {action}")
         v = self.vehicles[sysid]
+        v.offboard.hold_velocity()  # (attitude mode: PX4's velocity loop, not the last attitude)
         want = {"hold": ("AUTO.LOITER",), "land": ("AUTO.LAND",), "rtl": ("AUTO.RTL", "AUTO.LAND")}[action]
 
         async def run() -> None:
+            if self.mission.attitude is not None:
+                await asyncio.sleep(_HANDBACK)
             deadline = time.monotonic() + 30.0
             while time.monotonic() < deadline and v.telemetry.mode not in PILOT_MODES:
                 tel = v.telemetry
@@ -997,8 +1008,9 @@ class MissionRunner:
         used at the snapshot plus the time since)."""
         age = dict(zip(snapshots.ids, snapshots.age.tolist()))
         lat = []
-        for sysid, (v_enu, yaw_rate) in setpoints.items():
-            self.vehicles[sysid].offboard.set_velocity_enu(v_enu, yaw_rate, ttl=self.setpoint_ttl)
+        attitude = self.mission.attitude is not None
+        for sysid, sp in setpoints.items():
+            send_setpoint(self.vehicles[sysid].offboard, sp, self.setpoint_ttl, attitude)
             if sysid in age:
                 lat.append(age[sysid] + time.perf_counter() - tick_start)
         return lat
@@ -1015,6 +1027,8 @@ class MissionRunner:
             self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))
             self.control.prepare(self._planned[1], self._planned[2])
         self.ticks += 1
+        if self.mission.attitude is not None and self.ticks % _HOVER_LOG_TICKS == 0:
+            self.event("hover_thrust", hover_report(self.vehicles))
         res = out.result
         counted = self.phase_name != "ready"  # the warm-up's ticks are not the mission's
         if counted and out.wall_time is not None:
@@ -1053,9 +1067,11 @@ class MissionRunner:
         tracking = float(finite.max()) if finite.size else None
         formation = _formation_error(out.poses, desired, self.mission.graph.adjacency)
         u = np.zeros((len(self.ids), 6))
+        attitude = self.mission.attitude is not None
         for i, sysid in enumerate(self.ids):
             if sysid in out.setpoints:
-                vel, yr = out.setpoints[sysid]
+                vel, yr = flown_input(out.setpoints[sysid], self.vehicles[sysid].telemetry.velocity_enu,
+                                      self.ts, attitude)
                 u[i, 2], u[i, 3:] = yr, vel
         self._u_sent = u[:, [3, 4, 5, 2]]  # (what the vehicles fly until the next tick)
         disturbance = None if self.estimator is None else self.estimator.d.tolist()
@@ -1130,6 +1146,10 @@ class MissionRunner:
         ids = self._ours_flying()
         if not ids:
             return
+        for s in ids:  # every vehicle through a velocity hold first (attitude mode: no last attitude)
+            self.vehicles[s].offboard.hold_velocity()
+        if self.mission.attitude is not None:
+            await asyncio.sleep(_HANDBACK)
         vehicles = {s: self.vehicles[s] for s in ids}
         d_min = self.mission.limits.d_min or 1.0
         if action == "hold":
