@@ -23,6 +23,7 @@ of the link's bytes: a setpoint that would wait longer is stale on arrival, it i
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import logging
 import os
@@ -179,7 +180,7 @@ class _QuietSerialTransport(serial_asyncio_fast.SerialTransport):
         self._abort(exc)
 
 
-class StreamTransport:
+class StreamTransport(abc.ABC):
     """What MavEndpoint sends through (``sendto``/``get_extra_info``/``close``, as its UDP
     socket), over one or more byte streams that it reopens when they are lost."""
 
@@ -250,8 +251,9 @@ class StreamTransport:
         finally:
             self._reconnect = None
 
+    @abc.abstractmethod
     async def connect(self) -> None:
-        raise NotImplementedError
+        """Open the device or connection (each stream kind its own way); LinkError if it cannot."""
 
 
 def _peer(addr: tuple[str, int]) -> str:

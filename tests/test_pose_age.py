@@ -25,9 +25,10 @@ from commander.runner import State
 from links import frames
 from links.timesync import MAX_RTT, RESET_AFTER, ClockSync
 from sim_stub import Stub
+from sim_stub import fit_response as fr
 
 HOME = (47.397742, 8.545594, 488.0)
-TLOG = Path("/work/shared/data/px4-sih-v1.16/hexagon-flight/flight.tlog.gz")
+TLOG = fr.DATA / fr.TLOG  # ($SWARM_PX4_RECORDINGS)
 
 
 def round_trips(sync: ClockSync, n: int, *, offset: float, rate: float = 1.0, period: float = 0.2,
