@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from commander import dq
+from commander import dq, piecewise
 from commander.route import Route
 
 
@@ -114,11 +114,9 @@ class Polygon:
                     pts.append(loop[k - 1] + a * (loop[k] - loop[k - 1]))
                     break
         kn, pt = np.asarray(knots), np.asarray(pts)
-        # Primitive P(s) = integral_0^s sharp(u) du at the knots (trapezoids are exact: linear).
-        prim = np.vstack([np.zeros(3), np.cumsum(0.5 * (pt[1:] + pt[:-1]) * np.diff(kn)[:, None], axis=0)])
         object.__setattr__(self, "_knots", kn)
         object.__setattr__(self, "_points", pt)
-        object.__setattr__(self, "_prim", prim)
+        object.__setattr__(self, "_prim", piecewise.primitive_table(kn, pt))
 
     @property
     def duration(self) -> float:
@@ -126,20 +124,10 @@ class Polygon:
         return self.start_time + float(self._knots[-1]) + self.blend
 
     def _sharp(self, s: np.ndarray) -> np.ndarray:
-        s = np.asarray(s, float)
-        return np.stack([np.interp(s, self._knots, self._points[:, a]) for a in range(3)], axis=-1)
+        return piecewise.sharp(s, self._knots, self._points)
 
     def _primitive(self, s: np.ndarray) -> np.ndarray:
-        s = np.asarray(s, float)
-        kn, pt, pr = self._knots, self._points, self._prim
-        sc = np.clip(s, kn[0], kn[-1])
-        j = np.clip(np.searchsorted(kn, sc, side="right") - 1, 0, len(kn) - 2)
-        h = (sc - kn[j])[..., None]
-        slope = (pt[j + 1] - pt[j]) / (kn[j + 1] - kn[j])[..., None]
-        inside = pr[j] + pt[j] * h + 0.5 * slope * h * h
-        before = np.minimum(s - kn[0], 0.0)[..., None] * pt[0]
-        after = np.maximum(s - kn[-1], 0.0)[..., None] * pt[-1]
-        return inside + before + after
+        return piecewise.primitive(s, self._knots, self._points, self._prim)
 
     def position(self, t: np.ndarray) -> np.ndarray:
         s = np.asarray(t, float) - self.start_time

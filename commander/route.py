@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from commander import piecewise
+
 YAW_MODES = ("fixed", "track", "towards")
 DEFAULT_ACCELERATION = 1.0  # m/s^2: a third of PX4's MPC_ACC_HOR default, room for the feedback
 MIN_BLEND = 1.0  # s
@@ -69,9 +71,7 @@ class Route:
         knots, pts, yb, yv = self._layout(b)
         object.__setattr__(self, "_knots", knots)
         object.__setattr__(self, "_pts", pts)
-        area = 0.5 * (pts[1:] + pts[:-1]) * np.diff(knots)[:, None]  # trapezoids: exact, s is linear
-        prim = np.vstack([np.zeros(3), np.cumsum(area, axis=0)])
-        object.__setattr__(self, "_prim", prim)
+        object.__setattr__(self, "_prim", piecewise.primitive_table(knots, pts))
         object.__setattr__(self, "_ybreaks", yb)
         object.__setattr__(self, "_yvals", yv)
         object.__setattr__(self, "_yprim", np.concatenate([[0.0], np.cumsum(yv[:-1] * np.diff(yb))]))
@@ -142,18 +142,10 @@ class Route:
         return out
 
     def _primitive(self, s: np.ndarray) -> np.ndarray:
-        kn, pt, pr = self._knots, self._pts, self._prim
-        sc = np.clip(s, kn[0], kn[-1])
-        j = np.clip(np.searchsorted(kn, sc, side="right") - 1, 0, len(kn) - 2)
-        h = (sc - kn[j])[..., None]
-        slope = (pt[j + 1] - pt[j]) / (kn[j + 1] - kn[j])[..., None]
-        inside = pr[j] + pt[j] * h + 0.5 * slope * h * h
-        before = np.minimum(s - kn[0], 0.0)[..., None] * pt[0]
-        after = np.maximum(s - kn[-1], 0.0)[..., None] * pt[-1]
-        return inside + before + after
+        return piecewise.primitive(s, self._knots, self._pts, self._prim)
 
     def _sharp(self, s: np.ndarray) -> np.ndarray:
-        return np.stack([np.interp(s, self._knots, self._pts[:, a]) for a in range(3)], axis=-1)
+        return piecewise.sharp(s, self._knots, self._pts)
 
     def position(self, t: np.ndarray) -> np.ndarray:
         s = np.asarray(t, float) - self.start_time
