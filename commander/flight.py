@@ -241,11 +241,16 @@ async def _forward(swarm: Any, urls: list[str]) -> list[Any]:
         for u in urls:
             out.append(await Forwarder.open(u, lks))
     except links.LinkError as exc:
-        for f in out:
-            f.close()
-        await swarm.close()
-        raise FlightError(f"--forward: {exc}") from None
+        await _close_all(swarm, out, f"--forward: {exc}")
     return out
+
+
+async def _close_all(swarm: Any, opened: list[Any], why: str) -> None:
+    """A relay that cannot open ends the start: what was opened closed, then FlightError(why)."""
+    for f in opened:
+        f.close()
+    await swarm.close()
+    raise FlightError(why) from None
 
 
 async def _rtcm(swarm: Any, url: str, others: list[Any]) -> Any:
@@ -258,10 +263,7 @@ async def _rtcm(swarm: Any, url: str, others: list[Any]) -> Any:
     try:
         await relay.open(url)
     except links.LinkError as exc:
-        for f in others:
-            f.close()
-        await swarm.close()
-        raise FlightError(f"--rtcm: {exc}") from None
+        await _close_all(swarm, others, f"--rtcm: {exc}")
     return relay
 
 
