@@ -510,6 +510,11 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
     if link_out["margin"] >= 0.9:
         raise ctx.fail("link.margin", f"must be below 0.9 (the share of the link left unplanned), got "
                        f"{link_out['margin']:g}")
+    hold = float(controller.get("hold_time", _mpc_fields()["hold_time"]))
+    if link_out["setpoint_ttl"] > hold:
+        raise ctx.fail("link.setpoint_ttl", f"{link_out['setpoint_ttl']:g} s is longer than "
+                       f"controller.hold_time ({hold:g} s), the longest the separation filter lets a "
+                       "vehicle fly one setpoint: shorten the TTL or raise hold_time")
     attitude = _attitude(ctx, link, link_out, top)
     if attitude is not None:
         response = VehicleResponse("odometry", MappingProxyType(

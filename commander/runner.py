@@ -194,6 +194,8 @@ class MissionRunner:
         self.truth = truth
         self.fs = mission.failsafe
         self.ts = mission.ts
+        # the longest the separation filter lets a vehicle fly one setpoint (PX4's COM_OF_LOSS_T)
+        self.hold_time = mission.mpc_config(**(mpc_overrides or {})).hold_time
         self.hold_timeout = hold_timeout
         # a setpoint outlives the period it was made for and one more; a missed tick sends a
         # hold at once, so the TTL only matters if the commander itself stalls
@@ -528,6 +530,9 @@ class MissionRunner:
                 sysid, why = next(iter(bad.items()))
                 raise MissionAbort(f"vehicle {sysid} failed pre-flight checks: {why}")
             await self._pause(0.2)
+        loss = [_offboard_loss_problem(s, self.vehicles[s], self.hold_time) for s in self.ids]
+        for problem in filter(None, await asyncio.gather(*loss)):
+            raise MissionAbort(problem)
         self.event("preflight", "pre-flight checks passed for all vehicles")
 
     async def _warm_up(self) -> None:
@@ -1217,6 +1222,23 @@ def make_netmpc(mission: Mission, mpc_overrides: dict[str, Any] | None = None) -
     graph = mission.graph
     return NetMpc(mission.mpc_config(**(mpc_overrides or {})), graph.adjacency, graph.pinned, ids,
                   response=response, response_kind=mission.estimator.kind)
+
+
+async def _offboard_loss_problem(sysid: int, vehicle: Any, hold: float) -> str | None:
+    """Why the vehicle may fly a stalled commander's last setpoint longer than the separation
+    filter allows for (its COM_OF_LOSS_T over ``hold``), or None. Unread: PX4's default is taken."""
+    try:
+        loss = await vehicle.action.get_param("COM_OF_LOSS_T")
+    except Exception as exc:  # a vehicle that does not answer parameter reads: PX4's default
+        log.warning("vehicle %d: COM_OF_LOSS_T unread (%s): taken as PX4's default %g s", sysid, exc,
+                    _PX4_OFFBOARD_LOSS)
+        loss = _PX4_OFFBOARD_LOSS
+    if loss > hold + 1e-6:
+        return (f"vehicle {sysid}: COM_OF_LOSS_T is {loss:g} s, longer than controller.hold_time "
+                f"({hold:g} s): a stalled commander's last setpoint would be flown longer than the "
+                f"separation filter allows for; set controller.hold_time: {loss:g} in the mission or "
+                "lower COM_OF_LOSS_T")
+    return None
 
 
 def takeoff_done(in_air: bool, mode: str, saw_takeoff: bool, height: float, altitude: float) -> bool:

@@ -88,9 +88,9 @@ async def test_radio_pulled_out_mid_flight_and_back(tmp_path):
     # 2 s without the radio in the hold: every vehicle's telemetry goes stale (1.5 s) and it is
     # dropped from the problem; the commander reopens the device, and each vehicle, still in the
     # OFFBOARD it was left in (COM_OF_LOSS_T 5 s, as set for a radio link), rejoins
-    from flightutil import until
+    from flightutil import quick, until
 
-    mission = load_mission(HEXAGON)
+    mission = quick(HEXAGON, controller={"hold_time": 5.0})  # (the separation filter counts it)
     pulled: dict[str, float] = {}
 
     async def pull(stub, runner) -> None:

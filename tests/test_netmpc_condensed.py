@@ -420,7 +420,7 @@ def test_prepared_scramble_tick_moves_the_daqp_model_solved_in_the_preparation(m
     # tolerance, in a fraction of the iterations
     from commander.netmpc import NetMpc, dense
 
-    cfg = MpcConfig(z_min=0.0, d_min=1.0)
+    cfg = MpcConfig(z_min=0.0, d_min=1.0, barrier_rate=0.0)  # (the QPs' solutions compared, unfiltered)
     start = HEXAGON[(np.arange(6) + 3) % 6]
     xr, ur = static_reference(HEXAGON, H)
     warm, fresh = (NetMpc(cfg, paper_graph(), np.ones(6)) for _ in range(2))

@@ -18,7 +18,7 @@ from test_stub_support import close_stub, open_stub
 from commander import dq
 from commander.control import ControlTick, Snapshots
 from commander.netmpc import MpcConfig, NetMpc
-from commander.netmpc.safety import SeparationFilter
+from commander.netmpc.safety import SeparationFilter, hold_rate
 from links.state import VehicleState, world_position_sigma
 from sim_stub import PROFILES
 from sim_stub import fit_response as fr
@@ -150,14 +150,15 @@ def test_netmpc_takes_position_sigma_and_caps_it() -> None:
     x_ref = np.repeat(goal[:, None], H + 1, axis=1)
     u_ref = np.zeros((n, H, 6))
     exact = mpc.tick(poses, x_ref, u_ref)
-    assert exact.ok and exact.u[0, 3] - exact.u[1, 3] > 0.1  # 5 cm out: closing at 2.5 * 0.05
+    rate = hold_rate(cfg.barrier_rate, TS, cfg.hold_time)  # (0.97 1/s: a command held 1 s)
+    assert exact.ok and exact.u[0, 3] - exact.u[1, 3] == pytest.approx(rate * 0.05, abs=1e-6)  # 5 cm out
     res = mpc.tick(poses, x_ref, u_ref, position_sigma=np.full((n, 3), 0.02))
     assert res.ok and res.u[0, 3] - res.u[1, 3] <= 1e-6  # inside d_min + 8.5 cm: no closer
     # the condensed QP's pair row too: |p_a - p_b| >= d_min + k sqrt(s_a^2 + s_b^2)
     assert mpc._last_problem.pairs[-1, 3] == pytest.approx(-(1.0 + round(3.0 * math.hypot(0.02, 0.02), 3)))
     far = dq.from_position_yaw(np.array([[0.0, 0.0, 10.0], [1.5, 0.0, 10.0]]), np.zeros(n))
     bad = mpc.tick(far, x_ref, u_ref, position_sigma=np.array([[5.0, 5.0, np.inf], [0.02, np.nan, 0.02]]))
-    assert bad.ok and bad.u[0, 3] - bad.u[1, 3] == pytest.approx(2.5 * (1.5 - 1.3), abs=1e-6)
+    assert bad.ok and bad.u[0, 3] - bad.u[1, 3] == pytest.approx(rate * (1.5 - 1.3), abs=1e-6)
     assert mpc._last_problem.pairs[-1, 3] == pytest.approx(-1.3)
     wrong = mpc.tick(poses, x_ref, u_ref, position_sigma=np.zeros((3, 3)))
     assert not wrong.ok and "position_sigma" in wrong.status

@@ -45,6 +45,11 @@ class MpcConfig:
     # separation safety filter on the first input (safety.py): pairs close in no faster than
     # barrier_rate (|p_a - p_b| - d_min) (1/s, < 1/ts); 0 turns it off
     barrier_rate: float = 2.5
+    # s: the longest a vehicle may fly one command unchanged, PX4's COM_OF_LOSS_T (its default),
+    # after which its offboard-loss failsafe holds: a stalled commander sends nothing, PX4 keeps
+    # flying the last setpoint. The filter keeps d_min with every command held that long
+    # (safety.py); 0 counts one tick only
+    hold_time: float = 1.0
     # the filter's pairs keep d_min + min(sigma_margin sigma_ab, sigma_margin_max) on the measured
     # poses, sigma_ab the standard deviation of the pair's measured separation from the
     # autopilots' reported position covariances (safety.py): d_min then holds on the true
@@ -75,6 +80,8 @@ class MpcConfig:
             raise ValueError("mode 'distributed' needs backend 'qp' (local RTI QPs)")
         if not 0 < self.solve_budget <= 1:
             raise ValueError(f"solve_budget must be in (0, 1] (a share of ts), got {self.solve_budget}")
+        if not 0 <= self.hold_time <= 10:
+            raise ValueError(f"hold_time must be in [0, 10] s (PX4's COM_OF_LOSS_T), got {self.hold_time}")
         if not (self.sigma_margin >= 0 and self.sigma_margin_max >= 0):
             raise ValueError(f"sigma_margin and sigma_margin_max must be >= 0, got {self.sigma_margin}, "
                              f"{self.sigma_margin_max}")

@@ -22,7 +22,7 @@ from .nlp import NlpBackend
 from .problem import layout_for, obstacle_slots
 from .qp import QpBackend
 from .response import SwarmResponse, TickResponse
-from .safety import SeparationFilter
+from .safety import SeparationFilter, hold_rate
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +146,8 @@ class NetMpc:
             if len(response) != n:
                 raise ValueError(f"response models for {len(response)} vehicles, want {n}")
             self.response = SwarmResponse(response, config.ts, config.horizon,
-                                          np.flatnonzero(np.array(config.u_max) > 0), response_kind)
+                                          np.flatnonzero(np.array(config.u_max) > 0), response_kind,
+                                          hold=config.hold_time)
             # the response state predicted from the commands sent, for ticks given none
             self._resp_x = self.response.rest()
             self._resp_d = np.zeros((n, 4))
@@ -586,9 +587,11 @@ class NetMpc:
 
     def _filter(self, m: int) -> SeparationFilter:
         cfg = self.cfg
-        reach = (cfg.d_min or 0.0) + 4.0 * float(np.linalg.norm(cfg.v_max)) * cfg.ts  # two ticks closing
+        # the farthest pair a row can bind: two vehicles at top speed closing at the rows' rate
+        rate = hold_rate(cfg.barrier_rate, cfg.ts, cfg.hold_time)
+        reach = (cfg.d_min or 0.0) + 2.0 * float(np.linalg.norm(cfg.v_max)) / rate
         return SeparationFilter(m, cfg.d_min, np.array(cfg.v_max), cfg.barrier_rate, reach, cfg.ts,
-                                cfg.sigma_margin, cfg.sigma_margin_max)
+                                cfg.sigma_margin, cfg.sigma_margin_max, cfg.hold_time)
 
     def _point_functions(self, m: int) -> tuple[Batched, Batched]:
         """The compiled hold point (model.hold_point) and positions for ``m`` active vehicles

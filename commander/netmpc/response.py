@@ -165,7 +165,9 @@ class SwarmResponse:
 
     def __init__(self, models: Sequence[Sequence[AxisModel]], ts: float, horizon: int,
                  free: Sequence[int], kind: str = "velocity_bias",
-                 target_weight: float = TARGET_WEIGHT) -> None:
+                 target_weight: float = TARGET_WEIGHT, hold: float = 0.0) -> None:
+        """``hold`` (s): how long a command may be flown unchanged (MpcConfig.hold_time), which
+        the separation filter's look-ahead covers too."""
         self.n, self.H, self.kind = len(models), horizon, kind
         self.free = np.asarray(free, int)
         cache: dict[AxisModel, AxisPrediction] = {}
@@ -191,11 +193,12 @@ class SwarmResponse:
             self.group[i] = keys[key]
         self.inverses = [self._inverse(g, target_weight) for g in self.maps]
         self._stage_models: dict[int, StageModel] = {}  # by group (stage_model)
-        # the separation filter's look-ahead (safety.py): K ticks, past the slowest dead time and
-        # fast lag of the translation axes, and each vehicle's displacement per unit command held
+        # the separation filter's look-ahead (safety.py): K ticks, past a command held for
+        # ``hold`` and then the slowest dead time and fast lag of the translation axes (the
+        # vehicle's own hold brakes it), and each vehicle's displacement per unit command held
         # over them, ts sum_{i<K} s_i with s_i = sum_{j<=i} g_j the step response's period means
         lag = max(m.delay + m.tau for row in models for m in row[:3])
-        self.lookahead = int(min(max(math.ceil(lag / ts) + 1, 1), horizon))
+        self.lookahead = int(min(max(math.ceil((lag + hold) / ts) + 1, 1), horizon))
         k = self.lookahead
         # (n, K, 3): after j ticks, ts sum_{i<j} s_i
         self.preview_gain = np.array([[ts * np.cumsum(np.cumsum(p.g[:k])) for p in row[:3]]

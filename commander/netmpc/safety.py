@@ -21,6 +21,14 @@ IEEE T-RO 2017). D is linear in the velocity for two motions, and both are held:
   M(w) = integral over the tick of exp(t [w]x), which bends off the straight line when the
   vehicle turns (8.5 cm per tick at 1 rad/s and 4 m/s); rows only for turning vehicles.
 
+A command may be flown for longer than one tick: a commander whose process is not scheduled,
+or whose link stalls, sends nothing, and PX4 keeps flying the last setpoint until COM_OF_LOSS_T
+(1 s by default) has passed, then holds. At barrier_rate 2.5 a pair closing as fast as the rows
+allow crosses d_min after 0.4 s of that; two vehicles 3.4 m apart closing at 6 m/s collide. So
+the straight rows ask the command held for ``hold`` s (MpcConfig.hold_time, PX4's COM_OF_LOSS_T)
+to keep h >= (1 - rate Ts)^(hold / Ts) h (``hold_rate``: 0.97 h per second of closing speed at
+the defaults, against 2.5 h): the line is straight, so its end and its start bound it.
+
 Obstacles (spheres [x, y, z, r]: vehicles outside the problem, on stale data or flown by a
 pilot) get the same condition for one moving vehicle, h = |p_a - c| - r:
 -u^T D_a >= -rate Ts max(h, 0) with u = (p_a - c) / |p_a - c|.
@@ -31,7 +39,7 @@ displacement is mostly the free response. The rows then look ahead K ticks, over
 command held moves each vehicle by D_j = F_j + S_j v after j ticks (F the free response's
 displacement, S the command's, per axis: SwarmResponse.preview), and ask h after every one of
 those ticks >= (1 - rate Ts)^j h (a pair that brakes and turns back is closest before the
-K-th tick):
+K-th tick; K covers the hold as well, then the vehicles' own braking):
 
     u^T (D_a,j - D_b,j) >= -(1 - (1 - rate Ts)^j) max(h - m, 0),   j = 1..K.
 
@@ -73,6 +81,14 @@ _WORKING_MARGIN = 0.5  # m/s: rows this close to their bound at the MPC's veloci
 _ROUNDS = 5  # solves with rows added before giving up (hover)
 
 
+def hold_rate(rate: float, ts: float, hold: float) -> float:
+    """1/s: the barrier rate a straight command needs so that flown unchanged for ``hold`` s
+    (at least one tick) it leaves h >= (1 - rate ts)^(hold / ts) h, the one-tick rows' decay
+    compounded: closing speed hold <= (1 - (1 - rate ts)^(hold / ts)) h."""
+    t = max(hold, ts)
+    return (1.0 - (1.0 - min(rate * ts, 1.0)) ** (t / ts)) / t
+
+
 def held_twist_displacement(w: np.ndarray, ts: float) -> np.ndarray:
     """M (n, 3, 3) with p(ts) - p(0) = M v for the twists (w, v) held over ts.
 
@@ -109,10 +125,12 @@ class SeparationFilter:
     vehicle's optimum is its own velocity, which the rows outside the set are then checked at."""
 
     def __init__(self, n: int, d_min: float | None, v_max: np.ndarray, rate: float, reach: float,
-                 ts: float, sigmas: float = 0.0, margin_max: float = 0.0) -> None:
+                 ts: float, sigmas: float = 0.0, margin_max: float = 0.0, hold: float = 0.0) -> None:
         """``d_min`` None: no pair rows (obstacles only). ``sigmas`` (k) and ``margin_max`` (m):
-        the pairs' margin for the position uncertainty (module docstring; 0: none)."""
+        the pairs' margin for the position uncertainty (module docstring; 0: none). ``hold`` (s):
+        how long a command may be flown unchanged (module docstring; up to one tick: one tick)."""
         self.n, self.d_min, self.rate, self.reach, self.ts = n, d_min, rate, reach, ts
+        self.straight_rate = hold_rate(rate, ts, hold)
         self.sigmas, self.margin_max = sigmas, margin_max
         self.vmax = np.broadcast_to(np.asarray(v_max, float), (n, 3)).copy()  # (plain arrays: faster ufuncs)
         self._vmin = -self.vmax
@@ -166,8 +184,9 @@ class SeparationFilter:
         spin_max = 0.0 if spin2 is None else math.sqrt(spin2.max())
         fastest = 2.0 * math.sqrt(speed2.max()) * (1.0 + 0.5 * ts * spin_max)
         obs = None if obstacles is None or not len(obstacles) else _obstacle_gaps(p, obstacles)
-        pairs_clear = not dist2.size or self.rate * (math.sqrt(dist2.min()) - self.d_min - widest) >= fastest
-        if pairs_clear and (obs is None or self.rate * float(obs[0].min()) >= 0.5 * fastest):
+        rate = self.straight_rate  # (<= self.rate, the one-tick screws')
+        pairs_clear = not dist2.size or rate * (math.sqrt(dist2.min()) - self.d_min - widest) >= fastest
+        if pairs_clear and (obs is None or rate * float(obs[0].min()) >= 0.5 * fastest):
             return v0
         spin = np.zeros(n) if w is None else np.sqrt(spin2)  # |w| per vehicle
         bend = 0.5 * ts * spin * np.sqrt(speed2)
@@ -175,20 +194,24 @@ class SeparationFilter:
         a, b = self._a[near], self._b[near]
         dist = np.sqrt(dist2[near])
         unit = d[near] / np.maximum(dist, 1e-9)[:, None]
-        bound = self.rate * np.maximum(dist - self.d_min - self.margins(unit, a, b, sigma), 0.0) \
-            if self.d_min is not None else dist
+        h = np.maximum(dist - self.d_min - self.margins(unit, a, b, sigma), 0.0) if self.d_min is not None \
+            else dist
+        bound, turn_bound = rate * h, self.rate * h  # straight over the hold, screws over one tick
         closing = np.vecdot(unit, v0[b] - v0[a])  # -u^T (v_a - v_b), straight
         # obstacle rows: one vehicle each (its partner column: itself, coefficient 0); those any
         # velocity in the box could violate (the solution's, not only the MPC's, must be checked)
         zero = np.zeros((0, 3))
         oa, ounit, obound = np.zeros(0, int), zero, np.zeros(0)
+        oh = obound
         if obs is not None:
             gap, towards = obs
-            oi, oo = np.nonzero(self.rate * gap < self._top_speed * (1.0 + 0.5 * ts * spin_max))
+            oi, oo = np.nonzero(rate * gap < self._top_speed * (1.0 + 0.5 * ts * spin_max))
             oa, ounit = oi, towards[oi, oo]
-            obound = self.rate * np.maximum(gap[oi, oo], 0.0)
+            oh = np.maximum(gap[oi, oo], 0.0)
+            obound = rate * oh
         oclosing = -np.vecdot(ounit, v0[oa])
-        if np.all(closing + bend[a] + bend[b] <= bound) and np.all(oclosing + bend[oa] <= obound):
+        if (np.all(closing <= bound) and np.all(closing + bend[a] + bend[b] <= turn_bound)
+                and np.all(oclosing <= obound) and np.all(oclosing + bend[oa] <= self.rate * oh)):
             return v0  # both motions safe as they are (steady state)
         # straight rows: coefficients on (v_a, v_b) of the closing speed -u^T (D_a - D_b) / ts
         ca, cb = np.concatenate([-unit, -ounit]), np.concatenate([unit, np.zeros_like(ounit)])
@@ -204,7 +227,7 @@ class SeparationFilter:
             ca, cb = np.concatenate([ca, -ua, -uo]), np.concatenate([cb, ub, np.zeros_like(uo)])
             ra = np.concatenate([ra, a[turn], oa[oturn]])
             rb = np.concatenate([rb, b[turn], oa[oturn]])
-            lim = np.concatenate([lim, bound[turn], obound[oturn]])
+            lim = np.concatenate([lim, turn_bound[turn], self.rate * oh[oturn]])
 
         return self._solve(v0, ca, cb, ra, rb, lim)
 
