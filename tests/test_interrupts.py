@@ -156,6 +156,48 @@ def test_sigterm_during_take_off(tmp_path, action):
     assert details[-1].endswith("-> done: interrupted by the operator")
 
 
+# ------------------------------------------------------------------ Ctrl-C while adopting
+def test_ctrl_c_while_adopting_lands_the_swarm_it_took_back(tmp_path):
+    """The commander is SIGKILLed in the mission; PX4 holds every vehicle. `swarm fly --adopt`
+    takes them back into OFFBOARD and is interrupted (Ctrl-C) while its Net-MPC warms up: the
+    interrupt's action (land) is taken as in any flight, every vehicle ends landed and
+    disarmed, the mission is never resumed, and the exit is 130 naming the interrupt."""
+    mission = _mission(tmp_path)
+    with Sim(4) as sim:
+        gcs = sim.gcs
+        first = _fly(sim, mission, tmp_path)
+        try:
+            wait_log_event(tmp_path / "logs", "phase form", 120.0)
+            time.sleep(2.0)
+            first.send_signal(signal.SIGKILL)
+            first.wait(10)
+        finally:
+            if first.poll() is None:
+                first.kill()
+        gcs.wait(gcs.all(4, lambda v: v.mode == "AUTO.LOITER"), 3.0, "PX4's offboard-loss hold")
+        with open(tmp_path / "adopt.out", "w") as out:
+            adopt = subprocess.Popen(cli("fly", str(mission), *sim.urls, "--log-dir", str(tmp_path / "logs"),
+                                         "--adopt", "--no-console"), cwd=ROOT, stdout=out,
+                                     stderr=subprocess.STDOUT)
+        try:
+            gcs.wait(gcs.all(4, lambda v: v.mode == "OFFBOARD"), 20.0, "every vehicle back in OFFBOARD")
+            adopt.send_signal(signal.SIGINT)
+            t_int = time.monotonic()
+        finally:
+            code = _finish(adopt, 90)
+        gcs.wait(gcs.all(4, lambda v: v.down), 5.0, "every vehicle landed and disarmed")
+        after = {m for t, _, m, _, _, _ in gcs.history if t > t_int}
+    out = (tmp_path / "adopt.out").read_text()
+    assert code == 130 and "interrupted" in out and "Traceback" not in out, out[-2000:]
+    assert "AUTO.TAKEOFF" not in after, after
+    (log,) = [p for p in (tmp_path / "logs").glob("*/flight.jsonl")
+              if any("adopting" in e["detail"] for e in read_flight_log(p).events)]
+    details = [e["detail"] for e in read_flight_log(log).events]
+    assert not any("-> mission" in d for d in details), details
+    assert any("-> land: interrupted by the operator" in d for d in details), details
+    assert details[-1].endswith("-> done: interrupted by the operator"), details[-1]
+
+
 # ------------------------------------------------------------------ the dashboard's browser goes away
 def _free_tcp_port() -> int:
     s = socket.socket()
