@@ -39,7 +39,8 @@ from commander.netmpc import NetMpc
 from commander.netmpc.response import estimator_state
 from commander.output import configure_attitude, flown_input, hover_report, send_setpoint
 from commander.staggered import land_staggered, rtl_layered
-from links.state import PILOT_MODES, world_position_sigma, world_states
+from commander.supervision import HANDBACK, PX4_OFFBOARD_LOSS, SolverWatch, Supervisor, VehicleTrack
+from links.state import world_position_sigma, world_states
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -67,17 +68,7 @@ _WAKE_EARLY = 0.002  # s
 # Take-off counts as done this close below the altitude asked, when PX4 gives no mode change
 # (its own take-off stops near, not at, the altitude: 1.8-3.0 m for 2.5 m seen on v1.16 SIH).
 _TAKEOFF_TOLERANCE = 0.5  # m
-# A vehicle outside the problem is a sphere whose radius grows with the age of its last pose
-# (MissionRunner._obstacles).
-_PX4_OFFBOARD_LOSS = 1.0  # s, PX4's COM_OF_LOSS_T default
-_OBSTACLE_BRAKE = 1.0  # m/s^2
-_OBSTACLE_DRIFT = 0.05  # m/s
-_OBSTACLE_DRIFT_MAX = 0.5  # m, a position hold's wander
-# s on PX4's velocity hold before a mode command, in attitude mode: its velocity loop has taken the
-# vehicle over from the commander's attitude setpoints (a few of its ~0.3 s lags) before AUTO.*
-_HANDBACK = 0.3
 _HOVER_LOG_TICKS = 50  # attitude mode: the hover thrust estimates go into the log every 50 ticks
-_OBSTACLE_GROWTH_MAX = 10.0  # m
 
 
 @dataclass
@@ -120,26 +111,6 @@ class MissionAbort(Exception):
 # A later request replaces an earlier one only if it is more cautious: a land asked while an
 # RTL is under way wins, a hold asked during a land does not.
 SEVERITY = {"hold": 0, "rtl": 1, "land": 2}
-
-
-@dataclass
-class VehicleTrack:
-    """The runner's view of one vehicle beyond its telemetry."""
-
-    sysid: int
-    in_problem: bool = True  # fed to the Net-MPC
-    excluded: str = ""  # why the vehicle left the mission ("" = still in it)
-    taken: str = ""  # the mode a pilot or PX4 took it into: never commanded again ("" = ours)
-    link_lost: bool = False
-    reentering: bool = False
-    saw_takeoff: bool = False  # PX4 showed AUTO.TAKEOFF after our NAV_TAKEOFF
-    error: float | None = None
-    slot: np.ndarray | None = None
-
-    @property
-    def ours(self) -> bool:
-        """The commander may command it (no pilot or PX4 failsafe has it)."""
-        return not self.taken
 
 
 @dataclass
@@ -243,12 +214,11 @@ class MissionRunner:
         )
         for v in self.vehicles.values():
             v.telemetry.lost_after = self.fs.lost_timeout
+        self.supervisor = Supervisor(mission, self.vehicles, self.tracks, self.setpoint_ttl, self.event)
+        self.solver_watch = SolverWatch(mission, self.control, self.event, self.request)
         self.ticks = 0
         self._tick_times: list[float] = []  # s, each mission tick's wall time (the summary's spread)
         self._latency_max = 0.0
-        self.solver_failures = 0
-        self._consecutive_failures = 0
-        self._consecutive_misses = 0
         self._t0: float | None = None
         self._mission_t0: float | None = None
         self._planned: tuple[float, np.ndarray, np.ndarray] | None = None  # next tick (t, x_ref, u_ref)
@@ -336,9 +306,11 @@ class MissionRunner:
             if vehicle not in self.vehicles:
                 raise LookupError(f"unknown vehicle {vehicle}")
         if name == "rejoin":
-            return await self._rejoin(vehicle)
+            if self.state != State.MISSION:
+                return False, f"no mission phase to rejoin (state {self.state.value})"
+            return await self.supervisor.rejoin(vehicle)
         if name == "land":
-            self._exclude(vehicle, "operator: land")
+            self.supervisor.exclude(vehicle, "operator: land")
             try:
                 await self.vehicles[vehicle].action.land()
             except Exception as exc:
@@ -476,7 +448,7 @@ class MissionRunner:
             reason=self.reason,
             ticks=self.ticks,
             deadline_misses=self.control.deadline_misses - self._misses_before_mission,
-            solver_failures=self.solver_failures,
+            solver_failures=self.solver_watch.failures,
             flight_log=str(self.flight_log_path),
             tlog=self.tlog_path,
             events=list(self.events),
@@ -487,9 +459,6 @@ class MissionRunner:
             if self._tick_times else None,  # type: ignore[arg-type]
             latency_ms=self._latency_max * 1e3 if self._tick_times else None,
         )
-
-    def _active(self) -> list[int]:
-        return [s for s in self.ids if not self.tracks[s].excluded]
 
     def _preflight_problem(self, sysid: int) -> str | None:
         tel = self.vehicles[sysid].telemetry
@@ -640,7 +609,7 @@ class MissionRunner:
     async def _wait_all(self, pred: Callable[[int], bool], timeout: float, what: str) -> None:
         deadline = time.monotonic() + timeout
         while True:
-            pending = [s for s in self._active() if not pred(s)]
+            pending = [s for s in self.supervisor.active() if not pred(s)]
             if not pending:
                 return
             self._check_request()
@@ -704,7 +673,7 @@ class MissionRunner:
                     next_tick = time.monotonic()
         finally:
             self._misses_before_mission = self.control.deadline_misses
-            self._consecutive_misses = 0
+            self.solver_watch.consecutive_misses = 0
             self._planned = None
 
     def _resumed_t(self) -> float:
@@ -732,7 +701,7 @@ class MissionRunner:
                     await self._tick(launch, next_tick)
                     if self._request is not None:
                         return
-                    if not self._active():
+                    if not self.supervisor.active():
                         self.request("land", "no vehicle left in the mission")
                         return
                     now = time.monotonic()
@@ -771,7 +740,8 @@ class MissionRunner:
         poses had come, relative to ``due``, less _FRESH_LEAD, so the next tick is due just
         before the same telemetry comes again (0 on a timeout: telemetry missing is the
         failsafes' business, not the schedule's)."""
-        states = [self.vehicles[s].telemetry.state for s in self._active() if self.tracks[s].in_problem]
+        states = [self.vehicles[s].telemetry.state for s in self.supervisor.active()
+                  if self.tracks[s].in_problem]
         half = (len(states) + 1) // 2
         loop = asyncio.get_running_loop()
         now = time.monotonic()
@@ -822,126 +792,11 @@ class MissionRunner:
         return Snapshots(ids, *world_states(states), sigma=world_position_sigma(states))
 
     def _supervise(self) -> None:
-        """Per-vehicle failsafes before a tick: lost links, stale data, a mode we did not command,
-        geofence, battery. Each acts on its own vehicle (``_vehicle_action``); the mission ends
-        only when no vehicle is left in it."""
-        lim = self.mission.limits
-        for sysid in self._active():
-            v, tr = self.vehicles[sysid], self.tracks[sysid]
-            tel = v.telemetry
-            lost = tel.age("heartbeat") > self.fs.lost_timeout
-            if lost and not tr.link_lost:
-                tr.link_lost = True
-                self.event("failsafe", "link lost", sysid, logging.WARNING)
-                if self._vehicle_action(sysid, "vehicle_lost", "link lost"):
-                    continue
-            elif not lost and tr.link_lost:
-                tr.link_lost = False
-                self.event("rejoin", "link back", sysid)
-            if not lost and tel.mode not in ("OFFBOARD", "UNKNOWN") and not tel.mode.startswith("UNKNOWN("):
-                # we left it in OFFBOARD: a pilot or PX4 (offboard loss, a failsafe) took it
-                self._taken(sysid, tel.mode)
-                continue
-            stale = tel.age("local_position") > self.fs.telemetry_timeout + self.fs.predict_time
-            if tr.in_problem and stale:
-                tr.in_problem = False
-                self.event("vehicle_dropped", "telemetry stale: dropped from the problem", sysid,
-                           logging.WARNING)
-                if self._vehicle_action(sysid, "stale_telemetry", "telemetry stale"):
-                    continue
-            elif not tr.in_problem and not stale and not tr.link_lost and tel.mode == "OFFBOARD":
-                tr.in_problem = True  # still in the OFFBOARD we left it in: ours again
-                self.event("rejoin", "telemetry fresh again: back in the problem", sysid)
-            p = tel.position_enu
-            if p is not None and lim.geofence is not None and not bool(lim.inside(np.asarray(p))):
-                self.event("failsafe", f"outside the geofence at {np.round(p, 2).tolist()}", sysid,
-                           logging.ERROR)
-                self._vehicle_action(sysid, "geofence", "left the geofence")
-                continue
-            bat = tel.battery
-            if math.isfinite(bat) and bat * 100 < self.fs.low_battery_percent:
-                self.event("failsafe", f"battery low ({bat:.0%})", sysid, logging.ERROR)
-                self._vehicle_action(sysid, "low_battery", f"battery low ({bat:.0%})")
-        if self.state == State.MISSION and not self._active():
+        """The per-vehicle failsafes (Supervisor.check); the mission ends only when no vehicle is
+        left in it."""
+        self.supervisor.check()
+        if self.state == State.MISSION and not self.supervisor.active():
             self.request("land", "no vehicle left in the mission")
-
-    def _taken(self, sysid: int, mode: str) -> None:
-        """``sysid`` is in a mode the commander did not command. A pilot's mode: never commanded
-        again. PX4's own (a failsafe's hold, RTL, land): the mission's ``offboard_lost`` action,
-        if any, then the same."""
-        tr = self.tracks[sysid]
-        self.event("failsafe", f"left OFFBOARD (now {mode}): "
-                   + ("a pilot has it" if mode in PILOT_MODES else "PX4 has it"), sysid, logging.WARNING)
-        why = f"left OFFBOARD for {mode}"
-        if mode not in PILOT_MODES and self._vehicle_action(sysid, "offboard_lost", why):
-            tr.taken = mode  # (after the action: it was the operator's, written in the mission)
-            return
-        self._exclude(sysid, why)
-        tr.taken = mode
-
-    async def _rejoin(self, sysid: int) -> tuple[bool, str]:
-        """The operator takes a vehicle back: OFFBOARD from wherever it is, then the problem."""
-        tr, v = self.tracks[sysid], self.vehicles[sysid]
-        if self.state != State.MISSION:
-            return False, f"no mission phase to rejoin (state {self.state.value})"
-        if not v.telemetry.connected or not v.telemetry.in_air:
-            return False, f"vehicle {sysid} is not connected and in the air"
-        if tr.reentering:
-            return False, f"vehicle {sysid} is re-entering already"
-        tr.reentering = True
-        try:
-            self.event("rejoin", f"operator: re-entering OFFBOARD from {v.telemetry.mode}", sysid)
-            v.offboard.hold_velocity()
-            await v.offboard.start(prestream=1.0)
-        except Exception as exc:
-            self.event("failsafe", f"could not re-enter OFFBOARD: {exc}", sysid, logging.WARNING)
-            return False, f"vehicle {sysid} could not re-enter OFFBOARD: {exc}"
-        finally:
-            tr.reentering = False
-        tr.taken = tr.excluded = ""
-        tr.link_lost = False
-        tr.in_problem = True
-        self.event("rejoin", "back in the problem", sysid)
-        return True, f"vehicle {sysid} back in the mission"
-
-    def _exclude(self, sysid: int, why: str) -> None:
-        tr = self.tracks[sysid]
-        if not tr.excluded:
-            tr.excluded = why
-            tr.in_problem = False
-            self.event("vehicle_dropped", f"left the mission: {why}", sysid, logging.WARNING)
-
-    def _vehicle_action(self, sysid: int, event: str, why: str) -> bool:
-        """The mission's action for ``event`` on this one vehicle. ``drop`` keeps it flying
-        where it is (in the problem again once its data is fresh); hold, land and rtl take it out
-        of the mission and are sent until its mode shows them. Returns whether it left."""
-        action = self.fs.actions.get(event, "drop")
-        if action == "drop":
-            return False
-        self._exclude(sysid, f"{why}: {action}")
-        v = self.vehicles[sysid]
-        v.offboard.hold_velocity()  # (attitude mode: PX4's velocity loop, not the last attitude)
-        want = {"hold": ("AUTO.LOITER",), "land": ("AUTO.LAND",), "rtl": ("AUTO.RTL", "AUTO.LAND")}[action]
-
-        async def run() -> None:
-            if self.mission.attitude is not None:
-                await asyncio.sleep(_HANDBACK)
-            deadline = time.monotonic() + 30.0
-            while time.monotonic() < deadline and v.telemetry.mode not in PILOT_MODES:
-                tel = v.telemetry
-                if tel.mode in want or (tel.connected and not tel.armed):
-                    return
-                try:
-                    await {"hold": v.action.hold, "land": v.action.land, "rtl": v.action.rtl}[action]()
-                except Exception as exc:
-                    self.event("failsafe", f"{action} not taken yet: {exc}", sysid, logging.WARNING)
-                await asyncio.sleep(0.5)
-            if v.telemetry.mode not in (*want, *PILOT_MODES):
-                self.event("failsafe", f"{action} never took effect", sysid, logging.ERROR)
-
-        self.event("failsafe", f"{why}: {action} for this vehicle", sysid, logging.WARNING)
-        asyncio.get_running_loop().create_task(run())
-        return True
 
     def _launch(self) -> Launch:
         """A tick's start, synchronous (it may run inside a telemetry callback): the reference,
@@ -963,7 +818,7 @@ class MissionRunner:
             lat.extend(self._send(setpoints, snapshots, tick_start))
 
         return Launch(t, x_ref, u_ref, tick_start, snapshots,
-                      self.control.submit(snapshots, x_ref, u_ref, t, act, self._obstacles(),
+                      self.control.submit(snapshots, x_ref, u_ref, t, act, self.supervisor.obstacles(),
                                           self._estimate(snapshots)), lat)
 
     def _estimate(self, snapshots: Snapshots) -> tuple[np.ndarray, np.ndarray] | None:
@@ -979,34 +834,6 @@ class MissionRunner:
         self._estimated_at = now
         self.estimator.update(self._u_sent, y, snaps.age, dt)
         return estimator_state(self.estimator)
-
-    def _obstacles(self) -> np.ndarray | None:
-        """Vehicles outside the problem that may still fly, as spheres for the others to keep out
-        of: ``d_min`` around the last known position, grown by how far the vehicle may have gone
-        since. The model: PX4 flies its last setpoint until the stream's hold or its own
-        offboard-loss hold (at most ``setpoint_ttl`` + COM_OF_LOSS_T), then brakes at
-        _OBSTACLE_BRAKE, and then holds to within _OBSTACLE_DRIFT_MAX, reached at
-        _OBSTACLE_DRIFT. Fresh telemetry (a pilot flying it) keeps the sphere on the vehicle.
-        None when there are none."""
-        d_min = self.mission.limits.d_min
-        if d_min is None:
-            return None
-        rows = []
-        for s in self.ids:
-            tr, tel = self.tracks[s], self.vehicles[s].telemetry
-            if tr.in_problem and not tr.excluded:
-                continue
-            p = tel.position_enu
-            if p is None or (tel.landed_state == "ON_GROUND" and not tel.armed):
-                continue
-            age = min(tel.age("local_position"), 1e3)
-            v = tel.velocity_enu
-            speed = float(np.linalg.norm(v)) if v is not None and np.all(np.isfinite(v)) else 0.0
-            coast = min(age, self.setpoint_ttl + _PX4_OFFBOARD_LOSS)
-            grow = speed * coast + speed * speed / (2 * _OBSTACLE_BRAKE) + min(_OBSTACLE_DRIFT * age,
-                                                                                _OBSTACLE_DRIFT_MAX)
-            rows.append((*(float(c) for c in p), d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
-        return np.array(rows) if rows else None
 
     def _send(self, setpoints: dict, snapshots: Snapshots, tick_start: float) -> list[float]:
         """Stream the setpoints; returns their telemetry-to-setpoint latencies (the age of the pose
@@ -1040,29 +867,7 @@ class MissionRunner:
             self._tick_times.append(out.wall_time)
             if lat:
                 self._latency_max = max(self._latency_max, max(lat))
-        down = self.control.down_since
-        if down is not None and counted and time.monotonic() - down > self.fs.solver_restart_timeout:
-            self.request(self.fs.actions.get("solver_failure", "hold"),
-                         f"no Net-MPC solver for {time.monotonic() - down:.0f} s")
-        if out.deadline_miss and counted:
-            self._consecutive_misses += 1
-            self.event("deadline_miss",
-                       f"Net-MPC missed its deadline ({self.control.deadline_misses} so far)",
-                       level=logging.WARNING)
-            if self._consecutive_misses >= self.fs.max_deadline_misses:
-                self.request(self.fs.actions.get("deadline_miss", "hold"),
-                             f"{self._consecutive_misses} consecutive deadline misses")
-        elif not out.deadline_miss:
-            self._consecutive_misses = 0
-        if res is not None and not res.ok:
-            self.solver_failures += 1
-            self._consecutive_failures += 1
-            self.event("solver_failure", f"Net-MPC failed: {res.status}", level=logging.WARNING)
-            if self._consecutive_failures >= self.fs.max_solver_failures:
-                self.request(self.fs.actions.get("solver_failure", "hold"),
-                             f"{self._consecutive_failures} consecutive solver failures")
-        elif res is not None:
-            self._consecutive_failures = 0
+        self.solver_watch.check(out, counted)
         desired = x_ref[:, 0]
         errs = np.linalg.norm(dq.translation(out.poses) - dq.translation(desired), axis=-1)
         for i, sysid in enumerate(self.ids):
@@ -1154,7 +959,7 @@ class MissionRunner:
         for s in ids:  # every vehicle through a velocity hold first (attitude mode: no last attitude)
             self.vehicles[s].offboard.hold_velocity()
         if self.mission.attitude is not None:
-            await asyncio.sleep(_HANDBACK)
+            await asyncio.sleep(HANDBACK)
         vehicles = {s: self.vehicles[s] for s in ids}
         d_min = self.mission.limits.d_min or 1.0
         if action == "hold":
@@ -1231,8 +1036,8 @@ async def _offboard_loss_problem(sysid: int, vehicle: Any, hold: float) -> str |
         loss = await vehicle.action.get_param("COM_OF_LOSS_T")
     except Exception as exc:  # a vehicle that does not answer parameter reads: PX4's default
         log.warning("vehicle %d: COM_OF_LOSS_T unread (%s): taken as PX4's default %g s", sysid, exc,
-                    _PX4_OFFBOARD_LOSS)
-        loss = _PX4_OFFBOARD_LOSS
+                    PX4_OFFBOARD_LOSS)
+        loss = PX4_OFFBOARD_LOSS
     if loss > hold + 1e-6:
         return (f"vehicle {sysid}: COM_OF_LOSS_T is {loss:g} s, longer than controller.hold_time "
                 f"({hold:g} s): a stalled commander's last setpoint would be flown longer than the "

@@ -32,7 +32,7 @@ class Telemetry:
 
 def runner(tels: list[Telemetry], ts: float = 0.2) -> SimpleNamespace:
     ids = list(range(1, len(tels) + 1))
-    return SimpleNamespace(ts=ts, _active=lambda: ids,
+    return SimpleNamespace(ts=ts, supervisor=SimpleNamespace(active=lambda: ids),
                            vehicles={i: SimpleNamespace(telemetry=t) for i, t in zip(ids, tels)},
                            tracks={i: SimpleNamespace(in_problem=True) for i in ids})
 
