@@ -24,6 +24,8 @@ import logging
 import time
 from typing import Any
 
+from commander.ending import Ending
+
 log = logging.getLogger(__name__)
 
 INTERRUPTED = "interrupted by the operator"
@@ -32,7 +34,7 @@ HANDOVER_WAIT = 5.0  # s for every vehicle to show PX4's LAND (or disarmed) befo
 
 class Interrupts:
     """The count of Ctrl-C / SIGTERM for one flight, and what each does to ``runner`` (a
-    MissionRunner: its requests, its vehicles of ours that may fly, its flight task)."""
+    MissionRunner: its requests, its end actions, its flight task)."""
 
     def __init__(self, runner: Any) -> None:
         self.runner = runner
@@ -49,7 +51,7 @@ class Interrupts:
             return
         if self.count == 2:
             r.request(action, INTERRUPTED)  # (logged: already under way; during a hold, a land)
-            flying = r._ours_flying()
+            flying = r.ending.ours_flying()
             r.event("interrupt", f"second interrupt: the {r.state.value} goes on"
                     + (f" (vehicles {flying} in the air)" if flying else "")
                     + "; a third hands every vehicle to PX4's LAND and exits", level=logging.WARNING)
@@ -65,17 +67,17 @@ class Interrupts:
             r._body.cancel()
 
 
-async def hand_over(runner: Any) -> list[int]:
+async def hand_over(ending: Ending) -> list[int]:
     """LAND to every vehicle of ours that may fly, disarm to the rest that are armed; returns the
     vehicles sent LAND once each shows AUTO.LAND or disarmed (or HANDOVER_WAIT has passed)."""
-    ours = runner._ours_flying()
-    flying = [s for s in ours if runner._took_off or runner.vehicles[s].telemetry.in_air]
+    ours = ending.ours_flying()
+    flying = [s for s in ours if ending.took_off or ending.vehicles[s].telemetry.in_air]
     grounded = [s for s in ours if s not in flying]
-    await asyncio.gather(*(runner._command(s, "land") for s in flying),
-                         *(runner._command(s, "disarm") for s in grounded))
+    await asyncio.gather(*(ending.command(s, "land") for s in flying),
+                         *(ending.command(s, "disarm") for s in grounded))
 
     def settled(sysid: int) -> bool:
-        tel = runner.vehicles[sysid].telemetry
+        tel = ending.vehicles[sysid].telemetry
         return not tel.armed or (sysid in flying and tel.mode == "AUTO.LAND")
 
     deadline = time.monotonic() + HANDOVER_WAIT
@@ -83,6 +85,6 @@ async def hand_over(runner: Any) -> list[int]:
         await asyncio.sleep(0.05)
     left = [s for s in ours if not settled(s)]
     if left:
-        runner.event("interrupt", f"vehicles {left} showed neither AUTO.LAND nor disarmed within "
+        ending.event("interrupt", f"vehicles {left} showed neither AUTO.LAND nor disarmed within "
                      f"{HANDOVER_WAIT:g} s", level=logging.ERROR)
     return flying

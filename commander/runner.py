@@ -31,6 +31,7 @@ import numpy as np
 from commander import dq
 from commander.adoption import Resume, take_back
 from commander.control import ControlTick, Snapshots, StalePolicy, Submitted
+from commander.ending import Ending
 from commander.estimation import SwarmEstimator
 from commander.flightlog import FlightLogWriter
 from commander.interrupts import INTERRUPTED, Interrupts, hand_over
@@ -38,8 +39,7 @@ from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.netmpc.response import estimator_state
 from commander.output import configure_attitude, flown_input, hover_report, send_setpoint
-from commander.staggered import land_staggered, rtl_layered
-from commander.supervision import HANDBACK, PX4_OFFBOARD_LOSS, SolverWatch, Supervisor, VehicleTrack
+from commander.supervision import PX4_OFFBOARD_LOSS, SolverWatch, Supervisor, VehicleTrack
 from links.state import world_position_sigma, world_states
 
 log = logging.getLogger(__name__)
@@ -216,6 +216,8 @@ class MissionRunner:
             v.telemetry.lost_after = self.fs.lost_timeout
         self.supervisor = Supervisor(mission, self.vehicles, self.tracks, self.setpoint_ttl, self.event)
         self.solver_watch = SolverWatch(mission, self.control, self.event, self.request)
+        # (adopted in the air: an end action means flying from the start)
+        self.ending = Ending(mission, self.vehicles, self.tracks, self.event, took_off=resume is not None)
         self.ticks = 0
         self._tick_times: list[float] = []  # s, each mission tick's wall time (the summary's spread)
         self._latency_max = 0.0
@@ -227,9 +229,6 @@ class MissionRunner:
             self._start.set()
         self._request: tuple[str, str] | None = None  # (action, reason) asked by failsafe/operator
         self._requested = asyncio.Event()  # set with every request: waits end on it
-        self._armed_at: dict[int, float] = {}  # when each accepted our ARM (monotonic s)
-        # NAV_TAKEOFF was sent (or the swarm was adopted in the air): from here an end action means flying
-        self._took_off = resume is not None
         self._interrupts = Interrupts(self)
         self._body: asyncio.Future | None = None  # the flight's own task (run); a third interrupt cancels it
         self._ended_by = ""  # the request (failsafe, operator, interrupt) that ended the mission
@@ -298,7 +297,7 @@ class MissionRunner:
                 self._start.set()
             self.request(action, f"operator: {name}")
             if self.state in (State.HOLD, State.LAND, State.RTL):
-                await self._end_all(action)
+                await self.ending.end_all(action)
             return True, f"{action} for all vehicles"
         if name in ("land", "rejoin"):
             if vehicle is None:
@@ -383,7 +382,7 @@ class MissionRunner:
         except asyncio.CancelledError:
             if not self.handed_over:
                 raise
-        landing = await hand_over(self)
+        landing = await hand_over(self.ending)
         self.reason = f"{INTERRUPTED} three times: vehicles {landing} left landing under PX4's LAND"
         self._ended_by = INTERRUPTED
         self.transition(State.DONE, self.reason)
@@ -414,10 +413,10 @@ class MissionRunner:
                 self._ended_by = self.reason
             else:
                 self.reason = "mission complete"
-            if self._took_off:
+            if self.ending.took_off:
                 await self._finish(end)
             else:
-                await self._disarm_all()
+                await self.ending.disarm_all()
             self.transition(State.DONE, self.reason)
         except MissionAbort as exc:
             self.reason = str(exc)
@@ -558,35 +557,10 @@ class MissionRunner:
 
         async def arm(v: Any) -> None:
             await v.action.arm()
-            self._armed_at[v.sysid] = time.monotonic()
+            self.ending.armed_at[v.sysid] = time.monotonic()
 
         await self._on_all(arm, "to arm")
-        self._check_request()  # asked while arming: _disarm_all follows
-
-    async def _disarm_all(self) -> None:
-        """The flight ends before take-off: every vehicle of ours that was sent ARM (its HEARTBEAT
-        may not say so yet) or shows armed is disarmed."""
-        armed = [s for s in self.ids if self.tracks[s].ours and self._maybe_flying(s)]
-
-        async def one(sysid: int) -> None:
-            try:
-                await self.vehicles[sysid].action.disarm()
-            except Exception as exc:
-                self.event("failsafe", f"disarm refused: {exc}", sysid, logging.ERROR)
-
-        await asyncio.gather(*(one(s) for s in armed))
-        if armed:
-            await self._wait_disarmed(armed, 10.0)
-
-    async def _wait_disarmed(self, ids: list[int], timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if not any(self.vehicles[s].telemetry.armed for s in ids):
-                self.event("landed", "all vehicles disarmed on the ground")
-                return
-            await asyncio.sleep(0.1)
-        self.event("landed", f"vehicles {[s for s in ids if self.vehicles[s].telemetry.armed]} still armed",
-                   level=logging.ERROR)
+        self._check_request()  # asked while arming: Ending.disarm_all follows
 
     async def _takeoff(self) -> None:
         """PX4's take-off, done when PX4 says so: it leaves AUTO.TAKEOFF (for AUTO.LOITER) once
@@ -596,7 +570,7 @@ class MissionRunner:
         vehicle that stays below half of it is still caught."""
         self.transition(State.TAKEOFF)
         alt = self.mission.flight.takeoff_altitude
-        self._took_off = True
+        self.ending.took_off = True
         await self._on_all(lambda v: v.action.takeoff(alt), "to take off")
 
         def up(sysid: int) -> bool:
@@ -922,7 +896,7 @@ class MissionRunner:
     async def _finish(self, action: str) -> None:
         state = {"land": State.LAND, "rtl": State.RTL, "hold": State.HOLD}[action]
         self.transition(state, self.reason)
-        await self._end_all(action)
+        await self.ending.end_all(action)
         if action == "hold":
             # hold until the operator decides (dashboard / interrupt), then land
             deadline = time.monotonic() + self.hold_timeout
@@ -932,84 +906,14 @@ class MissionRunner:
                 await asyncio.wait_for(self._requested.wait(), max(deadline - time.monotonic(), 0.0))
             action = self._request[0] if self._request and self._request[0] != "hold" else "land"
             self.transition({"land": State.LAND, "rtl": State.RTL}[action], "after hold")
-            await self._end_all(action)
-        await self._wait_landed()
-
-    def _maybe_flying(self, sysid: int) -> bool:
-        """Armed or in the air, or accepted our ARM with no HEARTBEAT since to say otherwise
-        (PX4 sends one a second: an interrupt right after the ARM must not miss the vehicle)."""
-        tel = self.vehicles[sysid].telemetry
-        if tel.armed or tel.in_air:
-            return True
-        at = self._armed_at.get(sysid)
-        return at is not None and time.monotonic() - tel.age("heartbeat") <= at
-
-    def _ours_flying(self) -> list[int]:
-        """Vehicles the commander may command that may be flying and can hear it."""
-        return [s for s in self.ids if self.tracks[s].ours and self.vehicles[s].telemetry.connected
-                and self._maybe_flying(s)]
-
-    async def _end_all(self, action: str) -> None:
-        """The swarm-wide end: hold at once (each stops where it is); land and RTL staggered so
-        that the vehicles keep ``d_min`` apart (commander.staggered). Never a vehicle a pilot or
-        PX4 has taken."""
-        ids = self._ours_flying()
-        if not ids:
-            return
-        for s in ids:  # every vehicle through a velocity hold first (attitude mode: no last attitude)
-            self.vehicles[s].offboard.hold_velocity()
-        if self.mission.attitude is not None:
-            await asyncio.sleep(HANDBACK)
-        vehicles = {s: self.vehicles[s] for s in ids}
-        d_min = self.mission.limits.d_min or 1.0
-        if action == "hold":
-            await asyncio.gather(*(self._command(s, "hold") for s in ids))
-        elif action == "land":
-            await land_staggered(vehicles, d_min, self._command, self.event)
-        else:
-            await rtl_layered(vehicles, d_min, self._command, self.event)
-
-    async def _command(self, sysid: int, action: str) -> None:
-        v = self.vehicles[sysid]
-        try:
-            await {"hold": v.action.hold, "land": v.action.land, "rtl": v.action.rtl,
-                   "disarm": v.action.disarm}[action]()
-        except Exception as exc:
-            self.event("failsafe", f"{action} refused: {exc}", sysid, logging.ERROR)
-        v.offboard.hold_velocity()
-
-    async def _wait_landed(self) -> None:
-        """Until every reachable vehicle of ours is down and disarmed; the patience grows with
-        height (PX4 descends at MPC_LAND_SPEED, 0.7 m/s by default)."""
-        heights = [self.vehicles[s].telemetry.height_above_home for s in self.ids]
-        timeout = 30.0 + max([0.0, *(h for h in heights if math.isfinite(h))]) / 0.5
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            flying = self._ours_flying()
-            if not flying:
-                self.event("landed", "all reachable vehicles landed and disarmed")
-                return
-            await asyncio.sleep(0.1)
-        self.reason += f"; vehicles {flying} still armed after {timeout:.0f} s"
-        self.event("landed", f"vehicles {flying} still armed after {timeout:.0f} s", level=logging.ERROR)
+            await self.ending.end_all(action)
+        note = await self.ending.wait_landed()
+        self.reason += note
 
     async def _safe_stop(self) -> None:
-        """After an abort or an error: land whoever of ours flies (staggered), disarm whoever
-        sits armed on the ground; never a vehicle a pilot has."""
-        try:
-            # after NAV_TAKEOFF a vehicle still on the ground may be on its way up: it lands
-            flying = [s for s in self._ours_flying() if self._took_off or self.vehicles[s].telemetry.in_air]
-            grounded = [s for s in self._ours_flying() if s not in flying]
-            await asyncio.gather(*(self._command(s, "disarm") for s in grounded))
-            if flying:
-                await land_staggered({s: self.vehicles[s] for s in flying}, self.mission.limits.d_min or 1.0,
-                                     self._command, self.event)
-                await self._wait_landed()
-        except Exception:  # the last line of defence: say so, and send LAND to everyone of ours
-            log.exception("safe stop failed: landing every vehicle at once")
-            for s in self._ours_flying():
-                with contextlib.suppress(Exception):
-                    await self.vehicles[s].action.land()
+        """After an abort or an error (Ending.safe_stop)."""
+        note = await self.ending.safe_stop()
+        self.reason += note
 
     def close(self) -> None:
         self.flog.close()
