@@ -24,64 +24,29 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
 from commander import dq
 from commander.adoption import Resume, take_back
-from commander.control import ControlTick, Snapshots, StalePolicy, Submitted
+from commander.control import ControlTick, StalePolicy
+from commander.dispatch import Dispatch, Launch, schedule_next, sleep_until
 from commander.ending import Ending
 from commander.estimation import SwarmEstimator
 from commander.flightlog import FlightLogWriter
 from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
-from commander.netmpc.response import estimator_state
-from commander.output import configure_attitude, flown_input, hover_report, send_setpoint
+from commander.output import configure_attitude, hover_report
 from commander.supervision import PX4_OFFBOARD_LOSS, SolverWatch, Supervisor, VehicleTrack
-from links.state import world_position_sigma, world_states
 
 log = logging.getLogger(__name__)
-T = TypeVar("T")
 
-# A tick starts on fresh telemetry, phase-locked to it: it waits (at most a quarter of Ts) for
-# a LOCAL_POSITION_NED received since _FRESH_WINDOW before its due time from every vehicle in
-# the problem, or from those that have one _FRESH_GRACE after half of them had; the next tick
-# is due _FRESH_LEAD before the moment that half was complete, one Ts later. PX4 streams it at
-# 30 Hz and the tick runs at 5 Hz: without the lock the pose's age at the tick was fixed for a
-# whole flight anywhere in 0-33 ms, by the phase the two clocks happened to start with.
-_FRESH_WINDOW = 0.003  # s
-_FRESH_LEAD = 0.001  # s
-# (starting as soon as half had one left the other half a whole stream period old: the
-# 50-vehicle steady-state latency went from 11 to 24 ms)
-_FRESH_GRACE = 0.002  # s
-# The schedule moves by at most this much a tick towards the telemetry's phase (schedule_next): a
-# burst lost or late shifts one tick's start by up to a stream period, and followed whole it
-# moved every later tick, never back (a pose before the due time is only fresh within
-# _FRESH_WINDOW): the 30-minute soak ran 8711 ticks in 1800 s (mean period 206.7 ms), not 9000.
-_LOCK_STEP = 0.002  # s
-# The sleep before a tick ends this much before its due time: epoll rounds its timeout up to
-# the next millisecond, and the failsafe checks run before the wait (at 50 vehicles the wait
-# began 1.6 ms late, while the burst it waits for was already arriving).
-_WAKE_EARLY = 0.002  # s
 # Take-off counts as done this close below the altitude asked, when PX4 gives no mode change
 # (its own take-off stops near, not at, the altitude: 1.8-3.0 m for 2.5 m seen on v1.16 SIH).
 _TAKEOFF_TOLERANCE = 0.5  # m
 _HOVER_LOG_TICKS = 50  # attitude mode: the hover thrust estimates go into the log every 50 ticks
-
-
-@dataclass
-class Launch:
-    """A started tick: its reference, snapshot and the solve handed to the solver."""
-
-    t: float  # mission time the reference is for
-    x_ref: np.ndarray
-    u_ref: np.ndarray
-    start: float  # perf_counter when the snapshot was taken
-    snapshots: Snapshots
-    solve: Submitted
-    latencies: list[float]  # of the setpoints sent as the answer was read (TickOutcome.acted)
 
 
 # m: how far below the geofence floor a vehicle on the ground may read before arming (its vertical
@@ -130,12 +95,6 @@ class Summary:
     links: dict[str, dict[str, int]] = field(default_factory=dict)  # endpoint -> its LinkStats counters
     tick_ms: tuple[float, float, float] | None = None  # the mission's ticks: median, p99, max wall time
     latency_ms: float | None = None  # the largest pose-to-setpoint latency of a tick, ms
-
-
-def schedule_next(due: float, shift: float, ts: float) -> float:
-    """The next tick's due time after one due at ``due`` whose telemetry came ``shift`` after
-    it (_fresh_telemetry): one Ts later, moved towards that phase by at most _LOCK_STEP."""
-    return due + ts + min(max(shift, -_LOCK_STEP), _LOCK_STEP)
 
 
 class MissionRunner:
@@ -199,10 +158,8 @@ class MissionRunner:
         self.events: list[str] = []
         # the vehicles' identified velocity response (None: the paper's kinematics) and its
         # disturbance estimator (offset-free tracking)
-        self.estimator = (SwarmEstimator.for_mission(mission)
-                          if mission.response is not None and mission.estimator.enabled else None)
-        self._u_sent = np.zeros((len(self.ids), 4))  # last commands sent: east, north, up, yaw rate
-        self._estimated_at: float | None = None
+        estimator = (SwarmEstimator.for_mission(mission)
+                     if mission.response is not None and mission.estimator.enabled else None)
         # built in a thread at warm-up (about a second of CasADi): never on the event loop
         self.control = ControlTick(
             mpc if mpc is not None else (lambda: make_netmpc(mission, mpc_overrides)),
@@ -216,14 +173,14 @@ class MissionRunner:
             v.telemetry.lost_after = self.fs.lost_timeout
         self.supervisor = Supervisor(mission, self.vehicles, self.tracks, self.setpoint_ttl, self.event)
         self.solver_watch = SolverWatch(mission, self.control, self.event, self.request)
+        self.dispatch = Dispatch(mission, self.vehicles, self.tracks, self.control, estimator,
+                                 self.setpoint_ttl, self.supervisor.obstacles)
         # (adopted in the air: an end action means flying from the start)
         self.ending = Ending(mission, self.vehicles, self.tracks, self.event, took_off=resume is not None)
         self.ticks = 0
         self._tick_times: list[float] = []  # s, each mission tick's wall time (the summary's spread)
         self._latency_max = 0.0
         self._t0: float | None = None
-        self._mission_t0: float | None = None
-        self._planned: tuple[float, np.ndarray, np.ndarray] | None = None  # next tick (t, x_ref, u_ref)
         self._start = asyncio.Event()
         if not wait_for_start:
             self._start.set()
@@ -509,7 +466,7 @@ class MissionRunner:
         self.transition(State.WARMUP)
         x_ref, u_ref = self.mission.reference(0.0, self.mission.horizon, self.ts)
         t0 = time.monotonic()
-        res = await self._unless_requested(self.control.warm_up(self._snapshots(), x_ref, u_ref))
+        res = await self._unless_requested(self.control.warm_up(self.dispatch.snapshots(), x_ref, u_ref))
         self.event("warmup", f"Net-MPC built and solved once in {time.monotonic() - t0:.1f} s "
                    f"({res.status}, {res.solve_time * 1e3:.0f} ms)")
         if not res.ok:
@@ -614,16 +571,13 @@ class MissionRunner:
         mission's. A solver that cannot meet the deadline (an uncompiled fallback on a slow
         machine) never flies the mission: after ``failsafe.ready_timeout`` the flight aborts."""
         self.phase_name = "ready"
-        self._mission_t0 = time.monotonic() - self._resumed_t()
+        self.dispatch.mission_t0 = time.monotonic() - self._resumed_t()
         deadline = time.monotonic() + self.fs.ready_timeout
         next_tick = time.monotonic()
         said = False
         try:
             while True:
-                self._supervise()
-                shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                next_tick = schedule_next(next_tick, shift, self.ts)
-                await self._tick(launch, next_tick)
+                next_tick = await self._period(next_tick)
                 self._check_request()
                 out = self.last_tick
                 if out.get("ok") and not out.get("deadline_miss"):
@@ -640,15 +594,11 @@ class MissionRunner:
                     raise MissionAbort(f"Net-MPC not ready within {self.fs.ready_timeout:g} s of OFFBOARD: "
                                        f"last tick {out.get('status')} in {_ms(out.get('solve_time'))} ms, "
                                        f"deadline {self.control.deadline * 1e3:.0f} ms")
-                delay = next_tick - _WAKE_EARLY - time.monotonic()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                else:
-                    next_tick = time.monotonic()
+                next_tick = await sleep_until(next_tick)
         finally:
             self._misses_before_mission = self.control.deadline_misses
             self.solver_watch.consecutive_misses = 0
-            self._planned = None
+            self.dispatch.planned = None
 
     def _resumed_t(self) -> float:
         """The mission time an adopted flight's reference goes on from (0 for a new flight)."""
@@ -656,7 +606,7 @@ class MissionRunner:
 
     async def _fly_phases(self) -> None:
         self.transition(State.MISSION)
-        self._mission_t0 = time.monotonic() - self._resumed_t()
+        self.dispatch.mission_t0 = time.monotonic() - self._resumed_t()
         next_tick = time.monotonic()
         first, spent = (0, 0.0) if self.resume is None else (self.resume.phase, self.resume.spent)
         try:
@@ -669,10 +619,7 @@ class MissionRunner:
                 spent = 0.0
                 below_since: float | None = None
                 while True:
-                    self._supervise()  # while the telemetry is on its way: not in the pose's age
-                    shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                    next_tick = schedule_next(next_tick, shift, self.ts)
-                    await self._tick(launch, next_tick)
+                    next_tick = await self._period(next_tick)
                     if self._request is not None:
                         return
                     if not self.supervisor.active():
@@ -695,75 +642,18 @@ class MissionRunner:
                             break
                     elif phase.duration is not None and in_phase >= phase.duration:
                         break
-                    delay = next_tick - _WAKE_EARLY - time.monotonic()
-                    if delay > 0:
-                        await asyncio.sleep(delay)
-                    else:
-                        next_tick = time.monotonic()  # overran: do not try to catch up in a burst
+                    next_tick = await sleep_until(next_tick)
         finally:
             self.phase_name = ""
 
-    async def _fresh_telemetry(self, due: float, start: Callable[[], T]) -> tuple[float, T]:
-        """Wait until every vehicle in the problem has a pose received since ``due`` minus
-        _FRESH_WINDOW, or half of them have had one for _FRESH_GRACE (at most Ts / 4 in all),
-        then call ``start`` at once: from the callback of the arrival that completed the set,
-        so the solve is under way while the event loop parses the rest of the burst (waking
-        this coroutine first cost 1.2 ms at 50 vehicles).
-
-        Returns (shift, what ``start`` returned). The shift is for the schedule: when half the
-        poses had come, relative to ``due``, less _FRESH_LEAD, so the next tick is due just
-        before the same telemetry comes again (0 on a timeout: telemetry missing is the
-        failsafes' business, not the schedule's)."""
-        states = [self.vehicles[s].telemetry.state for s in self.supervisor.active()
-                  if self.tracks[s].in_problem]
-        half = (len(states) + 1) // 2
-        loop = asyncio.get_running_loop()
-        now = time.monotonic()
-        arrived = {id(s): now - a for s in states
-                   if (a := s.arrival_age("local_position")) <= now - due + _FRESH_WINDOW}
-        started: asyncio.Future = loop.create_future()
-
-        def half_came() -> float:  # when the half-th pose arrived
-            return sorted(arrived.values())[half - 1]
-
-        def go() -> None:
-            if not started.done():
-                try:
-                    started.set_result(start())
-                except Exception as exc:  # not into the telemetry parser: to the mission loop
-                    started.set_exception(exc)
-
-        def arrive(state: Any) -> None:  # a pose arrived
-            arrived[id(state)] = time.monotonic()
-            if len(arrived) == len(states):
-                go()
-            elif len(arrived) == half:
-                loop.call_later(_FRESH_GRACE, go)
-
-        if len(arrived) == len(states):
-            go()
-        else:
-            if len(arrived) >= half:
-                loop.call_later(max(half_came() + _FRESH_GRACE - now, 0.0), go)
-            for s in states:
-                s.on_local_position = arrive
-        try:
-            await asyncio.wait_for(asyncio.shield(started), max(due + 0.25 * self.ts - now, 0.0))
-        except asyncio.TimeoutError:
-            go()  # start anyway; a no-op if an arrival did just before the timeout woke this
-        finally:
-            for s in states:
-                s.on_local_position = None
-        # started once: grace timers still pending find it started, so does a timeout that woke
-        # this coroutine in the same loop pass as the arrival that started it
-        complete = bool(states) and len(arrived) >= half
-        shift = half_came() - due - _FRESH_LEAD if complete else 0.0
-        return shift, started.result()
-
-    def _snapshots(self) -> Snapshots:
-        ids = tuple(s for s in self.ids if self.tracks[s].in_problem and not self.tracks[s].excluded)
-        states = [self.vehicles[s].telemetry.state for s in ids]
-        return Snapshots(ids, *world_states(states), sigma=world_position_sigma(states))
+    async def _period(self, due: float) -> float:
+        """One control period due at ``due``: the failsafes first (while the telemetry is on its
+        way: not in the pose's age), then the tick on fresh telemetry. Returns when the next is due."""
+        self._supervise()
+        shift, launch = await self.dispatch.fresh(due, self.dispatch.launch)
+        next_due = schedule_next(due, shift, self.ts)
+        await self._tick(launch, next_due)
+        return next_due
 
     def _supervise(self) -> None:
         """The per-vehicle failsafes (Supervisor.check); the mission ends only when no vehicle is
@@ -772,66 +662,11 @@ class MissionRunner:
         if self.state == State.MISSION and not self.supervisor.active():
             self.request("land", "no vehicle left in the mission")
 
-    def _launch(self) -> Launch:
-        """A tick's start, synchronous (it may run inside a telemetry callback): the reference,
-        the snapshot and the solve request."""
-        assert self._mission_t0 is not None
-        # the setpoint acts after the solve: plan from the pose and the reference of that moment
-        # (the one prepared last tick while it is on time: then only the QP's feedback phase runs)
-        t = time.monotonic() - self._mission_t0 + self.control.lookahead
-        planned, self._planned = self._planned, None
-        if planned is not None and abs(planned[0] - t) <= 0.05 * self.ts:
-            t, x_ref, u_ref = planned
-        else:
-            x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
-        tick_start = time.perf_counter()
-        snapshots = self._snapshots()
-        lat: list[float] = []
-
-        def act(setpoints: dict) -> None:  # from the solver pipe's reader, as the answer is read
-            lat.extend(self._send(setpoints, snapshots, tick_start))
-
-        return Launch(t, x_ref, u_ref, tick_start, snapshots,
-                      self.control.submit(snapshots, x_ref, u_ref, t, act, self.supervisor.obstacles(),
-                                          self._estimate(snapshots)), lat)
-
-    def _estimate(self, snapshots: Snapshots) -> tuple[np.ndarray, np.ndarray] | None:
-        """The estimator's update with the last period's commands and the measured velocities:
-        the response state and disturbance the Net-MPC predicts from (None without a response)."""
-        if self.estimator is None:
-            return None
-        snaps = snapshots if snapshots.ids == tuple(self.ids) else snapshots.select(self.ids)
-        yaw_rate = np.zeros(len(self.ids)) if snaps.yaw_rate is None else snaps.yaw_rate
-        y = np.column_stack([snaps.velocity, yaw_rate])
-        now = time.monotonic()
-        dt = self.ts if self._estimated_at is None else min(max(now - self._estimated_at, 1e-3), 2 * self.ts)
-        self._estimated_at = now
-        self.estimator.update(self._u_sent, y, snaps.age, dt)
-        return estimator_state(self.estimator)
-
-    def _send(self, setpoints: dict, snapshots: Snapshots, tick_start: float) -> list[float]:
-        """Stream the setpoints; returns their telemetry-to-setpoint latencies (the age of the pose
-        used at the snapshot plus the time since)."""
-        age = dict(zip(snapshots.ids, snapshots.age.tolist()))
-        lat = []
-        attitude = self.mission.attitude is not None
-        for sysid, sp in setpoints.items():
-            send_setpoint(self.vehicles[sysid].offboard, sp, self.setpoint_ttl, attitude)
-            if sysid in age:
-                lat.append(age[sysid] + time.perf_counter() - tick_start)
-        return lat
-
     async def _tick(self, launch: Launch, next_due: float) -> None:
-        """The rest of one control period (``_launch`` started it); ``next_due``: when the next
+        """The rest of one control period (Dispatch.launch started it); ``next_due``: when the next
         one is due (its reference is planned now)."""
-        assert self._mission_t0 is not None
-        t, x_ref, tick_start, snapshots = launch.t, launch.x_ref, launch.start, launch.snapshots
-        out = await self.control.collect(launch.solve)
-        lat = launch.latencies if out.acted else self._send(out.setpoints, snapshots, tick_start)
-        if out.result is not None and out.result.ok:  # the next tick's preparation phase, now
-            t_next = next_due - self._mission_t0 + self.control.lookahead  # not t + Ts: the lock moves ticks
-            self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))
-            self.control.prepare(self._planned[1], self._planned[2])
+        t, x_ref = launch.t, launch.x_ref
+        out, lat = await self.dispatch.collect(launch, next_due)
         self.ticks += 1
         if self.mission.attitude is not None and self.ticks % _HOVER_LOG_TICKS == 0:
             self.event("hover_thrust", hover_report(self.vehicles))
@@ -850,15 +685,9 @@ class MissionRunner:
         finite = errs[np.isfinite(errs)]
         tracking = float(finite.max()) if finite.size else None
         formation = _formation_error(out.poses, desired, self.mission.graph.adjacency)
-        u = np.zeros((len(self.ids), 6))
-        attitude = self.mission.attitude is not None
-        for i, sysid in enumerate(self.ids):
-            if sysid in out.setpoints:
-                vel, yr = flown_input(out.setpoints[sysid], self.vehicles[sysid].telemetry.velocity_enu,
-                                      self.ts, attitude)
-                u[i, 2], u[i, 3:] = yr, vel
-        self._u_sent = u[:, [3, 4, 5, 2]]  # (what the vehicles fly until the next tick)
-        disturbance = None if self.estimator is None else self.estimator.d.tolist()
+        u = self.dispatch.flown(out)
+        estimator = self.dispatch.estimator
+        disturbance = None if estimator is None else estimator.d.tolist()
         self.last_tick = {
             "t": t,
             "solve_time": out.wall_time,

@@ -300,7 +300,7 @@ async def test_swarm_events_take_their_setting(tmp_path, event):
         if event == "deadline_miss":
             runner.control.deadline = 1e-4
         else:
-            runner.supervisor.obstacles = lambda: np.full((1, 4), np.nan)
+            runner.dispatch.obstacles = lambda: np.full((1, 4), np.nan)
 
     summary, watch, stub = await fly_stub(mission, tmp_path, script)
     assert summary.state == "done", summary.reason

@@ -38,11 +38,11 @@ def _wind_step(at: dict) -> Any:
     """The flight's script: at STEP_AT of mission time every vehicle gets the wind step (the
     faults file's ``wind`` key, stub.inject), its mission time written to ``at``."""
     async def script(stub: Any, runner: Any) -> None:
-        while runner._mission_t0 is None or time.monotonic() - runner._mission_t0 < STEP_AT:
+        while runner.dispatch.mission_t0 is None or time.monotonic() - runner.dispatch.mission_t0 < STEP_AT:
             await asyncio.sleep(0.01)
         for sysid in range(1, stub.config.vehicles + 1):
             stub.inject(sysid, wind={"at": stub.sim_time(), **STEP})
-        at["t"] = time.monotonic() - runner._mission_t0
+        at["t"] = time.monotonic() - runner.dispatch.mission_t0
     return script
 
 

@@ -3,9 +3,8 @@
 import asyncio
 import random
 import time
-from types import SimpleNamespace
 
-from commander.runner import _FRESH_GRACE, _FRESH_LEAD, _FRESH_WINDOW, MissionRunner, schedule_next
+from commander.dispatch import _FRESH_GRACE, _FRESH_LEAD, _FRESH_WINDOW, fresh_telemetry, schedule_next
 
 
 class Telemetry:
@@ -30,23 +29,15 @@ class Telemetry:
         self.arriving = False
 
 
-def runner(tels: list[Telemetry], ts: float = 0.2) -> SimpleNamespace:
-    ids = list(range(1, len(tels) + 1))
-    return SimpleNamespace(ts=ts, supervisor=SimpleNamespace(active=lambda: ids),
-                           vehicles={i: SimpleNamespace(telemetry=t) for i, t in zip(ids, tels)},
-                           tracks={i: SimpleNamespace(in_problem=True) for i in ids})
-
-
 async def test_tick_starts_on_fresh_telemetry_and_the_schedule_follows():
     # the arrival times are read back from ages (a clock read apart: microseconds)
-    wait = MissionRunner._fresh_telemetry
     loop = asyncio.get_running_loop()
     due = time.monotonic()
     # two of four poses came just before the due time (within the window): the other two get
     # _FRESH_GRACE from that half, and the next due time moves to just before the half came
     tels = [Telemetry(due - 0.5 * _FRESH_WINDOW), Telemetry(due - 0.2 * _FRESH_WINDOW),
             Telemetry(due - 0.1), Telemetry(due - 0.1)]
-    shift, started = await wait(runner(tels), due, time.monotonic)
+    shift, started = await fresh_telemetry(tels, due, 0.2, time.monotonic)
     assert _FRESH_GRACE <= started - tels[1].stamp < _FRESH_GRACE + 0.003
     assert abs(shift - (tels[1].stamp - due - _FRESH_LEAD)) < 5e-4
 
@@ -55,7 +46,8 @@ async def test_tick_starts_on_fresh_telemetry_and_the_schedule_follows():
     tels = [Telemetry(due - 0.1) for _ in range(4)]
     for k, i in enumerate((2, 0, 3, 1)):
         loop.call_later(0.010 + 0.0005 * k, tels[i].arrive)
-    shift, (started, inside) = await wait(runner(tels), due, lambda: (time.monotonic(), tels[1].arriving))
+    shift, (started, inside) = await fresh_telemetry(tels, due, 0.2,
+                                                     lambda: (time.monotonic(), tels[1].arriving))
     assert inside and started >= tels[1].stamp  # from inside that arrival, not a later poll or wake-up
     assert abs(shift - (tels[0].stamp - due - _FRESH_LEAD)) < 5e-4 and shift > 0.005  # the half: 2nd
     assert all(t.on_local_position is None for t in tels)  # the hooks are gone again
@@ -67,7 +59,8 @@ async def test_tick_starts_on_fresh_telemetry_and_the_schedule_follows():
     loop.call_later(0.020, tels[3].arrive)
     loop.call_later(0.030, tels[1].arrive)
     calls = []
-    shift, started = await wait(runner(tels), due, lambda: calls.append(time.monotonic()) or calls[-1])
+    shift, started = await fresh_telemetry(tels, due, 0.2,
+                                           lambda: calls.append(time.monotonic()) or calls[-1])
     assert abs(shift - (tels[3].stamp - due - _FRESH_LEAD)) < 5e-4 and shift > 0.015
     assert _FRESH_GRACE <= started - tels[3].stamp < _FRESH_GRACE + 0.003
     await asyncio.sleep(0.02)
@@ -77,7 +70,7 @@ async def test_tick_starts_on_fresh_telemetry_and_the_schedule_follows():
     due = time.monotonic()
     tels = [Telemetry(due - 0.1) for _ in range(4)]
     t0 = time.monotonic()
-    shift, started = await wait(runner(tels, ts=0.04), due, time.monotonic)
+    shift, started = await fresh_telemetry(tels, due, 0.04, time.monotonic)
     assert shift == 0.0 and 0.009 < started - t0 < 0.5
 
 
@@ -98,7 +91,7 @@ async def test_a_failing_start_reaches_the_mission_loop_not_the_telemetry_parser
 
     asyncio.get_running_loop().call_later(0.005, arrive)
     try:
-        await MissionRunner._fresh_telemetry(runner(tels), due, start)
+        await fresh_telemetry(tels, due, 0.2, start)
     except RuntimeError as exc:
         assert "tick start failed" in str(exc)
     else:
@@ -121,7 +114,7 @@ async def test_an_arrival_racing_the_timeout_starts_the_tick_once():
             calls.append(time.monotonic())
             return len(calls)
 
-        shift, started = await MissionRunner._fresh_telemetry(runner(tels, ts=0.04), due, start)
+        shift, started = await fresh_telemetry(tels, due, 0.04, start)
         await asyncio.sleep(0.005)
         assert len(calls) == 1 and started == 1
 
@@ -146,7 +139,7 @@ async def test_the_schedule_keeps_its_period_through_lost_and_late_bursts():
             loop.call_at(at, tel.arrive)
     due, starts = time.monotonic(), []
     for _ in range(ticks):
-        shift, started = await MissionRunner._fresh_telemetry(runner(tels, ts), due, time.monotonic)
+        shift, started = await fresh_telemetry(tels, due, ts, time.monotonic)
         starts.append(started)
         due = schedule_next(due, shift, ts)
         await asyncio.sleep(max(due - 0.002 - time.monotonic(), 0.0))
