@@ -22,8 +22,9 @@ from typing import Any
 
 from commander.adoption import AdoptError, Resume, check_airborne, last_log, resume_point
 from commander.mission import MISSIONS_DIR, Mission, MissionError, load_mission
-from commander.runner import MissionRunner, Summary, make_netmpc
+from commander.runner import MissionRunner, make_netmpc
 from commander.stall import LoopWatchdog
+from commander.status import Summary
 from links.transport import LinkError, parse_address
 from sim_stub.config import PROFILES
 

@@ -11,6 +11,11 @@ vehicle disarmed on the ground; any exception ends in the safe stop; a mode the 
 not command means a pilot or PX4 has the vehicle, and it is not commanded again until the
 operator says ``rejoin``; a per-vehicle event acts on that vehicle; a vehicle outside the
 problem stays an obstacle; a swarm-wide RTL or land is staggered (commander.staggered).
+
+The runner holds the state machine and composes the parts that do the work:
+commander.supervision (the per-vehicle failsafes and those on the solver), commander.dispatch
+(a tick from telemetry to setpoints, and its schedule), commander.ending (hold, land, RTL, the
+safe stop) and commander.status (what the dashboard and the summary show).
 """
 
 from __future__ import annotations
@@ -22,7 +27,6 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +43,7 @@ from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.output import configure_attitude, hover_report
+from commander.status import Summary, finite, formation_error, tick_ms, vehicle_status
 from commander.supervision import PX4_OFFBOARD_LOSS, SolverWatch, Supervisor, VehicleTrack
 
 log = logging.getLogger(__name__)
@@ -76,25 +81,6 @@ class MissionAbort(Exception):
 # A later request replaces an earlier one only if it is more cautious: a land asked while an
 # RTL is under way wins, a hold asked during a land does not.
 SEVERITY = {"hold": 0, "rtl": 1, "land": 2}
-
-
-@dataclass
-class Summary:
-    mission: str
-    state: str
-    reason: str
-    ticks: int
-    deadline_misses: int  # once the mission's first phase had started
-    solver_failures: int
-    flight_log: str
-    tlog: str | None
-    events: list[str] = field(default_factory=list)
-    final_error: float | None = None
-    failsafe: str = ""  # the failsafe (or interrupt) that ended the mission, "" if none
-    first_tick_after_offboard: float | None = None  # s from OFFBOARD to the first solved tick
-    links: dict[str, dict[str, int]] = field(default_factory=dict)  # endpoint -> its LinkStats counters
-    tick_ms: tuple[float, float, float] | None = None  # the mission's ticks: median, p99, max wall time
-    latency_ms: float | None = None  # the largest pose-to-setpoint latency of a tick, ms
 
 
 class MissionRunner:
@@ -277,44 +263,10 @@ class MissionRunner:
     def status(self) -> dict[str, Any]:
         """A JSON-ready snapshot for the dashboard (cheap: no awaits)."""
         edges = [[a, b] for a, b in self.mission.graph.edges]
-        vehicles = []
         d = self.last_tick.get("disturbance")  # (per vehicle, in self.ids' order, or None)
-        for i, sysid in enumerate(self.ids):
-            v, tr = self.vehicles[sysid], self.tracks[sysid]
-            tel = v.telemetry
-            p = tel.position_enu
-            age = tel.age("local_position")
-            if tr.excluded:
-                st = "failsafe"
-            elif not tel.connected:
-                st = "lost"
-            elif age > self.fs.telemetry_timeout:
-                st = "stale"
-            elif self.state == State.MISSION and tel.mode != "OFFBOARD":
-                st = "not_offboard"
-            else:
-                st = "ok"
-            vehicles.append({
-                "id": sysid,
-                "link_age": _finite(tel.age("heartbeat")),
-                # s since the pose was sampled (its stamp mapped by TIMESYNC), its delivery's part
-                # and the vehicle's clock offset (None where no TIMESYNC map: ages by arrival)
-                "pose_age": _finite(age),
-                **_clock(getattr(tel, "state", None)),
-                "mode": tel.mode,
-                "armed": bool(tel.armed),
-                "landed": tel.landed_state,
-                "battery": _finite(tel.battery),
-                "position": None if p is None else [float(c) for c in p],
-                "yaw": _finite(tel.yaw),
-                "slot": None if tr.slot is None else [float(c) for c in tr.slot],
-                "error": tr.error,
-                "state": st,
-                # the estimator's d (east, north, up, yaw rate: m/s, or m/s^2 for an acceleration kind)
-                "disturbance": None if d is None else [_finite(c) for c in d[i]],
-                # other sources claiming this vehicle's system id (dropped by the link: links/transport.py)
-                "spoofers": sorted(f"{h}:{port}" for h, port in getattr(v, "spoofers", {})),
-            })
+        vehicles = [vehicle_status(self.vehicles[sysid], self.tracks[sysid], None if d is None else d[i],
+                                   self.fs.telemetry_timeout, self.state == State.MISSION)
+                    for i, sysid in enumerate(self.ids)]
         return {
             "mission": self.mission.name,
             "phase": self.phase_name or self.state.value,
@@ -411,8 +363,7 @@ class MissionRunner:
             final_error=self.last_tick.get("tracking_error"),
             failsafe=self._ended_by,
             first_tick_after_offboard=self.first_tick_after_offboard,
-            tick_ms=tuple(float(np.percentile(self._tick_times, q)) * 1e3 for q in (50, 99, 100))
-            if self._tick_times else None,  # type: ignore[arg-type]
+            tick_ms=tick_ms(self._tick_times),
             latency_ms=self._latency_max * 1e3 if self._tick_times else None,
         )
 
@@ -681,10 +632,10 @@ class MissionRunner:
         errs = np.linalg.norm(dq.translation(out.poses) - dq.translation(desired), axis=-1)
         for i, sysid in enumerate(self.ids):
             self.tracks[sysid].slot = dq.translation(desired[i])
-            self.tracks[sysid].error = _finite(errs[i])
-        finite = errs[np.isfinite(errs)]
-        tracking = float(finite.max()) if finite.size else None
-        formation = _formation_error(out.poses, desired, self.mission.graph.adjacency)
+            self.tracks[sysid].error = finite(errs[i])
+        measured = errs[np.isfinite(errs)]
+        tracking = float(measured.max()) if measured.size else None
+        formation = formation_error(out.poses, desired, self.mission.graph.adjacency)
         u = self.dispatch.flown(out)
         estimator = self.dispatch.estimator
         disturbance = None if estimator is None else estimator.d.tolist()
@@ -715,7 +666,7 @@ class MissionRunner:
             latency=self.last_tick["latency"],
             latency_max=max(lat) if lat else None,
             slack=float(res.slack) if res is not None else None,
-            cost=_finite(res.cost) if res is not None else None,
+            cost=finite(res.cost) if res is not None else None,
             prepared=bool(res.prepared) if res is not None else False,
             mpc_time=res.solve_time if res is not None else None,
             disturbance=disturbance,
@@ -792,36 +743,9 @@ def _ms(x: Any) -> str:
     return "-" if x is None else f"{x * 1e3:.0f}"
 
 
-def _finite(x: Any) -> float | None:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
-def _clock(state: Any) -> dict[str, Any]:
-    """The dashboard's view of a vehicle's clock map (links.timesync); None where unknown."""
-    sync = getattr(state, "timesync", None)
-    if sync is None or not sync.known:
-        return {"pose_delay": None, "clock_offset": None}
-    return {"pose_delay": _finite(state.pose_delay), "clock_offset": _finite(sync.offset)}
-
-
 def _origin(swarm: Any) -> list[float] | None:
     frame = getattr(swarm, "frame", None)
     if frame is None:
         return None
     o = frame.origin
     return [o.lat, o.lon, o.alt]
-
-
-def _formation_error(poses: np.ndarray, desired: np.ndarray, adjacency: np.ndarray) -> float | None:
-    """Worst relative-position error over graph edges: a rigid shift of the swarm costs nothing."""
-    p, pd = dq.translation(poses), dq.translation(desired)
-    worst = None
-    for i, j in zip(*np.nonzero(np.triu(adjacency))):
-        e = float(np.linalg.norm((p[i] - p[j]) - (pd[i] - pd[j])))
-        if math.isfinite(e):
-            worst = e if worst is None else max(worst, e)
-    return worst

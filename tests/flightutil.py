@@ -31,7 +31,8 @@ from netutil import free_port_block, free_ports
 from commander import dq
 from commander.flight import DEFAULT_HOME, fly
 from commander.mission import Mission, parse_mission
-from commander.runner import MissionRunner, Summary
+from commander.runner import MissionRunner
+from commander.status import Summary
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = ROOT / "tests" / "data" / "missions" / "quick_square4.yaml"

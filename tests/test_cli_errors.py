@@ -95,7 +95,7 @@ def test_signing_key_problems(tmp_path):
 def test_the_summary_and_exit_status_name_how_the_flight_ended(capsys, state, failsafe, word, code) -> None:
     """A mission a failsafe ended is not reported "done" (nor exits 0)."""
     from commander.flight import _print_summary, exit_status
-    from commander.runner import Summary
+    from commander.status import Summary
 
     s = Summary("hexagon", state, failsafe or "mission complete", 82, 15, 0, "flight.jsonl", None,
                 failsafe=failsafe)
