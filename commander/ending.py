@@ -16,8 +16,8 @@ import time
 from typing import Any
 
 from commander.mission import Mission
-from commander.staggered import land_staggered, rtl_layered
-from commander.supervision import HANDBACK, Event, VehicleTrack
+from commander.staggered import Event, land_staggered, rtl_layered
+from commander.supervision import HANDBACK, VehicleTrack
 
 log = logging.getLogger(__name__)
 

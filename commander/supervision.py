@@ -21,6 +21,7 @@ import numpy as np
 
 from commander.control import ControlTick, TickOutcome
 from commander.mission import Mission
+from commander.staggered import Event
 from links.state import PILOT_MODES
 
 # A vehicle outside the problem is a sphere whose radius grows with the age of its last pose
@@ -33,8 +34,6 @@ _OBSTACLE_GROWTH_MAX = 10.0  # m
 # s on PX4's velocity hold before a mode command, in attitude mode: its velocity loop has taken the
 # vehicle over from the commander's attitude setpoints (a few of its ~0.3 s lags) before AUTO.*
 HANDBACK = 0.3
-
-Event = Callable[..., None]  # MissionRunner.event(name, detail, vehicle=None, level=INFO)
 
 
 @dataclass
