@@ -11,6 +11,11 @@ vehicle disarmed on the ground; any exception ends in the safe stop; a mode the 
 not command means a pilot or PX4 has the vehicle, and it is not commanded again until the
 operator says ``rejoin``; a per-vehicle event acts on that vehicle; a vehicle outside the
 problem stays an obstacle; a swarm-wide RTL or land is staggered (commander.staggered).
+
+The runner holds the state machine and composes the parts that do the work:
+commander.supervision (the per-vehicle failsafes and those on the solver), commander.dispatch
+(a tick from telemetry to setpoints, and its schedule), commander.ending (hold, land, RTL, the
+safe stop) and commander.status (what the dashboard and the summary show).
 """
 
 from __future__ import annotations
@@ -22,75 +27,31 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
 from commander import dq
 from commander.adoption import Resume, take_back
-from commander.control import ControlTick, Snapshots, StalePolicy, Submitted
+from commander.control import ControlTick, StalePolicy
+from commander.dispatch import Dispatch, Launch, schedule_next, sleep_until
+from commander.ending import Ending
 from commander.estimation import SwarmEstimator
 from commander.flightlog import FlightLogWriter
 from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
-from commander.netmpc.response import estimator_state
-from commander.output import configure_attitude, flown_input, hover_report, send_setpoint
-from commander.staggered import land_staggered, rtl_layered
-from links.state import PILOT_MODES, world_position_sigma, world_states
+from commander.output import configure_attitude, hover_report
+from commander.status import Summary, finite, formation_error, tick_ms, vehicle_status
+from commander.supervision import PX4_OFFBOARD_LOSS, SolverWatch, Supervisor, VehicleTrack
 
 log = logging.getLogger(__name__)
-T = TypeVar("T")
 
-# A tick starts on fresh telemetry, phase-locked to it: it waits (at most a quarter of Ts) for
-# a LOCAL_POSITION_NED received since _FRESH_WINDOW before its due time from every vehicle in
-# the problem, or from those that have one _FRESH_GRACE after half of them had; the next tick
-# is due _FRESH_LEAD before the moment that half was complete, one Ts later. PX4 streams it at
-# 30 Hz and the tick runs at 5 Hz: without the lock the pose's age at the tick was fixed for a
-# whole flight anywhere in 0-33 ms, by the phase the two clocks happened to start with.
-_FRESH_WINDOW = 0.003  # s
-_FRESH_LEAD = 0.001  # s
-# (starting as soon as half had one left the other half a whole stream period old: the
-# 50-vehicle steady-state latency went from 11 to 24 ms)
-_FRESH_GRACE = 0.002  # s
-# The schedule moves by at most this much a tick towards the telemetry's phase (schedule_next): a
-# burst lost or late shifts one tick's start by up to a stream period, and followed whole it
-# moved every later tick, never back (a pose before the due time is only fresh within
-# _FRESH_WINDOW): the 30-minute soak ran 8711 ticks in 1800 s (mean period 206.7 ms), not 9000.
-_LOCK_STEP = 0.002  # s
-# The sleep before a tick ends this much before its due time: epoll rounds its timeout up to
-# the next millisecond, and the failsafe checks run before the wait (at 50 vehicles the wait
-# began 1.6 ms late, while the burst it waits for was already arriving).
-_WAKE_EARLY = 0.002  # s
 # Take-off counts as done this close below the altitude asked, when PX4 gives no mode change
 # (its own take-off stops near, not at, the altitude: 1.8-3.0 m for 2.5 m seen on v1.16 SIH).
 _TAKEOFF_TOLERANCE = 0.5  # m
-# A vehicle outside the problem is a sphere whose radius grows with the age of its last pose
-# (MissionRunner._obstacles).
-_PX4_OFFBOARD_LOSS = 1.0  # s, PX4's COM_OF_LOSS_T default
-_OBSTACLE_BRAKE = 1.0  # m/s^2
-_OBSTACLE_DRIFT = 0.05  # m/s
-_OBSTACLE_DRIFT_MAX = 0.5  # m, a position hold's wander
-# s on PX4's velocity hold before a mode command, in attitude mode: its velocity loop has taken the
-# vehicle over from the commander's attitude setpoints (a few of its ~0.3 s lags) before AUTO.*
-_HANDBACK = 0.3
 _HOVER_LOG_TICKS = 50  # attitude mode: the hover thrust estimates go into the log every 50 ticks
-_OBSTACLE_GROWTH_MAX = 10.0  # m
-
-
-@dataclass
-class Launch:
-    """A started tick: its reference, snapshot and the solve handed to the solver."""
-
-    t: float  # mission time the reference is for
-    x_ref: np.ndarray
-    u_ref: np.ndarray
-    start: float  # perf_counter when the snapshot was taken
-    snapshots: Snapshots
-    solve: Submitted
-    latencies: list[float]  # of the setpoints sent as the answer was read (TickOutcome.acted)
 
 
 # m: how far below the geofence floor a vehicle on the ground may read before arming (its vertical
@@ -120,51 +81,6 @@ class MissionAbort(Exception):
 # A later request replaces an earlier one only if it is more cautious: a land asked while an
 # RTL is under way wins, a hold asked during a land does not.
 SEVERITY = {"hold": 0, "rtl": 1, "land": 2}
-
-
-@dataclass
-class VehicleTrack:
-    """The runner's view of one vehicle beyond its telemetry."""
-
-    sysid: int
-    in_problem: bool = True  # fed to the Net-MPC
-    excluded: str = ""  # why the vehicle left the mission ("" = still in it)
-    taken: str = ""  # the mode a pilot or PX4 took it into: never commanded again ("" = ours)
-    link_lost: bool = False
-    reentering: bool = False
-    saw_takeoff: bool = False  # PX4 showed AUTO.TAKEOFF after our NAV_TAKEOFF
-    error: float | None = None
-    slot: np.ndarray | None = None
-
-    @property
-    def ours(self) -> bool:
-        """The commander may command it (no pilot or PX4 failsafe has it)."""
-        return not self.taken
-
-
-@dataclass
-class Summary:
-    mission: str
-    state: str
-    reason: str
-    ticks: int
-    deadline_misses: int  # once the mission's first phase had started
-    solver_failures: int
-    flight_log: str
-    tlog: str | None
-    events: list[str] = field(default_factory=list)
-    final_error: float | None = None
-    failsafe: str = ""  # the failsafe (or interrupt) that ended the mission, "" if none
-    first_tick_after_offboard: float | None = None  # s from OFFBOARD to the first solved tick
-    links: dict[str, dict[str, int]] = field(default_factory=dict)  # endpoint -> its LinkStats counters
-    tick_ms: tuple[float, float, float] | None = None  # the mission's ticks: median, p99, max wall time
-    latency_ms: float | None = None  # the largest pose-to-setpoint latency of a tick, ms
-
-
-def schedule_next(due: float, shift: float, ts: float) -> float:
-    """The next tick's due time after one due at ``due`` whose telemetry came ``shift`` after
-    it (_fresh_telemetry): one Ts later, moved towards that phase by at most _LOCK_STEP."""
-    return due + ts + min(max(shift, -_LOCK_STEP), _LOCK_STEP)
 
 
 class MissionRunner:
@@ -228,10 +144,8 @@ class MissionRunner:
         self.events: list[str] = []
         # the vehicles' identified velocity response (None: the paper's kinematics) and its
         # disturbance estimator (offset-free tracking)
-        self.estimator = (SwarmEstimator.for_mission(mission)
-                          if mission.response is not None and mission.estimator.enabled else None)
-        self._u_sent = np.zeros((len(self.ids), 4))  # last commands sent: east, north, up, yaw rate
-        self._estimated_at: float | None = None
+        estimator = (SwarmEstimator.for_mission(mission)
+                     if mission.response is not None and mission.estimator.enabled else None)
         # built in a thread at warm-up (about a second of CasADi): never on the event loop
         self.control = ControlTick(
             mpc if mpc is not None else (lambda: make_netmpc(mission, mpc_overrides)),
@@ -243,23 +157,21 @@ class MissionRunner:
         )
         for v in self.vehicles.values():
             v.telemetry.lost_after = self.fs.lost_timeout
+        self.supervisor = Supervisor(mission, self.vehicles, self.tracks, self.setpoint_ttl, self.event)
+        self.solver_watch = SolverWatch(mission, self.control, self.event, self.request)
+        self.dispatch = Dispatch(mission, self.vehicles, self.tracks, self.control, estimator,
+                                 self.setpoint_ttl, self.supervisor.obstacles)
+        # (adopted in the air: an end action means flying from the start)
+        self.ending = Ending(mission, self.vehicles, self.tracks, self.event, took_off=resume is not None)
         self.ticks = 0
         self._tick_times: list[float] = []  # s, each mission tick's wall time (the summary's spread)
         self._latency_max = 0.0
-        self.solver_failures = 0
-        self._consecutive_failures = 0
-        self._consecutive_misses = 0
         self._t0: float | None = None
-        self._mission_t0: float | None = None
-        self._planned: tuple[float, np.ndarray, np.ndarray] | None = None  # next tick (t, x_ref, u_ref)
         self._start = asyncio.Event()
         if not wait_for_start:
             self._start.set()
         self._request: tuple[str, str] | None = None  # (action, reason) asked by failsafe/operator
         self._requested = asyncio.Event()  # set with every request: waits end on it
-        self._armed_at: dict[int, float] = {}  # when each accepted our ARM (monotonic s)
-        # NAV_TAKEOFF was sent (or the swarm was adopted in the air): from here an end action means flying
-        self._took_off = resume is not None
         self._interrupts = Interrupts(self)
         self._body: asyncio.Future | None = None  # the flight's own task (run); a third interrupt cancels it
         self._ended_by = ""  # the request (failsafe, operator, interrupt) that ended the mission
@@ -328,7 +240,7 @@ class MissionRunner:
                 self._start.set()
             self.request(action, f"operator: {name}")
             if self.state in (State.HOLD, State.LAND, State.RTL):
-                await self._end_all(action)
+                await self.ending.end_all(action)
             return True, f"{action} for all vehicles"
         if name in ("land", "rejoin"):
             if vehicle is None:
@@ -336,9 +248,11 @@ class MissionRunner:
             if vehicle not in self.vehicles:
                 raise LookupError(f"unknown vehicle {vehicle}")
         if name == "rejoin":
-            return await self._rejoin(vehicle)
+            if self.state != State.MISSION:
+                return False, f"no mission phase to rejoin (state {self.state.value})"
+            return await self.supervisor.rejoin(vehicle)
         if name == "land":
-            self._exclude(vehicle, "operator: land")
+            self.supervisor.exclude(vehicle, "operator: land")
             try:
                 await self.vehicles[vehicle].action.land()
             except Exception as exc:
@@ -349,44 +263,10 @@ class MissionRunner:
     def status(self) -> dict[str, Any]:
         """A JSON-ready snapshot for the dashboard (cheap: no awaits)."""
         edges = [[a, b] for a, b in self.mission.graph.edges]
-        vehicles = []
         d = self.last_tick.get("disturbance")  # (per vehicle, in self.ids' order, or None)
-        for i, sysid in enumerate(self.ids):
-            v, tr = self.vehicles[sysid], self.tracks[sysid]
-            tel = v.telemetry
-            p = tel.position_enu
-            age = tel.age("local_position")
-            if tr.excluded:
-                st = "failsafe"
-            elif not tel.connected:
-                st = "lost"
-            elif age > self.fs.telemetry_timeout:
-                st = "stale"
-            elif self.state == State.MISSION and tel.mode != "OFFBOARD":
-                st = "not_offboard"
-            else:
-                st = "ok"
-            vehicles.append({
-                "id": sysid,
-                "link_age": _finite(tel.age("heartbeat")),
-                # s since the pose was sampled (its stamp mapped by TIMESYNC), its delivery's part
-                # and the vehicle's clock offset (None where no TIMESYNC map: ages by arrival)
-                "pose_age": _finite(age),
-                **_clock(getattr(tel, "state", None)),
-                "mode": tel.mode,
-                "armed": bool(tel.armed),
-                "landed": tel.landed_state,
-                "battery": _finite(tel.battery),
-                "position": None if p is None else [float(c) for c in p],
-                "yaw": _finite(tel.yaw),
-                "slot": None if tr.slot is None else [float(c) for c in tr.slot],
-                "error": tr.error,
-                "state": st,
-                # the estimator's d (east, north, up, yaw rate: m/s, or m/s^2 for an acceleration kind)
-                "disturbance": None if d is None else [_finite(c) for c in d[i]],
-                # other sources claiming this vehicle's system id (dropped by the link: links/transport.py)
-                "spoofers": sorted(f"{h}:{port}" for h, port in getattr(v, "spoofers", {})),
-            })
+        vehicles = [vehicle_status(self.vehicles[sysid], self.tracks[sysid], None if d is None else d[i],
+                                   self.fs.telemetry_timeout, self.state == State.MISSION)
+                    for i, sysid in enumerate(self.ids)]
         return {
             "mission": self.mission.name,
             "phase": self.phase_name or self.state.value,
@@ -411,7 +291,7 @@ class MissionRunner:
         except asyncio.CancelledError:
             if not self.handed_over:
                 raise
-        landing = await hand_over(self)
+        landing = await hand_over(self.ending)
         self.reason = f"{INTERRUPTED} three times: vehicles {landing} left landing under PX4's LAND"
         self._ended_by = INTERRUPTED
         self.transition(State.DONE, self.reason)
@@ -442,10 +322,10 @@ class MissionRunner:
                 self._ended_by = self.reason
             else:
                 self.reason = "mission complete"
-            if self._took_off:
+            if self.ending.took_off:
                 await self._finish(end)
             else:
-                await self._disarm_all()
+                await self.ending.disarm_all()
             self.transition(State.DONE, self.reason)
         except MissionAbort as exc:
             self.reason = str(exc)
@@ -476,20 +356,16 @@ class MissionRunner:
             reason=self.reason,
             ticks=self.ticks,
             deadline_misses=self.control.deadline_misses - self._misses_before_mission,
-            solver_failures=self.solver_failures,
+            solver_failures=self.solver_watch.failures,
             flight_log=str(self.flight_log_path),
             tlog=self.tlog_path,
             events=list(self.events),
             final_error=self.last_tick.get("tracking_error"),
             failsafe=self._ended_by,
             first_tick_after_offboard=self.first_tick_after_offboard,
-            tick_ms=tuple(float(np.percentile(self._tick_times, q)) * 1e3 for q in (50, 99, 100))
-            if self._tick_times else None,  # type: ignore[arg-type]
+            tick_ms=tick_ms(self._tick_times),
             latency_ms=self._latency_max * 1e3 if self._tick_times else None,
         )
-
-    def _active(self) -> list[int]:
-        return [s for s in self.ids if not self.tracks[s].excluded]
 
     def _preflight_problem(self, sysid: int) -> str | None:
         tel = self.vehicles[sysid].telemetry
@@ -541,7 +417,7 @@ class MissionRunner:
         self.transition(State.WARMUP)
         x_ref, u_ref = self.mission.reference(0.0, self.mission.horizon, self.ts)
         t0 = time.monotonic()
-        res = await self._unless_requested(self.control.warm_up(self._snapshots(), x_ref, u_ref))
+        res = await self._unless_requested(self.control.warm_up(self.dispatch.snapshots(), x_ref, u_ref))
         self.event("warmup", f"Net-MPC built and solved once in {time.monotonic() - t0:.1f} s "
                    f"({res.status}, {res.solve_time * 1e3:.0f} ms)")
         if not res.ok:
@@ -589,35 +465,10 @@ class MissionRunner:
 
         async def arm(v: Any) -> None:
             await v.action.arm()
-            self._armed_at[v.sysid] = time.monotonic()
+            self.ending.armed_at[v.sysid] = time.monotonic()
 
         await self._on_all(arm, "to arm")
-        self._check_request()  # asked while arming: _disarm_all follows
-
-    async def _disarm_all(self) -> None:
-        """The flight ends before take-off: every vehicle of ours that was sent ARM (its HEARTBEAT
-        may not say so yet) or shows armed is disarmed."""
-        armed = [s for s in self.ids if self.tracks[s].ours and self._maybe_flying(s)]
-
-        async def one(sysid: int) -> None:
-            try:
-                await self.vehicles[sysid].action.disarm()
-            except Exception as exc:
-                self.event("failsafe", f"disarm refused: {exc}", sysid, logging.ERROR)
-
-        await asyncio.gather(*(one(s) for s in armed))
-        if armed:
-            await self._wait_disarmed(armed, 10.0)
-
-    async def _wait_disarmed(self, ids: list[int], timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if not any(self.vehicles[s].telemetry.armed for s in ids):
-                self.event("landed", "all vehicles disarmed on the ground")
-                return
-            await asyncio.sleep(0.1)
-        self.event("landed", f"vehicles {[s for s in ids if self.vehicles[s].telemetry.armed]} still armed",
-                   level=logging.ERROR)
+        self._check_request()  # asked while arming: Ending.disarm_all follows
 
     async def _takeoff(self) -> None:
         """PX4's take-off, done when PX4 says so: it leaves AUTO.TAKEOFF (for AUTO.LOITER) once
@@ -627,7 +478,7 @@ class MissionRunner:
         vehicle that stays below half of it is still caught."""
         self.transition(State.TAKEOFF)
         alt = self.mission.flight.takeoff_altitude
-        self._took_off = True
+        self.ending.took_off = True
         await self._on_all(lambda v: v.action.takeoff(alt), "to take off")
 
         def up(sysid: int) -> bool:
@@ -640,7 +491,7 @@ class MissionRunner:
     async def _wait_all(self, pred: Callable[[int], bool], timeout: float, what: str) -> None:
         deadline = time.monotonic() + timeout
         while True:
-            pending = [s for s in self._active() if not pred(s)]
+            pending = [s for s in self.supervisor.active() if not pred(s)]
             if not pending:
                 return
             self._check_request()
@@ -671,16 +522,13 @@ class MissionRunner:
         mission's. A solver that cannot meet the deadline (an uncompiled fallback on a slow
         machine) never flies the mission: after ``failsafe.ready_timeout`` the flight aborts."""
         self.phase_name = "ready"
-        self._mission_t0 = time.monotonic() - self._resumed_t()
+        self.dispatch.mission_t0 = time.monotonic() - self._resumed_t()
         deadline = time.monotonic() + self.fs.ready_timeout
         next_tick = time.monotonic()
         said = False
         try:
             while True:
-                self._supervise()
-                shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                next_tick = schedule_next(next_tick, shift, self.ts)
-                await self._tick(launch, next_tick)
+                next_tick = await self._period(next_tick)
                 self._check_request()
                 out = self.last_tick
                 if out.get("ok") and not out.get("deadline_miss"):
@@ -697,15 +545,11 @@ class MissionRunner:
                     raise MissionAbort(f"Net-MPC not ready within {self.fs.ready_timeout:g} s of OFFBOARD: "
                                        f"last tick {out.get('status')} in {_ms(out.get('solve_time'))} ms, "
                                        f"deadline {self.control.deadline * 1e3:.0f} ms")
-                delay = next_tick - _WAKE_EARLY - time.monotonic()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                else:
-                    next_tick = time.monotonic()
+                next_tick = await sleep_until(next_tick)
         finally:
             self._misses_before_mission = self.control.deadline_misses
-            self._consecutive_misses = 0
-            self._planned = None
+            self.solver_watch.consecutive_misses = 0
+            self.dispatch.planned = None
 
     def _resumed_t(self) -> float:
         """The mission time an adopted flight's reference goes on from (0 for a new flight)."""
@@ -713,7 +557,7 @@ class MissionRunner:
 
     async def _fly_phases(self) -> None:
         self.transition(State.MISSION)
-        self._mission_t0 = time.monotonic() - self._resumed_t()
+        self.dispatch.mission_t0 = time.monotonic() - self._resumed_t()
         next_tick = time.monotonic()
         first, spent = (0, 0.0) if self.resume is None else (self.resume.phase, self.resume.spent)
         try:
@@ -726,13 +570,10 @@ class MissionRunner:
                 spent = 0.0
                 below_since: float | None = None
                 while True:
-                    self._supervise()  # while the telemetry is on its way: not in the pose's age
-                    shift, launch = await self._fresh_telemetry(next_tick, self._launch)
-                    next_tick = schedule_next(next_tick, shift, self.ts)
-                    await self._tick(launch, next_tick)
+                    next_tick = await self._period(next_tick)
                     if self._request is not None:
                         return
-                    if not self._active():
+                    if not self.supervisor.active():
                         self.request("land", "no vehicle left in the mission")
                         return
                     now = time.monotonic()
@@ -752,285 +593,31 @@ class MissionRunner:
                             break
                     elif phase.duration is not None and in_phase >= phase.duration:
                         break
-                    delay = next_tick - _WAKE_EARLY - time.monotonic()
-                    if delay > 0:
-                        await asyncio.sleep(delay)
-                    else:
-                        next_tick = time.monotonic()  # overran: do not try to catch up in a burst
+                    next_tick = await sleep_until(next_tick)
         finally:
             self.phase_name = ""
 
-    async def _fresh_telemetry(self, due: float, start: Callable[[], T]) -> tuple[float, T]:
-        """Wait until every vehicle in the problem has a pose received since ``due`` minus
-        _FRESH_WINDOW, or half of them have had one for _FRESH_GRACE (at most Ts / 4 in all),
-        then call ``start`` at once: from the callback of the arrival that completed the set,
-        so the solve is under way while the event loop parses the rest of the burst (waking
-        this coroutine first cost 1.2 ms at 50 vehicles).
-
-        Returns (shift, what ``start`` returned). The shift is for the schedule: when half the
-        poses had come, relative to ``due``, less _FRESH_LEAD, so the next tick is due just
-        before the same telemetry comes again (0 on a timeout: telemetry missing is the
-        failsafes' business, not the schedule's)."""
-        states = [self.vehicles[s].telemetry.state for s in self._active() if self.tracks[s].in_problem]
-        half = (len(states) + 1) // 2
-        loop = asyncio.get_running_loop()
-        now = time.monotonic()
-        arrived = {id(s): now - a for s in states
-                   if (a := s.arrival_age("local_position")) <= now - due + _FRESH_WINDOW}
-        started: asyncio.Future = loop.create_future()
-
-        def half_came() -> float:  # when the half-th pose arrived
-            return sorted(arrived.values())[half - 1]
-
-        def go() -> None:
-            if not started.done():
-                try:
-                    started.set_result(start())
-                except Exception as exc:  # not into the telemetry parser: to the mission loop
-                    started.set_exception(exc)
-
-        def arrive(state: Any) -> None:  # a pose arrived
-            arrived[id(state)] = time.monotonic()
-            if len(arrived) == len(states):
-                go()
-            elif len(arrived) == half:
-                loop.call_later(_FRESH_GRACE, go)
-
-        if len(arrived) == len(states):
-            go()
-        else:
-            if len(arrived) >= half:
-                loop.call_later(max(half_came() + _FRESH_GRACE - now, 0.0), go)
-            for s in states:
-                s.on_local_position = arrive
-        try:
-            await asyncio.wait_for(asyncio.shield(started), max(due + 0.25 * self.ts - now, 0.0))
-        except asyncio.TimeoutError:
-            go()  # start anyway; a no-op if an arrival did just before the timeout woke this
-        finally:
-            for s in states:
-                s.on_local_position = None
-        # started once: grace timers still pending find it started, so does a timeout that woke
-        # this coroutine in the same loop pass as the arrival that started it
-        complete = bool(states) and len(arrived) >= half
-        shift = half_came() - due - _FRESH_LEAD if complete else 0.0
-        return shift, started.result()
-
-    def _snapshots(self) -> Snapshots:
-        ids = tuple(s for s in self.ids if self.tracks[s].in_problem and not self.tracks[s].excluded)
-        states = [self.vehicles[s].telemetry.state for s in ids]
-        return Snapshots(ids, *world_states(states), sigma=world_position_sigma(states))
+    async def _period(self, due: float) -> float:
+        """One control period due at ``due``: the failsafes first (while the telemetry is on its
+        way: not in the pose's age), then the tick on fresh telemetry. Returns when the next is due."""
+        self._supervise()
+        shift, launch = await self.dispatch.fresh(due, self.dispatch.launch)
+        next_due = schedule_next(due, shift, self.ts)
+        await self._tick(launch, next_due)
+        return next_due
 
     def _supervise(self) -> None:
-        """Per-vehicle failsafes before a tick: lost links, stale data, a mode we did not command,
-        geofence, battery. Each acts on its own vehicle (``_vehicle_action``); the mission ends
-        only when no vehicle is left in it."""
-        lim = self.mission.limits
-        for sysid in self._active():
-            v, tr = self.vehicles[sysid], self.tracks[sysid]
-            tel = v.telemetry
-            lost = tel.age("heartbeat") > self.fs.lost_timeout
-            if lost and not tr.link_lost:
-                tr.link_lost = True
-                self.event("failsafe", "link lost", sysid, logging.WARNING)
-                if self._vehicle_action(sysid, "vehicle_lost", "link lost"):
-                    continue
-            elif not lost and tr.link_lost:
-                tr.link_lost = False
-                self.event("rejoin", "link back", sysid)
-            if not lost and tel.mode not in ("OFFBOARD", "UNKNOWN") and not tel.mode.startswith("UNKNOWN("):
-                # we left it in OFFBOARD: a pilot or PX4 (offboard loss, a failsafe) took it
-                self._taken(sysid, tel.mode)
-                continue
-            stale = tel.age("local_position") > self.fs.telemetry_timeout + self.fs.predict_time
-            if tr.in_problem and stale:
-                tr.in_problem = False
-                self.event("vehicle_dropped", "telemetry stale: dropped from the problem", sysid,
-                           logging.WARNING)
-                if self._vehicle_action(sysid, "stale_telemetry", "telemetry stale"):
-                    continue
-            elif not tr.in_problem and not stale and not tr.link_lost and tel.mode == "OFFBOARD":
-                tr.in_problem = True  # still in the OFFBOARD we left it in: ours again
-                self.event("rejoin", "telemetry fresh again: back in the problem", sysid)
-            p = tel.position_enu
-            if p is not None and lim.geofence is not None and not bool(lim.inside(np.asarray(p))):
-                self.event("failsafe", f"outside the geofence at {np.round(p, 2).tolist()}", sysid,
-                           logging.ERROR)
-                self._vehicle_action(sysid, "geofence", "left the geofence")
-                continue
-            bat = tel.battery
-            if math.isfinite(bat) and bat * 100 < self.fs.low_battery_percent:
-                self.event("failsafe", f"battery low ({bat:.0%})", sysid, logging.ERROR)
-                self._vehicle_action(sysid, "low_battery", f"battery low ({bat:.0%})")
-        if self.state == State.MISSION and not self._active():
+        """The per-vehicle failsafes (Supervisor.check); the mission ends only when no vehicle is
+        left in it."""
+        self.supervisor.check()
+        if self.state == State.MISSION and not self.supervisor.active():
             self.request("land", "no vehicle left in the mission")
 
-    def _taken(self, sysid: int, mode: str) -> None:
-        """``sysid`` is in a mode the commander did not command. A pilot's mode: never commanded
-        again. PX4's own (a failsafe's hold, RTL, land): the mission's ``offboard_lost`` action,
-        if any, then the same."""
-        tr = self.tracks[sysid]
-        self.event("failsafe", f"left OFFBOARD (now {mode}): "
-                   + ("a pilot has it" if mode in PILOT_MODES else "PX4 has it"), sysid, logging.WARNING)
-        why = f"left OFFBOARD for {mode}"
-        if mode not in PILOT_MODES and self._vehicle_action(sysid, "offboard_lost", why):
-            tr.taken = mode  # (after the action: it was the operator's, written in the mission)
-            return
-        self._exclude(sysid, why)
-        tr.taken = mode
-
-    async def _rejoin(self, sysid: int) -> tuple[bool, str]:
-        """The operator takes a vehicle back: OFFBOARD from wherever it is, then the problem."""
-        tr, v = self.tracks[sysid], self.vehicles[sysid]
-        if self.state != State.MISSION:
-            return False, f"no mission phase to rejoin (state {self.state.value})"
-        if not v.telemetry.connected or not v.telemetry.in_air:
-            return False, f"vehicle {sysid} is not connected and in the air"
-        if tr.reentering:
-            return False, f"vehicle {sysid} is re-entering already"
-        tr.reentering = True
-        try:
-            self.event("rejoin", f"operator: re-entering OFFBOARD from {v.telemetry.mode}", sysid)
-            v.offboard.hold_velocity()
-            await v.offboard.start(prestream=1.0)
-        except Exception as exc:
-            self.event("failsafe", f"could not re-enter OFFBOARD: {exc}", sysid, logging.WARNING)
-            return False, f"vehicle {sysid} could not re-enter OFFBOARD: {exc}"
-        finally:
-            tr.reentering = False
-        tr.taken = tr.excluded = ""
-        tr.link_lost = False
-        tr.in_problem = True
-        self.event("rejoin", "back in the problem", sysid)
-        return True, f"vehicle {sysid} back in the mission"
-
-    def _exclude(self, sysid: int, why: str) -> None:
-        tr = self.tracks[sysid]
-        if not tr.excluded:
-            tr.excluded = why
-            tr.in_problem = False
-            self.event("vehicle_dropped", f"left the mission: {why}", sysid, logging.WARNING)
-
-    def _vehicle_action(self, sysid: int, event: str, why: str) -> bool:
-        """The mission's action for ``event`` on this one vehicle. ``drop`` keeps it flying
-        where it is (in the problem again once its data is fresh); hold, land and rtl take it out
-        of the mission and are sent until its mode shows them. Returns whether it left."""
-        action = self.fs.actions.get(event, "drop")
-        if action == "drop":
-            return False
-        self._exclude(sysid, f"{why}: {action}")
-        v = self.vehicles[sysid]
-        v.offboard.hold_velocity()  # (attitude mode: PX4's velocity loop, not the last attitude)
-        want = {"hold": ("AUTO.LOITER",), "land": ("AUTO.LAND",), "rtl": ("AUTO.RTL", "AUTO.LAND")}[action]
-
-        async def run() -> None:
-            if self.mission.attitude is not None:
-                await asyncio.sleep(_HANDBACK)
-            deadline = time.monotonic() + 30.0
-            while time.monotonic() < deadline and v.telemetry.mode not in PILOT_MODES:
-                tel = v.telemetry
-                if tel.mode in want or (tel.connected and not tel.armed):
-                    return
-                try:
-                    await {"hold": v.action.hold, "land": v.action.land, "rtl": v.action.rtl}[action]()
-                except Exception as exc:
-                    self.event("failsafe", f"{action} not taken yet: {exc}", sysid, logging.WARNING)
-                await asyncio.sleep(0.5)
-            if v.telemetry.mode not in (*want, *PILOT_MODES):
-                self.event("failsafe", f"{action} never took effect", sysid, logging.ERROR)
-
-        self.event("failsafe", f"{why}: {action} for this vehicle", sysid, logging.WARNING)
-        asyncio.get_running_loop().create_task(run())
-        return True
-
-    def _launch(self) -> Launch:
-        """A tick's start, synchronous (it may run inside a telemetry callback): the reference,
-        the snapshot and the solve request."""
-        assert self._mission_t0 is not None
-        # the setpoint acts after the solve: plan from the pose and the reference of that moment
-        # (the one prepared last tick while it is on time: then only the QP's feedback phase runs)
-        t = time.monotonic() - self._mission_t0 + self.control.lookahead
-        planned, self._planned = self._planned, None
-        if planned is not None and abs(planned[0] - t) <= 0.05 * self.ts:
-            t, x_ref, u_ref = planned
-        else:
-            x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
-        tick_start = time.perf_counter()
-        snapshots = self._snapshots()
-        lat: list[float] = []
-
-        def act(setpoints: dict) -> None:  # from the solver pipe's reader, as the answer is read
-            lat.extend(self._send(setpoints, snapshots, tick_start))
-
-        return Launch(t, x_ref, u_ref, tick_start, snapshots,
-                      self.control.submit(snapshots, x_ref, u_ref, t, act, self._obstacles(),
-                                          self._estimate(snapshots)), lat)
-
-    def _estimate(self, snapshots: Snapshots) -> tuple[np.ndarray, np.ndarray] | None:
-        """The estimator's update with the last period's commands and the measured velocities:
-        the response state and disturbance the Net-MPC predicts from (None without a response)."""
-        if self.estimator is None:
-            return None
-        snaps = snapshots if snapshots.ids == tuple(self.ids) else snapshots.select(self.ids)
-        yaw_rate = np.zeros(len(self.ids)) if snaps.yaw_rate is None else snaps.yaw_rate
-        y = np.column_stack([snaps.velocity, yaw_rate])
-        now = time.monotonic()
-        dt = self.ts if self._estimated_at is None else min(max(now - self._estimated_at, 1e-3), 2 * self.ts)
-        self._estimated_at = now
-        self.estimator.update(self._u_sent, y, snaps.age, dt)
-        return estimator_state(self.estimator)
-
-    def _obstacles(self) -> np.ndarray | None:
-        """Vehicles outside the problem that may still fly, as spheres for the others to keep out
-        of: ``d_min`` around the last known position, grown by how far the vehicle may have gone
-        since. The model: PX4 flies its last setpoint until the stream's hold or its own
-        offboard-loss hold (at most ``setpoint_ttl`` + COM_OF_LOSS_T), then brakes at
-        _OBSTACLE_BRAKE, and then holds to within _OBSTACLE_DRIFT_MAX, reached at
-        _OBSTACLE_DRIFT. Fresh telemetry (a pilot flying it) keeps the sphere on the vehicle.
-        None when there are none."""
-        d_min = self.mission.limits.d_min
-        if d_min is None:
-            return None
-        rows = []
-        for s in self.ids:
-            tr, tel = self.tracks[s], self.vehicles[s].telemetry
-            if tr.in_problem and not tr.excluded:
-                continue
-            p = tel.position_enu
-            if p is None or (tel.landed_state == "ON_GROUND" and not tel.armed):
-                continue
-            age = min(tel.age("local_position"), 1e3)
-            v = tel.velocity_enu
-            speed = float(np.linalg.norm(v)) if v is not None and np.all(np.isfinite(v)) else 0.0
-            coast = min(age, self.setpoint_ttl + _PX4_OFFBOARD_LOSS)
-            grow = speed * coast + speed * speed / (2 * _OBSTACLE_BRAKE) + min(_OBSTACLE_DRIFT * age,
-                                                                                _OBSTACLE_DRIFT_MAX)
-            rows.append((*(float(c) for c in p), d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
-        return np.array(rows) if rows else None
-
-    def _send(self, setpoints: dict, snapshots: Snapshots, tick_start: float) -> list[float]:
-        """Stream the setpoints; returns their telemetry-to-setpoint latencies (the age of the pose
-        used at the snapshot plus the time since)."""
-        age = dict(zip(snapshots.ids, snapshots.age.tolist()))
-        lat = []
-        attitude = self.mission.attitude is not None
-        for sysid, sp in setpoints.items():
-            send_setpoint(self.vehicles[sysid].offboard, sp, self.setpoint_ttl, attitude)
-            if sysid in age:
-                lat.append(age[sysid] + time.perf_counter() - tick_start)
-        return lat
-
     async def _tick(self, launch: Launch, next_due: float) -> None:
-        """The rest of one control period (``_launch`` started it); ``next_due``: when the next
+        """The rest of one control period (Dispatch.launch started it); ``next_due``: when the next
         one is due (its reference is planned now)."""
-        assert self._mission_t0 is not None
-        t, x_ref, tick_start, snapshots = launch.t, launch.x_ref, launch.start, launch.snapshots
-        out = await self.control.collect(launch.solve)
-        lat = launch.latencies if out.acted else self._send(out.setpoints, snapshots, tick_start)
-        if out.result is not None and out.result.ok:  # the next tick's preparation phase, now
-            t_next = next_due - self._mission_t0 + self.control.lookahead  # not t + Ts: the lock moves ticks
-            self._planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))
-            self.control.prepare(self._planned[1], self._planned[2])
+        t, x_ref = launch.t, launch.x_ref
+        out, lat = await self.dispatch.collect(launch, next_due)
         self.ticks += 1
         if self.mission.attitude is not None and self.ticks % _HOVER_LOG_TICKS == 0:
             self.event("hover_thrust", hover_report(self.vehicles))
@@ -1040,46 +627,18 @@ class MissionRunner:
             self._tick_times.append(out.wall_time)
             if lat:
                 self._latency_max = max(self._latency_max, max(lat))
-        down = self.control.down_since
-        if down is not None and counted and time.monotonic() - down > self.fs.solver_restart_timeout:
-            self.request(self.fs.actions.get("solver_failure", "hold"),
-                         f"no Net-MPC solver for {time.monotonic() - down:.0f} s")
-        if out.deadline_miss and counted:
-            self._consecutive_misses += 1
-            self.event("deadline_miss",
-                       f"Net-MPC missed its deadline ({self.control.deadline_misses} so far)",
-                       level=logging.WARNING)
-            if self._consecutive_misses >= self.fs.max_deadline_misses:
-                self.request(self.fs.actions.get("deadline_miss", "hold"),
-                             f"{self._consecutive_misses} consecutive deadline misses")
-        elif not out.deadline_miss:
-            self._consecutive_misses = 0
-        if res is not None and not res.ok:
-            self.solver_failures += 1
-            self._consecutive_failures += 1
-            self.event("solver_failure", f"Net-MPC failed: {res.status}", level=logging.WARNING)
-            if self._consecutive_failures >= self.fs.max_solver_failures:
-                self.request(self.fs.actions.get("solver_failure", "hold"),
-                             f"{self._consecutive_failures} consecutive solver failures")
-        elif res is not None:
-            self._consecutive_failures = 0
+        self.solver_watch.check(out, counted)
         desired = x_ref[:, 0]
         errs = np.linalg.norm(dq.translation(out.poses) - dq.translation(desired), axis=-1)
         for i, sysid in enumerate(self.ids):
             self.tracks[sysid].slot = dq.translation(desired[i])
-            self.tracks[sysid].error = _finite(errs[i])
-        finite = errs[np.isfinite(errs)]
-        tracking = float(finite.max()) if finite.size else None
-        formation = _formation_error(out.poses, desired, self.mission.graph.adjacency)
-        u = np.zeros((len(self.ids), 6))
-        attitude = self.mission.attitude is not None
-        for i, sysid in enumerate(self.ids):
-            if sysid in out.setpoints:
-                vel, yr = flown_input(out.setpoints[sysid], self.vehicles[sysid].telemetry.velocity_enu,
-                                      self.ts, attitude)
-                u[i, 2], u[i, 3:] = yr, vel
-        self._u_sent = u[:, [3, 4, 5, 2]]  # (what the vehicles fly until the next tick)
-        disturbance = None if self.estimator is None else self.estimator.d.tolist()
+            self.tracks[sysid].error = finite(errs[i])
+        measured = errs[np.isfinite(errs)]
+        tracking = float(measured.max()) if measured.size else None
+        formation = formation_error(out.poses, desired, self.mission.graph.adjacency)
+        u = self.dispatch.flown(out)
+        estimator = self.dispatch.estimator
+        disturbance = None if estimator is None else estimator.d.tolist()
         self.last_tick = {
             "t": t,
             "solve_time": out.wall_time,
@@ -1107,7 +666,7 @@ class MissionRunner:
             latency=self.last_tick["latency"],
             latency_max=max(lat) if lat else None,
             slack=float(res.slack) if res is not None else None,
-            cost=_finite(res.cost) if res is not None else None,
+            cost=finite(res.cost) if res is not None else None,
             prepared=bool(res.prepared) if res is not None else False,
             mpc_time=res.solve_time if res is not None else None,
             disturbance=disturbance,
@@ -1117,7 +676,7 @@ class MissionRunner:
     async def _finish(self, action: str) -> None:
         state = {"land": State.LAND, "rtl": State.RTL, "hold": State.HOLD}[action]
         self.transition(state, self.reason)
-        await self._end_all(action)
+        await self.ending.end_all(action)
         if action == "hold":
             # hold until the operator decides (dashboard / interrupt), then land
             deadline = time.monotonic() + self.hold_timeout
@@ -1127,84 +686,14 @@ class MissionRunner:
                 await asyncio.wait_for(self._requested.wait(), max(deadline - time.monotonic(), 0.0))
             action = self._request[0] if self._request and self._request[0] != "hold" else "land"
             self.transition({"land": State.LAND, "rtl": State.RTL}[action], "after hold")
-            await self._end_all(action)
-        await self._wait_landed()
-
-    def _maybe_flying(self, sysid: int) -> bool:
-        """Armed or in the air, or accepted our ARM with no HEARTBEAT since to say otherwise
-        (PX4 sends one a second: an interrupt right after the ARM must not miss the vehicle)."""
-        tel = self.vehicles[sysid].telemetry
-        if tel.armed or tel.in_air:
-            return True
-        at = self._armed_at.get(sysid)
-        return at is not None and time.monotonic() - tel.age("heartbeat") <= at
-
-    def _ours_flying(self) -> list[int]:
-        """Vehicles the commander may command that may be flying and can hear it."""
-        return [s for s in self.ids if self.tracks[s].ours and self.vehicles[s].telemetry.connected
-                and self._maybe_flying(s)]
-
-    async def _end_all(self, action: str) -> None:
-        """The swarm-wide end: hold at once (each stops where it is); land and RTL staggered so
-        that the vehicles keep ``d_min`` apart (commander.staggered). Never a vehicle a pilot or
-        PX4 has taken."""
-        ids = self._ours_flying()
-        if not ids:
-            return
-        for s in ids:  # every vehicle through a velocity hold first (attitude mode: no last attitude)
-            self.vehicles[s].offboard.hold_velocity()
-        if self.mission.attitude is not None:
-            await asyncio.sleep(_HANDBACK)
-        vehicles = {s: self.vehicles[s] for s in ids}
-        d_min = self.mission.limits.d_min or 1.0
-        if action == "hold":
-            await asyncio.gather(*(self._command(s, "hold") for s in ids))
-        elif action == "land":
-            await land_staggered(vehicles, d_min, self._command, self.event)
-        else:
-            await rtl_layered(vehicles, d_min, self._command, self.event)
-
-    async def _command(self, sysid: int, action: str) -> None:
-        v = self.vehicles[sysid]
-        try:
-            await {"hold": v.action.hold, "land": v.action.land, "rtl": v.action.rtl,
-                   "disarm": v.action.disarm}[action]()
-        except Exception as exc:
-            self.event("failsafe", f"{action} refused: {exc}", sysid, logging.ERROR)
-        v.offboard.hold_velocity()
-
-    async def _wait_landed(self) -> None:
-        """Until every reachable vehicle of ours is down and disarmed; the patience grows with
-        height (PX4 descends at MPC_LAND_SPEED, 0.7 m/s by default)."""
-        heights = [self.vehicles[s].telemetry.height_above_home for s in self.ids]
-        timeout = 30.0 + max([0.0, *(h for h in heights if math.isfinite(h))]) / 0.5
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            flying = self._ours_flying()
-            if not flying:
-                self.event("landed", "all reachable vehicles landed and disarmed")
-                return
-            await asyncio.sleep(0.1)
-        self.reason += f"; vehicles {flying} still armed after {timeout:.0f} s"
-        self.event("landed", f"vehicles {flying} still armed after {timeout:.0f} s", level=logging.ERROR)
+            await self.ending.end_all(action)
+        note = await self.ending.wait_landed()
+        self.reason += note
 
     async def _safe_stop(self) -> None:
-        """After an abort or an error: land whoever of ours flies (staggered), disarm whoever
-        sits armed on the ground; never a vehicle a pilot has."""
-        try:
-            # after NAV_TAKEOFF a vehicle still on the ground may be on its way up: it lands
-            flying = [s for s in self._ours_flying() if self._took_off or self.vehicles[s].telemetry.in_air]
-            grounded = [s for s in self._ours_flying() if s not in flying]
-            await asyncio.gather(*(self._command(s, "disarm") for s in grounded))
-            if flying:
-                await land_staggered({s: self.vehicles[s] for s in flying}, self.mission.limits.d_min or 1.0,
-                                     self._command, self.event)
-                await self._wait_landed()
-        except Exception:  # the last line of defence: say so, and send LAND to everyone of ours
-            log.exception("safe stop failed: landing every vehicle at once")
-            for s in self._ours_flying():
-                with contextlib.suppress(Exception):
-                    await self.vehicles[s].action.land()
+        """After an abort or an error (Ending.safe_stop)."""
+        note = await self.ending.safe_stop()
+        self.reason += note
 
     def close(self) -> None:
         self.flog.close()
@@ -1231,8 +720,8 @@ async def _offboard_loss_problem(sysid: int, vehicle: Any, hold: float) -> str |
         loss = await vehicle.action.get_param("COM_OF_LOSS_T")
     except Exception as exc:  # a vehicle that does not answer parameter reads: PX4's default
         log.warning("vehicle %d: COM_OF_LOSS_T unread (%s): taken as PX4's default %g s", sysid, exc,
-                    _PX4_OFFBOARD_LOSS)
-        loss = _PX4_OFFBOARD_LOSS
+                    PX4_OFFBOARD_LOSS)
+        loss = PX4_OFFBOARD_LOSS
     if loss > hold + 1e-6:
         return (f"vehicle {sysid}: COM_OF_LOSS_T is {loss:g} s, longer than controller.hold_time "
                 f"({hold:g} s): a stalled commander's last setpoint would be flown longer than the "
@@ -1254,36 +743,9 @@ def _ms(x: Any) -> str:
     return "-" if x is None else f"{x * 1e3:.0f}"
 
 
-def _finite(x: Any) -> float | None:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
-def _clock(state: Any) -> dict[str, Any]:
-    """The dashboard's view of a vehicle's clock map (links.timesync); None where unknown."""
-    sync = getattr(state, "timesync", None)
-    if sync is None or not sync.known:
-        return {"pose_delay": None, "clock_offset": None}
-    return {"pose_delay": _finite(state.pose_delay), "clock_offset": _finite(sync.offset)}
-
-
 def _origin(swarm: Any) -> list[float] | None:
     frame = getattr(swarm, "frame", None)
     if frame is None:
         return None
     o = frame.origin
     return [o.lat, o.lon, o.alt]
-
-
-def _formation_error(poses: np.ndarray, desired: np.ndarray, adjacency: np.ndarray) -> float | None:
-    """Worst relative-position error over graph edges: a rigid shift of the swarm costs nothing."""
-    p, pd = dq.translation(poses), dq.translation(desired)
-    worst = None
-    for i, j in zip(*np.nonzero(np.triu(adjacency))):
-        e = float(np.linalg.norm((p[i] - p[j]) - (pd[i] - pd[j])))
-        if math.isfinite(e):
-            worst = e if worst is None else max(worst, e)
-    return worst
