@@ -41,9 +41,10 @@ MODELS = {"ideal": None, "realistic": REALISTIC, "px4": PX4}
 
 
 def test_hold_rate_compounds_the_one_tick_decay() -> None:
-    assert hold_rate(2.5, TS, 0.0) == hold_rate(2.5, TS, TS) == pytest.approx(2.5)
-    assert hold_rate(2.5, TS, 1.0) == pytest.approx(1.0 - 0.5 ** 5)  # 0.97 1/s
-    assert hold_rate(10.0, TS, 1.0) == pytest.approx(1.0)  # a rate past 1/ts: all of h in the hold
+    assert hold_rate(2.5, TS, 0.0) == pytest.approx(2.5)  # one tick
+    # the tick, then PX4's 1 s: 1.2 s in all, h may shrink to 0.5^6 h: 0.82 1/s
+    assert hold_rate(2.5, TS, 1.0) == pytest.approx((1.0 - 0.5 ** 6) / 1.2)
+    assert hold_rate(10.0, TS, 1.0) == pytest.approx(1.0 / 1.2)  # a rate past 1/ts: all of h in the hold
     assert MpcConfig().hold_time == OFFBOARD_LOSS
     with pytest.raises(ValueError, match="hold_time"):
         MpcConfig(hold_time=-1.0)
@@ -109,7 +110,7 @@ def _stalls(profile: str, speed: float, hold: float, ticks: int = 40) -> tuple[f
 
 @pytest.mark.parametrize(("profile", "speed"), [("ideal", 3.0), ("realistic", 1.0), ("realistic", 5.0)])
 def test_a_command_held_until_the_offboard_loss_keeps_d_min(profile: str, speed: float) -> None:
-    """Counting the hold, no stall brings the pair within d_min (1.001-1.124 m measured); counting
+    """Counting the hold, no stall brings the pair within d_min (1.010-1.124 m measured); counting
     one tick (the filter before), a 1 s stall brings them within 0.002-0.21 m of each other."""
     stalled, held = _stalls(profile, speed, OFFBOARD_LOSS)
     assert held < D_MIN + 0.5, f"the pair never came close ({held:.3f} m)"
@@ -150,8 +151,9 @@ async def test_a_stopped_commander_keeps_the_crossing_swarm_apart(tmp_path) -> N
     """`swarm fly` in its own process flies four vehicles through one another's paths; whenever a
     pair is within 4 m and closing at over 0.5 m/s the process is stopped (SIGSTOP) for 0.8 s, as
     when the machine does not schedule it, and PX4 flies the last setpoints meanwhile. No pair
-    comes within d_min on the true positions (1.17 m measured; the filter counting one tick let a
-    pair closing at 6-7.5 m/s come within 0.18-0.38 m), and the mission completes."""
+    comes within d_min on the true positions (1.57-1.69 m measured; the filter counting one tick
+    let a pair closing at 6-7.5 m/s come within 0.18-0.38 m, counting the hold without the tick
+    0.85 m once), and the mission completes."""
     from sim_stub import Stub, StubConfig
 
     mission = load_mission(CROSSING)

@@ -150,7 +150,7 @@ def test_netmpc_takes_position_sigma_and_caps_it() -> None:
     x_ref = np.repeat(goal[:, None], H + 1, axis=1)
     u_ref = np.zeros((n, H, 6))
     exact = mpc.tick(poses, x_ref, u_ref)
-    rate = hold_rate(cfg.barrier_rate, TS, cfg.hold_time)  # (0.97 1/s: a command held 1 s)
+    rate = hold_rate(cfg.barrier_rate, TS, cfg.hold_time)  # (0.82 1/s: the tick and 1 s held)
     assert exact.ok and exact.u[0, 3] - exact.u[1, 3] == pytest.approx(rate * 0.05, abs=1e-6)  # 5 cm out
     res = mpc.tick(poses, x_ref, u_ref, position_sigma=np.full((n, 3), 0.02))
     assert res.ok and res.u[0, 3] - res.u[1, 3] <= 1e-6  # inside d_min + 8.5 cm: no closer

@@ -193,9 +193,10 @@ class SwarmResponse:
             self.group[i] = keys[key]
         self.inverses = [self._inverse(g, target_weight) for g in self.maps]
         self._stage_models: dict[int, StageModel] = {}  # by group (stage_model)
-        # the separation filter's look-ahead (safety.py): K ticks, past a command held for
-        # ``hold`` and then the slowest dead time and fast lag of the translation axes (the
-        # vehicle's own hold brakes it), and each vehicle's displacement per unit command held
+        # the separation filter's look-ahead (safety.py): K ticks, past a command flown for the
+        # tick and held for ``hold`` more (the + 1), then the slowest dead time and fast lag of
+        # the translation axes (the vehicle's own hold brakes it), and each vehicle's
+        # displacement per unit command held
         # over them, ts sum_{i<K} s_i with s_i = sum_{j<=i} g_j the step response's period means
         lag = max(m.delay + m.tau for row in models for m in row[:3])
         self.lookahead = int(min(max(math.ceil((lag + hold) / ts) + 1, 1), horizon))

@@ -24,10 +24,12 @@ IEEE T-RO 2017). D is linear in the velocity for two motions, and both are held:
 A command may be flown for longer than one tick: a commander whose process is not scheduled,
 or whose link stalls, sends nothing, and PX4 keeps flying the last setpoint until COM_OF_LOSS_T
 (1 s by default) has passed, then holds. At barrier_rate 2.5 a pair closing as fast as the rows
-allow crosses d_min after 0.4 s of that; two vehicles 3.4 m apart closing at 6 m/s collide. So
-the straight rows ask the command held for ``hold`` s (MpcConfig.hold_time, PX4's COM_OF_LOSS_T)
-to keep h >= (1 - rate Ts)^(hold / Ts) h (``hold_rate``: 0.97 h per second of closing speed at
-the defaults, against 2.5 h): the line is straight, so its end and its start bound it.
+allow crosses d_min after 0.4 s of that; two vehicles 3.4 m apart closing at 6 m/s collide. The
+stream re-sends a tick's command until the next one, so a commander stopped just before its next
+tick leaves the command flown for Ts + COM_OF_LOSS_T. The straight rows ask the command held
+that long, Ts + ``hold`` (MpcConfig.hold_time, PX4's COM_OF_LOSS_T), to keep
+h >= (1 - rate Ts)^((Ts + hold) / Ts) h (``hold_rate``: 0.82 h per second of closing speed at the
+defaults, against 2.5 h): the line is straight, so its end and its start bound it.
 
 Obstacles (spheres [x, y, z, r]: vehicles outside the problem, on stale data or flown by a
 pilot) get the same condition for one moving vehicle, h = |p_a - c| - r:
@@ -82,10 +84,10 @@ _ROUNDS = 5  # solves with rows added before giving up (hover)
 
 
 def hold_rate(rate: float, ts: float, hold: float) -> float:
-    """1/s: the barrier rate a straight command needs so that flown unchanged for ``hold`` s
-    (at least one tick) it leaves h >= (1 - rate ts)^(hold / ts) h, the one-tick rows' decay
-    compounded: closing speed hold <= (1 - (1 - rate ts)^(hold / ts)) h."""
-    t = max(hold, ts)
+    """1/s: the barrier rate a straight command needs so that flown until the next tick and then
+    for ``hold`` s more, T = ts + hold in all, it leaves h >= (1 - rate ts)^(T / ts) h, the
+    one-tick rows' decay compounded: closing speed T <= (1 - (1 - rate ts)^(T / ts)) h."""
+    t = ts + max(hold, 0.0)
     return (1.0 - (1.0 - min(rate * ts, 1.0)) ** (t / ts)) / t
 
 
