@@ -25,18 +25,24 @@ $(CHROMIUM):
 demo: $(STAMP)
 	$(BIN)/swarm demo
 
-# Two pytest workers (pytest-xdist): the flights mostly wait on simulated time, so two run side by
-# side on a 2-core machine in about half the serial time; WORKERS=0 runs the suite in one process.
-WORKERS ?= 2
+# pytest-xdist workers. The flights mostly wait on the wall clock (the stub, the commander's ticks
+# and phases), so four run side by side on a 2-core machine; `--dist loadgroup` keeps the tests
+# that share a module-scoped flight or recording on one worker (xdist_group), and tests/conftest.py
+# starts the longest first. WORKERS=0 runs the suite in one process.
+WORKERS ?= 4
+CHECK_WORKERS ?= 2
+DIST = --dist loadgroup
 
 test: $(STAMP) $(CHROMIUM)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(WORKERS)
+	$(BIN)/python -m pytest -q -n $(WORKERS) $(if $(filter 0,$(WORKERS)),,$(DIST))
 
-# The fast tier while developing: everything but the whole-mission flights (pytest -m flight).
+# The fast tier while developing (docs/testing.md): the unit tests, a nominal flight and the
+# safety flights marked `check`; not the other flights (`flight`) nor the slow solves (`slow`).
 check: $(STAMP) $(CHROMIUM)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(WORKERS) -m "not flight"
+	$(BIN)/python -m pytest -q -n $(CHECK_WORKERS) $(if $(filter 0,$(CHECK_WORKERS)),,$(DIST)) \
+		-m "check or not (flight or slow)"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -44,7 +44,8 @@ async def in_mission(runner, ticks: int = 5) -> None:
 
 
 # ------------------------------------------------------------------ the solver process
-@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGSTOP], ids=["killed", "stopped"])
+@pytest.mark.parametrize("how", [pytest.param(signal.SIGKILL, marks=pytest.mark.check), signal.SIGSTOP],
+                         ids=["killed", "stopped"])
 async def test_solver_lost_mid_mission_keeps_offboard(tmp_path, how):
     """A dead or hung solver is replaced off the event loop while holds keep streaming: no vehicle
     leaves OFFBOARD, and the mission goes on once the new solver answers."""
@@ -86,7 +87,8 @@ async def test_solver_lost_mid_mission_keeps_offboard(tmp_path, how):
 ON_GROUND = ("preflight", "warmup", "arm")
 
 
-@pytest.mark.parametrize("state", [*ON_GROUND, "takeoff", "offboard", "mission", "land"])
+@pytest.mark.parametrize("state", [*(pytest.param(s, marks=pytest.mark.check) for s in ON_GROUND), "takeoff",
+                                   "offboard", pytest.param("mission", marks=pytest.mark.check), "land"])
 async def test_interrupt_at_every_state(tmp_path, state):
     """Ctrl-C / SIGTERM at each state: before take-off every vehicle stays disarmed on the ground;
     from take-off on, the swarm lands (the default ``failsafe.interrupt: land``)."""

@@ -31,6 +31,9 @@ from sim_stub import config as C
 from sim_stub.config import PROFILES
 from sim_stub.physics import Physics
 
+# one worker runs this module (--dist loadgroup): its module-scoped fixture is built once, not per worker
+pytestmark = pytest.mark.xdist_group("identify_flights")
+
 DATA = Path(__import__("os").environ.get("SWARM_PX4_RECORDINGS", "/work/shared/data/px4-sih-v1.16"))
 STEPS = DATA / "step-responses"
 HEXAGON = DATA / "hexagon-flight" / "flight.tlog.gz"

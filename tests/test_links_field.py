@@ -21,6 +21,8 @@ from links.budget import plan
 from links.transport import parse_address
 
 pytestmark = pytest.mark.flight
+# the tests compared with the UDP reference flight run on one worker: it is flown once, not per worker
+SHARES_UDP = pytest.mark.xdist_group("udp_hexagon")
 
 ROOT = Path(__file__).resolve().parents[1]
 HEXAGON = ROOT / "missions" / "hexagon.yaml"
@@ -56,6 +58,7 @@ async def _drops_from_arming(stub, runner) -> None:
     stub.drops_at_arming = stub.io.stream.pacer.dropped
 
 
+@SHARES_UDP
 async def test_hexagon_on_one_57600_baud_radio(tmp_path, udp_hexagon):
     mission = load_mission(HEXAGON)
     budget = plan(parse_address("serial:///dev/ttyUSB0:57600"), mission.n, mission.ts)
@@ -74,6 +77,7 @@ async def test_hexagon_on_one_57600_baud_radio(tmp_path, udp_hexagon):
     assert rms <= 2 * max(rms_udp, 0.005)
 
 
+@SHARES_UDP
 async def test_hexagon_on_one_tcp_connection(tmp_path, udp_hexagon):
     mission = load_mission(HEXAGON)
     summary, _, _ = await fly_stub(mission, tmp_path, stream="tcp")

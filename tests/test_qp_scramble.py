@@ -16,6 +16,9 @@ from commander import dq
 from commander.bench import ClosedLoop
 from commander.netmpc import condensed, dense, pdas
 
+# one worker runs this module (--dist loadgroup): its module-scoped fixture is built once, not per worker
+pytestmark = pytest.mark.xdist_group("qp_scramble_crossing")
+
 DATA = Path(__file__).parent / "data" / "qp_px4_scramble.npz"
 STAT_TOL, COMP_TOL, ROW_TOL = 1e-7, 1e-7, 1e-7  # relative stationarity, complementarity, m
 _SEP = condensed.ROW_KINDS.index("separation")

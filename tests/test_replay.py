@@ -25,6 +25,9 @@ from commander.mission import Mission, MissionError, load_mission
 from commander.netmpc import NetMpc
 from commander.replay import find_mission, input_error, read_log, replay, replay_run, table, tick_inputs
 
+# one worker runs this module (--dist loadgroup): its module-scoped fixture is built once, not per worker
+pytestmark = pytest.mark.xdist_group("replay_flown")
+
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = ROOT / "tests" / "data" / "missions" / "quick_square4.yaml"
 TICKS = 14

@@ -47,6 +47,7 @@ def final_errors(flight) -> np.ndarray:
     return np.linalg.norm(dq.translation(last) - dq.translation(flight.desired[-1]), axis=-1)
 
 
+@pytest.mark.check
 async def test_nominal_flight_survives_garbage_and_logs(tmp_path):
     mission = load_mission(QUICK)
     base = free_port_block(mission.n)

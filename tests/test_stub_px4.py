@@ -19,6 +19,9 @@ from sim_stub import PROFILES, StubConfig
 from sim_stub import config as C
 from sim_stub import fit_response as fr
 
+# one worker runs this module (--dist loadgroup): its module-scoped fixture is built once, not per worker
+pytestmark = pytest.mark.xdist_group("stub_px4_recording")
+
 STEP_DIR = fr.DATA / fr.STEP_DIR
 needs_data = pytest.mark.skipif(not (STEP_DIR / "setpoints.csv").exists(),
                                 reason=f"PX4 recordings not at {fr.DATA} (set SWARM_PX4_RECORDINGS)")
