@@ -28,10 +28,11 @@ demo: $(STAMP)
 # pytest-xdist workers. The flights mostly wait on the wall clock (the stub, the commander's ticks
 # and phases), so four run side by side on a 2-core machine; `--dist loadgroup` keeps the tests
 # that share a module-scoped flight or recording on one worker (xdist_group), and tests/conftest.py
-# starts the longest first. WORKERS=0 runs the suite in one process.
+# starts the longest first (--no-loadscope-reorder: xdist keeps that order). The fast tier's tests
+# are mostly CPU-bound solves: two workers. WORKERS=0 / CHECK_WORKERS=0 run in one process.
 WORKERS ?= 4
 CHECK_WORKERS ?= 2
-DIST = --dist loadgroup
+DIST = --dist loadgroup --no-loadscope-reorder
 
 test: $(STAMP) $(CHROMIUM)
 	$(BIN)/ruff check .
