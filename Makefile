@@ -25,12 +25,11 @@ $(CHROMIUM):
 demo: $(STAMP)
 	$(BIN)/swarm demo
 
-# pytest-xdist workers. The flights mostly wait on the wall clock (the stub, the commander's ticks
-# and phases), so four run side by side on a 2-core machine; `--dist loadgroup` keeps the tests
-# that share a module-scoped flight or recording on one worker (xdist_group), and tests/conftest.py
-# starts the longest first (--no-loadscope-reorder: xdist keeps that order). The fast tier's tests
-# are mostly CPU-bound solves: two workers. WORKERS=0 / CHECK_WORKERS=0 run in one process.
-WORKERS ?= 4
+# pytest-xdist workers, two on a 2-core machine (four finished sooner but failed timing tests on a
+# shared machine: docs/testing.md). `--dist loadgroup` keeps the tests that share a module-scoped
+# flight or recording on one worker (xdist_group); tests/conftest.py starts the longest first
+# (--no-loadscope-reorder: xdist keeps that order). WORKERS=0 / CHECK_WORKERS=0: one process.
+WORKERS ?= 2
 CHECK_WORKERS ?= 2
 DIST = --dist loadgroup --no-loadscope-reorder
 
