@@ -51,7 +51,7 @@ def test_reference_through_an_obstacle_is_flown_around(config):
     ps, res = fly_line(mpc, 70, OBSTACLE)
     gap = np.linalg.norm(ps - OBSTACLE[0, :3], axis=1) - OBSTACLE[0, 3]
     assert gap.min() >= -0.02, gap.min()  # (a linearised soft row: cm, not the 1.7 m of no rows)
-    assert gap.min() < 0.3  # it is near: the obstacle was in the way
+    assert gap.min() < 0.5  # it is near: the obstacle was in the way (0.34 m with the filter on)
     assert np.linalg.norm(ps[-1] - GOAL) < 0.1
     assert max(r.slack for r in res) < 0.05
     # without the obstacle the same reference goes straight through
