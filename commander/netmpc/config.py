@@ -45,10 +45,10 @@ class MpcConfig:
     # separation safety filter on the first input (safety.py): pairs close in no faster than
     # barrier_rate (|p_a - p_b| - d_min) (1/s, < 1/ts); 0 turns it off
     barrier_rate: float = 2.5
-    # s: the longest a vehicle may fly one command unchanged, PX4's COM_OF_LOSS_T (its default),
+    # s: how long a vehicle may fly a command past its tick, PX4's COM_OF_LOSS_T (its default),
     # after which its offboard-loss failsafe holds: a stalled commander sends nothing, PX4 keeps
-    # flying the last setpoint. The filter keeps d_min with every command held that long
-    # (safety.py); 0 counts one tick only
+    # flying the last setpoint. The filter keeps d_min with every command flown for Ts + hold_time
+    # (safety.py); 0 counts the tick only
     hold_time: float = 1.0
     # the filter's pairs keep d_min + min(sigma_margin sigma_ab, sigma_margin_max) on the measured
     # poses, sigma_ab the standard deviation of the pair's measured separation from the

@@ -130,7 +130,7 @@ class SeparationFilter:
                  ts: float, sigmas: float = 0.0, margin_max: float = 0.0, hold: float = 0.0) -> None:
         """``d_min`` None: no pair rows (obstacles only). ``sigmas`` (k) and ``margin_max`` (m):
         the pairs' margin for the position uncertainty (module docstring; 0: none). ``hold`` (s):
-        how long a command may be flown unchanged (module docstring; up to one tick: one tick)."""
+        how long PX4 may fly a command past its tick (module docstring; 0: the tick alone)."""
         self.n, self.d_min, self.rate, self.reach, self.ts = n, d_min, rate, reach, ts
         self.straight_rate = hold_rate(rate, ts, hold)
         self.sigmas, self.margin_max = sigmas, margin_max
