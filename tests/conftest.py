@@ -22,7 +22,6 @@ SLOW = Path(__file__).with_name("slow.txt")
 
 # Measured with `pytest -n 2 --durations=80`, longest first (call time, s, 2-core machine, loaded).
 LONGEST = (
-    "test_px4_like_flight.py::test_px4_like_stub_on_a_loaded_machine",  # 284: two flights, 6 CPU hogs
     "test_soak.py::test_a_three_minute_soak_meets_every_acceptance_line",  # 248: 3 min real time
     "test_replicate.py::test_scenarios_2_3_ipopt_shortened_window",  # 276 + 57: ipopt ticks
     "test_model_aware_flight.py::",  # 110

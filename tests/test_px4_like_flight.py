@@ -56,6 +56,7 @@ def _fly(mission: Path, base: int, log_dir: Path, env: dict) -> tuple[int, str, 
     return fly.returncode, fly.stdout + fly.stderr, flight
 
 
+@pytest.mark.alone  # (its six CPU-busy processes would starve the flights beside it)
 def test_px4_like_stub_on_a_loaded_machine(tmp_path):
     data = yaml.safe_load(QUICK.read_text())
     data["flight"]["phases"] = [{"name": "form", "duration": 10.0}]
