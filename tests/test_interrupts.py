@@ -40,10 +40,10 @@ def _mission(tmp_path: Path, **failsafe) -> Path:
     return path
 
 
-def _fly(sim: Sim, mission: Path, tmp_path: Path) -> subprocess.Popen:
-    out = open(tmp_path / "fly.out", "w")  # noqa: SIM115 - the process writes it; closed by the test's end
+def _fly(sim: Sim, mission: Path, tmp_path: Path, *extra: str, out: str = "fly.out") -> subprocess.Popen:
+    log = open(tmp_path / out, "w")  # noqa: SIM115 - the process writes it; closed by the test's end
     return subprocess.Popen(cli("fly", str(mission), *sim.urls, "--log-dir", str(tmp_path / "logs"),
-                                "--no-console"), cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+                                "--no-console", *extra), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
 
 def _up(v) -> bool:
@@ -175,10 +175,7 @@ def test_ctrl_c_while_adopting_lands_the_swarm_it_took_back(tmp_path):
             if first.poll() is None:
                 first.kill()
         gcs.wait(gcs.all(4, lambda v: v.mode == "AUTO.LOITER"), 3.0, "PX4's offboard-loss hold")
-        with open(tmp_path / "adopt.out", "w") as out:
-            adopt = subprocess.Popen(cli("fly", str(mission), *sim.urls, "--log-dir", str(tmp_path / "logs"),
-                                         "--adopt", "--no-console"), cwd=ROOT, stdout=out,
-                                     stderr=subprocess.STDOUT)
+        adopt = _fly(sim, mission, tmp_path, "--adopt", out="adopt.out")
         try:
             gcs.wait(gcs.all(4, lambda v: v.mode == "OFFBOARD"), 20.0, "every vehicle back in OFFBOARD")
             adopt.send_signal(signal.SIGINT)
