@@ -13,6 +13,7 @@ import zenoh
 from netutil import wait_until
 
 from commander.agent import exchange as ex
+from commander.agent.exchange_faults import Cut, ExchangeFaultError, ExchangeFaults, ReceiveFaults
 
 
 def _free_tcp_port() -> int:
@@ -121,3 +122,63 @@ def test_silent_neighbour_leaves_once_and_rejoins(sessions, caplog):
     finally:
         pa.close()
         pb.close()
+
+
+# ---------------------------------------------------------------------------- the fault layer
+def test_exchange_faults_parse_and_name_the_bad_field():
+    f = ExchangeFaults.from_mapping({"delay": 0.05, "loss": 0.05, "seed": 3,
+                                     "cut": [{"vehicle": 3, "start": 4, "end": 9}, {"vehicle": 5}]})
+    assert (f.delay, f.loss, f.seed, f.active) == (0.05, 0.05, 3, True)
+    assert f.cut == (Cut(3, 4.0, 9.0), Cut(5, 0.0, float("inf")))
+    assert not ExchangeFaults.from_mapping(None).active
+    for raw, why in [
+        ([1], "exchange_faults: expected a mapping"),
+        ({"dely": 1}, "exchange_faults: dely: unknown field"),
+        ({"delay": -0.1}, "exchange_faults: delay: -0.1 outside"),
+        ({"loss": 1.5}, "exchange_faults: loss: 1.5 outside"),
+        ({"loss": "lots"}, "exchange_faults: loss: expected a finite number"),
+        ({"seed": 1.5}, "exchange_faults: seed: expected an integer"),
+        ({"cut": {"vehicle": 1}}, r"exchange_faults: cut: expected a list"),
+        ({"cut": [{"vehicle": 0}]}, r"exchange_faults: cut\[0\]: vehicle: expected a system id"),
+        ({"cut": [{"vehicle": 2, "start": 5, "end": 5}]}, r"cut\[0\]: end: 5 s is not after start"),
+        ({"cut": [{"start": 5}]}, r"cut\[0\]: expected \{vehicle"),
+    ]:
+        with pytest.raises(ExchangeFaultError, match=why):
+            ExchangeFaults.from_mapping(raw)
+
+
+def test_receive_faults_delay_lose_and_cut_reproducibly():
+    f = ExchangeFaults(delay=0.05, jitter=0.01, loss=0.05, cut=(Cut(3, 2.0, 4.0),), seed=7)
+    a, b = ReceiveFaults(f, me=1, epoch=100.0), ReceiveFaults(f, me=1, epoch=100.0)
+    times = [100.0 + 0.01 * k for k in range(2000)]
+    out = [a.admit(2, t) for t in times]
+    assert out == [b.admit(2, t) for t in times]  # the same agent and seed draw the same
+    kept = [(t, at) for t, at in zip(times, out, strict=True) if at is not None]
+    assert 0.03 < 1 - len(kept) / len(times) < 0.07  # 5 % lost
+    assert all(0.05 <= at - t <= 0.06 for t, at in kept)
+    other = ReceiveFaults(f, me=2, epoch=100.0)
+    assert [other.admit(2, t) is None for t in times] != [at is None for at in out]  # its own draw
+    c = ReceiveFaults(ExchangeFaults(cut=(Cut(3, 2.0, 4.0),)), me=1, epoch=100.0)
+    assert [c.admit(3, 100.0 + s) is None for s in (1.9, 2.0, 3.9, 4.0)] == [False, True, True, False]
+    assert c.admit(4, 103.0) == 103.0  # only the cut vehicle
+    assert c.counts() == {"received": 5, "lost": 0, "cut": 2}
+
+
+def test_a_delayed_plan_is_not_seen_before_it_is_due_and_a_lost_one_never(sessions):
+    a, b = sessions
+    pa = ex.PlanExchange(a, "m", 1, timeout=5.0)
+    late = ex.PlanExchange(b, "m", 2, timeout=5.0, faults=ReceiveFaults(ExchangeFaults(delay=0.4), 2))
+    lossy = ex.PlanExchange(b, "m", 3, timeout=5.0, faults=ReceiveFaults(ExchangeFaults(loss=1.0), 3))
+    try:
+        time.sleep(0.3)
+        sent = time.time()
+        pa.publish(_plan(1, 1, sent))
+        assert wait_until(lambda: late.faults.received == 1 and lossy.faults.received == 1)
+        assert 1 not in late.fresh()  # received, not yet due
+        assert wait_until(lambda: 1 in late.fresh())
+        assert time.time() - sent >= 0.4
+        assert min(late.latencies) >= 0.4  # the latency the agent sees includes the delay
+        assert 1 not in lossy.fresh() and lossy.faults.counts()["lost"] == 1
+    finally:
+        for p in (pa, late, lossy):
+            p.close()

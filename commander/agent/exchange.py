@@ -21,12 +21,14 @@ import logging
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from commander.agent.exchange_faults import ReceiveFaults
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +39,7 @@ _HEADER = struct.Struct("<4sBBHHxxqdd")
 FLAG_PLAN = 1  # the horizon is a solved plan (clear: a hold, only the state is measured)
 MAX_STAGES = 1000
 _KEEP = 2  # plans kept per vehicle: this tick's may come before this agent reads the last one
+_KEEP_FAULTY = 32  # ... and behind a delay, those still on their way (32 ticks: 6.4 s at Ts 0.2)
 DEFAULT_PORT = 7450  # agent K's solver listens on tcp/127.0.0.1:(DEFAULT_PORT + K) unless configured
 MAIN_OFFSET = 100  # ... and its main process (state beacon, commands) on DEFAULT_PORT + MAIN_OFFSET + K
 
@@ -154,18 +157,20 @@ class PlanExchange:
     (a plan's tick stamp - this agent's stamp of the same tick) are kept for the log."""
 
     def __init__(self, session: Any, mission: str, me: int, timeout: float,
-                 on_plan: Callable[[Plan], None] | None = None, history: int = 2000,
-                 publish: bool = True) -> None:
-        """``publish``: False for a listener that is no vehicle (a ground station)."""
+                 history: int = 2000,
+                 publish: bool = True, faults: ReceiveFaults | None = None) -> None:
+        """``publish``: False for a listener that is no vehicle (a ground station). ``faults``: a
+        fault layer on the receive path (a delayed plan is kept but not visible before it is due)."""
         import zenoh
 
         self.mission, self.me, self.timeout = mission, me, timeout
         self._session = session
         self._lock = threading.Lock()
-        self._plans: dict[int, list[Plan]] = {}  # per vehicle its last _KEEP plans, newest first
-        self._received: dict[int, float] = {}
+        self.faults = faults
+        # per vehicle its last plans, newest tick first, each with the time it becomes visible
+        self._plans: dict[int, list[tuple[Plan, float]]] = {}
+        self._keep = _KEEP if faults is None or not faults.faults.active else _KEEP_FAULTY
         self._silent: set[int] = set()
-        self._on_plan = on_plan
         self.rejected = 0
         # s, the recent ``history`` plans' receive - send times, and tick stamps - this agent's
         self.latencies: collections.deque[float] = collections.deque(maxlen=history)
@@ -198,18 +203,18 @@ class PlanExchange:
             log.warning("plan on %s claims vehicle %d: rejected", sample.key_expr, plan.vehicle)
             return
         with self._lock:
+            at = now if self.faults is None else self.faults.admit(plan.vehicle, now)
+            if at is None:
+                return  # (lost or cut off by the fault layer, which counts it)
             kept = self._plans.setdefault(plan.vehicle, [])
-            if kept and plan.tick <= kept[0].tick:
+            if kept and plan.tick <= kept[0][0].tick:
                 return  # (reordered or repeated: keep the freshest)
-            kept.insert(0, plan)
-            del kept[_KEEP:]
-            self._received[plan.vehicle] = now
-            self.latencies.append(now - plan.sent)
+            kept.insert(0, (plan, at))
+            del kept[self._keep:]
+            self.latencies.append(at - plan.sent)
             mine = self._stamps.get(plan.tick)
             if mine is not None:
                 self.skews.append(plan.stamp - mine)
-        if self._on_plan is not None:
-            self._on_plan(plan)
 
     # ------------------------------------------------------------------ this agent's side
     def publish(self, plan: Plan) -> None:
@@ -230,9 +235,10 @@ class PlanExchange:
         of a tick before ``before`` if given (Jacobi: the last exchange's, not this tick's); logs
         the vehicles that went silent or came back since the last call."""
         now = time.time() if now is None else now
+        visible = time.time()
         with self._lock:
-            plans = {k: next((p for p in kept if before is None or p.tick < before), None)
-                     for k, kept in self._plans.items()}
+            plans = {k: next((p for p, at in kept if at <= visible and (before is None or p.tick < before)),
+                             None) for k, kept in self._plans.items()}
         plans = {k: p for k, p in plans.items() if p is not None}
         out = {k: p for k, p in plans.items() if now - p.stamp <= self.timeout}
         for k in sorted(set(plans) - set(out) - self._silent):
