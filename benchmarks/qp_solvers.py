@@ -40,10 +40,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from commander.netmpc import condensed as cd  # noqa: E402
 from commander.netmpc import dense, pdas  # noqa: E402
+from sim_stub import fit_response as fr  # noqa: E402
 
 log = logging.getLogger("qp_solvers")
 
-FLIGHT = "/work/shared/data/px4-sih-v1.16/hexagon-flight/flight.jsonl.gz"
+FLIGHT = str(fr.DATA / "hexagon-flight" / "flight.jsonl.gz")
 CORPUS = "/tmp/qp_corpus"
 _ROW_FIELDS = ("ia", "ca", "ib", "cb", "b", "tag")
 # a QP is solved when (inf-norms) its KKT residuals are below these and its objective is within

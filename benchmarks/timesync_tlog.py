@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/timesync_tlog.py [TLOG]
 
-(default: the recorded six-vehicle SIH hexagon flight, /work/shared/data/px4-sih-v1.16/...). The
+(default: the recorded six-vehicle SIH hexagon flight in tests/data/px4-sih-v1.16/). The
 recording has no TIMESYNC round trips (the commander of the time sent none), so each of PX4's own
 TIMESYNC requests stands in for an answer (sent and received at its arrival: the map includes
 their one-way delay). Per vehicle it prints the ODOMETRY delivery delay (arrival minus the stamp
@@ -21,8 +21,9 @@ import numpy as np
 from pymavlink import mavutil
 
 from links.timesync import ClockSync
+from sim_stub import fit_response as fr
 
-TLOG = Path("/work/shared/data/px4-sih-v1.16/hexagon-flight/flight.tlog.gz")
+TLOG = fr.DATA / fr.TLOG
 
 
 def replay(path: Path) -> tuple[dict[int, ClockSync], dict[int, list[float]], dict[int, list[float]]]:

@@ -1,6 +1,6 @@
 """Fit the ``px4`` profile to the real PX4 v1.16 SIH recordings and measure its message rates.
 
-    python -m sim_stub.fit_response [--data DIR]  (default: $SWARM_PX4_RECORDINGS)
+    python -m sim_stub.fit_response [--data DIR]  (default: tests/data/px4-sih-v1.16)
 
 prints the fitted velocity response per axis group (the numbers in config.PX4_XY / PX4_Z /
 PX4_YAW), the fit quality (RMS, 63 % times against PX4's) of the ``px4`` and ``realistic``
@@ -28,7 +28,9 @@ from commander import identify as ident
 from sim_stub.config import PROFILES, Profile
 
 log = logging.getLogger(__name__)
-DATA = Path(os.environ.get("SWARM_PX4_RECORDINGS", "/work/shared/data/px4-sih-v1.16"))
+# the recordings kept with the tests (tests/data/px4-sih-v1.16/README.md), or another of their layout
+RECORDINGS = Path(__file__).resolve().parents[1] / "tests" / "data" / "px4-sih-v1.16"
+DATA = Path(os.environ.get("SWARM_PX4_RECORDINGS", RECORDINGS))
 STEP_DIR = "step-responses"
 TLOG = "hexagon-flight/flight.tlog.gz"
 

@@ -28,17 +28,16 @@ from commander import identify as ident
 from commander import identify_cli as icli
 from links.tlog import TlogWriter
 from sim_stub import config as C
+from sim_stub import fit_response as fr
 from sim_stub.config import PROFILES
 from sim_stub.physics import Physics
 
 # one worker runs this module (--dist loadgroup): its module-scoped fixture is built once, not per worker
 pytestmark = pytest.mark.xdist_group("identify_flights")
 
-DATA = Path(__import__("os").environ.get("SWARM_PX4_RECORDINGS", "/work/shared/data/px4-sih-v1.16"))
+DATA = fr.DATA
 STEPS = DATA / "step-responses"
 HEXAGON = DATA / "hexagon-flight" / "flight.tlog.gz"
-needs_steps = pytest.mark.skipif(not (STEPS / "setpoints.csv").exists(),
-                                 reason=f"PX4 step recordings not at {STEPS} (set SWARM_PX4_RECORDINGS)")
 # realistic: a first-order lag; its Euler step (dv = (u - v) dt / tau) is the exact pole of this tau
 REALISTIC_TAU = -0.01 / math.log(1.0 - 0.01 / PROFILES["realistic"].tau)
 REALISTIC_YAW_TAU = -0.01 / math.log(1.0 - 0.01 / PROFILES["realistic"].yaw_tau)
@@ -265,7 +264,6 @@ def step_time(params: dict) -> float:
     return ident.time_to_fraction(grid, v, 1.0, 10.0, 1.0)
 
 
-@needs_steps
 def test_cli_on_the_px4_step_responses(tmp_path: Path) -> None:
     rc, out, err = run_cli(str(STEPS), "--json", "--yaml", str(tmp_path / "px4.yaml"))
     assert rc == 0, err

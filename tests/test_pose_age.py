@@ -28,7 +28,7 @@ from sim_stub import Stub
 from sim_stub import fit_response as fr
 
 HOME = (47.397742, 8.545594, 488.0)
-TLOG = fr.DATA / fr.TLOG  # ($SWARM_PX4_RECORDINGS)
+TLOG = fr.DATA / fr.TLOG
 
 
 def round_trips(sync: ClockSync, n: int, *, offset: float, rate: float = 1.0, period: float = 0.2,
@@ -162,7 +162,6 @@ def _tlog_records(tmp: Path) -> list[tuple[float, object]]:
     return out
 
 
-@pytest.mark.skipif(not TLOG.is_file(), reason="the PX4 v1.16 recording is not on this machine")
 def test_px4_v116_clock_in_the_recorded_hexagon_flight(tmp_path):
     """What PX4 v1.16 (SIH, six instances) sent: TIMESYNC requests (tc1 = 0) at 10 Hz of its
     boot clock, the clock of its ODOMETRY stamps; that clock ran at 0.81-1.0 of the host's. The

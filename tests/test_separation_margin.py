@@ -69,7 +69,6 @@ async def test_ideal_stub_reports_no_covariance() -> None:
     assert state.position_var is None
 
 
-@pytest.mark.skipif(not (fr.DATA / fr.TLOG).exists(), reason="no hexagon-flight .tlog")
 def test_px4_recording_covariance_is_read() -> None:
     """Real PX4 v1.16's ODOMETRY (diagonal, NaN elsewhere) and ESTIMATOR_STATUS, as recorded: the
     link takes ODOMETRY's variances, and ESTIMATOR_STATUS's accuracies only without them."""

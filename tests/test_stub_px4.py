@@ -1,4 +1,4 @@
-"""The stub's ``px4`` profile against the real PX4 v1.16 SIH recordings ($SWARM_PX4_RECORDINGS).
+"""The stub's ``px4`` profile against the real PX4 v1.16 SIH recordings (tests/data/px4-sih-v1.16).
 
 The velocity fit replays the recorded setpoint programme into the stub's physics (no UDP); take-off,
 the ground drift and the stream rates are checked over real UDP with a pymavlink ground station.
@@ -23,8 +23,6 @@ from sim_stub import fit_response as fr
 pytestmark = pytest.mark.xdist_group("stub_px4_recording")
 
 STEP_DIR = fr.DATA / fr.STEP_DIR
-needs_data = pytest.mark.skipif(not (STEP_DIR / "setpoints.csv").exists(),
-                                reason=f"PX4 recordings not at {fr.DATA} (set SWARM_PX4_RECORDINGS)")
 # the flight tests need only these (the full PX4 set at 4x speed floods one test process)
 LIGHT = {C.HEARTBEAT: 1.0, C.GLOBAL_POSITION_INT: 10.0, C.LOCAL_POSITION_NED: 10.0, C.ODOMETRY: 10.0,
          C.HOME_POSITION: 0.5}
@@ -43,7 +41,6 @@ def px4_quality(rec: ident.StepRecording) -> fr.Quality:
 
 
 # ------------------------------------------------------------------ velocity response
-@needs_data
 def test_profile_defaults_are_the_fit(rec: ident.StepRecording) -> None:
     """config.PX4_* are what `python -m sim_stub.fit_response` fits today (to print precision)."""
     fit = fr.fit_px4(rec)
@@ -56,7 +53,6 @@ def test_profile_defaults_are_the_fit(rec: ident.StepRecording) -> None:
     assert C.PX4_XY.order == 2 and 0.1 < C.PX4_XY.slow_share < 0.5 and C.PX4_XY.tau_slow > 6.0
 
 
-@needs_data
 def test_replay_matches_px4_velocity(px4_quality: fr.Quality) -> None:
     q = px4_quality
     # against PX4's own ODOMETRY velocity (what the commander receives), every axis
@@ -67,21 +63,18 @@ def test_replay_matches_px4_velocity(px4_quality: fr.Quality) -> None:
         assert q.t63[step] == pytest.approx(q.t63_px4[step], rel=0.2), step
 
 
-@needs_data
 @pytest.mark.xfail(strict=True, reason="PX4's position estimate wanders ~0.2 m/s RMS in y with no command "
                    "(hover and stop phases), which no command-driven model reproduces")
 def test_replay_y_against_position_derived(px4_quality: fr.Quality) -> None:
     assert px4_quality.rms_pos[1] <= 0.15
 
 
-@needs_data
 @pytest.mark.xfail(strict=True, reason="the position-derived vx+1 step rises in 0.49 s, its ODOMETRY in "
                    "0.90 s; the fit (0.87 s) follows the other steps and ODOMETRY")
 def test_replay_vx1_step_against_position_derived(px4_quality: fr.Quality) -> None:
     assert px4_quality.t63["vx+1"] == pytest.approx(px4_quality.t63_px4["vx+1"], rel=0.2)
 
 
-@needs_data
 def test_px4_closer_to_the_recording_than_realistic(
     rec: ident.StepRecording, px4_quality: fr.Quality
 ) -> None:
@@ -191,7 +184,6 @@ async def test_ground_drift_and_home_from_the_estimate() -> None:
 
 
 # ------------------------------------------------------------------ streams
-@pytest.mark.skipif(not (fr.DATA / fr.TLOG).exists(), reason="no hexagon-flight .tlog")
 async def test_stream_rates_like_the_recording() -> None:
     rec = fr.tlog_rates(fr.DATA / fr.TLOG)
     assert rec.unknown_ids == []  # the commander's .tlog kept no development-dialect frames
