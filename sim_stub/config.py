@@ -45,6 +45,10 @@ DEFAULT_STREAMS: dict[int, float] = {
 # ATTITUDE_QUATERNION, LOCAL_POSITION_NED and GLOBAL_POSITION_INT from the 1.1 s before the commander
 # changed them). Left out: DISTANCE_SENSOR, POSITION_TARGET_GLOBAL_INT, ESTIMATOR_STATUS, PING,
 # MISSION_CURRENT, OPEN_DRONE_ID_* (nothing the stub has a value for).
+# What PX4 v1.16 SIH reports in ODOMETRY's covariances: its estimator's uncertainty, not a sample
+# noise (medians over the six vehicles of px4-sih-v1.16/hexagon-flight; `python -m sim_stub.fit_response`)
+PX4_REPORTED_VARIANCES = ((0.042, 0.042, 0.082, 4.1e-5, 4.1e-5, 1.3e-3), (0.0089, 0.0091, 0.0050))
+
 PX4_STREAMS: dict[int, float] = {
     ATTITUDE: 100.0,
     ATTITUDE_QUATERNION: 50.0,
@@ -116,6 +120,9 @@ class Profile:
     pos_noise: float = 0.0  # m, std-dev of position telemetry noise
     vel_noise: float = 0.0  # m/s
     att_noise: float = 0.0  # rad
+    # ODOMETRY's reported variances (pose x y z roll pitch yaw, velocity x y z) when they are not
+    # the white noise above: PX4's are its estimator's uncertainty (None: the noise's variances)
+    reported_variances: tuple[tuple[float, ...], tuple[float, ...]] | None = None
     tilt: bool = False  # attitude telemetry tilts with acceleration
     # fitted response (xy, z, yaw rate) in place of tau / a_max / yaw_tau
     response: tuple[AxisModel, AxisModel, AxisModel] | None = None
@@ -151,9 +158,10 @@ PROFILES: dict[str, Profile] = {
     "px4": Profile(
         name="px4",
         v_max=12.0,
-        pos_noise=0.02,
-        vel_noise=0.03,
-        att_noise=0.002,
+        # no white noise: PX4's position, velocity and attitude samples are smooth on every axis of
+        # every recorded vehicle (lag-one autocorrelation of the velocity-integration residual
+        # +0.92..+0.97, of velocity and attitude increments positive: `python -m sim_stub.fit_response`)
+        reported_variances=PX4_REPORTED_VARIANCES,
         tilt=True,
         response=(dataclasses.replace(PX4_XY, acc_max=PX4_TILT_ACC), PX4_Z, PX4_YAW),
         takeoff_spread=(1.8 / 2.5, 3.0 / 2.5),  # takeoff-abort: 1.8-3.0 m for 2.5 m

@@ -5,7 +5,8 @@
 prints the fitted velocity response per axis group (the numbers in config.PX4_XY / PX4_Z /
 PX4_YAW), the fit quality (RMS, 63 % times against PX4's) of the ``px4`` and ``realistic``
 profiles replayed through the stub's physics, and the per-message rates of one vehicle of the
-hexagon flight's .tlog (the numbers in config.PX4_STREAMS).
+hexagon flight's .tlog (the numbers in config.PX4_STREAMS) and what its ODOMETRY shows of
+sample noise and reported covariance (config.PX4_REPORTED_VARIANCES; the px4 profile's noise).
 """
 
 from __future__ import annotations
@@ -177,6 +178,56 @@ def tlog_rates(path: str | Path, sysid: int = 1) -> StreamRates:
     return StreamRates(host, px4, speed, window, unknown)
 
 
+# ------------------------------------------------------------------- telemetry noise
+def _lag_one(x: np.ndarray) -> tuple[float, float]:
+    """(lag-one autocorrelation, std of the white part): white noise on a sampled signal makes
+    successive increments anti-correlated, by minus its variance (links.smoothing's rule)."""
+    c0, c1 = float(np.mean(x * x)), float(np.mean(x[1:] * x[:-1]))
+    return c1 / c0, math.sqrt(max(-c1, 0.0))
+
+
+@dataclass
+class TelemetryNoise:
+    """Per vehicle and axis (x y z NED): the lag-one autocorrelation and white part of the
+    position's velocity-integration residual, of the velocity's and of the attitude's increments;
+    and the median of the reported ODOMETRY variances (pose 6, velocity 3) over all vehicles."""
+
+    position: dict[int, list[tuple[float, float]]]
+    velocity: dict[int, list[tuple[float, float]]]
+    attitude: dict[int, list[tuple[float, float]]]
+    reported_pose: np.ndarray
+    reported_velocity: np.ndarray
+
+
+def telemetry_noise(path: str | Path) -> TelemetryNoise:
+    """What the recorded ODOMETRY says of PX4's sample noise and of the covariance it reports."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    with gzip.open(path, "rb") as src:
+        frames = _frames(src.read())
+    dec = mavlink.MAVLink(None)
+    dec.robust_parsing = True
+    rows: dict[int, dict[int, tuple]] = defaultdict(dict)
+    pose_var, vel_var = [], []
+    diag = [0, 6, 11, 15, 18, 20]
+    for _, sid, mid, fr in frames:
+        if mid != mavlink.MAVLINK_MSG_ID_ODOMETRY:
+            continue
+        m = dec.decode(bytearray(fr))
+        rows[sid][m.time_usec] = (m.x, m.y, m.z, m.vx, m.vy, m.vz, *m.q)
+        pose_var.append([m.pose_covariance[k] for k in diag])
+        vel_var.append([m.velocity_covariance[k] for k in diag[:3]])
+    pos, vel, att = {}, {}, {}
+    for sid, by_t in sorted(rows.items()):
+        t = np.array(sorted(by_t)) * 1e-6
+        a = np.array([by_t[k] for k in sorted(by_t)])
+        dt = np.diff(t)
+        pos[sid] = [_lag_one(np.diff(a[:, k]) - 0.5 * (a[1:, 3 + k] + a[:-1, 3 + k]) * dt) for k in range(3)]
+        vel[sid] = [_lag_one(np.diff(a[:, 3 + k])) for k in range(3)]
+        att[sid] = [_lag_one(2.0 * np.diff(a[:, 7 + k])) for k in range(3)]  # (small angles)
+    return TelemetryNoise(pos, vel, att, np.nanmedian(pose_var, axis=0), np.nanmedian(vel_var, axis=0))
+
+
 # ------------------------------------------------------------------- entry
 def _model_line(name: str, f: ident.Fit) -> str:
     m = f.model
@@ -214,6 +265,14 @@ def main(argv: list[str] | None = None) -> int:
             name = mavlink.mavlink_map[mid].msgname if mid in mavlink.mavlink_map else f"unknown {mid}"
             print(f"  {mid:6d} {name:28s} {r.host[mid]:7.2f} {r.px4[mid]:7.2f}  {r.window[mid]:6.1f}")
         print("  unknown ids:", r.unknown_ids or "none (the .tlog holds no development-dialect frames)")
+        noise = telemetry_noise(args.data / TLOG)
+        print("\n.tlog ODOMETRY noise per vehicle, x/y/z: lag-one autocorrelation (white part)")
+        for what, per in (("position residual", noise.position), ("velocity increments", noise.velocity),
+                          ("attitude increments", noise.attitude)):
+            for sid, axes in per.items():
+                print(f"  {what:20s} {sid}: " + "  ".join(f"{c:+.2f} ({w:.1e})" for c, w in axes))
+        print("  reported variances (median): pose " + " ".join(f"{v:.2g}" for v in noise.reported_pose)
+              + " | velocity " + " ".join(f"{v:.2g}" for v in noise.reported_velocity))
     return 0
 
 

@@ -582,9 +582,12 @@ def covariance(variances: tuple[float, ...]) -> list[float]:
 
 
 def odometry_covariances(profile: Profile) -> tuple[list[float], list[float]]:
-    """(pose, velocity) covariances consistent with the profile's telemetry noise: each
-    message's position, attitude and velocity carry independent normal errors of those
-    standard deviations (physics.Physics's noise)."""
+    """(pose, velocity) covariances: the profile's reported ones (PX4's estimator uncertainty),
+    else those of its telemetry noise, as each message's position, attitude and velocity carry
+    independent normal errors of those standard deviations (physics.Physics's noise)."""
+    if profile.reported_variances is not None:
+        pose, vel = profile.reported_variances
+        return covariance(pose), covariance((*vel, 0.0, 0.0, 0.0))
     pos, att, vel = profile.pos_noise ** 2, profile.att_noise ** 2, profile.vel_noise ** 2
     return covariance((pos, pos, pos, att, att, att)), covariance((vel, vel, vel, 0.0, 0.0, 0.0))
 

@@ -208,3 +208,41 @@ async def test_stream_rates_like_the_recording() -> None:
             assert abs(counts.get(mid, 0) - rec.px4[mid] * (t1 - t0)) <= 1.5, mid
     od = g.of_type("ODOMETRY")[-1]
     assert (od.frame_id, od.child_frame_id) == (1, 1)
+
+
+# ------------------------------------------------------------------ telemetry noise
+@pytest.fixture(scope="module")
+def recorded_noise() -> fr.TelemetryNoise:
+    return fr.telemetry_noise(fr.DATA / fr.TLOG)
+
+
+def test_the_recording_has_no_white_noise_and_the_profile_adds_none(recorded_noise) -> None:
+    """Every recorded vehicle's positions, velocities and attitudes are smooth: their increments
+    are positively correlated, so no white part is measured. The px4 profile adds no sample noise,
+    and reports PX4's own covariances (its estimator's uncertainty) instead."""
+    for per in (recorded_noise.position, recorded_noise.velocity, recorded_noise.attitude):
+        assert sorted(per) == [1, 2, 3, 4, 5, 6]
+        for axes in per.values():
+            assert all(c > 0.2 and w == 0.0 for c, w in axes), axes
+    prof = PROFILES["px4"]
+    assert prof.pos_noise == prof.vel_noise == prof.att_noise == 0.0
+    pose, vel = prof.reported_variances
+    assert pose == pytest.approx(recorded_noise.reported_pose, rel=0.05)
+    assert vel == pytest.approx(recorded_noise.reported_velocity, rel=0.05)
+
+
+async def test_px4_stub_streams_smooth_samples_with_px4s_covariance() -> None:
+    """On the wire, as PX4 sends it: ODOMETRY's covariance diagonal is PX4's, and a vehicle on the
+    ground reports the same horizontal position every sample (only the vertical estimate wanders)."""
+    stub, (g,) = await open_stub(1, speed=1.0, profile="px4", streams=dict(LIGHT))
+    try:
+        await asyncio.sleep(2.0)
+    finally:
+        await close_stub(stub, [g])
+    odo = g.of_type("ODOMETRY")
+    assert len(odo) > 10
+    pose, vel = PROFILES["px4"].reported_variances
+    assert np.array(odo[-1].pose_covariance)[[0, 6, 11, 15, 18, 20]] == pytest.approx(pose)
+    assert np.array(odo[-1].velocity_covariance)[[0, 6, 11]] == pytest.approx(vel)
+    xy = np.array([[m.x, m.y] for m in odo])
+    assert np.ptp(xy, axis=0).max() < 1e-9
