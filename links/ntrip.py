@@ -6,6 +6,11 @@ they hold ``:``, ``@`` or ``/``) asks the caster for MOUNT with an NTRIP 2.0 req
 ``on_data`` (links.rtcm.RtcmRelay.feed, which frames and checks it). NTRIP 1.0 answers
 (``ICY 200 OK``) and chunked 2.0 answers are read too.
 
+The rover's position goes to the caster as an NMEA GGA sentence (links/gga.py) when ``position``
+gives one: in the request's ``Ntrip-GGA`` header (NTRIP 2.0), then in the stream at once after
+the caster's answer and every ``gga_interval`` seconds (10 s, as casters expect), which is what
+a virtual-reference-station mount point waits for before it streams.
+
 Everything that can go wrong after the start is one WARNING line and a new attempt every
 ``retry`` seconds, never an exception out of the task: a caster that cannot be reached, 401 (bad
 user or password), 404 or a source table (no such mount: the line names the mounts the caster
@@ -16,13 +21,14 @@ LinkError before anything is opened.
 Why not pygnssutils' GNSSNTRIPClient (1.3.1): it runs a thread of its own on a blocking socket
 and writes to an output object (a serial port, a queue), and installs nine packages (pyubx2,
 pynmeagps, pyspartn, pysbf2, pyunigps, pyqgc, ...: 31 MB). This client is one task on the
-commander's event loop, on the standard library alone.
+commander's event loop, on the standard library and pynmeagps (pyrtcm's own dependency).
 """
 
 from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -36,6 +42,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 2101
 USER_AGENT = "NTRIP dq-swarm-commander/1.0"
+GGA_INTERVAL = 10.0  # s between GGA sentences in the stream
 
 
 @dataclass(frozen=True)
@@ -72,10 +79,13 @@ def parse_ntrip(url: str) -> NtripSource:
                        unquote(u.username or ""), unquote(u.password or ""))
 
 
-def request(src: NtripSource) -> bytes:
-    """The NTRIP 2.0 request for ``src``'s mount point."""
+def request(src: NtripSource, gga: bytes | None = None) -> bytes:
+    """The NTRIP 2.0 request for ``src``'s mount point, with the rover's ``gga`` sentence (if
+    known) in an ``Ntrip-GGA`` header."""
     lines = [f"GET /{src.mount} HTTP/1.1", f"Host: {src.host}:{src.port}", "Ntrip-Version: Ntrip/2.0",
              f"User-Agent: {USER_AGENT}", "Connection: close"]
+    if gga:
+        lines.append("Ntrip-GGA: " + gga.decode("ascii").strip())
     if src.user or src.password:
         token = base64.b64encode(f"{src.user}:{src.password}".encode()).decode()
         lines.append(f"Authorization: Basic {token}")
@@ -90,9 +100,12 @@ class NtripClient:
     """Reads one mount point for ever (until closed), reconnecting; ``on_data(bytes)`` per read."""
 
     def __init__(self, src: NtripSource, on_data: Callable[[bytes], Any], retry: float = 2.0,
-                 idle: float = 10.0, timeout: float = 5.0) -> None:
+                 idle: float = 10.0, timeout: float = 5.0, position: Callable[[], bytes | None] | None = None,
+                 gga_interval: float = GGA_INTERVAL) -> None:
         self.src, self.on_data = src, on_data
         self.retry, self.idle, self.timeout = retry, idle, timeout
+        self.position, self.gga_interval = position, gga_interval  # position(): a GGA sentence or None
+        self.gga_sent = 0  # GGA sentences sent in streams (not counting the request's header)
         self.connects = 0  # streams that delivered data
         self.bytes = 0
         self.problem = ""  # the last problem logged ("" while data flows)
@@ -127,13 +140,15 @@ class NtripClient:
     async def _session(self) -> None:
         reader, writer = await asyncio.wait_for(asyncio.open_connection(self.src.host, self.src.port),
                                                 self.timeout)
+        gga_task = None
         try:
-            writer.write(request(self.src))
+            writer.write(request(self.src, self._gga()))
             await writer.drain()
             status = (await asyncio.wait_for(reader.readline(), self.timeout)).decode("latin-1").strip()
             if not status:
                 raise NtripError("the caster closed the connection without an answer")
             if status.startswith("ICY 200"):  # NTRIP 1.0: the stream follows at once
+                gga_task = asyncio.get_running_loop().create_task(self._send_gga(writer))
                 await self._stream(reader, chunked=False)
                 return
             headers = await self._headers(reader)
@@ -147,9 +162,36 @@ class NtripClient:
                 raise NtripError(f"404: the caster has no mount point {self.src.mount!r}")
             if code != "200":
                 raise NtripError(f"the caster answered {status[:80]!r}")
+            gga_task = asyncio.get_running_loop().create_task(self._send_gga(writer))
             await self._stream(reader, chunked="chunked" in headers.get("transfer-encoding", ""))
         finally:
+            if gga_task is not None:
+                gga_task.cancel()
             writer.close()
+
+    def _gga(self) -> bytes | None:
+        """The rover's GGA sentence now, or None (no position source, or none known yet)."""
+        if self.position is None:
+            return None
+        try:
+            return self.position()
+        except Exception as e:  # a position that cannot be put in a sentence: the stream goes on
+            log.debug("%s: no GGA: %s", self.src, e)
+            return None
+
+    async def _send_gga(self, writer: asyncio.StreamWriter) -> None:
+        """GGA into the stream at once and every ``gga_interval`` s (the first as soon as a
+        position is known)."""
+        if self.position is None:
+            return
+        while True:
+            sentence = self._gga()
+            if sentence:
+                writer.write(sentence)
+                self.gga_sent += 1
+                with contextlib.suppress(ConnectionError):
+                    await writer.drain()
+            await asyncio.sleep(self.gga_interval if sentence else min(self.gga_interval, 1.0))
 
     async def _headers(self, reader: asyncio.StreamReader) -> dict[str, str]:
         out: dict[str, str] = {}

@@ -13,7 +13,8 @@ counts (links/budget.py, ``rtcm``).
 
 The source is any byte stream the links open (``serial:///dev/ttyACM1:115200`` for a serial GNSS
 base, ``tcp://HOST:PORT`` for a caster's raw TCP port, ``ntrip://USER:PASS@HOST:PORT/MOUNT`` for a
-caster's mount point: links/ntrip.py), or bytes handed to :meth:`RtcmRelay.feed`.
+caster's mount point: links/ntrip.py, which sends the caster the swarm's position as GGA), or
+bytes handed to :meth:`RtcmRelay.feed`.
 """
 
 from __future__ import annotations
@@ -178,6 +179,13 @@ class RtcmRelay:
             self.last_sent = time.monotonic()
         return sent
 
+    def gga(self) -> bytes | None:
+        """The swarm's position as the GGA sentence an NTRIP caster asks for (links/gga.py)."""
+        from links.gga import gga, swarm_position
+
+        where = swarm_position(self.links)
+        return None if where is None else gga(where[0], where[1], where[2])
+
     def age(self) -> float | None:
         """Seconds since the last frame went to the vehicles (None before the first)."""
         return None if self.last_sent is None else time.monotonic() - self.last_sent
@@ -188,7 +196,7 @@ class RtcmRelay:
         if url.lower().startswith("ntrip://"):
             from links.ntrip import NtripClient, parse_ntrip
 
-            self.ntrip = NtripClient(parse_ntrip(url), self.feed)
+            self.ntrip = NtripClient(parse_ntrip(url), self.feed, position=self.gga)
             self.ntrip.start()
             self._close = self.ntrip.close
             return

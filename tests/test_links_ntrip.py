@@ -7,12 +7,17 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import logging
 from types import SimpleNamespace
+from typing import Any
 
 import pytest
+from pynmeagps import VALCKSUM, NMEAReader
 from test_links_rtcm import stream
 
+from links.frames import GeoPoint, SwarmFrame
+from links.gga import gga
 from links.ntrip import NtripClient, parse_ntrip, request
 from links.rtcm import RtcmRelay
 from links.transport import LinkError
@@ -24,8 +29,11 @@ class Caster:
     """A tiny NTRIP caster on 127.0.0.1: one mount point, basic authentication; ``mode`` picks
     how it answers an unknown mount (``404`` or ``sourcetable``) and how it sends (raw or chunked)."""
 
-    def __init__(self, frames: list[bytes], unknown: str = "404", chunked: bool = False, v1: bool = False):
+    def __init__(self, frames: list[bytes], unknown: str = "404", chunked: bool = False, v1: bool = False,
+                 need_gga: bool = False):
         self.frames, self.unknown, self.chunked, self.v1 = frames, unknown, chunked, v1
+        self.need_gga = need_gga  # a VRS mount point: nothing streams before a valid GGA sentence
+        self.gga: list[Any] = []  # GGA sentences received in streams, parsed (checksum checked)
         self.requests: list[dict[str, str]] = []
         self.server: asyncio.base_events.Server | None = None
         self.port = 0
@@ -69,6 +77,10 @@ class Caster:
                     te = b"Transfer-Encoding: chunked\r\n" if self.chunked else b""
                     writer.write(b"HTTP/1.1 200 OK\r\nNtrip-Version: Ntrip/2.0\r\nContent-Type: gnss/data\r\n"
                                  + te + b"\r\n")
+                await writer.drain()
+                if self.need_gga:
+                    await self._read_gga(reader)  # the first, before any byte of the stream
+                    asyncio.get_running_loop().create_task(self._keep_reading_gga(reader))
                 for f in self.frames:
                     writer.write(b"%x\r\n%s\r\n" % (len(f), f) if self.chunked else f)
                     await writer.drain()
@@ -79,6 +91,17 @@ class Caster:
             pass
         finally:
             writer.close()
+
+    async def _read_gga(self, reader: asyncio.StreamReader) -> None:
+        """The next GGA sentence the rover sends; anything else (or a bad checksum) fails."""
+        line = await reader.readline()
+        self.gga.append(NMEAReader.parse(line, validate=VALCKSUM))  # (NMEAParseError on a bad one)
+        assert self.gga[-1].msgID == "GGA", line
+
+    async def _keep_reading_gga(self, reader: asyncio.StreamReader) -> None:
+        with contextlib.suppress(ConnectionError, asyncio.IncompleteReadError):
+            while not reader.at_eof():
+                await self._read_gga(reader)
 
 
 def _relay() -> tuple[RtcmRelay, list]:
@@ -203,3 +226,47 @@ def test_client_is_not_tied_to_the_relay():
     got: list[bytes] = []
     c = NtripClient(parse_ntrip("ntrip://h/M"), got.append)
     assert c.connects == 0 and c.last_data is None
+
+
+async def test_a_vrs_mount_point_gets_the_swarms_position_as_gga():
+    """A caster that streams only after a valid GGA sentence (a VRS mount point): the position is
+    the mission origin until the first vehicle reports one, then the vehicle's; a GGA goes in the
+    request's Ntrip-GGA header and in the stream every gga_interval."""
+    frames = stream(20, seed=9)
+    caster = await Caster(frames, need_gga=True, chunked=True).start()
+    origin = GeoPoint(47.397742, 8.545594, 488.0)
+    link = SimpleNamespace(endpoint=SimpleNamespace(broadcast=lambda m: 1), vehicles={},
+                           swarm=SimpleNamespace(frame=SwarmFrame(origin)))
+    relay = RtcmRelay([link])
+    await relay.open(f"ntrip://{USER}:p%40ss%3Aw@127.0.0.1:{caster.port}/{MOUNT}")
+    relay.ntrip.gga_interval = 0.2
+    try:
+        await _until(lambda: relay.stats.frames == len(frames))
+        first = caster.gga[0]
+        assert (round(first.lat, 6), round(first.lon, 6), first.alt, first.quality) == (47.397742, 8.545594,
+                                                                                      488.0, 1)
+        header = NMEAReader.parse(caster.requests[0]["ntrip-gga"].encode() + b"\r\n", validate=VALCKSUM)
+        assert round(header.lat, 6) == 47.397742
+        state = SimpleNamespace(global_position=GeoPoint(-33.5, -70.25, 512.3), gps_fix=6, satellites=17)
+        link.vehicles[1] = SimpleNamespace(state=state)
+        await _until(lambda: len(caster.gga) >= 4)
+        last = caster.gga[-1]
+        assert (last.lat, last.NS, last.lon, last.EW, last.alt) == (-33.5, "S", -70.25, "W", 512.3)
+        assert last.quality == 4 and last.numSV == 17  # RTK fixed
+        assert relay.ntrip.gga_sent >= 4
+    finally:
+        relay.close()
+        caster.hold.set()
+        await caster.stop()
+
+
+def test_gga_sentence_is_nmea():
+    import datetime
+
+    s = gga(GeoPoint(47.397742, 8.545594, 488.04), when=datetime.datetime(2026, 1, 2, 12, 0, 1, 250000))
+    assert s == b"$GPGGA,120001.25,4723.86452,N,00832.73564,E,1,10,1.0,488.0,M,0.0,M,,*58\r\n"
+    body = s[1:s.index(b"*")]
+    cs = 0
+    for b in body:
+        cs ^= b
+    assert s[s.index(b"*") + 1:-2] == b"%02X" % cs
