@@ -153,7 +153,7 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
     # adopting, every second counts: the Net-MPC is built while the swarm connects (PX4 holds it)
     built = asyncio.ensure_future(asyncio.to_thread(make_netmpc, mission, mpc_overrides)) if resume else None
     try:
-        swarm = await _connect(mission, urls, link, origin, timeout, signing_key, tlog)
+        swarm = await _connect(mission, urls, link, origin, timeout, signing_key, tlog, rtk=rtcm is not None)
     finally:
         made = await _built(built)
         mpc = mpc if mpc is not None else made
@@ -302,7 +302,7 @@ async def _built(build: Any) -> Any:
 
 
 async def _connect(mission: Mission, urls: list[str], link: str, origin: Any, timeout: float,
-                   signing_key: bytes | None, tlog: Path) -> Any:
+                   signing_key: bytes | None, tlog: Path, rtk: bool = False) -> Any:
     """The mission's vehicles, connected (links.connect_swarm); FlightError naming the problem."""
     import links
 
@@ -319,6 +319,7 @@ async def _connect(mission: Mission, urls: list[str], link: str, origin: Any, ti
             bandwidth=mission.link.get("bandwidth"),
             margin=mission.link.get("margin", 0.2),
             rtcm=mission.link.get("rtcm_rate", 0.0),
+            rtk=rtk,  # (--rtcm: GPS_RAW_INT stays in a budgeted link's plan, for the RTK fix)
             **({"tlog": str(tlog)} if link == "pymavlink" else {}),  # MAVSDK hides its raw frames
         )
     except (links.VehicleTimeout, links.LinkError, OSError) as exc:

@@ -111,6 +111,7 @@ async def connect_swarm(
     bandwidth: float | None = None,
     margin: float = budget.MARGIN,
     rtcm: float = 0.0,
+    rtk: bool = False,
 ) -> Swarm:
     """Connect a swarm: one URL per vehicle, or one shared URL with ``sysids`` (or ``count``).
 
@@ -120,7 +121,8 @@ async def connect_swarm(
     ``ts`` (the tick): links with a capacity (serial, or ``bandwidth`` in B/s) get a stream plan
     (links/budget.py) that fits their vehicles at this tick, setpoints once a tick; a link it
     cannot fit is a LinkError before anything is opened. ``rtcm``: B/s of RTK corrections the
-    plan must leave room for (links/rtcm.py).
+    plan must leave room for (links/rtcm.py); with it, or ``rtk`` (corrections relayed at a rate
+    not given), the plan keeps GPS_RAW_INT on, for the RTK fix.
     Raises LinkError (bad URL / socket), VehicleTimeout naming the vehicle that did not show up.
     """
     if backend not in BACKENDS:
@@ -132,7 +134,7 @@ async def connect_swarm(
         addr = parse_address(u)  # fail early with a clear message
         if ts is not None and backend == "pymavlink":
             n = (len(sysids) if sysids is not None else count or 1) if shared else 1
-            p = budget.plan(addr, n, ts, bandwidth, margin, rtcm)
+            p = budget.plan(addr, n, ts, bandwidth, margin, rtcm, rtk)
             if not p.fits:
                 raise LinkError(f"{addr}: link budget: {p.problem}")
             if p.capacity is not None:

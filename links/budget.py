@@ -16,10 +16,11 @@ The plan asks each vehicle for what the commander reads, at the least the tick n
 more: the pose as LOCAL_POSITION_NED + ATTITUDE (80 bytes, against 244 for ODOMETRY, which
 repeats them with two 21-float covariances) at 1/Ts (more when there is room), HEARTBEAT,
 SYS_STATUS and EXTENDED_SYS_STATE at 1 Hz (a vehicle is lost after 3 s without them),
-GLOBAL_POSITION_INT at 0.5 Hz (anchoring); everything else off, the vehicle's own TIMESYNC
-requests too. The pose ages' clock map (links/timesync.py) takes one TIMESYNC round trip a second
-per vehicle (TIMESYNC_HZ; 5 on an unbudgeted link). Setpoints go once a tick (the
-streamer only fills gaps, links/streamer.py). All of it must fit in each direction and in the
+GLOBAL_POSITION_INT at 0.5 Hz (anchoring), GPS_RAW_INT at 0.5 Hz when RTK corrections are
+relayed (its fix type says RTK fixed or float: the dashboard shows it); everything else off,
+the vehicle's own TIMESYNC requests too. The pose ages' clock map (links/timesync.py) takes one
+TIMESYNC round trip a second per vehicle (TIMESYNC_HZ; 5 on an unbudgeted link). Setpoints go
+once a tick (the streamer only fills gaps, links/streamer.py). All of it must fit in each direction and in the
 air with MARGIN spare (commands, acknowledgements, retries, parameter reads take the rest).
 Frame sizes are MAVLink 2's largest (every extension, nothing trimmed), so the plan holds
 whatever the values are.
@@ -55,6 +56,8 @@ FIXED: dict[int, float] = {  # msgid -> Hz, per vehicle
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.5,
 }
 SETPOINT = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+# with RTK corrections: the GPS fix (RTK fixed / float) and its satellites, per vehicle
+RTK_STATUS: dict[int, float] = {M.MAVLINK_MSG_ID_GPS_RAW_INT: 0.5}
 
 
 def frame_bytes(msgid: int) -> int:
@@ -140,10 +143,11 @@ class LinkPlan:
         return out
 
 
-def _costs(n: int, setpoint_hz: float, shared_heartbeat: bool) -> tuple[float, float, float]:
+def _costs(n: int, setpoint_hz: float, shared_heartbeat: bool,
+           fixed_streams: dict[int, float]) -> tuple[float, float, float]:
     """(fixed down, down per Hz of pose, up) in B/s for ``n`` vehicles."""
     sync = TIMESYNC_HZ * frame_bytes(M.MAVLINK_MSG_ID_TIMESYNC)  # a request up, its answer down
-    fixed = n * (sum(hz * frame_bytes(m) for m, hz in FIXED.items()) + sync)
+    fixed = n * (sum(hz * frame_bytes(m) for m, hz in fixed_streams.items()) + sync)
     per_hz = n * sum(frame_bytes(m) for m in POSE)
     beats = 1 if shared_heartbeat else n  # one GCS heartbeat per link address
     heartbeat = frame_bytes(M.MAVLINK_MSG_ID_HEARTBEAT)
@@ -152,22 +156,24 @@ def _costs(n: int, setpoint_hz: float, shared_heartbeat: bool) -> tuple[float, f
 
 
 def plan(address: Address, vehicles: int, ts: float, bandwidth: float | None = None,
-         margin: float = MARGIN, rtcm: float = 0.0) -> LinkPlan:
+         margin: float = MARGIN, rtcm: float = 0.0, rtk: bool = False) -> LinkPlan:
     """The rates ``vehicles`` vehicles sharing ``address`` are asked for at tick ``ts``: the pose
     at 1/Ts or faster (up to POSE_MAX_HZ, as far as the link has room), or a problem saying why
-    even 1/Ts does not fit."""
+    even 1/Ts does not fit. With corrections (``rtcm`` B/s, or ``rtk``) GPS_RAW_INT stays on
+    (RTK_STATUS), so that the RTK fix is seen."""
     p = LinkPlan(address, vehicles, ts, capacity(address, bandwidth), margin, rtcm=rtcm)
     if p.capacity is None:
         return p
     tick_hz = 1.0 / ts
     p.setpoint_hz = max(tick_hz, PX4_MIN_SETPOINT_HZ)
-    fixed, per_hz, up = _costs(vehicles, p.setpoint_hz, shared_heartbeat=True)
+    fixed_streams = {**FIXED, **(RTK_STATUS if rtk or rtcm > 0 else {})}
+    fixed, per_hz, up = _costs(vehicles, p.setpoint_hz, True, fixed_streams)
     up += rtcm * RTCM_OVERHEAD
     c, keep = p.capacity, 1.0 - margin
     room = min((c.down * keep - fixed) / per_hz, (c.shared * keep - fixed - up) / per_hz)
     pose = min(POSE_MAX_HZ, math.floor(room / tick_hz) * tick_hz) if room >= tick_hz else tick_hz
     p.pose_hz = max(pose, tick_hz)
-    p.streams = {POSE[0]: p.pose_hz, POSE[1]: p.pose_hz, **FIXED}
+    p.streams = {POSE[0]: p.pose_hz, POSE[1]: p.pose_hz, **fixed_streams}
     p.down, p.up = fixed + per_hz * p.pose_hz, up
     if up > c.up * keep:
         p.problem = f"setpoints need {up:.0f} B/s up, {c.up * keep:.0f} with the margin"
@@ -178,20 +184,20 @@ def plan(address: Address, vehicles: int, ts: float, bandwidth: float | None = N
 
 
 def max_vehicles(address: Address, ts: float, bandwidth: float | None = None, margin: float = MARGIN,
-                 limit: int = 255, rtcm: float = 0.0) -> int:
+                 limit: int = 255, rtcm: float = 0.0, rtk: bool = False) -> int:
     """How many vehicles the link carries at tick ``ts`` (0: not even one)."""
     n = 0
-    while n < limit and plan(address, n + 1, ts, bandwidth, margin, rtcm).fits:
+    while n < limit and plan(address, n + 1, ts, bandwidth, margin, rtcm, rtk).fits:
         n += 1
     return n
 
 
 def plan_swarm(urls: list[str], vehicles: int, ts: float, bandwidth: float | None = None,
-               margin: float = MARGIN, rtcm: float = 0.0) -> list[LinkPlan]:
+               margin: float = MARGIN, rtcm: float = 0.0, rtk: bool = False) -> list[LinkPlan]:
     """The plan of each link of a swarm: one URL shared by ``vehicles``, or one URL each (as
     links.connect_swarm opens them). Raises LinkError on a malformed URL."""
     from links.transport import parse_address
 
     if len(urls) == 1:
-        return [plan(parse_address(urls[0]), vehicles, ts, bandwidth, margin, rtcm)]
-    return [plan(parse_address(u), 1, ts, bandwidth, margin, rtcm) for u in urls]
+        return [plan(parse_address(urls[0]), vehicles, ts, bandwidth, margin, rtcm, rtk)]
+    return [plan(parse_address(u), 1, ts, bandwidth, margin, rtcm, rtk) for u in urls]

@@ -63,6 +63,22 @@ def test_plan_lines_and_the_tlog_rate():
     assert "no capacity bound" in budget.plan(parse_address("udpin://:14540"), 6, 0.2).lines()[0]
 
 
+def test_rtk_corrections_keep_the_gps_fix_in_the_plan():
+    # with corrections the fix type (RTK fixed / float) must keep coming: GPS_RAW_INT at 0.5 Hz,
+    # counted; 1 kB/s of corrections still leaves room for 4 vehicles (5 with a 10 % margin)
+    gps = budget.M.MAVLINK_MSG_ID_GPS_RAW_INT
+    plain, rtk = budget.plan(RADIO, 4, 0.2), budget.plan(RADIO, 4, 0.2, rtcm=1000)
+    assert gps not in plain.streams and rtk.streams[gps] == 0.5
+    assert budget.plan(RADIO, 4, 0.2, rtk=True).streams[gps] == 0.5  # (--rtcm with no rate given)
+    assert rtk.fits and rtk.pose_hz == 5.0
+    per_vehicle = (sum(hz * budget.frame_bytes(m) for m, hz in budget.FIXED.items())
+                   + budget.frame_bytes(budget.M.MAVLINK_MSG_ID_TIMESYNC) + 5 * 80)
+    assert rtk.down == pytest.approx(4 * (per_vehicle + 0.5 * budget.frame_bytes(gps)))  # 32 B/s more each
+    assert "GPS_RAW_INT 0.5" in "\n".join(rtk.lines())
+    assert budget.max_vehicles(RADIO, 0.2, rtcm=1000) == 4
+    assert budget.max_vehicles(RADIO, 0.2, rtcm=1000, margin=0.1) == 5
+
+
 def test_setpoints_once_a_tick_on_a_budgeted_link():
     # a tick every 0.2 s sets a new setpoint (sent at once); the gap-filling stream at 5 Hz adds
     # none while the tick runs, and keeps > 2 Hz going when it stops

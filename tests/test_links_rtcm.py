@@ -113,7 +113,7 @@ async def test_rtcm_reaches_every_vehicle_byte_for_byte(tmp_path, kind):
         p = budget.plan(parse_address(urls[0]), n, 0.2, rtcm=rate)
         assert p.fits, p.lines()
     async with Stub(cfg) as stub:
-        swarm = await links.connect_swarm(urls, ts=0.2, timeout=20, **kw)
+        swarm = await links.connect_swarm(urls, ts=0.2, timeout=20, rtcm=rate, **kw)
         try:
             stub.io.snapshot()
             assert all(stub.io.build(24, v).fix_type != 6 for v in stub.vehicles)  # no corrections yet
@@ -126,6 +126,8 @@ async def test_rtcm_reaches_every_vehicle_byte_for_byte(tmp_path, kind):
                 assert stub.io.rtcm[i].lost == 0 and stub.io.rtcm[i].checker.stats.bad_crc == 0
             stub.io.snapshot()
             assert all(stub.io.build(24, v).fix_type == 6 for v in stub.vehicles)  # RTK while corrected
+            for v in swarm.vehicles:  # and the commander sees it: GPS_RAW_INT stays in a radio's plan
+                assert v.state.gps_fix == 6 and v.state.age("gps") < 2.5, (v.sysid, v.state.gps_fix)
             if kind == "radio":
                 assert stub.io.stream.pacer.dropped == 0
             await asyncio.sleep(2.5)
