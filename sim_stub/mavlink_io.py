@@ -457,6 +457,8 @@ class MavlinkIO:
         for v, links in zip(self.stub.vehicles, self.links):
             if v.faults.link_down(t) or v.faults.link_down(sampled):  # nor what the drop sampled
                 continue
+            # the mission manager's own sends (MISSION_CURRENT, an upload's retried request)
+            self.missions[v.idx].poll(t, lambda msg, lks=links: [ln.send(msg) for ln in lks])
             for ln in links:
                 for mid, iv in ln.intervals.items():
                     d = ln.next_due.get(mid, 0.0)

@@ -8,22 +8,38 @@ retrying for ever: the plans are stored per vehicle (as PX4's dataman), not flow
 What it copies from PX4:
 
 - MISSION_REQUEST_LIST: MISSION_COUNT with the stored count (0 for a new vehicle) and the
-  request's mission_type; then MISSION_REQUEST(_INT) k sends item k as MISSION_ITEM_INT.
-  A request for an item the list does not have ends the transfer with MISSION_ACK
-  MAV_MISSION_ERROR (PX4 answers that, not MAV_MISSION_INVALID_SEQUENCE). A request with no
-  download in progress is ignored, as PX4 ignores it (buggy OSDs send them);
+  request's mission_type; then MISSION_REQUEST(_INT) k sends item k. A request for an item the
+  list does not have ends the transfer with MISSION_ACK MAV_MISSION_ERROR (PX4 answers that, not
+  MAV_MISSION_INVALID_SEQUENCE). A request with no download in progress is ignored, as PX4
+  ignores it (buggy OSDs send them);
+- int and float mode (PX4's ``_int_mode``): MISSION_REQUEST_INT or MISSION_ITEM_INT from the
+  station puts the manager in int mode, MISSION_REQUEST or MISSION_ITEM in float mode. In int
+  mode items go down as MISSION_ITEM_INT (1e-7 degrees, the ``_INT`` frames) and an upload is
+  requested with MISSION_REQUEST_INT; in float mode as MISSION_ITEM (degrees, MAV_FRAME_GLOBAL /
+  GLOBAL_RELATIVE_ALT) and MISSION_REQUEST. A MISSION_ACK MAV_MISSION_UNSUPPORTED during an
+  upload switches the mode and asks again. The manager starts in int mode, as PX4's main branch
+  has since August 2025 (earlier releases started in float mode). An item's ``current`` flag is
+  set on the mission's current item;
 - MISSION_COUNT from the station: 0 clears that type and is acknowledged at once; more than the
   type holds (PX4's dataman: 64 fence points, 32 rally points; missions here: 1000) is refused
-  with MAV_MISSION_NO_SPACE; otherwise items are requested one by one with MISSION_REQUEST_INT.
-  An item in a frame PX4 does not take is refused with MAV_MISSION_UNSUPPORTED_FRAME, a command
-  it does not know with MAV_MISSION_UNSUPPORTED, a fence or rally item in a mission with
-  MAV_MISSION_ERROR; the transfer ends there. The last item is acknowledged MAV_MISSION_ACCEPTED;
+  with MAV_MISSION_NO_SPACE; otherwise items are requested one by one. An item in a frame PX4
+  does not take (or an ``_INT`` frame in a float MISSION_ITEM) is refused with
+  MAV_MISSION_UNSUPPORTED_FRAME, a command it does not know with MAV_MISSION_UNSUPPORTED, a fence
+  or rally item in a mission with MAV_MISSION_ERROR; the transfer ends there. The last item is
+  acknowledged MAV_MISSION_ACCEPTED;
+- an upload's request is sent again every 250 ms until its item arrives (PX4's
+  MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT), so a station on a lossy link need not resend;
 - MISSION_CLEAR_ALL: the type (or MAV_MISSION_TYPE_ALL) cleared, MISSION_ACK accepted;
-- a transfer left without a message for 5 s is dropped (PX4's protocol timeout).
+- a transfer left without a message for 5 s is dropped (PX4's protocol timeout);
+- MISSION_CURRENT once a second, whatever the stream plan (PX4 sends it from the mission
+  manager, not as a stream, so SET_MESSAGE_INTERVAL cannot stop it): the current item (65535
+  when there is none), the mission's item count (65535 for an empty one), and
+  MISSION_STATE_NOT_STARTED with a stored mission, MISSION_STATE_UNKNOWN without;
+- MISSION_ITEM_REACHED: never, as PX4 outside mission mode (its navigator reports an item
+  reached only while it flies the mission, and the stub flies OFFBOARD).
 
-Left out: PX4's re-request of an item after 250 ms without it (a station on a lossy link times
-out and resends), MISSION_CURRENT and MISSION_ITEM_REACHED, the float MISSION_ITEM download
-(items always go back as MISSION_ITEM_INT) and opaque ids (not in this pymavlink dialect).
+Left out: opaque ids and mission checksums (not in this pymavlink dialect), MISSION_SET_CURRENT,
+and PX4's per-command reformatting of param1-4 on download (the stub echoes what was uploaded).
 """
 
 from __future__ import annotations
@@ -43,8 +59,12 @@ MISSION, FENCE, RALLY, ALL = (M.MAV_MISSION_TYPE_MISSION, M.MAV_MISSION_TYPE_FEN
                               M.MAV_MISSION_TYPE_ALL)
 MAX_COUNT = {MISSION: 1000, FENCE: 64, RALLY: 32}
 TIMEOUT = 5.0  # s, PX4's MAVLINK_MISSION_PROTOCOL_TIMEOUT_DEFAULT
-GLOBAL_FRAMES = {M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_INT,
-                 M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+RETRY = 0.25  # s, PX4's MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT: an upload's request sent again
+CURRENT_PERIOD = 1.0  # s, MISSION_CURRENT (PX4's _slow_rate_limiter)
+NO_ITEM = 0xFFFF
+FLOAT_FRAMES = {M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT}
+INT_FRAMES = {M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+RELATIVE = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 FENCE_RALLY = {M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION,
                M.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, M.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION,
                M.MAV_CMD_NAV_RALLY_POINT}
@@ -72,44 +92,73 @@ MESSAGES = {getattr(M, f"MAVLINK_MSG_ID_MISSION_{n}") for n in (
 
 
 @dataclass
+class Item:
+    """A stored item as PX4's dataman keeps it: a position in degrees (or the MAV_FRAME_MISSION
+    params 5 and 6), whatever message and mode it came in."""
+
+    command: int
+    frame: int  # MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_RELATIVE_ALT or MAV_FRAME_MISSION
+    autocontinue: int
+    params: tuple[float, float, float, float]
+    x: float
+    y: float
+    z: float
+
+
+@dataclass
 class MissionStore:
     """One vehicle's plans and its one transfer (PX4 runs one at a time)."""
 
-    items: dict[int, list[Any]] = field(default_factory=lambda: {MISSION: [], FENCE: [], RALLY: []})
+    items: dict[int, list[Item]] = field(default_factory=lambda: {MISSION: [], FENCE: [], RALLY: []})
     state: str = "idle"  # idle, send (a download), get (an upload)
     kind: int = MISSION
     partner: tuple[int, int] = (0, 0)
     seq: int = 0  # the next item to send or to get
     count: int = 0
-    incoming: list[Any] = field(default_factory=list)
+    incoming: list[Item] = field(default_factory=list)
     last: float = 0.0  # monotonic time of the transfer's last message
+    int_mode: bool = True  # PX4's _int_mode: the _INT messages, or the float ones
+    current: int = 0  # the mission's current item (-1: none marked)
+    incoming_current: int = -1
+    sent: float = 0.0  # monotonic time of the last request of an upload (retried after RETRY)
+    reply: Callable[[Any], None] | None = None  # to the transfer's partner
 
 
-def validate(item: Any, kind: int) -> int:
-    """MAV_MISSION_ACCEPTED or the error PX4's parser gives the item."""
-    if item.frame in GLOBAL_FRAMES:
-        ok = item.command in GLOBAL_COMMANDS
-    elif item.frame == M.MAV_FRAME_MISSION:
-        ok = item.command in MISSION_COMMANDS
+def parse(m: Any, kind: int, int_mode: bool) -> tuple[int, Item | None]:
+    """MAV_MISSION_ACCEPTED and the item as stored, or the error PX4's parser gives it
+    (parse_mavlink_mission_item: an _INT frame is a global one only in int mode)."""
+    if m.frame in FLOAT_FRAMES or int_mode and m.frame in INT_FRAMES:
+        ok = m.command in GLOBAL_COMMANDS
+        frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT if m.frame in RELATIVE else M.MAV_FRAME_GLOBAL
+        scale = 1e-7 if int_mode else 1.0
+    elif m.frame == M.MAV_FRAME_MISSION:
+        ok, frame, scale = m.command in MISSION_COMMANDS, M.MAV_FRAME_MISSION, 1.0
     else:
-        return M.MAV_MISSION_UNSUPPORTED_FRAME
+        return M.MAV_MISSION_UNSUPPORTED_FRAME, None
     if not ok:
-        return M.MAV_MISSION_UNSUPPORTED
-    if kind == MISSION and item.command in FENCE_RALLY:
-        return M.MAV_MISSION_ERROR
-    return M.MAV_MISSION_ACCEPTED
+        return M.MAV_MISSION_UNSUPPORTED, None
+    if kind == MISSION and m.command in FENCE_RALLY:
+        return M.MAV_MISSION_ERROR, None
+    params = (m.param1, m.param2, m.param3, m.param4)
+    item = Item(m.command, frame, m.autocontinue, params, m.x * scale, m.y * scale, m.z)
+    return M.MAV_MISSION_ACCEPTED, item
 
 
-def as_int_item(item: Any, seq: int, kind: int, target: tuple[int, int]) -> Any:
-    """A stored item (MISSION_ITEM or MISSION_ITEM_INT) as the MISSION_ITEM_INT a download sends."""
-    x, y = item.x, item.y
-    if item.get_msgId() == M.MAVLINK_MSG_ID_MISSION_ITEM and item.frame in GLOBAL_FRAMES:
-        x, y = int(round(x * 1e7)), int(round(y * 1e7))
-    frame = {M.MAV_FRAME_GLOBAL: M.MAV_FRAME_GLOBAL_INT,
-             M.MAV_FRAME_GLOBAL_RELATIVE_ALT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}.get(item.frame, item.frame)
-    return M.MAVLink_mission_item_int_message(
-        target[0], target[1], seq, frame, item.command, 0, item.autocontinue, item.param1, item.param2,
-        item.param3, item.param4, int(x), int(y), item.z, kind)
+def as_message(item: Item, seq: int, kind: int, target: tuple[int, int], int_mode: bool,
+               current: bool) -> Any:
+    """A stored item as the download sends it: MISSION_ITEM_INT in int mode (1e-7 degrees, the
+    _INT frames), MISSION_ITEM in float mode (format_mavlink_mission_item)."""
+    frame, x, y = item.frame, item.x, item.y
+    if int_mode:
+        if frame != M.MAV_FRAME_MISSION:
+            frame = {M.MAV_FRAME_GLOBAL: M.MAV_FRAME_GLOBAL_INT,
+                     M.MAV_FRAME_GLOBAL_RELATIVE_ALT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}[frame]
+            x, y = x * 1e7, y * 1e7
+        return M.MAVLink_mission_item_int_message(
+            target[0], target[1], seq, frame, item.command, int(current), item.autocontinue, *item.params,
+            int(round(x)), int(round(y)), item.z, kind)
+    return M.MAVLink_mission_item_message(target[0], target[1], seq, frame, item.command, int(current),
+                                          item.autocontinue, *item.params, x, y, item.z, kind)
 
 
 class MissionServer:
@@ -118,6 +167,7 @@ class MissionServer:
     def __init__(self, sysid: int) -> None:
         self.sysid = sysid
         self.store = MissionStore()
+        self._next_current = 0.0  # sim time of the next MISSION_CURRENT
 
     def _for_me(self, m: Any) -> bool:
         return m.target_system == self.sysid and m.target_component in (0, 1, M.MAV_COMP_ID_MISSIONPLANNER)
@@ -132,6 +182,10 @@ class MissionServer:
         src = (m.get_srcSystem(), m.get_srcComponent())
         kind = getattr(m, "mission_type", MISSION)
         mid = m.get_msgId()
+        if mid in (M.MAVLINK_MSG_ID_MISSION_REQUEST, M.MAVLINK_MSG_ID_MISSION_ITEM):
+            st.int_mode = False  # PX4: "the request comes in the old float mode, so we switch to it"
+        elif mid in (M.MAVLINK_MSG_ID_MISSION_REQUEST_INT, M.MAVLINK_MSG_ID_MISSION_ITEM_INT):
+            st.int_mode = True
 
         def ack(code: int, to: tuple[int, int] = src, of: int = kind) -> None:
             send(M.MAVLink_mission_ack_message(to[0], to[1], code, of))
@@ -157,10 +211,19 @@ class MissionServer:
                 st.state = "idle"
                 ack(M.MAV_MISSION_ERROR, st.partner, st.kind)
                 return
-            send(as_int_item(st.items[kind][m.seq], m.seq, kind, src))
+            send(as_message(st.items[kind][m.seq], m.seq, kind, src, st.int_mode,
+                            kind == MISSION and m.seq == st.current))
         elif mid == M.MAVLINK_MSG_ID_MISSION_ACK:
-            if st.state == "send" and src == st.partner and kind == st.kind:
+            if src != st.partner:
+                return
+            if st.state == "send" and kind == st.kind:
                 st.state = "idle"
+            elif st.state == "get":
+                if m.type == M.MAV_MISSION_UNSUPPORTED:  # the station takes the other mode: ask again
+                    st.int_mode = not st.int_mode
+                    self._request(send)
+                elif m.type == M.MAV_MISSION_OPERATION_CANCELLED:
+                    st.state = "idle"
         elif mid == M.MAVLINK_MSG_ID_MISSION_COUNT:
             self._count(m, src, kind, now, send, ack)
         elif mid in (M.MAVLINK_MSG_ID_MISSION_ITEM, M.MAVLINK_MSG_ID_MISSION_ITEM_INT):
@@ -173,7 +236,36 @@ class MissionServer:
                 return
             for k in MAX_COUNT if kind == ALL else (kind,):
                 st.items[k] = []
+            if kind in (MISSION, ALL):
+                st.current = 0
             ack(M.MAV_MISSION_ACCEPTED)
+
+    def _request(self, send: Callable[[Any], None]) -> None:
+        """Ask the upload's partner for item ``seq``, in the manager's mode."""
+        st = self.store
+        make = M.MAVLink_mission_request_int_message if st.int_mode else M.MAVLink_mission_request_message
+        send(make(st.partner[0], st.partner[1], st.seq, st.kind))
+        st.sent, st.reply = time.monotonic(), send
+
+    def poll(self, sim_time: float, broadcast: Callable[[Any], None]) -> None:
+        """What PX4's mission manager sends unasked (its send(), run every loop): an upload's
+        request again after RETRY, a transfer dropped after TIMEOUT, MISSION_CURRENT at 1 Hz."""
+        st, now = self.store, time.monotonic()
+        if st.state != "idle" and now - st.last > TIMEOUT:
+            log.info("vehicle %d: mission transfer timed out", self.sysid)
+            st.state = "idle"
+        elif st.state == "get" and now - st.sent > RETRY and st.reply is not None:
+            self._request(st.reply)
+        if sim_time >= self._next_current:
+            self._next_current = max(self._next_current + CURRENT_PERIOD, sim_time)
+            broadcast(self.mission_current())
+
+    def mission_current(self) -> Any:
+        """MISSION_CURRENT as PX4's send_mission_current fills it."""
+        n, cur = len(self.store.items[MISSION]), self.store.current
+        state = M.MISSION_STATE_NOT_STARTED if n else M.MISSION_STATE_UNKNOWN
+        seq = cur & NO_ITEM if cur >= 0 else NO_ITEM
+        return M.MAVLink_mission_current_message(seq, n or NO_ITEM, state, 0)
 
     def _count(self, m: Any, src: tuple[int, int], kind: int, now: float, send: Callable[[Any], None],
                ack: Callable[..., None]) -> None:
@@ -191,12 +283,14 @@ class MissionServer:
             return
         elif m.count == 0:
             st.items[kind] = []
+            if kind == MISSION:
+                st.current = 0
             ack(M.MAV_MISSION_ACCEPTED)
             return
         else:
             st.state, st.kind, st.partner, st.seq, st.count, st.last = "get", kind, src, 0, m.count, now
-            st.incoming = []
-        send(M.MAVLink_mission_request_int_message(src[0], src[1], st.seq, st.kind))
+            st.incoming, st.incoming_current = [], -1
+        self._request(send)
 
     def _item(self, m: Any, src: tuple[int, int], kind: int, now: float, send: Callable[[Any], None],
               ack: Callable[..., None]) -> None:
@@ -216,17 +310,21 @@ class MissionServer:
         st.last = now
         if m.seq != st.seq:
             return  # not the expected item: ignored
-        code = validate(m, kind)
-        if code != M.MAV_MISSION_ACCEPTED:
+        code, item = parse(m, kind, st.int_mode)
+        if item is None:
             st.state = "idle"
             ack(code)
             return
-        st.incoming.append(m)
+        st.incoming.append(item)
+        if m.current:
+            st.incoming_current = m.seq
         st.seq += 1
         if st.seq == st.count:
             st.items[kind] = st.incoming
+            if kind == MISSION:
+                st.current = st.incoming_current
             st.state = "idle"
             log.info("vehicle %d: %d items of mission type %d stored", self.sysid, st.count, kind)
             ack(M.MAV_MISSION_ACCEPTED)
         else:
-            send(M.MAVLink_mission_request_int_message(src[0], src[1], st.seq, kind))
+            self._request(send)

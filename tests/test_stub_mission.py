@@ -128,3 +128,113 @@ async def test_sys_status_geofence_bits_as_px4():
         assert g.of_type("FENCE_STATUS") == []
     finally:
         await close_stub(stub, [g])
+
+
+def _float_item(seq: int, frame: int = M.MAV_FRAME_GLOBAL_RELATIVE_ALT, current: int = 0) -> object:
+    return M.MAVLink_mission_item_message(1, 1, seq, frame, M.MAV_CMD_NAV_WAYPOINT, current, 1, 0, 0, 0, 0,
+                                          47.3977418 + seq * 1e-5, 8.5455939, 10.0 + seq, 0)
+
+
+async def test_an_unanswered_upload_request_is_sent_again_every_250_ms():
+    # PX4's mission manager asks again for the item it waits for (MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT)
+    stub, (g,) = await open_stub()
+    try:
+        t = time.monotonic()
+        g.send(M.MAVLink_mission_count_message(1, 1, 2, 0))
+        await asyncio.sleep(1.0)  # the station stays silent
+        stamps = [s for s, m in g.msgs if s >= t and m.get_type() == "MISSION_REQUEST_INT" and m.seq == 0]
+        assert 3 <= len(stamps) <= 5, stamps  # the first, then one every 250 ms
+        gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+        assert all(0.2 <= d <= 0.4 for d in gaps), gaps
+        t = time.monotonic()
+        g.send(_item(0))
+        await g.wait_for("MISSION_REQUEST_INT", lambda m: m.seq == 1, timeout=1, since=t)
+        g.send(_item(1))
+        assert (await _ack(g, t)).type == M.MAV_MISSION_ACCEPTED
+        t = time.monotonic()
+        await asyncio.sleep(0.6)  # the upload is over: no more requests
+        assert g.of_type("MISSION_REQUEST_INT", t) == [] and g.of_type("MISSION_REQUEST", t) == []
+    finally:
+        await close_stub(stub, [g])
+
+
+async def test_float_mission_items_up_and_down():
+    # MISSION_ITEM puts PX4's manager in float mode: its next request is MISSION_REQUEST, and a
+    # MISSION_REQUEST download gets MISSION_ITEM in degrees; MISSION_REQUEST_INT gets the _INT form
+    stub, (g,) = await open_stub()
+    try:
+        t = time.monotonic()
+        g.send(M.MAVLink_mission_count_message(1, 1, 3, 0))
+        await g.wait_for("MISSION_REQUEST_INT", lambda m: m.seq == 0, timeout=2, since=t)
+        g.send(_float_item(0, current=1))
+        for seq in (1, 2):
+            await g.wait_for("MISSION_REQUEST", lambda m, s=seq: m.seq == s, timeout=2, since=t)
+            g.send(_float_item(seq))
+        assert (await _ack(g, t)).type == M.MAV_MISSION_ACCEPTED
+        t = time.monotonic()
+        g.send(M.MAVLink_mission_request_list_message(1, 1, 0))
+        assert (await g.wait_for("MISSION_COUNT", timeout=2, since=t)).count == 3
+        for seq in range(3):
+            g.send(M.MAVLink_mission_request_message(1, 1, seq, 0))
+            it = await g.wait_for("MISSION_ITEM", lambda m, s=seq: m.seq == s, timeout=2, since=t)
+            assert it.frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT and it.current == (seq == 0)
+            assert abs(it.x - (47.3977418 + seq * 1e-5)) < 1e-5 and it.z == 10.0 + seq
+        g.send(M.MAVLink_mission_ack_message(1, 1, M.MAV_MISSION_ACCEPTED, 0))
+        assert g.of_type("MISSION_ITEM_INT", t) == []
+        t = time.monotonic()
+        g.send(M.MAVLink_mission_request_list_message(1, 1, 0))
+        await g.wait_for("MISSION_COUNT", timeout=2, since=t)
+        for seq in range(2):
+            g.send(M.MAVLink_mission_request_int_message(1, 1, seq, 0))
+            it = await g.wait_for("MISSION_ITEM_INT", lambda m, s=seq: m.seq == s, timeout=2, since=t)
+        assert it.frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT  # (a float32's 4e-6 degrees went up)
+        assert abs(it.x - 473977518) < 40 and abs(it.y - 85455939) < 40
+        g.send(M.MAVLink_mission_ack_message(1, 1, M.MAV_MISSION_OPERATION_CANCELLED, 0))
+        # an _INT frame in a float MISSION_ITEM is not a frame PX4's float parser takes
+        t = time.monotonic()
+        g.send(M.MAVLink_mission_count_message(1, 1, 1, 0))
+        await g.wait_for("MISSION_REQUEST_INT", timeout=2, since=t)
+        g.send(_float_item(0, frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT))
+        assert (await _ack(g, t)).type == M.MAV_MISSION_UNSUPPORTED_FRAME
+    finally:
+        await close_stub(stub, [g])
+
+
+async def test_a_station_that_refuses_the_int_request_is_asked_in_float():
+    stub, (g,) = await open_stub()
+    try:
+        t = time.monotonic()
+        g.send(M.MAVLink_mission_count_message(1, 1, 1, 0))
+        await g.wait_for("MISSION_REQUEST_INT", timeout=2, since=t)
+        t = time.monotonic()
+        g.send(M.MAVLink_mission_ack_message(1, 1, M.MAV_MISSION_UNSUPPORTED, 0))
+        req = await g.wait_for("MISSION_REQUEST", timeout=1, since=t)
+        assert req.seq == 0
+        g.send(_float_item(0))
+        assert (await _ack(g, t)).type == M.MAV_MISSION_ACCEPTED
+    finally:
+        await close_stub(stub, [g])
+
+
+async def test_mission_current_once_a_second_and_no_item_reached():
+    stub, (g,) = await open_stub()
+    try:
+        t = time.monotonic()
+        await asyncio.sleep(2.2)
+        cur = g.of_type("MISSION_CURRENT", t)
+        assert 2 <= len(cur) <= 3, len(cur)
+        assert (cur[-1].seq, cur[-1].total, cur[-1].mission_state) == (0, 65535, M.MISSION_STATE_UNKNOWN)
+        # not a stream: SET_MESSAGE_INTERVAL cannot stop it (PX4 has no stream of that name)
+        ack = await g.command(1, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_MISSION_CURRENT, -1)
+        assert ack.result != M.MAV_RESULT_ACCEPTED
+        t = time.monotonic()
+        g.send(M.MAVLink_mission_count_message(1, 1, 2, 0))
+        for seq in range(2):
+            await g.wait_for("MISSION_REQUEST_INT", lambda m, s=seq: m.seq == s, timeout=2, since=t)
+            g.send(_item(seq))
+        await _ack(g, t)
+        cur = await g.wait_for("MISSION_CURRENT", lambda m: m.total == 2, timeout=2, since=t)
+        assert (cur.seq, cur.mission_state) == (65535, M.MISSION_STATE_NOT_STARTED)  # no item marked current
+        assert g.of_type("MISSION_ITEM_REACHED") == []  # the stub never flies the mission
+    finally:
+        await close_stub(stub, [g])
