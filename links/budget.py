@@ -17,9 +17,11 @@ more: the pose as LOCAL_POSITION_NED + ATTITUDE (80 bytes, against 244 for ODOME
 repeats them with two 21-float covariances) at 1/Ts (more when there is room), HEARTBEAT,
 SYS_STATUS and EXTENDED_SYS_STATE at 1 Hz (a vehicle is lost after 3 s without them),
 GLOBAL_POSITION_INT at 0.5 Hz (anchoring), GPS_RAW_INT at 0.5 Hz when RTK corrections are
-relayed (its fix type says RTK fixed or float: the dashboard shows it); everything else off,
+relayed (its fix type says RTK fixed or float: the dashboard shows it); everything else off
+but PX4's MISSION_CURRENT (1 Hz, which no request stops: UNASKED, counted),
 the vehicle's own TIMESYNC requests too. The pose ages' clock map (links/timesync.py) takes one
-TIMESYNC round trip a second per vehicle (TIMESYNC_HZ; 5 on an unbudgeted link). Setpoints go
+TIMESYNC request a second per link, answered by each vehicle (TIMESYNC_HZ; 5 requests per
+vehicle on an unbudgeted link). Setpoints go
 once a tick (the streamer only fills gaps, links/streamer.py). All of it must fit in each direction and in the
 air with MARGIN spare (commands, acknowledgements, retries, parameter reads take the rest).
 Frame sizes are MAVLink 2's largest (every extension, nothing trimmed), so the plan holds
@@ -44,6 +46,7 @@ TLOG_RECORD = 8  # bytes a .tlog adds to each frame (its microsecond timestamp)
 # RTK corrections cost their rate times this on the air: GPS_RTCM_DATA adds 14 bytes of framing to
 # each fragment of at most 180, and RTCM3 frames of 70 bytes or more are assumed (links/rtcm.py)
 RTCM_OVERHEAD = 1.2
+RTCM_MIN_FRAME = 70
 GCS_HEARTBEAT_HZ = 1.0
 TIMESYNC_HZ = 1.0  # our TIMESYNC requests a second per vehicle on a budgeted link (each answered)
 
@@ -56,6 +59,9 @@ FIXED: dict[int, float] = {  # msgid -> Hz, per vehicle
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.5,
 }
 SETPOINT = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+# what PX4 sends whatever the plan: MISSION_CURRENT comes from its mission manager, not a stream,
+# so SET_MESSAGE_INTERVAL cannot stop it (mavlink_mission.cpp, 1 Hz on every link)
+UNASKED: dict[int, float] = {M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0}
 # with RTK corrections: the GPS fix (RTK fixed / float) and its satellites, per vehicle
 RTK_STATUS: dict[int, float] = {M.MAVLINK_MSG_ID_GPS_RAW_INT: 0.5}
 
@@ -122,8 +128,16 @@ class LinkPlan:
     @property
     def tlog(self) -> float:
         """B/s the .tlog grows by (every frame both ways, and its timestamp)."""
-        frames = self.vehicles * (sum(self.streams.values()) + self.setpoint_hz) + GCS_HEARTBEAT_HZ
-        return self.total + TLOG_RECORD * frames
+        return self.total + TLOG_RECORD * self.records
+
+    @property
+    def records(self) -> float:
+        """Frames a second both ways (each a .tlog record): the streams, the setpoints, the GCS
+        heartbeat, the TIMESYNC request and its answers, and the corrections' GPS_RTCM_DATA (at
+        most one per RTCM_MIN_FRAME bytes)."""
+        per_vehicle = sum(self.streams.values()) + sum(UNASKED.values()) + self.setpoint_hz + TIMESYNC_HZ
+        return (self.vehicles * per_vehicle + GCS_HEARTBEAT_HZ + TIMESYNC_HZ
+                + self.rtcm / RTCM_MIN_FRAME)
 
     def lines(self) -> list[str]:
         """The budget as ``swarm check`` prints it."""
@@ -136,7 +150,9 @@ class LinkPlan:
             streams = ", ".join(f"{name(m)} {hz:g}" for m, hz in self.streams.items())
             rtk = (f"; RTCM {self.rtcm:g} B/s for the link ({self.rtcm * RTCM_OVERHEAD:.0f} on air)"
                    if self.rtcm else "")
-            out.append(f"  per vehicle: {streams} Hz; setpoints {self.setpoint_hz:g} Hz{rtk}")
+            unasked = ", ".join(f"{name(m)} {hz:g}" for m, hz in UNASKED.items())
+            out.append(f"  per vehicle: {streams} Hz (and PX4's {unasked} Hz); setpoints "
+                       f"{self.setpoint_hz:g} Hz{rtk}")
         use = self.total / c.shared
         out.append(f"  down {self.down:.0f} B/s of {c.down:.0f}, up {self.up:.0f} of {c.up:.0f}, "
                    f"both {self.total:.0f} of {c.shared:.0f} ({use:.0%}); .tlog {self.tlog:.0f} B/s")
@@ -146,12 +162,13 @@ class LinkPlan:
 def _costs(n: int, setpoint_hz: float, shared_heartbeat: bool,
            fixed_streams: dict[int, float]) -> tuple[float, float, float]:
     """(fixed down, down per Hz of pose, up) in B/s for ``n`` vehicles."""
-    sync = TIMESYNC_HZ * frame_bytes(M.MAVLINK_MSG_ID_TIMESYNC)  # a request up, its answer down
-    fixed = n * (sum(hz * frame_bytes(m) for m, hz in fixed_streams.items()) + sync)
+    sync = TIMESYNC_HZ * frame_bytes(M.MAVLINK_MSG_ID_TIMESYNC)  # one request up, every vehicle answers
+    streams = {**fixed_streams, **UNASKED}
+    fixed = n * (sum(hz * frame_bytes(m) for m, hz in streams.items()) + sync)
     per_hz = n * sum(frame_bytes(m) for m in POSE)
-    beats = 1 if shared_heartbeat else n  # one GCS heartbeat per link address
+    beats = 1 if shared_heartbeat else n  # one GCS heartbeat and TIMESYNC request per link address
     heartbeat = frame_bytes(M.MAVLINK_MSG_ID_HEARTBEAT)
-    up = n * (setpoint_hz * frame_bytes(SETPOINT) + sync) + beats * GCS_HEARTBEAT_HZ * heartbeat
+    up = n * setpoint_hz * frame_bytes(SETPOINT) + beats * (GCS_HEARTBEAT_HZ * heartbeat + sync)
     return fixed, per_hz, up
 
 

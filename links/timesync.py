@@ -78,6 +78,12 @@ class ClockSync:
         self._pending.append(ts1)
         return ts1
 
+    def expect(self, ts1: int) -> None:
+        """Take ``ts1`` (ns, our clock) as a request of ours: one request broadcast on a shared
+        link (links.vehicle.MavlinkLink) is answered by every vehicle on it."""
+        if ts1 not in self._pending:
+            self._pending.append(ts1)
+
     def on_reply(self, tc1: int, ts1: int) -> bool:
         """An answer to one of our requests (``tc1`` their clock, ns): whether it was taken."""
         if ts1 not in self._pending or tc1 <= 0:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 _STAMP = struct.Struct(">Q")
+TLOG_RECORD = _STAMP.size  # bytes a record adds to its frame (links.budget counts the same)
 
 
 class TlogWriter:
@@ -61,3 +62,28 @@ class TlogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def read_records(data: bytes) -> list[tuple[float, bytes]]:
+    """The (UNIX time s, raw frame) records of a .tlog's bytes, in order; reading stops at the
+    first record that holds no MAVLink frame (a torn tail)."""
+    from links.stream import FrameSplitter
+    from links.transport import LinkStats
+
+    out: list[tuple[float, bytes]] = []
+    i = 0
+    while i + 8 < len(data):
+        (stamp,) = _STAMP.unpack_from(data, i)
+        frames = FrameSplitter(LinkStats()).feed(data[i + 8:i + 8 + 280])
+        if not frames or not data.startswith(frames[0], i + 8):
+            break
+        out.append((stamp * 1e-6, frames[0]))
+        i += 8 + len(frames[0])
+    return out
+
+
+def frame_ids(frame: bytes) -> tuple[int, int]:
+    """(message id, source system) of a raw MAVLink 1 or 2 frame."""
+    if frame[0] == 0xFD:
+        return int.from_bytes(frame[7:10], "little"), frame[5]
+    return frame[5], frame[3]

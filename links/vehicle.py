@@ -47,7 +47,8 @@ TRIMMED_GLOBAL_POSITION_HZ = 5.0  # (PX4: ~50 Hz)
 # replies, not streams: a plan never asks for their interval
 NOT_STREAMS = frozenset({mavlink.MAVLINK_MSG_ID_COMMAND_ACK, mavlink.MAVLINK_MSG_ID_PARAM_VALUE,
                          mavlink.MAVLINK_MSG_ID_STATUSTEXT, mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL,
-                         mavlink.MAVLINK_MSG_ID_PING, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION})
+                         mavlink.MAVLINK_MSG_ID_PING, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                         mavlink.MAVLINK_MSG_ID_MISSION_CURRENT})  # (PX4's mission manager: no stream)
 ODOMETRY_WAIT = 2.0  # s after the first HEARTBEAT for ODOMETRY before the pose comes from two streams
 
 
@@ -398,11 +399,14 @@ class MavlinkVehicle:
             self.state.timesync.on_reply(msg.tc1, msg.ts1)
 
     async def _request_timesync(self) -> None:
-        """TIMESYNC requests at REQUEST_HZ (TIMESYNC_HZ on a budgeted link) for as long as the
-        vehicle lives: the map from its boot clock to ours that the pose ages count on
-        (``links.timesync``)."""
+        """TIMESYNC requests at REQUEST_HZ for as long as the vehicle lives: the map from its boot
+        clock to ours that the pose ages count on (``links.timesync``). On a budgeted link the
+        link sends one request for all its vehicles instead (MavlinkLink.sync_clocks)."""
+        if self._budgeted:
+            self.link.sync_clocks()
+            return
         sync = self.state.timesync
-        period = 1.0 / (TIMESYNC_HZ if self._budgeted else REQUEST_HZ)
+        period = 1.0 / REQUEST_HZ
         while True:
             self.send(mavlink.MAVLink_timesync_message(0, sync.request()))
             await asyncio.sleep(period)
@@ -518,6 +522,7 @@ class MavlinkLink:
         self.heartbeat = GcsHeartbeat(endpoint.broadcast)  # (to the vehicles' pinned addresses only)
         endpoint.on_pin.append(self._greet)
         self._seen: dict[int, asyncio.Event] = {}
+        self._sync_task: asyncio.Task | None = None  # a budgeted link's TIMESYNC requests (sync_clocks)
         self._heartbeats: dict[int, tuple[Any, tuple[str, int], float]] = {}  # the last, when (monotonic s)
         # discovery: only the HEARTBEATs of systems without a vehicle here are decoded for it
         self._unsub = endpoint.subscribe(None, self._on_any,
@@ -542,6 +547,25 @@ class MavlinkLink:
         link = cls(ep, swarm if swarm is not None else SwarmOrigin(), setpoint_rate)
         link.heartbeat.start()
         return link
+
+    def sync_clocks(self) -> None:
+        """Start the link's TIMESYNC requests (a budgeted link): one at TIMESYNC_HZ for every
+        vehicle on it. PX4 answers every TIMESYNC request it hears, whatever its target
+        (mavlink_timesync.cpp), so on a shared radio one request per vehicle would bring n
+        answers each: n * n frames a second where n do. Every vehicle's clock map takes the
+        request as its own (ClockSync.expect) and its own answer to it."""
+        if self._sync_task is None:
+            self._sync_task = asyncio.get_running_loop().create_task(self._sync_clocks())
+
+    async def _sync_clocks(self) -> None:
+        while True:
+            vehicles = list(self.vehicles.values())
+            if vehicles:
+                ts1 = vehicles[0].state.timesync.request()
+                for v in vehicles[1:]:
+                    v.state.timesync.expect(ts1)
+                self.endpoint.broadcast(mavlink.MAVLink_timesync_message(0, ts1))
+            await asyncio.sleep(1.0 / TIMESYNC_HZ)
 
     def _greet(self, sysid: int, addr: tuple[str, int]) -> None:
         """A vehicle just pinned hears the GCS at once, not at the heartbeat's next second."""
@@ -583,6 +607,8 @@ class MavlinkLink:
         return self.vehicles[sysid]
 
     async def close(self) -> None:
+        if self._sync_task is not None:
+            self._sync_task.cancel()
         for v in list(self.vehicles.values()):
             await v._shutdown()
         self.vehicles.clear()

@@ -39,7 +39,7 @@ def test_six_vehicles_fit_a_57600_baud_radio_at_ts_0_2_and_seven_do_not():
     six = budget.plan(RADIO, 6, 0.2)
     assert six.fits and six.pose_hz == 5.0 and six.setpoint_hz == 5.0
     assert six.streams[budget.POSE[0]] == 5.0 and budget.M.MAVLINK_MSG_ID_ODOMETRY not in six.streams
-    assert six.total <= 0.8 * six.capacity.shared and six.down == 3228 and six.up == 2139
+    assert six.total <= 0.8 * six.capacity.shared and six.down == 3336 and six.up == 1999
     seven = budget.plan(RADIO, 7, 0.2)
     assert not seven.fits and "1/Ts = 5 Hz" in seven.problem
     assert budget.max_vehicles(RADIO, 0.2) == 6
@@ -57,9 +57,12 @@ def test_a_roomy_link_gets_a_faster_pose_up_to_px4s():
 def test_plan_lines_and_the_tlog_rate():
     p = budget.plan(RADIO, 6, 0.2)
     text = "\n".join(p.lines())
-    assert "LOCAL_POSITION_NED 5" in text and "(79%)" in text and ".tlog" in text
-    frames = 6 * (sum(p.streams.values()) + p.setpoint_hz) + 1
-    assert p.tlog == pytest.approx(p.total + 8 * frames)
+    assert "LOCAL_POSITION_NED 5" in text and "(78%)" in text and ".tlog" in text
+    assert "PX4's MISSION_CURRENT 1 Hz" in text  # (counted: no request stops it)
+    # every frame is a record: the streams, MISSION_CURRENT, setpoints and one TIMESYNC answer per
+    # vehicle, then the link's GCS heartbeat and TIMESYNC request
+    frames = 6 * (sum(p.streams.values()) + 1 + p.setpoint_hz + 1) + 1 + 1
+    assert p.records == pytest.approx(frames) and p.tlog == pytest.approx(p.total + 8 * frames)
     assert "no capacity bound" in budget.plan(parse_address("udpin://:14540"), 6, 0.2).lines()[0]
 
 
@@ -71,7 +74,7 @@ def test_rtk_corrections_keep_the_gps_fix_in_the_plan():
     assert gps not in plain.streams and rtk.streams[gps] == 0.5
     assert budget.plan(RADIO, 4, 0.2, rtk=True).streams[gps] == 0.5  # (--rtcm with no rate given)
     assert rtk.fits and rtk.pose_hz == 5.0
-    per_vehicle = (sum(hz * budget.frame_bytes(m) for m, hz in budget.FIXED.items())
+    per_vehicle = (sum(hz * budget.frame_bytes(m) for m, hz in {**budget.FIXED, **budget.UNASKED}.items())
                    + budget.frame_bytes(budget.M.MAVLINK_MSG_ID_TIMESYNC) + 5 * 80)
     assert rtk.down == pytest.approx(4 * (per_vehicle + 0.5 * budget.frame_bytes(gps)))  # 32 B/s more each
     assert "GPS_RAW_INT 0.5" in "\n".join(rtk.lines())
@@ -131,7 +134,7 @@ def _check(*args: str) -> subprocess.CompletedProcess:
 def test_check_prints_the_budget_and_refuses_a_link_too_slow(tmp_path):
     r = _check(str(HEXAGON), "--connect", "serial:///dev/ttyUSB0:57600")
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "link serial:///dev/ttyUSB0:57600: 6 vehicles" in r.stdout and "(79%)" in r.stdout
+    assert "link serial:///dev/ttyUSB0:57600: 6 vehicles" in r.stdout and "(78%)" in r.stdout
     r = _check(str(HEXAGON), "--connect", "/dev/ttyUSB0:38400")
     assert r.returncode == 1
     assert "infeasible: link serial:///dev/ttyUSB0:38400 cannot carry 6 vehicles at Ts = 0.2 s" in r.stdout
@@ -215,3 +218,42 @@ def test_stub_serves_a_radio_at_its_path_and_the_cli_rejects_bad_options(tmp_pat
                         "--baud", "0"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2 and "--baud 0" in r.stderr
     assert not os.path.exists(tmp_path / "r")
+
+
+async def test_a_radio_flights_tlog_is_what_the_plan_counts(tmp_path):
+    # four stub vehicles on one 57600-baud pty: one TIMESYNC request a second for the link, and
+    # each vehicle answers it (PX4 answers every request it hears, whatever its target: one
+    # request per vehicle brought n * n answers); the .tlog's frames and bytes as the plan counts
+    import links
+    from links.tlog import frame_ids, read_records
+    from sim_stub.config import StubConfig
+    from sim_stub.stub import Stub
+
+    n, url = 4, f"serial://{tmp_path / 'radio'}:57600"
+    p = budget.plan(parse_address(url), n, 0.2)
+    log = tmp_path / "flight.tlog"
+    async with Stub(StubConfig(vehicles=n, serial=str(tmp_path / "radio"))):
+        swarm = await links.connect_swarm([url], sysids=list(range(1, n + 1)), ts=0.2, timeout=20,
+                                          tlog=str(log))
+        try:
+            await asyncio.sleep(7.0)  # anchored, the plan applied and the other streams stopped
+            t_end = time.time()
+            await asyncio.sleep(0.1)
+            assert all(v.state.timesync.samples >= 3 for v in swarm.vehicles)  # every clock mapped
+        finally:
+            await swarm.close()
+    window = [(t, f) for t, f in read_records(log.read_bytes()) if t_end - 3.0 <= t < t_end]
+    sync = budget.M.MAVLINK_MSG_ID_TIMESYNC
+    ups = [f for _, f in window if frame_ids(f)[1] == 255]
+    downs = [f for _, f in window if frame_ids(f)[1] != 255]
+    up_sync = sum(frame_ids(f)[0] == sync for f in ups) / 3.0
+    down_sync = sum(frame_ids(f)[0] == sync for f in downs) / 3.0
+    assert up_sync == pytest.approx(1.0, abs=0.4), up_sync
+    assert down_sync == pytest.approx(n, abs=1.0), down_sync
+    current = sum(frame_ids(f)[0] == budget.M.MAVLINK_MSG_ID_MISSION_CURRENT for f in downs) / 3.0
+    assert current == pytest.approx(n, abs=1.0)  # PX4's, counted in the plan
+    # what the vehicles send: the plan's streams, MISSION_CURRENT and the TIMESYNC answers
+    planned = n * (sum(p.streams.values()) + sum(budget.UNASKED.values()) + budget.TIMESYNC_HZ)
+    assert len(downs) / 3.0 == pytest.approx(planned, rel=0.15), (len(downs) / 3.0, planned)
+    down_bytes = sum(8 + len(f) for f in downs) / 3.0
+    assert down_bytes <= p.down + 8 * planned  # (the plan counts every frame at its largest)
