@@ -257,3 +257,31 @@ async def test_a_radio_flights_tlog_is_what_the_plan_counts(tmp_path):
     assert len(downs) / 3.0 == pytest.approx(planned, rel=0.15), (len(downs) / 3.0, planned)
     down_bytes = sum(8 + len(f) for f in downs) / 3.0
     assert down_bytes <= p.down + 8 * planned  # (the plan counts every frame at its largest)
+
+
+def test_real_px4_frames_fit_the_budgets_sizes():
+    # 3 s of the real PX4 v1.16 hexagon recording (tests/data/README.md): a .tlog is records of an
+    # 8-byte stamp and a frame, nothing else; every frame of what the plan counts is at most the
+    # size the budget gives it (MAVLink 2 trims trailing zeros); PX4 sends MISSION_CURRENT at
+    # 1 Hz per vehicle though nothing asked for it
+    import gzip
+    from collections import Counter
+
+    from links.tlog import frame_ids, read_records
+
+    raw = gzip.decompress((ROOT / "tests" / "data" / "px4_sih_hexagon_3s.tlog.gz").read_bytes())
+    records = read_records(raw)
+    assert len(records) == 3595 and sum(8 + len(f) for _, f in records) == len(raw)
+    M = budget.M
+    counted = {*budget.FIXED, *budget.RTK_STATUS, *budget.UNASKED, *budget.POSE, M.MAVLINK_MSG_ID_TIMESYNC,
+               budget.SETPOINT}
+    seen: Counter[int] = Counter()
+    for _, f in records:
+        mid, _ = frame_ids(f)
+        if mid in counted:
+            seen[mid] += 1
+            assert len(f) <= budget.frame_bytes(mid), (budget.name(mid), len(f))
+    assert {budget.name(m) for m in seen} >= {"HEARTBEAT", "SYS_STATUS", "GPS_RAW_INT", "TIMESYNC",
+                                              "MISSION_CURRENT", "SET_POSITION_TARGET_LOCAL_NED"}
+    span = records[-1][0] - records[0][0]
+    assert seen[M.MAVLINK_MSG_ID_MISSION_CURRENT] / span / 6 == pytest.approx(1.0, abs=0.15)

@@ -285,3 +285,14 @@ def test_blas_runs_one_thread_whatever_was_imported_first():
     explicit = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                               env={**env, "OPENBLAS_NUM_THREADS": "2"})
     assert explicit.stdout.strip() == "[2]", explicit.stderr  # an explicit setting wins
+
+
+def test_bench_of_one_vehicle_runs():
+    # `swarm bench --n 1` (a companion computer beside its one vehicle): a ring of one has no
+    # edge; it raised "adjacency must have a zero diagonal" before
+    from commander.bench import bench_tick
+    from commander.netmpc.bench_tick import ring_graph
+
+    assert not ring_graph(1).any() and ring_graph(2).sum() == 2
+    r = bench_tick(1, "qp", ticks=4, warmup=1, rti=True)
+    assert r["ticks"] == 4 and r["fails"] == 0 and r["mode"] == "central rti"

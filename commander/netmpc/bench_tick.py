@@ -24,9 +24,12 @@ def paper_graph() -> np.ndarray:
 
 
 def ring_graph(n: int) -> np.ndarray:
+    """Each vehicle linked to the next, the last to the first; one vehicle alone has no edge
+    (the commander beside its one vehicle, on a companion computer)."""
     a = np.zeros((n, n))
     for i in range(n):
-        a[i, (i + 1) % n] = a[(i + 1) % n, i] = 1.0
+        if (i + 1) % n != i:
+            a[i, (i + 1) % n] = a[(i + 1) % n, i] = 1.0
     return a
 
 
