@@ -45,6 +45,7 @@ and PX4's per-command reformatting of param1-4 on download (the stub echoes what
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -144,6 +145,14 @@ def parse(m: Any, kind: int, int_mode: bool) -> tuple[int, Item | None]:
     return M.MAV_MISSION_ACCEPTED, item
 
 
+def _int32(v: float) -> int:
+    """An int32 field from a float a station sent: rounded, clamped; NaN as 0 (a fuzzed item
+    must not stop the stub: PX4's C cast of such a value is undefined)."""
+    if not math.isfinite(v):
+        return 0
+    return int(max(-2**31, min(2**31 - 1, round(v))))
+
+
 def as_message(item: Item, seq: int, kind: int, target: tuple[int, int], int_mode: bool,
                current: bool) -> Any:
     """A stored item as the download sends it: MISSION_ITEM_INT in int mode (1e-7 degrees, the
@@ -156,7 +165,7 @@ def as_message(item: Item, seq: int, kind: int, target: tuple[int, int], int_mod
             x, y = x * 1e7, y * 1e7
         return M.MAVLink_mission_item_int_message(
             target[0], target[1], seq, frame, item.command, int(current), item.autocontinue, *item.params,
-            int(round(x)), int(round(y)), item.z, kind)
+            _int32(x), _int32(y), item.z, kind)
     return M.MAVLink_mission_item_message(target[0], target[1], seq, frame, item.command, int(current),
                                           item.autocontinue, *item.params, x, y, item.z, kind)
 

@@ -238,3 +238,23 @@ async def test_mission_current_once_a_second_and_no_item_reached():
         assert g.of_type("MISSION_ITEM_REACHED") == []  # the stub never flies the mission
     finally:
         await close_stub(stub, [g])
+
+
+def test_a_non_finite_float_item_goes_down_as_int_without_raising():
+    # a station's float item may hold NaN or a huge latitude: the int download must not raise
+    from sim_stub.mission_proto import MissionServer
+
+    station, out = M.MAVLink(None, 255, 190), []
+    server = MissionServer(1)
+
+    def feed(msg: object) -> None:
+        server.handle(M.MAVLink(None).parse_char(msg.pack(station)), out.append)
+
+    feed(M.MAVLink_mission_count_message(1, 1, 1, 0))
+    feed(M.MAVLink_mission_item_message(1, 1, 0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0,
+                                        float("nan"), 1e30, 5.0, 0))
+    feed(M.MAVLink_mission_request_list_message(1, 1, 0))
+    feed(M.MAVLink_mission_request_int_message(1, 1, 0, 0))
+    item = out[-1]
+    assert item.get_type() == "MISSION_ITEM_INT" and (item.x, item.y) == (0, 2**31 - 1)
+    item.pack(M.MAVLink(None, 1, 1))  # (fits its int32 fields)
