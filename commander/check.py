@@ -19,6 +19,7 @@ import numpy as np
 
 from commander import dq
 from commander.mission import Group, Mission, MissionError, load_mission
+from commander.phase_sections import graph_at, limits_at, spans
 from commander.route import Route
 
 
@@ -29,14 +30,25 @@ def mission_duration(m: Mission) -> float:
 
 
 def feasibility(m: Mission, dt: float | None = None) -> list[str]:
-    """Problems of the desired motion itself (empty list = feasible)."""
+    """Problems of the desired motion itself (empty list = feasible), each phase that sets its own
+    graph or limits against those (commander.phase_sections.spans)."""
     dt = dt or m.ts
     t = np.arange(0.0, mission_duration(m) + dt, dt)
-    x_d = m.desired_poses(t)  # (T, n, 8)
-    p = dq.translation(x_d)
-    lim = m.limits
+    p = dq.translation(m.desired_poses(t))  # (T, n, 3)
     problems = []
-    if len(t) > 1:
+    parts = spans(m, float(t[-1]))
+    for k, (t0, t1, lim, graph, seg) in enumerate(parts):
+        last = k + 1 == len(parts)
+        sel = np.flatnonzero((t >= t0 - 1e-9) & ((t <= t1 + 1e-9) if last else (t < t1 + dt - 1e-9)))
+        if sel.size:
+            where = "" if seg is None else f"phase {seg.name}: "
+            problems += [where + x for x in _span_problems(m, p[sel], dt, lim, graph)]
+    return problems
+
+
+def _span_problems(m: Mission, p: np.ndarray, dt: float, lim: Any, graph: Any) -> list[str]:
+    problems = []
+    if len(p) > 1:
         v = np.abs(np.diff(p, axis=0)) / dt
         vmax = v.max(axis=(0, 1))
         for axis, name in enumerate("xyz"):
@@ -51,7 +63,7 @@ def feasibility(m: Mission, dt: float | None = None) -> list[str]:
         if dmin < lim.d_min:
             problems.append(f"desired slots come {dmin:.2f} m close < d_min {lim.d_min:g}")
     if lim.d_max is not None:
-        for a, b in m.graph.edges:
+        for a, b in graph.edges:
             i, j = m.ids.index(a), m.ids.index(b)
             dm = dist[:, i, j].max()
             if dm > lim.d_max:
@@ -61,6 +73,25 @@ def feasibility(m: Mission, dt: float | None = None) -> list[str]:
     if lim.geofence is not None and not np.all(lim.inside(p)):
         problems.append("desired slots leave the geofence")
     return problems
+
+
+def phase_report(m: Mission) -> list[str]:
+    """Print each phase that sets its own graph or limits (from when, the graph connected and
+    pinned, the limits) and each trajectory change; their problems come from feasibility."""
+    from commander.phase_sections import TrajectorySchedule
+
+    for seg in m.segments:
+        g, lim = seg.graph, seg.limits
+        print(f"  phase {seg.name}: from t = {seg.start:.1f} s, graph {g.name} {len(g.edges)} edges "
+              f"(connected, pinned {list(g.pinned_ids)}, algebraic connectivity "
+              f"{g.algebraic_connectivity:.3g}), v_max {'/'.join(f'{c:g}' for c in lim.v_max)}, "
+              f"yaw_rate_max {lim.yaw_rate_max:g}, d_min {_f(lim.d_min)}, d_max {_f(lim.d_max)} "
+              f"(set: {', '.join(seg.sets)})")
+    traj = m.reference_model.trajectory
+    if isinstance(traj, TrajectorySchedule):
+        for old, new, t0, dur in traj.transitions():
+            print(f"  trajectory {old} -> {new}: t = {t0:.1f} s, blended over {dur:.2f} s")
+    return []
 
 
 def route_report(m: Mission, dt: float = 0.05) -> tuple[str | None, list[str]]:
@@ -131,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
     if line is not None:
         print(f"  {line}")
     problems += route_problems
+    problems += phase_report(m)
     problems += transition_report(m)
     problems += group_report(m)
     problems += link_budget(m, args.connect)
@@ -160,10 +192,11 @@ def transition_report(m: Mission, dt: float = 0.02) -> list[str]:
     sched = m.reference_model.formation
     if not isinstance(sched, Schedule):
         return []
-    lim, ref, problems = m.limits, m.reference_model, []
+    ref, problems = m.reference_model, []
     iu = np.triu_indices(m.n, 1)
-    edges = [(m.ids.index(a), m.ids.index(b)) for a, b in m.graph.edges]
     for old, new, t0, dur in sched.transitions():
+        lim = limits_at(m, t0)  # (a blend lies within its phase: that phase's graph and limits)
+        edges = [(m.ids.index(a), m.ids.index(b)) for a, b in graph_at(m, t0).edges]
         t = np.linspace(t0, t0 + dur, max(int(dur / dt), 2) + 1)
         p, v = ref.positions(t), ref.velocities(t)
         what = f"transition {old} -> {new}"

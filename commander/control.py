@@ -405,14 +405,15 @@ class ControlTick:
         """One whole tick: ``submit``, then ``collect``."""
         return await self.collect(self.submit(snapshots, x_ref, u_ref, t))
 
-    def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
+    def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray, t: float | None = None) -> None:
         """Queue the next tick's preparation phase (NetMpc.prepare) on the solver: it runs in the
         idle rest of the period, so the next ``run`` with these references only pays for the
         feedback phase between telemetry and setpoint. Not awaited; a failure only means the
         next tick solves in full."""
         if not self.ready or self._proc.busy:
             return  # a solve past its deadline still holds the solver, or there is none
-        self._call("prepare", x_ref, u_ref)
+        # (t: the next tick's mission time, whose phase's structure it is made on: NetMpc.prepare)
+        self._call("prepare", x_ref, u_ref, *(() if t is None else (t,)))
         self._prepared = x_ref, u_ref
 
     async def warm_up(self, snapshots: Snapshots, x_ref: np.ndarray, u_ref: np.ndarray,

@@ -239,7 +239,7 @@ class Dispatch:
         if out.result is not None and out.result.ok:  # the next tick's preparation phase, now
             t_next = next_due - self.mission_t0 + self.control.lookahead  # not t + Ts: the lock moves ticks
             self.planned = (t_next, *self.mission.reference(t_next, self.mission.horizon, self.ts))
-            self.control.prepare(self.planned[1], self.planned[2])
+            self.control.prepare(self.planned[1], self.planned[2], t_next)
         return out, lat
 
     def flown(self, out: TickOutcome) -> np.ndarray:

@@ -211,6 +211,10 @@ class Phase:
     start: float | None = None  # s of mission time the phase starts (None: after an until_converged one)
     transition: float | None = None  # s of the blend into `formation` (None: from v_max and the moves)
     assign: str = "optimal"  # optimal: slots assigned by least squared distance; listed: as listed
+    # the phase's own graph, limits (those in force from it on) and trajectory; None: not set
+    graph: Graph | None = field(default=None, compare=False)
+    limits: Limits | None = field(default=None, compare=False)
+    trajectory: Trajectory | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True)
@@ -329,6 +333,8 @@ class Mission:
     # link.setpoints: attitude (the commanded input is an acceleration, sent as attitude + thrust)
     attitude: AttitudeMode | None = None
     groups: tuple[Group, ...] = ()  # empty: one swarm, one formation and trajectory
+    # the phases' graphs and limits (commander.phase_sections.Segment); empty: the mission's own
+    segments: tuple[Any, ...] = ()
 
     def group_of(self, sysid: int) -> Group | None:
         """The group vehicle ``sysid`` flies in (None without groups)."""
@@ -524,17 +530,23 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
     origin = _origin(ctx, top.get("origin"))
     groups: tuple[Group, ...] = ()
     reference: Reference | GroupedReference
+    from commander import phase_sections
+
     if grouped:
         _no_phase_formations(ctx, top.get("flight"))
         flight = _flight(ctx, top.get("flight"), ids)
         groups = _groups(ctx, top, ids, origin, limits, flight)
         graph = _union(groups, ids)
+        flight, segments, _ = phase_sections.parse(ctx, top.get("flight"), flight, ids, limits, graph, None,
+                                                   origin, True)
         reference = GroupedReference(tuple(g.reference for g in groups),
                                      tuple(tuple(ids.index(i) for i in g.ids) for g in groups), len(ids))
     else:
         graph = _graph(ctx, top.get("graph"), ids)
         trajectory = _trajectory(ctx, top["trajectory"], origin, limits)
         flight = _flight(ctx, top.get("flight"), ids, trajectory)
+        flight, segments, trajectory = phase_sections.parse(ctx, top.get("flight"), flight, ids, limits,
+                                                            graph, trajectory, origin, False)
         formation = _schedule(ctx, flight, limits, _formation(
             ctx, top["formation"], ids, travel=lambda: _travel(
                 trajectory, 0.0, next((p.start for p in flight.phases if p.formation is not None), None)
@@ -578,7 +590,8 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
     mission = Mission(name=name, description=description, source=ctx.source, vehicles=vehicles, graph=graph,
                       controller=controller, limits=limits, reference_model=reference,
                       flight=flight, failsafe=failsafe, simulation=simulation, metrics=metrics, origin=origin,
-                      link=link_out, response=response, estimator=estimator, attitude=attitude, groups=groups)
+                      link=link_out, response=response, estimator=estimator, attitude=attitude, groups=groups,
+                      segments=segments)
     _cross_checks(ctx, mission)
     return mission
 
@@ -1002,7 +1015,8 @@ def _flight(ctx: _Ctx, s: Any, ids: tuple[int, ...] = (), trajectory: Trajectory
     for k, ph in enumerate(ctx.listof(d.get("phases", []), "flight.phases")):
         p = f"flight.phases[{k}]"
         pd = ctx.section(ph, p, ("name", "duration", "until_converged", "tolerance", "hold", "timeout",
-                                 "formation", "transition"), required=("name",))
+                                 "formation", "transition", "graph", "limits", "trajectory"),
+                         required=("name",))
         name = ctx.string(pd, "name", p)
         dur = ctx.number(pd, "duration", p, None, gt=0, allow_none=True)
         uc = ctx.boolean(pd, "until_converged", p, False)
@@ -1034,10 +1048,15 @@ def _phase_formation(ctx: _Ctx, pd: Mapping, p: str, ids: tuple[int, ...], traje
                      start: float | None, waits: str, length: float
                      ) -> tuple[Formation | None, float | None, str]:
     """A phase's `formation` and `transition` (docs/missions.md, "Formation changes")."""
-    if "formation" not in pd:
+    if "formation" not in pd and "trajectory" not in pd:
         if "transition" in pd:
-            raise ctx.fail(f"{p}.transition", "only with a formation (the one this phase changes to)")
+            raise ctx.fail(f"{p}.transition", "only with a formation or a trajectory (what this phase "
+                                              "changes to)")
         return None, None, "optimal"
+    td = ctx.section(pd.get("transition"), f"{p}.transition", ("duration", "assign"))
+    trans = ctx.number(td, "duration", f"{p}.transition", None, gt=0, allow_none=True)
+    if "formation" not in pd:  # (a trajectory's blend: commander.phase_sections)
+        return None, trans, ctx.string(td, "assign", f"{p}.transition", "optimal", choices=("optimal",))
     if start is None:
         raise ctx.fail(f"{p}.formation", f"needs every earlier phase to have a duration (phase {waits!r} "
                                          "waits until converged, so when this one starts is not known in "
@@ -1045,8 +1064,6 @@ def _phase_formation(ctx: _Ctx, pd: Mapping, p: str, ids: tuple[int, ...], traje
     t0 = start
     form = _formation(ctx, pd["formation"], ids, f"{p}.formation",
                       travel=lambda: _travel(trajectory, t0, t0 + length))
-    td = ctx.section(pd.get("transition"), f"{p}.transition", ("duration", "assign"))
-    trans = ctx.number(td, "duration", f"{p}.transition", None, gt=0, allow_none=True)
     assign = ctx.string(td, "assign", f"{p}.transition", "optimal", choices=("optimal", "listed"))
     return form, trans, assign
 
@@ -1265,6 +1282,11 @@ def _cross_checks(ctx: _Ctx, m: Mission) -> None:
     if isinstance(sched, transition.Schedule):  # every blend, sampled every 0.1 s at least
         end = max(end, *(t0 + d for _, _, t0, d in sched.transitions()))
         samples = max(samples, min(int(end / 0.1) + 1, 8001))
+    from commander import phase_sections
+
+    if phase_sections.end_time(m) > end:  # (every phase's own graph, limits and trajectory)
+        end = phase_sections.end_time(m)
+        samples = max(samples, min(int(end / 0.1) + 1, 8001))
     times = np.linspace(0, end, samples)
     check: list[tuple[str, Callable[[], np.ndarray]]] = [
         ("formation", lambda: m.reference_model.positions(times))
@@ -1286,7 +1308,9 @@ def _cross_checks(ctx: _Ctx, m: Mission) -> None:
         if lim.z_min is not None and what == "formation" and np.any(p[..., 2] < lim.z_min):
             raise ctx.fail("formation", f"desired altitude {float(p[..., 2].min()):g} is below limits.z_min "
                                         f"{lim.z_min:g}")
-        if what == "formation":
+        if what == "formation" and m.segments:
+            phase_sections.check(ctx, m, times, p)
+        elif what == "formation":
             # in blocks of samples: a long route times n^2 pairs would not fit in memory at once
             iu = np.triu_indices(m.n, 1)
             ea = np.array([m.ids.index(i) for i, _ in m.graph.edges], int)

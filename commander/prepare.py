@@ -35,7 +35,10 @@ def first_tick(mission: Mission) -> Prepared:
     from commander.netmpc import NetMpc
 
     t0 = time.perf_counter()
-    mpc = NetMpc(mission.mpc_config(), mission.graph.adjacency, mission.graph.pinned, list(mission.ids))
+    from commander.phase_sections import netmpc_phases
+
+    mpc = NetMpc(mission.mpc_config(), mission.graph.adjacency, mission.graph.pinned, list(mission.ids),
+                 phases=netmpc_phases(mission))
     x_ref, u_ref = mission.reference(0.0, mission.horizon, mission.ts)
     res = mpc.tick(x_ref[:, 0], x_ref, u_ref, 0.0)
     return Prepared(bool(res.ok), res.status, time.perf_counter() - t0)

@@ -257,8 +257,9 @@ class Reference:
         """Slot headings (..., n); a route's heading (its yaw mode) adds to them."""
         t = np.asarray(t, float)
         y = self.formation.yaw(t)
-        if isinstance(self.trajectory, Route):
-            y = y + self.trajectory.yaw(t, self.positions(t))
+        heading = getattr(self.trajectory, "yaw", None)  # (a Route's, or a schedule with routes)
+        if heading is not None:
+            y = y + heading(t, self.positions(t))
         return y
 
     def poses(self, t: np.ndarray) -> np.ndarray:

@@ -72,7 +72,10 @@ def simulate(mission: Mission, backend: str = "qp", ticks: int | None = None, se
     cfg = mission.mpc_config(backend=backend)
     ts, h = cfg.ts, cfg.horizon
     n_ticks = int(round(mission.simulation.duration / ts)) if ticks is None else int(ticks)
-    mpc = NetMpc(cfg, mission.graph.adjacency, mission.graph.pinned, ids=mission.ids)
+    from commander.phase_sections import netmpc_phases
+
+    mpc = NetMpc(cfg, mission.graph.adjacency, mission.graph.pinned, ids=mission.ids,
+                 phases=netmpc_phases(mission, backend=backend))
     x = mission.initial_poses(seed) if initial is None else np.asarray(initial, float)
     n = mission.n
     T = n_ticks

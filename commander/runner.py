@@ -43,6 +43,7 @@ from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.output import configure_attitude, hover_report
+from commander.phase_sections import graph_at, netmpc_phases
 from commander.plan_route import next_phase, plan_json
 from commander.status import Summary, finite, formation_error, tick_ms, vehicle_status
 from commander.supervision import PX4_OFFBOARD_LOSS, SolverWatch, Supervisor, VehicleTrack
@@ -475,7 +476,10 @@ class MissionRunner:
             raise MissionAbort(f"Net-MPC warm-up failed: {res.status}")
         t0 = time.monotonic()
         await self._unless_requested(self.control.prebuild())
-        self.event("warmup", f"problems for every vehicle leaving built in {time.monotonic() - t0:.1f} s")
+        phases = len(self.mission.segments)  # (each phase's own graph and limits: built now, not in flight)
+        self.event("warmup", f"problems for every vehicle leaving built in {time.monotonic() - t0:.1f} s"
+                   + (f", for the mission's graph and limits and {phases} phase structure(s)"
+                      if phases else ""))
         await self._unless_requested(self.control.realtime())  # (only now: a build is seconds of CPU)
         self._check_request()
 
@@ -624,6 +628,11 @@ class MissionRunner:
                     continue
                 self.phase_name, self.phase_index = phase.name, k
                 self.event("phase", f"phase {phase.name}" + (f" ({spent:.1f} s in)" if spent else ""))
+                seg = next((g for g in self.mission.segments if g.index == k), None)
+                if seg is not None:  # (the solver changes structure at the phase's mission time)
+                    self.event("structure", f"phase {phase.name}: the Net-MPC's graph {seg.graph.name} "
+                               f"({len(seg.graph.edges)} edges) and limits (d_min {seg.limits.d_min}, v_max "
+                               f"{list(seg.limits.v_max)}) from t = {seg.start:.1f} s")
                 phase_t0 = time.monotonic() - spent
                 self.phase_t0 = phase_t0
                 spent = 0.0
@@ -701,7 +710,7 @@ class MissionRunner:
             self.tracks[sysid].error = finite(errs[i])
         measured = errs[np.isfinite(errs)]
         tracking = float(measured.max()) if measured.size else None
-        formation = formation_error(out.poses, desired, self.mission.graph.adjacency)
+        formation = formation_error(out.poses, desired, graph_at(self.mission, t).adjacency)
         u = self.dispatch.flown(out)
         estimator = self.dispatch.estimator
         disturbance = None if estimator is None else estimator.d.tolist()
@@ -774,9 +783,10 @@ def make_netmpc(mission: Mission, mpc_overrides: dict[str, Any] | None = None) -
     second of CasADi holding the interpreter: callers build it in a thread)."""
     ids = list(mission.ids)
     response = None if mission.response is None else [mission.response.enu_axes(s) for s in ids]
-    graph = mission.graph
-    return NetMpc(mission.mpc_config(**(mpc_overrides or {})), graph.adjacency, graph.pinned, ids,
-                  response=response, response_kind=mission.estimator.kind)
+    graph, over = mission.graph, mpc_overrides or {}
+    return NetMpc(mission.mpc_config(**over), graph.adjacency, graph.pinned, ids,
+                  response=response, response_kind=mission.estimator.kind,
+                  phases=netmpc_phases(mission, **over))
 
 
 async def _offboard_loss_problem(sysid: int, vehicle: Any, hold: float) -> str | None:

@@ -23,6 +23,7 @@ from .problem import layout_for, obstacle_slots
 from .qp import QpBackend
 from .response import SwarmResponse, TickResponse
 from .safety import SeparationFilter, hold_rate
+from .structures import Structure, index_at, structures
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +117,8 @@ class NetMpc:
 
     def __init__(self, config: MpcConfig, adjacency: np.ndarray, pinned: np.ndarray,
                  ids: Sequence[int] | None = None, response: Sequence[Sequence[AxisModel]] | None = None,
-                 response_kind: str = "velocity_bias") -> None:
+                 response_kind: str = "velocity_bias",
+                 phases: Sequence[tuple[float, MpcConfig, Any, Any]] = ()) -> None:
         """``response``: per vehicle 4 AxisModels (ENU columns east, north, up, yaw rate; e.g.
         Mission.response.enu_axes(id)) through which a vehicle answers its commands, or None for the
         paper's kinematics (the command is the twist). Then the prediction's twist is the models'
@@ -124,7 +126,11 @@ class NetMpc:
         (estimation.KINDS), from the response state ``tick`` is given (response.py): in every
         backend and mode, the condensed QP through the map G, the sparse ones (the conic plugins'
         QP, ipopt's NLP, the distributed local QPs) through its state-space form
-        (problem.ActualTwist)."""
+        (problem.ActualTwist).
+
+        ``phases``: (start, config, adjacency, pinned) of each later phase's structure
+        (structures.py): from mission time ``start`` on (``tick``'s and ``prepare``'s t), its
+        graph and limits; ``prebuild`` builds every structure's problems."""
         adjacency = np.asarray(adjacency, dtype=float)
         pinned = np.asarray(pinned, dtype=float).ravel()
         n = adjacency.shape[0]
@@ -155,6 +161,13 @@ class NetMpc:
             self._target_x = self.response.rest()
         self._problems: dict[tuple, Backend] = {}
         self._local: dict[LocalKey, LocalSolver] = {}  # distributed: local problems by structure
+        self._subgraphs: dict[bytes, tuple[np.ndarray, list[str]]] = {}
+        self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
+        # the phases' graphs and limits, each with its own caches (the attributes above are the
+        # structure in force: _use)
+        self._structures = structures(Structure(-np.inf, config, adjacency, pinned, self._problems,
+                                                self._subgraphs, self._filters, self._local), phases)
+        self._current = 0
         H = config.horizon
         self._every = np.arange(n)  # the active vehicles' indices when every pose is valid
         self._every.setflags(write=False)
@@ -164,10 +177,8 @@ class NetMpc:
         self._pvalid = np.zeros(n, bool)
         self._umax = np.array(config.u_max)
         self._all_pairs: dict[int, np.ndarray] = {}  # m -> every (a, b) with a < b < m
-        self._subgraphs: dict[bytes, tuple[np.ndarray, list[str]]] = {}
         self._prepared: _Preparation | None = None
         self._next_refs: tuple[Any, Any] | None = None  # the last prepare's references (tick_prepared)
-        self._filters: dict[int, SeparationFilter] = {}  # by active vehicle count
         self._sigma: np.ndarray | None = None  # the last tick's position sigma (n, 3), capped
         # model.hold_point and the positions, compiled, by active vehicle count (_point_functions)
         self._hold: dict[int, Batched] = {}
@@ -177,6 +188,31 @@ class NetMpc:
         # sparse backends: obstacles whose surface a vehicle can reach within the horizon get its slots
         self._obstacle_reach = float(np.linalg.norm(config.v_max)) * config.ts * H
         self.builds = 0  # problems built (by a tick, a preparation or prebuild)
+
+    # ------------------------------------------------------------------ structures
+    @property
+    def structure(self) -> int:
+        """The index of the structure in force (0: the mission's own graph and limits)."""
+        return self._current
+
+    def _use(self, k: int) -> None:
+        """Make structure ``k`` the one in force: its config, graph and caches. A change drops the
+        preparation (made on the other structure); the plan stays, the next tick's warm start."""
+        if k == self._current:
+            return
+        s = self._structures[k]
+        self.cfg, self.adjacency, self.pinned = s.cfg, s.adjacency, s.pinned
+        self._problems, self._subgraphs = s.problems, s.subgraphs
+        self._filters, self._local = s.filters, s.local
+        self._umax = np.array(s.cfg.u_max)
+        self._obstacle_reach = float(np.linalg.norm(s.cfg.v_max)) * s.cfg.ts * s.cfg.horizon
+        self._current = k
+        self._prepared = None
+        log.info("net-mpc structure %d in force (from t = %.2f s)", k, s.start)
+
+    def _select(self, t: float | None) -> None:
+        if t is not None and len(self._structures) > 1:
+            self._use(index_at(self._structures, float(t)))
 
     # ------------------------------------------------------------------ problem cache
     def _sep_pairs(self, act: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -230,10 +266,18 @@ class NetMpc:
         inside its first tick (a few ms, ~7 MB at 50 vehicles: not 50 of them ahead). Stops
         starting pieces once ``budget_s`` is spent; returns whether everything is built."""
         t_end = None if budget_s is None else time.perf_counter() + budget_s
-        for piece in self._prebuild_pieces():
-            if t_end is not None and time.perf_counter() > t_end:
-                return False
-            piece()
+        current, prepared = self._current, self._prepared
+        try:
+            for k in [current] + [j for j in range(len(self._structures)) if j != current]:
+                self._use(k)
+                for piece in self._prebuild_pieces():
+                    if t_end is not None and time.perf_counter() > t_end:
+                        return False
+                    piece()
+        finally:
+            if self._current != current:
+                self._use(current)
+                self._prepared = prepared
         return True
 
     def _prebuild_pieces(self) -> Any:
@@ -307,6 +351,7 @@ class NetMpc:
         (m, the autopilot's covariance; NaN: not reported, 0), which widens the separation
         filter's pairs (MpcConfig.sigma_margin); None: the poses are taken as exact."""
         t0 = time.perf_counter()
+        self._select(t)
         n, H = self.n, self.cfg.horizon
         active = np.zeros(n, bool)
         try:
@@ -467,7 +512,7 @@ class NetMpc:
             notes.append(f"{left} obstacle(s) within reach beyond the problem's obstacle slots: "
                          "left to the separation filter")
 
-    def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
+    def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray, t: float | None = None) -> bool:
         """The preparation phase of the next tick's real-time iteration (condensed backend).
 
         Linearises and condenses around the plan's next state, so that the next ``tick`` with
@@ -476,8 +521,10 @@ class NetMpc:
         that (Diehl's RTI split). Any other next tick solves in full. Returns whether a
         preparation was made; never raises. With a response model the preparation predicts the
         response state open loop from the commands sent; the next tick's measured state moves
-        the free response, which enters the feedback linearly, like the pose.
+        the free response, which enters the feedback linearly, like the pose. ``t``: the next
+        tick's mission time, whose structure (a phase's graph and limits) it is made on.
         """
+        self._select(t)
         self._prepared, self._next_refs = None, (x_ref, u_ref)
         if not self.cfg.condensed or self.cfg.mode == "distributed" or not self._pvalid.any():
             return False
