@@ -125,7 +125,7 @@ def route_report(m: Mission, dt: float = 0.05) -> tuple[str | None, list[str]]:
                             f"{lim.v_max[axis]:g}")
     if yaw_rate > lim.yaw_rate_max + 1e-6:
         problems.append(f"route: yaw rate reaches {yaw_rate:.2f} rad/s > yaw_rate_max {lim.yaw_rate_max:g} "
-                        f"(yaw mode {r.yaw_mode})")
+                        f"(yaw mode {r.yaw_mode if r.leg_yaws is None else 'per leg'})")
     if fence is not None:
         t_out, i, at = fence
         problems.append(f"route: vehicle {m.ids[i]}'s slot leaves the geofence at t = {t_out:.1f} s "

@@ -5,6 +5,7 @@ as the dashboard (MissionRunner.command).
     hold | land | rtl       the whole swarm
     land N | rejoin N       one vehicle (rejoin: take it back into OFFBOARD and the formation)
     land G | rtl G | hold G one group of a mission's groups (by name); the others fly on
+    rejoin G                take a group back into OFFBOARD and its formation (after hold G)
     help
 """
 
@@ -19,7 +20,7 @@ log = logging.getLogger(__name__)
 
 SWARM = {"start": "start", "hold": "hold_all", "land": "land_all", "rtl": "rtl_all"}
 VEHICLE = ("land", "rejoin")
-GROUP = {"land": "land_group", "rtl": "rtl_group", "hold": "hold_group"}
+GROUP = {"land": "land_group", "rtl": "rtl_group", "hold": "hold_group", "rejoin": "rejoin_group"}
 
 
 class ConsoleError(ValueError):
@@ -43,7 +44,7 @@ def parse(line: str) -> tuple[str, int | str | None] | None:
     if name in SWARM and not args:
         return SWARM[name], None
     if name == "rejoin":
-        raise ConsoleError("rejoin needs a vehicle id: rejoin N")
+        raise ConsoleError("rejoin needs a vehicle id or a group: rejoin N | rejoin GROUP")
     raise ConsoleError(f"unknown command {line.strip()!r} (type help)")
 
 
@@ -67,8 +68,8 @@ async def serve_stdin(runner: Any) -> None:
     loop = asyncio.get_running_loop()
     reader = asyncio.StreamReader()
     transport, _ = await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
-    print("commands: hold | land | rtl | land N | rejoin N | land/rtl/hold GROUP | help", file=sys.stderr,
-          flush=True)
+    print("commands: hold | land | rtl | land N | rejoin N | land/rtl/hold/rejoin GROUP | help",
+          file=sys.stderr, flush=True)
     try:
         await serve(runner, reader)
     finally:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from commander import dq, formations, transition
+from commander import dq, formations, route_yaw, transition
 from commander.attitude_mode import SETPOINT_MODES, AttitudeMode
 from commander.estimation import KINDS, EstimatorSpec
 from commander.graph import TOPOLOGIES, Graph, GraphError, from_edges, topology_edges
@@ -35,7 +35,7 @@ from commander.reference import (
     StaticFormation,
     Trajectory,
 )
-from commander.route import DEFAULT_ACCELERATION, YAW_MODES, Route
+from commander.route import DEFAULT_ACCELERATION, Route
 from sim_stub.config import PROFILES
 
 MISSIONS_DIR = Path(__file__).resolve().parents[1] / "missions"
@@ -530,13 +530,13 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
     origin = _origin(ctx, top.get("origin"))
     groups: tuple[Group, ...] = ()
     reference: Reference | GroupedReference
-    from commander import phase_sections
+    from commander import mission_groups, phase_sections
 
     if grouped:
-        _no_phase_formations(ctx, top.get("flight"))
+        mission_groups.no_phase_formations(ctx, top.get("flight"))
         flight = _flight(ctx, top.get("flight"), ids)
-        groups = _groups(ctx, top, ids, origin, limits, flight)
-        graph = _union(groups, ids)
+        groups = mission_groups.groups(ctx, top, ids, origin, limits, flight)
+        graph = mission_groups.union(groups, ids)
         flight, segments, _ = phase_sections.parse(ctx, top.get("flight"), flight, ids, limits, graph, None,
                                                    origin, True)
         reference = GroupedReference(tuple(g.reference for g in groups),
@@ -893,7 +893,7 @@ def _trajectory(ctx: _Ctx, s: Any, origin: tuple[float, float, float] | None = N
 
 
 ROUTE_KEYS = ("waypoints", "speed", "acceleration", "yaw")
-_WAYPOINT_KEYS = ("enu", "lat", "lon", "alt", "rel_alt", "speed", "loiter")
+_WAYPOINT_KEYS = ("enu", "lat", "lon", "alt", "rel_alt", "speed", "loiter", "yaw")
 _NEEDS_ORIGIN = "lat/lon needs the mission's origin (the ENU frame): add origin: {lat, lon, alt}"
 _MAX_ROUTE_RANGE = 50_000.0  # m from the origin: beyond, a tangent-plane route is a typo (lat/lon swapped)
 
@@ -959,13 +959,16 @@ def _route(ctx: _Ctx, d: Mapping, origin: tuple[float, float, float] | None, lim
     default_speed = ctx.number(d, "speed", "trajectory", None, gt=0, allow_none=True)
     acc = ctx.number(d, "acceleration", "trajectory", DEFAULT_ACCELERATION, gt=0)
     start = ctx.number(d, "start_time", "trajectory", 0.0, ge=0)
-    points, speeds, loiters = [], [], []
+    points, speeds, loiters, legs = [], [], [], []
     for k, w in enumerate(raw):
         path = f"trajectory.waypoints[{k}]"
         p, wd = _waypoint(ctx, w, path, origin)
-        if k == 0 and "speed" in wd:
-            raise ctx.fail(f"{path}.speed", "the first waypoint has no leg flown to it (a waypoint's speed "
-                                            "is its incoming leg's; set trajectory.speed)")
+        for key in ("speed", "yaw"):
+            if k == 0 and key in wd:
+                raise ctx.fail(f"{path}.{key}", f"the first waypoint has no leg flown to it (a waypoint's "
+                                                f"{key} is its incoming leg's; set trajectory.{key})")
+        if k > 0:
+            legs.append(route_yaw.parse(ctx, wd["yaw"], f"{path}.yaw", origin) if "yaw" in wd else None)
         loiters.append(ctx.number(wd, "loiter", path, 0.0, ge=0))
         if k > 0:
             sp = ctx.number(wd, "speed", path, default_speed, gt=0, allow_none=True)
@@ -986,23 +989,10 @@ def _route(ctx: _Ctx, d: Mapping, origin: tuple[float, float, float] | None, lim
             raise ctx.fail(path, f"ENU {[round(c, 2) for c in p]} is outside limits.geofence "
                                  f"{[list(b) for b in limits.geofence]}")
         points.append(p)
-    yaw = ctx.section(d.get("yaw", {"mode": "fixed"}), "trajectory.yaw", ("mode", "yaw", "point"),
-                      required=("mode",))
-    mode = ctx.string(yaw, "mode", "trajectory.yaw", choices=YAW_MODES)
-    for k, only in (("yaw", "fixed"), ("point", "towards")):
-        if k in yaw and mode != only:
-            raise ctx.fail(f"trajectory.yaw.{k}", f"only with mode: {only}")
-    fixed = ctx.number(yaw, "yaw", "trajectory.yaw", 0.0)
-    point = None
-    if mode == "towards":
-        if "point" not in yaw:
-            raise ctx.fail("trajectory.yaw.point", "missing (mode: towards faces a point)")
-        point, pd = _waypoint(ctx, yaw["point"], "trajectory.yaw.point", origin)
-        for k in ("speed", "loiter"):
-            if k in pd:
-                raise ctx.fail(f"trajectory.yaw.point.{k}", "only for waypoints")
-    return Route(tuple(points), tuple(speeds), tuple(loiters), acc, mode, fixed, point,  # type: ignore[arg-type]
-                 limits.yaw_rate_max, start)
+    own = route_yaw.parse(ctx, d.get("yaw", {"mode": "fixed"}), "trajectory.yaw", origin)
+    per_leg = tuple(leg or own for leg in legs) if any(legs) else None
+    return Route(tuple(points), tuple(speeds), tuple(loiters), acc, own.mode, own.yaw, own.point,  # type: ignore[arg-type]
+                 limits.yaw_rate_max, start, leg_yaws=per_leg)
 
 
 def _flight(ctx: _Ctx, s: Any, ids: tuple[int, ...] = (), trajectory: Trajectory | None = None) -> Flight:
@@ -1365,10 +1355,7 @@ def _where(m: Mission, t: float) -> str:
     return field_
 
 
-# ------------------------------------------------------------------------- groups
-_GROUP_KEYS = ("vehicles", "formation", "graph", "trajectory")
-
-
+# ----------------------------------------------- sections parsed in their own modules
 class _Within(_Ctx):
     """A _Ctx whose errors in ``section`` (e.g. ``trajectory.speed``) are named under ``prefix``
     (``groups.sweep.trajectory.speed``): a group's own section parsed by the top level's parser."""
@@ -1381,108 +1368,3 @@ class _Within(_Ctx):
         if path == self.key or path.startswith((f"{self.key}.", f"{self.key}[")):
             path = f"{self.prefix}.{path}"
         return super().fail(path, problem)
-
-
-def _no_phase_formations(ctx: _Ctx, s: Any) -> None:
-    """With groups, each group flies one formation: a phase's formation change is refused."""
-    d = s if isinstance(s, Mapping) else {}
-    phases = d.get("phases")
-    if not isinstance(phases, Sequence) or isinstance(phases, (str, bytes)):
-        return
-    for k, ph in enumerate(phases):
-        if isinstance(ph, Mapping) and ("formation" in ph or "transition" in ph):
-            key = "formation" if "formation" in ph else "transition"
-            raise ctx.fail(f"flight.phases[{k}].{key}", "not with groups (each group flies its own "
-                                                         "formation: give it in groups.NAME.formation)")
-
-
-def _groups(ctx: _Ctx, top: Mapping, ids: tuple[int, ...], origin: tuple[float, float, float] | None,
-            limits: Limits, flight: Flight) -> tuple[Group, ...]:
-    """The `groups` section (docs/missions.md, "Groups"): every vehicle in exactly one group, each
-    group's formation, graph and trajectory its own or the top level's."""
-    raw = top["groups"]
-    if not isinstance(raw, Mapping):
-        raise ctx.fail("groups", f"must be a mapping from a group's name to its section, got {_tname(raw)}")
-    if not raw:
-        raise ctx.fail("groups", "names no group (give at least one, or leave groups out)")
-    owner: dict[int, str] = {}
-    members_of: list[tuple[str, Mapping, tuple[int, ...]]] = []  # (every membership first, then sections)
-    for gname, sec in raw.items():
-        if not isinstance(gname, str) or not gname or gname.isdigit() or any(c.isspace() for c in gname):
-            raise ctx.fail(f"groups.{gname}", "a group's name must be a word that is not a number (the "
-                                              "operator's `land NAME` tells it from a vehicle id)")
-        path = f"groups.{gname}"
-        d = ctx.section(sec, path, _GROUP_KEYS, required=("vehicles",))
-        members = ctx.listof(d["vehicles"], f"{path}.vehicles")
-        if not members:
-            raise ctx.fail(f"{path}.vehicles", "is empty (a group needs at least one vehicle)")
-        gids: list[int] = []
-        for k, v in enumerate(members):
-            p = f"{path}.vehicles[{k}]"
-            _vehicle_id(ctx, v, p, ids)
-            if v in owner:
-                where = "this group" if owner[v] == gname else f"group {owner[v]}"
-                raise ctx.fail(p, f"vehicle {v} is already in {where} (a vehicle flies in one group)")
-            owner[v] = gname
-            gids.append(v)
-        members_of.append((gname, d, tuple(gids)))
-    missing = [i for i in ids if i not in owner]
-    if missing:
-        raise ctx.fail("groups", f"vehicle(s) {missing} are in no group (every vehicle flies in one)")
-    return tuple(_group(ctx, top, d, gname, gids, origin, limits, flight) for gname, d, gids in members_of)
-
-
-def _group(ctx: _Ctx, top: Mapping, d: Mapping, gname: str, gids: tuple[int, ...],
-           origin: tuple[float, float, float] | None, limits: Limits, flight: Flight) -> Group:
-    """One group: its sections, or the top level's (whose errors keep the top level's names)."""
-    path = f"groups.{gname}"
-
-    def own(key: str) -> tuple[_Ctx, Any]:
-        if key in d:
-            return _Within(ctx.source, path, key), d[key]
-        if key not in top:
-            raise ctx.fail(f"{path}.{key}", f"missing (and no top-level {key} to inherit)")
-        return ctx, top[key]
-
-    tctx, tsec = own("trajectory")
-    trajectory = _trajectory(tctx, tsec, origin, limits)
-    # (a formation and a graph depend on the group's vehicles: their errors name the group)
-    _, fsec = own("formation")
-    formation = _formation(_Within(ctx.source, path, "formation"), fsec, gids,
-                           travel=lambda: _travel(trajectory, 0.0, _flight_end(flight, trajectory)))
-    gsec = d["graph"] if "graph" in d else _inherited_graph(ctx, top.get("graph"), gids, path)
-    graph = _graph(_Within(ctx.source, path, "graph"), gsec, gids)
-    return Group(gname, gids, graph, Reference(formation, trajectory))
-
-
-def _inherited_graph(ctx: _Ctx, s: Any, gids: tuple[int, ...], path: str) -> Any:
-    """The top-level graph section for one group: its topology, and its leaders in the group."""
-    if not isinstance(s, Mapping):
-        return s
-    if "edges" in s:
-        raise ctx.fail(f"{path}.graph", "missing (the top-level graph gives edges, which cannot be "
-                                        "shared between groups: give this group its own graph)")
-    leader = s.get("leader", "all")
-    if isinstance(leader, Mapping):
-        leader = {k: w for k, w in leader.items() if k in gids}
-    elif isinstance(leader, Sequence) and not isinstance(leader, (str, bytes)):
-        leader = [k for k in leader if k in gids]
-    elif isinstance(leader, int) and not isinstance(leader, bool):
-        leader = [leader] if leader in gids else []
-    out = {**s, "leader": leader}
-    if s.get("center") is not None and s.get("center") not in gids:
-        out.pop("center")
-    return out
-
-
-def _union(groups: tuple[Group, ...], ids: tuple[int, ...]) -> Graph:
-    """The disjoint union of the groups' graphs over the mission's vehicles: the Laplacian is
-    block-diagonal (after ordering by group); disconnected by design, each block connected and
-    pinned (each group's graph was validated on its own)."""
-    n = len(ids)
-    a, pin = np.zeros((n, n)), np.zeros(n)
-    for g in groups:
-        idx = [ids.index(i) for i in g.ids]
-        a[np.ix_(idx, idx)] = g.graph.adjacency
-        pin[idx] = g.graph.pinned
-    return Graph(ids, a, pin, name="groups")

@@ -228,7 +228,9 @@ def mission_plan(m: Mission) -> dict[str, Any]:
         if float(r.speeds[k - 1]) != speed:
             speed = float(r.speeds[k - 1])
             add(CHANGE_SPEED, FRAME_MISSION, [1, speed, -1, 0, 0, 0, 0])
-        add(WAYPOINT, FRAME_REL, [float(r.loiters[k]), 0, 0, yaw, *at(k)])
+        leg = None if r.leg_yaws is None else r.leg_yaws[k - 1]  # (a leg's own fixed heading: its param 4)
+        here = yaw if leg is None else (enu_to_compass(leg.yaw) if leg.mode == "fixed" else None)
+        add(WAYPOINT, FRAME_REL, [float(r.loiters[k]), 0, 0, here, *at(k)])
     if m.flight.end == "rtl":
         add(RTL, FRAME_MISSION, [0, 0, 0, 0, 0, 0, 0])
     elif m.flight.end == "land":

@@ -16,6 +16,7 @@ Yaw modes: ``fixed`` (one heading), ``track`` (the leg's heading, blended the sa
 yaw rate is bounded by ``yaw_rate_max`` exactly too; during a loiter the vehicle turns in place
 to the next leg) and ``towards`` (each vehicle faces a point from its own desired position).
 Headings are ENU (rad from east, counter-clockwise) and add to the formation's slot headings.
+Each leg may set its own mode (``leg_yaws``: commander/route_yaw.py).
 """
 
 from __future__ import annotations
@@ -25,9 +26,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from commander import piecewise
+from commander import piecewise, route_yaw
+from commander.route_yaw import YAW_MODES, YawMode
 
-YAW_MODES = ("fixed", "track", "towards")
 DEFAULT_ACCELERATION = 1.0  # m/s^2: a third of PX4's MPC_ACC_HOR default, room for the feedback
 MIN_BLEND = 1.0  # s
 
@@ -46,7 +47,10 @@ class Route:
     yaw_rate_max: float = math.inf
     start_time: float = 0.0
     min_blend: float = MIN_BLEND
+    # each leg's yaw mode (leg k flown to waypoint k + 1), None: the route's for every leg
+    leg_yaws: tuple[YawMode, ...] | None = None
     blend: float = field(init=False)
+    yaw_window: float = field(init=False)  # s, the per-leg modes' blend (route_yaw.window)
     arrivals: np.ndarray = field(init=False, repr=False, compare=False)  # sharp arrival time per waypoint
     _knots: np.ndarray = field(init=False, repr=False, compare=False)
     _pts: np.ndarray = field(init=False, repr=False, compare=False)
@@ -63,7 +67,9 @@ class Route:
             raise ValueError("a route needs m >= 2 points, m - 1 speeds and m loiters")
         vmax = max(self.speeds)
         cap = max(self.min_blend, 2 * vmax / self.acceleration)  # any blend >= 2 max|v| / a meets |a|
-        b = self._smallest_blend(self.yaw_mode == "track", 10 * cap)
+        if self.leg_yaws is not None and len(self.leg_yaws) != len(p) - 1:
+            raise ValueError(f"{len(self.leg_yaws)} leg yaw modes for {len(p) - 1} legs")
+        b = self._smallest_blend(self.yaw_mode == "track" and self.leg_yaws is None, 10 * cap)
         if b is None:  # the track turns faster on average than yaw_rate_max: bound |a| only
             b = self._smallest_blend(False, 2 * cap)  # (swarm check reports the yaw rate)
             assert b is not None
@@ -75,6 +81,8 @@ class Route:
         object.__setattr__(self, "_ybreaks", yb)
         object.__setattr__(self, "_yvals", yv)
         object.__setattr__(self, "_yprim", np.concatenate([[0.0], np.cumsum(yv[:-1] * np.diff(yb))]))
+        w = b if self.leg_yaws is None else route_yaw.window(self.leg_yaws, yv, p, b, self.yaw_rate_max)
+        object.__setattr__(self, "yaw_window", w)
 
     def _smallest_blend(self, with_yaw: bool, cap: float) -> float | None:
         """The smallest blend (to 5 %) from min_blend up whose window meets the bounds, None above
@@ -165,6 +173,9 @@ class Route:
         """Headings (..., n) at times t (...), for vehicles at desired ``positions`` (..., n, 3)."""
         t = np.asarray(t, float)
         shape = positions.shape[:-1]
+        if self.leg_yaws is not None:
+            return route_yaw.blended(self.leg_yaws, self._yvals, self._ybreaks, self.yaw_window,
+                                     t - self.start_time, positions)
         if self.yaw_mode == "fixed":
             return np.full(shape, self.yaw_fixed)
         if self.yaw_mode == "towards":

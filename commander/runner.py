@@ -84,7 +84,7 @@ class MissionAbort(Exception):
 # RTL is under way wins, a hold asked during a land does not.
 SEVERITY = {"hold": 0, "rtl": 1, "land": 2}
 # One group's vehicles (a mission's groups), each through the per-vehicle path; the others fly on.
-GROUP_COMMANDS = ("land_group", "rtl_group", "hold_group")
+GROUP_COMMANDS = ("land_group", "rtl_group", "hold_group", "rejoin_group")
 
 
 class MissionRunner:
@@ -259,6 +259,8 @@ class MissionRunner:
             if self.state in (State.HOLD, State.LAND, State.RTL):
                 await self.ending.end_all(action)
             return True, f"{action} for all vehicles"
+        if name == "rejoin_group":
+            return await self._rejoin_group(vehicle)
         if name in GROUP_COMMANDS:
             return self._group_command(name.split("_")[0], vehicle)
         if name in ("land", "rejoin"):
@@ -293,6 +295,26 @@ class MissionRunner:
         for s in ids:
             self.supervisor.send(s, action, f"operator: {action} group {g.name}")
         return True, f"{action} for group {g.name} (vehicles {ids})"
+
+    async def _rejoin_group(self, group: Any) -> tuple[bool, str]:
+        """Take back a group that was held (or landed, taken, dropped: every vehicle of it out of
+        the mission and still in the air), each as ``rejoin N`` does (Supervisor.rejoin, at once):
+        OFFBOARD again, then the problem and the group's slots."""
+        if not isinstance(group, str):
+            return False, "rejoin for a group needs its name"
+        g = self.mission.group(group)  # (LookupError naming the groups)
+        if self.state != State.MISSION:
+            return False, f"no mission phase to rejoin (state {self.state.value})"
+        out = [s for s in g.ids if self.tracks[s].excluded]
+        if not out:
+            return False, f"every vehicle of group {g.name} is in the mission"
+        answers = await asyncio.gather(*(self.supervisor.rejoin(s) for s in out))
+        back = [s for s, (ok, _) in zip(out, answers) if ok]
+        refused = "; ".join(msg for ok, msg in answers if not ok)
+        if not back:
+            return False, refused
+        note = f" ({refused})" if refused else ""
+        return True, f"group {g.name}: vehicles {back} back in the mission{note}"
 
     def status(self) -> dict[str, Any]:
         """A JSON-ready snapshot for the dashboard (cheap: no awaits)."""

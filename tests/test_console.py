@@ -16,7 +16,7 @@ def test_parse(line, want):
 
 
 @pytest.mark.parametrize(("line", "says"), [
-    ("rejoin", "needs a vehicle id"), ("rejoin two", "one vehicle id"), ("land 1 2", "one vehicle id"),
+    ("rejoin", "needs a vehicle id"), ("rejoin 1 2", "one vehicle id"), ("land 1 2", "one vehicle id"),
     ("fly away", "unknown command 'fly away'"), ("hold 2", "unknown command"), ("help", "rejoin N"),
 ])
 def test_bad_lines_say_what_would_do(line, says):

@@ -23,9 +23,9 @@ log = logging.getLogger(__name__)
 #: Commands the dashboard forwards; "land" and "rejoin" need a vehicle id, the *_group ones a
 #: group's name (a mission's groups: docs/missions.md, "Groups").
 KNOWN_COMMANDS: tuple[str, ...] = ("start", "hold_all", "land_all", "rtl_all", "land", "rejoin",
-                                   "land_group", "rtl_group", "hold_group")
+                                   "land_group", "rtl_group", "hold_group", "rejoin_group")
 VEHICLE_COMMANDS: frozenset[str] = frozenset({"land", "rejoin"})
-GROUP_COMMANDS: frozenset[str] = frozenset({"land_group", "rtl_group", "hold_group"})
+GROUP_COMMANDS: frozenset[str] = frozenset({"land_group", "rtl_group", "hold_group", "rejoin_group"})
 #: Host names that count as loopback: binding anything else (even 127.0.0.2) needs a token.
 LOOPBACK_HOSTS: frozenset[str] = frozenset({"127.0.0.1", "localhost", "::1"})
 #: Report files the page may fetch (no HTML: it would run with the dashboard's origin).
@@ -251,6 +251,8 @@ def parse_command(body: bytes) -> tuple[str, int | str | None]:
         raise ApiError(404, f"unknown command {name!r}; known: {', '.join(KNOWN_COMMANDS)}")
     if name in VEHICLE_COMMANDS and vehicle is None:
         raise ApiError(400, f"command {name!r} needs a 'vehicle' id")
+    if name in GROUP_COMMANDS and vehicle is not None:
+        raise ApiError(400, f"command {name!r} needs a 'group' name, not a 'vehicle'")
     if name not in VEHICLE_COMMANDS and vehicle is not None:
         raise ApiError(400, f"command {name!r} applies to all vehicles; drop 'vehicle'")
     group = data.get("group")
