@@ -230,6 +230,54 @@ async def test_report_figures_viewable(page, demo, tmp_path):
     assert await page.inner_text("#report-figures figcaption") == "figures/errors.png"
 
 
+async def test_group_buttons_send_each_group_command_with_its_name(page):
+    """A mission flown as groups: the page lists each group with Hold, Land, RTL and Rejoin; the
+    destructive and the rejoin ask first, naming the group and its vehicles; each sends
+    {"command": "*_group", "group": NAME}. Without groups the panel stays hidden."""
+    control = DemoControl(n=4, groups={"north": [1, 2], "south": [3, 4]})
+    d = await start_dashboard(control, port=0, stream_hz=10.0, announce=False)
+    try:
+        await page.goto(d.url)
+        await page.wait_for_selector('#group-table tr[data-group="south"]')
+        assert await page.is_visible("#groups")
+        rows = await page.eval_on_selector_all("#group-table tbody tr", "rs => rs.map(r => r.innerText)")
+        assert [r.split("\t")[:2] for r in rows] == [["north", "1, 2"], ["south", "3, 4"]], rows
+        await page.click("#btn-start")
+        await page.click("#confirm-ok")
+        await page.wait_for_selector('#result[data-status="accepted"]')
+        south = '#group-table tr[data-group="south"] button'
+        await page.click(f'{south}[data-command="hold_group"]')  # (no confirmation)
+        await wait_for(lambda: _contains(page.inner_text("#result"), "hold_group group south: accepted"),
+                       what="hold south")
+        await page.click(f'{south}[data-command="land_group"]')
+        assert await page.inner_text("#confirm-text") == "Land group south (vehicles 3, 4)?"
+        await page.click("#confirm-cancel")
+        assert "land_group group south: cancelled" in await page.inner_text("#result")
+        await page.click(f'{south}[data-command="rejoin_group"]')
+        assert "Take group south (vehicles 3, 4) back" in await page.inner_text("#confirm-text")
+        await page.click("#confirm-ok")
+        await wait_for(lambda: _contains(page.inner_text("#result"), "rejoin_group group south: accepted"),
+                       what="rejoin south")
+        control.refuse["rtl_group"] = "no mission phase flies"
+        await page.click('#group-table tr[data-group="north"] button[data-command="rtl_group"]')
+        await page.click("#confirm-ok")
+        await wait_for(lambda: _contains(page.inner_text("#result"), "refused — no mission phase flies"),
+                       what="rtl refusal")
+        assert control.commands == [("start", None), ("hold_group", "south"), ("rejoin_group", "south"),
+                                    ("rtl_group", "north")]
+        assert control.v[3]["mode"] == control.v[4]["mode"] == "OFFBOARD"
+    finally:
+        await d.stop()
+    plain = DemoControl(n=2)
+    d = await start_dashboard(plain, port=0, stream_hz=10.0, announce=False)
+    try:
+        await page.goto(d.url)
+        await page.wait_for_selector('#vehicles tr[data-id="2"]')
+        assert await page.is_hidden("#groups")
+    finally:
+        await d.stop()
+
+
 async def test_token_required_on_non_loopback_bind(page):
     control = DemoControl(n=2)
     d = await start_dashboard(control, host="127.0.0.2", port=0, announce=False)

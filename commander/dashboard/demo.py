@@ -19,8 +19,9 @@ class DemoControl:
     """Point-mass vehicles following slots; commands change modes like the real runner would."""
 
     def __init__(self, n: int = 6, radius: float = 8.0, altitude: float = 5.0, speed: float = 1.0,
-                 rate: float = 20.0) -> None:
+                 rate: float = 20.0, groups: dict[str, list[int]] | None = None) -> None:
         self.ids = list(range(1, n + 1))
+        self.groups = dict(groups or {})  # name -> vehicle ids, as a runner flying groups reports them
         self.radius, self.altitude, self.speed, self.rate = radius, altitude, speed, rate
         self.mission = f"demo-hexagon-{n}"
         self.phase = "idle"
@@ -70,9 +71,11 @@ class DemoControl:
                          "formation_error": formation,
                          "tracking_error": (sum(errors) / len(errors)) if errors else None,
                          "deadline_misses": self.misses, "status": "ok"},
-                "report": self.report}
+                "report": self.report, "groups": self.groups}
 
-    async def command(self, name: str, vehicle: int | None = None) -> tuple[bool, str]:
+    async def command(self, name: str, vehicle: int | str | None = None) -> tuple[bool, str]:
+        if name.endswith("_group"):
+            return await self._group_command(name, vehicle)
         if name not in ("start", "hold_all", "land_all", "rtl_all", "land"):
             raise KeyError(name)
         if vehicle is not None and vehicle not in self.v:
@@ -102,6 +105,26 @@ class DemoControl:
             v.update(mode=mode, slot=None if mode != "HOLD" else list(v["pos"]), target=None)
         self.phase = {"HOLD": "hold", "LAND": "landing", "RTL": "return"}[mode]
         return True, f"{name}: {len(airborne)} vehicles"
+
+    async def _group_command(self, name: str, group: Any) -> tuple[bool, str]:
+        """hold/land/rtl/rejoin for one group (as the runner's: the other groups fly on)."""
+        if name not in ("hold_group", "land_group", "rtl_group", "rejoin_group"):
+            raise KeyError(name)
+        if group not in self.groups:
+            raise LookupError(f"unknown group {group!r} (groups: {', '.join(self.groups) or 'none'})")
+        self.commands.append((name, group))
+        await asyncio.sleep(0.01)
+        if name in self.refuse:
+            return False, self.refuse[name]
+        ids = [i for i in self.groups[group] if self.v[i]["landed"] != "ON_GROUND"]
+        if not ids:
+            return False, f"no vehicle of group {group} is in the air"
+        mode = {"hold_group": "HOLD", "land_group": "LAND", "rtl_group": "RTL",
+                "rejoin_group": "OFFBOARD"}[name]
+        for i in ids:
+            self.v[i].update(mode=mode, slot=list(self.v[i]["pos"]) if mode == "HOLD" else None, target=None)
+        verb = "back in the mission" if mode == "OFFBOARD" else mode.lower()
+        return True, f"group {group}: vehicles {ids} {verb}"
 
     # -- simulation -----------------------------------------------------------------------------
     def _slot(self, k: int, t: float) -> list[float]:

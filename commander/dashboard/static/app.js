@@ -123,11 +123,12 @@ function showResult(status, text) {
   el.textContent = text;
 }
 
-async function sendCommand(name, vehicle) {
-  const label = vehicle != null ? `${name} vehicle ${vehicle}` : name;
+async function sendCommand(name, vehicle, group) {
+  const label = group != null ? `${name} group ${group}` : vehicle != null ? `${name} vehicle ${vehicle}` : name;
   showResult("pending", `${label}: sending…`);
   const body = { command: name };
   if (vehicle != null) body.vehicle = vehicle;
+  if (group != null) body.group = group;
   try {
     const r = await fetch("/api/command", {
       method: "POST", headers: { "Content-Type": "application/json", ...authHeaders() }, body: JSON.stringify(body),
@@ -146,12 +147,14 @@ document.addEventListener("click", async (ev) => {
   if (!btn) return;
   const name = btn.dataset.command;
   const vehicle = btn.dataset.vehicle ? parseInt(btn.dataset.vehicle, 10) : null;
+  const group = btn.dataset.group || null;
   if (btn.dataset.confirm && !(await confirmDialog(btn.dataset.confirm))) {
-    showResult("none", `${name}${vehicle != null ? " vehicle " + vehicle : ""}: cancelled`);
+    const who = group != null ? " group " + group : vehicle != null ? " vehicle " + vehicle : "";
+    showResult("none", `${name}${who}: cancelled`);
     return;
   }
   btn.disabled = true;
-  try { await sendCommand(name, vehicle); } finally { btn.disabled = false; }
+  try { await sendCommand(name, vehicle, group); } finally { btn.disabled = false; }
 });
 
 // ---- rendering ------------------------------------------------------------------------------
@@ -166,6 +169,7 @@ function render() {
   document.getElementById("tick-status").textContent = tick.status || "—";
   document.getElementById("misses").textContent = tick.deadline_misses ?? "—";
   renderTable(s);
+  renderGroups(s);
   drawTopView(document.getElementById("topview"), s);
   drawPlots();
   const key = s.report || null;
@@ -234,6 +238,45 @@ function renderTable(s) {
     cell(tr, 10).className = "dist";
   }
   for (const tr of [...tbody.children]) if (!seen.has(tr.dataset.id)) tr.remove();
+}
+
+// One row per group of a mission flown as groups: its vehicles and the four group commands
+// (the runner's hold/land/rtl/rejoin GROUP, the console's too); hidden without groups.
+const GROUP_BUTTONS = [
+  ["hold_group", "Hold", ""], ["land_group", "Land", "danger"], ["rtl_group", "RTL", "danger"],
+  ["rejoin_group", "Rejoin", ""],
+];
+const GROUP_CONFIRM = {
+  land_group: (g, ids) => `Land group ${g} (vehicles ${ids})?`,
+  rtl_group: (g, ids) => `Return group ${g} (vehicles ${ids}) to launch?`,
+  rejoin_group: (g, ids) => `Take group ${g} (vehicles ${ids}) back into its formation (OFFBOARD)?`,
+};
+
+function renderGroups(s) {
+  const groups = s.groups || {};
+  const names = Object.keys(groups);
+  const panel = document.getElementById("groups");
+  panel.hidden = names.length === 0;
+  const tbody = document.querySelector("#group-table tbody");
+  for (const name of names) {
+    if (tbody.querySelector(`tr[data-group="${CSS.escape(name)}"]`)) continue;
+    const ids = groups[name].join(", ");
+    const tr = document.createElement("tr");
+    tr.dataset.group = name;
+    cell(tr, 0).textContent = name;
+    cell(tr, 1).textContent = ids;
+    for (const [command, label, cls] of GROUP_BUTTONS) {
+      const b = document.createElement("button");
+      b.textContent = label;
+      if (cls) b.className = cls;
+      b.dataset.command = command;
+      b.dataset.group = name;
+      if (GROUP_CONFIRM[command]) b.dataset.confirm = GROUP_CONFIRM[command](name, ids);
+      cell(tr, 2).appendChild(b);
+    }
+    tbody.appendChild(tr);
+  }
+  for (const tr of [...tbody.children]) if (!(tr.dataset.group in groups)) tr.remove();
 }
 
 function fitCanvas(canvas) {
