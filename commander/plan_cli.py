@@ -58,10 +58,13 @@ def run_export(args: argparse.Namespace) -> int:
         if out.suffix.lower() == ".kml":
             write_kml(m, out)
             what = f"KML, {m.n} vehicle paths and the route"
+        elif out.suffix.lower() == ".plan" and m.groups and args.group is None:
+            return _export_groups(m, out)
         elif out.suffix.lower() == ".plan":
-            doc = mission_plan(m)
+            doc = mission_plan(m, args.group)
             out.write_text(json.dumps(doc, indent=4) + "\n", encoding="utf-8")
-            what = f"QGroundControl plan, {len(doc['mission']['items'])} items"
+            what = f"QGroundControl plan, {len(doc['mission']['items'])} items" + (
+                f", group {args.group}'s route" if args.group else "")
         else:
             print(f"swarm plan export: {out}: unknown output type (want .plan or .kml)", file=sys.stderr)
             return 2
@@ -72,6 +75,27 @@ def run_export(args: argparse.Namespace) -> int:
         print(f"swarm plan export: {args.output}: cannot write: {e}", file=sys.stderr)
         return 2
     print(f"{out}: {what} from {m.source}")
+    return 0
+
+
+def _export_groups(m: Any, out: Path) -> int:
+    """A mission flown as groups: one plan per group that flies a route, OUT-GROUP.plan (a plan
+    carries one route); an error when no group does."""
+    from commander.plan_convert import mission_plan
+    from commander.route import Route
+
+    routes = [g for g in m.groups if isinstance(g.reference.trajectory, Route)]
+    if not routes:
+        raise MissionError(f"{m.source}: groups: no group flies a route (type: route): nothing to export")
+    for g in routes:
+        doc = mission_plan(m, g.name)
+        path = out.with_name(f"{out.stem}-{g.name}.plan")
+        path.write_text(json.dumps(doc, indent=4) + "\n", encoding="utf-8")
+        print(f"{path}: QGroundControl plan, {len(doc['mission']['items'])} items, group {g.name}'s route "
+              f"from {m.source}")
+    for g in m.groups:
+        if g not in routes:
+            print(f"  group {g.name}: no route ({type(g.reference.trajectory).__name__.lower()}), no plan")
     return 0
 
 
@@ -88,4 +112,6 @@ def add_parser(sub: Any) -> None:
     e = ps.add_parser("export", help="a mission's route as a .plan, or its planned paths as .kml")
     e.add_argument("mission")
     e.add_argument("-o", "--output", metavar="OUT.plan|OUT.kml", help="default: MISSION.plan here")
+    e.add_argument("--group", metavar="NAME", help="a mission flown as groups: that group's route (default: "
+                                                   "OUT-GROUP.plan for every group that flies a route)")
     e.set_defaults(func=run_export)

@@ -193,14 +193,26 @@ def load_base(path: str | Path | None) -> tuple[dict[str, Any], str]:
 
 
 # ---------------------------------------------------------------------------- export
-def mission_plan(m: Mission) -> dict[str, Any]:
-    """The mission's route (the virtual leader's waypoints) as a QGC plan document."""
-    r = m.reference_model.trajectory
+def mission_plan(m: Mission, group: str | None = None) -> dict[str, Any]:
+    """The mission's route (the virtual leader's waypoints) as a QGC plan document; with groups,
+    group ``group``'s (a plan carries one route, each group flies its own)."""
+    field_ = "trajectory"
     if m.groups:
-        raise MissionError(f"{m.source}: groups: a plan exports one route, and each group flies its own "
-                           "trajectory (export is for a mission without groups)")
+        from commander.check import group_mission
+
+        names = ", ".join(g.name for g in m.groups)
+        if group is None:
+            raise MissionError(f"{m.source}: groups: a plan carries one route and each group flies its own: "
+                               f"name the group (groups: {names})")
+        try:
+            m, field_ = group_mission(m, m.group(group)), f"groups.{group}.trajectory"
+        except LookupError as exc:
+            raise MissionError(f"{m.source}: groups: {exc.args[0]}") from None
+    elif group is not None:
+        raise MissionError(f"{m.source}: groups: the mission has no groups (no group {group!r} to export)")
+    r = m.reference_model.trajectory
     if not isinstance(r, Route):
-        raise MissionError(f"{m.source}: trajectory: a plan exports a route (type: route), this one is "
+        raise MissionError(f"{m.source}: {field_}: a plan exports a route (type: route), this one is "
                            f"{type(r).__name__.lower()}")
     if m.origin is None:
         raise MissionError(f"{m.source}: origin: missing (a plan is geodetic: give origin: "
