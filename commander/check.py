@@ -269,6 +269,7 @@ def group_report(m: Mission) -> list[str]:
         print(f"  group {g.name}: vehicles {list(g.ids)}, trajectory {_kind(traj)}, formation {_kind(form)}, "
               f"graph {len(g.graph.edges)} edges (pinned {list(g.graph.pinned_ids)})")
         found = feasibility(sub)
+        found += transition_report(sub)  # (its formation changes: printed under the group)
         line, route_problems = route_report(sub)
         if line is not None:
             print(f"    {line}")

@@ -1005,7 +1005,7 @@ def _flight(ctx: _Ctx, s: Any, ids: tuple[int, ...] = (), trajectory: Trajectory
     for k, ph in enumerate(ctx.listof(d.get("phases", []), "flight.phases")):
         p = f"flight.phases[{k}]"
         pd = ctx.section(ph, p, ("name", "duration", "until_converged", "tolerance", "hold", "timeout",
-                                 "formation", "transition", "graph", "limits", "trajectory"),
+                                 "formation", "transition", "graph", "limits", "trajectory", "groups"),
                          required=("name",))
         name = ctx.string(pd, "name", p)
         dur = ctx.number(pd, "duration", p, None, gt=0, allow_none=True)

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from commander import group_phases
 from commander.graph import Graph
 from commander.mission import (
     Flight,
@@ -39,7 +40,8 @@ def no_phase_formations(ctx: _Ctx, s: Any) -> None:
         if isinstance(ph, Mapping) and ("formation" in ph or "transition" in ph):
             key = "formation" if "formation" in ph else "transition"
             raise ctx.fail(f"flight.phases[{k}].{key}", "not with groups (each group flies its own "
-                                                         "formation: give it in groups.NAME.formation)")
+                                                         "formation: change it in flight.phases"
+                                                         f"[{k}].groups.NAME.{key})")
 
 
 def groups(ctx: _Ctx, top: Mapping, ids: tuple[int, ...], origin: tuple[float, float, float] | None,
@@ -75,6 +77,7 @@ def groups(ctx: _Ctx, top: Mapping, ids: tuple[int, ...], origin: tuple[float, f
     missing = [i for i in ids if i not in owner]
     if missing:
         raise ctx.fail("groups", f"vehicle(s) {missing} are in no group (every vehicle flies in one)")
+    group_phases.check_names(ctx, top.get("flight"), [g for g, _, _ in members_of], True)
     return tuple(_group(ctx, top, d, gname, gids, origin, limits, flight) for gname, d, gids in members_of)
 
 
@@ -96,6 +99,8 @@ def _group(ctx: _Ctx, top: Mapping, d: Mapping, gname: str, gids: tuple[int, ...
     _, fsec = own("formation")
     formation = _formation(_Within(ctx.source, path, "formation"), fsec, gids,
                            travel=lambda: _travel(trajectory, 0.0, _flight_end(flight, trajectory)))
+    formation = group_phases.schedule(ctx, top.get("flight"), flight, gname, gids, formation, trajectory,
+                                      limits)
     gsec = d["graph"] if "graph" in d else _inherited_graph(ctx, top.get("graph"), gids, path)
     graph = _graph(_Within(ctx.source, path, "graph"), gsec, gids)
     return Group(gname, gids, graph, Reference(formation, trajectory))

@@ -114,6 +114,10 @@ def parse(ctx: _Ctx, raw_flight: Any, flight: Flight, ids: tuple[int, ...], limi
     """The phases' own sections: the flight with them on its phases, the segments (empty when no
     phase sets a graph or limits) and the mission's trajectory (a TrajectorySchedule when a phase
     sets one). ``raw_flight``: the `flight` section, already validated by the loader's _flight."""
+    if not grouped:
+        from commander.group_phases import check_names
+
+        check_names(ctx, raw_flight, (), False)
     raw = raw_flight.get("phases", []) if isinstance(raw_flight, Mapping) else []
     phases, segments = list(flight.phases), []
     cur_limits, cur_graph = limits, graph
@@ -195,7 +199,8 @@ def _blend(ctx: _Ctx, p: str, ph: Any, base: Trajectory | None, changes: list, n
 
 def end_time(m: Mission) -> float:
     """The mission time the fixed-duration phases end (0 without phase sections)."""
-    if not m.segments and not isinstance(m.reference_model.trajectory, TrajectorySchedule):
+    changing = any(isinstance(g.reference.formation, transition.Schedule) for g in m.groups)
+    if not m.segments and not changing and not isinstance(m.reference_model.trajectory, TrajectorySchedule):
         return 0.0
     return sum(ph.duration or 0.0 for ph in m.flight.phases)
 

@@ -1,5 +1,6 @@
 """`rejoin GROUP`: the console and the dashboard's API take it, and a held group flown over UDP
-MAVLink against the stub comes back into OFFBOARD and its formation while the other flies on."""
+MAVLink against the stub comes back into OFFBOARD and its formation while the other flies on, then
+changes formation inside its group (a phase's `groups.NAME.formation`)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from commander.console import ConsoleError, parse
-from commander.mission import MISSIONS_DIR, load_mission
+from commander.mission import MISSIONS_DIR
 
 TWO = MISSIONS_DIR / "two_groups.yaml"
 
@@ -42,13 +43,16 @@ def test_dashboard_api_takes_rejoin_group():
 async def test_a_held_group_rejoins_its_formation_from_the_console(tmp_path):
     """`hold orbit`, then `rejoin orbit` typed on the console while the mission flies: the orbit
     holds (out of OFFBOARD), re-enters OFFBOARD and flies back to its turning slots; a second
-    `rejoin orbit` is refused (all of it is in the mission); the sweep never leaves OFFBOARD and
-    the mission completes, every pair d_min apart."""
+    `rejoin orbit` is refused (all of it is in the mission); at the pass the orbit changes into a
+    line (its own formation change, the sweep's unchanged); the sweep never leaves OFFBOARD and
+    the mission completes, every pair d_min apart, the orbit on its line's slots."""
     from flightutil import fly_stub, until
+    from test_group_phases import changed
 
     from commander import console
+    from commander.mission import parse_mission
 
-    m = load_mission(TWO)
+    m = parse_mission(changed(), str(TWO))
     said = io.StringIO()
 
     async def type_(runner, text: bytes) -> None:
@@ -87,4 +91,7 @@ async def test_a_held_group_rejoins_its_formation_from_the_console(tmp_path):
     print(f"rejoin orbit: orbit's tracking error at the end {err[-1, 3:].max():.3f} m, closest true pair "
           f"{closest:.3f} m (d_min {m.limits.d_min:g})")
     assert err[-1, 3:].max() < 0.2, err[-1]
+    line = dq.translation(flight.desired[-1])[3:]  # (the reference the orbit flew: its line's slots)
+    np.testing.assert_allclose(np.sort(line[:, 0]), [-2.0, 0.0, 2.0], atol=1e-3)
+    np.testing.assert_allclose(line[:, 1:], [[0.0, 4.0]] * 3, atol=1e-3)
     assert closest >= m.limits.d_min
