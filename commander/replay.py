@@ -280,12 +280,12 @@ class Run:
 
 def _cache_size(mpc: NetMpc) -> int:
     """Problems and compiled functions NetMpc has built so far (a growth: a build in the tick)."""
-    return len(mpc._problems) + len(mpc._filters) + len(mpc._hold)
+    return sum(len(s.problems) + len(s.filters) for s in mpc._structures) + len(mpc._hold)
 
 
 def _fallbacks(mpc: NetMpc) -> int:
     """Ticks the condensed problems handed to their fallback (DAQP or the sparse QP) so far."""
-    return sum(getattr(p, "fallbacks", 0) for p in mpc._problems.values())
+    return sum(getattr(p, "fallbacks", 0) for s in mpc._structures for p in s.problems.values())
 
 
 def replay_run(inputs: Sequence[TickInput], mission: Mission, solver: str, rti: str = "flown",
@@ -297,8 +297,11 @@ def replay_run(inputs: Sequence[TickInput], mission: Mission, solver: str, rti: 
     after an ok one (the runner's flight had every tick been on time); "never", all in full."""
     if rti not in RTI_MODES:
         raise ValueError(f"rti must be one of {RTI_MODES}, got {rti!r}")
+    from commander.phase_sections import netmpc_phases
+
     mission_cfg = solver_config(mission, solver)
-    mpc = NetMpc(mission_cfg, mission.graph.adjacency, mission.graph.pinned, mission.ids)
+    mpc = NetMpc(mission_cfg, mission.graph.adjacency, mission.graph.pinned, mission.ids,
+                 phases=netmpc_phases(mission, **solver_overrides(solver)))
     T, n = len(inputs), mpc.n
     run = Run(solver, np.zeros(T), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool),
               np.zeros((T, n, 6)), [""] * T, np.zeros(T, int))
@@ -320,7 +323,7 @@ def replay_run(inputs: Sequence[TickInput], mission: Mission, solver: str, rti: 
         nxt = inputs[k + 1] if k + 1 < T else None
         prepared_next = bool(res.ok and nxt is not None and (rti == "always" or rti == "flown"
                                                               and nxt.logged.prepared))
-        if prepared_next and mpc.prepare(nxt.x_ref, nxt.u_ref):  # type: ignore[union-attr]
+        if prepared_next and mpc.prepare(nxt.x_ref, nxt.u_ref, nxt.logged.t):  # type: ignore[union-attr]
             run.prep_times.append(mpc.prepare_time)
         if progress is not None:
             progress.update(1)

@@ -318,7 +318,8 @@ class MissionRunner:
 
     def status(self) -> dict[str, Any]:
         """A JSON-ready snapshot for the dashboard (cheap: no awaits)."""
-        edges = [[a, b] for a, b in self.mission.graph.edges]
+        t = self.last_tick.get("t")  # (the graph in force: a phase may set its own)
+        edges = [[a, b] for a, b in graph_at(self.mission, -1.0 if t is None else t).edges]
         d = self.last_tick.get("disturbance")  # (per vehicle, in self.ids' order, or None)
         rtcm = self.rtcm.age() if self.rtcm is not None else None
         vehicles = [vehicle_status(self.vehicles[sysid], self.tracks[sysid], None if d is None else d[i],

@@ -179,6 +179,14 @@ def test_groups_refuse_a_phase_graph_or_trajectory_but_take_phase_limits():
     assert len(m.segments) == 1 and m.segments[0].limits.v_max == (2.5, 2.5, 2.0)
 
 
+def test_a_vehicle_agent_refuses_a_mission_whose_phases_change_the_structure():
+    from commander.agent.cli import AgentError, make_agent_mpc
+
+    m = load_mission(MISSIONS_DIR / f"{NAME}.yaml")
+    with pytest.raises(AgentError, match="phase 'chain' sets its own: fly this mission with `swarm fly`"):
+        make_agent_mpc(m, 1, listen=[], connect=[], zenoh_file=None, timeout=1.0)
+
+
 def test_missions_without_phase_sections_have_no_segments():
     for path in sorted(MISSIONS_DIR.glob("*.yaml")):
         m = load_mission(path)

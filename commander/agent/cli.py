@@ -81,6 +81,10 @@ def make_agent_mpc(mission: Mission, me: int, *, listen: list[str], connect: lis
                          "with `swarm fly` (one Net-MPC for the swarm)")
     if mission.attitude is not None:
         raise AgentError("a vehicle agent flies velocity setpoints only (link.setpoints: velocity)")
+    if mission.segments:
+        raise AgentError(f"a vehicle agent flies one graph and one set of limits, and phase "
+                         f"{mission.segments[0].name!r} sets its own: fly this mission with `swarm fly` "
+                         "(one Net-MPC for the swarm)")
     cfg = mission.mpc_config(mode="distributed")
     mpc = AgentMpc(cfg, mission.graph.adjacency, mission.graph.pinned, mission.ids, me, mission.name,
                    listen=listen, connect=connect, zenoh_file=zenoh_file, timeout=timeout)
