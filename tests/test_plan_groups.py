@@ -3,6 +3,7 @@ the one named by --group), each that group's waypoints; every refusal one line."
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -49,21 +50,25 @@ def test_export_writes_a_plan_for_each_group_with_a_route(tmp_path):
     np.testing.assert_allclose(got, sweep, atol=1e-3)  # (the take-off at the first waypoint, then each)
 
 
-def test_export_of_one_named_group(tmp_path):
+def test_export_of_one_named_group(tmp_path, capsys):
+    from commander.plan_cli import run_export
+
     mission = _grouped(tmp_path)
-    r = _swarm("plan", "export", str(mission), "--group", "sweep", "-o", str(tmp_path / "s.plan"))
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "s.plan: QGroundControl plan" in r.stdout and (tmp_path / "s.plan").exists()
+    assert run_export(argparse.Namespace(mission=str(mission), output=str(tmp_path / "s.plan"), group="sweep")) == 0
+    assert "s.plan: QGroundControl plan" in capsys.readouterr().out and (tmp_path / "s.plan").exists()
 
 
 @pytest.mark.parametrize(("group", "says"), [
     ("orbit", "groups.orbit.trajectory: a plan exports a route (type: route), this one is hover"),
     ("nope", "groups: unknown group 'nope' (groups: sweep, orbit)"),
 ])
-def test_export_of_a_group_without_a_route_or_unknown_is_one_line(tmp_path, group, says):
+def test_export_of_a_group_without_a_route_or_unknown_is_one_line(tmp_path, capsys, group, says):
+    from commander.plan_cli import run_export
+
     mission = _grouped(tmp_path)
-    r = _swarm("plan", "export", str(mission), "--group", group, "-o", str(tmp_path / "x.plan"))
-    assert r.returncode == 2 and r.stderr.strip() == f"swarm plan export: {mission}: {says}", r.stderr
+    rc = run_export(argparse.Namespace(mission=str(mission), output=str(tmp_path / "x.plan"), group=group))
+    err = capsys.readouterr().err
+    assert rc == 2 and err.strip() == f"swarm plan export: {mission}: {says}", err
     assert not (tmp_path / "x.plan").exists()
 
 
