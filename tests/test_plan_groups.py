@@ -54,7 +54,8 @@ def test_export_of_one_named_group(tmp_path, capsys):
     from commander.plan_cli import run_export
 
     mission = _grouped(tmp_path)
-    assert run_export(argparse.Namespace(mission=str(mission), output=str(tmp_path / "s.plan"), group="sweep")) == 0
+    args = argparse.Namespace(mission=str(mission), output=str(tmp_path / "s.plan"), group="sweep")
+    assert run_export(args) == 0
     assert "s.plan: QGroundControl plan" in capsys.readouterr().out and (tmp_path / "s.plan").exists()
 
 
