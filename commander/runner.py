@@ -43,6 +43,7 @@ from commander.interrupts import INTERRUPTED, Interrupts, hand_over
 from commander.mission import Mission
 from commander.netmpc import NetMpc
 from commander.output import configure_attitude, hover_report
+from commander.phase_sections import graph_at, netmpc_phases
 from commander.plan_route import next_phase, plan_json
 from commander.status import Summary, finite, formation_error, tick_ms, vehicle_status
 from commander.supervision import PX4_OFFBOARD_LOSS, SolverWatch, Supervisor, VehicleTrack
@@ -83,7 +84,7 @@ class MissionAbort(Exception):
 # RTL is under way wins, a hold asked during a land does not.
 SEVERITY = {"hold": 0, "rtl": 1, "land": 2}
 # One group's vehicles (a mission's groups), each through the per-vehicle path; the others fly on.
-GROUP_COMMANDS = ("land_group", "rtl_group", "hold_group")
+GROUP_COMMANDS = ("land_group", "rtl_group", "hold_group", "rejoin_group")
 
 
 class MissionRunner:
@@ -258,6 +259,8 @@ class MissionRunner:
             if self.state in (State.HOLD, State.LAND, State.RTL):
                 await self.ending.end_all(action)
             return True, f"{action} for all vehicles"
+        if name == "rejoin_group":
+            return await self._rejoin_group(vehicle)
         if name in GROUP_COMMANDS:
             return self._group_command(name.split("_")[0], vehicle)
         if name in ("land", "rejoin"):
@@ -293,9 +296,30 @@ class MissionRunner:
             self.supervisor.send(s, action, f"operator: {action} group {g.name}")
         return True, f"{action} for group {g.name} (vehicles {ids})"
 
+    async def _rejoin_group(self, group: Any) -> tuple[bool, str]:
+        """Take back a group that was held (or landed, taken, dropped: every vehicle of it out of
+        the mission and still in the air), each as ``rejoin N`` does (Supervisor.rejoin, at once):
+        OFFBOARD again, then the problem and the group's slots."""
+        if not isinstance(group, str):
+            return False, "rejoin for a group needs its name"
+        g = self.mission.group(group)  # (LookupError naming the groups)
+        if self.state != State.MISSION:
+            return False, f"no mission phase to rejoin (state {self.state.value})"
+        out = [s for s in g.ids if self.tracks[s].excluded]
+        if not out:
+            return False, f"every vehicle of group {g.name} is in the mission"
+        answers = await asyncio.gather(*(self.supervisor.rejoin(s) for s in out))
+        back = [s for s, (ok, _) in zip(out, answers) if ok]
+        refused = "; ".join(msg for ok, msg in answers if not ok)
+        if not back:
+            return False, refused
+        note = f" ({refused})" if refused else ""
+        return True, f"group {g.name}: vehicles {back} back in the mission{note}"
+
     def status(self) -> dict[str, Any]:
         """A JSON-ready snapshot for the dashboard (cheap: no awaits)."""
-        edges = [[a, b] for a, b in self.mission.graph.edges]
+        t = self.last_tick.get("t")  # (the graph in force: a phase may set its own)
+        edges = [[a, b] for a, b in graph_at(self.mission, -1.0 if t is None else t).edges]
         d = self.last_tick.get("disturbance")  # (per vehicle, in self.ids' order, or None)
         rtcm = self.rtcm.age() if self.rtcm is not None else None
         vehicles = [vehicle_status(self.vehicles[sysid], self.tracks[sysid], None if d is None else d[i],
@@ -475,7 +499,10 @@ class MissionRunner:
             raise MissionAbort(f"Net-MPC warm-up failed: {res.status}")
         t0 = time.monotonic()
         await self._unless_requested(self.control.prebuild())
-        self.event("warmup", f"problems for every vehicle leaving built in {time.monotonic() - t0:.1f} s")
+        phases = len(self.mission.segments)  # (each phase's own graph and limits: built now, not in flight)
+        self.event("warmup", f"problems for every vehicle leaving built in {time.monotonic() - t0:.1f} s"
+                   + (f", for the mission's graph and limits and {phases} phase structure(s)"
+                      if phases else ""))
         await self._unless_requested(self.control.realtime())  # (only now: a build is seconds of CPU)
         self._check_request()
 
@@ -624,6 +651,11 @@ class MissionRunner:
                     continue
                 self.phase_name, self.phase_index = phase.name, k
                 self.event("phase", f"phase {phase.name}" + (f" ({spent:.1f} s in)" if spent else ""))
+                seg = next((g for g in self.mission.segments if g.index == k), None)
+                if seg is not None:  # (the solver changes structure at the phase's mission time)
+                    self.event("structure", f"phase {phase.name}: the Net-MPC's graph {seg.graph.name} "
+                               f"({len(seg.graph.edges)} edges) and limits (d_min {seg.limits.d_min}, v_max "
+                               f"{list(seg.limits.v_max)}) from t = {seg.start:.1f} s")
                 phase_t0 = time.monotonic() - spent
                 self.phase_t0 = phase_t0
                 spent = 0.0
@@ -701,7 +733,7 @@ class MissionRunner:
             self.tracks[sysid].error = finite(errs[i])
         measured = errs[np.isfinite(errs)]
         tracking = float(measured.max()) if measured.size else None
-        formation = formation_error(out.poses, desired, self.mission.graph.adjacency)
+        formation = formation_error(out.poses, desired, graph_at(self.mission, t).adjacency)
         u = self.dispatch.flown(out)
         estimator = self.dispatch.estimator
         disturbance = None if estimator is None else estimator.d.tolist()
@@ -774,9 +806,10 @@ def make_netmpc(mission: Mission, mpc_overrides: dict[str, Any] | None = None) -
     second of CasADi holding the interpreter: callers build it in a thread)."""
     ids = list(mission.ids)
     response = None if mission.response is None else [mission.response.enu_axes(s) for s in ids]
-    graph = mission.graph
-    return NetMpc(mission.mpc_config(**(mpc_overrides or {})), graph.adjacency, graph.pinned, ids,
-                  response=response, response_kind=mission.estimator.kind)
+    graph, over = mission.graph, mpc_overrides or {}
+    return NetMpc(mission.mpc_config(**over), graph.adjacency, graph.pinned, ids,
+                  response=response, response_kind=mission.estimator.kind,
+                  phases=netmpc_phases(mission, **over))
 
 
 async def _offboard_loss_problem(sysid: int, vehicle: Any, hold: float) -> str | None:
