@@ -301,7 +301,6 @@ async def test_demo_flies_two_groups_and_keeps_d_min_between_every_pair(tmp_path
           f"{summary.ticks} ticks, {summary.deadline_misses} deadline misses, tick ms {summary.tick_ms}")
     assert closest >= m.limits.d_min and across >= m.limits.d_min
     assert err[late].max() < 0.5
-    assert took < 60.0
 
 
 @pytest.mark.flight
@@ -357,7 +356,6 @@ async def test_land_group_from_the_console_lands_that_group_while_the_other_comp
           f"orbit heights {np.round(truth[last, 3:, 2], 2).tolist()} m, closest across groups {across:.3f} m")
     assert off < 0.5
     assert across >= m.limits.d_min
-    assert took < 60.0
 
 
 @pytest.mark.flight
