@@ -548,15 +548,16 @@ def _ground_station(args: argparse.Namespace) -> int:
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
-    from commander.agent.exchange import zenoh_config
+    from commander.agent.exchange import check_mission_name, zenoh_config
 
     try:
+        check_mission_name(mission.name)
         if args.zenoh is not None:
             if not Path(args.zenoh).is_file():
                 raise ValueError(f"{args.zenoh}: no such file")
             zenoh_config(path=args.zenoh)
     except ValueError as exc:
-        print(f"swarm: --zenoh: {exc}", file=sys.stderr)
+        print(f"swarm: {'' if str(exc).startswith('mission name') else '--zenoh: '}{exc}", file=sys.stderr)
         return 2
     peers = list(args.peer) if args.peer else loopback_endpoints(0, mission.ids, args.zenoh_port)[1]
 

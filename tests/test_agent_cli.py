@@ -48,3 +48,13 @@ def test_a_bad_zenoh_endpoint_is_one_line(capsys, tmp_path):
 def test_demo_kill_needs_distributed(capsys):
     assert main(["demo", "--kill", "3", "--no-dashboard"]) == 2
     assert "--kill: only with --distributed" in capsys.readouterr().err
+
+
+def test_a_mission_name_that_reaches_into_other_keys_is_refused(capsys, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(Path(HEXAGON).read_text().replace("name: hexagon", "name: hexagon/plan", 1))
+    for args in (["agent", str(bad), "--id", "1", "--origin", "47,8,400", "--log-dir", str(tmp_path / "l")],
+                 ["fly", str(bad), "--distributed"]):
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert "mission name 'hexagon/plan' contains '/'" in err and "Traceback" not in err, err

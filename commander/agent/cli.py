@@ -23,7 +23,7 @@ import numpy as np
 from commander.graph import Graph
 from commander.mission import Mission, MissionError, load_mission
 
-from .exchange import DEFAULT_PORT, MAIN_OFFSET, loopback_endpoints, zenoh_config
+from .exchange import DEFAULT_PORT, MAIN_OFFSET, check_mission_name, loopback_endpoints, zenoh_config
 
 log = logging.getLogger(__name__)
 DEFAULT_TIMEOUT = 1.0  # s a neighbour may be silent before it leaves the coupling (5 ticks at 0.2 s)
@@ -108,6 +108,10 @@ def run_agent(args: argparse.Namespace) -> int:
 
     try:
         mission = load_mission(args.mission)
+        try:
+            check_mission_name(mission.name)
+        except ValueError as exc:
+            raise AgentError(str(exc)) from None
         me = args.id
         view = vehicle_view(mission, me)
         origin = _origin(args.origin, mission)

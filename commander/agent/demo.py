@@ -28,7 +28,7 @@ import numpy as np
 from commander import dq
 from commander.mission import Mission
 
-from .exchange import DEFAULT_PORT, loopback_endpoints
+from .exchange import DEFAULT_PORT, check_mission_name, loopback_endpoints
 from .ground import ground_station
 
 log = logging.getLogger(__name__)
@@ -122,6 +122,7 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
 
     if list(mission.ids) != list(range(1, mission.n + 1)):
         raise ValueError(f"demo: stub vehicles are numbered 1..{mission.n}; mission has {list(mission.ids)}")
+    check_mission_name(mission.name)
     if kill is not None and kill[0] not in mission.ids:
         raise ValueError(f"--kill {kill[0]}: not a vehicle of the mission")
     log_dir.mkdir(parents=True, exist_ok=True)

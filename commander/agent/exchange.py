@@ -109,6 +109,23 @@ def decode(data: bytes) -> Plan:
                 bool(flags & FLAG_PLAN))
 
 
+_KEY_FORBIDDEN = set("/*$?#")
+
+
+def check_mission_name(name: str) -> str:
+    """``name`` if it is one Zenoh key chunk, else ValueError: a mission's keys are
+    ``swarm/<name>/...``, and a name with a '/' or a wildcard would reach into another mission's
+    keys (mission ``a/plan``'s command key is ``swarm/a/plan/command``, one of mission ``a``'s plan
+    keys)."""
+    bad = sorted(set(name) & _KEY_FORBIDDEN)
+    if not name or bad or name != name.strip():
+        why = "empty" if not name else (f"contains {' '.join(repr(c) for c in bad)}" if bad
+                                        else "has leading or trailing spaces")
+        raise ValueError(f"mission name {name!r} {why}: a distributed mission's name is one Zenoh key "
+                         f"chunk (no / * $ ? #), its keys are swarm/<name>/...")
+    return name
+
+
 def plan_key(mission: str, vehicle: int | str) -> str:
     """The Zenoh key of ``vehicle``'s plans in ``mission`` ('*' for every vehicle's)."""
     return f"swarm/{mission}/plan/{vehicle}"
@@ -159,7 +176,7 @@ class PlanExchange:
         """``publish``: False for a listener that is no vehicle (a ground station)."""
         import zenoh
 
-        self.mission, self.me, self.timeout = mission, me, timeout
+        self.mission, self.me, self.timeout = check_mission_name(mission), me, timeout
         self._session = session
         self._lock = threading.Lock()
         self._plans: dict[int, list[Plan]] = {}  # per vehicle its last _KEEP plans, newest first
@@ -257,5 +274,5 @@ def median_ms(values: Sequence[float]) -> float | None:
     return float(np.median(values) * 1e3) if len(values) else None
 
 
-__all__ = ["BadPlan", "Plan", "PlanExchange", "decode", "encode", "loopback_endpoints", "plan_key",
-           "zenoh_config", "DEFAULT_PORT"]
+__all__ = ["BadPlan", "Plan", "PlanExchange", "check_mission_name", "decode", "encode", "loopback_endpoints",
+           "plan_key", "zenoh_config", "DEFAULT_PORT"]
