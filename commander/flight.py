@@ -539,9 +539,9 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def _ground_station(args: argparse.Namespace) -> int:
-    """`swarm fly MISSION --distributed`: the ground station of vehicle agents (commander.agent.ground)."""
+    """`swarm fly MISSION --distributed`: the ground station of vehicle agents (commander.agent.station)."""
     from commander.agent.exchange import loopback_endpoints
-    from commander.agent.ground import ground_station
+    from commander.agent.station import ground_station
 
     try:
         mission = load_mission(args.mission)
@@ -552,10 +552,15 @@ def _ground_station(args: argparse.Namespace) -> int:
 
     try:
         check_mission_name(mission.name)
+        if args.dashboard:
+            _address(args.dashboard)
         if args.zenoh is not None:
             if not Path(args.zenoh).is_file():
                 raise ValueError(f"{args.zenoh}: no such file")
             zenoh_config(path=args.zenoh)
+    except FlightError as exc:
+        print(f"swarm: {exc}", file=sys.stderr)
+        return 2
     except ValueError as exc:
         print(f"swarm: {'' if str(exc).startswith('mission name') else '--zenoh: '}{exc}", file=sys.stderr)
         return 2
@@ -567,8 +572,12 @@ def _ground_station(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, stop.set)
-        return await ground_station(mission, peers, zenoh_file=args.zenoh, stop=stop)
+        return await ground_station(mission, peers, zenoh_file=args.zenoh, stop=stop, log_dir=log_dir,
+                                    origin=mission.origin, dashboard=args.dashboard)
 
+    log_dir = new_log_dir(Path(args.log_dir))
+    print(f"swarm: ground station of {mission.name}: controller log {log_dir / 'flight.jsonl'}",
+          file=sys.stderr, flush=True)
     return asyncio.run(station())
 
 

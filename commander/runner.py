@@ -113,6 +113,14 @@ class MissionRunner:
         # wall-clock s of mission time 0, when a ground station gave one (vehicle agents: their
         # references then agree); None: mission time starts with the first phase
         self.mission_epoch: float | None = None
+        # vehicle agents under a ground station: once ready, hover on the reference's start until
+        # the station's epoch (it gives one when every agent is ready), and end each
+        # until_converged phase k at the wall-clock time phase_ends[k] the station commands
+        # (it decides when every vehicle has converged), not on this vehicle's own convergence
+        self.station_epoch = False
+        self.awaiting_epoch = False
+        self.epoch_timeout = 120.0  # s a ready agent waits for the epoch before it aborts
+        self.phase_ends: dict[int, float] | None = None
         self.resume = resume
         self.swarm = swarm
         self.ids = list(mission.ids)
@@ -137,25 +145,7 @@ class MissionRunner:
         self.tracks = {sysid: VehicleTrack(sysid) for sysid in self.ids}
         self.log_dir = Path(log_dir)
         self.flight_log_path = self.log_dir / "flight.jsonl"
-        self.flog = FlightLogWriter(
-            self.flight_log_path,
-            {
-                "mission": mission.name,
-                "source": mission.source,
-                "ids": self.ids,
-                "ts": mission.ts,
-                "horizon": mission.horizon,
-                "adjacency": mission.graph.adjacency.tolist(),
-                "pinned": mission.graph.pinned.tolist(),
-                "origin": _origin(swarm),
-                "d_max": mission.limits.d_max,
-                "d_min": mission.limits.d_min,
-                "v_max": list(mission.mpc.v_max),  # the input bound (attitude mode: the acceleration box)
-                "yaw_rate_max": mission.limits.yaw_rate_max,
-                "setpoints": mission.link.get("setpoints", "velocity"),
-                "groups": {g.name: list(g.ids) for g in mission.groups},
-            },
-        )
+        self.flog = FlightLogWriter(self.flight_log_path, flight_log_header(mission, _origin(swarm)))
         self.events: list[str] = []
         # the vehicles' identified velocity response (None: the paper's kinematics) and its
         # disturbance estimator (offset-free tracking)
@@ -597,10 +587,30 @@ class MissionRunner:
                                        f"last tick {out.get('status')} in {_ms(out.get('solve_time'))} ms, "
                                        f"deadline {self.control.deadline * 1e3:.0f} ms")
                 next_tick = await sleep_until(next_tick)
+            if self.station_epoch:
+                await self._await_epoch(next_tick)
         finally:
             self._misses_before_mission = self.control.deadline_misses
             self.solver_watch.consecutive_misses = 0
             self.dispatch.planned = None
+
+    async def _await_epoch(self, next_tick: float) -> None:
+        """Hover on the reference at mission time 0 until the ground station's epoch: the agents
+        ready first do not start a moving reference while the others still climb."""
+        self.awaiting_epoch = True
+        self.event("ready", "waiting for the ground station's mission epoch")
+        deadline = time.monotonic() + self.epoch_timeout
+        try:
+            while self.mission_epoch is None or time.time() < self.mission_epoch - 0.5 * self.ts:
+                if time.monotonic() > deadline:
+                    raise MissionAbort("no mission epoch from the ground station within "
+                                       f"{self.epoch_timeout:g} s")
+                next_tick = await sleep_until(next_tick)
+                self.dispatch.mission_t0 = time.monotonic()
+                next_tick = await self._period(next_tick)
+                self._check_request()
+        finally:
+            self.awaiting_epoch = False
 
     def _mission_t0(self) -> float:
         """The monotonic time of mission time 0: now (less an adoption's resumed time), or the
@@ -637,7 +647,17 @@ class MissionRunner:
                         return
                     now = time.monotonic()
                     in_phase = now - phase_t0
-                    if phase.until_converged:
+                    if phase.until_converged and self.phase_ends is not None:
+                        end = self.phase_ends.get(k)
+                        if end is not None and time.time() >= end - 0.5 * self.ts:
+                            self.event("phase", f"phase {phase.name} ended by the ground station after "
+                                       f"{in_phase:.1f} s")
+                            break
+                        if phase.timeout is not None and in_phase >= phase.timeout:
+                            self.event("phase", f"phase {phase.name} timed out after {in_phase:.1f} s "
+                                       "(no end from the ground station)", level=logging.WARNING)
+                            break
+                    elif phase.until_converged:
                         err = self.last_tick.get("tracking_error")
                         if err is not None and err <= phase.tolerance:
                             below_since = now if below_since is None else below_since
@@ -767,6 +787,27 @@ class MissionRunner:
 
 class _EndFlight(Exception):
     pass
+
+
+def flight_log_header(mission: Mission, origin: list[float] | None) -> dict[str, Any]:
+    """The controller log's header fields of ``mission`` (a ground station of vehicle agents
+    writes the same log: commander.agent.station_log)."""
+    return {
+        "mission": mission.name,
+        "source": mission.source,
+        "ids": list(mission.ids),
+        "ts": mission.ts,
+        "horizon": mission.horizon,
+        "adjacency": mission.graph.adjacency.tolist(),
+        "pinned": mission.graph.pinned.tolist(),
+        "origin": origin,
+        "d_max": mission.limits.d_max,
+        "d_min": mission.limits.d_min,
+        "v_max": list(mission.mpc.v_max),  # the input bound (attitude mode: the acceleration box)
+        "yaw_rate_max": mission.limits.yaw_rate_max,
+        "setpoints": mission.link.get("setpoints", "velocity"),
+        "groups": {g.name: list(g.ids) for g in mission.groups},
+    }
 
 
 def make_netmpc(mission: Mission, mpc_overrides: dict[str, Any] | None = None) -> NetMpc:

@@ -146,10 +146,12 @@ async def _fly(view: Mission, url: str, log_dir: Path, origin: Any, progress: bo
                endpoints: tuple[list[str], list[str]], zenoh_file: str | None,
                wait_start: bool = False) -> Any:
     """`swarm fly`'s flight of the one vehicle, its state beacon and the ground station's
-    commands beside it (commander.agent.beacon, commander.agent.ground)."""
+    commands beside it, its tick records and status to the station (commander.agent.beacon,
+    commander.agent.ground, commander.agent.diagnostics)."""
     from commander import flight
 
     from .beacon import Beacon
+    from .diagnostics import TickTee
     from .ground import CommandListener
 
     try:
@@ -161,9 +163,18 @@ async def _fly(view: Mission, url: str, log_dir: Path, origin: Any, progress: bo
     listener = CommandListener(beacon.session, view.name, mpc.me, asyncio.get_running_loop(),
                                lambda: runners[0] if runners else None)
 
+    tees: list[Any] = []
+
     def start(runner: Any) -> None:
         runners.append(runner)
-        tasks.append(asyncio.get_running_loop().create_task(beacon.run(runner)))
+        if wait_start:  # (a ground station gives the epoch and ends until_converged phases)
+            runner.station_epoch = True
+            runner.phase_ends = {}
+        tee = TickTee(runner.flog, runner, beacon.session, view.name, mpc.me)
+        runner.flog = tee
+        tees.append(tee)
+        loop = asyncio.get_running_loop()
+        tasks.extend([loop.create_task(beacon.run(runner)), loop.create_task(tee.run_status())])
 
     try:
         return await flight.fly(view, [url], log_dir=log_dir, origin=origin, progress=progress, mpc=mpc,
@@ -173,6 +184,8 @@ async def _fly(view: Mission, url: str, log_dir: Path, origin: Any, progress: bo
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         listener.close()
+        for tee in tees:
+            tee.close_publishers()
         beacon.close()
         log.info("vehicle %d: %d beacons sent while the Net-MPC was not ticking", mpc.me, beacon.sent)
 

@@ -1,5 +1,6 @@
 """`swarm demo --distributed`: the stub, one `swarm agent` process per vehicle on this machine and
-the ground station that starts them all at once (commander.agent.ground).
+the ground station that starts them all at once and writes the swarm's controller log
+(commander.agent.station).
 
 The stub (the same Stub `swarm sim` runs) lives in this process, spawned at the mission's
 initial positions, so its ground truth is at hand: it is sampled at 10 Hz for the formation
@@ -29,7 +30,7 @@ from commander import dq
 from commander.mission import Mission
 
 from .exchange import DEFAULT_PORT, check_mission_name, loopback_endpoints
-from .ground import ground_station
+from .station import ground_station
 
 log = logging.getLogger(__name__)
 FORMED = 0.1  # m: the swarm has formed when every vehicle is this close to its slot (ground truth)
@@ -115,7 +116,7 @@ def slots_world(mission: Mission) -> np.ndarray:
 
 async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 14540,
                            zenoh_port: int = DEFAULT_PORT, kill: tuple[int, float] | None = None,
-                           timeout: float = 300.0, seed: int | None = None) -> dict[str, Any]:
+                           timeout: float = 600.0, seed: int | None = None) -> dict[str, Any]:
     """Fly ``mission`` with one agent process per vehicle against the stub; returns the metrics
     (TruthRecord.metrics), the agents' exit codes and their agent.json numbers."""
     from sim_stub import Stub
@@ -152,7 +153,8 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
             waits = {v: asyncio.create_task(p.wait()) for v, p in procs.items()}
             _, peers = loopback_endpoints(0, mission.ids, zenoh_port)
             station = asyncio.create_task(ground_station(mission, peers, report=started, quiet_end=1.0,
-                                                         progress=False))
+                                                         progress=False, log_dir=log_dir / "station",
+                                                         truth=stub.truth_poses, origin=cfg.home))
             deadline = t0 + timeout
             slots = slots_world(mission)
             while not all(w.done() for w in waits.values()) and time.monotonic() < deadline:
@@ -178,7 +180,9 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
                 if p.returncode is None:
                     p.kill()
         finally:
-            if station is not None:
+            if station is not None:  # (it ends 1 s after the last agent: its log and numbers complete)
+                with contextlib.suppress(asyncio.TimeoutError, Exception):
+                    await asyncio.wait_for(asyncio.shield(station), 5.0)
                 station.cancel()
                 await asyncio.gather(station, return_exceptions=True)
             for p in procs.values():
@@ -192,6 +196,9 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
     res = rec.metrics(slots_world(mission), mission.limits.d_min, killed, t_kill)
     res["t_kill"] = t_kill
     res["start_acks"] = started.get("start")
+    res["epoch_acks"] = started.get("epoch_acks")
+    res["station"] = {k: started.get(k) for k in ("acks", "log_ticks", "log_partial", "rejected")}
+    res.update(log_metric(mission, log_dir / "station" / "flight.jsonl"))
     res["exit_codes"] = {v: p.returncode for v, p in procs.items()}
     res["agents"] = {v: _agent_numbers(log_dir / f"agent-{v}") for v in procs}
     (log_dir / "demo.json").write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
@@ -219,8 +226,33 @@ async def central_demo(mission: Mission, log_dir: Path, *, base_port: int = 1454
     rec.save(log_dir / "truth.npz")
     res = rec.metrics(slots_world(mission), mission.limits.d_min)
     res["state"] = summary.state
+    res.update(log_metric(mission, log_dir / "flight.jsonl"))
     (log_dir / "demo.json").write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
     return res
+
+
+def is_static(mission: Mission) -> bool:
+    """Whether every slot stays where it is at t = 0 over the whole mission (the hexagon)."""
+    ref = mission.reference_model
+    end = float(mission.simulation.duration or 60.0)
+    p0 = ref.positions(0.0)
+    return all(np.allclose(ref.positions(t), p0, atol=1e-9) for t in np.linspace(0.0, end, 25))
+
+
+def log_metric(mission: Mission, path: Path) -> dict[str, Any]:
+    """The number `swarm report` gives for ``mission`` from the controller log at ``path``,
+    against the stub's ground truth: the steady-state error for a static formation, the RMS
+    after settling for a moving one (docs/missions.md, "Metrics"); with its name, the log's
+    tick count and every truth metric."""
+    from commander.flightlog import FlightLogError, read_flight_log
+    from commander.report import log_metrics
+
+    name = "steady_state_error" if is_static(mission) else "rms_after_settling"
+    try:
+        m = log_metrics(read_flight_log(path), "truth")
+    except (FlightLogError, OSError) as exc:
+        return {"metric": name, "metric_value": None, "report": None, "report_error": str(exc)}
+    return {"metric": name, "metric_value": m.get(name), "report": m}
 
 
 def _agent_numbers(root: Path) -> dict[str, Any] | None:
@@ -238,6 +270,8 @@ def print_result(res: dict[str, Any]) -> None:
     def f(v: Any, unit: str = "") -> str:
         return "-" if v is None else (f"{v:.3g}{unit}" if isinstance(v, float) else f"{v}{unit}")
 
+    print(f"controller log (swarm report, ground truth): {res.get('metric')} "
+          f"{f(res.get('metric_value'), ' m')}")
     print(f"distributed demo: formed at {f(res.get('t_formed'), ' s')}, "
           f"hold error {f(res.get('hold_error'), ' m')} "
           f"(ground truth), closest pair {f(res.get('min_separation'), ' m')}, "

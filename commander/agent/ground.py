@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -22,11 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from .exchange import PlanExchange, zenoh_config
-
 log = logging.getLogger(__name__)
 
-ACTIONS = ("start", "hold", "land", "rtl")
+# epoch: mission time 0 (wall-clock ``epoch``); next: until_converged phase ``phase`` ends at ``epoch``
+ACTIONS = ("start", "hold", "land", "rtl", "epoch", "next")
 _RUNNER_COMMAND = {"start": "start", "hold": "hold_all", "land": "land_all", "rtl": "rtl_all"}
 
 
@@ -40,10 +38,12 @@ class Command:
     action: str
     epoch: float | None = None  # start: wall-clock s of mission time 0
     vehicles: tuple[int, ...] | None = None  # None: every agent
+    phase: int | None = None  # next: the index of the phase that ends
 
     def encode(self) -> bytes:
         return json.dumps({"v": 1, "seq": self.seq, "action": self.action, "epoch": self.epoch,
-                           "vehicles": None if self.vehicles is None else list(self.vehicles)}).encode()
+                           "vehicles": None if self.vehicles is None else list(self.vehicles),
+                           "phase": self.phase}).encode()
 
 
 @dataclass(frozen=True)
@@ -80,8 +80,15 @@ def decode_command(data: bytes) -> Command:
     if vehicles is not None and not (isinstance(vehicles, list)
                                      and all(isinstance(v, int) for v in vehicles)):
         raise BadCommand(f"vehicles must be a list of ids, got {vehicles!r}")
+    phase = obj.get("phase")
+    if phase is not None and (not isinstance(phase, int) or isinstance(phase, bool) or phase < 0):
+        raise BadCommand(f"phase must be a non-negative integer, got {phase!r}")
+    if action in ("epoch", "next") and epoch is None:
+        raise BadCommand(f"{action} needs an epoch (wall-clock s)")
+    if action == "next" and phase is None:
+        raise BadCommand("next needs the phase's index")
     return Command(seq, action, None if epoch is None else float(epoch),
-                   None if vehicles is None else tuple(vehicles))
+                   None if vehicles is None else tuple(vehicles), phase)
 
 
 def decode_ack(data: bytes) -> Ack:
@@ -134,6 +141,17 @@ class CommandListener:
         runner = self._runner()
         if runner is None:
             ok, detail = False, "agent not ready"
+        elif cmd.action == "epoch":
+            runner.mission_epoch = cmd.epoch
+            ok, detail = True, f"mission epoch {cmd.epoch:.3f}"
+        elif cmd.action == "next":
+            ends = getattr(runner, "phase_ends", None)
+            if ends is None:
+                ok, detail = False, "this agent ends its phases itself (not started --wait-start)"
+            else:
+                assert cmd.phase is not None and cmd.epoch is not None
+                ends[cmd.phase] = cmd.epoch
+                ok, detail = True, f"phase {cmd.phase} ends at {cmd.epoch:.3f}"
         else:
             if cmd.action == "start" and cmd.epoch is not None:
                 runner.mission_epoch = cmd.epoch
@@ -176,10 +194,11 @@ class GroundLink:
         self.acks[(ack.seq, ack.vehicle)] = ack
 
     async def send(self, action: str, vehicles: Sequence[int], *, epoch: float | None = None,
-                   timeout: float = 10.0, every: float = 0.5) -> dict[int, Ack | None]:
+                   phase: int | None = None, timeout: float = 10.0, every: float = 0.5
+                   ) -> dict[int, Ack | None]:
         """``action`` to ``vehicles`` until each acknowledged or ``timeout``; their acks (None: none)."""
         self._seq += 1
-        cmd = Command(self._seq, action, epoch, tuple(vehicles))
+        cmd = Command(self._seq, action, epoch, tuple(vehicles), phase)
         until = time.monotonic() + timeout
         while True:
             got = {v: self.acks.get((cmd.seq, v)) for v in vehicles}
@@ -196,15 +215,6 @@ class GroundLink:
                 pass
 
 
-def _answer(v: int, a: Ack | None) -> str:
-    return f"{v} {'ok' if a is not None and a.ok else (a.detail if a is not None else 'no answer')}"
-
-
-def _heard(plan: Any) -> str:
-    """How a vehicle was last heard: '-' silent, 'plan' ticking, 'hold' its beacon."""
-    return "-" if plan is None else ("plan" if plan.solved else "hold")
-
-
 def formation_error(mission: Any, heard: dict[int, Any], epoch: float) -> float | None:
     """m: the largest distance of a heard vehicle's reported position (its plan's stage 0) from
     its slot at the mission time of now (the common epoch's); None when none is heard."""
@@ -213,74 +223,3 @@ def formation_error(mission: Any, heard: dict[int, Any], epoch: float) -> float 
     slots = mission.reference_model.positions(max(time.time() - epoch, 0.0))
     ids = list(mission.ids)
     return max(float(np.linalg.norm(p.positions[0] - slots[ids.index(v)])) for v, p in heard.items())
-
-
-def _say(text: str) -> None:
-    print(f"swarm: {text}", file=sys.stderr, flush=True)
-
-
-async def ground_station(mission: Any, connect: list[str], *, zenoh_file: str | None = None,
-                         start_delay: float = 2.0, wait: float = 60.0, quiet_end: float = 5.0,
-                         stop: asyncio.Event | None = None, report: dict | None = None,
-                         progress: bool = True) -> int:
-    """`swarm fly MISSION --distributed`: waits until every agent of ``mission`` is heard (its
-    plans or beacons), starts them all with a common epoch ``start_delay`` s ahead, shows them
-    once a second, and on ``stop`` (Ctrl-C) lands them all. Returns when every agent has gone
-    silent for ``quiet_end`` s after starting (its flight is over): 0 if every agent
-    acknowledged the start, 1 otherwise, 2 when not every agent was heard within ``wait``.
-    ``report`` (a dict) gets each vehicle's start acknowledgement (True, or why not)."""
-    import zenoh
-
-    try:
-        cfg = zenoh_config((), connect, zenoh_file)
-        cfg.insert_json5("listen/endpoints", json.dumps([]))  # (it only connects)
-        session = zenoh.open(cfg)
-    except Exception as exc:  # (zenoh's ZError: a bad endpoint)
-        _say(f"--distributed: zenoh: {exc}")
-        return 2
-    ids = list(mission.ids)
-    plans = PlanExchange(session, mission.name, 0, timeout=1.0, publish=False)
-    link = GroundLink(session, mission.name)
-    stop = stop or asyncio.Event()
-    try:
-        until = time.monotonic() + wait
-        while set(plans.fresh()) < set(ids):
-            if time.monotonic() > until or stop.is_set():
-                missing = sorted(set(ids) - set(plans.fresh()))
-                _say(f"--distributed: agents {missing} not heard within {wait:g} s")
-                return 2
-            await asyncio.sleep(0.2)
-        epoch = time.time() + start_delay
-        acks = await link.send("start", ids, epoch=epoch)
-        bad = {v: (a.detail if a else "no answer") for v, a in acks.items() if a is None or not a.ok}
-        if report is not None:
-            report["start"] = {v: bad.get(v, True) for v in ids}
-            report["epoch"] = epoch
-        _say(f"start sent (mission epoch {epoch:.3f}): " +
-             ("every agent acknowledged" if not bad else f"refused or unanswered: {bad}"))
-        landed_asked = False
-        quiet_since: float | None = None
-        while True:
-            try:
-                await asyncio.wait_for(stop.wait(), 1.0)
-            except asyncio.TimeoutError:
-                pass
-            if stop.is_set() and not landed_asked:
-                landed_asked = True
-                acks = await link.send("land", ids)
-                _say("land sent: " + ", ".join(_answer(v, a) for v, a in acks.items()))
-            heard = plans.fresh()
-            if progress:
-                err = formation_error(mission, heard, epoch)
-                _say("agents: " + " ".join(f"{v}:{_heard(heard.get(v))}" for v in ids) +
-                     ("" if err is None else f"  largest distance from its slot {err:.3g} m"))
-            if not heard:
-                quiet_since = quiet_since or time.monotonic()
-                if time.monotonic() - quiet_since >= quiet_end:
-                    return 0 if not bad else 1
-            else:
-                quiet_since = None
-    finally:
-        link.close()
-        plans.close()
-        session.close()
