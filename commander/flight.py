@@ -530,9 +530,10 @@ def run_demo(args: argparse.Namespace) -> int:
     dashboard = None if args.no_dashboard else args.dashboard
     if args.distributed:
         return _run_distributed(mission, args)
-    if args.kill is not None:
-        print("swarm: --kill: only with --distributed", file=sys.stderr)
-        return 2
+    for flag, given in (("--kill", args.kill), ("--exchange-faults", args.exchange_faults)):
+        if given is not None:
+            print(f"swarm: {flag}: only with --distributed", file=sys.stderr)
+            return 2
     return _run(demo(mission, link=args.link, log_dir=Path(args.log_dir), base_port=args.base_port,
                      speed=args.speed, profile=args.profile, faults=args.faults, dashboard=dashboard,
                      console=_console(args)))
@@ -595,8 +596,9 @@ def _run_distributed(mission: Mission, args: argparse.Namespace) -> int:
             print(f"swarm: --kill {args.kill!r}: expected ID[@SECONDS]", file=sys.stderr)
             return 2
     try:
-        res = asyncio.run(distributed_demo(mission, Path(args.log_dir), base_port=args.base_port, kill=kill))
-    except ValueError as exc:
+        res = asyncio.run(distributed_demo(mission, Path(args.log_dir), base_port=args.base_port, kill=kill,
+                                           exchange_faults=args.exchange_faults))
+    except ValueError as exc:  # (ExchangeFaultError is one)
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
     print_result(res)
@@ -669,6 +671,9 @@ def add_parser(sub: Any) -> None:
     d.add_argument("--log-dir", default="out/demo")
     d.add_argument("--distributed", action="store_true",
                    help="one `swarm agent` process per vehicle, plans over Zenoh (docs/distributed.md)")
+    d.add_argument("--exchange-faults", metavar="FILE", default=None,
+                   help="with --distributed: faults on every agent's received plans (YAML: delay, jitter, "
+                        "loss, cut, seed), replacing the mission's exchange_faults section")
     d.add_argument("--kill", metavar="ID[@S]", default=None,
                    help="with --distributed: SIGKILL vehicle ID's agent S s (default 5) after it formed")
     _console_flags(d)

@@ -329,6 +329,9 @@ class Mission:
     # link.setpoints: attitude (the commanded input is an acceleration, sent as attitude + thrust)
     attitude: AttitudeMode | None = None
     groups: tuple[Group, ...] = ()  # empty: one swarm, one formation and trajectory
+    # faults on the vehicle agents' plan exchange (commander.agent.exchange_faults.ExchangeFaults;
+    # None: none): what `swarm agent` and `swarm demo --distributed` fly the mission with
+    exchange_faults: Any = None
 
     def group_of(self, sysid: int) -> Group | None:
         """The group vehicle ``sysid`` flies in (None without groups)."""
@@ -446,7 +449,7 @@ class _StrictLoader(yaml.SafeLoader):
 
 _TOP = ("name", "description", "origin", "vehicles", "graph", "formation", "trajectory", "controller",
         "limits", "flight", "failsafe", "simulation", "metrics", "link", "vehicle_response", "estimator",
-        "groups")
+        "groups", "exchange_faults")
 
 
 def load_mission(path: str | Path, response: str | Path | None = None, setpoints: str | None = None
@@ -575,10 +578,22 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
     # attitude mode: a constant acceleration error (hover thrust, wind), not a velocity bias
     estimator = _estimator(ctx, top.get("estimator"), response, ids,
                            "acceleration" if attitude is not None else EstimatorSpec().kind)
+    exchange_faults = None
+    if top.get("exchange_faults") is not None:
+        from commander.agent.exchange_faults import ExchangeFaultError, ExchangeFaults
+
+        try:
+            exchange_faults = ExchangeFaults.from_mapping(top["exchange_faults"])
+        except ExchangeFaultError as exc:
+            raise MissionError(f"{ctx.source}: {exc}") from None
+        unknown = sorted({c.vehicle for c in exchange_faults.cut} - set(ids))
+        if unknown:
+            raise ctx.fail("exchange_faults.cut", f"vehicle {unknown[0]} is not in the mission")
     mission = Mission(name=name, description=description, source=ctx.source, vehicles=vehicles, graph=graph,
                       controller=controller, limits=limits, reference_model=reference,
                       flight=flight, failsafe=failsafe, simulation=simulation, metrics=metrics, origin=origin,
-                      link=link_out, response=response, estimator=estimator, attitude=attitude, groups=groups)
+                      link=link_out, response=response, estimator=estimator, attitude=attitude, groups=groups,
+                      exchange_faults=exchange_faults)
     _cross_checks(ctx, mission)
     return mission
 

@@ -24,6 +24,8 @@ from commander.graph import Graph
 from commander.mission import Mission, MissionError, load_mission
 
 from .exchange import DEFAULT_PORT, MAIN_OFFSET, check_mission_name, loopback_endpoints, zenoh_config
+from .exchange_faults import ExchangeFaultError
+from .fault_wiring import check_vehicles, load_faults
 
 log = logging.getLogger(__name__)
 DEFAULT_TIMEOUT = 1.0  # s a neighbour may be silent before it leaves the coupling (5 ticks at 0.2 s)
@@ -72,8 +74,10 @@ def vehicle_view(mission: Mission, me: int) -> Mission:
 
 
 def make_agent_mpc(mission: Mission, me: int, *, listen: list[str], connect: list[str],
-                   zenoh_file: str | None, timeout: float, stats_path: str | None = None) -> Any:
-    """The AgentMpc of vehicle ``me`` on ``mission`` (its whole graph)."""
+                   zenoh_file: str | None, timeout: float, stats_path: str | None = None,
+                   faults: Any = None) -> Any:
+    """The AgentMpc of vehicle ``me`` on ``mission`` (its whole graph); ``faults``: the
+    ExchangeFaults on the plans it receives (default: the mission's ``exchange_faults``)."""
     from .local import AgentMpc
 
     if mission.response is not None:
@@ -83,7 +87,8 @@ def make_agent_mpc(mission: Mission, me: int, *, listen: list[str], connect: lis
         raise AgentError("a vehicle agent flies velocity setpoints only (link.setpoints: velocity)")
     cfg = mission.mpc_config(mode="distributed")
     mpc = AgentMpc(cfg, mission.graph.adjacency, mission.graph.pinned, mission.ids, me, mission.name,
-                   listen=listen, connect=connect, zenoh_file=zenoh_file, timeout=timeout)
+                   listen=listen, connect=connect, zenoh_file=zenoh_file, timeout=timeout,
+                   faults=mission.exchange_faults if faults is None else faults)
     mpc.stats_path = stats_path
     return mpc
 
@@ -130,10 +135,14 @@ def run_agent(args: argparse.Namespace) -> int:
             connect = main_connect = list(args.peer)
         if args.timeout <= 0:
             raise AgentError(f"--timeout {args.timeout}: must be > 0 s")
+        faults = None
+        if args.exchange_faults is not None:
+            faults = load_faults(args.exchange_faults)
+            check_vehicles(faults, mission.ids, f"--exchange-faults {args.exchange_faults}")
         log_dir = flight.new_log_dir(Path(args.log_dir))
         mpc = make_agent_mpc(mission, me, listen=listen, connect=connect, zenoh_file=args.zenoh,
-                             timeout=args.timeout, stats_path=str(log_dir / "agent.json"))
-    except (MissionError, AgentError, flight.FlightError) as exc:
+                             timeout=args.timeout, stats_path=str(log_dir / "agent.json"), faults=faults)
+    except (MissionError, AgentError, flight.FlightError, ExchangeFaultError) as exc:
         print(f"swarm agent: {exc}", file=sys.stderr)
         return 2
     print(f"swarm agent: vehicle {me} of {mission.name} on {url}, plans on swarm/{mission.name}/plan/*, "
@@ -209,6 +218,9 @@ def add_parser(sub: Any) -> None:
                    help="Zenoh endpoint of another agent to connect to (repeat), e.g. tcp/10.0.0.2:7452")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT, metavar="S",
                    help=f"a neighbour silent this long leaves the coupling (default {DEFAULT_TIMEOUT:g} s)")
+    p.add_argument("--exchange-faults", metavar="FILE", default=None,
+                   help="faults on the plans this agent receives (YAML: delay, jitter, loss, cut, seed), "
+                        "replacing the mission's exchange_faults section (docs/distributed.md)")
     p.add_argument("--wait-start", action="store_true",
                    help="connect and wait for a ground station's start (`swarm fly MISSION --distributed`)")
     p.add_argument("--log-dir", default="logs")

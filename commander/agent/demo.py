@@ -30,6 +30,7 @@ from commander import dq
 from commander.mission import Mission
 
 from .exchange import DEFAULT_PORT, check_mission_name, loopback_endpoints
+from .fault_wiring import check_vehicles, load_faults
 from .station import ground_station
 
 log = logging.getLogger(__name__)
@@ -116,7 +117,8 @@ def slots_world(mission: Mission) -> np.ndarray:
 
 async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 14540,
                            zenoh_port: int = DEFAULT_PORT, kill: tuple[int, float] | None = None,
-                           timeout: float = 600.0, seed: int | None = None) -> dict[str, Any]:
+                           timeout: float = 600.0, seed: int | None = None,
+                           exchange_faults: str | None = None) -> dict[str, Any]:
     """Fly ``mission`` with one agent process per vehicle against the stub; returns the metrics
     (TruthRecord.metrics), the agents' exit codes and their agent.json numbers."""
     from sim_stub import Stub
@@ -124,6 +126,8 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
     if list(mission.ids) != list(range(1, mission.n + 1)):
         raise ValueError(f"demo: stub vehicles are numbered 1..{mission.n}; mission has {list(mission.ids)}")
     check_mission_name(mission.name)
+    if exchange_faults is not None:  # (read here: a bad file is one error, not six agents' exits)
+        check_vehicles(load_faults(exchange_faults), mission.ids, f"--exchange-faults {exchange_faults}")
     if kill is not None and kill[0] not in mission.ids:
         raise ValueError(f"--kill {kill[0]}: not a vehicle of the mission")
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -145,6 +149,7 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
                     sys.executable, "-m", "commander.cli", "-v", "agent", str(mission.source), "--id", str(v),
                     "--connect", f"udpin://127.0.0.1:{base_port + i}", "--origin", f"{lat},{lon},{alt}",
                     "--zenoh-port", str(zenoh_port), "--log-dir", str(log_dir / f"agent-{v}"), "--wait-start",
+                    *([] if exchange_faults is None else ["--exchange-faults", str(exchange_faults)]),
                     stdout=out, stderr=out, start_new_session=True)
                 out.close()
             print(f"swarm demo: {len(procs)} agents (pids {[p.pid for p in procs.values()]}) and the stub on "
@@ -280,6 +285,8 @@ def print_result(res: dict[str, Any]) -> None:
         print(f"  after the kill: the others' error {f(res.get('rest_error_after_kill'), ' m')}, the killed "
               f"vehicle's modes {res.get('killed_modes_after')}")
     for v, a in sorted(res.get("agents", {}).items()):
+        if a and a.get("faults"):
+            print(f"  agent {v}: exchange faults: {a['faults']}")
         if a:
             print(f"  agent {v}: {a['ticks']} ticks, "
                   f"plan latency median {f(a['latency_ms']['median'], ' ms')}, "

@@ -50,6 +50,8 @@ from commander.supervision import (
 )
 
 from .exchange import Plan, PlanExchange, zenoh_config
+from .fault_wiring import counts as fault_counts
+from .fault_wiring import receive_faults
 
 log = logging.getLogger(__name__)
 CLOSE_TIMEOUT = 2.0  # s a solver process's Zenoh session may take to close before the process exits anyway
@@ -65,7 +67,7 @@ class AgentMpc(NetMpc):
 
     def __init__(self, config: MpcConfig, adjacency: np.ndarray, pinned: np.ndarray, ids: Sequence[int],
                  me: int, mission: str, *, listen: Sequence[str] = (), connect: Sequence[str] = (),
-                 zenoh_file: str | None = None, timeout: float = 1.0) -> None:
+                 zenoh_file: str | None = None, timeout: float = 1.0, faults: Any = None) -> None:
         ids = tuple(int(i) for i in ids)
         if me not in ids:
             raise ValueError(f"vehicle {me} is not in the mission (vehicles {list(ids)})")
@@ -77,6 +79,8 @@ class AgentMpc(NetMpc):
         self.swarm_ids, self.swarm_adj, self.swarm_pin, self.k = ids, adjacency, pinned, k
         self.nbr_ids = tuple(ids[j] for j in np.flatnonzero(adjacency[k]))
         self._zenoh = (tuple(listen), tuple(connect), zenoh_file)
+        self.faults = faults  # ExchangeFaults on the plans it receives (commander.agent.fault_wiring)
+        self._fault_layer: Any = None
         self.clock: Callable[[], float] = time.time  # the common clock (wall time: NTP/PTP/GPS in the field)
         self._session: Any = None
         self._exchange: PlanExchange | None = None
@@ -95,7 +99,8 @@ class AgentMpc(NetMpc):
     # ------------------------------------------------------------------ process boundary
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state.update(_session=None, _exchange=None, _lsolvers={}, _lproblems={}, _problems={})
+        state.update(_session=None, _exchange=None, _lsolvers={}, _lproblems={}, _problems={},
+                     _fault_layer=None)
         return state
 
     def open(self) -> PlanExchange:
@@ -113,7 +118,8 @@ class AgentMpc(NetMpc):
 
             listen, connect, path = self._zenoh
             self._session = zenoh.open(zenoh_config(listen, connect, path))
-            self._exchange = PlanExchange(self._session, self.mission_name, self.me, self.timeout)
+            rf, self._fault_layer = receive_faults(self._session, self.mission_name, self.me, self.faults)
+            self._exchange = PlanExchange(self._session, self.mission_name, self.me, self.timeout, faults=rf)
             log.info("vehicle %d: plan exchange on swarm/%s/plan/* (listen %s, connect %s%s)", self.me,
                      self.mission_name, list(listen), list(connect), f", config {path}" if path else "")
         return self._exchange
@@ -127,6 +133,8 @@ class AgentMpc(NetMpc):
         if multiprocessing.parent_process() is not None and self._session is not None:
             # (faulthandler's watchdog is a C thread: it needs no interpreter lock to end the process)
             faulthandler.dump_traceback_later(CLOSE_TIMEOUT, exit=True)
+        if self._fault_layer is not None:
+            self._fault_layer.close()
         if self._exchange is not None:
             self._exchange.close()
         if self._session is not None:
@@ -145,7 +153,8 @@ class AgentMpc(NetMpc):
                 "latency_ms": {"median": q(lat, 50), "p90": q(lat, 90)},
                 "skew_ms": {"median": q(np.abs(skew), 50), "max": q(np.abs(skew), 100)},
                 "solve_ms": {"median": q(solve, 50), "p90": q(solve, 90), "max": q(solve, 100)},
-                "rejected": st["rejected"], "builds": self.builds}
+                "rejected": st["rejected"], "builds": self.builds,
+                "faults": fault_counts(None if self._exchange is None else self._exchange.faults)}
 
     def _report(self) -> None:
         """Every STATS_EVERY ticks: the exchange's numbers logged and written to ``stats_path``."""
@@ -154,8 +163,9 @@ class AgentMpc(NetMpc):
         s = self.summary()
         if self.ticks % (5 * STATS_EVERY) == 0:
             log.info("vehicle %d: %d ticks, plan latency median %s ms, tick skew median %s ms (max %s), "
-                     "local solve median %s ms", self.me, s["ticks"], s["latency_ms"]["median"],
-                     s["skew_ms"]["median"], s["skew_ms"]["max"], s["solve_ms"]["median"])
+                     "local solve median %s ms%s", self.me, s["ticks"], s["latency_ms"]["median"],
+                     s["skew_ms"]["median"], s["skew_ms"]["max"], s["solve_ms"]["median"],
+                     "" if s["faults"] is None else f"; exchange faults: {s['faults']}")
         if self.stats_path is not None:
             try:
                 Path(self.stats_path).write_text(json.dumps(s, indent=1) + "\n", encoding="utf-8")
