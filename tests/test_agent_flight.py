@@ -1,7 +1,9 @@
 """The distributed Net-MPC flown for real: the stub and six `swarm agent` processes (each its own
 MAVLink link over UDP and its own Zenoh peer on loopback) fly the paper's hexagon; compared on
 the stub's ground truth with the central commander on the same mission, then with one agent
-SIGKILLed mid-flight."""
+SIGKILLed mid-flight; and a moving formation (a short dynamic circle after an until_converged
+phase) with 50 ms delay and 5 % loss on every agent's received plans, against the central
+commander's flight of it."""
 
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ pytestmark = [pytest.mark.flight, pytest.mark.slow, pytest.mark.alone, pytest.ma
 
 ROOT = Path(__file__).resolve().parents[1]
 HEXAGON = ROOT / "missions" / "hexagon.yaml"
+CIRCLE = ROOT / "tests" / "data" / "missions" / "circle_short.yaml"
+FAULTS = ROOT / "missions" / "faults" / "exchange-50ms-5pct.yaml"
 
 
 def free_tcp_base(n: int) -> int:
@@ -47,6 +51,14 @@ def test_six_agent_processes_fly_the_hexagon_like_the_central_commander(central,
     assert res["hold_error"] <= 2.0 * central["hold_error"], (res["hold_error"], central["hold_error"])
     assert res["separation_violations"] == 0 and central["separation_violations"] == 0
     assert res["min_separation"] >= mission.limits.d_min
+    # the station gave the epoch once all were ready and ended form_hexagon for all; its
+    # controller log is `swarm report`'s, within 2x of the central flight's on the same metric
+    assert res["epoch_acks"] == {v: True for v in mission.ids}, res["epoch_acks"]
+    assert res["station"]["acks"]["end form_hexagon"] == {v: True for v in mission.ids}
+    assert res["metric"] == "steady_state_error" and res["report"]["deadline_misses"] == 0
+    assert res["metric_value"] <= 2.0 * central["metric_value"], (res["metric_value"],
+                                                                   central["metric_value"])
+    assert res["station"]["log_ticks"] >= 60 and res["station"]["log_partial"] <= 3
     for v, numbers in res["agents"].items():
         assert numbers is not None and numbers["ticks"] >= 60, (v, numbers)
         assert numbers["solve_ms"]["median"] < 0.8 * 0.2 * 1e3 / 2  # well within the deadline
@@ -73,3 +85,26 @@ def test_an_agent_killed_mid_flight_leaves_the_others_in_formation(central, tmp_
         said = [line for line in text.splitlines()
                 if "vehicle 3 silent" in line or "vehicle 3 heard again" in line]
         assert said and "silent" in said[-1], said
+
+
+def test_a_moving_formation_with_a_lossy_late_exchange_within_3x_of_the_central(tmp_path):
+    """One flight for several things: the mission epoch (a reference that moves from mission time
+    0), an until_converged phase ended by the station for all, the station's controller log
+    (`swarm report`'s RMS after settling, against the ground truth) and the fault layer on every
+    agent's receive path (50 ms, 5 %), counted in each agent's numbers."""
+    mission = load_mission(CIRCLE)
+    central = asyncio.run(central_demo(mission, tmp_path / "central", base_port=free_port_block(6)))
+    res = asyncio.run(distributed_demo(mission, tmp_path / "distributed", base_port=free_port_block(6),
+                                       zenoh_port=free_tcp_base(6), exchange_faults=str(FAULTS)))
+    assert central["state"] == "done" and central["metric"] == "rms_after_settling"
+    assert all(code == 0 for code in res["exit_codes"].values()), res["exit_codes"]
+    assert res["epoch_acks"] == {v: True for v in mission.ids}, res["epoch_acks"]
+    assert res["station"]["acks"]["end form_circle"] == {v: True for v in mission.ids}, res["station"]
+    assert res["metric_value"] <= 3.0 * central["metric_value"], (res["metric_value"],
+                                                                   central["metric_value"])
+    assert res["separation_violations"] == 0 and central["separation_violations"] == 0
+    for v, numbers in res["agents"].items():
+        f = numbers["faults"]
+        # 5 plans a tick from the others, ~5 % of them lost, every other one 50 ms late
+        assert f["received"] > 500 and 0.02 < f["lost"] / f["received"] < 0.09, (v, f)
+        assert f["delayed"] == f["received"] - f["lost"] and f["cut"] == 0, (v, f)

@@ -193,3 +193,18 @@ async def test_the_station_gives_the_epoch_ends_a_phase_for_all_and_is_the_dashb
         a.close()
     text = (tmp_path / "flight.jsonl").read_text()
     assert "phase form_chain ends at" in text and "mission epoch" in text
+
+
+def test_the_truth_trail_gives_the_truth_at_the_instant_a_row_was_sent():
+    from commander.agent.demo import TruthTrail
+
+    state = {"x": 0.0}
+    trail = TruthTrail(lambda: _pose([state["x"], 0.0, 10.0])[None], every=0.01)
+    t0 = time.time()
+    for k in range(5):  # a vehicle at 1 m/s east, sampled every 10 ms
+        state["x"] = k * 0.01
+        trail.sample()
+        trail._t[-1] = t0 + k * 0.01
+    assert dq.translation(trail.at(t0 + 0.025))[0, 0] == pytest.approx(0.025, abs=1e-5)
+    assert dq.translation(trail.at(t0 + 0.05))[0, 0] == pytest.approx(0.05, abs=1e-5)  # (past the newest: extrapolated)
+    assert dq.translation(trail.at(t0 - 1.0))[0, 0] == pytest.approx(0.0)

@@ -90,6 +90,45 @@ class TruthRecord:
         return out
 
 
+class TruthTrail:
+    """The stub's ground truth every ``every`` s, stamped with the wall clock, for the station's
+    log: an agent's tick row gets the truth at the instant it was sent (where a central flight
+    samples it, at the end of its tick), interpolated between samples (extrapolated over the
+    last interval for one sent after the newest), not at its arrival, which is later by the
+    exchange's latency and this process's load."""
+
+    def __init__(self, truth: Any, every: float = 0.01, keep: float = 3.0) -> None:
+        import collections
+
+        self._truth, self.every = truth, every
+        self._t: collections.deque[float] = collections.deque(maxlen=int(keep / every))
+        self._p: collections.deque[np.ndarray] = collections.deque(maxlen=int(keep / every))
+
+    def sample(self) -> None:
+        self._t.append(time.time())
+        self._p.append(np.array(self._truth(), float))
+
+    async def run(self, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            self.sample()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stop.wait(), self.every)
+
+    def at(self, wall: float) -> np.ndarray:
+        """(n, 8) the truth at wall-clock ``wall`` (componentwise between samples, renormalised)."""
+        if not self._t:
+            return np.array(self._truth(), float)
+        t = np.fromiter(self._t, float)
+        k = int(np.searchsorted(t, wall))
+        if k == 0:
+            return self._p[0]
+        k = min(k, len(t) - 1)
+        t0, t1 = t[k - 1], t[k]
+        w = 0.0 if t1 <= t0 else (wall - t0) / (t1 - t0)
+        a, b = self._p[k - 1], self._p[k]
+        return dq.normalize(a + w * (dq.canonicalize(b, a) - a))
+
+
 async def _watch(stub: Any, rec: TruthRecord, t0: float, stop: asyncio.Event) -> None:
     while not stop.is_set():
         rec.t.append(time.monotonic() - t0)
@@ -142,6 +181,8 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
     async with Stub(cfg) as stub:
         t0 = time.monotonic()
         watch = asyncio.create_task(_watch(stub, rec, t0, stop))
+        trail = TruthTrail(stub.truth_poses)
+        trailing = asyncio.create_task(trail.run(stop))
         try:
             for i, v in enumerate(mission.ids):
                 out = open(log_dir / f"agent-{v}.out", "wb")  # noqa: SIM115 - closed with the process
@@ -159,7 +200,7 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
             _, peers = loopback_endpoints(0, mission.ids, zenoh_port)
             station = asyncio.create_task(ground_station(mission, peers, report=started, quiet_end=1.0,
                                                          progress=False, log_dir=log_dir / "station",
-                                                         truth=stub.truth_poses, origin=cfg.home))
+                                                         truth=trail.at, origin=cfg.home))
             deadline = t0 + timeout
             slots = slots_world(mission)
             while not all(w.done() for w in waits.values()) and time.monotonic() < deadline:
@@ -196,6 +237,7 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
                         p.kill()
             stop.set()
             await watch
+            await trailing
     rec.save(log_dir / "truth.npz")
     killed = None if kill is None else mission.ids.index(kill[0])
     res = rec.metrics(slots_world(mission), mission.limits.d_min, killed, t_kill)

@@ -59,10 +59,11 @@ def _answers(acks: dict[int, Ack | None]) -> str:
 class Station:
     """The station of ``mission`` on an open Zenoh ``session``. ``log_dir``: where flight.jsonl
     goes (None: no log); ``truth``: the stub's ground truth (n, 8) in the mission's vehicle
-    order, sampled as each agent's tick record arrives (a demo); ``origin``: the world frame."""
+    order at a wall-clock time (a demo's TruthTrail.at), taken for each agent's row at the
+    instant the agent sent it; ``origin``: the world frame."""
 
     def __init__(self, mission: Any, session: Any, *, log_dir: Path | None = None,
-                 truth: Callable[[], np.ndarray] | None = None, origin: Any = None) -> None:
+                 truth: Callable[[float], np.ndarray] | None = None, origin: Any = None) -> None:
         self.mission, self.ids, self.ts = mission, list(mission.ids), mission.ts
         self._loop = asyncio.get_running_loop()
         self.plans = PlanExchange(session, mission.name, 0, timeout=1.0, publish=False)
@@ -115,7 +116,7 @@ class Station:
             row = None
             if self.truth is not None:
                 try:
-                    row = np.asarray(self.truth(), float)[self.ids.index(d.vehicle)]
+                    row = np.asarray(self.truth(d.sent), float)[self.ids.index(d.vehicle)]
                 except Exception as exc:  # (a truth source is a demo's, never the flight's business)
                     log.warning("ground truth not sampled: %s", exc)
             self.log.add(d, row)
@@ -185,7 +186,9 @@ class Station:
             d = self.diags.get(v)
             if st is None:
                 vehicles.append({"id": v, "state": "lost", "mode": None, "position": None, "slot": None,
-                                 "error": None, "armed": False, "landed": None})
+                                 "error": None, "armed": False, "landed": None, "link_age": None,
+                                 "battery": None, "yaw": None, "disturbance": None, "spoofers": [],
+                                 "gps_fix": None, "gps_age": None, "rtcm_age": None})
                 continue
             veh = dict(st["vehicle"])
             veh["id"] = v
@@ -270,7 +273,7 @@ class Station:
 async def ground_station(mission: Any, connect: list[str], *, zenoh_file: str | None = None,
                          wait: float = 60.0, quiet_end: float = 5.0, stop: asyncio.Event | None = None,
                          report: dict | None = None, progress: bool = True, log_dir: Path | None = None,
-                         truth: Callable[[], np.ndarray] | None = None, origin: Any = None,
+                         truth: Callable[[float], np.ndarray] | None = None, origin: Any = None,
                          dashboard: str | None = None, on_station: Callable[[Station], None] | None = None
                          ) -> int:
     """`swarm fly MISSION --distributed`: waits until every agent of ``mission`` is heard (its
