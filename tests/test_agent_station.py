@@ -206,5 +206,6 @@ def test_the_truth_trail_gives_the_truth_at_the_instant_a_row_was_sent():
         trail.sample()
         trail._t[-1] = t0 + k * 0.01
     assert dq.translation(trail.at(t0 + 0.025))[0, 0] == pytest.approx(0.025, abs=1e-5)
-    assert dq.translation(trail.at(t0 + 0.05))[0, 0] == pytest.approx(0.05, abs=1e-5)  # (past the newest: extrapolated)
+    # past the newest sample: extrapolated over the last interval
+    assert dq.translation(trail.at(t0 + 0.05))[0, 0] == pytest.approx(0.05, abs=1e-5)
     assert dq.translation(trail.at(t0 - 1.0))[0, 0] == pytest.approx(0.0)
