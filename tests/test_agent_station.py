@@ -102,7 +102,7 @@ def test_the_station_log_is_a_controller_log_swarm_report_reads(tmp_path):
             truth[v] = _pose(slots[v - 1] + [off + 0.01, 0, 0])
             log.add(_diag(v, tick, 0.2 * (tick - 100), slots[v - 1] + [off, 0, 0], slots[v - 1]),
                     truth[v])
-    assert log.last_complete[1] == 0 and log.last_complete[2] < 1e-4
+    assert log.last_record[1] == 0 and log.last_record[2] < 1e-4 and log.last_record[3] == set(HEXAGON.ids)
     log.close()
     flight = read_flight_log(tmp_path / "flight.jsonl")
     assert len(flight.t) == 30 and log.partial == 1

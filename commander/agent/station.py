@@ -137,11 +137,14 @@ class Station:
 
     def phase_to_end(self) -> tuple[int, str] | None:
         """(index, why) of the until_converged phase every vehicle flies and the station should
-        end now: every vehicle within its tolerance for its hold (complete tick records), or its
-        timeout 1 s away; None otherwise."""
-        if self.log is None or self.log.last_complete is None:
+        end now: every vehicle within its tolerance for its hold (tick records with the rows of
+        every vehicle still heard: a silent one, its agent dead, does not hold the others in the
+        phase), or its timeout 1 s away; None otherwise."""
+        if self.log is None or self.log.last_record is None:
             return None
-        _, k, err = self.log.last_complete
+        _, k, err, rows = self.log.last_record
+        if not set(self.plans.fresh()) <= rows:
+            return None
         phases = self.mission.flight.phases or ()
         if k is None or k >= len(phases) or k in self.phase_ends or not phases[k].until_converged:
             self._below_since = None

@@ -44,8 +44,9 @@ class StationLog:
         self._newest: int | None = None
         self.ticks = 0  # records written
         self.partial = 0  # ... of which some vehicle's row was missing
-        # each complete record: (tick index, phase index of every vehicle or None, worst position error)
-        self.last_complete: tuple[int, int | None, float] | None = None
+        # the last record: (tick index, the phase index of every row or None, the worst position
+        # error over its rows, the vehicles whose rows it has)
+        self.last_record: tuple[int, int | None, float, frozenset[int]] | None = None
 
     def add(self, d: TickDiag, truth: np.ndarray | None = None) -> None:
         """One vehicle's tick record (``truth``: its ground-truth vec8 when sampled)."""
@@ -103,7 +104,7 @@ class StationLog:
             mpc_time=most("mpc_time", max), truth=truth if np.isfinite(truth).any() else None,
             index=tick, agents=sorted(rows), sent_max=max(d.sent for d in diags),
         )
-        if len(rows) == n:
-            idx = {d.phase_index for d in diags}
-            err = float(np.linalg.norm(dq.translation(measured) - dq.translation(desired), axis=-1).max())
-            self.last_complete = (tick, idx.pop() if len(idx) == 1 else None, err)
+        idx = {d.phase_index for d in diags}
+        e = np.linalg.norm(dq.translation(measured) - dq.translation(desired), axis=-1)
+        err = float(np.nanmax(e)) if np.isfinite(e).any() else float("inf")
+        self.last_record = (tick, idx.pop() if len(idx) == 1 else None, err, frozenset(rows))
