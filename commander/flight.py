@@ -573,12 +573,10 @@ def _ground_station(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, stop.set)
-        return await ground_station(mission, peers, zenoh_file=args.zenoh, stop=stop, log_dir=log_dir,
-                                    origin=mission.origin, dashboard=args.dashboard)
+        return await ground_station(mission, peers, zenoh_file=args.zenoh, stop=stop,
+                                    log_root=Path(args.log_dir), origin=mission.origin,
+                                    dashboard=args.dashboard)
 
-    log_dir = new_log_dir(Path(args.log_dir))
-    print(f"swarm: ground station of {mission.name}: controller log {log_dir / 'flight.jsonl'}",
-          file=sys.stderr, flush=True)
     return asyncio.run(station())
 
 

@@ -39,10 +39,11 @@ def test_a_bad_zenoh_config_is_one_line(capsys, tmp_path):
 
 
 def test_a_bad_zenoh_endpoint_is_one_line(capsys, tmp_path):
-    args = ["--peer", "carrier-pigeon/nowhere"]
+    args = ["--peer", "carrier-pigeon/nowhere", "--log-dir", str(tmp_path / "logs")]
     assert main(["fly", HEXAGON, "--distributed", *args]) == 2
     err = capsys.readouterr().err
     assert "zenoh:" in err and "Traceback" not in err, err
+    assert not (tmp_path / "logs").exists()  # (no flight folder for a station that never opened)
 
 
 def test_demo_kill_needs_distributed(capsys):

@@ -277,15 +277,16 @@ async def ground_station(mission: Any, connect: list[str], *, zenoh_file: str | 
                          wait: float = 60.0, quiet_end: float = 5.0, stop: asyncio.Event | None = None,
                          report: dict | None = None, progress: bool = True, log_dir: Path | None = None,
                          truth: Callable[[float], np.ndarray] | None = None, origin: Any = None,
-                         dashboard: str | None = None, on_station: Callable[[Station], None] | None = None
-                         ) -> int:
+                         dashboard: str | None = None, on_station: Callable[[Station], None] | None = None,
+                         log_root: Path | None = None) -> int:
     """`swarm fly MISSION --distributed`: waits until every agent of ``mission`` is heard (its
     plans or beacons), starts them all, gives the mission epoch once every one is ready, ends each
     until_converged phase for all, shows them once a second, and on ``stop`` (Ctrl-C) lands them
     all. Returns when every agent has gone silent for ``quiet_end`` s after starting: 0 if every
     agent acknowledged the start and the epoch, 1 otherwise, 2 when not every agent was heard
     within ``wait``. ``report`` (a dict) gets each agent's answers to the start and the epoch
-    and the epoch. ``dashboard``: HOST:PORT to serve the dashboard on."""
+    and the epoch. ``dashboard``: HOST:PORT to serve the dashboard on. ``log_root``: a new
+    flight folder under it for the log (made once the Zenoh session is open), else ``log_dir``."""
     import zenoh
 
     try:
@@ -296,6 +297,11 @@ async def ground_station(mission: Any, connect: list[str], *, zenoh_file: str | 
         _say(f"--distributed: zenoh: {exc}")
         return 2
     ids = list(mission.ids)
+    if log_root is not None:
+        from commander.flight import new_log_dir
+
+        log_dir = new_log_dir(Path(log_root))
+        _say(f"ground station of {mission.name}: controller log {log_dir / 'flight.jsonl'}")
     station = Station(mission, session, log_dir=log_dir, truth=truth, origin=origin)
     if on_station is not None:
         on_station(station)
