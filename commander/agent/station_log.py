@@ -97,7 +97,7 @@ class StationLog:
         self.writer.tick(
             t=float(np.median([d.t for d in diags])), tick=self.ticks, phase=phase, active=active,
             measured=measured, desired=desired, u=u,
-            status="ok" if not bad else "; ".join(bad), ok=all(d.ok for d in diags) and len(rows) == n,
+            status="ok" if not bad else "; ".join(bad), ok=all(d.ok for d in diags),
             solve_time=most("solve_time", max), deadline_miss=any(d.deadline_miss for d in diags),
             latency=most("latency", np.median), latency_max=most("latency_max", max),
             slack=most("slack", max), cost=most("cost", sum), prepared=all(d.prepared for d in diags),
