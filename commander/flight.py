@@ -531,33 +531,40 @@ def run_demo(args: argparse.Namespace) -> int:
     dashboard = None if args.no_dashboard else args.dashboard
     if args.distributed:
         return _run_distributed(mission, args)
-    if args.kill is not None:
-        print("swarm: --kill: only with --distributed", file=sys.stderr)
-        return 2
+    for flag, given in (("--kill", args.kill), ("--exchange-faults", args.exchange_faults)):
+        if given is not None:
+            print(f"swarm: {flag}: only with --distributed", file=sys.stderr)
+            return 2
     return _run(demo(mission, link=args.link, log_dir=Path(args.log_dir), base_port=args.base_port,
                      speed=args.speed, profile=args.profile, faults=args.faults, dashboard=dashboard,
                      console=_console(args)))
 
 
 def _ground_station(args: argparse.Namespace) -> int:
-    """`swarm fly MISSION --distributed`: the ground station of vehicle agents (commander.agent.ground)."""
+    """`swarm fly MISSION --distributed`: the ground station of vehicle agents (commander.agent.station)."""
     from commander.agent.exchange import loopback_endpoints
-    from commander.agent.ground import ground_station
+    from commander.agent.station import ground_station
 
     try:
         mission = load_mission(args.mission)
     except MissionError as exc:
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
-    from commander.agent.exchange import zenoh_config
+    from commander.agent.exchange import check_mission_name, zenoh_config
 
     try:
+        check_mission_name(mission.name)
+        if args.dashboard:
+            _address(args.dashboard)
         if args.zenoh is not None:
             if not Path(args.zenoh).is_file():
                 raise ValueError(f"{args.zenoh}: no such file")
             zenoh_config(path=args.zenoh)
+    except FlightError as exc:
+        print(f"swarm: {exc}", file=sys.stderr)
+        return 2
     except ValueError as exc:
-        print(f"swarm: --zenoh: {exc}", file=sys.stderr)
+        print(f"swarm: {'' if str(exc).startswith('mission name') else '--zenoh: '}{exc}", file=sys.stderr)
         return 2
     peers = list(args.peer) if args.peer else loopback_endpoints(0, mission.ids, args.zenoh_port)[1]
 
@@ -567,7 +574,9 @@ def _ground_station(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, stop.set)
-        return await ground_station(mission, peers, zenoh_file=args.zenoh, stop=stop)
+        return await ground_station(mission, peers, zenoh_file=args.zenoh, stop=stop,
+                                    log_root=Path(args.log_dir), origin=mission.origin,
+                                    dashboard=args.dashboard)
 
     return asyncio.run(station())
 
@@ -586,8 +595,9 @@ def _run_distributed(mission: Mission, args: argparse.Namespace) -> int:
             print(f"swarm: --kill {args.kill!r}: expected ID[@SECONDS]", file=sys.stderr)
             return 2
     try:
-        res = asyncio.run(distributed_demo(mission, Path(args.log_dir), base_port=args.base_port, kill=kill))
-    except ValueError as exc:
+        res = asyncio.run(distributed_demo(mission, Path(args.log_dir), base_port=args.base_port, kill=kill,
+                                           exchange_faults=args.exchange_faults))
+    except ValueError as exc:  # (ExchangeFaultError is one)
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
     print_result(res)
@@ -660,6 +670,9 @@ def add_parser(sub: Any) -> None:
     d.add_argument("--log-dir", default="out/demo")
     d.add_argument("--distributed", action="store_true",
                    help="one `swarm agent` process per vehicle, plans over Zenoh (docs/distributed.md)")
+    d.add_argument("--exchange-faults", metavar="FILE", default=None,
+                   help="with --distributed: faults on every agent's received plans (YAML: delay, jitter, "
+                        "loss, cut, seed), replacing the mission's exchange_faults section")
     d.add_argument("--kill", metavar="ID[@S]", default=None,
                    help="with --distributed: SIGKILL vehicle ID's agent S s (default 5) after it formed")
     _console_flags(d)

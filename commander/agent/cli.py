@@ -23,7 +23,9 @@ import numpy as np
 from commander.graph import Graph
 from commander.mission import Mission, MissionError, load_mission
 
-from .exchange import DEFAULT_PORT, MAIN_OFFSET, loopback_endpoints, zenoh_config
+from .exchange import DEFAULT_PORT, MAIN_OFFSET, check_mission_name, loopback_endpoints, zenoh_config
+from .exchange_faults import ExchangeFaultError
+from .fault_wiring import check_vehicles, load_faults
 
 log = logging.getLogger(__name__)
 DEFAULT_TIMEOUT = 1.0  # s a neighbour may be silent before it leaves the coupling (5 ticks at 0.2 s)
@@ -72,8 +74,10 @@ def vehicle_view(mission: Mission, me: int) -> Mission:
 
 
 def make_agent_mpc(mission: Mission, me: int, *, listen: list[str], connect: list[str],
-                   zenoh_file: str | None, timeout: float, stats_path: str | None = None) -> Any:
-    """The AgentMpc of vehicle ``me`` on ``mission`` (its whole graph)."""
+                   zenoh_file: str | None, timeout: float, stats_path: str | None = None,
+                   faults: Any = None) -> Any:
+    """The AgentMpc of vehicle ``me`` on ``mission`` (its whole graph); ``faults``: the
+    ExchangeFaults on the plans it receives (default: the mission's ``exchange_faults``)."""
     from .local import AgentMpc
 
     if mission.response is not None:
@@ -87,7 +91,8 @@ def make_agent_mpc(mission: Mission, me: int, *, listen: list[str], connect: lis
                          "(one Net-MPC for the swarm)")
     cfg = mission.mpc_config(mode="distributed")
     mpc = AgentMpc(cfg, mission.graph.adjacency, mission.graph.pinned, mission.ids, me, mission.name,
-                   listen=listen, connect=connect, zenoh_file=zenoh_file, timeout=timeout)
+                   listen=listen, connect=connect, zenoh_file=zenoh_file, timeout=timeout,
+                   faults=mission.exchange_faults if faults is None else faults)
     mpc.stats_path = stats_path
     return mpc
 
@@ -112,6 +117,10 @@ def run_agent(args: argparse.Namespace) -> int:
 
     try:
         mission = load_mission(args.mission)
+        try:
+            check_mission_name(mission.name)
+        except ValueError as exc:
+            raise AgentError(str(exc)) from None
         me = args.id
         view = vehicle_view(mission, me)
         origin = _origin(args.origin, mission)
@@ -130,10 +139,14 @@ def run_agent(args: argparse.Namespace) -> int:
             connect = main_connect = list(args.peer)
         if args.timeout <= 0:
             raise AgentError(f"--timeout {args.timeout}: must be > 0 s")
+        faults = None
+        if args.exchange_faults is not None:
+            faults = load_faults(args.exchange_faults)
+            check_vehicles(faults, mission.ids, f"--exchange-faults {args.exchange_faults}")
         log_dir = flight.new_log_dir(Path(args.log_dir))
         mpc = make_agent_mpc(mission, me, listen=listen, connect=connect, zenoh_file=args.zenoh,
-                             timeout=args.timeout, stats_path=str(log_dir / "agent.json"))
-    except (MissionError, AgentError, flight.FlightError) as exc:
+                             timeout=args.timeout, stats_path=str(log_dir / "agent.json"), faults=faults)
+    except (MissionError, AgentError, flight.FlightError, ExchangeFaultError) as exc:
         print(f"swarm agent: {exc}", file=sys.stderr)
         return 2
     print(f"swarm agent: vehicle {me} of {mission.name} on {url}, plans on swarm/{mission.name}/plan/*, "
@@ -146,10 +159,12 @@ async def _fly(view: Mission, url: str, log_dir: Path, origin: Any, progress: bo
                endpoints: tuple[list[str], list[str]], zenoh_file: str | None,
                wait_start: bool = False) -> Any:
     """`swarm fly`'s flight of the one vehicle, its state beacon and the ground station's
-    commands beside it (commander.agent.beacon, commander.agent.ground)."""
+    commands beside it, its tick records and status to the station (commander.agent.beacon,
+    commander.agent.ground, commander.agent.diagnostics)."""
     from commander import flight
 
     from .beacon import Beacon
+    from .diagnostics import TickTee
     from .ground import CommandListener
 
     try:
@@ -161,9 +176,18 @@ async def _fly(view: Mission, url: str, log_dir: Path, origin: Any, progress: bo
     listener = CommandListener(beacon.session, view.name, mpc.me, asyncio.get_running_loop(),
                                lambda: runners[0] if runners else None)
 
+    tees: list[Any] = []
+
     def start(runner: Any) -> None:
         runners.append(runner)
-        tasks.append(asyncio.get_running_loop().create_task(beacon.run(runner)))
+        if wait_start:  # (a ground station gives the epoch and ends until_converged phases)
+            runner.station_epoch = True
+            runner.phase_ends = {}
+        tee = TickTee(runner.flog, runner, beacon.session, view.name, mpc.me)
+        runner.flog = tee
+        tees.append(tee)
+        loop = asyncio.get_running_loop()
+        tasks.extend([loop.create_task(beacon.run(runner)), loop.create_task(tee.run_status())])
 
     try:
         return await flight.fly(view, [url], log_dir=log_dir, origin=origin, progress=progress, mpc=mpc,
@@ -173,6 +197,8 @@ async def _fly(view: Mission, url: str, log_dir: Path, origin: Any, progress: bo
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         listener.close()
+        for tee in tees:
+            tee.close_publishers()
         beacon.close()
         log.info("vehicle %d: %d beacons sent while the Net-MPC was not ticking", mpc.me, beacon.sent)
 
@@ -196,6 +222,9 @@ def add_parser(sub: Any) -> None:
                    help="Zenoh endpoint of another agent to connect to (repeat), e.g. tcp/10.0.0.2:7452")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT, metavar="S",
                    help=f"a neighbour silent this long leaves the coupling (default {DEFAULT_TIMEOUT:g} s)")
+    p.add_argument("--exchange-faults", metavar="FILE", default=None,
+                   help="faults on the plans this agent receives (YAML: delay, jitter, loss, cut, seed), "
+                        "replacing the mission's exchange_faults section (docs/distributed.md)")
     p.add_argument("--wait-start", action="store_true",
                    help="connect and wait for a ground station's start (`swarm fly MISSION --distributed`)")
     p.add_argument("--log-dir", default="logs")

@@ -1,5 +1,6 @@
 """`swarm demo --distributed`: the stub, one `swarm agent` process per vehicle on this machine and
-the ground station that starts them all at once (commander.agent.ground).
+the ground station that starts them all at once and writes the swarm's controller log
+(commander.agent.station).
 
 The stub (the same Stub `swarm sim` runs) lives in this process, spawned at the mission's
 initial positions, so its ground truth is at hand: it is sampled at 10 Hz for the formation
@@ -28,8 +29,9 @@ import numpy as np
 from commander import dq
 from commander.mission import Mission
 
-from .exchange import DEFAULT_PORT, loopback_endpoints
-from .ground import ground_station
+from .exchange import DEFAULT_PORT, check_mission_name, loopback_endpoints
+from .fault_wiring import check_vehicles, load_faults
+from .station import ground_station
 
 log = logging.getLogger(__name__)
 FORMED = 0.1  # m: the swarm has formed when every vehicle is this close to its slot (ground truth)
@@ -88,6 +90,45 @@ class TruthRecord:
         return out
 
 
+class TruthTrail:
+    """The stub's ground truth every ``every`` s, stamped with the wall clock, for the station's
+    log: an agent's tick row gets the truth at the instant it was sent (where a central flight
+    samples it, at the end of its tick), interpolated between samples (extrapolated over the
+    last interval for one sent after the newest), not at its arrival, which is later by the
+    exchange's latency and this process's load."""
+
+    def __init__(self, truth: Any, every: float = 0.01, keep: float = 3.0) -> None:
+        import collections
+
+        self._truth, self.every = truth, every
+        self._t: collections.deque[float] = collections.deque(maxlen=int(keep / every))
+        self._p: collections.deque[np.ndarray] = collections.deque(maxlen=int(keep / every))
+
+    def sample(self) -> None:
+        self._t.append(time.time())
+        self._p.append(np.array(self._truth(), float))
+
+    async def run(self, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            self.sample()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stop.wait(), self.every)
+
+    def at(self, wall: float) -> np.ndarray:
+        """(n, 8) the truth at wall-clock ``wall`` (componentwise between samples, renormalised)."""
+        if not self._t:
+            return np.array(self._truth(), float)
+        t = np.fromiter(self._t, float)
+        k = int(np.searchsorted(t, wall))
+        if k == 0:
+            return self._p[0]
+        k = min(k, len(t) - 1)
+        t0, t1 = t[k - 1], t[k]
+        w = 0.0 if t1 <= t0 else (wall - t0) / (t1 - t0)
+        a, b = self._p[k - 1], self._p[k]
+        return dq.normalize(a + w * (dq.canonicalize(b, a) - a))
+
+
 async def _watch(stub: Any, rec: TruthRecord, t0: float, stop: asyncio.Event) -> None:
     while not stop.is_set():
         rec.t.append(time.monotonic() - t0)
@@ -115,13 +156,17 @@ def slots_world(mission: Mission) -> np.ndarray:
 
 async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 14540,
                            zenoh_port: int = DEFAULT_PORT, kill: tuple[int, float] | None = None,
-                           timeout: float = 300.0, seed: int | None = None) -> dict[str, Any]:
+                           timeout: float = 600.0, seed: int | None = None,
+                           exchange_faults: str | None = None) -> dict[str, Any]:
     """Fly ``mission`` with one agent process per vehicle against the stub; returns the metrics
     (TruthRecord.metrics), the agents' exit codes and their agent.json numbers."""
     from sim_stub import Stub
 
     if list(mission.ids) != list(range(1, mission.n + 1)):
         raise ValueError(f"demo: stub vehicles are numbered 1..{mission.n}; mission has {list(mission.ids)}")
+    check_mission_name(mission.name)
+    if exchange_faults is not None:  # (read here: a bad file is one error, not six agents' exits)
+        check_vehicles(load_faults(exchange_faults), mission.ids, f"--exchange-faults {exchange_faults}")
     if kill is not None and kill[0] not in mission.ids:
         raise ValueError(f"--kill {kill[0]}: not a vehicle of the mission")
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -136,6 +181,8 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
     async with Stub(cfg) as stub:
         t0 = time.monotonic()
         watch = asyncio.create_task(_watch(stub, rec, t0, stop))
+        trail = TruthTrail(stub.truth_poses)
+        trailing = asyncio.create_task(trail.run(stop))
         try:
             for i, v in enumerate(mission.ids):
                 out = open(log_dir / f"agent-{v}.out", "wb")  # noqa: SIM115 - closed with the process
@@ -143,6 +190,7 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
                     sys.executable, "-m", "commander.cli", "-v", "agent", str(mission.source), "--id", str(v),
                     "--connect", f"udpin://127.0.0.1:{base_port + i}", "--origin", f"{lat},{lon},{alt}",
                     "--zenoh-port", str(zenoh_port), "--log-dir", str(log_dir / f"agent-{v}"), "--wait-start",
+                    *([] if exchange_faults is None else ["--exchange-faults", str(exchange_faults)]),
                     stdout=out, stderr=out, start_new_session=True)
                 out.close()
             print(f"swarm demo: {len(procs)} agents (pids {[p.pid for p in procs.values()]}) and the stub on "
@@ -151,7 +199,8 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
             waits = {v: asyncio.create_task(p.wait()) for v, p in procs.items()}
             _, peers = loopback_endpoints(0, mission.ids, zenoh_port)
             station = asyncio.create_task(ground_station(mission, peers, report=started, quiet_end=1.0,
-                                                         progress=False))
+                                                         progress=False, log_dir=log_dir / "station",
+                                                         truth=trail.at, origin=cfg.home))
             deadline = t0 + timeout
             slots = slots_world(mission)
             while not all(w.done() for w in waits.values()) and time.monotonic() < deadline:
@@ -177,7 +226,9 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
                 if p.returncode is None:
                     p.kill()
         finally:
-            if station is not None:
+            if station is not None:  # (it ends 1 s after the last agent: its log and numbers complete)
+                with contextlib.suppress(asyncio.TimeoutError, Exception):
+                    await asyncio.wait_for(asyncio.shield(station), 5.0)
                 station.cancel()
                 await asyncio.gather(station, return_exceptions=True)
             for p in procs.values():
@@ -186,11 +237,15 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
                         p.kill()
             stop.set()
             await watch
+            await trailing
     rec.save(log_dir / "truth.npz")
     killed = None if kill is None else mission.ids.index(kill[0])
     res = rec.metrics(slots_world(mission), mission.limits.d_min, killed, t_kill)
     res["t_kill"] = t_kill
     res["start_acks"] = started.get("start")
+    res["epoch_acks"] = started.get("epoch_acks")
+    res["station"] = {k: started.get(k) for k in ("acks", "log_ticks", "log_partial", "rejected")}
+    res.update(log_metric(mission, log_dir / "station" / "flight.jsonl"))
     res["exit_codes"] = {v: p.returncode for v, p in procs.items()}
     res["agents"] = {v: _agent_numbers(log_dir / f"agent-{v}") for v in procs}
     (log_dir / "demo.json").write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
@@ -218,8 +273,33 @@ async def central_demo(mission: Mission, log_dir: Path, *, base_port: int = 1454
     rec.save(log_dir / "truth.npz")
     res = rec.metrics(slots_world(mission), mission.limits.d_min)
     res["state"] = summary.state
+    res.update(log_metric(mission, log_dir / "flight.jsonl"))
     (log_dir / "demo.json").write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
     return res
+
+
+def is_static(mission: Mission) -> bool:
+    """Whether every slot stays where it is at t = 0 over the whole mission (the hexagon)."""
+    ref = mission.reference_model
+    end = float(mission.simulation.duration or 60.0)
+    p0 = ref.positions(0.0)
+    return all(np.allclose(ref.positions(t), p0, atol=1e-9) for t in np.linspace(0.0, end, 25))
+
+
+def log_metric(mission: Mission, path: Path) -> dict[str, Any]:
+    """The number `swarm report` gives for ``mission`` from the controller log at ``path``,
+    against the stub's ground truth: the steady-state error for a static formation, the RMS
+    after settling for a moving one (docs/missions.md, "Metrics"); with its name, the log's
+    tick count and every truth metric."""
+    from commander.flightlog import FlightLogError, read_flight_log
+    from commander.report import log_metrics
+
+    name = "steady_state_error" if is_static(mission) else "rms_after_settling"
+    try:
+        m = log_metrics(read_flight_log(path), "truth")
+    except (FlightLogError, OSError) as exc:
+        return {"metric": name, "metric_value": None, "report": None, "report_error": str(exc)}
+    return {"metric": name, "metric_value": m.get(name), "report": m}
 
 
 def _agent_numbers(root: Path) -> dict[str, Any] | None:
@@ -237,6 +317,8 @@ def print_result(res: dict[str, Any]) -> None:
     def f(v: Any, unit: str = "") -> str:
         return "-" if v is None else (f"{v:.3g}{unit}" if isinstance(v, float) else f"{v}{unit}")
 
+    print(f"controller log (swarm report, ground truth): {res.get('metric')} "
+          f"{f(res.get('metric_value'), ' m')}")
     print(f"distributed demo: formed at {f(res.get('t_formed'), ' s')}, "
           f"hold error {f(res.get('hold_error'), ' m')} "
           f"(ground truth), closest pair {f(res.get('min_separation'), ' m')}, "
@@ -245,6 +327,8 @@ def print_result(res: dict[str, Any]) -> None:
         print(f"  after the kill: the others' error {f(res.get('rest_error_after_kill'), ' m')}, the killed "
               f"vehicle's modes {res.get('killed_modes_after')}")
     for v, a in sorted(res.get("agents", {}).items()):
+        if a and a.get("faults"):
+            print(f"  agent {v}: exchange faults: {a['faults']}")
         if a:
             print(f"  agent {v}: {a['ticks']} ticks, "
                   f"plan latency median {f(a['latency_ms']['median'], ' ms')}, "
