@@ -19,11 +19,13 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from commander import dq
 from commander.control import ControlTick, Snapshots, Submitted, TickOutcome
 from commander.estimation import SwarmEstimator
 from commander.mission import Mission
 from commander.netmpc.response import estimator_state
-from commander.output import flown_input, send_setpoint
+from commander.output import HoverHandover, flown_input, send_setpoint
+from commander.period_velocity import PeriodVelocity
 from commander.supervision import VehicleTrack
 from links.state import world_position_sigma, world_states
 
@@ -167,6 +169,9 @@ class Dispatch:
         self.planned: tuple[float, np.ndarray, np.ndarray] | None = None  # next tick (t, x_ref, u_ref)
         self.u_sent = np.zeros((len(self.ids), 4))  # last commands sent: east, north, up, yaw rate
         self._estimated_at: float | None = None
+        # attitude mode: the estimator measures the period's mean velocity (commander/period_velocity.py)
+        self.period_velocity = PeriodVelocity(len(self.ids), self.ts) if self.attitude else None
+        self.hover_handover = HoverHandover(len(self.ids)) if self.attitude else None
 
     def problem(self) -> tuple[int, ...]:
         """The vehicles fed to the Net-MPC: in the mission and in the problem."""
@@ -212,11 +217,18 @@ class Dispatch:
             return None
         snaps = snapshots if snapshots.ids == tuple(self.ids) else snapshots.select(self.ids)
         yaw_rate = np.zeros(len(self.ids)) if snaps.yaw_rate is None else snaps.yaw_rate
-        y = np.column_stack([snaps.velocity, yaw_rate])
         now = time.monotonic()
+        velocity, age = snaps.velocity, snaps.age
+        if self.hover_handover is not None:  # (before the update: the period was flown on the new one)
+            streamers = [getattr(self.vehicles[s].offboard, "streamer", None) for s in self.ids]
+            self.hover_handover.apply(self.estimator, [getattr(st, "hover", None) for st in streamers])
+        if self.period_velocity is not None:
+            velocity, age = self.period_velocity.measure(now, dq.translation(snaps.pose), velocity, age)
+            age = np.column_stack([age, age, age, snaps.age])  # (the yaw rate is sampled)
+        y = np.column_stack([velocity, yaw_rate])
         dt = self.ts if self._estimated_at is None else min(max(now - self._estimated_at, 1e-3), 2 * self.ts)
         self._estimated_at = now
-        self.estimator.update(self.u_sent, y, snaps.age, dt)
+        self.estimator.update(self.u_sent, y, age, dt)
         return estimator_state(self.estimator)
 
     def send(self, setpoints: dict, snapshots: Snapshots, tick_start: float) -> list[float]:

@@ -412,6 +412,15 @@ class SwarmEstimator:
             used[v, c] = g.filter.update(u[v, c], y[v, c], age[v, c], dt)
         return used
 
+    def shift_disturbance(self, i: int, column: int, delta: float) -> None:
+        """Add ``delta`` to vehicle index i's disturbance on twist ``column``: a known change of what
+        every command gets (the attitude mode's hover thrust refined, commander/output.py)."""
+        for g in self.groups:
+            rows = np.nonzero((g.vehicle == i) & (g.column == column))[0]
+            if len(rows):
+                f = g.filter
+                f.d[rows] = np.clip(f.d[rows] + delta, -f.spec.disturbance_max, f.spec.disturbance_max)
+
     def reset(self, i: int, velocity: Any = None, keep_disturbance: bool = False) -> None:
         """Restart vehicle index i (it left and rejoined), at its measured twist (4,) if known
         (AxisEstimator.reset)."""

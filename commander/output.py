@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from commander.attitude_mode import AttitudeMode
+from commander.attitude_mode import AttitudeMode, G
 from commander.control import Hold
 
 log = logging.getLogger(__name__)
@@ -53,7 +53,7 @@ async def configure_attitude(vehicle: Any, mode: AttitudeMode) -> None:
     """Read the vehicle's thrust and tilt parameters and set its stream up for attitude setpoints
     within the tighter of its and the mission's limits (logged: the hover thrust starts there)."""
     lim = mode.vehicle_limits(await vehicle.offboard.attitude_limits())
-    vehicle.offboard.configure_attitude(lim)
+    vehicle.offboard.configure_attitude(lim, drag=mode.drag)
     log.info("vehicle %d: attitude setpoints, hover thrust %.3f, tilt <= %.1f deg, thrust %.2f..%.2f",
              vehicle.offboard.state.sysid, lim.hover, math.degrees(lim.tilt_max), lim.thr_min, lim.thr_max)
 
@@ -66,3 +66,26 @@ def hover_report(vehicles: dict[int, Any]) -> str:
         if h is not None:
             parts.append(f"{sysid}: {h.value:.3f} (MPC_THR_HOVER {h.initial:.3f}, {h.updates} updates)")
     return "hover thrust " + ", ".join(parts) if parts else "hover thrust: none estimated"
+
+
+class HoverHandover:
+    """Hands each change of a vehicle's hover thrust estimate (links.attitude.HoverThrust) to the
+    estimator's vertical acceleration disturbance.
+
+    The thrust sent for a command is linear in the hover thrust h, so refining h to h' changes the
+    vertical acceleration every command gets by g (h' - h) / h' (h' the better guess of the true
+    one). The disturbance had been taking that share: moved by the same amount, the prediction stays
+    what the vehicle flies, and the estimate's own noise (its 1 s windows' two velocity samples:
+    +-0.001, 0.02 m/s^2 on the stub's thrust profile) does not push the vehicle (docs/flying.md,
+    "Why the hover held worse")."""
+
+    def __init__(self, n: int) -> None:
+        self.last: list[float | None] = [None] * n
+
+    def apply(self, estimator: Any, hovers: list[Any]) -> None:
+        """``hovers``: each vehicle's HoverThrust (None: none), in the estimator's vehicle order."""
+        for i, h in enumerate(hovers):
+            value = None if h is None else float(h.value)
+            last, self.last[i] = self.last[i], value
+            if value is not None and last is not None and value != last:
+                estimator.shift_disturbance(i, 2, G * (value - last) / value)

@@ -103,17 +103,25 @@ class HoverThrust:
     thrust that was flown and the vertical acceleration it gave.
 
     Over each window of at least ``window`` s in which only attitude setpoints went out, the mean
-    vertical thrust share T_z = mean(thrust cos(tilt)) and the mean vertical acceleration a_up
-    (from the measured vertical velocity at its ends) give hover = T_z g / (g + a_up) (thrust is
-    linear in acceleration, as PX4 models it); the estimate moves toward it with time constant
-    ``tau``. Windows with a saturated thrust or a fast climb or descent (drag) are not used."""
+    vertical thrust share T_z = mean(thrust cos(tilt)), the mean vertical acceleration a_up (from
+    the measured vertical velocity at its ends) and the drag of the mean vertical velocity give
+    hover = T_z g / (g + a_up + drag v_up) (thrust is linear in acceleration, as PX4 models it;
+    without the drag term a steady climb at 1 m/s read 3 % high at drag 0.3 /s); the estimate
+    moves toward it with time constant ``tau``. Windows with a saturated thrust or a fast climb or
+    descent are not used.
+
+    A change of the estimate changes the acceleration every command gets by g dh / h: the
+    commander hands it to its estimator's vertical disturbance (commander/output.py,
+    HoverHandover), so the refinement's own noise (two velocity samples a window) never reaches
+    the flight."""
 
     def __init__(self, hover: float, sysid: int = 0, window: float = 1.0, tau: float = 3.0,
-                 log_every: float = 5.0) -> None:
+                 log_every: float = 5.0, drag: float = 0.0) -> None:
         self.value = float(hover)
         self.initial = float(hover)
         self.sysid = sysid
         self.window, self.tau, self.log_every = window, tau, log_every
+        self.drag = float(drag)  # 1/s, the model's (link.attitude.drag)
         self.updates = 0
         self._t0: float | None = None  # the window's start, and the vertical velocity there
         self._vz0 = 0.0
@@ -145,9 +153,10 @@ class HoverThrust:
             return
         if self._clean and self._span > 0.5 * span and abs(vz_up) < 1.0 and abs(self._vz0) < 1.0:
             a_up = (vz_up - self._vz0) / span
+            push = a_up + self.drag * 0.5 * (vz_up + self._vz0)  # what the thrust beat beyond g
             tz = self._thrust_time / self._span
-            if G + a_up > 0.5 * G:
-                obs = tz * G / (G + a_up)
+            if G + push > 0.5 * G:
+                obs = tz * G / (G + push)
                 k = min(1.0, span / self.tau)
                 self.value = min(0.95, max(0.05, self.value + k * (obs - self.value)))
                 self.updates += 1

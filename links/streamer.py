@@ -194,11 +194,11 @@ class SetpointStreamer(Periodic):
             )
         self.setpoint = Setpoint((0.0, 0.0, 0.0), 0.0, self.clock() + ttl, p, float(yaw))
 
-    def configure_attitude(self, limits: ThrustLimits, yaw_lead: float = 0.1) -> None:
+    def configure_attitude(self, limits: ThrustLimits, yaw_lead: float = 0.1, drag: float = 0.0) -> None:
         """Accept acceleration setpoints (``set_acceleration_enu``) within these limits, the hover
-        thrust estimate starting at ``limits.hover``."""
+        thrust estimate starting at ``limits.hover`` (``drag``, 1/s: the model's, for its climbs)."""
         self.limits = limits
-        self.hover = HoverThrust(limits.hover, self.target_system)
+        self.hover = HoverThrust(limits.hover, self.target_system, drag=drag)
         self.yaw_lead = yaw_lead
 
     def set_acceleration_enu(self, a_enu: Any, yaw_rate: float, ttl: float, yaw_enu: float,

@@ -274,9 +274,10 @@ class Offboard:
         return ThrustLimits(got["MPC_THR_HOVER"], math.radians(got["MPC_TILTMAX_AIR"]),
                             got["MPC_THR_MIN"], got["MPC_THR_MAX"])
 
-    def configure_attitude(self, limits: ThrustLimits) -> None:
-        """Let ``set_acceleration_enu`` stream attitude setpoints within these limits."""
-        self.streamer.configure_attitude(limits)
+    def configure_attitude(self, limits: ThrustLimits, drag: float = 0.0) -> None:
+        """Let ``set_acceleration_enu`` stream attitude setpoints within these limits (``drag``: the
+        attitude model's, 1/s, which the hover thrust estimate takes out of climbs)."""
+        self.streamer.configure_attitude(limits, drag=drag)
 
     def set_acceleration_enu(self, a_xyz: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
         """World ENU acceleration (m/s^2) and yaw rate (rad/s), valid for ttl seconds, sent as

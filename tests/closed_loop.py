@@ -13,7 +13,7 @@ from test_stub_thrust import Lockstep
 from commander.estimation import SwarmEstimator
 from commander.mission import Mission
 from commander.netmpc.response import estimator_state
-from commander.output import send_setpoint
+from commander.output import HoverHandover, send_setpoint
 from commander.runner import make_netmpc
 from links.attitude import ThrustLimits
 from links.streamer import SetpointStreamer
@@ -50,9 +50,11 @@ def fly(mission: Mission, ls: Lockstep, seconds: float, t0: float = 0.0,
     if mission.attitude is not None:
         P = ls.v.params
         off.streamer.configure_attitude(mission.attitude.vehicle_limits(ThrustLimits(
-            P["MPC_THR_HOVER"], np.radians(P["MPC_TILTMAX_AIR"]), P["MPC_THR_MIN"], P["MPC_THR_MAX"])))
+            P["MPC_THR_HOVER"], np.radians(P["MPC_TILTMAX_AIR"]), P["MPC_THR_MIN"], P["MPC_THR_MAX"])),
+            drag=mission.attitude.drag)
     ts, H = mission.ts, mission.horizon
     u_prev = np.zeros((1, 4))
+    handover = HoverHandover(1)
     rows = []
     steps = int(round(ts * 100))
     for k in range(int(round(seconds / ts))):
@@ -60,6 +62,7 @@ def fly(mission: Mission, ls: Lockstep, seconds: float, t0: float = 0.0,
         pose, vel = ls.ph.truth(), ls.ph.v.copy()
         x_ref, u_ref = mission.reference(t, H, ts)
         if est is not None:
+            handover.apply(est, [off.streamer.hover])
             est.update(u_prev, np.column_stack([vel, ls.ph.wz]), np.zeros(1), ts)
             r = mpc.tick(pose, x_ref, u_ref, t, None, *estimator_state(est))
         else:
