@@ -63,6 +63,10 @@ class AgentMpc(NetMpc):
     endpoints, or ``zenoh_file`` a JSON5 Zenoh config; ``timeout`` (s): a vehicle silent longer
     leaves the coupling."""
 
+    # the local QP data by the compiled kernel (local_data.py): off in flight, where a key met
+    # for the first time would start a minute of compiling beside the ticks
+    compiled_data = False
+
     def __init__(self, config: MpcConfig, adjacency: np.ndarray, pinned: np.ndarray, ids: Sequence[int],
                  me: int, mission: str, *, listen: Sequence[str] = (), connect: Sequence[str] = (),
                  zenoh_file: str | None = None, timeout: float = 1.0) -> None:
@@ -210,7 +214,7 @@ class AgentMpc(NetMpc):
 
     def local_problem(self, key: LocalKey) -> LocalProblem:
         if key not in self._lproblems:
-            lp = LocalProblem(self.cfg, key, self.model, self._lsolvers)
+            lp = LocalProblem(self.cfg, key, self.model, self._lsolvers, compiled=self.compiled_data)
             self._lproblems[key] = lp
             self.builds += 1
             log.info("vehicle %d: built local problem %s in %.3f s", self.me, key, lp.build_time)

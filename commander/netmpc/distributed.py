@@ -36,6 +36,7 @@ import numpy as np
 from commander import dq
 
 from .config import MpcConfig
+from .local_data import LocalData
 from .model import VehicleModel
 from .problem import Layout, obstacle_slots, response_inputs
 from .qp import SOLVER_OPTIONS, QpBackend
@@ -173,7 +174,10 @@ class LocalProblem:
     stacks, its own conic: a DistributedBackend tick is these QPs solved side by side."""
 
     def __init__(self, cfg: MpcConfig, key: LocalKey, model: VehicleModel,
-                 cache: dict[LocalKey, LocalSolver], solver: str | None = None) -> None:
+                 cache: dict[LocalKey, LocalSolver], solver: str | None = None,
+                 compiled: bool = False) -> None:
+        """``compiled``: the QP data by the compiled kernel once the compiler is done
+        (local_data.LocalData; a minute of compiling per key the first time, then cached)."""
         t0 = time.perf_counter()
         if key.response is not None:
             raise ValueError("a vehicle agent's local problem has no response model yet")
@@ -183,6 +187,7 @@ class LocalProblem:
         self.solver_name = solver or cfg.conic_solver
         self.conic, self.h_sp, self.a_sp = local_conic([self.loc], self.solver_name, False, "netmpc_local")
         self.slots = self.loc.slots
+        self.data = LocalData(self.loc.fn, compiled)
         self.z: np.ndarray | None = None
         self.lam_x = np.zeros(self.loc.nz)
         self.lam_a = np.zeros(self.loc.ng)
@@ -203,8 +208,8 @@ class LocalProblem:
         loc, prob = self.loc, self.loc.prob
         e0 = dq.error(x0, xref[0])
         ne, npos = slot_predictions(nbr_e, nbr_p, dummy, dq.translation(xbar))
-        h, g, a, lba, uba, c0 = loc.fn(xbar.T, ubar.T, xref.T, uref.T, ne.reshape(-1, 8).T,
-                                       npos.reshape(-1, 3).T, e0[:, None], obstacles.reshape(-1, 4).T)
+        h, g, a, lba, uba, c0 = self.data(xbar.T, ubar.T, xref.T, uref.T, ne.reshape(-1, 8).T,
+                                          npos.reshape(-1, 3).T, e0[:, None], obstacles.reshape(-1, 4).T)
         kw: dict[str, Any] = dict(h=ca.DM(self.h_sp, h), g=g, a=ca.DM(self.a_sp, a), lba=lba, uba=uba,
                                   lbx=prob.lbz, ubx=prob.ubz)
         if self.solver_name not in _COLD:

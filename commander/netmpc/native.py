@@ -252,6 +252,11 @@ class Build:
             log.warning("cannot write %s's source for the compiler: %s", self.name, exc)
             return None
 
+    def ready(self) -> bool:
+        """Whether ``library`` returns without waiting: found in the cache, compiled (or
+        failed) already."""
+        return self.done or self._hit is not None or self._proc is None or self._proc.poll() is not None
+
     def library(self) -> ctypes.CDLL | None:
         """The library, once found or the compiler is done; None when no flags compile it (the
         caller says what runs instead)."""

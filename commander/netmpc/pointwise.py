@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import math
 
 import casadi as ca
 import numpy as np
@@ -41,6 +42,16 @@ static const v4 Z = {0.0, 0.0, 0.0, 0.0};
 def _dense(fn: ca.Function) -> bool:
     return all(fn.nnz_in(i) == fn.numel_in(i) for i in range(fn.n_in())) and \
         all(fn.nnz_out(j) == fn.numel_out(j) for j in range(fn.n_out()))
+
+
+def _constant(c: float) -> str:
+    """A double constant as C: repr's digits, math.h's names for the infinities and NaN (a QP's
+    open bounds are infinite: repr's 'inf' is no C)."""
+    if math.isnan(c):
+        return "NAN"
+    if math.isinf(c):
+        return "INFINITY" if c > 0 else "-INFINITY"
+    return repr(c)
 
 
 def source(fn: ca.Function, name: str) -> str:
@@ -72,7 +83,7 @@ def source(fn: ca.Function, name: str) -> str:
             m = fn.numel_in(i)
             expr = "(v4){" + ", ".join(f"in[{i}][q[{lane}] * {m} + {nz}]" for lane in range(4)) + "}"
         elif op == ca.OP_CONST:
-            c = repr(float(fn.instruction_constant(k)))
+            c = _constant(float(fn.instruction_constant(k)))
             expr = "(v4){" + ", ".join([c] * 4) + "}"
         elif op in _BINARY:
             expr = f"{x[0]} {_BINARY[op]} {x[1]}"
@@ -112,6 +123,10 @@ class Kernel:
 
     def __init__(self, build: native.Build) -> None:
         self._build = build
+
+    def ready(self) -> bool:
+        """Whether ``function`` returns without waiting for the compiler."""
+        return self._build.ready()
 
     @functools.cached_property
     def function(self) -> ctypes._CFuncPtr | None:
