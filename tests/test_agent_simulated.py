@@ -1,0 +1,125 @@
+"""The in-process scale mode of the vehicle agents (commander/agent/simulated.py): the same
+AgentMpc local problems on a simulated exchange, who hears whom from a k-d tree."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from commander import dq
+from commander.agent.exchange_faults import Cut, ExchangeFaults
+from commander.agent.grid import grid_formation, scattered_start
+from commander.agent.simulated import SimSwarm, brute_nearest_others, nearest_others, separation
+from commander.bench import bench_config
+from commander.netmpc import MpcConfig, NetMpc, distributed, qp
+from commander.netmpc.bench_tick import static_reference
+
+
+def test_the_k_d_tree_finds_the_brute_force_nearest_others():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(4)
+    for n, k in ((300, 12), (7, 12), (2, 1)):
+        p = rng.uniform(-40, 40, size=(n, 3))
+        got = nearest_others(cKDTree(p), p, k)
+        want = brute_nearest_others(p, k)
+        assert got.shape == want.shape == (n, k)
+        np.testing.assert_array_equal(got, want)
+        assert not (got == np.arange(n)[:, None]).any()  # never itself
+
+
+def test_the_grid_links_each_vehicle_to_its_grid_neighbours_only():
+    adj, slots = grid_formation(12, spacing=3.0)
+    assert adj.shape == (12, 12) and (adj == adj.T).all()
+    deg = adj.sum(axis=1)
+    assert deg.max() == 4 and deg.min() == 2
+    d = np.linalg.norm(slots[:, None] - slots[None], axis=-1)
+    assert np.allclose(d[adj > 0], 3.0)  # every link is one grid step
+    start = dq.translation(scattered_start(slots, gap=2.0, seed=1))
+    assert separation(start, 2.0)[1] == 0 and np.all(start[:, 2] == 0)
+    with pytest.raises(ValueError, match="spacing"):
+        grid_formation(4, spacing=0.0)
+
+
+def _tight_hpipm(monkeypatch):
+    # as tests/test_agent_local.py, hpipm to 1e-11; at 16 vehicles the stacked QP needs more than 60
+    # iterations for it (capped at 60 the agents' states differed by 1.6e-7 m on the third tick)
+    hp = dict(qp.SOLVER_OPTIONS["hpipm"])
+    hp["hpipm"] = dict(hp["hpipm"], res_g_max=1e-11, res_b_max=1e-11, res_d_max=1e-11, res_m_max=1e-12,
+                       iter_max=200)
+    monkeypatch.setitem(qp.SOLVER_OPTIONS, "hpipm", hp)
+    monkeypatch.setattr(distributed, "HPIPM_MODE", "balance")
+
+
+def test_in_process_agents_give_the_distributed_backends_inputs(monkeypatch):
+    # a 4 x 4 grid, each agent hearing only its graph neighbours and its 8 nearest (not all 15):
+    # its separation slots are still DistributedBackend's 4 nearest non-neighbours; the states
+    # after each tick agree to 1e-8 m (the inputs to 5e-8 m/s: hpipm's tolerance, 2e-9 m seen)
+    _tight_hpipm(monkeypatch)
+    n, H = 16, 15
+    adj, slots = grid_formation(n, spacing=2.5)
+    cfg = MpcConfig(mode="distributed", d_min=1.0, z_min=0.0, barrier_rate=0.0)
+    start = scattered_start(slots, spread=1.2, gap=1.5, seed=2)
+    central = NetMpc(cfg, adj, np.ones(n))
+    sim = SimSwarm(cfg, adj, np.ones(n), slots, start, hear=8, compiled=False)
+    xr, ur = static_reference(slots, H)
+    x = start.copy()
+    for k in range(6):
+        rc = central.tick(x, xr, ur, k * cfg.ts)
+        sim.x = x.copy()
+        stats = sim.step()
+        assert rc.ok and stats.failed == 0
+        np.testing.assert_allclose(sim.x, dq.step(x, rc.u, cfg.ts), atol=1e-8, err_msg=f"tick {k}")
+        x = dq.step(x, rc.u, cfg.ts)
+    assert sim.per_agent()["heard"] < n - 1
+
+
+def test_per_agent_work_does_not_grow_with_the_swarm():
+    # what one agent hears and solves is bounded by its degree and HEAR, at 16 as at 100 vehicles
+    got = {}
+    for n in (16, 100):
+        adj, slots = grid_formation(n)
+        cfg = bench_config(n, mode="distributed")
+        sim = SimSwarm(cfg, adj, np.ones(n), slots, scattered_start(slots, seed=0), hear=8, compiled=False)
+        for _ in range(2):
+            sim.step()
+        got[n] = sim.per_agent()
+        plans = max(len(a.open().fresh(sim._now[0], before=sim.k0 + sim.k)) for a in sim.agents)
+        assert plans <= 4 + 8
+    assert got[16]["heard"] <= 4 + 8 and got[100]["heard"] <= 4 + 8  # (hearing everyone: 15 and 99)
+    assert got[16]["slots"] == got[100]["slots"] == 4 + distributed.SEP_SLOTS
+
+
+def test_a_lost_neighbour_leaves_the_coupling_in_simulated_time():
+    # vehicle 1's plans are cut for every receiver from 0.4 s on: after the 1 s timeout its
+    # neighbours couple without it; no wall clock is waited on
+    n = 9
+    adj, slots = grid_formation(n)
+    cfg = bench_config(n, mode="distributed")
+    faults = ExchangeFaults(delay=0.05, cut=(Cut(1, 0.4),))
+    sim = SimSwarm(cfg, adj, np.ones(n), slots, scattered_start(slots, seed=0), faults=faults, compiled=False)
+    for _ in range(10):
+        sim.step()
+    nb = [sim.ids[j] for j in np.flatnonzero(adj[0])]
+    for a in sim.agents:
+        if a.me in nb:
+            assert 1 not in a._coupled
+    assert sim.agents[2]._coupled is not None and all(a.ticks == 10 for a in sim.agents)
+    assert sim.agents[1].open().latencies[0] == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("n", [25])
+def test_25_vehicles_form_the_grid_from_scattered_starts_without_a_violation(n):
+    adj, slots = grid_formation(n)
+    cfg = bench_config(n, mode="distributed")
+    sim = SimSwarm(cfg, adj, np.ones(n), slots, scattered_start(slots, seed=1), compiled=False)
+    worst, closest = 0, np.inf
+    for _ in range(90):
+        st = sim.step()
+        worst = max(worst, st.violations)
+        closest = min(closest, st.closest)
+        assert st.failed == 0
+        if st.error < 0.1:
+            break
+    assert sim.error < 0.1, sim.error
+    assert worst == 0 and closest >= cfg.d_min, closest
