@@ -303,7 +303,32 @@ def replay_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def distributed_main(args: argparse.Namespace) -> int:
+    """``--distributed``: per-agent tick time of the vehicle agents (commander/agent/bench.py), or
+    with ``--formation N`` N vehicles flying the grid in process from scattered starts."""
+    from commander.agent import bench as agent_bench
+
+    sizes = [*(args.agents or ()), *(args.sim or ()), *([args.formation] if args.formation else [])]
+    if any(n < 2 for n in sizes) or args.ticks < 3 or args.repeats < 1:
+        print("swarm bench --distributed: want at least 2 agents, 3 ticks and 1 repeat", file=sys.stderr)
+        return 2
+    if args.formation:
+        out = agent_bench.formation(args.formation, args.max_ticks, progress=not args.no_progress)
+        print(json.dumps(out, indent=2))
+        return 0
+    try:
+        out = agent_bench.run(tuple(args.agents), tuple(args.sim), args.ticks, args.sim_ticks, args.repeats,
+                              progress=not args.no_progress)
+    except RuntimeError as exc:
+        print(f"swarm bench --distributed: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(out, indent=2) if args.json else agent_bench.table(out))
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.distributed:
+        return distributed_main(args)
     if args.replay:
         return replay_main(args)
     if args.flight:
@@ -364,6 +389,19 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--response", choices=RESPONSES, default=None,
                    help="also every QP and ipopt row predicting this velocity response (mode e.g. 'central "
                         "+px4'), flying vehicles that answer through it")
+    p.add_argument("--distributed", action="store_true",
+                   help="instead: per-agent tick time of the vehicle agents, as processes over Zenoh "
+                        "(--agents) and in process (--sim); docs/distributed.md")
+    p.add_argument("--agents", type=int, nargs="*", default=[6, 12, 25, 50],
+                   help="with --distributed: agent process counts (default 6 12 25 50)")
+    p.add_argument("--sim", type=int, nargs="*", default=[100, 1000],
+                   help="with --distributed: in-process swarm sizes (default 100 1000)")
+    p.add_argument("--sim-ticks", type=int, default=12,
+                   help="with --distributed: in-process ticks a repeat (default 12)")
+    p.add_argument("--formation", type=int, default=None, metavar="N",
+                   help="with --distributed: instead N vehicles in process flying the grid from scattered "
+                        "starts (time to form, final error, violations)")
+    p.add_argument("--max-ticks", type=int, default=600, help="with --formation: at most this many ticks")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)

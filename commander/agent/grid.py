@@ -35,8 +35,8 @@ def grid_formation(n: int, spacing: float = 3.0, altitude: float = 10.0) -> tupl
 
 def scattered_start(slots: np.ndarray, spread: float = 1.5, gap: float = 2.0, seed: int = 0) -> np.ndarray:
     """(n, 8) poses on the ground (z = 0, yaw 0): points scattered over an area ``spread`` times
-    the formation's footprint, no two closer than ``gap`` (m), assigned to the slots in random
-    order, so that most vehicles cross the swarm to reach theirs."""
+    the formation's footprint, no two closer than ``gap`` (m), each given the slot of the same
+    rank (``rank_assign``: near its own position, as a swarm would share out the slots)."""
     n = slots.shape[0]
     rng = np.random.default_rng(seed)
     lo, hi = slots[:, :2].min(axis=0), slots[:, :2].max(axis=0)
@@ -55,8 +55,26 @@ def scattered_start(slots: np.ndarray, spread: float = 1.5, gap: float = 2.0, se
                 continue
             pts.append(c)
     p = np.zeros((n, 3))
-    p[:, :2] = np.array(pts)[rng.permutation(n)]
+    p[:, :2] = np.array(pts)[rank_assign(np.array(pts), slots[:, :2])]
     return dq.from_position_yaw(p, np.zeros(n))
 
 
-__all__ = ["grid_formation", "scattered_start"]
+def rank_assign(points: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    """The order of ``points`` (n, 2) that gives slot i the point of the same rank: both cut into
+    the same rows by y, each row ordered by x (O(n log n), where an optimal assignment would be
+    O(n^3): 10^9 at 1000 vehicles)."""
+    n = points.shape[0]
+    srow = np.lexsort((slots[:, 0], slots[:, 1]))  # slots in row-major order
+    ys = slots[srow, 1]
+    sizes = np.diff(np.flatnonzero(np.r_[True, np.diff(ys) > 1e-9, True]))  # slots per row
+    by_y = np.argsort(points[:, 1], kind="stable")
+    order = np.empty(n, int)
+    k = 0
+    for size in sizes:
+        row = by_y[k:k + size]
+        order[srow[k:k + size]] = row[np.argsort(points[row, 0], kind="stable")]
+        k += size
+    return order
+
+
+__all__ = ["grid_formation", "rank_assign", "scattered_start"]

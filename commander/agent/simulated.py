@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -252,6 +253,7 @@ class SimSwarm:
         self.xr, self.ur = static_reference(self.targets, cfg.horizon)
         self.x = np.array(start, float)
         self.k = 0
+        self.last_ticks = self.last_cpu = np.zeros(n)
         self.medium.update(dq.translation(self.x))
         for i, a in enumerate(self.agents):  # holds at the start: the first ticks couple to them
             a.announce(self.x[i:i + 1], self.xr[i:i + 1], self.ur[i:i + 1])
@@ -264,12 +266,17 @@ class SimSwarm:
         self.medium.update(dq.translation(self.x))
         u = np.zeros((n, 6))
         solve, whole, failed = np.empty(n), np.empty(n), 0
+        cpu = np.empty(n)
         for i, a in enumerate(self.agents):
+            c0 = time.thread_time()
             res = a.tick(self.x[i:i + 1], self.xr[i:i + 1], self.ur[i:i + 1], self.k * cfg.ts)
+            cpu[i] = time.thread_time() - c0
             u[i] = res.u[0]
             solve[i] = a.solve_times[-1] if a.solve_times else np.nan
             whole[i] = res.solve_time
             failed += not res.ok
+        self.last_ticks = whole  # (s, each agent's AgentMpc.tick this step: wall clock ...)
+        self.last_cpu = cpu  # (... and this thread's CPU time: what a loaded machine does not inflate)
         self.x = dq.step(self.x, u, cfg.ts)
         self.k += 1
         closest, violations = separation(dq.translation(self.x), cfg.d_min or 0.0)
