@@ -313,12 +313,13 @@ def distributed_main(args: argparse.Namespace) -> int:
         print("swarm bench --distributed: want at least 2 agents, 3 ticks and 1 repeat", file=sys.stderr)
         return 2
     if args.formation:
-        out = agent_bench.formation(args.formation, args.max_ticks, progress=not args.no_progress)
+        out = agent_bench.formation(args.formation, args.max_ticks, progress=not args.no_progress,
+                                    compiled=args.compiled)
         print(json.dumps(out, indent=2))
         return 0
     try:
         out = agent_bench.run(tuple(args.agents), tuple(args.sim), args.ticks, args.sim_ticks, args.repeats,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, compiled=args.compiled)
     except RuntimeError as exc:
         print(f"swarm bench --distributed: {exc}", file=sys.stderr)
         return 1
@@ -402,6 +403,9 @@ def add_parser(sub: Any) -> None:
                    help="with --distributed: instead N vehicles in process flying the grid from scattered "
                         "starts (time to form, final error, violations)")
     p.add_argument("--max-ticks", type=int, default=600, help="with --formation: at most this many ticks")
+    p.add_argument("--compiled", action="store_true",
+                   help="with --distributed: the local QP data by compiled kernels (about a minute of "
+                        "compiling per new local structure, then cached)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)

@@ -133,18 +133,18 @@ class _BenchAgent(AgentMpc):
     """AgentMpc on a KeyedExchange opened by the bench process."""
 
     def __init__(self, *args: Any, exchange: KeyedExchange, solvers: dict[LocalKey, LocalSolver],
-                 **kw: Any) -> None:
+                 compiled: bool = False, **kw: Any) -> None:
         super().__init__(*args, **kw)
         self._exchange = exchange  # type: ignore[assignment]
         self._lsolvers = solvers
-        self.compiled_data = True
+        self.compiled_data = compiled
 
     def open(self) -> Any:
         return self._exchange
 
 
 def _agent_process(n: int, i: int, ports: list[int], heard: list[int], links: list[int], ticks: int,
-                   repeats: int, seed: int, ready: Any, go: Any, results: Any) -> None:
+                   repeats: int, seed: int, compiled: bool, ready: Any, go: Any, results: Any) -> None:
     """One agent: its session (listening on its port, connected to ``links``' ports), its vehicle,
     ``repeats`` flights of ``ticks`` from the start."""
     try:
@@ -164,7 +164,8 @@ def _agent_process(n: int, i: int, ports: list[int], heard: list[int], links: li
         xr, ur = static_reference(slots, cfg.horizon)
         xr, ur = xr[i:i + 1], ur[i:i + 1]
         start = ground_start(slots, seed)[i:i + 1]
-        warm = _BenchAgent(cfg, adj, np.ones(n), ids, me, MISSION, exchange=ex, solvers=solvers)
+        warm = _BenchAgent(cfg, adj, np.ones(n), ids, me, MISSION, exchange=ex, solvers=solvers,
+                           compiled=compiled)
         key = warm._structure([ids[j] for j in heard])[0]
         lp = warm.local_problem(key)  # (built and its kernel loaded before the clock starts)
         lp.data.native  # noqa: B018
@@ -173,7 +174,8 @@ def _agent_process(n: int, i: int, ports: list[int], heard: list[int], links: li
         out: dict[str, Any] = {"solve": [], "tick": [], "cpu": [], "native": bool(lp.data.native)}
         phase = _STAGGER * cfg.ts * i / n
         for r in range(repeats):
-            agent = _BenchAgent(cfg, adj, np.ones(n), ids, me, MISSION, exchange=ex, solvers=solvers)
+            agent = _BenchAgent(cfg, adj, np.ones(n), ids, me, MISSION, exchange=ex, solvers=solvers,
+                                compiled=compiled)
             agent._lproblems = dict(warm._lproblems)
             x = start.copy()
             t_rep = epoch + r * (ticks + _GAP) * cfg.ts
@@ -243,9 +245,12 @@ def warm_kernels(n: int, hear: int = HEAR) -> int:
     return len(seen)
 
 
-def run_processes(n: int, ticks: int, repeats: int, seed: int = 0, progress: bool = False) -> dict[str, Any]:
-    """The process mode at n agents: per agent and tick the local solve, the tick and the latency."""
-    warm_kernels(n)
+def run_processes(n: int, ticks: int, repeats: int, seed: int = 0, progress: bool = False,
+                  compiled: bool = False) -> dict[str, Any]:
+    """The process mode at n agents: per agent and tick the local solve, the tick and the latency.
+    ``compiled``: the QP data by the compiled kernels (warm_kernels first)."""
+    if compiled:
+        warm_kernels(n)
     adj, slots = grid_formation(n)
     sets = hearing_sets(adj, slots)
     ctx = mp.get_context("spawn")
@@ -253,8 +258,9 @@ def run_processes(n: int, ticks: int, repeats: int, seed: int = 0, progress: boo
     ports = _free_ports(n)
     # a link serves both ways: i connects to the lower-numbered agents it hears or that hear it
     links = [sorted({j for j in range(i) if j in sets[i] or i in sets[j]}) for i in range(n)]
-    procs = [ctx.Process(target=_agent_process, args=(n, i, ports, [int(j) for j in sets[i]], links[i], ticks,
-                                                      repeats, seed, ready, go[i], results), daemon=True)
+    procs = [ctx.Process(target=_agent_process, daemon=True,
+                         args=(n, i, ports, [int(j) for j in sets[i]], links[i], ticks, repeats, seed,
+                               compiled, ready, go[i], results))
              for i in range(n)]
     t0 = time.time()
     for p in procs:
@@ -297,19 +303,22 @@ def run_processes(n: int, ticks: int, repeats: int, seed: int = 0, progress: boo
                 native=all(o["native"] for o in outs.values()))
 
 
-def run_in_process(n: int, ticks: int, repeats: int, seed: int = 0) -> dict[str, Any]:
+def run_in_process(n: int, ticks: int, repeats: int, seed: int = 0, compiled: bool = False) -> dict[str, Any]:
     """The in-process mode at n agents (simulated exchange, no delay)."""
-    warm_kernels(n)
+    if compiled:
+        warm_kernels(n)
     cfg = bench_config(n)
     adj, slots = grid_formation(n)
     solve: list[list[list[float]]] = [[] for _ in range(n)]
     whole: list[list[list[float]]] = [[] for _ in range(n)]
+    cpu: list[list[list[float]]] = [[] for _ in range(n)]
     sim = None
     for _ in range(repeats):
-        sim = SimSwarm(cfg, adj, np.ones(n), slots, ground_start(slots, seed))
+        sim = SimSwarm(cfg, adj, np.ones(n), slots, ground_start(slots, seed), compiled=compiled)
         for i in range(n):
             solve[i].append([])
             whole[i].append([])
+            cpu[i].append([])
         for k in range(ticks):
             sim.step()
             if k < _WARMUP:
@@ -317,10 +326,11 @@ def run_in_process(n: int, ticks: int, repeats: int, seed: int = 0) -> dict[str,
             for i, a in enumerate(sim.agents):
                 solve[i][-1].append(a.solve_times[-1])
                 whole[i][-1].append(float(sim.last_ticks[i]))
+                cpu[i][-1].append(float(sim.last_cpu[i]))
     assert sim is not None
     natives = [lp.data.native for a in sim.agents for lp in a._lproblems.values()]
     return _row(n, "in process", solve, whole, [], repeats, errors=list(
-        np.linalg.norm(dq.translation(sim.x) - slots, axis=1)), native=all(natives))
+        np.linalg.norm(dq.translation(sim.x) - slots, axis=1)), cpu=cpu, native=all(natives))
 
 
 def _row(n: int, mode: str, solve: list[list[list[float]]], tick: list[list[list[float]]],
@@ -356,14 +366,14 @@ def fit(rows: list[dict[str, Any]], key: str = "solve_median") -> float | None:
 
 
 def run(agents: tuple[int, ...], sim: tuple[int, ...], ticks: int, sim_ticks: int, repeats: int,
-        progress: bool = True) -> dict[str, Any]:
+        progress: bool = True, compiled: bool = False) -> dict[str, Any]:
     rows = []
     for n in agents:
-        rows.append(run_processes(n, ticks, repeats, progress=progress))
+        rows.append(run_processes(n, ticks, repeats, progress=progress, compiled=compiled))
         if progress:
             print(_line(rows[-1]), file=sys.stderr)
     for n in sim:
-        rows.append(run_in_process(n, sim_ticks, repeats))
+        rows.append(run_in_process(n, sim_ticks, repeats, compiled=compiled))
         if progress:
             print(_line(rows[-1]), file=sys.stderr)
     lat = [r for r in rows if r["latency_median"] is not None]
@@ -400,14 +410,16 @@ def table(out: dict[str, Any]) -> str:
 
 
 def formation(n: int, max_ticks: int, seed: int = 1, progress: bool = True, tol: float = 0.1,
-              faults: Any = None) -> dict[str, Any]:
+              faults: Any = None, compiled: bool = False) -> dict[str, Any]:
     """n vehicles in process from scattered starts to the grid: when every vehicle is within
     ``tol`` of its slot (simulated s), the final error, violations and the closest pair."""
-    warm_kernels(n)
+    if compiled:
+        warm_kernels(n)
     cfg = bench_config(n)
     adj, slots = grid_formation(n)
     t0 = time.perf_counter()
-    sim = SimSwarm(cfg, adj, np.ones(n), slots, scattered_start(slots, seed=seed), faults=faults)
+    sim = SimSwarm(cfg, adj, np.ones(n), slots, scattered_start(slots, seed=seed), faults=faults,
+                   compiled=compiled)
     built = time.perf_counter() - t0
     formed, closest, violations, failed, solve = None, math.inf, 0, 0, []
     for k in range(max_ticks):

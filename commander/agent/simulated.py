@@ -179,7 +179,7 @@ class SimAgent(AgentMpc):
 
     def __init__(self, config: MpcConfig, adjacency: np.ndarray, pinned: np.ndarray, ids: Sequence[int],
                  me: int, medium: SimMedium, clock: Callable[[], float],
-                 solvers: dict[LocalKey, LocalSolver], timeout: float = 1.0, compiled: bool = True) -> None:
+                 solvers: dict[LocalKey, LocalSolver], timeout: float = 1.0, compiled: bool = False) -> None:
         super().__init__(config, adjacency, pinned, ids, me, "simulated", timeout=timeout)
         self.medium = medium
         self.clock = clock
@@ -225,7 +225,7 @@ class SimSwarm:
 
     def __init__(self, cfg: MpcConfig, adjacency: np.ndarray, pinned: np.ndarray, targets: np.ndarray,
                  start: np.ndarray, *, hear: int = HEAR, faults: ExchangeFaults | None = None,
-                 ids: Sequence[int] | None = None, timeout: float = 1.0, compiled: bool = True) -> None:
+                 ids: Sequence[int] | None = None, timeout: float = 1.0, compiled: bool = False) -> None:
         """``start`` (n, 8) poses; ``faults``: every agent's receive side (cut windows from the
         first tick); ``compiled``: the agents' QP data by the compiled kernels (LocalData)."""
         from commander.netmpc.bench_tick import static_reference
