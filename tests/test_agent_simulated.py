@@ -123,3 +123,21 @@ def test_25_vehicles_form_the_grid_from_scattered_starts_without_a_violation(n):
             break
     assert sim.error < 0.1, sim.error
     assert worst == 0 and closest >= cfg.d_min, closest
+
+
+def test_the_bench_fits_the_per_agent_cost_and_refuses_bad_sizes(capsys):
+    import argparse
+
+    from commander import bench as swarm_bench
+    from commander.agent import bench as agent_bench
+
+    rows = [{"n": n, "solve_median": 1e-3 * n ** 0.1} for n in (6, 50, 1000)]
+    assert agent_bench.fit(rows) == pytest.approx(0.1)
+    adj, slots = grid_formation(50)
+    sets = agent_bench.hearing_sets(adj, slots, hear=8)
+    assert max(len(s) for s in sets) <= 4 + 8 and all(i not in s for i, s in enumerate(sets))
+    p = argparse.ArgumentParser()
+    swarm_bench.add_parser(p.add_subparsers())
+    args = p.parse_args(["bench", "--distributed", "--agents", "1"])
+    assert swarm_bench.main(args) == 2
+    assert "at least 2 agents" in capsys.readouterr().err

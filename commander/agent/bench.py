@@ -378,6 +378,7 @@ def run(agents: tuple[int, ...], sim: tuple[int, ...], ticks: int, sim_ticks: in
             print(_line(rows[-1]), file=sys.stderr)
     lat = [r for r in rows if r["latency_median"] is not None]
     return {"rows": rows, "solve_exponent": fit(rows), "tick_exponent": fit(rows, "tick_median"),
+            "tick_cpu_exponent": fit(rows, "tick_cpu_median"),
             "solve_exponent_processes": fit([r for r in rows if r["mode"] == "processes"]),
             "latency_median": float(np.median([r["latency_median"] for r in lat])) if lat else None,
             "repeats": repeats}
@@ -387,22 +388,24 @@ def _line(r: dict[str, Any]) -> str:
     per = r["solve_repeat_medians"]
     lat = "-" if r["latency_median"] is None else f"{1e3 * r['latency_median']:.3f}"
     lat90 = "-" if r["latency_p90"] is None else f"{1e3 * r['latency_p90']:.3f}"
+    cpu = f"{1e3 * r['tick_cpu_median']:.3f}" if r.get("tick_cpu_median") is not None else "-"
     return (f"{r['n']:>5} {r['mode']:>10} {r['samples']:>7} {1e3 * r['solve_median']:>9.3f} "
             f"{1e3 * min(per):>6.3f}-{1e3 * max(per):<6.3f} {1e3 * r['solve_p90']:>7.3f} "
             f"{1e3 * r['tick_median']:>8.3f} {1e3 * r['tick_p90']:>7.3f} {lat:>8} {lat90:>7} "
-            f"{r['final_error_max']:>8.3f} {r['load']:>5.1f}")
+            f"{cpu:>8} {r['final_error_max']:>8.3f} {r['load']:>5.1f}")
 
 
 def table(out: dict[str, Any]) -> str:
     lines = [f"{'n':>5} {'mode':>10} {'samples':>7} {'solve ms':>9} {'(repeats)':>13} {'p90':>7} "
-             f"{'tick ms':>8} {'p90':>7} {'lat ms':>8} {'p90':>7} {'err m':>8} {'load':>5}"]
+             f"{'tick ms':>8} {'p90':>7} {'lat ms':>8} {'p90':>7} {'cpu ms':>8} {'err m':>8} {'load':>5}"]
     lines += [_line(r) for r in out["rows"]]
 
     def e(v: float | None) -> str:
         return "?" if v is None else f"{v:.3f}"
 
     lines.append(f"per-agent local solve ~ n^{e(out['solve_exponent'])} (all rows), "
-                 f"n^{e(out['solve_exponent_processes'])} (processes); tick ~ n^{e(out['tick_exponent'])}")
+                 f"n^{e(out['solve_exponent_processes'])} (processes); tick ~ n^{e(out['tick_exponent'])}, "
+                 f"its CPU time ~ n^{e(out.get('tick_cpu_exponent'))}")
     if out["latency_median"] is not None:
         lines.append(f"plan publish-to-receive latency: median {1e3 * out['latency_median']:.3f} ms "
                      "(median of the process rows' medians)")
