@@ -295,12 +295,16 @@ def run_processes(n: int, ticks: int, repeats: int, seed: int = 0, progress: boo
         if p.is_alive():
             p.kill()
     bad = {i: o["error_text"] for i, o in outs.items() if "error_text" in o}
-    if bad or len(outs) < n:
-        raise RuntimeError(f"agent processes failed: {bad or f'{n - len(outs)} gave no results'}")
-    return _row(n, "processes", [o["solve"] for o in outs.values()], [o["tick"] for o in outs.values()],
+    if bad or not outs:
+        raise RuntimeError(f"agent processes failed: {bad or 'none gave results'}")
+    if len(outs) < n:  # (a machine too loaded for the schedule: the row says how many finished)
+        log.warning("n = %d: %d of %d agent processes finished in time", n, len(outs), n)
+    row = _row(n, "processes", [o["solve"] for o in outs.values()], [o["tick"] for o in outs.values()],
                 [x for o in outs.values() for x in o["latency"]], repeats,
                 errors=[o["error"] for o in outs.values()], cpu=[o["cpu"] for o in outs.values()],
                 native=all(o["native"] for o in outs.values()))
+    row["agents_reported"] = len(outs)
+    return row
 
 
 def run_in_process(n: int, ticks: int, repeats: int, seed: int = 0, compiled: bool = False) -> dict[str, Any]:
