@@ -3,7 +3,6 @@ process (each its own session on loopback) give the inputs of the distributed ba
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -11,6 +10,7 @@ import pytest
 from netutil import wait_until
 
 from commander import dq
+from commander.agent.bench import free_tcp_ports
 from commander.agent.local import AgentMpc
 from commander.netmpc import MpcConfig, NetMpc, distributed, qp
 from commander.netmpc.bench_tick import HEXAGON, ground_start, paper_graph, static_reference
@@ -18,18 +18,8 @@ from commander.netmpc.bench_tick import HEXAGON, ground_start, paper_graph, stat
 TS, H = 0.2, 15
 
 
-def _free_tcp_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 def _agents(cfg: MpcConfig, clock: list[float], ids=(1, 2, 3, 4, 5, 6)) -> list[AgentMpc]:
-    ports = _free_tcp_ports(len(ids))
+    ports = free_tcp_ports(len(ids))
     eps = [f"tcp/127.0.0.1:{p}" for p in ports]
     agents = []
     for i, me in enumerate(ids):

@@ -210,7 +210,8 @@ def _sleep_until(t: float) -> None:
         time.sleep(min(left, 0.05))
 
 
-def _free_ports(n: int) -> list[int]:
+def free_tcp_ports(n: int) -> list[int]:
+    """n TCP ports free on loopback now (bound together, so they differ)."""
     socks = [socket.socket() for _ in range(n)]
     for s in socks:
         s.bind(("127.0.0.1", 0))
@@ -255,7 +256,7 @@ def run_processes(n: int, ticks: int, repeats: int, seed: int = 0, progress: boo
     sets = hearing_sets(adj, slots)
     ctx = mp.get_context("spawn")
     ready, go, results = ctx.Queue(), [ctx.Queue() for _ in range(n)], ctx.Queue()
-    ports = _free_ports(n)
+    ports = free_tcp_ports(n)
     # a link serves both ways: i connects to the lower-numbered agents it hears or that hear it
     links = [sorted({j for j in range(i) if j in sets[i] or i in sets[j]}) for i in range(n)]
     procs = [ctx.Process(target=_agent_process, daemon=True,
