@@ -123,6 +123,7 @@ class SimExchange:
     def __init__(self, medium: SimMedium, me: int, timeout: float) -> None:
         self.medium, self.me, self.timeout = medium, me, timeout
         self.k = medium.index[me]
+        self.faults = medium.receive[self.k]  # (PlanExchange's: the fault layer on what it receives)
         self._arrival: dict[tuple[int, int], float | None] = {}  # (sender, tick): delivery time
         self._silent: set[int] = set()
         self.rejected = 0
@@ -142,7 +143,7 @@ class SimExchange:
     def _delivered(self, plan: Plan, now: float) -> bool:
         key = (plan.vehicle, plan.tick)
         if key not in self._arrival:
-            rx = self.medium.receive[self.k]
+            rx = self.faults
             at = plan.sent if rx is None else rx.admit(plan.vehicle, plan.sent)
             self._arrival[key] = at
             if at is not None:
