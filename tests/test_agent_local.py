@@ -138,3 +138,14 @@ def test_aligned_due_is_a_wall_clock_multiple_of_ts():
     assert now <= due < now + TS + 1e-9
     wall = time.time() + (due - time.monotonic())
     assert abs(wall / TS - round(wall / TS)) < 1e-3
+
+
+def test_an_agents_prepare_takes_what_the_solver_process_sends():
+    """The solver process calls prepare(x_ref, u_ref, t) (a phase's structure is chosen by t): an
+    agent's override refusing t failed every prepared tick with "no references prepared"."""
+    import inspect
+
+    from commander.netmpc import NetMpc
+
+    ours, base = inspect.signature(AgentMpc.prepare), inspect.signature(NetMpc.prepare)
+    assert list(ours.parameters) == list(base.parameters)

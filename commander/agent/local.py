@@ -242,7 +242,9 @@ class AgentMpc(NetMpc):
         self._point_functions(1)
         return True
 
-    def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
+    def prepare(self, x_ref: np.ndarray, u_ref: np.ndarray, t: float | None = None) -> bool:
+        """NetMpc.prepare's contract (``t``: the next tick's mission time), with nothing prepared:
+        the local problem depends on the neighbours' plans, which come with the tick."""
         self._prepared, self._next_refs = None, (x_ref, u_ref)
         return False
 
