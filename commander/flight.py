@@ -93,6 +93,7 @@ async def fly(
     rtcm: str | None = None,
     mpc: Any = None,
     aligned: bool = False,
+    report: bool = True,
 ) -> Summary:
     """Connect the swarm and fly; the caller owns the event loop (and the stub, if any).
 
@@ -105,6 +106,8 @@ async def fly(
 
     ``on_runner(runner)`` is called once the runner exists (benchmarks and tests watch it).
     ``console``: operator commands from standard input (commander.console).
+    ``report``: the figures and metrics after landing (commander.report; seconds of plotting, which
+    `swarm report LOG` can also do later).
     ``resume``: adopt the swarm in the air and go on from there (commander.adoption).
     """
 
@@ -117,7 +120,7 @@ async def fly(
                           dashboard=dashboard, wait_for_start=wait_for_start, connect_timeout=connect_timeout,
                           progress=progress, mpc_overrides=mpc_overrides, signing_key=signing_key,
                           on_runner=on_runner, console=console, resume=resume, forward=forward, rtcm=rtcm,
-                          mpc=mpc, aligned=aligned)
+                          mpc=mpc, aligned=aligned, report=report)
 
 
 @contextlib.contextmanager
@@ -147,7 +150,8 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
                dashboard: str | None, wait_for_start: bool, connect_timeout: float | None, progress: bool,
                mpc_overrides: dict[str, Any] | None, signing_key: bytes | None, on_runner: Any,
                console: bool, resume: Resume | None, forward: list[str] | None = None,
-               rtcm: str | None = None, mpc: Any = None, aligned: bool = False) -> Summary:
+               rtcm: str | None = None, mpc: Any = None, aligned: bool = False,
+               report: bool = True) -> Summary:
     tlog = log_dir / "flight.tlog"
     timeout = connect_timeout if connect_timeout is not None else mission.failsafe.connect_timeout
     # adopting, every second counts: the Net-MPC is built while the swarm connects (PX4 holds it)
@@ -216,7 +220,7 @@ async def _fly(mission: Mission, urls: list[str], *, link: str, log_dir: Path, o
 
         # (a flight that ended on the ground has nothing to plot; handed over: the operator wants
         # out, `swarm report` draws it later; off the loop: seconds)
-        if runner.ticks and not runner.handed_over:
+        if report and runner.ticks and not runner.handed_over:
             runner.report_dir = str(await asyncio.to_thread(write_report, runner.flight_log_path,
                                                             log_dir / "report"))
     except Exception as exc:  # the flight is over and logged: a plotting problem must not hide that
@@ -395,6 +399,7 @@ async def demo(
     mpc_overrides: dict[str, Any] | None = None,
     stub_overrides: dict[str, Any] | None = None,
     console: bool = False,
+    report: bool = True,
 ) -> Summary:
     """Start the stub in this process, spawned at the mission's initial positions, and fly."""
     from sim_stub import Stub, StubConfig
@@ -418,7 +423,7 @@ async def demo(
     async with Stub(cfg) as stub:
         return await fly(mission, urls, link=link, log_dir=log_dir, origin=home, truth=stub.truth_poses,
                          dashboard=dashboard, progress=progress, mpc_overrides=mpc_overrides,
-                         console=console)
+                         console=console, report=report)
 
 
 # ---------------------------------------------------------------------------- CLI
@@ -500,7 +505,7 @@ def run_fly(args: argparse.Namespace) -> int:
     return _run(fly(mission, urls, link=args.link, log_dir=new_log_dir(Path(args.log_dir)),
                     dashboard=args.dashboard, wait_for_start=args.dashboard is not None and args.wait,
                     connect_timeout=args.connect_timeout, signing_key=key, console=_console(args),
-                    resume=resume, forward=args.forward, rtcm=args.rtcm))
+                    resume=resume, forward=args.forward, rtcm=args.rtcm, report=args.report))
 
 
 def new_log_dir(root: Path) -> Path:
@@ -537,7 +542,7 @@ def run_demo(args: argparse.Namespace) -> int:
             return 2
     return _run(demo(mission, link=args.link, log_dir=Path(args.log_dir), base_port=args.base_port,
                      speed=args.speed, profile=args.profile, faults=args.faults, dashboard=dashboard,
-                     console=_console(args)))
+                     console=_console(args), report=args.report))
 
 
 def _ground_station(args: argparse.Namespace) -> int:
@@ -596,7 +601,7 @@ def _run_distributed(mission: Mission, args: argparse.Namespace) -> int:
             return 2
     try:
         res = asyncio.run(distributed_demo(mission, Path(args.log_dir), base_port=args.base_port, kill=kill,
-                                           exchange_faults=args.exchange_faults))
+                                           exchange_faults=args.exchange_faults, report=args.report))
     except ValueError as exc:  # (ExchangeFaultError is one)
         print(f"swarm: {exc}", file=sys.stderr)
         return 2
@@ -655,6 +660,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--peer", action="append", metavar="ENDPOINT",
                    help="with --distributed: an agent's Zenoh endpoint (repeat)")
     _console_flags(p)
+    report_flag(p)
     p.set_defaults(func=run_fly)
 
     d = sub.add_parser("demo", help="start the built-in stub and fly a mission against it")
@@ -676,7 +682,14 @@ def add_parser(sub: Any) -> None:
     d.add_argument("--kill", metavar="ID[@S]", default=None,
                    help="with --distributed: SIGKILL vehicle ID's agent S s (default 5) after it formed")
     _console_flags(d)
+    report_flag(d)
     d.set_defaults(func=run_demo)
+
+
+def report_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--report", action=argparse.BooleanOptionalAction, default=True,
+                   help="write the figures and metrics into LOG_DIR/report after landing (default); "
+                        "--no-report skips the seconds of plotting (`swarm report` draws them later)")
 
 
 def _console_flags(p: argparse.ArgumentParser) -> None:

@@ -113,9 +113,11 @@ async def fly_stub(
 ) -> tuple[Summary, Watch, Any]:
     """Fly ``mission`` against a stub in this process; returns (summary, watch, stub).
     ``hook(runner)`` runs as soon as the runner exists, before it starts. ``stream``: every
-    vehicle on one link, "serial" (a pseudo-terminal at ``baud``, in log_dir) or "tcp"."""
+    vehicle on one link, "serial" (a pseudo-terminal at ``baud``, in log_dir) or "tcp". No report
+    is drawn unless ``report=True`` is passed on to ``fly`` (seconds of plotting per flight)."""
     from sim_stub import Stub, StubConfig
 
+    fly_kw.setdefault("report", False)
     base = free_port_block(mission.n)
     home = mission.origin or DEFAULT_HOME
     if spawn is None:

@@ -86,7 +86,8 @@ def test_a_killed_commanders_swarm_holds_and_is_adopted(tmp_path):
         gcs = sim.gcs
         with open(tmp_path / "first.out", "w") as out:
             first = subprocess.Popen(cli("fly", str(HEXAGON), *sim.urls, "--log-dir", str(logs),
-                                         "--no-console"), cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+                                         "--no-console", "--no-report"),
+                                     cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
         try:
             killed_log = wait_log_event(logs, "phase hold", 150.0)
             time.sleep(5.0)
@@ -124,7 +125,8 @@ def test_a_killed_commanders_swarm_holds_and_is_adopted(tmp_path):
         t_start, wall_start = time.monotonic(), time.time()
         with open(tmp_path / "adopt.out", "w") as out:
             adopt = subprocess.Popen(cli("fly", str(HEXAGON), *sim.urls, "--log-dir", str(logs), "--adopt",
-                                         "--no-console"), cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+                                         "--no-console", "--no-report"),
+                                     cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
         try:
             t_back = gcs.wait(gcs.all(6, lambda v: v.mode == "OFFBOARD"), 15.0, "every vehicle in OFFBOARD")
             code = adopt.wait(150)

@@ -36,12 +36,12 @@ def free_tcp_base(n: int) -> int:
 def central(tmp_path_factory):
     mission = load_mission(HEXAGON)
     out = tmp_path_factory.mktemp("central")
-    return asyncio.run(central_demo(mission, out, base_port=free_port_block(6)))
+    return asyncio.run(central_demo(mission, out, base_port=free_port_block(6), report=False))
 
 
 def test_six_agent_processes_fly_the_hexagon_like_the_central_commander(central, tmp_path):
     mission = load_mission(HEXAGON)
-    res = asyncio.run(distributed_demo(mission, tmp_path, base_port=free_port_block(6),
+    res = asyncio.run(distributed_demo(mission, tmp_path, base_port=free_port_block(6), report=False,
                                        zenoh_port=free_tcp_base(6)))
     assert central["state"] == "done" and central["t_formed"] is not None
     assert all(code == 0 for code in res["exit_codes"].values()), res["exit_codes"]
@@ -69,7 +69,7 @@ def test_six_agent_processes_fly_the_hexagon_like_the_central_commander(central,
 
 def test_an_agent_killed_mid_flight_leaves_the_others_in_formation(central, tmp_path):
     mission = load_mission(HEXAGON)
-    res = asyncio.run(distributed_demo(mission, tmp_path, base_port=free_port_block(6),
+    res = asyncio.run(distributed_demo(mission, tmp_path, base_port=free_port_block(6), report=False,
                                        zenoh_port=free_tcp_base(6), kill=(3, 4.0)))
     assert res["t_kill"] is not None, "the swarm never formed, so nothing was killed"
     assert res["exit_codes"][3] == -9
@@ -95,8 +95,10 @@ def test_a_moving_formation_with_a_lossy_late_exchange_within_3x_of_the_central(
     (`swarm report`'s RMS after settling, against the ground truth) and the fault layer on every
     agent's receive path (50 ms, 5 %), counted in each agent's numbers."""
     mission = load_mission(CIRCLE)
-    central = asyncio.run(central_demo(mission, tmp_path / "central", base_port=free_port_block(6)))
+    central = asyncio.run(central_demo(mission, tmp_path / "central", base_port=free_port_block(6),
+                                       report=False))
     res = asyncio.run(distributed_demo(mission, tmp_path / "distributed", base_port=free_port_block(6),
+                                       report=False,
                                        zenoh_port=free_tcp_base(6), exchange_faults=str(FAULTS)))
     assert central["state"] == "done" and central["metric"] == "rms_after_settling"
     assert all(code == 0 for code in res["exit_codes"].values()), res["exit_codes"]

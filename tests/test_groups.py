@@ -284,7 +284,7 @@ async def test_demo_flies_two_groups_and_keeps_d_min_between_every_pair(tmp_path
 
     m = load_mission(TWO)
     t0 = time.monotonic()
-    summary = await demo(m, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
+    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
     took = time.monotonic() - t0
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)

@@ -165,7 +165,8 @@ async def test_a_stopped_commander_keeps_the_crossing_swarm_apart(tmp_path) -> N
     stalls, closest = [], np.inf
     async with Stub(cfg) as stub:
         proc = await asyncio.create_subprocess_exec(
-            *cli("fly", str(CROSSING), *urls, "--log-dir", str(tmp_path / "logs"), "--no-console"),
+            *cli("fly", str(CROSSING), *urls, "--log-dir", str(tmp_path / "logs"), "--no-console",
+                 "--no-report"),
             cwd=ROOT, stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL)
         try:
             last, t_last = None, time.monotonic()

@@ -43,7 +43,8 @@ def _mission(tmp_path: Path, **failsafe) -> Path:
 def _fly(sim: Sim, mission: Path, tmp_path: Path, *extra: str, out: str = "fly.out") -> subprocess.Popen:
     log = open(tmp_path / out, "w")  # noqa: SIM115 - the process writes it; closed by the test's end
     return subprocess.Popen(cli("fly", str(mission), *sim.urls, "--log-dir", str(tmp_path / "logs"),
-                                "--no-console", *extra), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+                                "--no-console", "--no-report", *extra),
+                            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
 
 def _up(v) -> bool:

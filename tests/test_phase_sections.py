@@ -227,7 +227,7 @@ async def test_demo_changes_graph_and_limits_between_phases_without_a_deadline_m
     from commander.flightlog import read_flight_log
 
     m = load_mission(MISSIONS_DIR / f"{NAME}.yaml")
-    summary = await demo(m, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
+    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
     assert summary.state == "done", summary.reason
     assert summary.deadline_misses == 0
     flight = read_flight_log(summary.flight_log)

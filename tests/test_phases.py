@@ -300,7 +300,7 @@ async def test_demo_flies_every_phase_and_keeps_d_min_through_the_transitions(na
     from commander.flightlog import read_flight_log
 
     m = load_mission(MISSIONS_DIR / f"{name}.yaml")
-    summary = await demo(m, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
+    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
     started = [e["detail"] for e in flight.events if e["event"] == "phase"]

@@ -47,8 +47,8 @@ def _fly(mission: Path, base: int, log_dir: Path, env: dict) -> tuple[int, str, 
     try:
         urls = [a for i in range(4) for a in ("--connect", f"udpin://127.0.0.1:{base + i}")]
         fly = subprocess.run([sys.executable, "-m", "commander.cli", "fly", str(mission), *urls,
-                              "--log-dir", str(log_dir)], cwd=ROOT, env=env, capture_output=True, text=True,
-                             timeout=600)
+                              "--log-dir", str(log_dir), "--no-report"], cwd=ROOT, env=env,
+                             capture_output=True, text=True, timeout=600)
     finally:
         sim.terminate()
         sim.wait(10)

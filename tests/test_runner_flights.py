@@ -107,7 +107,7 @@ async def test_vehicle_death_others_complete(tmp_path):
 async def test_refusal_to_arm_aborts_cleanly(tmp_path):
     mission = load_mission(QUICK)
     summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
-                         faults={"vehicles": {3: {"refuse_arm": True}}})
+                         report=False, faults={"vehicles": {3: {"refuse_arm": True}}})
     assert summary.state == "aborted"
     assert "vehicle 3" in summary.reason
     assert summary.ticks == 0
@@ -117,7 +117,8 @@ async def test_solver_that_cannot_meet_its_deadline_never_flies_the_mission(tmp_
     """Every tick misses (a 0.1 ms deadline): the swarm hovers in OFFBOARD on holds, the first
     phase never starts, and after failsafe.ready_timeout the flight aborts and lands."""
     mission = quick(failsafe={"deadline": 0.0005, "ready_timeout": 3.0})
-    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False)
+    summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
+                         report=False)
     assert summary.state == "aborted"
     assert "not ready" in summary.reason and "deadline" in summary.reason, summary.reason
     assert summary.deadline_misses == 0  # the warm-up's misses are not the mission's
@@ -126,6 +127,7 @@ async def test_solver_that_cannot_meet_its_deadline_never_flies_the_mission(tmp_
     # every tick commanded a hold (zero velocity), never a stale input
     assert all(np.allclose(np.nan_to_num(np.array(t["u"], float)), 0.0) for t in flight.ticks)
     assert any("landed and disarmed" in e["detail"] for e in flight.events)
+    assert not (tmp_path / "report").exists()  # report=False: no figures drawn after landing
 
 
 def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
@@ -134,7 +136,7 @@ def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
     base = free_port_block(4)
     proc = subprocess.Popen(
         [sys.executable, "-m", "commander.cli", "demo", str(QUICK), "--no-dashboard", "--console",
-         "--base-port", str(base), "--log-dir", str(tmp_path)],
+         "--base-port", str(base), "--log-dir", str(tmp_path), "--no-report"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )
     seen = []
@@ -166,7 +168,7 @@ def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
 
 async def test_same_mission_over_the_mavsdk_link(tmp_path):
     mission = load_mission(QUICK)
-    summary = await demo(mission, link="mavsdk", log_dir=tmp_path, base_port=free_port_block(4),
+    summary = await demo(mission, report=False, link="mavsdk", log_dir=tmp_path, base_port=free_port_block(4),
                          progress=False)
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
@@ -204,7 +206,7 @@ async def test_pilot_taking_a_vehicle_out_of_offboard(tmp_path):
     mission = quick(flight={"phases": [{"name": "form", "duration": 14.0}]})
     try:
         summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
-                             stub_overrides={"gcs_port": gcs_port})
+                             report=False, stub_overrides={"gcs_port": gcs_port})
     finally:
         sent = task.done() and task.result()
         task.cancel()
@@ -223,7 +225,7 @@ async def test_px4_take_off_over_the_mavsdk_link(tmp_path):
     """The px4 stub profile stops its take-off near, not at, the altitude asked, and its vertical
     estimate drifted on the ground: the MAVSDK backend counts the take-off by PX4's rules too."""
     mission = quick(flight={"phases": [{"name": "form", "duration": 3.0}]})
-    summary = await demo(mission, link="mavsdk", profile="px4", log_dir=tmp_path,
+    summary = await demo(mission, report=False, link="mavsdk", profile="px4", log_dir=tmp_path,
                          base_port=free_port_block(4), progress=False)
     assert summary.state == "done" and summary.reason == "mission complete", summary.reason
     flight = read_flight_log(summary.flight_log)

@@ -152,12 +152,12 @@ def run_agent(args: argparse.Namespace) -> int:
     print(f"swarm agent: vehicle {me} of {mission.name} on {url}, plans on swarm/{mission.name}/plan/*, "
           f"logs in {log_dir}", file=sys.stderr, flush=True)
     return flight._run(_fly(view, url, log_dir, origin, args.progress, mpc, (main_listen, main_connect),
-                            args.zenoh, args.wait_start))
+                            args.zenoh, args.wait_start, args.report))
 
 
 async def _fly(view: Mission, url: str, log_dir: Path, origin: Any, progress: bool, mpc: Any,
                endpoints: tuple[list[str], list[str]], zenoh_file: str | None,
-               wait_start: bool = False) -> Any:
+               wait_start: bool = False, report: bool = True) -> Any:
     """`swarm fly`'s flight of the one vehicle, its state beacon and the ground station's
     commands beside it, its tick records and status to the station (commander.agent.beacon,
     commander.agent.ground, commander.agent.diagnostics)."""
@@ -191,7 +191,8 @@ async def _fly(view: Mission, url: str, log_dir: Path, origin: Any, progress: bo
 
     try:
         return await flight.fly(view, [url], log_dir=log_dir, origin=origin, progress=progress, mpc=mpc,
-                                aligned=True, console=False, on_runner=start, wait_for_start=wait_start)
+                                aligned=True, console=False, on_runner=start, wait_for_start=wait_start,
+                                report=report)
     finally:
         for t in tasks:
             t.cancel()
@@ -230,4 +231,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--log-dir", default="logs")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False,
                    help="one status line per second on stderr")
+    from commander.flight import report_flag
+
+    report_flag(p)
     p.set_defaults(func=run_agent)

@@ -157,7 +157,7 @@ def slots_world(mission: Mission) -> np.ndarray:
 async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 14540,
                            zenoh_port: int = DEFAULT_PORT, kill: tuple[int, float] | None = None,
                            timeout: float = 600.0, seed: int | None = None,
-                           exchange_faults: str | None = None) -> dict[str, Any]:
+                           exchange_faults: str | None = None, report: bool = True) -> dict[str, Any]:
     """Fly ``mission`` with one agent process per vehicle against the stub; returns the metrics
     (TruthRecord.metrics), the agents' exit codes and their agent.json numbers."""
     from sim_stub import Stub
@@ -191,6 +191,7 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
                     "--connect", f"udpin://127.0.0.1:{base_port + i}", "--origin", f"{lat},{lon},{alt}",
                     "--zenoh-port", str(zenoh_port), "--log-dir", str(log_dir / f"agent-{v}"), "--wait-start",
                     *([] if exchange_faults is None else ["--exchange-faults", str(exchange_faults)]),
+                    *([] if report else ["--no-report"]),
                     stdout=out, stderr=out, start_new_session=True)
                 out.close()
             print(f"swarm demo: {len(procs)} agents (pids {[p.pid for p in procs.values()]}) and the stub on "
@@ -253,7 +254,7 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
 
 
 async def central_demo(mission: Mission, log_dir: Path, *, base_port: int = 14540,
-                       seed: int | None = None) -> dict[str, Any]:
+                       seed: int | None = None, report: bool = True) -> dict[str, Any]:
     """The same flight with one Net-MPC for the swarm (`swarm demo`'s commander), the same stub
     and the same ground-truth numbers: the distributed flight's yardstick."""
     from commander import flight
@@ -266,7 +267,7 @@ async def central_demo(mission: Mission, log_dir: Path, *, base_port: int = 1454
         watch = asyncio.create_task(_watch(stub, rec, time.monotonic(), stop))
         try:
             summary = await flight.fly(mission, urls, log_dir=log_dir, origin=cfg.home,
-                                       truth=stub.truth_poses, progress=False)
+                                       truth=stub.truth_poses, progress=False, report=report)
         finally:
             stop.set()
             await watch
