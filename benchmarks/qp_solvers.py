@@ -581,7 +581,12 @@ def main() -> int:
                 "bench6": lambda: extract_bench(out, 6, 40, "bench6"),
                 "cross6": lambda: extract_bench(out, 6, 40, "cross6", crossing=True),
                 "bench50": lambda: extract_bench(out, 50, 25, "bench50"),
-                "bench100": lambda: extract_bench(out, 100, 12, "bench100")}
+                "bench100": lambda: extract_bench(out, 100, 12, "bench100"),
+                # scrambles above DENSE_MAX: the crossing start, the first ticks (every path
+                # crosses the others', inputs saturated over the horizon)
+                "cross25": lambda: extract_bench(out, 25, 12, "cross25", crossing=True),
+                "cross50": lambda: extract_bench(out, 50, 10, "cross50", crossing=True),
+                "cross100": lambda: extract_bench(out, 100, 8, "cross100", crossing=True)}
         for name, job in jobs.items():
             if args.only is None or name in args.only:
                 job()

@@ -173,3 +173,41 @@ def test_dense_result_matches_pdas_where_pdas_settles():
         r = dense.solve(k, g, lo, hi, a, b, rho)
         check(k, g, lo, hi, a, b, rho, kind, r)
         assert np.abs(r.u - u).max() <= 1e-5 * max(1.0, np.abs(u).max())
+
+
+def _whole_mu(rows: pdas.Rows, working: pdas.Rows, mu: np.ndarray) -> np.ndarray:
+    """pdas' multipliers of its working rows placed on the QP's whole rows (matched by vehicle,
+    tag and bound), 0 on the rows it never held."""
+    key = {(int(i), int(t), float(b)): j for j, (i, t, b) in enumerate(zip(rows.ia, rows.tag, rows.b))}
+    out = np.zeros(len(rows))
+    for (i, t, b), m in zip(zip(working.ia, working.tag, working.b), mu):
+        j = key.get((int(i), int(t), float(b)))
+        if j is not None:
+            out[j] = m
+    return out
+
+
+@pytest.mark.xfail(strict=True, reason="above condensed.DENSE_MAX a scramble tick is pdas' capped "
+                   "iterate (docs/performance.md, known limits of the fast path)")
+def test_first_crossing_tick_at_25_vehicles_solved_to_tolerance(monkeypatch):
+    # the first tick of 25 vehicles from the crossing start (the QP is feasible with every row
+    # hard: its optimum violates no separation row), the safety filter off: the default path's
+    # solution must be a KKT point at the stated tolerance with no separation row violated
+    got: list = []
+    init = condensed.CondensedBackend.__init__
+
+    def observed(backend, *a, **kw):
+        init(backend, *a, **kw)
+        backend.observer = lambda qp, res, t: got.append((qp, _arrays(qp), res))
+
+    monkeypatch.setattr(condensed.CondensedBackend, "__init__", observed)
+    loop = ClosedLoop(25, warmup=0, barrier_rate=0.0)
+    loop.x = crossing_start(loop.targets)
+    loop.step()
+    qp, (k, g, lo, hi, a, b, rho, kind), res = got[0]
+    assert (kind == _SEP).sum() > 1000
+    sep = kind == _SEP
+    assert (a[sep] @ res.u.ravel() - b[sep]).max(initial=0.0) <= ROW_TOL  # no separation row violated
+    assert res.converged
+    out = kkt(k, g, lo, hi, a, b, rho, res.u.ravel(), _whole_mu(qp.rows, res.rows, res.mu), res.lam.ravel())
+    assert out["stat"] <= 1e-5 and out["comp"] <= 1e-5 and out["box"] <= 1e-9, out
