@@ -294,7 +294,8 @@ class KroneckerSystem:
         if t:
             c = cols if m is None else cols * m
             z_c = prec(c)  # M^-1 C^T, (n, nb, t)
-            g = np.einsum("ijr,ijs->rs", c, z_c)
+            c2 = c.reshape(-1, t)  # (a BLAS product: einsum's loop took seconds at ~1600 rows)
+            g = c2.T @ z_c.reshape(-1, t)
             ev, vec = np.linalg.eigh(0.5 * (g + g.T))
             keep = ev > 1e-12 * max(float(ev[-1]), 1e-300)
             g_pinv = (vec[:, keep] / ev[keep]) @ vec[:, keep].T
@@ -307,7 +308,7 @@ class KroneckerSystem:
 
         def project(res):  # the rows' part of res in the M^-1 metric, taken out: M^-1 res then
             z = prec(res)
-            lam = g_pinv @ np.einsum("ijr,ij->r", c, z[..., 0])
+            lam = g_pinv @ (z.reshape(1, -1) @ c2)[0]
             res -= c @ lam[:, None]
             z -= z_c @ lam[:, None]
             mu[:] += lam
