@@ -5,7 +5,8 @@
 
 ``extract`` replays the real-PX4 hexagon flight (every tick, the mission beside the log) and
 flies `swarm bench`'s closed loops (the climb from perturbed ground starts at n = 6, 50, 100,
-and at n = 6 a crossing start, each vehicle on the ground under the opposite slot), and keeps
+and a crossing start, each vehicle on the ground under the opposite slot, at n = 6 and, as
+``cross25`` / ``cross50`` / ``cross100``, above condensed.DENSE_MAX), and keeps
 every tick's condensed QP as the default backend posed it (CondensedBackend.observer): the
 sensitivities S and the graph (K is rebuilt from them exactly), g, the boxes, every row the boxes
 let pass its bound, the warm start, and what pdas did in the flight's process (time, iterations,
