@@ -5,7 +5,8 @@
 
 ``extract`` replays the real-PX4 hexagon flight (every tick, the mission beside the log) and
 flies `swarm bench`'s closed loops (the climb from perturbed ground starts at n = 6, 50, 100,
-and at n = 6 a crossing start, each vehicle on the ground under the opposite slot), and keeps
+and a crossing start, each vehicle on the ground under the opposite slot, at n = 6 and, as
+``cross25`` / ``cross50`` / ``cross100``, above condensed.DENSE_MAX), and keeps
 every tick's condensed QP as the default backend posed it (CondensedBackend.observer): the
 sensitivities S and the graph (K is rebuilt from them exactly), g, the boxes, every row the boxes
 let pass its bound, the warm start, and what pdas did in the flight's process (time, iterations,
@@ -581,7 +582,12 @@ def main() -> int:
                 "bench6": lambda: extract_bench(out, 6, 40, "bench6"),
                 "cross6": lambda: extract_bench(out, 6, 40, "cross6", crossing=True),
                 "bench50": lambda: extract_bench(out, 50, 25, "bench50"),
-                "bench100": lambda: extract_bench(out, 100, 12, "bench100")}
+                "bench100": lambda: extract_bench(out, 100, 12, "bench100"),
+                # scrambles above DENSE_MAX: the crossing start, the first ticks (every path
+                # crosses the others', inputs saturated over the horizon)
+                "cross25": lambda: extract_bench(out, 25, 12, "cross25", crossing=True),
+                "cross50": lambda: extract_bench(out, 50, 10, "cross50", crossing=True),
+                "cross100": lambda: extract_bench(out, 100, 8, "cross100", crossing=True)}
         for name, job in jobs.items():
             if args.only is None or name in args.only:
                 job()
