@@ -9,13 +9,14 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from commander import transition
-from commander.mission import Flight, Limits, _Ctx, _formation, _travel
+from commander.mission import Flight, Limits, _formation, _travel
 from commander.reference import Formation, Trajectory
+from commander.yaml_fields import Fields
 
 PHASE_GROUP_KEYS = ("formation", "transition")
 
 
-def check_names(ctx: _Ctx, raw_flight: Any, names: Sequence[str], grouped: bool) -> None:
+def check_names(ctx: Fields, raw_flight: Any, names: Sequence[str], grouped: bool) -> None:
     """Every phase's `groups` names known groups (and only with groups)."""
     phases = raw_flight.get("phases", []) if isinstance(raw_flight, Mapping) else []
     for k, ph in enumerate(phases):
@@ -32,7 +33,7 @@ def check_names(ctx: _Ctx, raw_flight: Any, names: Sequence[str], grouped: bool)
                 raise ctx.fail(f"{p}.{name}", f"unknown group {name!r} (groups: {', '.join(names)})")
 
 
-def schedule(ctx: _Ctx, raw_flight: Any, flight: Flight, gname: str, gids: tuple[int, ...],
+def schedule(ctx: Fields, raw_flight: Any, flight: Flight, gname: str, gids: tuple[int, ...],
              first: Formation, trajectory: Trajectory, limits: Limits) -> Formation:
     """Group ``gname``'s formation: ``first``, or the schedule of its phases' changes, every blend
     over within its phase."""

@@ -17,7 +17,6 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-import yaml
 
 from commander import dq, formations, route_yaw, transition
 from commander.attitude_mode import SETPOINT_MODES, AttitudeMode
@@ -36,6 +35,14 @@ from commander.reference import (
     Trajectory,
 )
 from commander.route import DEFAULT_ACCELERATION, Route
+from commander.yaml_fields import (
+    Fields,
+    MissionError,
+    join_path,
+    read_yaml,
+    type_name,
+    vehicle_id,
+)
 from sim_stub.config import PROFILES
 
 MISSIONS_DIR = Path(__file__).resolve().parents[1] / "missions"
@@ -53,121 +60,6 @@ FAILSAFE_EVENTS = {
 }
 # Controller fields that come from the `limits` section instead (one place for each value).
 _LIMIT_FIELDS = ("v_max", "yaw_rate_max", "tilt_rate_max", "d_max", "d_min", "z_min", "geofence")
-
-
-class MissionError(Exception):
-    """A mission file problem: ``<file>: <field>: <problem>``."""
-
-
-# ------------------------------------------------------------------ validation kit
-_MISSING = object()
-
-
-class _Ctx:
-    """Reads typed fields from nested mappings, raising MissionError with file + field path."""
-
-    def __init__(self, source: str) -> None:
-        self.source = source
-
-    def fail(self, path: str, problem: str) -> MissionError:
-        return MissionError(f"{self.source}: {path or '<top>'}: {problem}")
-
-    def section(self, data: Any, path: str, keys: Sequence[str], required: Sequence[str] = ()) -> dict:
-        if data is None:
-            data = {}
-        if not isinstance(data, Mapping):
-            raise self.fail(path, f"must be a mapping, got {_tname(data)}")
-        for k in data:
-            if not isinstance(k, str) or k not in keys:
-                known = ", ".join(keys)
-                raise self.fail(_join(path, str(k)), f"unknown key (known keys: {known})")
-        for k in required:
-            if k not in data:
-                raise self.fail(_join(path, k), "missing required field")
-        return dict(data)
-
-    def number(self, d: Mapping, key: str, path: str, default: Any = _MISSING, *, gt: float | None = None,
-               ge: float | None = None, allow_none: bool = False) -> Any:
-        p = _join(path, key)
-        if key not in d:
-            if default is _MISSING:
-                raise self.fail(p, "missing required field")
-            return default
-        v = d[key]
-        if v is None and allow_none:
-            return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self.fail(p, f"must be a number, got {_tname(v)} {v!r}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise self.fail(p, f"must be finite, got {v}")
-        if gt is not None and not v > gt:
-            raise self.fail(p, f"must be > {gt:g}, got {v:g}")
-        if ge is not None and not v >= ge:
-            raise self.fail(p, f"must be >= {ge:g}, got {v:g}")
-        return v
-
-    def integer(self, d: Mapping, key: str, path: str, default: Any = _MISSING, *,
-                ge: int | None = None) -> Any:
-        p = _join(path, key)
-        if key not in d:
-            if default is _MISSING:
-                raise self.fail(p, "missing required field")
-            return default
-        v = d[key]
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise self.fail(p, f"must be an integer, got {_tname(v)} {v!r}")
-        if ge is not None and v < ge:
-            raise self.fail(p, f"must be >= {ge}, got {v}")
-        return v
-
-    def string(self, d: Mapping, key: str, path: str, default: Any = _MISSING,
-               choices: Sequence[str] | None = None) -> Any:
-        p = _join(path, key)
-        if key not in d:
-            if default is _MISSING:
-                raise self.fail(p, "missing required field")
-            return default
-        v = d[key]
-        if v is None and default is None:
-            return None
-        if not isinstance(v, str):
-            raise self.fail(p, f"must be a string, got {_tname(v)} {v!r}")
-        if choices is not None and v not in choices:
-            raise self.fail(p, f"must be one of {', '.join(choices)}, got {v!r}")
-        return v
-
-    def boolean(self, d: Mapping, key: str, path: str, default: bool) -> bool:
-        v = d.get(key, default)
-        if not isinstance(v, bool):
-            raise self.fail(_join(path, key), f"must be true or false, got {_tname(v)} {v!r}")
-        return v
-
-    def vector(self, v: Any, path: str, size: int | None = 3) -> tuple[float, ...]:
-        if isinstance(v, (str, bytes, Mapping)) or not isinstance(v, Sequence):
-            raise self.fail(path, f"must be a list of {size or 'some'} numbers, got {_tname(v)}")
-        if size is not None and len(v) != size:
-            raise self.fail(path, f"must have {size} numbers, got {len(v)}")
-        out = []
-        for k, a in enumerate(v):
-            if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a):
-                raise self.fail(f"{path}[{k}]", f"must be a finite number, got {_tname(a)} {a!r}")
-            out.append(float(a))
-        return tuple(out)
-
-    def listof(self, v: Any, path: str) -> list:
-        if isinstance(v, (str, bytes, Mapping)) or not isinstance(v, Sequence):
-            raise self.fail(path, f"must be a list, got {_tname(v)}")
-        return list(v)
-
-
-def _join(path: str, key: str) -> str:
-    return f"{path}.{key}" if path else key
-
-
-def _tname(v: Any) -> str:
-    return {dict: "mapping", list: "list", str: "string", type(None): "null", bool: "boolean",
-            int: "integer", float: "number"}.get(type(v), type(v).__name__)
 
 
 # ----------------------------------------------------------------------- the model
@@ -426,33 +318,6 @@ class Mission:
 
 
 # ------------------------------------------------------------------------ parsing
-class _DuplicateKey(yaml.YAMLError):
-    def __init__(self, key: Any, mark: Any) -> None:
-        super().__init__(f"duplicate key {key!r}")
-        self.problem = f"duplicate key {key!r}"
-        self.problem_mark = mark
-
-
-class _StrictLoader(yaml.SafeLoader):
-    """SafeLoader that rejects duplicate mapping keys (PyYAML silently keeps the last one)."""
-
-    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
-        seen: set = set()
-        for key_node, _ in node.value:
-            key = self.construct_object(key_node, deep=True)
-            try:
-                dup = key in seen
-            except TypeError:
-                dup = False
-            if dup:
-                raise _DuplicateKey(key, key_node.start_mark)
-            try:
-                seen.add(key)
-            except TypeError:
-                pass
-        return super().construct_mapping(node, deep=deep)
-
-
 _TOP = ("name", "description", "origin", "vehicles", "graph", "formation", "trajectory", "controller",
         "limits", "flight", "failsafe", "simulation", "metrics", "link", "vehicle_response", "estimator",
         "groups", "exchange_faults")
@@ -468,13 +333,13 @@ def load_mission(path: str | Path, response: str | Path | None = None, setpoints
     p = Path(path)
     if not p.exists() and p.suffix == "" and (MISSIONS_DIR / f"{p.name}.yaml").exists():
         p = MISSIONS_DIR / f"{p.name}.yaml"
-    data = _read_yaml(p, _scenario_names)
+    data = read_yaml(p, _scenario_names)
     if setpoints is not None and isinstance(data, dict):
         link = data.get("link")
         data = {**data, "link": {**(link if isinstance(link, dict) else {}), "setpoints": setpoints}}
     if response is None:
         return parse_mission(data, str(p))
-    extra = _read_yaml(Path(response))
+    extra = read_yaml(Path(response))
     if not isinstance(extra, dict) or "vehicle_response" not in extra or set(extra) - {"vehicle_response",
                                                                                          "estimator"}:
         keys = sorted(extra) if isinstance(extra, dict) else type(extra).__name__
@@ -490,26 +355,9 @@ def _scenario_names() -> str:
     return ", or one of: " + ", ".join(sorted(f.stem for f in MISSIONS_DIR.glob("*.yaml")))
 
 
-def _read_yaml(p: Path, names: Callable[[], str] = lambda: "") -> Any:
-    source = str(p)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MissionError(f"{source}: file not found (a path{names()})") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise MissionError(f"{source}: cannot read: {e}") from None
-    try:
-        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 (a SafeLoader subclass)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise MissionError(f"{source}: <yaml>: {where}invalid YAML ({problem})") from None
-
-
 def parse_mission(data: Any, source: str = "<mission>") -> Mission:
     """Validate a mission already parsed from YAML (a mapping)."""
-    ctx = _Ctx(source)
+    ctx = Fields(source)
     try:
         return _parse(ctx, data)
     except MissionError:
@@ -518,7 +366,7 @@ def parse_mission(data: Any, source: str = "<mission>") -> Mission:
         raise MissionError(f"{source}: <mission>: invalid mission ({type(e).__name__}: {e})") from e
 
 
-def _parse(ctx: _Ctx, data: Any) -> Mission:
+def _parse(ctx: Fields, data: Any) -> Mission:
     if data is None:
         raise ctx.fail("", "the file is empty")
     grouped = isinstance(data, Mapping) and "groups" in data
@@ -613,7 +461,7 @@ def _parse(ctx: _Ctx, data: Any) -> Mission:
 _ATTITUDE_KEYS = tuple(f.name for f in dataclasses.fields(AttitudeMode))
 
 
-def _attitude(ctx: _Ctx, link: Mapping, link_out: Mapping, top: Mapping) -> AttitudeMode | None:
+def _attitude(ctx: Fields, link: Mapping, link_out: Mapping, top: Mapping) -> AttitudeMode | None:
     """`link.attitude` (docs/missions.md) when `link.setpoints` is attitude, else None."""
     path = "link.attitude"
     if link_out["setpoints"] != "attitude":
@@ -635,7 +483,7 @@ def _attitude(ctx: _Ctx, link: Mapping, link_out: Mapping, top: Mapping) -> Atti
         raise ctx.fail(path, str(e)) from None
 
 
-def _vehicles(ctx: _Ctx, v: Any) -> tuple[VehicleSpec, ...]:
+def _vehicles(ctx: Fields, v: Any) -> tuple[VehicleSpec, ...]:
     items = ctx.listof(v, "vehicles")
     if not items:
         raise ctx.fail("vehicles", "needs at least one vehicle")
@@ -657,7 +505,7 @@ def _vehicles(ctx: _Ctx, v: Any) -> tuple[VehicleSpec, ...]:
     return tuple(out)
 
 
-def _connection(ctx: _Ctx, d: Mapping, path: str) -> str | None:
+def _connection(ctx: Fields, d: Mapping, path: str) -> str | None:
     """A connection string, checked as links parses it (a typo fails at load, not at connect)."""
     from links.transport import LinkError, parse_address
 
@@ -670,7 +518,7 @@ def _connection(ctx: _Ctx, d: Mapping, path: str) -> str | None:
     return conn
 
 
-def _graph(ctx: _Ctx, g: Any, ids: tuple[int, ...]) -> Graph:
+def _graph(ctx: Fields, g: Any, ids: tuple[int, ...]) -> Graph:
     d = ctx.section(g, "graph", ("topology", "edges", "leader", "center"))
     if "topology" in d and "edges" in d:
         raise ctx.fail("graph", "give either topology or edges, not both")
@@ -701,7 +549,7 @@ def _graph(ctx: _Ctx, g: Any, ids: tuple[int, ...]) -> Graph:
     return graph
 
 
-def _limits(ctx: _Ctx, s: Any) -> Limits:
+def _limits(ctx: Fields, s: Any) -> Limits:
     d = ctx.section(s, "limits", [f.name for f in dataclasses.fields(Limits)])
     base = Limits()
     vm = d.get("v_max", base.v_max)
@@ -739,7 +587,7 @@ def _mpc_fields() -> dict[str, Any]:
     return {f.name: f.default for f in dataclasses.fields(MpcConfig) if f.name not in _LIMIT_FIELDS}
 
 
-def _controller(ctx: _Ctx, s: Any) -> dict[str, Any]:
+def _controller(ctx: Fields, s: Any) -> dict[str, Any]:
     fields_ = _mpc_fields()
     d = ctx.section(s, "controller", list(fields_))
     out: dict[str, Any] = {}
@@ -767,7 +615,7 @@ def _controller(ctx: _Ctx, s: Any) -> dict[str, Any]:
     return out
 
 
-def _per_vehicle(ctx: _Ctx, v: Any, path: str, n: int) -> np.ndarray:
+def _per_vehicle(ctx: Fields, v: Any, path: str, n: int) -> np.ndarray:
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         return np.full(n, float(v))
     vals = ctx.vector(v, path, size=None)
@@ -784,7 +632,7 @@ _TYPE_KEYS = {"static": ("slots",), "circle": ("diameter", "rate", "phase", "z_o
               "grid": ("spacing", "heading", "z_offset", "rows", "cols")}
 
 
-def _formation(ctx: _Ctx, s: Any, ids: tuple[int, ...], path: str = "formation",
+def _formation(ctx: Fields, s: Any, ids: tuple[int, ...], path: str = "formation",
                travel: Callable[[], float] = lambda: 0.0) -> Formation:
     """A formation section at ``path``; ``travel()``: the heading of travel while it flies (the
     default heading of a shape by spacing)."""
@@ -826,7 +674,7 @@ def _formation(ctx: _Ctx, s: Any, ids: tuple[int, ...], path: str = "formation",
     return CircleFormation(n, mean, amp, per, rate, phase, z_off, yaw)
 
 
-def _shape(ctx: _Ctx, d: Mapping, path: str, kind: str, n: int, travel: Callable[[], float]) -> np.ndarray:
+def _shape(ctx: Fields, d: Mapping, path: str, kind: str, n: int, travel: Callable[[], float]) -> np.ndarray:
     """The slots of a line, column or grid (commander.formations)."""
     if "spacing" not in d:
         raise ctx.fail(f"{path}.spacing", "missing required field (m between neighbouring slots)")
@@ -849,7 +697,7 @@ def _shape(ctx: _Ctx, d: Mapping, path: str, kind: str, n: int, travel: Callable
     return formations.grid(n, rows, cols, spacing, heading, z_off)
 
 
-def _origin(ctx: _Ctx, s: Any) -> tuple[float, float, float] | None:
+def _origin(ctx: Fields, s: Any) -> tuple[float, float, float] | None:
     if s is None:
         return None
     o = ctx.section(s, "origin", ("lat", "lon", "alt"), required=("lat", "lon", "alt"))
@@ -860,7 +708,7 @@ def _origin(ctx: _Ctx, s: Any) -> tuple[float, float, float] | None:
     return origin
 
 
-def _trajectory(ctx: _Ctx, s: Any, origin: tuple[float, float, float] | None = None,
+def _trajectory(ctx: Fields, s: Any, origin: tuple[float, float, float] | None = None,
                 limits: Limits | None = None) -> Trajectory:
     d = ctx.section(s, "trajectory", ("type", "point", "start", "velocity", "z_max", "vertices", "square",
                                       "period", "laps", "blend", "start_time", *ROUTE_KEYS),
@@ -912,7 +760,7 @@ _NEEDS_ORIGIN = "lat/lon needs the mission's origin (the ENU frame): add origin:
 _MAX_ROUTE_RANGE = 50_000.0  # m from the origin: beyond, a tangent-plane route is a typo (lat/lon swapped)
 
 
-def _geodetic(ctx: _Ctx, path: str, origin: tuple[float, float, float] | None, lat: float, lon: float,
+def _geodetic(ctx: Fields, path: str, origin: tuple[float, float, float] | None, lat: float, lon: float,
               alt: float) -> tuple[float, float, float]:
     """A geodetic point (alt AMSL, as the origin's) in the mission's ENU frame, through pymap3d."""
     import pymap3d
@@ -931,7 +779,7 @@ def _geodetic(ctx: _Ctx, path: str, origin: tuple[float, float, float] | None, l
     return float(e), float(n), float(u)
 
 
-def _waypoint(ctx: _Ctx, w: Any, path: str, origin: tuple[float, float, float] | None
+def _waypoint(ctx: Fields, w: Any, path: str, origin: tuple[float, float, float] | None
               ) -> tuple[tuple[float, float, float], dict]:
     """One waypoint: [x, y, z] (ENU m), {enu: [x, y, z], ...} or {lat, lon, alt | rel_alt, ...}."""
     if isinstance(w, Sequence) and not isinstance(w, (str, bytes)):
@@ -963,7 +811,7 @@ def _waypoint(ctx: _Ctx, w: Any, path: str, origin: tuple[float, float, float] |
     return _geodetic(ctx, path, origin, lat, lon, alt), d
 
 
-def _route(ctx: _Ctx, d: Mapping, origin: tuple[float, float, float] | None, limits: Limits) -> Route:
+def _route(ctx: Fields, d: Mapping, origin: tuple[float, float, float] | None, limits: Limits) -> Route:
     """A `route` trajectory (commander/route.py), every leg within limits.v_max on every axis."""
     if "waypoints" not in d:
         raise ctx.fail("trajectory.waypoints", "missing required field")
@@ -1009,7 +857,7 @@ def _route(ctx: _Ctx, d: Mapping, origin: tuple[float, float, float] | None, lim
                  limits.yaw_rate_max, start, leg_yaws=per_leg)
 
 
-def _flight(ctx: _Ctx, s: Any, ids: tuple[int, ...] = (), trajectory: Trajectory | None = None) -> Flight:
+def _flight(ctx: Fields, s: Any, ids: tuple[int, ...] = (), trajectory: Trajectory | None = None) -> Flight:
     d = ctx.section(s, "flight", ("takeoff_altitude", "phases", "end"))
     alt = ctx.number(d, "takeoff_altitude", "flight", 2.5, gt=0)
     end = ctx.string(d, "end", "flight", "land", choices=("land", "rtl", "hold"))
@@ -1048,7 +896,7 @@ def _flight(ctx: _Ctx, s: Any, ids: tuple[int, ...] = (), trajectory: Trajectory
     return Flight(alt, tuple(phases), end)
 
 
-def _phase_formation(ctx: _Ctx, pd: Mapping, p: str, ids: tuple[int, ...], trajectory: Trajectory | None,
+def _phase_formation(ctx: Fields, pd: Mapping, p: str, ids: tuple[int, ...], trajectory: Trajectory | None,
                      start: float | None, waits: str, length: float
                      ) -> tuple[Formation | None, float | None, str]:
     """A phase's `formation` and `transition` (docs/missions.md, "Formation changes")."""
@@ -1092,7 +940,7 @@ def _flight_end(flight: Flight, trajectory: Trajectory) -> float:
     return float(getattr(trajectory, "duration", 60.0))
 
 
-def _schedule(ctx: _Ctx, flight: Flight, limits: Limits, first: Formation) -> Any:
+def _schedule(ctx: Fields, flight: Flight, limits: Limits, first: Formation) -> Any:
     """The mission's formation: ``first`` alone, or the schedule of the phases' formation changes
     (commander.transition), every blend over within its phase."""
     changes = [(k, ph) for k, ph in enumerate(flight.phases) if ph.formation is not None]
@@ -1116,7 +964,7 @@ def _schedule(ctx: _Ctx, flight: Flight, limits: Limits, first: Formation) -> An
     return sched
 
 
-def _failsafe(ctx: _Ctx, s: Any) -> Failsafe:
+def _failsafe(ctx: Fields, s: Any) -> Failsafe:
     base = Failsafe()
     numeric = [f.name for f in dataclasses.fields(Failsafe) if f.name not in ("actions", "scope")]
     d = ctx.section(s, "failsafe", [*FAILSAFE_EVENTS, *numeric, "scope"])
@@ -1144,7 +992,7 @@ def _failsafe(ctx: _Ctx, s: Any) -> Failsafe:
     return fs
 
 
-def _simulation(ctx: _Ctx, s: Any, vehicles: tuple[VehicleSpec, ...]) -> Simulation:
+def _simulation(ctx: Fields, s: Any, vehicles: tuple[VehicleSpec, ...]) -> Simulation:
     names = [f.name for f in dataclasses.fields(Simulation)]
     d = ctx.section(s, "simulation", names)
     b = Simulation()
@@ -1176,7 +1024,7 @@ def _simulation(ctx: _Ctx, s: Any, vehicles: tuple[VehicleSpec, ...]) -> Simulat
     )
 
 
-def _metrics(ctx: _Ctx, s: Any) -> MetricsSpec:
+def _metrics(ctx: Fields, s: Any) -> MetricsSpec:
     d = ctx.section(s, "metrics", [f.name for f in dataclasses.fields(MetricsSpec)])
     b = MetricsSpec()
     m = MetricsSpec(ctx.number(d, "converge_tolerance", "metrics", b.converge_tolerance, gt=0),
@@ -1187,35 +1035,36 @@ def _metrics(ctx: _Ctx, s: Any) -> MetricsSpec:
     return m
 
 
-def _axis_model(ctx: _Ctx, s: Any, path: str) -> AxisModel:
+def _axis_model(ctx: Fields, s: Any, path: str) -> AxisModel:
     """One AXIS of `vehicle_response` (docs/identify.md) as identify.AxisModel."""
     d = ctx.section(s, path, _AXIS_KEYS, required=("order", "gain", "tau", "delay"))
     order = ctx.integer(d, "order", path)
     if order not in (1, 2):
-        raise ctx.fail(_join(path, "order"), f"must be 1 or 2, got {order}")
+        raise ctx.fail(join_path(path, "order"), f"must be 1 or 2, got {order}")
     gain = ctx.number(d, "gain", path, gt=0)
     tau = ctx.number(d, "tau", path, ge=0)
     delay = ctx.number(d, "delay", path, ge=0)
     if delay > _MAX_DELAY:
-        raise ctx.fail(_join(path, "delay"), f"must be <= {_MAX_DELAY:g} s (seconds, not ms), got {delay:g}")
+        raise ctx.fail(join_path(path, "delay"),
+                       f"must be <= {_MAX_DELAY:g} s (seconds, not ms), got {delay:g}")
     acc = ctx.number(d, "acc_max", path, math.inf, gt=0)
     if order == 1:
         for k in ("slow_share", "tau_slow"):
             if k in d:
-                raise ctx.fail(_join(path, k), "only for order: 2")
+                raise ctx.fail(join_path(path, k), "only for order: 2")
         return AxisModel(gain=gain, tau=tau, delay=delay, acc_max=acc)
     share = ctx.number(d, "slow_share", path, gt=0)
     if share >= 1:
-        raise ctx.fail(_join(path, "slow_share"), f"must be < 1 (a share of the gain), got {share:g}")
+        raise ctx.fail(join_path(path, "slow_share"), f"must be < 1 (a share of the gain), got {share:g}")
     tau_slow = ctx.number(d, "tau_slow", path, gt=0)
     return AxisModel(gain=gain, tau=tau, slow_share=share, tau_slow=tau_slow, delay=delay, acc_max=acc)
 
 
-def _axes(ctx: _Ctx, d: Mapping, path: str) -> Mapping[str, AxisModel]:
-    return MappingProxyType({k: _axis_model(ctx, d[k], _join(path, k)) for k in RESPONSE_AXES if k in d})
+def _axes(ctx: Fields, d: Mapping, path: str) -> Mapping[str, AxisModel]:
+    return MappingProxyType({k: _axis_model(ctx, d[k], join_path(path, k)) for k in RESPONSE_AXES if k in d})
 
 
-def _vehicle_response(ctx: _Ctx, s: Any, ids: tuple[int, ...]) -> VehicleResponse:
+def _vehicle_response(ctx: Fields, s: Any, ids: tuple[int, ...]) -> VehicleResponse:
     path = "vehicle_response"
     d = ctx.section(s, path, ("velocity", *RESPONSE_AXES, "vehicles"))
     velocity = ctx.string(d, "velocity", path, "position", choices=("position", "odometry"))
@@ -1223,10 +1072,10 @@ def _vehicle_response(ctx: _Ctx, s: Any, ids: tuple[int, ...]) -> VehicleRespons
     per: dict[int, Mapping[str, AxisModel]] = {}
     vd = d.get("vehicles")
     if vd is not None and not isinstance(vd, Mapping):
-        raise ctx.fail(f"{path}.vehicles", f"must be a mapping from system id to axes, got {_tname(vd)}")
+        raise ctx.fail(f"{path}.vehicles", f"must be a mapping from system id to axes, got {type_name(vd)}")
     for sysid, axes_v in (vd or {}).items():
         p = f"{path}.vehicles.{sysid}"
-        _vehicle_id(ctx, sysid, p, ids)
+        vehicle_id(ctx, sysid, p, ids)
         vdd = ctx.section(axes_v, p, RESPONSE_AXES)
         if not vdd:
             raise ctx.fail(p, f"gives no axis ({', '.join(RESPONSE_AXES)})")
@@ -1236,16 +1085,7 @@ def _vehicle_response(ctx: _Ctx, s: Any, ids: tuple[int, ...]) -> VehicleRespons
     return VehicleResponse(velocity, axes, MappingProxyType(per))
 
 
-def _vehicle_id(ctx: _Ctx, v: Any, p: str, ids: tuple[int, ...]) -> None:
-    """One of the mission's vehicles, by its MAVLink system id."""
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ctx.fail(p, f"must be a vehicle's MAVLink system id (an integer), got {_tname(v)} {v!r}")
-    if v not in ids:
-        known = ", ".join(map(str, ids))
-        raise ctx.fail(p, f"unknown vehicle id {v} (the mission's vehicles: {known})")
-
-
-def _estimator(ctx: _Ctx, s: Any, response: VehicleResponse | None, ids: tuple[int, ...],
+def _estimator(ctx: Fields, s: Any, response: VehicleResponse | None, ids: tuple[int, ...],
                kind: str = EstimatorSpec().kind) -> EstimatorSpec:
     path = "estimator"
     names = [f.name for f in dataclasses.fields(EstimatorSpec)]
@@ -1273,7 +1113,7 @@ def _estimator(ctx: _Ctx, s: Any, response: VehicleResponse | None, ids: tuple[i
     return spec
 
 
-def _cross_checks(ctx: _Ctx, m: Mission) -> None:
+def _cross_checks(ctx: Fields, m: Mission) -> None:
     """Checks that need several sections: positions inside the geofence, separation, range."""
     lim = m.limits
     end = m.simulation.duration
@@ -1369,16 +1209,3 @@ def _where(m: Mission, t: float) -> str:
     return field_
 
 
-# ----------------------------------------------- sections parsed in their own modules
-class _Within(_Ctx):
-    """A _Ctx whose errors in ``section`` (e.g. ``trajectory.speed``) are named under ``prefix``
-    (``groups.sweep.trajectory.speed``): a group's own section parsed by the top level's parser."""
-
-    def __init__(self, source: str, prefix: str, section: str) -> None:
-        super().__init__(source)
-        self.prefix, self.key = prefix, section
-
-    def fail(self, path: str, problem: str) -> MissionError:
-        if path == self.key or path.startswith((f"{self.key}.", f"{self.key}[")):
-            path = f"{self.prefix}.{path}"
-        return super().fail(path, problem)

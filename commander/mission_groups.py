@@ -15,22 +15,19 @@ from commander.mission import (
     Flight,
     Group,
     Limits,
-    _Ctx,
     _flight_end,
     _formation,
     _graph,
-    _tname,
     _trajectory,
     _travel,
-    _vehicle_id,
-    _Within,
 )
 from commander.reference import Reference
+from commander.yaml_fields import Fields, Within, type_name, vehicle_id
 
 _GROUP_KEYS = ("vehicles", "formation", "graph", "trajectory")
 
 
-def no_phase_formations(ctx: _Ctx, s: Any) -> None:
+def no_phase_formations(ctx: Fields, s: Any) -> None:
     """With groups, each group flies one formation: a phase's formation change is refused."""
     d = s if isinstance(s, Mapping) else {}
     phases = d.get("phases")
@@ -44,13 +41,14 @@ def no_phase_formations(ctx: _Ctx, s: Any) -> None:
                                                          f"[{k}].groups.NAME.{key})")
 
 
-def groups(ctx: _Ctx, top: Mapping, ids: tuple[int, ...], origin: tuple[float, float, float] | None,
+def groups(ctx: Fields, top: Mapping, ids: tuple[int, ...], origin: tuple[float, float, float] | None,
             limits: Limits, flight: Flight) -> tuple[Group, ...]:
     """The `groups` section (docs/missions.md, "Groups"): every vehicle in exactly one group, each
     group's formation, graph and trajectory its own or the top level's."""
     raw = top["groups"]
     if not isinstance(raw, Mapping):
-        raise ctx.fail("groups", f"must be a mapping from a group's name to its section, got {_tname(raw)}")
+        raise ctx.fail("groups",
+                       f"must be a mapping from a group's name to its section, got {type_name(raw)}")
     if not raw:
         raise ctx.fail("groups", "names no group (give at least one, or leave groups out)")
     owner: dict[int, str] = {}
@@ -67,7 +65,7 @@ def groups(ctx: _Ctx, top: Mapping, ids: tuple[int, ...], origin: tuple[float, f
         gids: list[int] = []
         for k, v in enumerate(members):
             p = f"{path}.vehicles[{k}]"
-            _vehicle_id(ctx, v, p, ids)
+            vehicle_id(ctx, v, p, ids)
             if v in owner:
                 where = "this group" if owner[v] == gname else f"group {owner[v]}"
                 raise ctx.fail(p, f"vehicle {v} is already in {where} (a vehicle flies in one group)")
@@ -81,14 +79,14 @@ def groups(ctx: _Ctx, top: Mapping, ids: tuple[int, ...], origin: tuple[float, f
     return tuple(_group(ctx, top, d, gname, gids, origin, limits, flight) for gname, d, gids in members_of)
 
 
-def _group(ctx: _Ctx, top: Mapping, d: Mapping, gname: str, gids: tuple[int, ...],
+def _group(ctx: Fields, top: Mapping, d: Mapping, gname: str, gids: tuple[int, ...],
            origin: tuple[float, float, float] | None, limits: Limits, flight: Flight) -> Group:
     """One group: its sections, or the top level's (whose errors keep the top level's names)."""
     path = f"groups.{gname}"
 
-    def own(key: str) -> tuple[_Ctx, Any]:
+    def own(key: str) -> tuple[Fields, Any]:
         if key in d:
-            return _Within(ctx.source, path, key), d[key]
+            return Within(ctx.source, path, key), d[key]
         if key not in top:
             raise ctx.fail(f"{path}.{key}", f"missing (and no top-level {key} to inherit)")
         return ctx, top[key]
@@ -97,16 +95,16 @@ def _group(ctx: _Ctx, top: Mapping, d: Mapping, gname: str, gids: tuple[int, ...
     trajectory = _trajectory(tctx, tsec, origin, limits)
     # (a formation and a graph depend on the group's vehicles: their errors name the group)
     _, fsec = own("formation")
-    formation = _formation(_Within(ctx.source, path, "formation"), fsec, gids,
+    formation = _formation(Within(ctx.source, path, "formation"), fsec, gids,
                            travel=lambda: _travel(trajectory, 0.0, _flight_end(flight, trajectory)))
     formation = group_phases.schedule(ctx, top.get("flight"), flight, gname, gids, formation, trajectory,
                                       limits)
     gsec = d["graph"] if "graph" in d else _inherited_graph(ctx, top.get("graph"), gids, path)
-    graph = _graph(_Within(ctx.source, path, "graph"), gsec, gids)
+    graph = _graph(Within(ctx.source, path, "graph"), gsec, gids)
     return Group(gname, gids, graph, Reference(formation, trajectory))
 
 
-def _inherited_graph(ctx: _Ctx, s: Any, gids: tuple[int, ...], path: str) -> Any:
+def _inherited_graph(ctx: Fields, s: Any, gids: tuple[int, ...], path: str) -> Any:
     """The top-level graph section for one group: its topology, and its leaders in the group."""
     if not isinstance(s, Mapping):
         return s

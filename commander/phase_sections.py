@@ -21,18 +21,10 @@ import numpy as np
 
 from commander import transition
 from commander.graph import Graph
-from commander.mission import (
-    Flight,
-    Limits,
-    Mission,
-    _Ctx,
-    _graph,
-    _limits,
-    _trajectory,
-    _Within,
-)
+from commander.mission import Flight, Limits, Mission, _graph, _limits, _trajectory
 from commander.netmpc.structures import PHASE_FIELDS
 from commander.reference import Trajectory
+from commander.yaml_fields import Fields, Within
 
 SECTION_KEYS = ("graph", "limits", "trajectory")
 
@@ -108,7 +100,7 @@ def _piece_yaw(piece: Trajectory, t: np.ndarray, positions: np.ndarray) -> np.nd
     return yaw(t, positions) if yaw is not None else np.zeros(np.shape(positions)[:-1])
 
 
-def parse(ctx: _Ctx, raw_flight: Any, flight: Flight, ids: tuple[int, ...], limits: Limits, graph: Graph,
+def parse(ctx: Fields, raw_flight: Any, flight: Flight, ids: tuple[int, ...], limits: Limits, graph: Graph,
           trajectory: Trajectory | None, origin: tuple[float, float, float] | None, grouped: bool
           ) -> tuple[Flight, tuple[Segment, ...], Trajectory | None]:
     """The phases' own sections: the flight with them on its phases, the segments (empty when no
@@ -142,11 +134,11 @@ def parse(ctx: _Ctx, raw_flight: Any, flight: Flight, ids: tuple[int, ...], limi
             cur_limits, keys = _phase_limits(ctx, pd["limits"], p, cur_limits)
             sets += keys
         if "graph" in pd:
-            cur_graph = _graph(_Within(ctx.source, p, "graph"), pd["graph"], ids)
+            cur_graph = _graph(Within(ctx.source, p, "graph"), pd["graph"], ids)
             sets.append("graph")
         traj = None
         if "trajectory" in pd:
-            traj = _trajectory(_Within(ctx.source, p, "trajectory"), pd["trajectory"], origin, cur_limits)
+            traj = _trajectory(Within(ctx.source, p, "trajectory"), pd["trajectory"], origin, cur_limits)
             changes.append((ph.name, traj, start, _blend(ctx, p, ph, trajectory, changes, traj, cur_limits)))
         if sets:
             segments.append(Segment(ph.name, k, start, cur_limits, cur_graph, tuple(sets)))
@@ -165,7 +157,7 @@ def _scheduled(base: Trajectory, changes: list[tuple[str, Trajectory, float, flo
                               (1.0, *(c[3] for c in changes)), (first, *(c[0] for c in changes)))
 
 
-def _phase_limits(ctx: _Ctx, s: Any, p: str, cur: Limits) -> tuple[Limits, list[str]]:
+def _phase_limits(ctx: Fields, s: Any, p: str, cur: Limits) -> tuple[Limits, list[str]]:
     """A phase's `limits` over those in force: only the Net-MPC's per-phase fields."""
     d = ctx.section(s, f"{p}.limits", PHASE_FIELDS)
     if "d_min" in d and d["d_min"] is None and cur.d_min is not None:
@@ -176,10 +168,10 @@ def _phase_limits(ctx: _Ctx, s: Any, p: str, cur: Limits) -> tuple[Limits, list[
     merged["geofence"] = None if cur.geofence is None else {"min": list(cur.geofence[0]),
                                                             "max": list(cur.geofence[1])}
     merged.update(d)
-    return _limits(_Within(ctx.source, p, "limits"), merged), list(d)
+    return _limits(Within(ctx.source, p, "limits"), merged), list(d)
 
 
-def _blend(ctx: _Ctx, p: str, ph: Any, base: Trajectory | None, changes: list, new: Trajectory,
+def _blend(ctx: Fields, p: str, ph: Any, base: Trajectory | None, changes: list, new: Trajectory,
            limits: Limits) -> float:
     """The trajectory blend's duration: the phase's `transition.duration`, else the reference
     point's jump at half v_max per axis (transition.default_duration); within the phase."""
@@ -216,7 +208,7 @@ def spans(m: Mission, end: float) -> list[tuple[float, float, Limits, Graph, Seg
     return out
 
 
-def check(ctx: _Ctx, m: Mission, times: np.ndarray, p: np.ndarray) -> None:
+def check(ctx: Fields, m: Mission, times: np.ndarray, p: np.ndarray) -> None:
     """The slots' separation and the graph's range, each span against its own d_min, d_max and
     graph (``p``: the desired positions (T, n, 3) at ``times``)."""
     iu = np.triu_indices(m.n, 1)

@@ -184,11 +184,12 @@ def _inside_polygon(plan: Plan, m: Mission) -> None:
 
 def load_base(path: str | Path | None) -> tuple[dict[str, Any], str]:
     """The base mission's YAML data (validated as a mission first) and its name."""
-    from commander.mission import _read_yaml, load_mission  # (the strict reader: duplicate keys fail)
+    from commander.mission import load_mission
+    from commander.yaml_fields import read_yaml  # (the strict reader: duplicate keys fail)
 
     p = Path(path) if path is not None else DEFAULT_BASE
     m = load_mission(p)
-    data = _read_yaml(Path(m.source))
+    data = read_yaml(Path(m.source))
     return data, str(p)
 
 

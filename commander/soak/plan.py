@@ -16,7 +16,8 @@ from typing import Any
 
 import yaml
 
-from commander.mission import MISSIONS_DIR, Mission, MissionError, _read_yaml, parse_mission
+from commander.mission import MISSIONS_DIR, Mission, MissionError, parse_mission
+from commander.yaml_fields import read_yaml
 
 DEFAULT_MISSION = MISSIONS_DIR / "soak.yaml"
 _SPACING = 2.6  # m between ring neighbours at least (d_min 1 m, with room for a drop's obstacle)
@@ -25,7 +26,7 @@ _SPACING = 2.6  # m between ring neighbours at least (d_min 1 m, with room for a
 def soak_mission(template: str | Path, vehicles: int, minutes: float) -> tuple[Mission, dict[str, Any]]:
     """The validated mission and its YAML data (to write out)."""
     path = Path(template)
-    data = _read_yaml(path)
+    data = read_yaml(path)
     if not isinstance(data, dict):
         raise MissionError(f"{path}: <top>: a mission is a mapping")
     if vehicles < 2:

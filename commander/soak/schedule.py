@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from commander.mission import MissionError, _Ctx, _read_yaml
+from commander.mission import MissionError
+from commander.yaml_fields import Fields, read_yaml
 
 # kind -> {parameter: (required, low bound, high bound, unit)}; bounds are inclusive
 KINDS: dict[str, dict[str, tuple[bool, float, float, str]]] = {
@@ -49,7 +50,7 @@ class ScheduleError(MissionError):
     """A schedule file problem: ``<file>: <field>: <problem>``."""
 
 
-class _SCtx(_Ctx):
+class _SCtx(Fields):
     def fail(self, path: str, problem: str) -> ScheduleError:
         return ScheduleError(f"{self.source}: {path or '<top>'}: {problem}")
 
@@ -124,7 +125,7 @@ def load_schedule(path: str | Path) -> Schedule:
     """Read and validate a schedule file (ScheduleError names the file and the field)."""
     p = Path(path)
     try:
-        data = _read_yaml(p)
+        data = read_yaml(p)
     except ScheduleError:
         raise
     except MissionError as exc:  # the file's YAML itself
