@@ -1,5 +1,5 @@
-"""Mission files: YAML schema, loading and validation (schema reference: the README, "Missions";
-the `vehicle_response` and `estimator` sections: docs/missions.md).
+"""Mission files: YAML schema, loading and validation (the schema's reference: docs/missions.md;
+the field reader and its errors: commander.yaml_fields).
 
 Every problem in a mission file is reported as one MissionError whose message names the file,
 the field (dotted path, e.g. ``limits.d_min``) and the problem, so the CLI can print one line
