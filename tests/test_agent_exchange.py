@@ -182,3 +182,22 @@ def test_a_delayed_plan_is_not_seen_before_it_is_due_and_a_lost_one_never(sessio
     finally:
         for p in (pa, late, lossy):
             p.close()
+
+
+def test_an_exchange_that_hears_some_vehicles_gets_only_their_plans(sessions):
+    # a large swarm's agent subscribes to the plan keys of the vehicles it hears, not to every one
+    a, b = sessions
+    p1, p3 = ex.PlanExchange(a, "m", 1, timeout=5.0), ex.PlanExchange(a, "m", 3, timeout=5.0)
+    near = ex.PlanExchange(b, "m", 2, timeout=5.0, heard=[1])
+    try:
+        time.sleep(0.3)
+        now = time.time()
+        p3.publish(_plan(3, 1, now))
+        p1.publish(_plan(1, 1, now))
+        assert wait_until(lambda: 1 in near.fresh(now))
+        time.sleep(0.2)
+        assert set(near.fresh(now)) == {1}  # vehicle 3's plan never reached it
+        assert near.rejected == 0
+    finally:
+        for p in (p1, p3, near):
+            p.close()

@@ -133,6 +133,8 @@ def test_the_bench_fits_the_per_agent_cost_and_refuses_bad_sizes(capsys):
 
     rows = [{"n": n, "solve_median": 1e-3 * n ** 0.1} for n in (6, 50, 1000)]
     assert agent_bench.fit(rows) == pytest.approx(0.1)
+    one_size = [{"n": 6, "solve_median": 2e-3}, {"n": 6, "solve_median": 4e-3}]
+    assert agent_bench.fit(one_size) is None
     adj, slots = grid_formation(50)
     sets = agent_bench.hearing_sets(adj, slots, hear=8)
     assert max(len(s) for s in sets) <= 4 + 8 and all(i not in s for i, s in enumerate(sets))

@@ -34,9 +34,7 @@ import multiprocessing as mp
 import os
 import socket
 import sys
-import threading
 import time
-from collections import deque
 from typing import Any
 
 import numpy as np
@@ -46,7 +44,7 @@ from commander import dq
 from commander.netmpc.bench_tick import ground_start, static_reference
 from commander.netmpc.distributed import LocalKey, LocalSolver
 
-from .exchange import BadPlan, Plan, decode, encode, plan_key
+from .exchange import PlanExchange
 from .grid import grid_formation, scattered_start
 from .local import AgentMpc
 from .simulated import HEAR, SimSwarm, nearest_others
@@ -76,63 +74,10 @@ def hearing_sets(adjacency: np.ndarray, slots: np.ndarray, hear: int = HEAR) -> 
 
 
 # ---------------------------------------------------------------- the process mode
-class KeyedExchange:
-    """PlanExchange's interface (publish, fresh, the numbers) over a Zenoh session subscribed to
-    the plan keys of the vehicles ``heard`` only."""
-
-    def __init__(self, session: Any, me: int, heard: list[int], timeout: float) -> None:
-        import zenoh
-
-        self.me, self.timeout = me, timeout
-        self._lock = threading.Lock()
-        self._plans: dict[int, list[Plan]] = {}
-        self.latencies: deque[float] = deque(maxlen=20000)
-        self.skews: deque[float] = deque(maxlen=10)
-        self.rejected = 0
-        self._pub = session.declare_publisher(plan_key(MISSION, me),
-                                              congestion_control=zenoh.CongestionControl.DROP,
-                                              priority=zenoh.Priority.REAL_TIME, express=True)
-        self._subs = [session.declare_subscriber(plan_key(MISSION, v), self._sample) for v in heard]
-
-    def _sample(self, sample: Any) -> None:
-        now = time.time()
-        try:
-            plan = decode(sample.payload.to_bytes())
-        except BadPlan as exc:
-            self.rejected += 1
-            log.warning("plan rejected: %s", exc)
-            return
-        with self._lock:
-            kept = self._plans.setdefault(plan.vehicle, [])
-            if kept and plan.tick <= kept[0].tick:
-                return
-            kept.insert(0, plan)
-            del kept[2:]
-            self.latencies.append(now - plan.sent)
-
-    def publish(self, plan: Plan) -> None:
-        self._pub.put(encode(Plan(plan.vehicle, plan.tick, plan.stamp, time.time(), plan.state, plan.errors,
-                                  plan.positions, plan.solved)))
-
-    def fresh(self, now: float | None = None, before: int | None = None) -> dict[int, Plan]:
-        now = time.time() if now is None else now
-        with self._lock:
-            plans = {k: next((p for p in kept if before is None or p.tick < before), None)
-                     for k, kept in self._plans.items()}
-        return {k: p for k, p in plans.items() if p is not None and now - p.stamp <= self.timeout}
-
-    def close(self) -> None:
-        for ent in [*self._subs, self._pub]:
-            try:
-                ent.undeclare()
-            except Exception:  # (a closed session undeclared them already)
-                pass
-
-
 class _BenchAgent(AgentMpc):
-    """AgentMpc on a KeyedExchange opened by the bench process."""
+    """AgentMpc on a PlanExchange opened by the bench process (subscribed to the vehicles it hears)."""
 
-    def __init__(self, *args: Any, exchange: KeyedExchange, solvers: dict[LocalKey, LocalSolver],
+    def __init__(self, *args: Any, exchange: PlanExchange, solvers: dict[LocalKey, LocalSolver],
                  compiled: bool = False, **kw: Any) -> None:
         super().__init__(*args, **kw)
         self._exchange = exchange  # type: ignore[assignment]
@@ -153,13 +98,15 @@ def _agent_process(n: int, i: int, ports: list[int], heard: list[int], links: li
         from .exchange import zenoh_config
 
         logging.basicConfig(level=logging.WARNING)
+        # (the gaps between repeats silence every vehicle on purpose: not worth a warning each)
+        logging.getLogger("commander.agent.exchange").setLevel(logging.ERROR)
         cfg = bench_config(n)
         adj, slots = grid_formation(n)
         ids = tuple(range(1, n + 1))
         me = ids[i]
         peers = [f"tcp/127.0.0.1:{ports[j]}" for j in links]
         session = zenoh.open(zenoh_config([f"tcp/127.0.0.1:{ports[i]}"], peers))
-        ex = KeyedExchange(session, me, [ids[j] for j in heard], timeout=1.0)
+        ex = PlanExchange(session, MISSION, me, timeout=1.0, heard=[ids[j] for j in heard])
         solvers: dict[LocalKey, LocalSolver] = {}
         xr, ur = static_reference(slots, cfg.horizon)
         xr, ur = xr[i:i + 1], ur[i:i + 1]
@@ -363,9 +310,9 @@ def _row(n: int, mode: str, solve: list[list[list[float]]], tick: list[list[list
 
 
 def fit(rows: list[dict[str, Any]], key: str = "solve_median") -> float | None:
-    """Least-squares slope of log(per-agent cost) against log(n)."""
+    """Least-squares slope of log(per-agent cost) against log(n); None without two sizes."""
     pts = [(r["n"], r[key]) for r in rows if r.get(key)]
-    if len(pts) < 2:
+    if len({n for n, _ in pts}) < 2:
         return None
     return float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0])
 
@@ -447,5 +394,5 @@ def formation(n: int, max_ticks: int, seed: int = 1, progress: bool = True, tol:
             "build_s": built, "per_agent": sim.per_agent(), "load": os.getloadavg()[0]}
 
 
-__all__ = ["AGENT_SIZES", "SIM_SIZES", "KeyedExchange", "fit", "formation", "hearing_sets", "run",
+__all__ = ["AGENT_SIZES", "SIM_SIZES", "fit", "formation", "hearing_sets", "run",
            "run_in_process", "run_processes", "table"]

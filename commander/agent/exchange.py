@@ -175,9 +175,12 @@ class PlanExchange:
 
     def __init__(self, session: Any, mission: str, me: int, timeout: float,
                  history: int = 2000,
-                 publish: bool = True, faults: ReceiveFaults | None = None) -> None:
+                 publish: bool = True, faults: ReceiveFaults | None = None,
+                 heard: Sequence[int] | None = None) -> None:
         """``publish``: False for a listener that is no vehicle (a ground station). ``faults``: a
-        fault layer on the receive path (a delayed plan is kept but not visible before it is due)."""
+        fault layer on the receive path (a delayed plan is kept but not visible before it is due).
+        ``heard``: subscribe to these vehicles' plan keys only (a large swarm's agent hears its
+        neighbours and the vehicles near it), else to every vehicle's."""
         import zenoh
 
         self.mission, self.me, self.timeout = check_mission_name(mission), me, timeout
@@ -197,7 +200,8 @@ class PlanExchange:
         self._pub = None if not publish else session.declare_publisher(
             plan_key(mission, me), congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME, express=True)
-        self._sub = session.declare_subscriber(plan_key(mission, "*"), self._sample)
+        keys = ["*"] if heard is None else list(heard)
+        self._subs = [session.declare_subscriber(plan_key(mission, k), self._sample) for k in keys]
 
     # ------------------------------------------------------------------ receive (Zenoh threads)
     def _sample(self, sample: Any) -> None:
@@ -268,7 +272,7 @@ class PlanExchange:
         return out
 
     def close(self) -> None:
-        for ent in (self._sub, self._pub):
+        for ent in (*self._subs, self._pub):
             try:
                 if ent is not None:
                     ent.undeclare()
