@@ -159,7 +159,8 @@ async def distributed_demo(mission: Mission, log_dir: Path, *, base_port: int = 
                            timeout: float = 600.0, seed: int | None = None,
                            exchange_faults: str | None = None, report: bool = True) -> dict[str, Any]:
     """Fly ``mission`` with one agent process per vehicle against the stub; returns the metrics
-    (TruthRecord.metrics), the agents' exit codes and their agent.json numbers."""
+    (TruthRecord.metrics), the agents' exit codes and their agent.json numbers. ``report``:
+    False starts the agents with ``--no-report`` (no figures of each vehicle after landing)."""
     from sim_stub import Stub
 
     if list(mission.ids) != list(range(1, mission.n + 1)):
