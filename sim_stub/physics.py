@@ -169,6 +169,11 @@ class Physics:
                                         self.thr_min, self.thr_max)
         att = self.att_mode
         if att.any():
+            # PX4's mc_pos_control does not run while attitude setpoints fly (offboard attitude has
+            # no position control) and resets its integrators then: the velocity loop a hold hands
+            # back to starts from none (kept, a climb's wound-up integrator dropped the hexagon's
+            # vehicles at 0.85 m/s in the first holds after a deadline miss)
+            dyn.integral[att] = 0.0
             yaw_sp = np.where(np.isfinite(self.att_yaw), self.att_yaw, self._yaw)
             q_sp = dq.qmul(dq.from_position_yaw(np.zeros((self.n, 3)), yaw_sp)[:, :4],
                            tilt_from_rp(self.att_rp[:, 0], self.att_rp[:, 1]))

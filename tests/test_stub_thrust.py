@@ -236,3 +236,24 @@ async def test_attitude_target_over_udp_accelerates_the_right_way() -> None:
         stop.set()
         await task
         await close_stub(stub, [g])
+
+
+def test_a_velocity_hold_after_attitude_setpoints_starts_without_the_integrator_of_before() -> None:
+    """PX4's velocity loop is off while attitude setpoints fly and its integrators are reset: a
+    climb flown on attitude setpoints (the loop, run beside them, would wind its vertical integrator
+    against it) followed by a velocity hold brakes to a stop without sinking below where it braked."""
+    ls = Lockstep()
+    ls.fly_offboard(attitude(q_ned(0.0, 0.0, 0.0), 0.55))  # a climb: up at about 1.5 m/s
+    ls.run(2.0)
+    ls.sp = attitude(q_ned(0.0, 0.0, 0.0), 0.5)  # level off: the climb decays through the drag
+    ls.run(6.0)
+    assert abs(ls.ph.v[0, 2]) < 0.5
+    z0 = ls.ph.pos[0, 2]
+    ls.sp = velocity(0.0, 0.0, 0.0)
+    low, vz = math.inf, []
+    for _ in range(150):
+        ls.run(DT)
+        low = min(low, ls.ph.pos[0, 2])
+        vz.append(ls.ph.v[0, 2])
+    assert ls.v.sp_kind == "vel"
+    assert min(vz) > -0.1 and low > z0 - 0.05, (min(vz), low - z0)
