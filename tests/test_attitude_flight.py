@@ -9,6 +9,7 @@ import asyncio
 import math
 import os
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -77,3 +78,45 @@ async def test_offboard_in_attitude_mode_starts_and_falls_back_through_velocity_
           "peak tilt "
           f"{math.degrees(float(np.max(seen['peak_tilt']))):.1f} deg, largest loop stall "
           f"{watch.max_lag * 1e3:.0f} ms")
+
+
+async def test_solver_stalls_in_the_hover_hand_over_to_a_velocity_loop_without_a_kick(tmp_path):
+    """A solver stopped for 0.6 s twice in the hover (its ticks miss the deadline: PX4's velocity
+    hold flies, then attitude setpoints again): the formation stays within 0.1 m of its slots in
+    the 2 s after each stall (the stub's velocity loop kept the integrator it wound up beside the
+    attitude setpoints of the climb, and its holds dropped the vehicles: 0.3-0.5 m)."""
+    mission = quick(link={"setpoints": "attitude"}, flight={"phases": [{"name": "form", "duration": 15.5}]})
+    stalls: list[tuple[float, float]] = []  # mission time
+
+    async def script(stub, runner) -> None:
+        await until(lambda: runner.state == State.MISSION and runner.dispatch.mission_t0 is not None, 90,
+                    "the mission")
+        t0 = runner.dispatch.mission_t0
+        for at in (10.0, 12.5):
+            await until(lambda at=at: time.monotonic() - t0 >= at, 30, "the hover")
+            pid = runner.control.worker_pid
+            start = time.monotonic() - t0
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                await asyncio.sleep(0.6)
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            stalls.append((start, time.monotonic() - t0))
+
+    summary, watch, stub = await fly_stub(mission, tmp_path, script, profile="thrust")
+    assert summary.state == "done", summary.reason
+    flight = read_flight_log(summary.flight_log)
+    err = np.linalg.norm(dq.translation(flight.truth) - dq.translation(flight.desired), axis=-1).max(axis=1)
+    missed = np.array([bool(t["deadline_miss"]) for t in flight.ticks])
+    report = []
+    for s0, s1 in stalls:
+        near = (flight.t >= s0) & (flight.t <= s1 + 2.0)
+        before = (flight.t >= s0 - 2.0) & (flight.t < s0)
+        report.append((float(err[before].max()), float(err[near].max()), int(missed[near].sum())))
+    print("solver stalls in the hover (error before, after m; misses): " + ", ".join(
+        f"{b:.3f}, {a:.3f}; {m}" for b, a, m in report) + f"; closest pair {watch.min_separation():.2f} m, "
+          f"peak tilt {math.degrees(float(np.max(stub.physics.dyn.peak_tilt))):.1f} deg")
+    assert len(report) == 2 and all(m >= 1 for _, _, m in report), report  # the stalls did miss
+    assert all(a < 0.1 for _, a, _ in report), report
+    assert watch.min_separation() >= mission.limits.d_min
+    assert math.degrees(float(np.max(stub.physics.dyn.peak_tilt))) <= 45.0 + 0.5
