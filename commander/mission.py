@@ -620,9 +620,6 @@ def _attitude(ctx: _Ctx, link: Mapping, link_out: Mapping, top: Mapping) -> Atti
         if "attitude" in link:
             raise ctx.fail(path, "only with link.setpoints: attitude")
         return None
-    if link_out["backend"] != "pymavlink":
-        raise ctx.fail("link.setpoints", "attitude needs link.backend pymavlink (the MAVSDK backend sends "
-                                         "velocity setpoints only)")
     if "vehicle_response" in top:
         raise ctx.fail("vehicle_response", "describes PX4's velocity loop, which attitude setpoints bypass: "
                                            "give the attitude loop in link.attitude (att_tau, drag) instead")

@@ -10,6 +10,10 @@ Telemetry feeds the same :class:`~links.state.VehicleState` as the pymavlink bac
 are anchored identically (GPS global origin, else home minus home's local position). MAVSDK has
 no velocity-ENU-plus-yaw-rate setpoint, so offboard velocity goes out as ``VelocityNedYaw`` with
 the yaw target integrated from the yaw rate on our own TTL loop; past the TTL it sends a hold.
+In the attitude output mode an acceleration setpoint goes out as MAVSDK's ``Attitude`` (roll,
+pitch, yaw in degrees, ZYX Euler angles of body FRD in the vehicle's NED frame, thrust 0..1:
+PX4's SET_ATTITUDE_TARGET conventions), converted by the same code as the pymavlink stream
+(links/attitude.py) and re-derived at every send; past its TTL it is the same velocity hold.
 MAVSDK has no MAVLink signing.
 """
 
@@ -24,8 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from links.attitude import HoverThrust, ThrustLimits, attitude_from_acceleration
 from links.commands import CommandDenied, CommandError, CommandRejected, CommandTimeout
-from links.frames import GeoPoint, enu_to_ned
+from links.frames import GeoPoint, enu_to_ned, wrap_pi
 from links.state import (
     SENSOR_ACCEL,
     SENSOR_GYRO,
@@ -77,6 +82,7 @@ def _mavsdk():
         from mavsdk import asyncio as masync
         from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
         from mavsdk.asyncio.plugins.offboard import (
+            Attitude,
             OffboardAsync,
             OffboardError,
             PositionNedYaw,
@@ -86,6 +92,7 @@ def _mavsdk():
     except ImportError as e:  # pragma: no cover - mavsdk is a declared dependency
         raise LinkError(f"the mavsdk backend needs the 'mavsdk' package (>= 4): {e}") from e
     _mavsdk_cache["PositionNedYaw"] = PositionNedYaw
+    _mavsdk_cache["Attitude"] = Attitude
     return masync, ActionAsync, ActionError, OffboardAsync, OffboardError, VelocityNedYaw, TelemetryAsync
 
 
@@ -167,8 +174,19 @@ class MavsdkAction:
         )
 
 
+def euler_zyx_deg(q: list[float]) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in degrees, ZYX, of the unit quaternion q (w, x, y, z): what MAVSDK's
+    ``Attitude`` takes and turns back into the same quaternion (its to_quaternion_from_euler)."""
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
+
+
 class MavsdkOffboard:
-    """Offboard velocity with TTL on MAVSDK (VelocityNedYaw, yaw integrated from the yaw rate)."""
+    """Offboard velocity with TTL on MAVSDK (VelocityNedYaw, yaw integrated from the yaw rate), or
+    in the attitude output mode acceleration setpoints sent as MAVSDK's Attitude, same TTL."""
 
     def __init__(self, vehicle: MavsdkVehicle, rate_hz: float) -> None:
         self.v = vehicle
@@ -178,10 +196,67 @@ class MavsdkOffboard:
         self._yaw_ned: float | None = None
         self._last = time.monotonic()
         self._loop = Periodic(1.0 / rate_hz, self._tick, f"mavsdk-setpoints-{vehicle.sysid}")
+        # the attitude output mode (configure_attitude), as links.streamer.SetpointStreamer keeps it
+        self.limits: ThrustLimits | None = None
+        self.hover: HoverThrust | None = None
+        self.yaw_lead = 0.1  # s: the heading setpoint leads by the attitude loop's lag
+        self.attitude_sent = 0
+        self.last_attitude: tuple[list[float], float] | None = None  # (q NED, thrust)
+        self.peak_tilt = 0.0  # rad, the largest tilt sent
+        self._att_prev: tuple[float, float, bool] | None = None  # (time, thrust cos tilt, saturated)
 
     @property
     def active(self) -> bool:
         return self.v.state.mode == "OFFBOARD"
+
+    @property
+    def streamer(self) -> MavsdkOffboard:
+        """What the commander reads of the stream (hover, peak_tilt) where the pymavlink backend's
+        Offboard keeps it: here, this object."""
+        return self
+
+    async def attitude_limits(self, timeout: float = 1.0) -> ThrustLimits:
+        """PX4's MPC_THR_HOVER, MPC_TILTMAX_AIR, MPC_THR_MIN and MPC_THR_MAX through MAVSDK's param
+        plugin; an unanswered one keeps PX4's default (logged)."""
+        d = ThrustLimits()
+        got = {"MPC_THR_HOVER": d.hover, "MPC_TILTMAX_AIR": math.degrees(d.tilt_max),
+               "MPC_THR_MIN": d.thr_min, "MPC_THR_MAX": d.thr_max}
+        for name in list(got):
+            try:
+                got[name] = await self.v.action.get_param(name, timeout=timeout)
+            except Exception as exc:  # (MAVSDK's ParamError, a timeout)
+                log.warning("vehicle %d: %s unread (%s), PX4's default %.3g", self.v.sysid, name, exc,
+                            got[name])
+        return ThrustLimits(got["MPC_THR_HOVER"], math.radians(got["MPC_TILTMAX_AIR"]),
+                            got["MPC_THR_MIN"], got["MPC_THR_MAX"])
+
+    def configure_attitude(self, limits: ThrustLimits, drag: float = 0.0, yaw_lead: float = 0.1) -> None:
+        """Accept acceleration setpoints within these limits, the hover thrust estimate starting at
+        ``limits.hover`` (links.attitude.HoverThrust; ``drag``: the model's, 1/s)."""
+        self.limits = limits
+        self.hover = HoverThrust(limits.hover, self.v.sysid, drag=drag)
+        self.yaw_lead = yaw_lead
+
+    def set_acceleration_enu(self, a_xyz: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
+        """World ENU acceleration (m/s^2) and yaw rate (rad/s), valid for ttl seconds, from the
+        vehicle's heading now; a velocity hold while the heading is unknown or the mode is not
+        configured (logged: a bug, not a crash)."""
+        state = self.v.state
+        yaw = state.yaw_enu
+        if yaw is None or not math.isfinite(yaw) or self.limits is None or self.hover is None:
+            if self.limits is None:
+                log.error("vehicle %d: acceleration setpoint without attitude limits: velocity hold",
+                          self.v.sysid)
+            self.setpoint = None
+            return
+        now = time.monotonic()
+        sp = velocity_setpoint(a_xyz, yaw_rate, ttl, now, self.v.sysid)
+        v = state.velocity_enu
+        self.hover.observe(now, float(v[2]) if v is not None else None)
+        self.setpoint = Setpoint((0.0, 0.0, 0.0), sp.yaw_rate, sp.expires, yaw=float(yaw), acc_enu=sp.v_enu,
+                                 made=now)
+        if self._loop.running:
+            self._tick()  # a new command goes out now, not at the next stream slot
 
     def set_velocity_enu(self, v_xyz: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
         self.setpoint = velocity_setpoint(v_xyz, yaw_rate, ttl, time.monotonic(), self.v.sysid)
@@ -215,6 +290,12 @@ class MavsdkOffboard:
         if sp is not None and now >= sp.expires:
             self.expired += 1
             self.setpoint = sp = None
+        if sp is not None and sp.acc_enu is not None:
+            self._send_attitude(sp, now)
+            return
+        if self.hover is not None:
+            self.hover.interrupt()  # PX4's velocity loop flies now: no hover thrust evidence
+            self._att_prev = None
         if sp is None:
             v_ned, yr = np.zeros(3), 0.0
             self.holds += 1
@@ -238,6 +319,30 @@ class MavsdkOffboard:
             vel_cls(float(v_ned[0]), float(v_ned[1]), float(v_ned[2]), math.degrees(self._yaw_ned))
         )
         self.sent += 1
+
+    def _send_attitude(self, sp: Setpoint, now: float) -> None:
+        """MAVSDK's Attitude for an acceleration setpoint, in the vehicle's frame (the heading moved
+        at the commanded rate since the setpoint was made)."""
+        assert self.limits is not None and self.hover is not None and sp.acc_enu is not None
+        anchor = self.v.state.anchor
+        e, n, u = sp.acc_enu
+        a_ned = anchor.velocity_xyz_to_local(e, n, u) if anchor is not None else (n, e, -u)
+        yaw_enu = wrap_pi(sp.yaw + sp.yaw_rate * (now - sp.made + self.yaw_lead))
+        yaw_ned = anchor.yaw_to_local(yaw_enu) if anchor is not None else wrap_pi(math.pi / 2 - yaw_enu)
+        q, thrust, tilt = attitude_from_acceleration(a_ned, yaw_ned, self.hover.value, self.limits)
+        lim = self.limits
+        saturated = thrust in (lim.thr_min, lim.thr_max) or tilt >= lim.tilt_max - 1e-9
+        if self._att_prev is not None:  # the thrust sent last was held until now
+            t_prev, tz_prev, sat_prev = self._att_prev
+            self.hover.flown(tz_prev, min(now - t_prev, 2.0 / self.rate_hz), sat_prev)
+        self._att_prev = (now, thrust * math.cos(tilt), saturated)
+        self.peak_tilt = max(self.peak_tilt, tilt)
+        self.last_attitude = (q, thrust)
+        roll, pitch, yaw = euler_zyx_deg(q)
+        self._yaw_ned = math.radians(yaw)  # (a hold that follows keeps this heading)
+        self.v._offboard._plugin.set_attitude(_mavsdk_cache["Attitude"](roll, pitch, yaw, float(thrust)))
+        self.sent += 1
+        self.attitude_sent += 1
 
     async def start(self, prestream: float = 1.0) -> None:
         """Set a first setpoint (MAVSDK requires one), stream it ``prestream`` s, enter OFFBOARD."""

@@ -62,11 +62,14 @@ def test_mission_attitude_mode_and_its_model() -> None:
     ({"attitude": {"att_tau": 3.0}}, r"link.attitude: att_tau must be in \[0, 1\] s"),
     ({"attitude": {"tilt": 30.0}}, "link.attitude.tilt: unknown key"),
     ({"setpoints": "velocity", "attitude": {}}, "link.attitude: only with link.setpoints: attitude"),
-    ({"backend": "mavsdk"}, "link.setpoints: attitude needs link.backend pymavlink"),
 ])
 def test_malformed_attitude_settings_get_a_clear_error(link: dict, match: str) -> None:
     with pytest.raises(MissionError, match=match):
         mission(**link)
+
+
+def test_attitude_setpoints_on_the_mavsdk_backend_are_accepted() -> None:
+    assert mission(backend="mavsdk").attitude is not None
 
 
 def test_vehicle_response_with_attitude_setpoints_is_an_error() -> None:
