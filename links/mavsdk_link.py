@@ -210,6 +210,11 @@ class MavsdkOffboard:
         return self.v.state.mode == "OFFBOARD"
 
     @property
+    def state(self) -> VehicleState:
+        assert self.v.state is not None
+        return self.v.state
+
+    @property
     def streamer(self) -> MavsdkOffboard:
         """What the commander reads of the stream (hover, peak_tilt) where the pymavlink backend's
         Offboard keeps it: here, this object."""
