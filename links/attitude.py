@@ -22,6 +22,9 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
+
+from links.frames import wrap_pi
 
 log = logging.getLogger(__name__)
 
@@ -170,3 +173,51 @@ class HoverThrust:
         self._t0, self._vz0 = t, vz_up
         self._thrust_time = self._span = 0.0
         self._clean = True
+
+
+class AttitudeOutput:
+    """The attitude output mode of a setpoint stream, the same on both link backends
+    (links.streamer.SetpointStreamer, links.mavsdk_link.MavsdkOffboard): the limits, the hover
+    thrust estimate, and each acceleration setpoint turned into the attitude and thrust to send
+    (``rate_hz``: the stream's, which bounds how long one sent thrust counts as flown)."""
+
+    rate_hz: float
+    limits: ThrustLimits | None = None
+    hover: HoverThrust | None = None
+    yaw_lead = 0.1  # s: the heading setpoint leads by the attitude loop's lag
+    attitude_sent = 0
+    last_attitude: tuple[list[float], float] | None = None  # (q NED, thrust)
+    peak_tilt = 0.0  # rad, the largest tilt sent
+    _att_prev: tuple[float, float, bool] | None = None  # (time, thrust cos tilt, saturated)
+
+    def _configure_attitude(self, limits: ThrustLimits, sysid: int, drag: float, yaw_lead: float) -> None:
+        self.limits = limits
+        self.hover = HoverThrust(limits.hover, sysid, drag=drag)
+        self.yaw_lead = yaw_lead
+
+    def _attitude_for(self, sp: Any, now: float, anchor: Any) -> tuple[list[float], float]:
+        """(q NED, thrust) for acceleration setpoint ``sp`` at ``now``, in the vehicle's frame
+        (``anchor``: links.frames.VehicleAnchor, or None before it is known) and heading (moved at
+        the commanded rate since ``sp`` was made); the thrust sent before counts as flown."""
+        assert self.limits is not None and self.hover is not None and sp.acc_enu is not None
+        e, n, u = sp.acc_enu
+        a_ned = anchor.velocity_xyz_to_local(e, n, u) if anchor is not None else (n, e, -u)
+        yaw_enu = wrap_pi(sp.yaw + sp.yaw_rate * (now - sp.made + self.yaw_lead))
+        yaw_ned = anchor.yaw_to_local(yaw_enu) if anchor is not None else wrap_pi(math.pi / 2 - yaw_enu)
+        q, thrust, tilt = attitude_from_acceleration(a_ned, yaw_ned, self.hover.value, self.limits)
+        lim = self.limits
+        saturated = thrust in (lim.thr_min, lim.thr_max) or tilt >= lim.tilt_max - 1e-9
+        if self._att_prev is not None:  # the thrust sent last was held until now
+            t_prev, tz_prev, sat_prev = self._att_prev
+            self.hover.flown(tz_prev, min(now - t_prev, 2.0 / self.rate_hz), sat_prev)
+        self._att_prev = (now, thrust * math.cos(tilt), saturated)
+        self.peak_tilt = max(self.peak_tilt, tilt)
+        self.last_attitude = (q, thrust)
+        self.attitude_sent += 1
+        return q, thrust
+
+    def _velocity_loop(self) -> None:
+        """A velocity setpoint or hold went out: PX4's velocity loop flies, no hover evidence."""
+        if self.hover is not None:
+            self.hover.interrupt()
+            self._att_prev = None

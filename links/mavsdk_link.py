@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from links.attitude import HoverThrust, ThrustLimits, attitude_from_acceleration
+from links.attitude import AttitudeOutput, ThrustLimits
 from links.commands import CommandDenied, CommandError, CommandRejected, CommandTimeout
-from links.frames import GeoPoint, enu_to_ned, wrap_pi
+from links.frames import GeoPoint, enu_to_ned
 from links.state import (
     SENSOR_ACCEL,
     SENSOR_GYRO,
@@ -184,7 +184,7 @@ def euler_zyx_deg(q: list[float]) -> tuple[float, float, float]:
     return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
 
 
-class MavsdkOffboard:
+class MavsdkOffboard(AttitudeOutput):
     """Offboard velocity with TTL on MAVSDK (VelocityNedYaw, yaw integrated from the yaw rate), or
     in the attitude output mode acceleration setpoints sent as MAVSDK's Attitude, same TTL."""
 
@@ -196,14 +196,6 @@ class MavsdkOffboard:
         self._yaw_ned: float | None = None
         self._last = time.monotonic()
         self._loop = Periodic(1.0 / rate_hz, self._tick, f"mavsdk-setpoints-{vehicle.sysid}")
-        # the attitude output mode (configure_attitude), as links.streamer.SetpointStreamer keeps it
-        self.limits: ThrustLimits | None = None
-        self.hover: HoverThrust | None = None
-        self.yaw_lead = 0.1  # s: the heading setpoint leads by the attitude loop's lag
-        self.attitude_sent = 0
-        self.last_attitude: tuple[list[float], float] | None = None  # (q NED, thrust)
-        self.peak_tilt = 0.0  # rad, the largest tilt sent
-        self._att_prev: tuple[float, float, bool] | None = None  # (time, thrust cos tilt, saturated)
 
     @property
     def active(self) -> bool:
@@ -238,9 +230,7 @@ class MavsdkOffboard:
     def configure_attitude(self, limits: ThrustLimits, drag: float = 0.0, yaw_lead: float = 0.1) -> None:
         """Accept acceleration setpoints within these limits, the hover thrust estimate starting at
         ``limits.hover`` (links.attitude.HoverThrust; ``drag``: the model's, 1/s)."""
-        self.limits = limits
-        self.hover = HoverThrust(limits.hover, self.v.sysid, drag=drag)
-        self.yaw_lead = yaw_lead
+        self._configure_attitude(limits, self.v.sysid, drag, yaw_lead)
 
     def set_acceleration_enu(self, a_xyz: Any, yaw_rate: float = 0.0, ttl: float = 0.5) -> None:
         """World ENU acceleration (m/s^2) and yaw rate (rad/s), valid for ttl seconds, from the
@@ -298,9 +288,7 @@ class MavsdkOffboard:
         if sp is not None and sp.acc_enu is not None:
             self._send_attitude(sp, now)
             return
-        if self.hover is not None:
-            self.hover.interrupt()  # PX4's velocity loop flies now: no hover thrust evidence
-            self._att_prev = None
+        self._velocity_loop()
         if sp is None:
             v_ned, yr = np.zeros(3), 0.0
             self.holds += 1
@@ -326,28 +314,12 @@ class MavsdkOffboard:
         self.sent += 1
 
     def _send_attitude(self, sp: Setpoint, now: float) -> None:
-        """MAVSDK's Attitude for an acceleration setpoint, in the vehicle's frame (the heading moved
-        at the commanded rate since the setpoint was made)."""
-        assert self.limits is not None and self.hover is not None and sp.acc_enu is not None
-        anchor = self.v.state.anchor
-        e, n, u = sp.acc_enu
-        a_ned = anchor.velocity_xyz_to_local(e, n, u) if anchor is not None else (n, e, -u)
-        yaw_enu = wrap_pi(sp.yaw + sp.yaw_rate * (now - sp.made + self.yaw_lead))
-        yaw_ned = anchor.yaw_to_local(yaw_enu) if anchor is not None else wrap_pi(math.pi / 2 - yaw_enu)
-        q, thrust, tilt = attitude_from_acceleration(a_ned, yaw_ned, self.hover.value, self.limits)
-        lim = self.limits
-        saturated = thrust in (lim.thr_min, lim.thr_max) or tilt >= lim.tilt_max - 1e-9
-        if self._att_prev is not None:  # the thrust sent last was held until now
-            t_prev, tz_prev, sat_prev = self._att_prev
-            self.hover.flown(tz_prev, min(now - t_prev, 2.0 / self.rate_hz), sat_prev)
-        self._att_prev = (now, thrust * math.cos(tilt), saturated)
-        self.peak_tilt = max(self.peak_tilt, tilt)
-        self.last_attitude = (q, thrust)
+        """MAVSDK's Attitude for an acceleration setpoint (links.attitude.AttitudeOutput)."""
+        q, thrust = self._attitude_for(sp, now, self.v.state.anchor)
         roll, pitch, yaw = euler_zyx_deg(q)
         self._yaw_ned = math.radians(yaw)  # (a hold that follows keeps this heading)
         self.v._offboard._plugin.set_attitude(_mavsdk_cache["Attitude"](roll, pitch, yaw, float(thrust)))
         self.sent += 1
-        self.attitude_sent += 1
 
     async def start(self, prestream: float = 1.0) -> None:
         """Set a first setpoint (MAVSDK requires one), stream it ``prestream`` s, enter OFFBOARD."""

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from links.attitude import MASK_ATTITUDE_THRUST, HoverThrust, ThrustLimits, attitude_from_acceleration
-from links.frames import VehicleAnchor, wrap_pi
+from links.attitude import MASK_ATTITUDE_THRUST, AttitudeOutput, ThrustLimits
+from links.frames import VehicleAnchor
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +121,7 @@ def velocity_setpoint(v_enu: Any, yaw_rate: Any, ttl: float, now: float, vehicle
     return Setpoint((x, y, z), w, now + ttl)
 
 
-class SetpointStreamer(Periodic):
+class SetpointStreamer(Periodic, AttitudeOutput):
     """Streams SET_POSITION_TARGET_LOCAL_NED velocity setpoints to one vehicle at rate_hz.
 
     ``set_velocity_enu`` replaces the setpoint; past its ttl the stream sends a hold.
@@ -153,14 +153,6 @@ class SetpointStreamer(Periodic):
         self.expired = 0  # setpoints that reached their ttl
         self.last_v_ned = (0.0, 0.0, 0.0)
         self.last_yaw_rate_ned = 0.0
-        # the attitude output mode (configure_attitude): limits, hover thrust, what went out last
-        self.limits: ThrustLimits | None = None
-        self.hover: HoverThrust | None = None
-        self.yaw_lead = 0.1  # s: the heading setpoint leads by the attitude loop's lag
-        self.attitude_sent = 0
-        self.last_attitude: tuple[list[float], float] | None = None  # (q NED, thrust)
-        self.peak_tilt = 0.0  # rad, the largest tilt sent
-        self._att_prev: tuple[float, float, bool] | None = None  # (time, thrust cos tilt, saturated)
         self._t0 = clock()
         # On a budgeted link (links/budget.py) the stream only fills gaps: it looks four times a
         # period and sends when nothing went out for GAP periods, so while the tick sends one
@@ -197,9 +189,7 @@ class SetpointStreamer(Periodic):
     def configure_attitude(self, limits: ThrustLimits, yaw_lead: float = 0.1, drag: float = 0.0) -> None:
         """Accept acceleration setpoints (``set_acceleration_enu``) within these limits, the hover
         thrust estimate starting at ``limits.hover`` (``drag``, 1/s: the model's, for its climbs)."""
-        self.limits = limits
-        self.hover = HoverThrust(limits.hover, self.target_system, drag=drag)
-        self.yaw_lead = yaw_lead
+        self._configure_attitude(limits, self.target_system, drag, yaw_lead)
 
     def set_acceleration_enu(self, a_enu: Any, yaw_rate: float, ttl: float, yaw_enu: float,
                              vz_up: float | None = None) -> None:
@@ -252,35 +242,18 @@ class SetpointStreamer(Periodic):
             e, n, u = sp.v_enu
             v_ned = anchor.velocity_xyz_to_local(e, n, u) if anchor is not None else (n, e, -u)
             yr = -sp.yaw_rate
-        if self.hover is not None:
-            self.hover.interrupt()  # PX4's velocity loop flies now: no hover thrust evidence
-            self._att_prev = None
+        self._velocity_loop()
         self.send_velocity_ned(v_ned, yr)
 
     def _send_attitude(self, sp: Setpoint) -> None:
         """SET_ATTITUDE_TARGET (q + thrust) for an acceleration setpoint, in the vehicle's frame."""
-        assert self.limits is not None and self.hover is not None
-        anchor = self._anchor()
-        e, n, u = sp.acc_enu  # type: ignore[misc]
-        a_ned = anchor.velocity_xyz_to_local(e, n, u) if anchor is not None else (n, e, -u)
-        yaw_enu = wrap_pi(sp.yaw + sp.yaw_rate * (self.clock() - sp.made + self.yaw_lead))
-        yaw_ned = anchor.yaw_to_local(yaw_enu) if anchor is not None else wrap_pi(math.pi / 2 - yaw_enu)
-        q, thrust, tilt = attitude_from_acceleration(a_ned, yaw_ned, self.hover.value, self.limits)
-        lim = self.limits
-        saturated = thrust in (lim.thr_min, lim.thr_max) or tilt >= lim.tilt_max - 1e-9
         now = self.clock()
-        if self._att_prev is not None:  # the thrust sent last was held until now
-            t_prev, tz_prev, sat_prev = self._att_prev
-            self.hover.flown(tz_prev, min(now - t_prev, 2.0 / self.rate_hz), sat_prev)
-        self._att_prev = (now, thrust * math.cos(tilt), saturated)
-        self.peak_tilt = max(self.peak_tilt, tilt)
-        self.last_attitude = (q, thrust)
+        q, thrust = self._attitude_for(sp, now, self._anchor())
         self._last_send = now  # (a budgeted stream fills gaps only)
         t_ms = int((now - self._t0) * 1000) & 0xFFFFFFFF
         self._send_fn(mavlink.MAVLink_set_attitude_target_message(
             t_ms, self.target_system, self.target_component, MASK_ATTITUDE_THRUST, q, 0.0, 0.0, 0.0, thrust))
         self.sent += 1
-        self.attitude_sent += 1
 
     def _send_target(self, mask: int, p: tuple[float, float, float] = (0.0, 0.0, 0.0),
                      v: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw: float = 0.0,
