@@ -36,8 +36,8 @@ DIST = --dist loadgroup --no-loadscope-reorder
 # The `alone` test loads the machine on purpose (six CPU-busy processes): after the others.
 test: $(STAMP) $(CHROMIUM)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(WORKERS) $(if $(filter 0,$(WORKERS)),,$(DIST)) -m "not alone" --durations=25
-	$(BIN)/python -m pytest -q -n 0 -m alone
+	$(BIN)/python -m pytest -q -n $(WORKERS) $(if $(filter 0,$(WORKERS)),,$(DIST)) -m "not alone" --durations=25 -rxX
+	$(BIN)/python -m pytest -q -n 0 -m alone -rxX
 
 # The fast tier while developing (docs/testing.md): the unit tests, a nominal flight and the
 # safety flights marked `check`; not the other flights (`flight`) nor the slow solves (`slow`).
