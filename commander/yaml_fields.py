@@ -45,13 +45,17 @@ class Fields:
                 raise self.fail(join_path(path, k), "missing required field")
         return dict(data)
 
+    def _default(self, p: str, default: Any) -> Any:
+        """An absent field's value: its default, or a MissionError when it has none."""
+        if default is MISSING:
+            raise self.fail(p, "missing required field")
+        return default
+
     def number(self, d: Mapping, key: str, path: str, default: Any = MISSING, *, gt: float | None = None,
                ge: float | None = None, allow_none: bool = False) -> Any:
         p = join_path(path, key)
         if key not in d:
-            if default is MISSING:
-                raise self.fail(p, "missing required field")
-            return default
+            return self._default(p, default)
         v = d[key]
         if v is None and allow_none:
             return None
@@ -70,9 +74,7 @@ class Fields:
                 ge: int | None = None) -> Any:
         p = join_path(path, key)
         if key not in d:
-            if default is MISSING:
-                raise self.fail(p, "missing required field")
-            return default
+            return self._default(p, default)
         v = d[key]
         if isinstance(v, bool) or not isinstance(v, int):
             raise self.fail(p, f"must be an integer, got {type_name(v)} {v!r}")
@@ -84,9 +86,7 @@ class Fields:
                choices: Sequence[str] | None = None) -> Any:
         p = join_path(path, key)
         if key not in d:
-            if default is MISSING:
-                raise self.fail(p, "missing required field")
-            return default
+            return self._default(p, default)
         v = d[key]
         if v is None and default is None:
             return None
