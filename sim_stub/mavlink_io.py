@@ -9,6 +9,7 @@ packets), inside try/except: garbage, truncated packets and bad CRCs are counted
 from __future__ import annotations
 
 import asyncio
+import errno
 import logging
 import math
 import time
@@ -176,20 +177,31 @@ class MavlinkIO:
                 # PX4's 14580+i; past 40 vehicles that would land on another vehicle's API port
                 lport = cfg.base_port + max(cfg.local_port_offset, cfg.vehicles) + i
             dest = (cfg.host, cfg.api_ports[i] if cfg.api_ports is not None else cfg.base_port + i)
-            _, link = await self.loop.create_datagram_endpoint(
-                lambda v=v, dest=dest: Link(self, v, "api", dest, cfg.streams), local_addr=(cfg.host, lport)
-            )
+            link = await self._bind(lambda v=v, dest=dest: Link(self, v, "api", dest, cfg.streams),
+                                    cfg.host, lport)
             self.links[i].append(link)
             if cfg.gcs_port is not None:
                 base = cfg.gcs_local_port_base if cfg.gcs_local_port_base is not None else cfg.gcs_port + 4020
                 gport = 0 if base == 0 else base + i
                 rates = {m: min(r, C.GCS_STREAM_CAP_HZ) for m, r in cfg.streams.items()
                          if m not in C.GCS_STREAMS_LEFT_OUT}
-                _, glink = await self.loop.create_datagram_endpoint(
-                    lambda v=v, rates=rates: Link(self, v, "gcs", (cfg.host, cfg.gcs_port), rates),
-                    local_addr=(cfg.host, gport),
+                glink = await self._bind(
+                    lambda v=v, r=rates: Link(self, v, "gcs", (cfg.host, cfg.gcs_port), r), cfg.host, gport
                 )
                 self.links[i].append(glink)
+
+    async def _bind(self, factory: Any, host: str, port: int) -> Link:
+        """A vehicle's sending endpoint on ``port``, or on a free one when ``port`` is taken: the
+        commander answers whichever address a vehicle talks from, so only PX4's look is lost."""
+        try:
+            _, link = await self.loop.create_datagram_endpoint(factory, local_addr=(host, port))
+        except OSError as e:
+            if port == 0 or e.errno != errno.EADDRINUSE:
+                raise
+            _, link = await self.loop.create_datagram_endpoint(factory, local_addr=(host, 0))
+            log.warning("stub: local port %s:%d is in use; this vehicle sends from %s:%d instead",
+                        host, port, host, link.local_port)
+        return link
 
     async def _open_stream(self, cfg: Any) -> None:
         """Every vehicle's API link on one byte stream (a radio's pseudo-terminal, or TCP)."""

@@ -442,3 +442,27 @@ def test_realistic_profile_lags_and_tilts():
     for _ in range(100):
         ideal.step(0.01)
     assert np.allclose(ideal.pos[0], [1.0, -2.0, 0.5], atol=1e-9)
+
+
+async def test_a_taken_local_port_falls_back_to_a_free_one(caplog):
+    """The port a vehicle sends from is PX4's look, not its address: another program on it (a
+    parallel test's socket) must not stop the stub, and the operator is told."""
+    import socket
+
+    from test_stub_support import Gcs
+
+    from sim_stub import StubConfig
+
+    g = await Gcs.open()
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    port = taken.getsockname()[1]
+    stub = await Stub(StubConfig(vehicles=1, api_ports=[g.port], local_ports=[port])).start()
+    try:
+        hb = await g.wait_for("HEARTBEAT", timeout=3, since=0.0)
+        assert hb.get_srcSystem() == 1
+        assert stub.io.links[0][0].local_port not in (0, port)
+        assert f"local port 127.0.0.1:{port} is in use" in caplog.text
+    finally:
+        taken.close()
+        await close_stub(stub, [g])
