@@ -36,6 +36,9 @@ from commander.status import Summary
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = ROOT / "tests" / "data" / "missions" / "quick_square4.yaml"
+# PX4's fastest descent and a short auto-disarm: 3 s of landing from 4 m instead of 8-9 s
+# (0.7 m/s and 2 s), in flights that test something other than the landing's pace
+LANDING = {"MPC_LAND_SPEED": 2.0, "COM_DISARM_LAND": 0.5}
 
 
 def quick(path: Path = QUICK, replace: dict[str, Any] | None = None, **changes: Any) -> Mission:
@@ -114,7 +117,8 @@ async def fly_stub(
     """Fly ``mission`` against a stub in this process; returns (summary, watch, stub).
     ``hook(runner)`` runs as soon as the runner exists, before it starts. ``stream``: every
     vehicle on one link, "serial" (a pseudo-terminal at ``baud``, in log_dir) or "tcp". No report
-    is drawn unless ``report=True`` is passed on to ``fly`` (seconds of plotting per flight)."""
+    is drawn unless ``report=True`` is passed on to ``fly`` (seconds of plotting per flight).
+    The vehicles land as fast as PX4 allows unless ``params`` say otherwise (LANDING)."""
     from sim_stub import Stub, StubConfig
 
     fly_kw.setdefault("report", False)
@@ -125,7 +129,7 @@ async def fly_stub(
     radio = str(log_dir / "radio") if stream == "serial" else None
     cfg = StubConfig(vehicles=mission.n, base_port=base, home=home, spawn=spawn, faults=faults,
                      profile=profile or mission.simulation.profile, serial=radio, baud=baud,
-                     tcp=("127.0.0.1", 0) if stream == "tcp" else None, params=params or {})
+                     tcp=("127.0.0.1", 0) if stream == "tcp" else None, params={**LANDING, **(params or {})})
     urls = [f"udpin://127.0.0.1:{base + i}" for i in range(mission.n)]
     box: dict[str, MissionRunner] = {}
     watch, stop = Watch(), asyncio.Event()

@@ -277,6 +277,7 @@ def _cross_min(truth: np.ndarray, a: list[int], b: list[int]) -> float:
 async def test_demo_flies_two_groups_and_keeps_d_min_between_every_pair(tmp_path):
     """`swarm demo`'s flight of two_groups (the stub over UDP MAVLink): every phase starts and the
     mission completes; the stub's true positions keep d_min between every pair, across groups too."""
+    from flightutil import LANDING
     from netutil import free_port_block
 
     from commander.flight import demo
@@ -284,7 +285,8 @@ async def test_demo_flies_two_groups_and_keeps_d_min_between_every_pair(tmp_path
 
     m = load_mission(TWO)
     t0 = time.monotonic()
-    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
+    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False,
+                         stub_overrides={"params": LANDING})
     took = time.monotonic() - t0
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)

@@ -221,13 +221,15 @@ async def test_demo_changes_graph_and_limits_between_phases_without_a_deadline_m
     """`swarm demo`'s flight (the stub over UDP MAVLink): every phase, the mission completes with
     0 deadline misses (every structure built at warm-up); the true positions keep the new d_min
     from the change on, and the swarm ends on the route's last point."""
+    from flightutil import LANDING
     from netutil import free_port_block
 
     from commander.flight import demo
     from commander.flightlog import read_flight_log
 
     m = load_mission(MISSIONS_DIR / f"{NAME}.yaml")
-    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
+    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False,
+                         stub_overrides={"params": LANDING})
     assert summary.state == "done", summary.reason
     assert summary.deadline_misses == 0
     flight = read_flight_log(summary.flight_log)

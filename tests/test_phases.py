@@ -293,6 +293,7 @@ def _transition_windows(m) -> list[tuple[str, float, float]]:
 async def test_demo_flies_every_phase_and_keeps_d_min_through_the_transitions(name, tmp_path):
     """`swarm demo`'s flight (the stub over UDP MAVLink): every phase starts and the mission
     completes; the stub's true positions at every tick of each transition stay d_min apart."""
+    from flightutil import LANDING
     from netutil import free_port_block
 
     from commander import dq
@@ -300,7 +301,8 @@ async def test_demo_flies_every_phase_and_keeps_d_min_through_the_transitions(na
     from commander.flightlog import read_flight_log
 
     m = load_mission(MISSIONS_DIR / f"{name}.yaml")
-    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False)
+    summary = await demo(m, report=False, log_dir=tmp_path, base_port=free_port_block(m.n), progress=False,
+                         stub_overrides={"params": LANDING})
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
     started = [e["detail"] for e in flight.events if e["event"] == "phase"]

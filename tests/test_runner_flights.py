@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from flightutil import fly_stub, until
+from flightutil import LANDING, fly_stub, until
 from netutil import free_port_block
 
 from commander import dq
@@ -60,7 +60,8 @@ async def test_nominal_flight_survives_garbage_and_logs(tmp_path):
         s.close()
 
     junk = asyncio.create_task(garbage())
-    summary = await demo(mission, log_dir=tmp_path, base_port=base, progress=False)
+    summary = await demo(mission, log_dir=tmp_path, base_port=base, progress=False,
+                         stub_overrides={"params": LANDING})
     await junk
     assert summary.state == "done", summary.reason
     assert summary.deadline_misses == 0
@@ -169,7 +170,7 @@ def test_ctrl_c_mid_flight_lands_everyone(tmp_path):
 async def test_same_mission_over_the_mavsdk_link(tmp_path):
     mission = load_mission(QUICK)
     summary = await demo(mission, report=False, link="mavsdk", log_dir=tmp_path, base_port=free_port_block(4),
-                         progress=False)
+                         progress=False, stub_overrides={"params": LANDING})
     assert summary.state == "done", summary.reason
     flight = read_flight_log(summary.flight_log)
     assert len(flight.t) >= 30 and all(flight.ticks[-1]["active"])
@@ -206,7 +207,7 @@ async def test_pilot_taking_a_vehicle_out_of_offboard(tmp_path):
     mission = quick(flight={"phases": [{"name": "form", "duration": 14.0}]})
     try:
         summary = await demo(mission, log_dir=tmp_path, base_port=free_port_block(4), progress=False,
-                             report=False, stub_overrides={"gcs_port": gcs_port})
+                             report=False, stub_overrides={"gcs_port": gcs_port, "params": LANDING})
     finally:
         sent = task.done() and task.result()
         task.cancel()
@@ -226,7 +227,7 @@ async def test_px4_take_off_over_the_mavsdk_link(tmp_path):
     estimate drifted on the ground: the MAVSDK backend counts the take-off by PX4's rules too."""
     mission = quick(flight={"phases": [{"name": "form", "duration": 3.0}]})
     summary = await demo(mission, report=False, link="mavsdk", profile="px4", log_dir=tmp_path,
-                         base_port=free_port_block(4), progress=False)
+                         base_port=free_port_block(4), progress=False, stub_overrides={"params": LANDING})
     assert summary.state == "done" and summary.reason == "mission complete", summary.reason
     flight = read_flight_log(summary.flight_log)
     assert [e for e in flight.events if "offboard -> mission" in e["detail"]]
