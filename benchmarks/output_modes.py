@@ -9,6 +9,11 @@ vehicles over the mission's last phase, the hexagon's 10 s hover); the largest e
 the closest true pair over the whole log; from the .tlog over the mission's ticks, the largest tilt
 sent in SET_ATTITUDE_TARGET and flown (ODOMETRY), and the thrust range sent. Deadline misses are
 counted: a flight with one is not comparable (its holds are PX4's velocity holds).
+
+The hold's true error is then split (``hold_parts``): its static part, each vehicle's mean error over
+the hold, is where the measured poses put the vehicle, off the truth by the quantised origins
+(docs/flying.md, "One world frame"), which no controller sees; its dynamic part is what the loop
+let through of the telemetry's noise (the measured poses' own dynamic error, printed beside it).
 """
 
 from __future__ import annotations
@@ -54,6 +59,21 @@ def tlog_limits(path: Path, t0: float, t1: float) -> dict[str, float | None]:
             "thrust_min": min(thrust) if thrust else None, "thrust_max": max(thrust) if thrust else None}
 
 
+def hold_parts(measured: np.ndarray, truth: np.ndarray, desired: np.ndarray) -> dict[str, float]:
+    """The hold's true error (ticks, vehicles, 3) split into its static part (each vehicle's mean
+    over the hold) and the dynamic rest, RMS over vehicles and ticks (3D, m), with the measured
+    poses' error against the truth split alike: total^2 = static^2 + dynamic^2 for both."""
+    err = truth - desired
+    noise = measured - truth
+    parts = {}
+    for name, e in (("true", err), ("measured_minus_true", noise)):
+        mean = np.nanmean(e, axis=0)
+        parts[f"{name}_static"] = float(np.sqrt(np.nanmean(np.sum(mean**2, axis=-1))))
+        parts[f"{name}_dynamic"] = float(np.sqrt(np.nanmean(np.sum((e - mean) ** 2, axis=-1))))
+    parts["passed"] = parts["true_dynamic"] / parts["measured_minus_true_dynamic"]
+    return parts
+
+
 def flight(out: Path) -> dict:
     lines = [json.loads(s) for s in (out / "flight.jsonl").read_text().splitlines() if s.strip()]
     header = lines[0]
@@ -70,6 +90,7 @@ def flight(out: Path) -> dict:
         last = [i for i, t in enumerate(ticks) if t["phase"] == ticks[-1]["phase"]]
         e = np.linalg.norm(dq.translation(poses[last]) - dq.translation(d[last]), axis=-1)
         res[name]["hold_rms"] = float(np.sqrt(np.nanmean(e**2)))
+    res["hold_parts"] = hold_parts(*(dq.translation(a[last]) for a in (m, tr, d)))
     p = dq.translation(tr)
     iu = np.triu_indices(p.shape[1], 1)
     res["closest_true_pair"] = float(np.nanmin(np.linalg.norm(p[:, iu[0]] - p[:, iu[1]], axis=-1)))
@@ -95,6 +116,10 @@ def main() -> None:
               f"{r['closest_true_pair']:.2f} m; tilt sent {f(r['tilt_sent'], '.1f')} deg, flown "
               f"{f(r['tilt_flown'], '.1f')} deg, thrust {f(r['thrust_min'], '.3f')}-"
               f"{f(r['thrust_max'], '.3f')}")
+        hp = r["hold_parts"]
+        print(f"  hold, truth: static {hp['true_static']:.4f} m, dynamic {hp['true_dynamic']:.4f} m; "
+              f"measured minus truth: static {hp['measured_minus_true_static']:.4f} m, dynamic "
+              f"{hp['measured_minus_true_dynamic']:.4f} m; the loop passed {hp['passed']:.2f} of that noise")
 
 
 if __name__ == "__main__":
