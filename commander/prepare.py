@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     print(_names("compiled", native.compiled()))
     print(_names("found cached", native.cached()))
     if native.missing():
-        print(_names("not compiled, no working C compiler (interpreted / numpy paths run them)",
+        print(_names("not compiled (the warnings above say why; interpreted / numpy paths run them)",
                      native.missing()))
         failed = True
     return 1 if failed else 0

@@ -260,14 +260,34 @@ def test_compiled_code_falls_back_when_the_compiler_refuses_flags(tmp_path):
         assert lin == kernel == str(compiled), out.stdout
         assert fails == "0" and finite == "True", out.stdout
         for name in ("dq_lin_e", "dq_plan_state", "dq_hold_point"):
-            assert (f"no compiled {name} (no working C compiler)" in out.stderr) != compiled, out.stderr
+            assert (f"no compiled {name};" in out.stderr) != compiled, out.stderr
         assert ("no compiled condensing" in out.stderr) != compiled, out.stderr
+        # and why: the compiler's own last word
+        assert ("not compiled: " in out.stderr and "-mno-such-option" in out.stderr) != compiled, out.stderr
     # no compiler at all (CC names none): numpy's condensing, with the warning
     code = "from commander.netmpc import native; print(native.kernels())"
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                          timeout=60, env={**os.environ, "CC": "/no/such/cc"})
     assert out.returncode == 0 and out.stdout.strip() == "None", out.stdout + out.stderr
-    assert "no compiled condensing (no working C compiler)" in out.stderr
+    assert "no compiled condensing" in out.stderr and "condense not compiled: /no/such/cc" in out.stderr
+
+
+def test_a_compile_that_times_out_is_named_as_such(tmp_path):
+    """A compiler slower than the limit (a loaded machine) is not "no compiler": the warning says
+    it timed out, so the operator knows that running it again, or `swarm prepare`, helps."""
+    import os
+    import subprocess
+    import sys
+
+    slow = tmp_path / "slowcc"
+    slow.write_text("#!/bin/sh\nsleep 5\n")
+    slow.chmod(0o755)
+    code = "from commander.netmpc import native; native.COMPILE_TIMEOUT = 0.5; print(native.kernels())"
+    env = {**os.environ, "CC": str(slow), "DQ_NET_MPC_CACHE": str(tmp_path / "cache")}
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=60, env=env)
+    assert out.returncode == 0 and out.stdout.strip() == "None", out.stdout + out.stderr
+    assert "condense not compiled: " in out.stderr and "timed out after 0.5 s" in out.stderr, out.stderr
 
 
 @pytest.mark.parametrize("terminal_weight", [1.0, 3.0])

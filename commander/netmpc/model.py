@@ -180,5 +180,4 @@ def _kernel(fn: ca.Function) -> Any:
 
 @functools.cache
 def _interpreted(name: str) -> None:
-    logging.getLogger(__name__).warning("no compiled %s (no working C compiler); CasADi's virtual machine "
-                                        "runs it", name)
+    logging.getLogger(__name__).warning("no compiled %s; CasADi's virtual machine runs it", name)

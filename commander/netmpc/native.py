@@ -162,7 +162,7 @@ def start_kernels() -> None:
 
 def _signed(lib: ctypes.CDLL | None) -> ctypes.CDLL | None:
     if lib is None:
-        log.warning("no compiled condensing (no working C compiler); numpy runs it")
+        log.warning("no compiled condensing; numpy runs it")
         return None
     lib.condense.argtypes = [_I, _I, _I, _PTR, _I] + [_PTR] * 13 + [_I, _PTR, _PTR]
     lib.condense.restype = None
@@ -188,6 +188,7 @@ def _signed(lib: ctypes.CDLL | None) -> ctypes.CDLL | None:
     return lib
 
 
+COMPILE_TIMEOUT = 120.0  # s: one compile (a local problem's kernel is ~70 s of an idle core)
 _OUT, _SRC = "<out>", "<src>"  # the command's paths, in the cache key's copy of it
 
 
@@ -209,6 +210,7 @@ class Build:
             self._plans.append((cmd, os.path.join(self._dir, f"{name}-{cache_key(src, cmd, version)}.so")))
         self._todo = list(self._plans)
         self._lib: ctypes.CDLL | None = None
+        self.failure = ""  # why no compile succeeded (the last one's error), for the warning
         self._proc: subprocess.Popen | None = None
         self._job: _Job | None = None
         self._hit = next((path for _, path in self._plans if os.path.isfile(path)), None)
@@ -230,6 +232,7 @@ class Build:
                                               stderr=subprocess.PIPE, text=True)
             except OSError as exc:
                 log.debug("compiling %s with %s failed: %s", self.name, argv, exc)
+                self.failure = f"{argv[0]}: {exc}"
                 job.clear()
                 continue
             self._job = job
@@ -278,12 +281,13 @@ class Build:
             if self._proc is None or self._job is None:
                 self.done = True
                 _MISSING.append(self.name)
+                log.warning("%s not compiled: %s", self.name, self.failure or "no C compiler found")
                 break
             try:
-                err = self._proc.communicate(timeout=120)[1]
+                err = self._proc.communicate(timeout=COMPILE_TIMEOUT)[1]
             except subprocess.TimeoutExpired:
                 self._proc.kill()
-                err = self._proc.communicate()[1] + " (timed out)"
+                err = self._proc.communicate()[1] + f" (timed out after {COMPILE_TIMEOUT:g} s)"
             job = self._job
             if self._proc.returncode == 0:
                 lib = job.publish(self.name)
@@ -295,6 +299,8 @@ class Build:
                     break
             else:
                 log.debug("compiling %s failed: %s", self.name, err.strip())
+                last = (err.strip().splitlines() or [f"exit status {self._proc.returncode}"])[-1]
+                self.failure = f"{shlex.join(job.cmd[:2])}: {last}"
             job.clear()
             self._start()
         return self._lib
