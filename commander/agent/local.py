@@ -95,7 +95,9 @@ class AgentMpc(NetMpc):
         # s, the recent local solves (linearisation, assembly, QP); its length counts the ticks
         self.solve_times: collections.deque[float] = collections.deque(maxlen=STATS_KEPT)
         self.ticks = 0
+        self.stale_uses = 0  # heard vehicles whose freshest plan was 2 ticks old or more, summed over ticks
         self.stats_path: str | None = None  # agent.json: the exchange's numbers (_report)
+        self._outgoing: Plan | None = None  # this tick's plan, published after the filter (_result)
         self._last_heard: dict[int, Plan] = {}  # each vehicle's last plan ever heard (silent ones: obstacles)
         speed = float(np.linalg.norm(config.v_max))
         self._reach = (config.d_min or 0.0) + 2.0 * speed * config.ts * config.horizon
@@ -157,7 +159,7 @@ class AgentMpc(NetMpc):
                 "latency_ms": {"median": q(lat, 50), "p90": q(lat, 90)},
                 "skew_ms": {"median": q(np.abs(skew), 50), "max": q(np.abs(skew), 100)},
                 "solve_ms": {"median": q(solve, 50), "p90": q(solve, 90), "max": q(solve, 100)},
-                "rejected": st["rejected"], "builds": self.builds,
+                "rejected": st["rejected"], "builds": self.builds, "stale_plans": self.stale_uses,
                 "faults": fault_counts(None if self._exchange is None else self._exchange.faults)}
 
     def _report(self) -> None:
@@ -196,6 +198,35 @@ class AgentMpc(NetMpc):
                                                                                 _OBSTACLE_DRIFT_MAX)
             rows.append((*p.positions[0], d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
         return np.array(rows)
+
+    def _heard_spheres(self, plans: dict[int, Plan], tick: int, here: np.ndarray) -> np.ndarray:
+        """The vehicles heard as spheres [x, y, z, r] for this vehicle's separation filter (at
+        ``here``), so that two agents' filters together keep what one central filter keeps.
+
+        - Where it can be: a plan ``a`` ticks old was flown for its first step (to its stage 1,
+          the filter's command: _as_flown) and the a - 1 plans after it are unseen (lost or
+          late), so the vehicle is within |v_max| Ts (a - 1) of its stage 1. At a = 1 (Jacobi's
+          one-tick lag) that is where it is now, and the reach is d_min.
+        - Half the pair's barrier: the other vehicle runs the same filter against this one, so
+          each may close on the other at rate h / 2, not rate h (the decentralised safety
+          barrier certificates of Wang, Ames and Egerstedt, IEEE T-RO 2017). For the one vehicle
+          of this filter that is the sphere of radius (|here - c| + reach) / 2, whose h is half
+          the reach's; inside the reach it is inside the sphere too, and closes no further.
+
+        Without them two agents leaving their hovers at once, each with the other's plan of two
+        ticks before, flew through each other; with fresh plans, each taking the whole barrier,
+        a head-on pair closed to 0.93 m of d_min 1 m (tests/test_agent_stale_plans.py)."""
+        d_min = float(self.cfg.d_min or 0.0)
+        step = float(np.linalg.norm(self.cfg.v_max)) * self.cfg.ts
+        rows = np.empty((len(plans), 4))
+        for r, p in enumerate(plans.values()):
+            unseen = max(tick - p.tick - 1, 0)
+            self.stale_uses += unseen > 0
+            centre = p.positions[min(1, p.stages - 1)]
+            reach = d_min + step * unseen
+            rows[r, :3] = centre
+            rows[r, 3] = 0.5 * (float(np.linalg.norm(here - centre)) + reach)
+        return rows
 
     def exchange_stats(self) -> dict[str, Any]:
         """Latencies, skews (s) and solve times so far: for the agent's log."""
@@ -306,7 +337,7 @@ class AgentMpc(NetMpc):
         sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0])
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
-        spheres = [np.array([[*pred[v][1][0], cfg.d_min] for v in plans])] if plans and cfg.d_min else []
+        spheres = [self._heard_spheres(plans, tick, here)] if plans and cfg.d_min else []
         self._spheres = np.vstack(spheres + ([] if silent is None else [silent])) \
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve)
@@ -318,7 +349,7 @@ class AgentMpc(NetMpc):
             plan = Plan(self.me, tick, now, 0.0, x0[0], dq.error(held, xr[0]), dq.translation(held), True)
         else:  # a hold where it is
             plan = self._hold_plan(tick, now, x0[0], xr[0, 0])
-        ex.publish(plan)
+        self._outgoing = plan  # published by _result, once the separation filter has had its say
         self._report()
         return sol
 
@@ -330,7 +361,28 @@ class AgentMpc(NetMpc):
         sph, self._spheres = self._spheres, None
         if sph is not None and sol.get("ok"):
             obstacles = sph if obstacles is None else np.vstack([obstacles, sph])
-        return super()._result(t0, act, sel, active, poses, sol, notes, prepared, obstacles, response, sigma)
+        res = super()._result(t0, act, sel, active, poses, sol, notes, prepared, obstacles, response, sigma)
+        plan, self._outgoing = self._outgoing, None
+        if plan is not None:
+            self.open().publish(self._as_flown(plan, sol, res.u[0]) if plan.solved and res.ok else plan)
+        return res
+
+    def _as_flown(self, plan: Plan, sol: dict[str, Any], u: np.ndarray) -> Plan:
+        """``plan`` from where the tick's command ``u`` (6,), the separation filter's, takes the
+        vehicle: its stages after the first moved by the step's difference from the plan's own
+        first input. The neighbours' filters keep out of a sphere at this plan's next stage; the
+        QP's unfiltered stage put the sphere where the vehicle was not: two agents slowed by their
+        filters at a crossing each had the other's sphere behind itself and flew through it."""
+        x0 = plan.state[None]
+        u_plan = np.clip(sol["u"][:, 0], -self._umax, self._umax)
+        ts = self.cfg.ts
+        moved = dq.translation(dq.step(x0, u[None], ts)) - dq.translation(dq.step(x0, u_plan, ts))
+        if not np.any(moved):
+            return plan
+        positions = plan.positions.copy()
+        positions[1:] += moved[0]
+        return Plan(plan.vehicle, plan.tick, plan.stamp, plan.sent, plan.state, plan.errors, positions,
+                    plan.solved)
 
 
 __all__ = ["AgentMpc"]
