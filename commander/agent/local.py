@@ -199,33 +199,24 @@ class AgentMpc(NetMpc):
             rows.append((*p.positions[0], d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
         return np.array(rows)
 
-    def _heard_spheres(self, plans: dict[int, Plan], tick: int, here: np.ndarray) -> np.ndarray:
-        """The vehicles heard as spheres [x, y, z, r] for this vehicle's separation filter (at
-        ``here``), so that two agents' filters together keep what one central filter keeps.
+    def _heard_spheres(self, plans: dict[int, Plan], tick: int) -> np.ndarray:
+        """The vehicles heard as spheres [x, y, z, r] for the separation filter: each where its
+        plan puts it at this tick, of radius d_min grown by how far it can have strayed from that
+        plan since. A plan ``a`` ticks old was flown for its first step (its stage 1 is where the
+        filter's command took it: _as_flown); the a - 1 re-plans after it are unseen (lost or
+        late), each up to |v_max| Ts of flight. At a = 1 (Jacobi's one-tick lag) r = d_min.
 
-        - Where it can be: a plan ``a`` ticks old was flown for its first step (to its stage 1,
-          the filter's command: _as_flown) and the a - 1 plans after it are unseen (lost or
-          late), so the vehicle is within |v_max| Ts (a - 1) of its stage 1. At a = 1 (Jacobi's
-          one-tick lag) that is where it is now, and the reach is d_min.
-        - Half the pair's barrier: the other vehicle runs the same filter against this one, so
-          each may close on the other at rate h / 2, not rate h (the decentralised safety
-          barrier certificates of Wang, Ames and Egerstedt, IEEE T-RO 2017). For the one vehicle
-          of this filter that is the sphere of radius (|here - c| + reach) / 2, whose h is half
-          the reach's; inside the reach it is inside the sphere too, and closes no further.
-
-        Without them two agents leaving their hovers at once, each with the other's plan of two
-        ticks before, flew through each other; with fresh plans, each taking the whole barrier,
-        a head-on pair closed to 0.93 m of d_min 1 m (tests/test_agent_stale_plans.py)."""
+        Without the growth, two agents leaving their hovers at once, each holding the other's
+        hover plan of two ticks before, flew through each other (tests/test_agent_stale_plans.py).
+        A vehicle already inside a grown sphere closes no further on its centre this tick."""
         d_min = float(self.cfg.d_min or 0.0)
         step = float(np.linalg.norm(self.cfg.v_max)) * self.cfg.ts
         rows = np.empty((len(plans), 4))
         for r, p in enumerate(plans.values()):
             unseen = max(tick - p.tick - 1, 0)
             self.stale_uses += unseen > 0
-            centre = p.positions[min(1, p.stages - 1)]
-            reach = d_min + step * unseen
-            rows[r, :3] = centre
-            rows[r, 3] = 0.5 * (float(np.linalg.norm(here - centre)) + reach)
+            rows[r, :3] = p.positions[min(tick - p.tick, p.stages - 1)]
+            rows[r, 3] = d_min + step * unseen
         return rows
 
     def exchange_stats(self) -> dict[str, Any]:
@@ -337,7 +328,7 @@ class AgentMpc(NetMpc):
         sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0])
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
-        spheres = [self._heard_spheres(plans, tick, here)] if plans and cfg.d_min else []
+        spheres = [self._heard_spheres(plans, tick)] if plans and cfg.d_min else []
         self._spheres = np.vstack(spheres + ([] if silent is None else [silent])) \
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve)
