@@ -112,10 +112,8 @@ def test_a_moving_formation_with_a_lossy_late_exchange_within_3x_of_the_central(
         # 5 plans a tick from the others, ~5 % of them lost, every other one 50 ms late
         assert f["received"] > 500 and 0.02 < f["lost"] / f["received"] < 0.09, (v, f)
         assert f["delayed"] == f["received"] - f["lost"] and f["cut"] == 0, (v, f)
-    if res["separation_violations"]:
-        # A known, open defect (docs/distributed.md, "Open"): when every agent leaves its hover at
-        # the epoch, each plans against the others' last plans, which still hover; two crossing
-        # vehicles can then close inside d_min within a tick (0.71 m of 1.0 m in one quiet run).
-        # Reported here with its numbers, every other line of the test still asserted.
-        pytest.xfail(f"separation: {res['separation_violations']} samples closer than d_min, closest "
-                     f"pair {res['min_separation']:.3f} m (d_min {mission.limits.d_min} m)")
+    # (before the stale plans' spheres, tests/test_agent_stale_plans.py, one quiet run came 0.71 m
+    # apart, d_min 1.0 m, two vehicles crossing 1.2 s after the epoch)
+    assert res["separation_violations"] == 0, (
+        f"separation: {res['separation_violations']} samples closer than d_min, closest pair "
+        f"{res['min_separation']:.3f} m (d_min {mission.limits.d_min} m)")

@@ -1,8 +1,9 @@
 """Separation between vehicle agents when a neighbour's plan is stale: two vehicles hovering 2 m
 apart whose targets cross, every agent leaving its hover on the same tick (the mission epoch), with
 the plans of one tick lost. Each agent then holds the other's hover plan of two ticks before, and
-without the reach of a stale plan (AgentMpc._heard_spheres) the two flew straight through each
-other: 0.000 m closest approach, d_min 1 m. The same over real Zenoh sessions on loopback."""
+without the growth of a stale plan's sphere (AgentMpc._heard_spheres) the two flew straight
+through each other: 0.000 m closest approach, d_min 1 m. The same over real Zenoh sessions on
+loopback."""
 
 from __future__ import annotations
 
@@ -85,9 +86,9 @@ def fly_crossing(cross_offset: float, lost_after: tuple[int, ...], ticks: int = 
     return closest
 
 
-# Before the fix (commit message and docs/distributed.md give these): lost at the epoch 0.000 m
-# (head-on) and 1.093 m (0.3 m offset); publishing the filter's command without halving the
-# barrier: 0.931 m (lost 2 ticks after the epoch), 1.037 m (nothing lost)
+# Closest approach head-on (0.3 m offset), lost at none / epoch / epoch+1 / epoch+2: before the
+# stale plan's reach and the plans as flown 1.547 (1.733) / 0.000 (1.093) / 1.672 (1.733) / 1.224
+# (1.733) m; with them 1.037 (1.714) / 1.057 (1.495) / 1.044 (1.714) / 1.045 (1.714) m
 @pytest.mark.parametrize("lost_after", [(), (0,), (1,), (2,)], ids=["none", "epoch", "epoch+1", "epoch+2"])
 @pytest.mark.parametrize("cross_offset", [0.0, 0.3])
 def test_crossing_at_the_epoch_with_a_lost_plan_keeps_d_min(cross_offset, lost_after):
@@ -96,9 +97,9 @@ def test_crossing_at_the_epoch_with_a_lost_plan_keeps_d_min(cross_offset, lost_a
 
 
 def test_a_published_plan_starts_where_the_filtered_command_takes_the_vehicle():
-    # head-on at the epoch the filter cuts each vehicle's 5 m/s to under 1 m/s: the plan each
-    # publishes must put it there, not where the QP's input would have (0.56 m further on, past
-    # the other vehicle's side of it)
+    # head-on at the epoch the filter cuts each vehicle's 4 m/s to under 1 m/s: the plan each
+    # publishes must put it there, not where the QP's input would have (0.65 m further on); a
+    # sphere there lay behind the other vehicle, which then flew through it
     cfg = _cfg()
     start_p = np.array(HOVER)
     sim = SimSwarm(cfg, np.zeros((2, 2)), np.ones(2), start_p, dq.from_position_yaw(start_p, np.zeros(2)),
