@@ -13,9 +13,11 @@ fed with what the exchange holds instead of the whole swarm's state:
 - the local problem's structure is DistributedBackend's for the set of vehicles heard: a
   neighbour that goes silent leaves the coupling (its slot is gone, the orphan rule pins a
   vehicle cut off from every pinned one to its own reference), and is coupled again when heard;
-- every heard vehicle's predicted position is a d_min sphere for its separation filter;
-- after each tick it publishes its own plan (a hold from its measured state when the solve
-  failed), stamped with the tick index of the common clock (round(wall time / Ts)).
+- every heard vehicle's predicted position is a sphere for its separation filter: d_min, grown
+  by |v_max| Ts for each of its re-plans not heard (a lost or late plan);
+- after each tick it publishes its own plan as flown (from where the filter's command takes the
+  vehicle; a hold from its measured state when the solve failed), stamped with the tick index
+  of the common clock (round(wall time / Ts)).
 
 The Zenoh session is opened in the process that ticks (a spawned solver process: the object is
 pickled without it).
