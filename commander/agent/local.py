@@ -13,9 +13,11 @@ fed with what the exchange holds instead of the whole swarm's state:
 - the local problem's structure is DistributedBackend's for the set of vehicles heard: a
   neighbour that goes silent leaves the coupling (its slot is gone, the orphan rule pins a
   vehicle cut off from every pinned one to its own reference), and is coupled again when heard;
-- every heard vehicle's predicted position is a d_min sphere for its separation filter;
-- after each tick it publishes its own plan (a hold from its measured state when the solve
-  failed), stamped with the tick index of the common clock (round(wall time / Ts)).
+- every heard vehicle's predicted position is a sphere for its separation filter: d_min, grown
+  by |v_max| Ts for each of its re-plans not heard (a lost or late plan);
+- after each tick it publishes its own plan as flown (from where the filter's command takes the
+  vehicle; a hold from its measured state when the solve failed), stamped with the tick index
+  of the common clock (round(wall time / Ts)).
 
 The Zenoh session is opened in the process that ticks (a spawned solver process: the object is
 pickled without it).
@@ -95,7 +97,9 @@ class AgentMpc(NetMpc):
         # s, the recent local solves (linearisation, assembly, QP); its length counts the ticks
         self.solve_times: collections.deque[float] = collections.deque(maxlen=STATS_KEPT)
         self.ticks = 0
+        self.stale_uses = 0  # heard vehicles whose freshest plan was 2 ticks old or more, summed over ticks
         self.stats_path: str | None = None  # agent.json: the exchange's numbers (_report)
+        self._outgoing: Plan | None = None  # this tick's plan, published after the filter (_result)
         self._last_heard: dict[int, Plan] = {}  # each vehicle's last plan ever heard (silent ones: obstacles)
         speed = float(np.linalg.norm(config.v_max))
         self._reach = (config.d_min or 0.0) + 2.0 * speed * config.ts * config.horizon
@@ -157,7 +161,7 @@ class AgentMpc(NetMpc):
                 "latency_ms": {"median": q(lat, 50), "p90": q(lat, 90)},
                 "skew_ms": {"median": q(np.abs(skew), 50), "max": q(np.abs(skew), 100)},
                 "solve_ms": {"median": q(solve, 50), "p90": q(solve, 90), "max": q(solve, 100)},
-                "rejected": st["rejected"], "builds": self.builds,
+                "rejected": st["rejected"], "builds": self.builds, "stale_plans": self.stale_uses,
                 "faults": fault_counts(None if self._exchange is None else self._exchange.faults)}
 
     def _report(self) -> None:
@@ -196,6 +200,26 @@ class AgentMpc(NetMpc):
                                                                                 _OBSTACLE_DRIFT_MAX)
             rows.append((*p.positions[0], d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
         return np.array(rows)
+
+    def _heard_spheres(self, plans: dict[int, Plan], tick: int) -> np.ndarray:
+        """The vehicles heard as spheres [x, y, z, r] for the separation filter: each where its
+        plan puts it at this tick, of radius d_min grown by how far it can have strayed from that
+        plan since. A plan ``a`` ticks old was flown for its first step (its stage 1 is where the
+        filter's command took it: _as_flown); the a - 1 re-plans after it are unseen (lost or
+        late), each up to |v_max| Ts of flight. At a = 1 (Jacobi's one-tick lag) r = d_min.
+
+        Without the growth, two agents leaving their hovers at once, each holding the other's
+        hover plan of two ticks before, flew through each other (tests/test_agent_stale_plans.py).
+        A vehicle already inside a grown sphere closes no further on its centre this tick."""
+        d_min = float(self.cfg.d_min or 0.0)
+        step = float(np.linalg.norm(self.cfg.v_max)) * self.cfg.ts
+        rows = np.empty((len(plans), 4))
+        for r, p in enumerate(plans.values()):
+            unseen = max(tick - p.tick - 1, 0)
+            self.stale_uses += unseen > 0
+            rows[r, :3] = p.positions[min(tick - p.tick, p.stages - 1)]
+            rows[r, 3] = d_min + step * unseen
+        return rows
 
     def exchange_stats(self) -> dict[str, Any]:
         """Latencies, skews (s) and solve times so far: for the agent's log."""
@@ -306,7 +330,7 @@ class AgentMpc(NetMpc):
         sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0])
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
-        spheres = [np.array([[*pred[v][1][0], cfg.d_min] for v in plans])] if plans and cfg.d_min else []
+        spheres = [self._heard_spheres(plans, tick)] if plans and cfg.d_min else []
         self._spheres = np.vstack(spheres + ([] if silent is None else [silent])) \
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve)
@@ -318,7 +342,7 @@ class AgentMpc(NetMpc):
             plan = Plan(self.me, tick, now, 0.0, x0[0], dq.error(held, xr[0]), dq.translation(held), True)
         else:  # a hold where it is
             plan = self._hold_plan(tick, now, x0[0], xr[0, 0])
-        ex.publish(plan)
+        self._outgoing = plan  # published by _result, once the separation filter has had its say
         self._report()
         return sol
 
@@ -330,7 +354,28 @@ class AgentMpc(NetMpc):
         sph, self._spheres = self._spheres, None
         if sph is not None and sol.get("ok"):
             obstacles = sph if obstacles is None else np.vstack([obstacles, sph])
-        return super()._result(t0, act, sel, active, poses, sol, notes, prepared, obstacles, response, sigma)
+        res = super()._result(t0, act, sel, active, poses, sol, notes, prepared, obstacles, response, sigma)
+        plan, self._outgoing = self._outgoing, None
+        if plan is not None:
+            self.open().publish(self._as_flown(plan, sol, res.u[0]) if plan.solved and res.ok else plan)
+        return res
+
+    def _as_flown(self, plan: Plan, sol: dict[str, Any], u: np.ndarray) -> Plan:
+        """``plan`` from where the tick's command ``u`` (6,), the separation filter's, takes the
+        vehicle: its stages after the first moved by the step's difference from the plan's own
+        first input. The neighbours' filters keep out of a sphere at this plan's next stage; the
+        QP's unfiltered stage put the sphere where the vehicle was not: two agents slowed by their
+        filters at a crossing each had the other's sphere behind itself and flew through it."""
+        x0 = plan.state[None]
+        u_plan = np.clip(sol["u"][:, 0], -self._umax, self._umax)
+        ts = self.cfg.ts
+        moved = dq.translation(dq.step(x0, u[None], ts)) - dq.translation(dq.step(x0, u_plan, ts))
+        if not np.any(moved):
+            return plan
+        positions = plan.positions.copy()
+        positions[1:] += moved[0]
+        return Plan(plan.vehicle, plan.tick, plan.stamp, plan.sent, plan.state, plan.errors, positions,
+                    plan.solved)
 
 
 __all__ = ["AgentMpc"]
