@@ -224,6 +224,7 @@ class Build:
             cmd, final = self._todo.pop(0)
             job = self._job_for(cmd, final)
             if job is None:
+                self.failure = "its source could not be written for the compiler"
                 break
             # (names relative to the compile's dir: the library's bytes do not depend on where)
             argv = [job.stem + ".so" if a == _OUT else job.stem + ".c" if a == _SRC else a for a in cmd]
