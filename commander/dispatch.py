@@ -169,8 +169,10 @@ class Dispatch:
         self.planned: tuple[float, np.ndarray, np.ndarray] | None = None  # next tick (t, x_ref, u_ref)
         self.u_sent = np.zeros((len(self.ids), 4))  # last commands sent: east, north, up, yaw rate
         self._estimated_at: float | None = None
-        # attitude mode: the estimator measures the period's mean velocity (commander/period_velocity.py)
-        self.period_velocity = PeriodVelocity(len(self.ids), self.ts) if self.attitude else None
+        # the estimator measures the period's mean velocity (commander/period_velocity.py): in
+        # attitude mode by default, in velocity mode when the mission's estimator.measurement says so
+        period_mean = estimator is not None and mission.estimator.period_mean(self.attitude)
+        self.period_velocity = PeriodVelocity(len(self.ids), self.ts) if period_mean else None
         self.hover_handover = HoverHandover(len(self.ids)) if self.attitude else None
 
     def problem(self) -> tuple[int, ...]:

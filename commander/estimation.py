@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -45,6 +45,9 @@ if TYPE_CHECKING:
     from commander.mission import Mission
 
 KINDS = ("velocity_bias", "acceleration")
+# what the estimator measures each tick: the latest velocity sample, or the period's mean velocity
+# (commander.period_velocity: the smoothed position's increment, every sample of the period used)
+MEASUREMENTS = ("sample", "period_mean")
 # d's random walk by kind, per sqrt(s). A velocity bias of 0.1 m/s/sqrt(s) follows a 3 m/s wind
 # step on the realistic hexagon back under 5 cm in 1.9 s (0.05: 2.4-3.0 s) and holds it as well
 # (docs/stub.md, "Wind steps"); an acceleration (attitude mode) is tuned on its own (docs/flying.md).
@@ -68,6 +71,23 @@ class EstimatorSpec:
     disturbance_max: float = 2.0  # m/s or m/s^2: |d| is clipped to this; its prior std is a third of it
     max_age: float = 0.25  # s: an older measurement is not used (that update only predicts)
     gate: float = 4.0  # innovations are clipped to this many standard deviations
+    # sample | period_mean; None: period_mean in attitude mode, sample in velocity mode
+    measurement: str | None = None
+    # rad/s and rad/s per sqrt(s): the yaw rate's own noise and disturbance (None: the numbers above)
+    yaw_measurement_std: float | None = None
+    yaw_disturbance_std: float | None = None
+
+    def for_yaw(self) -> EstimatorSpec:
+        """The settings of the yaw-rate column: its own numbers where given."""
+        return replace(self,
+                       measurement_std=self.measurement_std if self.yaw_measurement_std is None
+                       else self.yaw_measurement_std,
+                       disturbance_std=self.disturbance_std if self.yaw_disturbance_std is None
+                       else self.yaw_disturbance_std)
+
+    def period_mean(self, attitude: bool) -> bool:
+        """Whether the estimator measures the period's mean velocity (the mode's default if unset)."""
+        return attitude if self.measurement is None else self.measurement == "period_mean"
 
     @property
     def d_std(self) -> float:
@@ -359,14 +379,17 @@ class SwarmEstimator:
                  ts: float = 0.2) -> None:
         self.n = len(models)
         self.spec = spec or EstimatorSpec()
-        pairs: dict[AxisModel, list[tuple[int, int]]] = {}
+        # (model, yaw column): the yaw rate may have its own noise numbers (EstimatorSpec.for_yaw)
+        pairs: dict[tuple[AxisModel, bool], list[tuple[int, int]]] = {}
         for i, row in enumerate(models):
             if len(row) != 4:
                 raise ValueError(f"vehicle {i}: needs 4 axis models (east, north, up, yaw), got {len(row)}")
             for c, m in enumerate(row):
-                pairs.setdefault(m, []).append((i, c))
+                pairs.setdefault((m, c == 3), []).append((i, c))
+        yaw_spec = self.spec.for_yaw()
         self.groups = [Group(m, np.array([v for v, _ in vc]), np.array([c for _, c in vc]),
-                             AxisEstimator(m, len(vc), self.spec, ts)) for m, vc in pairs.items()]
+                             AxisEstimator(m, len(vc), yaw_spec if yaw else self.spec, ts))
+                       for (m, yaw), vc in pairs.items()]
 
     @classmethod
     def for_mission(cls, mission: Mission) -> SwarmEstimator:

@@ -20,7 +20,7 @@ import numpy as np
 
 from commander import dq, formations, route_yaw, transition
 from commander.attitude_mode import SETPOINT_MODES, AttitudeMode
-from commander.estimation import KINDS, EstimatorSpec
+from commander.estimation import KINDS, MEASUREMENTS, EstimatorSpec
 from commander.graph import TOPOLOGIES, Graph, GraphError, from_edges, topology_edges
 from commander.identify import AxisModel
 from commander.reference import (
@@ -1097,6 +1097,9 @@ def _estimator(ctx: Fields, s: Any, response: VehicleResponse | None, ids: tuple
         disturbance_max=ctx.number(d, "disturbance_max", path, b.disturbance_max, gt=0),
         max_age=ctx.number(d, "max_age", path, b.max_age, gt=0),
         gate=ctx.number(d, "gate", path, b.gate, gt=0),
+        measurement=ctx.string(d, "measurement", path, None, choices=MEASUREMENTS),
+        yaw_measurement_std=ctx.number(d, "yaw_measurement_std", path, None, gt=0),
+        yaw_disturbance_std=ctx.number(d, "yaw_disturbance_std", path, None, gt=0),
     )
     if spec.enabled and spec.kind == "acceleration":
         # an acceleration moves the velocity only through the velocity loop's lag: no lag, no estimate

@@ -358,10 +358,27 @@ def test_for_mission_groups_by_model():
     z3 = {"order": 1, "gain": 0.8, "tau": 0.26, "delay": 0.06}
     m = parse_mission({**base, "vehicle_response": {"xy": xy, "vehicles": {3: {"z": z3}}}})
     est = SwarmEstimator.for_mission(m)
-    models = {g.model: sorted(zip(g.vehicle.tolist(), g.column.tolist())) for g in est.groups}
-    assert models[AxisModel(gain=0.9, tau=0.5, delay=0.1)] == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
-    assert models[AxisModel(gain=0.8, tau=0.26, delay=0.06)] == [(2, 2)]
-    assert models[AxisModel()] == [(0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    # (the yaw-rate column is a group of its own: it may have its own noise numbers)
+    models = {(g.model, bool(g.column[0] == 3)): sorted(zip(g.vehicle.tolist(), g.column.tolist()))
+              for g in est.groups}
+    assert models[AxisModel(gain=0.9, tau=0.5, delay=0.1), False] == [
+        (0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    assert models[AxisModel(gain=0.8, tau=0.26, delay=0.06), False] == [(2, 2)]
+    assert models[AxisModel(), False] == [(0, 2), (1, 2)]
+    assert models[AxisModel(), True] == [(0, 3), (1, 3), (2, 3)]
     assert est.spec.enabled and est.velocity.shape == est.d.shape == (3, 4)
     paper = SwarmEstimator.for_mission(parse_mission(base))
-    assert [g.model for g in paper.groups] == [AxisModel()]
+    assert [g.model for g in paper.groups] == [AxisModel(), AxisModel()]
+
+
+def test_the_yaw_rate_has_its_own_noise_numbers():
+    """estimator.yaw_measurement_std / yaw_disturbance_std set the yaw-rate column's filter only
+    (the realistic response file's translation numbers made its heading wander 0.1-0.15 rad)."""
+    spec = EstimatorSpec(enabled=True, measurement_std=0.03, disturbance_std=0.15,
+                         yaw_measurement_std=0.1, yaw_disturbance_std=0.2)
+    est = SwarmEstimator([[AxisModel()] * 4] * 2, spec)
+    by_yaw = {bool(g.column[0] == 3): g.filter.spec for g in est.groups}
+    assert (by_yaw[False].measurement_std, by_yaw[False].d_std) == (0.03, 0.15)
+    assert (by_yaw[True].measurement_std, by_yaw[True].d_std) == (0.1, 0.2)
+    same = EstimatorSpec(measurement_std=0.03).for_yaw()
+    assert same.measurement_std == 0.03 and same.d_std == EstimatorSpec().d_std

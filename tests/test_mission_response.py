@@ -48,6 +48,7 @@ EXPECTED = {
     "response_vehicles_not_mapping.yaml": ("vehicle_response.vehicles", "must be a mapping"),
     "estimator_unknown_key.yaml": ("estimator.sigma", "unknown key"),
     "estimator_bad_kind.yaml": ("estimator.kind", "must be one of velocity_bias, acceleration"),
+    "estimator_bad_measurement.yaml": ("estimator.measurement", "must be one of sample, period_mean"),
     "estimator_nonpositive.yaml": ("estimator.measurement_std", "must be > 0"),
     "estimator_enabled_type.yaml": ("estimator.enabled", "must be true or false"),
     "estimator_acceleration_no_lag.yaml": ("estimator.kind", "vehicle 2's z has none"),
@@ -131,6 +132,27 @@ def test_estimator_settings():
     # a lagless axis is fine for acceleration when the estimator is off
     assert not mission(vehicle_response=resp, estimator={"enabled": False, "kind": "acceleration"}
                        ).estimator.enabled
+
+
+def test_estimator_measurement():
+    """What the estimator measures: the mode's default unless the mission names it."""
+    unset = mission(estimator={"enabled": True}).estimator
+    assert unset.measurement is None and not unset.period_mean(False) and unset.period_mean(True)
+    mean = mission(estimator={"enabled": True, "measurement": "period_mean"}).estimator
+    assert mean.period_mean(False) and mean.period_mean(True)
+    sample = mission(estimator={"enabled": True, "measurement": "sample"}).estimator
+    assert not sample.period_mean(False) and not sample.period_mean(True)
+
+
+def test_the_realistic_response_file_measures_the_period_mean():
+    """The stub's realistic profile is flown with the period's mean velocity and the noise it has
+    (docs/flying.md, "The realistic chain's error")."""
+    m = load_mission(ROOT / "missions" / "square_chain.yaml",
+                     ROOT / "missions" / "responses" / "stub-realistic.yaml")
+    assert m.estimator.period_mean(False)
+    assert (m.estimator.measurement_std, m.estimator.d_std) == (0.03, 0.15)
+    yaw = m.estimator.for_yaw()
+    assert (yaw.measurement_std, yaw.d_std) == (0.1, 0.1)
 
 
 def test_identify_yaml_round_trip():

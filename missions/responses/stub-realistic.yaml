@@ -9,3 +9,14 @@ vehicle_response:
   xy: {order: 1, gain: 1.0, tau: 0.35, delay: 0.05, acc_max: 4.0}
   z: {order: 1, gain: 1.0, tau: 0.35, delay: 0.05, acc_max: 4.0}
   yaw: {order: 1, gain: 1.0, tau: 0.15, delay: 0.05}
+# The estimator from the profile's noise (docs/flying.md, "The realistic chain's error"): the
+# period's mean velocity (every 30 Hz sample, not the latest alone), whose noise is the velocity
+# samples' 3 cm/s or less, and a disturbance fast enough for the gusts (0.15 m/s per sqrt(s): the
+# chain's in-process loop goes unstable between 0.3 and 0.4, so half of the edge and less). The
+# yaw rate keeps the defaults' 0.1 and 0.1: with these numbers its heading wandered 0.1-0.15 rad.
+estimator:
+  measurement: period_mean
+  measurement_std: 0.03
+  disturbance_std: 0.15
+  yaw_measurement_std: 0.1
+  yaw_disturbance_std: 0.1
