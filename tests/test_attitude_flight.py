@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import re
 import signal
 import time
 
@@ -69,7 +70,10 @@ async def test_offboard_in_attitude_mode_starts_and_falls_back_through_velocity_
     assert math.degrees(float(np.max(seen["peak_tilt"]))) <= 45.0 + 0.5
     flight = read_flight_log(summary.flight_log)
     hover = [e["detail"] for e in flight.events if e["event"] == "hover_thrust"]
-    assert hover and all(f"{s}: 0.5" in hover[-1] for s in range(1, 5)), hover  # (the stub hovers at 0.5)
+    # the stub hovers at 0.5: each vehicle's estimate within 1 % of the thrust range
+    last = hover[-1] if hover else ""
+    found = {int(k): float(v) for k, v in re.findall(r"(\d+): (\d\.\d+) \(MPC_THR_HOVER", last)}
+    assert sorted(found) == [1, 2, 3, 4] and all(abs(v - 0.5) <= 0.01 for v in found.values()), hover
     err = np.linalg.norm(dq.translation(flight.truth) - dq.translation(flight.desired), axis=-1).max(axis=1)
     back = next(k for k, t in enumerate(flight.ticks) if t["ok"] and k > 0 and not flight.ticks[k - 1]["ok"])
     final = err[-1]
