@@ -33,6 +33,10 @@ def sessions():
     port = _free_tcp_port()
     a = zenoh.open(ex.zenoh_config([f"tcp/127.0.0.1:{port}"]))
     b = zenoh.open(ex.zenoh_config([], [f"tcp/127.0.0.1:{port}"]))
+    # connected before a test publishes: a plan published before the peers meet is never delivered
+    # (b's connect can be retried later than a test's short sleep on a busy machine)
+    assert wait_until(lambda: str(b.info.zid()) in {str(z) for z in a.info.peers_zid()}, 10.0), \
+        f"the two Zenoh sessions did not connect over tcp/127.0.0.1:{port} within 10 s"
     yield a, b
     b.close()
     a.close()
