@@ -28,6 +28,19 @@ def _plan(vehicle: int, tick: int, stamp: float, W: int = 16, seed: int = 0) -> 
                    rng.normal(size=(W, 3)))
 
 
+def routed(pub: ex.PlanExchange, sub: ex.PlanExchange, vehicle: int) -> None:
+    """Until ``sub`` has heard ``vehicle`` on ``pub``: a probe (tick 0, older than every test
+    plan) sent every 50 ms. A plan put before the subscription has reached the other peer is not
+    delivered, and a fixed sleep was not always long enough."""
+    deadline = time.monotonic() + 10.0
+    while not sub.latencies:
+        assert time.monotonic() < deadline, f"no plan of vehicle {vehicle} routed within 10 s"
+        pub.publish(_plan(vehicle, 0, time.time()))
+        time.sleep(0.05)
+    sub.latencies.clear()
+    sub.skews.clear()
+
+
 @pytest.fixture
 def sessions():
     port = _free_tcp_port()
@@ -81,14 +94,15 @@ def test_plans_cross_two_sessions_freshest_kept_and_garbage_rejected(sessions, c
     pb = ex.PlanExchange(b, "m", 2, timeout=1.0)
     raw = a.declare_publisher(ex.plan_key("m", 1))
     try:
-        time.sleep(0.3)  # (the subscription reaches the other peer)
+        routed(pa, pb, 1)
+        routed(pb, pa, 2)
         now = time.time()
         for k in range(3):
             pa.publish(_plan(1, 10 + k, now, seed=k))
         assert wait_until(lambda: pb.fresh(now).get(1) is not None and pb.fresh(now)[1].tick == 12)
         assert pb.fresh(now, before=12)[1].tick == 11  # Jacobi: the last tick's, not this one's
         pb.publish(_plan(2, 12, now + 0.001))
-        assert wait_until(lambda: 2 in pa.fresh(now))
+        assert wait_until(lambda: pa.fresh(now).get(2) is not None and pa.fresh(now)[2].tick == 12)
         # an older tick arriving late does not replace the freshest
         pa.publish(_plan(1, 5, now))
         time.sleep(0.1)
@@ -112,10 +126,10 @@ def test_silent_neighbour_leaves_once_and_rejoins(sessions, caplog):
     pa = ex.PlanExchange(a, "m", 1, timeout=0.5)
     pb = ex.PlanExchange(b, "m", 2, timeout=0.5)
     try:
-        time.sleep(0.3)
+        routed(pa, pb, 1)
         t0 = time.time()
         pa.publish(_plan(1, 1, t0))
-        assert wait_until(lambda: 1 in pb.fresh(t0))
+        assert wait_until(lambda: pb.fresh(t0).get(1) is not None and pb.fresh(t0)[1].tick == 1)
         with caplog.at_level(logging.INFO, logger=ex.__name__):
             assert 1 not in pb.fresh(t0 + 0.6)
             assert 1 not in pb.fresh(t0 + 0.7)
