@@ -26,6 +26,7 @@ pickled without it).
 from __future__ import annotations
 
 import collections
+import dataclasses
 import faulthandler
 import json
 import logging
@@ -201,12 +202,14 @@ class AgentMpc(NetMpc):
             rows.append((*p.positions[0], d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
         return np.array(rows)
 
-    def _heard_spheres(self, plans: dict[int, Plan], tick: int) -> np.ndarray:
+    def _heard_spheres(self, plans: dict[int, Plan], pred: dict[int, tuple[np.ndarray, np.ndarray]],
+                       tick: int) -> np.ndarray:
         """The vehicles heard as spheres [x, y, z, r] for the separation filter: each where its
-        plan puts it at this tick, of radius d_min grown by how far it can have strayed from that
-        plan since. A plan ``a`` ticks old was flown for its first step (its stage 1 is where the
-        filter's command took it: _as_flown); the a - 1 re-plans after it are unseen (lost or
-        late), each up to |v_max| Ts of flight. At a = 1 (Jacobi's one-tick lag) r = d_min.
+        plan puts it at this tick (``pred``: each plan shifted to it), of radius d_min grown by
+        how far it can have strayed from that plan since. A plan ``a`` ticks old was flown for
+        its first step (its stage 1 is where the filter's command took it: _as_flown); the a - 1
+        re-plans after it are unseen (lost or late), each up to |v_max| Ts of flight. At a = 1
+        (Jacobi's one-tick lag) r = d_min.
 
         Without the growth, two agents leaving their hovers at once, each holding the other's
         hover plan of two ticks before, flew through each other (tests/test_agent_stale_plans.py).
@@ -214,10 +217,10 @@ class AgentMpc(NetMpc):
         d_min = float(self.cfg.d_min or 0.0)
         step = float(np.linalg.norm(self.cfg.v_max)) * self.cfg.ts
         rows = np.empty((len(plans), 4))
-        for r, p in enumerate(plans.values()):
+        for r, (v, p) in enumerate(plans.items()):
             unseen = max(tick - p.tick - 1, 0)
             self.stale_uses += unseen > 0
-            rows[r, :3] = p.positions[min(tick - p.tick, p.stages - 1)]
+            rows[r, :3] = pred[v][1][0]
             rows[r, 3] = d_min + step * unseen
         return rows
 
@@ -330,7 +333,7 @@ class AgentMpc(NetMpc):
         sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0])
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
-        spheres = [self._heard_spheres(plans, tick)] if plans and cfg.d_min else []
+        spheres = [self._heard_spheres(plans, pred, tick)] if plans and cfg.d_min else []
         self._spheres = np.vstack(spheres + ([] if silent is None else [silent])) \
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve)
@@ -374,8 +377,7 @@ class AgentMpc(NetMpc):
             return plan
         positions = plan.positions.copy()
         positions[1:] += moved[0]
-        return Plan(plan.vehicle, plan.tick, plan.stamp, plan.sent, plan.state, plan.errors, positions,
-                    plan.solved)
+        return dataclasses.replace(plan, positions=positions)
 
 
 __all__ = ["AgentMpc"]
