@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import threading
 import time
-from collections.abc import Callable
+import uuid
+from collections.abc import Callable, Sequence
+from typing import Any
 
 
 def free_ports(n: int) -> list[int]:
@@ -49,3 +52,35 @@ def wait_until(pred: Callable[[], bool], timeout: float = 5.0, poll: float = 0.0
             return True
         time.sleep(poll)
     return pred()
+
+
+def until_heard(send: Callable[[], object], heard: Callable[[], bool], timeout: float = 10.0,
+                every: float = 0.05) -> bool:
+    """Whether ``heard()`` holds within ``timeout`` s, ``send()`` called every ``every`` s until it
+    does. Over Zenoh a message put before the receiver's subscription has reached the sender's
+    session is not delivered, and on a loaded machine that can take longer than any fixed sleep."""
+    t = time.monotonic() + timeout
+    while True:
+        send()
+        if wait_until(heard, every):
+            return True
+        if time.monotonic() >= t:
+            return False
+
+
+def zenoh_declared(src: Any, dst: Any, timeout: float = 10.0) -> bool:
+    """Whether every subscriber ``dst`` (a Zenoh session) declared so far is known to ``src``: a
+    probe subscriber declared after them on ``dst`` hears a put from ``src`` (a session's
+    declarations reach a peer in order)."""
+    key = f"probe/{uuid.uuid4().hex}"
+    got = threading.Event()
+    sub = dst.declare_subscriber(key, lambda _sample: got.set())
+    try:
+        return until_heard(lambda: src.put(key, b"probe"), got.is_set, timeout)
+    finally:
+        sub.undeclare()
+
+
+def zenoh_meshed(sessions: Sequence[Any], timeout: float = 10.0) -> bool:
+    """Whether every session knows every other one's subscribers so far (``zenoh_declared``)."""
+    return all(zenoh_declared(s, d, timeout) for s in sessions for d in sessions if s is not d)

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from netutil import wait_until
+from netutil import until_heard, wait_until, zenoh_declared
 
 from commander.agent import exchange as ex
 from commander.agent.exchange_faults import Cut, ExchangeFaultError, ExchangeFaults, ReceiveFaults
@@ -29,14 +29,10 @@ def _plan(vehicle: int, tick: int, stamp: float, W: int = 16, seed: int = 0) -> 
 
 
 def routed(pub: ex.PlanExchange, sub: ex.PlanExchange, vehicle: int) -> None:
-    """Until ``sub`` has heard ``vehicle`` on ``pub``: a probe (tick 0, older than every test
-    plan) sent every 50 ms. A plan put before the subscription has reached the other peer is not
-    delivered, and a fixed sleep was not always long enough."""
-    deadline = time.monotonic() + 10.0
-    while not sub.latencies:
-        assert time.monotonic() < deadline, f"no plan of vehicle {vehicle} routed within 10 s"
-        pub.publish(_plan(vehicle, 0, time.time()))
-        time.sleep(0.05)
+    """Until ``sub`` has heard ``vehicle`` on ``pub`` (``netutil.until_heard``): a probe of tick 0,
+    older than every test plan."""
+    assert until_heard(lambda: pub.publish(_plan(vehicle, 0, time.time())), lambda: bool(sub.latencies)), \
+        f"no plan of vehicle {vehicle} routed within 10 s"
     sub.latencies.clear()
     sub.skews.clear()
 
@@ -188,7 +184,7 @@ def test_a_delayed_plan_is_not_seen_before_it_is_due_and_a_lost_one_never(sessio
     late = ex.PlanExchange(b, "m", 2, timeout=5.0, faults=ReceiveFaults(ExchangeFaults(delay=0.4), 2))
     lossy = ex.PlanExchange(b, "m", 3, timeout=5.0, faults=ReceiveFaults(ExchangeFaults(loss=1.0), 3))
     try:
-        time.sleep(0.3)
+        assert zenoh_declared(a, b)
         sent = time.time()
         pa.publish(_plan(1, 1, sent))
         assert wait_until(lambda: late.faults.received == 1 and lossy.faults.received == 1)
@@ -208,7 +204,7 @@ def test_an_exchange_that_hears_some_vehicles_gets_only_their_plans(sessions):
     p1, p3 = ex.PlanExchange(a, "m", 1, timeout=5.0), ex.PlanExchange(a, "m", 3, timeout=5.0)
     near = ex.PlanExchange(b, "m", 2, timeout=5.0, heard=[1])
     try:
-        time.sleep(0.3)
+        assert zenoh_declared(a, b)
         now = time.time()
         p3.publish(_plan(3, 1, now))
         p1.publish(_plan(1, 1, now))

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from netutil import wait_until
+from netutil import wait_until, zenoh_meshed
 
 from commander import dq
 from commander.agent.bench import free_tcp_ports
@@ -55,7 +55,7 @@ def test_six_agents_over_zenoh_give_the_distributed_backends_inputs(monkeypatch)
     clock = [base * TS - TS]
     agents = _agents(cfg, clock)
     try:
-        time.sleep(0.5)  # (the peers connect)
+        assert zenoh_meshed([a._session for a in agents])
         for i, a in enumerate(agents):
             a.announce(x[i:i + 1], xr[i:i + 1], ur[i:i + 1])
         assert wait_until(lambda: _heard_all(agents, base - 1))
@@ -89,7 +89,7 @@ def test_a_silent_neighbour_leaves_the_coupling_stays_an_obstacle_and_rejoins():
         a.timeout = a._exchange.timeout = 0.5  # (s of the fake clock: 2.5 ticks)
     one = agents[0]  # vehicle 1: graph neighbours 2, 4, 6
     try:
-        time.sleep(0.5)
+        assert zenoh_meshed([a._session for a in agents])
 
         def tick(k: int, who: list[int]) -> None:
             clock[0] = (base + k) * TS

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from netutil import wait_until
+from netutil import wait_until, zenoh_meshed
 
 from commander import dq
 from commander.agent.bench import free_tcp_ports
@@ -156,7 +156,7 @@ def test_over_zenoh_a_lost_epoch_plan_keeps_d_min():
     try:
         for a in agents:
             a.open().faults = DropNth(1 + TICKS_BEFORE + 1)
-        time.sleep(0.5)  # (the peers connect)
+        assert zenoh_meshed([a._session for a in agents])
         for i, a in enumerate(agents):
             a.announce(x[i:i + 1], hold_r[0][i:i + 1], hold_r[1][i:i + 1])
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from netutil import zenoh_declared
 
 from commander import dq
 from commander.agent import diagnostics as dg
@@ -142,7 +143,7 @@ async def test_the_station_gives_the_epoch_ends_a_phase_for_all_and_is_the_dashb
     station = Station(CHAIN, b, log_dir=tmp_path)
     slots = CHAIN.reference_model.positions(0.0)
     try:
-        await asyncio.sleep(0.3)
+        assert await asyncio.to_thread(zenoh_declared, a, b)
         tick = round(time.time() / CHAIN.ts)
         for v in CHAIN.ids:
             pubs[v].put(dg.encode_tick(_diag(v, tick, 0.0, slots[v - 1], slots[v - 1], phase="ready",

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from netutil import wait_until
+from netutil import wait_until, zenoh_declared
 
 from commander.agent import exchange as ex
 from commander.agent import ground as gs
@@ -53,7 +53,7 @@ def test_two_clients_meet_through_a_router_from_the_files():
     a, b = (zenoh.open(c) for c in clients)
     pa, pb = ex.PlanExchange(a, "m", 1, timeout=5.0), ex.PlanExchange(b, "m", 2, timeout=5.0)
     try:
-        time.sleep(0.3)
+        assert zenoh_declared(a, b)
         now = time.time()
         W = 16
         pa.publish(ex.Plan(1, 7, now, 0.0, np.zeros(8), np.zeros((W, 8)), np.ones((W, 3))))
