@@ -274,20 +274,24 @@ def test_compiled_code_falls_back_when_the_compiler_refuses_flags(tmp_path):
 
 def test_a_compile_that_times_out_is_named_as_such(tmp_path):
     """A compiler slower than the limit (a loaded machine) is not "no compiler": the warning says
-    it timed out, so the operator knows that running it again, or `swarm prepare`, helps."""
+    it timed out, so the operator knows that running it again, or `swarm prepare`, helps. The
+    compile is abandoned at the limit, its children with it (gcc's cc1 holds its stderr open), and
+    not tried again with other flags."""
     import os
     import subprocess
     import sys
 
     slow = tmp_path / "slowcc"
-    slow.write_text("#!/bin/sh\nsleep 5\n")
+    slow.write_text(f'#!/bin/sh\n[ "$1" = --version ] && exec echo slowcc 1\n'  # (sleep: a child, as cc1)
+                    f"echo $$ >> {tmp_path / 'calls'}\nsleep 60\n")
     slow.chmod(0o755)
     code = "from commander.netmpc import native; native.COMPILE_TIMEOUT = 0.5; print(native.kernels())"
     env = {**os.environ, "CC": str(slow), "DQ_NET_MPC_CACHE": str(tmp_path / "cache")}
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
-                         timeout=60, env=env)
+                         timeout=30, env=env)
     assert out.returncode == 0 and out.stdout.strip() == "None", out.stdout + out.stderr
     assert "condense not compiled: " in out.stderr and "timed out after 0.5 s" in out.stderr, out.stderr
+    assert len((tmp_path / "calls").read_text().split()) == 1  # (one compile, no retry)
 
 
 @pytest.mark.parametrize("terminal_weight", [1.0, 3.0])

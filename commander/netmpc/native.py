@@ -24,6 +24,7 @@ import os
 import platform
 import shlex
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -229,8 +230,10 @@ class Build:
             # (names relative to the compile's dir: the library's bytes do not depend on where)
             argv = [job.stem + ".so" if a == _OUT else job.stem + ".c" if a == _SRC else a for a in cmd]
             try:
+                # (its own process group: a timeout kills the compiler's own children too, which
+                # would otherwise hold its stderr open until they finish)
                 self._proc = subprocess.Popen(argv, cwd=job.dir, stdout=subprocess.DEVNULL,
-                                              stderr=subprocess.PIPE, text=True)
+                                              stderr=subprocess.PIPE, text=True, start_new_session=True)
             except OSError as exc:
                 log.debug("compiling %s with %s failed: %s", self.name, argv, exc)
                 self.failure = f"{argv[0]}: {exc}"
@@ -287,8 +290,12 @@ class Build:
             try:
                 err = self._proc.communicate(timeout=COMPILE_TIMEOUT)[1]
             except subprocess.TimeoutExpired:
-                self._proc.kill()
+                try:
+                    os.killpg(self._proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
                 err = self._proc.communicate()[1] + f" (timed out after {COMPILE_TIMEOUT:g} s)"
+                self._todo.clear()  # (the machine is slow, not the flags: no other flags tried)
             job = self._job
             if self._proc.returncode == 0:
                 lib = job.publish(self.name)
