@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 import pytest
-from netutil import free_port_block
+from netutil import eventually, free_port_block
 
 from sim_stub import Stub, StubConfig
 from sim_stub.vehicle import ACCEPTED, DENIED
@@ -24,8 +24,8 @@ INF, NAN = math.inf, math.nan
 @pytest.fixture
 async def stub():
     base = free_port_block(2)
-    async with Stub(StubConfig(vehicles=2, base_port=base)) as s:
-        await asyncio.sleep(2.2)  # (booted: pre-arm checks pass)
+    async with Stub(StubConfig(vehicles=2, base_port=base, boot_time=0.1)) as s:
+        assert await eventually(lambda: all(v.prearm_ok() for v in s.vehicles))  # (booted)
         yield s
 
 
