@@ -1,13 +1,17 @@
 """The price in tracking of the agents' grown spheres for stale plans (AgentMpc._heard_spheres):
 six in-process agents (SimSwarm: AgentMpc on a simulated exchange, the paper's kinematics) fly a
 mission's moving formation from its slots, every agent's received plans late and some lost, and
-print the RMS distance from the slots, the closest pair and the stale plans used.
+print the RMS distance from the slots, the closest pair, the stale plans used and the plans that
+broke their compatibility rows.
 
     .venv/bin/python benchmarks/stale_plan_spheres.py [--mission missions/dynamic_circle.yaml]
-        [--seconds 60] [--delay 0.05] [--loss 0.05] [--seed 0] [--no-growth]
+        [--seconds 60] [--delay 0.05] [--loss 0.05] [--seed 0] [--bound compat|growth|none]
 
-``--no-growth``: every heard vehicle's sphere d_min, however old its plan (the rule before the
-growth), to compare. The kinematics are exact, so a perfect exchange tracks to 0 m.
+``--bound``: how a stale plan's sphere grows. ``compat`` (the agents' rule): the compatibility
+bound, each plan kept near the one before (commander/agent/compat.py); ``growth``: the rows off
+(compat_radius 0), |v_max| Ts per re-plan not seen; ``none``: every heard vehicle's sphere
+d_min, however old its plan, to compare. The kinematics are exact, so a perfect exchange tracks
+to 0 m.
 """
 
 from __future__ import annotations
@@ -26,9 +30,9 @@ from commander.mission import load_mission
 SETTLE = 25  # ticks left out of the RMS (the first plans)
 
 
-def _no_growth(self: local.AgentMpc, plans: dict, tick: int) -> np.ndarray:
+def _no_growth(self: local.AgentMpc, plans: dict, pred: dict, tick: int) -> np.ndarray:
     d_min = float(self.cfg.d_min or 0.0)
-    return np.array([[*p.positions[min(tick - p.tick, p.stages - 1)], d_min] for p in plans.values()])
+    return np.array([[*pred[v][1][0], d_min] for v in plans])
 
 
 def main() -> None:
@@ -38,12 +42,12 @@ def main() -> None:
     p.add_argument("--delay", type=float, default=0.05)
     p.add_argument("--loss", type=float, default=0.05)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-growth", action="store_true")
+    p.add_argument("--bound", choices=("compat", "growth", "none"), default="compat")
     a = p.parse_args()
-    if a.no_growth:
+    if a.bound == "none":
         local.AgentMpc._heard_spheres = _no_growth  # type: ignore[method-assign]
     m = load_mission(a.mission)
-    cfg = m.mpc_config(mode="distributed")
+    cfg = m.mpc_config(mode="distributed", **({} if a.bound == "compat" else {"compat_radius": 0.0}))
     xr, ur = m.reference(0.0, cfg.horizon, cfg.ts)
     faults = ExchangeFaults(delay=a.delay, loss=a.loss, seed=a.seed)
     sim = SimSwarm(cfg, m.graph.adjacency, m.graph.pinned, dq.translation(xr[:, 0]), xr[:, 0].copy(),
@@ -57,10 +61,11 @@ def main() -> None:
         closest = min(closest, st.closest)
     e = np.array(errors)[SETTLE:]
     rms, stale = float(np.sqrt((e ** 2).mean())), sum(x.stale_uses for x in sim.agents)
-    print(f"{m.name}{' (no growth)' if a.no_growth else ''}: delay {a.delay:g} s, loss {a.loss:g}, "
+    breaks = sum(x.compat_breaks for x in sim.agents)
+    print(f"{m.name} (bound {a.bound}): delay {a.delay:g} s, loss {a.loss:g}, "
           f"seed {a.seed}, {a.seconds:g} s: RMS from the slots {rms:.4f} m, max {e.max():.3f} m, "
           f"closest pair {closest:.3f} m (d_min {cfg.d_min}), stale plans used {stale}, "
-          f"wall {time.time() - t0:.0f} s")
+          f"compatibility breaks {breaks}, wall {time.time() - t0:.0f} s")
 
 if __name__ == "__main__":
     main()

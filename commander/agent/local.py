@@ -13,8 +13,11 @@ fed with what the exchange holds instead of the whole swarm's state:
 - the local problem's structure is DistributedBackend's for the set of vehicles heard: a
   neighbour that goes silent leaves the coupling (its slot is gone, the orphan rule pins a
   vehicle cut off from every pinned one to its own reference), and is coupled again when heard;
+- each new plan keeps its first stages near the plan it published the tick before (the
+  compatibility constraint, compat.py: soft rows in the local QP, velocity bounds in the filter);
 - every heard vehicle's predicted position is a sphere for its separation filter: d_min, grown
-  by |v_max| Ts for each of its re-plans not heard (a lost or late plan);
+  by the compatibility bound for its re-plans not heard (a lost or late plan): sqrt(3) delta
+  u (u + 1) / 2 for u unseen (|v_max| Ts per re-plan with the constraint off);
 - after each tick it publishes its own plan as flown (from where the filter's command takes the
   vehicle; a hold from its measured state when the solve failed), stamped with the tick index
   of the common clock (round(wall time / Ts)).
@@ -52,6 +55,7 @@ from commander.supervision import (
     PX4_OFFBOARD_LOSS,
 )
 
+from . import compat
 from .exchange import Plan, PlanExchange, zenoh_config
 from .fault_wiring import counts as fault_counts
 from .fault_wiring import receive_faults
@@ -104,6 +108,15 @@ class AgentMpc(NetMpc):
         self._last_heard: dict[int, Plan] = {}  # each vehicle's last plan ever heard (silent ones: obstacles)
         speed = float(np.linalg.norm(config.v_max))
         self._reach = (config.d_min or 0.0) + 2.0 * speed * config.ts * config.horizon
+        # the compatibility constraint (compat.py): stages under it, their radii, the plan last
+        # published, this tick's rows and the filter's bounds from them
+        self.compat_stages = compat.compat_stages(config, timeout)
+        self._radii = compat.radii(config, self.compat_stages)
+        self._published: Plan | None = None
+        self._rows: np.ndarray | None = None
+        self._box: tuple[np.ndarray, np.ndarray] | None = None
+        self.compat_breaks = 0  # published plans outside their rows (or a solved plan not followed)
+        self.compat_worst = 0.0  # m, the largest excess over a row of a published plan
 
     # ------------------------------------------------------------------ process boundary
     def __getstate__(self) -> dict[str, Any]:
@@ -163,6 +176,7 @@ class AgentMpc(NetMpc):
                 "skew_ms": {"median": q(np.abs(skew), 50), "max": q(np.abs(skew), 100)},
                 "solve_ms": {"median": q(solve, 50), "p90": q(solve, 90), "max": q(solve, 100)},
                 "rejected": st["rejected"], "builds": self.builds, "stale_plans": self.stale_uses,
+                "compat_breaks": self.compat_breaks, "compat_worst_m": round(self.compat_worst, 4),
                 "faults": fault_counts(None if self._exchange is None else self._exchange.faults)}
 
     def _report(self) -> None:
@@ -207,21 +221,22 @@ class AgentMpc(NetMpc):
         """The vehicles heard as spheres [x, y, z, r] for the separation filter: each where its
         plan puts it at this tick (``pred``: each plan shifted to it), of radius d_min grown by
         how far it can have strayed from that plan since. A plan ``a`` ticks old was flown for
-        its first step (its stage 1 is where the filter's command took it: _as_flown); the a - 1
-        re-plans after it are unseen (lost or late), each up to |v_max| Ts of flight. At a = 1
+        its first step (its stage 1 is where the filter's command took it: _as_flown); the
+        u = a - 1 re-plans after it are unseen (lost or late). A solved plan's vehicle kept each
+        of them compatible with the one before (compat.py): r = d_min + compat.reach(u). A hold
+        plan (a beacon, a failed solve) promises nothing: |v_max| Ts per re-plan. At a = 1
         (Jacobi's one-tick lag) r = d_min.
 
         Without the growth, two agents leaving their hovers at once, each holding the other's
         hover plan of two ticks before, flew through each other (tests/test_agent_stale_plans.py).
         A vehicle already inside a grown sphere closes no further on its centre this tick."""
         d_min = float(self.cfg.d_min or 0.0)
-        step = float(np.linalg.norm(self.cfg.v_max)) * self.cfg.ts
         rows = np.empty((len(plans), 4))
         for r, (v, p) in enumerate(plans.items()):
             unseen = max(tick - p.tick - 1, 0)
             self.stale_uses += unseen > 0
             rows[r, :3] = pred[v][1][0]
-            rows[r, 3] = d_min + step * unseen
+            rows[r, 3] = d_min + compat.reach(self.cfg, unseen, self.compat_stages if p.solved else 0)
         return rows
 
     def exchange_stats(self) -> dict[str, Any]:
@@ -247,7 +262,7 @@ class AgentMpc(NetMpc):
         nbrs = tuple(v for v in self.nbr_ids if v in heard)
         weights = tuple(float(self.swarm_adj[k, self.swarm_ids.index(v)]) for v in nbrs)
         extra = min(SEP_SLOTS, len(alive) - 1 - len(nbrs)) if cfg.d_min is not None else 0
-        return LocalKey(float(pin[0]), weights, extra), nbrs, notes
+        return LocalKey(float(pin[0]), weights, extra, compat=self.compat_stages), nbrs, notes
 
     def local_problem(self, key: LocalKey) -> LocalProblem:
         if key not in self._lproblems:
@@ -330,7 +345,12 @@ class AgentMpc(NetMpc):
         if silent is not None:
             obs = silent if obs is None else np.vstack([obs, silent])
         obs_slots, left = obstacle_slots(here[None], obs, cfg.obstacle_slots, self._obstacle_reach)
-        sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0])
+        self._rows = compat.targets(self._published, tick, self.compat_stages)
+        last = self._published
+        if self.compat_stages and last is not None and last.solved and self._rows is None:
+            self._broken(f"no tick since tick {last.tick}")
+        rows = None if self._rows is None else (self._rows, compat.row_radii(self._radii))
+        sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0], rows)
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
         spheres = [self._heard_spheres(plans, pred, tick)] if plans and cfg.d_min else []
@@ -338,11 +358,16 @@ class AgentMpc(NetMpc):
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve)
         self.ticks += 1
+        self._box = None
         if sol["ok"]:
             # as the neighbours' linearisation point: the plan's states as unit DQs on the
             # references' side (NetMpc's hold point), their errors and positions
             held = dq.canonicalize(dq.normalize(sol["x"][0]), xr[0])
             plan = Plan(self.me, tick, now, 0.0, x0[0], dq.error(held, xr[0]), dq.translation(held), True)
+            if self._rows is not None:  # the filter keeps the first row as velocity bounds
+                u_plan = np.clip(sol["u"][0, 0], -self._umax, self._umax)
+                self._box = compat.filter_box(plan.positions[1], u_plan[3:], self._rows[0],
+                                              compat.row_radii(self._radii)[0], cfg.ts)
         else:  # a hold where it is
             plan = self._hold_plan(tick, now, x0[0], xr[0, 0])
         self._outgoing = plan  # published by _result, once the separation filter has had its say
@@ -360,8 +385,37 @@ class AgentMpc(NetMpc):
         res = super()._result(t0, act, sel, active, poses, sol, notes, prepared, obstacles, response, sigma)
         plan, self._outgoing = self._outgoing, None
         if plan is not None:
-            self.open().publish(self._as_flown(plan, sol, res.u[0]) if plan.solved and res.ok else plan)
+            if plan.solved and res.ok:
+                plan = self._as_flown(plan, sol, res.u[0])
+            self._check(plan)
+            self.open().publish(plan)
         return res
+
+    def _velocity_box(self, sol: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+        """The filter's velocity bounds: the first compatibility row's (compat.filter_box)."""
+        return self._box if sol.get("ok") else None
+
+    def _check(self, plan: Plan) -> None:
+        """The plan about to be published against this tick's compatibility rows, as flown."""
+        previous, self._published = self._published, plan
+        if previous is None or not previous.solved or self._rows is None:
+            return
+        if not plan.solved:
+            self._broken("a hold plan after a solved one")
+            return
+        over = compat.excess(plan, self._rows, self._radii)
+        if over > compat.TOL:
+            self.compat_worst = max(self.compat_worst, over)
+            self._broken(f"a stage {over:.3f} m outside its row")
+
+    def _broken(self, why: str) -> None:
+        """A published plan that does not keep the rows: the neighbours' bound of this vehicle
+        from the plan before does not hold until they hear the next one."""
+        self.compat_breaks += 1
+        if self.compat_breaks <= 10 or self.compat_breaks % 100 == 0:
+            log.info("vehicle %d: plan at tick %s breaks its compatibility with the plan before (%s; "
+                     "%d so far)", self.me, None if self._published is None else self._published.tick, why,
+                     self.compat_breaks)
 
     def _as_flown(self, plan: Plan, sol: dict[str, Any], u: np.ndarray) -> Plan:
         """``plan`` from where the tick's command ``u`` (6,), the separation filter's, takes the

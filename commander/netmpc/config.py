@@ -62,6 +62,12 @@ class MpcConfig:
     obstacle_slots: int = 2
     sweeps: int = 1  # distributed: Jacobi sweeps per tick (1 = one exchange per tick)
     jacobi_damping: float = 1.0  # distributed: convex combination of new and old neighbour plans
+    # vehicle agents (commander.agent.compat): m per axis and per stage. Stage j of each new plan
+    # stays within j compat_radius of the plan last published, at the same times, for the stages
+    # a neighbour may still be using; a neighbour holding a plan u re-plans old bounds the
+    # vehicle by sqrt(3) compat_radius u (u + 1) / 2 around it. 0 turns it off (the stale plan's
+    # sphere then grows by |v_max| Ts per re-plan)
+    compat_radius: float = 0.1
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -106,6 +112,8 @@ class MpcConfig:
             if len(lo) != 3 or len(hi) != 3 or any(a >= b for a, b in zip(lo, hi)):
                 raise ValueError(f"geofence must be ((xmin,ymin,zmin),(xmax,ymax,zmax)) with min < max, "
                                  f"got {self.geofence}")
+        if not 0 <= self.compat_radius < 10:
+            raise ValueError(f"compat_radius must be in [0, 10) m, got {self.compat_radius}")
         if self.slack_weight <= 0:
             raise ValueError(f"slack_weight must be > 0, got {self.slack_weight}")
 

@@ -603,7 +603,8 @@ class NetMpc:
             try:
                 positions = self._point_functions(m)[1](poses)[0]
                 preview = None if response is None else self.response.preview(act, response)
-                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3], obstacles, preview, sigma)
+                u[sel, 3:] = self._filters[m](positions, u[sel, 3:], u[sel, :3], obstacles, preview, sigma,
+                                              self._velocity_box(sol))
             except Exception:  # never unfiltered: hover, the state every barrier row allows
                 log.exception("separation filter failed: the vehicles hover this tick")
                 u[sel, 3:] = 0.0
@@ -611,6 +612,11 @@ class NetMpc:
         return TickResult(u=u, active=active, ok=True, status="ok", solve_time=time.perf_counter() - t0,
                           iterations=sol["iterations"], cost=sol["cost"], slack=max(sol["slack"], 0.0),
                           notes=tuple(notes), prepared=prepared)
+
+    def _velocity_box(self, sol: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+        """Velocity bounds (lo, hi) (m, 3) the separation filter keeps if it can (None: none; a
+        vehicle agent's compatibility with its published plan, commander.agent.local)."""
+        return None
 
     def _linearisation_point(self, act: np.ndarray, x0: np.ndarray | None, xr: np.ndarray,
                              ur: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

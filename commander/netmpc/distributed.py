@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 SEP_SLOTS = 4  # separation slots per vehicle beyond its graph neighbours (nearest vehicles first)
 _DUMMY_OFFSET = np.array([1e3, 0.0, 0.0])  # an unused separation slot: a vehicle 1 km away
 _COLD = ("hpipm", "piqp")
+COMPAT_OFF = 1e3  # m: the compatibility rows' radius when they are off (no previous plan)
 # hpipm's mode on the chained OCP. speed_abs: 1.8x faster than balance (n = 25: 16.6 vs 29.2 ms),
 # same iteration count, absolute residuals 1e-8 as in qp.py. With a response balance (the central
 # QP's): on a 6-vehicle tick with saturated inputs speed_abs reported success 8.9e-3 m/s from the
@@ -64,6 +65,7 @@ class LocalKey:
     weights: tuple[float, ...]
     extra: int
     response: StageModel | None = None
+    compat: int = 0  # stages under the compatibility rows (Layout.compat; a vehicle agent's)
 
 
 class LocalSolver:
@@ -76,7 +78,8 @@ class LocalSolver:
         lay = Layout(n_own=1, n_nbr=S, pin=(key.pin,),
                      edges=tuple((0, 1 + j, w) for j, w in enumerate(key.weights)),
                      range_pairs=tuple((0, 1 + j) for j in range(deg)),
-                     sep_pairs=tuple((0, 1 + j) for j in range(S)), n_obs=cfg.obstacle_slots)
+                     sep_pairs=tuple((0, 1 + j) for j in range(S)), n_obs=cfg.obstacle_slots,
+                     compat=key.compat)
         # only its data Function is used (qrqp: cheap to build)
         qp = QpBackend(cfg, lay, model, "qrqp", None if key.response is None else (key.response,))
         self.prob, self.slots = qp.prob, S
@@ -87,6 +90,8 @@ class LocalSolver:
         shapes = [(8, W), (6, H), (8, W), (6, H), (8, S * W), (3, S * W), (8, 1), (4, cfg.obstacle_slots)]
         if key.response is not None:  # (ubar: the actual twist's plan, uref: the input target)
             names, shapes = names + ["fa"], shapes + [(6, H)]
+        if key.compat:  # the previous plan's points and the radii (Layout.compat)
+            names, shapes = names + ["prev_p", "prev_r"], shapes + [(3, key.compat), (1, key.compat)]
         args = [ca.MX.sym(nm, *sh) for nm, sh in zip(names, shapes)]
         h, g, a, lba, uba, c0 = qp.data(*args)
         # expanded to SX: one flat instruction list per vehicle, no MX virtual-machine overhead
@@ -141,6 +146,11 @@ def unpack_local(zg: np.ndarray, prob: Any, e0: np.ndarray) -> tuple[np.ndarray,
     u[:, free] = zg[:, prob.iu[0][free]]
     slack = float(zg[:, prob.islack].max()) if prob.islack.size else 0.0
     return e, u, slack
+
+
+def compat_slack(z: np.ndarray, prob: Any) -> float:
+    """m: the largest compatibility slack of a local solution ``z`` (0 without the rows)."""
+    return float(z[prob.icompat].max()) if prob.icompat.size else 0.0
 
 
 def local_conic(locs: list[LocalSolver], solver: str, response: bool, name: str) -> Any:
@@ -200,16 +210,19 @@ class LocalProblem:
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
               ubar: np.ndarray, nbr_e: np.ndarray, nbr_p: np.ndarray, dummy: np.ndarray,
-              obstacles: np.ndarray) -> dict[str, Any]:
+              obstacles: np.ndarray, compat: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
         """One vehicle's tick: ``x0`` (8,), ``xref``/``xbar`` (W, 8), ``uref``/``ubar`` (H, 6),
         its slots' predictions ``nbr_e`` (S, W, 8), ``nbr_p`` (S, W, 3) (graph neighbours first,
         in the key's order, then the separation slots; ``dummy`` (S,) the unused ones) and its
-        ``obstacles`` slots (n_obs, 4). Returns DistributedBackend.solve's dict for one vehicle."""
+        ``obstacles`` slots (n_obs, 4). ``compat`` (a key with compatibility rows): the points
+        (C, 3) stages 1..C stay near and the radii (C,). Returns DistributedBackend.solve's dict
+        for one vehicle, with "compat_slack" (m) the largest compatibility slack."""
         loc, prob = self.loc, self.loc.prob
         e0 = dq.error(x0, xref[0])
         ne, npos = slot_predictions(nbr_e, nbr_p, dummy, dq.translation(xbar))
         h, g, a, lba, uba, c0 = self.data(xbar.T, ubar.T, xref.T, uref.T, ne.reshape(-1, 8).T,
-                                          npos.reshape(-1, 3).T, e0[:, None], obstacles.reshape(-1, 4).T)
+                                          npos.reshape(-1, 3).T, e0[:, None], obstacles.reshape(-1, 4).T,
+                                          *self._compat_args(compat))
         kw: dict[str, Any] = dict(h=ca.DM(self.h_sp, h), g=g, a=ca.DM(self.a_sp, a), lba=lba, uba=uba,
                                   lbx=prob.lbz, ubx=prob.ubz)
         if self.solver_name not in _COLD:
@@ -227,7 +240,21 @@ class LocalProblem:
         E, U, slack = unpack_local(zs[None], prob, e0[None])
         x = dq.mul(xref[None], dq.conj(dq.IDENTITY - E))
         return {"ok": True, "status": "ok", "x": x, "u": U, "e": E, "slack": slack,
+                "compat_slack": compat_slack(zs, prob),
                 "cost": float(sol["cost"]) + float(np.sum(np.asarray(c0))), "iterations": it}
+
+    def _compat_args(self, compat: tuple[np.ndarray, np.ndarray] | None) -> list[np.ndarray]:
+        """The compatibility parameters (prev_p (3, C), prev_r (1, C)) of a key with the rows;
+        without ``compat`` the rows are off (a radius no plan reaches)."""
+        C = self.key.compat
+        if not C:
+            if compat is not None:
+                raise ValueError("compatibility points for a local problem without the rows")
+            return []
+        if compat is None:
+            return [np.zeros((3, C)), np.full((1, C), COMPAT_OFF)]
+        pts, radii = compat
+        return [np.asarray(pts, float).T, np.asarray(radii, float)[None]]
 
 
 class DistributedBackend:
@@ -385,5 +412,5 @@ class DistributedBackend:
                 "obstacles_left": left}
 
 
-__all__ = ["DistributedBackend", "LocalProblem", "LocalSolver", "LocalKey", "SEP_SLOTS", "slot_predictions",
-           "unpack_local"]
+__all__ = ["COMPAT_OFF", "DistributedBackend", "LocalProblem", "LocalSolver", "LocalKey", "SEP_SLOTS",
+           "compat_slack", "slot_predictions", "unpack_local"]

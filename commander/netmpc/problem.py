@@ -30,6 +30,9 @@ from .model import VehicleModel
 from .response import StageModel, TickResponse
 
 INF = np.inf
+# the compatibility rows' L1 weight as a share of slack_weight: softer than separation, the
+# geofence and the obstacles, which keep the full weight, so they win a conflict
+COMPAT_WEIGHT = 0.5
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,10 @@ class Layout:
     range_pairs: tuple[tuple[int, int], ...] = ()  # |p_a - p_b| <= d_max, a own
     sep_pairs: tuple[tuple[int, int], ...] = ()  # |p_a - p_b| >= d_min, a own
     n_obs: int = 0  # obstacle slots per own vehicle: |p_i - c| >= r, (c, r) a parameter per slot
+    # stages 1..compat of each own vehicle kept within a per-axis radius of its previously
+    # published plan at the same times (parameters prev_p, prev_r; soft): a vehicle agent's
+    # compatibility constraint (commander.agent.compat). 0: none (the centralised problem)
+    compat: int = 0
 
 
 @dataclass
@@ -68,6 +75,7 @@ class Problem:
     ocp: dict[str, list[int]] | None = None  # stage dimensions N, nx, nu, ng (hpipm structure)
     # with a response: per own vehicle the (H - 1, nr) indices of its response states xi_1..xi_{H-1}
     ixi: tuple[np.ndarray, ...] = ()
+    icompat: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # the compatibility slacks
 
 
 def _col(i: int, k: int, width: int) -> int:
@@ -417,6 +425,10 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout,
     their predicted errors, nbr_p (3, m (H+1)) their predicted positions; obstacles: obs (4,
     n n_obs), column i n_obs + j vehicle i's slot j [c; r] (kept out of: a half-space from the
     linearisation point's position, like the pairs', with a slack per stage of its own).
+    With ``lay.compat`` = C > 0: prev_p (3, n C) and prev_r (1, n C), column i C + k the point
+    vehicle i's stage k + 1 must stay near and the radius: |p_{k+1} - prev_p|_inf <= prev_r + s
+    per axis (box rows, linear: the QP stays a QP), one slack per stage at COMPAT_WEIGHT of the
+    L1 weight, so a conflict with separation or the geofence gives way here first.
 
     ``response``: per own vehicle its StageModel: Be and Pb then act on the actual twist
     (ActualTwist; parameter fa, the linearisation at the actual twist's plan), each stage's
@@ -433,6 +445,9 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout,
         "nbr_e": ca.SX.sym("nbr_e", 8, m * W), "nbr_p": ca.SX.sym("nbr_p", 3, m * W),
         "e0": ca.SX.sym("e0", 8, n), "obs": ca.SX.sym("obs", 4, n * K),
     }
+    C = min(lay.compat, H)
+    if C:
+        P.update(prev_p=ca.SX.sym("prev_p", 3, n * C), prev_r=ca.SX.sym("prev_r", 1, n * C))
     box = cfg.z_min is not None or cfg.geofence is not None
     pairs = sorted(set(lay.range_pairs if cfg.d_max is not None else ()) |
                    set(lay.sep_pairs if cfg.d_min is not None else ()))
@@ -455,6 +470,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout,
     sbk = [ca.SX.sym(f"sb_{k}") for k in range(H)]
     spk = [ca.SX.sym(f"sp_{k}") for k in range(H)]
     sok = [ca.SX.sym(f"so_{k}") for k in range(H)]
+    sck = [ca.SX.sym(f"sc_{k}") for k in range(C)]
     Sb = [sbk for _ in range(n)] if box else None
     Sp = [spk for _ in range(len(pairs))]
     zv = _Variables()
@@ -462,6 +478,7 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout,
     ix = np.full((n, W, 8), -1, int)  # -1: e_0 (not in z)
     iu = np.full((n, H, 6), -1, int)  # -1: input fixed to 0 (not in z)
     isl: list[int] = []
+    icompat: list[int] = []
 
     for k in range(W):
         for i in range(n):
@@ -479,6 +496,8 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout,
                 isl.extend(add(spk[k], 0.0, INF))
             if K:
                 isl.extend(add(sok[k], 0.0, INF))
+            if k < C:
+                icompat.extend(add(sck[k], 0.0, INF))
     z = ca.vertcat(*zv.syms)
 
     def err(a, k):
@@ -502,6 +521,9 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout,
     if slacks:
         s = ca.vertcat(*slacks)
         J += cfg.slack_weight * ca.sum1(s) + 1e-6 * ca.sumsqr(s)  # tiny quadratic keeps H PD
+    if C:
+        sc = ca.vertcat(*sck)
+        J += COMPAT_WEIGHT * cfg.slack_weight * ca.sum1(sc) + 1e-6 * ca.sumsqr(sc)
 
     # ---- rows [gap_k con_k]
     gv = _Variables()  # constraint rows stack exactly like variables: expression + bounds
@@ -554,6 +576,12 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout,
                 c, r = P["obs"][:3, i * K + j], P["obs"][3, i * K + j]
                 nb = pbar1[i] - c
                 con(ca.dot(nb, pos1[i] - c) / ca.sqrt(ca.sumsqr(nb) + 1e-12) - r + sok[k], 0.0, INF)
+        if k < C:
+            for i in range(n):
+                off = pos1[i] - P["prev_p"][:, i * C + k]
+                r = P["prev_r"][0, i * C + k]
+                con(off + r + sck[k], 0.0, INF)
+                con(off - r - sck[k], -INF, 0.0)
     g = ca.vertcat(*gv.syms)
     shift = np.arange(zv.count)
     for i in range(n):
@@ -563,7 +591,8 @@ def build_linear_problem(cfg: MpcConfig, lay: Layout,
     rows_at.append(gv.count)
     nsl = int(box) + int(bool(pairs)) + int(K > 0)
     nx = [0] + [8 * n + (tw.states if k < H else 0) for k in range(1, W)]
-    ocp = {"N": [H], "nx": nx, "nu": [n * free.size + nsl] * H + [0],
+    ocp = {"N": [H], "nx": nx, "nu": [n * free.size + nsl + int(k < C) for k in range(H)] + [0],
            "ng": [rows_at[k + 1] - rows_at[k] - nx[k + 1] for k in range(H)] + [0]}
     return Problem(z, P, J, g, np.array(gv.lb, float), np.array(gv.ub, float), np.array(zv.lb, float),
-                   np.array(zv.ub, float), ix, iu, np.array(isl, int), shift, ocp, iresp)
+                   np.array(zv.ub, float), ix, iu, np.array(isl, int), shift, ocp, iresp,
+                   np.array(icompat, int))

@@ -80,6 +80,7 @@ class QpBackend:
         g0 = ca.substitute(prob.g, z, zero)
         names = ["Ae", "Be", "ce", "Pa", "Pb", "pc", "pb1", "uref", "nbr_e", "nbr_p", "e0", "obs"]
         names += ["fa"] if self.response is not None else []
+        names += ["prev_p", "prev_r"] if "prev_p" in P else []
         outs = [hess, ca.substitute(grad, z, zero), Acon, prob.lbg - g0, prob.ubg - g0,
                 ca.substitute(prob.cost, z, zero)]
         assemble = ca.Function("qp_assemble", [P[k] for k in names], outs, names,
@@ -93,14 +94,17 @@ class QpBackend:
         # with a response: ubar is the actual twist's plan (the linearisation point) and uref the
         # input target (TickResponse.target), fa the free response
         fa = [ca.MX.sym("fa", 6, n * H)] if self.response is not None else []
+        # with compatibility rows (Layout.compat): the previous plan's points and the radii
+        compat = [ca.MX.sym(k, *P[k].shape) for k in ("prev_p", "prev_r")] if "prev_p" in P else []
         now = [i * W + k for i in range(n) for k in range(H)]
         nxt = [i * W + k + 1 for i in range(n) for k in range(H)]
         lin = model.mapped_fn(error_state_linearisation(model), n * H)
         res = lin(xbar[:, now], ubar, xbar[:, nxt], xref[:, now], xref[:, nxt])
-        out = assemble(*res, uref, nbr_e, nbr_p, e0, obs, *fa)
-        self.data = ca.Function("qp_data", [xbar, ubar, xref, uref, nbr_e, nbr_p, e0, obs, *fa], list(out),
-                                ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0", "obs"]
-                                + (["fa"] if fa else []), ["h", "g", "a", "lba", "uba", "c0"])
+        out = assemble(*res, uref, nbr_e, nbr_p, e0, obs, *fa, *compat)
+        self.data = ca.Function("qp_data", [xbar, ubar, xref, uref, nbr_e, nbr_p, e0, obs, *fa, *compat],
+                                list(out), ["xbar", "ubar", "xref", "uref", "nbr_e", "nbr_p", "e0", "obs"]
+                                + (["fa"] if fa else []) + (["prev_p", "prev_r"] if compat else []),
+                                ["h", "g", "a", "lba", "uba", "c0"])
         opts = dict(SOLVER_OPTIONS.get(self.solver_name, {}))
         if self.solver_name == "hpipm":
             opts.update({k: (v[0] if k == "N" else v) for k, v in prob.ocp.items()})

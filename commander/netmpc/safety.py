@@ -143,6 +143,7 @@ class SeparationFilter:
         # the objective is |v - v_mpc|^2: a duality gap of g leaves v off by ~sqrt(g)
         self._settings.tol_gap_abs = self._settings.tol_gap_rel = 1e-12
         self.solves = 0  # ticks on which the MPC's velocities had to be changed
+        self.box_dropped = 0  # calls whose velocity bounds (``box``) gave way to separation
         self._looks: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # look-ahead K: (span, shrink)
 
     def margins(self, unit: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -162,17 +163,43 @@ class SeparationFilter:
 
     def __call__(self, p: np.ndarray, v: np.ndarray, w: np.ndarray | None = None,
                  obstacles: np.ndarray | None = None,
-                 preview: Preview | None = None, sigma: np.ndarray | None = None) -> np.ndarray:
+                 preview: Preview | None = None, sigma: np.ndarray | None = None,
+                 box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min and each vehicle out of
         the ``obstacles`` (k, 4) spheres [x, y, z, r] (None: none); ``p`` (n, 3) positions, ``w``
         (n, 3) the angular velocities sent with them (None: no vehicle turns). ``preview``: the
         vehicles' response over the look-ahead (module docstring). ``sigma`` (n, 3) m: each
-        position's standard deviation along east, north, up (finite, >= 0; None: exact)."""
+        position's standard deviation along east, north, up (finite, >= 0; None: exact).
+
+        ``box`` (lo, hi), each (n, 3): velocity bounds to keep as well (a vehicle agent's
+        compatibility with its published plan, commander.agent.compat), within the velocity box.
+        They give way to separation: when no velocity in them meets every row the filter is
+        solved without them (``box_dropped`` counts it)."""
         sigma = self._sigma(sigma)
         if preview is not None:
+            if box is not None:
+                raise ValueError("velocity bounds with a response's look-ahead are not supported")
             return self._ahead(p, v, obstacles, preview, sigma)
+        if box is not None:
+            lo, hi = np.maximum(box[0], self._vmin), np.minimum(box[1], self.vmax)
+            if np.all(lo <= hi):
+                out = self._straight(p, v, w, obstacles, sigma, lo, hi, strict=True)
+                if out is not None:
+                    return out
+            self.box_dropped += 1
+            log.info("separation filter: no velocity within the compatibility bounds meets every row; "
+                     "separation first")
+        out = self._straight(p, v, w, obstacles, sigma, self._vmin, self.vmax, strict=False)
+        assert out is not None
+        return out
+
+    def _straight(self, p: np.ndarray, v: np.ndarray, w: np.ndarray | None, obstacles: np.ndarray | None,
+                  sigma: np.ndarray | None, vmin: np.ndarray, vmax: np.ndarray,
+                  strict: bool) -> np.ndarray | None:
+        """The filter without a look-ahead, the velocities within [vmin, vmax] ((n, 3) each);
+        ``strict``: None when no velocity meets every row (else the rows' vehicles hover)."""
         n, ts = self.n, self.ts
-        v0 = np.minimum(np.maximum(v, self._vmin), self.vmax)
+        v0 = np.minimum(np.maximum(v, vmin), vmax)
         d = p.take(self._a, 0) - p.take(self._b, 0)
         dist2 = np.vecdot(d, d)
         # the widest margin any pair can have this tick (the clear test below is over all pairs)
@@ -231,7 +258,7 @@ class SeparationFilter:
             rb = np.concatenate([rb, b[turn], oa[oturn]])
             lim = np.concatenate([lim, turn_bound[turn], self.rate * oh[oturn]])
 
-        return self._solve(v0, ca, cb, ra, rb, lim)
+        return self._solve(v0, ca, cb, ra, rb, lim, vmin, vmax, strict)
 
     def _ahead(self, p: np.ndarray, v: np.ndarray, obstacles: np.ndarray | None, pv: Preview,
                sigma: np.ndarray | None = None) -> np.ndarray:
@@ -277,7 +304,7 @@ class SeparationFilter:
         lim = ((shrink[:, None] * h + np.vecdot(ua, pv.free[:, ra])
                 - np.vecdot(ub, pv.free[:, rb])) * per).ravel()
         ra, rb = np.tile(ra, k), np.tile(rb, k)
-        return self._solve(v0, ca, cb, ra, rb, lim)
+        return self._solve(v0, ca, cb, ra, rb, lim, self._vmin, self.vmax)
 
     def _braking(self, pv: Preview, who: np.ndarray, towards: np.ndarray) -> np.ndarray:
         """(len(who),) m: how much farther than the linear model the vehicles ``who`` go moving
@@ -306,8 +333,9 @@ class SeparationFilter:
         return out
 
     def _solve(self, v0: np.ndarray, ca: np.ndarray, cb: np.ndarray, ra: np.ndarray, rb: np.ndarray,
-               lim: np.ndarray) -> np.ndarray:
-        """The velocities nearest v0 meeting ca^T v[ra] + cb^T v[rb] <= lim (working-set Clarabel)."""
+               lim: np.ndarray, vmin: np.ndarray, vmax: np.ndarray, strict: bool = False) -> np.ndarray:
+        """The velocities nearest v0 within [vmin, vmax] meeting ca^T v[ra] + cb^T v[rb] <= lim
+        (working-set Clarabel); ``strict``: None when none is found (else the rows' vehicles hover)."""
         def excess(x: np.ndarray) -> np.ndarray:
             return np.vecdot(ca, x[ra]) + np.vecdot(cb, x[rb]) - lim
 
@@ -322,18 +350,20 @@ class SeparationFilter:
             m = 3 * who.size
             rows = _rows(np.concatenate([ca[k], cb[k]], axis=1), at.reshape(2, -1).T, m)
             cone = [clarabel.NonnegativeConeT(rows.shape[0])]
-            box = self.vmax[who].ravel()
             hessian = sp.csc_matrix((np.full(m, 2.0), np.arange(m), np.arange(m + 1)), shape=(m, m))
             sol = clarabel.DefaultSolver(hessian, -2.0 * v0[who].ravel(), rows,
-                                         np.concatenate([lim[k], box, box]), cone, self._settings).solve()
+                                         np.concatenate([lim[k], vmax[who].ravel(), -vmin[who].ravel()]),
+                                         cone, self._settings).solve()
             if sol.status != clarabel.SolverStatus.Solved:
                 break
             out = v0.copy()
-            out[who] = np.clip(np.asarray(sol.x).reshape(-1, 3), self._vmin[who], self.vmax[who])
+            out[who] = np.clip(np.asarray(sol.x).reshape(-1, 3), vmin[who], vmax[who])
             over = excess(out) > _ROW_TOL
             if not over.any():
                 return out
             working |= over
+        if strict:
+            return None
         # zero velocities meet every row (without a response; with one, they brake hardest): the
         # vehicles of the rows hover
         log.warning("separation filter found no velocities meeting every row (Clarabel: %s, %d rows "
