@@ -58,7 +58,8 @@ def test_in_process_agents_give_the_distributed_backends_inputs(monkeypatch):
     _tight_hpipm(monkeypatch)
     n, H = 16, 15
     adj, slots = grid_formation(n, spacing=2.5)
-    cfg = MpcConfig(mode="distributed", d_min=1.0, z_min=0.0, barrier_rate=0.0)
+    # (compat_radius 0: the agents' compatibility rows are theirs alone, not DistributedBackend's)
+    cfg = MpcConfig(mode="distributed", d_min=1.0, z_min=0.0, barrier_rate=0.0, compat_radius=0.0)
     start = scattered_start(slots, spread=1.2, gap=1.5, seed=2)
     central = NetMpc(cfg, adj, np.ones(n))
     sim = SimSwarm(cfg, adj, np.ones(n), slots, start, hear=8, compiled=False)
