@@ -86,10 +86,11 @@ def fly_crossing(cross_offset: float, lost_after: tuple[int, ...], ticks: int = 
     return closest
 
 
-# Closest approach head-on (0.3 m offset), lost at none / epoch / epoch+1 / epoch+2: before the
-# stale plan's reach and the plans as flown 1.547 (1.733) / 0.000 (1.093) / 1.672 (1.733) / 1.224
-# (1.733) m; with them 1.037 (1.714) / 1.057 (1.495) / 1.044 (1.714) / 1.045 (1.714) m
-@pytest.mark.parametrize("lost_after", [(), (0,), (1,), (2,)], ids=["none", "epoch", "epoch+1", "epoch+2"])
+# Closest approach head-on (0.3 m offset) with the compatibility bound, lost at none / epoch /
+# epoch+1 / epoch+2 / epoch and epoch+1 / epoch+1 and epoch+2: see docs/distributed.md,
+# "Separation when plans are lost or late"
+@pytest.mark.parametrize("lost_after", [(), (0,), (1,), (2,), (0, 1), (1, 2)],
+                         ids=["none", "epoch", "epoch+1", "epoch+2", "epoch,epoch+1", "epoch+1,epoch+2"])
 @pytest.mark.parametrize("cross_offset", [0.0, 0.3])
 def test_crossing_at_the_epoch_with_a_lost_plan_keeps_d_min(cross_offset, lost_after):
     closest = fly_crossing(cross_offset, lost_after)
