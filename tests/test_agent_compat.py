@@ -72,7 +72,7 @@ def test_the_local_qp_keeps_its_first_stages_within_the_rows():
     lp.reset()
     held = lp.solve(*args, (np.repeat(here, 4, axis=0), rad))
     p_free, p_held = dq.translation(free["x"][0]), dq.translation(held["x"][0])
-    assert free["compat_slack"] == 0.0 and held["compat_slack"] < 1e-6
+    assert free["compat_slack"] < 1e-6 and held["compat_slack"] < 1e-6
     assert np.abs(p_free[4] - here[0]).max() > 1.0
     off = np.abs(p_held[1:5] - here).max(axis=1)
     assert np.all(off <= rad + 1e-6), off

@@ -27,8 +27,8 @@ HOVER = [[0.0, 0.0, 2.2], [0.0, 2.0, 2.2]]  # 2 m apart along north, as vehicles
 TICKS_BEFORE = 4  # hover ticks before the epoch (plans of hovering vehicles exchanged)
 
 
-def _cfg():
-    return load_mission(CIRCLE).mpc_config(mode="distributed")
+def _cfg(**overrides):
+    return load_mission(CIRCLE).mpc_config(mode="distributed", **overrides)
 
 
 def closest_approach(p0: np.ndarray, p1: np.ndarray) -> float:
@@ -60,11 +60,11 @@ class LoseTicks(ReceiveFaults):
         return super().admit(sender, now)
 
 
-def fly_crossing(cross_offset: float, lost_after: tuple[int, ...], ticks: int = 25) -> float:
+def fly_crossing(cross_offset: float, lost_after: tuple[int, ...], ticks: int = 25, **overrides) -> float:
     """The in-process agents (SimSwarm: AgentMpc on a simulated exchange) hover, then fly the
     crossing from the epoch; the plans sent ``lost_after`` ticks after it are lost. Returns the
-    closest approach (m)."""
-    cfg = _cfg()
+    closest approach (m). ``overrides``: MpcConfig fields (compat_radius=0.0: the growth alone)."""
+    cfg = _cfg(**overrides)
     start_p = np.array(HOVER) + [[0.0, 0.0, 0.0], [cross_offset, 0.0, 0.0]]
     targets = start_p + [[0.0, 4.0, 2.8], [0.0, -4.0, 2.8]]  # each to the other's far side, climbing
     sim = SimSwarm(cfg, np.zeros((2, 2)), np.ones(2), start_p, dq.from_position_yaw(start_p, np.zeros(2)),
@@ -86,11 +86,13 @@ def fly_crossing(cross_offset: float, lost_after: tuple[int, ...], ticks: int = 
     return closest
 
 
-# Closest approach head-on (0.3 m offset) with the compatibility bound, lost at none / epoch /
-# epoch+1 / epoch+2 / epoch and epoch+1 / epoch+1 and epoch+2: see docs/distributed.md,
-# "Separation when plans are lost or late"
-@pytest.mark.parametrize("lost_after", [(), (0,), (1,), (2,), (0, 1), (1, 2)],
-                         ids=["none", "epoch", "epoch+1", "epoch+2", "epoch,epoch+1", "epoch+1,epoch+2"])
+# Closest approach head-on (0.3 m offset) with the compatibility bound, per case: see
+# docs/distributed.md, "Separation when plans are lost or late". With the growth by |v_max| Ts
+# alone (compat_radius 0) two and three consecutive ticks lost from the epoch came to 0.402 m
+# and 0.000 m head-on
+@pytest.mark.parametrize("lost_after", [(), (0,), (1,), (2,), (0, 1), (1, 2), (0, 1, 2)],
+                         ids=["none", "epoch", "epoch+1", "epoch+2", "epoch,epoch+1", "epoch+1,epoch+2",
+                              "epoch..epoch+2"])
 @pytest.mark.parametrize("cross_offset", [0.0, 0.3])
 def test_crossing_at_the_epoch_with_a_lost_plan_keeps_d_min(cross_offset, lost_after):
     closest = fly_crossing(cross_offset, lost_after)

@@ -20,7 +20,7 @@ is a silent vehicle's (its own sphere, AgentMpc._silent_spheres). Per stage, j d
 change its velocity by delta / Ts per tick (0.5 m/s at 0.1 m and Ts = 0.2 s): the bound
 tightens the spheres by committing each vehicle to announce a change before it flies it.
 
-The rows are soft in the local QP (problem.build_linear_problem's Layout.compat, a tenth of the
+The rows are soft in the local QP (problem.build_linear_problem's Layout.compat, half the
 separation rows' L1 weight, so separation wins a conflict), and the separation filter keeps the
 first step's row as velocity bounds while it can (SeparationFilter's ``box``). Every published
 plan is checked against its rows as flown; a plan that breaks them (a soft row given way, the

@@ -348,7 +348,7 @@ class AgentMpc(NetMpc):
         self._rows = compat.targets(self._published, tick, self.compat_stages)
         last = self._published
         if self.compat_stages and last is not None and last.solved and self._rows is None:
-            self._broken(f"no tick since tick {last.tick}")
+            self._broken(tick, f"no plan published since tick {last.tick}")
         rows = None if self._rows is None else (self._rows, compat.row_radii(self._radii))
         sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0], rows)
         sol["obstacles_left"] = left
@@ -401,21 +401,20 @@ class AgentMpc(NetMpc):
         if previous is None or not previous.solved or self._rows is None:
             return
         if not plan.solved:
-            self._broken("a hold plan after a solved one")
+            self._broken(plan.tick, "a hold plan after a solved one")
             return
         over = compat.excess(plan, self._rows, self._radii)
         if over > compat.TOL:
             self.compat_worst = max(self.compat_worst, over)
-            self._broken(f"a stage {over:.3f} m outside its row")
+            self._broken(plan.tick, f"a stage {over:.3f} m outside its row")
 
-    def _broken(self, why: str) -> None:
+    def _broken(self, tick: int, why: str) -> None:
         """A published plan that does not keep the rows: the neighbours' bound of this vehicle
         from the plan before does not hold until they hear the next one."""
         self.compat_breaks += 1
         if self.compat_breaks <= 10 or self.compat_breaks % 100 == 0:
-            log.info("vehicle %d: plan at tick %s breaks its compatibility with the plan before (%s; "
-                     "%d so far)", self.me, None if self._published is None else self._published.tick, why,
-                     self.compat_breaks)
+            log.info("vehicle %d: plan at tick %d breaks its compatibility with the plan before (%s; "
+                     "%d so far)", self.me, tick, why, self.compat_breaks)
 
     def _as_flown(self, plan: Plan, sol: dict[str, Any], u: np.ndarray) -> Plan:
         """``plan`` from where the tick's command ``u`` (6,), the separation filter's, takes the
