@@ -55,8 +55,9 @@ def test_the_rows_follow_only_a_solved_plan_of_the_tick_before():
 
 
 def test_the_local_qp_keeps_its_first_stages_within_the_rows():
-    # a target 5 m away from a hover: without rows the plan's stage 4 goes 2.9 m; with them each
-    # stage j stays within j 0.1 m (less the rows' margin) of the hover plan, the later ones free
+    # a target 5 m away from a hover: without rows the plan's stage 4 goes 3.7 m; with them each
+    # stage j stays within j 0.1 m (less the rows' margin) of the hover plan (0.08 ... 0.38 m),
+    # the later ones free (stage 8: 3.9 m)
     cfg = MpcConfig(mode="distributed", d_min=1.0, horizon=15)
     key = LocalKey(1.0, (), 0, compat=4)
     lp = LocalProblem(cfg, key, VehicleModel(cfg.ts), {})
