@@ -25,12 +25,13 @@ $(CHROMIUM):
 demo: $(STAMP)
 	$(BIN)/swarm demo
 
-# pytest-xdist workers, two on a 2-core machine (four finished sooner but failed timing tests on a
-# shared machine: docs/testing.md). `--dist loadgroup` keeps the tests that share a module-scoped
+# pytest-xdist workers: two for the whole suite on a 2-core machine (four finished sooner but failed
+# timing tests on a shared machine), three for the fast tier, whose tests mostly wait on sockets
+# (docs/testing.md). `--dist loadgroup` keeps the tests that share a module-scoped
 # flight or recording on one worker (xdist_group); tests/conftest.py starts the longest first
 # (--no-loadscope-reorder: xdist keeps that order). WORKERS=0 / CHECK_WORKERS=0: one process.
 WORKERS ?= 2
-CHECK_WORKERS ?= 2
+CHECK_WORKERS ?= 3
 DIST = --dist loadgroup --no-loadscope-reorder
 
 # The `alone` test loads the machine on purpose (six CPU-busy processes): after the others.
