@@ -62,11 +62,12 @@ class Options:
     smoother_truth: bool = False  # the smoother integrates the true velocity (the rest sees the noisy one)
     period_velocity: bool = False  # the estimator measures the period's mean velocity (period_mean)
     seed: int = 0
+    profile: str = "realistic"  # the stub's physics (sim_stub.config.PROFILES)
 
 
 def run(mission: Mission, opt: Options) -> dict:
     """Fly ``mission`` from t0 for ``seconds``; per-vehicle, per-axis true RMS after settling."""
-    prof = PROFILES["realistic"]
+    prof = PROFILES[opt.profile]
     prof = dataclasses.replace(
         prof, pos_noise=prof.pos_noise * opt.pos_noise if opt.noise else 0.0,
         vel_noise=prof.vel_noise * opt.vel_noise if opt.noise else 0.0,
@@ -89,7 +90,7 @@ def run(mission: Mission, opt: Options) -> dict:
     steps = int(round(ts / DT))
     t_next_sample = 0.0
     t = opt.t0
-    err, errm, derr, verr = [], [], [], []
+    err, errm, derr, verr, vref, aref = [], [], [], [], [], []
     sim_t = 0.0
     for k in range(int(round(opt.seconds / ts))):
         t = opt.t0 + k * ts
@@ -123,6 +124,8 @@ def run(mission: Mission, opt: Options) -> dict:
         if t >= opt.t0 + opt.settle:
             ref = dq.translation(x_ref[:, 0])
             err.append(ph.pos - ref)
+            vref.append(u_ref[:, 0, 3:6])
+            aref.append((u_ref[:, 1, 3:6] - u_ref[:, 0, 3:6]) / ts)
             errm.append(dq.translation(poses) - ph.pos)
             if est is not None:
                 # the stub's velocity bias: v settles at v_cmd + 0.05 wind + 0.2 gust
@@ -146,7 +149,37 @@ def run(mission: Mission, opt: Options) -> dict:
             "meas_axis": np.sqrt((em ** 2).mean(axis=0)),
             "d_err": float(np.sqrt(np.mean(np.square(derr)))) if derr else float("nan"),
             "v_err": float(np.sqrt(np.mean(np.square(verr)))) if verr else float("nan"),
-            "max": float(np.linalg.norm(e, axis=2).max())}
+            "max": float(np.linalg.norm(e, axis=2).max()),
+            "track": track_split(e, np.array(vref), np.array(aref))}
+
+
+CORNER_ACC = 0.05  # m/s^2: a tick whose reference accelerates more is at a corner (or start/stop)
+
+
+def track_split(e: np.ndarray, vref: np.ndarray, aref: np.ndarray) -> dict:
+    """Per-vehicle horizontal RMS along the reference's velocity and across it, at the corners
+    (|a_ref| > CORNER_ACC) and on the straights (moving, not accelerating), and at rest.
+    e, vref, aref: (ticks, n, 3) world ENU."""
+    v = vref[..., :2]
+    speed = np.linalg.norm(v, axis=-1)
+    moving = speed > 0.05
+    along_dir = np.where(moving[..., None], v / np.maximum(speed, 1e-9)[..., None], 0.0)
+    along = np.sum(e[..., :2] * along_dir, axis=-1)
+    cross = along_dir[..., 0] * e[..., 1] - along_dir[..., 1] * e[..., 0]
+    corner = np.linalg.norm(aref[..., :2], axis=-1) > CORNER_ACC
+
+    def rms(x: np.ndarray, sel: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.array([np.mean(x[sel[:, i], i] ** 2) if sel[:, i].any() else np.nan
+                                 for i in range(x.shape[1])]))
+
+    h2 = np.sum(e[..., :2] ** 2, axis=-1)
+    out = {"corner_share": float(corner.mean()), "straight_share": float((moving & ~corner).mean())}
+    for name, sel in (("corner", corner), ("straight", moving & ~corner), ("rest", ~moving & ~corner)):
+        out[name] = {"along": rms(along, sel & moving), "cross": rms(cross, sel & moving),
+                     "horizontal": rms(np.sqrt(h2), sel),
+                     # each part's share of the whole horizontal mean square
+                     "ms_share": float(np.sum(h2[sel]) / max(np.sum(h2), 1e-18))}
+    return out
 
 
 def load(mission: str | Path, response: str | Path, overrides: Sequence[str] = ()) -> Mission:
@@ -164,8 +197,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("mission")
     ap.add_argument("--response", default="missions/responses/stub-realistic.yaml")
+    ap.add_argument("--profile", default="realistic", choices=sorted(PROFILES),
+                    help="the stub's physics (px4: fly it with missions/responses/px4-sih-v1.16.yaml)")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--t0", type=float, default=5.0)
+    ap.add_argument("--settle", type=float, default=5.0, help="s after t0 before the error counts")
     ap.add_argument("--seed", type=int, nargs="+", default=[0])
     ap.add_argument("--no-noise", action="store_true")
     ap.add_argument("--no-gusts", action="store_true")
@@ -184,15 +220,22 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     mission = load(a.mission, a.response, a.set)
     for seed in a.seed:
-        opt = Options(seconds=a.seconds, t0=a.t0, noise=not a.no_noise, gusts=not a.no_gusts,
+        opt = Options(seconds=a.seconds, t0=a.t0, settle=a.settle, noise=not a.no_noise, gusts=not a.no_gusts,
                       wind=not a.no_wind, truth=a.truth, smooth=not a.no_smooth, seed=seed,
                       pos_noise=a.pos_noise, vel_noise=a.vel_noise, smoother_truth=a.smoother_truth,
-                      period_velocity=a.period_velocity,
+                      period_velocity=a.period_velocity, profile=a.profile,
                       estimator_truth=a.estimator_truth, extrapolate_truth=a.extrapolate_truth)
         res = run(mission, opt)
         ax = res["rms_axis"] * 100
         print(f"seed {seed}: 3-D RMS {res['rms3'] * 100:.2f} cm, max {res['max'] * 100:.1f} cm; "
               f"estimator d error {res['d_err'] * 100:.2f} cm/s, v error {res['v_err'] * 100:.2f} cm/s")
+        tr = res["track"]
+        for name in ("corner", "straight", "rest"):
+            p = tr[name]
+            print(f"  {name}: {p['ms_share'] * 100:.0f} % of the horizontal mean square; per vehicle "
+                  "horizontal / along / cross RMS cm: " + ", ".join(
+                      f"{h * 100:.2f}/{a * 100:.2f}/{c * 100:.2f}"
+                      for h, a, c in zip(p["horizontal"], p["along"], p["cross"])))
         for i, row in enumerate(ax):
             m = res["meas_axis"][i] * 100
             print(f"  vehicle {i + 1}: true x/y/z {row[0]:.2f} {row[1]:.2f} {row[2]:.2f} cm; "

@@ -36,7 +36,11 @@ controller:
   ts: 0.2
   q: 2.0
   r: 0.1
-  formation_weight: 1.0
+  # chosen: the followers see only their neighbours, so a drift they share (a velocity they all
+  # fly alike, e.g. a response the model does not quite have) is corrected only through the chain
+  # and the leader's pin: the slowest mode of gamma L + q P stiffens with gamma towards the rigid
+  # chain's q / 6 (gamma 1: 20 % of it, 8: 70 %; docs/flying.md, "The px4 chain's error")
+  formation_weight: 8.0
   input_cost: deviation          # feed-forward of the reference twist (removes tracking lag)
   backend: qp
 limits:

@@ -7,3 +7,10 @@ vehicle_response:
   xy: {order: 2, gain: 1.0083, tau: 0.3217, delay: 0.1719, slow_share: 0.3738, tau_slow: 5.2557}   # held-out RMS 0.070 m/s, VAF 95.0 %
   z: {order: 1, gain: 0.9239, tau: 0.1741, delay: 0.0714}   # held-out RMS 0.060 m/s, VAF 96.0 %
   yaw: {order: 1, gain: 0.9281, tau: 0.2756, delay: 0.1327}   # held-out RMS 0.032 rad/s, VAF 96.1 %
+# The estimator from the recordings' noise: PX4's ODOMETRY velocity is smooth (its second
+# differences bound any white noise by 0.006-0.007 m/s per axis on the step responses, and the
+# commander's model with this filter predicts the recorded velocity's 3 s displacement best with the
+# smallest measurement_std tried); its reported velocity variance is its estimator's uncertainty, not
+# a sample noise. The disturbance keeps the default 0.1 m/s per sqrt(s) (a wind step's rejection).
+estimator:
+  measurement_std: 0.01
