@@ -12,5 +12,8 @@ vehicle_response:
 # commander's model with this filter predicts the recorded velocity's 3 s displacement best with the
 # smallest measurement_std tried); its reported velocity variance is its estimator's uncertainty, not
 # a sample noise. The disturbance keeps the default 0.1 m/s per sqrt(s) (a wind step's rejection).
+# The yaw rate keeps the defaults' 0.1 and 0.1: told 0.01, the chain's headings wandered 0.15-0.28 rad.
 estimator:
   measurement_std: 0.01
+  yaw_measurement_std: 0.1
+  yaw_disturbance_std: 0.1

@@ -1,0 +1,51 @@
+"""The px4 profile's chain in process (benchmarks/realistic_loop.py --profile px4: the stub's PX4
+v1.16 SIH response, the commander's px4 response file, 50 ms each way): the chain's stiffer
+formation and the estimator told the recordings' velocity noise hold the followers closer than
+the paper's formation weight with the estimator's default noise (docs/flying.md, "The px4 chain's
+error"); and the loop's along/cross-track split of the error."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("realistic_loop", ROOT / "benchmarks" / "realistic_loop.py")
+assert _spec is not None and _spec.loader is not None
+realistic_loop = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = realistic_loop  # (its dataclass looks its module up)
+_spec.loader.exec_module(realistic_loop)
+
+RESPONSE = ROOT / "missions" / "responses" / "px4-sih-v1.16.yaml"
+CHAIN = ROOT / "missions" / "square_chain.yaml"
+
+
+def test_the_px4_chain_holds_its_followers_closer() -> None:
+    # the square's start and its first corner (the error peaks some seconds after each)
+    opt = realistic_loop.Options(seconds=30.0, profile="px4")
+    shipped = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE), opt)
+    paper = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE, [
+        "controller.formation_weight=1.0", "estimator.measurement_std=0.1"]), opt)
+    print(f"true 3-D RMS: shipped {shipped['rms3']:.4f} m, formation weight 1 and "
+          f"measurement_std 0.1 {paper['rms3']:.4f} m")
+    assert shipped["rms3"] < 0.7 * paper["rms3"]
+    assert shipped["rms3"] < 0.02
+    # the chain's far end no longer trails twice as far as its leader
+    per = np.linalg.norm(shipped["rms_axis"][:, :2], axis=1)
+    assert per[-1] < 1.5 * per[0]
+
+
+def test_the_track_split_separates_along_from_across_and_corners_from_straights() -> None:
+    ticks, n = 4, 1
+    vref = np.tile([[[1.0, 0.0, 0.0]]], (ticks, n, 1))  # flying east
+    aref = np.zeros((ticks, n, 3))
+    aref[0, 0, 1] = 0.5  # the first tick turns
+    e = np.tile([[[0.03, -0.04, 0.0]]], (ticks, n, 1))  # 3 cm ahead, 4 cm to the right
+    out = realistic_loop.track_split(e, vref, aref)
+    assert np.allclose(out["straight"]["along"], 0.03) and np.allclose(out["straight"]["cross"], 0.04)
+    assert np.allclose(out["corner"]["horizontal"], 0.05)
+    assert np.isclose(out["corner"]["ms_share"], 0.25) and np.isclose(out["straight"]["ms_share"], 0.75)
+    assert np.isnan(out["rest"]["horizontal"]).all()
