@@ -155,18 +155,6 @@ def test_the_realistic_response_file_measures_the_period_mean():
     assert (yaw.measurement_std, yaw.d_std) == (0.1, 0.1)
 
 
-def test_the_px4_response_file_is_told_the_recordings_velocity_noise():
-    """PX4's ODOMETRY velocity carries no white noise to speak of (at most 0.006-0.007 m/s on the
-    recorded step responses); the yaw rate keeps the defaults (docs/flying.md, "The px4 chain's
-    error")."""
-    m = load_mission(ROOT / "missions" / "square_chain.yaml",
-                     ROOT / "missions" / "responses" / "px4-sih-v1.16.yaml")
-    assert not m.estimator.period_mean(False)
-    assert (m.estimator.measurement_std, m.estimator.d_std) == (0.01, 0.1)
-    yaw = m.estimator.for_yaw()
-    assert (yaw.measurement_std, yaw.d_std) == (0.1, 0.1)
-
-
 def test_identify_yaml_round_trip():
     """What `swarm identify --yaml` writes for one and for several vehicles loads unchanged."""
     def result(axis, model, order):

@@ -1,8 +1,7 @@
 """The px4 profile's chain in process (benchmarks/realistic_loop.py --profile px4: the stub's PX4
 v1.16 SIH response, the commander's px4 response file, 50 ms each way): the chain's stiffer
-formation and the estimator told the recordings' velocity noise hold the followers closer than
-the paper's formation weight with the estimator's default noise (docs/flying.md, "The px4 chain's
-error"); and the loop's along/cross-track split of the error."""
+formation holds the followers closer than the paper's formation weight (docs/flying.md, "The px4
+chain's error"); and the loop's along/cross-track split of the error."""
 
 from __future__ import annotations
 
@@ -27,10 +26,8 @@ def test_the_px4_chain_holds_its_followers_closer() -> None:
     # the square's start and its first corner (the error peaks some seconds after each)
     opt = realistic_loop.Options(seconds=30.0, profile="px4")
     shipped = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE), opt)
-    paper = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE, [
-        "controller.formation_weight=1.0", "estimator.measurement_std=0.1"]), opt)
-    print(f"true 3-D RMS: shipped {shipped['rms3']:.4f} m, formation weight 1 and "
-          f"measurement_std 0.1 {paper['rms3']:.4f} m")
+    paper = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE, ["controller.formation_weight=1.0"]), opt)
+    print(f"true 3-D RMS: shipped {shipped['rms3']:.4f} m, formation weight 1 {paper['rms3']:.4f} m")
     assert shipped["rms3"] < 0.7 * paper["rms3"]
     assert shipped["rms3"] < 0.02
     # the chain's far end no longer trails twice as far as its leader
