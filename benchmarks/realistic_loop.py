@@ -7,9 +7,14 @@ vehicle of a mission, the commander's smoother (links.smoothing) on 30 Hz teleme
 ``latency`` s late, the pose aged as commander.control.estimate_now ages it, the estimator and the
 Net-MPC every Ts, and the setpoints acting ``latency`` s after the tick. No sockets, no wall clock:
 deterministic for a seed. Each part can be switched off (``--no-noise``, ``--no-gusts``,
-``--truth``) so that its share of the error is measured, not guessed.
+``--truth``) so that its share of the error is measured, not guessed. ``--profile px4`` runs the
+stub's PX4 v1.16 SIH physics instead (no noise, no wind), to be flown with the px4 response file.
+Besides each vehicle's per-axis RMS it prints the horizontal error at the corners, on the straights
+and at rest, along and across the reference's velocity.
 
     python benchmarks/realistic_loop.py missions/square_chain.yaml --seconds 60
+    python benchmarks/realistic_loop.py missions/square_chain.yaml --profile px4 \
+        --response missions/responses/px4-sih-v1.16.yaml --t0 0 --settle 0 --seconds 143.6
 """
 
 from __future__ import annotations
@@ -173,7 +178,7 @@ def track_split(e: np.ndarray, vref: np.ndarray, aref: np.ndarray) -> dict:
                                  for i in range(x.shape[1])]))
 
     h2 = np.sum(e[..., :2] ** 2, axis=-1)
-    out = {"corner_share": float(corner.mean()), "straight_share": float((moving & ~corner).mean())}
+    out: dict = {}
     for name, sel in (("corner", corner), ("straight", moving & ~corner), ("rest", ~moving & ~corner)):
         out[name] = {"along": rms(along, sel & moving), "cross": rms(cross, sel & moving),
                      "horizontal": rms(np.sqrt(h2), sel),
