@@ -168,6 +168,7 @@ class Dispatch:
         self.mission_t0: float | None = None  # monotonic s at mission time 0 (set by the runner)
         self.planned: tuple[float, np.ndarray, np.ndarray] | None = None  # next tick (t, x_ref, u_ref)
         self.u_sent = np.zeros((len(self.ids), 4))  # last commands sent: east, north, up, yaw rate
+        self._sent_at: float | None = None  # monotonic s the last setpoints went to the streams
         self._estimated_at: float | None = None
         # the estimator measures the period's mean velocity (commander/period_velocity.py): in
         # attitude mode by default, in velocity mode when the mission's estimator.measurement says so
@@ -228,16 +229,42 @@ class Dispatch:
             velocity, age = self.period_velocity.measure(now, dq.translation(snaps.pose), velocity, age)
             age = np.column_stack([age, age, age, snaps.age])  # (the yaw rate is sampled)
         y = np.column_stack([velocity, yaw_rate])
-        dt = self.ts if self._estimated_at is None else min(max(now - self._estimated_at, 1e-3), 2 * self.ts)
+        flown, held = self.period_split(now)
         self._estimated_at = now
-        self.estimator.update(self.u_sent, y, age, dt)
+        if held > 0.0:
+            if flown > 1e-3:  # (the period's start on the last command, without a measurement)
+                blank = np.full_like(y, np.nan)
+                self.estimator.update(self.u_sent, blank, blank, flown)
+            self.estimator.update(np.zeros_like(self.u_sent), y, age, held)
+        else:
+            self.estimator.update(self.u_sent, y, age, flown)
         return estimator_state(self.estimator)
+
+    def period_split(self, now: float) -> tuple[float, float]:
+        """(s of the period since the last update flown on the last command, s on the stream's
+        hold after that command's TTL). In velocity mode a tick later than the TTL leaves the
+        vehicles on the stream's zero-velocity hold: told the command for the whole period, the
+        estimator took the braking for a disturbance (0.14 m/s after one 1.2 s gap at 1 m/s) and
+        the next ticks flew against it. A period without a hold counts at most 2 Ts, a hold at
+        most 10 Ts (2 s at 5 Hz: the vehicle has braked). In attitude mode the hold is PX4's
+        braking, not modelled here (0 s)."""
+        if self._estimated_at is None:
+            return self.ts, 0.0
+        elapsed = max(now - self._estimated_at, 1e-3)
+        if self.attitude or self._sent_at is None:
+            return min(elapsed, 2 * self.ts), 0.0
+        flown = min(max(self._sent_at + self.setpoint_ttl - self._estimated_at, 0.0), elapsed)
+        if elapsed - flown < 1e-3:
+            return min(elapsed, 2 * self.ts), 0.0
+        return flown, min(elapsed - flown, 10 * self.ts)
 
     def send(self, setpoints: dict, snapshots: Snapshots, tick_start: float) -> list[float]:
         """Stream the setpoints; returns their telemetry-to-setpoint latencies (the age of the pose
         used at the snapshot plus the time since)."""
         age = dict(zip(snapshots.ids, snapshots.age.tolist()))
         lat = []
+        if setpoints:
+            self._sent_at = time.monotonic()
         for sysid, sp in setpoints.items():
             send_setpoint(self.vehicles[sysid].offboard, sp, self.setpoint_ttl, self.attitude)
             if sysid in age:

@@ -5,10 +5,20 @@ realistic response file does: docs/flying.md, "The realistic chain's error")."""
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
+import pytest
+
+from commander import dispatch as dispatch_module
+from commander import dq
+from commander.control import Snapshots
 from commander.dispatch import Dispatch
 from commander.estimation import SwarmEstimator
 from commander.mission import Mission, load_mission
+from links.streamer import SetpointStreamer
+from sim_stub.config import PROFILES
+from sim_stub.physics import Physics
 
 ROOT = Path(__file__).resolve().parents[1]
 CHAIN = ROOT / "missions" / "square_chain.yaml"
@@ -27,3 +37,49 @@ def test_velocity_mode_measures_the_period_mean_when_asked() -> None:
 def test_velocity_mode_measures_the_sample_by_default() -> None:
     px4 = load_mission(CHAIN, ROOT / "missions" / "responses" / "px4-sih-v1.16.yaml")
     assert px4.estimator.measurement is None and dispatch(px4).period_velocity is None
+
+
+def test_a_tick_later_than_the_ttl_is_estimated_on_the_streams_hold(monkeypatch) -> None:
+    """Six px4-like vehicles (the stub's physics) fly 1 m/s east, a tick every 0.2 s; then one tick
+    comes 1.2 s late, so the streams hold (zero velocity) after the setpoints' 0.5 s TTL. The
+    estimator is told that hold: its disturbance stays near 0, instead of taking the braking for
+    a push against the command, which the next ticks would fly against."""
+    mission = load_mission(CHAIN, ROOT / "missions" / "responses" / "px4-sih-v1.16.yaml")
+    n, ts, ttl = mission.n, mission.ts, 0.5
+    clock = [100.0]
+    monkeypatch.setattr(dispatch_module.time, "monotonic", lambda: clock[0])
+    streams = {s: SetpointStreamer(lambda _msg: None, s, lambda: None, clock=lambda: clock[0])
+               for s in mission.ids}
+    vehicles = {s: SimpleNamespace(offboard=streams[s]) for s in mission.ids}
+    d = Dispatch(mission, vehicles, {}, None, SwarmEstimator.for_mission(mission), ttl, lambda: None)  # type: ignore[arg-type]
+    ph = Physics(np.zeros((n, 3)), np.zeros(n), PROFILES["px4"], seed=0)
+    ph.ground[:] = -100.0
+    ph.frozen[:] = False
+    east = np.tile([1.0, 0.0, 0.0], (n, 1))
+
+    def tick() -> None:
+        snaps = Snapshots(tuple(mission.ids), dq.from_position_yaw(ph.pos, ph.yaw), ph.v.copy(), np.zeros(n),
+                          np.zeros(n))
+        d.estimate(snaps)
+        d.send({s: (east[0], 0.0) for s in mission.ids}, snaps, 0.0)
+        d.u_sent = np.column_stack([east, np.zeros(n)])  # (Dispatch.flown's, for these setpoints)
+
+    def fly(seconds: float) -> None:
+        for _ in range(round(seconds / 0.01)):
+            ph.v_cmd[:] = 0.0 if all(st.holding for st in streams.values()) else east
+            ph.step(0.01)
+            clock[0] += 0.01
+
+    for _ in range(50):  # 10 s on time: the estimate settles
+        tick()
+        fly(ts)
+    before = d.estimator.d[:, 0].copy()
+    assert np.abs(before).max() < 0.1
+    assert d.period_split(clock[0]) == pytest.approx((ts, 0.0))  # (an on-time period: all flown)
+    fly(1.2 - ts)  # the late tick: the setpoints expired 0.5 s after they were sent
+    assert all(st.holding for st in streams.values())
+    flown, held = d.period_split(clock[0])
+    assert flown == pytest.approx(ttl, abs=0.01) and held == pytest.approx(1.2 - ttl, abs=0.01)
+    tick()
+    print(f"east disturbance {before[0]:.3f} m/s before the late tick, {d.estimator.d[0, 0]:.3f} after")
+    assert np.abs(d.estimator.d[:, 0] - before).max() < 0.03, d.estimator.d[:, 0]
