@@ -4,17 +4,11 @@ let through), which docs/flying.md's hexagon comparison of the two output modes 
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
+from benchutil import load_benchmark
 
-_spec = importlib.util.spec_from_file_location(
-    "output_modes", Path(__file__).resolve().parents[1] / "benchmarks" / "output_modes.py")
-assert _spec is not None and _spec.loader is not None
-output_modes = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(output_modes)
+output_modes = load_benchmark("output_modes")
 
 
 def test_the_hold_error_splits_into_each_vehicles_offset_and_what_moves() -> None:

@@ -3,19 +3,10 @@ velocity carries next to none (the bound the px4 response file's measurement_std
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
+from benchutil import load_benchmark
 
-ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("px4_estimator_replay",
-                                               ROOT / "benchmarks" / "px4_estimator_replay.py")
-assert _spec is not None and _spec.loader is not None
-replay = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = replay
-_spec.loader.exec_module(replay)
+replay = load_benchmark("px4_estimator_replay")
 
 
 def test_the_white_noise_bound_finds_white_noise_and_not_a_smooth_velocity() -> None:

@@ -6,16 +6,12 @@ chain's error")."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
+from benchutil import load_benchmark
+
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("realistic_loop", ROOT / "benchmarks" / "realistic_loop.py")
-assert _spec is not None and _spec.loader is not None
-realistic_loop = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = realistic_loop  # (its dataclass looks its module up)
-_spec.loader.exec_module(realistic_loop)
+realistic_loop = load_benchmark("realistic_loop")
 
 RESPONSE = ROOT / "missions" / "responses" / "stub-realistic.yaml"
 CHAIN = ROOT / "missions" / "square_chain.yaml"
