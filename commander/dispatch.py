@@ -244,10 +244,10 @@ class Dispatch:
         """(s of the period since the last update flown on the last command, s on the stream's
         hold after that command's TTL). In velocity mode a tick later than the TTL leaves the
         vehicles on the stream's zero-velocity hold: told the command for the whole period, the
-        estimator took the braking for a disturbance (0.14 m/s after one 1.2 s gap at 1 m/s) and
-        the next ticks flew against it. A period without a hold counts at most 2 Ts, a hold at
-        most 10 Ts (2 s at 5 Hz: the vehicle has braked). In attitude mode the hold is PX4's
-        braking, not modelled here (0 s)."""
+        estimator would take the braking for a disturbance (0.14 m/s after one 1.2 s gap at 1 m/s,
+        tests/test_dispatch_measurement.py) and the next ticks would fly against it. A period
+        without a hold counts at most 2 Ts, a hold at most 10 Ts (2 s at 5 Hz: the vehicle has
+        braked). In attitude mode the hold is PX4's braking, not modelled here (0 s)."""
         if self._estimated_at is None:
             return self.ts, 0.0
         elapsed = max(now - self._estimated_at, 1e-3)
