@@ -112,6 +112,7 @@ class AgentMpc(NetMpc):
         # published, this tick's rows and the filter's bounds from them
         self.compat_stages = compat.compat_stages(config, timeout)
         self._radii = compat.radii(config, self.compat_stages)
+        self._row_radii = compat.row_radii(self._radii)  # (the QP's rows, LINEAR_MARGIN inside)
         self._published: Plan | None = None
         self._rows: np.ndarray | None = None
         self._box: tuple[np.ndarray, np.ndarray] | None = None
@@ -349,7 +350,7 @@ class AgentMpc(NetMpc):
         last = self._published
         if self.compat_stages and last is not None and last.solved and self._rows is None:
             self._broken(tick, f"no plan published since tick {last.tick}")
-        rows = None if self._rows is None else (self._rows, compat.row_radii(self._radii))
+        rows = None if self._rows is None else (self._rows, self._row_radii)
         sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0], rows)
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
@@ -367,7 +368,7 @@ class AgentMpc(NetMpc):
             if self._rows is not None:  # the filter keeps the first row as velocity bounds
                 u_plan = np.clip(sol["u"][0, 0], -self._umax, self._umax)
                 self._box = compat.filter_box(plan.positions[1], u_plan[3:], self._rows[0],
-                                              compat.row_radii(self._radii)[0], cfg.ts)
+                                              self._row_radii[0], cfg.ts)
         else:  # a hold where it is
             plan = self._hold_plan(tick, now, x0[0], xr[0, 0])
         self._outgoing = plan  # published by _result, once the separation filter has had its say

@@ -333,7 +333,8 @@ class SeparationFilter:
         return out
 
     def _solve(self, v0: np.ndarray, ca: np.ndarray, cb: np.ndarray, ra: np.ndarray, rb: np.ndarray,
-               lim: np.ndarray, vmin: np.ndarray, vmax: np.ndarray, strict: bool = False) -> np.ndarray:
+               lim: np.ndarray, vmin: np.ndarray, vmax: np.ndarray,
+               strict: bool = False) -> np.ndarray | None:
         """The velocities nearest v0 within [vmin, vmax] meeting ca^T v[ra] + cb^T v[rb] <= lim
         (working-set Clarabel); ``strict``: None when none is found (else the rows' vehicles hover)."""
         def excess(x: np.ndarray) -> np.ndarray:
