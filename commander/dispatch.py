@@ -24,7 +24,7 @@ from commander.control import ControlTick, Snapshots, Submitted, TickOutcome
 from commander.estimation import SwarmEstimator
 from commander.mission import Mission
 from commander.netmpc.response import estimator_state
-from commander.output import HoverHandover, flown_input, send_setpoint
+from commander.output import HoverHandover, braking, flown_input, send_setpoint
 from commander.period_velocity import PeriodVelocity
 from commander.supervision import VehicleTrack
 from links.state import world_position_sigma, world_states
@@ -235,28 +235,37 @@ class Dispatch:
             if flown > 1e-3:  # (the period's start on the last command, without a measurement)
                 blank = np.full_like(y, np.nan)
                 self.estimator.update(self.u_sent, blank, blank, flown)
-            self.estimator.update(np.zeros_like(self.u_sent), y, age, held)
+            self.estimator.update(self.hold_input(held), y, age, held)
         else:
             self.estimator.update(self.u_sent, y, age, flown)
         return estimator_state(self.estimator)
 
     def period_split(self, now: float) -> tuple[float, float]:
         """(s of the period since the last update flown on the last command, s on the stream's
-        hold after that command's TTL). In velocity mode a tick later than the TTL leaves the
-        vehicles on the stream's zero-velocity hold: told the command for the whole period, the
-        estimator would take the braking for a disturbance (0.14 m/s after one 1.2 s gap at 1 m/s,
-        tests/test_dispatch_measurement.py) and the next ticks would fly against it. A period
-        without a hold counts at most 2 Ts, a hold at most 10 Ts (2 s at 5 Hz: the vehicle has
-        braked). In attitude mode the hold is PX4's braking, not modelled here (0 s)."""
+        hold after that command's TTL). A tick later than the TTL leaves the vehicles on the
+        stream's velocity hold: told the command for the whole period, the estimator would take
+        the braking for a disturbance (after one 1.2 s gap at 1 m/s east: 0.14 m/s in velocity
+        mode, 0.12 m/s^2 in attitude mode; tests/test_dispatch_measurement.py) and the next ticks
+        would fly against it. A period without a hold counts at most 2 Ts, a hold at most 10 Ts
+        (2 s at 5 Hz: the vehicle has braked)."""
         if self._estimated_at is None:
             return self.ts, 0.0
         elapsed = max(now - self._estimated_at, 1e-3)
-        if self.attitude or self._sent_at is None:
+        if self._sent_at is None:
             return min(elapsed, 2 * self.ts), 0.0
         flown = min(max(self._sent_at + self.setpoint_ttl - self._estimated_at, 0.0), elapsed)
         if elapsed - flown < 1e-3:
             return min(elapsed, 2 * self.ts), 0.0
         return flown, min(elapsed - flown, 10 * self.ts)
+
+    def hold_input(self, held: float) -> np.ndarray:
+        """(n, 4) what the vehicles fly on the stream's hold, as the estimator's input: zero
+        velocity; in attitude mode an acceleration, PX4's velocity loop braking from the
+        estimated velocity (commander.output.braking)."""
+        u = np.zeros_like(self.u_sent)
+        if self.attitude and self.estimator is not None:
+            u[:, :3] = braking(self.estimator.velocity[:, :3], held)
+        return u
 
     def send(self, setpoints: dict, snapshots: Snapshots, tick_start: float) -> list[float]:
         """Stream the setpoints; returns their telemetry-to-setpoint latencies (the age of the pose

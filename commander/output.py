@@ -46,7 +46,13 @@ def flown_input(sp: tuple, velocity: Any, ts: float, attitude: bool) -> tuple[np
     if not (attitude and isinstance(sp, Hold)):
         return np.asarray(cmd, float), float(yaw_rate)
     v = np.zeros(3) if velocity is None else np.nan_to_num(np.asarray(velocity, float))
-    return v * (np.exp(-_HOLD_GAIN * ts) - 1.0) / ts, 0.0
+    return braking(v, ts), 0.0
+
+
+def braking(velocity: np.ndarray, dt: float) -> np.ndarray:
+    """The mean acceleration (..., 3) over dt s of PX4's velocity hold braking from ``velocity``
+    (world ENU, m/s), first order at the velocity loop's P gains."""
+    return velocity * (np.exp(-_HOLD_GAIN * dt) - 1.0) / dt
 
 
 async def configure_attitude(vehicle: Any, mode: AttitudeMode) -> None:

@@ -83,3 +83,68 @@ def test_a_tick_later_than_the_ttl_is_estimated_on_the_streams_hold(monkeypatch)
     tick()
     print(f"east disturbance {before[0]:.3f} m/s before the late tick, {d.estimator.d[0, 0]:.3f} after")
     assert np.abs(d.estimator.d[:, 0] - before).max() < 0.03, d.estimator.d[:, 0]
+
+
+def test_an_attitude_tick_later_than_the_ttl_is_estimated_on_pxs_braking(monkeypatch) -> None:
+    """One vehicle of the stub's thrust profile flies 1 m/s east in attitude mode, its acceleration
+    setpoint (drag x 1 m/s) streamed at 20 Hz, a tick every 0.2 s; then one tick comes 1.2 s late.
+    Past the 0.5 s TTL the stream falls back to a velocity hold and PX4's velocity loop brakes.
+    The estimator is told that braking, not the last acceleration for the whole period: its
+    disturbance stays near where it was instead of taking the braking for a push."""
+    from closed_loop import Offboard
+    from test_stub_thrust import Lockstep, velocity
+
+    from commander.mission import parse_mission
+    from links.attitude import ThrustLimits
+
+    hover = {
+        "name": "east", "vehicles": [1], "graph": {"edges": [], "leader": "all"},
+        "formation": {"type": "static", "slots": [[0.0, 0.0, 0.0]]},
+        "trajectory": {"type": "hover", "point": [0.0, 0.0, 10.0]},
+        "controller": {"horizon": 15, "ts": 0.2},
+        "limits": {"d_min": None, "z_min": 0.0},
+        "link": {"setpoints": "attitude"},
+    }
+    mission = parse_mission(hover, "test")
+    assert mission.attitude is not None
+    ts, ttl = mission.ts, 0.5
+    ls = Lockstep()
+    ls.fly_offboard(velocity(0.0, 1.0, 0.0))  # (NED: 1 m/s east)
+    ls.run(4.0)
+    ls.sp = None
+    monkeypatch.setattr(dispatch_module.time, "monotonic", lambda: ls.t)
+    off = Offboard(ls)
+    P = ls.v.params
+    off.streamer.configure_attitude(mission.attitude.vehicle_limits(ThrustLimits(
+        P["MPC_THR_HOVER"], np.radians(P["MPC_TILTMAX_AIR"]), P["MPC_THR_MIN"], P["MPC_THR_MAX"])),
+        drag=mission.attitude.drag)
+    d = Dispatch(mission, {1: SimpleNamespace(offboard=off)}, {}, None,  # type: ignore[arg-type]
+                 SwarmEstimator.for_mission(mission), ttl, lambda: None)
+    push = (mission.attitude.drag * 1.0, 0.0, 0.0)  # holds 1 m/s against the modelled drag
+
+    def tick() -> None:
+        snaps = Snapshots((1,), ls.ph.truth(), ls.ph.v.copy(), np.zeros(1), np.zeros(1))
+        d.estimate(snaps)
+        d.send({1: (push, 0.0)}, snaps, 0.0)
+        d.u_sent = np.array([[*push, 0.0]])  # (Dispatch.flown's, for this setpoint)
+
+    def fly(seconds: float) -> None:
+        for j in range(round(seconds / 0.01)):
+            if j % 5 == 0:
+                off.streamer._tick()
+            ls.run(0.01)
+
+    for _ in range(50):  # 10 s on time: the estimate settles
+        tick()
+        fly(ts)
+    before = d.estimator.d[0, :3].copy()
+    assert abs(ls.ph.v[0, 0] - 1.0) < 0.1 and np.abs(before).max() < 0.1, (ls.ph.v[0], before)
+    assert d.period_split(ls.t) == pytest.approx((ts, 0.0))  # (an on-time period: all flown)
+    fly(1.2 - ts)  # the late tick: the setpoint expired 0.5 s after it was sent, PX4 braked
+    assert off.streamer.holding and ls.ph.v[0, 0] < 0.4, ls.ph.v[0]
+    flown, held = d.period_split(ls.t)
+    tick()
+    after = d.estimator.d[0, :3]
+    print(f"east disturbance {before[0]:.3f} m/s^2 before the late tick, {after[0]:.3f} after")
+    assert flown == pytest.approx(ttl, abs=0.02) and held == pytest.approx(1.2 - ttl, abs=0.02)
+    assert np.abs(after - before).max() < 0.03, (before, after)
