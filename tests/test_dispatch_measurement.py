@@ -85,7 +85,7 @@ def test_a_tick_later_than_the_ttl_is_estimated_on_the_streams_hold(monkeypatch)
     assert np.abs(d.estimator.d[:, 0] - before).max() < 0.03, d.estimator.d[:, 0]
 
 
-def test_an_attitude_tick_later_than_the_ttl_is_estimated_on_pxs_braking(monkeypatch) -> None:
+def test_an_attitude_tick_later_than_the_ttl_is_estimated_on_the_holds_braking(monkeypatch) -> None:
     """One vehicle of the stub's thrust profile flies 1 m/s east in attitude mode, its acceleration
     setpoint (drag x 1 m/s) streamed at 20 Hz, a tick every 0.2 s; then one tick comes 1.2 s late.
     Past the 0.5 s TTL the stream falls back to a velocity hold and PX4's velocity loop brakes.
