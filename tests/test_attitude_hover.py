@@ -36,17 +36,18 @@ def hover_rms(setpoints: str, seed: int, seconds: float = 40.0) -> np.ndarray:
     return np.sqrt(np.mean(e**2, axis=0))
 
 
-def test_the_attitude_hover_on_noisy_telemetry_holds_as_the_velocity_loop_does() -> None:
-    """The stub's velocity loop flies on its true velocity; the attitude mode only hears the
-    telemetry (1 cm, 2 cm/s). With one velocity sample a period in the estimator and the hover
-    thrust's window noise in the thrust, this hover was 8.7 / 8.4 / 9.1 mm RMS per axis (the
-    velocity mode 2.3 / 2.2 / 2.0 mm); now it is within 40 % of the velocity mode's."""
+def test_the_attitude_hover_on_noisy_telemetry_holds_better_than_the_velocity_loop() -> None:
+    """Both loops hear the same noisy estimate (1 cm, 2 cm/s): the commander's attitude mode through
+    the telemetry, the stub's PX4-like velocity loop because PX4 flies on the estimate it streams.
+    With one velocity sample a period in the estimator and the hover thrust's window noise in the
+    thrust, the attitude hover was 8.7 / 8.4 / 9.1 mm RMS per axis; the velocity mode's loop,
+    closed on the true velocity then, 2.3 / 2.2 / 2.0 mm."""
     att = hover_rms("attitude", seed=0)
     vel = hover_rms("velocity", seed=0)
     print(f"noisy hover, true RMS per axis: attitude {np.round(att * 1e3, 2)} mm, "
           f"velocity {np.round(vel * 1e3, 2)} mm")
     assert np.linalg.norm(att) < 0.006, att
-    assert np.all(att < 1.4 * vel), (att, vel)
+    assert np.linalg.norm(att) < np.linalg.norm(vel), (att, vel)
 
 
 def test_the_period_velocity_is_the_mean_at_the_middle_of_the_period() -> None:

@@ -205,6 +205,19 @@ def test_velocity_setpoints_in_the_same_run_lag_like_px4_and_respect_the_tilt_li
     assert ls.v.sp_kind == "att" and ls.ph.att_mode[0]
 
 
+def test_the_velocity_loop_flies_on_the_velocity_it_reports() -> None:
+    """PX4's velocity controller closes on its estimate, the velocity it streams; the stub's
+    telemetry noise is that estimate's error. An estimate 0.3 m/s east of the truth, held, makes a
+    vehicle told to hover drift 0.3 m/s west while its telemetry reports about 0."""
+    ls = Lockstep()
+    ls.fly_offboard(velocity(0.0, 0.0, 0.0))
+    ls.ph.noise_v[0] = (0.3, 0.0, 0.0)  # (the noiseless profile never redraws it)
+    ls.run(6.0)
+    assert ls.ph.v[0, 0] == pytest.approx(-0.3, abs=0.03), ls.ph.v[0]
+    assert abs(ls.ph.v[0, 0] + ls.ph.noise_v[0, 0]) < 0.03  # what the telemetry reports
+    assert abs(ls.ph.v[0, 1]) < 0.01 and abs(ls.ph.v[0, 2]) < 0.01
+
+
 async def test_attitude_target_over_udp_accelerates_the_right_way() -> None:
     """The same over real UDP: roll right at heading north gives +east velocity in
     LOCAL_POSITION_NED (vy > 0), and the thrust profile answers velocity setpoints in the run."""
