@@ -36,6 +36,7 @@ import numpy as np
 from commander import dq
 
 from .config import MpcConfig
+from .conic_buffer import ConicBuffer
 from .local_data import LocalData
 from .model import VehicleModel
 from .problem import Layout, obstacle_slots, response_inputs
@@ -196,6 +197,7 @@ class LocalProblem:
         self.cfg, self.key, self.loc = cfg, key, cache[key]
         self.solver_name = solver or cfg.conic_solver
         self.conic, self.h_sp, self.a_sp = local_conic([self.loc], self.solver_name, False, "netmpc_local")
+        self.qp = ConicBuffer(self.conic)  # (its solutions are the conic's, without the conversions)
         self.slots = self.loc.slots
         self.data = LocalData(self.loc.fn, compiled)
         self.z: np.ndarray | None = None
@@ -223,25 +225,24 @@ class LocalProblem:
         h, g, a, lba, uba, c0 = self.data(xbar.T, ubar.T, xref.T, uref.T, ne.reshape(-1, 8).T,
                                           npos.reshape(-1, 3).T, e0[:, None], obstacles.reshape(-1, 4).T,
                                           *self._compat_args(compat))
-        kw: dict[str, Any] = dict(h=ca.DM(self.h_sp, h), g=g, a=ca.DM(self.a_sp, a), lba=lba, uba=uba,
-                                  lbx=prob.lbz, ubx=prob.ubz)
+        kw: dict[str, Any] = dict(h=h, g=g, a=a, lba=lba, uba=uba, lbx=prob.lbz, ubx=prob.ubz)
         if self.solver_name not in _COLD:
             kw.update(x0=self.z[prob.shift] if self.z is not None else np.zeros(loc.nz),
                       lam_x0=self.lam_x, lam_a0=self.lam_a)
-        sol = self.conic(**kw)
-        zs = np.asarray(sol["x"]).ravel()
-        ok, it, status = conic_ok(self.conic, self.solver_name, zs)
+        sol = self.qp(**kw)
+        zs = sol["x"].copy()
+        ok, it, status = conic_ok(self.qp, self.solver_name, zs)
         if not ok:
             self.reset()
             return {"ok": False, "status": status, "iterations": it}
         self.z = zs
-        self.lam_x = np.asarray(sol["lam_x"]).ravel()
-        self.lam_a = np.asarray(sol["lam_a"]).ravel()
+        self.lam_x = sol["lam_x"].copy()
+        self.lam_a = sol["lam_a"].copy()
         E, U, slack = unpack_local(zs[None], prob, e0[None])
         x = dq.mul(xref[None], dq.conj(dq.IDENTITY - E))
         return {"ok": True, "status": "ok", "x": x, "u": U, "e": E, "slack": slack,
                 "compat_slack": compat_slack(zs, prob),
-                "cost": float(sol["cost"]) + float(np.sum(np.asarray(c0))), "iterations": it}
+                "cost": float(sol["cost"][0]) + float(np.sum(c0)), "iterations": it}
 
     def _compat_args(self, compat: tuple[np.ndarray, np.ndarray] | None) -> list[np.ndarray]:
         """The compatibility parameters (prev_p (3, C), prev_r (1, C)) of a key with the rows;
