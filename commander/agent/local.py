@@ -64,6 +64,7 @@ log = logging.getLogger(__name__)
 CLOSE_TIMEOUT = 2.0  # s a solver process's Zenoh session may take to close before the process exits anyway
 STATS_KEPT = 3000  # recent solve times kept for the numbers (10 min at Ts = 0.2 s)
 STATS_EVERY = 5  # ticks between agent.json rewrites (one in five is logged too)
+STRUCTURES_KEPT = 256  # sets heard whose local structure is remembered (_structure)
 
 
 class AgentMpc(NetMpc):
@@ -99,6 +100,8 @@ class AgentMpc(NetMpc):
         self._lproblems: dict[LocalKey, LocalProblem] = {}
         self._spheres: np.ndarray | None = None
         self._coupled: tuple[int, ...] | None = None
+        self._local_keys: dict[tuple[int, ...], tuple[LocalKey, tuple[int, ...], list[str]]] = {}
+        self._radius_memo: dict[tuple[int, bool], float] = {}
         # s, the recent local solves (linearisation, assembly, QP); its length counts the ticks
         self.solve_times: collections.deque[float] = collections.deque(maxlen=STATS_KEPT)
         self.ticks = 0
@@ -217,28 +220,36 @@ class AgentMpc(NetMpc):
             rows.append((*p.positions[0], d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
         return np.array(rows)
 
-    def _heard_spheres(self, plans: dict[int, Plan], pred: dict[int, tuple[np.ndarray, np.ndarray]],
-                       tick: int) -> np.ndarray:
+    def _heard_spheres(self, plans: dict[int, Plan], first: np.ndarray, tick: int) -> np.ndarray:
         """The vehicles heard as spheres [x, y, z, r] for the separation filter: each where its
-        plan puts it at this tick (``pred``: each plan shifted to it), of radius d_min grown by
-        how far it can have strayed from that plan since. A plan ``a`` ticks old was flown for
-        its first step (its stage 1 is where the filter's command took it: _as_flown); the
-        u = a - 1 re-plans after it are unseen (lost or late). A solved plan's vehicle kept each
-        of them compatible with the one before (compat.py): r = d_min + compat.reach(u). A hold
-        plan (a beacon, a failed solve) promises nothing: |v_max| Ts per re-plan. At a = 1
-        (Jacobi's one-tick lag) r = d_min.
+        plan puts it at this tick (``first`` (len(plans), 3): each plan's stage at this tick, in
+        ``plans``' order), of radius d_min grown by how far it can have strayed from that plan
+        since. A plan ``a`` ticks old was flown for its first step (its stage 1 is where the
+        filter's command took it: _as_flown); the u = a - 1 re-plans after it are unseen (lost
+        or late). A solved plan's vehicle kept each of them compatible with the one before
+        (compat.py): r = d_min + compat.reach(u). A hold plan (a beacon, a failed solve) promises
+        nothing: |v_max| Ts per re-plan. At a = 1 (Jacobi's one-tick lag) r = d_min.
 
         Without the growth, two agents leaving their hovers at once, each holding the other's
         hover plan of two ticks before, flew through each other (tests/test_agent_stale_plans.py).
         A vehicle already inside a grown sphere closes no further on its centre this tick."""
-        d_min = float(self.cfg.d_min or 0.0)
         rows = np.empty((len(plans), 4))
-        for r, (v, p) in enumerate(plans.items()):
+        rows[:, :3] = first
+        for r, p in enumerate(plans.values()):
             unseen = max(tick - p.tick - 1, 0)
             self.stale_uses += unseen > 0
-            rows[r, :3] = pred[v][1][0]
-            rows[r, 3] = d_min + compat.reach(self.cfg, unseen, self.compat_stages if p.solved else 0)
+            rows[r, 3] = self._sphere_radius(unseen, p.solved)
         return rows
+
+    def _sphere_radius(self, unseen: int, solved: bool) -> float:
+        """m: d_min + compat.reach of a plan with ``unseen`` re-plans (memoised: a handful of
+        values per flight)."""
+        key = (unseen, solved)
+        r = self._radius_memo.get(key)
+        if r is None:
+            r = self._radius_memo[key] = float(self.cfg.d_min or 0.0) + compat.reach(
+                self.cfg, unseen, self.compat_stages if solved else 0)
+        return r
 
     def exchange_stats(self) -> dict[str, Any]:
         """Latencies, skews (s) and solve times so far: for the agent's log."""
@@ -251,7 +262,18 @@ class AgentMpc(NetMpc):
     # ------------------------------------------------------------------ structure
     def _structure(self, heard: Sequence[int]) -> tuple[LocalKey, tuple[int, ...], list[str]]:
         """(the local problem's key, the graph neighbours coupled, notes) for the vehicles ``heard``:
-        DistributedBackend's key of this vehicle in the swarm of itself and those heard."""
+        DistributedBackend's key of this vehicle in the swarm of itself and those heard
+        (memoised per set heard: it changes only when a vehicle is heard or lost)."""
+        heard = tuple(sorted(heard))
+        hit = self._local_keys.get(heard)
+        if hit is None:
+            if len(self._local_keys) >= STRUCTURES_KEPT:
+                self._local_keys.clear()
+            hit = self._local_keys[heard] = self._new_structure(heard)
+        key, nbrs, notes = hit
+        return key, nbrs, list(notes)
+
+    def _new_structure(self, heard: tuple[int, ...]) -> tuple[LocalKey, tuple[int, ...], list[str]]:
         cfg, k = self.cfg, self.k
         alive = [k] + sorted(self.swarm_ids.index(v) for v in heard)
         adj = self.swarm_adj[np.ix_(alive, alive)]
@@ -329,19 +351,25 @@ class AgentMpc(NetMpc):
             self._coupled = nbrs
         lp = self.local_problem(key)
         self._switch(lp)
-        pred = {v: p.shifted(tick - p.tick) for v, p in plans.items()}
         here = dq.translation(x0[0])
+        # each plan's stage at this tick (Jacobi: shifted by its age); only the slots' plans
+        # are shifted whole
+        first = np.array([p.positions[min(max(tick - p.tick, 0), p.stages - 1)] for p in plans.values()])
         S = lp.slots
         ne, npos, dummy = np.zeros((S, W, 8)), np.zeros((S, W, 3)), np.zeros(S, bool)
         for j, v in enumerate(nbrs):
-            ne[j], npos[j] = pred[v]
-        others = sorted((float(np.linalg.norm(pred[v][1][0] - here)), v) for v in plans if v not in nbrs)
-        for j in range(key.extra):
-            slot = len(nbrs) + j
-            if j < len(others) and others[j][0] < self._reach:
-                ne[slot], npos[slot] = pred[others[j][1]]
-            else:
-                dummy[slot] = True
+            ne[j], npos[j] = plans[v].shifted(tick - plans[v].tick)
+        if key.extra:
+            coupled = set(nbrs)
+            dist = np.sqrt(np.sum((first - here) ** 2, axis=1)).tolist()
+            others = sorted((d, v) for d, v in zip(dist, plans) if v not in coupled)
+            for j in range(key.extra):
+                slot = len(nbrs) + j
+                if j < len(others) and others[j][0] < self._reach:
+                    p = plans[others[j][1]]
+                    ne[slot], npos[slot] = p.shifted(tick - p.tick)
+                else:
+                    dummy[slot] = True
         silent = self._silent_spheres(plans, now)
         if silent is not None:
             obs = silent if obs is None else np.vstack([obs, silent])
@@ -354,7 +382,7 @@ class AgentMpc(NetMpc):
         sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0], rows)
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
-        spheres = [self._heard_spheres(plans, pred, tick)] if plans and cfg.d_min else []
+        spheres = [self._heard_spheres(plans, first, tick)] if plans and cfg.d_min else []
         self._spheres = np.vstack(spheres + ([] if silent is None else [silent])) \
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve)
