@@ -144,3 +144,15 @@ def test_the_bench_fits_the_per_agent_cost_and_refuses_bad_sizes(capsys):
     args = p.parse_args(["bench", "--distributed", "--agents", "1"])
     assert swarm_bench.main(args) == 2
     assert "at least 2 agents" in capsys.readouterr().err
+
+
+def test_the_bench_splits_the_local_solve_into_qp_data_conic_and_the_rest():
+    from commander.agent import bench as agent_bench
+
+    row = agent_bench.run_in_process(4, ticks=4, repeats=1)
+    assert 0 < row["data_median"] < row["solve_median"] and 0 < row["qp_median"] < row["solve_median"]
+    assert row["data_median"] + row["qp_median"] < row["solve_median"]  # (the rest: Python)
+    text = agent_bench.table({"rows": [row], "solve_exponent": None, "tick_exponent": None,
+                              "tick_cpu_exponent": None, "solve_exponent_processes": None,
+                              "latency_median": None})
+    assert "data ms" in text and "qp ms" in text and f"{1e3 * row['qp_median']:.3f}" in text

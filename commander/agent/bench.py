@@ -118,7 +118,8 @@ def _agent_process(n: int, i: int, ports: list[int], heard: list[int], links: li
         lp.data.native  # noqa: B018
         ready.put(i)
         epoch = go.get()
-        out: dict[str, Any] = {"solve": [], "tick": [], "cpu": [], "native": bool(lp.data.native)}
+        out: dict[str, Any] = {"solve": [], "tick": [], "cpu": [], "split": [],
+                               "native": bool(lp.data.native)}
         phase = _STAGGER * cfg.ts * i / n
         for r in range(repeats):
             agent = _BenchAgent(cfg, adj, np.ones(n), ids, me, MISSION, exchange=ex, solvers=solvers,
@@ -128,16 +129,18 @@ def _agent_process(n: int, i: int, ports: list[int], heard: list[int], links: li
             t_rep = epoch + r * (ticks + _GAP) * cfg.ts
             _sleep_until(t_rep - cfg.ts + phase)
             agent.announce(x, xr, ur)
-            solve, whole, cpu = [], [], []
+            solve, whole, cpu, split = [], [], [], []
             for k in range(ticks):
                 _sleep_until(t_rep + k * cfg.ts + phase)
                 c0 = time.thread_time()
                 res = agent.tick(x, xr, ur, k * cfg.ts)
                 cpu.append(time.thread_time() - c0)
                 solve.append(agent.solve_times[-1])
+                split.append(agent.solve_split[-1])
                 whole.append(res.solve_time)
                 x = dq.step(x, res.u, cfg.ts)
             out["solve"].append(solve[_WARMUP:])
+            out["split"].append(split[_WARMUP:])
             out["tick"].append(whole[_WARMUP:])
             out["cpu"].append(cpu[_WARMUP:])
         out["latency"] = list(ex.latencies)
@@ -250,7 +253,7 @@ def run_processes(n: int, ticks: int, repeats: int, seed: int = 0, progress: boo
     row = _row(n, "processes", [o["solve"] for o in outs.values()], [o["tick"] for o in outs.values()],
                 [x for o in outs.values() for x in o["latency"]], repeats,
                 errors=[o["error"] for o in outs.values()], cpu=[o["cpu"] for o in outs.values()],
-                native=all(o["native"] for o in outs.values()))
+                native=all(o["native"] for o in outs.values()), split=[o["split"] for o in outs.values()])
     row["agents_reported"] = len(outs)
     return row
 
@@ -264,6 +267,7 @@ def run_in_process(n: int, ticks: int, repeats: int, seed: int = 0, compiled: bo
     solve: list[list[list[float]]] = [[] for _ in range(n)]
     whole: list[list[list[float]]] = [[] for _ in range(n)]
     cpu: list[list[list[float]]] = [[] for _ in range(n)]
+    split: list[list[list[tuple[float, float]]]] = [[] for _ in range(n)]
     sim = None
     for _ in range(repeats):
         sim = SimSwarm(cfg, adj, np.ones(n), slots, ground_start(slots, seed), compiled=compiled)
@@ -271,6 +275,7 @@ def run_in_process(n: int, ticks: int, repeats: int, seed: int = 0, compiled: bo
             solve[i].append([])
             whole[i].append([])
             cpu[i].append([])
+            split[i].append([])
         for k in range(ticks):
             sim.step()
             if k < _WARMUP:
@@ -279,15 +284,16 @@ def run_in_process(n: int, ticks: int, repeats: int, seed: int = 0, compiled: bo
                 solve[i][-1].append(a.solve_times[-1])
                 whole[i][-1].append(float(sim.last_ticks[i]))
                 cpu[i][-1].append(float(sim.last_cpu[i]))
+                split[i][-1].append(a.solve_split[-1])
     assert sim is not None
     natives = [lp.data.native for a in sim.agents for lp in a._lproblems.values()]
     return _row(n, "in process", solve, whole, [], repeats, errors=list(
-        np.linalg.norm(dq.translation(sim.x) - slots, axis=1)), cpu=cpu, native=all(natives))
+        np.linalg.norm(dq.translation(sim.x) - slots, axis=1)), cpu=cpu, native=all(natives), split=split)
 
 
 def _row(n: int, mode: str, solve: list[list[list[float]]], tick: list[list[list[float]]],
          latency: list[float], repeats: int, errors: list[float], cpu: list[list[list[float]]] | None = None,
-         native: bool = True) -> dict[str, Any]:
+         native: bool = True, split: list[list[list[tuple[float, float]]]] | None = None) -> dict[str, Any]:
     """Per n: medians / p90 over every agent and tick, the per-repeat medians (the spread)."""
     s = np.concatenate([np.ravel(r) for a in solve for r in a if len(r)]) if solve else np.zeros(0)
     t = np.concatenate([np.ravel(r) for a in tick for r in a if len(r)]) if tick else np.zeros(0)
@@ -306,6 +312,9 @@ def _row(n: int, mode: str, solve: list[list[list[float]]], tick: list[list[list
     if cpu:
         c = np.concatenate([np.ravel(r) for a in cpu for r in a if len(r)])
         row["tick_cpu_median"] = float(np.median(c))
+    if split:  # the local solve's QP data and conic (LocalProblem.times)
+        d = np.concatenate([np.reshape(r, (-1, 2)) for a in split for r in a if len(r)])
+        row["data_median"], row["qp_median"] = (float(v) for v in np.median(d, axis=0))
     return row
 
 
@@ -344,12 +353,18 @@ def _line(r: dict[str, Any]) -> str:
     return (f"{r['n']:>5} {r['mode']:>10} {r['samples']:>7} {1e3 * r['solve_median']:>9.3f} "
             f"{1e3 * min(per):>6.3f}-{1e3 * max(per):<6.3f} {1e3 * r['solve_p90']:>7.3f} "
             f"{1e3 * r['tick_median']:>8.3f} {1e3 * r['tick_p90']:>7.3f} {lat:>8} {lat90:>7} "
-            f"{cpu:>8} {r['final_error_max']:>8.3f} {r['load']:>5.1f}")
+            f"{cpu:>8} {_ms(r.get('data_median')):>7} {_ms(r.get('qp_median')):>7} "
+            f"{r['final_error_max']:>8.3f} {r['load']:>5.1f}")
+
+
+def _ms(v: float | None) -> str:
+    return "-" if v is None else f"{1e3 * v:.3f}"
 
 
 def table(out: dict[str, Any]) -> str:
     lines = [f"{'n':>5} {'mode':>10} {'samples':>7} {'solve ms':>9} {'(repeats)':>13} {'p90':>7} "
-             f"{'tick ms':>8} {'p90':>7} {'lat ms':>8} {'p90':>7} {'cpu ms':>8} {'err m':>8} {'load':>5}"]
+             f"{'tick ms':>8} {'p90':>7} {'lat ms':>8} {'p90':>7} {'cpu ms':>8} {'data ms':>7} {'qp ms':>7} "
+             f"{'err m':>8} {'load':>5}"]
     lines += [_line(r) for r in out["rows"]]
 
     def e(v: float | None) -> str:

@@ -104,6 +104,8 @@ class AgentMpc(NetMpc):
         self._radius_memo: dict[tuple[int, bool], float] = {}
         # s, the recent local solves (linearisation, assembly, QP); its length counts the ticks
         self.solve_times: collections.deque[float] = collections.deque(maxlen=STATS_KEPT)
+        # s, of each of them the QP data and the conic (LocalProblem.times): the rest is Python
+        self.solve_split: collections.deque[tuple[float, float]] = collections.deque(maxlen=STATS_KEPT)
         self.ticks = 0
         self.stale_uses = 0  # heard vehicles whose freshest plan was 2 ticks old or more, summed over ticks
         self.stats_path: str | None = None  # agent.json: the exchange's numbers (_report)
@@ -386,6 +388,7 @@ class AgentMpc(NetMpc):
         self._spheres = np.vstack(spheres + ([] if silent is None else [silent])) \
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve)
+        self.solve_split.append(lp.times)
         self.ticks += 1
         self._box = None
         if sol["ok"]:

@@ -203,6 +203,7 @@ class LocalProblem:
         self.z: np.ndarray | None = None
         self.lam_x = np.zeros(self.loc.nz)
         self.lam_a = np.zeros(self.loc.ng)
+        self.times = (0.0, 0.0)  # s, the last solve's QP data and its conic (swarm bench's split)
         self.build_time = time.perf_counter() - t0
 
     def reset(self) -> None:
@@ -222,6 +223,7 @@ class LocalProblem:
         loc, prob = self.loc, self.loc.prob
         e0 = dq.error(x0, xref[0])
         ne, npos = slot_predictions(nbr_e, nbr_p, dummy, dq.translation(xbar))
+        t0 = time.perf_counter()
         h, g, a, lba, uba, c0 = self.data(xbar.T, ubar.T, xref.T, uref.T, ne.reshape(-1, 8).T,
                                           npos.reshape(-1, 3).T, e0[:, None], obstacles.reshape(-1, 4).T,
                                           *self._compat_args(compat))
@@ -229,7 +231,9 @@ class LocalProblem:
         if self.solver_name not in _COLD:
             kw.update(x0=self.z[prob.shift] if self.z is not None else np.zeros(loc.nz),
                       lam_x0=self.lam_x, lam_a0=self.lam_a)
+        t1 = time.perf_counter()
         sol = self.qp(**kw)
+        self.times = (t1 - t0, time.perf_counter() - t1)
         zs = sol["x"].copy()
         ok, it, status = conic_ok(self.qp, self.solver_name, zs)
         if not ok:
