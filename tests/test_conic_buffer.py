@@ -69,3 +69,16 @@ def test_an_input_left_out_keeps_its_value():
     np.testing.assert_allclose(first, [1.0, -2.0])
     again = buf(g=np.array([-4.0, 4.0]))["x"]  # (h and the bounds as before)
     np.testing.assert_allclose(again, [2.0, -2.0])
+
+
+def test_a_failed_solve_is_reported_as_the_converted_call_reports_it(local_qps):
+    lp = local_qps[0][0]
+    prob = lp.loc.prob
+    kw = dict(h=np.ones(lp.h_sp.nnz()), g=np.full(lp.loc.nz, np.nan), a=np.ones(lp.a_sp.nnz()),
+              lba=-np.ones(lp.loc.ng), uba=np.ones(lp.loc.ng), lbx=prob.lbz, ubx=prob.ubz)
+    want = lp.conic(**dict(kw, h=ca.DM(lp.h_sp, kw["h"]), a=ca.DM(lp.a_sp, kw["a"])))
+    want_ok = distributed.conic_ok(lp.conic, "hpipm", np.asarray(want["x"]).ravel())
+    buf = ConicBuffer(lp.conic)
+    got = buf(**kw)  # (no exception: the conic's error_on_fail is off)
+    assert distributed.conic_ok(buf, "hpipm", got["x"].copy()) == want_ok
+    assert not want_ok[0]
