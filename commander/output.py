@@ -83,7 +83,7 @@ class HoverHandover:
     one). The disturbance had been taking that share: moved by the same amount, the prediction stays
     what the vehicle flies, and the estimate's own noise (its 1 s windows' two velocity samples:
     +-0.001, 0.02 m/s^2 on the stub's thrust profile) does not push the vehicle (docs/flying.md,
-    "Why the hover held worse")."""
+    "The estimator's velocity in attitude mode")."""
 
     def __init__(self, n: int) -> None:
         self.last: list[float | None] = [None] * n

@@ -4,7 +4,7 @@ In attitude mode the Net-MPC's command is an acceleration, so the estimator's ve
 command directly: the noise of one telemetry velocity sample (2 cm/s on the stub's thrust profile,
 one sample of the six a period brings) became the hover's error. Measured on the hexagon's hover:
 8-9 mm RMS per axis of true error with the sampled velocity, 1-1.5 mm with the true velocity given
-to the estimator (docs/flying.md, "Why the hover held worse"). The smoothed position
+to the estimator (docs/flying.md, "The estimator's velocity in attitude mode"). The smoothed position
 (links/smoothing.py) already integrates every velocity sample and pulls toward every position
 sample, so its increment over the period is the period's mean velocity, all samples used: the
 estimator takes it as the velocity at the middle of the period (exact for a constant
