@@ -1,6 +1,6 @@
 """Which velocity the tick's estimator measures: the period's mean (commander.period_velocity) in
 attitude mode, and in velocity mode when the mission's ``estimator.measurement`` asks for it (the
-realistic response file does: docs/flying.md, "The realistic chain's error")."""
+realistic and px4 response files do: docs/flying.md)."""
 
 from __future__ import annotations
 
@@ -34,9 +34,17 @@ def test_velocity_mode_measures_the_period_mean_when_asked() -> None:
     assert dispatch(realistic).period_velocity is not None
 
 
-def test_velocity_mode_measures_the_sample_by_default() -> None:
+def test_velocity_mode_measures_the_sample_by_default(tmp_path: Path) -> None:
+    bare = tmp_path / "bare.yaml"  # a response file without an estimator section
+    bare.write_text("vehicle_response:\n  xy: {order: 1, gain: 1.0, tau: 0.3, delay: 0.1}\n")
+    m = load_mission(CHAIN, bare)
+    assert m.estimator.measurement is None and dispatch(m).period_velocity is None
+
+
+def test_the_px4_file_measures_the_period_mean() -> None:
+    # what predicts the real PX4 recordings' position best (benchmarks/px4_estimator_replay.py)
     px4 = load_mission(CHAIN, ROOT / "missions" / "responses" / "px4-sih-v1.16.yaml")
-    assert px4.estimator.measurement is None and dispatch(px4).period_velocity is None
+    assert px4.estimator.measurement == "period_mean" and dispatch(px4).period_velocity is not None
 
 
 def test_a_tick_later_than_the_ttl_is_estimated_on_the_streams_hold(monkeypatch) -> None:

@@ -1,7 +1,8 @@
 """The px4 profile's chain in process (benchmarks/realistic_loop.py --profile px4: the stub's PX4
 v1.16 SIH response, the commander's px4 response file, 50 ms each way): the chain's stiffer
 formation holds the followers closer than the paper's formation weight (docs/flying.md, "The px4
-chain's error"); and the loop's along/cross-track split of the error."""
+chain's error"); the file's estimator holds it closer than the latest velocity sample; and the
+loop's along/cross-track split of the error."""
 
 from __future__ import annotations
 
@@ -28,6 +29,19 @@ def test_the_px4_chain_holds_its_followers_closer() -> None:
     # the chain's far end no longer trails twice as far as its leader
     per = np.linalg.norm(stiff["rms_axis"][:, :2], axis=1)
     assert per[-1] < 1.5 * per[0]
+
+
+def test_the_px4_files_estimator_holds_the_chain_closer_than_the_latest_sample() -> None:
+    # the file's estimator (the period's mean velocity, d at 0.2 m/s per sqrt(s): what predicts the
+    # real recordings' position best, benchmarks/px4_estimator_replay.py) against the latest
+    # ODOMETRY sample with the estimator's defaults, the same model
+    opt = realistic_loop.Options(seconds=30.0, profile="px4")
+    sample = ["estimator.measurement=sample", "estimator.disturbance_std=0.1"]
+    shipped = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE), opt)
+    latest = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE, sample), opt)
+    print(f"true 3-D RMS: the file's estimator {shipped['rms3']:.4f} m, "
+          f"the latest sample {latest['rms3']:.4f} m")
+    assert shipped["rms3"] < 0.85 * latest["rms3"]
 
 
 def test_the_track_split_separates_along_from_across_and_corners_from_straights() -> None:
