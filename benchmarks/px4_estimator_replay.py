@@ -2,8 +2,7 @@
 replayed on the real PX4 v1.16 SIH recordings.
 
     .venv/bin/python benchmarks/px4_estimator_replay.py [--data step hexagon] [--models NAME ...]
-    .venv/bin/python benchmarks/px4_estimator_replay.py --sweep [--measurement-std 0.01 0.03 0.1]
-        [--velocity-std 0.2] [--disturbance-std 0.05 0.1 0.2]
+        [--measurement sample period_mean] [--measurement-std 0.1] [--disturbance-std 0.1] [--z]
 
 The commander flies on PX4's position, so a model is judged by how well it predicts the position
 over the Net-MPC's horizon. On each recording (the step responses' x and y; the six vehicles' x and
@@ -16,10 +15,15 @@ tick the Net-MPC's own prediction (commander.netmpc.response.axis_prediction: th
 velocity from the state, d and the commands) under the setpoints that followed gives the
 displacement over the next 1 and 3 s (5 and 15 ticks), scored against the recorded ODOMETRY
 position's (RMS over the predictions and axes): the model the recordings favour makes it smallest.
+The first row is the response file as a mission flies it (its xy model and ``estimator`` section),
+then every candidate (CANDIDATES: each fitted on the recordings, the command in its ``fitted``)
+under each measurement and noise setting; the ranking is the two recordings' 3 s RMS averaged.
+``--z`` scores the file's z model on z instead.
 
-``--sweep`` keeps the estimator's noise numbers' sweep on the step responses with one model. The
-bound printed first is the white noise the ODOMETRY velocity's second differences allow
-(std(v[k+1] - 2 v[k] + v[k-1]) / sqrt(6), a white noise's share of them), per axis.
+Printed first, per recording: the white noise the ODOMETRY velocity's second differences allow
+(std(v[k+1] - 2 v[k] + v[k-1]) / sqrt(6), a white noise's share of them), per axis, the largest
+over the vehicles: the bound a ``measurement_std`` of the latest sample rests on; and how far the
+position strays from that velocity's integral (drift_from_velocity), which only the period mean sees.
 """
 
 from __future__ import annotations
@@ -96,6 +100,20 @@ def white_noise_bound(v: np.ndarray) -> np.ndarray:
     return np.std(d2, axis=0) / np.sqrt(6.0)
 
 
+def drift_from_velocity(s: Series, gap: float = 0.1) -> np.ndarray:
+    """(3,) the largest gap (m) between the position's displacement and the ODOMETRY velocity's
+    integral (trapezoidal) from the start of each stretch of usable samples (none further apart
+    than ``gap`` s), per axis: what the latest velocity sample cannot see."""
+    t, p, v = s.rec.t[s.usable], s.rec.pos[s.usable], s.rec.vel_odo[s.usable]
+    cuts = np.flatnonzero(np.diff(t) > gap) + 1
+    out = np.zeros(3)
+    for ts_, ps, vs in zip(np.split(t, cuts), np.split(p, cuts), np.split(v, cuts), strict=True):
+        step = 0.5 * (vs[1:] + vs[:-1]) * np.diff(ts_)[:, None]
+        integral = np.vstack([np.zeros(3), np.cumsum(step, axis=0)])
+        out = np.maximum(out, np.max(np.abs(ps - ps[0] - integral), axis=0))
+    return out
+
+
 def held_mean(t_sp: np.ndarray, sp: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """(len(edges) - 1, cols) the time average of the held setpoints sp (m, cols), each in force from
     t_sp until the next, over each interval [edges[i], edges[i + 1]) (0 before the first)."""
@@ -151,9 +169,9 @@ def prediction_errors(s: Series, model: AxisModel, spec: EstimatorSpec, measurem
 
 
 def score(series: list[Series], model: AxisModel, spec: EstimatorSpec, measurement: str,
-          ts: float = TS, horizon: int = HORIZON) -> tuple[float, float]:
+          axes: tuple[int, ...] = AXES, ts: float = TS, horizon: int = HORIZON) -> tuple[float, float]:
     """(RMS after 1 s, RMS after the horizon) in m over every series' predictions."""
-    err = np.concatenate([prediction_errors(s, model, spec, measurement, ts=ts, horizon=horizon)
+    err = np.concatenate([prediction_errors(s, model, spec, measurement, axes, ts, horizon)
                           for s in series])
     rms = np.sqrt(np.mean(err ** 2, axis=0))
     return float(rms[int(round(1.0 / ts)) - 1]), float(rms[-1])
@@ -166,11 +184,11 @@ def load(name: str) -> list[Series]:
     return load_tlog(HEXAGON)[0]
 
 
-def response_file(path: Path = RESPONSE) -> tuple[Candidate, EstimatorSpec, str]:
-    """A response file's xy model, its estimator settings and measurement, as a mission flies them
-    (velocity mode)."""
+def response_file(path: Path = RESPONSE, axis: str = "x") -> tuple[Candidate, EstimatorSpec, str]:
+    """A response file's model of ``axis`` (x: the xy model), its estimator settings and
+    measurement, as a mission flies them (velocity mode)."""
     m = load_mission(MISSION, path)
-    return (Candidate(f"file {path.name}", m.response.axis(m.ids[0], "x"), str(path.relative_to(ROOT))),
+    return (Candidate(f"file {path.name}", m.response.axis(m.ids[0], axis), str(path.relative_to(ROOT))),
             m.estimator, "period_mean" if m.estimator.period_mean(False) else "sample")
 
 
@@ -190,9 +208,9 @@ class Row:
 
 
 def table(data: dict[str, list[Series]], candidates: list[Candidate], measurements: list[str],
-          specs: list[EstimatorSpec]) -> list[Row]:
+          specs: list[EstimatorSpec], axes: tuple[int, ...] = AXES) -> list[Row]:
     """Every candidate under every measurement and estimator setting, scored on every recording."""
-    return [Row(c, m, spec, {d: score(series, c.model, spec, m) for d, series in data.items()})
+    return [Row(c, m, spec, {d: score(series, c.model, spec, m, axes) for d, series in data.items()})
             for c in candidates for m in measurements for spec in specs]
 
 
@@ -206,32 +224,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--measurement-std", type=float, nargs="+", default=[0.1])
     ap.add_argument("--velocity-std", type=float, default=0.2)
     ap.add_argument("--disturbance-std", type=float, nargs="+", default=[0.1])
-    ap.add_argument("--sweep", action="store_true",
-                    help="the noise bound and the estimator numbers' sweep on the step responses, with "
-                         "the odometry fit and the latest sample")
+    ap.add_argument("--z", action="store_true",
+                    help="score the response file's z model instead (on z), under each measurement")
     a = ap.parse_args(argv)
     specs = [EstimatorSpec(measurement_std=ms, velocity_std=a.velocity_std, disturbance_std=ds)
              for ms in a.measurement_std for ds in a.disturbance_std]
-    if a.sweep:
-        s = load("step")[0]
-        bound = white_noise_bound(s.rec.vel_odo[s.usable])
-        print("white noise the ODOMETRY velocity can carry, x y z: "
-              + " ".join(f"{b:.4f}" for b in bound) + " m/s")
-        for spec in specs:
-            e1, e3 = score([s], ODOMETRY_FIT, spec, "sample")
-            print(f"measurement_std {spec.measurement_std:g}, disturbance_std {spec.d_std:g}: predicted "
-                  f"displacement error {e1 * 100:.2f} cm after 1 s, {e3 * 100:.2f} cm after 3 s")
-        return 0
     data = {name: load(name) for name in a.data}
+    for name, series in data.items():
+        bound = np.max([white_noise_bound(s.rec.vel_odo[s.usable]) for s in series], axis=0)
+        drift = np.array([drift_from_velocity(s) for s in series])
+        print(f"{name}: white noise the ODOMETRY velocity can carry, x y z: "
+              + " ".join(f"{b:.4f}" for b in bound) + " m/s; the position's largest gap from the "
+              "velocity's integral, x y z: "
+              + " ".join(f"{lo:.2f}-{hi:.2f}" for lo, hi in zip(drift.min(0), drift.max(0), strict=True))
+              + " m (over the vehicles)")
     print("| model | acc_max | measurement | measurement_std | disturbance_std | "
           + " | ".join(f"{d}: 1 s / 3 s" for d in a.data) + " | mean 3 s |")
     print("|---" * (6 + len(a.data)) + "|")
-    cand, spec, measurement = response_file(a.response)
-    todo = [([cand], [measurement], [spec])] + [([c], a.measurement, specs) for c in CANDIDATES
-                                                if c.name in a.models]
+    cand, spec, measurement = response_file(a.response, "z" if a.z else "x")
+    todo = [([cand], [measurement], [spec])]
+    todo += [([cand], a.measurement, specs)] if a.z else [([c], a.measurement, specs) for c in CANDIDATES
+                                                          if c.name in a.models]
     rows = []
     for cands, measurements, specs_ in todo:
-        for row in table(data, cands, measurements, specs_):
+        for row in table(data, cands, measurements, specs_, (2,) if a.z else AXES):
             rows.append(row)
             print(f"| {row.candidate.name} | {row.candidate.model.acc_max:g} | {row.measurement} | "
                   f"{row.spec.measurement_std:g} | {row.spec.d_std:g} | "
@@ -240,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     best = min(rows, key=lambda r: r.mean_3s)
     print(f"\nbest: {best.candidate.name}, {best.measurement}, measurement_std "
           f"{best.spec.measurement_std:g}, disturbance_std {best.spec.d_std:g} ({best.mean_3s * 100:.2f} cm)")
-    for c in (c for c in CANDIDATES if c.name in a.models):
+    for c in () if a.z else (c for c in CANDIDATES if c.name in a.models):
         print(f"  {c.name}: {c.fitted}")
     return 0
 

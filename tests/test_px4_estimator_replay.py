@@ -1,7 +1,10 @@
-"""benchmarks/px4_estimator_replay.py's noise bound: a white noise is found at its own size, a smooth
-velocity carries next to none (the bound the px4 response file's measurement_std rests on)."""
+"""benchmarks/px4_estimator_replay.py: its noise bound (a white noise is found at its own size, a
+smooth velocity carries next to none), its drift and setpoint averages, and its verdict on the real
+PX4 recordings: the px4 response file predicts PX4's position best."""
 
 from __future__ import annotations
+
+from types import SimpleNamespace
 
 import numpy as np
 from benchutil import load_benchmark
@@ -45,3 +48,12 @@ def test_held_mean_averages_the_held_setpoints_over_each_interval() -> None:
     sp = np.array([[1.0], [3.0], [0.0]])
     out = replay.held_mean(t_sp, sp, np.array([-1.0, 0.0, 0.5, 1.25, 2.0]))
     assert np.allclose(out[:, 0], [0.0, 1.0, (0.5 * 1.0 + 0.25 * 3.0) / 0.75, (0.25 * 3.0) / 0.75])
+
+
+def test_the_drift_from_the_velocity_is_measured_within_each_stretch_of_samples() -> None:
+    t = np.concatenate([np.arange(0.0, 10.0, 0.02), np.arange(40.0, 50.0, 0.02)])  # a 30 s gap
+    v = np.column_stack([np.ones_like(t), np.zeros_like(t), np.zeros_like(t)])
+    pos = np.column_stack([t, 0.05 * t, np.zeros_like(t)])  # x follows v; y creeps 5 cm/s
+    rec = SimpleNamespace(t=t, pos=pos, vel_odo=v)
+    drift = replay.drift_from_velocity(SimpleNamespace(rec=rec, usable=np.ones(len(t), bool)))
+    assert np.allclose(drift, [0.0, 0.05 * (50.0 - 0.02 - 40.0), 0.0], atol=1e-9)
