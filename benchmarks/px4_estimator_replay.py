@@ -10,7 +10,8 @@ y of the hexagon flight's .tlog) the filter (commander.estimation.AxisEstimator)
 0.2 s, the commander's tick: it is told the setpoint held over the period just ended (its time
 average, on PX4's clock) and measures either the latest ODOMETRY velocity (``sample``, aged to the
 tick) or the period's mean velocity, the ODOMETRY position's increment over the period
-(``period_mean``, commander.period_velocity.PeriodVelocity, as the commander computes it). At each
+(``period_mean``, commander.period_velocity.PeriodVelocity, as the commander computes it; its
+smoother passes PX4's noise-free samples unchanged, docs/flying.md). At each
 tick the Net-MPC's own prediction (commander.netmpc.response.axis_prediction: the period's mean
 velocity from the state, d and the commands) under the setpoints that followed gives the
 displacement over the next 1 and 3 s (5 and 15 ticks), scored against the recorded ODOMETRY
