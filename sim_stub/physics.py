@@ -166,8 +166,8 @@ class Physics:
         p, dyn = self.profile, self.dyn
         v_cmd = np.clip(np.nan_to_num(self.v_cmd), -self.v_lim, self.v_lim)
         # PX4's velocity loop flies on its estimate, the velocity it streams (the telemetry's noise is
-        # that estimate's error): closed on the true velocity, the stub's loop let none of that noise
-        # into the motion and flew a hover 22 % steadier than PX4's would (docs/stub.md)
+        # that estimate's error); closed on the true velocity a loop lets none of that noise into
+        # the motion, and hovers 22 % steadier than PX4's would (docs/stub.md)
         up_v, thr_v = dyn.velocity_loop(v_cmd, self.v + self.noise_v, dt, self.hover_thrust, self.tilt_max,
                                         self.thr_min, self.thr_max)
         att = self.att_mode
