@@ -168,12 +168,8 @@ def paths(n: int, ticks: int, repeats: int) -> None:
                 z[which] = qp(**kw)["x"].copy()
                 t[which][r].append(time.perf_counter() - t0)
             diff = max(diff, float(np.abs(z["converted"] - z["buffered"]).max()))
-    print(f"{len(qps)} local QPs of a {n}-vehicle grid, {ticks} ticks, {repeats} repeats "
-          f"(load average {os.getloadavg()[0]:.2f})")
-    for k in t:
-        print(f"  conic {k:9s} {_spread(t[k])}")
-    ratio = np.median(np.concatenate(t["converted"])) / np.median(np.concatenate(t["buffered"]))
-    print(f"  ratio converted / buffered {ratio:.2f}x; solutions differ by at most {diff:.1e}")
+    _side_by_side(f"{len(qps)} local QPs of a {n}-vehicle grid, {ticks} ticks, {repeats} repeats", t,
+                  f"; solutions differ by at most {diff:.1e}")
     from commander.agent.grid import grid_formation
     from commander.agent.simulated import SimSwarm
     from commander.bench import bench_config
@@ -194,12 +190,17 @@ def paths(n: int, ticks: int, repeats: int) -> None:
             sim.step()
             if k >= 2:  # (the first builds)
                 s[which][r] += [a.solve_times[-1] for a in sim.agents]
-    print(f"agents' local solve (AgentMpc solve_times), {n} agents in process, {ticks} ticks, "
-          f"ticks alternating (load average {os.getloadavg()[0]:.2f})")
-    for k in s:
-        print(f"  conic {k:9s} {_spread(s[k])}")
-    ratio = np.median(np.concatenate(s["converted"])) / np.median(np.concatenate(s["buffered"]))
-    print(f"  ratio converted / buffered {ratio:.2f}x")
+    _side_by_side(f"agents' local solve (AgentMpc solve_times), {n} agents in process, {ticks} ticks, "
+                  "ticks alternating", s)
+
+
+def _side_by_side(title: str, t: dict[str, list[list[float]]], tail: str = "") -> None:
+    """Print both calls' times (per repeat) and their ratio of medians."""
+    print(f"{title} (load average {os.getloadavg()[0]:.2f})")
+    for k in t:
+        print(f"  conic {k:9s} {_spread(t[k])}")
+    ratio = np.median(np.concatenate(t["converted"])) / np.median(np.concatenate(t["buffered"]))
+    print(f"  ratio converted / buffered {ratio:.2f}x{tail}")
 
 
 # hpipm's options tried on the agents' QPs (each beside the agents' own: qp.SOLVER_OPTIONS, mode speed_abs)
