@@ -111,16 +111,20 @@ class NtripClient:
         self.problem = ""  # the last problem logged ("" while data flows)
         self.last_data: float | None = None  # monotonic time of the last byte
         self._task: asyncio.Task | None = None
+        self._closed = False
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run())
 
     def close(self) -> None:
+        # The flag as well as the cancel: before Python 3.12, wait_for can swallow a cancellation
+        # that arrives as its inner call completes, and the loop would reconnect after close.
+        self._closed = True
         if self._task is not None:
             self._task.cancel()
 
     async def _run(self) -> None:
-        while True:
+        while not self._closed:
             try:
                 await self._session()
                 why = "the caster closed the stream"
@@ -128,6 +132,8 @@ class NtripClient:
                 why = str(e)
             except (OSError, asyncio.TimeoutError, asyncio.IncompleteReadError, ValueError) as e:
                 why = _oserror(e)
+            if self._closed:
+                return
             self._report(why)
             await asyncio.sleep(self.retry)
 
@@ -221,7 +227,7 @@ class NtripClient:
 
     async def _read_stream(self, reader: asyncio.StreamReader, chunked: bool) -> None:
         first = True
-        while True:
+        while not self._closed:
             if chunked:
                 size_line = await asyncio.wait_for(reader.readline(), self.idle)
                 if not size_line:

@@ -270,3 +270,32 @@ def test_gga_sentence_is_nmea():
     for b in body:
         cs ^= b
     assert s[s.index(b"*") + 1:-2] == b"%02X" % cs
+
+
+
+async def test_a_closed_client_stays_closed_when_a_cancellation_is_swallowed(monkeypatch, caplog):
+    """Python 3.10/3.11's ``wait_for`` returns the inner result when the cancellation arrives as it
+    completes: the cancellation is lost. A closed client must still never reconnect or log again."""
+    real = asyncio.wait_for
+
+    async def swallowing(aw: Any, timeout: float) -> Any:
+        inner = asyncio.ensure_future(real(aw, timeout))
+        try:
+            return await asyncio.shield(inner)
+        except asyncio.CancelledError:  # the race: this cancellation is lost, the call's outcome returned
+            return await inner
+
+    monkeypatch.setattr("links.ntrip.asyncio.wait_for", swallowing)
+    caplog.set_level(logging.INFO, logger="links.ntrip")
+    connections: list[asyncio.StreamWriter] = []
+    silent = await asyncio.start_server(lambda r, w: connections.append(w), "127.0.0.1", 0)  # never answers
+    port = silent.sockets[0].getsockname()[1]
+    client = NtripClient(parse_ntrip(f"ntrip://{USER}:x@127.0.0.1:{port}/{MOUNT}"), lambda b: None,
+                         retry=0.05, timeout=0.2)
+    client.start()
+    await _until(lambda: len(connections) >= 1)
+    client.close()  # while the client waits for the status line
+    await asyncio.sleep(0.8)  # four answer timeouts, sixteen retry periods
+    silent.close()
+    assert len(connections) == 1 and client._task.done(), (len(connections), client._task)
+    assert not any(r.levelno >= logging.WARNING for r in caplog.records), caplog.text
