@@ -76,14 +76,28 @@ class EstimatorSpec:
     # rad/s and rad/s per sqrt(s): the yaw rate's own noise and disturbance (None: the numbers above)
     yaw_measurement_std: float | None = None
     yaw_disturbance_std: float | None = None
+    # m/s and m/s per sqrt(s): the up column's own (None: the numbers above). The vertical axis meets
+    # neither a mean wind nor a moving reference in the shipped missions, so it may take numbers
+    # the horizontal chain cannot (docs/flying.md, "The realistic hexagon's vertical error")
+    z_measurement_std: float | None = None
+    z_disturbance_std: float | None = None
 
     def for_yaw(self) -> EstimatorSpec:
         """The settings of the yaw-rate column: its own numbers where given."""
+        return self._with(self.yaw_measurement_std, self.yaw_disturbance_std)
+
+    def for_z(self) -> EstimatorSpec:
+        """The settings of the up column: its own numbers where given."""
+        return self._with(self.z_measurement_std, self.z_disturbance_std)
+
+    def for_column(self, column: int) -> EstimatorSpec:
+        """The settings of twist column 0 east, 1 north, 2 up, 3 yaw rate."""
+        return self.for_yaw() if column == 3 else self.for_z() if column == 2 else self
+
+    def _with(self, measurement_std: float | None, disturbance_std: float | None) -> EstimatorSpec:
         return replace(self,
-                       measurement_std=self.measurement_std if self.yaw_measurement_std is None
-                       else self.yaw_measurement_std,
-                       disturbance_std=self.disturbance_std if self.yaw_disturbance_std is None
-                       else self.yaw_disturbance_std)
+                       measurement_std=self.measurement_std if measurement_std is None else measurement_std,
+                       disturbance_std=self.disturbance_std if disturbance_std is None else disturbance_std)
 
     def period_mean(self, attitude: bool) -> bool:
         """Whether the estimator measures the period's mean velocity (the mode's default if unset)."""
@@ -379,17 +393,18 @@ class SwarmEstimator:
                  ts: float = 0.2) -> None:
         self.n = len(models)
         self.spec = spec or EstimatorSpec()
-        # (model, yaw column): the yaw rate may have its own noise numbers (EstimatorSpec.for_yaw)
-        pairs: dict[tuple[AxisModel, bool], list[tuple[int, int]]] = {}
+        # (model, yaw column, settings): the up column and the yaw rate may have their own noise
+        # numbers (EstimatorSpec.for_column); translation columns whose settings agree share a filter
+        pairs: dict[tuple[AxisModel, bool, EstimatorSpec], list[tuple[int, int]]] = {}
+        specs = [self.spec.for_column(c) for c in range(4)]
         for i, row in enumerate(models):
             if len(row) != 4:
                 raise ValueError(f"vehicle {i}: needs 4 axis models (east, north, up, yaw), got {len(row)}")
             for c, m in enumerate(row):
-                pairs.setdefault((m, c == 3), []).append((i, c))
-        yaw_spec = self.spec.for_yaw()
+                pairs.setdefault((m, c == 3, specs[c]), []).append((i, c))
         self.groups = [Group(m, np.array([v for v, _ in vc]), np.array([c for _, c in vc]),
-                             AxisEstimator(m, len(vc), yaw_spec if yaw else self.spec, ts))
-                       for (m, yaw), vc in pairs.items()]
+                             AxisEstimator(m, len(vc), spec, ts))
+                       for (m, _, spec), vc in pairs.items()]
 
     @classmethod
     def for_mission(cls, mission: Mission) -> SwarmEstimator:

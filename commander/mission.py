@@ -1100,6 +1100,8 @@ def _estimator(ctx: Fields, s: Any, response: VehicleResponse | None, ids: tuple
         measurement=ctx.string(d, "measurement", path, None, choices=MEASUREMENTS),
         yaw_measurement_std=ctx.number(d, "yaw_measurement_std", path, None, gt=0),
         yaw_disturbance_std=ctx.number(d, "yaw_disturbance_std", path, None, gt=0),
+        z_measurement_std=ctx.number(d, "z_measurement_std", path, None, gt=0),
+        z_disturbance_std=ctx.number(d, "z_disturbance_std", path, None, gt=0),
     )
     if spec.enabled and spec.kind == "acceleration":
         # an acceleration moves the velocity only through the velocity loop's lag: no lag, no estimate

@@ -14,9 +14,13 @@ vehicle_response:
 # samples' 3 cm/s or less, and a disturbance fast enough for the gusts (0.15 m/s per sqrt(s): the
 # chain's in-process loop goes unstable between 0.3 and 0.4, so half of the edge and less). The
 # yaw rate keeps the defaults' 0.1 and 0.1: with these numbers its heading wandered 0.1-0.15 rad.
+# The up column's disturbance by the same rule on its own edge: the chain's vertical loop goes
+# unstable between 1.0 and 1.5 (no mean wind and no moving reference there), so 0.5
+# (docs/flying.md, "The realistic hexagon's vertical error").
 estimator:
   measurement: period_mean
   measurement_std: 0.03
   disturbance_std: 0.15
+  z_disturbance_std: 0.5
   yaw_measurement_std: 0.1
   yaw_disturbance_std: 0.1
