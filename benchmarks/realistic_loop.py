@@ -241,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
                   "horizontal / along / cross RMS cm: " + ", ".join(
                       f"{h * 100:.2f}/{a * 100:.2f}/{c * 100:.2f}"
                       for h, a, c in zip(p["horizontal"], p["along"], p["cross"])))
+        every = np.sqrt(np.mean(ax ** 2, axis=0))
+        print(f"  all vehicles: true x/y/z {every[0]:.2f} {every[1]:.2f} {every[2]:.2f} cm")
         for i, row in enumerate(ax):
             m = res["meas_axis"][i] * 100
             print(f"  vehicle {i + 1}: true x/y/z {row[0]:.2f} {row[1]:.2f} {row[2]:.2f} cm; "

@@ -20,6 +20,14 @@ error as fast as it grows. Smooth streams (PX4's: lag-one autocorrelation
 unchanged. Steady-state gain of the random walk + noise filter, from Q and R:
 ``P = (Q + sqrt(Q^2 + 4 Q R)) / 2``, ``K = P / (P + R)``, and never below ``dt / TAU_MAX``.
 
+Q's estimate is itself noisy: ``E[S^2]`` is an exponential average over WINDOW of overlapping
+sums, whose relative standard deviation is ``sqrt(a c)`` (a = dt / WINDOW, c the overlap's sum of
+squared correlations, about 5.4 for SPAN 8: 13 % at 30 Hz), and ``2R`` is most of it. On the
+realistic stub (2 cm, 3 cm/s of white noise) that noise alone moved the gain between the floor and
+four times it and the smoothed pose 20 % further from the truth than at the floor. So only the
+part of ``E[S^2] - 2R`` above Q_SIGMAS of its own standard deviation counts as Q: a Q the window
+cannot tell from zero is zero, and the gain is then its floor.
+
 A jump (an estimator reset, a teleported test vehicle) or a gap in the stream is taken as it
 comes: the filter restarts on the sample, so smoothing never holds a vehicle where it was.
 """
@@ -38,6 +46,11 @@ MAX_GAP = 0.5  # s: a longer gap between samples restarts the filter
 # (a 10 s window measures R to a few per cent, more than all of Q): this bounds what a velocity
 # error can build up in the smoothed position to this much of it
 TAU_MAX = 0.5
+# standard deviations of E[S^2]'s estimate that E[S^2] - 2R must exceed to count as Q
+Q_SIGMAS = 1.0
+# sum over the overlaps of SPAN-sample sums of their squared correlation: E[S^2]'s estimate is as
+# noisy as an average over this many times fewer independent samples
+_OVERLAP = 1.0 + 2.0 * sum(((SPAN - j) / SPAN) ** 2 for j in range(1, SPAN))
 JUMP_SIGMAS = 8.0  # an innovation this many standard deviations out (and > JUMP_MIN) is a jump
 JUMP_MIN = 0.3  # m
 
@@ -67,7 +80,9 @@ class _Axis:
         r = self.noise_var(trusted)
         if r == 0.0:
             return 1.0
-        q = max(self.cs - 2.0 * r, 0.0) / SPAN
+        # (the exponential average of a Gaussian's S^2 at weight a: std cs sqrt(a _OVERLAP))
+        noise = Q_SIGMAS * self.cs * math.sqrt(min(1.0, dt / WINDOW) * _OVERLAP)
+        q = max(self.cs - 2.0 * r - noise, 0.0) / SPAN
         pp = 0.5 * (q + math.sqrt(q * q + 4.0 * q * r))
         return max(pp / (pp + r), min(1.0, dt / TAU_MAX))
 

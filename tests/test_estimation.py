@@ -382,3 +382,17 @@ def test_the_yaw_rate_has_its_own_noise_numbers():
     assert (by_yaw[True].measurement_std, by_yaw[True].d_std) == (0.1, 0.2)
     same = EstimatorSpec(measurement_std=0.03).for_yaw()
     assert same.measurement_std == 0.03 and same.d_std == EstimatorSpec().d_std
+
+
+def test_the_up_column_has_its_own_noise_numbers_and_none_shares_the_translation_filter():
+    """estimator.z_measurement_std / z_disturbance_std set the up column's filter only; without them
+    the up column shares the horizontal columns' filter as it always did."""
+    spec = EstimatorSpec(enabled=True, measurement_std=0.03, disturbance_std=0.15, z_disturbance_std=0.5)
+    est = SwarmEstimator([[AxisModel()] * 4] * 2, spec)
+    by_col = {int(c): g.filter.spec for g in est.groups for c in g.column}
+    assert (by_col[0].d_std, by_col[1].d_std, by_col[2].d_std, by_col[3].d_std) == (0.15, 0.15, 0.5, 0.15)
+    assert by_col[2].measurement_std == 0.03
+    assert len(est.groups) == 3
+    plain = SwarmEstimator([[AxisModel()] * 4] * 2, EstimatorSpec(enabled=True, disturbance_std=0.15))
+    assert len(plain.groups) == 2 and sorted(plain.groups[0].column) == [0, 0, 1, 1, 2, 2]
+    assert EstimatorSpec(measurement_std=0.03).for_z() == EstimatorSpec(measurement_std=0.03)

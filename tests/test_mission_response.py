@@ -50,6 +50,7 @@ EXPECTED = {
     "estimator_bad_kind.yaml": ("estimator.kind", "must be one of velocity_bias, acceleration"),
     "estimator_bad_measurement.yaml": ("estimator.measurement", "must be one of sample, period_mean"),
     "estimator_nonpositive.yaml": ("estimator.measurement_std", "must be > 0"),
+    "estimator_z_nonpositive.yaml": ("estimator.z_disturbance_std", "must be > 0"),
     "estimator_enabled_type.yaml": ("estimator.enabled", "must be true or false"),
     "estimator_acceleration_no_lag.yaml": ("estimator.kind", "vehicle 2's z has none"),
 }
@@ -153,6 +154,8 @@ def test_the_realistic_response_file_measures_the_period_mean():
     assert (m.estimator.measurement_std, m.estimator.d_std) == (0.03, 0.15)
     yaw = m.estimator.for_yaw()
     assert (yaw.measurement_std, yaw.d_std) == (0.1, 0.1)
+    up = m.estimator.for_z()  # the vertical loop's own edge (docs/flying.md)
+    assert (up.measurement_std, up.d_std) == (0.03, 0.5)
 
 
 def test_identify_yaml_round_trip():

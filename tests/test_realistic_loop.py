@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 from benchutil import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -15,6 +16,7 @@ realistic_loop = load_benchmark("realistic_loop")
 
 RESPONSE = ROOT / "missions" / "responses" / "stub-realistic.yaml"
 CHAIN = ROOT / "missions" / "square_chain.yaml"
+HEXAGON = ROOT / "missions" / "hexagon.yaml"
 
 
 def test_the_period_mean_velocity_holds_the_noisy_chain_closer() -> None:
@@ -27,3 +29,25 @@ def test_the_period_mean_velocity_holds_the_noisy_chain_closer() -> None:
     print(f"true 3-D RMS: period mean {shipped['rms3']:.4f} m, latest sample {latest['rms3']:.4f} m")
     assert shipped["rms3"] < 0.8 * latest["rms3"]
     assert shipped["rms3"] < 0.02
+
+
+def test_the_up_columns_own_disturbance_holds_the_hexagon_lower() -> None:
+    """The hexagon's hold: its vertical error is each horizontal axis's (the same noise and gusts),
+    and the up column's faster disturbance (half its own stability edge on the chain) takes it
+    below them (docs/flying.md, "The realistic hexagon's vertical error")."""
+    opt = realistic_loop.Options(seconds=25.0, t0=5.0, settle=5.0)
+    shipped = realistic_loop.run(realistic_loop.load(HEXAGON, RESPONSE), opt)
+    # the up column with the horizontal columns' numbers
+    shared = realistic_loop.run(realistic_loop.load(HEXAGON, RESPONSE, ["estimator.z_disturbance_std=0.15"]), opt)
+
+    def vertical(r: dict) -> float:
+        return float(np.sqrt(np.mean(r["rms_axis"][:, 2] ** 2)))
+
+    def horizontal_axis(r: dict) -> float:
+        return float(np.sqrt(np.mean(r["rms_axis"][:, :2] ** 2)))
+
+    print(f"vertical RMS: own {vertical(shipped):.4f} m, shared {vertical(shared):.4f} m; "
+          f"3-D {shipped['rms3']:.4f} / {shared['rms3']:.4f} m")
+    assert vertical(shipped) < 0.93 * vertical(shared)
+    assert vertical(shipped) < horizontal_axis(shipped)
+    assert shipped["rms3"] < shared["rms3"] and shipped["max"] < 0.05
