@@ -76,12 +76,12 @@ class _Axis:
     def noise_var(self, trusted: bool) -> float:
         return max(-self.c1, 0.0) if trusted else 0.0
 
-    def gain(self, trusted: bool, dt: float) -> float:
+    def gain(self, trusted: bool, dt: float, q_sigmas: float = Q_SIGMAS) -> float:
         r = self.noise_var(trusted)
         if r == 0.0:
             return 1.0
         # (the exponential average of a Gaussian's S^2 at weight a: std cs sqrt(a _OVERLAP))
-        noise = Q_SIGMAS * self.cs * math.sqrt(min(1.0, dt / WINDOW) * _OVERLAP)
+        noise = q_sigmas * self.cs * math.sqrt(min(1.0, dt / WINDOW) * _OVERLAP)
         q = max(self.cs - 2.0 * r - noise, 0.0) / SPAN
         pp = 0.5 * (q + math.sqrt(q * q + 4.0 * q * r))
         return max(pp / (pp + r), min(1.0, dt / TAU_MAX))
@@ -90,7 +90,8 @@ class _Axis:
 class PositionSmoother:
     """The smoothed local position of one vehicle from its (position, velocity, stamp) samples."""
 
-    def __init__(self) -> None:
+    def __init__(self, q_sigmas: float = Q_SIGMAS) -> None:
+        self.q_sigmas = q_sigmas  # (0: Q as measured, the benchmarks' comparison)
         self.p: np.ndarray | None = None  # smoothed position at the last stamp
         self._axes: list[_Axis] = []
         self._t = 0.0
@@ -106,7 +107,7 @@ class PositionSmoother:
     def gain(self, dt: float = 0.02) -> np.ndarray:
         """Per-axis steady-state Kalman gain at sample interval dt (1: the sample as it is)."""
         trusted = self.samples >= MIN_SAMPLES
-        return np.array([ax.gain(trusted, dt) for ax in self._axes] or [1.0, 1.0, 1.0])
+        return np.array([ax.gain(trusted, dt, self.q_sigmas) for ax in self._axes] or [1.0, 1.0, 1.0])
 
     def update(self, p: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
         """Take a sample (local position p and velocity v, m and m/s, stamped t s on the vehicle's
@@ -138,7 +139,7 @@ class PositionSmoother:
             ax.ring[slot] = r
             if self.samples >= SPAN:
                 ax.cs += a * (ax.total * ax.total - ax.cs)
-            k = ax.gain(trusted, dt)
+            k = ax.gain(trusted, dt, self.q_sigmas)
             ax.p = pk if k == 1.0 else ax.p + step + k * (pk - ax.p - step)
             ax.raw, ax.v = pk, vk
             out.append(ax.p)
