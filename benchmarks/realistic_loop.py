@@ -65,7 +65,6 @@ class Options:
     estimator_truth: bool = False  # the estimator is given the true velocity of each sample
     extrapolate_truth: bool = False  # the pose is aged with the true velocity of its sample
     smoother_truth: bool = False  # the smoother integrates the true velocity (the rest sees the noisy one)
-    q_sigmas: float | None = None  # the smoother's Q threshold (links.smoothing.Q_SIGMAS if None)
     period_velocity: bool = False  # the estimator measures the period's mean velocity (period_mean)
     seed: int = 0
     profile: str = "realistic"  # the stub's physics (sim_stub.config.PROFILES)
@@ -88,8 +87,7 @@ def run(mission: Mission, opt: Options) -> dict:
     mpc = make_netmpc(mission)
     est = SwarmEstimator.for_mission(mission) if mission.response is not None and mission.estimator.enabled \
         else None
-    smoothers = [PositionSmoother() if opt.q_sigmas is None else PositionSmoother(opt.q_sigmas)
-                 for _ in range(n)]
+    smoothers = [PositionSmoother() for _ in range(n)]
     period = PeriodVelocity(n, ts) if opt.period_velocity or mission.estimator.period_mean(False) else None
     samples: list[tuple[float, np.ndarray, np.ndarray]] = []  # (stamp, smoothed p, v) as sent
     pending: list[tuple[float, np.ndarray]] = []  # (acts at, v_cmd ENU) on the uplink
@@ -220,7 +218,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--period-velocity", action="store_true",
                     help="the estimator measures the period's mean velocity (estimator.measurement)")
     ap.add_argument("--smoother-truth", action="store_true", help="the smoother integrates the true velocity")
-    ap.add_argument("--q-sigmas", type=float, help="the smoother's Q threshold in sigmas (0: Q as measured)")
     ap.add_argument("--pos-noise", type=float, default=1.0, help="scale of the position noise")
     ap.add_argument("--vel-noise", type=float, default=1.0, help="scale of the velocity noise")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -232,8 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                       wind=not a.no_wind, truth=a.truth, smooth=not a.no_smooth, seed=seed,
                       pos_noise=a.pos_noise, vel_noise=a.vel_noise, smoother_truth=a.smoother_truth,
                       period_velocity=a.period_velocity, profile=a.profile,
-                      estimator_truth=a.estimator_truth, extrapolate_truth=a.extrapolate_truth,
-                      q_sigmas=a.q_sigmas)
+                      estimator_truth=a.estimator_truth, extrapolate_truth=a.extrapolate_truth)
         res = run(mission, opt)
         ax = res["rms_axis"] * 100
         print(f"seed {seed}: 3-D RMS {res['rms3'] * 100:.2f} cm, max {res['max'] * 100:.1f} cm; "

@@ -20,14 +20,6 @@ error as fast as it grows. Smooth streams (PX4's: lag-one autocorrelation
 unchanged. Steady-state gain of the random walk + noise filter, from Q and R:
 ``P = (Q + sqrt(Q^2 + 4 Q R)) / 2``, ``K = P / (P + R)``, and never below ``dt / TAU_MAX``.
 
-Q's estimate is itself noisy: ``E[S^2]`` is an exponential average over WINDOW of overlapping
-sums, whose relative standard deviation is ``sqrt(a c)`` (a = dt / WINDOW, c the overlap's sum of
-squared correlations, about 5.4 for SPAN 8: 13 % at 30 Hz), and ``2R`` is most of it. On the
-realistic stub (2 cm, 3 cm/s of white noise) that noise alone moved the gain between the floor and
-four times it and the smoothed pose 20 % further from the truth than at the floor. So only the
-part of ``E[S^2] - 2R`` above Q_SIGMAS of its own standard deviation counts as Q: a Q the window
-cannot tell from zero is zero, and the gain is then its floor.
-
 A jump (an estimator reset, a teleported test vehicle) or a gap in the stream is taken as it
 comes: the filter restarts on the sample, so smoothing never holds a vehicle where it was.
 """
@@ -46,11 +38,6 @@ MAX_GAP = 0.5  # s: a longer gap between samples restarts the filter
 # (a 10 s window measures R to a few per cent, more than all of Q): this bounds what a velocity
 # error can build up in the smoothed position to this much of it
 TAU_MAX = 0.5
-# standard deviations of E[S^2]'s estimate that E[S^2] - 2R must exceed to count as Q
-Q_SIGMAS = 1.0
-# sum over the overlaps of SPAN-sample sums of their squared correlation: E[S^2]'s estimate is as
-# noisy as an average over this many times fewer independent samples
-_OVERLAP = 1.0 + 2.0 * sum(((SPAN - j) / SPAN) ** 2 for j in range(1, SPAN))
 JUMP_SIGMAS = 8.0  # an innovation this many standard deviations out (and > JUMP_MIN) is a jump
 JUMP_MIN = 0.3  # m
 
@@ -76,13 +63,11 @@ class _Axis:
     def noise_var(self, trusted: bool) -> float:
         return max(-self.c1, 0.0) if trusted else 0.0
 
-    def gain(self, trusted: bool, dt: float, q_sigmas: float = Q_SIGMAS) -> float:
+    def gain(self, trusted: bool, dt: float) -> float:
         r = self.noise_var(trusted)
         if r == 0.0:
             return 1.0
-        # (the exponential average of a Gaussian's S^2 at weight a: std cs sqrt(a _OVERLAP))
-        noise = q_sigmas * self.cs * math.sqrt(min(1.0, dt / WINDOW) * _OVERLAP)
-        q = max(self.cs - 2.0 * r - noise, 0.0) / SPAN
+        q = max(self.cs - 2.0 * r, 0.0) / SPAN
         pp = 0.5 * (q + math.sqrt(q * q + 4.0 * q * r))
         return max(pp / (pp + r), min(1.0, dt / TAU_MAX))
 
@@ -90,8 +75,7 @@ class _Axis:
 class PositionSmoother:
     """The smoothed local position of one vehicle from its (position, velocity, stamp) samples."""
 
-    def __init__(self, q_sigmas: float = Q_SIGMAS) -> None:
-        self.q_sigmas = q_sigmas  # (0: Q as measured, the benchmarks' comparison)
+    def __init__(self) -> None:
         self.p: np.ndarray | None = None  # smoothed position at the last stamp
         self._axes: list[_Axis] = []
         self._t = 0.0
@@ -107,7 +91,7 @@ class PositionSmoother:
     def gain(self, dt: float = 0.02) -> np.ndarray:
         """Per-axis steady-state Kalman gain at sample interval dt (1: the sample as it is)."""
         trusted = self.samples >= MIN_SAMPLES
-        return np.array([ax.gain(trusted, dt, self.q_sigmas) for ax in self._axes] or [1.0, 1.0, 1.0])
+        return np.array([ax.gain(trusted, dt) for ax in self._axes] or [1.0, 1.0, 1.0])
 
     def update(self, p: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
         """Take a sample (local position p and velocity v, m and m/s, stamped t s on the vehicle's
@@ -139,7 +123,7 @@ class PositionSmoother:
             ax.ring[slot] = r
             if self.samples >= SPAN:
                 ax.cs += a * (ax.total * ax.total - ax.cs)
-            k = ax.gain(trusted, dt, self.q_sigmas)
+            k = ax.gain(trusted, dt)
             ax.p = pk if k == 1.0 else ax.p + step + k * (pk - ax.p - step)
             ax.raw, ax.v = pk, vk
             out.append(ax.p)

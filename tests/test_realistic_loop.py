@@ -6,7 +6,6 @@ chain's error")."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -33,23 +32,26 @@ def test_the_period_mean_velocity_holds_the_noisy_chain_closer() -> None:
 
 
 
-def test_the_hexagon_holds_within_1_5_cm_with_the_up_columns_disturbance_and_the_steadier_smoother() -> None:
+
+def test_the_up_columns_own_disturbance_holds_the_hexagon_lower() -> None:
     """The realistic hexagon's hold: its vertical error is each horizontal axis's (the same noise and
-    gusts). The up column's faster disturbance (half its own stability edge on the chain) and the
-    smoother's Q taken only above its estimate's noise bring the 3-D RMS under 1.5 cm
-    (docs/flying.md, "The realistic hexagon's vertical error")."""
+    gusts on every axis). The up column's faster disturbance (half of its own stability edge on the
+    chain, where the horizontal one is held to half of the chain's horizontal edge) takes it below
+    the horizontal axes' (docs/flying.md, "The realistic hexagon's vertical error")."""
     opt = realistic_loop.Options(seconds=25.0, t0=5.0, settle=5.0)
     shipped = realistic_loop.run(realistic_loop.load(HEXAGON, RESPONSE), opt)
-    # the up column with the horizontal columns' numbers, and Q as measured
+    # the up column with the horizontal columns' numbers
     plain = realistic_loop.run(realistic_loop.load(HEXAGON, RESPONSE, ["estimator.z_disturbance_std=0.15"]),
-                                dataclasses.replace(opt, q_sigmas=0.0))
+                               opt)
 
     def vertical(r: dict) -> float:
         return float(np.sqrt(np.mean(r["rms_axis"][:, 2] ** 2)))
 
-    print(f"3-D RMS {shipped['rms3']:.4f} m (plain {plain['rms3']:.4f}), "
-          f"vertical {vertical(shipped):.4f} m "
-          f"(plain {vertical(plain):.4f}), max {shipped['max']:.4f} m")
-    assert vertical(shipped) < 0.9 * vertical(plain)
-    assert shipped["rms3"] < 0.95 * plain["rms3"]
-    assert shipped["rms3"] < 0.015 and shipped["max"] < 0.05
+    def horizontal_axis(r: dict) -> float:
+        return float(np.sqrt(np.mean(r["rms_axis"][:, :2] ** 2)))
+
+    print(f"vertical RMS: own {vertical(shipped):.4f} m, shared {vertical(plain):.4f} m; "
+          f"3-D {shipped['rms3']:.4f} / {plain['rms3']:.4f} m")
+    assert vertical(shipped) < 0.93 * vertical(plain)
+    assert vertical(shipped) < horizontal_axis(shipped)
+    assert shipped["rms3"] < plain["rms3"] and shipped["max"] < 0.05
