@@ -76,9 +76,9 @@ class EstimatorSpec:
     # rad/s and rad/s per sqrt(s): the yaw rate's own noise and disturbance (None: the numbers above)
     yaw_measurement_std: float | None = None
     yaw_disturbance_std: float | None = None
-    # m/s and m/s per sqrt(s): the up column's own (None: the numbers above). The vertical axis meets
-    # neither a mean wind nor a moving reference in the shipped missions, so it may take numbers
-    # the horizontal chain cannot (docs/flying.md, "The realistic hexagon's vertical error")
+    # m/s and m/s per sqrt(s): the up column's own (None: the numbers above). The realistic chain's
+    # vertical loop stays stable with a disturbance several times faster than its horizontal one,
+    # which the square moves (docs/flying.md, "The realistic hexagon's vertical error")
     z_measurement_std: float | None = None
     z_disturbance_std: float | None = None
 

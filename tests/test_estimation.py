@@ -386,7 +386,7 @@ def test_the_yaw_rate_has_its_own_noise_numbers():
 
 def test_the_up_column_has_its_own_noise_numbers_and_none_shares_the_translation_filter():
     """estimator.z_measurement_std / z_disturbance_std set the up column's filter only; without them
-    the up column shares the horizontal columns' filter as it always did."""
+    the up column shares the horizontal columns' filter (no option, the same filters)."""
     spec = EstimatorSpec(enabled=True, measurement_std=0.03, disturbance_std=0.15, z_disturbance_std=0.5)
     est = SwarmEstimator([[AxisModel()] * 4] * 2, spec)
     by_col = {int(c): g.filter.spec for g in est.groups for c in g.column}

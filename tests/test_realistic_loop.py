@@ -31,8 +31,6 @@ def test_the_period_mean_velocity_holds_the_noisy_chain_closer() -> None:
     assert shipped["rms3"] < 0.02
 
 
-
-
 def test_the_up_columns_own_disturbance_holds_the_hexagon_lower() -> None:
     """The realistic hexagon's hold: its vertical error is each horizontal axis's (the same noise and
     gusts on every axis). The up column's faster disturbance (half of its own stability edge on the
