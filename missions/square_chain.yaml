@@ -36,7 +36,9 @@ controller:
   ts: 0.2
   q: 2.0
   r: 0.1
-  formation_weight: 1.0
+  # chosen: gamma = 8. The followers see only their neighbours, so a velocity error they share is
+  # corrected only through the chain's slowest mode; 8 stiffens it (docs/missions.md).
+  formation_weight: 8.0
   input_cost: deviation          # feed-forward of the reference twist (removes tracking lag)
   backend: qp
 limits:

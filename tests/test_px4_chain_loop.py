@@ -1,8 +1,8 @@
 """The px4 profile's chain in process (benchmarks/realistic_loop.py --profile px4: the stub's PX4
-v1.16 SIH response, the commander's px4 response file, 50 ms each way): the chain's stiffer
-formation holds the followers closer than the paper's formation weight (docs/flying.md, "The px4
-chain's error"); the file's estimator holds it closer than the latest velocity sample; and the
-loop's along/cross-track split of the error."""
+v1.16 SIH response, the commander's px4 response file, 50 ms each way): the mission's stiffer
+formation (weight 8) holds the followers closer than weight 1 (docs/flying.md, "The px4 chain's
+error"); the file's estimator holds it closer than the latest velocity sample; and the loop's
+along/cross-track split of the error."""
 
 from __future__ import annotations
 
@@ -21,8 +21,9 @@ CHAIN = ROOT / "missions" / "square_chain.yaml"
 def test_the_px4_chain_holds_its_followers_closer() -> None:
     # the square's start and its first corner (the error peaks some seconds after each)
     opt = realistic_loop.Options(seconds=30.0, profile="px4")
-    stiff = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE, ["controller.formation_weight=8.0"]), opt)
-    paper = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE), opt)  # (the mission's weight 1)
+    stiff = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE), opt)  # (the mission's weight 8)
+    assert realistic_loop.load(CHAIN, RESPONSE).controller["formation_weight"] == 8.0
+    paper = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE, ["controller.formation_weight=1.0"]), opt)
     print(f"true 3-D RMS: formation weight 8 {stiff['rms3']:.4f} m, 1 {paper['rms3']:.4f} m")
     assert stiff["rms3"] < 0.7 * paper["rms3"]
     assert stiff["rms3"] < 0.02
