@@ -156,3 +156,42 @@ def test_the_bench_splits_the_local_solve_into_qp_data_conic_and_the_rest():
                               "tick_cpu_exponent": None, "solve_exponent_processes": None,
                               "latency_median": None})
     assert "data ms" in text and "qp ms" in text and f"{1e3 * row['qp_median']:.3f}" in text
+
+
+def _flying_chain(n: int, speed: float, horizon: int, ts: float, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Slots 2 m apart along -x, all flying +x at ``speed``: the reference from time ``t``."""
+    p = np.zeros((n, horizon + 1, 3))
+    p[..., 0] = -2.0 * np.arange(n)[:, None] + speed * (t + ts * np.arange(horizon + 1))[None]
+    p[..., 2] = 5.0
+    xr = dq.from_position_yaw(p.reshape(-1, 3), np.zeros(n * (horizon + 1))).reshape(n, horizon + 1, 8)
+    ur = np.zeros((n, horizon, 6))
+    ur[..., 3] = speed
+    return xr, ur
+
+
+def test_a_flying_chain_gives_the_agents_inputs_in_the_distributed_backend(monkeypatch):
+    # only the leader pinned and the reference moving: a neighbour's shifted plan repeats its last
+    # error (the agents' Plan.shifted), not its last pose, and a vehicle without a plan is predicted
+    # at its current error. (Repeating the pose had the backend's followers stop at the horizon's
+    # end: 16 cm behind the agents' after the first tick.)
+    _tight_hpipm(monkeypatch)
+    n, H, speed = 4, 15, 0.8
+    adj = np.diag(np.ones(n - 1), 1)
+    adj = adj + adj.T
+    pin = np.zeros(n)
+    pin[0] = 1.0
+    cfg = MpcConfig(mode="distributed", d_min=1.0, z_min=0.0, barrier_rate=0.0, compat_radius=0.0)
+    xr, ur = _flying_chain(n, speed, H, cfg.ts, 0.0)
+    start = xr[:, 0].copy()
+    central = NetMpc(cfg, adj, pin)
+    sim = SimSwarm(cfg, adj, pin, dq.translation(start), start, hear=8, compiled=False)
+    x = start.copy()
+    for k in range(4):
+        xr, ur = _flying_chain(n, speed, H, cfg.ts, k * cfg.ts)
+        rc = central.tick(x, xr, ur, k * cfg.ts)
+        sim.x, sim.xr, sim.ur = x.copy(), xr, ur
+        stats = sim.step()
+        assert rc.ok and stats.failed == 0
+        np.testing.assert_allclose(sim.x, dq.step(x, rc.u, cfg.ts), atol=1e-7, err_msg=f"tick {k}")
+        x = dq.step(x, rc.u, cfg.ts)
+    assert np.all(rc.u[:, 3] > 0.5 * speed)  # the followers fly with the leader

@@ -7,15 +7,18 @@ The full ipopt runs are `swarm replicate --backend ipopt`.
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from commander import dq
 from commander.metrics import compute_metrics
-from commander.mission import load_mission
+from commander.mission import load_mission, parse_mission
 from commander.replicate import PAPER, beats_paper, simulate, table
 
+ROOT = Path(__file__).resolve().parents[1]
 _CACHE: dict = {}
 
 
@@ -56,6 +59,18 @@ def test_scenario3_dynamic_circle_qp_full():
     assert m["rms_after_settling"] is not None and m["rms_after_settling"] <= 8.83e-2, m
     check_limits(m)
     assert beats_paper("dynamic_circle", m)
+
+
+def test_scenario2_in_the_one_process_distributed_mode_beats_the_paper():
+    # the leader-follower chain by Jacobi local problems (controller.mode: distributed): the
+    # followers keep up with the leader (with each neighbour predicted to stop at the horizon's
+    # end they trailed it by up to 58 cm: RMS 0.35 m)
+    data = yaml.safe_load((ROOT / "missions" / "square_chain.yaml").read_text())
+    data["controller"]["mode"] = "distributed"
+    m = simulate(parse_mission(data, "square_chain"), progress=False).metrics()
+    rms = m["rms_after_settling"]
+    assert rms is not None and rms <= 0.5 * PAPER["square_chain"]["error"], m
+    check_limits(m)
 
 
 @pytest.mark.parametrize("name", ["square_chain", "dynamic_circle"])

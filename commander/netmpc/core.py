@@ -478,7 +478,7 @@ class NetMpc:
         if prob is not None and not self.cfg.condensed:  # distributed
             self._switch(prob)
             sol = prob.solve(x0, xr, ur, xbar, ubar, self.cfg.sweeps, self.cfg.jacobi_damping, obstacles=obs,
-                             response=resp)
+                             response=resp, held=~self._pvalid[act])
             self._obstacles_left(sol, notes)
             return sol
         sep = self._sep_pairs(act, x0)

@@ -353,20 +353,30 @@ class DistributedBackend:
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
               ubar: np.ndarray, sweeps: int = 1, damping: float = 1.0,
-              obstacles: np.ndarray | None = None, response: TickResponse | None = None) -> dict[str, Any]:
+              obstacles: np.ndarray | None = None, response: TickResponse | None = None,
+              held: np.ndarray | None = None) -> dict[str, Any]:
         """``sweeps`` Jacobi sweeps around the linearisation (xbar, ubar); the first sweep's
-        neighbour predictions are xbar itself (the shifted previous plans). ``obstacles`` (k, 4):
+        neighbour predictions are xbar itself (the shifted previous plans), and for the vehicles
+        ``held`` (n bools: no plan yet) their current error and position. ``obstacles`` (k, 4):
         each vehicle's nearest cfg.obstacle_slots within reach enter its local problem (how many
         more were within reach: the result's "obstacles_left"). ``response``: the tick's
         prediction (a backend built with one; ubar the commands' plan, as QpBackend.solve's)."""
         n, H = self.n, self.cfg.horizon
         lin_u, cost_u, fa = response_inputs(self.response, response, ubar, uref)
         W = H + 1
-        e0 = dq.error(x0, xref[:, 0])
+        e0, here = dq.error(x0, xref[:, 0]), dq.translation(x0)
         e_hat = dq.error(xbar, xref)
         p_hat = dq.translation(xbar)
         e_hat[:, 0] = e0
-        here = dq.translation(x0)
+        # The neighbours' predictions as the agents shift a plan (exchange.Plan.shifted): the last
+        # *error* repeated, not the last pose, which would have each neighbour stop at the horizon
+        # while its reference flies on, and hold a moving chain's followers back (a straight leg
+        # at 0.8 m/s: 58 cm behind at the chain's end); a vehicle without a plan at its current
+        # error (an agent's announce)
+        e_hat[:, -1] = e_hat[:, -2]
+        if held is not None and held.any():
+            e_hat[held] = e0[held, None]
+            p_hat[held] = here[held, None]
         obs, left = obstacle_slots(here, obstacles, self.cfg.obstacle_slots, self.obstacle_reach)
         extra = self._extra_slots(here)
         slots = [np.concatenate([self.nbrs[i], extra[i]]).astype(int) for i in range(n)]
