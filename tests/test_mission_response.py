@@ -155,7 +155,7 @@ def test_the_realistic_response_file_measures_the_period_mean():
     yaw = m.estimator.for_yaw()
     assert (yaw.measurement_std, yaw.d_std) == (0.1, 0.1)
     up = m.estimator.for_z()  # the vertical loop's own edge (docs/flying.md)
-    assert (up.measurement_std, up.d_std) == (0.03, 0.5)
+    assert (up.measurement_std, up.d_std) == (0.03, 0.35)
 
 
 def test_identify_yaml_round_trip():

@@ -15,12 +15,12 @@ vehicle_response:
 # chain's in-process loop goes unstable between 0.3 and 0.4, so half of the edge and less). The
 # yaw rate keeps the defaults' 0.1 and 0.1: with these numbers its heading wandered 0.1-0.15 rad.
 # The up column's disturbance by the same rule on its own edge: the chain's vertical loop goes
-# unstable between 1.0 and 1.5 (no mean wind and no moving reference there), so 0.5
+# unstable between 0.7 and 1.0 (no mean wind and no moving reference there), so 0.35
 # (docs/flying.md, "The realistic hexagon's vertical error").
 estimator:
   measurement: period_mean
   measurement_std: 0.03
   disturbance_std: 0.15
-  z_disturbance_std: 0.5
+  z_disturbance_std: 0.35
   yaw_measurement_std: 0.1
   yaw_disturbance_std: 0.1
