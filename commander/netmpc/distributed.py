@@ -357,7 +357,7 @@ class DistributedBackend:
               held: np.ndarray | None = None) -> dict[str, Any]:
         """``sweeps`` Jacobi sweeps around the linearisation (xbar, ubar); the first sweep's
         neighbour predictions are xbar itself (the shifted previous plans), and for the vehicles
-        ``held`` (n bools: no plan yet) their current error and position. ``obstacles`` (k, 4):
+        ``held`` (n bools: no plan yet, xbar their pose) their current error. ``obstacles`` (k, 4):
         each vehicle's nearest cfg.obstacle_slots within reach enter its local problem (how many
         more were within reach: the result's "obstacles_left"). ``response``: the tick's
         prediction (a backend built with one; ubar the commands' plan, as QpBackend.solve's)."""
@@ -370,13 +370,11 @@ class DistributedBackend:
         e_hat[:, 0] = e0
         # The neighbours' predictions as the agents shift a plan (exchange.Plan.shifted): the last
         # *error* repeated, not the last pose, which would have each neighbour stop at the horizon
-        # while its reference flies on, and hold a moving chain's followers back (a straight leg
-        # at 0.8 m/s: 58 cm behind at the chain's end); a vehicle without a plan at its current
-        # error (an agent's announce)
+        # while its reference flies on and hold a moving chain's followers back; a vehicle without
+        # a plan at its current error (an agent's announce; its xbar already holds its position)
         e_hat[:, -1] = e_hat[:, -2]
-        if held is not None and held.any():
+        if held is not None:
             e_hat[held] = e0[held, None]
-            p_hat[held] = here[held, None]
         obs, left = obstacle_slots(here, obstacles, self.cfg.obstacle_slots, self.obstacle_reach)
         extra = self._extra_slots(here)
         slots = [np.concatenate([self.nbrs[i], extra[i]]).astype(int) for i in range(n)]
