@@ -46,6 +46,7 @@ from sim_stub.config import PROFILES  # noqa: E402
 from sim_stub.physics import Physics  # noqa: E402
 
 DT = 0.01  # s, the stub's physics step
+POSITION_VAR_MIN = 0.002**2  # m^2
 TELEMETRY_HZ = 30.0
 
 
@@ -89,7 +90,9 @@ def run(mission: Mission, opt: Options) -> dict:
         else None
     smoothers = [PositionSmoother() for _ in range(n)]
     period = PeriodVelocity(n, ts) if opt.period_velocity or mission.estimator.period_mean(False) else None
-    samples: list[tuple[float, np.ndarray, np.ndarray]] = []  # (stamp, smoothed p, v) as sent
+    samples: list[tuple] = []  # (stamp, smoothed p, v as sent, true v, raw p)
+    tracks = est is not None and mission.estimator.tracks_position
+    last_heard = -np.inf  # the stamp of the newest sample the estimator has taken
     pending: list[tuple[float, np.ndarray]] = []  # (acts at, v_cmd ENU) on the uplink
     u_prev = np.zeros((n, 4))
     steps = int(round(ts / DT))
@@ -105,16 +108,36 @@ def run(mission: Mission, opt: Options) -> dict:
             pos, vel, age = ph.pos.copy(), ph.v.copy(), np.zeros(n)
             vtrue = vel
         else:
-            st, pos, vel, vtrue = heard[-1]
+            st, pos, vel, vtrue, _ = heard[-1]
             age = np.full(n, sim_t - st)
-        samples = samples[-8:]
+        fresh = [s for s in heard if s[0] > last_heard] if not opt.truth else []
+        samples = samples[-12:]
         pose = dq.from_position_yaw(pos, ph.yaw)
         snaps = Snapshots(ids=tuple(range(1, n + 1)), pose=pose,
                           velocity=vtrue if opt.extrapolate_truth else vel, age=age,
                           yaw_rate=np.zeros(n), sigma=None)
         poses, _ = estimate_now(snaps, StalePolicy())
         x_ref, u_ref = mission.reference(t, H, ts)
-        if est is not None:
+        if est is not None and tracks:
+            if fresh:  # the raw samples of the period: their means, at their mean stamp
+                last_heard = fresh[-1][0]
+                t_mean = np.mean([s[0] for s in fresh])
+                y = np.mean([s[3] if opt.estimator_truth else s[2] for s in fresh], axis=0)
+                p_mean = np.mean([s[4] for s in fresh], axis=0)
+                noise = np.array([sm.noise for sm in smoothers]) ** 2 / len(fresh)
+                y_age = np.full(n, sim_t - t_mean)
+                est.update(u_prev, np.column_stack([y, np.zeros(n)]), y_age, ts, p_mean, y_age,
+                           np.maximum(noise, POSITION_VAR_MIN / len(fresh)))
+            else:
+                est.update(u_prev, np.full((n, 4), np.nan), np.zeros(n), ts)
+            p_est = est.position
+            use = np.isfinite(p_est).all(axis=1)
+            pose = dq.from_position_yaw(np.where(use[:, None], p_est, pos), ph.yaw)
+            snaps = Snapshots(ids=snaps.ids, pose=pose, velocity=np.where(use[:, None], est.velocity[:, :3], vel),
+                              age=np.where(use, 0.0, age), yaw_rate=np.zeros(n), sigma=None)
+            poses, _ = estimate_now(snaps, StalePolicy())
+            r = mpc.tick(poses, x_ref, u_ref, t, None, *estimator_state(est))
+        elif est is not None:
             y, y_age = vtrue if opt.estimator_truth else vel, age
             if period is not None:
                 y, y_age = period.measure(sim_t, pos, y, age)
@@ -144,10 +167,11 @@ def run(mission: Mission, opt: Options) -> dict:
             if sim_t >= t_next_sample - 1e-9:
                 t_next_sample += 1.0 / TELEMETRY_HZ
                 pm, vm = ph.pos + ph.noise_p, ph.v + ph.noise_v
+                raw = pm.copy()
                 if opt.smooth:
                     vs = ph.v if opt.smoother_truth else vm
                     pm = np.array([s.update(pm[i], vs[i], sim_t) for i, s in enumerate(smoothers)])
-                samples.append((sim_t, pm.copy(), vm.copy(), ph.v.copy()))
+                samples.append((sim_t, pm.copy(), vm.copy(), ph.v.copy(), raw))
     e = np.array(err)
     em = np.array(errm)
     return {"rms_axis": np.sqrt((e ** 2).mean(axis=0)), "rms3": float(np.sqrt((e ** 2).sum(axis=2).mean())),

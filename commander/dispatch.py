@@ -11,6 +11,7 @@ it (Dispatch.collect), which also prepares the next tick's reference.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -27,7 +28,7 @@ from commander.netmpc.response import estimator_state
 from commander.output import HoverHandover, braking, flown_input, send_setpoint
 from commander.period_velocity import PeriodVelocity
 from commander.supervision import VehicleTrack
-from links.state import world_position_sigma, world_states
+from links.state import period_samples, world_position_sigma, world_states
 
 T = TypeVar("T")
 
@@ -51,6 +52,9 @@ _LOCK_STEP = 0.002  # s
 # the next millisecond, and the failsafe checks run before the wait (at 50 vehicles the wait
 # began 1.6 ms late, while the burst it waits for was already arriving).
 _WAKE_EARLY = 0.002  # s
+# m: the least white noise a raw position sample is taken to carry when the estimator tracks the
+# position. PX4's stream measures 0 (links/smoothing.py); its samples are then trusted to this
+POSITION_NOISE_MIN = 0.002
 
 
 @dataclass
@@ -174,6 +178,9 @@ class Dispatch:
         # attitude mode by default, in velocity mode when the mission's estimator.measurement says so
         period_mean = estimator is not None and mission.estimator.period_mean(self.attitude)
         self.period_velocity = PeriodVelocity(len(self.ids), self.ts) if period_mean else None
+        # or it measures the period's raw samples and tracks the position (estimation, ``position``)
+        self.tracks_position = estimator is not None and mission.estimator.tracks_position
+        self._since = np.zeros(len(self.ids), int)  # ms: each vehicle's newest raw sample taken
         self.hover_handover = HoverHandover(len(self.ids)) if self.attitude else None
 
     def problem(self) -> tuple[int, ...]:
@@ -204,14 +211,16 @@ class Dispatch:
             x_ref, u_ref = self.mission.reference(t, self.mission.horizon, self.ts)
         tick_start = time.perf_counter()
         snapshots = self.snapshots()
+        response = self.estimate(snapshots)
+        if self.tracks_position:
+            snapshots = self.tracked(snapshots)
         lat: list[float] = []
 
         def act(setpoints: dict) -> None:  # from the solver pipe's reader, as the answer is read
             lat.extend(self.send(setpoints, snapshots, tick_start))
 
         return Launch(t, x_ref, u_ref, tick_start, snapshots,
-                      self.control.submit(snapshots, x_ref, u_ref, t, act, self.obstacles(),
-                                          self.estimate(snapshots)), lat)
+                      self.control.submit(snapshots, x_ref, u_ref, t, act, self.obstacles(), response), lat)
 
     def estimate(self, snapshots: Snapshots) -> tuple[np.ndarray, np.ndarray] | None:
         """The estimator's update with the last period's commands and the measured velocities:
@@ -225,9 +234,16 @@ class Dispatch:
         if self.hover_handover is not None:  # (before the update: the period was flown on the new one)
             streamers = [getattr(self.vehicles[s].offboard, "streamer", None) for s in self.ids]
             self.hover_handover.apply(self.estimator, [getattr(st, "hover", None) for st in streamers])
+        position: tuple = ()
         if self.period_velocity is not None:
             velocity, age = self.period_velocity.measure(now, dq.translation(snaps.pose), velocity, age)
             age = np.column_stack([age, age, age, snaps.age])  # (the yaw rate is sampled)
+        elif self.tracks_position:
+            raw = period_samples([self.vehicles[s].telemetry.state for s in self.ids], self._since)
+            self._since = raw.newest.astype(int)
+            velocity, age = raw.velocity, np.column_stack([raw.age, raw.age, raw.age, snaps.age])
+            var = np.maximum(raw.noise_var, POSITION_NOISE_MIN**2) / np.maximum(raw.count, 1)[:, None]
+            position = (raw.position, raw.age, var)
         y = np.column_stack([velocity, yaw_rate])
         flown, held = self.period_split(now)
         self._estimated_at = now
@@ -235,10 +251,29 @@ class Dispatch:
             if flown > 1e-3:  # (the period's start on the last command, without a measurement)
                 blank = np.full_like(y, np.nan)
                 self.estimator.update(self.u_sent, blank, blank, flown)
-            self.estimator.update(self.hold_input(held), y, age, held)
+            self.estimator.update(self.hold_input(held), y, age, held, *position)
         else:
-            self.estimator.update(self.u_sent, y, age, flown)
+            self.estimator.update(self.u_sent, y, age, flown, *position)
         return estimator_state(self.estimator)
+
+    def tracked(self, snapshots: Snapshots) -> Snapshots:
+        """The snapshots with the estimator's position and velocity where it tracks them, set back
+        by the pose's age: ``estimate_now`` brings them forward again, and drops or predicts a
+        stale vehicle by that age as before."""
+        assert self.estimator is not None
+        row = {sysid: i for i, sysid in enumerate(self.ids)}
+        idx = np.array([row[s] for s in snapshots.ids], int)
+        p = self.estimator.position[idx]
+        v = self.estimator.velocity[idx, :3]
+        ok = (np.isfinite(p).all(axis=1) & np.isfinite(snapshots.pose).all(axis=1)
+              & np.isfinite(snapshots.age))
+        if not ok.any():
+            return snapshots
+        age = np.where(ok, snapshots.age, 0.0)[:, None]
+        q = np.where(ok[:, None], dq.rotation(np.where(ok[:, None], snapshots.pose, 0.0)), [1.0, 0, 0, 0])
+        pose = dq.from_pose(np.where(ok[:, None], p - age * v, 0.0), q)
+        return dataclasses.replace(snapshots, pose=np.where(ok[:, None], pose, snapshots.pose),
+                                   velocity=np.where(ok[:, None], v, snapshots.velocity))
 
     def period_split(self, now: float) -> tuple[float, float]:
         """(s of the period since the last update flown on the last command, s on the stream's

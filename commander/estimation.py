@@ -45,14 +45,21 @@ if TYPE_CHECKING:
     from commander.mission import Mission
 
 KINDS = ("velocity_bias", "acceleration")
-# what the estimator measures each tick: the latest velocity sample, or the period's mean velocity
-# (commander.period_velocity: the smoothed position's increment, every sample of the period used)
-MEASUREMENTS = ("sample", "period_mean")
+# what the estimator measures each tick: the latest velocity sample, the period's mean velocity
+# (commander.period_velocity: the smoothed position's increment, every sample of the period used),
+# or the period's raw samples, position and velocity (their means: the filter then tracks the
+# position too, and the Net-MPC starts from its estimate, not from the smoothed pose)
+MEASUREMENTS = ("sample", "period_mean", "position")
 # d's random walk by kind, per sqrt(s). A velocity bias of 0.1 m/s/sqrt(s) follows a 3 m/s wind
 # step on the realistic hexagon back under 5 cm in 1.9 s (0.05: 2.4-3.0 s) and holds it as well
 # (docs/stub.md, "Wind steps"); an acceleration (attitude mode) is tuned on its own (docs/flying.md).
 DISTURBANCE_STD = {"velocity_bias": 0.1, "acceleration": 0.05}
 _TAU_MIN = 1e-9  # s: tau 0 (instantaneous) is evaluated as this, so exp(-t / tau) is 0 for t > 0
+# A measured position this far from the estimate (and this many of its standard deviations) is a
+# jump, an estimator reset or a teleported vehicle: the position restarts on it, as the smoother
+# does (links/smoothing.py), so the filter never holds a vehicle where it was
+POSITION_JUMP = 0.3  # m
+POSITION_JUMP_SIGMAS = 8.0
 _EPS = 1e-9
 
 
@@ -71,7 +78,7 @@ class EstimatorSpec:
     disturbance_max: float = 2.0  # m/s or m/s^2: |d| is clipped to this; its prior std is a third of it
     max_age: float = 0.25  # s: an older measurement is not used (that update only predicts)
     gate: float = 4.0  # innovations are clipped to this many standard deviations
-    # sample | period_mean; None: period_mean in attitude mode, sample in velocity mode
+    # sample | period_mean | position; None: period_mean in attitude mode, sample in velocity mode
     measurement: str | None = None
     # rad/s and rad/s per sqrt(s): the yaw rate's own noise and disturbance (None: the numbers above)
     yaw_measurement_std: float | None = None
@@ -102,6 +109,11 @@ class EstimatorSpec:
     def period_mean(self, attitude: bool) -> bool:
         """Whether the estimator measures the period's mean velocity (the mode's default if unset)."""
         return attitude if self.measurement is None else self.measurement == "period_mean"
+
+    @property
+    def tracks_position(self) -> bool:
+        """Whether the translation filters measure and estimate the position (``position``)."""
+        return self.measurement == "position"
 
     @property
     def d_std(self) -> float:
@@ -159,6 +171,36 @@ def _pole_rows(model: AxisModel, kind: str, period: float, line: int, s: np.ndar
             ax[:, j, npol + m - 1] += w_b
         ed[:, j] = e * (1.0 - alpha)
     return ax, bu, ed
+
+
+def _increment_rows(model: AxisModel, kind: str, period: float, line: int, s: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The position increment over [t_k, t_k + s] from the state at t_k, the integral of the poles
+    of ``_pole_rows``: (Ix (k, nx), Iu (k,), Id (k,)) with p(t_k + s) - p(t_k) = Ix x_k + Iu u_k + Id d.
+    At s = ts it is ts times ``mean_velocity_matrices``."""
+    poles = _poles(model, kind)
+    npol = len(poles)
+    m, theta, need = delay_split(model.delay, period)
+    if need > line:
+        m, theta = line, 0.0
+    s = np.asarray(s, float)
+    ix = np.zeros((len(s), npol + line))
+    iu = np.zeros(len(s))
+    idd = np.zeros(len(s))
+    s_b = np.maximum(s - theta, 0.0)
+    for j, (c, tau, e) in enumerate(poles):
+        t = max(tau, _TAU_MIN)
+        i_alpha = t * (1.0 - np.exp(-s / t))  # integral of exp(-r / tau) over [0, s]
+        i_b = np.minimum(s, theta) + t * (1.0 - np.exp(-s_b / t))  # of exp(-max(r - theta, 0) / tau)
+        ix[:, j] += i_alpha
+        if theta > 0.0:
+            ix[:, npol + m] += c * (i_b - i_alpha)
+        if m == 0:
+            iu += c * (s - i_b)
+        else:
+            ix[:, npol + m - 1] += c * (s - i_b)
+        idd += e * (s - i_alpha)
+    return ix, iu, idd
 
 
 def _line_length(model: AxisModel, ts: float) -> int:
@@ -237,7 +279,12 @@ class AxisEstimator:
     model's own propagation over that part), then predicts to now. A NaN y, or one older than
     ``spec.max_age``, only predicts; an age beyond one period is taken as one period. Innovations are
     clipped to ``spec.gate`` standard deviations (a position jump in a differentiated velocity), and
-    |d| to ``spec.disturbance_max``."""
+    |d| to ``spec.disturbance_max``.
+
+    The position p is carried too, the integral of the modelled velocity (``_increment_rows``); it
+    is corrected where ``update`` is given a measured position (``position``, with its age and
+    variance) and NaN until the first one. The covariance is over (poles, d, p): without a position
+    measurement p's row never reaches the others, so the velocity filter is exactly as without it."""
 
     def __init__(self, model: AxisModel, n: int, spec: EstimatorSpec | None = None, ts: float = 0.2) -> None:
         self.model = model
@@ -248,13 +295,14 @@ class AxisEstimator:
         self.line = _line_length(model, ts)
         self.nx = self.poles + self.line
         self.n = n
-        self._cov_c = np.zeros(self.poles + 1)
-        self._cov_c[: self.poles] = 1.0  # the velocity over (poles, d)
+        self._cov_c = np.zeros(self.poles + 2)
+        self._cov_c[: self.poles] = 1.0  # the velocity over (poles, d, p)
         self._cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         _poles(model, self.kind)  # fail early on a kind the model cannot carry
         self.x = np.zeros((n, self.nx))
         self.d = np.zeros(n)
-        self.cov = np.zeros((n, self.poles + 1, self.poles + 1))
+        self.p = np.full(n, np.nan)
+        self.cov = np.zeros((n, self.poles + 2, self.poles + 2))
         self.reset(np.arange(n))
 
     # ------------------------------------------------------------------ read-outs
@@ -270,6 +318,15 @@ class AxisEstimator:
 
     @property
     def d_std(self) -> np.ndarray:
+        return np.sqrt(np.maximum(self.cov[:, self.poles, self.poles], 0.0))
+
+    @property
+    def position(self) -> np.ndarray:
+        """(n,) estimated position now (NaN: never measured since the last reset)."""
+        return self.p
+
+    @property
+    def position_std(self) -> np.ndarray:
         return np.sqrt(np.maximum(self.cov[:, -1, -1], 0.0))
 
     def matrices(self, dt: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -285,7 +342,8 @@ class AxisEstimator:
         `command` (default: the command that holds that velocity). d restarts at 0, or with
         `keep_disturbance` at its last value (wind and a gain deficit outlast an absence); either way
         at its prior variance. An order-2 model cannot tell d from its slow pole within tau_slow, so
-        a kept d spares a rejoining vehicle that slow reconvergence."""
+        a kept d spares a rejoining vehicle that slow reconvergence. The position restarts unknown:
+        the next measured one sets it."""
         idx = np.atleast_1d(np.arange(self.n)[idx])
         v = np.broadcast_to(np.asarray(np.nan if velocity is None else velocity, float), idx.shape)
         known = np.isfinite(v)
@@ -301,13 +359,14 @@ class AxisEstimator:
         if command is not None:  # the poles still add up to the measured velocity
             self.x[idx, 0] += v - self.x[idx, : self.poles].sum(axis=1)
         self.d[idx] = d
+        self.p[idx] = np.nan
         sp = self.spec
         std_v = np.where(known, sp.measurement_std, 1.0)
-        p0 = np.zeros((len(idx), self.poles + 1, self.poles + 1))
+        p0 = np.zeros((len(idx), self.poles + 2, self.poles + 2))
         p0[:, 0, 0] = std_v**2  # the split between the poles is uncertain too: each gets its own
         if self.poles == 2:
             p0[:, 1, 1] = (std_v * m.slow_share) ** 2
-        p0[:, -1, -1] = (sp.disturbance_max / 3.0) ** 2
+        p0[:, self.poles, self.poles] = (sp.disturbance_max / 3.0) ** 2
         self.cov[idx] = p0
 
     def _matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -316,10 +375,14 @@ class AxisEstimator:
         if hit is None:
             a, b, e, c = _period(self.model, self.kind, key, self.line)
             p = self.poles
-            f = np.zeros((p + 1, p + 1))  # the covariance's dynamics over (poles, d)
+            f = np.zeros((p + 2, p + 2))  # the covariance's dynamics over (poles, d, p)
             f[:p, :p] = a[:p, :p]
             f[:p, p] = e[:p, 0]
             f[p, p] = 1.0
+            ix, _, idd = _increment_rows(self.model, self.kind, key, self.line, np.array([key]))
+            f[p + 1, :p] = ix[0, :p]
+            f[p + 1, p] = idd[0]
+            f[p + 1, p + 1] = 1.0
             if len(self._cache) > 64:
                 self._cache.clear()
             hit = self._cache[key] = (a, b, e, c, f)
@@ -335,9 +398,11 @@ class AxisEstimator:
         step = self.model.acc_max * np.asarray(dt, float)
         return np.clip(v, now - step, now + step)
 
-    def update(self, u: Any, y: Any, age: Any, dt: float) -> np.ndarray:
+    def update(self, u: Any, y: Any, age: Any, dt: float, position: Any = None, position_age: Any = None,
+               position_var: Any = None) -> np.ndarray:
         """One tick for every vehicle: u (n,) held over the last dt s, y (n,) measured velocity, age (n,)
-        s. Returns the mask of vehicles whose measurement was used."""
+        s; and, if given, the measured position (n,) m, its age (n,) s and variance (n,) m^2 (NaN: none).
+        Returns the mask of vehicles whose velocity measurement was used."""
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
         sp = self.spec
@@ -354,24 +419,70 @@ class AxisEstimator:
         hd = ed.sum(axis=1)
         y_hat = np.einsum("ni,ni->n", hx, self.x) + bu.sum(axis=1) * u + hd * self.d
         y_hat = self._limited(y_hat, s)
-        h = np.concatenate([hx[:, :p], hd[:, None]], axis=1)  # over (poles, d)
+        h = np.concatenate([hx[:, :p], hd[:, None], np.zeros((self.n, 1))], axis=1)  # over (poles, d, p)
         ph = (self.cov @ h[:, :, None])[:, :, 0]
         var = np.einsum("ni,ni->n", h, ph) + sp.measurement_std**2 + sp.velocity_std**2 * s
         lim = sp.gate * np.sqrt(var)
         nu = np.where(used, np.clip(np.where(used, y, 0.0) - y_hat, -lim, lim), 0.0)
         k = np.where(used[:, None], ph / var[:, None], 0.0)
-        self.x[:, :p] += k[:, :p] * nu[:, None]
-        self.d = np.clip(self.d + k[:, p] * nu, -sp.disturbance_max, sp.disturbance_max)
-        self.cov -= k[:, :, None] * ph[:, None, :]
+        self._correct(k, nu, ph)
+        if position is not None:
+            self._correct_position(u, dt, position, position_age, position_var)
         # --- prediction to now
+        ix, iu, idd = self._increments(dt, np.array([dt]))
+        self.p = self.p + self.x @ ix[0] + u * iu[0] + self.d * idd[0]
         x = self.x @ a.T + u[:, None] * b[:, 0] + self.d[:, None] * e[:, 0]
         x[:, 0] = self._limited(x[:, 0] + x[:, 1:p].sum(axis=1), dt) - x[:, 1:p].sum(axis=1)
         self.x = x
         cov = f @ self.cov @ f.T
-        cov[:, 0, 0] += sp.velocity_std**2 * dt
+        q = sp.velocity_std**2  # the velocity's random walk, and what it does to the position
+        cov[:, 0, 0] += q * dt
+        cov[:, 0, p + 1] += q * dt**2 / 2.0
+        cov[:, p + 1, 0] += q * dt**2 / 2.0
+        cov[:, p + 1, p + 1] += q * dt**3 / 3.0
         cov[:, p, p] += sp.d_std**2 * dt
         self.cov = 0.5 * (cov + cov.transpose(0, 2, 1))
         return used
+
+    def _increments(self, period: float, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _increment_rows(self.model, self.kind, period, self.line, s)
+
+    def _correct(self, k: np.ndarray, nu: np.ndarray, ph: np.ndarray) -> None:
+        """The Kalman correction of (poles, d, p) by gain k (n, P+2), innovation nu (n,) and P h (n, P+2)."""
+        p = self.poles
+        self.x[:, :p] += k[:, :p] * nu[:, None]
+        self.d = np.clip(self.d + k[:, p] * nu, -self.spec.disturbance_max, self.spec.disturbance_max)
+        self.p = self.p + k[:, p + 1] * nu
+        self.cov -= k[:, :, None] * ph[:, None, :]
+
+    def _correct_position(self, u: np.ndarray, dt: float, position: Any, age: Any, var: Any) -> None:
+        """Correct with the position measured ``age`` s before now (the end of the period of length
+        dt), whose noise variance is ``var``. The first one, and a jump (POSITION_JUMP), set p."""
+        sp, p = self.spec, self.poles
+        z = np.broadcast_to(np.asarray(position, float), (self.n,))
+        age = np.broadcast_to(np.asarray(age, float), (self.n,))
+        r = np.broadcast_to(np.asarray(var, float), (self.n,))
+        used = np.isfinite(z) & np.isfinite(age) & (age <= sp.max_age) & np.isfinite(r)
+        s = np.clip(dt - np.where(used, age, 0.0), 0.0, dt)
+        ix, iu, idd = self._increments(dt, s)
+        rise = np.einsum("ni,ni->n", ix, self.x) + iu * u + idd * self.d  # p(s) - p(0)
+        h = np.concatenate([ix[:, :p], idd[:, None], np.ones((self.n, 1))], axis=1)
+        ph = (self.cov @ h[:, :, None])[:, :, 0]
+        var = np.einsum("ni,ni->n", h, ph) + np.where(used, r, 1.0) + sp.velocity_std**2 * s**3 / 3.0
+        nu = np.where(used, z - self.p - rise, 0.0)
+        restart = used & (~np.isfinite(self.p) | ((np.abs(nu) > POSITION_JUMP)
+                                                 & (np.abs(nu) > POSITION_JUMP_SIGMAS * np.sqrt(var))))
+        ok = used & ~restart
+        # (not gated: a position is no differentiated quantity, and one gated would hold the
+        # vehicle back from where it is; an outlier beyond POSITION_JUMP is a restart)
+        nu = np.where(ok, nu, 0.0)
+        k = np.where(ok[:, None], ph / var[:, None], 0.0)
+        self._correct(k, nu, ph)
+        if restart.any():  # p(0) such that p(s) is the measurement, known to its noise
+            self.p[restart] = (z - rise)[restart]
+            self.cov[restart, p + 1, :] = 0.0
+            self.cov[restart, :, p + 1] = 0.0
+            self.cov[restart, p + 1, p + 1] = r[restart]
 
 
 # ----------------------------------------------------------------------- the swarm
@@ -434,12 +545,20 @@ class SwarmEstimator:
         return self._gather("d")
 
     @property
+    def position(self) -> np.ndarray:
+        """(n, 3) estimated position now, world ENU (NaN: not measured since the vehicle's reset)."""
+        return self._gather("position")[:, :3]
+
+    @property
     def d_std(self) -> np.ndarray:
         return self._gather("d_std")
 
-    def update(self, u: Any, y: Any, age: Any, dt: float) -> np.ndarray:
+    def update(self, u: Any, y: Any, age: Any, dt: float, position: Any = None, position_age: Any = None,
+               position_var: Any = None) -> np.ndarray:
         """u, y (n, 4) command held over the last dt and measured twist; age a scalar, (n,) or (n, 4) s.
-        Returns (n, 4) the mask of measurements used."""
+        With ``spec.tracks_position``, ``position`` (n, 3) world ENU m (NaN rows: none), its age (n,) s
+        and noise variance (n, 3) m^2 correct the translation columns. Returns (n, 4) the mask of
+        velocity measurements used."""
         u = np.asarray(u, float)
         y = np.asarray(y, float)
         age = np.asarray(age, float)
@@ -447,7 +566,11 @@ class SwarmEstimator:
         used = np.zeros((self.n, 4), dtype=bool)
         for g in self.groups:
             v, c = g.vehicle, g.column
-            used[v, c] = g.filter.update(u[v, c], y[v, c], age[v, c], dt)
+            extra: tuple = ()
+            if position is not None and (c < 3).all():
+                extra = (np.asarray(position, float)[v, c], np.asarray(position_age, float)[v],
+                         np.asarray(position_var, float)[v, c])
+            used[v, c] = g.filter.update(u[v, c], y[v, c], age[v, c], dt, *extra)
         return used
 
     def shift_disturbance(self, i: int, column: int, delta: float) -> None:

@@ -14,6 +14,7 @@ import logging
 import math
 import operator
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -21,7 +22,15 @@ from typing import Any
 import numpy as np
 
 from commander import dq
-from links.frames import GeoPoint, SwarmFrame, VehicleAnchor, euler_ned_to_quat, frd_to_ned, world_poses
+from links.frames import (
+    GeoPoint,
+    SwarmFrame,
+    VehicleAnchor,
+    euler_ned_to_quat,
+    frd_to_ned,
+    local_to_world,
+    world_poses,
+)
 from links.smoothing import PositionSmoother
 from links.timesync import ClockSync
 
@@ -83,6 +92,7 @@ _REBOOT_JUMP_MS = 10_000
 # s: a pose stamped this far after its arrival (mapped to our clock) says the clock offset is
 # wrong, not that the pose is fresh; its age counts from its arrival
 _FUTURE_TOLERANCE = 0.05
+RAW_SAMPLES = 32  # raw poses kept per vehicle: a second at PX4's 30 Hz, five 5 Hz periods
 NO_TIMESYNC_AFTER = 3.0  # s of poses without a clock offset before that is logged (once)
 
 ORIGIN_PRIORITY = {"gps_global_origin": 3, "home_position": 2, "global_minus_local": 1, "given": 4}
@@ -195,6 +205,8 @@ class VehicleState:
         self.v_ned: np.ndarray | None = None
         self.local_time_ms = 0
         self.smoother = PositionSmoother()
+        # the last stamped (time_ms, p_ned, v_ned) as received, unsmoothed (period_samples)
+        self.raw_samples: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=RAW_SAMPLES)
         # (3,) m^2: the estimator's own variance of its NED position (None: not reported), from
         # ODOMETRY's pose_covariance or, without it, ESTIMATOR_STATUS's accuracies
         self.position_var: np.ndarray | None = None
@@ -370,6 +382,7 @@ class VehicleState:
         if late:
             self.out_of_order += 1
         elif back:  # the clock started again: its offset to ours is not the one measured
+            self.raw_samples.clear()
             self.timesync.reset(f"rebooted: pose stamp back from {self.local_time_ms} to {time_ms} ms")
         return late
 
@@ -381,6 +394,8 @@ class VehicleState:
         # (an unstamped pose cannot be smoothed: it is taken as it is)
         self.p_ned = self.smoother.update(p, v, time_ms * 1e-3) if time_ms > 0 else p
         self.v_ned = v
+        if time_ms > 0 and (not self.raw_samples or time_ms > self.raw_samples[-1][0]):
+            self.raw_samples.append((time_ms, p, v))
         self.local_time_ms = time_ms
         self._touch_sampled("local_position", time_ms)
         if self.on_local_position is not None:
@@ -614,6 +629,51 @@ def world_states(states: Sequence[VehicleState]) -> tuple[np.ndarray, np.ndarray
         poses[ok], vel[ok] = dq.from_pose(p, q), v
         ages[ok] = [s.age("local_position") for s in sel]
     return poses, vel, ages
+
+
+@dataclass
+class PeriodSamples:
+    """Many vehicles' raw position samples since a stamp each, as their means (world ENU): the
+    estimator's measurement when it tracks the position (commander.estimation, ``position``). The
+    means of k white samples are k times less noisy, and the mean is the position at the mean
+    stamp for a vehicle moving at a steady velocity."""
+
+    position: np.ndarray  # (m, 3) m, NaN rows: no new sample
+    velocity: np.ndarray  # (m, 3) m/s
+    age: np.ndarray  # (m,) s since the mean stamp (inf: no new sample)
+    count: np.ndarray  # (m,) samples in the means
+    noise_var: np.ndarray  # (m, 3) m^2: one sample's white noise (PositionSmoother.noise), world axes
+    newest: np.ndarray  # (m,) ms: the newest stamp taken (the next call's ``since``)
+
+
+def period_samples(states: Sequence[VehicleState], since: Sequence[int]) -> PeriodSamples:
+    """The raw samples of each vehicle stamped after ``since`` (ms, its own boot clock; all it has
+    if its newest is older: it rebooted), averaged and brought to world ENU in one batch."""
+    m = len(states)
+    pos, vel, noise = np.full((m, 3), np.nan), np.full((m, 3), np.nan), np.zeros((m, 3))
+    age, count, newest = np.full(m, math.inf), np.zeros(m, int), np.asarray(since, float).copy()
+    rows, p_ned, v_ned, anchors = [], [], [], []
+    for i, (s, after) in enumerate(zip(states, since)):
+        raw = s.raw_samples
+        if s.anchor is None or not raw:
+            continue
+        last = raw[-1][0]
+        new = [r for r in raw if r[0] > after] if last >= after else list(raw)
+        if not new:
+            continue
+        stamps = np.array([r[0] for r in new], float)
+        p_ned.append(np.mean([r[1] for r in new], axis=0))
+        v_ned.append(np.mean([r[2] for r in new], axis=0))
+        age[i] = s.age("local_position") + (last - stamps.mean()) * 1e-3
+        count[i], newest[i] = len(new), last
+        noise[i] = s.smoother.noise[[1, 0, 2]] ** 2  # (NED -> ENU: the anchors' rotations swap axes)
+        rows.append(i)
+        anchors.append(s.anchor)
+    if rows:
+        offset, rot, _ = _stacked_anchors(tuple(anchors))
+        pos[rows] = local_to_world(offset, rot, np.array(p_ned))
+        vel[rows] = local_to_world(0.0, rot, np.array(v_ned))
+    return PeriodSamples(pos, vel, age, count, noise, newest)
 
 
 def world_position_sigma(states: Sequence[VehicleState]) -> np.ndarray:
