@@ -133,8 +133,9 @@ def run(mission: Mission, opt: Options) -> dict:
             p_est = est.position
             use = np.isfinite(p_est).all(axis=1)
             pose = dq.from_position_yaw(np.where(use[:, None], p_est, pos), ph.yaw)
-            snaps = Snapshots(ids=snaps.ids, pose=pose, velocity=np.where(use[:, None], est.velocity[:, :3], vel),
-                              age=np.where(use, 0.0, age), yaw_rate=np.zeros(n), sigma=None)
+            v_est = np.where(use[:, None], est.velocity[:, :3], vel)
+            snaps = Snapshots(ids=snaps.ids, pose=pose, velocity=v_est, age=np.where(use, 0.0, age),
+                              yaw_rate=np.zeros(n), sigma=None)
             poses, _ = estimate_now(snaps, StalePolicy())
             r = mpc.tick(poses, x_ref, u_ref, t, None, *estimator_state(est))
         elif est is not None:

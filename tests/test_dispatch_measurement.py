@@ -28,10 +28,16 @@ def dispatch(mission: Mission) -> Dispatch:
     return Dispatch(mission, {}, {}, None, SwarmEstimator.for_mission(mission), 0.5, lambda: None)  # type: ignore[arg-type]
 
 
-def test_velocity_mode_measures_the_period_mean_when_asked() -> None:
+def test_velocity_mode_measures_the_period_mean_or_the_raw_samples_when_asked(tmp_path: Path) -> None:
     realistic = load_mission(CHAIN, ROOT / "missions" / "responses" / "stub-realistic.yaml")
     assert realistic.attitude is None
-    assert dispatch(realistic).period_velocity is not None
+    tracked = dispatch(realistic)
+    assert tracked.tracks_position and tracked.period_velocity is None
+    mean = tmp_path / "mean.yaml"
+    mean.write_text("vehicle_response:\n  xy: {order: 1, gain: 1.0, tau: 0.3, delay: 0.1}\n"
+                    "estimator:\n  measurement: period_mean\n")
+    d = dispatch(load_mission(CHAIN, mean))
+    assert d.period_velocity is not None and not d.tracks_position
 
 
 def test_velocity_mode_measures_the_sample_by_default(tmp_path: Path) -> None:

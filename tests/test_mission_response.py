@@ -145,17 +145,17 @@ def test_estimator_measurement():
     assert not sample.period_mean(False) and not sample.period_mean(True)
 
 
-def test_the_realistic_response_file_measures_the_period_mean():
-    """The stub's realistic profile is flown with the period's mean velocity and the noise it has
-    (docs/flying.md, "The realistic chain's error")."""
+def test_the_realistic_response_file_tracks_the_position():
+    """The stub's realistic profile is flown with the period's raw samples, the position tracked, and
+    the noise it has (docs/flying.md, "The realistic hexagon's error")."""
     m = load_mission(ROOT / "missions" / "square_chain.yaml",
                      ROOT / "missions" / "responses" / "stub-realistic.yaml")
-    assert m.estimator.period_mean(False)
-    assert (m.estimator.measurement_std, m.estimator.d_std) == (0.03, 0.15)
+    assert m.estimator.tracks_position and not m.estimator.period_mean(False)
+    assert (m.estimator.measurement_std, m.estimator.velocity_std, m.estimator.d_std) == (0.03, 0.02, 0.15)
     yaw = m.estimator.for_yaw()
     assert (yaw.measurement_std, yaw.d_std) == (0.1, 0.1)
-    up = m.estimator.for_z()  # the vertical loop's own edge (docs/flying.md)
-    assert (up.measurement_std, up.d_std) == (0.03, 0.35)
+    up = m.estimator.for_z()  # at half of its own edge, as the horizontal columns (docs/flying.md)
+    assert (up.measurement_std, up.d_std) == (0.03, 0.15)
 
 
 def test_identify_yaml_round_trip():

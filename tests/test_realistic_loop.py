@@ -1,14 +1,13 @@
-"""The realistic profile's chain in process (benchmarks/realistic_loop.py: the stub's physics, noise
-and gusts, the commander's smoother, estimator and Net-MPC, 50 ms each way): measuring the period's
-mean velocity, with the profile's noise and a disturbance fast enough for its gusts, takes the
-chain's true error down from what the latest velocity sample gave (docs/flying.md, "The realistic
-chain's error")."""
+"""The realistic profile in process (benchmarks/realistic_loop.py: the stub's physics, noise and
+gusts, the commander's smoother, estimator and Net-MPC, 50 ms each way). The shipped response file's
+estimator measures the period's raw samples and tracks the position (docs/flying.md, "The realistic
+hexagon's error"): against the period's mean velocity of the smoothed position it holds the hexagon
+and the chain closer, and both beat the latest velocity sample."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 from benchutil import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -17,39 +16,31 @@ realistic_loop = load_benchmark("realistic_loop")
 RESPONSE = ROOT / "missions" / "responses" / "stub-realistic.yaml"
 CHAIN = ROOT / "missions" / "square_chain.yaml"
 HEXAGON = ROOT / "missions" / "hexagon.yaml"
+# the estimator before it tracked the position: the smoothed position's increment, the up column at
+# half of its own edge then
+PERIOD_MEAN = ["estimator.measurement=period_mean", "estimator.velocity_std=0.2",
+               "estimator.z_disturbance_std=0.35"]
 
 
-def test_the_period_mean_velocity_holds_the_noisy_chain_closer() -> None:
+def test_the_period_mean_velocity_holds_the_noisy_chain_closer_than_the_latest_sample() -> None:
     opt = realistic_loop.Options(seconds=30.0)
-    shipped = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE), opt)
-    # the estimator as it was: the latest sample, the defaults' noise and disturbance
+    mean = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE, PERIOD_MEAN), opt)
+    # the estimator as it was first: the latest sample, the defaults' noise and disturbance
     latest = realistic_loop.run(realistic_loop.load(CHAIN, RESPONSE, [
         "estimator.measurement=sample", "estimator.measurement_std=0.1",
-        "estimator.disturbance_std=0.1"]), opt)
-    print(f"true 3-D RMS: period mean {shipped['rms3']:.4f} m, latest sample {latest['rms3']:.4f} m")
-    assert shipped["rms3"] < 0.8 * latest["rms3"]
-    assert shipped["rms3"] < 0.02
+        "estimator.disturbance_std=0.1", "estimator.velocity_std=0.2"]), opt)
+    print(f"true 3-D RMS: period mean {mean['rms3']:.4f} m, latest sample {latest['rms3']:.4f} m")
+    assert mean["rms3"] < 0.8 * latest["rms3"]
+    assert mean["rms3"] < 0.02
 
 
-def test_the_up_columns_own_disturbance_holds_the_hexagon_lower() -> None:
-    """The realistic hexagon's hold: its vertical error is each horizontal axis's (the same noise and
-    gusts on every axis). The up column's faster disturbance (half of its own stability edge on the
-    chain, where the horizontal one is held to half of the chain's horizontal edge) takes it below
-    the horizontal axes' (docs/flying.md, "The realistic hexagon's vertical error")."""
+def test_the_tracked_position_holds_the_hexagon_closer_than_the_period_mean() -> None:
+    """The hold, seeds 0 and 1: 1.37 / 1.30 cm against 1.55 / 1.49 cm over 45 s (the docs' table)."""
     opt = realistic_loop.Options(seconds=25.0, t0=5.0, settle=5.0)
     shipped = realistic_loop.run(realistic_loop.load(HEXAGON, RESPONSE), opt)
-    # the up column with the horizontal columns' numbers
-    plain = realistic_loop.run(realistic_loop.load(HEXAGON, RESPONSE, ["estimator.z_disturbance_std=0.15"]),
-                               opt)
-
-    def vertical(r: dict) -> float:
-        return float(np.sqrt(np.mean(r["rms_axis"][:, 2] ** 2)))
-
-    def horizontal_axis(r: dict) -> float:
-        return float(np.sqrt(np.mean(r["rms_axis"][:, :2] ** 2)))
-
-    print(f"vertical RMS: own {vertical(shipped):.4f} m, shared {vertical(plain):.4f} m; "
-          f"3-D {shipped['rms3']:.4f} / {plain['rms3']:.4f} m")
-    assert vertical(shipped) < 0.93 * vertical(plain)
-    assert vertical(shipped) < horizontal_axis(shipped)
-    assert shipped["rms3"] < plain["rms3"] and shipped["max"] < 0.05
+    mean = realistic_loop.run(realistic_loop.load(HEXAGON, RESPONSE, PERIOD_MEAN), opt)
+    print(f"true 3-D RMS: tracked {shipped['rms3']:.4f} m (velocity error {shipped['v_err']:.4f} m/s), "
+          f"period mean {mean['rms3']:.4f} m ({mean['v_err']:.4f} m/s)")
+    assert shipped["rms3"] < 0.93 * mean["rms3"]
+    assert shipped["v_err"] < 0.8 * mean["v_err"]  # the estimator's velocity: the raw samples' mean
+    assert shipped["rms3"] < 0.015 and shipped["max"] < 0.05

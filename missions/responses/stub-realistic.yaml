@@ -9,18 +9,18 @@ vehicle_response:
   xy: {order: 1, gain: 1.0, tau: 0.35, delay: 0.05, acc_max: 4.0}
   z: {order: 1, gain: 1.0, tau: 0.35, delay: 0.05, acc_max: 4.0}
   yaw: {order: 1, gain: 1.0, tau: 0.15, delay: 0.05}
-# The estimator from the profile's noise (docs/flying.md, "The realistic chain's error"): the
-# period's mean velocity (every 30 Hz sample, not the latest alone), whose noise is the velocity
-# samples' 3 cm/s or less, and a disturbance fast enough for the gusts (0.15 m/s per sqrt(s): the
-# chain's in-process loop goes unstable between 0.3 and 0.4, so half of the edge and less). The
-# yaw rate keeps the defaults' 0.1 and 0.1: with these numbers its heading wandered 0.1-0.15 rad.
-# The up column's disturbance by the same rule on its own edge: the chain's vertical loop goes
-# unstable between 0.7 and 1.0 (no mean wind and no moving reference there), so 0.35
-# (docs/flying.md, "The realistic hexagon's vertical error").
+# The estimator from the profile's noise (docs/flying.md, "The realistic hexagon's error"): it
+# measures the period's raw samples, position and velocity, and tracks the position, so the
+# Net-MPC starts from the filter's estimate (the model written from the profile is exact here: the
+# filter trusts it, velocity_std 0.02). Each mean carries the samples' noise over their count (3 cm/s
+# for six velocity samples: 0.03 is conservative). The disturbance at half the chain's stability
+# edge, horizontal and vertical alike: with the position tracked the in-process chain degrades from
+# 0.3 m/s per sqrt(s) and goes unstable at 0.5 (vertically from 0.35). The yaw rate keeps the
+# defaults' 0.1 and 0.1: with these numbers its heading wandered 0.1-0.15 rad.
 estimator:
-  measurement: period_mean
+  measurement: position
   measurement_std: 0.03
+  velocity_std: 0.02
   disturbance_std: 0.15
-  z_disturbance_std: 0.35
   yaw_measurement_std: 0.1
   yaw_disturbance_std: 0.1
