@@ -220,15 +220,33 @@ class Action:
     async def set_mode(self, mode: str, confirm: float = 2.5) -> None:
         """PX4 mode by name ('OFFBOARD', 'POSCTL', 'AUTO.LOITER', 'AUTO.LAND', ...).
 
-        After the ACK, waits up to ``confirm`` s for a HEARTBEAT showing the mode (PX4 may ACK and
-        still fall back, e.g. OFFBOARD without setpoints); 0 skips the check.
+        After the ACK, waits for a HEARTBEAT showing the mode (PX4 may ACK and still fall back,
+        e.g. OFFBOARD without setpoints): refused once ``confirm`` s have passed and a HEARTBEAT
+        since the ACK shows another mode. Only the mode's heartbeats tell, and a lossy link loses
+        them (two in a row at 1 Hz and 5 % loss, now and then in a swarm's flight): without one
+        since the ACK it waits ``confirm`` + LOST_AFTER s before it gives up. 0 skips the check.
         """
         main, sub = encode_px4_mode(mode)
         base = 1 | (128 if self.state.armed else 0)  # CUSTOM_MODE_ENABLED (+ SAFETY_ARMED as MAVSDK)
         await self.commands.command_long(MAV_CMD_DO_SET_MODE, (base, main, sub))
         if confirm > 0:
             want = decode_px4_mode((main << 16) | (sub << 24))
-            await Telemetry(self.state).wait_for(lambda s: s.mode == want, confirm, f"mode {want} after ACK")
+            await self._confirm_mode(want, confirm)
+
+    async def _confirm_mode(self, want: str, confirm: float) -> None:
+        st = self.state
+        acked = st.clock()
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        while st.mode != want:
+            waited = loop.time() - start
+            heard = st.clock() - st.age("heartbeat") > acked  # a HEARTBEAT since the ACK
+            if (heard and waited >= confirm) or waited >= confirm + LOST_AFTER:
+                why = "" if heard else f"; no HEARTBEAT since the ACK for {waited:.1f} s"
+                raise VehicleTimeout(
+                    f"vehicle {st.sysid}: mode {want} after ACK not reached within {waited:.1f} s "
+                    f"(mode {st.mode}, armed {st.armed}, landed {st.landed}{why})")
+            await asyncio.sleep(0.02)
 
     async def request_message(self, msg_id: int, timeout: float | None = None) -> None:
         await self.commands.command_long(MAV_CMD_REQUEST_MESSAGE, (msg_id,), timeout=timeout)

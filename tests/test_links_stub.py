@@ -149,6 +149,50 @@ async def test_offboard_rejected_at_first_is_retried_at_once():
             await swarm.close()
 
 
+async def test_offboard_confirmed_by_the_first_heartbeat_after_the_ack_however_late():
+    """A lossy link can lose the HEARTBEATs after the mode's ACK (1 Hz, 5 % loss: two in a row in
+    a flight of six vehicles now and then). The mode is confirmed by the first HEARTBEAT after the
+    ACK, not refused because none came within 2.5 s: here they come every 4 s, the ACK about 1 s
+    after one, so the next shows OFFBOARD about 3 s after the ACK."""
+    cfg = stub_config(1, speed=1.0, streams={**STREAMS, 0: 0.25})
+    async with Stub(cfg) as stub:
+        swarm = await links.connect_swarm(urls(cfg), timeout=10)
+        try:
+            v = swarm.vehicles[0]
+            while v.state.age("heartbeat") > 0.02:  # just after one
+                await asyncio.sleep(0.005)
+            t0 = time.monotonic()
+            await v.offboard.start(prestream=1.0)
+            took = time.monotonic() - t0
+            assert stub.vehicles[0].mode == "OFFBOARD" and v.state.mode == "OFFBOARD"
+            assert 3.5 < took < 4.6, took  # the prestream, then the 4 s HEARTBEAT after the ACK
+        finally:
+            await swarm.close()
+
+
+@pytest.mark.parametrize(("heartbeat_hz", "refused_after", "why"), [
+    (1.0, (2.5, 3.3), "shows another mode"),
+    (0.1, (5.5, 5.8), "no HEARTBEAT since the ACK"),
+])
+async def test_a_mode_acked_and_not_flown_is_refused(heartbeat_hz, refused_after, why):
+    """PX4 takes ALTCTL and flies POSCTL without sticks (the stub as well): once a HEARTBEAT after
+    the ACK shows another mode, ``confirm`` s after the ACK refuse it; with none since the ACK
+    (every 10 s here), ``confirm`` + LOST_AFTER s do."""
+    cfg = stub_config(1, speed=1.0, streams={**STREAMS, 0: heartbeat_hz})
+    async with Stub(cfg):
+        swarm = await links.connect_swarm(urls(cfg), timeout=12)
+        try:
+            v = swarm.vehicles[0]
+            t0 = time.monotonic()
+            with pytest.raises(links.VehicleTimeout, match="mode ALTCTL after ACK not reached") as err:
+                await v.action.set_mode("ALTCTL")
+            took = time.monotonic() - t0
+            assert refused_after[0] <= took <= refused_after[1], took
+            assert ("no HEARTBEAT" in str(err.value)) == (why == "no HEARTBEAT since the ACK"), err.value
+        finally:
+            await swarm.close()
+
+
 async def _stream_counts(cfg: StubConfig, settle: float) -> tuple[dict[str, int], Any, Any]:
     """Messages of vehicle 1 over 1 s (4 s of sim time), ``settle`` s after connecting; the
     vehicle's telemetry and the stub's truth at the end."""
