@@ -205,8 +205,9 @@ class VehicleState:
         self.v_ned: np.ndarray | None = None
         self.local_time_ms = 0
         self.smoother = PositionSmoother()
-        # the last stamped (time_ms, p_ned, v_ned) as received, unsmoothed (period_samples)
-        self.raw_samples: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=RAW_SAMPLES)
+        # the last stamped poses as received, unsmoothed (period_samples): (time_ms, north, east,
+        # down, v_north, v_east, v_down) as plain floats
+        self.raw_samples: deque[tuple[float, ...]] = deque(maxlen=RAW_SAMPLES)
         # (3,) m^2: the estimator's own variance of its NED position (None: not reported), from
         # ODOMETRY's pose_covariance or, without it, ESTIMATOR_STATUS's accuracies
         self.position_var: np.ndarray | None = None
@@ -395,7 +396,7 @@ class VehicleState:
         self.p_ned = self.smoother.update(p, v, time_ms * 1e-3) if time_ms > 0 else p
         self.v_ned = v
         if time_ms > 0 and (not self.raw_samples or time_ms > self.raw_samples[-1][0]):
-            self.raw_samples.append((time_ms, p, v))
+            self.raw_samples.append((time_ms, *p.tolist(), *v.tolist()))
         self.local_time_ms = time_ms
         self._touch_sampled("local_position", time_ms)
         if self.on_local_position is not None:
@@ -652,7 +653,8 @@ def period_samples(states: Sequence[VehicleState], since: Sequence[int]) -> Peri
     m = len(states)
     pos, vel, noise = np.full((m, 3), np.nan), np.full((m, 3), np.nan), np.zeros((m, 3))
     age, count, newest = np.full(m, math.inf), np.zeros(m, int), np.asarray(since, float).copy()
-    rows, p_ned, v_ned, anchors = [], [], [], []
+    rows: list[tuple[float, ...]] = []  # every vehicle's new samples, one after the other
+    starts, taken, anchors, now_age = [], [], [], []
     for i, (s, after) in enumerate(zip(states, since)):
         raw = s.raw_samples
         if s.anchor is None or not raw:
@@ -661,18 +663,19 @@ def period_samples(states: Sequence[VehicleState], since: Sequence[int]) -> Peri
         new = [r for r in raw if r[0] > after] if last >= after else list(raw)
         if not new:
             continue
-        stamps = np.array([r[0] for r in new], float)
-        p_ned.append(np.mean([r[1] for r in new], axis=0))
-        v_ned.append(np.mean([r[2] for r in new], axis=0))
-        age[i] = s.age("local_position") + (last - stamps.mean()) * 1e-3
+        starts.append(len(rows))
+        rows.extend(new)
         count[i], newest[i] = len(new), last
         noise[i] = s.smoother.noise[[1, 0, 2]] ** 2  # (NED -> ENU: the anchors' rotations swap axes)
-        rows.append(i)
+        taken.append(i)
         anchors.append(s.anchor)
-    if rows:
+        now_age.append(s.age("local_position"))
+    if taken:  # one batch for the whole swarm: the means, then the anchors' maps
+        mean = np.add.reduceat(np.array(rows), starts, axis=0) / count[taken][:, None]
+        age[taken] = np.array(now_age) + (newest[taken] - mean[:, 0]) * 1e-3
         offset, rot, _ = _stacked_anchors(tuple(anchors))
-        pos[rows] = local_to_world(offset, rot, np.array(p_ned))
-        vel[rows] = local_to_world(0.0, rot, np.array(v_ned))
+        pos[taken] = local_to_world(offset, rot, mean[:, 1:4])
+        vel[taken] = local_to_world(0.0, rot, mean[:, 4:7])
     return PeriodSamples(pos, vel, age, count, noise, newest)
 
 
