@@ -212,3 +212,76 @@ def test_the_dispatch_hands_the_estimate_to_the_net_mpc_and_a_stale_pose_is_stil
     assert dq.yaw(now[2]) == pytest.approx(0.3)
     assert states[1] == "dropped"  # vehicle 2: 5 s old, dropped as before
     np.testing.assert_array_equal(out.pose[0], snaps.pose[0])  # vehicle 3: no estimate, its pose
+
+
+def test_the_dispatch_tracks_the_links_raw_samples_with_a_better_velocity_than_the_period_mean(
+        monkeypatch, tmp_path):
+    """The realistic hexagon hovering under the stub's physics (2 cm and 3 cm/s of white noise at
+    30 Hz, gusts), its telemetry through the links' VehicleState (smoothed, raw samples kept) and a
+    tick every 0.2 s through Dispatch.estimate and Dispatch.tracked, as a flight's ticks go. The
+    same telemetry through a second dispatch measuring the period mean. Open loop (no command) the
+    tracked pose is 0.65 cm per axis from the truth against the smoothed pose's 0.58 cm, and the
+    estimator's velocity 1.46 against 1.80 cm/s (in the closed loop 0.59 / 0.60 cm and 1.45 / 2.33
+    cm/s: docs/flying.md)."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from commander import dispatch as dispatch_module
+    from commander.dispatch import Dispatch
+    from commander.mission import load_mission
+    from links.state import world_states
+    from sim_stub.config import PROFILES
+
+    root = Path(__file__).resolve().parents[1]
+    realistic = root / "missions" / "responses" / "stub-realistic.yaml"
+    mean_file = tmp_path / "mean.yaml"
+    mean_file.write_text(realistic.read_text().replace("measurement: position", "measurement: period_mean")
+                         .replace("velocity_std: 0.02", "velocity_std: 0.2"))
+    now = [1000.0]
+    monkeypatch.setattr(dispatch_module.time, "monotonic", lambda: now[0])
+    world = frames.SwarmFrame(frames.GeoPoint(*HOME))
+    tracked_m = load_mission(root / "missions" / "hexagon.yaml", realistic)
+    n = tracked_m.n
+    x_ref, _ = tracked_m.reference(10.0, 1, tracked_m.ts)
+    start = dq.translation(x_ref[:, 0])
+    ph = Physics(start, np.zeros(n), PROFILES["realistic"], seed=3)
+    ph.frozen[:] = False
+    ph.ground[:] = -100.0
+    states = []
+    for i, sysid in enumerate(tracked_m.ids):
+        st = VehicleState(sysid, clock=lambda: now[0])
+        st.anchor = world.anchor(world.geodetic(start[i] - [0.0, 0.0, start[i, 2]]))
+        states.append(st)
+    vehicles = {s: SimpleNamespace(telemetry=SimpleNamespace(state=st))
+                for s, st in zip(tracked_m.ids, states)}
+    dispatches = [Dispatch(m, vehicles, {}, None, SwarmEstimator.for_mission(m), 0.5, lambda: None)  # type: ignore[arg-type]
+                  for m in (tracked_m, load_mission(root / "missions" / "hexagon.yaml", mean_file))]
+    assert dispatches[0].tracks_position and dispatches[1].period_velocity is not None
+    pose_err: list[list[np.ndarray]] = [[], []]
+    vel_err: list[list[np.ndarray]] = [[], []]
+    next_sample = 0.0
+    for k in range(100):  # 20 s
+        for _ in range(20):
+            ph.step(0.01)
+            now[0] += 0.01
+            if now[0] >= next_sample - 1e-9:
+                next_sample = now[0] + 1.0 / 30.0
+                for i, st in enumerate(states):
+                    st.update_local_position(st.anchor.position_to_local(ph.pos[i] + ph.noise_p[i]),
+                                             st.anchor.velocity_to_local(ph.v[i] + ph.noise_v[i]),
+                                             int(round(now[0] * 1000)))
+                    st.update_attitude([1.0, 0.0, 0.0, 0.0])
+        snaps = Snapshots(tuple(tracked_m.ids), *world_states(states))
+        for j, d in enumerate(dispatches):
+            d.estimate(snaps)
+            flown = d.tracked(snaps) if d.tracks_position else snaps
+            poses, _ = estimate_now(flown, StalePolicy())
+            if k >= 25:
+                pose_err[j].append(dq.translation(poses) - ph.pos)
+                vel_err[j].append(d.estimator.velocity[:, :3] - ph.v)
+    pose_rms = [float(np.sqrt(np.mean(np.square(e)))) for e in pose_err]
+    vel_rms = [float(np.sqrt(np.mean(np.square(e)))) for e in vel_err]
+    print(f"pose RMS per axis tracked {pose_rms[0]:.4f} / smoothed {pose_rms[1]:.4f} m; "
+          f"velocity {vel_rms[0]:.4f} / {vel_rms[1]:.4f} m/s")
+    assert pose_rms[0] < 1.25 * pose_rms[1] and pose_rms[0] < 0.01
+    assert vel_rms[0] < 0.9 * vel_rms[1]
