@@ -36,6 +36,7 @@ from commander.control import (  # noqa: E402
     StalePolicy,
     estimate_now,
 )
+from commander.dispatch import POSITION_NOISE_MIN  # noqa: E402
 from commander.estimation import SwarmEstimator  # noqa: E402
 from commander.mission import Mission, parse_mission  # noqa: E402
 from commander.netmpc.response import estimator_state  # noqa: E402
@@ -46,7 +47,6 @@ from sim_stub.config import PROFILES  # noqa: E402
 from sim_stub.physics import Physics  # noqa: E402
 
 DT = 0.01  # s, the stub's physics step
-POSITION_VAR_MIN = 0.002**2  # m^2
 TELEMETRY_HZ = 30.0
 
 
@@ -127,7 +127,7 @@ def run(mission: Mission, opt: Options) -> dict:
                 noise = np.array([sm.noise for sm in smoothers]) ** 2 / len(fresh)
                 y_age = np.full(n, sim_t - t_mean)
                 est.update(u_prev, np.column_stack([y, np.zeros(n)]), y_age, ts, p_mean, y_age,
-                           np.maximum(noise, POSITION_VAR_MIN / len(fresh)))
+                           np.maximum(noise, POSITION_NOISE_MIN**2 / len(fresh)))
             else:
                 est.update(u_prev, np.full((n, 4), np.nan), np.zeros(n), ts)
             p_est = est.position

@@ -297,7 +297,7 @@ class AxisEstimator:
         self.n = n
         self._cov_c = np.zeros(self.poles + 2)
         self._cov_c[: self.poles] = 1.0  # the velocity over (poles, d, p)
-        self._cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._cache: dict[float, tuple[np.ndarray, ...]] = {}
         _poles(model, self.kind)  # fail early on a kind the model cannot carry
         self.x = np.zeros((n, self.nx))
         self.d = np.zeros(n)
@@ -331,7 +331,7 @@ class AxisEstimator:
 
     def matrices(self, dt: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(A, B, E, C) of this filter's model at dt (default ts), the line length kept."""
-        a, b, e, c, _ = self._matrices(self.ts if dt is None else dt)
+        a, b, e, c = self._matrices(self.ts if dt is None else dt)[:4]
         return a, b, e, c
 
     # ---------------------------------------------------------------------- steps
@@ -369,7 +369,8 @@ class AxisEstimator:
         p0[:, self.poles, self.poles] = (sp.disturbance_max / 3.0) ** 2
         self.cov[idx] = p0
 
-    def _matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _matrices(self, dt: float) -> tuple[np.ndarray, ...]:
+        """(A, B, E, C, the covariance's dynamics F, and the position increment's Ix, Iu, Id) at dt."""
         key = round(float(dt), 6)
         hit = self._cache.get(key)
         if hit is None:
@@ -379,13 +380,13 @@ class AxisEstimator:
             f[:p, :p] = a[:p, :p]
             f[:p, p] = e[:p, 0]
             f[p, p] = 1.0
-            ix, _, idd = _increment_rows(self.model, self.kind, key, self.line, np.array([key]))
+            ix, iu, idd = self._increments(key, np.array([key]))
             f[p + 1, :p] = ix[0, :p]
             f[p + 1, p] = idd[0]
             f[p + 1, p + 1] = 1.0
             if len(self._cache) > 64:
                 self._cache.clear()
-            hit = self._cache[key] = (a, b, e, c, f)
+            hit = self._cache[key] = (a, b, e, c, f, ix[0], iu[0], idd[0])
         return hit
 
     def _limited(self, v: np.ndarray, dt: Any) -> np.ndarray:
@@ -410,7 +411,7 @@ class AxisEstimator:
         u = np.broadcast_to(np.asarray(u, float), (self.n,))
         y = np.broadcast_to(np.asarray(y, float), (self.n,))
         age = np.broadcast_to(np.asarray(age, float), (self.n,))
-        a, b, e, _, f = self._matrices(dt)
+        a, b, e, _, f, ix, iu, idd = self._matrices(dt)
         # --- correction: y was taken s = dt - age after the previous tick
         used = np.isfinite(y) & np.isfinite(age) & (age <= sp.max_age)
         s = np.clip(dt - np.where(used, age, 0.0), 0.0, dt)
@@ -429,8 +430,7 @@ class AxisEstimator:
         if position is not None:
             self._correct_position(u, dt, position, position_age, position_var)
         # --- prediction to now
-        ix, iu, idd = self._increments(dt, np.array([dt]))
-        self.p = self.p + self.x @ ix[0] + u * iu[0] + self.d * idd[0]
+        self.p = self.p + self.x @ ix + u * iu + self.d * idd
         x = self.x @ a.T + u[:, None] * b[:, 0] + self.d[:, None] * e[:, 0]
         x[:, 0] = self._limited(x[:, 0] + x[:, 1:p].sum(axis=1), dt) - x[:, 1:p].sum(axis=1)
         self.x = x
@@ -556,9 +556,9 @@ class SwarmEstimator:
     def update(self, u: Any, y: Any, age: Any, dt: float, position: Any = None, position_age: Any = None,
                position_var: Any = None) -> np.ndarray:
         """u, y (n, 4) command held over the last dt and measured twist; age a scalar, (n,) or (n, 4) s.
-        With ``spec.tracks_position``, ``position`` (n, 3) world ENU m (NaN rows: none), its age (n,) s
-        and noise variance (n, 3) m^2 correct the translation columns. Returns (n, 4) the mask of
-        velocity measurements used."""
+        If given, ``position`` (n, 3) world ENU m (NaN rows: none), its age (n,) s and noise variance
+        (n, 3) m^2 correct the translation columns (``spec.tracks_position`` says whether to give it).
+        Returns (n, 4) the mask of velocity measurements used."""
         u = np.asarray(u, float)
         y = np.asarray(y, float)
         age = np.asarray(age, float)

@@ -518,10 +518,10 @@ def test_separation_filter_brakes_within_the_acceleration_limit() -> None:
 
 
 # ------------------------------------------------------------------ a wind step
-def _wind_step(mode: str) -> tuple[float, float | None, float]:
+def _wind_step(mode: str) -> tuple[float, float, float]:
     """The hexagon held on the realistic profile's physics (noise on, no gusts), measured as the
     commander measures (position and velocity noise), a 3 m/s wind switched on after 15 s:
-    (largest horizontal error after it, s until it is last above 5 cm, mean of the last 5 s).
+    (largest horizontal error after it, s until it is last above 5 cm (0: never), mean of the last 5 s).
     ``mode``: "estimator" (response + disturbance), "response" alone, or "kinematic"."""
     from commander.mission import load_mission
 
@@ -550,15 +550,15 @@ def _wind_step(mode: str) -> tuple[float, float | None, float]:
         errs.append(float(np.linalg.norm((ph.pos - slots)[:, :2], axis=1).max()))
     after = np.array(errs[step:])
     above = np.flatnonzero(after >= 0.05)
-    return float(after.max()), None if not above.size else (above[-1] + 1) * cfg.ts, float(after[-25:].mean())
+    return float(after.max()), 0.0 if not above.size else (above[-1] + 1) * cfg.ts, float(after[-25:].mean())
 
 
 def test_a_wind_step_is_absorbed_by_the_disturbance_estimate() -> None:
-    """With the estimator the swarm is back within 5 cm a few seconds after a 3 m/s wind step
-    (measured: 6.4 cm at most, the last tick above 5 cm 2.4 s after the step) and holds ~2 cm;
-    without it the wind's offset stays (response alone 14 cm, kinematic 10 cm)."""
+    """With the estimator (the realistic file's numbers, the velocity sampled) the swarm is within
+    5 cm a few seconds after a 3 m/s wind step at the latest (measured: 4.0 cm at most, never above
+    5 cm) and holds ~2 cm; without it the wind's offset stays (response alone 14 cm, kinematic 10 cm)."""
     peak, back, steady = _wind_step("estimator")
-    assert peak < 0.1 and back is not None and back < 5.0 and steady < 0.03, (peak, back, steady)
+    assert peak < 0.1 and back < 5.0 and steady < 0.03, (peak, back, steady)
     for mode in ("response", "kinematic"):
         other = _wind_step(mode)
         assert other[2] > 0.06 and other[2] > 2.5 * steady, (mode, other)
