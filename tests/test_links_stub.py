@@ -171,8 +171,8 @@ async def test_offboard_confirmed_by_the_first_heartbeat_after_the_ack_however_l
 
 
 @pytest.mark.parametrize(("heartbeat_hz", "refused_after", "why"), [
-    (1.0, (2.5, 3.3), "shows another mode"),
-    (0.1, (5.5, 5.8), "no HEARTBEAT since the ACK"),
+    pytest.param(1.0, (2.5, 3.3), "shows another mode", id="heard"),
+    pytest.param(0.1, (5.5, 5.8), "no HEARTBEAT since the ACK", id="silent"),
 ])
 async def test_a_mode_acked_and_not_flown_is_refused(heartbeat_hz, refused_after, why):
     """PX4 takes ALTCTL and flies POSCTL without sticks (the stub as well): once a HEARTBEAT after
