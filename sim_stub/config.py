@@ -78,6 +78,12 @@ PX4_STREAMS: dict[int, float] = {
 PX4_XY = AxisModel(gain=1.047, tau=0.503, slow_share=0.240, tau_slow=19.97, delay=0.114)
 PX4_Z = AxisModel(gain=1.021, tau=0.166, slow_share=0.171, tau_slow=5.78, delay=0.081)
 PX4_YAW = AxisModel(gain=0.964, tau=0.336, delay=0.121)
+# PX4's ODOMETRY / LOCAL_POSITION_NED velocity, per NED axis, fitted on the same step responses
+# (printed by the same command): its estimate lags the motion, more in y than in x. The px4
+# profile reports the truth plus the difference of these and the flown answer (physics.Physics).
+PX4_ODOM_X = AxisModel(gain=1.028, tau=0.362, slow_share=0.359, tau_slow=6.39, delay=0.156)
+PX4_ODOM_Y = AxisModel(gain=0.945, tau=0.209, slow_share=0.447, tau_slow=3.17, delay=0.202)
+PX4_ODOM_Z = AxisModel(gain=0.981, tau=0.182, delay=0.065)
 # PX4 limits the tilt its velocity loop may ask for (MPC_TILTMAX_AIR, 45 deg by default): at most
 # g tan(45 deg) of horizontal acceleration. The step responses never reach it; a scramble does.
 PX4_TILT_ACC = 9.81 * math.tan(math.radians(45.0))
@@ -126,6 +132,10 @@ class Profile:
     tilt: bool = False  # attitude telemetry tilts with acceleration
     # fitted response (xy, z, yaw rate) in place of tau / a_max / yaw_tau
     response: tuple[AxisModel, AxisModel, AxisModel] | None = None
+    # with a response: how the *reported* velocity answers the command, per NED axis (x, y, z).
+    # The telemetry reports the true velocity plus (this answer - the response's) to the same
+    # command, an estimate lagging the motion; None: the true velocity (+ noise)
+    reported_response: tuple[AxisModel, AxisModel, AxisModel] | None = None
     # NAV_TAKEOFF stops at this fraction of the requested height, drawn per vehicle from the seed
     takeoff_spread: tuple[float, float] | None = None
     # m, amplitude range (drawn per vehicle) of the vertical estimate's wander on the ground
@@ -164,6 +174,9 @@ PROFILES: dict[str, Profile] = {
         reported_variances=PX4_REPORTED_VARIANCES,
         tilt=True,
         response=(dataclasses.replace(PX4_XY, acc_max=PX4_TILT_ACC), PX4_Z, PX4_YAW),
+        # its ODOMETRY velocity answers as PX4's did, its motion (and position) as above
+        reported_response=(dataclasses.replace(PX4_ODOM_X, acc_max=PX4_TILT_ACC),
+                           dataclasses.replace(PX4_ODOM_Y, acc_max=PX4_TILT_ACC), PX4_ODOM_Z),
         takeoff_spread=(1.8 / 2.5, 3.0 / 2.5),  # takeoff-abort: 1.8-3.0 m for 2.5 m
         z_drift=(0.4, 0.6),  # takeoff-abort: "GPS Vertical Pos Drift too high"
         streams=tuple(PX4_STREAMS.items()),

@@ -3,10 +3,12 @@
     python -m sim_stub.fit_response [--data DIR]  (default: tests/data/px4-sih-v1.16)
 
 prints the fitted velocity response per axis group (the numbers in config.PX4_XY / PX4_Z /
-PX4_YAW), the fit quality (RMS, 63 % times against PX4's) of the ``px4`` and ``realistic``
-profiles replayed through the stub's physics, and the per-message rates of one vehicle of the
-hexagon flight's .tlog (the numbers in config.PX4_STREAMS) and what its ODOMETRY shows of
-sample noise and reported covariance (config.PX4_REPORTED_VARIANCES; the px4 profile's noise).
+PX4_YAW), the fitted ODOMETRY velocity per axis (config.PX4_ODOM_X / _Y / _Z), the fit quality
+(RMS, 63 % times against PX4's: the true velocity against the position-derived one, the reported
+against ODOMETRY's) of the ``px4`` and ``realistic`` profiles replayed through the stub's
+physics, and the per-message rates of one vehicle of the hexagon flight's .tlog (the numbers in
+config.PX4_STREAMS) and what its ODOMETRY shows of sample noise and reported covariance
+(config.PX4_REPORTED_VARIANCES; the px4 profile's noise).
 """
 
 from __future__ import annotations
@@ -58,10 +60,43 @@ def fit_px4(rec: ident.StepRecording) -> ResponseFit:
     )
 
 
-def replay(profile: Profile, rec: ident.StepRecording, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+@dataclass
+class OdometryFit:
+    """PX4's ODOMETRY velocity per NED axis (config.PX4_ODOM_X / _Y / _Z)."""
+
+    x: ident.Fit
+    y: ident.Fit
+    z: ident.Fit
+
+
+def fit_px4_odometry(rec: ident.StepRecording) -> OdometryFit:
+    """Two poles and a dead time per axis, x, y and z apart, on PX4's own ODOMETRY velocity of the
+    airborne samples: what a commander receives, and x and y answer differently there (vy -2
+    reaches 63 % in 1.32 s, vx +3 in 0.99 s). An axis whose slow pole the fit leaves at no share
+    (its bound) is refitted with one pole: the same answer without a pole that is not there."""
+    mask = ident.airborne_mask(rec)
+    fits = []
+    for col in range(3):
+        u, y = rec.sp[:, col:col + 1], rec.vel_odo[:, col:col + 1]
+        f = ident.fit_axis(rec.t_sp, u, rec.t, y, mask, ident.FREE[2])
+        if "slow_share" in ident.at_bounds(f.model, ("slow_share",)):
+            f = ident.fit_axis(rec.t_sp, u, rec.t, y, mask, ident.FREE[1])
+        fits.append(f)
+    return OdometryFit(*fits)
+
+
+@dataclass
+class Replay:
+    """One vehicle of the stub's Physics answering the recorded programme, NED, on a grid."""
+
+    grid: np.ndarray  # (len,) s, PX4's clock
+    true: np.ndarray  # (len, 4) the velocity its physics integrates (x y z) and its yaw rate
+    reported: np.ndarray  # (len, 3) the velocity its telemetry reports (Physics.reported_velocity)
+
+
+def replay(profile: Profile, rec: ident.StepRecording, dt: float = 0.01) -> Replay:
     """The setpoint programme (on PX4's clock) fed to one vehicle of the stub's Physics, airborne
-    from the start so that ground contact does not enter: (grid, velocity NED + yaw rate (len, 4)).
-    The vehicle's own velocity and yaw rate, as its physics integrates them."""
+    from the start so that ground contact does not enter."""
     from sim_stub.physics import Physics
 
     ph = Physics(np.array([[0.0, 0.0, 100.0]]), np.array([0.0]), profile, seed=0)
@@ -69,36 +104,45 @@ def replay(profile: Profile, rec: ident.StepRecording, dt: float = 0.01) -> tupl
     ph.frozen[:] = False
     grid = np.arange(rec.t_sp[0], rec.t_sp[-1], dt)
     idx = np.clip(np.searchsorted(rec.t_sp, grid, side="right") - 1, 0, None)
-    out = np.empty((len(grid), 4))
+    true = np.empty((len(grid), 4))
+    reported = np.empty((len(grid), 3))
     for k, i in enumerate(idx):
         vx, vy, vz, yr = rec.sp[i]
         ph.v_cmd[0] = (vy, vx, -vz)  # NED -> ENU
         ph.wz_cmd[0] = -yr
         ph.step(dt)
-        out[k] = (ph.v[0, 1], ph.v[0, 0], -ph.v[0, 2], -ph.wz[0])
-    return grid, out
+        true[k] = (ph.v[0, 1], ph.v[0, 0], -ph.v[0, 2], -ph.wz[0])
+        e, n, u = ph.reported_velocity()[0]
+        reported[k] = (n, e, -u)
+    return Replay(grid, true, reported)
 
 
 @dataclass
 class Quality:
-    rms_pos: list[float]  # x, y, z vs the position-derived velocity; yaw vs the attitude-derived
-    rms_odo: list[float]  # x, y, z vs PX4's ODOMETRY velocity
-    t63: dict[str, float]  # the replay's 63 % times
+    rms_pos: list[float]  # true x, y, z vs the position-derived velocity; yaw vs the attitude-derived
+    rms_odo: list[float]  # reported x, y, z vs PX4's ODOMETRY velocity
+    t63: dict[str, float]  # the replay's 63 % times, true velocity
+    t63_odo: dict[str, float]  # the replay's 63 % times, reported velocity
     t63_px4: dict[str, float]  # PX4's, on the position-derived velocity
     t63_px4_odo: dict[str, float]  # PX4's, on its ODOMETRY velocity
 
 
 def quality(profile: Profile, rec: ident.StepRecording) -> Quality:
-    grid, v = replay(profile, rec)
-    vt = np.stack([np.interp(rec.t, grid, v[:, j]) for j in range(4)], axis=1)
+    """The replay against the recording: the true velocity against PX4's position-derived one (the
+    motion the position shows), the reported velocity against PX4's ODOMETRY velocity (what a
+    commander receives)."""
+    r = replay(profile, rec)
+    vt = np.stack([np.interp(rec.t, r.grid, r.true[:, j]) for j in range(4)], axis=1)
+    vr = np.stack([np.interp(rec.t, r.grid, r.reported[:, j]) for j in range(3)], axis=1)
     vel = ident.position_velocity(rec.t, rec.pos)
     wz = ident.position_velocity(rec.t, rec.yaw)
     m = ident.airborne_mask(rec)
     ref = np.concatenate([vel, wz[:, None]], axis=1)
     return Quality(
         rms_pos=ident.rms_by_axis((vt - ref)[m]),
-        rms_odo=ident.rms_by_axis((vt[:, :3] - rec.vel_odo)[m]),
-        t63=ident.step_times(rec, grid, v),
+        rms_odo=ident.rms_by_axis((vr - rec.vel_odo)[m]),
+        t63=ident.step_times(rec, r.grid, r.true),
+        t63_odo=ident.step_times(rec, r.grid, r.reported),
         t63_px4=ident.step_times(rec, rec.t, vel),
         t63_px4_odo=ident.step_times(rec, rec.t, rec.vel_odo),
     )
@@ -246,15 +290,21 @@ def main(argv: list[str] | None = None) -> int:
     print(_model_line("PX4_XY", fit.xy))
     print(_model_line("PX4_Z", fit.z))
     print(_model_line("PX4_YAW", fit.yaw))
+    odo = fit_px4_odometry(rec)
+    print("# fitted on PX4's ODOMETRY velocity, per NED axis (what the px4 profile reports)")
+    print(_model_line("PX4_ODOM_X", odo.x))
+    print(_model_line("PX4_ODOM_Y", odo.y))
+    print(_model_line("PX4_ODOM_Z", odo.z))
     for name in ("px4", "realistic"):
         q = quality(PROFILES[name], rec)
-        print(f"\nprofile {name}: RMS vs position-derived x/y/z/yaw "
+        print(f"\nprofile {name}: RMS true velocity vs position-derived x/y/z/yaw "
               + " ".join(f"{r:.3f}" for r in q.rms_pos)
-              + " | vs ODOMETRY velocity x/y/z " + " ".join(f"{r:.3f}" for r in q.rms_odo))
-        print("  63 % time   stub   PX4(pos)  ratio   PX4(odometry)")
+              + " | reported velocity vs ODOMETRY x/y/z " + " ".join(f"{r:.3f}" for r in q.rms_odo))
+        print("  63 % time   true  PX4(pos)  ratio | reported  PX4(odometry)  ratio")
         for step, t in q.t63.items():
-            p, po = q.t63_px4[step], q.t63_px4_odo[step]
-            print(f"  {step:8s} {t:6.2f}  {p:6.2f}  {t / p if p else math.nan:6.2f}  {po:6.2f}")
+            p, to, po = q.t63_px4[step], q.t63_odo[step], q.t63_px4_odo[step]
+            print(f"  {step:8s} {t:6.2f}  {p:6.2f}  {t / p if p else math.nan:6.2f} |"
+                  f" {to:6.2f}    {po:6.2f}         {to / po if po else math.nan:6.2f}")
     if not args.no_rates:
         r = tlog_rates(args.data / TLOG)
         from pymavlink.dialects.v20 import common as mavlink

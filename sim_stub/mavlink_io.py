@@ -436,8 +436,7 @@ class MavlinkIO:
         spawn = st.spawn
         rel = pos - spawn
         local = np.stack([rel[:, 1], rel[:, 0], -rel[:, 2]], axis=1) + _ned(drift)
-        vel = ph.v + ph.noise_v
-        vel_ned = _ned(vel)
+        vel_ned = _ned(ph.reported_velocity())  # the estimator's (ODOMETRY, LOCAL_POSITION_NED, ...)
         q_enu = ph.attitude()
         q_ned = dq.qmul(dq.qmul(_Q_T, q_enu), _Q_F)
         w, x, y, z = q_ned.T
@@ -449,6 +448,7 @@ class MavlinkIO:
             "t": np.array(t),
             "local": local,
             "vel_ned": vel_ned,
+            "gps_vel_ned": _ned(ph.v + ph.noise_v),  # the receiver's: the motion, not the estimate
             "q": q_ned,
             "roll": roll,
             "pitch": pitch,
@@ -640,7 +640,7 @@ def _i16(x: float) -> int:
 
 
 def _gps_raw(io: MavlinkIO, v: Vehicle, i: int, s: dict) -> Any:
-    g, vv = s["geo"][i], s["vel_ned"][i]
+    g, vv = s["geo"][i], s["gps_vel_ned"][i]
     now = io.stub.sim_time()
     ok = now >= io.stub.config.boot_time
     rtk = now - io.rtcm_last.get(i, -math.inf) < RTK_AGE  # (corrections arriving: an RTK fix)

@@ -82,8 +82,16 @@ class Physics:
         self.noise_a = np.zeros((n, 3))
         self._pos = dq.translation(self.x)
         self._yaw = dq.yaw(self.x)
+        # what the telemetry's velocity adds to the true one (world ENU): the reported response's
+        # answer minus the flown one's, to the same command (reported_velocity)
+        self.v_report = np.zeros((n, 3))
+        self.reported: Response | None = None
         if profile.response is not None:
-            self.response = Response(n, profile.response)
+            xy, z, yaw = profile.response
+            self.response = Response(n, (xy, xy, z, yaw))
+            if profile.reported_response is not None:
+                x_ned, y_ned, z_ned = profile.reported_response
+                self.reported = Response(n, (y_ned, x_ned, z_ned, yaw))  # NED x is north
         self.att_yaw = np.full(n, np.nan)
         self.tilt_max = np.full(n, np.radians(45.0))
         self.thr_min = np.full(n, 0.12)
@@ -127,6 +135,8 @@ class Physics:
         wz_cmd = np.nan_to_num(self.wz_cmd)
         if p.response is not None:
             v_resp, wz_resp = self.response.step(v_cmd, wz_cmd, dt, move)
+            if self.reported is not None:
+                self.reported.step(v_cmd, wz_cmd, dt, move)
             dv = v_resp - self.v
         elif p.tau > 0.0:
             dv = (v_cmd - self.v) * min(1.0, dt / p.tau)
@@ -214,9 +224,13 @@ class Physics:
             v_new[below, 2] = np.maximum(v_new[below, 2], 0.0)
             if p.response is not None:
                 self.response.ground(below)
+                if self.reported is not None:
+                    self.reported.ground(below)
             if p.thrust:
                 self.dyn.ground(below)
             x[below] = dq.from_pose(pos[below], x[below, :4])
+        if self.reported is not None:
+            self._report_offset()
         self.x = dq.normalize(x)
         self.acc = (v_new - v_old) / dt
         self.v = v_new
@@ -244,6 +258,26 @@ class Physics:
             self.noise_v = self.rng.normal(0.0, p.vel_noise, (self.n, 3))
             self.noise_a = self.rng.normal(0.0, p.att_noise, (self.n, 3))
 
+    def _report_offset(self) -> None:
+        """v_report = R_reported(cmd) - R_flown(cmd), the two responses to the same command. An
+        autopilot's estimated velocity lags the motion its position shows (PX4 v1.16 SIH's ODOMETRY
+        velocity: vy -2 reaches 63 % in 1.32 s, its position in 0.98 s); adding the difference to the
+        true velocity reports that lag while the motion, and so the position, stays the flown
+        response's. No command, no difference: a hover reports the true velocity. Attitude
+        setpoints bypass the velocity loop: there the reported response takes the flown one's state
+        (difference 0), so it picks up from it when velocity setpoints come back."""
+        assert self.reported is not None
+        att = self.att_mode
+        if att.any():
+            self.reported.follow(self.response, att)
+        self.v_report = self.reported.velocity() - self.response.velocity()
+
+    def reported_velocity(self) -> np.ndarray:
+        """(n,3) world ENU velocity the telemetry reports: the truth, its sensor noise, and for a
+        profile with a ``reported_response`` the estimate's lag behind the motion (_report_offset)."""
+        v = self.v + self.noise_v
+        return v if self.reported is None else v + self.v_report
+
     @staticmethod
     def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Rotate vector v by quaternions q (n,4) using the DQ algebra's products."""
@@ -257,6 +291,9 @@ class Physics:
         self.v[i] = 0.0
         if self.profile.response is not None:
             self.response.reset(i)
+            if self.reported is not None:
+                self.reported.reset(i)
+                self.v_report[i] = 0.0
         if self.profile.thrust:
             self.dyn.reset(i)
         self._pos = dq.translation(self.x)
@@ -267,19 +304,17 @@ class Response:
     """The fitted velocity response (commander.identify's model) of n vehicles, world ENU:
     a dead time (a buffer of past commands), then a fast and a slow first-order pole per axis,
     the fast one acceleration-limited over the horizontal plane. Same equations as
-    identify.simulate, vectorised over vehicles."""
+    identify.simulate, vectorised over vehicles. ``cols``: one model per column (east, north,
+    up, yaw rate); the horizontal limit is the tighter of the east and north models'."""
 
-    def __init__(self, n: int, models: tuple[AxisModel, AxisModel, AxisModel]) -> None:
-        xy, z, yaw = models
-        self.models = models
-        # per column: east, north, up, yaw rate
-        cols = (xy, xy, z, yaw)
+    def __init__(self, n: int, cols: tuple[AxisModel, AxisModel, AxisModel, AxisModel]) -> None:
+        east, north, up, yaw = cols
         self.delay = np.array([m.delay for m in cols])
         self.g_fast = np.array([m.gain * (1.0 - m.slow_share) for m in cols])
         self.g_slow = np.array([m.gain * m.slow_share for m in cols])
         self.tau = np.array([m.tau for m in cols])
         self.tau_slow = np.array([m.tau_slow for m in cols])
-        self.acc = np.array([xy.acc_max, z.acc_max, yaw.acc_max])
+        self.acc = np.array([min(east.acc_max, north.acc_max), up.acc_max, yaw.acc_max])
         self.fast = np.zeros((n, 4))
         self.slow = np.zeros((n, 4))
         size = max(8, int(np.ceil(max(self.delay.max(), 0.0) / 0.002)) + 8)
@@ -345,3 +380,12 @@ class Response:
     def reset(self, i: int) -> None:
         self.fast[i] = 0.0
         self.slow[i] = 0.0
+
+    def velocity(self) -> np.ndarray:
+        """(n,3) the linear part of the answer now (east, north, up)."""
+        return (self.fast + self.slow)[:, :3]
+
+    def follow(self, other: Response, which: np.ndarray) -> None:
+        """Take ``other``'s state for the vehicles ``which``: both answer alike from there."""
+        self.fast[which] = other.fast[which]
+        self.slow[which] = other.slow[which]

@@ -7,6 +7,7 @@ the ground drift and the stream rates are checked over real UDP with a pymavlink
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import time
 
@@ -18,6 +19,7 @@ from commander import identify as ident
 from sim_stub import PROFILES, StubConfig
 from sim_stub import config as C
 from sim_stub import fit_response as fr
+from sim_stub.physics import Physics
 
 # one worker runs this module (--dist loadgroup): its module-scoped fixture is built once, not per worker
 pytestmark = pytest.mark.xdist_group("stub_px4_recording")
@@ -53,14 +55,52 @@ def test_profile_defaults_are_the_fit(rec: ident.StepRecording) -> None:
     assert C.PX4_XY.order == 2 and 0.1 < C.PX4_XY.slow_share < 0.5 and C.PX4_XY.tau_slow > 6.0
 
 
+def test_odometry_models_are_the_fit(rec: ident.StepRecording) -> None:
+    """config.PX4_ODOM_* are what `python -m sim_stub.fit_response` fits on ODOMETRY's velocity."""
+    fit = fr.fit_px4_odometry(rec)
+    for got, want in ((fit.x.model, C.PX4_ODOM_X), (fit.y.model, C.PX4_ODOM_Y), (fit.z.model, C.PX4_ODOM_Z)):
+        assert got.order == want.order
+        for name in ("gain", "tau", "slow_share", "delay"):
+            assert getattr(got, name) == pytest.approx(getattr(want, name), abs=2e-3), name
+        if want.slow_share > 0:
+            assert got.tau_slow == pytest.approx(want.tau_slow, rel=0.01)
+    # z's two-pole fit leaves the slow pole no share: one pole; x and y are two models, y the slower
+    assert C.PX4_ODOM_Z.order == 1 and C.PX4_ODOM_X.order == C.PX4_ODOM_Y.order == 2
+    assert C.PX4_ODOM_Y.delay > C.PX4_ODOM_X.delay
+    assert fit.x.rms <= 0.06 and fit.y.rms <= 0.08 and fit.z.rms <= 0.06
+
+
 def test_replay_matches_px4_velocity(px4_quality: fr.Quality) -> None:
+    """The product's acceptance: the reported velocity against PX4's ODOMETRY velocity (what a
+    commander receives), the flown one against the velocity PX4's position shows."""
     q = px4_quality
-    # against PX4's own ODOMETRY velocity (what the commander receives), every axis
     assert max(q.rms_odo) <= 0.15, q.rms_odo
-    # against the position-derived velocity: x, z and the yaw rate (y: see the xfail below)
+    for step, _ in ident.STEPS:  # every step's 63 % time within 20 % of ODOMETRY's
+        assert q.t63_odo[step] == pytest.approx(q.t63_px4_odo[step], rel=0.2), (step, q.t63_odo)
+    # the true velocity against the position-derived one: x, z and the yaw rate (y: the xfail below)
     assert q.rms_pos[0] <= 0.15 and q.rms_pos[2] <= 0.15 and q.rms_pos[3] <= 0.15, q.rms_pos
     for step in ("vx+3", "vy-2", "up 1", "down 1"):
         assert q.t63[step] == pytest.approx(q.t63_px4[step], rel=0.2), step
+
+
+def test_reported_velocity_leaves_the_motion_alone(rec: ident.StepRecording) -> None:
+    """The reported response changes what the telemetry says, not how the vehicle moves: the same
+    programme flies bit for bit the same true velocity with it and without it; the reported one
+    lags (the vy -2 step) and agrees again once the commands have stopped for a while."""
+    px4 = PROFILES["px4"]
+    with_, without = fr.replay(px4, rec), fr.replay(dataclasses.replace(px4, reported_response=None), rec)
+    assert np.array_equal(with_.true, without.true)
+    assert np.array_equal(without.reported, without.true[:, :3])
+    lag = with_.reported - with_.true[:, :3]
+    spans = {name: (a, b) for name, a, b, _ in ident.phase_spans(rec)}
+    a, b = spans["vy-2"]
+    step = (with_.grid >= a) & (with_.grid < b)
+    assert np.abs(lag[step, 1]).max() > 0.2  # the estimate behind the motion by > 0.2 m/s
+    a, b = spans["hover"]  # before any horizontal command: no difference at all
+    hover = (with_.grid >= a) & (with_.grid < b)
+    assert np.abs(lag[hover, :2]).max() == 0.0
+    end = with_.grid >= with_.grid[-1] - 0.5  # 5.6 s into the last stop: the slow poles nearly out
+    assert np.abs(lag[end]).max() < 0.05, np.abs(lag[end]).max()
 
 
 @pytest.mark.xfail(strict=True, reason="PX4's position estimate wanders ~0.2 m/s RMS in y with no command "
@@ -92,6 +132,77 @@ def test_ideal_and_realistic_unchanged() -> None:
         p = PROFILES[name]
         assert p.response is None and p.takeoff_spread is None and p.z_drift == (0.0, 0.0)
     assert "px4" in PROFILES and StubConfig().profile == "ideal"
+    # every profile but px4 reports its true velocity (+ its noise), bit for bit
+    for name in ("ideal", "realistic", "thrust"):
+        assert PROFILES[name].reported_response is None
+        ph = Physics(np.zeros((2, 3)), np.zeros(2), PROFILES[name], seed=1)
+        ph.frozen[:] = False
+        for k in range(300):
+            ph.v_cmd[:] = (1.0, -2.0, 1.0 if k < 100 else 0.0)
+            ph.wz_cmd[:] = 0.3
+            ph.step(0.01)
+            assert np.array_equal(ph.reported_velocity(), ph.v + ph.noise_v), name
+        assert np.abs(ph.v).max() > 0.5, name
+
+
+def _flying(profile: str) -> Physics:
+    ph = Physics(np.array([[0.0, 0.0, 10.0]]), np.zeros(1), PROFILES[profile], seed=0)
+    ph.ground[:] = 0.0
+    ph.frozen[:] = False
+    return ph
+
+
+def test_reported_velocity_in_attitude_mode_and_on_the_ground() -> None:
+    """The difference needs a velocity loop answering a command: attitude setpoints (no velocity
+    loop) report the truth, and a vehicle on the ground or disarmed (no motion) reports zero."""
+    ph = _flying("px4")
+    for _ in range(20):
+        ph.v_cmd[0] = (2.0, 0.0, 0.0)
+        ph.step(0.01)
+    assert abs(ph.v_report[0, 0]) > 0.2  # 0.2 s into the step: the estimate lags
+    ph.att_mode[0] = True
+    ph.att_rp[0] = (0.1, 0.0)
+    ph.thrust[0] = 0.5
+    ph.step(0.01)
+    assert np.array_equal(ph.reported_velocity(), ph.v)
+    ph.att_mode[0] = False  # velocity setpoints again: the reported answer starts from the flown one's
+    ph.step(0.01)
+    assert np.abs(ph.v_report).max() < 0.05
+    ph.frozen[0] = True  # disarmed
+    ph.step(0.01)
+    assert np.array_equal(ph.reported_velocity(), np.zeros((1, 3)))
+    ph.frozen[0] = False  # landing: the vertical answer is cut at the ground for both responses
+    ph.place(0, np.array([0.0, 0.0, 0.0]), 0.0)
+    for _ in range(50):
+        ph.v_cmd[0] = (0.0, 0.0, -0.7)
+        ph.step(0.01)
+    assert ph.v[0, 2] == 0.0 and ph.reported_velocity()[0, 2] == 0.0
+
+
+def test_estimate_streams_report_it_and_gps_the_motion() -> None:
+    """LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT and VFR_HUD carry the estimator's velocity
+    (the reported one), GPS_RAW_INT the receiver's (the true motion)."""
+    from sim_stub import Stub
+
+    stub = Stub(StubConfig(vehicles=1, profile="px4"))
+    ph = stub.physics
+    ph.frozen[:] = False
+    ph.ground[:] = -1e9
+    for _ in range(20):
+        ph.v_cmd[0] = (2.0, 0.0, 0.0)  # east: NED y
+        ph.step(0.01)
+    stub.io.snapshot()
+    v = stub.vehicles[0]
+    rep, true = ph.reported_velocity()[0], ph.v[0]
+    assert abs(rep[0] - true[0]) > 0.2
+    lp = stub.io.build(C.LOCAL_POSITION_NED, v)
+    od = stub.io.build(C.ODOMETRY, v)
+    gp = stub.io.build(C.GLOBAL_POSITION_INT, v)
+    gps = stub.io.build(C.GPS_RAW_INT, v)
+    assert (lp.vx, lp.vy, lp.vz) == pytest.approx((rep[1], rep[0], -rep[2]), abs=1e-6)
+    assert (od.vx, od.vy, od.vz) == pytest.approx((rep[1], rep[0], -rep[2]), abs=1e-6)
+    assert gp.vy == round(rep[0] * 100)
+    assert gps.vel == int(math.hypot(true[0], true[1]) * 100)
 
 
 # ------------------------------------------------------------------ take-off
