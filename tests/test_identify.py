@@ -2,7 +2,8 @@
 and real UDP .tlogs, and says what is wrong with bad input.
 
 Recovery: a random multi-step programme replayed into the stub's Physics (its `realistic` and `px4`
-profiles), the telemetry taken as the stub sends it (position and velocity with the profile's noise);
+profiles), the telemetry taken as the stub sends it (position with the profile's noise, the velocity
+it reports);
 then one short flight of the stub over real UDP, recorded as a .tlog by a pymavlink ground station.
 """
 
@@ -82,7 +83,7 @@ def programme(seed: int, duration: float, rate: float = 20.0) -> tuple[np.ndarra
 def fly_replay(profile: str, t_sp: np.ndarray, sp: np.ndarray, phases: list[str], seed: int = 0,
                dt: float = 0.01, rate: float = 50.0) -> ident.StepRecording:
     """The programme into one vehicle of the stub's Physics from the ground; odometry at `rate` Hz as
-    the stub's telemetry has it (position + noise, velocity + noise, NED), stamped after the step."""
+    the stub's telemetry has it (position + noise, the reported velocity, NED), stamped after the step."""
     ph = Physics(np.zeros((1, 3)), np.zeros(1), PROFILES[profile], seed=seed)
     ph.frozen[:] = False
     grid = np.arange(t_sp[0], t_sp[-1], dt)
@@ -95,7 +96,7 @@ def fly_replay(profile: str, t_sp: np.ndarray, sp: np.ndarray, phases: list[str]
         ph.wz_cmd[0] = -yr
         ph.step(dt)
         if k % every == 0:
-            p, v = ph.pos[0] + ph.noise_p[0], ph.v[0] + ph.noise_v[0]
+            p, v = ph.pos[0] + ph.noise_p[0], ph.reported_velocity()[0]
             yaw = math.pi / 2 - float(ph.yaw[0])
             rows.append((grid[k] + dt, p[1], p[0], -p[2], math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2),
                          v[1], v[0], -v[2]))
@@ -163,20 +164,24 @@ def test_recovers_realistic_first_order(realistic_flight: ident.StepRecording) -
 
 
 def test_recovers_px4_two_poles_and_dead_time(px4_flight: ident.StepRecording) -> None:
+    """The px4 profile's telemetry answers as PX4's did: its reported velocity (`--velocity odometry`)
+    gives back the ODOMETRY models, per axis; its position (`--velocity position`) the flown ones."""
     r = icli.identify_series(series(px4_flight), ("x", "y", "z", "yaw"), "auto", 0.3, "odometry")
     assert not r.skipped, r.skipped
-    for name, want in (("x", C.PX4_XY), ("y", C.PX4_XY), ("z", C.PX4_Z)):
+    for name, want in (("x", C.PX4_ODOM_X), ("y", C.PX4_ODOM_Y), ("z", C.PX4_ODOM_Z)):
         a = r.axes[name]
-        assert a.order == 2, (name, [(c.order, c.holdout_rms) for c in a.candidates])
+        assert a.order == want.order, (name, [(c.order, c.holdout_rms) for c in a.candidates])
         assert_model(a.model, want, gain=0.03, tau=0.1, delay=0.02)
-        one = next(c for c in a.candidates if c.order == 1)
-        assert one.holdout_rms > a.holdout_rms  # the slow pole shows on data the fit never saw
+        if want.order == 2:
+            one = next(c for c in a.candidates if c.order == 1)
+            assert one.holdout_rms > a.holdout_rms  # the slow pole shows on data the fit never saw
     yaw = r.axes["yaw"]
     assert yaw.order == 1
     assert_model(yaw.model, C.PX4_YAW, gain=0.02, tau=0.05, delay=0.02)
-    # from the noisy position (the stub's 0.02 m, differentiated over 0.2 s), still close horizontally
-    x = icli.identify_axis(series(px4_flight), "x", "2", 0.3, "position")
-    assert_model(x.model, C.PX4_XY, gain=0.05, tau=0.15, delay=0.02, share=0.05, tau_slow=0.3)
+    # from the position (differentiated over 0.2 s): the response the vehicle flies, on both axes
+    for name in ("x", "y"):
+        a = icli.identify_axis(series(px4_flight), name, "2", 0.3, "position")
+        assert_model(a.model, C.PX4_XY, gain=0.05, tau=0.15, delay=0.02, share=0.05, tau_slow=0.3)
 
 
 def test_fixed_order_and_xy_group(realistic_flight: ident.StepRecording) -> None:

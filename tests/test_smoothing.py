@@ -94,3 +94,35 @@ def test_noise_estimate_needs_its_samples(n):
     for k in range(n):
         p = rng.normal(0.0, 0.02, 3)
         assert np.array_equal(s.update(p, np.zeros(3), 0.02 * (k + 1)), p)
+
+
+def test_the_px4_stubs_stream_passes_through_unchanged():
+    """The stub's ``px4`` profile reports a velocity lagging its position as PX4's ODOMETRY does
+    (sim_stub/physics.py, reported_response): its stream, sampled at ODOMETRY's 30 Hz over the
+    recorded programme's steps, is as smooth as PX4's and passes through as it is."""
+    from commander import identify as ident
+    from sim_stub import PROFILES
+    from sim_stub import fit_response as fr
+    from sim_stub.physics import Physics
+
+    rec = ident.load_step_recording(fr.DATA / fr.STEP_DIR)
+    ph = Physics(np.array([[0.0, 0.0, 100.0]]), np.zeros(1), PROFILES["px4"], seed=0)
+    ph.ground[:] = -1e9
+    ph.frozen[:] = False
+    dt, every = 0.01, 3  # physics at 100 Hz, a sample every third step (~30 Hz)
+    grid = np.arange(rec.t_sp[0], rec.t_sp[0] + 80.0, dt)
+    idx = np.clip(np.searchsorted(rec.t_sp, grid, side="right") - 1, 0, None)
+    t, p, v = [], [], []
+    for k, i in enumerate(idx):
+        vx, vy, vz, _ = rec.sp[i]
+        ph.v_cmd[0] = (vy, vx, -vz)
+        ph.step(dt)
+        if k % every == 0:
+            t.append(grid[k])
+            p.append(ph.pos[0].copy())
+            v.append(ph.reported_velocity()[0].copy())
+    p, v, t = np.array(p), np.array(v), np.array(t)
+    assert np.abs(v - np.gradient(p, t, axis=0)).max() > 0.2  # the reported velocity does lag
+    out, s = _smooth(p, v, t)
+    assert np.array_equal(out, p)
+    assert np.all(s.noise == 0.0) and s.restarts == 0
