@@ -143,7 +143,7 @@ def run(mission: Mission, opt: Options) -> dict:
             sim_t += DT
             if sim_t >= t_next_sample - 1e-9:
                 t_next_sample += 1.0 / TELEMETRY_HZ
-                pm, vm = ph.pos + ph.noise_p, ph.reported_velocity()  # what ODOMETRY carries
+                pm, vm = ph.pos + ph.noise_p, ph.v + ph.noise_v
                 if opt.smooth:
                     vs = ph.v if opt.smoother_truth else vm
                     pm = np.array([s.update(pm[i], vs[i], sim_t) for i, s in enumerate(smoothers)])
