@@ -9,6 +9,8 @@ setpoint, and are kept beside it as a tilt quaternion so attitude telemetry look
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from commander import dq
@@ -87,10 +89,10 @@ class Physics:
         self.v_report = np.zeros((n, 3))
         self.reported: Response | None = None
         if profile.response is not None:
-            xy, z, yaw = profile.response
-            self.response = Response(n, (xy, xy, z, yaw))
+            self.response = Response(n, profile.response)
             if profile.reported_response is not None:
                 x_ned, y_ned, z_ned = profile.reported_response
+                yaw = profile.response[2]
                 self.reported = Response(n, (y_ned, x_ned, z_ned, yaw))  # NED x is north
         self.att_yaw = np.full(n, np.nan)
         self.tilt_max = np.full(n, np.radians(45.0))
@@ -304,11 +306,15 @@ class Response:
     """The fitted velocity response (commander.identify's model) of n vehicles, world ENU:
     a dead time (a buffer of past commands), then a fast and a slow first-order pole per axis,
     the fast one acceleration-limited over the horizontal plane. Same equations as
-    identify.simulate, vectorised over vehicles. ``cols``: one model per column (east, north,
-    up, yaw rate); the horizontal limit is the tighter of the east and north models'."""
+    identify.simulate, vectorised over vehicles. ``models``: (xy, z, yaw rate) as a profile's
+    ``response`` gives them, or one per column (east, north, up, yaw rate); the horizontal limit
+    is the tighter of the east and north models'."""
 
-    def __init__(self, n: int, cols: tuple[AxisModel, AxisModel, AxisModel, AxisModel]) -> None:
-        east, north, up, yaw = cols
+    def __init__(self, n: int, models: Sequence[AxisModel]) -> None:
+        if len(models) == 3:
+            xy, z, yaw = models
+            models = (xy, xy, z, yaw)
+        east, north, up, yaw = cols = tuple(models)
         self.delay = np.array([m.delay for m in cols])
         self.g_fast = np.array([m.gain * (1.0 - m.slow_share) for m in cols])
         self.g_slow = np.array([m.gain * m.slow_share for m in cols])
