@@ -179,9 +179,10 @@ def test_reported_velocity_in_attitude_mode_and_on_the_ground() -> None:
     assert ph.v[0, 2] == 0.0 and ph.reported_velocity()[0, 2] == 0.0
 
 
-def test_estimate_streams_report_it_and_gps_the_motion() -> None:
+async def test_estimate_streams_report_it_and_gps_the_motion() -> None:
     """LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT and VFR_HUD carry the estimator's velocity
-    (the reported one), GPS_RAW_INT the receiver's (the true motion)."""
+    (the reported one), GPS_RAW_INT the receiver's (the true motion). (Async: the stub takes the
+    running event loop; a worker that ran asyncio tests before has no current one outside them.)"""
     from sim_stub import Stub
 
     stub = Stub(StubConfig(vehicles=1, profile="px4"))
