@@ -143,6 +143,13 @@ def _poles(model: AxisModel, kind: str) -> list[tuple[float, float, float]]:
     return out
 
 
+def _line_split(model: AxisModel, period: float, line: int) -> tuple[int, float]:
+    """(m, theta) of ``delay_split`` at ``period``, a delay longer than the line covers cut to
+    ``line`` periods (the commands older than the line are not kept)."""
+    m, theta, need = delay_split(model.delay, period)
+    return (line, 0.0) if need > line else (m, theta)
+
+
 def _pole_rows(model: AxisModel, kind: str, period: float, line: int, s: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The poles at t_k + s (s (k,) in [0, period]) from the state at t_k: (Ax (k, P, nx), Bu (k, P),
@@ -150,9 +157,7 @@ def _pole_rows(model: AxisModel, kind: str, period: float, line: int, s: np.ndar
     this one; a delay longer than the line covers is cut to ``line`` periods."""
     poles = _poles(model, kind)
     npol = len(poles)
-    m, theta, need = delay_split(model.delay, period)
-    if need > line:
-        m, theta = line, 0.0
+    m, theta = _line_split(model, period, line)
     s = np.asarray(s, float)
     ax = np.zeros((len(s), npol, npol + line))
     bu = np.zeros((len(s), npol))
@@ -180,9 +185,7 @@ def _increment_rows(model: AxisModel, kind: str, period: float, line: int, s: np
     At s = ts it is ts times ``mean_velocity_matrices``."""
     poles = _poles(model, kind)
     npol = len(poles)
-    m, theta, need = delay_split(model.delay, period)
-    if need > line:
-        m, theta = line, 0.0
+    m, theta = _line_split(model, period, line)
     s = np.asarray(s, float)
     ix = np.zeros((len(s), npol + line))
     iu = np.zeros(len(s))
