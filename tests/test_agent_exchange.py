@@ -3,6 +3,7 @@ neighbour, a silent neighbour leaving and rejoining, malformed payloads rejected
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import socket
 import time
@@ -56,7 +57,8 @@ def test_encode_decode_round_trip_and_size():
     data = ex.encode(p)
     assert len(data) == 36 + 8 * (8 + 11 * 16)  # 1508 bytes for H = 15
     q = ex.decode(data)
-    assert (q.vehicle, q.tick, q.stamp, q.solved) == (3, 42, 1000.5, True)
+    assert (q.vehicle, q.tick, q.stamp, q.solved, q.sweep) == (3, 42, 1000.5, True, 0)
+    assert ex.decode(ex.encode(dataclasses.replace(p, sweep=2))).sweep == 2
     np.testing.assert_array_equal(q.errors, p.errors)
     np.testing.assert_array_equal(q.positions, p.positions)
     np.testing.assert_array_equal(q.state, p.state)
@@ -195,6 +197,39 @@ def test_a_delayed_plan_is_not_seen_before_it_is_due_and_a_lost_one_never(sessio
         assert 1 not in lossy.fresh() and lossy.faults.counts()["lost"] == 1
     finally:
         for p in (pa, late, lossy):
+            p.close()
+
+
+def test_a_sweep_waits_for_its_neighbours_provisional_plans_and_no_longer_than_told(sessions):
+    a, b = sessions
+    p1, p3 = ex.PlanExchange(a, "m", 1, timeout=5.0), ex.PlanExchange(a, "m", 3, timeout=5.0)
+    me = ex.PlanExchange(b, "m", 2, timeout=5.0, faults=ReceiveFaults(ExchangeFaults(delay=0.3), 2))
+    try:
+        routed(p1, me, 1)
+        now = time.time()
+        p1.publish(_plan(1, 7, now))  # tick 7's final plan ...
+        p1.publish(dataclasses.replace(_plan(1, 8, now, seed=1), sweep=1))  # ... and tick 8's sweep 1
+        p3.publish(dataclasses.replace(_plan(3, 7, now, seed=2), sweep=1))  # (an older tick's)
+        t0 = time.time()
+        got = me.sweep(8, 1, [1], until=t0 + 5.0)
+        waited = time.time() - t0
+        assert set(got) == {1} and got[1].sweep == 1 and got[1].tick == 8
+        np.testing.assert_array_equal(got[1].errors, _plan(1, 8, now, seed=1).errors)
+        assert waited >= 0.25  # (not before it is due: the fault layer's 0.3 s delay)
+        assert me.fresh(now)[1].tick == 7  # a provisional plan is never a vehicle's freshest
+        t0 = time.time()
+        got = me.sweep(8, 1, [1, 3], until=t0 + 0.5)  # vehicle 3 sends no sweep 1 of tick 8
+        assert set(got) == {1} and 0.45 <= time.time() - t0 < 2.0
+        # a neighbour's next sweep may come before this agent reads its last one: both kept
+        p1.publish(dataclasses.replace(_plan(1, 8, now, seed=3), sweep=2))
+        assert me.sweep(8, 2, [1], until=time.time() + 5.0)[1].sweep == 2
+        assert me.sweep(8, 1, [1], until=time.time())[1].sweep == 1
+        assert me.sweep(8, 3, [1], until=time.time()) == {}  # (a sweep not sent)
+        p1.publish(dataclasses.replace(_plan(1, 9, now, seed=4), sweep=1))  # a new tick's replace them
+        assert me.sweep(9, 1, [1], until=time.time() + 5.0)[1].tick == 9
+        assert me.sweep(8, 2, [1], until=time.time()) == {}
+    finally:
+        for p in (p1, p3, me):
             p.close()
 
 

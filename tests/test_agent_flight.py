@@ -11,6 +11,7 @@ import asyncio
 from pathlib import Path
 
 import pytest
+import yaml
 from netutil import free_port_block
 
 from commander.agent.demo import central_demo, distributed_demo
@@ -68,7 +69,13 @@ def test_six_agent_processes_fly_the_hexagon_like_the_central_commander(central,
 
 
 def test_an_agent_killed_mid_flight_leaves_the_others_in_formation(central, tmp_path):
-    mission = load_mission(HEXAGON)
+    # with two Jacobi sweeps a tick: the killed agent's neighbours wait for its sweep plans, in
+    # vain, until it leaves their coupling (the central commander's flight ignores sweeps)
+    data = yaml.safe_load(HEXAGON.read_text(encoding="utf-8"))
+    data["controller"]["sweeps"] = 2
+    path = tmp_path / "hexagon_two_sweeps.yaml"
+    path.write_text(yaml.safe_dump(data), encoding="utf-8")
+    mission = load_mission(path)
     res = asyncio.run(distributed_demo(mission, tmp_path, base_port=free_port_block(6), report=False,
                                        zenoh_port=free_tcp_base(6), kill=(3, 4.0)))
     assert res["t_kill"] is not None, "the swarm never formed, so nothing was killed"
@@ -83,6 +90,10 @@ def test_an_agent_killed_mid_flight_leaves_the_others_in_formation(central, tmp_
     # the survivors logged it leaving their coupling, and it never came back
     logs = [p.read_text() for p in tmp_path.glob("agent-[!3]/*/agent.log")]
     assert len(logs) == 5
+    for v, numbers in res["agents"].items():
+        if v != 3:  # (each waited for vehicle 3's sweep plans after the kill, and only then)
+            assert 0 < numbers["sweep_plans_missing"] < numbers["ticks"], (v, numbers)
+            assert numbers["solve_ms"]["median"] < 0.8 * 0.2 * 1e3 / 2, (v, numbers)
     for text in logs:
         said = [line for line in text.splitlines()
                 if "vehicle 3 silent" in line or "vehicle 3 heard again" in line]

@@ -4,6 +4,7 @@ process (each its own session on loopback) give the inputs of the distributed ba
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -37,7 +38,8 @@ def _heard_all(agents: list[AgentMpc], tick: int) -> bool:
                for a in agents)
 
 
-def test_six_agents_over_zenoh_give_the_distributed_backends_inputs(monkeypatch):
+@pytest.mark.parametrize("sweeps", [1, 2, 3])
+def test_six_agents_over_zenoh_give_the_distributed_backends_inputs(monkeypatch, sweeps):
     # barrier_rate 0: the separation filter off, so each tick's inputs are the local QPs' own.
     # hpipm to 1e-11 (60 iterations): at its flight tolerances the stacked QP's exit test is over
     # the whole swarm's complementarity, one vehicle's over its own, and the inputs differ by up
@@ -48,23 +50,27 @@ def test_six_agents_over_zenoh_give_the_distributed_backends_inputs(monkeypatch)
     monkeypatch.setitem(qp.SOLVER_OPTIONS, "hpipm", hp)
     monkeypatch.setattr(distributed, "HPIPM_MODE", "balance")
     # (compat_radius 0: the agents' compatibility rows are theirs alone, not DistributedBackend's)
-    cfg = MpcConfig(mode="distributed", d_min=1.0, z_min=0.0, barrier_rate=0.0, compat_radius=0.0)
+    cfg = MpcConfig(mode="distributed", d_min=1.0, z_min=0.0, barrier_rate=0.0, compat_radius=0.0,
+                    sweeps=sweeps)
     central = NetMpc(cfg, paper_graph(), np.ones(6))
     xr, ur = static_reference(HEXAGON, H)
     x = ground_start(HEXAGON, seed=3)
     base = round(time.time() / TS)
     clock = [base * TS - TS]
     agents = _agents(cfg, clock)
+    pool = ThreadPoolExecutor(len(agents))  # (each agent's later sweeps wait for the others')
     try:
         assert zenoh_meshed([a._session for a in agents])
         for i, a in enumerate(agents):
             a.announce(x[i:i + 1], xr[i:i + 1], ur[i:i + 1])
+            a.sweep_wait = 10.0  # (s: every sweep plan waited for, however loaded the machine)
         assert wait_until(lambda: _heard_all(agents, base - 1))
         worst = 0.0
         for k in range(12):
             clock[0] = (base + k) * TS
             rc = central.tick(x, xr, ur, k * TS)
-            ra = [a.tick(x[i:i + 1], xr[i:i + 1], ur[i:i + 1], k * TS) for i, a in enumerate(agents)]
+            ra = list(pool.map(lambda i, k=k, x=x: agents[i].tick(x[i:i + 1], xr[i:i + 1], ur[i:i + 1],
+                                                                 k * TS), range(len(agents))))
             assert rc.ok and all(r.ok for r in ra), [r.status for r in ra]
             u = np.vstack([r.u for r in ra])
             worst = max(worst, float(np.abs(u - rc.u).max()))
@@ -74,7 +80,9 @@ def test_six_agents_over_zenoh_give_the_distributed_backends_inputs(monkeypatch)
         assert np.abs(rc.u).max() > 0.5  # (a tick that moves: the climb)
         stats = agents[0].exchange_stats()
         assert len(stats["solve"]) == 12 and stats["rejected"] == 0
+        assert all(a.sweep_missing == 0 for a in agents)
     finally:
+        pool.shutdown()
         for a in agents:
             a.close()
 
@@ -114,6 +122,34 @@ def test_a_silent_neighbour_leaves_the_coupling_stays_an_obstacle_and_rejoins():
         for k in range(8, 11):  # and back
             tick(k, list(range(6)))
         assert one._coupled == (2, 4, 6)
+    finally:
+        for a in agents:
+            a.close()
+
+
+def test_a_sweep_without_its_neighbours_plans_waits_its_budget_and_still_ticks():
+    # vehicle 1 runs two sweeps; the others announced their holds but send no sweep plan
+    cfg = MpcConfig(mode="distributed", d_min=1.0, z_min=0.0, sweeps=2)
+    xr, ur = static_reference(HEXAGON, H)
+    x = dq.from_position_yaw(HEXAGON + np.array([0.3, -0.2, 0.0]), np.zeros(6))
+    base = round(time.time() / TS)
+    clock = [base * TS - TS]
+    agents = _agents(cfg, clock)
+    one = agents[0]
+    one.sweep_wait = 0.4
+    try:
+        assert zenoh_meshed([a._session for a in agents])
+        for i, a in enumerate(agents):
+            a.announce(x[i:i + 1], xr[i:i + 1], ur[i:i + 1])
+        assert wait_until(lambda: _heard_all(agents, base - 1))
+        clock[0] = base * TS
+        t0 = time.time()
+        r = one.tick(x[:1], xr[:1], ur[:1], 0.0)
+        took = time.time() - t0
+        assert r.ok, r.status
+        assert 0.35 <= took < 2.0  # its budget, not the deadline's failure
+        assert one.sweep_missing == 5  # graph neighbours 2, 4, 6 and separation slots 3, 5
+        assert one.solve_times[-1] < 0.3  # the local solve leaves the wait out
     finally:
         for a in agents:
             a.close()

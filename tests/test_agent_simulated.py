@@ -75,6 +75,13 @@ def test_in_process_agents_give_the_distributed_backends_inputs(monkeypatch):
     assert sim.per_agent()["heard"] < n - 1
 
 
+def test_the_simulated_exchange_refuses_more_than_one_sweep():
+    n = 4
+    with pytest.raises(ValueError, match="sweeps 2: the simulated exchange runs one sweep a tick"):
+        SimSwarm(MpcConfig(mode="distributed", sweeps=2), np.ones((n, n)) - np.eye(n), np.ones(n),
+                 np.zeros((n, 3)), np.tile(dq.IDENTITY, (n, 1)))
+
+
 def test_per_agent_work_does_not_grow_with_the_swarm():
     # what one agent hears and solves is bounded by its degree and HEAR, at 16 as at 100 vehicles
     got = {}

@@ -2,8 +2,10 @@
 
 Each agent publishes, once per tick, what its neighbours' local problems need from it: its
 measured state and its predicted horizon (DQ errors against its own reference and positions),
-stamped with the tick it was made for. A compact binary message (a fixed header and raw
-little-endian float64 arrays; no pickle: a peer's bytes are never executed) on the key
+stamped with the tick it was made for. With ``controller.sweeps`` S > 1 it also publishes, within
+the tick, the plans of its sweeps 1..S-1 (provisional: the next sweep's input, never flown), and
+waits a bounded time for its neighbours' (``PlanExchange.sweep``). A compact binary message (a
+fixed header and raw little-endian float64 arrays; no pickle: a peer's bytes are never executed) on the key
 ``swarm/<mission>/plan/<id>``. The subscriber keeps the freshest plan of every vehicle; one silent
 for longer than a timeout leaves its coupling (logged once) and rejoins when heard again (logged).
 
@@ -16,6 +18,7 @@ not discovered (a field network decides its own endpoints in the ``--zenoh`` con
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import logging
 import struct
@@ -33,9 +36,10 @@ from commander.agent.exchange_faults import ReceiveFaults
 log = logging.getLogger(__name__)
 
 MAGIC = b"DQPL"
-VERSION = 1
-# magic, version, flags, vehicle id, stages W, tick index, tick stamp (s, wall clock), send time
-_HEADER = struct.Struct("<4sBBHHxxqdd")
+VERSION = 2
+# magic, version, flags, vehicle id, stages W, sweep (0: the tick's final plan), tick index,
+# tick stamp (s, wall clock), send time
+_HEADER = struct.Struct("<4sBBHHBxqdd")
 FLAG_PLAN = 1  # the horizon is a solved plan (clear: a hold, only the state is measured)
 MAX_STAGES = 1000
 _KEEP = 2  # plans kept per vehicle: this tick's may come before this agent reads the last one
@@ -61,6 +65,7 @@ class Plan:
     errors: np.ndarray
     positions: np.ndarray
     solved: bool = True
+    sweep: int = 0  # 1..S-1: a provisional plan of that Jacobi sweep of the tick; 0: the one flown
 
     @property
     def stages(self) -> int:
@@ -83,8 +88,8 @@ def encode(plan: Plan) -> bytes:
     if e.shape != (W, 8) or p.shape != (W, 3) or s.shape != (8,):
         raise ValueError(f"plan shapes: errors {e.shape}, positions {p.shape}, state {s.shape}; "
                          f"want ({W}, 8), ({W}, 3), (8,)")
-    head = _HEADER.pack(MAGIC, VERSION, FLAG_PLAN if plan.solved else 0, plan.vehicle, W, plan.tick,
-                        plan.stamp, plan.sent)
+    head = _HEADER.pack(MAGIC, VERSION, FLAG_PLAN if plan.solved else 0, plan.vehicle, W, plan.sweep,
+                        plan.tick, plan.stamp, plan.sent)
     return head + s.tobytes() + e.tobytes() + p.tobytes()
 
 
@@ -92,7 +97,7 @@ def decode(data: bytes) -> Plan:
     """The plan in ``data``; BadPlan naming the problem for anything else."""
     if len(data) < _HEADER.size:
         raise BadPlan(f"{len(data)} bytes, shorter than the {_HEADER.size}-byte header")
-    magic, version, flags, vehicle, W, tick, stamp, sent = _HEADER.unpack_from(data)
+    magic, version, flags, vehicle, W, sweep, tick, stamp, sent = _HEADER.unpack_from(data)
     if magic != MAGIC:
         raise BadPlan(f"not a plan message (starts {magic!r}, want {MAGIC!r})")
     if version != VERSION:
@@ -109,7 +114,7 @@ def decode(data: bytes) -> Plan:
     errors = body[8:8 + 8 * W].reshape(W, 8).copy()
     positions = body[8 + 8 * W:].reshape(W, 3).copy()
     return Plan(int(vehicle), int(tick), float(stamp), float(sent), state, errors, positions,
-                bool(flags & FLAG_PLAN))
+                bool(flags & FLAG_PLAN), int(sweep))
 
 
 _KEY_FORBIDDEN = set("/*$?#")
@@ -186,10 +191,14 @@ class PlanExchange:
         self.mission, self.me, self.timeout = check_mission_name(mission), me, timeout
         self._session = session
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)  # (a provisional plan came: PlanExchange.sweep)
         self.faults = faults
         # per vehicle its last plans, newest tick first, each with the time it becomes visible
         self._plans: dict[int, list[tuple[Plan, float]]] = {}
         self._keep = _KEEP if faults is None or not faults.faults.active else _KEEP_FAULTY
+        # per vehicle its sweep plans of its latest tick heard, by sweep: a neighbour's later
+        # sweep may come before this agent has read its earlier one
+        self._provisional: dict[int, tuple[int, dict[int, tuple[Plan, float]]]] = {}
         self._silent: set[int] = set()
         self.rejected = 0
         # s, the recent ``history`` plans' receive - send times, and tick stamps - this agent's
@@ -227,6 +236,16 @@ class PlanExchange:
             at = now if self.faults is None else self.faults.admit(plan.vehicle, now)
             if at is None:
                 return  # (lost or cut off by the fault layer, which counts it)
+            if plan.sweep:
+                tick, sweeps = self._provisional.get(plan.vehicle, (None, {}))
+                if tick is None or plan.tick > tick:
+                    self._provisional[plan.vehicle] = (plan.tick, {plan.sweep: (plan, at)})
+                elif plan.tick == tick:
+                    sweeps.setdefault(plan.sweep, (plan, at))
+                else:
+                    return  # (an older tick's)
+                self._arrived.notify_all()
+                return
             kept = self._plans.setdefault(plan.vehicle, [])
             if kept and plan.tick <= kept[0][0].tick:
                 return  # (reordered or repeated: keep the freshest)
@@ -240,8 +259,7 @@ class PlanExchange:
     # ------------------------------------------------------------------ this agent's side
     def publish(self, plan: Plan) -> None:
         """Send ``plan`` (its ``sent`` is set now)."""
-        plan = Plan(plan.vehicle, plan.tick, plan.stamp, time.time(), plan.state, plan.errors,
-                    plan.positions, plan.solved)
+        plan = dataclasses.replace(plan, sent=time.time())
         with self._lock:
             self._stamps[plan.tick] = plan.stamp
             if len(self._stamps) > 64:
@@ -270,6 +288,29 @@ class PlanExchange:
             log.info("vehicle %d heard again: it rejoins %s", k, self._whose)
             self._silent.discard(k)
         return out
+
+    def sweep(self, tick: int, sweep: int, vehicles: Iterable[int], until: float) -> dict[int, Plan]:
+        """The provisional plans of ``tick``'s ``sweep`` from ``vehicles``, waiting until every one
+        is here or the wall clock reaches ``until`` (those still missing are left out: their
+        plans of the tick before stand in, so a silent or slow neighbour costs the wait, never
+        the tick). A plan the fault layer delays counts once it is due."""
+        want = set(vehicles)
+        with self._arrived:
+            while True:
+                now = time.time()
+                got, due = {}, until
+                for v in want:
+                    heard, sweeps = self._provisional.get(v, (None, {}))
+                    plan, at = sweeps.get(sweep, (None, 0.0)) if heard == tick else (None, 0.0)
+                    if plan is None:
+                        continue
+                    if at <= now:
+                        got[v] = plan
+                    else:
+                        due = min(due, at)
+                if len(got) == len(want) or now >= until:
+                    return got
+                self._arrived.wait(max(due - now, 0.0))
 
     def close(self) -> None:
         for ent in (*self._subs, self._pub):

@@ -8,8 +8,11 @@ fed with what the exchange holds instead of the whole swarm's state:
 
 - the graph neighbours heard within the timeout couple its formation term and range rows, the
   nearest other vehicles heard fill its separation slots, each from its freshest plan of an
-  earlier tick, shifted to this tick (Jacobi, one exchange per tick: what a neighbour decided this
-  same tick is not used, so the agents' answers do not depend on who ticked first);
+  earlier tick, shifted to this tick (Jacobi: what a neighbour decided this same tick is not
+  used, so the agents' answers do not depend on who ticked first). With ``controller.sweeps``
+  S > 1 the tick runs S Jacobi sweeps, as DistributedBackend's: after each but the last the
+  agent publishes its provisional plan and solves again with the slots' provisional plans of
+  the same sweep, each waited for until ``sweep_wait`` after the tick's start;
 - the local problem's structure is DistributedBackend's for the set of vehicles heard: a
   neighbour that goes silent leaves the coupling (its slot is gone, the orphan rule pins a
   vehicle cut off from every pinned one to its own reference), and is coupled again when heard;
@@ -65,6 +68,7 @@ CLOSE_TIMEOUT = 2.0  # s a solver process's Zenoh session may take to close befo
 STATS_KEPT = 3000  # recent solve times kept for the numbers (10 min at Ts = 0.2 s)
 STATS_EVERY = 5  # ticks between agent.json rewrites (one in five is logged too)
 STRUCTURES_KEPT = 256  # sets heard whose local structure is remembered (_structure)
+SWEEP_WAIT = 0.3  # of Ts: how long after a tick's start its later sweeps wait for plans (AgentMpc.sweep_wait)
 
 
 class AgentMpc(NetMpc):
@@ -121,6 +125,10 @@ class AgentMpc(NetMpc):
         self._published: Plan | None = None
         self._rows: np.ndarray | None = None
         self._box: tuple[np.ndarray, np.ndarray] | None = None
+        # s after a tick's start that the sweeps after the first wait for the neighbours' plans
+        # (controller.sweeps > 1): well inside the deadline, past the exchange's latency and skew
+        self.sweep_wait = SWEEP_WAIT * config.ts
+        self.sweep_missing = 0  # slot plans of a sweep not heard by then, summed over sweeps
         self.compat_breaks = 0  # published plans outside their rows (or a solved plan not followed)
         self.compat_worst = 0.0  # m, the largest excess over a row of a published plan
 
@@ -182,6 +190,7 @@ class AgentMpc(NetMpc):
                 "skew_ms": {"median": q(np.abs(skew), 50), "max": q(np.abs(skew), 100)},
                 "solve_ms": {"median": q(solve, 50), "p90": q(solve, 90), "max": q(solve, 100)},
                 "rejected": st["rejected"], "builds": self.builds, "stale_plans": self.stale_uses,
+                "sweep_plans_missing": self.sweep_missing,
                 "compat_breaks": self.compat_breaks, "compat_worst_m": round(self.compat_worst, 4),
                 "faults": fault_counts(None if self._exchange is None else self._exchange.faults)}
 
@@ -337,7 +346,7 @@ class AgentMpc(NetMpc):
                notes: list[str] | None = None, resp: TickResponse | None = None) -> dict[str, Any]:
         if resp is not None:
             raise ValueError("a vehicle agent has no vehicle response model yet")
-        t_solve = time.perf_counter()
+        t_solve, t_wall = time.perf_counter(), time.time()
         ex = self.open()
         cfg, W = self.cfg, self.cfg.horizon + 1
         now = self.clock()
@@ -359,19 +368,18 @@ class AgentMpc(NetMpc):
         first = np.array([p.positions[min(max(tick - p.tick, 0), p.stages - 1)] for p in plans.values()])
         S = lp.slots
         ne, npos, dummy = np.zeros((S, W, 8)), np.zeros((S, W, 3)), np.zeros(S, bool)
-        for j, v in enumerate(nbrs):
-            ne[j], npos[j] = plans[v].shifted(tick - plans[v].tick)
+        slot_ids: list[int | None] = list(nbrs)  # the vehicle in each slot (None: a dummy)
         if key.extra:
             coupled = set(nbrs)
             dist = np.sqrt(np.sum((first - here) ** 2, axis=1)).tolist()
             others = sorted((d, v) for d, v in zip(dist, plans) if v not in coupled)
-            for j in range(key.extra):
-                slot = len(nbrs) + j
-                if j < len(others) and others[j][0] < self._reach:
-                    p = plans[others[j][1]]
-                    ne[slot], npos[slot] = p.shifted(tick - p.tick)
-                else:
-                    dummy[slot] = True
+            slot_ids += [others[j][1] if j < len(others) and others[j][0] < self._reach else None
+                         for j in range(key.extra)]
+        for slot, v in enumerate(slot_ids):
+            if v is None:
+                dummy[slot] = True
+            else:
+                ne[slot], npos[slot] = plans[v].shifted(tick - plans[v].tick)
         silent = self._silent_spheres(plans, now)
         if silent is not None:
             obs = silent if obs is None else np.vstack([obs, silent])
@@ -381,13 +389,15 @@ class AgentMpc(NetMpc):
         if self.compat_stages and last is not None and last.solved and self._rows is None:
             self._broken(tick, f"no plan published since tick {last.tick}")
         rows = None if self._rows is None else (self._rows, self._row_radii)
-        sol = lp.solve(x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0], rows)
+        args = (x0[0], xr[0], ur[0], xbar[0], ubar[0], ne, npos, dummy, obs_slots[0], rows)
+        sol = lp.solve(*args)
+        sol, waited = self._later_sweeps(lp, sol, args, slot_ids, tick, now, t_wall)
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
         spheres = [self._heard_spheres(plans, first, tick)] if plans and cfg.d_min else []
         self._spheres = np.vstack(spheres + ([] if silent is None else [silent])) \
             if spheres or silent is not None else None
-        self.solve_times.append(time.perf_counter() - t_solve)
+        self.solve_times.append(time.perf_counter() - t_solve - waited)
         self.solve_split.append(lp.times)
         self.ticks += 1
         self._box = None
@@ -405,6 +415,39 @@ class AgentMpc(NetMpc):
         self._outgoing = plan  # published by _result, once the separation filter has had its say
         self._report()
         return sol
+
+    def _later_sweeps(self, lp: LocalProblem, sol: dict[str, Any], args: tuple[Any, ...],
+                      slot_ids: Sequence[int | None], tick: int, now: float,
+                      t_wall: float) -> tuple[dict[str, Any], float]:
+        """Jacobi sweeps 2..S of this tick, DistributedBackend's over the exchange: publish the
+        last sweep's plan (provisional: its errors and positions as the QP predicts them), take
+        the slots' vehicles' plans of the same sweep (this tick's, unshifted; one not here by
+        ``sweep_wait`` after the tick's start keeps its plan of the tick before), solve again.
+        Returns the last sweep solved and the s spent waiting (no local solve)."""
+        cfg, ex, waited = self.cfg, self.open(), 0.0
+        ne, npos = args[5], args[6]
+        wanted = [v for v in slot_ids if v is not None]
+        for sweep in range(1, cfg.sweeps):
+            if not sol["ok"] or not wanted:
+                break
+            ex.publish(Plan(self.me, tick, now, 0.0, args[0], sol["e"][0], dq.translation(sol["x"][0]),
+                            True, sweep))
+            t0 = time.perf_counter()
+            got = ex.sweep(tick, sweep, wanted, t_wall + self.sweep_wait)
+            waited += time.perf_counter() - t0
+            self.sweep_missing += len(wanted) - len(got)
+            if not got:
+                break
+            d = cfg.jacobi_damping
+            for slot, v in enumerate(slot_ids):
+                if v in got:
+                    ne[slot] = d * got[v].errors + (1.0 - d) * ne[slot]
+                    npos[slot] = d * got[v].positions + (1.0 - d) * npos[slot]
+            again = lp.solve(*args, again=True)
+            if not again["ok"]:
+                break
+            sol = again
+        return sol, waited
 
     def _result(self, t0: float, act: np.ndarray, sel: np.ndarray | slice, active: np.ndarray,
                 poses: np.ndarray, sol: dict[str, Any], notes: list[str], prepared: bool,

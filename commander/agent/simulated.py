@@ -231,6 +231,9 @@ class SimSwarm:
         first tick); ``compiled``: the agents' QP data by the compiled kernels (LocalData)."""
         from commander.netmpc.bench_tick import static_reference
 
+        if cfg.sweeps > 1:
+            raise ValueError(f"controller.sweeps {cfg.sweeps}: the simulated exchange runs one sweep a tick "
+                             "(its agents tick one after another, so none could wait for another's sweep)")
         n = targets.shape[0]
         adjacency = np.asarray(adjacency, float)
         if adjacency.shape != (n, n) or start.shape != (n, 8):

@@ -213,13 +213,16 @@ class LocalProblem:
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray, xbar: np.ndarray,
               ubar: np.ndarray, nbr_e: np.ndarray, nbr_p: np.ndarray, dummy: np.ndarray,
-              obstacles: np.ndarray, compat: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+              obstacles: np.ndarray, compat: tuple[np.ndarray, np.ndarray] | None = None,
+              again: bool = False) -> dict[str, Any]:
         """One vehicle's tick: ``x0`` (8,), ``xref``/``xbar`` (W, 8), ``uref``/``ubar`` (H, 6),
         its slots' predictions ``nbr_e`` (S, W, 8), ``nbr_p`` (S, W, 3) (graph neighbours first,
         in the key's order, then the separation slots; ``dummy`` (S,) the unused ones) and its
         ``obstacles`` slots (n_obs, 4). ``compat`` (a key with compatibility rows): the points
-        (C, 3) stages 1..C stay near and the radii (C,). Returns DistributedBackend.solve's dict
-        for one vehicle, with "compat_slack" (m) the largest compatibility slack."""
+        (C, 3) stages 1..C stay near and the radii (C,). ``again``: a later sweep of the same
+        tick (warm-started from the last solution as it is, not shifted a stage). Returns
+        DistributedBackend.solve's dict for one vehicle, with "e" (1, W, 8) the predicted errors
+        and "compat_slack" (m) the largest compatibility slack."""
         loc, prob = self.loc, self.loc.prob
         e0 = dq.error(x0, xref[0])
         ne, npos = slot_predictions(nbr_e, nbr_p, dummy, dq.translation(xbar))
@@ -229,8 +232,8 @@ class LocalProblem:
                                           *self._compat_args(compat))
         kw: dict[str, Any] = dict(h=h, g=g, a=a, lba=lba, uba=uba, lbx=prob.lbz, ubx=prob.ubz)
         if self.solver_name not in _COLD:
-            kw.update(x0=self.z[prob.shift] if self.z is not None else np.zeros(loc.nz),
-                      lam_x0=self.lam_x, lam_a0=self.lam_a)
+            warm = np.zeros(loc.nz) if self.z is None else (self.z if again else self.z[prob.shift])
+            kw.update(x0=warm, lam_x0=self.lam_x, lam_a0=self.lam_a)
         t1 = time.perf_counter()
         sol = self.qp(**kw)
         self.times = (t1 - t0, time.perf_counter() - t1)
