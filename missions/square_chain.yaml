@@ -41,10 +41,10 @@ controller:
   formation_weight: 8.0
   input_cost: deviation          # feed-forward of the reference twist (removes tracking lag)
   backend: qp
-  # chosen: vehicle agents (`swarm demo --distributed`) run two Jacobi sweeps a tick, so a
+  # chosen: vehicle agents (`swarm demo --distributed`) run three Jacobi sweeps a tick, so a
   # follower hears of its neighbours' plans of the same tick (docs/distributed.md); the central
   # problem ignores it
-  sweeps: 2
+  sweeps: 3
 limits:
   v_max: [5.0, 5.0, 3.0]
   yaw_rate_max: 1.0
