@@ -5,9 +5,10 @@ measured state and its predicted horizon (DQ errors against its own reference an
 stamped with the tick it was made for. With ``controller.sweeps`` S > 1 it also publishes, within
 the tick, the plans of its sweeps 1..S-1 (provisional: the next sweep's input, never flown), and
 waits a bounded time for its neighbours' (``PlanExchange.sweep``). A compact binary message (a
-fixed header and raw little-endian float64 arrays; no pickle: a peer's bytes are never executed) on the key
-``swarm/<mission>/plan/<id>``. The subscriber keeps the freshest plan of every vehicle; one silent
-for longer than a timeout leaves its coupling (logged once) and rejoins when heard again (logged).
+fixed header and raw little-endian float64 arrays; no pickle: a peer's bytes are never
+executed) on the key ``swarm/<mission>/plan/<id>``. The subscriber keeps the freshest plan of
+every vehicle; one silent for longer than a timeout leaves its coupling (logged once) and
+rejoins when heard again (logged).
 
 Zenoh delivers samples on its own threads: the store is guarded by a lock and never blocks there
 for long (a parse and a dict update), so a solver process that is no asyncio loop reads it
