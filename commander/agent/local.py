@@ -12,7 +12,7 @@ fed with what the exchange holds instead of the whole swarm's state:
   used, so the agents' answers do not depend on who ticked first). With ``controller.sweeps``
   S > 1 the tick runs S Jacobi sweeps, as DistributedBackend's: after each but the last the
   agent publishes its provisional plan and solves again with the slots' provisional plans of
-  the same sweep, each waited for until ``sweep_wait`` after the tick's start;
+  the same sweep, each waited for until ``sweep_wait`` after the tick's solve began;
 - the local problem's structure is DistributedBackend's for the set of vehicles heard: a
   neighbour that goes silent leaves the coupling (its slot is gone, the orphan rule pins a
   vehicle cut off from every pinned one to its own reference), and is coupled again when heard;
@@ -68,7 +68,7 @@ CLOSE_TIMEOUT = 2.0  # s a solver process's Zenoh session may take to close befo
 STATS_KEPT = 3000  # recent solve times kept for the numbers (10 min at Ts = 0.2 s)
 STATS_EVERY = 5  # ticks between agent.json rewrites (one in five is logged too)
 STRUCTURES_KEPT = 256  # sets heard whose local structure is remembered (_structure)
-SWEEP_WAIT = 0.3  # of Ts: how long after a tick's start its later sweeps wait for plans (AgentMpc.sweep_wait)
+SWEEP_WAIT = 0.3  # of Ts: how long after a tick's solve begins its later sweeps wait for plans (sweep_wait)
 
 
 class AgentMpc(NetMpc):
@@ -125,7 +125,7 @@ class AgentMpc(NetMpc):
         self._published: Plan | None = None
         self._rows: np.ndarray | None = None
         self._box: tuple[np.ndarray, np.ndarray] | None = None
-        # s after a tick's start that the sweeps after the first wait for the neighbours' plans
+        # s after a tick's solve begins that the sweeps after the first wait for the neighbours' plans
         # (controller.sweeps > 1): well inside the deadline, past the exchange's latency and skew
         self.sweep_wait = SWEEP_WAIT * config.ts
         self.sweep_missing = 0  # slot plans of a sweep not heard by then, summed over sweeps
@@ -422,10 +422,13 @@ class AgentMpc(NetMpc):
         """Jacobi sweeps 2..S of this tick, DistributedBackend's over the exchange: publish the
         last sweep's plan (provisional: its errors and positions as the QP predicts them), take
         the slots' vehicles' plans of the same sweep (this tick's, unshifted; one not here by
-        ``sweep_wait`` after the tick's start keeps its plan of the tick before), solve again.
+        ``sweep_wait`` after this tick's solve began, ``t_wall``, keeps its plan of the tick
+        before), solve again.
         Returns the last sweep solved and the s spent waiting (no local solve)."""
-        cfg, ex, waited = self.cfg, self.open(), 0.0
-        ne, npos = args[5], args[6]
+        cfg, waited = self.cfg, 0.0
+        if cfg.sweeps == 1:
+            return sol, waited
+        ex, (ne, npos) = self.open(), args[5:7]
         wanted = [v for v in slot_ids if v is not None]
         for sweep in range(1, cfg.sweeps):
             if not sol["ok"] or not wanted:
