@@ -83,6 +83,22 @@ def test_filter_alone_stops_short_of_an_obstacle(turning):
     assert np.array_equal(f(p, np.array([[4.0, 0, 0]]), None, np.array([[30.0, 0, 10, 1.0]])), [[4.0, 0, 0]])
 
 
+@pytest.mark.parametrize("turning", [False, True])
+def test_a_spheres_share_scales_how_fast_the_filter_lets_a_vehicle_close_on_it(turning):
+    # a fifth column of 1/2 (another vehicle running the same filter on this one) lets it close
+    # half as fast as on an obstacle that stays put: straight at the centre, well inside reach
+    f = SeparationFilter(1, None, np.array([5.0, 5.0, 3.0]), 2.5, 10.0, TS)
+    p, w = np.array([[0.0, 0.0, 10.0]]), np.array([[0.0, 0.0, 1.0 if turning else 0.0]])
+    closing = {}
+    for share in (1.0, 0.5):
+        obs = np.array([[2.0, 0.0, 10.0, 1.0, share]])
+        closing[share] = float(f(p, np.array([[4.0, 0.0, 0.0]]), w, obs)[0, 0])
+    assert 0.0 < closing[1.0] < 4.0
+    assert closing[0.5] == pytest.approx(0.5 * closing[1.0], rel=0.05)
+    four = np.array([[2.0, 0.0, 10.0, 1.0]])  # (four columns: the whole rate)
+    assert float(f(p, np.array([[4.0, 0.0, 0.0]]), w, four)[0, 0]) == pytest.approx(closing[1.0], abs=1e-9)
+
+
 def test_obstacle_count_changes_between_ticks_without_a_rebuild():
     cfg = MpcConfig(d_min=1.0, z_min=0.0)
     mpc = NetMpc(cfg, paper_graph(), np.ones(6))

@@ -50,6 +50,7 @@ from commander.netmpc.core import _reachable, canonical_references
 from commander.netmpc.distributed import SEP_SLOTS, LocalKey, LocalProblem, LocalSolver
 from commander.netmpc.problem import obstacle_slots
 from commander.netmpc.response import TickResponse
+from commander.netmpc.safety import with_share
 from commander.supervision import (
     _OBSTACLE_BRAKE,
     _OBSTACLE_DRIFT,
@@ -69,6 +70,7 @@ STATS_KEPT = 3000  # recent solve times kept for the numbers (10 min at Ts = 0.2
 STATS_EVERY = 5  # ticks between agent.json rewrites (one in five is logged too)
 STRUCTURES_KEPT = 256  # sets heard whose local structure is remembered (_structure)
 SWEEP_WAIT = 0.3  # of Ts: how long after a tick's solve begins its later sweeps wait for plans (sweep_wait)
+RECIPROCAL = 0.5  # the barrier rate's share a heard vehicle's sphere takes: it runs the same filter (safety.py)
 
 
 class AgentMpc(NetMpc):
@@ -243,13 +245,18 @@ class AgentMpc(NetMpc):
 
         Without the growth, two agents leaving their hovers at once, each holding the other's
         hover plan of two ticks before, flew through each other (tests/test_agent_stale_plans.py).
-        A vehicle already inside a grown sphere closes no further on its centre this tick."""
-        rows = np.empty((len(plans), 4))
+        A vehicle already inside a grown sphere closes no further on its centre this tick.
+
+        A solved plan's vehicle runs this same filter on this vehicle's sphere: each takes half
+        the barrier rate (the fifth column, safety.py's reciprocal share), so that the two, closing
+        at once, keep the pair's condition. A hold plan's vehicle is not closing in: the whole."""
+        rows = np.empty((len(plans), 5))
         rows[:, :3] = first
         for r, p in enumerate(plans.values()):
             unseen = max(tick - p.tick - 1, 0)
             self.stale_uses += unseen > 0
             rows[r, 3] = self._sphere_radius(unseen, p.solved)
+            rows[r, 4] = RECIPROCAL if p.solved else 1.0
         return rows
 
     def _sphere_radius(self, unseen: int, solved: bool) -> float:
@@ -395,7 +402,7 @@ class AgentMpc(NetMpc):
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
         spheres = [self._heard_spheres(plans, first, tick)] if plans and cfg.d_min else []
-        self._spheres = np.vstack(spheres + ([] if silent is None else [silent])) \
+        self._spheres = np.vstack(spheres + ([] if silent is None else [with_share(silent)])) \
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve - waited)
         self.solve_split.append(lp.times)
@@ -459,7 +466,7 @@ class AgentMpc(NetMpc):
         """NetMpc's, the vehicles heard added to the separation filter's obstacles."""
         sph, self._spheres = self._spheres, None
         if sph is not None and sol.get("ok"):
-            obstacles = sph if obstacles is None else np.vstack([obstacles, sph])
+            obstacles = sph if obstacles is None else np.vstack([with_share(obstacles), sph])
         res = super()._result(t0, act, sel, active, poses, sol, notes, prepared, obstacles, response, sigma)
         plan, self._outgoing = self._outgoing, None
         if plan is not None:

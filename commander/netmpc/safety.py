@@ -33,7 +33,13 @@ defaults, against 2.5 h): the line is straight, so its end and its start bound i
 
 Obstacles (spheres [x, y, z, r]: vehicles outside the problem, on stale data or flown by a
 pilot) get the same condition for one moving vehicle, h = |p_a - c| - r:
--u^T D_a >= -rate Ts max(h, 0) with u = (p_a - c) / |p_a - c|.
+-u^T D_a >= -s rate Ts max(h, 0) with u = (p_a - c) / |p_a - c|. s is the sphere's share of the
+rate, its fifth column (1 without one). An obstacle that does not move towards the vehicle
+takes s = 1. Another vehicle running this same filter on this one's sphere (a vehicle agent's
+neighbour, commander.agent.local) takes s = 1/2: both close at the rows' limit at once, so with
+s = 1 the pair's gap would shrink by twice the rate (0.67 h a tick at the defaults, against the
+pair row's 0.84 h). With half each, the two rows add up to the pair row (reciprocal barriers, as
+in the decentralised certificates of the same paper).
 
 With a vehicle response (response.py: a lag and a dead time between the command and the
 vehicle's velocity) a tick's command barely moves the vehicle within that tick: its straight
@@ -166,7 +172,8 @@ class SeparationFilter:
                  preview: Preview | None = None, sigma: np.ndarray | None = None,
                  box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min and each vehicle out of
-        the ``obstacles`` (k, 4) spheres [x, y, z, r] (None: none); ``p`` (n, 3) positions, ``w``
+        the ``obstacles`` (k, 4) spheres [x, y, z, r], or (k, 5) [x, y, z, r, share] (None: none;
+        the share of the barrier rate, module docstring); ``p`` (n, 3) positions, ``w``
         (n, 3) the angular velocities sent with them (None: no vehicle turns). ``preview``: the
         vehicles' response over the look-ahead (module docstring). ``sigma`` (n, 3) m: each
         position's standard deviation along east, north, up (finite, >= 0; None: exact).
@@ -215,7 +222,7 @@ class SeparationFilter:
         obs = None if obstacles is None or not len(obstacles) else _obstacle_gaps(p, obstacles)
         rate = self.straight_rate  # (<= self.rate, the one-tick screws')
         pairs_clear = not dist2.size or rate * (math.sqrt(dist2.min()) - self.d_min - widest) >= fastest
-        if pairs_clear and (obs is None or rate * float(obs[0].min()) >= 0.5 * fastest):
+        if pairs_clear and (obs is None or rate * float((obs[0] * obs[2]).min()) >= 0.5 * fastest):
             return v0
         spin = np.zeros(n) if w is None else np.sqrt(spin2)  # |w| per vehicle
         bend = 0.5 * ts * spin * np.sqrt(speed2)
@@ -233,10 +240,10 @@ class SeparationFilter:
         oa, ounit, obound = np.zeros(0, int), zero, np.zeros(0)
         oh = obound
         if obs is not None:
-            gap, towards = obs
-            oi, oo = np.nonzero(rate * gap < self._top_speed * (1.0 + 0.5 * ts * spin_max))
+            gap, towards, share = obs
+            oi, oo = np.nonzero(rate * gap * share < self._top_speed * (1.0 + 0.5 * ts * spin_max))
             oa, ounit = oi, towards[oi, oo]
-            oh = np.maximum(gap[oi, oo], 0.0)
+            oh = np.maximum(gap[oi, oo], 0.0) * share[0, oo]  # (the share's h: its rows' bound)
             obound = rate * oh
         oclosing = -np.vecdot(ounit, v0[oa])
         if (np.all(closing <= bound) and np.all(closing + bend[a] + bend[b] <= turn_bound)
@@ -286,10 +293,11 @@ class SeparationFilter:
         bound = np.maximum(gap[near], 0.0) if self.d_min is not None else dist[near]
         oa, ounit, obound = np.zeros(0, int), np.zeros((0, 3)), np.zeros(0)
         if obstacles is not None and len(obstacles):
-            ogap, towards = _obstacle_gaps(p, obstacles)
+            ogap, towards, share = _obstacle_gaps(p, obstacles)
             oa, oo = np.nonzero(ogap < far[:, None])
             ounit = towards[oa, oo]
-            obound = np.maximum(ogap[oa, oo] - (self._braking(pv, oa, -ounit) if limited else 0.0), 0.0)
+            obound = np.maximum(ogap[oa, oo] - (self._braking(pv, oa, -ounit) if limited else 0.0),
+                                0.0) * share[0, oo]
         # after j ticks: -u^T (D_a - D_b) / span_j <= shrink_j h / span_j, one row per pair and tick
         ra, rb, ua, ub, h = a, b, unit, unit, bound
         if len(oa):
@@ -374,9 +382,19 @@ class SeparationFilter:
         return out
 
 
-def _obstacle_gaps(p: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(gap (n, k), unit (n, k, 3)): each vehicle's distance to each obstacle's surface and the
-    direction from its centre to the vehicle."""
+def _obstacle_gaps(p: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(gap (n, k), unit (n, k, 3), share (1, k)): each vehicle's distance to each obstacle's
+    surface, the direction from its centre to the vehicle, and each obstacle's share of the
+    barrier rate (its fifth column, else 1)."""
     d = p[:, None, :] - obstacles[None, :, :3]
     dist = np.sqrt(np.vecdot(d, d))
-    return dist - obstacles[:, 3], d / np.maximum(dist, 1e-9)[..., None]
+    share = obstacles[None, :, 4] if obstacles.shape[1] > 4 else np.ones((1, len(obstacles)))
+    return dist - obstacles[:, 3], d / np.maximum(dist, 1e-9)[..., None], share
+
+
+def with_share(spheres: np.ndarray | None, share: float = 1.0) -> np.ndarray | None:
+    """``spheres`` (k, 4) or (k, 5) as (k, 5), the share of those without one set to ``share``:
+    spheres of both kinds stacked into one obstacle array."""
+    if spheres is None or spheres.shape[1] > 4:
+        return spheres
+    return np.hstack([spheres, np.full((len(spheres), 1), share)])
