@@ -19,12 +19,13 @@ from commander.netmpc.bench_tick import HEXAGON, ground_start, paper_graph, stat
 TS, H = 0.2, 15
 
 
-def _agents(cfg: MpcConfig, clock: list[float], ids=(1, 2, 3, 4, 5, 6)) -> list[AgentMpc]:
+def _agents(cfg: MpcConfig, clock: list[float], ids=(1, 2, 3, 4, 5, 6), adjacency=None) -> list[AgentMpc]:
     ports = free_tcp_ports(len(ids))
     eps = [f"tcp/127.0.0.1:{p}" for p in ports]
+    adjacency = paper_graph() if adjacency is None else adjacency
     agents = []
     for i, me in enumerate(ids):
-        a = AgentMpc(cfg, paper_graph(), np.ones(6), ids, me, "equivalence", listen=[eps[i]],
+        a = AgentMpc(cfg, adjacency, np.ones(len(ids)), ids, me, "equivalence", listen=[eps[i]],
                      connect=[e for j, e in enumerate(eps) if j != i], timeout=10.0)
         a.clock = lambda: clock[0]
         agents.append(a)
@@ -186,3 +187,30 @@ def test_an_agents_prepare_takes_what_the_solver_process_sends():
 
     ours, base = inspect.signature(AgentMpc.prepare), inspect.signature(NetMpc.prepare)
     assert list(ours.parameters) == list(base.parameters)
+
+
+def test_a_late_solve_keeps_its_ticks_index():
+    # solves that start 0.6-0.7 Ts after their multiple of Ts (telemetry waited for, the solver
+    # process slow to wake) keep that multiple's tick: rounded to the nearest, the late one took
+    # the next tick's index, and the neighbour dropped the next tick's plan as a repeat
+    cfg = MpcConfig(mode="distributed", d_min=1.0, z_min=0.0)
+    xr, ur = static_reference(HEXAGON[:2], H)
+    x = ground_start(HEXAGON[:2], seed=3)
+    base = round(time.time() / TS)
+    clock = [base * TS - TS]
+    agents = _agents(cfg, clock, ids=(1, 2), adjacency=np.array([[0.0, 1.0], [1.0, 0.0]]))
+    try:
+        assert zenoh_meshed([a._session for a in agents])
+        for i, a in enumerate(agents):
+            a.announce(x[i:i + 1], xr[i:i + 1], ur[i:i + 1])
+        for k, late in enumerate([0.01, 0.6, 0.01, 0.7, 0.02, -0.1]):
+            clock[0] = (base + k + late) * TS
+            res = [a.tick(x[i:i + 1], xr[i:i + 1], ur[i:i + 1], k * TS) for i, a in enumerate(agents)]
+            assert all(r.ok for r in res)
+            assert [a._published.tick for a in agents] == [base + k] * 2, k
+            assert wait_until(lambda k=k: all(
+                agents[i]._exchange.fresh(clock[0], before=base + k + 1)[agents[1 - i].me].tick == base + k
+                for i in range(2))), f"tick {k}: the neighbour's plan of this tick not kept"
+    finally:
+        for a in agents:
+            a.close()

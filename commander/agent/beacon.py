@@ -23,7 +23,7 @@ import numpy as np
 from commander import dq
 from commander.dispatch import aligned_due
 
-from .exchange import Plan, encode, plan_key, zenoh_config
+from .exchange import Plan, encode, plan_key, tick_index, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +77,7 @@ class Beacon:
         e0, here = dq.error(x0, x_ref[0, 0]), dq.translation(x0)
         wall = time.time()
         W = H + 1
-        plan = Plan(self.me, round(wall / ts), wall, wall, x0, np.tile(e0, (W, 1)), np.tile(here, (W, 1)),
+        plan = Plan(self.me, tick_index(wall, ts), wall, wall, x0, np.tile(e0, (W, 1)), np.tile(here, (W, 1)),
                     solved=False)
         self._pub.put(encode(plan))
         self.sent += 1

@@ -22,6 +22,7 @@ import collections
 import dataclasses
 import json
 import logging
+import math
 import struct
 import threading
 import time
@@ -169,6 +170,19 @@ def loopback_endpoints(me: int, ids: Iterable[int], port: int = DEFAULT_PORT,
     every = [port + k + off for k in ids for off in (0, MAIN_OFFSET)]
     return ([] if me == 0 else [f"tcp/127.0.0.1:{own}"],
             [f"tcp/127.0.0.1:{p}" for p in every if p != own or me == 0])
+
+
+# of Ts: a solve that starts up to this much before a multiple of Ts of the common clock (a
+# runner waking early) is that multiple's tick; one that starts later (its telemetry waited for,
+# the solver process woken) is the multiple's before it, however late, within its deadline
+TICK_EARLY = 0.2
+
+def tick_index(now: float, ts: float) -> int:
+    """The tick of the common clock that a solve starting at ``now`` (s) belongs to: the
+    multiple of ``ts`` at or before now + TICK_EARLY ts. Rounding to the nearest gave a solve
+    that started more than Ts/2 late the next tick's index: its plan then had the same index as
+    the next one, which the neighbours drop as repeated."""
+    return math.floor(now / ts + TICK_EARLY)
 
 
 class PlanExchange:
@@ -327,4 +341,4 @@ def median_ms(values: Sequence[float]) -> float | None:
 
 
 __all__ = ["BadPlan", "Plan", "PlanExchange", "check_mission_name", "decode", "encode", "loopback_endpoints",
-           "plan_key", "zenoh_config", "DEFAULT_PORT"]
+           "plan_key", "tick_index", "zenoh_config", "DEFAULT_PORT"]

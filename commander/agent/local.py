@@ -60,7 +60,7 @@ from commander.supervision import (
 )
 
 from . import compat
-from .exchange import Plan, PlanExchange, zenoh_config
+from .exchange import Plan, PlanExchange, tick_index, zenoh_config
 from .fault_wiring import counts as fault_counts
 from .fault_wiring import receive_faults
 
@@ -70,7 +70,7 @@ STATS_KEPT = 3000  # recent solve times kept for the numbers (10 min at Ts = 0.2
 STATS_EVERY = 5  # ticks between agent.json rewrites (one in five is logged too)
 STRUCTURES_KEPT = 256  # sets heard whose local structure is remembered (_structure)
 SWEEP_WAIT = 0.3  # of Ts: how long after a tick's solve begins its later sweeps wait for plans (sweep_wait)
-RECIPROCAL = 0.5  # the barrier rate's share a heard vehicle's sphere takes: it runs the same filter (safety.py)
+RECIPROCAL = 0.5  # the barrier rate's share of a heard vehicle's sphere: it runs the same filter
 
 
 class AgentMpc(NetMpc):
@@ -340,7 +340,7 @@ class AgentMpc(NetMpc):
         xr = canonical_references(np.asarray(x_ref, float))
         x0, _, _ = self._linearisation_point(self._every, dq.level(np.asarray(pose, float)), xr,
                                              np.asarray(u_ref, float))
-        ex.publish(self._hold_plan(round(now / self.cfg.ts), now, x0[0], xr[0, 0]))
+        ex.publish(self._hold_plan(tick_index(now, self.cfg.ts), now, x0[0], xr[0, 0]))
 
     def _hold_plan(self, tick: int, now: float, x0: np.ndarray, xr0: np.ndarray) -> Plan:
         W = self.cfg.horizon + 1
@@ -357,7 +357,7 @@ class AgentMpc(NetMpc):
         ex = self.open()
         cfg, W = self.cfg, self.cfg.horizon + 1
         now = self.clock()
-        tick = round(now / cfg.ts)
+        tick = tick_index(now, cfg.ts)
         xr, ur = canonical_references(x_ref[sel]), u_ref[sel]
         x0, xbar, ubar = self._linearisation_point(act, poses[sel], xr, ur)
         plans = {v: p for v, p in ex.fresh(now, before=tick).items() if v in self.swarm_ids}
