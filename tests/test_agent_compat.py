@@ -106,7 +106,7 @@ def test_a_heard_vehicles_sphere_grows_by_the_bound_a_hold_plan_by_the_flight():
     pos = np.tile([5.0, 0.0, 5.0], (W, 1))
     plans = {2: _plan(100, pos), 3: _plan(100, pos, solved=False)}
     first = np.array([p.shifted(3)[1][0] for p in plans.values()])
-    r = a._heard_spheres(plans, first, 103)[:, 3]  # 2 re-plans unseen
+    r = a._heard_spheres(plans, first, 103, np.zeros(3))[:, 3]  # 2 re-plans unseen
     step = float(np.linalg.norm(cfg.v_max)) * cfg.ts
     np.testing.assert_allclose(r, [cfg.d_min + math.sqrt(3) * 3 * cfg.compat_radius, cfg.d_min + 2 * step])
 

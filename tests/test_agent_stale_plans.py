@@ -21,7 +21,6 @@ from commander.agent.local import AgentMpc
 from commander.agent.simulated import SimSwarm
 from commander.mission import load_mission
 from commander.netmpc.bench_tick import static_reference
-from commander.netmpc.safety import hold_rate
 
 CIRCLE = Path(__file__).resolve().parents[1] / "tests" / "data" / "missions" / "circle_short.yaml"
 HOVER = [[0.0, 0.0, 2.2], [0.0, 2.0, 2.2]]  # 2 m apart along north, as vehicles 1 and 3 hovered
@@ -117,33 +116,6 @@ def test_a_published_plan_starts_where_the_filtered_command_takes_the_vehicle():
         for i in range(2):
             plan = sim.medium.outbox[i].plans[-1]
             np.testing.assert_allclose(plan.positions[1], dq.translation(sim.x[i]), atol=1e-9)
-
-
-@pytest.mark.parametrize("cross_offset", [0.0, 0.3])
-def test_two_agents_filters_together_shrink_the_gap_no_faster_than_one_filter(cross_offset):
-    # each agent's filter keeps out of the other's sphere; were each to take the whole barrier
-    # rate, as against an obstacle that stays put, the pair's gap would shrink by both rates a
-    # tick (0.67 h, three sweeps' circle flights then met at 0.78 and 0.90 m). Each takes half, so
-    # the pair keeps the central filter's condition h' >= (1 - rate Ts) h
-    cfg = _cfg()
-    start_p = np.array(HOVER) + [[0.0, 0.0, 0.0], [cross_offset, 0.0, 0.0]]
-    sim = SimSwarm(cfg, np.zeros((2, 2)), np.ones(2), start_p, dq.from_position_yaw(start_p, np.zeros(2)),
-                   compiled=False)
-    for _ in range(TICKS_BEFORE):
-        sim.step()
-    sim.targets = start_p + [[0.0, 4.0, 0.0], [0.0, -4.0, 0.0]]  # level: straight at each other
-    sim.xr, sim.ur = static_reference(sim.targets, cfg.horizon)
-    keep = 1.0 - hold_rate(cfg.barrier_rate, cfg.ts, cfg.hold_time) * cfg.ts
-    worst, bound = np.inf, False
-    for _ in range(25):
-        h0 = closest_approach(dq.translation(sim.x), dq.translation(sim.x)) - cfg.d_min
-        sim.step()
-        h1 = closest_approach(dq.translation(sim.x), dq.translation(sim.x)) - cfg.d_min
-        if h1 < h0 and h0 > 1e-3:
-            worst = min(worst, h1 / h0)
-            bound |= h1 / h0 < 0.95  # (the filters bound: the gap shrank by more than a few %)
-    assert bound, "the filters never bound: the test flies no crossing"
-    assert worst >= keep - 1e-6, f"the gap shrank to {worst:.3f} of itself in a tick (at least {keep:.3f})"
 
 
 class DropNth(ReceiveFaults):

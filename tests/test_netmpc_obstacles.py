@@ -84,19 +84,26 @@ def test_filter_alone_stops_short_of_an_obstacle(turning):
 
 
 @pytest.mark.parametrize("turning", [False, True])
-def test_a_spheres_share_scales_how_fast_the_filter_lets_a_vehicle_close_on_it(turning):
-    # a fifth column of 1/2 (another vehicle running the same filter on this one) lets it close
-    # half as fast as on an obstacle that stays put: straight at the centre, well inside reach
+def test_a_spheres_share_and_allowance_split_the_barrier(turning):
+    # share 1/2 (another vehicle running the same filter on this one): half the closing speed an
+    # obstacle that stays put allows; an allowance moves it by up to that half either way, so that
+    # two vehicles' bounds with opposite allowances add up to one obstacle's
     f = SeparationFilter(1, None, np.array([5.0, 5.0, 3.0]), 2.5, 10.0, TS)
     p, w = np.array([[0.0, 0.0, 10.0]]), np.array([[0.0, 0.0, 1.0 if turning else 0.0]])
-    closing = {}
-    for share in (1.0, 0.5):
-        obs = np.array([[2.0, 0.0, 10.0, 1.0, share]])
-        closing[share] = float(f(p, np.array([[4.0, 0.0, 0.0]]), w, obs)[0, 0])
-    assert 0.0 < closing[1.0] < 4.0
-    assert closing[0.5] == pytest.approx(0.5 * closing[1.0], rel=0.05)
-    four = np.array([[2.0, 0.0, 10.0, 1.0]])  # (four columns: the whole rate)
-    assert float(f(p, np.array([[4.0, 0.0, 0.0]]), w, four)[0, 0]) == pytest.approx(closing[1.0], abs=1e-9)
+
+    def closing(*extra):
+        return float(f(p, np.array([[4.0, 0.0, 0.0]]), w, np.array([[2.0, 0.0, 10.0, 1.0, *extra]]))[0, 0])
+
+    whole = closing()  # (four columns: the whole barrier)
+    assert 0.0 < whole < 4.0
+    assert closing(1.0, 0.0) == pytest.approx(whole, abs=1e-9)
+    half = closing(0.5, 0.0)
+    assert half == pytest.approx(0.5 * whole, rel=0.05)
+    for allow in (0.1, 0.3):
+        assert closing(0.5, allow) + closing(0.5, -allow) == pytest.approx(whole, rel=0.05)
+        assert closing(0.5, allow) > half > closing(0.5, -allow)
+    assert closing(0.5, 9.0) == pytest.approx(whole, rel=0.05)  # (clipped: at most the whole)
+    assert abs(closing(0.5, -9.0)) < 1e-6  # (and at least standing still)
 
 
 def test_obstacle_count_changes_between_ticks_without_a_rebuild():

@@ -73,6 +73,14 @@ SWEEP_WAIT = 0.3  # of Ts: how long after a tick's solve begins its later sweeps
 RECIPROCAL = 0.5  # the barrier rate's share of a heard vehicle's sphere: it runs the same filter
 
 
+def planned_velocity(plan: Plan | None, tick: int, ts: float) -> np.ndarray | None:
+    """(3,) m/s: the velocity ``plan`` (solved, of the tick before ``tick``) flies from ``tick``
+    to the next; None for any other plan."""
+    if plan is None or not plan.solved or tick - plan.tick != 1 or plan.stages < 3:
+        return None
+    return (plan.positions[2] - plan.positions[1]) / ts
+
+
 class AgentMpc(NetMpc):
     """The Net-MPC of vehicle ``me`` of a swarm (``ids``, ``adjacency``, ``pinned``: the whole
     mission's), exchanging plans on ``mission``'s Zenoh keys. ``listen``/``connect``: Zenoh
@@ -233,7 +241,8 @@ class AgentMpc(NetMpc):
             rows.append((*p.positions[0], d_min + min(grow, _OBSTACLE_GROWTH_MAX)))
         return np.array(rows)
 
-    def _heard_spheres(self, plans: dict[int, Plan], first: np.ndarray, tick: int) -> np.ndarray:
+    def _heard_spheres(self, plans: dict[int, Plan], first: np.ndarray, tick: int,
+                       here: np.ndarray) -> np.ndarray:
         """The vehicles heard as spheres [x, y, z, r] for the separation filter: each where its
         plan puts it at this tick (``first`` (len(plans), 3): each plan's stage at this tick, in
         ``plans``' order), of radius d_min grown by how far it can have strayed from that plan
@@ -247,16 +256,26 @@ class AgentMpc(NetMpc):
         hover plan of two ticks before, flew through each other (tests/test_agent_stale_plans.py).
         A vehicle already inside a grown sphere closes no further on its centre this tick.
 
-        A solved plan's vehicle runs this same filter on this vehicle's sphere: each takes half
-        the barrier rate (the fifth column, safety.py's reciprocal share), so that the two, closing
-        at once, keep the pair's condition. A hold plan's vehicle is not closing in: the whole."""
-        rows = np.empty((len(plans), 5))
+        A solved plan's vehicle runs this same filter on this vehicle's sphere: the two split the
+        pair's barrier (safety.py's share and allowance, the fifth and sixth columns). Each takes
+        half, offset by half the difference of the closing speeds that the plans both hold give
+        this tick: this vehicle's published plan of the tick before, and the neighbour's, heard
+        with no re-plan unseen (else no offset: its view of this vehicle is another plan). A
+        hold plan's vehicle is not closing in: the whole barrier, as for an obstacle."""
+        rows = np.zeros((len(plans), 6))
         rows[:, :3] = first
+        mine = planned_velocity(self._published, tick, self.cfg.ts)
         for r, p in enumerate(plans.values()):
             unseen = max(tick - p.tick - 1, 0)
             self.stale_uses += unseen > 0
             rows[r, 3] = self._sphere_radius(unseen, p.solved)
             rows[r, 4] = RECIPROCAL if p.solved else 1.0
+            theirs = planned_velocity(p, tick, self.cfg.ts)
+            if mine is not None and theirs is not None:
+                off = here - first[r]
+                unit = off / max(float(np.linalg.norm(off)), 1e-9)  # (from it to this vehicle)
+                # (this vehicle's closing speed on it, -unit . mine, less its on this one, unit . theirs)
+                rows[r, 5] = 0.5 * (-float(unit @ mine) - float(unit @ theirs))
         return rows
 
     def _sphere_radius(self, unseen: int, solved: bool) -> float:
@@ -401,7 +420,7 @@ class AgentMpc(NetMpc):
         sol, waited = self._later_sweeps(lp, sol, args, slot_ids, tick, now, t_wall)
         sol["obstacles_left"] = left
         self._obstacles_left(sol, notes)
-        spheres = [self._heard_spheres(plans, first, tick)] if plans and cfg.d_min else []
+        spheres = [self._heard_spheres(plans, first, tick, here)] if plans and cfg.d_min else []
         self._spheres = np.vstack(spheres + ([] if silent is None else [with_share(silent)])) \
             if spheres or silent is not None else None
         self.solve_times.append(time.perf_counter() - t_solve - waited)

@@ -33,36 +33,17 @@ defaults, against 2.5 h): the line is straight, so its end and its start bound i
 
 Obstacles (spheres [x, y, z, r]: vehicles outside the problem, on stale data or flown by a
 pilot) get the same condition for one moving vehicle, h = |p_a - c| - r:
--u^T D_a >= -s rate Ts max(h, 0) with u = (p_a - c) / |p_a - c|. s is the sphere's share of the
-rate, its fifth column (1 without one). An obstacle that does not move towards the vehicle
-takes s = 1. Another vehicle running this same filter on this one's sphere (a vehicle agent's
-neighbour, commander.agent.local) takes s = 1/2: both close at the rows' limit at once, so with
-s = 1 the pair's gap would shrink by twice the rate (0.67 h a tick at the defaults, against the
-pair row's 0.84 h). With half each, the two rows add up to the pair row (reciprocal barriers, as
-in the decentralised certificates of the same paper).
-
-With a vehicle response (response.py: a lag and a dead time between the command and the
-vehicle's velocity) a tick's command barely moves the vehicle within that tick: its straight
-displacement is mostly the free response. The rows then look ahead K ticks, over which the
-command held moves each vehicle by D_j = F_j + S_j v after j ticks (F the free response's
-displacement, S the command's, per axis: SwarmResponse.preview), and ask h after every one of
-those ticks >= (1 - rate Ts)^j h (a pair that brakes and turns back is closest before the
-K-th tick; K covers the hold as well, then the vehicles' own braking):
-
-    u^T (D_a,j - D_b,j) >= -(1 - (1 - rate Ts)^j) max(h - m, 0),   j = 1..K.
-
-m is what the linear model misses when the response's acc_max limits the vehicle's
-acceleration: the extra distance each of the two covers before it stops, braking with the
-hardest command, at its speed towards the other (``_braking``). Two realistic-profile
-vehicles closing at 5 m/s each (4 m/s^2) met within 2 cm without it, and stop at 0.99 m.
-
-With the autopilots' own position uncertainty (NetMpc.tick's position_sigma: each vehicle's
-standard deviation along east, north, up, from ODOMETRY's covariance) the pair's h is taken
-from d_min + m_ab, m_ab = min(k sigma_ab, margin_max), sigma_ab the standard deviation of the
-measured separation along the pair's line, sqrt(u^2 . (sigma_a^2 + sigma_b^2)) (independent
-errors): the rows then hold d_min on the true positions, not only on the measured ones, to k
-sigma. The cap keeps a vehicle with a bad estimate from pushing every other vehicle away (its
-pairs widen to at most margin_max; NetMpc logs it).
+-u^T D_a >= -b Ts with u = (p_a - c) / |p_a - c| and b = rate max(h, 0) for an obstacle that
+does not move towards the vehicle. Another vehicle running this same filter on this one's sphere
+(a vehicle agent's neighbour, commander.agent.local) would close at that limit at the same time,
+and the pair's gap would shrink by twice the rate (0.67 h a tick at the defaults, against the
+pair row's 0.84 h). Such a sphere carries a share s and an allowance w (its fifth and sixth
+columns, else s = 1, w = 0): b = s R + clip(w, -s R, s R) with R = rate max(h, 0). With s = 1/2
+and the two vehicles' allowances opposite, w = (c_a - c_b) / 2 from the closing speeds c_a, c_b
+that the plans both hold say each flies this tick, the two bounds add up to the pair row's R
+(reciprocal barriers, as in the decentralised certificates of the same paper), each between 0
+and R. The pair's budget is split by what each plans: taking half each, as if the other stood
+still, held a ring neighbour that moves the same way 2 m ahead to 0.41 m/s towards it.
 
 Zero velocities meet every row without a response, so the QP is always feasible in exact
 arithmetic. The MPC's plan is left as it is; the next tick re-plans from where the vehicles
@@ -172,8 +153,8 @@ class SeparationFilter:
                  preview: Preview | None = None, sigma: np.ndarray | None = None,
                  box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Velocities (n, 3) nearest ``v`` keeping the pairs out of d_min and each vehicle out of
-        the ``obstacles`` (k, 4) spheres [x, y, z, r], or (k, 5) [x, y, z, r, share] (None: none;
-        the share of the barrier rate, module docstring); ``p`` (n, 3) positions, ``w``
+        the ``obstacles`` (k, 4) spheres [x, y, z, r], or (k, 6) [x, y, z, r, share, allowance]
+        (None: none; module docstring); ``p`` (n, 3) positions, ``w``
         (n, 3) the angular velocities sent with them (None: no vehicle turns). ``preview``: the
         vehicles' response over the look-ahead (module docstring). ``sigma`` (n, 3) m: each
         position's standard deviation along east, north, up (finite, >= 0; None: exact).
@@ -222,7 +203,8 @@ class SeparationFilter:
         obs = None if obstacles is None or not len(obstacles) else _obstacle_gaps(p, obstacles)
         rate = self.straight_rate  # (<= self.rate, the one-tick screws')
         pairs_clear = not dist2.size or rate * (math.sqrt(dist2.min()) - self.d_min - widest) >= fastest
-        if pairs_clear and (obs is None or rate * float((obs[0] * obs[2]).min()) >= 0.5 * fastest):
+        if pairs_clear and (obs is None or float(_shared_bound(rate, obs[0] * obs[2], obs[3]).min())
+                                               >= 0.5 * fastest):
             return v0
         spin = np.zeros(n) if w is None else np.sqrt(spin2)  # |w| per vehicle
         bend = 0.5 * ts * spin * np.sqrt(speed2)
@@ -239,15 +221,19 @@ class SeparationFilter:
         zero = np.zeros((0, 3))
         oa, ounit, obound = np.zeros(0, int), zero, np.zeros(0)
         oh = obound
+        oallow = obound
         if obs is not None:
-            gap, towards, share = obs
-            oi, oo = np.nonzero(rate * gap * share < self._top_speed * (1.0 + 0.5 * ts * spin_max))
+            gap, towards, share, allow = obs
+            oi, oo = np.nonzero(_shared_bound(rate, gap * share, allow)
+                                < self._top_speed * (1.0 + 0.5 * ts * spin_max))
             oa, ounit = oi, towards[oi, oo]
-            oh = np.maximum(gap[oi, oo], 0.0) * share[0, oo]  # (the share's h: its rows' bound)
-            obound = rate * oh
+            oh = np.maximum(gap[oi, oo], 0.0) * share[0, oo]  # (the share's h)
+            oallow = allow[0, oo]
+            obound = _shared_bound(rate, oh, oallow)
+        oturn_bound = _shared_bound(self.rate, oh, oallow)
         oclosing = -np.vecdot(ounit, v0[oa])
         if (np.all(closing <= bound) and np.all(closing + bend[a] + bend[b] <= turn_bound)
-                and np.all(oclosing <= obound) and np.all(oclosing + bend[oa] <= self.rate * oh)):
+                and np.all(oclosing <= obound) and np.all(oclosing + bend[oa] <= oturn_bound)):
             return v0  # both motions safe as they are (steady state)
         # straight rows: coefficients on (v_a, v_b) of the closing speed -u^T (D_a - D_b) / ts
         ca, cb = np.concatenate([-unit, -ounit]), np.concatenate([unit, np.zeros_like(ounit)])
@@ -263,7 +249,7 @@ class SeparationFilter:
             ca, cb = np.concatenate([ca, -ua, -uo]), np.concatenate([cb, ub, np.zeros_like(uo)])
             ra = np.concatenate([ra, a[turn], oa[oturn]])
             rb = np.concatenate([rb, b[turn], oa[oturn]])
-            lim = np.concatenate([lim, turn_bound[turn], self.rate * oh[oturn]])
+            lim = np.concatenate([lim, turn_bound[turn], oturn_bound[oturn]])
 
         return self._solve(v0, ca, cb, ra, rb, lim, vmin, vmax, strict)
 
@@ -293,7 +279,9 @@ class SeparationFilter:
         bound = np.maximum(gap[near], 0.0) if self.d_min is not None else dist[near]
         oa, ounit, obound = np.zeros(0, int), np.zeros((0, 3)), np.zeros(0)
         if obstacles is not None and len(obstacles):
-            ogap, towards, share = _obstacle_gaps(p, obstacles)
+            ogap, towards, share, allow = _obstacle_gaps(p, obstacles)
+            if np.any(allow):
+                raise ValueError("spheres' allowances with a response's look-ahead are not supported")
             oa, oo = np.nonzero(ogap < far[:, None])
             ounit = towards[oa, oo]
             obound = np.maximum(ogap[oa, oo] - (self._braking(pv, oa, -ounit) if limited else 0.0),
@@ -382,19 +370,29 @@ class SeparationFilter:
         return out
 
 
-def _obstacle_gaps(p: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(gap (n, k), unit (n, k, 3), share (1, k)): each vehicle's distance to each obstacle's
-    surface, the direction from its centre to the vehicle, and each obstacle's share of the
-    barrier rate (its fifth column, else 1)."""
+def _obstacle_gaps(p: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(gap (n, k), unit (n, k, 3), share (1, k), allowance (1, k)): each vehicle's distance to
+    each obstacle's surface, the direction from its centre to the vehicle, and each obstacle's
+    share of the barrier and allowance (m/s; its fifth and sixth columns, else 1 and 0)."""
     d = p[:, None, :] - obstacles[None, :, :3]
     dist = np.sqrt(np.vecdot(d, d))
-    share = obstacles[None, :, 4] if obstacles.shape[1] > 4 else np.ones((1, len(obstacles)))
-    return dist - obstacles[:, 3], d / np.maximum(dist, 1e-9)[..., None], share
+    if obstacles.shape[1] > 4:
+        share, allow = obstacles[None, :, 4], obstacles[None, :, 5]
+    else:
+        share, allow = np.ones((1, len(obstacles))), np.zeros((1, len(obstacles)))
+    return dist - obstacles[:, 3], d / np.maximum(dist, 1e-9)[..., None], share, allow
+
+
+def _shared_bound(rate: float, h: np.ndarray, allow: np.ndarray) -> np.ndarray:
+    """m/s: the closing speed an obstacle row allows, rate h + clip(allowance, -rate h, rate h)
+    (``h``: the gap times the sphere's share; module docstring): between 0 and twice rate h."""
+    r = rate * np.maximum(h, 0.0)
+    return r + np.clip(allow, -r, r)
 
 
 def with_share(spheres: np.ndarray | None, share: float = 1.0) -> np.ndarray | None:
-    """``spheres`` (k, 4) or (k, 5) as (k, 5), the share of those without one set to ``share``:
-    spheres of both kinds stacked into one obstacle array."""
+    """``spheres`` (k, 4) or (k, 6) as (k, 6) [x, y, z, r, share, allowance], those without the
+    columns given ``share`` and no allowance: spheres of both kinds stacked into one array."""
     if spheres is None or spheres.shape[1] > 4:
         return spheres
-    return np.hstack([spheres, np.full((len(spheres), 1), share)])
+    return np.hstack([spheres, np.full((len(spheres), 1), share), np.zeros((len(spheres), 1))])
