@@ -14,23 +14,27 @@ from commander.netmpc.bench_tick import static_reference
 from commander.netmpc.safety import hold_rate
 
 
-def _hovering(cfg, start_p: np.ndarray) -> SimSwarm:
+def _hovering(cfg, start_p: np.ndarray, ticks: int = TICKS_BEFORE) -> SimSwarm:
+    """Two agents that have hovered at ``start_p`` for ``ticks`` (0: each knows the other only by
+    its hold plan, as every agent's first tick knows the others by their beacons)."""
     sim = SimSwarm(cfg, np.zeros((2, 2)), np.ones(2), start_p, dq.from_position_yaw(start_p, np.zeros(2)),
                    compiled=False)
-    for _ in range(TICKS_BEFORE):
+    for _ in range(ticks):
         sim.step()
     return sim
 
 
+@pytest.mark.parametrize("hovered", [TICKS_BEFORE, 0], ids=["after-hover", "from-hold-plans"])
 @pytest.mark.parametrize("cross_offset", [0.0, 0.3])
-def test_two_agents_filters_together_shrink_the_gap_no_faster_than_one_filter(cross_offset):
+def test_two_agents_filters_together_shrink_the_gap_no_faster_than_one_filter(cross_offset, hovered):
     # each agent's filter keeps out of the other's sphere; were each to take the whole barrier
     # rate, as against an obstacle that stays put, the pair's gap would shrink by both rates a
     # tick (0.67 h, three sweeps' circle flights then met at 0.78 and 0.90 m). Each takes half, so
-    # the pair keeps the central filter's condition h' >= (1 - rate Ts) h
+    # the pair keeps the central filter's condition h' >= (1 - rate Ts) h. Also on the first tick,
+    # when each knows the other by a hold plan only: both start to move at once
     cfg = _cfg()
     start_p = np.array(HOVER) + [[0.0, 0.0, 0.0], [cross_offset, 0.0, 0.0]]
-    sim = _hovering(cfg, start_p)
+    sim = _hovering(cfg, start_p, hovered)
     sim.targets = start_p + [[0.0, 4.0, 0.0], [0.0, -4.0, 0.0]]  # level: straight at each other
     sim.xr, sim.ur = static_reference(sim.targets, cfg.horizon)
     keep = 1.0 - hold_rate(cfg.barrier_rate, cfg.ts, cfg.hold_time) * cfg.ts

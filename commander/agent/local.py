@@ -261,7 +261,9 @@ class AgentMpc(NetMpc):
         half, offset by half the difference of the closing speeds that the plans both hold give
         this tick: this vehicle's published plan of the tick before, and the neighbour's, heard
         with no re-plan unseen (else no offset: its view of this vehicle is another plan). A
-        hold plan's vehicle is not closing in: the whole barrier, as for an obstacle."""
+        hold plan's vehicle takes half as well: a beacon's agent may start to tick on this same
+        tick, knowing this vehicle by its beacon (with the whole barrier each, two agents' first
+        ticks closed on each other at twice the rate)."""
         rows = np.zeros((len(plans), 6))
         rows[:, :3] = first
         mine = planned_velocity(self._published, tick, self.cfg.ts)
@@ -269,7 +271,7 @@ class AgentMpc(NetMpc):
             unseen = max(tick - p.tick - 1, 0)
             self.stale_uses += unseen > 0
             rows[r, 3] = self._sphere_radius(unseen, p.solved)
-            rows[r, 4] = RECIPROCAL if p.solved else 1.0
+            rows[r, 4] = RECIPROCAL
             theirs = planned_velocity(p, tick, self.cfg.ts)
             if mine is not None and theirs is not None:
                 off = here - first[r]
