@@ -250,3 +250,29 @@ def test_an_exchange_that_hears_some_vehicles_gets_only_their_plans(sessions):
     finally:
         for p in (p1, p3, near):
             p.close()
+
+
+def test_a_solved_plan_replaces_a_hold_plan_of_the_same_tick(sessions):
+    # an agent's beacon (a hold plan) and its solver's first plan can carry the same tick index
+    # as its Net-MPC starts; the solved one, which says where the vehicle is going, is kept (the
+    # beacon's kept instead put a three-sweep circle flight's vehicle 0.12 m behind where it was,
+    # its neighbour's sphere of it behind it), while a repeat of a solved plan is still dropped
+    a, b = sessions
+    pa = ex.PlanExchange(a, "m", 1, timeout=1.0)
+    pb = ex.PlanExchange(b, "m", 2, timeout=1.0)
+    try:
+        routed(pa, pb, 1)
+        now = time.time()
+        hold = dataclasses.replace(_plan(1, 20, now, seed=1), solved=False)
+        pa.publish(hold)
+        assert wait_until(lambda: pb.fresh(now).get(1) is not None and pb.fresh(now)[1].tick == 20)
+        pa.publish(_plan(1, 20, now + 0.05, seed=2))
+        assert wait_until(lambda: pb.fresh(now)[1].solved), "the hold plan was kept"
+        np.testing.assert_array_equal(pb.fresh(now)[1].positions, _plan(1, 20, now, seed=2).positions)
+        pa.publish(_plan(1, 20, now + 0.1, seed=3))  # (a repeat of a solved plan)
+        pa.publish(dataclasses.replace(_plan(1, 20, now + 0.1, seed=4), solved=False))
+        time.sleep(0.2)
+        np.testing.assert_array_equal(pb.fresh(now)[1].positions, _plan(1, 20, now, seed=2).positions)
+    finally:
+        pa.close()
+        pb.close()

@@ -263,7 +263,11 @@ class PlanExchange:
                 return
             kept = self._plans.setdefault(plan.vehicle, [])
             if kept and plan.tick <= kept[0][0].tick:
-                return  # (reordered or repeated: keep the freshest)
+                # (reordered or repeated: keep the freshest), but a solved plan replaces a hold of
+                # its own tick: an agent's beacon and its Net-MPC's first plan can share the index
+                if plan.tick < kept[0][0].tick or kept[0][0].solved or not plan.solved:
+                    return
+                del kept[0]
             kept.insert(0, (plan, at))
             del kept[self._keep:]
             self.latencies.append(at - plan.sent)
