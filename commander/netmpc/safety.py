@@ -45,6 +45,29 @@ that the plans both hold say each flies this tick, the two bounds add up to the 
 and R. The pair's budget is split by what each plans: taking half each, as if the other stood
 still, held a ring neighbour that moves the same way 2 m ahead to 0.41 m/s towards it.
 
+With a vehicle response (response.py: a lag and a dead time between the command and the
+vehicle's velocity) a tick's command barely moves the vehicle within that tick: its straight
+displacement is mostly the free response. The rows then look ahead K ticks, over which the
+command held moves each vehicle by D_j = F_j + S_j v after j ticks (F the free response's
+displacement, S the command's, per axis: SwarmResponse.preview), and ask h after every one of
+those ticks >= (1 - rate Ts)^j h (a pair that brakes and turns back is closest before the
+K-th tick; K covers the hold as well, then the vehicles' own braking):
+
+    u^T (D_a,j - D_b,j) >= -(1 - (1 - rate Ts)^j) max(h - m, 0),   j = 1..K.
+
+m is what the linear model misses when the response's acc_max limits the vehicle's
+acceleration: the extra distance each of the two covers before it stops, braking with the
+hardest command, at its speed towards the other (``_braking``). Two realistic-profile
+vehicles closing at 5 m/s each (4 m/s^2) met within 2 cm without it, and stop at 0.99 m.
+
+With the autopilots' own position uncertainty (NetMpc.tick's position_sigma: each vehicle's
+standard deviation along east, north, up, from ODOMETRY's covariance) the pair's h is taken
+from d_min + m_ab, m_ab = min(k sigma_ab, margin_max), sigma_ab the standard deviation of the
+measured separation along the pair's line, sqrt(u^2 . (sigma_a^2 + sigma_b^2)) (independent
+errors): the rows then hold d_min on the true positions, not only on the measured ones, to k
+sigma. The cap keeps a vehicle with a bad estimate from pushing every other vehicle away (its
+pairs widen to at most margin_max; NetMpc logs it).
+
 Zero velocities meet every row without a response, so the QP is always feasible in exact
 arithmetic. The MPC's plan is left as it is; the next tick re-plans from where the vehicles
 are. One small sparse QP over the 3 n velocities; when the MPC's velocities already satisfy
@@ -220,8 +243,7 @@ class SeparationFilter:
         # velocity in the box could violate (the solution's, not only the MPC's, must be checked)
         zero = np.zeros((0, 3))
         oa, ounit, obound = np.zeros(0, int), zero, np.zeros(0)
-        oh = obound
-        oallow = obound
+        oh = oallow = obound
         if obs is not None:
             gap, towards, share, allow = obs
             oi, oo = np.nonzero(_shared_bound(rate, gap * share, allow)
@@ -390,9 +412,9 @@ def _shared_bound(rate: float, h: np.ndarray, allow: np.ndarray) -> np.ndarray:
     return r + np.clip(allow, -r, r)
 
 
-def with_share(spheres: np.ndarray | None, share: float = 1.0) -> np.ndarray | None:
+def with_share(spheres: np.ndarray | None) -> np.ndarray | None:
     """``spheres`` (k, 4) or (k, 6) as (k, 6) [x, y, z, r, share, allowance], those without the
-    columns given ``share`` and no allowance: spheres of both kinds stacked into one array."""
+    columns given the whole barrier and no allowance: spheres of both kinds in one array."""
     if spheres is None or spheres.shape[1] > 4:
         return spheres
-    return np.hstack([spheres, np.full((len(spheres), 1), share), np.zeros((len(spheres), 1))])
+    return np.hstack([spheres, np.ones((len(spheres), 1)), np.zeros((len(spheres), 1))])
