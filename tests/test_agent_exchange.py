@@ -38,6 +38,11 @@ def routed(pub: ex.PlanExchange, sub: ex.PlanExchange, vehicle: int) -> None:
     sub.skews.clear()
 
 
+def hears(sub: ex.PlanExchange, vehicle: int, tick: int, now: float) -> bool:
+    """Whether ``sub`` comes to hold ``vehicle``'s plan of ``tick`` as its freshest (5 s at most)."""
+    return wait_until(lambda: getattr(sub.fresh(now).get(vehicle), "tick", None) == tick)
+
+
 @pytest.fixture
 def sessions():
     port = _free_tcp_port()
@@ -97,10 +102,10 @@ def test_plans_cross_two_sessions_freshest_kept_and_garbage_rejected(sessions, c
         now = time.time()
         for k in range(3):
             pa.publish(_plan(1, 10 + k, now, seed=k))
-        assert wait_until(lambda: pb.fresh(now).get(1) is not None and pb.fresh(now)[1].tick == 12)
+        assert hears(pb, 1, 12, now)
         assert pb.fresh(now, before=12)[1].tick == 11  # Jacobi: the last tick's, not this one's
         pb.publish(_plan(2, 12, now + 0.001))
-        assert wait_until(lambda: pa.fresh(now).get(2) is not None and pa.fresh(now)[2].tick == 12)
+        assert hears(pa, 2, 12, now)
         # an older tick arriving late does not replace the freshest
         pa.publish(_plan(1, 5, now))
         time.sleep(0.1)
@@ -127,7 +132,7 @@ def test_silent_neighbour_leaves_once_and_rejoins(sessions, caplog):
         routed(pa, pb, 1)
         t0 = time.time()
         pa.publish(_plan(1, 1, t0))
-        assert wait_until(lambda: pb.fresh(t0).get(1) is not None and pb.fresh(t0)[1].tick == 1)
+        assert hears(pb, 1, 1, t0)
         with caplog.at_level(logging.INFO, logger=ex.__name__):
             assert 1 not in pb.fresh(t0 + 0.6)
             assert 1 not in pb.fresh(t0 + 0.7)
@@ -265,7 +270,7 @@ def test_a_solved_plan_replaces_a_hold_plan_of_the_same_tick(sessions):
         now = time.time()
         hold = dataclasses.replace(_plan(1, 20, now, seed=1), solved=False)
         pa.publish(hold)
-        assert wait_until(lambda: pb.fresh(now).get(1) is not None and pb.fresh(now)[1].tick == 20)
+        assert hears(pb, 1, 20, now)
         pa.publish(_plan(1, 20, now + 0.05, seed=2))
         assert wait_until(lambda: pb.fresh(now)[1].solved), "the hold plan was kept"
         np.testing.assert_array_equal(pb.fresh(now)[1].positions, _plan(1, 20, now, seed=2).positions)

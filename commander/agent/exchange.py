@@ -177,6 +177,7 @@ def loopback_endpoints(me: int, ids: Iterable[int], port: int = DEFAULT_PORT,
 # the solver process woken) is the multiple's before it, however late, within its deadline
 TICK_EARLY = 0.2
 
+
 def tick_index(now: float, ts: float) -> int:
     """The tick of the common clock that a solve starting at ``now`` (s) belongs to: the
     multiple of ``ts`` at or before now + TICK_EARLY ts. Rounding to the nearest gave a solve

@@ -23,7 +23,7 @@ fed with what the exchange holds instead of the whole swarm's state:
   u (u + 1) / 2 for u unseen (|v_max| Ts per re-plan with the constraint off);
 - after each tick it publishes its own plan as flown (from where the filter's command takes the
   vehicle; a hold from its measured state when the solve failed), stamped with the tick index
-  of the common clock (round(wall time / Ts)).
+  of the common clock (exchange.tick_index).
 
 The Zenoh session is opened in the process that ticks (a spawned solver process: the object is
 pickled without it).
@@ -243,12 +243,12 @@ class AgentMpc(NetMpc):
 
     def _heard_spheres(self, plans: dict[int, Plan], first: np.ndarray, tick: int,
                        here: np.ndarray) -> np.ndarray:
-        """The vehicles heard as spheres [x, y, z, r] for the separation filter: each where its
-        plan puts it at this tick (``first`` (len(plans), 3): each plan's stage at this tick, in
-        ``plans``' order), of radius d_min grown by how far it can have strayed from that plan
-        since. A plan ``a`` ticks old was flown for its first step (its stage 1 is where the
-        filter's command took it: _as_flown); the u = a - 1 re-plans after it are unseen (lost
-        or late). A solved plan's vehicle kept each of them compatible with the one before
+        """The vehicles heard as spheres [x, y, z, r, share, allowance] for the separation filter:
+        each where its plan puts it at this tick (``first`` (len(plans), 3): each plan's stage at
+        this tick, in ``plans``' order), of radius d_min grown by how far it can have strayed
+        from that plan since. A plan ``a`` ticks old was flown for its first step (its stage 1 is
+        where the filter's command took it: _as_flown); the u = a - 1 re-plans after it are
+        unseen (lost or late). A solved plan's vehicle kept each of them compatible with the one before
         (compat.py): r = d_min + compat.reach(u). A hold plan (a beacon, a failed solve) promises
         nothing: |v_max| Ts per re-plan. At a = 1 (Jacobi's one-tick lag) r = d_min.
 
@@ -266,12 +266,12 @@ class AgentMpc(NetMpc):
         ticks closed on each other at twice the rate)."""
         rows = np.zeros((len(plans), 6))
         rows[:, :3] = first
+        rows[:, 4] = RECIPROCAL
         mine = planned_velocity(self._published, tick, self.cfg.ts)
         for r, p in enumerate(plans.values()):
             unseen = max(tick - p.tick - 1, 0)
             self.stale_uses += unseen > 0
             rows[r, 3] = self._sphere_radius(unseen, p.solved)
-            rows[r, 4] = RECIPROCAL
             theirs = planned_velocity(p, tick, self.cfg.ts)
             if mine is not None and theirs is not None:
                 off = here - first[r]
